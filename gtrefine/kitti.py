@@ -1,0 +1,205 @@
+"""SemanticKITTI reader: scans, labels, calibration and LiDAR poses of one sequence.
+
+Layout: ``ROOT/sequences/SS/{velodyne/NNNNNN.bin, labels/NNNNNN.label, poses.txt, calib.txt}``.
+Poses in ``poses.txt`` are camera poses in the camera frame of scan 0; the LiDAR pose of scan j
+is ``G_j = inv(Tr) @ P_j @ Tr`` with ``Tr`` (velodyne -> camera) from ``calib.txt``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+MOVING_CLASSES = np.arange(252, 260)
+SCAN_NAME = re.compile(r"^(\d{6})\.bin$")
+
+
+class DatasetError(ValueError):
+    """Bad or missing input. The message names the file, what is wrong and what to do."""
+
+
+@dataclass(frozen=True)
+class Calibration:
+    P2: np.ndarray  # (3, 4) left colour camera projection
+    Tr: np.ndarray  # (4, 4) velodyne -> camera (rectified camera 0 frame)
+
+    @property
+    def lidar_to_image(self) -> np.ndarray:
+        """(3, 4) projection of homogeneous LiDAR points to image pixels: P2 @ Tr."""
+        return self.P2 @ self.Tr
+
+
+def normalize_sequence(seq: str | int) -> str:
+    text = str(seq).strip()
+    if not text.isdigit():
+        raise DatasetError(f"sequence {seq!r} is not a number; sequences are named 00..21")
+    return f"{int(text):02d}"
+
+
+def image_size(seq: str) -> tuple[int, int]:
+    """(width, height) of KITTI's colour images: 1241x376 on sequences 00-02, 1226x370 after."""
+    return (1241, 376) if int(seq) <= 2 else (1226, 370)
+
+
+def read_scan(path: str | os.PathLike) -> np.ndarray:
+    """(N, 4) float32 rows x, y, z, remission of one ``.bin`` scan."""
+    path = Path(path)
+    size = path.stat().st_size
+    if size % 16 != 0:
+        raise DatasetError(
+            f"{path}: {size} bytes is not a multiple of 16 (4 float32 a point); "
+            "the scan is truncated or corrupt, download it again"
+        )
+    points = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+    if not np.isfinite(points).all():
+        bad = int((~np.isfinite(points).all(axis=1)).sum())
+        raise DatasetError(f"{path}: {bad} points hold NaN or infinite values; the scan is corrupt")
+    return points
+
+
+def read_labels(path: str | os.PathLike, num_points: int) -> np.ndarray:
+    """(N,) uint32 labels of one scan: semantic = v & 0xFFFF, instance = v >> 16."""
+    path = Path(path)
+    size = path.stat().st_size
+    if size != 4 * num_points:
+        raise DatasetError(
+            f"{path}: {size} bytes holds {size / 4:g} labels but its scan has {num_points} points; "
+            "the label file does not belong to this scan or is truncated"
+        )
+    return np.fromfile(path, dtype=np.uint32)
+
+
+def moving_mask(labels: np.ndarray) -> np.ndarray:
+    """True for points of moving classes (252..259)."""
+    return np.isin(labels & 0xFFFF, MOVING_CLASSES)
+
+
+def read_calib(path: str | os.PathLike) -> Calibration:
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: calibration file not found (every sequence needs calib.txt with P2 and Tr)")
+    entries: dict[str, np.ndarray] = {}
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        key, sep, values = line.partition(":")
+        if not sep:
+            raise DatasetError(f"{path}:{number}: expected 'KEY: 12 numbers', got {line[:60]!r}")
+        try:
+            entries[key.strip()] = np.array(values.split(), dtype=np.float64)
+        except ValueError:
+            raise DatasetError(f"{path}:{number}: {key.strip()} holds a value that is not a number") from None
+    for key in ("P2", "Tr"):
+        if key not in entries:
+            raise DatasetError(
+                f"{path}: no '{key}:' line. KITTI odometry calib.txt holds P0..P3 and Tr "
+                "(velodyne -> camera); copy it from the KITTI odometry calibration download"
+            )
+        if entries[key].size != 12 or not np.isfinite(entries[key]).all():
+            raise DatasetError(f"{path}: '{key}' must hold 12 finite numbers, got {entries[key].size}")
+    tr = np.eye(4)
+    tr[:3] = entries["Tr"].reshape(3, 4)
+    return Calibration(P2=entries["P2"].reshape(3, 4), Tr=tr)
+
+
+def read_camera_poses(path: str | os.PathLike) -> np.ndarray:
+    """(N, 4, 4) camera poses from a KITTI ``poses.txt`` (12 floats a line, 3x4 row-major)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: poses file not found (pass --poses FILE or add poses.txt to the sequence)")
+    rows = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            values = np.array(line.split(), dtype=np.float64)
+        except ValueError:
+            raise DatasetError(f"{path}:{number}: a value is not a number") from None
+        if values.size != 12 or not np.isfinite(values).all():
+            raise DatasetError(f"{path}:{number}: expected 12 finite numbers (a 3x4 pose), got {values.size}")
+        rows.append(values)
+    if not rows:
+        raise DatasetError(f"{path}: holds no poses")
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, :] = np.stack(rows).reshape(-1, 3, 4)
+    return poses
+
+
+def write_camera_poses(path: str | os.PathLike, poses: np.ndarray) -> None:
+    """Writes (N, 4, 4) camera poses in KITTI format, atomically."""
+    path = Path(path)
+    text = "".join(" ".join(f"{v:.9e}" for v in pose[:3].reshape(-1)) + "\n" for pose in poses)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def camera_to_lidar_poses(camera_poses: np.ndarray, tr: np.ndarray) -> np.ndarray:
+    """G_j = inv(Tr) @ P_j @ Tr: LiDAR poses in the LiDAR frame of scan 0."""
+    return np.linalg.inv(tr) @ camera_poses @ tr
+
+
+def lidar_to_camera_poses(lidar_poses: np.ndarray, tr: np.ndarray) -> np.ndarray:
+    """P_j = Tr @ G_j @ inv(Tr), the inverse of :func:`camera_to_lidar_poses`."""
+    return tr @ lidar_poses @ np.linalg.inv(tr)
+
+
+class Sequence:
+    """One SemanticKITTI sequence: ``len(seq)`` scans, their LiDAR poses, labels where present."""
+
+    def __init__(self, root: str | os.PathLike, seq: str | int, poses_file: str | os.PathLike | None = None):
+        self.root = Path(root)
+        self.name = normalize_sequence(seq)
+        self.path = self.root / "sequences" / self.name
+        velodyne = self.path / "velodyne"
+        if not velodyne.is_dir():
+            raise DatasetError(
+                f"{velodyne}: sequence folder not found. Expected ROOT/sequences/{self.name}/velodyne/*.bin; "
+                "check --root (or $SEMANTICKITTI_ROOT) and --seq"
+            )
+        names = sorted(p.name for p in velodyne.iterdir() if p.suffix == ".bin")
+        if not names:
+            raise DatasetError(f"{velodyne}: holds no .bin scans")
+        for index, name in enumerate(names):
+            if not SCAN_NAME.match(name) or int(name[:6]) != index:
+                raise DatasetError(
+                    f"{velodyne / name}: scans must be named 000000.bin, 000001.bin, ... without gaps; "
+                    f"expected {index:06d}.bin here"
+                )
+        self.scan_paths = [velodyne / name for name in names]
+        self.calib = read_calib(self.path / "calib.txt")
+        self.poses_file = Path(poses_file) if poses_file is not None else self.path / "poses.txt"
+        camera_poses = read_camera_poses(self.poses_file)
+        if len(camera_poses) != len(self.scan_paths):
+            raise DatasetError(
+                f"{self.poses_file}: {len(camera_poses)} poses but {velodyne} holds {len(self.scan_paths)} scans; "
+                "poses and scans must correspond one to one"
+            )
+        self.camera_poses = camera_poses
+        self.poses = camera_to_lidar_poses(camera_poses, self.calib.Tr)
+        self.labels_dir = self.path / "labels"
+        self.has_labels = self.labels_dir.is_dir() and any(self.labels_dir.glob("*.label"))
+
+    def __len__(self) -> int:
+        return len(self.scan_paths)
+
+    def scan(self, index: int) -> np.ndarray:
+        """(N, 4) float32 x, y, z, remission of scan ``index``."""
+        return read_scan(self.scan_paths[index])
+
+    def labels(self, index: int, num_points: int) -> np.ndarray | None:
+        """(N,) uint32 labels of scan ``index``, or None where the sequence has none."""
+        if not self.has_labels:
+            return None
+        path = self.labels_dir / f"{index:06d}.label"
+        if not path.is_file():
+            raise DatasetError(f"{path}: missing although {self.labels_dir} holds labels for other scans")
+        return read_labels(path, num_points)
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return image_size(self.name)
