@@ -99,42 +99,50 @@ class GtConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any], source: str = "config") -> GtConfig:
-        known = {f.name: type(f.default) for f in fields(cls)}
-        clean: dict[str, Any] = {}
-        for key, value in values.items():
-            if key not in known:
-                close = difflib.get_close_matches(key, known, n=1)
-                hint = f" (did you mean {close[0]!r}?)" if close else ""
-                raise ConfigError(f"{source}: unknown key {key!r}{hint}")
-            expected = known[key]
-            if expected is float and isinstance(value, int) and not isinstance(value, bool):
-                value = float(value)
-            if not isinstance(value, expected) or (expected is not bool and isinstance(value, bool)):
-                raise ConfigError(f"{source}: {key} = {value!r} must be a {expected.__name__}")
-            clean[key] = value
-        try:
-            return cls(**clean)
-        except ConfigError as error:
-            raise ConfigError(f"{source}: {error}") from None
+        return config_from_dict(cls, values, source)
+
+
+def config_from_dict(cls: type, values: dict[str, Any], source: str = "config") -> Any:
+    """Builds the config dataclass ``cls`` from plain values: unknown keys and wrong types are errors."""
+    known = {f.name: type(f.default) for f in fields(cls)}
+    clean: dict[str, Any] = {}
+    for key, value in values.items():
+        if key not in known:
+            close = difflib.get_close_matches(key, known, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ConfigError(f"{source}: unknown key {key!r}{hint}")
+        expected = known[key]
+        if expected is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if not isinstance(value, expected) or (expected is not bool and isinstance(value, bool)):
+            raise ConfigError(f"{source}: {key} = {value!r} must be a {expected.__name__}")
+        clean[key] = value
+    try:
+        return cls(**clean)
+    except ConfigError as error:
+        raise ConfigError(f"{source}: {error}") from None
+
+
+def read_toml(path: str | os.PathLike) -> dict[str, Any]:
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{path}: not valid TOML: {error}") from None
 
 
 def load_config(path: str | os.PathLike | None = None, **overrides: Any) -> GtConfig:
     """Defaults, then the TOML file's keys, then ``overrides`` (for CLI options), validated once."""
-    values: dict[str, Any] = {}
-    if path is not None:
-        path = Path(path)
-        try:
-            values = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: config file not found") from None
-        except tomllib.TOMLDecodeError as error:
-            raise ConfigError(f"{path}: not valid TOML: {error}") from None
+    values = read_toml(path) if path is not None else {}
     values.update({k: v for k, v in overrides.items() if v is not None})
     return GtConfig.from_dict(values, source=str(path) if path else "config")
 
 
-def to_toml(config: GtConfig) -> str:
-    lines = ["# gtrefine configuration (load with --config FILE)"]
+def to_toml(config: Any, title: str = "gtrefine configuration (load with --config FILE)") -> str:
+    """Flat TOML of a config dataclass (anything with ``to_dict``), headed by a comment line."""
+    lines = [f"# {title}"]
     for key, value in config.to_dict().items():
         if isinstance(value, bool):
             text = "true" if value else "false"

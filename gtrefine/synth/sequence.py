@@ -1,0 +1,121 @@
+"""Writes a synthetic sequence in the SemanticKITTI layout, with its true poses and true surfaces.
+
+``ROOT/sequences/SS/``: ``velodyne/NNNNNN.bin``, ``labels/NNNNNN.label``, ``poses.txt`` (drifting),
+``poses_true.txt``, ``calib.txt``, ``times.txt``, ``surface.npz`` and ``synth.toml`` (how it was
+made). The sequence is written to a hidden folder beside the target and renamed into place when
+complete, so a half-written sequence never looks like a finished one.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from gtrefine import __version__
+from gtrefine.config import to_toml
+from gtrefine.geometry import invert
+from gtrefine.kitti import (
+    camera_to_lidar_poses, lidar_to_camera_poses, normalize_sequence, read_calib, read_camera_poses, write_camera_poses,
+)
+from gtrefine.synth.calibration import calibration_text
+from gtrefine.synth.config import SynthConfig
+from gtrefine.synth.drift import drift_summary, drifted_poses
+from gtrefine.synth.lidar import Scanner
+from gtrefine.synth.street import STREAM_DRIFT, STREAM_DRIVE, STREAM_SCAN, STREAM_SURFACE, build_street, rng_for
+from gtrefine.synth.surface import sample_surface, write_surface
+from gtrefine.synth.trajectory import Drive, lidar_poses
+
+
+def synthesize(
+    root: str | os.PathLike,
+    seq: str | int = "00",
+    frames: int = 60,
+    seed: int = 0,
+    config: SynthConfig = SynthConfig(),
+    *,
+    overwrite: bool = False,
+    progress: bool = False,
+    threads: int = 0,
+) -> Path:
+    """Synthesizes ``frames`` scans of a street into ``root/sequences/SS`` and returns that folder.
+
+    Deterministic for (seq's image size, frames, seed, config): the same files byte for byte,
+    whatever ``threads`` (Open3D's ray-casting threads, 0: all cores).
+    """
+    seq = normalize_sequence(seq)
+    if frames < 1:
+        raise ValueError(f"frames = {frames}: a sequence needs at least one frame")
+    if seed < 0:
+        raise ValueError(f"seed = {seed}: must be >= 0")
+    target = Path(root) / "sequences" / seq
+    if target.exists() and not target.is_dir():
+        raise FileExistsError(f"{target}: exists and is not a folder; remove it or choose another OUT or --seq")
+    if target.is_dir() and any(target.iterdir()) and not overwrite:
+        raise FileExistsError(
+            f"{target}: already holds a sequence; pass --overwrite to replace it, or choose another OUT or --seq"
+        )
+    staging = target.with_name(f".{seq}.synth-tmp{os.getpid()}")
+    shutil.rmtree(staging, ignore_errors=True)
+    try:
+        write_sequence(staging, seq, frames, seed, config, progress, threads)
+        replace_folder(staging, target)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return target
+
+
+def replace_folder(source: Path, target: Path) -> None:
+    old = target.with_name(f".{target.name}.synth-old{os.getpid()}")
+    if target.exists():
+        os.replace(target, old)
+    os.replace(source, target)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def write_sequence(folder: Path, seq: str, frames: int, seed: int, config: SynthConfig, progress: bool, threads: int) -> None:
+    (folder / "velodyne").mkdir(parents=True)
+    (folder / "labels").mkdir()
+    drive = Drive.generate(config, rng_for(seed, STREAM_DRIVE))
+    ego_s = drive.along(np.arange(frames, dtype=np.float64))
+    street = build_street(config, -config.margin, float(ego_s[-1]) + config.margin, drive.lane, 0.0, frames, seed)
+    map_poses = lidar_poses(street.road, street.section, drive, config.sensor_height, frames)
+    to_world = invert(map_poses[0])  # world frame: the true LiDAR frame of scan 0
+    true_poses = to_world @ map_poses
+    true_poses[0] = np.eye(4)
+    static = street.static.transformed(to_world)
+    scanner = Scanner(static, config, threads)
+    reach = config.max_range + 10.0
+    for frame in tqdm(range(frames), desc=f"synth {seq}", unit="scan", disable=not progress):
+        moving = street.moving_mesh(frame, float(ego_s[frame]), reach).transformed(to_world)
+        points, labels = scanner.scan(true_poses[frame], moving, rng_for(seed, STREAM_SCAN, frame))
+        points.tofile(folder / "velodyne" / f"{frame:06d}.bin")
+        labels.tofile(folder / "labels" / f"{frame:06d}.label")
+
+    (folder / "calib.txt").write_text(calibration_text(seq))
+    tr = read_calib(folder / "calib.txt").Tr
+    written = drifted_poses(true_poses, config, rng_for(seed, STREAM_DRIFT))
+    write_camera_poses(folder / "poses.txt", lidar_to_camera_poses(written, tr))
+    write_camera_poses(folder / "poses_true.txt", lidar_to_camera_poses(true_poses, tr))
+    (folder / "times.txt").write_text("".join(f"{frame * config.frame_period:.6e}\n" for frame in range(frames)))
+
+    samples, sample_labels = sample_surface(
+        static, true_poses[:, :3, 3], config.surface_radius, config.surface_spacing, rng_for(seed, STREAM_SURFACE)
+    )
+    write_surface(folder / "surface.npz", static, samples, sample_labels)
+    title = (f"synthetic sequence {seq}: {frames} frames, seed {seed}, gtrefine {__version__} "
+             "(reproduce with gtrefine synth OUT --seq SS --frames N --seed S --config this-file)")
+    (folder / "synth.toml").write_text(to_toml(config, title))
+
+
+def sequence_drift(folder: str | os.PathLike, half_window: int = 17) -> dict[str, dict[str, float]]:
+    """:func:`drift_summary` of a synthetic sequence folder's poses.txt against its poses_true.txt."""
+    folder = Path(folder)
+    tr = read_calib(folder / "calib.txt").Tr
+    written = camera_to_lidar_poses(read_camera_poses(folder / "poses.txt"), tr)
+    true = camera_to_lidar_poses(read_camera_poses(folder / "poses_true.txt"), tr)
+    return drift_summary(true, written, half_window)

@@ -1,0 +1,247 @@
+"""The synthetic sequence generator: layout, sensor, truth files, drift, determinism, CLI."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+from click.testing import CliRunner
+
+from gtrefine.cli import main
+from gtrefine.config import ConfigError, to_toml
+from gtrefine.geometry import invert, transform_points
+from gtrefine.kitti import Sequence, camera_to_lidar_poses, read_camera_poses, moving_mask
+from gtrefine.synth import SynthConfig, load_synth_config, synthesize
+from gtrefine.synth.drift import drifted_poses, relative_errors
+from gtrefine.synth.lidar import Scanner
+
+FRAMES = 8
+# Fewer azimuth steps, a shorter street and a thinner surface than the defaults: same scene kinds, 4x faster.
+SMALL = SynthConfig(azimuth_steps=500, margin=40.0, ground_half_width=40.0, surface_radius=12.0, surface_spacing=0.1)
+
+
+def digests(folder: Path) -> dict[str, str]:
+    return {
+        str(path.relative_to(folder)): hashlib.sha256(path.read_bytes()).hexdigest()
+        for path in sorted(folder.rglob("*")) if path.is_file()
+    }
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("synth")
+    synthesize(root, "00", FRAMES, seed=0, config=SMALL)
+    return root
+
+
+@pytest.fixture(scope="module")
+def sequence(root) -> Sequence:
+    return Sequence(root, "00", poses_file=root / "sequences" / "00" / "poses_true.txt")
+
+
+def surface_scene(folder: Path) -> o3d.t.geometry.RaycastingScene:
+    with np.load(folder / "surface.npz", allow_pickle=False) as surface:
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(surface["vertices"].astype(np.float32)),
+                            o3d.core.Tensor(surface["triangles"].astype(np.uint32)))
+    return scene
+
+
+def distance_to(scene: o3d.t.geometry.RaycastingScene, points: np.ndarray) -> np.ndarray:
+    return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
+
+
+def test_layout_is_readable_by_the_kitti_reader(root, sequence):
+    folder = root / "sequences" / "00"
+    assert len(sequence) == FRAMES and sequence.has_labels
+    for index in (0, FRAMES - 1):
+        scan = sequence.scan(index)
+        assert scan.dtype == np.float32 and scan.shape[1] == 4
+        assert sequence.labels(index, len(scan)).dtype == np.uint32
+    times = np.loadtxt(folder / "times.txt")
+    np.testing.assert_allclose(times, 0.1 * np.arange(FRAMES), atol=1e-9)
+    assert len(Sequence(root, "00").poses) == FRAMES  # poses.txt too
+    assert load_synth_config(folder / "synth.toml") == SMALL
+
+
+def test_scans_hold_nearly_one_point_per_ray(sequence):
+    for index in range(FRAMES):
+        count = len(sequence.scan(index))
+        assert 0.8 * SMALL.rays_per_scan < count <= SMALL.rays_per_scan
+
+
+def test_calibration_is_kitti_like(sequence):
+    tr = sequence.calib.Tr
+    assert not np.allclose(tr, np.eye(4))
+    nominal = np.array([[0, -1, 0], [0, 0, -1], [1, 0, 0]])  # camera x = -lidar y, y = -lidar z, z = lidar x
+    assert np.abs(tr[:3, :3] - nominal).max() < 0.02
+    assert 0 < np.abs(tr[:3, 3]).max() < 0.5
+    width, height = sequence.image_size
+    principal = sequence.calib.P2[:2, 2]
+    assert abs(principal[0] - width / 2) < 0.05 * width and abs(principal[1] - height / 2) < 0.05 * height
+
+
+def test_camera_and_lidar_poses_agree(root, sequence):
+    camera = read_camera_poses(root / "sequences" / "00" / "poses_true.txt")
+    lidar = sequence.poses
+    np.testing.assert_allclose(lidar[0], np.eye(4), atol=1e-9)
+    np.testing.assert_allclose(camera_to_lidar_poses(camera, sequence.calib.Tr), lidar)
+    # The car drives forward: along LiDAR x, which is camera z.
+    forward_lidar, forward_camera = lidar[-1, :3, 3], camera[-1, :3, 3]
+    assert forward_lidar[0] > 0.9 * np.linalg.norm(forward_lidar)
+    assert forward_camera[2] > 0.9 * np.linalg.norm(forward_camera)
+
+
+def test_true_poses_put_static_points_on_the_true_surface(root, sequence):
+    scene = surface_scene(root / "sequences" / "00")
+    for index in (0, FRAMES // 2, FRAMES - 1):
+        scan = sequence.scan(index)
+        labels = sequence.labels(index, len(scan))
+        static = ~moving_mask(labels)
+        near = np.linalg.norm(scan[:, :3], axis=1) < 40
+        distance = distance_to(scene, transform_points(scan[static & near, :3], sequence.poses[index]))
+        assert np.median(distance) < 1.5 * SMALL.range_noise
+        assert np.quantile(distance, 0.9) < 4 * SMALL.range_noise
+        # Moving cars are not part of the static surface.
+        moving = distance_to(scene, transform_points(scan[~static, :3], sequence.poses[index]))
+        if len(moving):
+            assert np.median(moving) > 0.25
+
+
+def test_surface_samples_lie_on_the_mesh_near_the_trajectory(root, sequence):
+    folder = root / "sequences" / "00"
+    with np.load(folder / "surface.npz", allow_pickle=False) as surface:
+        points, labels = surface["points"], surface["labels"]
+        assert surface["vertices"].dtype == np.float64 and surface["triangles"].dtype == np.int32
+    assert points.dtype == np.float32 and len(points) == len(labels) > 10_000
+    assert not moving_mask(labels).any()
+    assert {40, 48, 50} <= set(np.unique(labels & 0xFFFF).tolist())
+    assert distance_to(surface_scene(folder), points).max() < 2e-4  # compact triangles: exact distances
+    track = sequence.poses[:, :2, 3]
+    horizontal = np.linalg.norm(points[:, None, :2] - track[None], axis=2).min(axis=1)
+    assert horizontal.max() < SMALL.surface_radius + 1.0  # the track between poses is within a metre of them
+
+
+def test_moving_cars_carry_moving_labels_and_move(sequence):
+    seen: dict[int, list[np.ndarray]] = {}
+    parked = set()
+    for index in range(FRAMES):
+        scan = sequence.scan(index)
+        labels = sequence.labels(index, len(scan))
+        semantic, instance = labels & 0xFFFF, labels >> 16
+        parked |= set(instance[semantic == 10].tolist())
+        moving = semantic == 252
+        assert (instance[moving] > 0).all()
+        world = transform_points(scan[moving, :3], sequence.poses[index])
+        for car in np.unique(instance[moving]):
+            seen.setdefault(int(car), []).append(world[instance[moving] == car].mean(axis=0))
+    assert seen, "no moving-car points in the sequence"
+    assert not parked & set(seen)
+    tracked = [positions for positions in seen.values() if len(positions) >= 3]
+    assert tracked
+    for positions in tracked:
+        # Centroids of partial views wander a little; the cars themselves move 0.6..1.7 m a frame.
+        assert np.linalg.norm(positions[-1] - positions[0]) > 0.3 * (len(positions) - 1)
+
+
+def test_frustum_of_p2_sees_the_road_ahead(sequence):
+    scan = sequence.scan(0)
+    labels = sequence.labels(0, len(scan)) & 0xFFFF
+    width, height = sequence.image_size
+    homogeneous = np.c_[scan[:, :3], np.ones(len(scan))]
+    projected = homogeneous @ sequence.calib.lidar_to_image.T
+    depth = projected[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = projected[:, 0] / depth, projected[:, 1] / depth
+    inside = (depth > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    ahead = (labels == 40) & (scan[:, 0] > 8) & (scan[:, 0] < 40) & (np.abs(scan[:, 1]) < 2)
+    behind = scan[:, 0] < -1
+    assert ahead.sum() > 100 and inside[ahead].mean() > 0.98
+    assert not inside[behind].any()
+
+
+def test_written_poses_drift_from_the_truth(root, sequence):
+    written = Sequence(root, "00").poses
+    true = sequence.poses
+    np.testing.assert_allclose(written[0], true[0], atol=1e-9)
+    error = np.linalg.norm(np.linalg.inv(written) @ true - np.eye(4), axis=(1, 2))
+    assert error[-1] > error[1] > 0
+    translation, rotation = relative_errors(true, written, 1)
+    assert translation.max() < 0.1 and rotation.max() < 0.5  # far inside the ICP gates
+    # Placed by the written poses, the last scan leaves the surface by more than the noise.
+    scan = sequence.scan(FRAMES - 1)
+    static = scan[~moving_mask(sequence.labels(FRAMES - 1, len(scan))), :3]
+    scene = surface_scene(root / "sequences" / "00")
+    assert np.median(distance_to(scene, transform_points(static, written[-1]))) > 2 * SMALL.range_noise
+
+
+def test_drift_scale_multiplies_the_error_and_zero_is_exact(sequence):
+    true = sequence.poses
+
+    def frame_errors(scale: float) -> np.ndarray:
+        poses = drifted_poses(true, SMALL.replace(drift=scale), np.random.default_rng(7))
+        return relative_errors(true, poses, 1)[0]
+
+    np.testing.assert_allclose(frame_errors(2.0), 2 * frame_errors(1.0), rtol=0.02)
+    exact = drifted_poses(true, SMALL.replace(drift=0.0), np.random.default_rng(7))
+    assert np.array_equal(exact, true)
+
+
+def test_same_seed_same_bytes_whatever_the_threads_other_seed_other_scene(root, tmp_path):
+    reference = digests(root / "sequences" / "00")
+    again = synthesize(tmp_path / "a", "00", FRAMES, seed=0, config=SMALL, threads=1)
+    assert digests(again) == reference
+    other = digests(synthesize(tmp_path / "b", "00", FRAMES, seed=1, config=SMALL))
+    assert other["velodyne/000000.bin"] != reference["velodyne/000000.bin"]
+    assert other["poses.txt"] != reference["poses.txt"]
+
+
+def test_failed_run_leaves_nothing_behind(tmp_path, monkeypatch):
+    calls = []
+
+    def failing_scan(self, pose, moving, rng):
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("disk full")
+        return original(self, pose, moving, rng)
+
+    original = Scanner.scan
+    monkeypatch.setattr(Scanner, "scan", failing_scan)
+    with pytest.raises(RuntimeError):
+        synthesize(tmp_path, "00", 3, seed=0, config=SMALL)
+    assert list((tmp_path / "sequences").iterdir()) == []
+
+
+def test_cli_writes_refuses_to_overwrite_and_replaces(tmp_path):
+    config_file = tmp_path / "small.toml"
+    config_file.write_text(to_toml(SMALL))
+    out = tmp_path / "out"
+    command = ["synth", str(out), "--seq", "05", "--frames", "3", "--seed", "2", "--config", str(config_file)]
+    result = CliRunner().invoke(main, command + ["--drift", "0", "--speed", "0.8"])
+    assert result.exit_code == 0, result.output
+    folder = out / "sequences" / "05"
+    assert (folder / "poses.txt").read_bytes() == (folder / "poses_true.txt").read_bytes()
+    assert Sequence(out, "05").image_size == (1226, 370)
+    assert abs(np.linalg.norm(Sequence(out, "05").poses[1, :3, 3]) - 0.8) < 0.15
+    assert "frame to frame" in result.output
+    refused = CliRunner().invoke(main, command)
+    assert refused.exit_code != 0 and "--overwrite" in refused.output and str(folder) in refused.output
+    replaced = CliRunner().invoke(main, command + ["--overwrite"])
+    assert replaced.exit_code == 0, replaced.output
+    assert (folder / "poses.txt").read_bytes() != (folder / "poses_true.txt").read_bytes()
+
+
+def test_config_is_validated_with_named_keys(tmp_path):
+    with pytest.raises(ConfigError, match="azimuth_steps"):
+        SynthConfig(azimuth_steps=0)
+    with pytest.raises(ConfigError, match="dropout"):
+        SynthConfig(dropout=1.5)
+    with pytest.raises(ConfigError, match="upper_beams"):
+        SynthConfig(beams=16, upper_beams=16)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("range_nosie = 0.01\n")
+    with pytest.raises(ConfigError, match=r"bad\.toml.*range_noise"):
+        load_synth_config(bad)
