@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +26,10 @@ from gtrefine.synth.calibration import calibration_text
 from gtrefine.synth.config import SynthConfig
 from gtrefine.synth.drift import drift_summary, drifted_poses
 from gtrefine.synth.lidar import Scanner
-from gtrefine.synth.street import STREAM_DRIFT, STREAM_DRIVE, STREAM_SCAN, STREAM_SURFACE, build_street, rng_for
+from gtrefine.synth.road import CrossSection, Road
+from gtrefine.synth.street import (
+    STREAM_DRIFT, STREAM_DRIVE, STREAM_ROAD, STREAM_SCAN, STREAM_SURFACE, build_street, rng_for,
+)
 from gtrefine.synth.surface import sample_surface, write_surface
 from gtrefine.synth.trajectory import Drive, lidar_poses
 
@@ -69,6 +73,37 @@ def synthesize(
     return target
 
 
+@dataclass(frozen=True)
+class Route:
+    """The road and the drive along it: everything about a sequence but the scene and the scans."""
+
+    road: Road
+    drive: Drive
+    s_min: float
+    s_max: float
+    ego_s: np.ndarray  # (N,) street coordinate of the ego car at each frame
+    map_to_world: np.ndarray  # (4, 4): the world frame is the true LiDAR frame of scan 0
+    world_poses: np.ndarray  # (N, 4, 4) true LiDAR poses in the world frame, the first one identity
+
+
+def plan_route(config: SynthConfig, frames: int, seed: int) -> Route:
+    drive = Drive.generate(config, rng_for(seed, STREAM_DRIVE))
+    ego_s = drive.along(np.arange(frames, dtype=np.float64))
+    s_min, s_max = -config.margin, float(ego_s[-1]) + config.margin
+    road = Road.generate(config, s_min, s_max, rng_for(seed, STREAM_ROAD))
+    map_poses = lidar_poses(road, CrossSection.of(config), drive, config.sensor_height, frames)
+    map_to_world = invert(map_poses[0])
+    world_poses = map_to_world @ map_poses
+    world_poses[0] = np.eye(4)
+    return Route(road, drive, s_min, s_max, ego_s, map_to_world, world_poses)
+
+
+def true_and_written_poses(config: SynthConfig, frames: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 4, 4) true and written LiDAR poses of the sequence ``synthesize`` would write, without the scans."""
+    true_poses = plan_route(config, frames, seed).world_poses
+    return true_poses, drifted_poses(true_poses, config, rng_for(seed, STREAM_DRIFT))
+
+
 def replace_folder(source: Path, target: Path) -> None:
     old = target.with_name(f".{target.name}.synth-old{os.getpid()}")
     if target.exists():
@@ -80,14 +115,11 @@ def replace_folder(source: Path, target: Path) -> None:
 def write_sequence(folder: Path, seq: str, frames: int, seed: int, config: SynthConfig, progress: bool, threads: int) -> None:
     (folder / "velodyne").mkdir(parents=True)
     (folder / "labels").mkdir()
-    drive = Drive.generate(config, rng_for(seed, STREAM_DRIVE))
-    ego_s = drive.along(np.arange(frames, dtype=np.float64))
-    street = build_street(config, -config.margin, float(ego_s[-1]) + config.margin, drive.lane, 0.0, frames, seed)
-    map_poses = lidar_poses(street.road, street.section, drive, config.sensor_height, frames)
-    to_world = invert(map_poses[0])  # world frame: the true LiDAR frame of scan 0
-    true_poses = to_world @ map_poses
-    true_poses[0] = np.eye(4)
+    route = plan_route(config, frames, seed)
+    street = build_street(config, route.road, route.s_min, route.s_max, route.drive.lane, 0.0, frames, seed)
+    true_poses, to_world = route.world_poses, route.map_to_world
     static = street.static.transformed(to_world)
+    ego_s = route.ego_s
     scanner = Scanner(static, config, threads)
     reach = config.max_range + 10.0
     for frame in tqdm(range(frames), desc=f"synth {seq}", unit="scan", disable=not progress):
@@ -98,7 +130,7 @@ def write_sequence(folder: Path, seq: str, frames: int, seed: int, config: Synth
 
     (folder / "calib.txt").write_text(calibration_text(seq))
     tr = read_calib(folder / "calib.txt").Tr
-    written = drifted_poses(true_poses, config, rng_for(seed, STREAM_DRIFT))
+    written = drifted_poses(true_poses, config, rng_for(seed, STREAM_DRIFT))  # as in true_and_written_poses
     write_camera_poses(folder / "poses.txt", lidar_to_camera_poses(written, tr))
     write_camera_poses(folder / "poses_true.txt", lidar_to_camera_poses(true_poses, tr))
     (folder / "times.txt").write_text("".join(f"{frame * config.frame_period:.6e}\n" for frame in range(frames)))

@@ -82,9 +82,9 @@ def object_pose(road: Road, section: CrossSection, s: float, d: float, yaw: floa
     return pose @ make_transform(rotation_about_z(yaw))
 
 
-def build_street(config: SynthConfig, s_min: float, s_max: float, ego_lane: float, ego_s0: float,
+def build_street(config: SynthConfig, road: Road, s_min: float, s_max: float, ego_lane: float, ego_s0: float,
                  frames: int, seed: int) -> Street:
-    road = Road.generate(config, s_min, s_max, rng_for(seed, STREAM_ROAD))
+    """Everything along ``road`` between s_min and s_max; moving cars for ``frames`` frames."""
     section = CrossSection.of(config)
     buildings: list[Building] = []
     parts: list[Mesh] = []
