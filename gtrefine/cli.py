@@ -2,9 +2,22 @@
 
 from __future__ import annotations
 
+import json
+import sys
+from pathlib import Path
+
 import click
 
 from gtrefine import __version__
+from gtrefine.config import ConfigError, load_config
+from gtrefine.kitti import DatasetError, normalize_sequence
+
+DEFAULT_OUT = "out/gtrefine"
+
+
+def _fail(message: str) -> None:
+    click.echo(f"error: {message}", err=True)
+    sys.exit(2)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -13,5 +26,74 @@ def main() -> None:
     """Drift-reduced ground truth for SemanticKITTI scene completion."""
 
 
-if __name__ == "__main__":
-    main()
+@main.command()
+@click.option("--root", envvar="SEMANTICKITTI_ROOT", type=click.Path(file_okay=False),
+              help="SemanticKITTI root holding sequences/ (default: $SEMANTICKITTI_ROOT).")
+@click.option("--seq", "seqs", multiple=True, required=True, help="Sequence to build; repeat for several.")
+@click.option("--out", default=DEFAULT_OUT, show_default=True, type=click.Path(file_okay=False),
+              help="Output root; frames land in OUT/<name>/<seq>/.")
+@click.option("--workers", default=1, show_default=True, type=int, help="Parallel worker processes.")
+@click.option("--variant", type=click.Choice(["v1", "v2"]), default=None,
+              help="v1: pose-only placement; v2: window ICP (the paper). Default: the config's (v2).")
+@click.option("--format", "fmt", type=click.Choice(["parquet", "npz"]), default="parquet", show_default=True)
+@click.option("--frames", default=None, help="Anchor frames START:STOP (default: all).")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
+              help="TOML file of GtConfig keys (see pipelines/gtrefine/paper.toml).")
+@click.option("--poses", "poses_file", type=click.Path(dir_okay=False), default=None,
+              help="Camera-frame KITTI poses file replacing the sequence's poses.txt (one sequence only).")
+@click.option("--name", default=None, help="Output folder name under OUT (default: the variant).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def build(root, seqs, out, workers, variant, fmt, frames, config_file, poses_file, name, quiet) -> None:
+    """Build ground truth for the anchors of one or more sequences (resumes an interrupted build)."""
+    from gtrefine.build import BuildError, build_sequence
+
+    if root is None:
+        _fail("no dataset root: pass --root ROOT or set $SEMANTICKITTI_ROOT")
+    if poses_file and len(seqs) > 1:
+        _fail("--poses replaces one sequence's poses; build one --seq at a time with it")
+    any_failed = False
+    try:
+        config = load_config(config_file, variant=variant)
+        for seq in seqs:
+            summary = build_sequence(
+                root, normalize_sequence(seq), out, config, workers=workers, frames=frames, fmt=fmt,
+                poses_file=poses_file, name=name, progress=not quiet,
+            )
+            click.echo(
+                f"{summary.folder}: {summary.built} frames built, {summary.skipped} already there, "
+                f"{len(summary.failed)} failed ({summary.wall_s:.1f} s, {summary.frames_per_s:.2f} frames/s)"
+            )
+            for frame, error in sorted(summary.failed.items()):
+                click.echo(f"  frame {frame}: {error}", err=True)
+            any_failed |= bool(summary.failed)
+    except (DatasetError, ConfigError, BuildError) as error:
+        _fail(str(error))
+    if any_failed:
+        click.echo("some frames failed (listed above and in manifest.json); fix the cause and rerun to build them", err=True)
+        sys.exit(1)
+
+
+@main.command("inspect")
+@click.argument("out", type=click.Path(exists=True, file_okay=False))
+@click.option("--seq", required=True, help="Sequence.")
+@click.option("--variant", "name", default="v2", show_default=True, help="Built folder under OUT (variant or --name).")
+@click.option("--frame", type=int, default=None, help="Show this anchor frame's ICP decisions.")
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+def inspect_command(out, seq, name, frame, as_json) -> None:
+    """Which scans ICP corrected, which it rejected and why."""
+    from gtrefine.icplog import frame_rows, read_log, summarize
+    from gtrefine.report import format_frame_rows, format_summary
+
+    folder = Path(out) / name / normalize_sequence(seq)
+    try:
+        log = read_log(folder)
+    except FileNotFoundError as error:
+        _fail(str(error))
+    if frame is not None:
+        rows = frame_rows(log, frame)
+        if not rows:
+            _fail(f"{folder}: no ICP decisions for frame {frame} (not built, or a pose-only variant)")
+        click.echo(json.dumps(rows, indent=2) if as_json else format_frame_rows(rows))
+        return
+    summary = summarize(log)
+    click.echo(json.dumps(summary, indent=2) if as_json else format_summary(folder, summary))

@@ -11,15 +11,6 @@ def transform_points(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
     return points @ transform[:3, :3].T + transform[:3, 3]
 
 
-def invert(transform: np.ndarray) -> np.ndarray:
-    """Inverse of a (4, 4) rigid transform, exact for rotations."""
-    inverse = np.eye(4)
-    rotation = transform[:3, :3]
-    inverse[:3, :3] = rotation.T
-    inverse[:3, 3] = -rotation.T @ transform[:3, 3]
-    return inverse
-
-
 def translation_norm(transform: np.ndarray) -> float:
     return float(np.linalg.norm(transform[:3, 3]))
 

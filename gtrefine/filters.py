@@ -1,0 +1,79 @@
+"""Point filters on (N, 3) numpy arrays: range and crop masks, camera frustum, voxel grid, outliers.
+
+The outlier filters follow Open3D 0.20's ``remove_statistical_outlier(nb_neighbors, std_ratio)``
+and ``remove_radius_outlier(nb_points, radius)``, the calls the published pipeline made:
+- SOR averages the distances to the ``k`` nearest points *counting the point itself* and keeps
+  points whose average is below ``mean + std_ratio * std`` (sample std over all points);
+- ROR keeps points that have at least ``min_points`` *other* points within ``radius``.
+(Open3D also drops points whose ``k`` nearest all coincide with them; after voxelization no two
+points coincide, so on our maps both agree exactly.)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+def range_mask(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
+    """True where min_range <= ||p|| <= max_range (distance from the origin of the points' frame)."""
+    squared = np.einsum("ij,ij->i", points[:, :3], points[:, :3])
+    return (squared >= min_range * min_range) & (squared <= max_range * max_range)
+
+
+def frustum_mask(points: np.ndarray, lidar_to_image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """True for LiDAR points in front of the camera whose projection lands inside the image.
+
+    ``lidar_to_image`` is the (3, 4) matrix P2 @ Tr; pixel (u, v) = (x / w, y / w) must satisfy
+    0 <= u < width, 0 <= v < height, with camera depth w > 0.
+    """
+    homogeneous = points[:, :3] @ lidar_to_image[:, :3].T + lidar_to_image[:, 3]
+    depth = homogeneous[:, 2]
+    in_front = depth > 0
+    safe_depth = np.where(in_front, depth, 1.0)
+    u = homogeneous[:, 0] / safe_depth
+    v = homogeneous[:, 1] / safe_depth
+    return in_front & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+
+
+def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Centroid of the points in each occupied cell of a grid aligned with the frame's origin.
+
+    Cells are ``floor(p / voxel_size)``; the output is sorted by cell (x, then y, then z), so it
+    depends only on the set of input points, never on their order. float64 in, float64 out.
+    """
+    if len(points) == 0:
+        return np.zeros((0, 3))
+    points = np.asarray(points[:, :3], dtype=np.float64)
+    cells = np.floor(points / voxel_size).astype(np.int64)
+    cells -= cells.min(axis=0)
+    extent = cells.max(axis=0) + 1
+    keys = (cells[:, 0] * extent[1] + cells[:, 1]) * extent[2] + cells[:, 2]
+    order = np.argsort(keys, kind="stable")
+    sorted_keys = keys[order]
+    starts = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]])
+    sums = np.add.reduceat(points[order], starts, axis=0)
+    counts = np.diff(np.r_[starts, len(points)])
+    return sums / counts[:, None]
+
+
+def statistical_outlier_mask(points: np.ndarray, neighbors: int, std_ratio: float, workers: int = 1) -> np.ndarray:
+    """True for points kept by statistical outlier removal (Open3D's definition, see module doc)."""
+    count = len(points)
+    if count == 0:
+        return np.zeros(0, dtype=bool)
+    k = min(neighbors, count)
+    distances, _ = cKDTree(points).query(points, k=k, workers=workers)
+    mean_distance = distances.reshape(count, k).mean(axis=1)
+    if count == 1:
+        return np.ones(1, dtype=bool)
+    threshold = mean_distance.mean() + std_ratio * mean_distance.std(ddof=1)
+    return mean_distance < threshold
+
+
+def radius_outlier_mask(points: np.ndarray, min_points: int, radius: float, workers: int = 1) -> np.ndarray:
+    """True for points with at least ``min_points`` other points within ``radius``."""
+    if len(points) == 0:
+        return np.zeros(0, dtype=bool)
+    counts = cKDTree(points).query_ball_point(points, radius, workers=workers, return_length=True)
+    return counts - 1 >= min_points
