@@ -39,8 +39,8 @@ def frustum_mask(points: np.ndarray, lidar_to_image: np.ndarray, width: int, hei
 def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """Centroid of the points in each occupied cell of a grid aligned with the frame's origin.
 
-    Cells are ``floor(p / voxel_size)``; the output is sorted by cell (x, then y, then z), so it
-    depends only on the set of input points, never on their order. float64 in, float64 out.
+    Cells are ``floor(p / voxel_size)``; the output is sorted by cell (x, then y, then z), so a
+    permutation of the input changes nothing but the last bits of the sums. float64 out.
     """
     if len(points) == 0:
         return np.zeros((0, 3))

@@ -1,0 +1,30 @@
+"""Shared fixtures: the real KITTI sample in ../shared and small copies of it to corrupt."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+MINI = Path(os.environ.get("CLOUDDIFFUSION_MINI", REPO.parent / "shared" / "data" / "semantickitti-mini"))
+
+
+@pytest.fixture(scope="session")
+def mini_root() -> Path:
+    """The six real KITTI scans of sequence 00 (read-only)."""
+    if not (MINI / "sequences" / "00" / "velodyne").is_dir():
+        pytest.fail(f"{MINI}: the KITTI sample is missing (set CLOUDDIFFUSION_MINI to its folder)")
+    return MINI
+
+
+@pytest.fixture
+def mini_copy(tmp_path: Path, mini_root: Path) -> Path:
+    """A writable copy of the sample, for tests that corrupt it."""
+    root = tmp_path / "kitti"
+    shutil.copytree(mini_root / "sequences", root / "sequences")
+    for path in root.rglob("*"):
+        path.chmod(0o755 if path.is_dir() else 0o644)
+    return root

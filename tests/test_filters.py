@@ -1,0 +1,90 @@
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from gtrefine.filters import (
+    frustum_mask,
+    radius_outlier_mask,
+    range_mask,
+    statistical_outlier_mask,
+    voxel_downsample,
+)
+
+# A camera looking along LiDAR x (KITTI axes: camera z = lidar x, x = -lidar y, y = -lidar z).
+TR = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+P2 = np.array([[700.0, 0.0, 600.0, 0.0], [0.0, 700.0, 180.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+
+
+def test_frustum_against_hand_projected_points():
+    projection = P2 @ TR
+    points = np.array([
+        [10.0, 2.0, 1.0],    # camera (-2, -1, 10): u = 700 * -0.2 + 600 = 460, v = 700 * -0.1 + 180 = 110
+        [10.0, 20.0, 0.0],   # u = 700 * -2 + 600 = -800: left of the image
+        [-10.0, 0.0, 0.0],   # behind the camera
+        [10.0, 0.0, -3.0],   # v = 700 * 0.3 + 180 = 390 >= 376: below the image
+        [7.0, 6.0, 0.0],     # u = 700 * (-6 / 7) + 600 = 0: on the left edge, inside
+    ])
+    np.testing.assert_array_equal(frustum_mask(points, projection, 1241, 376), [True, False, False, False, True])
+
+
+def test_range_mask_is_inclusive_euclidean():
+    points = np.array([[3.0, 0, 0], [0, 3.4, 0], [0, 0, 15.0], [10.0, 11.2, 0.0]])
+    np.testing.assert_array_equal(range_mask(points, 3.0, 15.0), [True, True, True, False])
+
+
+def _brute_voxel(points, size):
+    cells = {}
+    for p in points:
+        cells.setdefault(tuple(np.floor(p / size).astype(int)), []).append(p)
+    return np.array([np.mean(cells[key], axis=0) for key in sorted(cells)])
+
+
+def test_voxel_downsample_matches_brute_force_and_ignores_order():
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-2, 2, size=(3000, 3))
+    expected = _brute_voxel(points, 0.5)
+    result = voxel_downsample(points, 0.5)
+    np.testing.assert_allclose(result, expected, atol=1e-12)
+    np.testing.assert_allclose(voxel_downsample(points[rng.permutation(len(points))], 0.5), result, atol=1e-12)
+
+
+def test_voxel_downsample_of_nothing_is_empty():
+    assert voxel_downsample(np.zeros((0, 3)), 0.1).shape == (0, 3)
+
+
+def _cloud_with_outliers(seed=1):
+    rng = np.random.default_rng(seed)
+    surface = np.column_stack([rng.uniform(0, 5, 1500), rng.uniform(0, 5, 1500), rng.normal(0, 0.02, 1500)])
+    outliers = rng.uniform(-3, 8, size=(40, 3))
+    return np.vstack([surface, outliers])
+
+
+def test_sor_matches_brute_force_and_open3d():
+    points = _cloud_with_outliers()
+    distances = np.sqrt(((points[:, None] - points[None]) ** 2).sum(-1))
+    mean_knn = np.sort(distances, axis=1)[:, :10].mean(axis=1)  # 10 nearest, the point itself included
+    expected = mean_knn < mean_knn.mean() + 2.0 * mean_knn.std(ddof=1)
+    kept = statistical_outlier_mask(points, 10, 2.0, workers=2)
+    np.testing.assert_array_equal(kept, expected)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    _, index = cloud.remove_statistical_outlier(nb_neighbors=10, std_ratio=2.0)
+    np.testing.assert_array_equal(np.flatnonzero(kept), np.sort(index))
+    assert kept[:1500].mean() > 0.95 and kept[1500:].mean() < 0.5
+
+
+def test_ror_matches_brute_force_and_open3d():
+    points = _cloud_with_outliers(2)
+    distances = np.sqrt(((points[:, None] - points[None]) ** 2).sum(-1))
+    expected = (distances <= 0.5).sum(axis=1) - 1 >= 5  # at least 5 other points within 0.5 m
+    kept = radius_outlier_mask(points, 5, 0.5, workers=2)
+    np.testing.assert_array_equal(kept, expected)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    _, index = cloud.remove_radius_outlier(nb_points=5, radius=0.5)
+    np.testing.assert_array_equal(np.flatnonzero(kept), np.sort(index))
+
+
+@pytest.mark.parametrize("function", [statistical_outlier_mask, radius_outlier_mask])
+def test_outlier_filters_accept_empty_clouds(function):
+    assert function(np.zeros((0, 3)), 5, 0.5).shape == (0,)
