@@ -221,12 +221,12 @@ class OutputFolder:
         if path.is_file():
             old = pq.read_table(path)
             keep = ~np.isin(np.asarray(old.column("anchor")), list(rebuilt)) if rebuilt else np.ones(old.num_rows, bool)
-            tables.insert(0, old.filter(pa.array(keep)))
+            tables.insert(0, old.filter(pa.array(keep)).cast(LOG_SCHEMA))
         table = pa.concat_tables(tables) if tables else LOG_SCHEMA.empty_table()
         if table.num_rows:
             order = np.lexsort((np.asarray(table.column("scan")), np.asarray(table.column("anchor"))))
             table = table.take(pa.array(order))
-        atomic_write_parquet(path, table)
+        atomic_write_parquet(path, table.cast(LOG_SCHEMA).combine_chunks())
 
 
 def _progress_watcher(parts: Path, todo: set[int], merged: set[int], bar: Any, stop: threading.Event) -> None:

@@ -1,0 +1,116 @@
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from click.testing import CliRunner
+
+from gtrefine.build import BuildError, build_sequence, chunk_anchors, frame_ranges, parse_frames
+from gtrefine.cli import main
+from gtrefine.config import GtConfig
+from gtrefine.shards import FrameStore
+
+SMALL = GtConfig(half_window=1)  # windows of 3 scans: enough to exercise everything, fast
+
+
+def _bytes(folder):
+    return {p.name: p.read_bytes() for p in sorted(folder.glob("*.parquet"))}
+
+
+def test_parse_frames_and_ranges():
+    assert parse_frames(None, 10) == range(10)
+    assert parse_frames("2:5", 10) == range(2, 5)
+    assert parse_frames(":3", 10) == range(0, 3) and parse_frames("7:", 10) == range(7, 10)
+    with pytest.raises(BuildError, match="frames 0..9"):
+        parse_frames("5:20", 10)
+    assert frame_ranges([0, 1, 2, 5, 7, 8]) == [[0, 3], [5, 6], [7, 9]]
+
+
+def test_chunks_are_contiguous_and_stay_inside_shards():
+    chunks = chunk_anchors(list(range(0, 10)) + list(range(60, 70)), workers=2, frames_per_shard=64)
+    assert all(chunk == list(range(chunk[0], chunk[-1] + 1)) for chunk in chunks)
+    assert all(chunk[0] // 64 == chunk[-1] // 64 for chunk in chunks)
+    assert sorted(a for chunk in chunks for a in chunk) == list(range(0, 10)) + list(range(60, 70))
+
+
+def test_parallel_and_resumed_builds_give_the_same_bytes(tmp_path, mini_root):
+    one = build_sequence(mini_root, "00", tmp_path / "one", SMALL, workers=1, progress=False)
+    two = build_sequence(mini_root, "00", tmp_path / "two", SMALL, workers=2, progress=False)
+    assert one.built == two.built == 6 and not one.failed
+    assert _bytes(one.folder) == _bytes(two.folder)
+    first = build_sequence(mini_root, "00", tmp_path / "resumed", SMALL, frames="0:2", progress=False)
+    assert first.built == 2
+    second = build_sequence(mini_root, "00", tmp_path / "resumed", SMALL, workers=2, progress=False)
+    assert (second.skipped, second.built) == (2, 4)
+    assert _bytes(second.folder) == _bytes(one.folder)
+    manifest = json.loads((second.folder / "manifest.json").read_text())
+    assert manifest["status"] == "complete" and manifest["frames"]["done"] == [[0, 6]]
+    assert manifest["config"]["half_window"] == 1 and len(manifest["runs"]) == 2
+    assert (second.folder / "config.toml").read_text().count("half_window = 1") == 1
+    assert not (second.folder / ".parts").exists()
+
+
+def test_output_is_the_anchor_frame_gt_with_a_full_log(tmp_path, mini_root):
+    summary = build_sequence(mini_root, "00", tmp_path, SMALL, progress=False)
+    store = FrameStore(summary.folder)
+    assert store.frames == list(range(6))
+    log = pq.read_table(summary.folder / "icp_log.parquet")
+    assert log.num_rows == 2 + 4 * 3 + 2  # windows of 2, 3, 3, 3, 3, 2 scans
+    assert set(log.column("reason").to_pylist()) <= {"ok", "motion", "displacement", "no_reference", "too_few_points"}
+    assert log.column("offset").to_pylist()[:2] == [0, 1]
+    for _, points in store:
+        assert len(points) > 1000 and np.linalg.norm(points, axis=1).max() <= 20.0
+
+
+def test_npz_format_holds_the_same_points(tmp_path, mini_root):
+    parquet = build_sequence(mini_root, "00", tmp_path / "p", SMALL, progress=False)
+    npz = build_sequence(mini_root, "00", tmp_path / "n", SMALL, fmt="npz", progress=False)
+    assert sorted(p.name for p in npz.folder.glob("*.npz")) == [f"{i:06d}.npz" for i in range(6)]
+    for (frame, a), (_, b) in zip(FrameStore(parquet.folder), FrameStore(npz.folder)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_failed_frames_are_reported_and_rebuilt_once_fixed(tmp_path, mini_copy):
+    scan = mini_copy / "sequences/00/velodyne/000005.bin"
+    good = scan.read_bytes()
+    scan.write_bytes(good[:-3])
+    summary = build_sequence(mini_copy, "00", tmp_path, SMALL, progress=False)
+    assert sorted(summary.failed) == [4, 5]  # the windows that contain scan 5
+    assert all("000005.bin" in message for message in summary.failed.values())
+    manifest = json.loads((summary.folder / "manifest.json").read_text())
+    assert manifest["status"] == "incomplete" and set(manifest["frames"]["failed"]) == {"4", "5"}
+    assert FrameStore(summary.folder).frames == [0, 1, 2, 3]
+    scan.write_bytes(good)
+    again = build_sequence(mini_copy, "00", tmp_path, SMALL, progress=False)
+    assert (again.skipped, again.built, again.failed) == (4, 2, {})
+    assert FrameStore(again.folder).frames == list(range(6))
+
+
+def test_resuming_with_other_settings_is_refused(tmp_path, mini_root):
+    build_sequence(mini_root, "00", tmp_path, SMALL, frames="0:1", progress=False)
+    with pytest.raises(BuildError, match="other settings .*half_window: 1 -> 2"):
+        build_sequence(mini_root, "00", tmp_path, SMALL.replace(half_window=2), progress=False)
+
+
+def test_cli_build_inspect_and_exit_codes(tmp_path, mini_root, mini_copy):
+    runner = CliRunner()
+    config = tmp_path / "small.toml"
+    config.write_text("half_window = 1\n")
+    out = tmp_path / "out"
+    result = runner.invoke(main, ["build", "--root", str(mini_root), "--seq", "0", "--out", str(out),
+                                  "--config", str(config), "--quiet"])
+    assert result.exit_code == 0, result.output
+    assert "6 frames built" in result.output
+    result = runner.invoke(main, ["inspect", str(out), "--seq", "00", "--json"])
+    summary = json.loads(result.output)
+    assert summary["frames"] == 6 and summary["decisions"] == 16 and summary["by_reason"]["no_reference"] == 6
+    result = runner.invoke(main, ["inspect", str(out), "--seq", "00", "--frame", "2"])
+    assert result.exit_code == 0 and "no_reference" in result.output
+    result = runner.invoke(main, ["build", "--seq", "00", "--out", str(out)], env={"SEMANTICKITTI_ROOT": ""})
+    assert result.exit_code == 2 and "--root" in result.output
+    (mini_copy / "sequences/00/velodyne/000001.bin").write_bytes(b"\0" * 17)
+    result = runner.invoke(main, ["build", "--root", str(mini_copy), "--seq", "00", "--out", str(tmp_path / "bad"),
+                                  "--config", str(config), "--quiet"])
+    assert result.exit_code == 1 and "000001.bin" in result.output
