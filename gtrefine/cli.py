@@ -97,3 +97,46 @@ def inspect_command(out, seq, name, frame, as_json) -> None:
         return
     summary = summarize(log)
     click.echo(json.dumps(summary, indent=2) if as_json else format_summary(folder, summary))
+
+
+@main.command()
+@click.argument("out", type=click.Path(exists=True, file_okay=False))
+@click.option("--root", envvar="SEMANTICKITTI_ROOT", required=True, type=click.Path(file_okay=False),
+              help="Dataset root of the sequence (it must hold poses_true.txt and surface.npz).")
+@click.option("--seq", required=True, help="Sequence.")
+@click.option("--ghost-distance", default=0.2, show_default=True, help="GT points farther from the truth count as ghosts (m).")
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+def score(out, root, seq, ghost_distance, as_json) -> None:
+    """Score every build of a sequence against the true poses and surfaces."""
+    from gtrefine.report import format_scores
+    from gtrefine.score import score_builds
+
+    try:
+        rows = score_builds(out, root, normalize_sequence(seq), ghost_distance)
+    except (DatasetError, FileNotFoundError) as error:
+        _fail(str(error))
+    click.echo(json.dumps(rows, indent=2) if as_json else format_scores(rows))
+
+
+@main.command()
+@click.argument("out", type=click.Path(exists=True, file_okay=False))
+@click.option("--seq", required=True, help="Sequence.")
+@click.option("--frame", type=int, required=True, help="Anchor frame to draw.")
+@click.option("--names", default="v1,v2", show_default=True, help="Built folders to draw side by side.")
+@click.option("--png", type=click.Path(dir_okay=False), default=None,
+              help="Picture to write (default: OUT/bev_<seq>_<frame>.png).")
+def render(out, seq, frame, names, png) -> None:
+    """Bird's-eye picture of one frame of several builds, side by side."""
+    from gtrefine.render import render_bev
+    from gtrefine.shards import FrameStore
+
+    seq = normalize_sequence(seq)
+    clouds = []
+    for name in [n.strip() for n in names.split(",") if n.strip()]:
+        folder = Path(out) / name / seq
+        try:
+            clouds.append((name, FrameStore(folder).read(frame)))
+        except (FileNotFoundError, KeyError) as error:
+            _fail(str(error).strip("'\""))
+    path = render_bev(clouds, png or Path(out) / f"bev_{seq}_{frame:06d}.png", title=f"sequence {seq}, frame {frame}")
+    click.echo(f"wrote {path}")

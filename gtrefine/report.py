@@ -43,3 +43,15 @@ def format_frame_rows(rows: list[dict[str, Any]]) -> str:
     keys = ["scan", "offset", "source_points", "reference_points", "fitness", "inlier_rmse", "translation",
             "rotation_deg", "displacement", "accepted", "reason"]
     return table(headers, [[row[k] for k in keys] for row in rows])
+
+
+def format_scores(rows: list[dict[str, Any]]) -> str:
+    headers = ["build", "frames", "placement before (m)", "placement after (m)", "accuracy (m²)",
+               "ghost (%)", "points/frame"]
+    body = [
+        [row["name"], row["frames"], row["placement_error_before_m"], row["placement_error_after_m"],
+         row["accuracy_m2"], 100 * row["ghost_share"], round(row["points_per_frame"])]
+        for row in rows
+    ]
+    ghost = rows[0]["ghost_distance_m"] if rows else 0.2
+    return table(headers, body) + f"\n(accuracy: mean squared distance of GT points to the true surfaces; ghost: farther than {ghost:g} m)"
