@@ -53,3 +53,9 @@ def test_integers_are_accepted_for_floats(tmp_path):
     path = tmp_path / "c.toml"
     path.write_text("anchor_crop_radius = 25\n")
     assert load_config(path).anchor_crop_radius == 25.0
+
+
+def test_the_shipped_paper_config_is_the_default():
+    from pathlib import Path
+
+    assert load_config(Path(__file__).parents[1] / "pipelines" / "gtrefine" / "paper.toml") == GtConfig()
