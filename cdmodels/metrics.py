@@ -32,7 +32,7 @@ IOU_BOX = HISTOGRAM_BOX
 
 
 def _checked_cloud(points: np.ndarray, name: str) -> np.ndarray:
-    """(N, 3) float64 copy-free view of a cloud, or a ValueError that says what is wrong."""
+    """The cloud as (N, 3) float64, or a ValueError that says what is wrong."""
     array = np.asarray(points)
     if array.ndim != 2 or array.shape[1] != 3:
         raise ValueError(f"{name}: expected an (N, 3) array of x, y, z in metres, got shape {array.shape}")
@@ -162,7 +162,9 @@ def _cell_keys(points: np.ndarray, edges: list[np.ndarray]) -> np.ndarray:
     return keys[inside]
 
 
-def _occupancy_counts(keys_a: np.ndarray, counts_a: np.ndarray, keys_b: np.ndarray, counts_b: np.ndarray):
+def _occupancy_counts(
+    keys_a: np.ndarray, counts_a: np.ndarray, keys_b: np.ndarray, counts_b: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Two count vectors aligned over the union of the occupied cells of both (empty-empty cells add nothing)."""
     union = np.union1d(keys_a, keys_b)
     aligned_a = np.zeros(len(union))

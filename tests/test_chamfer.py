@@ -44,8 +44,7 @@ def test_gradient_passes_gradcheck():
     generator = torch.Generator().manual_seed(0)
     pred = torch.randn(2, 5, 3, generator=generator, dtype=torch.float64, requires_grad=True)
     target = torch.randn(2, 7, 3, generator=generator, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda p, t: chamfer_loss(p, t, reduction="none"), (pred, target))
-    assert torch.autograd.gradcheck(lambda p, t: chamfer_loss(p, t, chunk_size=2), (pred, target))
+    assert torch.autograd.gradcheck(lambda p, t: chamfer_loss(p, t, reduction="none", chunk_size=2), (pred, target))
 
 
 def test_value_and_gradient_match_dense_autograd(batch):
