@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from gtrefine.geometry import invert, mean_displacement, rotation_angle_deg
+from gtrefine.geometry import mean_displacement, rotation_angle_deg
 from gtrefine.kitti import Sequence, moving_mask
 from gtrefine.synth import SynthConfig, format_summary, sequence_drift, synthesize
 from gtrefine.synth.drift import drift_summary
@@ -66,7 +66,7 @@ def offset_table(folder: Path) -> str:
         rows = []
         for i in range(len(true) - offset):
             j = i + offset
-            error = invert(invert(written.poses[i]) @ written.poses[j]) @ (invert(true.poses[i]) @ true.poses[j])
+            error = np.linalg.inv(np.linalg.inv(written.poses[i]) @ written.poses[j]) @ (np.linalg.inv(true.poses[i]) @ true.poses[j])
             rows.append((np.linalg.norm(error[:3, 3]), rotation_angle_deg(error), mean_displacement(clouds[j], error)))
         if not rows:
             continue

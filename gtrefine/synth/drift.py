@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gtrefine.geometry import invert, make_transform, rotation_angle_deg, rotation_from_rotvec
+from gtrefine.geometry import make_transform, rotation_angle_deg, rotation_from_rotvec
 from gtrefine.synth.config import SynthConfig
 
 
@@ -29,7 +29,7 @@ def drifted_poses(true_poses: np.ndarray, config: SynthConfig, rng: np.random.Ge
     for j in range(1, len(true_poses)):
         error = config.drift * (bias + rng.normal(0.0, noise_sigma))
         step = make_transform(rotation_from_rotvec(error[3:]), error[:3])
-        written[j] = written[j - 1] @ (invert(true_poses[j - 1]) @ true_poses[j]) @ step
+        written[j] = written[j - 1] @ (np.linalg.inv(true_poses[j - 1]) @ true_poses[j]) @ step
         bias = bias + rng.normal(0.0, walk_sigma)
     return written
 
@@ -41,9 +41,9 @@ def relative_errors(true_poses: np.ndarray, written_poses: np.ndarray, offset: i
     count = len(true_poses) - offset
     translation, rotation = np.zeros(max(count, 0)), np.zeros(max(count, 0))
     for i in range(count):
-        true_relative = invert(true_poses[i]) @ true_poses[i + offset]
-        written_relative = invert(written_poses[i]) @ written_poses[i + offset]
-        error = invert(written_relative) @ true_relative
+        true_relative = np.linalg.inv(true_poses[i]) @ true_poses[i + offset]
+        written_relative = np.linalg.inv(written_poses[i]) @ written_poses[i + offset]
+        error = np.linalg.inv(written_relative) @ true_relative
         translation[i] = np.linalg.norm(error[:3, 3])
         rotation[i] = rotation_angle_deg(error)
     return translation, rotation

@@ -18,7 +18,6 @@ from tqdm import tqdm
 
 from gtrefine import __version__
 from gtrefine.config import to_toml
-from gtrefine.geometry import invert
 from gtrefine.kitti import (
     camera_to_lidar_poses, lidar_to_camera_poses, normalize_sequence, read_calib, read_camera_poses, write_camera_poses,
 )
@@ -92,7 +91,7 @@ def plan_route(config: SynthConfig, frames: int, seed: int) -> Route:
     s_min, s_max = -config.margin, float(ego_s[-1]) + config.margin
     road = Road.generate(config, s_min, s_max, rng_for(seed, STREAM_ROAD))
     map_poses = lidar_poses(road, CrossSection.of(config), drive, config.sensor_height, frames)
-    map_to_world = invert(map_poses[0])
+    map_to_world = np.linalg.inv(map_poses[0])
     world_poses = map_to_world @ map_poses
     world_poses[0] = np.eye(4)
     return Route(road, drive, s_min, s_max, ego_s, map_to_world, world_poses)
