@@ -37,9 +37,6 @@ class Mesh:
         vertices = self.vertices @ transform[:3, :3].T + transform[:3, 3]
         return Mesh(vertices, self.triangles, self.labels, self.reflectivity)
 
-    def relabelled(self, label: int) -> Mesh:
-        return Mesh(self.vertices, self.triangles, np.full(len(self), label, np.uint32), self.reflectivity)
-
     def welded(self) -> Mesh:
         """The same surface with exactly coincident vertices merged (quads are built unshared)."""
         vertices, inverse = np.unique(self.vertices, axis=0, return_inverse=True)

@@ -97,10 +97,15 @@ def plan_route(config: SynthConfig, frames: int, seed: int) -> Route:
     return Route(road, drive, s_min, s_max, ego_s, map_to_world, world_poses)
 
 
+def written_poses(true_poses: np.ndarray, config: SynthConfig, seed: int) -> np.ndarray:
+    """(N, 4, 4) the LiDAR poses poses.txt holds: ``true_poses`` with the sequence's drift."""
+    return drifted_poses(true_poses, config, rng_for(seed, STREAM_DRIFT))
+
+
 def true_and_written_poses(config: SynthConfig, frames: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """(N, 4, 4) true and written LiDAR poses of the sequence ``synthesize`` would write, without the scans."""
     true_poses = plan_route(config, frames, seed).world_poses
-    return true_poses, drifted_poses(true_poses, config, rng_for(seed, STREAM_DRIFT))
+    return true_poses, written_poses(true_poses, config, seed)
 
 
 def replace_folder(source: Path, target: Path) -> None:
@@ -129,8 +134,7 @@ def write_sequence(folder: Path, seq: str, frames: int, seed: int, config: Synth
 
     (folder / "calib.txt").write_text(calibration_text(seq))
     tr = read_calib(folder / "calib.txt").Tr
-    written = drifted_poses(true_poses, config, rng_for(seed, STREAM_DRIFT))  # as in true_and_written_poses
-    write_camera_poses(folder / "poses.txt", lidar_to_camera_poses(written, tr))
+    write_camera_poses(folder / "poses.txt", lidar_to_camera_poses(written_poses(true_poses, config, seed), tr))
     write_camera_poses(folder / "poses_true.txt", lidar_to_camera_poses(true_poses, tr))
     (folder / "times.txt").write_text("".join(f"{frame * config.frame_period:.6e}\n" for frame in range(frames)))
 
