@@ -16,9 +16,10 @@ def translation_norm(transform: np.ndarray) -> float:
 
 
 def rotation_angle_deg(transform: np.ndarray) -> float:
-    """Angle of the rotation part in degrees (axis-angle magnitude)."""
-    cosine = (np.trace(transform[:3, :3]) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
+    """Angle of the rotation part in degrees (axis-angle magnitude), accurate for tiny angles too."""
+    rotation = transform[:3, :3]
+    skew = np.array([rotation[2, 1] - rotation[1, 2], rotation[0, 2] - rotation[2, 0], rotation[1, 0] - rotation[0, 1]])
+    return float(np.degrees(np.arctan2(0.5 * np.linalg.norm(skew), 0.5 * (np.trace(rotation) - 1.0))))
 
 
 def mean_displacement(points: np.ndarray, transform: np.ndarray) -> float:

@@ -9,7 +9,20 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-MINI = Path(os.environ.get("CLOUDDIFFUSION_MINI", REPO.parent / "shared" / "data" / "semantickitti-mini"))
+
+
+def _find_mini() -> Path:
+    """``shared/`` lies beside the checkout (CI, the main checkout) or beside a parent folder (worktrees)."""
+    if "CLOUDDIFFUSION_MINI" in os.environ:
+        return Path(os.environ["CLOUDDIFFUSION_MINI"])
+    for folder in REPO.parents:
+        candidate = folder / "shared" / "data" / "semantickitti-mini"
+        if candidate.is_dir():
+            return candidate
+    return REPO.parent / "shared" / "data" / "semantickitti-mini"
+
+
+MINI = _find_mini()
 
 
 @pytest.fixture(scope="session")
