@@ -318,12 +318,18 @@ def build_sequence(
             for chunk in chunks
         ]
         runner = parallel or _joblib_runner(workers)
-        for chunk, chunk_failures in runner(run_chunk, tasks):
-            failures.update(chunk_failures)
-            shard = chunk[0] // config.frames_per_shard
-            chunks_left[shard] -= 1
-            if chunks_left[shard] == 0:
-                merge(shard)
+        try:
+            for chunk, chunk_failures in runner(run_chunk, tasks):
+                failures.update(chunk_failures)
+                shard = chunk[0] // config.frames_per_shard
+                chunks_left[shard] -= 1
+                if chunks_left[shard] == 0:
+                    merge(shard)
+        except Exception as error:  # frame errors are caught in the workers: this is the machinery failing
+            raise BuildError(
+                f"the parallel run stopped ({type(error).__name__}: {error}). The frames finished so far "
+                f"are kept in {folder}; rerun the same command to resume"
+            ) from error
     finally:
         stop.set()
         if bar is not None:

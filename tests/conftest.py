@@ -41,3 +41,13 @@ def mini_copy(tmp_path: Path, mini_root: Path) -> Path:
     for path in root.rglob("*"):
         path.chmod(0o755 if path.is_dir() else 0o644)
     return root
+
+
+@pytest.fixture(scope="session")
+def drifting_root(tmp_path_factory) -> Path:
+    """A short drifting synthetic sequence 00 (16 frames, 64 x 1000 rays) with its truth."""
+    from gtrefine.synth import SynthConfig, synthesize
+
+    root = tmp_path_factory.mktemp("synthetic")
+    synthesize(root, "00", frames=16, seed=0, config=SynthConfig(azimuth_steps=1000))
+    return root

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -114,3 +115,75 @@ def test_cli_build_inspect_and_exit_codes(tmp_path, mini_root, mini_copy):
     result = runner.invoke(main, ["build", "--root", str(mini_copy), "--seq", "00", "--out", str(tmp_path / "bad"),
                                   "--config", str(config), "--quiet"])
     assert result.exit_code == 1 and "000001.bin" in result.output
+
+
+def _children(pid):
+    from pathlib import Path
+
+    children = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            children.append(int(stat.parent.name))
+    return children
+
+
+def _start_build(root, out, config):
+    import os
+    import subprocess
+    import sys
+
+    command = [sys.executable, "-m", "gtrefine.cli", "build", "--root", str(root), "--seq", "00",
+               "--out", str(out), "--config", str(config), "--workers", "2", "--quiet"]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    return subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _wait_for_parts(out, process, count=2, timeout=120):
+    import time
+
+    parts = out / "v2" / "00" / ".parts"
+    deadline = time.time() + timeout
+    while time.time() < deadline and process.poll() is None:
+        if parts.is_dir() and len(list(parts.glob("*.npz"))) >= count:
+            return True
+        time.sleep(0.02)
+    return False
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("victim", ["worker", "whole run"])
+def test_a_killed_build_resumes_to_identical_bytes(tmp_path, drifting_root, victim):
+    import os
+    import signal
+
+    config = tmp_path / "config.toml"
+    config.write_text("half_window = 4\nframes_per_shard = 8\n")
+    reference = build_sequence(drifting_root, "00", tmp_path / "reference", GtConfig(half_window=4, frames_per_shard=8),
+                               progress=False)
+    out = tmp_path / "interrupted"
+    process = _start_build(drifting_root, out, config)
+    assert _wait_for_parts(out, process), process.communicate()[0]
+    if victim == "worker":
+        workers = _children(process.pid)
+        assert workers
+        for pid in workers:
+            os.kill(pid, signal.SIGKILL)
+    else:
+        os.kill(process.pid, signal.SIGKILL)
+        for pid in _children(process.pid):
+            os.kill(pid, signal.SIGKILL)
+    output = process.communicate(timeout=120)[0]
+    assert process.returncode != 0
+    if victim == "worker":
+        assert "rerun the same command to resume" in output
+    built_before = len(list((out / "v2" / "00" / ".parts").glob("*.npz"))) + len(list((out / "v2" / "00").glob("frames_*")))
+    assert built_before >= 1
+    resumed = _start_build(drifting_root, out, config)
+    output = resumed.communicate(timeout=300)[0]
+    assert resumed.returncode == 0, output
+    assert "already there" in output and " 0 already there" not in output
+    assert _bytes(out / "v2" / "00") == _bytes(reference.folder)

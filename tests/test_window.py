@@ -97,3 +97,61 @@ def test_refined_anchor_frame_differs_only_by_the_anchors_own_correction(sequenc
     moved = _build(sequence, 3, GtConfig(anchor_frame="refined"))
     correction = moved.placements[3]
     assert not np.allclose(correction, np.eye(4))
+
+
+@pytest.fixture(scope="module")
+def perturbed(tmp_path_factory):
+    """Exact poses except scan 4 (off by 0.10 m) and scan 7 (off by 0.5 degrees of yaw)."""
+    from gtrefine.geometry import make_transform, rotation_from_rotvec
+    from gtrefine.kitti import lidar_to_camera_poses, write_camera_poses
+    from gtrefine.synth import SynthConfig, synthesize
+
+    root = tmp_path_factory.mktemp("perturbed")
+    path = synthesize(root, "00", frames=10, seed=3, config=SynthConfig(drift=0.0, azimuth_steps=1000))
+    truth = Sequence(root, "00").poses
+    offsets = {4: make_transform(translation=[0.07, -0.07, 0.0]), 7: make_transform(rotation_from_rotvec([0, 0, np.radians(0.5)]))}
+    written = truth.copy()
+    for index, offset in offsets.items():
+        written[index] = truth[index] @ offset
+    write_camera_poses(path / "poses.txt", lidar_to_camera_poses(written, Sequence(root, "00").calib.Tr))
+    return Sequence(root, "00"), truth
+
+
+def _placement_errors(sequence, truth, config, anchor=5):
+    cache = ScanCache(sequence, config)
+    result = build_anchor(anchor, cache.window(window_indices(anchor, len(sequence), config.half_window)), sequence.poses, config)
+    before, after = {}, {}
+    for index, placement in result.placements.items():
+        points = cache.get(index).points
+        true_place = transform_points(points, np.linalg.inv(truth[anchor]) @ truth[index])
+        pose_place = transform_points(points, np.linalg.inv(sequence.poses[anchor]) @ sequence.poses[index])
+        before[index] = np.linalg.norm(pose_place - true_place, axis=1).mean()
+        after[index] = np.linalg.norm(transform_points(points, placement) - true_place, axis=1).mean()
+    return before, after, result
+
+
+@pytest.mark.slow
+def test_converging_icp_corrects_known_pose_offsets(perturbed):
+    sequence, truth = perturbed
+    converging = GtConfig(
+        half_window=3, reference_scans=6, use_frustum=False, scan_crop_radius=25.0,
+        icp_voxel=0.1, icp_max_correspondence=0.3, icp_max_iterations=50,
+    )
+    before, after, result = _placement_errors(sequence, truth, converging)
+    assert before[4] > 0.09 and before[7] > 0.08
+    assert after[4] < 0.03 and after[7] < 0.03
+    assert all(after[i] < 0.03 for i in before)  # the exact scans stay (nearly) where they were
+    assert all(item.decision.accepted for item in result.decisions[1:])
+
+
+@pytest.mark.slow
+def test_paper_icp_on_known_offsets_stays_within_what_the_gates_allow(perturbed):
+    """Record of what the paper's settings do here: they do not correct the offsets reliably,
+    and they move exact scans; but no scan moves by more than the displacement gate allows."""
+    sequence, truth = perturbed
+    config = GtConfig(half_window=3)
+    before, after, result = _placement_errors(sequence, truth, config)
+    for item in result.decisions:
+        if not item.decision.accepted:
+            assert after[item.scan] == pytest.approx(before[item.scan], abs=1e-9)
+        assert after[item.scan] <= before[item.scan] + config.gate_max_displacement
