@@ -4,11 +4,18 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 SETUP := $(VENV)/.setup-done
 
-# Demo and data locations
-DEMO_OUT ?= out/demo
-WORKERS ?= 2
+GTREFINE := $(VENV)/bin/gtrefine
+CDMODELS := $(VENV)/bin/cdmodels
 
-.PHONY: setup test test-fast demo clean
+# Demo: a synthetic drifting street, its ground truth built three ways, scored against the truth.
+DEMO_OUT ?= out/demo
+DEMO_FRAMES ?= 40
+DEMO_FRAME ?= 20
+WORKERS ?= 2
+DEMO_ROOT := $(DEMO_OUT)/kitti
+DEMO_GT := $(DEMO_OUT)/gt
+
+.PHONY: setup test test-fast demo demo-gt clean
 
 $(SETUP): pyproject.toml scripts/setup_env.sh
 	bash scripts/setup_env.sh $(VENV) $(PYTHON)
@@ -21,6 +28,18 @@ test: $(SETUP)
 
 test-fast: $(SETUP)
 	$(PY) -m pytest -q -m "not slow"
+
+demo: demo-gt
+
+demo-gt: $(SETUP)
+	$(GTREFINE) synth $(DEMO_ROOT) --seq 00 --frames $(DEMO_FRAMES) --seed 0 --overwrite
+	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v1 --workers $(WORKERS)
+	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v2 --workers $(WORKERS)
+	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v1 --name oracle \
+		--poses $(DEMO_ROOT)/sequences/00/poses_true.txt --workers $(WORKERS)
+	$(GTREFINE) inspect $(DEMO_GT) --seq 00 --variant v2
+	$(GTREFINE) score $(DEMO_GT) --root $(DEMO_ROOT) --seq 00
+	$(GTREFINE) render $(DEMO_GT) --seq 00 --frame $(DEMO_FRAME) --names v1,v2,oracle --png $(DEMO_GT)/bev_v1_v2_oracle.png
 
 clean:
 	rm -rf out runs .pytest_cache
