@@ -260,6 +260,12 @@ def build_sequence(
     if workers < 1:
         raise BuildError(f"--workers {workers}: must be >= 1")
     started = time.time()
+    refinement = None
+    if config.variant == "v3":  # v3 = the pose-only build on the poses refined once per sequence
+        from gtrefine.poses import refine_poses
+
+        refinement = refine_poses(root, seq, out, config, workers=workers, poses_file=poses_file, progress=progress)
+        poses_file = refinement.poses_path
     sequence = Sequence(root, seq, poses_file)
     anchors = parse_frames(frames, len(sequence))
     folder = Path(out) / (name or config.variant) / sequence.name
@@ -272,6 +278,8 @@ def build_sequence(
         "scans": len(sequence),
         "labels": sequence.has_labels,
     }
+    if refinement is not None:  # v3's registrations are logged once per sequence, not per anchor
+        inputs.update(pose_method=refinement.method, registration_log=str(refinement.log_path.resolve()))
     manifest = _open_manifest(folder, config, fmt, inputs, name or config.variant)
     folder.mkdir(parents=True, exist_ok=True)
     atomic_write_text(folder / CONFIG_NAME, to_toml(config))
@@ -335,7 +343,8 @@ def build_sequence(
         if bar is not None:
             bar.close()
 
-    output.write_log(new_logs)
+    if refinement is None:
+        output.write_log(new_logs)
     for path in list(output.parts.glob("*.npz")):
         if int(path.name[:6]) in merged:
             path.unlink()

@@ -33,19 +33,22 @@ def main() -> None:
 @click.option("--out", default=DEFAULT_OUT, show_default=True, type=click.Path(file_okay=False),
               help="Output root; frames land in OUT/<name>/<seq>/.")
 @click.option("--workers", default=1, show_default=True, type=int, help="Parallel worker processes.")
-@click.option("--variant", type=click.Choice(["v1", "v2"]), default=None,
-              help="v1: pose-only placement; v2: window ICP (the paper). Default: the config's (v2).")
+@click.option("--variant", type=click.Choice(["v1", "v2", "v3"]), default=None,
+              help="v1: pose-only placement; v2: window ICP (the paper); v3: pose-only on poses refined "
+                   "once per sequence (runs or reuses gtrefine poses). Default: the config's (v2).")
 @click.option("--format", "fmt", type=click.Choice(["parquet", "npz"]), default="parquet", show_default=True)
 @click.option("--frames", default=None, help="Anchor frames START:STOP (default: all).")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="TOML file of GtConfig keys (see pipelines/gtrefine/paper.toml).")
 @click.option("--poses", "poses_file", type=click.Path(dir_okay=False), default=None,
-              help="Camera-frame KITTI poses file replacing the sequence's poses.txt (one sequence only).")
+              help="Camera-frame KITTI poses file replacing the sequence's poses.txt (one sequence only; "
+                   "with v3, the poses to refine).")
 @click.option("--name", default=None, help="Output folder name under OUT (default: the variant).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def build(root, seqs, out, workers, variant, fmt, frames, config_file, poses_file, name, quiet) -> None:
     """Build ground truth for the anchors of one or more sequences (resumes an interrupted build)."""
     from gtrefine.build import BuildError, build_sequence
+    from gtrefine.poses import PoseError
 
     if root is None:
         _fail("no dataset root: pass --root ROOT or set $SEMANTICKITTI_ROOT")
@@ -66,25 +69,63 @@ def build(root, seqs, out, workers, variant, fmt, frames, config_file, poses_fil
             for frame, error in sorted(summary.failed.items()):
                 click.echo(f"  frame {frame}: {error}", err=True)
             any_failed |= bool(summary.failed)
-    except (DatasetError, ConfigError, BuildError) as error:
+    except (DatasetError, ConfigError, BuildError, PoseError) as error:
         _fail(str(error))
     if any_failed:
         click.echo("some frames failed (listed above and in manifest.json); fix the cause and rerun to build them", err=True)
         sys.exit(1)
 
 
+@main.command()
+@click.option("--root", envvar="SEMANTICKITTI_ROOT", type=click.Path(file_okay=False),
+              help="SemanticKITTI root holding sequences/ (default: $SEMANTICKITTI_ROOT).")
+@click.option("--seq", required=True, help="Sequence.")
+@click.option("--out", default=DEFAULT_OUT, show_default=True, type=click.Path(file_okay=False),
+              help="Output root; the poses land in OUT/poses/<seq>/.")
+@click.option("--method", type=click.Choice(["graph", "sequential", "kiss-icp"]), default=None,
+              help="graph: pairwise GICP and a pose graph; sequential: each scan against its last refined ones; "
+                   "kiss-icp: poses from scratch for recordings without poses.txt. "
+                   "Default: graph, or kiss-icp where the sequence has no poses.")
+@click.option("--workers", default=1, show_default=True, type=int, help="Parallel worker processes (graph method).")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
+              help="TOML file of GtConfig keys (the pose_* and gate_* keys apply).")
+@click.option("--poses", "poses_file", type=click.Path(dir_okay=False), default=None,
+              help="Camera-frame KITTI poses file to refine instead of the sequence's poses.txt.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def poses(root, seq, out, method, workers, config_file, poses_file, quiet) -> None:
+    """Refine the poses of a sequence once, by GICP: OUT/poses/<seq>/poses_refined.txt and its registration log."""
+    from gtrefine.poses import PoseError, refine_poses
+    from gtrefine.report import format_refinement
+
+    if root is None:
+        _fail("no dataset root: pass --root ROOT or set $SEMANTICKITTI_ROOT")
+    try:
+        config = load_config(config_file)
+        result = refine_poses(root, normalize_sequence(seq), out, config, method=method, workers=workers,
+                              poses_file=poses_file, progress=not quiet)
+    except (DatasetError, ConfigError, PoseError) as error:
+        _fail(str(error))
+    click.echo(format_refinement(result))
+
+
 @main.command("inspect")
 @click.argument("out", type=click.Path(exists=True, file_okay=False))
 @click.option("--seq", required=True, help="Sequence.")
 @click.option("--variant", "name", default="v2", show_default=True, help="Built folder under OUT (variant or --name).")
-@click.option("--frame", type=int, default=None, help="Show this anchor frame's ICP decisions.")
+@click.option("--frame", type=int, default=None,
+              help="Show this anchor frame's ICP decisions (v3: the registrations of this scan).")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def inspect_command(out, seq, name, frame, as_json) -> None:
-    """Which scans ICP corrected, which it rejected and why."""
+    """Which scans ICP corrected, which it rejected and why (v3: the registrations of its pose refinement)."""
     from gtrefine.icplog import frame_rows, read_log, summarize
+    from gtrefine.registrationlog import pointer_of_build
     from gtrefine.report import format_frame_rows, format_summary
 
     folder = Path(out) / name / normalize_sequence(seq)
+    registration_log = pointer_of_build(folder)
+    if registration_log is not None:
+        _inspect_registrations(folder, registration_log, frame, as_json)
+        return
     try:
         log = read_log(folder)
     except FileNotFoundError as error:
@@ -97,6 +138,28 @@ def inspect_command(out, seq, name, frame, as_json) -> None:
         return
     summary = summarize(log)
     click.echo(json.dumps(summary, indent=2) if as_json else format_summary(folder, summary))
+
+
+def _inspect_registrations(folder: Path, log_path: Path, scan: int | None, as_json: bool) -> None:
+    from gtrefine.registrationlog import read_registration_log, scan_rows, summarize_registrations
+    from gtrefine.report import format_registration_rows, format_registration_summary
+
+    try:
+        log = read_registration_log(log_path)
+    except FileNotFoundError as error:
+        _fail(f"{folder} points to its registration log, but: {error}")
+    if scan is not None:
+        rows = scan_rows(log, scan)
+        if not rows:
+            _fail(f"{log_path}: no registration involves scan {scan}")
+        click.echo(json.dumps(rows, indent=2) if as_json else format_registration_rows(rows))
+        return
+    summary = summarize_registrations(log)
+    if as_json:
+        click.echo(json.dumps({"registration_log": str(log_path), **summary}, indent=2))
+        return
+    click.echo(f"{folder} is built pose-only on poses refined once per sequence; their log is {log_path}")
+    click.echo(format_registration_summary(summary))
 
 
 @main.command()

@@ -1,4 +1,5 @@
-"""The one typed configuration of the ground-truth build, with the paper's defaults (variant v2).
+"""The one typed configuration of the ground-truth build, with the paper's defaults (variant v2),
+and of the once-per-sequence pose refinement that variant v3 builds on (``pose_*`` keys).
 
 Loaded from a flat TOML file (``key = value`` lines; unknown keys are errors), validated once,
 and saved beside every output as ``config.toml``.
@@ -14,7 +15,8 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-VARIANTS = ("v1", "v2")
+VARIANTS = ("v1", "v2", "v3")
+POSE_BACKENDS = ("small_gicp", "open3d")
 ANCHOR_FRAMES = ("pose", "refined")
 
 
@@ -24,7 +26,8 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class GtConfig:
-    # Variant: v1 places every scan by its dataset pose; v2 refines them by window ICP (the paper).
+    # Variant: v1 places every scan by its dataset pose; v2 refines them by window ICP (the paper);
+    # v3 places them pose-only by the poses refined once per sequence (gtrefine poses, the pose_* keys).
     variant: str = "v2"
     # Window: anchor i gathers scans i - half_window .. i + half_window, clipped at the sequence ends.
     half_window: int = 17
@@ -57,6 +60,19 @@ class GtConfig:
     anchor_frame: str = "pose"
     # Output layout: anchor frames per Parquet shard file.
     frames_per_shard: int = 64
+    # Pose refinement once per sequence (v3, gtrefine poses): GICP of full 360-degree scans
+    # (min_range, drop_moving, icp_min_points and the three gates above apply too).
+    pose_crop_radius: float = 30.0  # each scan cropped to this radius about its sensor, no frustum
+    pose_voxel: float = 0.3  # then voxel-downsampled for registration
+    pose_covariance_neighbors: int = 10  # nearest points of each point's GICP covariance
+    pose_max_iterations: int = 30
+    pose_max_correspondence: float = 0.6
+    pose_backend: str = "small_gicp"  # GICP implementation: small_gicp or open3d
+    pose_graph_neighbors: int = 5  # graph method: each scan is registered with its next K scans
+    pose_reference_scans: int = 3  # sequential method: the union of this many last refined scans
+    # KISS-ICP odometry (method kiss-icp, for sequences without poses): its own settings.
+    kiss_max_range: float = 100.0
+    kiss_voxel_size: float = 1.0
 
     def __post_init__(self) -> None:
         self.validate()
@@ -64,29 +80,44 @@ class GtConfig:
     def validate(self) -> None:
         if self.variant not in VARIANTS:
             raise ConfigError(f"variant = {self.variant!r}: choose one of {', '.join(VARIANTS)}")
+        if self.pose_backend not in POSE_BACKENDS:
+            raise ConfigError(f"pose_backend = {self.pose_backend!r}: choose one of {', '.join(POSE_BACKENDS)}")
         if self.anchor_frame not in ANCHOR_FRAMES:
             raise ConfigError(f"anchor_frame = {self.anchor_frame!r}: choose one of {', '.join(ANCHOR_FRAMES)}")
         for name in ("half_window", "image_width", "image_height"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} = {getattr(self, name)}: must be >= 0")
-        for name in ("reference_scans", "icp_max_iterations", "sor_neighbors", "ror_min_points", "frames_per_shard"):
+        for name in (
+            "reference_scans", "icp_max_iterations", "sor_neighbors", "ror_min_points", "frames_per_shard",
+            "pose_max_iterations", "pose_graph_neighbors", "pose_reference_scans",
+        ):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} = {getattr(self, name)}: must be >= 1")
         for name in (
             "scan_crop_radius", "icp_voxel", "icp_max_correspondence", "anchor_crop_radius",
             "voxel_size", "sor_std_ratio", "ror_radius", "gate_max_translation",
-            "gate_max_rotation_deg", "gate_max_displacement",
+            "gate_max_rotation_deg", "gate_max_displacement", "pose_crop_radius", "pose_voxel",
+            "pose_max_correspondence", "kiss_max_range", "kiss_voxel_size",
         ):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} = {getattr(self, name)}: must be > 0")
         if self.min_range < 0 or self.min_range >= self.scan_crop_radius:
             raise ConfigError(f"min_range = {self.min_range}: must be >= 0 and below scan_crop_radius")
+        if self.pose_covariance_neighbors < 3:
+            raise ConfigError(f"pose_covariance_neighbors = {self.pose_covariance_neighbors}: must be >= 3 (a covariance needs 3 points)")
+        for name in ("pose_crop_radius", "kiss_max_range"):
+            if self.min_range >= getattr(self, name):
+                raise ConfigError(f"min_range = {self.min_range}: must be below {name} ({getattr(self, name)})")
         if (self.image_width == 0) != (self.image_height == 0):
             raise ConfigError("image_width and image_height: set both (pixels) or neither (KITTI's size)")
 
     @property
     def uses_icp(self) -> bool:
         return self.variant == "v2"
+
+    def pose_settings(self) -> dict[str, Any]:
+        """The keys the pose refinement depends on: refined poses are reused while these stay the same."""
+        return {key: value for key, value in self.to_dict().items() if key in POSE_KEYS}
 
     def image_size(self, default: tuple[int, int]) -> tuple[int, int]:
         return (self.image_width, self.image_height) if self.image_width else default
@@ -100,6 +131,13 @@ class GtConfig:
     @classmethod
     def from_dict(cls, values: dict[str, Any], source: str = "config") -> GtConfig:
         return config_from_dict(cls, values, source)
+
+
+POSE_KEYS = frozenset(
+    ["min_range", "drop_moving", "icp_min_points", "gate_max_translation", "gate_max_rotation_deg",
+     "gate_max_displacement"]
+    + [f.name for f in fields(GtConfig) if f.name.startswith(("pose_", "kiss_"))]
+)
 
 
 def config_from_dict(cls: type, values: dict[str, Any], source: str = "config") -> Any:

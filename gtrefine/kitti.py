@@ -149,9 +149,16 @@ def lidar_to_camera_poses(lidar_poses: np.ndarray, tr: np.ndarray) -> np.ndarray
 
 
 class Sequence:
-    """One SemanticKITTI sequence: ``len(seq)`` scans, their LiDAR poses, labels where present."""
+    """One SemanticKITTI sequence: ``len(seq)`` scans, their LiDAR poses, labels where present.
 
-    def __init__(self, root: str | os.PathLike, seq: str | int, poses_file: str | os.PathLike | None = None):
+    With ``require_poses=False`` a sequence without ``poses.txt`` (a user's own recording) is
+    accepted with ``poses`` and ``camera_poses`` None; a poses file that exists is still checked.
+    """
+
+    def __init__(
+        self, root: str | os.PathLike, seq: str | int, poses_file: str | os.PathLike | None = None,
+        require_poses: bool = True,
+    ):
         self.root = Path(root)
         self.name = normalize_sequence(seq)
         self.path = self.root / "sequences" / self.name
@@ -173,14 +180,17 @@ class Sequence:
         self.scan_paths = [velodyne / name for name in names]
         self.calib = read_calib(self.path / "calib.txt")
         self.poses_file = Path(poses_file) if poses_file is not None else self.path / "poses.txt"
-        camera_poses = read_camera_poses(self.poses_file)
-        if len(camera_poses) != len(self.scan_paths):
-            raise DatasetError(
-                f"{self.poses_file}: {len(camera_poses)} poses but {velodyne} holds {len(self.scan_paths)} scans; "
-                "poses and scans must correspond one to one"
-            )
-        self.camera_poses = camera_poses
-        self.poses = camera_to_lidar_poses(camera_poses, self.calib.Tr)
+        self.camera_poses: np.ndarray | None = None
+        self.poses: np.ndarray | None = None
+        if require_poses or poses_file is not None or self.poses_file.is_file():
+            camera_poses = read_camera_poses(self.poses_file)
+            if len(camera_poses) != len(self.scan_paths):
+                raise DatasetError(
+                    f"{self.poses_file}: {len(camera_poses)} poses but {velodyne} holds {len(self.scan_paths)} scans; "
+                    "poses and scans must correspond one to one"
+                )
+            self.camera_poses = camera_poses
+            self.poses = camera_to_lidar_poses(camera_poses, self.calib.Tr)
         self.labels_dir = self.path / "labels"
         self.has_labels = self.labels_dir.is_dir() and any(self.labels_dir.glob("*.label"))
 

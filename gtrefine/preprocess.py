@@ -73,3 +73,13 @@ class ScanCache:
         for stale in [i for i in self._scans if i < indices.start]:
             del self._scans[stale]
         return {i: self.get(i) for i in indices}
+
+
+def full_scan_points(sequence: Sequence, index: int, config: GtConfig, crop_radius: float) -> np.ndarray:
+    """Scan ``index`` for pose refinement: moving classes and ego-car returns removed as for the
+    window, but the full 360 degrees (no frustum) within ``crop_radius``: (K, 3) float64."""
+    scan = sequence.scan(index)
+    labels = sequence.labels(index, len(scan))
+    settings = config.replace(scan_crop_radius=crop_radius, use_frustum=False)
+    points, _ = prepare_points(scan, labels, sequence.calib.lidar_to_image, config.image_size(sequence.image_size), settings)
+    return points
