@@ -7,7 +7,7 @@ SETUP := $(VENV)/.setup-done
 GTREFINE := $(VENV)/bin/gtrefine
 CDMODELS := $(VENV)/bin/cdmodels
 
-# Demo: a synthetic drifting street, its ground truth built three ways, scored against the truth.
+# Demo: a synthetic drifting street, its ground truth built four ways, scored against the truth.
 DEMO_OUT ?= out/demo
 DEMO_FRAMES ?= 40
 DEMO_FRAME ?= 20
@@ -35,11 +35,13 @@ demo-gt: $(SETUP)
 	$(GTREFINE) synth $(DEMO_ROOT) --seq 00 --frames $(DEMO_FRAMES) --seed 0 --overwrite
 	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v1 --workers $(WORKERS)
 	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v2 --workers $(WORKERS)
+	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v3 --workers $(WORKERS)
 	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v1 --name oracle \
 		--poses $(DEMO_ROOT)/sequences/00/poses_true.txt --workers $(WORKERS)
 	$(GTREFINE) inspect $(DEMO_GT) --seq 00 --variant v2
+	$(GTREFINE) inspect $(DEMO_GT) --seq 00 --variant v3
 	$(GTREFINE) score $(DEMO_GT) --root $(DEMO_ROOT) --seq 00
-	$(GTREFINE) render $(DEMO_GT) --seq 00 --frame $(DEMO_FRAME) --names v1,v2,oracle --png $(DEMO_GT)/bev_v1_v2_oracle.png
+	$(GTREFINE) render $(DEMO_GT) --seq 00 --frame $(DEMO_FRAME) --names v1,v2,v3,oracle --png $(DEMO_GT)/bev_v1_v2_v3_oracle.png
 
 clean:
 	rm -rf out runs .pytest_cache

@@ -87,6 +87,10 @@ def union_cloud(placed: list[np.ndarray], config: GtConfig, threads: int = 1) ->
     return registration_cloud(voxel_downsample(np.concatenate(placed), config.pose_voxel), config, threads)
 
 
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
 def information_matrix(source: np.ndarray, target: RegistrationCloud, transform: np.ndarray, max_distance: float) -> tuple[np.ndarray, float, float, int]:
     """(information (6, 6), fitness, inlier RMSE, inliers) of ``source`` moved by ``transform`` onto ``target``."""
     if len(source) == 0 or len(target) == 0:
@@ -97,14 +101,13 @@ def information_matrix(source: np.ndarray, target: RegistrationCloud, transform:
     if count == 0:
         return np.zeros((6, 6)), 0.0, 0.0, 0
     q = target.points[index[inlier]]
-    x, y, z = q[:, 0], q[:, 1], q[:, 2]
-    zero, one = np.zeros(count), np.ones(count)
-    rows = np.stack([
-        np.stack([zero, z, -y, one, zero, zero], axis=1),
-        np.stack([-z, zero, x, zero, one, zero], axis=1),
-        np.stack([y, -x, zero, zero, zero, one], axis=1),
-    ], axis=1)  # (count, 3, 6)
-    information = np.einsum("nki,nkj->ij", rows, rows)
+    # sum over q of G^T G with G = [skew(q)^T | I]: the closed form of Open3D's loop
+    total = q.sum(axis=0)
+    information = np.zeros((6, 6))
+    information[:3, :3] = np.einsum("ij,ij->", q, q) * np.eye(3) - q.T @ q
+    information[:3, 3:] = _skew(total)
+    information[3:, :3] = _skew(total).T
+    information[3:, 3:] = count * np.eye(3)
     rmse = float(np.sqrt(np.mean(distance[inlier] ** 2)))
     return information, count / len(source), rmse, count
 

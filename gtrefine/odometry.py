@@ -1,13 +1,14 @@
 """LiDAR odometry from scratch with KISS-ICP (PRBonn/kiss-icp), for sequences without poses.
 
-Each scan (moving classes where labels exist and ego-car returns removed, full 360 degrees within
-``kiss_max_range``) goes through KISS-ICP's own steps: voxelization at ``kiss_voxel_size``,
-constant-velocity prediction, point-to-map ICP with its adaptive threshold, map update. One step
-is added: the correction ICP makes to the prediction is gated like every other registration of
-gtrefine (``gate_max_*``); a rejected scan keeps the prediction. KISS-ICP reports no fitness or
-RMSE, so those columns of the log are NaN. Scans are not deskewed (their timestamps are unknown).
-The result is KISS-ICP's LiDAR poses with scan 0 at the identity (1 and 2 threads gave the same
-bits on a synthetic street).
+Each scan, with moving classes (where labels exist) and ego-car returns removed and the full
+360 degrees within ``kiss_max_range``, goes through KISS-ICP unchanged: voxelization at
+``kiss_voxel_size``, constant-velocity prediction, point-to-map ICP with its adaptive threshold
+and robust kernel, map update. Those take the place of gtrefine's gates (which would reject the
+first frames, whose prediction is standing still): every registered scan is accepted, and the log
+records its deviation from the prediction (translation, rotation, mean displacement of its
+points). KISS-ICP reports no fitness or RMSE: those columns are NaN. Scans are not deskewed
+(their timestamps are unknown). The poses are KISS-ICP's LiDAR poses, scan 0 at the identity;
+1 and 2 threads gave the same bits on a synthetic street.
 """
 
 from __future__ import annotations
@@ -17,9 +18,9 @@ import os
 import numpy as np
 
 from gtrefine.config import GtConfig
+from gtrefine.geometry import mean_displacement, rotation_angle_deg, translation_norm
 from gtrefine.kitti import Sequence
 from gtrefine.preprocess import full_scan_points
-from gtrefine.registration import gate
 from gtrefine.registrationlog import Registration
 
 
@@ -49,29 +50,16 @@ def kiss_icp_poses(sequence: Sequence, config: GtConfig, progress: bool = True) 
         indices = tqdm(indices, desc=f"poses (kiss-icp) seq {sequence.name}", unit="scan", smoothing=0.1)
     for index in indices:
         points = full_scan_points(sequence, index, config, config.kiss_max_range)
-        frame = odometry.preprocessor.preprocess(points, np.zeros(0), odometry.last_delta)
-        source, frame_downsample = odometry.voxelize(frame)
         prediction = odometry.last_pose @ odometry.last_delta
         map_points = 0 if odometry.local_map.empty() else len(odometry.local_map.point_cloud())
-        if map_points == 0:
-            found = prediction
-            accepted, reason, translation, rotation, displacement = False, "no_reference", 0.0, 0.0, 0.0
-        else:
-            sigma = odometry.adaptive_threshold.get_threshold()
-            found = odometry.registration.align_points_to_map(
-                points=source, voxel_map=odometry.local_map, initial_guess=prediction,
-                max_correspondance_distance=3 * sigma, kernel=sigma,
-            )
-            accepted, reason, translation, rotation, displacement = gate(np.linalg.inv(prediction) @ found, source, config)
-        pose = found if accepted else prediction
-        odometry.adaptive_threshold.update_model_deviation(np.linalg.inv(prediction) @ pose)
-        odometry.local_map.update(frame_downsample, pose)
-        odometry.last_delta = np.linalg.inv(odometry.last_pose) @ pose
-        odometry.last_pose = pose
-        poses[index] = pose
+        _, source = odometry.register_frame(points, np.zeros(0))
+        poses[index] = odometry.last_pose
+        deviation = np.linalg.inv(prediction) @ odometry.last_pose
         to_previous = np.linalg.inv(poses[index - 1]) if index else np.eye(4)
+        reason = "ok" if map_points else "no_reference"
         registrations.append(Registration(
-            index, index - 1, index, len(source), map_points, to_previous @ prediction, to_previous @ found,
-            float("nan"), float("nan"), np.zeros((6, 6)), translation, rotation, displacement, accepted, reason,
+            index, index - 1, index, len(source), map_points, to_previous @ prediction, to_previous @ odometry.last_pose,
+            float("nan"), float("nan"), np.zeros((6, 6)), translation_norm(deviation), rotation_angle_deg(deviation),
+            mean_displacement(source, deviation), bool(map_points), reason,
         ))
     return poses, registrations

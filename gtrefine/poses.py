@@ -220,9 +220,26 @@ def _summary(folder: Path, manifest: dict[str, Any], reused: bool) -> PoseRefine
     )
 
 
-def _check_existing(folder: Path, method: str | None, inputs: dict[str, Any], config: GtConfig) -> dict[str, Any] | None:
+def _inputs(root: str | os.PathLike, sequence: Sequence, method: str) -> dict[str, Any]:
+    """What a refinement by ``method`` reads: kiss-icp ignores the sequence's poses."""
+    from gtrefine.build import file_sha256
+
+    with_poses = sequence.poses is not None and method != "kiss-icp"
+    return {
+        "root": str(Path(root).resolve()),
+        "sequence": sequence.name,
+        "poses_file": str(sequence.poses_file.resolve()) if with_poses else None,
+        "poses_sha256": file_sha256(sequence.poses_file) if with_poses else None,
+        "scans": len(sequence),
+        "labels": sequence.has_labels,
+    }
+
+
+def _check_existing(folder: Path, method: str | None, root: str | os.PathLike, sequence: Sequence,
+                    config: GtConfig) -> dict[str, Any] | None:
     """The manifest of a finished refinement made the same way (reuse it), None if there is none
-    or it was interrupted; a finished one made otherwise is an error."""
+    or it was interrupted; a finished one made otherwise is an error. ``method`` None accepts
+    the method it was made with."""
     path = folder / MANIFEST_NAME
     if not path.is_file():
         return None
@@ -230,7 +247,7 @@ def _check_existing(folder: Path, method: str | None, inputs: dict[str, Any], co
         manifest = json.loads(path.read_text())
     except json.JSONDecodeError:
         raise PoseError(f"{path}: not valid JSON; delete the folder {folder} to refine the poses again") from None
-    if manifest.get("status") != "complete":
+    if manifest.get("status") != "complete" or manifest.get("method") not in METHODS:
         return None
     from gtrefine.build import file_sha256
 
@@ -239,8 +256,9 @@ def _check_existing(folder: Path, method: str | None, inputs: dict[str, Any], co
         for key, value in config.pose_settings().items()
         if manifest.get("config", {}).get(key) != value
     ]
-    if method is not None and manifest.get("method") != method:
-        differences.append(f"method: {manifest.get('method')!r} -> {method!r}")
+    if method is not None and manifest["method"] != method:
+        differences.append(f"method: {manifest['method']!r} -> {method!r}")
+    inputs = _inputs(root, sequence, method or manifest["method"])
     for key in ("poses_sha256", "scans", "labels"):
         if manifest.get("inputs", {}).get(key) != inputs[key]:
             differences.append(f"input {key}: {manifest.get('inputs', {}).get(key)!r} -> {inputs[key]!r}")
@@ -282,17 +300,8 @@ def refine_poses(
     sequence = Sequence(root, seq, poses_file, require_poses=False)
     if method == "kiss-icp" and poses_file is not None:
         raise PoseError("--method kiss-icp estimates the poses from the scans alone; it takes no --poses file")
-    has_poses = sequence.poses is not None and method != "kiss-icp"
-    inputs = {
-        "root": str(Path(root).resolve()),
-        "sequence": sequence.name,
-        "poses_file": str(sequence.poses_file.resolve()) if has_poses else None,
-        "poses_sha256": file_sha256(sequence.poses_file) if has_poses else None,
-        "scans": len(sequence),
-        "labels": sequence.has_labels,
-    }
     folder = Path(out) / POSES_DIR / sequence.name
-    existing = _check_existing(folder, method, inputs, config)
+    existing = _check_existing(folder, method, root, sequence, config)
     if existing is not None:
         return _summary(folder, existing, reused=True)
     chosen = method or (DEFAULT_METHOD if sequence.poses is not None else "kiss-icp")
@@ -308,7 +317,7 @@ def refine_poses(
         "code_version": code_version(),
         "method": chosen,
         "status": "running",
-        "inputs": inputs,
+        "inputs": _inputs(root, sequence, chosen),
         "config": config.pose_settings(),
     }
     atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))

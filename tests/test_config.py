@@ -59,3 +59,29 @@ def test_the_shipped_paper_config_is_the_default():
     from pathlib import Path
 
     assert load_config(Path(__file__).parents[1] / "pipelines" / "gtrefine" / "paper.toml") == GtConfig()
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ('pose_backend = "libpointmatcher"\n', "pose_backend = 'libpointmatcher': choose one of small_gicp, open3d"),
+        ("pose_voxel = 0\n", "pose_voxel = 0.0: must be > 0"),
+        ("pose_graph_neighbors = 0\n", "pose_graph_neighbors = 0: must be >= 1"),
+        ("pose_covariance_neighbors = 2\n", "pose_covariance_neighbors = 2: must be >= 3"),
+        ("pose_crop_radius = 3.0\n", r"min_range = 3.5: must be below pose_crop_radius \(3.0\)"),
+    ],
+)
+def test_bad_pose_settings_are_refused(tmp_path, text, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=message):
+        load_config(path)
+
+
+def test_pose_settings_are_the_keys_the_refinement_reads():
+    config = GtConfig(variant="v3")
+    settings = config.pose_settings()
+    assert settings["pose_voxel"] == 0.3 and settings["gate_max_displacement"] == 0.15
+    assert "voxel_size" not in settings and "half_window" not in settings and "variant" not in settings
+    assert config.replace(voxel_size=0.2, half_window=3).pose_settings() == settings
+    assert not config.uses_icp  # v3 places its scans pose-only

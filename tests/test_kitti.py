@@ -105,3 +105,14 @@ def test_label_file_must_match_its_scan(mini_copy):
     assert (sequence.labels(0, len(sequence.scan(0))) == 40).all()
     with pytest.raises(DatasetError, match=r"000004\.label.*does not belong"):
         sequence.labels(4, len(sequence.scan(4)))
+
+
+def test_a_sequence_without_poses_is_refused_unless_poses_are_optional(mini_copy):
+    (mini_copy / SEQ / "poses.txt").unlink()
+    with pytest.raises(DatasetError, match=r"poses\.txt: poses file not found"):
+        Sequence(mini_copy, "00")
+    sequence = Sequence(mini_copy, "00", require_poses=False)
+    assert sequence.poses is None and sequence.camera_poses is None and len(sequence) == 6
+    assert sequence.scan(0).shape[1] == 4
+    with pytest.raises(DatasetError, match=r"elsewhere\.txt: poses file not found"):
+        Sequence(mini_copy, "00", poses_file=mini_copy / "elsewhere.txt", require_poses=False)
