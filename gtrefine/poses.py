@@ -124,7 +124,7 @@ def graph_chunk(root: str, seq: str, poses_file: str | None, config_values: dict
 
 def _graph_chunks(count: int, workers: int, neighbors: int) -> list[list[int]]:
     """Contiguous runs of source scans: a few per worker, long against the K scans each re-reads."""
-    length = max(4 * neighbors, math.ceil(count / (2 * workers)))
+    length = max(4 * neighbors, math.ceil(count / (4 * workers)))
     return [list(range(start, min(count, start + length))) for start in range(0, count, length)]
 
 

@@ -129,6 +129,11 @@ def test_v3_is_the_pose_only_build_on_the_refined_poses(tmp_path, drifting_root)
     inputs = json.loads((v3.folder / "manifest.json").read_text())["inputs"]
     assert inputs["poses_file"] == str(refined.resolve()) and inputs["pose_method"] == "graph"
     assert inputs["registration_log"] == str((tmp_path / "poses" / "00" / "registration_log.parquet").resolve())
+    from gtrefine.score import score_builds
+
+    rows = {row["name"]: row for row in score_builds(tmp_path, drifting_root, "00")}
+    assert list(rows) == ["v3", "v1_refined"] and rows["v3"]["accuracy_m2"] == rows["v1_refined"]["accuracy_m2"]
+    assert rows["v3"]["placement_error_before_m"] < 0.01  # the dataset's poses: over 0.02 m (test_score)
     # a second build reuses the refinement; other pose settings are refused, naming the key
     assert refine_poses(drifting_root, "00", tmp_path, V3, progress=False).reused
     with pytest.raises(PoseError, match="pose_voxel: 0.3 -> 0.4"):
