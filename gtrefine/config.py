@@ -64,10 +64,10 @@ class GtConfig:
     # (min_range, drop_moving, icp_min_points and the three gates above apply too).
     pose_crop_radius: float = 30.0  # each scan cropped to this radius about its sensor, no frustum
     pose_voxel: float = 0.3  # then voxel-downsampled for registration
-    pose_covariance_neighbors: int = 10  # nearest points of each point's GICP covariance
+    pose_covariance_neighbors: int = 10  # nearest points of each point's GICP covariance (use 20 with open3d)
     pose_max_iterations: int = 30
     pose_max_correspondence: float = 0.6
-    pose_backend: str = "small_gicp"  # GICP implementation: small_gicp or open3d
+    pose_backend: str = "small_gicp"  # GICP implementation: small_gicp or open3d (docs/v3.md compares them)
     pose_graph_neighbors: int = 5  # graph method: each scan is registered with its next K scans
     pose_reference_scans: int = 3  # sequential method: the union of this many last refined scans
     # KISS-ICP odometry (method kiss-icp, for sequences without poses): its own settings.

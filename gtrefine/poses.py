@@ -156,6 +156,7 @@ def graph_poses(sequence: Sequence, config: GtConfig, workers: int, progress: bo
     finally:
         if bar is not None:
             bar.close()
+    registrations.sort(key=lambda r: (r.source, r.target))  # chunks come back in any order; the graph must not
     edges = [Edge(r.source, r.target, r.transform, r.information) for r in registrations if r.accepted]
     gaps = uncovered_gaps(count, edges)
     if gaps:
