@@ -24,6 +24,7 @@ __all__ = ["ConfigError", "from_table", "load_tables", "tables_from_dict", "tabl
 
 Schema = dict[str, type]
 SCALARS = (bool, int, float, str)
+TYPE_NAMES = {bool: "a boolean (true or false)", int: "an integer", float: "a number", str: "a string"}
 
 
 def _unknown(kind: str, key: str, known: typing.Iterable[str], source: str) -> ConfigError:
@@ -36,7 +37,7 @@ def _check_scalar(value: Any, expected: type, where: str) -> Any:
     if expected is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     if not isinstance(value, expected) or (expected is not bool and isinstance(value, bool)):
-        raise ConfigError(f"{where} = {value!r} must be a {expected.__name__}")
+        raise ConfigError(f"{where} = {value!r} must be {TYPE_NAMES[expected]}")
     return value
 
 
@@ -47,7 +48,7 @@ def _check(value: Any, annotation: Any, where: str) -> Any:
     if origin is tuple:
         item_type = typing.get_args(annotation)[0]
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where} = {value!r} must be an array of {item_type.__name__}")
+            raise ConfigError(f"{where} = {value!r} must be an array (each item {TYPE_NAMES[item_type]})")
         return tuple(_check_scalar(v, item_type, f"{where}[{i}]") for i, v in enumerate(value))
     raise TypeError(f"{where}: config fields must be bool, int, float, str or tuple[...]; got {annotation}")
 

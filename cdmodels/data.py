@@ -1,0 +1,147 @@
+"""Training data from gtrefine output: ``DATA/<variant>/<seq>/`` folders read through ``FrameStore``.
+
+``FrameIndex`` lists the (sequence, frame) items of a split without reading any points; a dataset
+reads one frame (one Parquet row group or NPZ file) per item, so no sequence is ever held in
+memory. Points are sampled per frame with a generator seeded by (seed, epoch, sequence, frame):
+the same epoch gives the same points in any order, on any worker or rank. Datasets with a
+``set_epoch(epoch)`` method are told the epoch by the training loop.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from cdmodels.config import ConfigError
+from gtrefine.shards import FrameStore
+
+TRAIN_SEQUENCES = ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10")
+VAL_SEQUENCES = ("08",)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    root: str = ""  # gtrefine output folder (holds <variant>/<seq>/); --data sets it
+    variant: str = "v2"
+    train_sequences: tuple[str, ...] = TRAIN_SEQUENCES
+    val_sequences: tuple[str, ...] = VAL_SEQUENCES
+    num_points: int = 20000  # points sampled per frame (with replacement only when a frame has fewer)
+    seed: int = 0
+    num_workers: int = 2  # DataLoader worker processes; 0 reads in the training process
+
+    def __post_init__(self) -> None:
+        if self.num_points < 1:
+            raise ConfigError(f"data.num_points = {self.num_points}: must be >= 1")
+        if self.num_workers < 0:
+            raise ConfigError(f"data.num_workers = {self.num_workers}: must be >= 0")
+        if not self.train_sequences:
+            raise ConfigError("data.train_sequences is empty: name at least one sequence folder")
+
+
+class FrameIndex:
+    """The frames of some sequences of one variant, in (sequence, frame) order; reads one frame on demand."""
+
+    def __init__(self, root: str | Path, variant: str, sequences: tuple[str, ...], split: str = "data"):
+        if not str(root):
+            raise ConfigError("no data folder: pass --data OUT (the gtrefine output folder) or set data.root")
+        self.root = Path(root)
+        self.variant = variant
+        self.sequences = tuple(sequences)
+        missing = [seq for seq in self.sequences if not (self.root / variant / seq).is_dir()]
+        if missing:
+            present = sorted(p.name for p in (self.root / variant).glob("*") if p.is_dir())
+            raise FileNotFoundError(
+                f"{self.root / variant}: the {split} split needs sequence folder(s) {', '.join(missing)}, "
+                f"which are not there (present: {', '.join(present) or 'none'}). Build them with gtrefine, "
+                f"or choose other sequences with data.{split}_sequences in the config."
+            )
+        self.stores = {seq: FrameStore(self.root / variant / seq) for seq in self.sequences}
+        empty = [seq for seq, store in self.stores.items() if len(store) == 0]
+        if empty:
+            raise FileNotFoundError(
+                f"{self.root / variant}: sequence folder(s) {', '.join(empty)} hold no frames "
+                "(expected frames_*.parquet or NNNNNN.npz files from gtrefine)"
+            )
+        self.items = [(seq, frame) for seq in self.sequences for frame in self.stores[seq].frames]
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def read(self, index: int) -> np.ndarray:
+        sequence, frame = self.items[index]
+        return self.stores[sequence].read(frame)
+
+    def describe(self, index: int) -> str:
+        sequence, frame = self.items[index]
+        return f"{self.root / self.variant / sequence} frame {frame}"
+
+
+def frame_rng(seed: int, epoch: int, sequence: str, frame: int) -> np.random.Generator:
+    """The generator of one frame in one epoch: independent of order, worker and rank."""
+    return np.random.default_rng([seed, epoch, zlib.crc32(sequence.encode()), frame])
+
+
+def sample_points(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    """``count`` points of (N, 3): without replacement when N >= count, else all N plus random repeats."""
+    n = len(points)
+    if n >= count:
+        chosen = rng.choice(n, size=count, replace=False)
+    else:
+        chosen = np.concatenate([rng.permutation(n), rng.integers(0, n, size=count - n)])
+    return points[chosen]
+
+
+class PointCloudDataset(Dataset):
+    """Item i: ``{"points": (num_points, 3) float32 tensor in metres, "sequence": str, "frame": int}``.
+
+    ``fixed_epoch`` pins the sampling (validation sees the same points every epoch).
+    """
+
+    def __init__(self, index: FrameIndex, num_points: int, seed: int, fixed_epoch: int | None = None):
+        self.index = index
+        self.num_points = num_points
+        self.seed = seed
+        self.fixed_epoch = fixed_epoch
+        self.epoch = 0 if fixed_epoch is None else fixed_epoch
+
+    def set_epoch(self, epoch: int) -> None:
+        if self.fixed_epoch is None:
+            self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        sequence, frame = self.index.items[i]
+        points = self.index.read(i)
+        if len(points) == 0:
+            raise ValueError(f"{self.index.describe(i)}: the frame has no points; rebuild it with gtrefine")
+        rng = frame_rng(self.seed, self.epoch, sequence, frame)
+        sampled = sample_points(points, self.num_points, rng)
+        return {"points": torch.from_numpy(np.ascontiguousarray(sampled, dtype=np.float32)), "sequence": sequence, "frame": frame}
+
+
+def collate_frames(items: list[dict[str, Any]]) -> dict[str, Any]:
+    """Stacks tensors of equal shape into a batch (B, ...); other values become lists."""
+    batch: dict[str, Any] = {}
+    for key in items[0]:
+        values = [item[key] for item in items]
+        batch[key] = torch.stack(values) if isinstance(values[0], torch.Tensor) else values
+    return batch
+
+
+def split_datasets(config: DataConfig) -> tuple[PointCloudDataset, PointCloudDataset | None]:
+    """The train split (sampled anew each epoch) and the validation split (fixed points), if it names sequences."""
+    train = PointCloudDataset(FrameIndex(config.root, config.variant, config.train_sequences, "train"),
+                              config.num_points, config.seed)
+    val = None
+    if config.val_sequences:
+        val = PointCloudDataset(FrameIndex(config.root, config.variant, config.val_sequences, "val"),
+                                config.num_points, config.seed, fixed_epoch=0)
+    return train, val

@@ -1,0 +1,596 @@
+"""One plain training loop for every model of the project (the VAE, the diffusion teacher).
+
+A model plugs in through a ``Task``: the module, its datasets and collate function, a loss
+function ``loss(model, batch) -> (loss, {name: value})`` and a validation function
+``validate(model, batch) -> {name: per-frame values (B,)}``. ``fit`` then runs AdamW with a
+linear warm-up and a cosine decay to a floor, gradient clipping, autocast on CUDA (bf16, or fp16
+with a GradScaler), a tqdm bar, a JSONL metrics log (and TensorBoard when it is installed),
+validation each epoch and checkpoints that resume exactly. Launched by ``torchrun`` it runs
+DistributedDataParallel with the same command (NCCL on CUDA, gloo on CPU). Use::
+
+    with training_run("vae", out, resume, device) as (processes, run):
+        fit(Task(...), run, processes, resume)
+
+Exact resume: the data order of an epoch comes from (seed, epoch) alone (the sampler's permutation,
+the DataLoader's worker seeds, and the datasets' per-frame sampling), and the checkpoint holds the
+torch, CUDA, numpy and Python RNG states of every rank, so a resumed run draws the same noise and
+the same batches as an uninterrupted one.
+
+Run folder: ``config.toml`` (the resolved config), ``metrics.jsonl`` (one JSON object a line:
+``"type"`` is ``start``, ``step`` or ``epoch``), ``checkpoints/last.pt`` and ``checkpoints/best.pt``
+(lowest validation value of ``task.monitor``), and ``tensorboard/`` when TensorBoard is installed.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import os
+import random
+import subprocess
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn as nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
+from tqdm import tqdm
+
+import cdmodels
+from cdmodels.config import ConfigError, load_tables, save_toml, tables_from_dict, tables_to_dict
+from gtrefine.shards import atomic_write_text
+
+PRECISIONS = ("bf16", "fp16", "fp32")
+CHECKPOINT_FORMAT = 1
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: int = 100
+    batch_size: int = 4  # per process; torchrun with P processes trains on P * batch_size frames a step
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    warmup_epochs: int = 10  # linear warm-up from lr / warm-up steps to lr, then cosine to min_lr
+    min_lr: float = 1e-6
+    grad_clip: float = 1.0  # max global gradient norm; 0 turns clipping off
+    precision: str = "bf16"  # autocast on CUDA: bf16, fp16 (with a GradScaler) or fp32; CPU runs fp32
+    seed: int = 0
+    checkpoint_every: int = 0  # steps between extra checkpoints inside an epoch; 0: at each epoch's end only
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"train.{name} = {getattr(self, name)}: must be >= 1")
+        for name in ("warmup_epochs", "checkpoint_every"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"train.{name} = {getattr(self, name)}: must be >= 0")
+        if self.warmup_epochs > self.epochs:
+            raise ConfigError(f"train.warmup_epochs = {self.warmup_epochs}: must not exceed train.epochs = {self.epochs}")
+        if not self.lr > 0 or not 0 <= self.min_lr <= self.lr:
+            raise ConfigError(f"train.lr = {self.lr}, train.min_lr = {self.min_lr}: need lr > 0 and 0 <= min_lr <= lr")
+        if self.weight_decay < 0 or self.grad_clip < 0:
+            raise ConfigError("train.weight_decay and train.grad_clip must be >= 0")
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"train.precision = {self.precision!r}: choose one of {', '.join(PRECISIONS)}")
+
+
+Batch = dict[str, Any]
+
+
+@dataclass
+class Task:
+    """What ``fit`` needs to know about a model. ``loss`` receives the model as ``fit`` wraps it
+    (DistributedDataParallel under torchrun): call it, ``model(...)``, rather than its methods, so
+    gradients are synchronised. ``validate`` receives the bare module and returns per-frame values;
+    ``fit`` logs their means over the validation split as ``val_<name>``."""
+
+    kind: str  # names the run folder: runs/<kind>-<timestamp>
+    model: nn.Module
+    train_set: Dataset
+    val_set: Dataset | None
+    collate: Callable[[list[Any]], Batch]
+    loss: Callable[[nn.Module, Batch], tuple[torch.Tensor, dict[str, torch.Tensor]]]
+    validate: Callable[[nn.Module, Batch], dict[str, torch.Tensor]] | None
+    tables: dict[str, Any]  # the resolved config dataclasses; tables["train"] is the TrainConfig
+    monitor: str | None = None  # a val_<name> key; lowest value is kept as checkpoints/best.pt
+    num_workers: int = 0  # DataLoader worker processes
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss became NaN or infinite; the run stopped and its last good checkpoint is kept."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Learning-rate schedule
+
+
+class WarmupCosine:
+    """Factor of the base lr at a step: linear warm-up to 1, then a cosine to ``floor`` at the last step.
+
+    A callable object (not a lambda) so that LambdaLR saves its fields in the scheduler state."""
+
+    def __init__(self, warmup_steps: int, total_steps: int, floor: float):
+        self.warmup_steps = warmup_steps
+        self.total_steps = total_steps
+        self.floor = floor
+
+    def __call__(self, step: int) -> float:
+        if step < self.warmup_steps:
+            return (step + 1) / self.warmup_steps
+        decay_steps = max(1, self.total_steps - 1 - self.warmup_steps)
+        progress = min(1.0, (step - self.warmup_steps) / decay_steps)
+        return self.floor + (1.0 - self.floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+# ---------------------------------------------------------------------------------------------
+# Processes, devices and RNG states
+
+
+@dataclass(frozen=True)
+class Processes:
+    rank: int
+    world: int
+    device: torch.device
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world > 1
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto``, ``cpu`` or ``cuda``; under torchrun ``cuda`` means this process's local GPU."""
+    if name not in ("auto", "cpu", "cuda"):
+        raise ConfigError(f"device {name!r}: choose auto, cpu or cuda")
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda":
+        if not torch.cuda.is_available():
+            raise ConfigError("device cuda: this torch build or machine has no CUDA GPU; use --device cpu")
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+    return torch.device("cpu")
+
+
+def start_processes(device_name: str) -> Processes:
+    """One process, or the process group that torchrun started (its RANK / WORLD_SIZE variables)."""
+    device = resolve_device(device_name)
+    world = int(os.environ.get("WORLD_SIZE", 1))
+    if world > 1 and not dist.is_initialized():
+        if device.type == "cuda":
+            torch.cuda.set_device(device)
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    rank = dist.get_rank() if dist.is_initialized() else 0
+    return Processes(rank, world, device)
+
+
+def rng_state(device: torch.device) -> dict[str, Any]:
+    """Every RNG this process draws from, as tensors and plain values (loadable with weights_only=True)."""
+    version, mt_state, gauss = random.getstate()
+    name, keys, pos, has_gauss, cached = np.random.get_state()
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy": {"name": name, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                  "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+        "python": {"version": version, "state": torch.tensor(mt_state, dtype=torch.int64), "gauss": gauss},
+    }
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def set_rng_state(state: dict[str, Any], device: torch.device) -> None:
+    torch.set_rng_state(state["torch"])
+    numpy = state["numpy"]
+    np.random.set_state((numpy["name"], numpy["keys"].numpy().astype(np.uint32), numpy["pos"],
+                         numpy["has_gauss"], numpy["cached_gaussian"]))
+    python = state["python"]
+    random.setstate((python["version"], tuple(int(v) for v in python["state"].tolist()), python["gauss"]))
+    if device.type == "cuda" and "cuda" in state:
+        torch.cuda.set_rng_state(state["cuda"], device)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def code_version() -> str:
+    """The git commit of the code (with ``-dirty`` for uncommitted changes), else the package version."""
+    try:
+        result = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=12"], capture_output=True,
+                                text=True, cwd=Path(cdmodels.__file__).parent, timeout=10)
+    except (OSError, subprocess.TimeoutExpired):
+        return cdmodels.__version__
+    return result.stdout.strip() if result.returncode == 0 and result.stdout.strip() else cdmodels.__version__
+
+
+# ---------------------------------------------------------------------------------------------
+# Data order
+
+
+class EpochSampler(DistributedSampler):
+    """DistributedSampler (permutation from seed + epoch, one share per rank, equal shares) that can
+    start part-way into an epoch, for resuming from a checkpoint taken inside it."""
+
+    def __init__(self, dataset: Dataset, processes: Processes, seed: int):
+        super().__init__(dataset, num_replicas=processes.world, rank=processes.rank, shuffle=True, seed=seed,
+                         drop_last=True)
+        self.skip = 0
+
+    def __iter__(self) -> Iterator[int]:
+        return itertools.islice(super().__iter__(), self.skip, None)
+
+    def __len__(self) -> int:
+        return super().__len__() - self.skip
+
+
+class ShardSampler(Sampler[int]):
+    """Items rank, rank + world, ...: every validation item exactly once over all ranks."""
+
+    def __init__(self, size: int, processes: Processes):
+        self.indices = range(processes.rank, size, processes.world)
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.indices)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+
+def _loader(task: Task, dataset: Dataset, sampler: Sampler, batch_size: int, num_workers: int, epoch_seed: int,
+            device: torch.device, drop_last: bool) -> DataLoader:
+    # An own generator for the workers' base seed: the loader then draws nothing from the global torch RNG.
+    generator = torch.Generator().manual_seed(epoch_seed)
+    return DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=num_workers,
+                      collate_fn=task.collate, drop_last=drop_last, pin_memory=device.type == "cuda",
+                      generator=generator)
+
+
+def _set_epoch(dataset: Dataset | None, epoch: int) -> None:
+    if dataset is not None and hasattr(dataset, "set_epoch"):
+        dataset.set_epoch(epoch)
+
+
+def to_device(value: Any, device: torch.device) -> Any:
+    if isinstance(value, torch.Tensor):
+        return value.to(device, non_blocking=True)
+    if isinstance(value, dict):
+        return {k: to_device(v, device) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(to_device(v, device) for v in value)
+    return value
+
+
+# ---------------------------------------------------------------------------------------------
+# Run folder, log and checkpoints
+
+
+def new_run_dir(kind: str, runs_root: str | Path = "runs") -> Path:
+    """``runs/<kind>-<timestamp>``, with ``runs/latest`` pointing at it."""
+    root = Path(runs_root)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    run = root / f"{kind}-{stamp}"
+    for n in itertools.count(2):
+        if not run.exists():
+            break
+        run = root / f"{kind}-{stamp}-{n}"
+    run.mkdir(parents=True)
+    latest = root / "latest"
+    tmp = root / f".latest.tmp{os.getpid()}"
+    tmp.unlink(missing_ok=True)
+    tmp.symlink_to(run.name)
+    os.replace(tmp, latest)
+    return run
+
+
+def resolve_run_dir(out: str | None, kind: str, resume: bool, runs_root: str | Path = "runs") -> Path:
+    """The run folder: ``out``, a fresh ``runs/<kind>-<timestamp>``, or when resuming ``runs/latest``."""
+    if resume:
+        run = Path(out) if out else Path(runs_root) / "latest"
+        if not (run / "checkpoints" / "last.pt").is_file():
+            raise FileNotFoundError(f"{run}: no checkpoints/last.pt to resume from; pass --out RUN of an earlier run")
+        return run.resolve()
+    if out is None:
+        return new_run_dir(kind, runs_root)
+    run = Path(out)
+    if (run / "checkpoints" / "last.pt").exists():
+        raise FileExistsError(f"{run}: holds a run already; add --resume to continue it or choose another --out")
+    run.mkdir(parents=True, exist_ok=True)
+    return run
+
+
+def resume_tables(run: Path, schema: dict[str, type], given: dict[str, Any] | None,
+                  may_differ: tuple[str, ...] = ("data.root", "data.num_workers")) -> dict[str, Any]:
+    """The config a run was started with (its config.toml), with the ``may_differ`` keys taken from
+    ``given``; any other difference between ``given`` and the saved config is an error."""
+    saved = load_tables(schema, run / "config.toml")
+    if given is None:
+        return saved
+    saved_dict, given_dict = tables_to_dict(saved), tables_to_dict(given)
+    changed = [f"{t}.{k}" for t in saved_dict for k in saved_dict[t] if saved_dict[t][k] != given_dict[t][k]]
+    fixed = [key for key in changed if key not in may_differ]
+    if fixed:
+        raise ConfigError(f"{run / 'config.toml'}: --resume with a different config ({', '.join(fixed)}); "
+                          "resume without --config, or start a new run")
+    for key in may_differ:
+        table, name = key.split(".")
+        if table in saved_dict:
+            saved_dict[table][name] = given_dict[table][name]
+    return tables_from_dict(schema, saved_dict, str(run / "config.toml"))
+
+
+class MetricsLog:
+    """Appends JSON lines to metrics.jsonl (and scalars to TensorBoard when it is installed)."""
+
+    def __init__(self, run: Path, resume_step: int | None):
+        self.path = run / "metrics.jsonl"
+        if resume_step is not None and self.path.exists():
+            # Records past the checkpoint were made by the interrupted run; the resumed run redoes them.
+            kept = [line for line in self.path.read_text().splitlines()
+                    if line.strip() and json.loads(line).get("step", 0) <= resume_step]
+            atomic_write_text(self.path, "".join(line + "\n" for line in kept))
+        self.file = open(self.path, "a", buffering=1)
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:
+            self.tensorboard = None
+        else:
+            self.tensorboard = SummaryWriter(str(run / "tensorboard"), purge_step=resume_step)
+
+    def write(self, record: dict[str, Any]) -> None:
+        self.file.write(json.dumps(record) + "\n")
+        if self.tensorboard is not None and record["type"] in ("step", "epoch"):
+            for key, value in record.items():
+                if key not in ("type", "step", "epoch") and isinstance(value, (int, float)):
+                    self.tensorboard.add_scalar(f"{record['type']}/{key}", value, record["step"])
+
+    def close(self) -> None:
+        self.file.close()
+        if self.tensorboard is not None:
+            self.tensorboard.close()
+
+
+def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    """Written to a temporary file and renamed: an interrupted save leaves the previous checkpoint intact."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """A checkpoint of ``fit``, loaded as data only (``weights_only=True``: no code from the file runs)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such checkpoint")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # torch raises several types for truncated or foreign files
+        raise ValueError(f"{path}: not a readable cdmodels checkpoint ({error})") from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not a cdmodels checkpoint (format {CHECKPOINT_FORMAT} expected)")
+    return state
+
+
+def _gather_rng(processes: Processes) -> list[dict[str, Any]]:
+    state = rng_state(processes.device)
+    if not processes.distributed:
+        return [state]
+    states: list[Any] = [None] * processes.world
+    dist.all_gather_object(states, state)  # every state tensor lives on the CPU
+    return states
+
+
+# ---------------------------------------------------------------------------------------------
+# The loop
+
+
+def _autocast(device: torch.device, precision: str):
+    if device.type != "cuda" or precision == "fp32":
+        return nullcontext()
+    return torch.autocast("cuda", dtype=torch.bfloat16 if precision == "bf16" else torch.float16)
+
+
+def _mean_over_ranks(values: torch.Tensor, processes: Processes) -> torch.Tensor:
+    if processes.distributed:
+        dist.all_reduce(values)
+        values /= processes.world
+    return values
+
+
+@torch.no_grad()
+def validate(task: Task, model: nn.Module, loader: DataLoader, processes: Processes, precision: str) -> dict[str, float]:
+    """Means of the task's per-frame validation values over the whole split (all ranks together)."""
+    model.eval()
+    sums: dict[str, torch.Tensor] = {}
+    count = torch.zeros((), dtype=torch.float64, device=processes.device)
+    for batch in loader:
+        batch = to_device(batch, processes.device)
+        with _autocast(processes.device, precision):
+            values = task.validate(model, batch)
+        for name, value in values.items():
+            sums[name] = sums.get(name, 0) + value.detach().double().sum()
+        count += len(next(iter(values.values())))
+    model.train()
+    names = sorted(sums)
+    totals = torch.stack([sums[n] for n in names] + [count]) if names else count.reshape(1)
+    if processes.distributed:
+        dist.all_reduce(totals)
+    return {f"val_{name}": float(totals[i] / totals[-1]) for i, name in enumerate(names)}
+
+
+@contextmanager
+def training_run(kind: str, out: str | None, resume: bool, device: str = "auto",
+                 runs_root: str | Path = "runs") -> Iterator[tuple[Processes, Path]]:
+    """Starts the process(es) and agrees on one run folder (chosen by rank 0); ends the process group after."""
+    processes = start_processes(device)
+    try:
+        yield processes, _agreed_run_dir(processes, out, kind, resume, runs_root)
+    finally:
+        if processes.distributed:
+            dist.destroy_process_group()
+
+
+def _agreed_run_dir(processes: Processes, out: str | None, kind: str, resume: bool, runs_root: str | Path) -> Path:
+    if not processes.distributed:
+        return resolve_run_dir(out, kind, resume, runs_root)
+    choice: list[Any] = [None]
+    if processes.is_main:
+        try:
+            choice = [resolve_run_dir(out, kind, resume, runs_root)]
+        except (OSError, ValueError) as error:
+            dist.broadcast_object_list([f"{type(error).__name__}: {error}"], src=0)
+            raise
+    dist.broadcast_object_list(choice, src=0)
+    if isinstance(choice[0], str):
+        raise RuntimeError(f"rank 0 could not open the run folder: {choice[0]}")
+    return choice[0]
+
+
+def fit(task: Task, run: Path, processes: Processes, resume: bool = False) -> None:
+    """Trains ``task.model`` into the folder ``run``; with ``resume`` continues exactly from its last checkpoint."""
+    config: TrainConfig = task.tables["train"]
+    num_workers = task.num_workers
+    device = processes.device
+    precision = config.precision if device.type == "cuda" else "fp32"
+    seed_everything(config.seed + processes.rank)
+
+    model = task.model.to(device)
+    trained = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None) \
+        if processes.distributed else model
+    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    scaler = torch.amp.GradScaler("cuda", enabled=device.type == "cuda" and config.precision == "fp16")
+
+    sampler = EpochSampler(task.train_set, processes, config.seed)
+    steps_per_epoch = len(sampler) // config.batch_size
+    if steps_per_epoch == 0:
+        raise ValueError(f"the train split has {len(task.train_set)} frames: too few for one batch of "
+                         f"{config.batch_size} on each of {processes.world} process(es); lower train.batch_size")
+    total_steps = config.epochs * steps_per_epoch
+    schedule = WarmupCosine(config.warmup_epochs * steps_per_epoch, total_steps, config.min_lr / config.lr)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
+
+    last_path, best_path = run / "checkpoints" / "last.pt", run / "checkpoints" / "best.pt"
+    epoch, step_in_epoch, step, best = 0, 0, 0, math.inf
+    epoch_loss = [0.0, 0]
+    saved_step: int | None = None
+    if resume:
+        state = load_checkpoint(last_path)
+        if state["kind"] != task.kind:
+            raise ValueError(f"{last_path}: a {state['kind']} checkpoint, not {task.kind}")
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        scaler.load_state_dict(state["scaler"])
+        epoch, step_in_epoch, step, best = state["epoch"], state["step_in_epoch"], state["step"], state["best"]
+        epoch_loss = list(state["epoch_loss"])
+        saved_step = step
+        if len(state["rng"]) == processes.world:
+            set_rng_state(state["rng"][processes.rank], device)
+        else:  # another number of processes: the data order still holds, the noise stream cannot
+            seed_everything(config.seed + processes.rank + step)
+
+    log = MetricsLog(run, step if resume else None) if processes.is_main else None
+    if processes.is_main:
+        save_toml(run / "config.toml", task.tables, f"cdmodels {task.kind} run; resume: --out {run} --resume")
+        log.write({"type": "start", "step": step, "epoch": epoch, "resumed": resume, "time": time.time(),
+                   "device": str(device), "precision": precision, "world_size": processes.world, "torch": torch.__version__,
+                   "code_version": code_version(), "parameters": sum(p.numel() for p in model.parameters()),
+                   "train_frames": len(task.train_set),
+                   "val_frames": len(task.val_set) if task.val_set is not None else 0})
+
+    def checkpoint(path: Path) -> None:
+        nonlocal saved_step
+        rngs = _gather_rng(processes)  # every rank takes part; rank 0 writes
+        if processes.is_main:
+            save_checkpoint(path, {
+                "format": CHECKPOINT_FORMAT, "kind": task.kind, "config": tables_to_dict(task.tables),
+                "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(), "scaler": scaler.state_dict(),
+                "epoch": epoch, "step_in_epoch": step_in_epoch, "step": step, "best": best,
+                "epoch_loss": epoch_loss, "rng": rngs, "world_size": processes.world,
+            })
+        if path == last_path:
+            saved_step = step
+
+    params = list(model.parameters())
+    started = time.time()
+    try:
+        while epoch < config.epochs:
+            sampler.set_epoch(epoch)
+            sampler.skip = step_in_epoch * config.batch_size
+            _set_epoch(task.train_set, epoch)
+            loader = _loader(task, task.train_set, sampler, config.batch_size, num_workers,
+                             config.seed * 100003 + epoch, device, drop_last=True)
+            bar = tqdm(total=steps_per_epoch, initial=step_in_epoch, desc=f"{task.kind} epoch {epoch + 1}/{config.epochs}",
+                       unit="step", disable=not processes.is_main, dynamic_ncols=True)
+            for batch in loader:
+                batch = to_device(batch, device)
+                with _autocast(device, precision):
+                    loss, terms = task.loss(trained, batch)
+                logged = _mean_over_ranks(torch.stack([loss.detach().float()] + [t.float() for t in terms.values()]),
+                                          processes).tolist()
+                if not all(math.isfinite(v) for v in logged):
+                    where = f"{last_path} (step {saved_step})" if saved_step is not None else "none yet"
+                    raise TrainingDiverged(
+                        f"step {step + 1} (epoch {epoch + 1}): the loss is {logged[0]} and its terms "
+                        f"{dict(zip(terms, logged[1:]))}: not finite, so the run stopped without saving. "
+                        f"Last good checkpoint: {where}. Lower train.lr, try precision = \"bf16\" or \"fp32\", "
+                        f"or check the data, then continue with --resume.")
+                optimizer.zero_grad(set_to_none=True)
+                scaler.scale(loss).backward()
+                grad_norm = math.nan
+                if config.grad_clip > 0:
+                    scaler.unscale_(optimizer)
+                    grad_norm = float(torch.nn.utils.clip_grad_norm_(params, config.grad_clip))
+                lr = optimizer.param_groups[0]["lr"]
+                scaler.step(optimizer)
+                scaler.update()
+                scheduler.step()
+                step += 1
+                step_in_epoch += 1
+                epoch_loss[0] += logged[0]
+                epoch_loss[1] += 1
+                if processes.is_main:
+                    record = {"type": "step", "step": step, "epoch": epoch, "lr": lr, "loss": logged[0],
+                              **dict(zip(terms, logged[1:])), "seconds": round(time.time() - started, 3)}
+                    if config.grad_clip > 0:
+                        record["grad_norm"] = grad_norm
+                    log.write(record)
+                    bar.set_postfix(loss=f"{logged[0]:.4g}", lr=f"{lr:.2e}", refresh=False)
+                bar.update(1)
+                if config.checkpoint_every and step % config.checkpoint_every == 0 and step_in_epoch < steps_per_epoch:
+                    checkpoint(last_path)
+            bar.close()
+
+            record = {"type": "epoch", "step": step, "epoch": epoch, "train_loss": epoch_loss[0] / max(1, epoch_loss[1])}
+            if task.val_set is not None and task.validate is not None:
+                val_loader = _loader(task, task.val_set, ShardSampler(len(task.val_set), processes), config.batch_size,
+                                     num_workers, config.seed, device, drop_last=False)
+                record.update(validate(task, model, val_loader, processes, precision))
+            improved = task.monitor is not None and task.monitor in record and record[task.monitor] < best
+            if improved:
+                best = record[task.monitor]
+            if processes.is_main:  # logged before the checkpoint: a crash in between redoes the epoch, record included
+                log.write({**record, "seconds": round(time.time() - started, 3)})
+                tqdm.write(" ".join(f"{k}={v:.5g}" if isinstance(v, float) else f"{k}={v}" for k, v in record.items()
+                                    if k != "type"))
+            epoch, step_in_epoch, epoch_loss = epoch + 1, 0, [0.0, 0]
+            checkpoint(last_path)
+            if improved:
+                checkpoint(best_path)
+    finally:
+        if log is not None:
+            log.close()
