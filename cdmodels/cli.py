@@ -2,15 +2,88 @@
 
 from __future__ import annotations
 
+import functools
+import json
+from collections.abc import Callable
+
 import click
 
 from cdmodels import __version__
+
+DEVICES = click.Choice(["auto", "cuda", "cpu"])
+
+
+def user_errors(command: Callable) -> Callable:
+    """Wrong files, configs and diverged runs end with their message, not a traceback."""
+
+    @functools.wraps(command)
+    def wrapper(*args, **kwargs):
+        from cdmodels.train import TrainingDiverged
+
+        try:
+            return command(*args, **kwargs)
+        except (OSError, ValueError, TrainingDiverged) as error:
+            raise click.ClickException(str(error)) from error
+
+    return wrapper
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="cdmodels")
 def main() -> None:
     """Point-cloud VAE and diffusion teacher for LiDAR scene completion."""
+
+
+@main.command("train-vae")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False),
+              help="TOML with [model], [data], [train] tables, e.g. pipelines/vae/paper.toml (optional with --resume).")
+@click.option("--data", type=click.Path(file_okay=False), help="gtrefine output folder holding <variant>/<seq>/ (sets data.root).")
+@click.option("--device", type=DEVICES, default="auto", show_default=True, help="auto: cuda when available.")
+@click.option("--out", type=click.Path(file_okay=False), help="Run folder [default: runs/vae-<timestamp>, linked as runs/latest].")
+@click.option("--resume", is_flag=True, help="Continue the run in --out (default runs/latest) from its last checkpoint.")
+@user_errors
+def train_vae(config_path: str | None, data: str | None, device: str, out: str | None, resume: bool) -> None:
+    """Train the multi-token Gaussian VAE (torchrun --nproc-per-node N ... for several GPUs)."""
+    from cdmodels.vae_train import train_vae as run
+
+    run_dir = run(config_path, data=data, device=device, out=out, resume=resume)
+    click.echo(f"run folder: {run_dir}")
+
+
+@main.command("eval-vae")
+@click.option("--ckpt", required=True, type=click.Path(dir_okay=False), help="Checkpoint of train-vae (e.g. RUN/checkpoints/best.pt).")
+@click.option("--data", required=True, type=click.Path(file_okay=False), help="gtrefine output folder holding <variant>/<seq>/.")
+@click.option("--seq", "sequence", default="08", show_default=True)
+@click.option("--frames", default=50, show_default=True, help="Frames spread evenly over the sequence.")
+@click.option("--variant", help="Ground-truth variant folder [default: the checkpoint's data.variant].")
+@click.option("--reference", type=click.Choice(["input", "full"]), default="input", show_default=True,
+              help="Score against the sampled input points or the full built frame.")
+@click.option("--device", type=DEVICES, default="auto", show_default=True)
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the result as JSON here.")
+@user_errors
+def eval_vae(ckpt: str, data: str, sequence: str, frames: int, variant: str | None, reference: str, device: str,
+             json_path: str | None) -> None:
+    """Table 1 of the paper for a VAE checkpoint: squared CD (m²), parameters, ms/frame, shapes."""
+    from cdmodels.vae_eval import evaluate_vae, table_markdown, write_json
+
+    result = evaluate_vae(ckpt, data, sequence, frames, device=device, reference=reference, variant=variant)
+    click.echo(table_markdown(result))
+    if json_path:
+        write_json(json_path, result)
+        click.echo(f"wrote {json_path}")
+
+
+@main.command("info")
+@click.option("--model", "model", default="vae", show_default=True, help="Model family.")
+@click.option("--config", "config", default="paper", show_default=True, help="A preset name or a TOML file.")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
+@user_errors
+def info(model: str, config: str, as_json: bool) -> None:
+    """Parameter count by part of a model configuration (nothing is allocated)."""
+    from cdmodels.info import info_markdown, model_info
+
+    result = model_info(model, config)
+    click.echo(json.dumps(result, indent=2) if as_json else info_markdown(result))
 
 
 if __name__ == "__main__":

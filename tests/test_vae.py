@@ -1,0 +1,153 @@
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from cdmodels.chamfer import chamfer_loss
+from cdmodels.metrics import squared_chamfer
+from cdmodels.vae import (
+    PRESETS, VAE, VAEConfig, denormalize, kl_divergence, normalize, parameter_counts, reparameterize, vae_loss,
+)
+
+SMALL = PRESETS["small"]
+
+
+def street_frame(rng: np.random.Generator, count: int = 4000) -> np.ndarray:
+    """A street-like cloud in metres: road plane, two facades, three parked-car boxes, a pole."""
+    def plane(n, origin, u, v):
+        a, b = rng.random((2, n, 1))
+        return origin + a * u + b * v
+
+    def box(n, lo, hi):
+        faces = []
+        for axis in range(3):
+            for side in (lo, hi):
+                p = rng.uniform(lo, hi, size=(n // 6, 3))
+                p[:, axis] = side[axis]
+                faces.append(p)
+        return np.concatenate(faces)
+
+    parts = [
+        plane(count * 4 // 10, np.array([-20.0, -8, -1.7]), np.array([40.0, 0, 0]), np.array([0, 16.0, 0])),
+        plane(count * 2 // 10, np.array([-20.0, -8, -1.7]), np.array([40.0, 0, 0]), np.array([0, 0, 9.0])),
+        plane(count * 2 // 10, np.array([-20.0, 8, -1.7]), np.array([40.0, 0, 0]), np.array([0, 0, 12.0])),
+        *(box(count // 20, np.array([x, -6.0, -1.7]), np.array([x + 4.3, -4.2, -0.2])) for x in (-12.0, -3.0, 9.0)),
+        plane(count // 20, np.array([5.0, 6.0, -1.7]), np.array([0.0, 0.2, 0]), np.array([0, 0, 6.0])),
+    ]
+    return np.concatenate(parts).astype(np.float32)
+
+
+def test_shapes_of_every_stage():
+    torch.manual_seed(0)
+    model = VAE(SMALL)
+    points = torch.randn(2, 300, 3)
+    mu, logvar = model.encode(points)
+    assert mu.shape == logvar.shape == (2, SMALL.num_tokens, SMALL.latent_dim)
+    assert model.decode(mu).shape == (2, SMALL.decoder_points, 3)
+    pred, mu2, _ = model(points)
+    assert pred.shape == (2, SMALL.decoder_points, 3) and torch.equal(mu, mu2)
+    assert model.reconstruct(points * 10).shape == (2, SMALL.decoder_points, 3)
+
+
+def test_kl_matches_a_hand_computation():
+    # mu = 1, log sigma^2 = 0: 1/2 per number; mu = 0, sigma^2 = 4: (3 - ln 4) / 2; N(0, 1): 0.
+    mu = torch.tensor([[[1.0, 0.0], [0.0, 0.0]]])
+    logvar = torch.tensor([[[0.0, math.log(4.0)], [0.0, 0.0]]])
+    total = 0.5 + (3 - math.log(4.0)) / 2
+    assert kl_divergence(mu, logvar, "sum").item() == pytest.approx(total, rel=1e-6)
+    assert kl_divergence(mu, logvar, "mean").item() == pytest.approx(total / 4, rel=1e-6)
+    two = kl_divergence(torch.cat([mu, torch.zeros_like(mu)]), torch.cat([logvar, torch.zeros_like(logvar)]), "sum")
+    assert two.tolist() == pytest.approx([total, 0.0], abs=1e-6)
+
+
+def test_loss_is_chamfer_plus_beta_kl():
+    torch.manual_seed(1)
+    pred, target = torch.randn(3, 50, 3), torch.randn(3, 70, 3)
+    mu, logvar = torch.randn(3, 4, 5), torch.randn(3, 4, 5)
+    config = VAEConfig(beta=0.25)
+    loss, terms = vae_loss(config, pred, target, mu, logvar)
+    expected_kl = (-0.5 * (1 + logvar - mu**2 - logvar.exp())).mean(dim=(1, 2)).mean()
+    assert terms["kl"].item() == pytest.approx(expected_kl.item(), rel=1e-5)
+    assert loss.item() == pytest.approx(chamfer_loss(pred, target).item() + 0.25 * expected_kl.item(), rel=1e-5)
+
+
+def test_normalisation_round_trip_and_isotropy():
+    rng = np.random.default_rng(2)
+    points = torch.from_numpy(rng.normal(size=(2, 500, 3)) * [20.0, 5.0, 1.0] + [100.0, -30.0, 2.0])
+    normalized, norm = normalize(points)
+    assert normalized.abs().amax(dim=(1, 2)).tolist() == pytest.approx([1.0, 1.0])
+    assert normalized.mean(dim=1).abs().max().item() < 1e-12
+    assert torch.allclose(denormalize(normalized, norm), points, atol=1e-10)
+    # one scale for all three axes: distances shrink by the same factor in every direction
+    d_raw = torch.cdist(points[0, :20], points[0, :20])
+    d_norm = torch.cdist(normalized[0, :20], normalized[0, :20])
+    assert torch.allclose(d_norm * norm.scale[0, 0, 0], d_raw, atol=1e-9)
+
+
+def test_reparameterisation_uses_sigma_exp_half_logvar():
+    mu = torch.tensor([0.5, -1.0])
+    logvar = torch.tensor([math.log(4.0), math.log(0.25)])
+    noise = torch.tensor([1.0, 2.0])
+    assert reparameterize(mu, logvar, noise).tolist() == pytest.approx([0.5 + 2.0, -1.0 + 0.5 * 2.0])
+    torch.manual_seed(3)
+    samples = reparameterize(mu.expand(200_000, 2), logvar.expand(200_000, 2))
+    assert samples.std(dim=0).tolist() == pytest.approx([2.0, 0.5], rel=0.01)
+
+
+def test_paper_config_counts_7107523_parameters_without_allocating():
+    counts = parameter_counts(VAEConfig())
+    assert counts["total"] == 7_107_523
+    assert counts == {"encoder": 283_520, "pooler": 798_464, "posterior": 16_448, "latent_projection": 8_448,
+                      "decoder_queries": 2_048_000, "decoder_blocks": 3_951_360, "head": 1_283, "total": 7_107_523}
+    small = parameter_counts(SMALL)
+    assert small["total"] == sum(p.numel() for p in VAE(SMALL).parameters())
+    assert sum(v for k, v in small.items() if k != "total") == small["total"]
+
+
+def test_reconstruct_works_in_metres_through_the_posterior_mean():
+    torch.manual_seed(4)
+    model = VAE(SMALL).eval()
+    points = torch.from_numpy(street_frame(np.random.default_rng(4), 1000)).unsqueeze(0)
+    first = model.reconstruct(points)
+    assert torch.equal(first, model.reconstruct(points))  # deterministic: z = mu
+    # The per-frame normalisation makes the output follow any shift and scale of the input.
+    moved = model.reconstruct(points * 3.0 + torch.tensor([50.0, -7.0, 1.0]))
+    assert torch.allclose(moved, first * 3.0 + torch.tensor([50.0, -7.0, 1.0]), atol=1e-3)
+    normalized, norm = normalize(points)
+    mu, _ = model.encode(normalized)
+    assert torch.allclose(first, denormalize(model.decode(mu), norm))
+    assert not torch.equal(model.reconstruct(points, sample=True), first)
+
+
+@pytest.mark.slow
+def test_a_small_vae_overfits_one_street_frame():
+    torch.manual_seed(5)
+    frame = torch.from_numpy(street_frame(np.random.default_rng(5), 2000)).unsqueeze(0)  # (1, 2000, 3) metres
+    config = VAEConfig(encoder_widths=(32, 64, 64), num_tokens=8, latent_dim=8, ffn_hidden=128,
+                       decoder_points=512, decoder_blocks=2)
+    model = VAE(config)
+
+    def score() -> float:
+        # Scored through a sampled latent, the path the loss trains: one frame needs no information in
+        # its latent, so the KL drives the posterior to N(0, I) and its mean (z = 0) is an atypical latent.
+        torch.manual_seed(0)
+        return squared_chamfer(model.reconstruct(frame, sample=True)[0].numpy(), frame[0].numpy())
+
+    before = score()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=1e-4)
+    normalized, _ = normalize(frame)
+    start, after, step = time.perf_counter(), before, 0
+    while after >= before / 10 and time.perf_counter() - start < 60:
+        for _ in range(20):
+            pred, mu, logvar = model(normalized)
+            loss, _ = vae_loss(config, pred, normalized, mu, logvar)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+        step += 20
+        after = score()
+    assert after < before / 10, f"squared CD {before:.3f} -> {after:.3f} m^2 in {step} steps"
