@@ -1,0 +1,28 @@
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from click.testing import CliRunner
+
+from cdmodels.cli import main
+from cdmodels.train import load_checkpoint
+
+
+def test_train_vae_writes_a_run_folder(tiny_run):
+    run = tiny_run / "run"
+    saved = (run / "config.toml").read_text()
+    assert f'root = "{tiny_run / "gt"}"' in saved and "decoder_points = 128" in saved
+    epochs = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()
+              if json.loads(line)["type"] == "epoch"]
+    assert [e["epoch"] for e in epochs] == [0, 1]
+    assert all(np.isfinite([e["val_chamfer_m2"], e["val_chamfer_sample_m2"], e["val_kl"]]).all() for e in epochs)
+    state = load_checkpoint(run / "checkpoints" / "last.pt")
+    assert state["kind"] == "vae" and state["step"] == 4
+
+
+def test_resume_refuses_a_changed_config(tiny_run):
+    (tiny_run / "other.toml").write_text((tiny_run / "tiny.toml").read_text().replace("lr = 1e-3", "lr = 2e-3"))
+    result = CliRunner().invoke(main, ["train-vae", "--config", str(tiny_run / "other.toml"), "--out",
+                                       str(tiny_run / "run"), "--resume", "--device", "cpu"])
+    assert result.exit_code != 0 and "different config (train.lr)" in result.output
