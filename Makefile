@@ -8,7 +8,17 @@ SETUP := $(VENV)/.setup-done
 DEMO_OUT ?= out/demo
 WORKERS ?= 2
 
-.PHONY: setup test test-fast demo clean
+# VAE: DATA is a gtrefine output folder (holding <variant>/<seq>/), CKPT a train-vae checkpoint;
+# VAE_ARGS adds options, e.g. VAE_ARGS="--out runs/vae-paper --resume".
+DATA ?= out/gt
+CONFIG ?= pipelines/vae/paper.toml
+DEVICE ?= auto
+CKPT ?= runs/latest/checkpoints/best.pt
+SEQ ?= 08
+FRAMES ?= 50
+VAE_ARGS ?=
+
+.PHONY: setup test test-fast demo clean train-vae eval-vae
 
 $(SETUP): pyproject.toml scripts/setup_env.sh
 	bash scripts/setup_env.sh $(VENV) $(PYTHON)
@@ -21,6 +31,13 @@ test: $(SETUP)
 
 test-fast: $(SETUP)
 	$(PY) -m pytest -q -m "not slow"
+
+train-vae: $(SETUP)
+	$(PY) -m cdmodels.cli train-vae --config $(CONFIG) --data $(DATA) --device $(DEVICE) $(VAE_ARGS)
+
+eval-vae: $(SETUP)
+	$(PY) -m cdmodels.cli eval-vae --ckpt $(CKPT) --data $(DATA) --seq $(SEQ) --frames $(FRAMES) --device $(DEVICE) \
+		--json $(CKPT:.pt=-table1-$(SEQ).json) $(VAE_ARGS)
 
 clean:
 	rm -rf out runs .pytest_cache

@@ -48,8 +48,7 @@ def train_vae(config_path: str | None, data: str | None, device: str, out: str |
     """Train the multi-token Gaussian VAE (torchrun --nproc-per-node N ... for several GPUs)."""
     from cdmodels.vae_train import train_vae as run
 
-    run_dir = run(config_path, data=data, device=device, out=out, resume=resume)
-    click.echo(f"run folder: {run_dir}")
+    run(config_path, data=data, device=device, out=out, resume=resume)
 
 
 @main.command("eval-vae")

@@ -527,6 +527,8 @@ def fit(task: Task, run: Path, processes: Processes, resume: bool = False) -> No
 
     params = list(model.parameters())
     started = time.time()
+    if processes.is_main and epoch >= config.epochs:
+        tqdm.write(f"{run}: all {config.epochs} epochs are done already; nothing to resume")
     try:
         while epoch < config.epochs:
             sampler.set_epoch(epoch)
@@ -594,3 +596,5 @@ def fit(task: Task, run: Path, processes: Processes, resume: bool = False) -> No
     finally:
         if log is not None:
             log.close()
+    if processes.is_main:
+        tqdm.write(f"run folder: {run}")
