@@ -64,6 +64,7 @@ class BuildSummary:
     built: int
     failed: dict[int, str] = field(default_factory=dict)
     wall_s: float = 0.0
+    frame_seconds: dict[int, float] = field(default_factory=dict)  # worker time of each frame built
 
     @property
     def frames_per_s(self) -> float:
@@ -131,26 +132,30 @@ def chunk_anchors(anchors: list[int], workers: int, frames_per_shard: int) -> li
 def run_chunk(
     root: str, seq: str, poses_file: str | None, config_values: dict[str, Any], anchors: list[int],
     parts_dir: str, threads: int,
-) -> dict[int, str]:
+) -> tuple[dict[int, str], dict[int, float]]:
     """Worker task: builds the anchors (ascending, contiguous) and writes one part file each.
 
-    Returns the anchors that failed with their error; the others are on disk.
+    Returns the anchors that failed with their error (the others are on disk), and the seconds
+    each built anchor took (its share of scan preparation included).
     """
     config = GtConfig(**config_values)
     sequence = Sequence(root, seq, poses_file)
     cache = ScanCache(sequence, config)
     failures: dict[int, str] = {}
+    seconds: dict[int, float] = {}
     for anchor in anchors:
+        started = time.perf_counter()
         try:
             scans = cache.window(window_indices(anchor, len(sequence), config.half_window))
             result = build_anchor(anchor, scans, sequence.poses, config, threads)
             log = decision_columns(sequence.name, anchor, result.decisions)
             data = npz_bytes(points=result.points, **{f"log_{k}": v for k, v in log.items()})
             atomic_write_bytes(Path(parts_dir) / f"{anchor:06d}.npz", data)
+            seconds[anchor] = time.perf_counter() - started
         except Exception as error:  # a failed frame is reported and the run goes on
             last = traceback.extract_tb(error.__traceback__)[-1]
             failures[anchor] = f"{type(error).__name__}: {error} (at {Path(last.filename).name}:{last.lineno})"
-    return failures
+    return failures, seconds
 
 
 def _read_part(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -284,6 +289,7 @@ def build_sequence(
     atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
 
     failures: dict[int, str] = {}
+    frame_seconds: dict[int, float] = {}
     merged: set[int] = set()
     new_logs: list[dict[str, np.ndarray]] = []
     # Shards holding parts of an earlier, interrupted run are merged too.
@@ -319,8 +325,9 @@ def build_sequence(
         ]
         runner = parallel or _joblib_runner(workers)
         try:
-            for chunk, chunk_failures in runner(run_chunk, tasks):
+            for chunk, (chunk_failures, chunk_seconds) in runner(run_chunk, tasks):
                 failures.update(chunk_failures)
+                frame_seconds.update(chunk_seconds)
                 shard = chunk[0] // config.frames_per_shard
                 chunks_left[shard] -= 1
                 if chunks_left[shard] == 0:
@@ -344,7 +351,9 @@ def build_sequence(
 
     built = output.built_frames()
     wall = time.time() - started
-    summary = BuildSummary(folder, len(anchors), len(anchors) - len(todo), len(set(todo) & built), failures, wall)
+    summary = BuildSummary(
+        folder, len(anchors), len(anchors) - len(todo), len(set(todo) & built), failures, wall, frame_seconds
+    )
     manifest["status"] = "complete" if set(anchors) <= built else "incomplete"
     manifest["frames"] = {
         "done": frame_ranges(sorted(built)),
@@ -361,10 +370,19 @@ def build_sequence(
             "workers": workers,
             "wall_s": round(wall, 3),
             "frames_per_s": round(summary.frames_per_s, 3),
+            "seconds_per_frame": _seconds_summary(frame_seconds),
         }
     )
     atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
     return summary
+
+
+def _seconds_summary(seconds: dict[int, float]) -> dict[str, float]:
+    """Median and max worker seconds per frame of a run (empty when nothing was built)."""
+    if not seconds:
+        return {}
+    values = np.array(list(seconds.values()))
+    return {"median": round(float(np.median(values)), 4), "max": round(float(values.max()), 4)}
 
 
 def _joblib_runner(workers: int) -> Callable[..., Any]:
