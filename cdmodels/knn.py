@@ -1,0 +1,53 @@
+"""k nearest neighbours between point sets, without gradients and without dense N x M matrices.
+
+On CPU tensors: a KD-tree (scipy). On other devices: brute force in query chunks, so that no
+more than ``chunk_elements`` distances exist at once (20,000 x 20,000 never does).
+Neighbours come sorted, nearest first.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+DEFAULT_CHUNK_ELEMENTS = 1 << 25  # 32 M distances: 128 MiB of float32 per chunk
+
+
+def _check(query: torch.Tensor, reference: torch.Tensor, k: int) -> None:
+    if query.dim() != 2 or reference.dim() != 2 or query.shape[1] != reference.shape[1]:
+        raise ValueError(f"knn: query {tuple(query.shape)} and reference {tuple(reference.shape)} must be (Q, D) and (R, D)")
+    if not 1 <= k <= reference.shape[0]:
+        raise ValueError(f"knn: k = {k} neighbours asked of {reference.shape[0]} reference points")
+
+
+@torch.no_grad()
+def knn_kdtree(query: torch.Tensor, reference: torch.Tensor, k: int) -> torch.Tensor:
+    """(Q, k) int64 indices into ``reference`` by a KD-tree on the CPU."""
+    _check(query, reference, k)
+    tree = cKDTree(reference.detach().cpu().double().numpy())
+    _, index = tree.query(query.detach().cpu().double().numpy(), k=k, workers=-1)
+    return torch.from_numpy(np.asarray(index, dtype=np.int64).reshape(len(query), k)).to(query.device)
+
+
+@torch.no_grad()
+def knn_brute_force(query: torch.Tensor, reference: torch.Tensor, k: int, chunk_elements: int = DEFAULT_CHUNK_ELEMENTS) -> torch.Tensor:
+    """(Q, k) int64 indices into ``reference``, exact squared distances chunk by chunk."""
+    _check(query, reference, k)
+    centre = reference.mean(dim=0)  # distances of centred points lose less float32 precision
+    query, reference = query - centre, reference - centre
+    reference_norms = reference.square().sum(dim=1)
+    rows = max(1, chunk_elements // max(1, reference.shape[0]))
+    parts = []
+    for start in range(0, query.shape[0], rows):
+        chunk = query[start : start + rows]
+        distance = chunk.square().sum(dim=1, keepdim=True) - 2 * chunk @ reference.T + reference_norms
+        parts.append(distance.topk(k, dim=1, largest=False, sorted=True).indices)
+    return torch.cat(parts) if parts else torch.empty(0, k, dtype=torch.long, device=query.device)
+
+
+def knn(query: torch.Tensor, reference: torch.Tensor, k: int) -> torch.Tensor:
+    """(Q, k) int64 indices of the k nearest ``reference`` points of each ``query`` point."""
+    if query.device.type == "cpu":
+        return knn_kdtree(query, reference, k)
+    return knn_brute_force(query, reference, k)
