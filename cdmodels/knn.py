@@ -12,6 +12,7 @@ import torch
 from scipy.spatial import cKDTree
 
 DEFAULT_CHUNK_ELEMENTS = 1 << 25  # 32 M distances: 128 MiB of float32 per chunk
+PARALLEL_QUERIES = 8192
 
 
 def _check(query: torch.Tensor, reference: torch.Tensor, k: int) -> None:
@@ -26,7 +27,8 @@ def knn_kdtree(query: torch.Tensor, reference: torch.Tensor, k: int) -> torch.Te
     """(Q, k) int64 indices into ``reference`` by a KD-tree on the CPU."""
     _check(query, reference, k)
     tree = cKDTree(reference.detach().cpu().double().numpy())
-    _, index = tree.query(query.detach().cpu().double().numpy(), k=k, workers=-1)
+    workers = -1 if len(query) >= PARALLEL_QUERIES else 1  # threads cost more than they give on small sets
+    _, index = tree.query(query.detach().cpu().double().numpy(), k=k, workers=workers)
     return torch.from_numpy(np.asarray(index, dtype=np.int64).reshape(len(query), k)).to(query.device)
 
 

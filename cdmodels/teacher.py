@@ -355,3 +355,24 @@ def parameter_counts(config: TeacherConfig) -> dict[str, int]:
     parts = {"down": "pooling", "encoder": "down_blocks", "up": "unpooling", "decoder": "up_blocks"}
     counts.update({f"encoder.{parts.get(name, name)}": _count(part) for name, part in encoder.named_children()})
     return counts
+
+
+def parameter_report(config: TeacherConfig, source: str) -> dict[str, Any]:
+    """What ``cdmodels info --model teacher`` prints: the counts, the config they come from."""
+    report: dict[str, Any] = {"model": "teacher", "config": source, "encoder": config.encoder.name}
+    report["parameters"] = parameter_counts(config)
+    if config.encoder.name == "sonata":
+        report["note"] = "sonata: only the trainable map is counted; the frozen backbone is your checkpoint"
+    return report
+
+
+def format_parameter_report(report: dict[str, Any]) -> str:
+    counts = report["parameters"]
+    lines = [f"teacher parameters (config {report['config']}, encoder {report['encoder']})"]
+    for key, value in counts.items():
+        part = key.split(".", 1)
+        label = part[0] if len(part) == 1 else "  " + part[1]
+        lines.append(f"  {label:<22} {value:>12,}")
+    if "note" in report:
+        lines.append(f"  ({report['note']})")
+    return "\n".join(lines)

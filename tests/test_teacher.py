@@ -1,0 +1,207 @@
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cdmodels.diffusion import DiffusionConfig
+from cdmodels.scaffolds import ScaffoldConfig, ScaffoldError, build_scaffold, densify, scan_scaffold, target_scaffold
+from cdmodels.teacher import (
+    PRESETS,
+    ConfigError,
+    StageTimer,
+    Teacher,
+    TeacherConfig,
+    config_from_dict,
+    load_teacher_config,
+    parameter_counts,
+    to_toml,
+)
+
+PIPELINES = Path(__file__).resolve().parents[1] / "pipelines" / "teacher"
+
+
+def _scene(count: int, seed: int = 0) -> np.ndarray:
+    """A synthetic frame: ground plane, a wall, a box (metres, sensor at the origin)."""
+    rng = np.random.default_rng(seed)
+    ground = np.c_[rng.uniform(-15, 15, (count, 2)), np.full(count, -1.7)]
+    wall = np.c_[rng.uniform(-15, 15, count // 4), np.full(count // 4, 8.0), rng.uniform(-1.7, 2.0, count // 4)]
+    box = np.c_[rng.uniform(3, 5, count // 8), rng.uniform(-1, 1, count // 8), rng.uniform(-1.7, 0, count // 8)]
+    return np.r_[ground, wall, box].astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- scaffolds
+
+
+def test_target_scaffold_is_the_voxel_deduplicated_target_cut_to_size() -> None:
+    target = _scene(40000)
+    config = ScaffoldConfig()
+    scaffold = target_scaffold(target, config)
+    assert scaffold.shape == (20000, 3) and scaffold.dtype == np.float32
+    cells = np.floor(scaffold.astype(np.float64) / 0.05).astype(np.int64)
+    assert len(np.unique(cells, axis=0)) == len(scaffold)  # at most one point a 0.05 m voxel
+    assert {tuple(p) for p in scaffold} <= {tuple(p) for p in target}  # measured points only
+    shuffled = target[np.random.default_rng(1).permutation(len(target))]
+    np.testing.assert_array_equal(scaffold, target_scaffold(shuffled, config))
+    small = target_scaffold(target[:3000], config)
+    assert len(small) == len(np.unique(np.floor(target[:3000].astype(np.float64) / 0.05), axis=0))
+
+
+def test_scan_scaffold_sizes_crop_and_seed() -> None:
+    scan = _scene(6000, seed=2)
+    scan = np.r_[scan, [[30.0, 0.0, 0.0]]]  # beyond the 20 m crop
+    config = ScaffoldConfig(max_points=20000)
+    scaffold = scan_scaffold(scan, config)
+    assert scaffold.shape == (20000, 3)
+    assert np.hypot(scaffold[:, 0], scaffold[:, 1]).max() <= 20.0
+    distance = np.linalg.norm(scaffold[:500, None] - scan[None], axis=-1).min(axis=1)
+    assert distance.max() < 6 * 0.05 * np.sqrt(3)  # every point is a jittered copy of a scan point
+    assert 0.03 < np.median(distance) < 0.12
+    np.testing.assert_array_equal(scaffold, scan_scaffold(scan, config))
+    assert not np.array_equal(scaffold, scan_scaffold(scan, dataclasses.replace(config, seed=1)))
+    boxed = scan_scaffold(scan, config, box=(np.array([-5, -5, -3]), np.array([5, 5, 3])))
+    assert np.abs(boxed[:, :2]).max() <= 5.0
+    few = scan_scaffold(scan[:100], config)
+    assert len(few) <= 100 * config.scan_repeats  # fewer copies than max_points: all kept
+
+
+def test_build_scaffold_says_target_needs_the_answer() -> None:
+    scan = _scene(1000)
+    with pytest.raises(ScaffoldError, match="needs the completion target"):
+        build_scaffold("target", scan)
+    with pytest.raises(ScaffoldError, match="choose one of target, scan"):
+        build_scaffold("mixed", scan)
+    assert build_scaffold("scan", scan).shape[1] == 3
+
+
+@pytest.mark.parametrize("count", [500, 2000, 5000, 30000])
+def test_densify_gives_the_requested_count_on_neighbour_edges(count: int) -> None:
+    points = torch.from_numpy(_scene(1600, seed=3))
+    dense = densify(points, count, neighbours=8, seed=0)
+    assert dense.shape == (count, 3)
+    torch.testing.assert_close(dense, densify(points, count, neighbours=8, seed=0))
+    if count <= len(points):
+        assert {tuple(p) for p in dense.tolist()} <= {tuple(p) for p in points.tolist()}
+    else:
+        torch.testing.assert_close(dense[: len(points)], points)  # the prediction is kept as it is
+        low, high = points.min(dim=0).values, points.max(dim=0).values
+        assert ((dense >= low - 1e-5) & (dense <= high + 1e-5)).all()  # between points, not beyond
+        nearest = torch.cdist(dense[len(points) :], points).min(dim=1).values
+        assert nearest.median() < 0.5
+
+
+# ----------------------------------------------------------------------------- configuration
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_pipeline_files_are_the_presets(name: str) -> None:
+    assert load_teacher_config(PIPELINES / f"{name}.toml") == TeacherConfig.preset(name)
+    assert load_teacher_config(name) == PRESETS[name]
+    assert config_from_dict(tomllib.loads(to_toml(PRESETS[name]))) == PRESETS[name]
+
+
+def test_config_errors_name_the_table_and_key(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"unknown key 'chanels' in \[denoiser\] \(did you mean 'channels'\?\)"):
+        config_from_dict({"denoiser": {"chanels": [1]}})
+    with pytest.raises(ConfigError, match=r"unknown table \[diffuson\]"):
+        config_from_dict({"diffuson": {}})
+    with pytest.raises(ConfigError, match=r"\[diffusion\] inference_t = 'x' must be a int"):
+        config_from_dict({"diffusion": {"inference_t": "x"}})
+    with pytest.raises(ConfigError, match=r"\[encoder\] channels"):
+        config_from_dict({"encoder": {"channels": [16, 32]}})  # depths and heads still have 4 entries
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[model\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_teacher_config(bad)
+    assert config_from_dict({"diffusion": {"data_scale": 2}}).diffusion.data_scale == 2.0
+
+
+def test_sonata_parameter_count_needs_no_package() -> None:
+    config = config_from_dict({"encoder": {"name": "sonata", "sonata_checkpoint": "x.pth"}})
+    counts = parameter_counts(config)
+    assert counts["encoder"] == 1088 * 256 + 256 == counts["encoder.sonata_map"]
+
+
+# ----------------------------------------------------------------------------- the model
+
+
+@pytest.mark.parametrize("data_scale, steps", [(1.0, 1), (2.0, 1), (1.0, 4), (3.0, 3)])
+def test_predict_with_the_true_noise_returns_the_scaffold_in_metres(data_scale: float, steps: int) -> None:
+    config = dataclasses.replace(TeacherConfig.preset("small"), diffusion=DiffusionConfig(data_scale=data_scale))
+    teacher = Teacher(config).double()
+    scaffold = torch.from_numpy(_scene(300).astype(np.float64))
+    clean = scaffold / data_scale
+
+    def true_eps(x_t, t, scan, features):
+        signal, sigma = teacher.schedule.signal_noise(t, x_t)
+        return (x_t - signal * clean) / sigma
+
+    teacher.denoise = true_eps  # type: ignore[method-assign]
+    predicted = teacher.predict(scaffold[:50], scaffold, steps=steps)
+    torch.testing.assert_close(predicted, scaffold, rtol=0, atol=1e-9)
+
+
+def test_training_loss_draws_t_and_noise_from_the_generator() -> None:
+    torch.manual_seed(0)
+    teacher = Teacher(TeacherConfig.preset("small"))
+    scan, target = torch.from_numpy(_scene(200)), torch.from_numpy(_scene(400, seed=1))
+    first = teacher.training_loss(scan, target, torch.Generator().manual_seed(5))
+    again = teacher.training_loss(scan, target, torch.Generator().manual_seed(5))
+    assert first.t == again.t and 0 <= first.t < 1000
+    torch.testing.assert_close(first.loss, again.loss)
+    assert first.loss.ndim == 0 and first.loss.item() > 0
+    torch.testing.assert_close(first.loss, torch.mean((first.eps_hat - first.noise) ** 2))
+    first.loss.backward()
+    assert all(p.grad is not None for p in teacher.encoder.parameters())  # trained with the denoiser
+
+
+def test_complete_times_every_stage() -> None:
+    torch.manual_seed(0)
+    teacher = Teacher(TeacherConfig.preset("small")).eval()
+    scan = _scene(3000)
+    scaffold = scan_scaffold(scan, teacher.config.scaffold)
+    timer = StageTimer("cpu")
+    completion = teacher.complete(scan, scaffold, points=1500, timer=timer)
+    assert completion.shape == (1500, 3) and completion.dtype == np.float32
+    assert set(timer.seconds) == {"preparation", "transfers", "encoder", "denoiser", "densification"}
+    assert all(seconds > 0 for seconds in timer.seconds.values())
+    np.testing.assert_array_equal(completion, teacher.complete(scan, scaffold, points=1500))  # seeded
+
+
+def _squared_chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    from scipy.spatial import cKDTree
+
+    return 0.5 * float((cKDTree(b).query(a)[0] ** 2).mean() + (cKDTree(a).query(b)[0] ** 2).mean())
+
+
+@pytest.mark.slow
+def test_overfit_one_frame_one_step_x0_is_3x_closer_than_its_scaffold() -> None:
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    # A dense little scene: 4 x 4 m of ground and a wall, so that the 0.32 m noise of t = 200, not
+    # the spacing of the points, dominates the scaffold's Chamfer distance.
+    ground = np.c_[rng.uniform(-2, 2, (900, 2)), np.full(900, -1.0)]
+    wall = np.c_[rng.uniform(-2, 2, 300), np.full(300, 1.2), rng.uniform(-1, 1, 300)]
+    frame = np.r_[ground, wall].astype(np.float32)
+    teacher = Teacher(TeacherConfig.preset("small"))
+    target = torch.from_numpy(target_scaffold(frame, teacher.config.scaffold))
+    scan = torch.from_numpy(teacher.prepare_scan(frame[frame[:, 0] < 0.5]))  # a partial view
+    optimizer = torch.optim.AdamW(teacher.parameters(), lr=3e-3)
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(500):
+        step = teacher.training_loss(scan, target, generator)
+        optimizer.zero_grad()
+        step.loss.backward()
+        optimizer.step()
+    teacher.eval()
+    with torch.no_grad():
+        noise = torch.randn(target.shape, generator=torch.Generator().manual_seed(1))
+        x_t = teacher.schedule.q_sample(target, 200, noise)
+        x0 = teacher.predict(scan, target, t=200, steps=1, generator=torch.Generator().manual_seed(1))
+    scaffold_cd = _squared_chamfer(x_t.numpy(), target.numpy())
+    prediction_cd = _squared_chamfer(x0.numpy(), target.numpy())
+    assert prediction_cd * 3 <= scaffold_cd, (scaffold_cd, prediction_cd)
