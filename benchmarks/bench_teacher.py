@@ -1,0 +1,122 @@
+"""Per-stage latency of the diffusion teacher: 20,000 points in, 20,000 out, one x0 step at t = 200.
+
+    PYTHONPATH=. python benchmarks/bench_teacher.py [--config paper] [--repeats 5] [--threads N]
+
+Runs the paper config (random weights: latency does not depend on them) on the CPU and, where
+torch sees one, on CUDA; prints a table by stage (preparation, transfers, encoder, denoiser,
+densification) and one JSON line. The reference printed beside it is the paper's RTX 4090 figure
+(129 encoder + 70 denoiser + 10 densification, 209 ms a frame): another device, so the ratio says
+how far this machine is from it, not whether the code is slower. A second, same-run comparison
+times the kNN that the CPU path uses (KD-tree) against the chunked brute force that CUDA uses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cdmodels.knn import knn_brute_force, knn_kdtree
+from cdmodels.scaffolds import scan_scaffold
+from cdmodels.teacher import StageTimer, Teacher, load_teacher_config, parameter_counts
+
+PAPER_MS = {"encoder": 129.0, "denoiser": 70.0, "densification": 10.0, "total": 209.0}
+STAGES = ("preparation", "transfers", "encoder", "denoiser", "densification")
+SHARED_SCAN = Path("/work/shared/data/semantickitti-mini/sequences/00/velodyne/000000.bin")
+
+
+def load_scan(path: str | None) -> tuple[np.ndarray, str]:
+    from gtrefine.kitti import read_scan
+
+    for candidate in [Path(path)] if path else [SHARED_SCAN]:
+        if candidate.is_file():
+            return read_scan(candidate), str(candidate)
+    rng = np.random.default_rng(0)  # no KITTI scan at hand: a synthetic ground, wall and clutter
+    ground = np.c_[rng.uniform(-40, 40, (90000, 2)), rng.normal(-1.7, 0.03, 90000)]
+    wall = np.c_[rng.uniform(-40, 40, 30000), np.full(30000, 9.0), rng.uniform(-1.7, 3.0, 30000)]
+    return np.r_[ground, wall].astype(np.float32), "synthetic"
+
+
+def time_device(teacher: Teacher, scan: np.ndarray, scaffold: np.ndarray, points: int, repeats: int, device: str, autocast: bool) -> dict[str, float]:
+    teacher = teacher.to(device).eval()
+    runs: list[dict[str, float]] = []
+    for attempt in range(repeats + 1):  # the first run warms caches and kernels up and is dropped
+        timer = StageTimer(device)
+        with torch.autocast(device_type="cuda", dtype=torch.float16, enabled=autocast):
+            teacher.complete(scan, scaffold, points=points, timer=timer)
+        if attempt:
+            runs.append(dict(timer.seconds))
+    result = {stage: 1000 * statistics.median(run[stage] for run in runs) for stage in STAGES}
+    result["total"] = 1000 * statistics.median(sum(run.values()) for run in runs)
+    return result
+
+
+def time_knn(points: torch.Tensor, k: int, repeats: int) -> dict[str, float]:
+    timings = {}
+    for name, method in (("kdtree", knn_kdtree), ("brute_force", knn_brute_force)):
+        method(points[:1000], points, k)
+        seconds = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            method(points, points, k)
+            seconds.append(time.perf_counter() - start)
+        timings[name] = 1000 * statistics.median(seconds)
+    return timings
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default="paper", help="preset or TOML file (default: paper)")
+    parser.add_argument("--scan", default=None, help=f"a KITTI .bin scan (default: {SHARED_SCAN} if present, else synthetic)")
+    parser.add_argument("--points", type=int, default=20000, help="points in (scaffold) and out")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--fp16", action="store_true", help="CUDA: fp16 autocast, as in training")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+
+    config = load_teacher_config(args.config)
+    torch.manual_seed(0)
+    teacher = Teacher(config)
+    scan, scan_source = load_scan(args.scan)
+    scaffold = scan_scaffold(scan, dataclasses.replace(config.scaffold, max_points=args.points))
+    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    counts = parameter_counts(config)
+
+    results = {device: time_device(teacher, scan, scaffold, args.points, args.repeats, device, args.fp16 and device == "cuda") for device in devices}
+    knn_ms = time_knn(torch.from_numpy(scaffold), config.denoiser.neighbours, max(1, args.repeats // 2))
+
+    print(f"teacher latency, config {args.config}: denoiser {counts['denoiser']:,} / encoder {counts['encoder']:,} parameters")
+    print(f"scan {scan_source} ({len(scan):,} points), scaffold 'scan' of {len(scaffold):,} points, {args.points:,} out, "
+          f"t = {config.diffusion.inference_t}, {config.diffusion.inference_steps} step(s), median of {args.repeats}")
+    print(f"CPU: {platform.processor() or platform.machine()}, torch {torch.__version__}, {torch.get_num_threads()} threads; "
+          f"CUDA: {torch.cuda.get_device_name(0) if torch.cuda.is_available() else 'none on this machine'}")
+    header = f"{'stage':<15}" + "".join(f"{device + ' ms':>12}" for device in devices) + f"{'paper 4090 ms':>15}" + "".join(f"{device + '/paper':>12}" for device in devices)
+    print(header)
+    print("-" * len(header))
+    for stage in STAGES + ("total",):
+        paper = PAPER_MS.get(stage)
+        row = f"{stage:<15}" + "".join(f"{results[device][stage]:>12.1f}" for device in devices)
+        row += f"{paper:>15.0f}" if paper else f"{'-':>15}"
+        row += "".join(f"{results[device][stage] / paper:>12.1f}" if paper else f"{'-':>12}" for device in devices)
+        print(row)
+    print(f"kNN {len(scaffold):,} x {len(scaffold):,}, k = {config.denoiser.neighbours} on CPU: KD-tree {knn_ms['kdtree']:.1f} ms, "
+          f"chunked brute force {knn_ms['brute_force']:.1f} ms (brute / KD-tree = {knn_ms['brute_force'] / knn_ms['kdtree']:.1f})")
+    print(json.dumps({
+        "benchmark": "teacher_latency", "config": args.config, "scaffold": "scan", "points_in": len(scaffold),
+        "points_out": args.points, "scan": scan_source, "threads": torch.get_num_threads(),
+        "parameters": {"denoiser": counts["denoiser"], "encoder": counts["encoder"]},
+        "ms": results, "paper_ms_rtx4090": PAPER_MS, "knn_ms": knn_ms,
+    }))
+
+
+if __name__ == "__main__":
+    main()
