@@ -2,15 +2,170 @@
 
 from __future__ import annotations
 
+import json
+import sys
+from pathlib import Path
+
 import click
 
 from gtrefine import __version__
+from gtrefine.config import ConfigError, load_config
+from gtrefine.kitti import DatasetError, normalize_sequence
+
+DEFAULT_OUT = "out/gtrefine"
+
+
+def _fail(message: str) -> None:
+    click.echo(f"error: {message}", err=True)
+    sys.exit(2)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="gtrefine")
 def main() -> None:
     """Drift-reduced ground truth for SemanticKITTI scene completion."""
+
+
+@main.command()
+@click.option("--root", envvar="SEMANTICKITTI_ROOT", type=click.Path(file_okay=False),
+              help="SemanticKITTI root holding sequences/ (default: $SEMANTICKITTI_ROOT).")
+@click.option("--seq", "seqs", multiple=True, required=True, help="Sequence to build; repeat for several.")
+@click.option("--out", default=DEFAULT_OUT, show_default=True, type=click.Path(file_okay=False),
+              help="Output root; frames land in OUT/<name>/<seq>/.")
+@click.option("--workers", default=1, show_default=True, type=int, help="Parallel worker processes.")
+@click.option("--variant", type=click.Choice(["v1", "v2"]), default=None,
+              help="v1: pose-only placement; v2: window ICP (the paper). Default: the config's (v2).")
+@click.option("--format", "fmt", type=click.Choice(["parquet", "npz"]), default="parquet", show_default=True)
+@click.option("--frames", default=None, help="Anchor frames START:STOP (default: all).")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
+              help="TOML file of GtConfig keys (see pipelines/gtrefine/paper.toml).")
+@click.option("--poses", "poses_file", type=click.Path(dir_okay=False), default=None,
+              help="Camera-frame KITTI poses file replacing the sequence's poses.txt (one sequence only).")
+@click.option("--name", default=None, help="Output folder name under OUT (default: the variant).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def build(root, seqs, out, workers, variant, fmt, frames, config_file, poses_file, name, quiet) -> None:
+    """Build ground truth for the anchors of one or more sequences (resumes an interrupted build)."""
+    from gtrefine.build import BuildError, build_sequence
+
+    if root is None:
+        _fail("no dataset root: pass --root ROOT or set $SEMANTICKITTI_ROOT")
+    if poses_file and len(seqs) > 1:
+        _fail("--poses replaces one sequence's poses; build one --seq at a time with it")
+    any_failed = False
+    try:
+        config = load_config(config_file, variant=variant)
+        for seq in seqs:
+            summary = build_sequence(
+                root, normalize_sequence(seq), out, config, workers=workers, frames=frames, fmt=fmt,
+                poses_file=poses_file, name=name, progress=not quiet,
+            )
+            click.echo(
+                f"{summary.folder}: {summary.built} frames built, {summary.skipped} already there, "
+                f"{len(summary.failed)} failed ({summary.wall_s:.1f} s, {summary.frames_per_s:.2f} frames/s)"
+            )
+            for frame, error in sorted(summary.failed.items()):
+                click.echo(f"  frame {frame}: {error}", err=True)
+            any_failed |= bool(summary.failed)
+    except (DatasetError, ConfigError, BuildError) as error:
+        _fail(str(error))
+    if any_failed:
+        click.echo("some frames failed (listed above and in manifest.json); fix the cause and rerun to build them", err=True)
+        sys.exit(1)
+
+
+@main.command("inspect")
+@click.argument("out", type=click.Path(exists=True, file_okay=False))
+@click.option("--seq", required=True, help="Sequence.")
+@click.option("--variant", "name", default="v2", show_default=True, help="Built folder under OUT (variant or --name).")
+@click.option("--frame", type=int, default=None, help="Show this anchor frame's ICP decisions.")
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+def inspect_command(out, seq, name, frame, as_json) -> None:
+    """Which scans ICP corrected, which it rejected and why."""
+    from gtrefine.icplog import frame_rows, read_log, summarize
+    from gtrefine.report import format_frame_rows, format_summary
+
+    folder = Path(out) / name / normalize_sequence(seq)
+    try:
+        log = read_log(folder)
+    except FileNotFoundError as error:
+        _fail(str(error))
+    if frame is not None:
+        rows = frame_rows(log, frame)
+        if not rows:
+            _fail(f"{folder}: no ICP decisions for frame {frame} (not built, or a pose-only variant)")
+        click.echo(json.dumps(rows, indent=2) if as_json else format_frame_rows(rows))
+        return
+    summary = summarize(log)
+    click.echo(json.dumps(summary, indent=2) if as_json else format_summary(folder, summary))
+
+
+@main.command()
+@click.argument("out", type=click.Path(exists=True, file_okay=False))
+@click.option("--root", envvar="SEMANTICKITTI_ROOT", required=True, type=click.Path(file_okay=False),
+              help="Dataset root of the sequence (it must hold poses_true.txt and surface.npz).")
+@click.option("--seq", required=True, help="Sequence.")
+@click.option("--ghost-distance", default=0.2, show_default=True, help="GT points farther from the truth count as ghosts (m).")
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+def score(out, root, seq, ghost_distance, as_json) -> None:
+    """Score every build of a sequence against the true poses and surfaces."""
+    from gtrefine.report import format_scores
+    from gtrefine.score import score_builds
+
+    try:
+        rows = score_builds(out, root, normalize_sequence(seq), ghost_distance)
+    except (DatasetError, FileNotFoundError) as error:
+        _fail(str(error))
+    click.echo(json.dumps(rows, indent=2) if as_json else format_scores(rows))
+
+
+@main.command()
+@click.argument("out", type=click.Path(exists=True, file_okay=False))
+@click.option("--seq", required=True, help="Sequence.")
+@click.option("--frame", type=int, required=True, help="Anchor frame to draw.")
+@click.option("--names", default="v1,v2", show_default=True, help="Built folders to draw side by side.")
+@click.option("--png", type=click.Path(dir_okay=False), default=None,
+              help="Picture to write (default: OUT/bev_<seq>_<frame>.png).")
+def render(out, seq, frame, names, png) -> None:
+    """Bird's-eye picture of one frame of several builds, side by side."""
+    from gtrefine.render import render_bev
+    from gtrefine.shards import FrameStore
+
+    seq = normalize_sequence(seq)
+    clouds = []
+    for name in [n.strip() for n in names.split(",") if n.strip()]:
+        folder = Path(out) / name / seq
+        try:
+            clouds.append((name, FrameStore(folder).read(frame)))
+        except (FileNotFoundError, KeyError) as error:
+            _fail(str(error).strip("'\""))
+    path = render_bev(clouds, png or Path(out) / f"bev_{seq}_{frame:06d}.png", title=f"sequence {seq}, frame {frame}")
+    click.echo(f"wrote {path}")
+
+
+@main.command()
+@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--seq", default="00", show_default=True, help="Sequence number to write (its image size picks the calibration).")
+@click.option("--frames", type=click.IntRange(min=1), default=60, show_default=True, help="Number of scans.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the scene, drive, noise and drift.")
+@click.option("--drift", type=click.FloatRange(min=0), default=None, help="Scale of the drift in poses.txt (0: exact poses; default 1).")
+@click.option("--speed", type=click.FloatRange(min=0, min_open=True), default=None, help="Metres driven a frame (default 1.0).")
+@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="TOML file of generator settings (see synth.toml in any generated sequence).")
+@click.option("--overwrite", is_flag=True, help="Replace an existing sequence folder.")
+@click.option("--threads", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Ray-casting threads (0: all cores); the output does not depend on it.")
+def synth(out: Path, seq: str, frames: int, seed: int, drift: float | None, speed: float | None,
+          config_file: Path | None, overwrite: bool, threads: int) -> None:
+    """Synthesize a SemanticKITTI-style street sequence with known truth into OUT/sequences/SEQ."""
+    from gtrefine.synth import format_summary, load_synth_config, sequence_drift, synthesize
+
+    try:
+        config = load_synth_config(config_file, drift=drift, speed=speed)
+        folder = synthesize(out, seq, frames, seed, config, overwrite=overwrite, progress=True, threads=threads)
+    except (ConfigError, DatasetError, FileExistsError, ValueError) as error:
+        _fail(str(error))
+    click.echo(f"wrote {folder}")
+    click.echo(format_summary(sequence_drift(folder)))
 
 
 if __name__ == "__main__":

@@ -11,23 +11,15 @@ def transform_points(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
     return points @ transform[:3, :3].T + transform[:3, 3]
 
 
-def invert(transform: np.ndarray) -> np.ndarray:
-    """Inverse of a (4, 4) rigid transform, exact for rotations."""
-    inverse = np.eye(4)
-    rotation = transform[:3, :3]
-    inverse[:3, :3] = rotation.T
-    inverse[:3, 3] = -rotation.T @ transform[:3, 3]
-    return inverse
-
-
 def translation_norm(transform: np.ndarray) -> float:
     return float(np.linalg.norm(transform[:3, 3]))
 
 
 def rotation_angle_deg(transform: np.ndarray) -> float:
-    """Angle of the rotation part in degrees (axis-angle magnitude)."""
-    cosine = (np.trace(transform[:3, :3]) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
+    """Angle of the rotation part in degrees (axis-angle magnitude), accurate for tiny angles too."""
+    rotation = transform[:3, :3]
+    skew = np.array([rotation[2, 1] - rotation[1, 2], rotation[0, 2] - rotation[2, 0], rotation[1, 0] - rotation[0, 1]])
+    return float(np.degrees(np.arctan2(0.5 * np.linalg.norm(skew), 0.5 * (np.trace(rotation) - 1.0))))
 
 
 def mean_displacement(points: np.ndarray, transform: np.ndarray) -> float:
