@@ -28,7 +28,7 @@ from torch import nn
 
 from cdmodels.knn import knn
 from cdmodels.serialization import CURVES, curve_key, serial_order
-from cdmodels.voxel import voxel_subsample
+from cdmodels.subsample import voxel_subsample
 
 ENCODERS = ("builtin", "sonata")
 
@@ -85,7 +85,7 @@ class EncoderConfig:
 
 def prepare_scan(scan: np.ndarray, config: EncoderConfig) -> np.ndarray:
     """(M, 3) float32: the scan's xyz voxel-deduplicated at ``voxel_size``, at most ``max_points`` (seeded)."""
-    return voxel_subsample(np.asarray(scan)[:, :3], config.voxel_size, config.max_points, config.seed).astype(np.float32)
+    return voxel_subsample(scan, config.voxel_size, config.max_points, config.seed)
 
 
 # ----------------------------------------------------------------------------- builtin encoder

@@ -2,15 +2,15 @@
 
 Two scaffolds, and every completion result must say which one it used:
 
-- ``target``: the completion target itself, voxel-deduplicated and cut to ``max_points``. The
-  paper's headline protocol; it needs the answer at inference time, so it measures denoising,
-  not completion.
+- ``target``: the completion target itself, voxel-deduplicated (one centroid a ``voxel_size``
+  cell, by gtrefine's voxelizer) and cut to ``max_points``. The paper's headline protocol; it
+  needs the answer at inference time, so it measures denoising, not completion.
 - ``scan``: built from the partial scan alone: the voxel-deduplicated scan repeated
   ``scan_repeats`` times with N(0, scan_jitter^2) jitter, cropped to the evaluated volume, cut to
   ``max_points``. The only protocol a real user can run.
 
 Everything is in metres in the anchor's LiDAR frame and seeded: the same input gives the same
-scaffold, whatever the order of its points.
+scaffold, whatever the order of its points (up to the last bits of the voxel centroids).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from cdmodels.knn import knn
-from cdmodels.voxel import voxel_subsample
+from cdmodels.subsample import seeded_cut, voxel_subsample
 
 SCAFFOLDS = ("target", "scan")
 
@@ -48,17 +48,11 @@ class ScaffoldConfig:
                 raise ValueError(f"{name} = {getattr(self, name)}: must be >= 1")
 
 
-def _cut(points: np.ndarray, max_points: int, rng: np.random.Generator) -> np.ndarray:
-    if len(points) <= max_points:
-        return points
-    return points[np.sort(rng.choice(len(points), size=max_points, replace=False))]
-
-
 def target_scaffold(target: np.ndarray, config: ScaffoldConfig = ScaffoldConfig()) -> np.ndarray:
-    """(<= max_points, 3) float32: the target voxel-deduplicated at ``voxel_size``, cut (seeded)."""
+    """(<= max_points, 3) float32: the target voxel-deduplicated at ``voxel_size`` (cell centroids), cut (seeded)."""
     if len(target) == 0:
         raise ScaffoldError("the target scaffold needs a non-empty completion target")
-    return voxel_subsample(np.asarray(target)[:, :3], config.voxel_size, config.max_points, config.seed).astype(np.float32)
+    return voxel_subsample(target, config.voxel_size, config.max_points, config.seed)
 
 
 def scan_scaffold(
@@ -69,7 +63,7 @@ def scan_scaffold(
     Cropped to ``crop_radius`` (horizontal) and, where the evaluation gives one, to the
     axis-aligned ``box`` = (low, high) corners of the evaluated volume.
     """
-    base = voxel_subsample(np.asarray(scan)[:, :3], config.voxel_size).astype(np.float64)
+    base = voxel_subsample(scan, config.voxel_size).astype(np.float64)
     rng = np.random.default_rng(config.seed)
     copies = np.repeat(base, config.scan_repeats, axis=0)
     copies += rng.normal(0.0, config.scan_jitter, size=copies.shape)
@@ -83,7 +77,7 @@ def scan_scaffold(
             f"no point of the scan ({len(scan)} points) lies inside the evaluated volume "
             f"(radius {config.crop_radius} m{', box ' + str(box) if box is not None else ''})"
         )
-    return _cut(kept, config.max_points, rng).astype(np.float32)
+    return seeded_cut(kept, config.max_points, config.seed).astype(np.float32)
 
 
 def build_scaffold(

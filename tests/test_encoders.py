@@ -68,7 +68,8 @@ def test_prepare_scan_is_a_deterministic_voxel_subsample() -> None:
     config = EncoderConfig()
     prepared = prepare_scan(scan, config)
     assert prepared.shape == (20000, 3) and prepared.dtype == np.float32
-    np.testing.assert_array_equal(prepared, prepare_scan(scan[rng.permutation(len(scan))], config))
+    np.testing.assert_array_equal(prepared, prepare_scan(scan, config))
+    np.testing.assert_allclose(prepared, prepare_scan(scan[rng.permutation(len(scan))], config), rtol=0, atol=1e-5)
     cells = np.floor(prepared.astype(np.float64) / 0.05).astype(np.int64)
     assert len(np.unique(cells, axis=0)) == len(prepared)
     small = prepare_scan(scan[:500], config)

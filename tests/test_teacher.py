@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from cdmodels.diffusion import DiffusionConfig
+from cdmodels.metrics import squared_chamfer
 from cdmodels.scaffolds import ScaffoldConfig, ScaffoldError, build_scaffold, densify, scan_scaffold, target_scaffold
 from cdmodels.teacher import (
     PRESETS,
@@ -43,10 +44,12 @@ def test_target_scaffold_is_the_voxel_deduplicated_target_cut_to_size() -> None:
     scaffold = target_scaffold(target, config)
     assert scaffold.shape == (20000, 3) and scaffold.dtype == np.float32
     cells = np.floor(scaffold.astype(np.float64) / 0.05).astype(np.int64)
-    assert len(np.unique(cells, axis=0)) == len(scaffold)  # at most one point a 0.05 m voxel
-    assert {tuple(p) for p in scaffold} <= {tuple(p) for p in target}  # measured points only
+    assert len(np.unique(cells, axis=0)) == len(scaffold)  # at most one point (a centroid) a 0.05 m voxel
+    target_cells = {tuple(cell) for cell in np.floor(target.astype(np.float64) / 0.05).astype(np.int64)}
+    assert {tuple(cell) for cell in cells} <= target_cells  # each in a voxel that the target occupies
     shuffled = target[np.random.default_rng(1).permutation(len(target))]
-    np.testing.assert_array_equal(scaffold, target_scaffold(shuffled, config))
+    np.testing.assert_allclose(scaffold, target_scaffold(shuffled, config), rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(scaffold, target_scaffold(target, config))
     small = target_scaffold(target[:3000], config)
     assert len(small) == len(np.unique(np.floor(target[:3000].astype(np.float64) / 0.05), axis=0))
 
@@ -172,12 +175,6 @@ def test_complete_times_every_stage() -> None:
     np.testing.assert_array_equal(completion, teacher.complete(scan, scaffold, points=1500))  # seeded
 
 
-def _squared_chamfer(a: np.ndarray, b: np.ndarray) -> float:
-    from scipy.spatial import cKDTree
-
-    return 0.5 * float((cKDTree(b).query(a)[0] ** 2).mean() + (cKDTree(a).query(b)[0] ** 2).mean())
-
-
 @pytest.mark.slow
 def test_overfit_one_frame_one_step_x0_is_3x_closer_than_its_scaffold() -> None:
     torch.manual_seed(0)
@@ -202,6 +199,6 @@ def test_overfit_one_frame_one_step_x0_is_3x_closer_than_its_scaffold() -> None:
         noise = torch.randn(target.shape, generator=torch.Generator().manual_seed(1))
         x_t = teacher.schedule.q_sample(target, 200, noise)
         x0 = teacher.predict(scan, target, t=200, steps=1, generator=torch.Generator().manual_seed(1))
-    scaffold_cd = _squared_chamfer(x_t.numpy(), target.numpy())
-    prediction_cd = _squared_chamfer(x0.numpy(), target.numpy())
+    scaffold_cd = squared_chamfer(x_t.numpy(), target.numpy())
+    prediction_cd = squared_chamfer(x0.numpy(), target.numpy())
     assert prediction_cd * 3 <= scaffold_cd, (scaffold_cd, prediction_cd)
