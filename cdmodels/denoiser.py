@@ -29,6 +29,7 @@ from torch import nn
 from cdmodels.diffusion import CosineSchedule
 from cdmodels.knn import knn
 from cdmodels.serialization import adaptive_grid, hilbert_key, serial_order
+from gtrefine.config import ConfigError
 
 
 @dataclass(frozen=True)
@@ -54,22 +55,22 @@ class DenoiserConfig:
         levels = len(self.channels)
         for name in ("depths", "decoder_depths", "heads"):
             if len(getattr(self, name)) != levels:
-                raise ValueError(f"{name} {getattr(self, name)}: one entry a level of channels {self.channels}")
+                raise ConfigError(f"{name} {getattr(self, name)}: one entry a level of channels {self.channels}")
         for width, heads in zip(self.channels + (self.bottleneck,), self.heads + (self.bottleneck_heads,)):
             if width % heads:
-                raise ValueError(f"width {width} not divisible by {heads} heads")
+                raise ConfigError(f"width {width} not divisible by {heads} heads")
         if min(self.depths) < 1 or self.bottleneck_depth < 1 or min(self.decoder_depths) < 0:
-            raise ValueError("depths and bottleneck_depth must be >= 1, decoder_depths >= 0")
+            raise ConfigError("depths and bottleneck_depth must be >= 1, decoder_depths >= 0")
         for name in ("neighbours", "pool_neighbours", "up_neighbours", "time_dim", "mlp_ratio"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} = {getattr(self, name)}: must be >= 1")
+                raise ConfigError(f"{name} = {getattr(self, name)}: must be >= 1")
         if self.stride < 2:
-            raise ValueError(f"stride = {self.stride}: must be >= 2")
+            raise ConfigError(f"stride = {self.stride}: must be >= 2")
         if self.time_dim % 2:
-            raise ValueError(f"time_dim = {self.time_dim}: must be even")
+            raise ConfigError(f"time_dim = {self.time_dim}: must be even")
         for name in ("coord_scale", "offset_scale", "scene_std"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"{name} = {getattr(self, name)}: must be > 0")
+                raise ConfigError(f"{name} = {getattr(self, name)}: must be > 0")
 
 
 def sinusoidal_embedding(t: int, dim: int, like: torch.Tensor) -> torch.Tensor:

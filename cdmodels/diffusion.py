@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import torch
 
+from gtrefine.config import ConfigError
+
 
 @dataclass(frozen=True)
 class DiffusionConfig:
@@ -33,17 +35,17 @@ class DiffusionConfig:
 
     def __post_init__(self) -> None:
         if self.timesteps < 2:
-            raise ValueError(f"timesteps = {self.timesteps}: must be >= 2")
+            raise ConfigError(f"timesteps = {self.timesteps}: must be >= 2")
         if not 0 < self.cosine_s < 1:
-            raise ValueError(f"cosine_s = {self.cosine_s}: must be in (0, 1)")
+            raise ConfigError(f"cosine_s = {self.cosine_s}: must be in (0, 1)")
         if not 0 < self.beta_min < self.beta_max < 1:
-            raise ValueError(f"beta_min = {self.beta_min}, beta_max = {self.beta_max}: need 0 < beta_min < beta_max < 1")
+            raise ConfigError(f"beta_min = {self.beta_min}, beta_max = {self.beta_max}: need 0 < beta_min < beta_max < 1")
         if not self.data_scale > 0:
-            raise ValueError(f"data_scale = {self.data_scale}: must be > 0")
+            raise ConfigError(f"data_scale = {self.data_scale}: must be > 0")
         if not 0 <= self.inference_t < self.timesteps:
-            raise ValueError(f"inference_t = {self.inference_t}: must be in 0 .. {self.timesteps - 1}")
+            raise ConfigError(f"inference_t = {self.inference_t}: must be in 0 .. {self.timesteps - 1}")
         if not 1 <= self.inference_steps <= self.inference_t + 1:
-            raise ValueError(f"inference_steps = {self.inference_steps}: must be in 1 .. inference_t + 1")
+            raise ConfigError(f"inference_steps = {self.inference_steps}: must be in 1 .. inference_t + 1")
 
 
 def cosine_betas(timesteps: int, s: float, beta_min: float, beta_max: float) -> torch.Tensor:

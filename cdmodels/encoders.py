@@ -29,6 +29,7 @@ from torch import nn
 from cdmodels.knn import knn
 from cdmodels.serialization import CURVES, curve_key, serial_order
 from cdmodels.subsample import voxel_subsample
+from gtrefine.config import ConfigError
 
 ENCODERS = ("builtin", "sonata")
 
@@ -62,25 +63,25 @@ class EncoderConfig:
 
     def __post_init__(self) -> None:
         if self.name not in ENCODERS:
-            raise ValueError(f"encoder name = {self.name!r}: choose one of {', '.join(ENCODERS)}")
+            raise ConfigError(f"encoder name = {self.name!r}: choose one of {', '.join(ENCODERS)}")
         if not self.voxel_size > 0 or not self.coord_scale > 0:
-            raise ValueError("voxel_size and coord_scale must be > 0")
+            raise ConfigError("voxel_size and coord_scale must be > 0")
         for name in ("feature_dim", "max_points", "patch_size", "neighbours", "mlp_ratio", "sonata_feature_dim"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} = {getattr(self, name)}: must be >= 1")
+                raise ConfigError(f"{name} = {getattr(self, name)}: must be >= 1")
         stages = len(self.channels)
         if stages < 1 or len(self.depths) != stages or len(self.heads) != stages:
-            raise ValueError(f"channels {self.channels}, depths {self.depths}, heads {self.heads}: one entry a stage each")
+            raise ConfigError(f"channels {self.channels}, depths {self.depths}, heads {self.heads}: one entry a stage each")
         for name in ("decoder_depths", "strides"):
             if len(getattr(self, name)) != stages - 1:
-                raise ValueError(f"{name} {getattr(self, name)}: one entry a stage but the first ({stages - 1})")
+                raise ConfigError(f"{name} {getattr(self, name)}: one entry a stage but the first ({stages - 1})")
         if min(self.strides, default=2) < 2:
-            raise ValueError(f"strides {self.strides}: each must be >= 2")
+            raise ConfigError(f"strides {self.strides}: each must be >= 2")
         for width, heads in zip(self.channels, self.heads):
             if width % heads:
-                raise ValueError(f"channels {width} not divisible by {heads} heads")
+                raise ConfigError(f"channels {width} not divisible by {heads} heads")
         if min(self.depths) < 1 or min(self.decoder_depths, default=1) < 0:
-            raise ValueError("depths must be >= 1 and decoder_depths >= 0")
+            raise ConfigError("depths must be >= 1 and decoder_depths >= 0")
 
 
 def prepare_scan(scan: np.ndarray, config: EncoderConfig) -> np.ndarray:

@@ -22,6 +22,7 @@ import torch
 
 from cdmodels.knn import knn
 from cdmodels.subsample import seeded_cut, voxel_subsample
+from gtrefine.config import ConfigError
 
 SCAFFOLDS = ("target", "scan")
 
@@ -42,10 +43,10 @@ class ScaffoldConfig:
     def __post_init__(self) -> None:
         for name in ("voxel_size", "scan_jitter", "crop_radius"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"{name} = {getattr(self, name)}: must be > 0")
+                raise ConfigError(f"{name} = {getattr(self, name)}: must be > 0")
         for name in ("max_points", "scan_repeats"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} = {getattr(self, name)}: must be >= 1")
+                raise ConfigError(f"{name} = {getattr(self, name)}: must be >= 1")
 
 
 def target_scaffold(target: np.ndarray, config: ScaffoldConfig = ScaffoldConfig()) -> np.ndarray:

@@ -32,10 +32,7 @@ from cdmodels.denoiser import DenoiserConfig, PointUNet
 from cdmodels.diffusion import CosineSchedule, DiffusionConfig
 from cdmodels.encoders import BuiltinEncoder, EncoderConfig, build_encoder, prepare_scan
 from cdmodels.scaffolds import ScaffoldConfig, densify
-
-
-class ConfigError(ValueError):
-    """A configuration value or file is wrong; the message names the file, the table and the key."""
+from gtrefine.config import ConfigError
 
 
 @dataclass(frozen=True)
@@ -46,7 +43,7 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         if self.output_points < 1 or self.densify_neighbours < 1:
-            raise ValueError("output_points and densify_neighbours must be >= 1")
+            raise ConfigError("output_points and densify_neighbours must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -127,7 +124,7 @@ def _section(cls: type, values: dict[str, Any], source: str, table: str) -> Any:
         clean[key] = _value(hints[key], value, f"{source}: [{table}] {key}")
     try:
         return cls(**clean)
-    except ValueError as error:
+    except ConfigError as error:
         raise ConfigError(f"{source}: [{table}] {error}") from None
 
 
