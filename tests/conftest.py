@@ -44,6 +44,16 @@ def mini_copy(tmp_path: Path, mini_root: Path) -> Path:
     return root
 
 
+@pytest.fixture(scope="session")
+def drifting_root(tmp_path_factory) -> Path:
+    """A short drifting synthetic sequence 00 (16 frames, 64 x 1000 rays) with its truth."""
+    from gtrefine.synth import SynthConfig, synthesize
+
+    root = tmp_path_factory.mktemp("synthetic")
+    synthesize(root, "00", frames=16, seed=0, config=SynthConfig(azimuth_steps=1000))
+    return root
+
+
 @pytest.fixture(autouse=True)
 def one_torch_thread():
     """Torch on one thread: on a busy 2-core machine its spinning threads make small models 10x slower."""
