@@ -7,6 +7,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+import torch
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -51,3 +52,12 @@ def drifting_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("synthetic")
     synthesize(root, "00", frames=16, seed=0, config=SynthConfig(azimuth_steps=1000))
     return root
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Torch on one thread: on a busy 2-core machine its spinning threads make small models 10x slower."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
