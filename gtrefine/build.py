@@ -18,7 +18,6 @@ import subprocess
 import threading
 import time
 import traceback
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -32,6 +31,7 @@ from gtrefine import __version__
 from gtrefine.config import GtConfig, to_toml
 from gtrefine.icplog import LOG_NAME, LOG_SCHEMA, columns_to_table, decision_columns
 from gtrefine.kitti import Sequence
+from gtrefine.parallel import make_runner, threads_per_task
 from gtrefine.preprocess import ScanCache
 from gtrefine.shards import (
     FORMATS,
@@ -253,17 +253,22 @@ def build_sequence(
     poses_file: str | os.PathLike | None = None,
     name: str | None = None,
     progress: bool = True,
-    parallel: Callable[..., Any] | None = None,
+    backend: str = "local",
+    scheduler: str | None = None,
 ) -> BuildSummary:
     """Builds (or resumes) ``OUT/<name>/<seq>/``, ``name`` defaulting to the variant.
 
-    ``parallel`` runs the chunk tasks; it defaults to joblib's local process pool with ``workers``
-    processes (each limited to ``cores // workers`` threads).
+    Chunks run on ``workers`` local processes (``backend="local"``, joblib) or on a Dask cluster
+    (``backend="dask"``: the one at ``scheduler``, else a local one of ``workers`` processes).
     """
     if fmt not in FORMATS:
         raise BuildError(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
     if workers < 1:
         raise BuildError(f"--workers {workers}: must be >= 1")
+    try:
+        runner = make_runner(backend, workers, scheduler)
+    except ValueError as error:
+        raise BuildError(str(error)) from None
     started = time.time()
     sequence = Sequence(root, seq, poses_file)
     anchors = parse_frames(frames, len(sequence))
@@ -283,7 +288,7 @@ def build_sequence(
 
     done_before = output.built_frames() | output.part_frames()
     todo = [a for a in anchors if a not in done_before]
-    threads = max(1, (os.cpu_count() or 1) // workers)
+    threads = threads_per_task(backend, workers)
     chunks = chunk_anchors(todo, workers, config.frames_per_shard)
     manifest["status"] = "running"
     atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
@@ -323,7 +328,6 @@ def build_sequence(
             (str(root), sequence.name, str(poses_file) if poses_file else None, config.to_dict(), chunk, str(output.parts), threads)
             for chunk in chunks
         ]
-        runner = parallel or _joblib_runner(workers)
         try:
             for chunk, (chunk_failures, chunk_seconds) in runner(run_chunk, tasks):
                 failures.update(chunk_failures)
@@ -368,6 +372,7 @@ def build_sequence(
             "built": summary.built,
             "failed": len(failures),
             "workers": workers,
+            "backend": backend if scheduler is None else f"dask at {scheduler}",
             "wall_s": round(wall, 3),
             "frames_per_s": round(summary.frames_per_s, 3),
             "seconds_per_frame": _seconds_summary(frame_seconds),
@@ -383,22 +388,6 @@ def _seconds_summary(seconds: dict[int, float]) -> dict[str, float]:
         return {}
     values = np.array(list(seconds.values()))
     return {"median": round(float(np.median(values)), 4), "max": round(float(values.max()), 4)}
-
-
-def _joblib_runner(workers: int) -> Callable[..., Any]:
-    def run(function: Callable[..., Any], tasks: list[tuple]) -> Any:
-        from joblib import Parallel, delayed
-
-        jobs = Parallel(n_jobs=workers, return_as="generator_unordered")(
-            delayed(_with_chunk)(function, task) for task in tasks
-        )
-        yield from jobs
-
-    return run
-
-
-def _with_chunk(function: Callable[..., Any], task: tuple) -> tuple[list[int], dict[int, str]]:
-    return task[4], function(*task)
 
 
 def _open_manifest(folder: Path, config: GtConfig, fmt: str, inputs: dict[str, Any], name: str) -> dict[str, Any]:

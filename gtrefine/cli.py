@@ -42,8 +42,11 @@ def main() -> None:
 @click.option("--poses", "poses_file", type=click.Path(dir_okay=False), default=None,
               help="Camera-frame KITTI poses file replacing the sequence's poses.txt (one sequence only).")
 @click.option("--name", default=None, help="Output folder name under OUT (default: the variant).")
+@click.option("--backend", type=click.Choice(["local", "dask"]), default="local", show_default=True,
+              help="local: a process pool on this machine; dask: a Dask cluster (see docs/scaling.md).")
+@click.option("--scheduler", default=None, help="Dask scheduler address tcp://HOST:PORT (default: start a local cluster).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def build(root, seqs, out, workers, variant, fmt, frames, config_file, poses_file, name, quiet) -> None:
+def build(root, seqs, out, workers, variant, fmt, frames, config_file, poses_file, name, backend, scheduler, quiet) -> None:
     """Build ground truth for the anchors of one or more sequences (resumes an interrupted build)."""
     from gtrefine.build import BuildError, build_sequence
 
@@ -57,7 +60,7 @@ def build(root, seqs, out, workers, variant, fmt, frames, config_file, poses_fil
         for seq in seqs:
             summary = build_sequence(
                 root, normalize_sequence(seq), out, config, workers=workers, frames=frames, fmt=fmt,
-                poses_file=poses_file, name=name, progress=not quiet,
+                poses_file=poses_file, name=name, progress=not quiet, backend=backend, scheduler=scheduler,
             )
             click.echo(
                 f"{summary.folder}: {summary.built} frames built, {summary.skipped} already there, "

@@ -187,3 +187,29 @@ def test_a_killed_build_resumes_to_identical_bytes(tmp_path, drifting_root, vict
     assert resumed.returncode == 0, output
     assert "already there" in output and " 0 already there" not in output
     assert _bytes(out / "v2" / "00") == _bytes(reference.folder)
+
+
+@pytest.mark.slow
+def test_dask_local_cluster_writes_the_same_output(tmp_path, mini_root):
+    local = build_sequence(mini_root, "00", tmp_path / "local", SMALL, workers=2, progress=False)
+    dask = build_sequence(mini_root, "00", tmp_path / "dask", SMALL, workers=2, progress=False, backend="dask")
+    assert dask.built == 6 and not dask.failed
+    assert _bytes(dask.folder) == _bytes(local.folder)
+    manifest = json.loads((dask.folder / "manifest.json").read_text())
+    assert manifest["runs"][-1]["backend"] == "dask"
+    from distributed import LocalCluster
+
+    config = tmp_path / "small.toml"
+    config.write_text("half_window = 1\n")
+    with LocalCluster(n_workers=2, threads_per_worker=1, host="127.0.0.1", dashboard_address=None) as cluster:
+        result = CliRunner().invoke(main, [
+            "build", "--root", str(mini_root), "--seq", "00", "--out", str(tmp_path / "remote"), "--config", str(config),
+            "--backend", "dask", "--scheduler", cluster.scheduler_address, "--quiet",
+        ])
+    assert result.exit_code == 0, result.output
+    assert _bytes(tmp_path / "remote" / "v2" / "00") == _bytes(local.folder)
+
+
+def test_scheduler_without_dask_backend_is_refused(tmp_path, mini_root):
+    with pytest.raises(BuildError, match="--scheduler needs --backend dask"):
+        build_sequence(mini_root, "00", tmp_path, SMALL, scheduler="tcp://127.0.0.1:8786", progress=False)

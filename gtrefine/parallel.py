@@ -1,0 +1,78 @@
+"""Where chunk tasks run: a local process pool (joblib) or a Dask cluster.
+
+A runner takes a task function and a list of argument tuples and yields ``(chunk, result)`` as
+tasks finish, in any order. Tasks write their frames to the shared output folder themselves, so a
+Dask cluster needs the dataset and the output folder at the same paths on every machine.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterator
+from typing import Any
+
+BACKENDS = ("local", "dask")
+Runner = Callable[[Callable[..., Any], list[tuple]], Iterator[tuple[list[int], Any]]]
+
+
+def threads_per_task(backend: str, workers: int) -> int:
+    """Threads each task may use so that ``workers`` parallel tasks do not oversubscribe the cores.
+
+    Local: ``cores // workers`` (joblib gives each process the same limit for BLAS and OpenMP).
+    Dask: one thread a task; run dask workers with as many single-threaded slots as cores
+    (distributed already limits BLAS and OpenMP to one thread per worker process).
+    """
+    if backend == "dask":
+        return 1
+    return max(1, (os.cpu_count() or 1) // workers)
+
+
+def _labelled(function: Callable[..., Any], task: tuple) -> tuple[list[int], Any]:
+    return task[4], function(*task)
+
+
+def local_runner(workers: int) -> Runner:
+    def run(function: Callable[..., Any], tasks: list[tuple]) -> Iterator[tuple[list[int], Any]]:
+        from joblib import Parallel, delayed
+
+        yield from Parallel(n_jobs=workers, return_as="generator_unordered")(
+            delayed(_labelled)(function, task) for task in tasks
+        )
+
+    return run
+
+
+def dask_runner(workers: int, scheduler: str | None = None) -> Runner:
+    """Runs on the Dask cluster at ``scheduler`` (``tcp://HOST:PORT``), or on a local cluster of
+    ``workers`` single-threaded processes on 127.0.0.1 that lives for the duration of the run."""
+
+    def run(function: Callable[..., Any], tasks: list[tuple]) -> Iterator[tuple[list[int], Any]]:
+        try:
+            from distributed import Client, LocalCluster, as_completed
+        except ImportError:
+            raise RuntimeError("--backend dask needs the 'distributed' package: pip install 'clouddiffusion[dask]'") from None
+        cluster = None
+        if scheduler is None:
+            cluster = LocalCluster(
+                n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                dashboard_address=None, silence_logs=40,
+            )
+        client = Client(cluster if cluster is not None else scheduler, timeout="30s")
+        try:
+            futures = [client.submit(_labelled, function, task, pure=False) for task in tasks]
+            for future in as_completed(futures):
+                yield future.result()
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+
+    return run
+
+
+def make_runner(backend: str, workers: int, scheduler: str | None = None) -> Runner:
+    if backend not in BACKENDS:
+        raise ValueError(f"backend {backend!r}: choose one of {', '.join(BACKENDS)}")
+    if scheduler is not None and backend != "dask":
+        raise ValueError("--scheduler needs --backend dask")
+    return dask_runner(workers, scheduler) if backend == "dask" else local_runner(workers)
