@@ -8,9 +8,11 @@
 Both run in fresh subprocesses (peak RSS measured per process) on a full-size synthetic sequence
 (64 x 1875 rays a scan), and their clouds are compared point by point.
 
-    python benchmarks/bench_gtrefine.py [--frames 60] [--anchors 20:40] [--root DIR] [--workers 1]
+    python benchmarks/bench_gtrefine.py [--frames 60] [--anchors 20:40] [--root DIR] [--workers 1] [--repeat 2]
 
-Prints a table, a stage breakdown of one anchor, and one JSON line.
+The two sides run alternately ``--repeat`` times; each side's best run is reported (other jobs on
+a shared machine only ever slow a run down), with the ratio of every pair. Prints a table, a
+stage breakdown of one anchor, and one JSON line.
 """
 
 from __future__ import annotations
@@ -136,7 +138,7 @@ def run_product(root: Path, anchors: range, out: Path, workers: int) -> dict:
 def stage_breakdown(root: Path, anchor: int) -> dict[str, float]:
     """Seconds of each stage of one anchor in the product (scans already prepared)."""
     from gtrefine.config import GtConfig
-    from gtrefine.filters import radius_outlier_mask, range_mask, statistical_outlier_mask, voxel_downsample
+    from gtrefine.filters import range_mask, remove_outliers, voxel_downsample
     from gtrefine.geometry import transform_points
     from gtrefine.kitti import Sequence
     from gtrefine.preprocess import ScanCache
@@ -167,10 +169,8 @@ def stage_breakdown(root: Path, anchor: int) -> dict[str, float]:
     cloud = voxel_downsample(cloud, config.voxel_size)
     lap(f"voxel 0.1 m ({len(cloud):,} cells)")
     threads = 2
-    cloud = cloud[statistical_outlier_mask(cloud, 10, 2.0, threads)]
-    lap("SOR")
-    radius_outlier_mask(cloud, 5, 0.5, threads)
-    lap("ROR")
+    remove_outliers(cloud, 10, 2.0, 5, 0.5, threads)
+    lap("SOR + ROR")
     return stages
 
 
@@ -205,6 +205,7 @@ def main() -> None:
     parser.add_argument("--anchors", default="20:40", help="anchor frames START:STOP timed on both sides")
     parser.add_argument("--root", type=Path, default=REPO / "out" / "bench" / "kitti")
     parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--repeat", type=int, default=2, help="alternate runs of each side")
     parser.add_argument("--role", choices=["product", "reference"], help=argparse.SUPPRESS)
     parser.add_argument("--scratch", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -228,9 +229,18 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as scratch:
         scratch = Path(scratch)
         common = ["--root", str(args.root), "--anchors", args.anchors, "--frames", str(args.frames)]
-        product = subprocess_json(["--role", "product", "--scratch", str(scratch / "out"), "--workers", str(args.workers), *common])
-        reference = subprocess_json(["--role", "reference", "--scratch", str(scratch / "reference.npz"), *common])
-        equality = compare(Path(product["folder"]), scratch / "reference.npz", anchors)
+        products, references = [], []
+        for run in range(args.repeat):
+            products.append(subprocess_json(
+                ["--role", "product", "--scratch", str(scratch / f"out{run}"), "--workers", str(args.workers), *common]
+            ))
+            references.append(subprocess_json(["--role", "reference", "--scratch", str(scratch / "reference.npz"), *common]))
+        equality = compare(Path(products[-1]["folder"]), scratch / "reference.npz", anchors)
+    def median(run: dict) -> float:
+        return float(np.median(list(run["seconds"].values())))
+
+    pair_ratios = [median(r) / median(p) for p, r in zip(products, references)]
+    product, reference = min(products, key=median), min(references, key=median)
     stages = stage_breakdown(args.root, (start + stop) // 2)
 
     mine = np.array(list(product["seconds"].values()))
@@ -243,7 +253,8 @@ def main() -> None:
         ("product: peak RSS (MB)", f"{product['peak_rss_mb']:.0f}"),
         ("reference: s per anchor (median / max)", f"{np.median(theirs):.3f} / {theirs.max():.3f}"),
         ("reference: peak RSS (MB)", f"{reference['peak_rss_mb']:.0f}"),
-        ("speed-up, median reference / median product", f"{ratio:.2f}x"),
+        ("speed-up, best reference / best product (medians)", f"{ratio:.2f}x"),
+        ("speed-up of each alternate pair", ", ".join(f"{r:.2f}x" for r in pair_ratios)),
         ("same clouds", f"{equality['equal']} (max |difference| {equality['max_abs_difference_m']:.2e} m)"),
     ]
     width = max(len(name) for name, _ in rows)
@@ -265,6 +276,8 @@ def main() -> None:
         "reference_s_per_anchor_median": round(float(np.median(theirs)), 4),
         "reference_peak_rss_mb": round(reference["peak_rss_mb"], 1),
         "speedup": round(ratio, 3),
+        "speedup_pairs": [round(r, 3) for r in pair_ratios],
+        "repeat": args.repeat,
         **equality,
         "stages_s": {k: round(v, 4) for k, v in stages.items()},
     }))

@@ -86,3 +86,39 @@ def radius_outlier_mask(points: np.ndarray, min_points: int, radius: float, work
     bound = np.nextafter(radius, np.inf)
     distances, _ = cKDTree(points).query(points, k=min_points + 1, distance_upper_bound=bound, workers=workers)
     return distances[:, -1] <= radius
+
+
+def remove_outliers(
+    points: np.ndarray, neighbors: int, std_ratio: float, min_points: int, radius: float, workers: int = 1
+) -> np.ndarray:
+    """SOR, then ROR on what SOR kept: the mask of points kept by both, from one KD-tree.
+
+    Equal to ``statistical_outlier_mask`` followed by ``radius_outlier_mask`` on the survivors
+    (tested). The SOR query's neighbour lists settle ROR for nearly every point: a point with at
+    least ``min_points`` surviving neighbours within ``radius`` among them is kept, and one whose
+    ``neighbors``-th neighbour lies beyond ``radius`` has all its candidates listed. Only the few
+    others are queried again, among the survivors.
+    """
+    count = len(points)
+    if count == 0 or neighbors < min_points + 1:
+        sor = statistical_outlier_mask(points, neighbors, std_ratio, workers)
+        keep = np.zeros(count, dtype=bool)
+        keep[np.flatnonzero(sor)[radius_outlier_mask(points[sor], min_points, radius, workers)]] = True
+        return keep
+    k = min(neighbors, count)
+    distances, index = cKDTree(points).query(points, k=k, workers=workers)
+    distances, index = distances.reshape(count, k), index.reshape(count, k)
+    mean_distance = distances.mean(axis=1)
+    sor = mean_distance < mean_distance.mean() + std_ratio * mean_distance.std(ddof=1) if count > 1 else np.ones(1, bool)
+    near_survivors = ((distances[:, 1:] <= radius) & sor[index[:, 1:]]).sum(axis=1)
+    complete = (k == count) | (distances[:, -1] > radius)  # every neighbour within radius is listed
+    keep = sor & (near_survivors >= min_points)
+    unsettled = np.flatnonzero(sor & ~keep & ~complete)
+    if len(unsettled):
+        survivors = points[sor]
+        bound = np.nextafter(radius, np.inf)
+        second, _ = cKDTree(survivors).query(points[unsettled], k=min(min_points + 1, len(survivors)),
+                                             distance_upper_bound=bound, workers=workers)
+        second = second.reshape(len(unsettled), -1)
+        keep[unsettled] = (second.shape[1] == min_points + 1) & (second[:, -1] <= radius)
+    return keep

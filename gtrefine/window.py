@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gtrefine.config import GtConfig
-from gtrefine.filters import radius_outlier_mask, range_mask, statistical_outlier_mask, voxel_downsample
+from gtrefine.filters import range_mask, remove_outliers, voxel_downsample
 from gtrefine.geometry import transform_points
 from gtrefine.preprocess import PreparedScan
 from gtrefine.registration import IcpDecision, not_registered, register
@@ -84,8 +84,9 @@ def accumulate(
     cloud = np.concatenate([transform_points(scans[j].points, to_output @ placements[j]) for j in sorted(scans)])
     cloud = cloud[range_mask(cloud, 0.0, config.anchor_crop_radius)]
     cloud = voxel_downsample(cloud, config.voxel_size)
-    cloud = cloud[statistical_outlier_mask(cloud, config.sor_neighbors, config.sor_std_ratio, workers)]
-    cloud = cloud[radius_outlier_mask(cloud, config.ror_min_points, config.ror_radius, workers)]
+    cloud = cloud[remove_outliers(
+        cloud, config.sor_neighbors, config.sor_std_ratio, config.ror_min_points, config.ror_radius, workers
+    )]
     return cloud.astype(np.float32)
 
 

@@ -88,3 +88,30 @@ def test_ror_matches_brute_force_and_open3d():
 @pytest.mark.parametrize("function", [statistical_outlier_mask, radius_outlier_mask])
 def test_outlier_filters_accept_empty_clouds(function):
     assert function(np.zeros((0, 3)), 5, 0.5).shape == (0,)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_combined_outlier_removal_equals_sor_then_ror(seed):
+    rng = np.random.default_rng(seed)
+    points = _cloud_with_outliers(seed)
+    points = np.vstack([points, rng.normal(scale=0.15, size=(300, 3)) + [2.5, 2.5, 0.3]])  # a dense blob
+    sor = statistical_outlier_mask(points, 10, 2.0)
+    expected = np.zeros(len(points), dtype=bool)
+    expected[np.flatnonzero(sor)[radius_outlier_mask(points[sor], 5, 0.5)]] = True
+    from gtrefine.filters import remove_outliers
+
+    np.testing.assert_array_equal(remove_outliers(points, 10, 2.0, 5, 0.5, workers=2), expected)
+    np.testing.assert_array_equal(remove_outliers(points, 10, 2.0, 5, 0.15), _separately(points, 5, 0.15))
+    np.testing.assert_array_equal(remove_outliers(points, 4, 2.0, 5, 0.5), _separately(points, 5, 0.5, 4))
+    # A harsh SOR and a wide radius leave points that the first query cannot settle (2-6 per seed).
+    harsh = statistical_outlier_mask(points, 10, 0.0)
+    expected = np.zeros(len(points), dtype=bool)
+    expected[np.flatnonzero(harsh)[radius_outlier_mask(points[harsh], 5, 3.0)]] = True
+    np.testing.assert_array_equal(remove_outliers(points, 10, 0.0, 5, 3.0), expected)
+
+
+def _separately(points, min_points, radius, neighbors=10):
+    sor = statistical_outlier_mask(points, neighbors, 2.0)
+    keep = np.zeros(len(points), dtype=bool)
+    keep[np.flatnonzero(sor)[radius_outlier_mask(points[sor], min_points, radius)]] = True
+    return keep
