@@ -4,9 +4,16 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 SETUP := $(VENV)/.setup-done
 
-# Demo and data locations
+GTREFINE := $(VENV)/bin/gtrefine
+CDMODELS := $(VENV)/bin/cdmodels
+
+# Demo: a synthetic drifting street, its ground truth built three ways, scored against the truth.
 DEMO_OUT ?= out/demo
+DEMO_FRAMES ?= 40
+DEMO_FRAME ?= 20
 WORKERS ?= 2
+DEMO_ROOT := $(DEMO_OUT)/kitti
+DEMO_GT := $(DEMO_OUT)/gt
 
 # VAE: DATA is a gtrefine output folder (holding <variant>/<seq>/), CKPT a train-vae checkpoint;
 # VAE_ARGS adds options, e.g. VAE_ARGS="--out runs/vae-paper --resume".
@@ -18,7 +25,7 @@ SEQ ?= 08
 FRAMES ?= 50
 VAE_ARGS ?=
 
-.PHONY: setup test test-fast demo clean train-vae eval-vae
+.PHONY: setup test test-fast demo demo-gt clean train-vae eval-vae
 
 $(SETUP): pyproject.toml scripts/setup_env.sh
 	bash scripts/setup_env.sh $(VENV) $(PYTHON)
@@ -32,11 +39,23 @@ test: $(SETUP)
 test-fast: $(SETUP)
 	$(PY) -m pytest -q -m "not slow"
 
+demo: demo-gt
+
+demo-gt: $(SETUP)
+	$(GTREFINE) synth $(DEMO_ROOT) --seq 00 --frames $(DEMO_FRAMES) --seed 0 --overwrite
+	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v1 --workers $(WORKERS)
+	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v2 --workers $(WORKERS)
+	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v1 --name oracle \
+		--poses $(DEMO_ROOT)/sequences/00/poses_true.txt --workers $(WORKERS)
+	$(GTREFINE) inspect $(DEMO_GT) --seq 00 --variant v2
+	$(GTREFINE) score $(DEMO_GT) --root $(DEMO_ROOT) --seq 00
+	$(GTREFINE) render $(DEMO_GT) --seq 00 --frame $(DEMO_FRAME) --names v1,v2,oracle --png $(DEMO_GT)/bev_v1_v2_oracle.png
+
 train-vae: $(SETUP)
-	$(PY) -m cdmodels.cli train-vae --config $(CONFIG) --data $(DATA) --device $(DEVICE) $(VAE_ARGS)
+	$(CDMODELS) train-vae --config $(CONFIG) --data $(DATA) --device $(DEVICE) $(VAE_ARGS)
 
 eval-vae: $(SETUP)
-	$(PY) -m cdmodels.cli eval-vae --ckpt $(CKPT) --data $(DATA) --seq $(SEQ) --frames $(FRAMES) --device $(DEVICE) \
+	$(CDMODELS) eval-vae --ckpt $(CKPT) --data $(DATA) --seq $(SEQ) --frames $(FRAMES) --device $(DEVICE) \
 		--json $(CKPT:.pt=-table1-$(SEQ).json) $(VAE_ARGS)
 
 clean:

@@ -75,16 +75,17 @@ def eval_vae(ckpt: str, data: str, sequence: str, frames: int, variant: str | No
 
 
 @main.command("info")
-@click.option("--model", "model", default="vae", show_default=True, help="Model family.")
-@click.option("--config", "config", default="paper", show_default=True, help="A preset name or a TOML file.")
-@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
+@click.option("--model", "model", type=click.Choice(["vae", "teacher"]), required=True, help="Which model to describe.")
+@click.option("--config", "config", default="paper", show_default=True, help="A preset (paper, demo, small) or a TOML file.")
+@click.option("--json", "as_json", is_flag=True, help="One JSON object instead of a table.")
 @user_errors
 def info(model: str, config: str, as_json: bool) -> None:
-    """Parameter count by part of a model configuration (nothing is allocated)."""
-    from cdmodels.info import info_markdown, model_info
+    """Parameters of a model's parts for a configuration (built on the meta device: no memory, no weights)."""
+    from cdmodels.info import MODELS
 
-    result = model_info(model, config)
-    click.echo(json.dumps(result, indent=2) if as_json else info_markdown(result))
+    described = MODELS[model]
+    report = described.report(config)
+    click.echo(json.dumps(report, indent=2) if as_json else described.text(report))
 
 
 @main.command()

@@ -1,21 +1,23 @@
 """``cdmodels info``: parameter counts by part and the shapes of a model configuration, without building it.
 
-Each model registers a function ``config name or TOML path -> info dict`` in ``MODELS``; the dict has
-``model``, ``config``, ``parameters`` (part -> count, ending with ``total``) and a few ``details``.
+``MODELS`` maps a model name to how it is described: ``report(config)`` takes a preset name or a TOML
+path and returns a JSON-able dict (``model``, ``config``, ``parameters`` by part ending in ``total``
+for the VAE, ...), ``text(report)`` renders it as a table.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cdmodels import vae
+from cdmodels import teacher, vae
 from cdmodels.config import load_tables
 from cdmodels.vae_train import SCHEMA as VAE_SCHEMA
 
 
-def vae_info(config: str) -> dict[str, Any]:
+def vae_report(config: str) -> dict[str, Any]:
     if config in vae.PRESETS or not config.endswith(".toml"):
         model_config = vae.preset(config)
     else:
@@ -34,17 +36,24 @@ def vae_info(config: str) -> dict[str, Any]:
     }
 
 
-MODELS: dict[str, Callable[[str], dict[str, Any]]] = {"vae": vae_info}
-
-
-def model_info(model: str, config: str) -> dict[str, Any]:
-    if model not in MODELS:
-        raise ValueError(f"model {model!r}: choose one of {', '.join(MODELS)}")
-    return MODELS[model](config)
-
-
-def info_markdown(info: dict[str, Any]) -> str:
-    lines = [f"{info['model']} ({info['config']})", "", "| Part | Parameters |", "|---|---:|"]
-    lines += [f"| {part} | {count:,} |" for part, count in info["parameters"].items()]
-    lines += [""] + [f"- {key}: {value}" for key, value in info["details"].items()]
+def vae_text(report: dict[str, Any]) -> str:
+    lines = [f"vae ({report['config']})", "", "| Part | Parameters |", "|---|---:|"]
+    lines += [f"| {part} | {count:,} |" for part, count in report["parameters"].items()]
+    lines += [""] + [f"- {key}: {value}" for key, value in report["details"].items()]
     return "\n".join(lines) + "\n"
+
+
+def teacher_report(config: str) -> dict[str, Any]:
+    return teacher.parameter_report(teacher.load_teacher_config(config), config)
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    report: Callable[[str], dict[str, Any]]
+    text: Callable[[dict[str, Any]], str]
+
+
+MODELS: dict[str, ModelInfo] = {
+    "vae": ModelInfo(vae_report, vae_text),
+    "teacher": ModelInfo(teacher_report, teacher.format_parameter_report),
+}

@@ -2,42 +2,60 @@ from __future__ import annotations
 
 import pytest
 
-from cdmodels.config import ConfigError, load_tables, to_toml
-from cdmodels.data import DataConfig
-from cdmodels.train import TrainConfig
-from cdmodels.vae import VAEConfig
-
-SCHEMA = {"model": VAEConfig, "data": DataConfig, "train": TrainConfig}
+from gtrefine.config import ConfigError, GtConfig, load_config, to_toml
 
 
-def test_tables_fill_their_dataclasses_and_round_trip(tmp_path):
-    path = tmp_path / "run.toml"
-    path.write_text('[model]\nencoder_widths = [16, 32]\nbeta = 0\n[data]\nval_sequences = []\n[train]\nepochs = 30\n')
-    tables = load_tables(SCHEMA, path)
-    assert tables["model"].encoder_widths == (16, 32) and tables["model"].beta == 0.0
-    assert isinstance(tables["model"].beta, float)
-    assert tables["data"].val_sequences == () and tables["data"].train_sequences == DataConfig().train_sequences
-    assert tables["train"] == TrainConfig(epochs=30)
-    (tmp_path / "again.toml").write_text(to_toml(tables, "saved"))
-    assert load_tables(SCHEMA, tmp_path / "again.toml") == tables
+def test_defaults_are_the_papers_v2():
+    config = GtConfig()
+    assert (config.variant, config.half_window, config.reference_scans) == ("v2", 17, 3)
+    assert (config.icp_voxel, config.icp_max_iterations, config.icp_max_correspondence) == (0.35, 4, 1.0)
+    assert (config.gate_max_translation, config.gate_max_rotation_deg, config.gate_max_displacement) == (0.5, 5.0, 0.15)
+    assert (config.scan_crop_radius, config.anchor_crop_radius, config.voxel_size) == (15.0, 20.0, 0.1)
+    assert (config.sor_neighbors, config.sor_std_ratio, config.ror_min_points, config.ror_radius) == (10, 2.0, 5, 0.5)
+    assert config.anchor_frame == "pose" and config.uses_icp
 
 
-@pytest.mark.parametrize("text, message", [
-    ("[model]\nbetta = 1.0\n", r"run\.toml: unknown key in \[model\] 'betta' \(did you mean 'beta'\?\)"),
-    ("[modle]\n", r"run\.toml: unknown table '\[modle\]'"),
-    ("[train]\nepochs = 2.5\n", r"run\.toml: train\.epochs = 2\.5 must be an integer"),
-    ("[train]\nepochs = true\n", r"train\.epochs = True must be an integer"),
-    ("[model]\nencoder_widths = [16, \"a\"]\n", r"model\.encoder_widths\[1\] = 'a' must be an integer"),
-    ("[train]\nprecision = \"fp8\"\n", r"run\.toml: train\.precision = 'fp8'"),
-    ("[train\n", r"run\.toml: not valid TOML"),
-])
-def test_errors_name_the_file_and_the_key(tmp_path, text, message):
-    path = tmp_path / "run.toml"
+def test_toml_round_trip(tmp_path):
+    config = GtConfig(variant="v1", icp_max_iterations=30, image_width=1226, image_height=370)
+    path = tmp_path / "config.toml"
+    path.write_text(to_toml(config))
+    assert load_config(path) == config
+
+
+def test_overrides_win_over_the_file(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text('variant = "v1"\nvoxel_size = 0.2\n')
+    config = load_config(path, variant="v2")
+    assert config.variant == "v2" and config.voxel_size == 0.2
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("icp_max_iteration = 4\n", "unknown key 'icp_max_iteration' .*did you mean 'icp_max_iterations'"),
+        ('voxel_size = "fine"\n', "voxel_size = 'fine' must be a float"),
+        ("half_window = true\n", "half_window = True must be a int"),
+        ('variant = "v9"\n', "variant = 'v9': choose one of"),
+        ("voxel_size = -0.1\n", "voxel_size = -0.1: must be > 0"),
+        ("image_width = 1226\n", "set both"),
+        ("voxel_size = \n", "not valid TOML"),
+    ],
+)
+def test_bad_config_files_name_the_file_and_key(tmp_path, text, message):
+    path = tmp_path / "bad.toml"
     path.write_text(text)
-    with pytest.raises(ConfigError, match=message):
-        load_tables(SCHEMA, path)
+    with pytest.raises(ConfigError, match=message) as error:
+        load_config(path)
+    assert "bad.toml" in str(error.value)
 
 
-def test_a_missing_file_is_named(tmp_path):
-    with pytest.raises(ConfigError, match="nope.toml: config file not found"):
-        load_tables(SCHEMA, tmp_path / "nope.toml")
+def test_integers_are_accepted_for_floats(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text("anchor_crop_radius = 25\n")
+    assert load_config(path).anchor_crop_radius == 25.0
+
+
+def test_the_shipped_paper_config_is_the_default():
+    from pathlib import Path
+
+    assert load_config(Path(__file__).parents[1] / "pipelines" / "gtrefine" / "paper.toml") == GtConfig()
