@@ -67,7 +67,7 @@ PRESETS: dict[str, VAEConfig] = {
                        decoder_points=512, decoder_blocks=2),
     # A short CPU run on synthetic shards (make demo).
     "demo": VAEConfig(encoder_widths=(64, 128, 128), num_tokens=16, latent_dim=16, ffn_hidden=256,
-                      decoder_points=2048, decoder_blocks=3),
+                      decoder_points=1024, decoder_blocks=3),
 }
 
 
