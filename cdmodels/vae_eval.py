@@ -16,7 +16,7 @@ from cdmodels.config import tables_from_dict
 from cdmodels.data import FrameIndex, frame_rng, sample_points
 from cdmodels.metrics import squared_chamfer
 from cdmodels.train import code_version, load_checkpoint, resolve_device
-from cdmodels.vae import VAE
+from cdmodels.vae import VAE, denormalize, normalize
 from cdmodels.vae_train import SCHEMA
 from gtrefine.shards import atomic_write_text
 
@@ -63,9 +63,15 @@ def _synchronize(device: torch.device) -> None:
 
 def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frames: int = 50, device: str = "auto",
                  reference: str = "input", variant: str | None = None) -> dict[str, Any]:
-    """Reconstructs ``frames`` frames of ``sequence`` one at a time through the posterior mean (timed; the
-    Table 1 value) and through one latent sample seeded by the frame number, and scores both in metres
-    against the frame's ``input`` points (the ``data.num_points`` the model encoded) or the ``full`` frame.
+    """Reconstructs ``frames`` frames of ``sequence`` one at a time and scores them in metres against the
+    frame's ``input`` points (the ``data.num_points`` the model encoded) or the ``full`` built frame:
+
+    - through the posterior mean (timed: normalise, encode, decode, back to metres; the Table 1 value);
+    - through one latent sample, seeded by the frame number (the path the loss trains);
+    - through the posterior mean of *another* frame (the one half the list away), placed with this
+      frame's normalisation: a latent the decoder uses scores far worse here than with its own frame;
+      about the same score means the decoder ignores its input (posterior collapse).
+
     Mean ± std are over frames (population std)."""
     if reference not in REFERENCES:
         raise ValueError(f"reference {reference!r}: choose one of {', '.join(REFERENCES)}")
@@ -78,6 +84,7 @@ def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frame
     chosen = spread_frames(frames, len(index))
 
     chamfers, sampled_chamfers, latencies = [], [], []
+    means, norms, refs = [], [], []
     with torch.inference_mode():
         for n, i in enumerate(chosen):
             _, frame = index.items[i]
@@ -93,9 +100,18 @@ def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frame
             latencies.append((time.perf_counter() - start) * 1e3)
             torch.manual_seed(frame)
             sampled = model.reconstruct(batch, sample=True)
-            ref = points if reference == "input" else full
-            chamfers.append(squared_chamfer(pred[0].cpu().numpy(), ref))
-            sampled_chamfers.append(squared_chamfer(sampled[0].cpu().numpy(), ref))
+            refs.append(points if reference == "input" else full)
+            chamfers.append(squared_chamfer(pred[0].cpu().numpy(), refs[-1]))
+            sampled_chamfers.append(squared_chamfer(sampled[0].cpu().numpy(), refs[-1]))
+            normalized, norm = normalize(batch)
+            means.append(model.encode(normalized)[0])
+            norms.append(norm)
+        count = len(chosen)
+        swapped = [
+            squared_chamfer(denormalize(model.decode(means[(k + count // 2) % count]).float(), norms[k])[0].cpu().numpy(),
+                            refs[k])
+            for k in range(count)
+        ] if count > 1 else [float("nan")]
 
     config = tables["model"]
     return {
@@ -112,6 +128,8 @@ def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frame
         "squared_cd_per_frame_m2": [float(c) for c in chamfers],
         "squared_cd_sampled_mean_m2": float(np.mean(sampled_chamfers)),
         "squared_cd_sampled_std_m2": float(np.std(sampled_chamfers)),
+        "squared_cd_other_latent_mean_m2": float(np.mean(swapped)),
+        "squared_cd_other_latent_std_m2": float(np.std(swapped)),
         "parameters": sum(p.numel() for p in model.parameters()),
         "inference_ms_per_frame": float(np.mean(latencies)),
         "inference_ms_median": float(np.median(latencies)),
@@ -127,6 +145,8 @@ def table_markdown(result: dict[str, Any]) -> str:
     rows = [
         ("Squared Chamfer Distance (CD)", f"{result['squared_cd_mean_m2']:.4f} ± {result['squared_cd_std_m2']:.4f} m²"),
         ("Squared CD, sampled latent", f"{result['squared_cd_sampled_mean_m2']:.4f} ± {result['squared_cd_sampled_std_m2']:.4f} m²"),
+        ("Squared CD, another frame's latent (collapse check)",
+         f"{result['squared_cd_other_latent_mean_m2']:.4f} ± {result['squared_cd_other_latent_std_m2']:.4f} m²"),
         ("Parameters", f"{result['parameters']:,} ({result['parameters'] / 1e6:.1f} M)"),
         ("Inference time", f"{result['inference_ms_per_frame']:.1f} ms/frame ({result['device']}, batch 1, fp32)"),
         ("Decoded points", f"{result['decoded_points']:,}"),

@@ -20,6 +20,7 @@ def test_eval_vae_prints_table_1_and_json(tiny_run):
     table = json.loads(out.read_text())
     assert table["frames"] == [0, 1] and table["decoded_points"] == 128 and table["latent_shape"] == [4, 4]
     assert table["squared_cd_mean_m2"] == pytest.approx(np.mean(table["squared_cd_per_frame_m2"]))
+    assert np.isfinite([table["squared_cd_sampled_mean_m2"], table["squared_cd_other_latent_mean_m2"]]).all()
     assert table["parameters"] == sum(v.numel() for v in load_checkpoint(tiny_run / "run" / "checkpoints" / "last.pt")["model"].values())
     assert "CPU" in table["device"]
 
