@@ -61,9 +61,11 @@ def train_vae(config_path: str | Path | None, data: str | None = None, device: s
     given = with_data_root(load_tables(SCHEMA, config_path), data) if config_path is not None else None
     if given is None and not resume:
         raise ValueError("train-vae: give --config FILE (for example pipelines/vae/paper.toml), or --resume")
+    task = None if resume else vae_task(given)  # a new run checks its data before making its folder
     with training_run("vae", out, resume, device) as (processes, run):
-        tables = resume_tables(run, SCHEMA, given) if resume else given
-        if resume and given is None:
-            tables = with_data_root(tables, data)
-        fit(vae_task(tables), run, processes, resume)
+        if resume:
+            tables = resume_tables(run, SCHEMA, given) if given is not None else with_data_root(
+                resume_tables(run, SCHEMA, None), data)
+            task = vae_task(tables)
+        fit(task, run, processes, resume)
     return run

@@ -1,12 +1,19 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
+import pytest
 from click.testing import CliRunner
 
 from cdmodels.cli import main
+from cdmodels.config import load_tables
 from cdmodels.train import load_checkpoint
+from cdmodels.vae import PRESETS
+from cdmodels.vae_train import SCHEMA
+
+PIPELINES = Path(__file__).resolve().parents[1] / "pipelines" / "vae"
 
 
 def test_train_vae_writes_a_run_folder(tiny_run):
@@ -26,3 +33,23 @@ def test_resume_refuses_a_changed_config(tiny_run):
     result = CliRunner().invoke(main, ["train-vae", "--config", str(tiny_run / "other.toml"), "--out",
                                        str(tiny_run / "run"), "--resume", "--device", "cpu"])
     assert result.exit_code != 0 and "different config (train.lr)" in result.output
+
+
+def test_resume_without_config_reads_the_runs_own(tiny_run):
+    result = CliRunner().invoke(main, ["train-vae", "--out", str(tiny_run / "run"), "--resume", "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    assert "all 2 epochs are done already" in result.output
+
+
+def test_a_bad_data_folder_leaves_no_run_folder(tmp_path):
+    out = tmp_path / "run"
+    result = CliRunner().invoke(main, ["train-vae", "--config", str(PIPELINES / "paper.toml"), "--data",
+                                       str(tmp_path / "nothing"), "--device", "cpu", "--out", str(out)])
+    assert result.exit_code != 0 and "the train split needs sequence folder(s) 00, 01" in result.output
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("name", ["paper", "small", "demo"])
+def test_pipeline_files_hold_the_presets(name):
+    tables = load_tables(SCHEMA, PIPELINES / f"{name}.toml")
+    assert tables["model"] == PRESETS[name]
