@@ -28,6 +28,7 @@ import json
 import math
 import os
 import random
+import shutil
 import subprocess
 import time
 from collections.abc import Callable, Iterator
@@ -370,6 +371,12 @@ def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
+def copy_checkpoint(source: Path, target: Path) -> None:
+    tmp = target.with_name(f".{target.name}.tmp{os.getpid()}")
+    shutil.copyfile(source, tmp)
+    os.replace(tmp, target)
+
+
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """A checkpoint of ``fit``, loaded as data only (``weights_only=True``: no code from the file runs)."""
     path = Path(path)
@@ -482,12 +489,12 @@ def fit(task: Task, run: Path, processes: Processes, resume: bool = False) -> No
     schedule = WarmupCosine(config.warmup_epochs * steps_per_epoch, total_steps, config.min_lr / config.lr)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
 
-    last_path, best_path = run / "checkpoints" / "last.pt", run / "checkpoints" / "best.pt"
+    last_path, best_path = run / "checkpoints" / "last.pt", run / "checkpoints" / "best.pt"  # best: a copy of last
     epoch, step_in_epoch, step, best = 0, 0, 0, math.inf
     epoch_loss = [0.0, 0]
     saved_step: int | None = None
     if resume:
-        state = load_checkpoint(last_path)
+        state = load_checkpoint()
         if state["kind"] != task.kind:
             raise ValueError(f"{last_path}: a {state['kind']} checkpoint, not {task.kind}")
         model.load_state_dict(state["model"])
@@ -511,19 +518,18 @@ def fit(task: Task, run: Path, processes: Processes, resume: bool = False) -> No
                    "train_frames": len(task.train_set),
                    "val_frames": len(task.val_set) if task.val_set is not None else 0})
 
-    def checkpoint(path: Path) -> None:
+    def checkpoint() -> None:
         nonlocal saved_step
         rngs = _gather_rng(processes)  # every rank takes part; rank 0 writes
         if processes.is_main:
-            save_checkpoint(path, {
+            save_checkpoint(last_path, {
                 "format": CHECKPOINT_FORMAT, "kind": task.kind, "config": tables_to_dict(task.tables),
                 "model": model.state_dict(), "optimizer": optimizer.state_dict(),
                 "scheduler": scheduler.state_dict(), "scaler": scaler.state_dict(),
                 "epoch": epoch, "step_in_epoch": step_in_epoch, "step": step, "best": best,
                 "epoch_loss": epoch_loss, "rng": rngs, "world_size": processes.world,
             })
-        if path == last_path:
-            saved_step = step
+        saved_step = step
 
     params = list(model.parameters())
     started = time.time()
@@ -574,7 +580,7 @@ def fit(task: Task, run: Path, processes: Processes, resume: bool = False) -> No
                     bar.set_postfix(loss=f"{logged[0]:.4g}", lr=f"{lr:.2e}", refresh=False)
                 bar.update(1)
                 if config.checkpoint_every and step % config.checkpoint_every == 0 and step_in_epoch < steps_per_epoch:
-                    checkpoint(last_path)
+                    checkpoint()
             bar.close()
 
             record = {"type": "epoch", "step": step, "epoch": epoch, "train_loss": epoch_loss[0] / max(1, epoch_loss[1])}
@@ -590,9 +596,9 @@ def fit(task: Task, run: Path, processes: Processes, resume: bool = False) -> No
                 tqdm.write(" ".join(f"{k}={v:.5g}" if isinstance(v, float) else f"{k}={v}" for k, v in record.items()
                                     if k != "type"))
             epoch, step_in_epoch, epoch_loss = epoch + 1, 0, [0.0, 0]
-            checkpoint(last_path)
-            if improved:
-                checkpoint(best_path)
+            checkpoint()
+            if improved and processes.is_main:
+                copy_checkpoint(last_path, best_path)
     finally:
         if log is not None:
             log.close()
