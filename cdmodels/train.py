@@ -494,7 +494,7 @@ def fit(task: Task, run: Path, processes: Processes, resume: bool = False) -> No
     epoch_loss = [0.0, 0]
     saved_step: int | None = None
     if resume:
-        state = load_checkpoint()
+        state = load_checkpoint(last_path)
         if state["kind"] != task.kind:
             raise ValueError(f"{last_path}: a {state['kind']} checkpoint, not {task.kind}")
         model.load_state_dict(state["model"])
