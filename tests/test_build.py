@@ -139,7 +139,8 @@ def _start_build(root, out, config):
     command = [sys.executable, "-m", "gtrefine.cli", "build", "--root", str(root), "--seq", "00",
                "--out", str(out), "--config", str(config), "--workers", "2", "--quiet"]
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-    return subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    return subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
 
 
 def _wait_for_parts(out, process, count=2, timeout=120):
@@ -172,10 +173,8 @@ def test_a_killed_build_resumes_to_identical_bytes(tmp_path, drifting_root, vict
         assert workers
         for pid in workers:
             os.kill(pid, signal.SIGKILL)
-    else:
-        os.kill(process.pid, signal.SIGKILL)
-        for pid in _children(process.pid):
-            os.kill(pid, signal.SIGKILL)
+    else:  # the whole process group at once, as a crash or a cluster's job killer would
+        os.killpg(process.pid, signal.SIGKILL)
     output = process.communicate(timeout=120)[0]
     assert process.returncode != 0
     if victim == "worker":
