@@ -15,7 +15,17 @@ WORKERS ?= 2
 DEMO_ROOT := $(DEMO_OUT)/kitti
 DEMO_GT := $(DEMO_OUT)/gt
 
-.PHONY: setup test test-fast demo demo-gt clean
+# VAE: DATA is a gtrefine output folder (holding <variant>/<seq>/), CKPT a train-vae checkpoint;
+# VAE_ARGS adds options, e.g. VAE_ARGS="--out runs/vae-paper --resume".
+DATA ?= out/gt
+CONFIG ?= pipelines/vae/paper.toml
+DEVICE ?= auto
+CKPT ?= runs/latest/checkpoints/best.pt
+SEQ ?= 08
+FRAMES ?= 50
+VAE_ARGS ?=
+
+.PHONY: setup test test-fast demo demo-gt clean train-vae eval-vae
 
 $(SETUP): pyproject.toml scripts/setup_env.sh
 	bash scripts/setup_env.sh $(VENV) $(PYTHON)
@@ -42,6 +52,13 @@ demo-gt: $(SETUP)
 	$(GTREFINE) inspect $(DEMO_GT) --seq 00 --variant v3
 	$(GTREFINE) score $(DEMO_GT) --root $(DEMO_ROOT) --seq 00
 	$(GTREFINE) render $(DEMO_GT) --seq 00 --frame $(DEMO_FRAME) --names v1,v2,v3,oracle --png $(DEMO_GT)/bev_v1_v2_v3_oracle.png
+
+train-vae: $(SETUP)
+	$(CDMODELS) train-vae --config $(CONFIG) --data $(DATA) --device $(DEVICE) $(VAE_ARGS)
+
+eval-vae: $(SETUP)
+	$(CDMODELS) eval-vae --ckpt $(CKPT) --data $(DATA) --seq $(SEQ) --frames $(FRAMES) --device $(DEVICE) \
+		--json $(CKPT:.pt=-table1-$(SEQ).json) $(VAE_ARGS)
 
 clean:
 	rm -rf out runs .pytest_cache

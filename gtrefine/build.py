@@ -18,7 +18,6 @@ import subprocess
 import threading
 import time
 import traceback
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -32,6 +31,7 @@ from gtrefine import __version__
 from gtrefine.config import GtConfig, to_toml
 from gtrefine.icplog import LOG_NAME, LOG_SCHEMA, columns_to_table, decision_columns
 from gtrefine.kitti import Sequence
+from gtrefine.parallel import make_runner, threads_per_task
 from gtrefine.preprocess import ScanCache
 from gtrefine.shards import (
     FORMATS,
@@ -64,6 +64,7 @@ class BuildSummary:
     built: int
     failed: dict[int, str] = field(default_factory=dict)
     wall_s: float = 0.0
+    frame_seconds: dict[int, float] = field(default_factory=dict)  # worker time of each frame built
 
     @property
     def frames_per_s(self) -> float:
@@ -131,26 +132,30 @@ def chunk_anchors(anchors: list[int], workers: int, frames_per_shard: int) -> li
 def run_chunk(
     root: str, seq: str, poses_file: str | None, config_values: dict[str, Any], anchors: list[int],
     parts_dir: str, threads: int,
-) -> dict[int, str]:
+) -> tuple[dict[int, str], dict[int, float]]:
     """Worker task: builds the anchors (ascending, contiguous) and writes one part file each.
 
-    Returns the anchors that failed with their error; the others are on disk.
+    Returns the anchors that failed with their error (the others are on disk), and the seconds
+    each built anchor took (its share of scan preparation included).
     """
     config = GtConfig(**config_values)
     sequence = Sequence(root, seq, poses_file)
     cache = ScanCache(sequence, config)
     failures: dict[int, str] = {}
+    seconds: dict[int, float] = {}
     for anchor in anchors:
+        started = time.perf_counter()
         try:
             scans = cache.window(window_indices(anchor, len(sequence), config.half_window))
             result = build_anchor(anchor, scans, sequence.poses, config, threads)
             log = decision_columns(sequence.name, anchor, result.decisions)
             data = npz_bytes(points=result.points, **{f"log_{k}": v for k, v in log.items()})
             atomic_write_bytes(Path(parts_dir) / f"{anchor:06d}.npz", data)
+            seconds[anchor] = time.perf_counter() - started
         except Exception as error:  # a failed frame is reported and the run goes on
             last = traceback.extract_tb(error.__traceback__)[-1]
             failures[anchor] = f"{type(error).__name__}: {error} (at {Path(last.filename).name}:{last.lineno})"
-    return failures
+    return failures, seconds
 
 
 def _read_part(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -248,17 +253,22 @@ def build_sequence(
     poses_file: str | os.PathLike | None = None,
     name: str | None = None,
     progress: bool = True,
-    parallel: Callable[..., Any] | None = None,
+    backend: str = "local",
+    scheduler: str | None = None,
 ) -> BuildSummary:
     """Builds (or resumes) ``OUT/<name>/<seq>/``, ``name`` defaulting to the variant.
 
-    ``parallel`` runs the chunk tasks; it defaults to joblib's local process pool with ``workers``
-    processes (each limited to ``cores // workers`` threads).
+    Chunks run on ``workers`` local processes (``backend="local"``, joblib) or on a Dask cluster
+    (``backend="dask"``: the one at ``scheduler``, else a local one of ``workers`` processes).
     """
     if fmt not in FORMATS:
         raise BuildError(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
     if workers < 1:
         raise BuildError(f"--workers {workers}: must be >= 1")
+    try:
+        runner = make_runner(backend, workers, scheduler)
+    except ValueError as error:
+        raise BuildError(str(error)) from None
     started = time.time()
     refinement = None
     if config.variant == "v3":  # v3 = the pose-only build on the poses refined once per sequence
@@ -286,12 +296,13 @@ def build_sequence(
 
     done_before = output.built_frames() | output.part_frames()
     todo = [a for a in anchors if a not in done_before]
-    threads = max(1, (os.cpu_count() or 1) // workers)
+    threads = threads_per_task(backend, workers)
     chunks = chunk_anchors(todo, workers, config.frames_per_shard)
     manifest["status"] = "running"
     atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
 
     failures: dict[int, str] = {}
+    frame_seconds: dict[int, float] = {}
     merged: set[int] = set()
     new_logs: list[dict[str, np.ndarray]] = []
     # Shards holding parts of an earlier, interrupted run are merged too.
@@ -325,10 +336,10 @@ def build_sequence(
             (str(root), sequence.name, str(poses_file) if poses_file else None, config.to_dict(), chunk, str(output.parts), threads)
             for chunk in chunks
         ]
-        runner = parallel or _joblib_runner(workers)
         try:
-            for chunk, chunk_failures in runner(run_chunk, tasks):
+            for chunk, (chunk_failures, chunk_seconds) in runner(run_chunk, tasks):
                 failures.update(chunk_failures)
+                frame_seconds.update(chunk_seconds)
                 shard = chunk[0] // config.frames_per_shard
                 chunks_left[shard] -= 1
                 if chunks_left[shard] == 0:
@@ -353,7 +364,9 @@ def build_sequence(
 
     built = output.built_frames()
     wall = time.time() - started
-    summary = BuildSummary(folder, len(anchors), len(anchors) - len(todo), len(set(todo) & built), failures, wall)
+    summary = BuildSummary(
+        folder, len(anchors), len(anchors) - len(todo), len(set(todo) & built), failures, wall, frame_seconds
+    )
     manifest["status"] = "complete" if set(anchors) <= built else "incomplete"
     manifest["frames"] = {
         "done": frame_ranges(sorted(built)),
@@ -368,28 +381,22 @@ def build_sequence(
             "built": summary.built,
             "failed": len(failures),
             "workers": workers,
+            "backend": backend if scheduler is None else f"dask at {scheduler}",
             "wall_s": round(wall, 3),
             "frames_per_s": round(summary.frames_per_s, 3),
+            "seconds_per_frame": _seconds_summary(frame_seconds),
         }
     )
     atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
     return summary
 
 
-def _joblib_runner(workers: int) -> Callable[..., Any]:
-    def run(function: Callable[..., Any], tasks: list[tuple]) -> Any:
-        from joblib import Parallel, delayed
-
-        jobs = Parallel(n_jobs=workers, return_as="generator_unordered")(
-            delayed(_with_chunk)(function, task) for task in tasks
-        )
-        yield from jobs
-
-    return run
-
-
-def _with_chunk(function: Callable[..., Any], task: tuple) -> tuple[list[int], dict[int, str]]:
-    return task[4], function(*task)
+def _seconds_summary(seconds: dict[int, float]) -> dict[str, float]:
+    """Median and max worker seconds per frame of a run (empty when nothing was built)."""
+    if not seconds:
+        return {}
+    values = np.array(list(seconds.values()))
+    return {"median": round(float(np.median(values)), 4), "max": round(float(values.max()), 4)}
 
 
 def _open_manifest(folder: Path, config: GtConfig, fmt: str, inputs: dict[str, Any], name: str) -> dict[str, Any]:

@@ -1,4 +1,5 @@
-"""Shared fixtures: the real KITTI sample in ../shared and small copies of it to corrupt."""
+"""Shared fixtures: the real KITTI sample in ../shared and small copies of it to corrupt, a drifting
+synthetic sequence, and a tiny VAE trained for two epochs on synthetic shards through the CLI."""
 
 from __future__ import annotations
 
@@ -6,7 +7,13 @@ import os
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
+from click.testing import CliRunner
+
+from cdmodels.cli import main
+from gtrefine.shards import shard_name, write_shard
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -51,3 +58,51 @@ def drifting_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("synthetic")
     synthesize(root, "00", frames=16, seed=0, config=SynthConfig(azimuth_steps=1000))
     return root
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Torch on one thread: on a busy 2-core machine its spinning threads make small models 10x slower."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+TINY = """
+[model]
+encoder_widths = [16, 32]
+num_tokens = 4
+latent_dim = 4
+ffn_hidden = 64
+decoder_points = 128
+decoder_blocks = 1
+[data]
+train_sequences = ["00"]
+val_sequences = ["08"]
+num_points = 256
+num_workers = 0
+[train]
+epochs = 2
+batch_size = 2
+lr = 1e-3
+warmup_epochs = 1
+"""
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    """A folder with synthetic shards (gt/v2/00, gt/v2/08), tiny.toml and run/, a 2-epoch train-vae run of it."""
+    tmp_path = tmp_path_factory.mktemp("vae")
+    for seq, count in (("00", 4), ("08", 2)):
+        rng = np.random.default_rng(int(seq))
+        write_shard(tmp_path / "gt" / "v2" / seq / shard_name(0, count),
+                    [(f, (rng.normal(size=(400, 3)) * [15, 8, 2]).astype(np.float32)) for f in range(count)])
+    (tmp_path / "tiny.toml").write_text(TINY)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    result = CliRunner().invoke(main, ["train-vae", "--config", str(tmp_path / "tiny.toml"), "--data",
+                                       str(tmp_path / "gt"), "--device", "cpu", "--out", str(tmp_path / "run")])
+    torch.set_num_threads(threads)
+    assert result.exit_code == 0, result.output
+    return tmp_path
