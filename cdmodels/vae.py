@@ -22,6 +22,11 @@ KL_REDUCTIONS = ("mean", "sum")
 # log sigma^2 is clamped before exp: exp(20) is a sigma of 2e4, far outside any useful posterior,
 # and the clamp keeps one bad batch from producing inf in the KL (the usual latent-diffusion VAE bound).
 LOGVAR_RANGE = (-30.0, 20.0)
+# The posterior starts narrow (sigma = 0.05). Started at sigma = 1 (a zero bias), the weak KL of
+# beta = 1e-3 never pulls it back: the decoder learns to work on latents drowned in unit noise,
+# and decoding the posterior mean then fails (measured: 4 distinct shapes decoded from their means
+# all came out as one blur). Narrow at the start, each frame's mean decodes to that frame.
+LOGVAR_INIT = 2.0 * float(torch.log(torch.tensor(0.05)))
 
 
 @dataclass(frozen=True)
@@ -203,6 +208,7 @@ class GaussianPosterior(nn.Module):
         super().__init__()
         self.mu = nn.Linear(config.width, config.latent_dim)
         self.logvar = nn.Linear(config.width, config.latent_dim)
+        nn.init.constant_(self.logvar.bias, LOGVAR_INIT)
 
     def forward(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self.mu(tokens), self.logvar(tokens).clamp(*LOGVAR_RANGE)

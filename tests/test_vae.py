@@ -132,10 +132,7 @@ def test_a_small_vae_overfits_one_street_frame():
     model = VAE(config)
 
     def score() -> float:
-        # Scored through a sampled latent, the path the loss trains: one frame needs no information in
-        # its latent, so the KL drives the posterior to N(0, I) and its mean (z = 0) is an atypical latent.
-        torch.manual_seed(0)
-        return squared_chamfer(model.reconstruct(frame, sample=True)[0].numpy(), frame[0].numpy())
+        return squared_chamfer(model.reconstruct(frame)[0].numpy(), frame[0].numpy())
 
     before = score()
     optimizer = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=1e-4)
@@ -151,3 +148,36 @@ def test_a_small_vae_overfits_one_street_frame():
         step += 20
         after = score()
     assert after < before / 10, f"squared CD {before:.3f} -> {after:.3f} m^2 in {step} steps"
+
+
+def _shapes(rng: np.random.Generator, count: int) -> torch.Tensor:
+    """A sphere, a cube's surface, a flat strip and a torus: (4, count, 3), each on its own scale."""
+    sphere = rng.normal(size=(count, 3))
+    sphere /= np.linalg.norm(sphere, axis=1, keepdims=True)
+    cube = rng.uniform(-1, 1, (count, 3))
+    face = rng.integers(0, 3, count)
+    cube[np.arange(count), face] = np.sign(cube[np.arange(count), face])
+    strip = np.column_stack([rng.uniform(-1, 1, count), 0.3 * rng.uniform(-1, 1, count), np.zeros(count)])
+    t, u = rng.uniform(0, 2 * np.pi, (2, count))
+    torus = np.column_stack([(1 + 0.3 * np.cos(u)) * np.cos(t), (1 + 0.3 * np.cos(u)) * np.sin(t), 0.3 * np.sin(u)])
+    return torch.from_numpy(np.stack([sphere, cube, strip, torus]).astype(np.float32))
+
+
+@pytest.mark.slow
+def test_each_frame_decodes_from_its_own_posterior_mean():
+    """The latent carries the frame: trained on four different shapes, each shape's posterior mean
+    decodes closer to that shape than to any other (a collapsed posterior decodes one blur)."""
+    torch.manual_seed(6)
+    shapes = _shapes(np.random.default_rng(6), 512)
+    model = VAE(SMALL)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    normalized, _ = normalize(shapes)
+    for _ in range(250):
+        pred, mu, logvar = model(normalized)
+        loss, _ = vae_loss(SMALL, pred, normalized, mu, logvar)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    decoded = model.reconstruct(shapes)
+    distances = np.array([[squared_chamfer(decoded[i].numpy(), shapes[j].numpy()) for j in range(4)] for i in range(4)])
+    assert (distances.argmin(axis=1) == np.arange(4)).all(), distances
