@@ -25,7 +25,7 @@ SEQ ?= 08
 FRAMES ?= 50
 VAE_ARGS ?=
 
-.PHONY: setup test test-fast demo demo-gt clean train-vae eval-vae
+.PHONY: setup test test-fast demo demo-gt demo-vae clean train-vae eval-vae
 
 $(SETUP): pyproject.toml scripts/setup_env.sh
 	bash scripts/setup_env.sh $(VENV) $(PYTHON)
@@ -39,7 +39,14 @@ test: $(SETUP)
 test-fast: $(SETUP)
 	$(PY) -m pytest -q -m "not slow"
 
-demo: demo-gt
+demo: demo-gt demo-vae
+
+# A short CPU run of a small VAE on the demo's v2 shards, ending with its Table 1.
+demo-vae: demo-gt
+	rm -rf $(DEMO_OUT)/vae
+	OMP_NUM_THREADS=1 $(CDMODELS) train-vae --config pipelines/vae/demo.toml --data $(DEMO_GT) --device cpu --out $(DEMO_OUT)/vae
+	OMP_NUM_THREADS=1 $(CDMODELS) eval-vae --ckpt $(DEMO_OUT)/vae/checkpoints/best.pt --data $(DEMO_GT) --seq 00 \
+		--frames 10 --device cpu --json $(DEMO_OUT)/vae/table1.json
 
 demo-gt: $(SETUP)
 	$(GTREFINE) synth $(DEMO_ROOT) --seq 00 --frames $(DEMO_FRAMES) --seed 0 --overwrite
