@@ -189,7 +189,7 @@ def compare(product_folder: Path, reference_file: Path, anchors: range) -> dict:
 
     store = FrameStore(product_folder)
     worst, same_counts = 0.0, True
-    with np.load(reference_file) as reference:
+    with np.load(reference_file, allow_pickle=False) as reference:
         for anchor in anchors:
             mine, theirs = store.read(anchor), reference[str(anchor)]
             if len(mine) != len(theirs):
