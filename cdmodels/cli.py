@@ -74,6 +74,110 @@ def eval_vae(ckpt: str, data: str, sequence: str, frames: int, variant: str | No
         click.echo(f"wrote {json_path}")
 
 
+@main.command("train-teacher")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False),
+              help="TOML with the model tables and [data], [train], e.g. pipelines/teacher/paper.toml (optional with --resume).")
+@click.option("--gt", help="Ground truth to train on: v1, v2 or v3, a folder of --data (sets data.variant).")
+@click.option("--data", type=click.Path(file_okay=False), help="gtrefine output folder holding <variant>/<seq>/ (sets data.root).")
+@click.option("--root", type=click.Path(file_okay=False),
+              help="SemanticKITTI root holding sequences/<seq>/velodyne, the partial scans (sets data.kitti_root).")
+@click.option("--device", type=DEVICES, default="auto", show_default=True, help="auto: cuda when available.")
+@click.option("--out", type=click.Path(file_okay=False), help="Run folder [default: runs/teacher-<timestamp>, linked as runs/latest].")
+@click.option("--resume", is_flag=True, help="Continue the run in --out (default runs/latest) from its last checkpoint.")
+@click.option("--init", type=click.Path(dir_okay=False),
+              help="Start from this train-teacher checkpoint's weights (fine-tune, e.g. with data.scaffold_mix; sets init.checkpoint).")
+@user_errors
+def train_teacher(config_path: str | None, gt: str | None, data: str | None, root: str | None, device: str,
+                  out: str | None, resume: bool, init: str | None) -> None:
+    """Train the diffusion teacher (torchrun --nproc-per-node N ... for several GPUs)."""
+    from cdmodels.teacher_train import train_teacher as run
+
+    run(config_path, gt=gt, data=data, root=root, device=device, out=out, resume=resume, init=init)
+
+
+@main.command("complete")
+@click.option("--ckpt", required=True, type=click.Path(dir_okay=False), help="Checkpoint of train-teacher.")
+@click.option("--scan", "scan_path", required=True, type=click.Path(dir_okay=False),
+              help="The scan to complete: KITTI .bin (or .ply, .npz), x y z in its LiDAR frame, metres.")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="The completion, written as PLY.")
+@click.option("--scaffold", type=click.Choice(["scan", "target"]), default="scan", show_default=True,
+              help="scan: from the scan alone; target: from --target (the answer: denoising, not completion).")
+@click.option("--target", type=click.Path(exists=True),
+              help="The completion target: a cloud file, or a gtrefine folder OUT/<variant>/<seq> with --frame.")
+@click.option("--frame", type=int, help="The target's frame when --target is a gtrefine folder.")
+@click.option("--steps", type=int, help="x0 in K DDIM steps from t = 200 [default: the checkpoint's, 1].")
+@click.option("--points", type=int, help="Points of the completion [default: the checkpoint's output_points, 20,000].")
+@click.option("--device", type=DEVICES, default="auto", show_default=True)
+@click.option("--png", type=click.Path(dir_okay=False), help="Also render scan, completion (and target) from above.")
+@user_errors
+def complete(ckpt: str, scan_path: str, out: str, scaffold: str, target: str | None, frame: int | None,
+             steps: int | None, points: int | None, device: str, png: str | None) -> None:
+    """Complete one scan: scaffold, noised to t = 200, one x0 step, densified; prints each stage's latency."""
+    from cdmodels.completion import complete_scan, report
+
+    result = complete_scan(ckpt, scan_path, out, scaffold, target, frame, steps, points, device, png)
+    click.echo(report(result, out, scan_path, png))
+
+
+@main.command("eval-teacher")
+@click.option("--ckpt", required=True, type=click.Path(dir_okay=False), help="Checkpoint of train-teacher.")
+@click.option("--data", required=True, type=click.Path(file_okay=False), help="gtrefine output folder holding <variant>/<seq>/.")
+@click.option("--root", required=True, type=click.Path(file_okay=False), help="SemanticKITTI root (the partial scans).")
+@click.option("--gt", required=True, help="Reference ground truth: v1, v2 or v3 (a folder of --data).")
+@click.option("--seq", "sequence", default="08", show_default=True)
+@click.option("--scaffold", type=click.Choice(["target", "scan"]), required=True,
+              help="target: the paper's protocol (needs the answer); scan: from the partial scan alone.")
+@click.option("--frames", default=50, show_default=True, help="Frames spread evenly over the sequence.")
+@click.option("--steps", type=int, help="x0 in K DDIM steps from t = 200 [default: the checkpoint's, 1].")
+@click.option("--device", type=DEVICES, default="auto", show_default=True)
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the result as JSON here.")
+@click.option("--out", "parquet_path", type=click.Path(dir_okay=False), help="Write the per-frame metrics to this .parquet file.")
+@user_errors
+def eval_teacher(ckpt: str, data: str, root: str, gt: str, sequence: str, scaffold: str, frames: int,
+                 steps: int | None, device: str, json_path: str | None, parquet_path: str | None) -> None:
+    """Every metric per frame and mean ± std of a teacher checkpoint, naming its scaffold."""
+    from cdmodels.teacher_eval import evaluate_teacher, table_markdown, write_frames, write_json
+
+    if parquet_path is not None and not parquet_path.endswith(".parquet"):
+        raise click.BadParameter(f"{parquet_path}: the per-frame table is written as Parquet; name it *.parquet",
+                                 param_hint="--out")
+    result, table = evaluate_teacher(ckpt, data, root, gt, sequence, scaffold, frames, device, steps)
+    click.echo(table_markdown(result))
+    if json_path:
+        write_json(json_path, result)
+        click.echo(f"wrote {json_path}")
+    if parquet_path:
+        write_frames(parquet_path, table)
+        click.echo(f"wrote {parquet_path}")
+
+
+@main.command("table2")
+@click.option("--ckpt", "checkpoints", required=True, multiple=True, type=click.Path(dir_okay=False),
+              help="A train-teacher checkpoint; once for each ground truth trained on (v1 and v2 for the paper's table).")
+@click.option("--gt", "references", multiple=True, default=("v1", "v2"), show_default=True,
+              help="A reference ground truth to score against; repeat for each.")
+@click.option("--scaffold", "scaffolds", multiple=True, type=click.Choice(["target", "scan"]),
+              default=("target", "scan"), show_default=True, help="One table for each scaffold.")
+@click.option("--data", required=True, type=click.Path(file_okay=False), help="gtrefine output folder holding <variant>/<seq>/.")
+@click.option("--root", required=True, type=click.Path(file_okay=False), help="SemanticKITTI root (the partial scans).")
+@click.option("--seq", "sequence", default="08", show_default=True)
+@click.option("--frames", default=50, show_default=True, help="Frames spread evenly over the sequence.")
+@click.option("--steps", type=int, help="x0 in K DDIM steps from t = 200 [default: the checkpoints', 1].")
+@click.option("--device", type=DEVICES, default="auto", show_default=True)
+@click.option("--out", required=True, type=click.Path(file_okay=False),
+              help="Folder for table2.md, table2.json and each evaluation's JSON.")
+@user_errors
+def table2(checkpoints: tuple[str, ...], references: tuple[str, ...], scaffolds: tuple[str, ...], data: str, root: str,
+           sequence: str, frames: int, steps: int | None, device: str, out: str) -> None:
+    """The paper's Table 2: each checkpoint scored against each reference, a table for each scaffold."""
+    from cdmodels.table2 import run_table2
+
+    _, text = run_table2(list(checkpoints), list(references), list(scaffolds), data, root, sequence, frames, device,
+                         out, steps)
+    click.echo(text)
+    click.echo(f"wrote {Path(out) / 'table2.md'} and {Path(out) / 'table2.json'}")
+
+
 @main.command("info")
 @click.option("--model", "model", type=click.Choice(["vae", "teacher"]), required=True, help="Which model to describe.")
 @click.option("--config", "config", default="paper", show_default=True, help="A preset (paper, demo, small) or a TOML file.")

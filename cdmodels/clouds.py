@@ -1,4 +1,4 @@
-"""Clouds to evaluate: single files (.npz, .ply, .bin) or folders of frames, matched frame by frame.
+"""Cloud files: single files (.npz, .ply, .bin) or folders of frames, matched frame by frame; PLY out.
 
 A folder is either a gtrefine output folder ``OUT/<variant>/<seq>`` (Parquet shards or NNNNNN.npz,
 read through ``gtrefine.shards.FrameStore``) or a folder of numbered ``.ply`` or ``.bin`` files
@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from gtrefine.kitti import read_scan
-from gtrefine.shards import FrameStore
+from gtrefine.shards import FrameStore, atomic_write_bytes
 
 CLOUD_SUFFIXES = (".npz", ".ply", ".bin")
 NUMBERED_FILE = re.compile(r"^(\d+)\.(ply|bin)$")
@@ -57,6 +57,20 @@ def read_cloud(path: str | os.PathLike) -> np.ndarray:
     if suffix == ".bin":
         return np.ascontiguousarray(read_scan(path)[:, :3])
     raise ValueError(f"{path}: unknown cloud format {suffix!r}; expected one of {', '.join(CLOUD_SUFFIXES)} or a folder")
+
+
+def ply_bytes(points: np.ndarray, comments: tuple[str, ...] = ()) -> bytes:
+    """A binary little-endian PLY of (N, 3) points (float32 x, y, z vertices), as Open3D and CloudCompare read it."""
+    points = np.ascontiguousarray(np.asarray(points)[:, :3], dtype="<f4")
+    lines = ["ply", "format binary_little_endian 1.0"]
+    lines += [f"comment {' '.join(comment.split())}" for comment in comments]  # one line each
+    lines += [f"element vertex {len(points)}", "property float x", "property float y", "property float z", "end_header"]
+    return ("\n".join(lines) + "\n").encode("ascii", errors="replace") + points.tobytes()
+
+
+def write_ply(path: str | os.PathLike, points: np.ndarray, comments: tuple[str, ...] = ()) -> None:
+    """Writes the PLY atomically (a temporary file renamed): a reader never sees half a cloud."""
+    atomic_write_bytes(path, ply_bytes(points, comments))
 
 
 @dataclass(frozen=True)

@@ -65,7 +65,9 @@ def from_table(cls: type, table: dict[str, Any], source: str, name: str) -> Any:
     try:
         return cls(**values)
     except ConfigError as error:
-        raise ConfigError(f"{source}: {error}") from None
+        message = str(error)
+        where = "" if message.startswith(f"{name}.") else f"[{name}] "  # a dataclass that names its own table
+        raise ConfigError(f"{source}: {where}{message}") from None
 
 
 def tables_from_dict(schema: Schema, values: dict[str, Any], source: str) -> dict[str, Any]:

@@ -82,9 +82,19 @@ class FrameIndex:
         return f"{self.root / self.variant / sequence} frame {frame}"
 
 
-def frame_rng(seed: int, epoch: int, sequence: str, frame: int) -> np.random.Generator:
-    """The generator of one frame in one epoch: independent of order, worker and rank."""
-    return np.random.default_rng([seed, epoch, zlib.crc32(sequence.encode()), frame])
+def frame_rng(seed: int, epoch: int, sequence: str, frame: int, *streams: int) -> np.random.Generator:
+    """The generator of one frame in one epoch: independent of order, worker and rank.
+
+    ``streams`` name independent draws of the same frame (one for each thing drawn), so that one
+    draw does not shift when another is added or left out."""
+    return np.random.default_rng([seed, epoch, zlib.crc32(sequence.encode()), frame, *streams])
+
+
+def spread_frames(count: int, available: int) -> np.ndarray:
+    """``count`` item indices spread evenly over ``available`` items (all of them when there are fewer)."""
+    if count >= available:
+        return np.arange(available)
+    return np.unique(np.linspace(0, available - 1, count).round().astype(int))
 
 
 def sample_points(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:

@@ -14,6 +14,7 @@ from typing import Any
 
 from cdmodels import teacher, vae
 from cdmodels.config import load_tables
+from cdmodels.teacher_train import load_teacher_config
 from cdmodels.vae_train import SCHEMA as VAE_SCHEMA
 
 
@@ -44,7 +45,7 @@ def vae_text(report: dict[str, Any]) -> str:
 
 
 def teacher_report(config: str) -> dict[str, Any]:
-    return teacher.parameter_report(teacher.load_teacher_config(config), config)
+    return teacher.parameter_report(load_teacher_config(config), config)
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,12 @@ Two scaffolds, and every completion result must say which one it used:
   needs the answer at inference time, so it measures denoising, not completion.
 - ``scan``: built from the partial scan alone: the voxel-deduplicated scan repeated
   ``scan_repeats`` times with N(0, scan_jitter^2) jitter, cropped to the evaluated volume, cut to
-  ``max_points``. The only protocol a real user can run.
+  ``max_points``. The only protocol a real user can run. The evaluated volume is the sphere of
+  ``crop_radius`` about the sensor (3D, gtrefine's ``range_mask``: the crop of every target) and,
+  where a reference is at hand (evaluation, training), its axis-aligned extent (``extent_box``).
+
+Training with scan scaffolds needs, for each scaffold point, the clean point it should come back
+to: ``scaffold_targets`` gives each its nearest target point (the mixed-scaffold fine-tune).
 
 Everything is in metres in the anchor's LiDAR frame and seeded: the same input gives the same
 scaffold, whatever the order of its points (up to the last bits of the voxel centroids).
@@ -23,6 +28,7 @@ import torch
 from cdmodels.knn import knn
 from cdmodels.subsample import seeded_cut, voxel_subsample
 from gtrefine.config import ConfigError
+from gtrefine.filters import range_mask
 
 SCAFFOLDS = ("target", "scan")
 
@@ -37,7 +43,7 @@ class ScaffoldConfig:
     max_points: int = 20000
     scan_repeats: int = 10
     scan_jitter: float = 0.05  # metres, std of the jitter of each copy
-    crop_radius: float = 20.0  # metres, horizontal distance from the sensor (gtrefine's anchor crop)
+    crop_radius: float = 20.0  # metres, 3D distance from the sensor (gtrefine's anchor crop)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -61,14 +67,14 @@ def scan_scaffold(
 ) -> np.ndarray:
     """(<= max_points, 3) float32 from the partial scan alone.
 
-    Cropped to ``crop_radius`` (horizontal) and, where the evaluation gives one, to the
-    axis-aligned ``box`` = (low, high) corners of the evaluated volume.
+    Cropped to the sphere of ``crop_radius`` about the sensor and, where given, to the axis-aligned
+    ``box`` = (low, high) corners of the evaluated volume (``extent_box`` of the reference).
     """
     base = voxel_subsample(scan, config.voxel_size).astype(np.float64)
     rng = np.random.default_rng(config.seed)
     copies = np.repeat(base, config.scan_repeats, axis=0)
     copies += rng.normal(0.0, config.scan_jitter, size=copies.shape)
-    inside = np.hypot(copies[:, 0], copies[:, 1]) <= config.crop_radius
+    inside = range_mask(copies, 0.0, config.crop_radius)
     if box is not None:
         low, high = (np.asarray(corner, dtype=np.float64) for corner in box)
         inside &= np.all((copies >= low) & (copies <= high), axis=1)
@@ -79,6 +85,25 @@ def scan_scaffold(
             f"(radius {config.crop_radius} m{', box ' + str(box) if box is not None else ''})"
         )
     return seeded_cut(kept, config.max_points, config.seed).astype(np.float32)
+
+
+def extent_box(reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) corners of the axis-aligned box of a reference cloud (N, 3): its evaluated volume.
+
+    Six numbers of the answer and nothing inside it: the scan scaffold is cut to where the
+    reference lies (a ground truth made of camera-frustum crops covers only part of the sphere)."""
+    if len(reference) == 0:
+        raise ScaffoldError("the evaluated volume of an empty reference is undefined")
+    points = np.asarray(reference, dtype=np.float64)[:, :3]
+    return points.min(axis=0), points.max(axis=0)
+
+
+def scaffold_targets(scaffold: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(N, 3) float32: for each scaffold point, its nearest target point (the clean point it should
+    come back to). A target scaffold (a subset of the target) gets itself back."""
+    nearest = knn(torch.from_numpy(np.ascontiguousarray(scaffold, dtype=np.float32)),
+                  torch.from_numpy(np.ascontiguousarray(target, dtype=np.float32)), 1)[:, 0].numpy()
+    return np.ascontiguousarray(target[nearest], dtype=np.float32)
 
 
 def build_scaffold(

@@ -2,26 +2,24 @@
 
 Interfaces take and give coordinates in metres in the anchor's LiDAR frame. Inside, the
 diffusion runs on ``metres / diffusion.data_scale`` (1.0 by default: on metres) and the result is
-multiplied back. Training: eps-prediction with MSE, t uniform over 0 .. T-1. Inference: the
-scaffold noised to t = 200, x0 from one prediction (or K DDIM steps), then kNN densification.
+multiplied back. Training (``forward``): eps-prediction with MSE on a batch of frames, each noised
+from its scaffold. Inference: the scaffold noised to t = 200, x0 from one prediction (or K DDIM
+steps), then kNN densification.
 
-The configuration is one TOML file of tables ``[model]``, ``[encoder]``, ``[denoiser]``,
-``[diffusion]`` and ``[scaffold]``; presets ``paper``, ``demo`` and ``small`` (for tests).
+``TeacherConfig`` holds the model's tables ``[model]``, ``[scan]``, ``[encoder]``, ``[denoiser]``,
+``[diffusion]`` and ``[scaffold]``; presets ``paper``, ``demo`` and ``small`` (for tests). A run's
+TOML adds ``[data]``, ``[train]`` and ``[init]`` (``cdmodels/teacher_train.py``); every file is
+read by ``cdmodels/config.py``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import difflib
-import os
 import time
-import tomllib
-import typing
 from collections import defaultdict
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, fields
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -31,6 +29,7 @@ from torch import nn
 from cdmodels.denoiser import DenoiserConfig, PointUNet
 from cdmodels.diffusion import CosineSchedule, DiffusionConfig
 from cdmodels.encoders import BuiltinEncoder, EncoderConfig, build_encoder, prepare_scan
+from cdmodels.partial_scan import ScanConfig
 from cdmodels.scaffolds import ScaffoldConfig, densify
 from gtrefine.config import ConfigError
 
@@ -49,6 +48,7 @@ class ModelConfig:
 @dataclass(frozen=True)
 class TeacherConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
+    scan: ScanConfig = field(default_factory=ScanConfig)
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     denoiser: DenoiserConfig = field(default_factory=DenoiserConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
@@ -60,8 +60,20 @@ class TeacherConfig:
             raise ConfigError(f"teacher preset {name!r}: choose one of {', '.join(PRESETS)} or give a TOML file")
         return PRESETS[name]
 
-    def to_dict(self) -> dict[str, dict[str, Any]]:
-        return {f.name: dataclasses.asdict(getattr(self, f.name)) for f in fields(self)}
+    @staticmethod
+    def from_tables(tables: dict[str, Any]) -> TeacherConfig:
+        """The model part of a run's tables (the others, [data], [train], ..., are ignored)."""
+        return TeacherConfig(**{f.name: tables[f.name] for f in fields(TeacherConfig)})
+
+    def tables(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+# The model's TOML tables and their dataclasses, for cdmodels.config.
+MODEL_SCHEMA: dict[str, type] = {
+    "model": ModelConfig, "scan": ScanConfig, "encoder": EncoderConfig, "denoiser": DenoiserConfig,
+    "diffusion": DiffusionConfig, "scaffold": ScaffoldConfig,
+}
 
 
 PRESETS: dict[str, TeacherConfig] = {
@@ -94,83 +106,6 @@ PRESETS: dict[str, TeacherConfig] = {
         scaffold=ScaffoldConfig(max_points=1000),
     ),
 }
-
-
-# ----------------------------------------------------------------------------- TOML in and out
-
-
-def _value(kind: Any, value: Any, where: str) -> Any:
-    if typing.get_origin(kind) is tuple:
-        (item,) = {arg for arg in typing.get_args(kind) if arg is not Ellipsis}
-        if not isinstance(value, list):
-            raise ConfigError(f"{where} = {value!r} must be a list of {item.__name__}")
-        return tuple(_value(item, entry, where) for entry in value)
-    if kind is float and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
-    if not isinstance(value, kind) or (kind is not bool and isinstance(value, bool)):
-        raise ConfigError(f"{where} = {value!r} must be a {kind.__name__}")
-    return value
-
-
-def _section(cls: type, values: dict[str, Any], source: str, table: str) -> Any:
-    hints = typing.get_type_hints(cls)
-    known = [f.name for f in fields(cls)]
-    clean = {}
-    for key, value in values.items():
-        if key not in known:
-            close = difflib.get_close_matches(key, known, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise ConfigError(f"{source}: unknown key {key!r} in [{table}]{hint}")
-        clean[key] = _value(hints[key], value, f"{source}: [{table}] {key}")
-    try:
-        return cls(**clean)
-    except ConfigError as error:
-        raise ConfigError(f"{source}: [{table}] {error}") from None
-
-
-def config_from_dict(values: dict[str, Any], source: str = "config") -> TeacherConfig:
-    tables = {f.name: typing.get_type_hints(TeacherConfig)[f.name] for f in fields(TeacherConfig)}
-    sections = {}
-    for table, content in values.items():
-        if table not in tables:
-            close = difflib.get_close_matches(table, tables, n=1)
-            hint = f" (did you mean [{close[0]}]?)" if close else ""
-            raise ConfigError(f"{source}: unknown table [{table}]{hint}; tables: {', '.join(tables)}")
-        if not isinstance(content, dict):
-            raise ConfigError(f"{source}: {table} must be a table ([{table}] followed by key = value lines)")
-        sections[table] = _section(tables[table], content, source, table)
-    return TeacherConfig(**sections)
-
-
-def load_teacher_config(name_or_path: str | os.PathLike) -> TeacherConfig:
-    """A preset by name (``paper``, ``demo``, ``small``) or a TOML file; missing keys keep the defaults."""
-    if str(name_or_path) in PRESETS:
-        return PRESETS[str(name_or_path)]
-    path = Path(name_or_path)
-    try:
-        values = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such config file, and not a preset ({', '.join(PRESETS)})") from None
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"{path}: not valid TOML: {error}") from None
-    return config_from_dict(values, source=str(path))
-
-
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(value, (tuple, list)):
-        return "[" + ", ".join(_toml_value(item) for item in value) + "]"
-    return repr(value)
-
-
-def to_toml(config: TeacherConfig) -> str:
-    lines = ["# cdmodels teacher configuration (load with --config FILE)"]
-    for table, values in config.to_dict().items():
-        lines += ["", f"[{table}]"] + [f"{key} = {_toml_value(value)}" for key, value in values.items()]
-    return "\n".join(lines) + "\n"
 
 
 # ----------------------------------------------------------------------------- timing
@@ -210,10 +145,10 @@ def _maybe(timer: StageTimer | None, name: str) -> Iterator[None]:
 
 @dataclass
 class TrainingStep:
-    loss: torch.Tensor  # () MSE between eps_hat and eps
+    loss: torch.Tensor  # () float32 MSE between eps_hat and the eps it should be
     eps_hat: torch.Tensor  # (N, 3) the denoiser's output
-    noise: torch.Tensor  # (N, 3) the eps that made x_t
-    x_t: torch.Tensor  # (N, 3) diffusion coordinates
+    eps: torch.Tensor  # (N, 3) the eps that maps x_t to x0: the drawn noise for a target scaffold
+    x_t: torch.Tensor  # (N, 3) diffusion coordinates, the denoiser's only view of the frame
     t: int
 
 
@@ -244,26 +179,37 @@ class Teacher(nn.Module):
         """eps_hat of x_t. Its inputs are all the denoiser ever sees: no target can be passed."""
         return self.denoiser(x_t, t, scan, scan_features)
 
-    def training_loss(
-        self,
-        scan: torch.Tensor,
-        target: torch.Tensor,
-        generator: torch.Generator | None = None,
-        t: int | None = None,
-        noise: torch.Tensor | None = None,
-    ) -> TrainingStep:
-        """One frame: x_t from the target with t ~ U{0..T-1} and eps ~ N(0, I), then MSE(eps_hat, eps).
+    def frame_loss(self, scan: torch.Tensor, scaffold: torch.Tensor, x0: torch.Tensor, noise: torch.Tensor,
+                   t: int) -> TrainingStep:
+        """One frame: x_t = sqrt(ab) scaffold + sqrt(1 - ab) noise, then MSE(eps_hat, eps*).
 
-        ``t`` and ``noise`` are drawn from ``generator`` (on the CPU, so that a seed gives the same
-        draw on every device) unless given.
+        ``scaffold`` (N, 3) is what the noise is added to, ``x0`` (N, 3) the clean point each
+        scaffold point should come back to, both in metres. eps* = (x_t - sqrt(ab) x0) / sqrt(1 - ab)
+        is the noise that x0_from_eps needs to return ``x0``: for a target scaffold (scaffold = x0)
+        it is ``noise`` itself, the usual objective; for a scan scaffold it adds the way from each
+        scaffold point to its target point (docs/teacher.md, "Mixed-scaffold fine-tune").
         """
-        if t is None:
-            t = int(torch.randint(self.schedule.timesteps, (), generator=generator))
-        if noise is None:
-            noise = torch.randn(target.shape, generator=generator, dtype=target.dtype).to(target.device)
-        x_t = self.schedule.q_sample(target / self.config.diffusion.data_scale, t, noise)
+        scale = self.config.diffusion.data_scale
+        x_t = self.schedule.q_sample(scaffold / scale, t, noise)
+        signal, sigma = self.schedule.signal_noise(t, x_t)
+        eps = noise + (signal / sigma) * (scaffold - x0) / scale  # exactly noise when scaffold is x0
         eps_hat = self.denoise(x_t, t, scan, self.encode(scan))
-        return TrainingStep(torch.mean((eps_hat - noise) ** 2), eps_hat, noise, x_t, t)
+        loss = torch.mean((eps_hat.float() - eps.float()) ** 2)
+        return TrainingStep(loss, eps_hat, eps, x_t, t)
+
+    def forward(self, scans: list[torch.Tensor], scaffolds: list[torch.Tensor], x0: list[torch.Tensor],
+                noise: list[torch.Tensor], t: list[int]) -> dict[str, Any]:
+        """The training loss of a batch of frames, given as lists (frames differ in size).
+
+        Each frame's loss is the mean over its points (``frame_loss``); the batch loss is the mean
+        of the frames' losses, so every frame weighs the same whatever its size. The training
+        loop calls this through the (DDP-wrapped) module. Returns ``loss`` (), ``frame_loss``
+        (B,), and per frame ``eps_hat`` and ``x_t``.
+        """
+        steps = [self.frame_loss(*frame) for frame in zip(scans, scaffolds, x0, noise, (int(v) for v in t))]
+        frame_loss = torch.stack([step.loss for step in steps])
+        return {"loss": frame_loss.mean(), "frame_loss": frame_loss,
+                "eps_hat": [step.eps_hat for step in steps], "x_t": [step.x_t for step in steps]}
 
     def predict(
         self,
@@ -271,22 +217,29 @@ class Teacher(nn.Module):
         scaffold: torch.Tensor,
         t: int | None = None,
         steps: int | None = None,
-        generator: torch.Generator | None = None,
+        noise: torch.Tensor | None = None,
         timer: StageTimer | None = None,
     ) -> torch.Tensor:
-        """(N, 3) x0_hat in metres from the scaffold noised to t (default 200): one step or K DDIM steps."""
+        """(N, 3) x0_hat in metres from the scaffold noised to t (default 200): one step or K DDIM steps.
+
+        ``noise`` (N, 3) is the eps of the noising; by default drawn with ``inference_noise``.
+        """
         diffusion = self.config.diffusion
         t = diffusion.inference_t if t is None else t
         steps = diffusion.inference_steps if steps is None else steps
-        if generator is None:
-            generator = torch.Generator().manual_seed(self.config.model.seed)
-        noise = torch.randn(scaffold.shape, generator=generator, dtype=scaffold.dtype).to(scaffold.device)
+        if noise is None:
+            noise = self.inference_noise(scaffold)
         with _maybe(timer, "encoder"):
             features = self.encode(scan)
         with _maybe(timer, "denoiser"):
             x_t = self.schedule.q_sample(scaffold / diffusion.data_scale, t, noise)
             x0 = self.schedule.ddim_sample(lambda x, step: self.denoise(x, step, scan, features), x_t, t, steps)
         return x0 * diffusion.data_scale
+
+    def inference_noise(self, scaffold: torch.Tensor) -> torch.Tensor:
+        """The default eps of an inference: seeded by ``[model] seed``, drawn on the CPU (the same on every device)."""
+        generator = torch.Generator().manual_seed(self.config.model.seed)
+        return torch.randn(scaffold.shape, generator=generator, dtype=scaffold.dtype).to(scaffold.device)
 
     @torch.no_grad()
     def complete(
@@ -296,9 +249,10 @@ class Teacher(nn.Module):
         points: int | None = None,
         t: int | None = None,
         steps: int | None = None,
+        noise: torch.Tensor | None = None,
         timer: StageTimer | None = None,
     ) -> np.ndarray:
-        """(points, 3) float32 completion of a raw scan (N, >=3) from a scaffold built for it.
+        """(points, 3) float32 completion of a partial scan (N, >= 3; ``prepare_partial_scan``) from its scaffold.
 
         Stages: preparation (voxelizing the scan), transfers (host <-> device), encoder, denoiser,
         densification; ``timer`` receives the seconds of each.
@@ -309,7 +263,7 @@ class Teacher(nn.Module):
         with _maybe(timer, "transfers"):
             scan_points = torch.from_numpy(prepared).to(self.device)
             scaffold_points = torch.from_numpy(np.ascontiguousarray(scaffold[:, :3], dtype=np.float32)).to(self.device)
-        x0 = self.predict(scan_points, scaffold_points, t, steps, timer=timer)
+        x0 = self.predict(scan_points, scaffold_points, t, steps, None if noise is None else noise.to(self.device), timer)
         with _maybe(timer, "densification"):
             dense = densify(x0, points or model.output_points, model.densify_neighbours, model.seed)
         with _maybe(timer, "transfers"):

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from cdmodels.config import tables_from_dict
-from cdmodels.data import FrameIndex, frame_rng, sample_points
+from cdmodels.data import FrameIndex, frame_rng, sample_points, spread_frames
 from cdmodels.metrics import squared_chamfer
 from cdmodels.train import code_version, load_checkpoint, resolve_device
 from cdmodels.vae import VAE, denormalize, normalize
@@ -48,13 +48,6 @@ def device_name(device: torch.device) -> str:
         pass
     threads = torch.get_num_threads()
     return f"CPU {model}, {threads} thread{'' if threads == 1 else 's'}"
-
-
-def spread_frames(count: int, available: int) -> np.ndarray:
-    """``count`` item indices spread evenly over the sequence (all of them when it has fewer)."""
-    if count >= available:
-        return np.arange(available)
-    return np.unique(np.linspace(0, available - 1, count).round().astype(int))
 
 
 def _synchronize(device: torch.device) -> None:

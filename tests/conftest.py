@@ -106,3 +106,110 @@ def tiny_run(tmp_path_factory):
     torch.set_num_threads(threads)
     assert result.exit_code == 0, result.output
     return tmp_path
+
+
+# ----------------------------------------------------------------------------- the teacher's data
+
+CALIB = "".join(f"{name}: 700 0 600 0 0 700 180 0 0 0 1 0\n" for name in ("P0", "P1", "P2", "P3"))
+CALIB += "Tr: 0 -1 0 0 0 0 -1 0 1 0 0 0\n"  # velodyne -> camera: camera z forward = LiDAR x
+
+
+def street_frame(frame: int, rng: np.random.Generator, count: int) -> np.ndarray:
+    """Points of a small street in the sensor's frame: ground and two walls (each frame its own draw)."""
+    ground = np.c_[rng.uniform(-24, 24, (count, 2)) * [1, 0.35], np.full(count, -1.7)]
+    walls = np.c_[rng.uniform(-24, 24, count // 2), rng.choice([-8.0, 8.0], count // 2), rng.uniform(-1.7, 1.0, count // 2)]
+    return np.r_[ground, walls].astype(np.float32)
+
+
+def write_teacher_sequence(root: Path, gt: Path, seq: str, frames: int, variants=("v1", "v2"), labels: bool = True) -> None:
+    """A tiny SemanticKITTI sequence (scans with labels, calib) and its ground truth for each variant.
+
+    Each scan holds a street, returns of the ego car (< 3.5 m), a moving object (class 252) and
+    far points (beyond 20 m in 3D); each target is a denser street (different per variant) within 20 m."""
+    folder = root / "sequences" / seq
+    (folder / "velodyne").mkdir(parents=True, exist_ok=True)
+    (folder / "calib.txt").write_text(CALIB)
+    targets: dict[str, list] = {variant: [] for variant in variants}
+    for frame in range(frames):
+        rng = np.random.default_rng([int(seq), frame])
+        street = street_frame(frame, rng, 700)
+        ego = np.c_[rng.uniform(-1.5, 1.5, (30, 2)), rng.uniform(-1.5, 0.0, 30)]
+        moving = np.c_[rng.uniform(5, 7, (40, 1)), rng.uniform(-2, 2, (40, 1)), rng.uniform(-1.5, 0, (40, 1))]
+        far = np.c_[rng.uniform(15, 18, (20, 1)), rng.uniform(-2, 2, (20, 1)), np.full((20, 1), 14.0)]
+        points = np.r_[street, ego, moving, far].astype(np.float32)
+        semantic = np.r_[np.full(len(street) + len(ego), 40), np.full(len(moving), 252), np.full(len(far), 50)]
+        scan = np.c_[points, np.full(len(points), 0.5, np.float32)].astype(np.float32)
+        scan.tofile(folder / "velodyne" / f"{frame:06d}.bin")
+        if labels:
+            (folder / "labels").mkdir(exist_ok=True)
+            semantic.astype(np.uint32).tofile(folder / "labels" / f"{frame:06d}.label")
+        for k, variant in enumerate(variants):
+            target = street_frame(frame, np.random.default_rng([int(seq), frame, k + 1]), 1200)
+            target = target[np.linalg.norm(target, axis=1) <= 20.0]
+            targets[variant].append((frame, target + [0, 0, 0.02 * k]))
+    for variant, items in targets.items():
+        write_shard(gt / variant / seq / shard_name(0, frames), items)
+
+
+TEACHER_TINY = """
+[model]
+output_points = 600
+[encoder]
+feature_dim = 16
+max_points = 500
+channels = [8, 16]
+strides = [4]
+depths = [1, 1]
+heads = [2, 2]
+decoder_depths = [1]
+patch_size = 32
+neighbours = 8
+[denoiser]
+channels = [8, 16]
+bottleneck = 32
+depths = [1, 1]
+decoder_depths = [1, 1]
+heads = [2, 2]
+bottleneck_heads = 2
+neighbours = 8
+time_dim = 16
+mlp_ratio = 2
+[scaffold]
+max_points = 600
+[data]
+train_sequences = ["00"]
+val_sequences = ["08"]
+num_workers = 0
+[train]
+epochs = 2
+batch_size = 2
+lr = 1e-3
+warmup_epochs = 0
+min_lr = 1e-4
+precision = "fp16"
+"""
+
+
+@pytest.fixture(scope="session")
+def teacher_data(tmp_path_factory) -> Path:
+    """kitti/ (sequences 00: 4 scans, 08: 2 scans, with labels), gt/v1|v2/00|08 and tiny.toml."""
+    folder = tmp_path_factory.mktemp("teacher")
+    write_teacher_sequence(folder / "kitti", folder / "gt", "00", 4)
+    write_teacher_sequence(folder / "kitti", folder / "gt", "08", 2)
+    (folder / "tiny.toml").write_text(TEACHER_TINY)
+    return folder
+
+
+@pytest.fixture(scope="session")
+def teacher_runs(teacher_data) -> Path:
+    """teacher_data with runs/v1 and runs/v2: two tiny teachers trained 2 epochs through the CLI."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    for variant in ("v1", "v2"):
+        result = CliRunner().invoke(main, [
+            "train-teacher", "--config", str(teacher_data / "tiny.toml"), "--gt", variant,
+            "--data", str(teacher_data / "gt"), "--root", str(teacher_data / "kitti"), "--device", "cpu",
+            "--out", str(teacher_data / "runs" / variant)])
+        assert result.exit_code == 0, result.output
+    torch.set_num_threads(threads)
+    return teacher_data

@@ -21,4 +21,4 @@ def test_info_teacher_paper_reports_the_denoiser_and_encoder() -> None:
 def test_info_names_a_bad_config() -> None:
     result = CliRunner().invoke(main, ["info", "--model", "teacher", "--config", "no/such.toml"])
     assert result.exit_code != 0
-    assert "no/such.toml: no such config file" in result.output
+    assert "no/such.toml: no such config file, and not a preset" in result.output

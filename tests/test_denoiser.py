@@ -43,14 +43,18 @@ def test_no_leak_the_clean_target_changes_nothing_for_the_same_x_t() -> None:
     signal, sigma = teacher.schedule.signal_noise(t, target_a)
     x_t = signal * target_a + sigma * noise_a
     noise_b = (x_t - signal * target_b) / sigma  # the noise that makes target_b give the same x_t
-    step_a = teacher.training_loss(scan, target_a, t=t, noise=noise_a)
-    step_b = teacher.training_loss(scan, target_b, t=t, noise=noise_b)
-    torch.testing.assert_close(step_a.x_t, step_b.x_t, rtol=0, atol=1e-12)
-    torch.testing.assert_close(step_a.eps_hat, step_b.eps_hat, rtol=0, atol=1e-9)
-    assert abs(step_a.loss.item() - step_b.loss.item()) > 0.1  # the targets differ, and so do the losses
-    # control: the output does follow x_t, so the equality above is not a constant network's
-    step_c = teacher.training_loss(scan, target_b, t=t, noise=noise_a)
-    assert (step_c.eps_hat - step_a.eps_hat).abs().max().item() > 1e-3
+    # Through the training forward, the path the training loop takes: target scaffolds (scaffold = x0).
+    out = teacher([scan, scan], [target_a, target_b], [target_a, target_b], [noise_a, noise_b], [t, t])
+    torch.testing.assert_close(out["x_t"][0], out["x_t"][1], rtol=0, atol=1e-12)
+    torch.testing.assert_close(out["eps_hat"][0], out["eps_hat"][1], rtol=0, atol=1e-9)
+    assert abs(out["frame_loss"][0].item() - out["frame_loss"][1].item()) > 0.1  # the targets differ, so do the losses
+    # A scan scaffold: the same scaffold and noise with another clean x0 changes the loss, not the output.
+    scan_view = teacher([scan, scan], [target_a, target_a], [target_a, target_b], [noise_a, noise_a], [t, t])
+    torch.testing.assert_close(scan_view["eps_hat"][0], scan_view["eps_hat"][1], rtol=0, atol=1e-9)
+    assert abs(scan_view["frame_loss"][0].item() - scan_view["frame_loss"][1].item()) > 0.1
+    # control: the output does follow x_t, so the equalities above are not a constant network's
+    other = teacher([scan], [target_b], [target_b], [noise_a], [t])
+    assert (other["eps_hat"][0] - out["eps_hat"][0]).abs().max().item() > 1e-3
 
 
 def test_denoiser_output_shape_and_dependence_on_t_and_scan() -> None:

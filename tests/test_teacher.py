@@ -1,7 +1,6 @@
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -11,17 +10,10 @@ import torch
 from cdmodels.diffusion import DiffusionConfig
 from cdmodels.metrics import squared_chamfer
 from cdmodels.scaffolds import ScaffoldConfig, ScaffoldError, build_scaffold, densify, scan_scaffold, target_scaffold
-from cdmodels.teacher import (
-    PRESETS,
-    ConfigError,
-    StageTimer,
-    Teacher,
-    TeacherConfig,
-    config_from_dict,
-    load_teacher_config,
-    parameter_counts,
-    to_toml,
-)
+from cdmodels.config import ConfigError, load_tables, tables_from_dict, to_toml
+from cdmodels.encoders import EncoderConfig
+from cdmodels.teacher import PRESETS, StageTimer, Teacher, TeacherConfig, parameter_counts
+from cdmodels.teacher_train import SCHEMA, load_teacher_config
 
 PIPELINES = Path(__file__).resolve().parents[1] / "pipelines" / "teacher"
 
@@ -101,30 +93,39 @@ def test_densify_gives_the_requested_count_on_neighbour_edges(count: int) -> Non
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
-def test_pipeline_files_are_the_presets(name: str) -> None:
+def test_pipeline_files_are_the_presets(name: str, tmp_path: Path) -> None:
     assert load_teacher_config(PIPELINES / f"{name}.toml") == TeacherConfig.preset(name)
     assert load_teacher_config(name) == PRESETS[name]
-    assert config_from_dict(tomllib.loads(to_toml(PRESETS[name]))) == PRESETS[name]
+    tables = load_tables(SCHEMA, PIPELINES / f"{name}.toml")  # the run tables too, through cdmodels.config
+    (tmp_path / "again.toml").write_text(to_toml(tables))
+    assert load_tables(SCHEMA, tmp_path / "again.toml") == tables
 
 
 def test_config_errors_name_the_table_and_key(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match=r"unknown key 'chanels' in \[denoiser\] \(did you mean 'channels'\?\)"):
-        config_from_dict({"denoiser": {"chanels": [1]}})
-    with pytest.raises(ConfigError, match=r"unknown table \[diffuson\]"):
-        config_from_dict({"diffuson": {}})
-    with pytest.raises(ConfigError, match=r"\[diffusion\] inference_t = 'x' must be a int"):
-        config_from_dict({"diffusion": {"inference_t": "x"}})
-    with pytest.raises(ConfigError, match=r"\[encoder\] channels"):
-        config_from_dict({"encoder": {"channels": [16, 32]}})  # depths and heads still have 4 entries
+    def load(values):
+        return TeacherConfig.from_tables(tables_from_dict(SCHEMA, values, "run.toml"))
+
+    with pytest.raises(ConfigError, match=r"unknown key in \[denoiser\] 'chanels' \(did you mean 'channels'\?\)"):
+        load({"denoiser": {"chanels": [1]}})
+    with pytest.raises(ConfigError, match=r"unknown table '\[diffuson\]' \(did you mean '\[diffusion\]'\?\)"):
+        load({"diffuson": {}})
+    with pytest.raises(ConfigError, match=r"run\.toml: diffusion\.inference_t = 'x' must be an integer"):
+        load({"diffusion": {"inference_t": "x"}})
+    with pytest.raises(ConfigError, match=r"run\.toml: \[encoder\] channels"):
+        load({"encoder": {"channels": [16, 32]}})  # depths and heads still have 4 entries
+    with pytest.raises(ConfigError, match=r"data\.scaffold_mix = 1\.5"):
+        load({"data": {"scaffold_mix": 1.5}})
     bad = tmp_path / "bad.toml"
     bad.write_text("[model\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_teacher_config(bad)
-    assert config_from_dict({"diffusion": {"data_scale": 2}}).diffusion.data_scale == 2.0
+    with pytest.raises(ConfigError, match="nope.toml: no such config file, and not a preset"):
+        load_teacher_config(tmp_path / "nope.toml")
+    assert load({"diffusion": {"data_scale": 2}}).diffusion.data_scale == 2.0
 
 
 def test_sonata_parameter_count_needs_no_package() -> None:
-    config = config_from_dict({"encoder": {"name": "sonata", "sonata_checkpoint": "x.pth"}})
+    config = TeacherConfig(encoder=EncoderConfig(name="sonata", sonata_checkpoint="x.pth"))
     counts = parameter_counts(config)
     assert counts["encoder"] == 1088 * 256 + 256 == counts["encoder.sonata_map"]
 
@@ -148,17 +149,24 @@ def test_predict_with_the_true_noise_returns_the_scaffold_in_metres(data_scale: 
     torch.testing.assert_close(predicted, scaffold, rtol=0, atol=1e-9)
 
 
-def test_training_loss_draws_t_and_noise_from_the_generator() -> None:
+def test_forward_is_the_mean_of_per_frame_eps_losses() -> None:
     torch.manual_seed(0)
     teacher = Teacher(TeacherConfig.preset("small"))
-    scan, target = torch.from_numpy(_scene(200)), torch.from_numpy(_scene(400, seed=1))
-    first = teacher.training_loss(scan, target, torch.Generator().manual_seed(5))
-    again = teacher.training_loss(scan, target, torch.Generator().manual_seed(5))
-    assert first.t == again.t and 0 <= first.t < 1000
-    torch.testing.assert_close(first.loss, again.loss)
-    assert first.loss.ndim == 0 and first.loss.item() > 0
-    torch.testing.assert_close(first.loss, torch.mean((first.eps_hat - first.noise) ** 2))
-    first.loss.backward()
+    scans = [torch.from_numpy(_scene(200)), torch.from_numpy(_scene(120, seed=4))]
+    targets = [torch.from_numpy(_scene(400, seed=1)), torch.from_numpy(_scene(250, seed=2))]  # sizes differ
+    noise = [torch.randn(target.shape, generator=torch.Generator().manual_seed(k)) for k, target in enumerate(targets)]
+    out = teacher(scans, targets, targets, noise, [30, 700])
+    assert out["frame_loss"].shape == (2,)
+    for k in range(2):  # target scaffold: the eps to predict is the drawn noise itself
+        torch.testing.assert_close(out["frame_loss"][k], torch.mean((out["eps_hat"][k] - noise[k]) ** 2))
+    torch.testing.assert_close(out["loss"], out["frame_loss"].mean())
+    # a scan scaffold: the eps to predict adds the way from each scaffold point to its x0
+    shifted = targets[0] + torch.tensor([0.1, 0.0, 0.0])
+    step = teacher.frame_loss(scans[0], shifted, targets[0], noise[0], 200)
+    signal, sigma = teacher.schedule.signal_noise(200, shifted)
+    torch.testing.assert_close(step.eps, noise[0] + signal / sigma * (shifted - targets[0]))
+    torch.testing.assert_close(teacher.schedule.x0_from_eps(step.x_t, 200, step.eps), targets[0])
+    out["loss"].backward()
     assert all(p.grad is not None for p in teacher.encoder.parameters())  # trained with the denoiser
 
 
@@ -190,15 +198,17 @@ def test_overfit_one_frame_one_step_x0_is_3x_closer_than_its_scaffold() -> None:
     optimizer = torch.optim.AdamW(teacher.parameters(), lr=3e-3)
     generator = torch.Generator().manual_seed(0)
     for _ in range(500):
-        step = teacher.training_loss(scan, target, generator)
+        t = int(torch.randint(1000, (), generator=generator))
+        noise = torch.randn(target.shape, generator=generator)
+        loss = teacher([scan], [target], [target], [noise], [t])["loss"]
         optimizer.zero_grad()
-        step.loss.backward()
+        loss.backward()
         optimizer.step()
     teacher.eval()
     with torch.no_grad():
         noise = torch.randn(target.shape, generator=torch.Generator().manual_seed(1))
         x_t = teacher.schedule.q_sample(target, 200, noise)
-        x0 = teacher.predict(scan, target, t=200, steps=1, generator=torch.Generator().manual_seed(1))
+        x0 = teacher.predict(scan, target, t=200, steps=1, noise=noise)
     scaffold_cd = squared_chamfer(x_t.numpy(), target.numpy())
     prediction_cd = squared_chamfer(x0.numpy(), target.numpy())
     assert prediction_cd * 3 <= scaffold_cd, (scaffold_cd, prediction_cd)
