@@ -25,7 +25,9 @@ import torch
 
 from cdmodels.knn import knn_brute_force, knn_kdtree
 from cdmodels.scaffolds import scan_scaffold
-from cdmodels.teacher import StageTimer, Teacher, load_teacher_config, parameter_counts
+from cdmodels.partial_scan import prepare_partial_scan
+from cdmodels.teacher import StageTimer, Teacher, parameter_counts
+from cdmodels.teacher_train import load_teacher_config
 
 PAPER_MS = {"encoder": 129.0, "denoiser": 70.0, "densification": 10.0, "total": 209.0}
 STAGES = ("preparation", "transfers", "encoder", "denoiser", "densification")
@@ -33,6 +35,7 @@ SHARED_SCAN = Path("/work/shared/data/semantickitti-mini/sequences/00/velodyne/0
 
 
 def load_scan(path: str | None) -> tuple[np.ndarray, str]:
+    """A raw scan (N, 4) and where it came from."""
     from gtrefine.kitti import read_scan
 
     for candidate in [Path(path)] if path else [SHARED_SCAN]:
@@ -86,8 +89,13 @@ def main() -> None:
     config = load_teacher_config(args.config)
     torch.manual_seed(0)
     teacher = Teacher(config)
-    scan, scan_source = load_scan(args.scan)
+    raw, scan_source = load_scan(args.scan)
+    start = time.perf_counter()
+    scan = prepare_partial_scan(raw, None, config.scan)  # what `cdmodels complete` feeds the model
+    filter_ms = 1000 * (time.perf_counter() - start)
+    start = time.perf_counter()
     scaffold = scan_scaffold(scan, dataclasses.replace(config.scaffold, max_points=args.points))
+    scaffold_ms = 1000 * (time.perf_counter() - start)
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     counts = parameter_counts(config)
 
@@ -95,8 +103,10 @@ def main() -> None:
     knn_ms = time_knn(torch.from_numpy(scaffold), config.denoiser.neighbours, max(1, args.repeats // 2))
 
     print(f"teacher latency, config {args.config}: denoiser {counts['denoiser']:,} / encoder {counts['encoder']:,} parameters")
-    print(f"scan {scan_source} ({len(scan):,} points), scaffold 'scan' of {len(scaffold):,} points, {args.points:,} out, "
-          f"t = {config.diffusion.inference_t}, {config.diffusion.inference_steps} step(s), median of {args.repeats}")
+    print(f"scan {scan_source} ({len(raw):,} points, {len(scan):,} within {config.scan.min_range:g} .. "
+          f"{config.scan.max_range:g} m: {filter_ms:.1f} ms), scaffold 'scan' of {len(scaffold):,} points "
+          f"({scaffold_ms:.1f} ms, CPU), {args.points:,} out, t = {config.diffusion.inference_t}, "
+          f"{config.diffusion.inference_steps} step(s), median of {args.repeats}")
     print(f"CPU: {platform.processor() or platform.machine()}, torch {torch.__version__}, {torch.get_num_threads()} threads; "
           f"CUDA: {torch.cuda.get_device_name(0) if torch.cuda.is_available() else 'none on this machine'}")
     header = f"{'stage':<15}" + "".join(f"{device + ' ms':>12}" for device in devices) + f"{'paper 4090 ms':>15}" + "".join(f"{device + '/paper':>12}" for device in devices)
@@ -112,7 +122,8 @@ def main() -> None:
           f"chunked brute force {knn_ms['brute_force']:.1f} ms (brute / KD-tree = {knn_ms['brute_force'] / knn_ms['kdtree']:.1f})")
     print(json.dumps({
         "benchmark": "teacher_latency", "config": args.config, "scaffold": "scan", "points_in": len(scaffold),
-        "points_out": args.points, "scan": scan_source, "threads": torch.get_num_threads(),
+        "points_out": args.points, "scan": scan_source, "scan_points": len(raw), "partial_scan_points": len(scan),
+        "scan_filter_ms": filter_ms, "scaffold_ms": scaffold_ms, "threads": torch.get_num_threads(),
         "parameters": {"denoiser": counts["denoiser"], "encoder": counts["encoder"]},
         "ms": results, "paper_ms_rtx4090": PAPER_MS, "knn_ms": knn_ms,
     }))

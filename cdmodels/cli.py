@@ -16,15 +16,16 @@ DEVICES = click.Choice(["auto", "cuda", "cpu"])
 
 
 def user_errors(command: Callable) -> Callable:
-    """Wrong files, configs and diverged runs end with their message, not a traceback."""
+    """Wrong files, configs, missing encoder packages and diverged runs end with their message, not a traceback."""
 
     @functools.wraps(command)
     def wrapper(*args, **kwargs):
+        from cdmodels.encoders import EncoderError
         from cdmodels.train import TrainingDiverged
 
         try:
             return command(*args, **kwargs)
-        except (OSError, ValueError, TrainingDiverged) as error:
+        except (OSError, ValueError, TrainingDiverged, EncoderError) as error:
             raise click.ClickException(str(error)) from error
 
     return wrapper

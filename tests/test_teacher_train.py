@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 import pytest
 import torch
@@ -95,3 +96,14 @@ def test_a_missing_root_leaves_no_run_folder(teacher_data, tmp_path):
                                        "--data", str(teacher_data / "gt"), "--device", "cpu", "--out", str(out)])
     assert result.exit_code != 0 and "no SemanticKITTI root: pass --root" in result.output
     assert not out.exists()
+
+
+def test_a_sonata_run_without_the_package_says_what_to_install(teacher_data, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "sonata", None)  # import sonata now raises ImportError
+    config = tmp_path / "sonata.toml"
+    config.write_text((teacher_data / "tiny.toml").read_text().replace(
+        "[encoder]\n", f'[encoder]\nname = "sonata"\nsonata_checkpoint = "{tmp_path / "sonata.pth"}"\n'))
+    result = CliRunner().invoke(main, ["train-teacher", "--config", str(config), "--gt", "v2", "--data", str(teacher_data / "gt"),
+                                       "--root", str(teacher_data / "kitti"), "--device", "cpu", "--out", str(tmp_path / "run")])
+    assert result.exit_code != 0 and "needs your own install of Sonata" in result.output
+    assert "Traceback" not in result.output and not (tmp_path / "run").exists()
