@@ -101,6 +101,12 @@ def test_pipeline_files_are_the_presets(name: str, tmp_path: Path) -> None:
     assert load_tables(SCHEMA, tmp_path / "again.toml") == tables
 
 
+@pytest.mark.parametrize("name, model", [("mixed", "paper"), ("demo-mixed", "demo")])
+def test_fine_tune_files_mix_scaffolds_on_their_presets_model(name: str, model: str) -> None:
+    tables = load_tables(SCHEMA, PIPELINES / f"{name}.toml")
+    assert TeacherConfig.from_tables(tables) == PRESETS[model] and tables["data"].scaffold_mix == 0.5
+
+
 def test_config_errors_name_the_table_and_key(tmp_path: Path) -> None:
     def load(values):
         return TeacherConfig.from_tables(tables_from_dict(SCHEMA, values, "run.toml"))
