@@ -14,7 +14,6 @@ read by ``cdmodels/config.py``.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections import defaultdict
 from collections.abc import Iterator

@@ -1,6 +1,5 @@
 from __future__ import annotations
 
-import dataclasses
 import json
 import shutil
 
@@ -110,4 +109,4 @@ def test_pairing_errors_say_what_is_wrong(teacher_data, config, tmp_path):
     with pytest.raises(DatasetError, match=r"was built from 40 scans \(manifest.json\), but .* holds 4"):
         ScanTargetPairs(FrameIndex(gt, "v2", ("00",)), teacher_data / "kitti", config, seed=0)
     with pytest.raises(ValueError, match="choose one of target, scan"):
-        pairs(teacher_data, dataclasses.replace(config), kinds=("mixed",))
+        pairs(teacher_data, config, kinds=("mixed",))
