@@ -107,15 +107,15 @@ def sample_points(points: np.ndarray, count: int, rng: np.random.Generator) -> n
     return points[chosen]
 
 
-class PointCloudDataset(Dataset):
-    """Item i: ``{"points": (num_points, 3) float32 tensor in metres, "sequence": str, "frame": int}``.
+class EpochSeededFrames(Dataset):
+    """Frames of a ``FrameIndex`` whose random draws follow (seed, epoch, sequence, frame).
 
-    ``fixed_epoch`` pins the sampling (validation sees the same points every epoch).
+    The training loop calls ``set_epoch`` before each epoch; ``fixed_epoch`` pins the draws
+    (validation sees the same points every epoch).
     """
 
-    def __init__(self, index: FrameIndex, num_points: int, seed: int, fixed_epoch: int | None = None):
+    def __init__(self, index: FrameIndex, seed: int, fixed_epoch: int | None = None):
         self.index = index
-        self.num_points = num_points
         self.seed = seed
         self.fixed_epoch = fixed_epoch
         self.epoch = 0 if fixed_epoch is None else fixed_epoch
@@ -126,6 +126,14 @@ class PointCloudDataset(Dataset):
 
     def __len__(self) -> int:
         return len(self.index)
+
+
+class PointCloudDataset(EpochSeededFrames):
+    """Item i: ``{"points": (num_points, 3) float32 tensor in metres, "sequence": str, "frame": int}``."""
+
+    def __init__(self, index: FrameIndex, num_points: int, seed: int, fixed_epoch: int | None = None):
+        super().__init__(index, seed, fixed_epoch)
+        self.num_points = num_points
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         sequence, frame = self.index.items[i]

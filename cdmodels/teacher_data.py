@@ -33,7 +33,7 @@ import torch
 from torch.utils.data import Dataset, Subset
 
 from cdmodels.config import ConfigError
-from cdmodels.data import TRAIN_SEQUENCES, VAL_SEQUENCES, FrameIndex, frame_rng, spread_frames
+from cdmodels.data import TRAIN_SEQUENCES, VAL_SEQUENCES, EpochSeededFrames, FrameIndex, frame_rng, spread_frames
 from cdmodels.encoders import prepare_scan
 from cdmodels.partial_scan import sequence_partial_scan
 from cdmodels.scaffolds import SCAFFOLDS, ScaffoldError, extent_box, scaffold_targets, scan_scaffold, target_scaffold
@@ -136,7 +136,7 @@ def open_sequences(index: FrameIndex, kitti_root: str | Path) -> dict[str, Seque
     return sequences
 
 
-class ScanTargetPairs(Dataset):
+class ScanTargetPairs(EpochSeededFrames):
     """Item i: ``{"sequence", "frame", "scan": (M, 3), "target": (N, 3), "views": {kind: view}}``,
     tensors in metres; a view is ``{"scaffold": (S, 3), "x0": (S, 3), "noise": (S, 3), "t": int}``.
 
@@ -150,21 +150,11 @@ class ScanTargetPairs(Dataset):
         for kind in kinds or ():
             if kind not in SCAFFOLDS:
                 raise ScaffoldError(f"scaffold {kind!r}: choose one of {', '.join(SCAFFOLDS)}")
-        self.index = index
+        super().__init__(index, seed, fixed_epoch)
         self.sequences = open_sequences(index, kitti_root)
         self.config = config
-        self.seed = seed
         self.scaffold_mix = scaffold_mix
         self.kinds = kinds
-        self.fixed_epoch = fixed_epoch
-        self.epoch = 0 if fixed_epoch is None else fixed_epoch
-
-    def set_epoch(self, epoch: int) -> None:
-        if self.fixed_epoch is None:
-            self.epoch = epoch
-
-    def __len__(self) -> int:
-        return len(self.index)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         sequence, frame = self.index.items[i]

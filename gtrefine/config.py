@@ -11,6 +11,7 @@ import dataclasses
 import difflib
 import os
 import tomllib
+import typing
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -140,25 +141,55 @@ POSE_KEYS = frozenset(
 )
 
 
-def config_from_dict(cls: type, values: dict[str, Any], source: str = "config") -> Any:
-    """Builds the config dataclass ``cls`` from plain values: unknown keys and wrong types are errors."""
-    known = {f.name: type(f.default) for f in fields(cls)}
+SCALARS = (bool, int, float, str)
+TYPE_NAMES = {bool: "a boolean (true or false)", int: "an integer", float: "a number", str: "a string"}
+
+
+def unknown_key(kind: str, key: str, known: list[str], source: str) -> ConfigError:
+    close = difflib.get_close_matches(key, known, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else f" (known: {', '.join(known)})"
+    return ConfigError(f"{source}: unknown {kind} {key!r}{hint}")
+
+
+def _check_scalar(value: Any, expected: type, where: str) -> Any:
+    if expected is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if not isinstance(value, expected) or (expected is not bool and isinstance(value, bool)):
+        raise ConfigError(f"{where} = {value!r} must be {TYPE_NAMES[expected]}")
+    return value
+
+
+def _check(value: Any, annotation: Any, where: str) -> Any:
+    if annotation in SCALARS:
+        return _check_scalar(value, annotation, where)
+    if typing.get_origin(annotation) is tuple:
+        item_type = typing.get_args(annotation)[0]
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where} = {value!r} must be an array (each item {TYPE_NAMES[item_type]})")
+        return tuple(_check_scalar(v, item_type, f"{where}[{i}]") for i, v in enumerate(value))
+    raise TypeError(f"{where}: config fields must be bool, int, float, str or tuple[...]; got {annotation}")
+
+
+def config_from_dict(cls: type, values: dict[str, Any], source: str = "config", table: str | None = None) -> Any:
+    """The config dataclass ``cls`` from plain values (a flat file, or one ``[table]`` of a file).
+
+    Unknown keys and wrong types are errors naming ``source`` (the file) and the key; ints are
+    accepted for floats, TOML arrays for tuple fields. The dataclass validates itself.
+    """
+    hints = typing.get_type_hints(cls)
+    known = [f.name for f in fields(cls)]
+    prefix = f"{table}." if table else ""
     clean: dict[str, Any] = {}
     for key, value in values.items():
         if key not in known:
-            close = difflib.get_close_matches(key, known, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise ConfigError(f"{source}: unknown key {key!r}{hint}")
-        expected = known[key]
-        if expected is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        if not isinstance(value, expected) or (expected is not bool and isinstance(value, bool)):
-            raise ConfigError(f"{source}: {key} = {value!r} must be a {expected.__name__}")
-        clean[key] = value
+            raise unknown_key(f"key in [{table}]" if table else "key", key, known, source)
+        clean[key] = _check(value, hints[key], f"{source}: {prefix}{key}")
     try:
         return cls(**clean)
     except ConfigError as error:
-        raise ConfigError(f"{source}: {error}") from None
+        message = str(error)
+        where = f"[{table}] " if table and not message.startswith(prefix) else ""  # a class that names its own table
+        raise ConfigError(f"{source}: {where}{message}") from None
 
 
 def read_toml(path: str | os.PathLike) -> dict[str, Any]:

@@ -33,8 +33,8 @@ def test_overrides_win_over_the_file(tmp_path):
     "text, message",
     [
         ("icp_max_iteration = 4\n", "unknown key 'icp_max_iteration' .*did you mean 'icp_max_iterations'"),
-        ('voxel_size = "fine"\n', "voxel_size = 'fine' must be a float"),
-        ("half_window = true\n", "half_window = True must be a int"),
+        ('voxel_size = "fine"\n', "voxel_size = 'fine' must be a number"),
+        ("half_window = true\n", "half_window = True must be an integer"),
         ('variant = "v9"\n', "variant = 'v9': choose one of"),
         ("voxel_size = -0.1\n", "voxel_size = -0.1: must be > 0"),
         ("image_width = 1226\n", "set both"),
