@@ -166,7 +166,7 @@ def main() -> None:
         ("inference, batch 1, fp32 (ms/frame)", "inference_ms_fp32", "{:.1f}"),
         ("inference, batch 1, bf16 autocast (ms/frame)", "inference_ms_bf16", "{:.1f}"),
         (f"training step, batch {batch} (s)", "train_step_s", "{:.3f}"),
-        (f"  of which Chamfer loss fwd+bwd (s)", "chamfer_fwd_bwd_s", "{:.3f}"),
+        ("  of which Chamfer loss fwd+bwd (s)", "chamfer_fwd_bwd_s", "{:.3f}"),
         ("  Chamfer share of the step", "chamfer_share", "{:.0%}"),
         ("reference: 2048^3 fp32 matmul (GFLOP/s)", "matmul_gflops", "{:.0f}"),
     ]

@@ -25,8 +25,22 @@ class ConfigError(ValueError):
     """A configuration value or file is wrong; the message names the key and the file."""
 
 
+class FlatConfig:
+    """What every flat config dataclass shares: copies with changes, plain dicts both ways."""
+
+    def replace(self, **changes: Any) -> Any:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], source: str = "config") -> Any:
+        return config_from_dict(cls, values, source)
+
+
 @dataclass(frozen=True)
-class GtConfig:
+class GtConfig(FlatConfig):
     # Variant: v1 places every scan by its dataset pose; v2 refines them by window ICP (the paper);
     # v3 places them pose-only by the poses refined once per sequence (gtrefine poses, the pose_* keys).
     variant: str = "v2"
@@ -123,15 +137,6 @@ class GtConfig:
     def image_size(self, default: tuple[int, int]) -> tuple[int, int]:
         return (self.image_width, self.image_height) if self.image_width else default
 
-    def replace(self, **changes: Any) -> GtConfig:
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any], source: str = "config") -> GtConfig:
-        return config_from_dict(cls, values, source)
 
 
 POSE_KEYS = frozenset(

@@ -4,7 +4,6 @@ import inspect
 import math
 
 import numpy as np
-import pytest
 import torch
 
 from cdmodels.denoiser import DenoiserConfig, LocalAttention, PointUNet

@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from dataclasses import dataclass
 from typing import Any
 
-from gtrefine.config import ConfigError, config_from_dict, read_toml
+from gtrefine.config import ConfigError, FlatConfig, read_toml
 
 
 @dataclass(frozen=True)
-class SynthConfig:
+class SynthConfig(FlatConfig):
     # Sensor: a spinning 64-beam LiDAR like KITTI's Velodyne HDL-64E, rays in a beams x azimuth grid.
     beams: int = 64
     upper_beams: int = 32  # the upper block, from fov_up_deg down to upper_block_bottom_deg (denser)
@@ -146,16 +145,6 @@ class SynthConfig:
     @property
     def rays_per_scan(self) -> int:
         return self.beams * self.azimuth_steps
-
-    def replace(self, **changes: Any) -> SynthConfig:
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any], source: str = "synth config") -> SynthConfig:
-        return config_from_dict(cls, values, source)
 
 
 def load_synth_config(path: str | os.PathLike | None = None, **overrides: Any) -> SynthConfig:
