@@ -123,6 +123,16 @@ def test_reconstruct_works_in_metres_through_the_posterior_mean():
     assert not torch.equal(model.reconstruct(points, sample=True), first)
 
 
+def _optimize(model: VAE, config: VAEConfig, optimizer: torch.optim.Optimizer, normalized: torch.Tensor, steps: int) -> None:
+    """Plain full-batch steps on normalised clouds (the real loop is tested in test_train.py)."""
+    for _ in range(steps):
+        pred, mu, logvar = model(normalized)
+        loss, _ = vae_loss(config, pred, normalized, mu, logvar)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+
+
 @pytest.mark.slow
 def test_a_small_vae_overfits_one_street_frame():
     torch.manual_seed(5)
@@ -139,12 +149,7 @@ def test_a_small_vae_overfits_one_street_frame():
     normalized, _ = normalize(frame)
     start, after, step = time.perf_counter(), before, 0
     while after >= before / 10 and time.perf_counter() - start < 60:
-        for _ in range(20):
-            pred, mu, logvar = model(normalized)
-            loss, _ = vae_loss(config, pred, normalized, mu, logvar)
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
+        _optimize(model, config, optimizer, normalized, 20)
         step += 20
         after = score()
     assert after < before / 10, f"squared CD {before:.3f} -> {after:.3f} m^2 in {step} steps"
@@ -172,12 +177,7 @@ def test_each_frame_decodes_from_its_own_posterior_mean():
     model = VAE(SMALL)
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
     normalized, _ = normalize(shapes)
-    for _ in range(250):
-        pred, mu, logvar = model(normalized)
-        loss, _ = vae_loss(SMALL, pred, normalized, mu, logvar)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
+    _optimize(model, SMALL, optimizer, normalized, 250)
     decoded = model.reconstruct(shapes)
     distances = np.array([[squared_chamfer(decoded[i].numpy(), shapes[j].numpy()) for j in range(4)] for i in range(4)])
     assert (distances.argmin(axis=1) == np.arange(4)).all(), distances
