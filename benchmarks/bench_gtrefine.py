@@ -1,6 +1,6 @@
 """Speed of ``gtrefine build`` against a plain reference of the same algorithm, on the same anchors.
 
-- product: ``gtrefine.build.build_sequence`` with one worker (each scan prepared once and reused
+- product: ``gtrefine.pipeline.build.build_sequence`` with one worker (each scan prepared once and reused
   by every window that contains it);
 - reference: the same algorithm written here without any sharing of work: each anchor loads and
   prepares its 35 scans itself, Open3D for ICP, SOR and ROR, numpy for the rest.
@@ -108,7 +108,7 @@ def reference_anchor(path: Path, anchor: int, poses: np.ndarray, projection: np.
 
 
 def run_reference(root: Path, anchors: range, result_file: Path) -> dict:
-    from gtrefine.kitti import Sequence  # only to read poses and calibration the same way
+    from gtrefine.datasets.semantickitti import Sequence  # only to read poses and calibration the same way
 
     sequence = Sequence(root, "00")
     seconds, clouds = {}, {}
@@ -126,7 +126,7 @@ def run_reference(root: Path, anchors: range, result_file: Path) -> dict:
 
 
 def run_product(root: Path, anchors: range, out: Path, workers: int) -> dict:
-    from gtrefine.build import build_sequence
+    from gtrefine.pipeline.build import build_sequence
     from gtrefine.config import GtConfig
 
     summary = build_sequence(root, "00", out, GtConfig(), workers=workers, frames=f"{anchors.start}:{anchors.stop}",
@@ -138,11 +138,11 @@ def run_product(root: Path, anchors: range, out: Path, workers: int) -> dict:
 def stage_breakdown(root: Path, anchor: int) -> dict[str, float]:
     """Seconds of each stage of one anchor in the product (scans already prepared)."""
     from gtrefine.config import GtConfig
-    from gtrefine.filters import range_mask, remove_outliers, voxel_downsample
-    from gtrefine.geometry import transform_points
-    from gtrefine.kitti import Sequence
-    from gtrefine.preprocess import ScanCache
-    from gtrefine.window import place_window, window_indices
+    from gtrefine.core.filters import range_mask, remove_outliers, voxel_downsample
+    from gtrefine.core.geometry import transform_points
+    from gtrefine.datasets.semantickitti import Sequence
+    from gtrefine.pipeline.preprocess import ScanCache
+    from gtrefine.pipeline.window import place_window, window_indices
 
     config, sequence = GtConfig(), Sequence(root, "00")
     cache = ScanCache(sequence, config)
@@ -185,7 +185,7 @@ def subprocess_json(arguments: list[str]) -> dict:
 
 
 def compare(product_folder: Path, reference_file: Path, anchors: range) -> dict:
-    from gtrefine.shards import FrameStore
+    from gtrefine.io.shards import FrameStore
 
     store = FrameStore(product_folder)
     worst, same_counts = 0.0, True
@@ -218,7 +218,7 @@ def main() -> None:
         print(json.dumps(run_reference(args.root, anchors, args.scratch)))
         return
 
-    from gtrefine.kitti import Sequence
+    from gtrefine.datasets.semantickitti import Sequence
     from gtrefine.synth import synthesize
 
     sequence_path = args.root / "sequences" / "00"

@@ -28,8 +28,8 @@ import time
 import numpy as np
 import torch
 
-from cdmodels.chamfer import chamfer_loss
-from cdmodels.metrics import squared_chamfer
+from cdmodels.nn.chamfer import chamfer_loss
+from cdmodels.evaluation.metrics import squared_chamfer
 
 SEED = 0
 

@@ -22,9 +22,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from gtrefine.build import build_sequence
+from gtrefine.pipeline.build import build_sequence
 from gtrefine.config import GtConfig
-from gtrefine.poses import refine_poses
+from gtrefine.pipeline.poses import refine_poses
 from gtrefine.synth import SynthConfig, synthesize
 
 

@@ -23,11 +23,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cdmodels.knn import knn_brute_force, knn_kdtree
-from cdmodels.scaffolds import scan_scaffold
-from cdmodels.partial_scan import prepare_partial_scan
-from cdmodels.teacher import StageTimer, Teacher, parameter_counts
-from cdmodels.teacher_train import load_teacher_config
+from cdmodels.nn.knn import knn_brute_force, knn_kdtree
+from cdmodels.teacher.scaffolds import scan_scaffold
+from cdmodels.teacher.partial_scan import prepare_partial_scan
+from cdmodels.teacher.model import StageTimer, Teacher, parameter_counts
+from cdmodels.teacher.train import load_teacher_config
 
 PAPER_MS = {"encoder": 129.0, "denoiser": 70.0, "densification": 10.0, "total": 209.0}
 STAGES = ("preparation", "transfers", "encoder", "denoiser", "densification")
@@ -36,7 +36,7 @@ SHARED_SCAN = Path("/work/shared/data/semantickitti-mini/sequences/00/velodyne/0
 
 def load_scan(path: str | None) -> tuple[np.ndarray, str]:
     """A raw scan (N, 4) and where it came from."""
-    from gtrefine.kitti import read_scan
+    from gtrefine.datasets.semantickitti import read_scan
 
     for candidate in [Path(path)] if path else [SHARED_SCAN]:
         if candidate.is_file():

@@ -28,11 +28,11 @@ from contextlib import nullcontext
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from cdmodels.chamfer import chamfer_loss
+from cdmodels.nn.chamfer import chamfer_loss
 from cdmodels.config import load_tables
-from cdmodels.vae import VAE, normalize, vae_loss
-from cdmodels.vae_eval import device_name
-from cdmodels.vae_train import SCHEMA
+from cdmodels.vae.model import VAE, normalize, vae_loss
+from cdmodels.vae.eval import device_name
+from cdmodels.vae.train import SCHEMA
 
 SEED = 0
 

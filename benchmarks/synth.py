@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from gtrefine.geometry import mean_displacement, rotation_angle_deg
-from gtrefine.kitti import Sequence, moving_mask
+from gtrefine.core.geometry import mean_displacement, rotation_angle_deg
+from gtrefine.datasets.semantickitti import Sequence, moving_mask
 from gtrefine.synth import SynthConfig, format_summary, sequence_drift, synthesize
 from gtrefine.synth.drift import drift_summary
 from gtrefine.synth.lidar import ray_directions, raycasting_scene

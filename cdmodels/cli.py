@@ -10,7 +10,7 @@ from pathlib import Path
 import click
 
 from cdmodels import __version__
-from cdmodels import evaluate as evaluation
+from cdmodels.evaluation import evaluate as evaluation
 
 DEVICES = click.Choice(["auto", "cuda", "cpu"])
 
@@ -20,7 +20,7 @@ def user_errors(command: Callable) -> Callable:
 
     @functools.wraps(command)
     def wrapper(*args, **kwargs):
-        from cdmodels.encoders import EncoderError
+        from cdmodels.teacher.encoders import EncoderError
         from cdmodels.train import TrainingDiverged
 
         try:
@@ -47,7 +47,7 @@ def main() -> None:
 @user_errors
 def train_vae(config_path: str | None, data: str | None, device: str, out: str | None, resume: bool) -> None:
     """Train the multi-token Gaussian VAE (torchrun --nproc-per-node N ... for several GPUs)."""
-    from cdmodels.vae_train import train_vae as run
+    from cdmodels.vae.train import train_vae as run
 
     run(config_path, data=data, device=device, out=out, resume=resume)
 
@@ -66,7 +66,7 @@ def train_vae(config_path: str | None, data: str | None, device: str, out: str |
 def eval_vae(ckpt: str, data: str, sequence: str, frames: int, variant: str | None, reference: str, device: str,
              json_path: str | None) -> None:
     """Table 1 of the paper for a VAE checkpoint: squared CD (m²), parameters, ms/frame, shapes."""
-    from cdmodels.vae_eval import evaluate_vae, table_markdown, write_json
+    from cdmodels.vae.eval import evaluate_vae, table_markdown, write_json
 
     result = evaluate_vae(ckpt, data, sequence, frames, device=device, reference=reference, variant=variant)
     click.echo(table_markdown(result))
@@ -91,7 +91,7 @@ def eval_vae(ckpt: str, data: str, sequence: str, frames: int, variant: str | No
 def train_teacher(config_path: str | None, gt: str | None, data: str | None, root: str | None, device: str,
                   out: str | None, resume: bool, init: str | None) -> None:
     """Train the diffusion teacher (torchrun --nproc-per-node N ... for several GPUs)."""
-    from cdmodels.teacher_train import train_teacher as run
+    from cdmodels.teacher.train import train_teacher as run
 
     run(config_path, gt=gt, data=data, root=root, device=device, out=out, resume=resume, init=init)
 
@@ -114,7 +114,7 @@ def train_teacher(config_path: str | None, gt: str | None, data: str | None, roo
 def complete(ckpt: str, scan_path: str, out: str, scaffold: str, target: str | None, frame: int | None,
              steps: int | None, points: int | None, device: str, png: str | None) -> None:
     """Complete one scan: scaffold, noised to t = 200, one x0 step, densified; prints each stage's latency."""
-    from cdmodels.completion import complete_scan, report
+    from cdmodels.teacher.complete import complete_scan, report
 
     result = complete_scan(ckpt, scan_path, out, scaffold, target, frame, steps, points, device, png)
     click.echo(report(result, out, scan_path, png))
@@ -137,7 +137,7 @@ def complete(ckpt: str, scan_path: str, out: str, scaffold: str, target: str | N
 def eval_teacher(ckpt: str, data: str, root: str, gt: str, sequence: str, scaffold: str, frames: int,
                  steps: int | None, device: str, json_path: str | None, parquet_path: str | None) -> None:
     """Every metric per frame and mean ± std of a teacher checkpoint, naming its scaffold."""
-    from cdmodels.teacher_eval import evaluate_teacher, table_markdown, write_frames, write_json
+    from cdmodels.teacher.eval import evaluate_teacher, table_markdown, write_frames, write_json
 
     if parquet_path is not None and not parquet_path.endswith(".parquet"):
         raise click.BadParameter(f"{parquet_path}: the per-frame table is written as Parquet; name it *.parquet",
@@ -171,7 +171,7 @@ def eval_teacher(ckpt: str, data: str, root: str, gt: str, sequence: str, scaffo
 def table2(checkpoints: tuple[str, ...], references: tuple[str, ...], scaffolds: tuple[str, ...], data: str, root: str,
            sequence: str, frames: int, steps: int | None, device: str, out: str) -> None:
     """The paper's Table 2: each checkpoint scored against each reference, a table for each scaffold."""
-    from cdmodels.table2 import run_table2
+    from cdmodels.teacher.table2 import run_table2
 
     _, text = run_table2(list(checkpoints), list(references), list(scaffolds), data, root, sequence, frames, device,
                          out, steps)
@@ -186,7 +186,7 @@ def table2(checkpoints: tuple[str, ...], references: tuple[str, ...], scaffolds:
 @user_errors
 def info(model: str, config: str, as_json: bool) -> None:
     """Parameters of a model's parts for a configuration (built on the meta device: no memory, no weights)."""
-    from cdmodels.info import MODELS
+    from cdmodels.registry import MODELS
 
     described = MODELS[model]
     report = described.report(config)

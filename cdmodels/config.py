@@ -14,7 +14,7 @@ import os
 from typing import Any
 
 from gtrefine.config import ConfigError, config_from_dict, read_toml, unknown_key
-from gtrefine.shards import atomic_write_text
+from gtrefine.io.shards import atomic_write_text
 
 __all__ = ["ConfigError", "from_table", "load_tables", "tables_from_dict", "tables_to_dict", "to_toml", "save_toml"]
 

@@ -19,7 +19,7 @@ import torch
 from torch.utils.data import Dataset
 
 from cdmodels.config import ConfigError
-from gtrefine.shards import FrameStore
+from gtrefine.io.shards import FrameStore
 
 TRAIN_SEQUENCES = ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10")
 VAL_SEQUENCES = ("08",)

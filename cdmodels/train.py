@@ -47,7 +47,7 @@ from tqdm import tqdm
 
 import cdmodels
 from cdmodels.config import ConfigError, load_tables, save_toml, tables_from_dict, tables_to_dict
-from gtrefine.shards import atomic_write_text
+from gtrefine.io.shards import atomic_write_text
 
 PRECISIONS = ("bf16", "fp16", "fp32")
 CHECKPOINT_FORMAT = 1

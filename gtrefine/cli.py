@@ -10,7 +10,7 @@ import click
 
 from gtrefine import __version__
 from gtrefine.config import ConfigError, load_config
-from gtrefine.kitti import DatasetError, normalize_sequence
+from gtrefine.datasets.semantickitti import DatasetError, normalize_sequence
 
 DEFAULT_OUT = "out/gtrefine"
 
@@ -50,8 +50,8 @@ def main() -> None:
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def build(root, seqs, out, workers, variant, fmt, frames, config_file, poses_file, name, backend, scheduler, quiet) -> None:
     """Build ground truth for the anchors of one or more sequences (resumes an interrupted build)."""
-    from gtrefine.build import BuildError, build_sequence
-    from gtrefine.poses import PoseError
+    from gtrefine.pipeline.build import BuildError, build_sequence
+    from gtrefine.pipeline.poses import PoseError
 
     if root is None:
         _fail("no dataset root: pass --root ROOT or set $SEMANTICKITTI_ROOT")
@@ -97,8 +97,8 @@ def build(root, seqs, out, workers, variant, fmt, frames, config_file, poses_fil
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def poses(root, seq, out, method, workers, config_file, poses_file, quiet) -> None:
     """Refine the poses of a sequence once, by GICP: OUT/poses/<seq>/poses_refined.txt and its registration log."""
-    from gtrefine.poses import PoseError, refine_poses
-    from gtrefine.report import format_refinement
+    from gtrefine.pipeline.poses import PoseError, refine_poses
+    from gtrefine.report.tables import format_refinement
 
     if root is None:
         _fail("no dataset root: pass --root ROOT or set $SEMANTICKITTI_ROOT")
@@ -120,9 +120,9 @@ def poses(root, seq, out, method, workers, config_file, poses_file, quiet) -> No
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def inspect_command(out, seq, name, frame, as_json) -> None:
     """Which scans ICP corrected, which it rejected and why (v3: the registrations of its pose refinement)."""
-    from gtrefine.icplog import frame_rows, read_log, summarize
-    from gtrefine.registrationlog import pointer_of_build
-    from gtrefine.report import format_frame_rows, format_summary
+    from gtrefine.io.icp_log import frame_rows, read_log, summarize
+    from gtrefine.io.registration_log import pointer_of_build
+    from gtrefine.report.tables import format_frame_rows, format_summary
 
     folder = Path(out) / name / normalize_sequence(seq)
     registration_log = pointer_of_build(folder)
@@ -144,8 +144,8 @@ def inspect_command(out, seq, name, frame, as_json) -> None:
 
 
 def _inspect_registrations(folder: Path, log_path: Path, scan: int | None, as_json: bool) -> None:
-    from gtrefine.registrationlog import read_registration_log, scan_rows, summarize_registrations
-    from gtrefine.report import format_registration_rows, format_registration_summary
+    from gtrefine.io.registration_log import read_registration_log, scan_rows, summarize_registrations
+    from gtrefine.report.tables import format_registration_rows, format_registration_summary
 
     try:
         log = read_registration_log(log_path)
@@ -174,8 +174,8 @@ def _inspect_registrations(folder: Path, log_path: Path, scan: int | None, as_js
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def score(out, root, seq, ghost_distance, as_json) -> None:
     """Score every build of a sequence against the true poses and surfaces."""
-    from gtrefine.report import format_scores
-    from gtrefine.score import score_builds
+    from gtrefine.report.tables import format_scores
+    from gtrefine.report.score import score_builds
 
     try:
         rows = score_builds(out, root, normalize_sequence(seq), ghost_distance)
@@ -193,8 +193,8 @@ def score(out, root, seq, ghost_distance, as_json) -> None:
               help="Picture to write (default: OUT/bev_<seq>_<frame>.png).")
 def render(out, seq, frame, names, png) -> None:
     """Bird's-eye picture of one frame of several builds, side by side."""
-    from gtrefine.render import render_bev
-    from gtrefine.shards import FrameStore
+    from gtrefine.report.render import render_bev
+    from gtrefine.io.shards import FrameStore
 
     seq = normalize_sequence(seq)
     clouds = []

@@ -13,7 +13,7 @@ import torch
 from click.testing import CliRunner
 
 from cdmodels.cli import main
-from gtrefine.shards import shard_name, write_shard
+from gtrefine.io.shards import shard_name, write_shard
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -8,10 +8,10 @@ import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
 
-from gtrefine.build import BuildError, build_sequence, chunk_anchors, frame_ranges, parse_frames
+from gtrefine.pipeline.build import BuildError, build_sequence, chunk_anchors, frame_ranges, parse_frames
 from gtrefine.cli import main
 from gtrefine.config import GtConfig
-from gtrefine.shards import FrameStore
+from gtrefine.io.shards import FrameStore
 
 SMALL = GtConfig(half_window=1)  # windows of 3 scans: enough to exercise everything, fast
 

@@ -5,7 +5,7 @@ import pytest
 from cdmodels.config import ConfigError, load_tables, to_toml
 from cdmodels.data import DataConfig
 from cdmodels.train import TrainConfig
-from cdmodels.vae import VAEConfig
+from cdmodels.vae.model import VAEConfig
 
 SCHEMA = {"model": VAEConfig, "data": DataConfig, "train": TrainConfig}
 

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from cdmodels.chamfer import chamfer_loss
-from cdmodels.metrics import squared_chamfer
+from cdmodels.nn.chamfer import chamfer_loss
+from cdmodels.evaluation.metrics import squared_chamfer
 
 
 def dense_chamfer(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -4,9 +4,9 @@ import numpy as np
 import open3d
 import pytest
 
-from cdmodels.clouds import CloudFile, CloudFolder, match_frames, open_clouds, read_cloud
-from gtrefine.kitti import DatasetError
-from gtrefine.shards import shard_name, write_npz_frame, write_shard
+from cdmodels.evaluation.clouds import CloudFile, CloudFolder, match_frames, open_clouds, read_cloud
+from gtrefine.datasets.semantickitti import DatasetError
+from gtrefine.io.shards import shard_name, write_npz_frame, write_shard
 
 
 def cloud(seed: int, count: int = 50) -> np.ndarray:

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from cdmodels.data import DataConfig, FrameIndex, PointCloudDataset, collate_frames, sample_points, split_datasets
-from gtrefine.shards import shard_name, write_npz_frame, write_shard
+from gtrefine.io.shards import shard_name, write_npz_frame, write_shard
 
 
 def frame_points(seq: str, frame: int, n: int = 300) -> np.ndarray:

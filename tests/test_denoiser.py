@@ -6,10 +6,10 @@ import math
 import numpy as np
 import torch
 
-from cdmodels.denoiser import DenoiserConfig, LocalAttention, PointUNet
-from cdmodels.diffusion import CosineSchedule
-from cdmodels.knn import knn
-from cdmodels.teacher import Teacher, TeacherConfig, parameter_counts
+from cdmodels.teacher.denoiser import DenoiserConfig, LocalAttention, PointUNet
+from cdmodels.teacher.diffusion import CosineSchedule
+from cdmodels.nn.knn import knn
+from cdmodels.teacher.model import Teacher, TeacherConfig, parameter_counts
 
 
 def test_paper_denoiser_has_8_9_million_parameters() -> None:

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from cdmodels.diffusion import CosineSchedule, DiffusionConfig, cosine_betas
+from cdmodels.teacher.diffusion import CosineSchedule, DiffusionConfig, cosine_betas
 
 
 @pytest.fixture(scope="module")

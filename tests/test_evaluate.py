@@ -8,8 +8,8 @@ import pytest
 from click.testing import CliRunner
 
 from cdmodels.cli import main
-from cdmodels.metrics import METRIC_KEYS, frame_metrics
-from gtrefine.shards import shard_name, write_npz_frame, write_shard
+from cdmodels.evaluation.metrics import METRIC_KEYS, frame_metrics
+from gtrefine.io.shards import shard_name, write_npz_frame, write_shard
 
 REQUIRED_KEYS = ("squared_cd", "linear_cd", "fscore", "jsd_3d", "jsd_bev", "iou")
 
@@ -59,7 +59,7 @@ def test_json_summary_and_per_frame_table(folders, tmp_path):
     assert table.column("frame").to_pylist() == [0, 1, 2]
     assert table.column("ref_points").to_pylist() == [300, 300, 300]
     np.testing.assert_allclose(table.column("linear_cd").to_numpy(), [scores["linear_cd"] for scores in expected], rtol=1e-12)
-    provenance = json.loads(table.schema.metadata[b"cdmodels.evaluate"])
+    provenance = json.loads(table.schema.metadata[b"cdmodels.evaluation.evaluate"])
     assert provenance["ref"] == str(ref.resolve())
     assert provenance["protocol"]["iou_voxel_sizes_m"] == [0.5, 0.2, 0.1]
 

@@ -4,7 +4,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from gtrefine.filters import (
+from gtrefine.core.filters import (
     frustum_mask,
     radius_outlier_mask,
     range_mask,
@@ -98,7 +98,7 @@ def test_combined_outlier_removal_equals_sor_then_ror(seed):
     sor = statistical_outlier_mask(points, 10, 2.0)
     expected = np.zeros(len(points), dtype=bool)
     expected[np.flatnonzero(sor)[radius_outlier_mask(points[sor], 5, 0.5)]] = True
-    from gtrefine.filters import remove_outliers
+    from gtrefine.core.filters import remove_outliers
 
     np.testing.assert_array_equal(remove_outliers(points, 10, 2.0, 5, 0.5, workers=2), expected)
     np.testing.assert_array_equal(remove_outliers(points, 10, 2.0, 5, 0.15), _separately(points, 5, 0.15))

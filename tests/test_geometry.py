@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gtrefine.geometry import (
+from gtrefine.core.geometry import (
     make_transform,
     mean_displacement,
     rotation_about_z,

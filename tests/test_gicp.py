@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 
 from gtrefine.config import GtConfig
-from gtrefine.filters import voxel_downsample
-from gtrefine.geometry import make_transform, rotation_angle_deg, rotation_from_rotvec, transform_points, translation_norm
-from gtrefine.gicp import align, information_matrix, registration_cloud
-from gtrefine.kitti import Sequence
-from gtrefine.preprocess import full_scan_points
+from gtrefine.core.filters import voxel_downsample
+from gtrefine.core.geometry import make_transform, rotation_angle_deg, rotation_from_rotvec, transform_points, translation_norm
+from gtrefine.core.gicp import align, information_matrix, registration_cloud
+from gtrefine.datasets.semantickitti import Sequence
+from gtrefine.pipeline.preprocess import full_scan_points
 
 
 def test_information_matrix_is_open3ds():

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from cdmodels.knn import knn, knn_brute_force, knn_kdtree
+from cdmodels.nn.knn import knn, knn_brute_force, knn_kdtree
 
 
 def _reference_distances(query: np.ndarray, reference: np.ndarray, k: int) -> np.ndarray:

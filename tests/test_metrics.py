@@ -7,7 +7,7 @@ import pytest
 from scipy.integrate import simpson
 from scipy.spatial.distance import jensenshannon
 
-from cdmodels.metrics import (
+from cdmodels.evaluation.metrics import (
     HISTOGRAM_BOX,
     LIDIFF_THRESHOLDS,
     METRIC_KEYS,

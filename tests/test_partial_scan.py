@@ -2,8 +2,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from cdmodels.partial_scan import ScanConfig, prepare_partial_scan, sequence_partial_scan
-from gtrefine.kitti import Sequence
+from cdmodels.teacher.partial_scan import ScanConfig, prepare_partial_scan, sequence_partial_scan
+from gtrefine.datasets.semantickitti import Sequence
 
 
 def _brute_force(raw: np.ndarray, labels: np.ndarray | None, low: float, high: float) -> np.ndarray:

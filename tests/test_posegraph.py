@@ -2,8 +2,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from gtrefine.geometry import make_transform, rotation_from_rotvec
-from gtrefine.posegraph import Edge, optimize, uncovered_gaps
+from gtrefine.core.geometry import make_transform, rotation_from_rotvec
+from gtrefine.core.posegraph import Edge, optimize, uncovered_gaps
 
 
 def test_gaps_are_where_no_edge_spans_two_neighbours():

@@ -8,14 +8,14 @@ import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
 
-from gtrefine.build import build_sequence
+from gtrefine.pipeline.build import build_sequence
 from gtrefine.cli import main
 from gtrefine.config import GtConfig
-from gtrefine.geometry import make_transform, rotation_angle_deg, rotation_from_rotvec, translation_norm
-from gtrefine.kitti import Sequence, camera_to_lidar_poses, lidar_to_camera_poses, read_camera_poses, write_camera_poses
-from gtrefine.poses import PoseError, refine_poses
-from gtrefine.registration import REASONS
-from gtrefine.registrationlog import LOG_SCHEMA
+from gtrefine.core.geometry import make_transform, rotation_angle_deg, rotation_from_rotvec, translation_norm
+from gtrefine.datasets.semantickitti import Sequence, camera_to_lidar_poses, lidar_to_camera_poses, read_camera_poses, write_camera_poses
+from gtrefine.pipeline.poses import PoseError, refine_poses
+from gtrefine.core.icp import REASONS
+from gtrefine.io.registration_log import LOG_SCHEMA
 
 V3 = GtConfig(variant="v3", half_window=4)
 
@@ -129,7 +129,7 @@ def test_v3_is_the_pose_only_build_on_the_refined_poses(tmp_path, drifting_root)
     inputs = json.loads((v3.folder / "manifest.json").read_text())["inputs"]
     assert inputs["poses_file"] == str(refined.resolve()) and inputs["pose_method"] == "graph"
     assert inputs["registration_log"] == str((tmp_path / "poses" / "00" / "registration_log.parquet").resolve())
-    from gtrefine.score import score_builds
+    from gtrefine.report.score import score_builds
 
     rows = {row["name"]: row for row in score_builds(tmp_path, drifting_root, "00")}
     assert list(rows) == ["v3", "v1_refined"] and rows["v3"]["accuracy_m2"] == rows["v1_refined"]["accuracy_m2"]

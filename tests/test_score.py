@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from gtrefine.build import build_sequence
+from gtrefine.pipeline.build import build_sequence
 from gtrefine.cli import main
 from gtrefine.config import GtConfig
-from gtrefine.kitti import DatasetError, Sequence
-from gtrefine.score import load_truth, score_builds
+from gtrefine.datasets.semantickitti import DatasetError, Sequence
+from gtrefine.report.score import load_truth, score_builds
 
 SMALL = GtConfig(half_window=4)
 

@@ -4,7 +4,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from gtrefine.shards import FrameStore, shard_name, write_npz_frame, write_shard
+from gtrefine.io.shards import FrameStore, shard_name, write_npz_frame, write_shard
 
 
 def _frames(count=5, seed=0):

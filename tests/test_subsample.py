@@ -3,7 +3,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cdmodels.subsample import seeded_cut, voxel_subsample
+from cdmodels.nn.subsample import seeded_cut, voxel_subsample
 
 
 def test_one_centroid_per_occupied_voxel() -> None:

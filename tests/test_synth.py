@@ -12,8 +12,8 @@ from click.testing import CliRunner
 
 from gtrefine.cli import main
 from gtrefine.config import ConfigError, to_toml
-from gtrefine.geometry import transform_points
-from gtrefine.kitti import Sequence, camera_to_lidar_poses, read_camera_poses, moving_mask
+from gtrefine.core.geometry import transform_points
+from gtrefine.datasets.semantickitti import Sequence, camera_to_lidar_poses, read_camera_poses, moving_mask
 from gtrefine.synth import SynthConfig, load_synth_config, synthesize
 from gtrefine.synth.drift import drifted_poses, relative_errors
 from gtrefine.synth.lidar import Scanner

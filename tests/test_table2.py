@@ -6,7 +6,7 @@ import pytest
 from click.testing import CliRunner
 
 from cdmodels.cli import main
-from cdmodels.table2 import assemble, markdown, paired_gain
+from cdmodels.teacher.table2 import assemble, markdown, paired_gain
 
 
 def evaluation(trained_on: str, reference: str, per_frame: list[float], val_loss: float, noised: float = 0.5,

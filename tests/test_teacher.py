@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from cdmodels.diffusion import DiffusionConfig
-from cdmodels.metrics import squared_chamfer
-from cdmodels.scaffolds import ScaffoldConfig, ScaffoldError, build_scaffold, densify, scan_scaffold, target_scaffold
+from cdmodels.teacher.diffusion import DiffusionConfig
+from cdmodels.evaluation.metrics import squared_chamfer
+from cdmodels.teacher.scaffolds import ScaffoldConfig, ScaffoldError, build_scaffold, densify, scan_scaffold, target_scaffold
 from cdmodels.config import ConfigError, load_tables, tables_from_dict, to_toml
-from cdmodels.encoders import EncoderConfig
-from cdmodels.teacher import PRESETS, StageTimer, Teacher, TeacherConfig, parameter_counts
-from cdmodels.teacher_train import SCHEMA, load_teacher_config
+from cdmodels.teacher.encoders import EncoderConfig
+from cdmodels.teacher.model import PRESETS, StageTimer, Teacher, TeacherConfig, parameter_counts
+from cdmodels.teacher.train import SCHEMA, load_teacher_config
 
 PIPELINES = Path(__file__).resolve().parents[1] / "pipelines" / "teacher"
 

@@ -9,13 +9,13 @@ import torch
 
 from cdmodels.config import ConfigError
 from cdmodels.data import FrameIndex
-from cdmodels.encoders import prepare_scan
-from cdmodels.partial_scan import sequence_partial_scan
-from cdmodels.teacher import TeacherConfig
-from cdmodels.teacher_data import ScanTargetPairs, collate_pairs
-from cdmodels.teacher_train import load_teacher_config
-from gtrefine.kitti import DatasetError, Sequence
-from gtrefine.shards import FrameStore, shard_name, write_shard
+from cdmodels.teacher.encoders import prepare_scan
+from cdmodels.teacher.partial_scan import sequence_partial_scan
+from cdmodels.teacher.model import TeacherConfig
+from cdmodels.teacher.data import ScanTargetPairs, collate_pairs
+from cdmodels.teacher.train import load_teacher_config
+from gtrefine.datasets.semantickitti import DatasetError, Sequence
+from gtrefine.io.shards import FrameStore, shard_name, write_shard
 
 
 @pytest.fixture(scope="module")

@@ -6,8 +6,8 @@ import pyarrow.parquet as pq
 from click.testing import CliRunner
 
 from cdmodels.cli import main
-from cdmodels.metrics import METRIC_KEYS
-from cdmodels.teacher_eval import CLOUDS, METADATA_KEY
+from cdmodels.evaluation.metrics import METRIC_KEYS
+from cdmodels.teacher.eval import CLOUDS, METADATA_KEY
 
 
 def test_eval_teacher_reports_every_metric_and_names_the_scaffold(teacher_runs, tmp_path):

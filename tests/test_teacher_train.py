@@ -9,7 +9,7 @@ from click.testing import CliRunner
 
 from cdmodels.cli import main
 from cdmodels.config import ConfigError, load_tables
-from cdmodels.teacher_train import SCHEMA, teacher_task, with_overrides
+from cdmodels.teacher.train import SCHEMA, teacher_task, with_overrides
 from cdmodels.train import fit, load_checkpoint, training_run
 
 

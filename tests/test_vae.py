@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from cdmodels.chamfer import chamfer_loss
-from cdmodels.metrics import squared_chamfer
-from cdmodels.vae import (
+from cdmodels.nn.chamfer import chamfer_loss
+from cdmodels.evaluation.metrics import squared_chamfer
+from cdmodels.vae.model import (
     PRESETS, VAE, VAEConfig, denormalize, kl_divergence, normalize, parameter_counts, reparameterize, vae_loss,
 )
 

@@ -10,8 +10,8 @@ from click.testing import CliRunner
 from cdmodels.cli import main
 from cdmodels.config import load_tables
 from cdmodels.train import load_checkpoint
-from cdmodels.vae import PRESETS
-from cdmodels.vae_train import SCHEMA
+from cdmodels.vae.model import PRESETS
+from cdmodels.vae.train import SCHEMA
 
 PIPELINES = Path(__file__).resolve().parents[1] / "pipelines" / "vae"
 

@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 
 from gtrefine.config import GtConfig
-from gtrefine.filters import frustum_mask
-from gtrefine.geometry import transform_points
-from gtrefine.kitti import Sequence
-from gtrefine.preprocess import ScanCache
-from gtrefine.window import build_anchor, window_indices
+from gtrefine.core.filters import frustum_mask
+from gtrefine.core.geometry import transform_points
+from gtrefine.datasets.semantickitti import Sequence
+from gtrefine.pipeline.preprocess import ScanCache
+from gtrefine.pipeline.window import build_anchor, window_indices
 
 
 def test_window_is_clipped_at_the_sequence_ends():
@@ -102,8 +102,8 @@ def test_refined_anchor_frame_differs_only_by_the_anchors_own_correction(sequenc
 @pytest.fixture(scope="module")
 def perturbed(tmp_path_factory):
     """Exact poses except scan 4 (off by 0.10 m) and scan 7 (off by 0.5 degrees of yaw)."""
-    from gtrefine.geometry import make_transform, rotation_from_rotvec
-    from gtrefine.kitti import lidar_to_camera_poses, write_camera_poses
+    from gtrefine.core.geometry import make_transform, rotation_from_rotvec
+    from gtrefine.datasets.semantickitti import lidar_to_camera_poses, write_camera_poses
     from gtrefine.synth import SynthConfig, synthesize
 
     root = tmp_path_factory.mktemp("perturbed")

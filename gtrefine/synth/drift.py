@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gtrefine.geometry import make_transform, rotation_angle_deg, rotation_from_rotvec
+from gtrefine.core.geometry import make_transform, rotation_angle_deg, rotation_from_rotvec
 from gtrefine.synth.config import SynthConfig
 
 

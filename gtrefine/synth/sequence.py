@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from gtrefine import __version__
 from gtrefine.config import to_toml
-from gtrefine.kitti import (
+from gtrefine.datasets.semantickitti import (
     camera_to_lidar_poses, lidar_to_camera_poses, normalize_sequence, read_calib, read_camera_poses, write_camera_poses,
 )
 from gtrefine.synth.calibration import calibration_text

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gtrefine.geometry import make_transform, rotation_about_z
+from gtrefine.core.geometry import make_transform, rotation_about_z
 from gtrefine.synth import objects
 from gtrefine.synth.config import SynthConfig
 from gtrefine.synth.mesh import MAX_EDGE, Mesh, concatenate, grid_quads, label_value, quads

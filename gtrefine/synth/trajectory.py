@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gtrefine.geometry import rotation_from_rotvec
+from gtrefine.core.geometry import rotation_from_rotvec
 from gtrefine.synth.config import SynthConfig
 from gtrefine.synth.road import CrossSection, Road
 

@@ -1,0 +1,1 @@
+"""Evaluation of completed clouds: the metrics, reading predictions, the evaluate command."""

@@ -1,0 +1,136 @@
+"""Completion of one scan with a trained teacher: ``cdmodels complete``.
+
+The scan file (KITTI ``.bin``, ``.ply`` or ``.npz``; x, y, z in its LiDAR frame, metres) becomes
+the partial scan (``[scan]`` ranges of the checkpoint; no labels, so moving objects stay), then a
+scaffold: ``scan`` by default, built from the scan alone (cropped to the target's extent when a
+target is given), or ``target`` from ``--target`` (the answer: denoising, not completion). The
+scaffold is noised to t = 200 with the seeded eps of ``[model] seed``, x0 is predicted in one step
+(or K DDIM steps) and densified to the requested count; the result is written as a binary PLY whose
+header comments name the scaffold and the checkpoint. Every stage is timed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cdmodels.evaluation.clouds import read_cloud, write_ply
+from cdmodels.evaluation.metrics import squared_chamfer
+from cdmodels.teacher.partial_scan import prepare_partial_scan
+from cdmodels.teacher.scaffolds import SCAFFOLDS, ScaffoldError, build_scaffold, densify, extent_box, target_scaffold
+from cdmodels.teacher.model import StageTimer
+from cdmodels.teacher.train import load_teacher
+from cdmodels.train import resolve_device
+from cdmodels.vae.eval import device_name
+from gtrefine.io.shards import FrameStore
+
+MODEL_STAGES = ("transfers", "encoder", "denoiser", "densification")
+SCAFFOLD_NOTES = {"scan": "built from the partial scan alone: what a user can run",
+                  "target": "built from the target, the answer: this measures denoising, not completion"}
+
+
+@dataclass
+class Completion:
+    scaffold: str
+    points: np.ndarray  # (P, 3) float32, the completion
+    scan_points: int  # of the file
+    partial_points: int  # after the range filter
+    scaffold_points: int
+    milliseconds: dict[str, float]
+    device: str
+    squared_cd_m2: dict[str, float] = field(default_factory=dict)  # against the target, when one is given
+    notes: list[str] = field(default_factory=list)
+
+
+def read_target(path: str | Path, frame: int | None) -> np.ndarray:
+    """(N, 3) of a cloud file, or of frame ``frame`` of a gtrefine output folder ``OUT/<variant>/<seq>``."""
+    path = Path(path)
+    if path.is_dir():
+        if frame is None:
+            raise ValueError(f"{path}: a ground-truth folder; say which frame is the target with --frame N")
+        store = FrameStore(path)
+        if frame not in store:
+            raise ValueError(f"{path}: holds no frame {frame} (it holds {len(store)} frames: "
+                             f"{', '.join(map(str, store.frames[:10]))}{' ...' if len(store) > 10 else ''})")
+        return store.read(frame)
+    return read_cloud(path)
+
+
+def complete_scan(ckpt: str | Path, scan_path: str | Path, out: str | Path, scaffold: str = "scan",
+                  target: str | Path | None = None, frame: int | None = None, steps: int | None = None,
+                  points: int | None = None, device: str = "auto", png: str | Path | None = None) -> Completion:
+    if scaffold not in SCAFFOLDS:
+        raise ScaffoldError(f"scaffold {scaffold!r}: choose one of {', '.join(SCAFFOLDS)}")
+    if scaffold == "target" and target is None:
+        raise ScaffoldError("--scaffold target needs the completion target (the answer): give --target FILE, "
+                            "or use --scaffold scan, which needs the scan only")
+    if Path(out).suffix.lower() != ".ply":
+        raise ValueError(f"{out}: the completion is written as PLY; name it *.ply")
+    torch_device = resolve_device(device)
+    model, _, _ = load_teacher(ckpt)
+    model.to(torch_device)
+    config = model.config
+    steps = config.diffusion.inference_steps if steps is None else steps
+    count = points or config.model.output_points
+
+    raw = read_cloud(scan_path)
+    reference = target_scaffold(read_target(target, frame), config.scaffold) if target is not None else None
+    timer = StageTimer(torch_device)
+    with timer.stage("preparation"):
+        scan = prepare_partial_scan(raw, None, config.scan)
+    if len(scan) == 0:
+        raise ValueError(f"{scan_path}: no point lies within {config.scan.min_range} .. {config.scan.max_range} m "
+                         "of the sensor; is it a scan in its own LiDAR frame, in metres?")
+    with timer.stage("scaffold"):
+        box = extent_box(reference) if reference is not None and scaffold == "scan" else None
+        cloud = build_scaffold(scaffold, scan, reference, config.scaffold, box)
+    noise = model.inference_noise(torch.from_numpy(cloud))
+    completion = model.complete(scan, cloud, count, steps=steps, noise=noise, timer=timer)
+
+    comments = (f"cdmodels teacher completion, scaffold {scaffold}", f"checkpoint {ckpt}", f"scan {scan_path}",
+                f"t {config.diffusion.inference_t}, {steps} step(s), {len(completion)} points")
+    write_ply(out, completion, comments)
+    result = Completion(scaffold, completion, len(raw), len(scan), len(cloud),
+                        {stage: 1000 * seconds for stage, seconds in timer.seconds.items()}, device_name(torch_device))
+    if box is not None:
+        result.notes.append("the scan scaffold is cropped to the target's extent (its axis-aligned box)")
+    if reference is not None:
+        signal, sigma = model.schedule.signal_noise(config.diffusion.inference_t, noise)
+        noised = torch.from_numpy(cloud) + (sigma / signal) * noise * config.diffusion.data_scale
+        noised = densify(noised, count, config.model.densify_neighbours, config.model.seed).numpy()
+        result.squared_cd_m2 = {"completion": squared_chamfer(completion, reference),
+                                "noised_scaffold": squared_chamfer(noised, reference),
+                                "scaffold": squared_chamfer(cloud, reference)}
+    if png is not None:
+        from gtrefine.report.render import render_bev
+
+        clouds = [("scan", scan), (f"completion ({scaffold} scaffold)", completion)]
+        clouds += [("target", reference)] if reference is not None else []
+        render_bev(clouds, png, title=f"teacher completion of {Path(scan_path).name}, scaffold {scaffold}, "
+                                      f"{steps} step(s) from t = {config.diffusion.inference_t}")
+    return result
+
+
+def report(result: Completion, out: str | Path, scan_path: str | Path, png: str | Path | None = None) -> str:
+    """What ``cdmodels complete`` prints: the scaffold, the sizes, the latency of each stage, the files."""
+    lines = [f"scaffold: {result.scaffold} ({SCAFFOLD_NOTES[result.scaffold]})"]
+    lines += [f"  note: {note}" for note in result.notes]
+    lines.append(f"scan {scan_path}: {result.scan_points:,} points, {result.partial_points:,} in range; "
+                 f"scaffold {result.scaffold_points:,} points; completion {len(result.points):,} points")
+    lines.append(f"latency by stage ({result.device}):")
+    for stage in ("preparation", "scaffold", *MODEL_STAGES):
+        lines.append(f"  {stage:<14} {result.milliseconds.get(stage, 0.0):>10.1f} ms")
+    model_ms = sum(result.milliseconds.get(stage, 0.0) for stage in MODEL_STAGES)
+    lines.append(f"  {'model total':<14} {model_ms:>10.1f} ms (transfers + encoder + denoiser + densification)")
+    lines.append(f"  {'total':<14} {sum(result.milliseconds.values()):>10.1f} ms")
+    if result.squared_cd_m2:
+        cd = result.squared_cd_m2
+        lines.append(f"squared CD against the target (scaffold {result.scaffold}): completion {cd['completion']:.4g} m², "
+                     f"noised scaffold (eps_hat = 0) {cd['noised_scaffold']:.4g} m², scaffold without noise "
+                     f"{cd['scaffold']:.4g} m²")
+    lines.append(f"wrote {out}" + (f" and {png}" if png else ""))
+    return "\n".join(lines)
+

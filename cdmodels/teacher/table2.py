@@ -1,0 +1,137 @@
+"""The paper's Table 2: teachers trained on different ground truths, each scored against each reference.
+
+``assemble`` turns eval-teacher results (``cdmodels.teacher.eval``) into one grid a scaffold: rows
+the ground truth a checkpoint was trained on, columns the reference it is scored against; a cell
+is the squared Chamfer distance (m², mean ± std over frames) and the validation loss. Under it,
+per reference, the two no-model baselines, and the paired per-frame gain of matched supervision
+(the checkpoint trained on the reference against each other one, on the same frames):
+mean over frames of (CD_other - CD_matched) / CD_other. ``run_table2`` runs the evaluations.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cdmodels.teacher.eval import evaluate_model, write_json
+from cdmodels.teacher.train import load_teacher
+from gtrefine.io.shards import atomic_write_text
+
+# The paper's Table 2, scaffold target, sequence 08 (4,071 frames): squared CD in m^2.
+PAPER = {"v1": {"v1": 0.362, "v2": 0.026}, "v2": {"v1": 0.396, "v2": 0.024}}
+BASELINES = {"noised_scaffold": "no model: noised scaffold (eps_hat = 0)", "scaffold": "no model: scaffold, no noise"}
+
+
+def _squared_cd(result: dict[str, Any], cloud: str) -> dict[str, float]:
+    return dict(result["metrics"][cloud]["squared_cd"])
+
+
+def paired_gain(matched: list[float], other: list[float]) -> float:
+    """Mean over frames of (other - matched) / other: the share by which ``matched`` is lower, frame by frame."""
+    matched_cd, other_cd = np.asarray(matched, dtype=np.float64), np.asarray(other, dtype=np.float64)
+    return float(np.mean((other_cd - matched_cd) / other_cd))
+
+
+def assemble(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """``{scaffold: grid}`` from eval-teacher results; every (trained on, reference) once a scaffold,
+    all on the same sequence and frames."""
+    if not results:
+        raise ValueError("table2: no evaluation to assemble")
+    grids: dict[str, Any] = {}
+    for result in results:
+        grid = grids.setdefault(result["scaffold"], {
+            "sequence": result["sequence"], "frames": result["frames"], "rows": [], "columns": [], "cells": {},
+        })
+        where = f"{result['checkpoint']} against {result['reference']} (scaffold {result['scaffold']})"
+        if (result["sequence"], result["frames"]) != (grid["sequence"], grid["frames"]):
+            raise ValueError(f"table2: {where} was scored on other frames than the rest of its table; "
+                             "evaluate every cell on the same sequence and frames")
+        row, column = result["trained_on"], result["reference"]
+        if column in grid["cells"].get(row, {}):
+            raise ValueError(f"table2: two evaluations of a {row}-trained checkpoint against {column} "
+                             f"(scaffold {result['scaffold']}): give one checkpoint per ground truth")
+        grid["rows"] += [row] if row not in grid["rows"] else []
+        grid["columns"] += [column] if column not in grid["columns"] else []
+        grid["cells"].setdefault(row, {})[column] = {
+            "squared_cd_m2": _squared_cd(result, "completion"),
+            "val_loss": dict(result["val_loss"]),
+            "checkpoint": result["checkpoint"],
+            "per_frame_m2": result["squared_cd_per_frame_m2"]["completion"],
+            **{name: _squared_cd(result, name) for name in BASELINES},
+        }
+    for grid in grids.values():
+        missing = [f"{row} against {column}" for row in grid["rows"] for column in grid["columns"]
+                   if column not in grid["cells"][row]]
+        if missing:
+            raise ValueError(f"table2: the grid lacks {', '.join(missing)}")
+        grid["paired_gain"] = {
+            column: {other: paired_gain(grid["cells"][column][column]["per_frame_m2"],
+                                        grid["cells"][other][column]["per_frame_m2"])
+                     for other in grid["rows"] if other != column}
+            for column in grid["columns"] if column in grid["rows"]
+        }
+    return grids
+
+
+def _cell(values: dict[str, float]) -> str:
+    return f"{values['mean']:.4g} ± {values['std']:.2g}"
+
+
+def markdown(grids: dict[str, Any]) -> str:
+    lines = []
+    for scaffold, grid in grids.items():
+        columns = grid["columns"]
+        lines += [f"### Table 2, scaffold `{scaffold}`: squared CD (m², mean ± std over {len(grid['frames'])} frames "
+                  f"of sequence {grid['sequence']}), validation loss in brackets", "",
+                  "| trained on \\ scored against | " + " | ".join(columns) + " |",
+                  "|---|" + "---:|" * len(columns)]
+        for row in grid["rows"]:
+            cells = grid["cells"][row]
+            lines.append(f"| {row} | " + " | ".join(
+                f"{_cell(cells[c]['squared_cd_m2'])} [{cells[c]['val_loss']['mean']:.4g}]" for c in columns) + " |")
+        for name, label in BASELINES.items():
+            first = {c: grid["cells"][grid["rows"][0]][c][name] for c in columns}
+            differs = any(abs(grid["cells"][row][c][name]["mean"] - first[c]["mean"]) > 1e-9
+                          for row in grid["rows"] for c in columns)
+            note = f" (from the {grid['rows'][0]}-trained run's seeds)" if differs else ""
+            lines.append(f"| {label}{note} | " + " | ".join(_cell(first[c]) for c in columns) + " |")
+        gains = [f"against {column}: {column}-trained vs {other}-trained {100 * gain:+.1f} %"
+                 for column, others in grid["paired_gain"].items() for other, gain in others.items()]
+        if gains:
+            lines += ["", "Paired per-frame gain of matched supervision, mean over frames of (CD_other - CD_matched) "
+                          "/ CD_other (positive: the checkpoint trained on the reference scores lower): "
+                      + "; ".join(gains) + "."]
+        lines.append("")
+    paper = "; ".join(f"{row}-trained " + " / ".join(f"{value}" for value in refs.values()) for row, refs in PAPER.items())
+    lines.append(f"Paper (scaffold `target`, sequence 08, 4,071 frames): {paper} m² "
+                 "against the v1 / v2 references.")
+    return "\n".join(lines) + "\n"
+
+
+def run_table2(checkpoints: list[str | Path], references: list[str], scaffolds: list[str], data: str | Path,
+               root: str | Path, sequence: str, frames: int, device: str, out: str | Path,
+               steps: int | None = None) -> tuple[dict[str, Any], str]:
+    """Evaluates every checkpoint against every reference under every scaffold, writes each evaluation
+    (``OUT/eval_<scaffold>_<trained>-trained_vs_<reference>.json``) and ``OUT/table2.{md,json}``."""
+    out = Path(out)
+    models = [(ckpt, *load_teacher(ckpt)) for ckpt in checkpoints]
+    trained = [tables["data"].variant for _, _, tables, _ in models]
+    if len(set(trained)) < len(trained):
+        raise ValueError(f"table2: the checkpoints were trained on {', '.join(trained)}; Table 2 compares "
+                         "ground truths, so give one checkpoint per ground truth")
+    results = []
+    for scaffold in scaffolds:
+        for ckpt, model, tables, state in models:
+            for reference in references:
+                result, _ = evaluate_model(model, tables, state, ckpt, data, root, reference, sequence, scaffold,
+                                           frames, device, steps)
+                write_json(out / f"eval_{scaffold}_{result['trained_on']}-trained_vs_{reference}.json", result)
+                results.append(result)
+    grids = assemble(results)
+    text = markdown(grids)
+    atomic_write_text(out / "table2.md", text)
+    atomic_write_text(out / "table2.json", json.dumps({"tables": grids, "paper_target_scaffold_m2": PAPER}, indent=2) + "\n")
+    return grids, text

@@ -1,0 +1,1 @@
+"""The multi-token Gaussian VAE: model, training, evaluation (Table 1)."""

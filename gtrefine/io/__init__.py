@@ -1,0 +1,1 @@
+"""Everything gtrefine reads and writes: shards, logs, manifests, atomic writes, provenance."""

@@ -1,0 +1,440 @@
+"""Builds the ground truth of a sequence: anchors in contiguous chunks on parallel workers, resumable.
+
+Each worker takes a contiguous run of anchors, so that every scan is read and prepared once per
+worker (``ScanCache``), and writes each finished frame atomically to ``.parts/`` beside the output.
+The main process merges a shard's parts into its Parquet file (or NPZ files) as soon as all its
+chunks are back, and the ICP log once at the end. A rerun of the same command skips every frame
+already written, in a shard or a part, so an interrupted build resumes where it stopped and ends
+with the same bytes as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import subprocess
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from gtrefine import __version__
+from gtrefine.config import GtConfig, to_toml
+from gtrefine.io.icp_log import LOG_NAME, LOG_SCHEMA, columns_to_table, decision_columns
+from gtrefine.datasets.semantickitti import Sequence
+from gtrefine.pipeline.runners import make_runner, threads_per_task
+from gtrefine.pipeline.preprocess import ScanCache
+from gtrefine.io.shards import (
+    FORMATS,
+    NPZ_NAME,
+    SHARD_NAME,
+    atomic_write_bytes,
+    atomic_write_parquet,
+    atomic_write_text,
+    npz_bytes,
+    shard_name,
+    write_npz_frame,
+    write_shard,
+)
+from gtrefine.pipeline.window import build_anchor, window_indices
+
+MANIFEST_NAME = "manifest.json"
+CONFIG_NAME = "config.toml"
+PARTS_DIR = ".parts"
+
+
+class BuildError(RuntimeError):
+    """The build cannot start or continue; the message says why and what to do."""
+
+
+@dataclass
+class BuildSummary:
+    folder: Path
+    requested: int
+    skipped: int
+    built: int
+    failed: dict[int, str] = field(default_factory=dict)
+    wall_s: float = 0.0
+    frame_seconds: dict[int, float] = field(default_factory=dict)  # worker time of each frame built
+
+    @property
+    def frames_per_s(self) -> float:
+        return self.built / self.wall_s if self.wall_s > 0 else 0.0
+
+
+def parse_frames(text: str | None, count: int) -> range:
+    """``START:STOP`` (either may be empty) to a range of anchors within 0 .. count."""
+    if not text:
+        return range(count)
+    start_text, sep, stop_text = text.partition(":")
+    try:
+        start = int(start_text) if start_text else 0
+        stop = (int(stop_text) if stop_text else count) if sep else start + 1
+    except ValueError:
+        raise BuildError(f"--frames {text!r}: expected START:STOP, for example 0:100") from None
+    if not 0 <= start < stop <= count:
+        raise BuildError(f"--frames {text!r}: the sequence has frames 0..{count - 1}")
+    return range(start, stop)
+
+
+def code_version() -> str:
+    """Package version, plus the git commit when running from a checkout."""
+    here = Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(here), "describe", "--always", "--dirty"],
+            capture_output=True, text=True, timeout=5, check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return __version__
+    return f"{__version__}+{commit}" if commit else __version__
+
+
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def frame_ranges(frames: list[int]) -> list[list[int]]:
+    """[0, 1, 2, 5] -> [[0, 3], [5, 6]] (half-open ranges)."""
+    ranges: list[list[int]] = []
+    for frame in sorted(frames):
+        if ranges and ranges[-1][1] == frame:
+            ranges[-1][1] = frame + 1
+        else:
+            ranges.append([frame, frame + 1])
+    return ranges
+
+
+def chunk_anchors(anchors: list[int], workers: int, frames_per_shard: int) -> list[list[int]]:
+    """Contiguous chunks that never cross a shard boundary, about one per worker and shard."""
+    if not anchors:
+        return []
+    length = max(1, min(frames_per_shard, math.ceil(len(anchors) / workers)))
+    chunks: list[list[int]] = []
+    for anchor in sorted(anchors):
+        last = chunks[-1] if chunks else None
+        if last and len(last) < length and last[-1] + 1 == anchor and last[0] // frames_per_shard == anchor // frames_per_shard:
+            last.append(anchor)
+        else:
+            chunks.append([anchor])
+    return chunks
+
+
+def run_chunk(
+    root: str, seq: str, poses_file: str | None, config_values: dict[str, Any], anchors: list[int],
+    parts_dir: str, threads: int,
+) -> tuple[dict[int, str], dict[int, float]]:
+    """Worker task: builds the anchors (ascending, contiguous) and writes one part file each.
+
+    Returns the anchors that failed with their error (the others are on disk), and the seconds
+    each built anchor took (its share of scan preparation included).
+    """
+    config = GtConfig(**config_values)
+    sequence = Sequence(root, seq, poses_file)
+    cache = ScanCache(sequence, config)
+    failures: dict[int, str] = {}
+    seconds: dict[int, float] = {}
+    for anchor in anchors:
+        started = time.perf_counter()
+        try:
+            scans = cache.window(window_indices(anchor, len(sequence), config.half_window))
+            result = build_anchor(anchor, scans, sequence.poses, config, threads)
+            log = decision_columns(sequence.name, anchor, result.decisions)
+            data = npz_bytes(points=result.points, **{f"log_{k}": v for k, v in log.items()})
+            atomic_write_bytes(Path(parts_dir) / f"{anchor:06d}.npz", data)
+            seconds[anchor] = time.perf_counter() - started
+        except Exception as error:  # a failed frame is reported and the run goes on
+            last = traceback.extract_tb(error.__traceback__)[-1]
+            failures[anchor] = f"{type(error).__name__}: {error} (at {Path(last.filename).name}:{last.lineno})"
+    return failures, seconds
+
+
+def _read_part(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    with np.load(path, allow_pickle=False) as data:
+        points = data["points"]
+        log = {key[4:]: data[key] for key in data.files if key.startswith("log_")}
+    return points, log
+
+
+class OutputFolder:
+    """The files of one built sequence: shards or NPZ frames, parts, log, manifest, config."""
+
+    def __init__(self, folder: Path, fmt: str, frames_per_shard: int):
+        self.folder = folder
+        self.fmt = fmt
+        self.frames_per_shard = frames_per_shard
+        self.parts = folder / PARTS_DIR
+
+    def built_frames(self) -> set[int]:
+        frames: set[int] = set()
+        if not self.folder.is_dir():
+            return frames
+        for path in self.folder.iterdir():
+            if SHARD_NAME.match(path.name):
+                frames.update(pq.read_table(path, columns=["frame"]).column("frame").to_pylist())
+            elif NPZ_NAME.match(path.name):
+                frames.add(int(path.name[:6]))
+        return frames
+
+    def part_frames(self) -> set[int]:
+        if not self.parts.is_dir():
+            return set()
+        return {int(p.name[:6]) for p in self.parts.iterdir() if NPZ_NAME.match(p.name)}
+
+    def shard_path(self, shard: int) -> Path:
+        start = shard * self.frames_per_shard
+        return self.folder / shard_name(start, start + self.frames_per_shard)
+
+    def merge_shard(self, shard: int) -> list[dict[str, np.ndarray]]:
+        """Moves the shard's parts into its output file(s); returns their log columns."""
+        start, stop = shard * self.frames_per_shard, (shard + 1) * self.frames_per_shard
+        part_paths = sorted(p for p in self.parts.glob("*.npz") if start <= int(p.name[:6]) < stop) if self.parts.is_dir() else []
+        if not part_paths:
+            return []
+        frames: dict[int, np.ndarray] = {}
+        logs = []
+        for path in part_paths:
+            points, log = _read_part(path)
+            frames[int(path.name[:6])] = points
+            logs.append(log)
+        if self.fmt == "npz":
+            for frame, points in frames.items():
+                write_npz_frame(self.folder, frame, points)
+        else:
+            path = self.shard_path(shard)
+            if path.is_file():
+                table = pq.read_table(path)
+                for frame, flat in zip(table.column("frame").to_pylist(), table.column("points").to_numpy(zero_copy_only=False)):
+                    frames.setdefault(int(frame), np.asarray(flat, dtype=np.float32).reshape(-1, 3))
+            write_shard(path, list(frames.items()))
+        return logs
+
+    def write_log(self, new_logs: list[dict[str, np.ndarray]]) -> None:
+        """Rewrites the ICP log: earlier rows of frames not rebuilt, plus the new ones, sorted."""
+        path = self.folder / LOG_NAME
+        tables = [columns_to_table(log) for log in new_logs]
+        rebuilt = {int(log["anchor"][0]) for log in new_logs if len(log["anchor"])}
+        if path.is_file():
+            old = pq.read_table(path)
+            keep = ~np.isin(np.asarray(old.column("anchor")), list(rebuilt)) if rebuilt else np.ones(old.num_rows, bool)
+            tables.insert(0, old.filter(pa.array(keep)).cast(LOG_SCHEMA))
+        table = pa.concat_tables(tables) if tables else LOG_SCHEMA.empty_table()
+        if table.num_rows:
+            order = np.lexsort((np.asarray(table.column("scan")), np.asarray(table.column("anchor"))))
+            table = table.take(pa.array(order))
+        atomic_write_parquet(path, table.cast(LOG_SCHEMA).combine_chunks())
+
+
+def _progress_watcher(parts: Path, todo: set[int], merged: set[int], bar: Any, stop: threading.Event) -> None:
+    while not stop.wait(0.5):
+        present = {int(p.name[:6]) for p in parts.glob("*.npz")} if parts.is_dir() else set()
+        done = len((present | merged) & todo)
+        bar.update(done - bar.n)
+
+
+def build_sequence(
+    root: str | os.PathLike,
+    seq: str,
+    out: str | os.PathLike,
+    config: GtConfig,
+    *,
+    workers: int = 1,
+    frames: str | None = None,
+    fmt: str = "parquet",
+    poses_file: str | os.PathLike | None = None,
+    name: str | None = None,
+    progress: bool = True,
+    backend: str = "local",
+    scheduler: str | None = None,
+) -> BuildSummary:
+    """Builds (or resumes) ``OUT/<name>/<seq>/``, ``name`` defaulting to the variant.
+
+    Chunks run on ``workers`` local processes (``backend="local"``, joblib) or on a Dask cluster
+    (``backend="dask"``: the one at ``scheduler``, else a local one of ``workers`` processes).
+    """
+    if fmt not in FORMATS:
+        raise BuildError(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
+    if workers < 1:
+        raise BuildError(f"--workers {workers}: must be >= 1")
+    try:
+        runner = make_runner(backend, workers, scheduler)
+    except ValueError as error:
+        raise BuildError(str(error)) from None
+    started = time.time()
+    refinement = None
+    if config.variant == "v3":  # v3 = the pose-only build on the poses refined once per sequence
+        from gtrefine.pipeline.poses import refine_poses
+
+        refinement = refine_poses(root, seq, out, config, workers=workers, poses_file=poses_file, progress=progress)
+        poses_file = refinement.poses_path
+    sequence = Sequence(root, seq, poses_file)
+    anchors = parse_frames(frames, len(sequence))
+    folder = Path(out) / (name or config.variant) / sequence.name
+    output = OutputFolder(folder, fmt, config.frames_per_shard)
+    inputs = {
+        "root": str(Path(root).resolve()),
+        "sequence": sequence.name,
+        "poses_file": str(sequence.poses_file.resolve()),
+        "poses_sha256": file_sha256(sequence.poses_file),
+        "scans": len(sequence),
+        "labels": sequence.has_labels,
+    }
+    if refinement is not None:  # v3's registrations are logged once per sequence, not per anchor
+        inputs.update(pose_method=refinement.method, registration_log=str(refinement.log_path.resolve()))
+    manifest = _open_manifest(folder, config, fmt, inputs, name or config.variant)
+    folder.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(folder / CONFIG_NAME, to_toml(config))
+
+    done_before = output.built_frames() | output.part_frames()
+    todo = [a for a in anchors if a not in done_before]
+    threads = threads_per_task(backend, workers)
+    chunks = chunk_anchors(todo, workers, config.frames_per_shard)
+    manifest["status"] = "running"
+    atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
+
+    failures: dict[int, str] = {}
+    frame_seconds: dict[int, float] = {}
+    merged: set[int] = set()
+    new_logs: list[dict[str, np.ndarray]] = []
+    # Shards holding parts of an earlier, interrupted run are merged too.
+    pending = {a // config.frames_per_shard for a in output.part_frames()}
+    chunks_left = {}
+    for chunk in chunks:
+        shard = chunk[0] // config.frames_per_shard
+        chunks_left[shard] = chunks_left.get(shard, 0) + 1
+
+    def merge(shard: int) -> None:
+        logs = output.merge_shard(shard)
+        new_logs.extend(logs)
+        merged.update(int(log["anchor"][0]) for log in logs if len(log["anchor"]))
+
+    for shard in sorted(pending - set(chunks_left)):
+        merge(shard)
+
+    bar = None
+    stop = threading.Event()
+    if progress and todo:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), desc=f"{name or config.variant} seq {sequence.name}", unit="frame", smoothing=0.1)
+        watcher = threading.Thread(
+            target=_progress_watcher, args=(output.parts, set(todo), merged, bar, stop), daemon=True
+        )
+        watcher.start()
+    try:
+        output.parts.mkdir(parents=True, exist_ok=True)
+        tasks = [
+            (str(root), sequence.name, str(poses_file) if poses_file else None, config.to_dict(), chunk, str(output.parts), threads)
+            for chunk in chunks
+        ]
+        try:
+            for chunk, (chunk_failures, chunk_seconds) in runner(run_chunk, tasks):
+                failures.update(chunk_failures)
+                frame_seconds.update(chunk_seconds)
+                shard = chunk[0] // config.frames_per_shard
+                chunks_left[shard] -= 1
+                if chunks_left[shard] == 0:
+                    merge(shard)
+        except Exception as error:  # frame errors are caught in the workers: this is the machinery failing
+            raise BuildError(
+                f"the parallel run stopped ({type(error).__name__}: {error}). The frames finished so far "
+                f"are kept in {folder}; rerun the same command to resume"
+            ) from error
+    finally:
+        stop.set()
+        if bar is not None:
+            bar.close()
+
+    if refinement is None:
+        output.write_log(new_logs)
+    for path in list(output.parts.glob("*.npz")):
+        if int(path.name[:6]) in merged:
+            path.unlink()
+    if output.parts.is_dir() and not any(output.parts.iterdir()):
+        output.parts.rmdir()
+
+    built = output.built_frames()
+    wall = time.time() - started
+    summary = BuildSummary(
+        folder, len(anchors), len(anchors) - len(todo), len(set(todo) & built), failures, wall, frame_seconds
+    )
+    manifest["status"] = "complete" if set(anchors) <= built else "incomplete"
+    manifest["frames"] = {
+        "done": frame_ranges(sorted(built)),
+        "done_count": len(built),
+        "failed": {str(k): v for k, v in sorted(failures.items())},
+    }
+    manifest["runs"].append(
+        {
+            "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "requested": [anchors.start, anchors.stop],
+            "skipped": summary.skipped,
+            "built": summary.built,
+            "failed": len(failures),
+            "workers": workers,
+            "backend": backend if scheduler is None else f"dask at {scheduler}",
+            "wall_s": round(wall, 3),
+            "frames_per_s": round(summary.frames_per_s, 3),
+            "seconds_per_frame": _seconds_summary(frame_seconds),
+        }
+    )
+    atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
+    return summary
+
+
+def _seconds_summary(seconds: dict[int, float]) -> dict[str, float]:
+    """Median and max worker seconds per frame of a run (empty when nothing was built)."""
+    if not seconds:
+        return {}
+    values = np.array(list(seconds.values()))
+    return {"median": round(float(np.median(values)), 4), "max": round(float(values.max()), 4)}
+
+
+def _open_manifest(folder: Path, config: GtConfig, fmt: str, inputs: dict[str, Any], name: str) -> dict[str, Any]:
+    """The folder's manifest, checked against this run's settings, or a new one."""
+    path = folder / MANIFEST_NAME
+    fresh = {
+        "tool": "gtrefine",
+        "code_version": code_version(),
+        "name": name,
+        "variant": config.variant,
+        "format": fmt,
+        "inputs": inputs,
+        "config": config.to_dict(),
+        "status": "new",
+        "frames": {"done": [], "done_count": 0, "failed": {}},
+        "runs": [],
+    }
+    if not path.is_file():
+        return fresh
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        raise BuildError(f"{path}: not valid JSON; delete the folder {folder} to rebuild it") from None
+    differences = [
+        f"config {key}: {manifest.get('config', {}).get(key)!r} -> {value!r}"
+        for key, value in config.to_dict().items()
+        if manifest.get("config", {}).get(key) != value
+    ]
+    if manifest.get("format") != fmt:
+        differences.append(f"format: {manifest.get('format')!r} -> {fmt!r}")
+    for key in ("poses_sha256", "scans", "labels"):
+        if manifest.get("inputs", {}).get(key) != inputs[key]:
+            differences.append(f"input {key}: {manifest.get('inputs', {}).get(key)!r} -> {inputs[key]!r}")
+    if differences:
+        raise BuildError(
+            f"{folder} holds a build made with other settings ({'; '.join(differences)}). "
+            "Resuming would mix the two: choose another --out (or --name), or delete the folder"
+        )
+    manifest["code_version"] = fresh["code_version"]
+    manifest["inputs"] = inputs
+    return manifest

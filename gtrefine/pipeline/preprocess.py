@@ -1,0 +1,85 @@
+"""Per-scan preparation, done once per scan and reused by every window that contains it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gtrefine.config import GtConfig
+from gtrefine.core.filters import frustum_mask, range_mask, voxel_downsample
+from gtrefine.datasets.semantickitti import Sequence, moving_mask
+
+
+@dataclass(frozen=True)
+class PreparedScan:
+    """A scan in its own LiDAR frame after preparation (float64)."""
+
+    index: int
+    points: np.ndarray  # (N, 3): moving classes, ego-car returns, far points and out-of-frustum points removed
+    icp_points: np.ndarray  # (M, 3): ``points`` voxel-downsampled at ``icp_voxel`` for registration
+    raw_count: int
+    moving_removed: int
+
+
+def prepare_points(
+    scan: np.ndarray,
+    labels: np.ndarray | None,
+    lidar_to_image: np.ndarray,
+    image_size: tuple[int, int],
+    config: GtConfig,
+) -> tuple[np.ndarray, int]:
+    """Applies the per-scan filters of SPEC 2 step 1 to an (N, 4) scan: (kept (K, 3) float64, moving removed)."""
+    keep = range_mask(scan, config.min_range, config.scan_crop_radius)
+    moving_removed = 0
+    if labels is not None and config.drop_moving:
+        moving = moving_mask(labels)
+        moving_removed = int((moving & keep).sum())
+        keep &= ~moving
+    if config.use_frustum:
+        keep &= frustum_mask(scan, lidar_to_image, *image_size)
+    return scan[keep, :3].astype(np.float64), moving_removed
+
+
+def prepare_scan(sequence: Sequence, index: int, config: GtConfig) -> PreparedScan:
+    scan = sequence.scan(index)
+    labels = sequence.labels(index, len(scan))
+    points, moving_removed = prepare_points(
+        scan, labels, sequence.calib.lidar_to_image, config.image_size(sequence.image_size), config
+    )
+    return PreparedScan(index, points, voxel_downsample(points, config.icp_voxel), len(scan), moving_removed)
+
+
+class ScanCache:
+    """Prepared scans of one worker's contiguous run of anchors: each scan is read and prepared once.
+
+    Scans below the current window are dropped as the anchors advance, so memory stays at about
+    one window of scans.
+    """
+
+    def __init__(self, sequence: Sequence, config: GtConfig):
+        self.sequence = sequence
+        self.config = config
+        self._scans: dict[int, PreparedScan] = {}
+        self.prepared = 0
+
+    def get(self, index: int) -> PreparedScan:
+        if index not in self._scans:
+            self._scans[index] = prepare_scan(self.sequence, index, self.config)
+            self.prepared += 1
+        return self._scans[index]
+
+    def window(self, indices: range) -> dict[int, PreparedScan]:
+        for stale in [i for i in self._scans if i < indices.start]:
+            del self._scans[stale]
+        return {i: self.get(i) for i in indices}
+
+
+def full_scan_points(sequence: Sequence, index: int, config: GtConfig, crop_radius: float) -> np.ndarray:
+    """Scan ``index`` for pose refinement: moving classes and ego-car returns removed as for the
+    window, but the full 360 degrees (no frustum) within ``crop_radius``: (K, 3) float64."""
+    scan = sequence.scan(index)
+    labels = sequence.labels(index, len(scan))
+    settings = config.replace(scan_crop_radius=crop_radius, use_frustum=False)
+    points, _ = prepare_points(scan, labels, sequence.calib.lidar_to_image, config.image_size(sequence.image_size), settings)
+    return points

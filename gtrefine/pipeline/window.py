@@ -1,0 +1,99 @@
+"""Ground truth of one anchor: place its window of scans, refine them by rolling-reference ICP
+(variant v2) or keep the pose-only placement (v1, same code path), accumulate and filter.
+
+All placements are expressed relative to the anchor's dataset pose (``inv(G_i) @ G_j``), which
+keeps coordinates small however far the car has driven. The motion gate measures each correction
+in the corrected scan's own LiDAR frame (translation = how far its sensor origin moves), so a
+gate decision does not depend on where the sequence's world origin happens to be.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gtrefine.config import GtConfig
+from gtrefine.core.filters import range_mask, remove_outliers, voxel_downsample
+from gtrefine.core.geometry import transform_points
+from gtrefine.pipeline.preprocess import PreparedScan
+from gtrefine.core.icp import IcpDecision, not_registered, register
+
+
+@dataclass(frozen=True)
+class ScanDecision:
+    scan: int
+    source_points: int
+    reference_points: int
+    decision: IcpDecision
+
+
+@dataclass
+class WindowResult:
+    anchor: int
+    points: np.ndarray  # (K, 3) float32 in the output frame (see GtConfig.anchor_frame)
+    placements: dict[int, np.ndarray]  # scan -> (4, 4) final placement relative to the anchor's dataset pose
+    decisions: list[ScanDecision] = field(default_factory=list)
+
+
+def window_indices(anchor: int, count: int, half_window: int) -> range:
+    """Scans anchor - w .. anchor + w, clipped to the sequence's 0 .. count - 1."""
+    return range(max(0, anchor - half_window), min(count, anchor + half_window + 1))
+
+
+def place_window(
+    anchor: int, scans: dict[int, PreparedScan], poses: np.ndarray, config: GtConfig
+) -> tuple[dict[int, np.ndarray], list[ScanDecision]]:
+    """Placements of the window's scans relative to the anchor's pose, and the ICP decisions (v2).
+
+    Scans are processed in temporal order; the first keeps its pose-only placement, every later
+    one is registered against the union of the ``reference_scans`` most recently processed scans
+    (refined or not) and keeps its pose-only placement where a gate rejects the correction.
+    """
+    to_anchor = np.linalg.inv(poses[anchor])
+    placements: dict[int, np.ndarray] = {}
+    decisions: list[ScanDecision] = []
+    processed: list[int] = []
+    reference_clouds: dict[int, np.ndarray] = {}
+    for index in sorted(scans):
+        placement = to_anchor @ poses[index]
+        if config.uses_icp:
+            if not processed:
+                source_count, reference_count = len(scans[index].icp_points), 0
+                decision = not_registered("no_reference")
+            else:
+                reference = np.concatenate([reference_clouds[k] for k in processed[-config.reference_scans:]])
+                reference_count = len(reference)
+                source = transform_points(scans[index].icp_points, placement)
+                source_count = len(source)
+                decision = register(source, reference, scans[index].points, placement, config)
+            placement = decision.applied @ placement
+            decisions.append(ScanDecision(index, source_count, reference_count, decision))
+            reference_clouds[index] = transform_points(scans[index].icp_points, placement)
+            processed.append(index)
+        placements[index] = placement
+    return placements, decisions
+
+
+def accumulate(
+    anchor: int, scans: dict[int, PreparedScan], placements: dict[int, np.ndarray], config: GtConfig, workers: int = 1
+) -> np.ndarray:
+    """Merges the placed scans in the output frame, crops, voxelizes, removes outliers: (K, 3) float32."""
+    output_frame = np.eye(4) if config.anchor_frame == "pose" else placements[anchor]
+    to_output = np.linalg.inv(output_frame)
+    cloud = np.concatenate([transform_points(scans[j].points, to_output @ placements[j]) for j in sorted(scans)])
+    cloud = cloud[range_mask(cloud, 0.0, config.anchor_crop_radius)]
+    cloud = voxel_downsample(cloud, config.voxel_size)
+    cloud = cloud[remove_outliers(
+        cloud, config.sor_neighbors, config.sor_std_ratio, config.ror_min_points, config.ror_radius, workers
+    )]
+    return cloud.astype(np.float32)
+
+
+def build_anchor(
+    anchor: int, scans: dict[int, PreparedScan], poses: np.ndarray, config: GtConfig, workers: int = 1
+) -> WindowResult:
+    """The ground truth of one anchor from its window's prepared scans (keys: the window's indices)."""
+    placements, decisions = place_window(anchor, scans, poses, config)
+    points = accumulate(anchor, scans, placements, config, workers)
+    return WindowResult(anchor, points, placements, decisions)

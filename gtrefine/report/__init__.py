@@ -1,0 +1,1 @@
+"""Reports on builds: scores against truth, renders, text tables."""

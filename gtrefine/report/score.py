@@ -1,0 +1,132 @@
+"""Ground-truth quality measured against known truth (sequences with ``poses_true.txt`` and
+``surface.npz``, such as the synthetic ones).
+
+For every built folder ``OUT/<name>/<seq>``:
+- placement error: for each (anchor, scan) of every window, the mean distance between where the
+  build placed the scan's points relative to the anchor and where the true poses put them,
+  before refinement (dataset poses) and after (with the accepted ICP corrections);
+- accuracy: the mean squared distance of the GT points, taken to the world by the anchor's TRUE
+  pose, to the true static surfaces (exact point-to-mesh distance);
+- ghost share: the fraction of GT points farther than ``ghost_distance`` from any true surface
+  (doubled walls, smeared objects).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import open3d as o3d
+import pyarrow.parquet as pq
+
+from gtrefine.config import GtConfig
+from gtrefine.core.geometry import transform_points
+from gtrefine.io.icp_log import LOG_NAME
+from gtrefine.datasets.semantickitti import DatasetError, Sequence, camera_to_lidar_poses, read_camera_poses
+from gtrefine.pipeline.preprocess import ScanCache
+from gtrefine.io.shards import FrameStore
+from gtrefine.pipeline.window import window_indices
+
+TRUE_POSES = "poses_true.txt"
+SURFACE = "surface.npz"
+ROW_ORDER = ("v1", "v2", "v3", "oracle")
+
+
+@dataclass
+class Truth:
+    poses: np.ndarray  # (N, 4, 4) true LiDAR poses
+    scene: o3d.t.geometry.RaycastingScene
+
+    def distance(self, world_points: np.ndarray) -> np.ndarray:
+        query = o3d.core.Tensor(np.ascontiguousarray(world_points, dtype=np.float32))
+        return self.scene.compute_distance(query).numpy().astype(np.float64)
+
+
+def load_truth(sequence: Sequence) -> Truth:
+    poses_path, surface_path = sequence.path / TRUE_POSES, sequence.path / SURFACE
+    for path in (poses_path, surface_path):
+        if not path.is_file():
+            raise DatasetError(
+                f"{path}: missing. Scoring needs the true poses and surfaces, which only synthetic "
+                "sequences have (gtrefine synth writes both)"
+            )
+    poses = camera_to_lidar_poses(read_camera_poses(poses_path), sequence.calib.Tr)
+    if len(poses) != len(sequence):
+        raise DatasetError(f"{poses_path}: {len(poses)} poses but the sequence has {len(sequence)} scans")
+    with np.load(surface_path, allow_pickle=False) as data:
+        vertices = np.ascontiguousarray(data["vertices"], dtype=np.float32)
+        triangles = np.ascontiguousarray(data["triangles"], dtype=np.uint32)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(triangles))
+    return Truth(poses, scene)
+
+
+def built_folders(out: Path, seq: str) -> list[Path]:
+    """``OUT/<name>/<seq>`` folders holding a manifest, the usual variants first."""
+    folders = [p.parent for p in sorted(out.glob(f"*/{seq}/manifest.json"))]
+    rank = {name: i for i, name in enumerate(ROW_ORDER)}
+    return sorted(folders, key=lambda p: (rank.get(p.parent.name, len(rank)), p.parent.name))
+
+
+def _corrections(folder: Path) -> dict[tuple[int, int], np.ndarray]:
+    path = folder / LOG_NAME
+    if not path.is_file():
+        return {}
+    log = pq.read_table(path, columns=["anchor", "scan", "accepted", "correction"]).to_pydict()
+    return {
+        (a, s): np.array(c).reshape(4, 4)
+        for a, s, ok, c in zip(log["anchor"], log["scan"], log["accepted"], log["correction"])
+        if ok
+    }
+
+
+def score_folder(folder: Path, sequence: Sequence, truth: Truth, ghost_distance: float = 0.2) -> dict[str, Any]:
+    manifest = json.loads((folder / "manifest.json").read_text())
+    config = GtConfig(**manifest["config"])
+    used_poses = camera_to_lidar_poses(read_camera_poses(manifest["inputs"]["poses_file"]), sequence.calib.Tr)
+    corrections = _corrections(folder)
+    store = FrameStore(folder)
+    cache = ScanCache(sequence, config)
+    accuracy, ghost, counts, before, after = [], [], [], [], []
+    for anchor in store.frames:
+        points = store.read(anchor).astype(np.float64)
+        distance = truth.distance(transform_points(points, truth.poses[anchor]))
+        accuracy.append(float(np.mean(distance**2)))
+        ghost.append(float(np.mean(distance > ghost_distance)))
+        counts.append(len(points))
+        to_anchor = np.linalg.inv(used_poses[anchor])
+        to_true_anchor = np.linalg.inv(truth.poses[anchor])
+        output_frame = corrections.get((anchor, anchor), np.eye(4)) if config.anchor_frame == "refined" else np.eye(4)
+        for scan in window_indices(anchor, len(sequence), config.half_window):
+            sample = cache.get(scan).icp_points
+            true_place = transform_points(sample, to_true_anchor @ truth.poses[scan])
+            pose_place = to_anchor @ used_poses[scan]
+            refined = np.linalg.inv(output_frame) @ corrections.get((anchor, scan), np.eye(4)) @ pose_place
+            before.append(float(np.linalg.norm(transform_points(sample, pose_place) - true_place, axis=1).mean()))
+            after.append(float(np.linalg.norm(transform_points(sample, refined) - true_place, axis=1).mean()))
+    return {
+        "name": folder.parent.name,
+        "variant": manifest["variant"],
+        "poses_file": manifest["inputs"]["poses_file"],
+        "frames": len(store.frames),
+        "points_per_frame": float(np.mean(counts)) if counts else 0.0,
+        "placement_error_before_m": float(np.mean(before)) if before else 0.0,
+        "placement_error_after_m": float(np.mean(after)) if after else 0.0,
+        "accuracy_m2": float(np.mean(accuracy)) if accuracy else 0.0,
+        "accuracy_std_m2": float(np.std(accuracy)) if accuracy else 0.0,
+        "ghost_share": float(np.mean(ghost)) if ghost else 0.0,
+        "ghost_distance_m": ghost_distance,
+    }
+
+
+def score_builds(out: str | Path, root: str | Path, seq: str, ghost_distance: float = 0.2) -> list[dict[str, Any]]:
+    out = Path(out)
+    sequence = Sequence(root, seq)
+    folders = built_folders(out, sequence.name)
+    if not folders:
+        raise FileNotFoundError(f"{out}: no built folder for sequence {sequence.name} (expected OUT/<name>/{sequence.name}/manifest.json)")
+    truth = load_truth(sequence)
+    return [score_folder(folder, sequence, truth, ghost_distance) for folder in folders]

@@ -1,0 +1,53 @@
+from __future__ import annotations
+
+import re
+
+import numpy as np
+from click.testing import CliRunner
+
+from cdmodels.cli import main
+from cdmodels.evaluation.clouds import ply_bytes, read_cloud, write_ply
+
+
+def test_ply_round_trips_through_open3d(tmp_path):
+    import open3d
+
+    points = np.random.default_rng(0).normal(size=(257, 3)).astype(np.float32) * 20
+    write_ply(tmp_path / "cloud.ply", points, ("cdmodels test, scaffold scan", "a\nsecond line"))
+    np.testing.assert_array_equal(np.asarray(open3d.io.read_point_cloud(str(tmp_path / "cloud.ply")).points), points)
+    np.testing.assert_array_equal(read_cloud(tmp_path / "cloud.ply"), points)
+    assert b"comment a second line\n" in ply_bytes(points, ("a\nsecond line",))  # a comment stays on one line
+    assert not list(tmp_path.glob(".*"))  # written through a temporary file, renamed
+
+
+def test_complete_writes_the_requested_points_and_times_every_stage(teacher_runs, tmp_path):
+    import open3d
+
+    ckpt = teacher_runs / "runs" / "v2" / "checkpoints" / "best.pt"
+    scan = teacher_runs / "kitti" / "sequences" / "00" / "velodyne" / "000001.bin"
+    out, png = tmp_path / "done.ply", tmp_path / "done.png"
+    result = CliRunner().invoke(main, ["complete", "--ckpt", str(ckpt), "--scan", str(scan), "--out", str(out),
+                                       "--points", "1500", "--device", "cpu", "--target", str(teacher_runs / "gt" / "v2" / "00"),
+                                       "--frame", "1", "--png", str(png)])
+    assert result.exit_code == 0, result.output
+    assert len(open3d.io.read_point_cloud(str(out)).points) == 1500
+    assert b"comment cdmodels teacher completion, scaffold scan" in out.read_bytes()[:300]
+    assert result.output.startswith("scaffold: scan (built from the partial scan alone")
+    for stage in ("preparation", "scaffold", "transfers", "encoder", "denoiser", "densification"):
+        assert re.search(rf"^  {stage} +\d+\.\d ms$", result.output, re.M), stage
+    assert "squared CD against the target (scaffold scan): completion" in result.output
+    assert png.stat().st_size > 10_000
+
+    denoised = CliRunner().invoke(main, ["complete", "--ckpt", str(ckpt), "--scan", str(scan), "--out", str(out),
+                                         "--scaffold", "target", "--target", str(teacher_runs / "gt" / "v2" / "00"),
+                                         "--frame", "1", "--device", "cpu", "--steps", "2"])
+    assert denoised.exit_code == 0, denoised.output
+    assert denoised.output.startswith("scaffold: target (built from the target, the answer")
+    assert len(open3d.io.read_point_cloud(str(out)).points) == 600  # the checkpoint's output_points
+    assert "scaffold without noise 0 m²" in denoised.output  # the target scaffold is the answer itself
+
+    for arguments, message in ((["--scaffold", "target"], "--scaffold target needs the completion target"),
+                               (["--target", str(teacher_runs / "gt" / "v2" / "00")], "say which frame is the target with --frame N")):
+        refused = CliRunner().invoke(main, ["complete", "--ckpt", str(ckpt), "--scan", str(scan), "--out", str(out),
+                                            "--device", "cpu", *arguments])
+        assert refused.exit_code != 0 and message in refused.output

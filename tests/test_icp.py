@@ -1,0 +1,107 @@
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from gtrefine.config import GtConfig
+from gtrefine.core.geometry import make_transform, rotation_about_z, rotation_from_rotvec, transform_points
+from gtrefine.datasets.semantickitti import Sequence
+from gtrefine.pipeline.preprocess import prepare_scan
+from gtrefine.core.icp import gate, icp_point_to_point, register
+
+CONFIG = GtConfig()
+
+
+def _open3d_icp(source, target, distance, iterations):
+    result = o3d.pipelines.registration.registration_icp(
+        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source)),
+        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target)),
+        distance, np.eye(4),
+        o3d.pipelines.registration.TransformationEstimationPointToPoint(),
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations),
+    )
+    return np.asarray(result.transformation), result.fitness, result.inlier_rmse
+
+
+def _box_room(seed=0, count=4000):
+    """Points on a floor and three walls at different distances: registration is well posed."""
+    rng = np.random.default_rng(seed)
+    n = count // 4
+    floor = np.column_stack([rng.uniform(-8, 8, n), rng.uniform(-6, 6, n), np.zeros(n)])
+    wall_x = np.column_stack([np.full(n, 8.0), rng.uniform(-6, 6, n), rng.uniform(0, 3, n)])
+    wall_y = np.column_stack([rng.uniform(-8, 8, n), np.full(n, 6.0), rng.uniform(0, 3, n)])
+    pillar = np.column_stack([rng.uniform(2, 3, n), np.full(n, -3.0), rng.uniform(0, 3, n)])
+    return np.vstack([floor, wall_x, wall_y, pillar])
+
+
+@pytest.mark.parametrize("iterations", [4, 30])
+def test_icp_matches_open3d_on_real_scans(mini_root, iterations):
+    sequence = Sequence(mini_root, "00")
+    reference, moving = prepare_scan(sequence, 0, CONFIG), prepare_scan(sequence, 2, CONFIG)
+    placement = np.linalg.inv(sequence.poses[0]) @ sequence.poses[2]
+    source = transform_points(moving.icp_points, placement)
+    mine = icp_point_to_point(source, reference.icp_points, 1.0, iterations)
+    theirs = _open3d_icp(source, reference.icp_points, 1.0, iterations)
+    np.testing.assert_allclose(mine[0], theirs[0], atol=1e-10)
+    assert mine[1] == pytest.approx(theirs[1], abs=1e-12)
+    assert mine[2] == pytest.approx(theirs[2], abs=1e-10)
+
+
+def test_icp_recovers_a_known_offset():
+    target = _box_room()
+    truth = make_transform(rotation_from_rotvec([0.0, 0.0, np.radians(1.0)]), [0.12, -0.08, 0.03])
+    source = transform_points(_box_room(seed=1), np.linalg.inv(truth))
+    transform, fitness, _ = icp_point_to_point(source, target, 1.0, 50)
+    np.testing.assert_allclose(transform[:3, 3], truth[:3, 3], atol=0.01)
+    assert fitness > 0.95
+
+
+def test_icp_is_deterministic():
+    target = _box_room()
+    source = transform_points(_box_room(seed=2), make_transform(rotation_about_z(0.01), [0.1, 0, 0]))
+    first = icp_point_to_point(source, target, 1.0, 10)[0]
+    assert all(np.array_equal(first, icp_point_to_point(source, target, 1.0, 10)[0]) for _ in range(5))
+
+
+# Points within 1 m of the origin, so a rotation of 5 degrees moves them by under 0.09 m.
+UNIT_POINTS = np.random.default_rng(3).normal(size=(500, 3)) * 0.3
+
+
+@pytest.mark.parametrize(
+    "transform, accepted, reason",
+    [
+        (make_transform(translation=[0.501, 0, 0]), False, "motion"),
+        (make_transform(translation=[0.499, 0, 0]), False, "displacement"),  # passes the motion gate, Δ = 0.499
+        (make_transform(rotation_about_z(np.radians(5.01))), False, "motion"),
+        (make_transform(rotation_about_z(np.radians(4.99))), True, "ok"),
+        (make_transform(translation=[0, 0.1501, 0]), False, "displacement"),
+        (make_transform(translation=[0, 0.1499, 0]), True, "ok"),
+    ],
+)
+def test_gates_just_over_and_just_under(transform, accepted, reason):
+    decision = gate(transform, UNIT_POINTS, CONFIG)
+    assert decision[:2] == (accepted, reason)
+
+
+def test_gate_judges_the_correction_in_the_scans_own_frame():
+    """The same registration far from the world origin gives the same decision and numbers."""
+    target = _box_room()
+    scan = _box_room(seed=4)
+    offset = make_transform(rotation_from_rotvec([0, 0, np.radians(0.8)]), [0.05, 0.02, 0])
+    decisions = []
+    for placement in (np.eye(4), make_transform(rotation_about_z(1.0), [950.0, -400.0, 20.0])):
+        source = transform_points(scan, placement @ offset)
+        reference = transform_points(target, placement)
+        decisions.append(register(source, reference, scan, placement @ offset, CONFIG.replace(icp_max_iterations=30)))
+    near, far = decisions
+    assert near.accepted and far.accepted
+    assert far.translation == pytest.approx(near.translation, abs=1e-6)
+    assert far.rotation_deg == pytest.approx(near.rotation_deg, abs=1e-6)
+    assert far.displacement == pytest.approx(near.displacement, abs=1e-6)
+
+
+def test_too_few_points_are_not_registered():
+    decision = register(np.zeros((5, 3)), _box_room(), np.zeros((5, 3)), np.eye(4), CONFIG)
+    assert decision.reason == "too_few_points" and not decision.accepted
+    np.testing.assert_array_equal(decision.applied, np.eye(4))
