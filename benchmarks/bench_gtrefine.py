@@ -146,7 +146,7 @@ def stage_breakdown(root: Path, anchor: int) -> dict[str, float]:
 
     config, sequence = GtConfig(), Sequence(root, "00")
     cache = ScanCache(sequence, config)
-    indices = window_indices(anchor, len(sequence), config.half_window)
+    indices = window_indices(anchor, len(sequence), config.window.half_window)
     stages = {}
     started = time.perf_counter()
     cache.get(anchor)
@@ -164,9 +164,9 @@ def stage_breakdown(root: Path, anchor: int) -> dict[str, float]:
     placements, _ = place_window(anchor, scans, sequence.poses, config)
     lap("ICP + gates, 34 scans")
     cloud = np.concatenate([transform_points(scans[j].points, placements[j]) for j in indices])
-    cloud = cloud[range_mask(cloud, 0.0, config.anchor_crop_radius)]
+    cloud = cloud[range_mask(cloud, 0.0, config.window.crop_radius)]
     lap(f"merge + crop ({len(cloud):,} points)")
-    cloud = voxel_downsample(cloud, config.voxel_size)
+    cloud = voxel_downsample(cloud, config.filters.voxel_size)
     lap(f"voxel 0.1 m ({len(cloud):,} cells)")
     threads = 2
     remove_outliers(cloud, 10, 2.0, 5, 0.5, threads)

@@ -63,7 +63,7 @@ def main() -> None:
     per_anchor = {v: statistics.median(times) / args.frames for v, times in builds.items()}
     print(f"synthetic street, seed {args.seed}, {args.frames} full-size scans, {os.cpu_count()} cores, "
           f"median of {args.repeats} runs (load average at the end: {os.getloadavg()[0]:.1f})")
-    print(f"{'pose refinement (graph, K=' + str(config.pose_graph_neighbors) + ')':<36}{'s a scan':>10}")
+    print(f"{'pose refinement (graph, K=' + str(config.poses.graph_neighbors) + ')':<36}{'s a scan':>10}")
     for workers, seconds in per_scan.items():
         print(f"{'  ' + str(workers) + ' worker' + ('s' if workers > 1 else ''):<36}{seconds:>10.4f}")
     print(f"  speed-up with {args.workers} workers: {per_scan[1] / per_scan[args.workers]:.2f}")

@@ -10,6 +10,7 @@ from pathlib import Path
 import click
 
 from cdmodels import __version__
+from gtrefine.api import GuardedGroup, UserFacingError
 from cdmodels.evaluation import evaluate as evaluation
 
 DEVICES = click.Choice(["auto", "cuda", "cpu"])
@@ -20,18 +21,15 @@ def user_errors(command: Callable) -> Callable:
 
     @functools.wraps(command)
     def wrapper(*args, **kwargs):
-        from cdmodels.teacher.encoders import EncoderError
-        from cdmodels.train import TrainingDiverged
-
         try:
             return command(*args, **kwargs)
-        except (OSError, ValueError, TrainingDiverged, EncoderError) as error:
-            raise click.ClickException(str(error)) from error
+        except (OSError, ValueError) as error:
+            raise UserFacingError(str(error)) from error
 
     return wrapper
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=GuardedGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="cdmodels")
 def main() -> None:
     """Point-cloud VAE and diffusion teacher for LiDAR scene completion."""

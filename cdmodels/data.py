@@ -18,8 +18,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from cdmodels.config import ConfigError
-from gtrefine.io.shards import FrameStore
+from cdmodels.errors import ConfigError
+from gtrefine.api import FrameStore
 
 TRAIN_SEQUENCES = ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10")
 VAL_SEQUENCES = ("08",)

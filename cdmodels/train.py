@@ -29,7 +29,6 @@ import math
 import os
 import random
 import shutil
-import subprocess
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, nullcontext
@@ -46,8 +45,10 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 from tqdm import tqdm
 
 import cdmodels
-from cdmodels.config import ConfigError, load_tables, save_toml, tables_from_dict, tables_to_dict
-from gtrefine.io.shards import atomic_write_text
+from cdmodels.errors import ConfigError, TrainingDiverged
+from cdmodels.config import load_tables, save_toml, tables_from_dict, tables_to_dict
+from gtrefine.api import atomic_write_text
+from gtrefine.api import code_version as provenance_version
 
 PRECISIONS = ("bf16", "fp16", "fp32")
 CHECKPOINT_FORMAT = 1
@@ -103,10 +104,6 @@ class Task:
     tables: dict[str, Any]  # the resolved config dataclasses; tables["train"] is the TrainConfig
     monitor: str | None = None  # a val_<name> key; lowest value is kept as checkpoints/best.pt
     num_workers: int = 0  # DataLoader worker processes
-
-
-class TrainingDiverged(RuntimeError):
-    """The loss became NaN or infinite; the run stopped and its last good checkpoint is kept."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -208,13 +205,8 @@ def seed_everything(seed: int) -> None:
 
 
 def code_version() -> str:
-    """The git commit of the code (with ``-dirty`` for uncommitted changes), else the package version."""
-    try:
-        result = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=12"], capture_output=True,
-                                text=True, cwd=Path(cdmodels.__file__).parent, timeout=10)
-    except (OSError, subprocess.TimeoutExpired):
-        return cdmodels.__version__
-    return result.stdout.strip() if result.returncode == 0 and result.stdout.strip() else cdmodels.__version__
+    """cdmodels' version, plus the git commit when running from a checkout."""
+    return provenance_version(cdmodels.__version__)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -9,18 +9,19 @@ from pathlib import Path
 import click
 
 from gtrefine import __version__
-from gtrefine.config import ConfigError, load_config
-from gtrefine.datasets.semantickitti import DatasetError, normalize_sequence
+from gtrefine.clitools import GuardedGroup, UserFacingError
+from gtrefine.config import load_config
+from gtrefine.datasets.semantickitti import normalize_sequence
+from gtrefine.errors import BuildError, ConfigError, DatasetError, PoseError
 
 DEFAULT_OUT = "out/gtrefine"
 
 
 def _fail(message: str) -> None:
-    click.echo(f"error: {message}", err=True)
-    sys.exit(2)
+    raise UserFacingError(message)
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=GuardedGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="gtrefine")
 def main() -> None:
     """Drift-reduced ground truth for SemanticKITTI scene completion."""
@@ -50,8 +51,7 @@ def main() -> None:
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def build(root, seqs, out, workers, variant, fmt, frames, config_file, poses_file, name, backend, scheduler, quiet) -> None:
     """Build ground truth for the anchors of one or more sequences (resumes an interrupted build)."""
-    from gtrefine.pipeline.build import BuildError, build_sequence
-    from gtrefine.pipeline.poses import PoseError
+    from gtrefine.pipeline.build import build_sequence
 
     if root is None:
         _fail("no dataset root: pass --root ROOT or set $SEMANTICKITTI_ROOT")
@@ -97,7 +97,7 @@ def build(root, seqs, out, workers, variant, fmt, frames, config_file, poses_fil
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def poses(root, seq, out, method, workers, config_file, poses_file, quiet) -> None:
     """Refine the poses of a sequence once, by GICP: OUT/poses/<seq>/poses_refined.txt and its registration log."""
-    from gtrefine.pipeline.poses import PoseError, refine_poses
+    from gtrefine.pipeline.poses import refine_poses
     from gtrefine.report.tables import format_refinement
 
     if root is None:

@@ -1,32 +1,51 @@
-"""The one typed configuration of the ground-truth build, with the paper's defaults (variant v2),
-and of the once-per-sequence pose refinement that variant v3 builds on (``pose_*`` keys).
+"""The typed configuration of the ground-truth build, in sections, with the paper's defaults (v2).
 
-Loaded from a flat TOML file (``key = value`` lines; unknown keys are errors), validated once,
-and saved beside every output as ``config.toml``.
+``GtConfig`` holds the variant and one frozen dataclass a section: ``[scan]`` (preparing each
+scan), ``[window]`` (which scans an anchor gathers and the output frame), ``[icp]`` (v2's window
+ICP), ``[gates]`` (which corrections are accepted), ``[filters]`` (the accumulated map),
+``[output]``, ``[poses]`` (v3's once-per-sequence refinement) and ``[kiss]`` (KISS-ICP odometry).
+Each part of the code is handed the section it reads; the math never sees the whole config.
+
+Files are TOML, parsed with ``tomllib`` and never evaluated; unknown tables or keys and wrong types
+are errors naming the file and the key ("did you mean ..."). A file of the old flat keys
+(``voxel_size = 0.1`` at the top level) still loads, with a notice naming each key's new place.
+The resolved config is saved beside every output as ``config.toml``.
+
+This module also holds the loader that ``cdmodels`` uses for its own tables (``config_from_dict``,
+``tables_from_dict``, ``to_toml``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 import os
+import sys
 import tomllib
 import typing
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
+from gtrefine.errors import ConfigError
+
+__all__ = [
+    "ConfigError", "GtConfig", "ScanConfig", "WindowConfig", "IcpConfig", "GateConfig", "FilterConfig",
+    "OutputConfig", "PoseConfig", "KissConfig", "load_config", "config_from_dict", "tables_from_dict",
+    "tables_to_dict", "read_toml", "to_toml", "unknown_key",
+]
+
 VARIANTS = ("v1", "v2", "v3")
 POSE_BACKENDS = ("small_gicp", "open3d")
 ANCHOR_FRAMES = ("pose", "refined")
+CONFIG_HEADER = "gtrefine configuration (load with --config FILE)"
+MAX_TOML_DEPTH = 8  # tables of tables; deeper files are refused before they reach the loader
+MAX_FRAMES_PER_SHARD = 1_000_000  # shard names carry six-digit frame numbers
 
 
-class ConfigError(ValueError):
-    """A configuration value or file is wrong; the message names the key and the file."""
-
-
-class FlatConfig:
-    """What every flat config dataclass shares: copies with changes, plain dicts both ways."""
+class Section:
+    """What every config section shares: copies with changes, plain dicts, checks of its fields."""
 
     def replace(self, **changes: Any) -> Any:
         return dataclasses.replace(self, **changes)
@@ -38,112 +57,262 @@ class FlatConfig:
     def from_dict(cls, values: dict[str, Any], source: str = "config") -> Any:
         return config_from_dict(cls, values, source)
 
+    def _at_least(self, minimum: int, *names: str) -> None:
+        for name in names:
+            if getattr(self, name) < minimum:
+                raise ConfigError(f"{name} = {getattr(self, name)}: must be >= {minimum}")
+
+    def _positive(self, *names: str) -> None:
+        for name in names:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"{name} = {value}: must be a finite number > 0")
+
+    def _choice(self, name: str, choices: tuple[str, ...]) -> None:
+        if getattr(self, name) not in choices:
+            raise ConfigError(f"{name} = {getattr(self, name)!r}: choose one of {', '.join(choices)}")
+
 
 @dataclass(frozen=True)
-class GtConfig(FlatConfig):
-    # Variant: v1 places every scan by its dataset pose; v2 refines them by window ICP (the paper);
-    # v3 places them pose-only by the poses refined once per sequence (gtrefine poses, the pose_* keys).
-    variant: str = "v2"
-    # Window: anchor i gathers scans i - half_window .. i + half_window, clipped at the sequence ends.
-    half_window: int = 17
-    # Rolling reference: the union of this many most recently processed scans of the window.
-    reference_scans: int = 3
-    # Per-scan preparation, in the scan's own LiDAR frame.
+class ScanConfig(Section):
+    """Per-scan preparation, in the scan's own LiDAR frame (v1, v2 and v3 alike)."""
+
     min_range: float = 3.5  # drops the ego car's own returns
-    scan_crop_radius: float = 15.0
-    use_frustum: bool = True
-    image_width: int = 0  # 0: KITTI's size for the sequence (1241x376 on 00-02, 1226x370 after)
+    crop_radius: float = 15.0
+    use_frustum: bool = True  # keep points seen by the left colour camera
+    image_width: int = 0  # 0: the dataset's size for the sequence (KITTI: 1241x376 on 00-02, 1226x370 after)
     image_height: int = 0
-    drop_moving: bool = True  # where labels exist: drops classes 252..259
-    # Point-to-point ICP of each placed scan against the rolling reference.
-    icp_voxel: float = 0.35
-    icp_max_iterations: int = 4
-    icp_max_correspondence: float = 1.0
-    icp_min_points: int = 20  # fewer points in source or reference: not registered (too_few_points)
-    # Gates on the ICP correction.
-    gate_max_translation: float = 0.5
-    gate_max_rotation_deg: float = 5.0
-    gate_max_displacement: float = 0.15
-    # Accumulated map, in the anchor's frame.
-    anchor_crop_radius: float = 20.0
-    voxel_size: float = 0.1
-    sor_neighbors: int = 10
-    sor_std_ratio: float = 2.0
-    ror_min_points: int = 5
-    ror_radius: float = 0.5
-    # Output frame: the anchor's dataset pose (the paper) or its ICP-refined placement.
-    anchor_frame: str = "pose"
-    # Output layout: anchor frames per Parquet shard file.
-    frames_per_shard: int = 64
-    # Pose refinement once per sequence (v3, gtrefine poses): GICP of full 360-degree scans
-    # (min_range, drop_moving, icp_min_points and the three gates above apply too).
-    pose_crop_radius: float = 30.0  # each scan cropped to this radius about its sensor, no frustum
-    pose_voxel: float = 0.3  # then voxel-downsampled for registration
-    pose_covariance_neighbors: int = 10  # nearest points of each point's GICP covariance (use 20 with open3d)
-    pose_max_iterations: int = 30
-    pose_max_correspondence: float = 0.6
-    pose_backend: str = "small_gicp"  # GICP implementation: small_gicp or open3d (docs/v3.md compares them)
-    pose_graph_neighbors: int = 5  # graph method: each scan is registered with its next K scans
-    pose_reference_scans: int = 3  # sequential method: the union of this many last refined scans
-    # KISS-ICP odometry (method kiss-icp, for sequences without poses): its own settings.
-    kiss_max_range: float = 100.0
-    kiss_voxel_size: float = 1.0
+    drop_moving: bool = True  # where labels exist: drops the moving classes 252..259
 
     def __post_init__(self) -> None:
-        self.validate()
-
-    def validate(self) -> None:
-        if self.variant not in VARIANTS:
-            raise ConfigError(f"variant = {self.variant!r}: choose one of {', '.join(VARIANTS)}")
-        if self.pose_backend not in POSE_BACKENDS:
-            raise ConfigError(f"pose_backend = {self.pose_backend!r}: choose one of {', '.join(POSE_BACKENDS)}")
-        if self.anchor_frame not in ANCHOR_FRAMES:
-            raise ConfigError(f"anchor_frame = {self.anchor_frame!r}: choose one of {', '.join(ANCHOR_FRAMES)}")
-        for name in ("half_window", "image_width", "image_height"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"{name} = {getattr(self, name)}: must be >= 0")
-        for name in (
-            "reference_scans", "icp_max_iterations", "sor_neighbors", "ror_min_points", "frames_per_shard",
-            "pose_max_iterations", "pose_graph_neighbors", "pose_reference_scans",
-        ):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} = {getattr(self, name)}: must be >= 1")
-        for name in (
-            "scan_crop_radius", "icp_voxel", "icp_max_correspondence", "anchor_crop_radius",
-            "voxel_size", "sor_std_ratio", "ror_radius", "gate_max_translation",
-            "gate_max_rotation_deg", "gate_max_displacement", "pose_crop_radius", "pose_voxel",
-            "pose_max_correspondence", "kiss_max_range", "kiss_voxel_size",
-        ):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"{name} = {getattr(self, name)}: must be > 0")
-        if self.min_range < 0 or self.min_range >= self.scan_crop_radius:
-            raise ConfigError(f"min_range = {self.min_range}: must be >= 0 and below scan_crop_radius")
-        if self.pose_covariance_neighbors < 3:
-            raise ConfigError(f"pose_covariance_neighbors = {self.pose_covariance_neighbors}: must be >= 3 (a covariance needs 3 points)")
-        for name in ("pose_crop_radius", "kiss_max_range"):
-            if self.min_range >= getattr(self, name):
-                raise ConfigError(f"min_range = {self.min_range}: must be below {name} ({getattr(self, name)})")
+        self._positive("crop_radius")
+        self._at_least(0, "image_width", "image_height")
+        if not (math.isfinite(self.min_range) and 0 <= self.min_range < self.crop_radius):
+            raise ConfigError(f"min_range = {self.min_range}: must be >= 0 and below crop_radius ({self.crop_radius})")
         if (self.image_width == 0) != (self.image_height == 0):
-            raise ConfigError("image_width and image_height: set both (pixels) or neither (KITTI's size)")
-
-    @property
-    def uses_icp(self) -> bool:
-        return self.variant == "v2"
-
-    def pose_settings(self) -> dict[str, Any]:
-        """The keys the pose refinement depends on: refined poses are reused while these stay the same."""
-        return {key: value for key, value in self.to_dict().items() if key in POSE_KEYS}
+            raise ConfigError("image_width and image_height: set both (pixels) or neither (the dataset's size)")
 
     def image_size(self, default: tuple[int, int]) -> tuple[int, int]:
         return (self.image_width, self.image_height) if self.image_width else default
 
 
+@dataclass(frozen=True)
+class WindowConfig(Section):
+    """Anchor i gathers scans i - half_window .. i + half_window (clipped at the sequence ends)."""
 
-POSE_KEYS = frozenset(
-    ["min_range", "drop_moving", "icp_min_points", "gate_max_translation", "gate_max_rotation_deg",
-     "gate_max_displacement"]
-    + [f.name for f in fields(GtConfig) if f.name.startswith(("pose_", "kiss_"))]
-)
+    half_window: int = 17
+    crop_radius: float = 20.0  # the accumulated map, about the anchor
+    anchor_frame: str = "pose"  # output frame: the anchor's dataset pose (the paper) or its ICP-refined placement
+
+    def __post_init__(self) -> None:
+        self._at_least(0, "half_window")
+        self._positive("crop_radius")
+        self._choice("anchor_frame", ANCHOR_FRAMES)
+
+
+@dataclass(frozen=True)
+class IcpConfig(Section):
+    """v2: point-to-point ICP of each placed scan against the rolling reference."""
+
+    reference_scans: int = 3  # the rolling reference: the union of this many most recently processed scans
+    voxel: float = 0.35  # source and reference are downsampled to this voxel size
+    max_iterations: int = 4
+    max_correspondence: float = 1.0
+
+    def __post_init__(self) -> None:
+        self._at_least(1, "reference_scans", "max_iterations")
+        self._positive("voxel", "max_correspondence")
+
+
+@dataclass(frozen=True)
+class GateConfig(Section):
+    """Which registrations are accepted (v2's window ICP and v3's pose refinement alike)."""
+
+    min_points: int = 20  # fewer points in source or reference: not registered (too_few_points)
+    max_translation: float = 0.5  # metres, the correction judged in the scan's own frame
+    max_rotation_deg: float = 5.0
+    max_displacement: float = 0.15  # metres, the mean displacement of the scan's points
+
+    def __post_init__(self) -> None:
+        self._at_least(1, "min_points")
+        self._positive("max_translation", "max_rotation_deg", "max_displacement")
+
+
+@dataclass(frozen=True)
+class FilterConfig(Section):
+    """The accumulated map: voxel grid, then statistical and radius outlier removal."""
+
+    voxel_size: float = 0.1
+    sor_neighbors: int = 10
+    sor_std_ratio: float = 2.0
+    ror_min_points: int = 5
+    ror_radius: float = 0.5
+
+    def __post_init__(self) -> None:
+        self._at_least(1, "sor_neighbors", "ror_min_points")
+        self._positive("voxel_size", "sor_std_ratio", "ror_radius")
+
+
+@dataclass(frozen=True)
+class OutputConfig(Section):
+    frames_per_shard: int = 64  # anchor frames per Parquet shard file
+
+    def __post_init__(self) -> None:
+        self._at_least(1, "frames_per_shard")
+        if self.frames_per_shard > MAX_FRAMES_PER_SHARD:
+            raise ConfigError(
+                f"frames_per_shard = {self.frames_per_shard}: must be <= {MAX_FRAMES_PER_SHARD:,} "
+                "(shard names hold six-digit frame numbers)"
+            )
+
+
+@dataclass(frozen=True)
+class PoseConfig(Section):
+    """v3: GICP of full 360-degree scans once per sequence, and the pose graph."""
+
+    crop_radius: float = 30.0  # each scan cropped to this radius about its sensor, no frustum
+    voxel: float = 0.3  # then voxel-downsampled for registration
+    covariance_neighbors: int = 10  # nearest points of each point's GICP covariance (use 20 with open3d)
+    max_iterations: int = 30
+    max_correspondence: float = 0.6
+    backend: str = "small_gicp"  # GICP implementation: small_gicp or open3d (docs/v3.md compares them)
+    graph_neighbors: int = 5  # graph method: each scan is registered with its next K scans
+    reference_scans: int = 3  # sequential method: the union of this many last refined scans
+
+    def __post_init__(self) -> None:
+        self._choice("backend", POSE_BACKENDS)
+        self._at_least(1, "max_iterations", "graph_neighbors", "reference_scans")
+        self._positive("crop_radius", "voxel", "max_correspondence")
+        if self.covariance_neighbors < 3:
+            raise ConfigError(f"covariance_neighbors = {self.covariance_neighbors}: must be >= 3 (a covariance needs 3 points)")
+
+
+@dataclass(frozen=True)
+class KissConfig(Section):
+    """KISS-ICP odometry (pose method kiss-icp, for recordings without poses): its own settings."""
+
+    max_range: float = 100.0
+    voxel_size: float = 1.0
+
+    def __post_init__(self) -> None:
+        self._positive("max_range", "voxel_size")
+
+
+SECTIONS: dict[str, type] = {
+    "scan": ScanConfig, "window": WindowConfig, "icp": IcpConfig, "gates": GateConfig,
+    "filters": FilterConfig, "output": OutputConfig, "poses": PoseConfig, "kiss": KissConfig,
+}
+
+# The flat keys of files written before the sections, and where each lives now.
+FLAT_KEYS: dict[str, tuple[str, str]] = {
+    "half_window": ("window", "half_window"), "anchor_crop_radius": ("window", "crop_radius"),
+    "anchor_frame": ("window", "anchor_frame"), "reference_scans": ("icp", "reference_scans"),
+    "min_range": ("scan", "min_range"), "scan_crop_radius": ("scan", "crop_radius"),
+    "use_frustum": ("scan", "use_frustum"), "image_width": ("scan", "image_width"),
+    "image_height": ("scan", "image_height"), "drop_moving": ("scan", "drop_moving"),
+    "icp_voxel": ("icp", "voxel"), "icp_max_iterations": ("icp", "max_iterations"),
+    "icp_max_correspondence": ("icp", "max_correspondence"), "icp_min_points": ("gates", "min_points"),
+    "gate_max_translation": ("gates", "max_translation"), "gate_max_rotation_deg": ("gates", "max_rotation_deg"),
+    "gate_max_displacement": ("gates", "max_displacement"), "voxel_size": ("filters", "voxel_size"),
+    "sor_neighbors": ("filters", "sor_neighbors"), "sor_std_ratio": ("filters", "sor_std_ratio"),
+    "ror_min_points": ("filters", "ror_min_points"), "ror_radius": ("filters", "ror_radius"),
+    "frames_per_shard": ("output", "frames_per_shard"), "pose_crop_radius": ("poses", "crop_radius"),
+    "pose_voxel": ("poses", "voxel"), "pose_covariance_neighbors": ("poses", "covariance_neighbors"),
+    "pose_max_iterations": ("poses", "max_iterations"), "pose_max_correspondence": ("poses", "max_correspondence"),
+    "pose_backend": ("poses", "backend"), "pose_graph_neighbors": ("poses", "graph_neighbors"),
+    "pose_reference_scans": ("poses", "reference_scans"), "kiss_max_range": ("kiss", "max_range"),
+    "kiss_voxel_size": ("kiss", "voxel_size"),
+}
+
+
+@dataclass(frozen=True)
+class GtConfig:
+    """The variant and the sections. v1 places every scan by its dataset pose; v2 refines the
+    placements by window ICP (the paper); v3 places them by the poses refined once per sequence."""
+
+    variant: str = "v2"
+    scan: ScanConfig = ScanConfig()
+    window: WindowConfig = WindowConfig()
+    icp: IcpConfig = IcpConfig()
+    gates: GateConfig = GateConfig()
+    filters: FilterConfig = FilterConfig()
+    output: OutputConfig = OutputConfig()
+    poses: PoseConfig = PoseConfig()
+    kiss: KissConfig = KissConfig()
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ConfigError(f"variant = {self.variant!r}: choose one of {', '.join(VARIANTS)}")
+        for name, cls in SECTIONS.items():
+            if not isinstance(getattr(self, name), cls):
+                raise ConfigError(f"[{name}] must be a {cls.__name__}")
+        for name in ("poses", "kiss"):
+            limit = self.poses.crop_radius if name == "poses" else self.kiss.max_range
+            if self.scan.min_range >= limit:
+                raise ConfigError(f"scan.min_range = {self.scan.min_range}: must be below the {name} range ({limit})")
+
+    @property
+    def uses_icp(self) -> bool:
+        return self.variant == "v2"
+
+    def replace(self, **changes: Any) -> GtConfig:
+        """A copy with ``variant`` or whole sections replaced, or ``section={"key": value}`` changes."""
+        resolved = {
+            key: getattr(self, key).replace(**value) if isinstance(value, dict) else value
+            for key, value in changes.items()
+        }
+        return dataclasses.replace(self, **resolved)
+
+    def to_dict(self) -> dict[str, Any]:
+        """``{"variant": ..., "scan": {...}, ...}``: what manifests and config.toml hold."""
+        return {"variant": self.variant, **{name: getattr(self, name).to_dict() for name in SECTIONS}}
+
+    def pose_settings(self) -> dict[str, Any]:
+        """What the pose refinement depends on: refined poses are reused while these stay the same."""
+        return {
+            "scan": {"min_range": self.scan.min_range, "drop_moving": self.scan.drop_moving},
+            "gates": self.gates.to_dict(), "poses": self.poses.to_dict(), "kiss": self.kiss.to_dict(),
+        }
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], source: str = "config") -> GtConfig:
+        """From ``{"variant": ..., "<section>": {...}}``; flat keys of old files are moved to their sections."""
+        values = migrate_flat_keys(values, source)
+        known = ["variant", *SECTIONS]
+        tables: dict[str, Any] = {}
+        for key, value in values.items():
+            if key == "variant":
+                continue
+            if key not in SECTIONS:
+                raise unknown_key("key or table", key, known, source)
+            if not isinstance(value, dict):
+                raise ConfigError(f"{source}: {key} must be a table ([{key}]), not a value")
+            tables[key] = config_from_dict(SECTIONS[key], value, source, key)
+        variant = _check_scalar(values.get("variant", "v2"), str, f"{source}: variant")
+        try:
+            return cls(variant=variant, **tables)
+        except ConfigError as error:
+            raise ConfigError(f"{source}: {error}") from None
+
+
+def migrate_flat_keys(values: dict[str, Any], source: str) -> dict[str, Any]:
+    """Old flat keys moved into their tables, with one notice naming the new places."""
+    flat = [key for key in values if key in FLAT_KEYS and not isinstance(values[key], dict)]
+    if not flat:
+        return values
+    moved: dict[str, Any] = {k: (dict(v) if isinstance(v, dict) else v) for k, v in values.items() if k not in flat}
+    for key in flat:
+        section, name = FLAT_KEYS[key]
+        table = moved.setdefault(section, {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"{source}: {section} must be a table ([{section}]), not a value")
+        if name in table:
+            raise ConfigError(f"{source}: {key} and [{section}] {name} are the same setting; keep one")
+        table[name] = values[key]
+    if source != "config":  # a file: tell its owner once how to write it now
+        places = ", ".join(f"{key} -> [{FLAT_KEYS[key][0]}] {FLAT_KEYS[key][1]}" for key in flat)
+        print(f"notice: {source} uses the old flat keys; loaded as: {places}", file=sys.stderr)
+    return moved
 
 
 SCALARS = (bool, int, float, str)
@@ -197,32 +366,88 @@ def config_from_dict(cls: type, values: dict[str, Any], source: str = "config", 
         raise ConfigError(f"{source}: {where}{message}") from None
 
 
+def tables_from_dict(schema: dict[str, type], values: dict[str, Any], source: str) -> dict[str, Any]:
+    """One dataclass a table of ``schema``; a table left out takes the defaults."""
+    for name, table in values.items():
+        if name not in schema:
+            raise unknown_key("table", f"[{name}]", [f"[{n}]" for n in schema], source)
+        if not isinstance(table, dict):
+            raise ConfigError(f"{source}: {name} must be a table ([{name}]), not a value")
+    return {name: config_from_dict(cls, values.get(name, {}), source, name) for name, cls in schema.items()}
+
+
+def tables_to_dict(tables: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Plain dicts (lists for tuples): what goes into a checkpoint or a manifest."""
+    return {
+        name: {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(obj).items()}
+        for name, obj in tables.items()
+    }
+
+
+def _depth(value: Any) -> int:
+    if isinstance(value, dict):
+        return 1 + max((_depth(v) for v in value.values()), default=0)
+    if isinstance(value, list):
+        return 1 + max((_depth(v) for v in value), default=0)
+    return 0
+
+
 def read_toml(path: str | os.PathLike) -> dict[str, Any]:
+    """A TOML file's values; every way it can be unreadable is a ``ConfigError`` naming the file."""
     path = Path(path)
     try:
-        return tomllib.loads(path.read_text())
+        raw = path.read_bytes()
     except FileNotFoundError:
         raise ConfigError(f"{path}: config file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a folder, not a config file") from None
+    except OSError as error:
+        raise ConfigError(f"{path}: cannot be read ({error.strerror})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text file (not UTF-8); a config is a TOML text file") from None
+    try:
+        values = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"{path}: not valid TOML: {error}") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: nested too deeply (more than {MAX_TOML_DEPTH} levels)") from None
+    if _depth(values) > MAX_TOML_DEPTH:
+        raise ConfigError(f"{path}: nested too deeply (more than {MAX_TOML_DEPTH} levels)")
+    return values
 
 
-def load_config(path: str | os.PathLike | None = None, **overrides: Any) -> GtConfig:
-    """Defaults, then the TOML file's keys, then ``overrides`` (for CLI options), validated once."""
+def load_config(path: str | os.PathLike | None = None, variant: str | None = None) -> GtConfig:
+    """Defaults, then the TOML file's values, then ``variant`` (the CLI's), validated once."""
     values = read_toml(path) if path is not None else {}
-    values.update({k: v for k, v in overrides.items() if v is not None})
+    if variant is not None:
+        values["variant"] = variant
     return GtConfig.from_dict(values, source=str(path) if path else "config")
 
 
-def to_toml(config: Any, title: str = "gtrefine configuration (load with --config FILE)") -> str:
-    """Flat TOML of a config dataclass (anything with ``to_dict``), headed by a comment line."""
-    lines = [f"# {title}"]
-    for key, value in config.to_dict().items():
-        if isinstance(value, bool):
-            text = "true" if value else "false"
-        elif isinstance(value, str):
-            text = f'"{value}"'
-        else:
-            text = repr(value)
-        lines.append(f"{key} = {text}")
-    return "\n".join(lines) + "\n"
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        escaped = value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n").replace("\t", "\\t")
+        return f'"{escaped}"'
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, float):
+        return repr(value)  # always has a '.' or an exponent (or is inf/nan), so it reads back as a float
+    return str(value)
+
+
+def to_toml(values: dict[str, Any] | Any, header: str = "") -> str:
+    """TOML text of plain values (top-level keys, then one ``[table]`` a nested dict) or of a
+    config object (anything with ``to_dict``), headed by ``header`` as comment lines."""
+    if not isinstance(values, dict):
+        values = values.to_dict()
+    lines = [f"# {line}" for line in header.splitlines()]
+    scalars = {k: v for k, v in values.items() if not isinstance(v, dict)}
+    lines += [f"{key} = {_toml_value(value)}" for key, value in scalars.items()]
+    for name, table in values.items():
+        if isinstance(table, dict):
+            lines += ["", f"[{name}]"] + [f"{key} = {_toml_value(value)}" for key, value in table.items()]
+    return "\n".join(lines).lstrip("\n") + "\n"

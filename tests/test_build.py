@@ -8,12 +8,13 @@ import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
 
-from gtrefine.pipeline.build import BuildError, build_sequence, chunk_anchors, frame_ranges, parse_frames
+from gtrefine.errors import BuildError
+from gtrefine.pipeline.build import build_sequence, chunk_anchors, frame_ranges, parse_frames
 from gtrefine.cli import main
-from gtrefine.config import GtConfig
+from gtrefine.config import GtConfig, OutputConfig, WindowConfig
 from gtrefine.io.shards import FrameStore
 
-SMALL = GtConfig(half_window=1)  # windows of 3 scans: enough to exercise everything, fast
+SMALL = GtConfig(window=WindowConfig(half_window=1))  # windows of 3 scans: enough to exercise everything, fast
 
 
 def _bytes(folder):
@@ -48,7 +49,7 @@ def test_parallel_and_resumed_builds_give_the_same_bytes(tmp_path, mini_root):
     assert _bytes(second.folder) == _bytes(one.folder)
     manifest = json.loads((second.folder / "manifest.json").read_text())
     assert manifest["status"] == "complete" and manifest["frames"]["done"] == [[0, 6]]
-    assert manifest["config"]["half_window"] == 1 and len(manifest["runs"]) == 2
+    assert manifest["config"]["window"]["half_window"] == 1 and len(manifest["runs"]) == 2
     assert (second.folder / "config.toml").read_text().count("half_window = 1") == 1
     assert not (second.folder / ".parts").exists()
 
@@ -91,14 +92,14 @@ def test_failed_frames_are_reported_and_rebuilt_once_fixed(tmp_path, mini_copy):
 
 def test_resuming_with_other_settings_is_refused(tmp_path, mini_root):
     build_sequence(mini_root, "00", tmp_path, SMALL, frames="0:1", progress=False)
-    with pytest.raises(BuildError, match="other settings .*half_window: 1 -> 2"):
-        build_sequence(mini_root, "00", tmp_path, SMALL.replace(half_window=2), progress=False)
+    with pytest.raises(BuildError, match="other settings .*window.half_window: 1 -> 2"):
+        build_sequence(mini_root, "00", tmp_path, SMALL.replace(window={'half_window': 2}), progress=False)
 
 
 def test_cli_build_inspect_and_exit_codes(tmp_path, mini_root, mini_copy):
     runner = CliRunner()
     config = tmp_path / "small.toml"
-    config.write_text("half_window = 1\n")
+    config.write_text("[window]\nhalf_window = 1\n")
     out = tmp_path / "out"
     result = runner.invoke(main, ["build", "--root", str(mini_root), "--seq", "0", "--out", str(out),
                                   "--config", str(config), "--quiet"])
@@ -162,8 +163,8 @@ def test_a_killed_build_resumes_to_identical_bytes(tmp_path, drifting_root, vict
     import signal
 
     config = tmp_path / "config.toml"
-    config.write_text("half_window = 4\nframes_per_shard = 8\n")
-    reference = build_sequence(drifting_root, "00", tmp_path / "reference", GtConfig(half_window=4, frames_per_shard=8),
+    config.write_text("[window]\nhalf_window = 4\n[output]\nframes_per_shard = 8\n")
+    reference = build_sequence(drifting_root, "00", tmp_path / "reference", GtConfig(window=WindowConfig(half_window=4), output=OutputConfig(frames_per_shard=8)),
                                progress=False)
     out = tmp_path / "interrupted"
     process = _start_build(drifting_root, out, config)
@@ -199,7 +200,7 @@ def test_dask_local_cluster_writes_the_same_output(tmp_path, mini_root):
     from distributed import LocalCluster
 
     config = tmp_path / "small.toml"
-    config.write_text("half_window = 1\n")
+    config.write_text("[window]\nhalf_window = 1\n")
     with LocalCluster(n_workers=2, threads_per_worker=1, host="127.0.0.1", dashboard_address=None) as cluster:
         result = CliRunner().invoke(main, [
             "build", "--root", str(mini_root), "--seq", "00", "--out", str(tmp_path / "remote"), "--config", str(config),

@@ -2,7 +2,8 @@ from __future__ import annotations
 
 import pytest
 
-from cdmodels.config import ConfigError, load_tables, to_toml
+from cdmodels.errors import ConfigError
+from cdmodels.config import load_tables, to_toml
 from cdmodels.data import DataConfig
 from cdmodels.train import TrainConfig
 from cdmodels.vae.model import VAEConfig

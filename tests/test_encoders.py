@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from cdmodels.teacher.encoders import BuiltinEncoder, EncoderConfig, EncoderError, SonataEncoder, build_encoder, prepare_scan
+from cdmodels.errors import EncoderError
+from cdmodels.teacher.encoders import BuiltinEncoder, EncoderConfig, SonataEncoder, build_encoder, prepare_scan
 
 SMALL = EncoderConfig(
     channels=(16, 32, 32), depths=(2, 1, 1), heads=(2, 2, 4), decoder_depths=(1, 1), strides=(2, 4),

@@ -3,7 +3,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gtrefine.config import GtConfig
+from gtrefine.config import GtConfig, PoseConfig
 from gtrefine.core.filters import voxel_downsample
 from gtrefine.core.geometry import make_transform, rotation_angle_deg, rotation_from_rotvec, transform_points, translation_norm
 from gtrefine.core.gicp import align, information_matrix, registration_cloud
@@ -18,7 +18,7 @@ def test_information_matrix_is_open3ds():
     source = rng.uniform(-10, 10, (2000, 3))
     target = source + rng.normal(0, 0.05, source.shape) + [0.1, 0.0, 0.0]
     transform = make_transform(rotation_from_rotvec([0.0, 0.01, 0.02]), [0.05, 0.02, -0.01])
-    information, fitness, rmse, inliers = information_matrix(source, registration_cloud(target, GtConfig()), transform, 0.3)
+    information, fitness, rmse, inliers = information_matrix(source, registration_cloud(target, PoseConfig()), transform, 0.3)
     expected = o3d.pipelines.registration.get_information_matrix_from_point_clouds(
         o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source)),
         o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target)), 0.3, transform,
@@ -30,13 +30,13 @@ def test_information_matrix_is_open3ds():
 @pytest.fixture(scope="module")
 def real_cloud(mini_root):
     config = GtConfig()
-    points = full_scan_points(Sequence(mini_root, "00"), 0, config, config.pose_crop_radius)
-    return voxel_downsample(points, config.pose_voxel)
+    points = full_scan_points(Sequence(mini_root, "00"), 0, config.scan, config.poses.crop_radius)
+    return voxel_downsample(points, config.poses.voxel)
 
 
 @pytest.mark.parametrize("backend, neighbors", [("small_gicp", 10), ("open3d", 20)])
 def test_both_backends_recover_a_known_motion_of_a_real_scan(real_cloud, backend, neighbors):
-    config = GtConfig(pose_backend=backend, pose_covariance_neighbors=neighbors)
+    config = PoseConfig(backend=backend, covariance_neighbors=neighbors)
     motion = make_transform(rotation_from_rotvec([0.002, -0.001, np.radians(1.0)]), [0.25, -0.1, 0.03])
     source = registration_cloud(real_cloud, config)
     target = registration_cloud(transform_points(real_cloud, motion), config)

@@ -4,13 +4,14 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from gtrefine.config import GtConfig
-from gtrefine.core.geometry import make_transform, rotation_about_z, rotation_from_rotvec, transform_points
+from gtrefine.config import GateConfig, GtConfig, IcpConfig
+from gtrefine.core.geometry import make_transform, rotation_about_z, rotation_angle_deg, rotation_from_rotvec, transform_points
 from gtrefine.datasets.semantickitti import Sequence
 from gtrefine.pipeline.preprocess import prepare_scan
 from gtrefine.core.icp import gate, icp_point_to_point, register
 
 CONFIG = GtConfig()
+ICP, GATES = IcpConfig(), GateConfig()
 
 
 def _open3d_icp(source, target, distance, iterations):
@@ -54,6 +55,8 @@ def test_icp_recovers_a_known_offset():
     source = transform_points(_box_room(seed=1), np.linalg.inv(truth))
     transform, fitness, _ = icp_point_to_point(source, target, 1.0, 50)
     np.testing.assert_allclose(transform[:3, 3], truth[:3, 3], atol=0.01)
+    # of the 1 degree applied (the two samples of the room differ, so point-to-point ICP is slightly biased)
+    assert rotation_angle_deg(np.linalg.inv(truth) @ transform) < 0.3
     assert fitness > 0.95
 
 
@@ -80,7 +83,7 @@ UNIT_POINTS = np.random.default_rng(3).normal(size=(500, 3)) * 0.3
     ],
 )
 def test_gates_just_over_and_just_under(transform, accepted, reason):
-    decision = gate(transform, UNIT_POINTS, CONFIG)
+    decision = gate(transform, UNIT_POINTS, GATES)
     assert decision[:2] == (accepted, reason)
 
 
@@ -93,7 +96,7 @@ def test_gate_judges_the_correction_in_the_scans_own_frame():
     for placement in (np.eye(4), make_transform(rotation_about_z(1.0), [950.0, -400.0, 20.0])):
         source = transform_points(scan, placement @ offset)
         reference = transform_points(target, placement)
-        decisions.append(register(source, reference, scan, placement @ offset, CONFIG.replace(icp_max_iterations=30)))
+        decisions.append(register(source, reference, scan, placement @ offset, IcpConfig(max_iterations=30), GATES))
     near, far = decisions
     assert near.accepted and far.accepted
     assert far.translation == pytest.approx(near.translation, abs=1e-6)
@@ -102,6 +105,15 @@ def test_gate_judges_the_correction_in_the_scans_own_frame():
 
 
 def test_too_few_points_are_not_registered():
-    decision = register(np.zeros((5, 3)), _box_room(), np.zeros((5, 3)), np.eye(4), CONFIG)
+    decision = register(np.zeros((5, 3)), _box_room(), np.zeros((5, 3)), np.eye(4), ICP, GATES)
     assert decision.reason == "too_few_points" and not decision.accepted
+    np.testing.assert_array_equal(decision.applied, np.eye(4))
+
+
+def test_a_source_out_of_reach_of_the_reference_is_its_own_reason_not_accepted():
+    """No correspondence within max_correspondence: ICP returns the identity with fitness 0, which
+    is not a registration that passed the gates."""
+    far_away = _box_room(seed=5) + np.array([50.0, 0.0, 0.0])
+    decision = register(far_away, _box_room(), far_away, np.eye(4), ICP, GATES)
+    assert (decision.accepted, decision.reason, decision.fitness) == (False, "no_correspondences", 0.0)
     np.testing.assert_array_equal(decision.applied, np.eye(4))

@@ -10,14 +10,15 @@ from click.testing import CliRunner
 
 from gtrefine.pipeline.build import build_sequence
 from gtrefine.cli import main
-from gtrefine.config import GtConfig
+from gtrefine.config import GtConfig, WindowConfig
 from gtrefine.core.geometry import make_transform, rotation_angle_deg, rotation_from_rotvec, translation_norm
 from gtrefine.datasets.semantickitti import Sequence, camera_to_lidar_poses, lidar_to_camera_poses, read_camera_poses, write_camera_poses
-from gtrefine.pipeline.poses import PoseError, refine_poses
+from gtrefine.errors import PoseError
+from gtrefine.pipeline.poses import refine_poses
 from gtrefine.core.icp import REASONS
 from gtrefine.io.registration_log import LOG_SCHEMA
 
-V3 = GtConfig(variant="v3", half_window=4)
+V3 = GtConfig(variant="v3", window=WindowConfig(half_window=4))
 
 
 def _errors(poses: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -69,7 +70,7 @@ def test_graph_with_wide_gates_recovers_decimetres_and_a_degree(tmp_path, pertur
     written[8] = truth[8] @ make_transform(rotation_from_rotvec([0.0, 0.0, np.radians(1.0)]))
     poses_file = tmp_path / "offset.txt"
     write_camera_poses(poses_file, lidar_to_camera_poses(written, sequence.calib.Tr))
-    config = V3.replace(gate_max_displacement=0.6)
+    config = V3.replace(gates={'max_displacement': 0.6})
     result = refine_poses(root, "00", tmp_path, config, method="graph", poses_file=poses_file, progress=False)
     after_t, after_r = _errors(Sequence(root, "00", result.poses_path).poses, truth)
     assert after_t.max() < 0.01 and after_r.max() < 0.03, (after_t, after_r)
@@ -88,7 +89,7 @@ def test_refined_poses_round_trip_through_the_reader(tmp_path, drifting_root):
 
 
 def test_registration_log_has_the_documented_columns(tmp_path, drifting_root):
-    result = refine_poses(drifting_root, "00", tmp_path, V3.replace(pose_graph_neighbors=3), progress=False)
+    result = refine_poses(drifting_root, "00", tmp_path, V3.replace(poses={'graph_neighbors': 3}), progress=False)
     log = pq.read_table(result.log_path)
     assert log.schema.equals(LOG_SCHEMA)
     assert log.column_names == [
@@ -108,7 +109,7 @@ def test_registration_log_has_the_documented_columns(tmp_path, drifting_root):
         assert rows["translation"][row] == pytest.approx(translation_norm(np.reshape(correction, (4, 4))))
     manifest = json.loads((result.folder / "poses_manifest.json").read_text())
     assert manifest["status"] == "complete" and manifest["method"] == "graph"
-    assert manifest["registrations"]["total"] == len(pairs) and manifest["config"]["pose_graph_neighbors"] == 3
+    assert manifest["registrations"]["total"] == len(pairs) and manifest["config"]["poses"]["graph_neighbors"] == 3
 
 
 def test_workers_do_not_change_the_refined_poses(tmp_path, drifting_root):
@@ -136,8 +137,8 @@ def test_v3_is_the_pose_only_build_on_the_refined_poses(tmp_path, drifting_root)
     assert rows["v3"]["placement_error_before_m"] < 0.01  # the dataset's poses: over 0.02 m (test_score)
     # a second build reuses the refinement; other pose settings are refused, naming the key
     assert refine_poses(drifting_root, "00", tmp_path, V3, progress=False).reused
-    with pytest.raises(PoseError, match="pose_voxel: 0.3 -> 0.4"):
-        build_sequence(drifting_root, "00", tmp_path, V3.replace(pose_voxel=0.4), name="other", progress=False)
+    with pytest.raises(PoseError, match="poses.voxel: 0.3 -> 0.4"):
+        build_sequence(drifting_root, "00", tmp_path, V3.replace(poses={'voxel': 0.4}), name="other", progress=False)
 
     runner = CliRunner()
     result = runner.invoke(main, ["inspect", str(tmp_path), "--seq", "00", "--variant", "v3"])
@@ -160,9 +161,9 @@ def test_real_sample_poses_stay_put_and_every_registration_is_explained(tmp_path
         if row["accepted"]:
             assert row["reason"] == "ok" and row["fitness"] > 0.5 and row["residual_translation"] < 0.02
         elif row["reason"] == "motion":
-            assert row["translation"] > config.gate_max_translation or row["rotation_deg"] > config.gate_max_rotation_deg
+            assert row["translation"] > config.gates.max_translation or row["rotation_deg"] > config.gates.max_rotation_deg
         else:
-            assert row["reason"] == "displacement" and row["displacement"] >= config.gate_max_displacement
+            assert row["reason"] == "displacement" and row["displacement"] >= config.gates.max_displacement
 
 
 def _without_poses(tmp_path, drifting_root):
@@ -180,7 +181,7 @@ def test_a_recording_without_poses_builds_with_kiss_icp(tmp_path, drifting_root)
     result = runner.invoke(main, ["poses", "--root", str(root), "--seq", "00", "--out", str(out), "--method", "kiss-icp", "--quiet"])
     assert result.exit_code == 0, result.output
     config = tmp_path / "v3.toml"
-    config.write_text('variant = "v3"\nhalf_window = 4\n')
+    config.write_text('variant = "v3"\n[window]\nhalf_window = 4\n')
     result = runner.invoke(main, ["build", "--root", str(root), "--seq", "00", "--out", str(out), "--config", str(config), "--quiet"])
     assert result.exit_code == 0, result.output
     assert "16 frames built" in result.output

@@ -40,7 +40,8 @@ def test_summary_counts_reasons_and_lists_the_rejections(tmp_path):
     assert log.column("source").to_pylist() == [0, 0, 1, 2]  # sorted by (source, target)
     summary = summarize_registrations(log)
     assert (summary["registrations"], summary["registered"], summary["accepted"], summary["rejected"]) == (4, 3, 2, 1)
-    assert summary["by_reason"] == {"ok": 2, "motion": 0, "displacement": 1, "no_reference": 0, "too_few_points": 1}
+    assert summary["by_reason"] == {"ok": 2, "motion": 0, "displacement": 1, "no_reference": 0, "too_few_points": 1,
+                                     "no_correspondences": 0}
     assert summary["rejections"] == [{"source": 0, "target": 2, "reason": "displacement", "translation": 0.3,
                                       "rotation_deg": 0.0, "displacement": 0.3, "fitness": 0.9}]
     assert math.isclose(summary["correction_translation_m"]["max"], 0.3)

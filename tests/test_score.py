@@ -6,11 +6,11 @@ from click.testing import CliRunner
 
 from gtrefine.pipeline.build import build_sequence
 from gtrefine.cli import main
-from gtrefine.config import GtConfig
+from gtrefine.config import GtConfig, WindowConfig
 from gtrefine.datasets.semantickitti import DatasetError, Sequence
 from gtrefine.report.score import load_truth, score_builds
 
-SMALL = GtConfig(half_window=4)
+SMALL = GtConfig(window=WindowConfig(half_window=4))
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +58,7 @@ def test_score_cli_prints_the_table_and_json(scored, drifting_root):
 
 
 def test_sequences_without_truth_cannot_be_scored(tmp_path, mini_root):
-    build_sequence(mini_root, "00", tmp_path, GtConfig(half_window=1, variant="v1"), progress=False)
+    build_sequence(mini_root, "00", tmp_path, GtConfig(variant="v1", window=WindowConfig(half_window=1)), progress=False)
     with pytest.raises(DatasetError, match="poses_true.txt: missing"):
         score_builds(tmp_path, mini_root, "00")
 

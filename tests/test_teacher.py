@@ -9,8 +9,10 @@ import torch
 
 from cdmodels.teacher.diffusion import DiffusionConfig
 from cdmodels.evaluation.metrics import squared_chamfer
-from cdmodels.teacher.scaffolds import ScaffoldConfig, ScaffoldError, build_scaffold, densify, scan_scaffold, target_scaffold
-from cdmodels.config import ConfigError, load_tables, tables_from_dict, to_toml
+from cdmodels.errors import ScaffoldError
+from cdmodels.teacher.scaffolds import ScaffoldConfig, build_scaffold, densify, scan_scaffold, target_scaffold
+from cdmodels.errors import ConfigError
+from cdmodels.config import load_tables, tables_from_dict, to_toml
 from cdmodels.teacher.encoders import EncoderConfig
 from cdmodels.teacher.model import PRESETS, StageTimer, Teacher, TeacherConfig, parameter_counts
 from cdmodels.teacher.train import SCHEMA, load_teacher_config

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from cdmodels.config import ConfigError
+from cdmodels.errors import ConfigError
 from cdmodels.data import FrameIndex
 from cdmodels.teacher.encoders import prepare_scan
 from cdmodels.teacher.partial_scan import sequence_partial_scan

@@ -8,7 +8,8 @@ import torch
 from click.testing import CliRunner
 
 from cdmodels.cli import main
-from cdmodels.config import ConfigError, load_tables
+from cdmodels.errors import ConfigError
+from cdmodels.config import load_tables
 from cdmodels.teacher.train import SCHEMA, teacher_task, with_overrides
 from cdmodels.train import fit, load_checkpoint, training_run
 

@@ -10,7 +10,8 @@ import torch.nn as nn
 from torch.utils.data import Dataset
 
 from cdmodels.data import DataConfig, collate_frames
-from cdmodels.train import Task, TrainConfig, TrainingDiverged, WarmupCosine, fit, load_checkpoint, training_run
+from cdmodels.errors import TrainingDiverged
+from cdmodels.train import Task, TrainConfig, WarmupCosine, fit, load_checkpoint, training_run
 
 
 class NoisyPoints(Dataset):

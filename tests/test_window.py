@@ -3,7 +3,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gtrefine.config import GtConfig
+from gtrefine.config import GtConfig, IcpConfig, ScanConfig, WindowConfig
 from gtrefine.core.filters import frustum_mask
 from gtrefine.core.geometry import transform_points
 from gtrefine.datasets.semantickitti import Sequence
@@ -25,7 +25,7 @@ def sequence(mini_root):
 
 def _build(sequence, anchor, config, cache=None):
     cache = cache or ScanCache(sequence, config)
-    return build_anchor(anchor, cache.window(window_indices(anchor, len(sequence), config.half_window)), sequence.poses, config)
+    return build_anchor(anchor, cache.window(window_indices(anchor, len(sequence), config.window.half_window)), sequence.poses, config)
 
 
 @pytest.mark.parametrize("variant", ["v1", "v2"])
@@ -36,7 +36,7 @@ def test_real_scans_give_cropped_gt_inside_the_window_frustums(sequence, variant
         result = _build(sequence, anchor, config)
         points = result.points
         assert points.dtype == np.float32 and len(points) > 5000
-        assert np.linalg.norm(points, axis=1).max() <= config.anchor_crop_radius
+        assert np.linalg.norm(points, axis=1).max() <= config.window.crop_radius
         seen = np.zeros(len(points), dtype=bool)
         for placement in result.placements.values():
             seen |= frustum_mask(transform_points(points, np.linalg.inv(placement)), projection, *sequence.image_size)
@@ -72,9 +72,7 @@ def test_paper_icp_corrections_on_good_real_poses_stay_within_the_gates(sequence
         decision = item.decision
         if decision.accepted:
             assert decision.displacement < 0.15 and decision.translation <= 0.5 and decision.rotation_deg <= 5
-    converged = _build(sequence, 3, GtConfig(
-        icp_max_iterations=100, icp_voxel=0.1, icp_max_correspondence=0.3, use_frustum=False, scan_crop_radius=30.0,
-    ))
+    converged = _build(sequence, 3, GtConfig(icp=IcpConfig(max_iterations=100, voxel=0.1, max_correspondence=0.3), scan=ScanConfig(use_frustum=False, crop_radius=30.0)))
     assert all(item.decision.accepted for item in converged.decisions[1:])
     assert max(item.decision.displacement for item in converged.decisions[1:]) < 0.08
 
@@ -90,11 +88,11 @@ def test_result_does_not_depend_on_what_the_worker_built_before(sequence):
 
 
 def test_refined_anchor_frame_differs_only_by_the_anchors_own_correction(sequence):
-    pose = _build(sequence, 0, GtConfig(anchor_frame="pose"))
-    refined = _build(sequence, 0, GtConfig(anchor_frame="refined"))
+    pose = _build(sequence, 0, GtConfig(window=WindowConfig(anchor_frame="pose")))
+    refined = _build(sequence, 0, GtConfig(window=WindowConfig(anchor_frame="refined")))
     # Anchor 0 opens its window, so it is never moved: both frames coincide.
     assert pose.points.tobytes() == refined.points.tobytes()
-    moved = _build(sequence, 3, GtConfig(anchor_frame="refined"))
+    moved = _build(sequence, 3, GtConfig(window=WindowConfig(anchor_frame="refined")))
     correction = moved.placements[3]
     assert not np.allclose(correction, np.eye(4))
 
@@ -119,7 +117,7 @@ def perturbed(tmp_path_factory):
 
 def _placement_errors(sequence, truth, config, anchor=5):
     cache = ScanCache(sequence, config)
-    result = build_anchor(anchor, cache.window(window_indices(anchor, len(sequence), config.half_window)), sequence.poses, config)
+    result = build_anchor(anchor, cache.window(window_indices(anchor, len(sequence), config.window.half_window)), sequence.poses, config)
     before, after = {}, {}
     for index, placement in result.placements.items():
         points = cache.get(index).points
@@ -133,10 +131,7 @@ def _placement_errors(sequence, truth, config, anchor=5):
 @pytest.mark.slow
 def test_converging_icp_corrects_known_pose_offsets(perturbed):
     sequence, truth = perturbed
-    converging = GtConfig(
-        half_window=3, reference_scans=6, use_frustum=False, scan_crop_radius=25.0,
-        icp_voxel=0.1, icp_max_correspondence=0.3, icp_max_iterations=50,
-    )
+    converging = GtConfig(window=WindowConfig(half_window=3), icp=IcpConfig(reference_scans=6, voxel=0.1, max_correspondence=0.3, max_iterations=50), scan=ScanConfig(use_frustum=False, crop_radius=25.0))
     before, after, result = _placement_errors(sequence, truth, converging)
     assert before[4] > 0.09 and before[7] > 0.08
     assert after[4] < 0.03 and after[7] < 0.03
@@ -149,9 +144,9 @@ def test_paper_icp_on_known_offsets_stays_within_what_the_gates_allow(perturbed)
     """Record of what the paper's settings do here: they do not correct the offsets reliably,
     and they move exact scans; but no scan moves by more than the displacement gate allows."""
     sequence, truth = perturbed
-    config = GtConfig(half_window=3)
+    config = GtConfig(window=WindowConfig(half_window=3))
     before, after, result = _placement_errors(sequence, truth, config)
     for item in result.decisions:
         if not item.decision.accepted:
             assert after[item.scan] == pytest.approx(before[item.scan], abs=1e-9)
-        assert after[item.scan] <= before[item.scan] + config.gate_max_displacement
+        assert after[item.scan] <= before[item.scan] + config.gates.max_displacement

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gtrefine.datasets.semantickitti import read_scan
-from gtrefine.io.shards import FrameStore, atomic_write_bytes
+from gtrefine.api import read_scan
+from gtrefine.api import FrameStore, atomic_write_bytes
 
 CLOUD_SUFFIXES = (".npz", ".ply", ".bin")
 NUMBERED_FILE = re.compile(r"^(\d+)\.(ply|bin)$")

@@ -22,7 +22,7 @@ from cdmodels.evaluation.metrics import (
     frame_metrics,
     iou_key,
 )
-from gtrefine.io.shards import atomic_write_parquet
+from gtrefine.api import atomic_write_parquet
 
 UNITS = {
     "squared_cd": "m²",

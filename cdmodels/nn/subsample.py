@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gtrefine.core.filters import voxel_downsample
+from gtrefine.api import voxel_downsample
 
 
 def seeded_cut(points: np.ndarray, max_points: int | None, seed: int = 0) -> np.ndarray:

@@ -25,7 +25,7 @@ from cdmodels.teacher.model import StageTimer
 from cdmodels.teacher.train import load_teacher
 from cdmodels.train import resolve_device
 from cdmodels.vae.eval import device_name
-from gtrefine.io.shards import FrameStore
+from gtrefine.api import FrameStore
 
 MODEL_STAGES = ("transfers", "encoder", "denoiser", "densification")
 SCAFFOLD_NOTES = {"scan": "built from the partial scan alone: what a user can run",
@@ -105,7 +105,7 @@ def complete_scan(ckpt: str | Path, scan_path: str | Path, out: str | Path, scaf
                                 "noised_scaffold": squared_chamfer(noised, reference),
                                 "scaffold": squared_chamfer(cloud, reference)}
     if png is not None:
-        from gtrefine.report.render import render_bev
+        from gtrefine.api import render_bev
 
         clouds = [("scan", scan), (f"completion ({scaffold} scaffold)", completion)]
         clouds += [("target", reference)] if reference is not None else []

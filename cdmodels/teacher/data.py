@@ -32,13 +32,13 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Subset
 
-from cdmodels.config import ConfigError
+from cdmodels.errors import ConfigError
 from cdmodels.data import TRAIN_SEQUENCES, VAL_SEQUENCES, EpochSeededFrames, FrameIndex, frame_rng, spread_frames
 from cdmodels.teacher.encoders import prepare_scan
 from cdmodels.teacher.partial_scan import sequence_partial_scan
 from cdmodels.teacher.scaffolds import SCAFFOLDS, ScaffoldError, extent_box, scaffold_targets, scan_scaffold, target_scaffold
 from cdmodels.teacher.model import TeacherConfig
-from gtrefine.datasets.semantickitti import DatasetError, Sequence
+from gtrefine.api import DatasetError, Sequence
 
 # One random stream for each thing drawn of a frame.
 MIX_STREAM, TARGET_STREAM, SCAFFOLD_STREAM = 0, 1, 2

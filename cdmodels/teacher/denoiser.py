@@ -29,7 +29,7 @@ from torch import nn
 from cdmodels.teacher.diffusion import CosineSchedule
 from cdmodels.nn.knn import knn
 from cdmodels.nn.serialization import adaptive_grid, hilbert_key, serial_order
-from gtrefine.config import ConfigError
+from cdmodels.errors import ConfigError
 
 
 @dataclass(frozen=True)

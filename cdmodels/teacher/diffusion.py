@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
-from gtrefine.config import ConfigError
+from cdmodels.errors import ConfigError
 
 
 @dataclass(frozen=True)

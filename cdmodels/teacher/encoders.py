@@ -29,13 +29,9 @@ from torch import nn
 from cdmodels.nn.knn import knn
 from cdmodels.nn.serialization import CURVES, curve_key, serial_order
 from cdmodels.nn.subsample import voxel_subsample
-from gtrefine.config import ConfigError
+from cdmodels.errors import ConfigError, EncoderError
 
 ENCODERS = ("builtin", "sonata")
-
-
-class EncoderError(RuntimeError):
-    """The chosen encoder cannot be built; the message says what to install or set."""
 
 
 @dataclass(frozen=True)

@@ -40,7 +40,7 @@ from cdmodels.teacher.data import ScanTargetPairs
 from cdmodels.teacher.train import load_teacher
 from cdmodels.train import code_version, resolve_device, to_device
 from cdmodels.vae.eval import device_name
-from gtrefine.io.shards import atomic_write_parquet, atomic_write_text
+from gtrefine.api import atomic_write_parquet, atomic_write_text
 
 CLOUDS = ("completion", "noised_scaffold", "scaffold")
 CLOUD_TITLES = {"completion": "completion", "noised_scaffold": "noised scaffold (eps_hat = 0)",

@@ -30,7 +30,7 @@ from cdmodels.teacher.diffusion import CosineSchedule, DiffusionConfig
 from cdmodels.teacher.encoders import BuiltinEncoder, EncoderConfig, build_encoder, prepare_scan
 from cdmodels.teacher.partial_scan import ScanConfig
 from cdmodels.teacher.scaffolds import ScaffoldConfig, densify
-from gtrefine.config import ConfigError
+from cdmodels.errors import ConfigError
 
 
 @dataclass(frozen=True)

@@ -4,8 +4,8 @@ The anchor's own scan, in its LiDAR frame and metres, with the ego car's returns
 ``min_range``) dropped and, where labels exist and ``drop_moving`` is set, the moving classes
 252..259; kept within ``max_range`` of the sensor (a 3D sphere, gtrefine's ``range_mask``: the
 volume its targets are cropped to). No camera frustum: the conditioning sees all around the car.
-This is gtrefine's own code path (``gtrefine.pipeline.preprocess.prepare_points``, which
-``full_scan_points`` runs for a sequence), so a scan is filtered exactly as a ground-truth build
+This is gtrefine's own code path (``gtrefine.api.prepare_points``, which ``full_scan_points``
+runs for a sequence), so a scan is filtered exactly as a ground-truth build
 filters its window scans, frustum aside.
 """
 
@@ -15,9 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gtrefine.config import ConfigError, GtConfig
-from gtrefine.datasets.semantickitti import Sequence
-from gtrefine.pipeline.preprocess import full_scan_points, prepare_points
+from cdmodels.errors import ConfigError
+from gtrefine import api as gtrefine
 
 NO_CAMERA = np.zeros((3, 4))  # the frustum filter is off: no projection is used
 
@@ -33,18 +32,18 @@ class ScanConfig:
             raise ConfigError(f"scan.min_range = {self.min_range}, scan.max_range = {self.max_range}: "
                               "need 0 <= min_range < max_range")
 
-    def gtrefine_settings(self) -> GtConfig:
+    def gtrefine_settings(self) -> gtrefine.ScanConfig:
         """gtrefine's per-scan preparation with these ranges, full 360 degrees."""
-        return GtConfig(min_range=self.min_range, scan_crop_radius=self.max_range,
-                        drop_moving=self.drop_moving, use_frustum=False)
+        return gtrefine.ScanConfig(min_range=self.min_range, crop_radius=self.max_range,
+                                   drop_moving=self.drop_moving, use_frustum=False)
 
 
 def prepare_partial_scan(scan: np.ndarray, labels: np.ndarray | None, config: ScanConfig = ScanConfig()) -> np.ndarray:
     """(K, 3) float32 of a raw scan (N, >= 3) in its LiDAR frame, with labels (N,) or None."""
-    points, _ = prepare_points(np.asarray(scan), labels, NO_CAMERA, (0, 0), config.gtrefine_settings())
+    points, _ = gtrefine.prepare_points(np.asarray(scan), labels, NO_CAMERA, (0, 0), config.gtrefine_settings())
     return points.astype(np.float32)
 
 
-def sequence_partial_scan(sequence: Sequence, frame: int, config: ScanConfig = ScanConfig()) -> np.ndarray:
+def sequence_partial_scan(sequence: gtrefine.Sequence, frame: int, config: ScanConfig = ScanConfig()) -> np.ndarray:
     """(K, 3) float32: scan ``frame`` of a SemanticKITTI sequence, its labels applied where present."""
-    return full_scan_points(sequence, frame, config.gtrefine_settings(), config.max_range).astype(np.float32)
+    return gtrefine.full_scan_points(sequence, frame, config.gtrefine_settings(), config.max_range).astype(np.float32)

@@ -27,14 +27,10 @@ import torch
 
 from cdmodels.nn.knn import knn
 from cdmodels.nn.subsample import seeded_cut, voxel_subsample
-from gtrefine.config import ConfigError
-from gtrefine.core.filters import range_mask
+from cdmodels.errors import ConfigError, ScaffoldError
+from gtrefine.api import range_mask
 
 SCAFFOLDS = ("target", "scan")
-
-
-class ScaffoldError(ValueError):
-    """A scaffold cannot be built from what was given."""
 
 
 @dataclass(frozen=True)

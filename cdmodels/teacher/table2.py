@@ -18,7 +18,7 @@ import numpy as np
 
 from cdmodels.teacher.eval import evaluate_model, write_json
 from cdmodels.teacher.train import load_teacher
-from gtrefine.io.shards import atomic_write_text
+from gtrefine.api import atomic_write_text
 
 # The paper's Table 2, scaffold target, sequence 08 (4,071 frames): squared CD in m^2.
 PAPER = {"v1": {"v1": 0.362, "v2": 0.026}, "v2": {"v1": 0.396, "v2": 0.024}}

@@ -18,7 +18,8 @@ import torch
 import torch.nn as nn
 
 from cdmodels.nn.chamfer import chamfer_loss
-from cdmodels.config import ConfigError, load_tables, tables_from_dict, tables_to_dict
+from cdmodels.errors import ConfigError
+from cdmodels.config import load_tables, tables_from_dict, tables_to_dict
 from cdmodels.teacher.model import MODEL_SCHEMA, PRESETS, Teacher, TeacherConfig
 from cdmodels.teacher.data import TeacherDataConfig, collate_pairs, pair_splits
 from cdmodels.train import Batch, Task, TrainConfig, fit, load_checkpoint, resume_tables, training_run

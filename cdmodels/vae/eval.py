@@ -18,7 +18,7 @@ from cdmodels.evaluation.metrics import squared_chamfer
 from cdmodels.train import code_version, load_checkpoint, resolve_device
 from cdmodels.vae.model import VAE, denormalize, normalize
 from cdmodels.vae.train import SCHEMA
-from gtrefine.io.shards import atomic_write_text
+from gtrefine.api import atomic_write_text
 
 REFERENCES = ("input", "full")
 WARMUP_PASSES = 3

@@ -16,7 +16,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from cdmodels.nn.chamfer import chamfer_loss
-from cdmodels.config import ConfigError
+from cdmodels.errors import ConfigError
 
 KL_REDUCTIONS = ("mean", "sum")
 # log sigma^2 is clamped before exp: exp(20) is a sigma of 2e4, far outside any useful posterior,

@@ -1,10 +1,14 @@
-"""Generalized ICP between two registration clouds, through small_gicp or Open3D.
+"""Generalized ICP between two registration clouds, through a registered backend (small_gicp, Open3D).
+
+A backend is a small class with ``prepare`` (covariances and a search structure of voxelized points)
+and ``align`` (GICP from an initial guess); ``BACKENDS`` maps its name (``[poses] backend``) to it,
+so another library is one class and one line here.
 
 A registration cloud is a scan's points (already cropped and voxelized in its own frame) with what
-GICP needs: per-point covariances of the ``pose_covariance_neighbors`` nearest points and a search
+GICP needs: per-point covariances of the ``covariance_neighbors`` nearest points and a search
 tree. Both backends minimise the same plane-to-plane GICP cost. Whatever the backend, fitness,
 inlier RMSE and the information matrix of a result are computed here the same way: fitness is
-the share of source points with a target point within ``pose_max_correspondence``, the RMSE is
+the share of source points with a target point within ``max_correspondence``, the RMSE is
 over those, and the information matrix is Open3D's ``get_information_matrix_from_point_clouds``
 (sum of G^T G over the correspondences, G = [-skew(q) | I] at the target point q), the weight
 that Open3D's pose-graph optimisation expects.
@@ -20,12 +24,12 @@ from __future__ import annotations
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from gtrefine.config import GtConfig
+from gtrefine.config import PoseConfig
 from gtrefine.core.filters import voxel_downsample
 from gtrefine.core.geometry import transform_points
 
@@ -49,6 +53,14 @@ class Alignment:
     information: np.ndarray  # (6, 6), Open3D's convention (rotation first, in the target's frame)
 
 
+class GicpBackend(Protocol):
+    def prepare(self, points: np.ndarray, neighbors: int, threads: int) -> Any:
+        """The backend's cloud of (M, 3) float64 points with per-point covariances of ``neighbors`` points."""
+
+    def align(self, source: Any, target: Any, initial: np.ndarray, max_correspondence: float, max_iterations: int) -> np.ndarray:
+        """(4, 4) source -> target transform found by GICP from ``initial``, on one thread."""
+
+
 @contextmanager
 def _open3d_threads(threads: int) -> Iterator[None]:
     import open3d as o3d
@@ -61,30 +73,61 @@ def _open3d_threads(threads: int) -> Iterator[None]:
         o3d.utility.set_max_threads(before)
 
 
-def registration_cloud(points: np.ndarray, config: GtConfig, threads: int = 1) -> RegistrationCloud:
-    """Prepares (M, 3) points, already voxelized, for GICP with the configured backend."""
-    points = np.ascontiguousarray(points, dtype=np.float64)
-    k = config.pose_covariance_neighbors
-    if config.pose_backend == "small_gicp":
+class SmallGicp:
+    def prepare(self, points: np.ndarray, neighbors: int, threads: int) -> Any:
         import small_gicp
 
         cloud = small_gicp.PointCloud(points)
         tree = small_gicp.KdTree(cloud, num_threads=threads)
-        small_gicp.estimate_covariances(cloud, tree, num_neighbors=k, num_threads=threads)
-        native: Any = (cloud, tree)
-    else:
+        small_gicp.estimate_covariances(cloud, tree, num_neighbors=neighbors, num_threads=threads)
+        return cloud, tree
+
+    def align(self, source: Any, target: Any, initial: np.ndarray, max_correspondence: float, max_iterations: int) -> np.ndarray:
+        import small_gicp
+
+        result = small_gicp.align(
+            target[0], source[0], target[1], init_T_target_source=initial, registration_type="GICP",
+            max_correspondence_distance=max_correspondence, max_iterations=max_iterations, num_threads=1,
+        )
+        return np.array(result.T_target_source, dtype=np.float64)
+
+
+class Open3dGicp:
+    def prepare(self, points: np.ndarray, neighbors: int, threads: int) -> Any:
         import open3d as o3d
 
-        native = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
         with _open3d_threads(threads):
-            native.estimate_covariances(o3d.geometry.KDTreeSearchParamKNN(k))
+            cloud.estimate_covariances(o3d.geometry.KDTreeSearchParamKNN(neighbors))
+        return cloud
+
+    def align(self, source: Any, target: Any, initial: np.ndarray, max_correspondence: float, max_iterations: int) -> np.ndarray:
+        import open3d as o3d
+
+        registration = o3d.pipelines.registration
+        with _open3d_threads(1):
+            result = registration.registration_generalized_icp(
+                source, target, max_correspondence, initial,
+                registration.TransformationEstimationForGeneralizedICP(),
+                registration.ICPConvergenceCriteria(max_iteration=max_iterations),
+            )
+        return np.array(result.transformation, dtype=np.float64)
+
+
+BACKENDS: dict[str, GicpBackend] = {"small_gicp": SmallGicp(), "open3d": Open3dGicp()}
+
+
+def registration_cloud(points: np.ndarray, config: PoseConfig, threads: int = 1) -> RegistrationCloud:
+    """Prepares (M, 3) points, already voxelized, for GICP with the configured backend."""
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    native = BACKENDS[config.backend].prepare(points, config.covariance_neighbors, threads)
     return RegistrationCloud(points, cKDTree(points), native)
 
 
-def union_cloud(placed: list[np.ndarray], config: GtConfig, threads: int = 1) -> RegistrationCloud:
+def union_cloud(placed: list[np.ndarray], config: PoseConfig, threads: int = 1) -> RegistrationCloud:
     """One registration cloud of several placed clouds, voxelized again so that overlapping scans
     do not put near-duplicate points into each other's covariance neighbourhoods."""
-    return registration_cloud(voxel_downsample(np.concatenate(placed), config.pose_voxel), config, threads)
+    return registration_cloud(voxel_downsample(np.concatenate(placed), config.voxel), config, threads)
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -112,28 +155,9 @@ def information_matrix(source: np.ndarray, target: RegistrationCloud, transform:
     return information, count / len(source), rmse, count
 
 
-def align(source: RegistrationCloud, target: RegistrationCloud, initial: np.ndarray, config: GtConfig) -> Alignment:
+def align(source: RegistrationCloud, target: RegistrationCloud, initial: np.ndarray, config: PoseConfig) -> Alignment:
     """GICP of ``source`` onto ``target`` from ``initial`` (source frame -> target frame)."""
     initial = np.ascontiguousarray(initial, dtype=np.float64)
-    if config.pose_backend == "small_gicp":
-        import small_gicp
-
-        result = small_gicp.align(
-            target.native[0], source.native[0], target.native[1], init_T_target_source=initial,
-            registration_type="GICP", max_correspondence_distance=config.pose_max_correspondence,
-            max_iterations=config.pose_max_iterations, num_threads=1,
-        )
-        transform = np.array(result.T_target_source, dtype=np.float64)
-    else:
-        import open3d as o3d
-
-        registration = o3d.pipelines.registration
-        with _open3d_threads(1):
-            result = registration.registration_generalized_icp(
-                source.native, target.native, config.pose_max_correspondence, initial,
-                registration.TransformationEstimationForGeneralizedICP(),
-                registration.ICPConvergenceCriteria(max_iteration=config.pose_max_iterations),
-            )
-        transform = np.array(result.transformation, dtype=np.float64)
-    information, fitness, rmse, inliers = information_matrix(source.points, target, transform, config.pose_max_correspondence)
+    transform = BACKENDS[config.backend].align(source.native, target.native, initial, config.max_correspondence, config.max_iterations)
+    information, fitness, rmse, inliers = information_matrix(source.points, target, transform, config.max_correspondence)
     return Alignment(transform, fitness, rmse, inliers, information)

@@ -7,10 +7,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from gtrefine.config import GtConfig
+from gtrefine.config import GateConfig, IcpConfig
 from gtrefine.core.geometry import mean_displacement, rotation_angle_deg, transform_points, translation_norm
 
-REASONS = ("ok", "motion", "displacement", "no_reference", "too_few_points")
+REASONS = ("ok", "motion", "displacement", "no_reference", "too_few_points", "no_correspondences")
 
 
 @dataclass(frozen=True)
@@ -85,25 +85,26 @@ def icp_point_to_point(
     return transform, fitness, rmse
 
 
-def gate(transform: np.ndarray, placed_points: np.ndarray, config: GtConfig) -> tuple[bool, str, float, float, float]:
+def gate(transform: np.ndarray, placed_points: np.ndarray, gates: GateConfig) -> tuple[bool, str, float, float, float]:
     """Applies the motion gate, then the displacement gate: (accepted, reason, t, r, delta).
 
-    Motion: rejected if the translation exceeds ``gate_max_translation`` or the rotation
-    ``gate_max_rotation_deg``. Displacement: accepted only if the mean per-point displacement of
-    the placed scan is below ``gate_max_displacement``.
+    Motion: rejected if the translation exceeds ``gates.max_translation`` or the rotation
+    ``gates.max_rotation_deg``. Displacement: accepted only if the mean per-point displacement of
+    the placed scan is below ``gates.max_displacement``.
     """
     translation = translation_norm(transform)
     rotation = rotation_angle_deg(transform)
     displacement = mean_displacement(placed_points, transform)
-    if translation > config.gate_max_translation or rotation > config.gate_max_rotation_deg:
+    if translation > gates.max_translation or rotation > gates.max_rotation_deg:
         return False, "motion", translation, rotation, displacement
-    if not displacement < config.gate_max_displacement:
+    if not displacement < gates.max_displacement:
         return False, "displacement", translation, rotation, displacement
     return True, "ok", translation, rotation, displacement
 
 
 def register(
-    source: np.ndarray, reference: np.ndarray, scan_points: np.ndarray, placement: np.ndarray, config: GtConfig
+    source: np.ndarray, reference: np.ndarray, scan_points: np.ndarray, placement: np.ndarray,
+    icp: IcpConfig, gates: GateConfig,
 ) -> IcpDecision:
     """ICP of ``source`` (the placed scan, downsampled) against ``reference``, then the gates.
 
@@ -112,11 +113,11 @@ def register(
     in the scan's own frame: its translation is the move of the sensor origin, independent of
     where the registration frame's origin lies; the mean displacement is frame independent.
     """
-    if len(source) < config.icp_min_points or len(reference) < config.icp_min_points:
+    if len(source) < gates.min_points or len(reference) < gates.min_points:
         return not_registered("too_few_points")
-    correction, fitness, rmse = icp_point_to_point(
-        source, reference, config.icp_max_correspondence, config.icp_max_iterations
-    )
+    correction, fitness, rmse = icp_point_to_point(source, reference, icp.max_correspondence, icp.max_iterations)
+    if fitness == 0.0:  # no point of the source within reach of the reference: nothing was registered
+        return not_registered("no_correspondences")
     local = np.linalg.inv(placement) @ correction @ placement
-    accepted, reason, translation, rotation, displacement = gate(local, scan_points, config)
+    accepted, reason, translation, rotation, displacement = gate(local, scan_points, gates)
     return IcpDecision(correction, fitness, rmse, translation, rotation, displacement, accepted, reason)

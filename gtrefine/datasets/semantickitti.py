@@ -14,12 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from gtrefine.errors import DatasetError
+
 MOVING_CLASSES = np.arange(252, 260)
 SCAN_NAME = re.compile(r"^(\d{6})\.bin$")
-
-
-class DatasetError(ValueError):
-    """Bad or missing input. The message names the file, what is wrong and what to do."""
 
 
 @dataclass(frozen=True)

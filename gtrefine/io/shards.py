@@ -1,4 +1,4 @@
-"""Ground-truth output files: atomic writes, Parquet shards or NPZ frames, and a lazy reader.
+"""Ground-truth frame files: Parquet shards or NPZ frames, written atomically, and a lazy reader.
 
 A built sequence folder ``OUT/<variant>/<seq>/`` holds either
 - Parquet shards ``frames_SSSSSS-EEEEEE.parquet`` (anchor frames SSSSSS..EEEEEE), one row and one
@@ -9,7 +9,6 @@ A built sequence folder ``OUT/<variant>/<seq>/`` holds either
 
 from __future__ import annotations
 
-import io
 import os
 import re
 from collections.abc import Iterator
@@ -19,44 +18,14 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from gtrefine.io.atomic import atomic_write_bytes, atomic_write_parquet, npz_bytes
+
 FORMATS = ("parquet", "npz")
 FRAME_SCHEMA = pa.schema(
     [("frame", pa.int32()), ("num_points", pa.int32()), ("points", pa.list_(pa.float32()))]
 )
 SHARD_NAME = re.compile(r"^frames_(\d{6})-(\d{6})\.parquet$")
 NPZ_NAME = re.compile(r"^(\d{6})\.npz$")
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Writes to a temporary file in the same folder, then renames: readers never see half a file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as handle:
-        handle.write(data)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    atomic_write_bytes(path, text.encode())
-
-
-def parquet_bytes(table: pa.Table, row_group_size: int | None = None) -> bytes:
-    sink = io.BytesIO()
-    pq.write_table(table, sink, row_group_size=row_group_size, compression="zstd")
-    return sink.getvalue()
-
-
-def atomic_write_parquet(path: str | os.PathLike, table: pa.Table, row_group_size: int | None = None) -> None:
-    atomic_write_bytes(path, parquet_bytes(table, row_group_size))
-
-
-def npz_bytes(**arrays: np.ndarray) -> bytes:
-    sink = io.BytesIO()
-    np.savez(sink, **arrays)
-    return sink.getvalue()
 
 
 def shard_name(start: int, stop: int) -> str:

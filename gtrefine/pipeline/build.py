@@ -10,11 +10,9 @@ with the same bytes as an uninterrupted one.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
-import subprocess
 import threading
 import time
 import traceback
@@ -27,33 +25,22 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from gtrefine import __version__
-from gtrefine.config import GtConfig, to_toml
+from gtrefine.config import CONFIG_HEADER, GtConfig, migrate_flat_keys, to_toml
+from gtrefine.errors import BuildError
+from gtrefine.io.manifest import input_differences, read_manifest, setting_differences
+from gtrefine.io.provenance import code_version, file_sha256
+from gtrefine.pipeline.poses import refine_poses
 from gtrefine.io.icp_log import LOG_NAME, LOG_SCHEMA, columns_to_table, decision_columns
 from gtrefine.datasets.semantickitti import Sequence
 from gtrefine.pipeline.runners import make_runner, threads_per_task
 from gtrefine.pipeline.preprocess import ScanCache
-from gtrefine.io.shards import (
-    FORMATS,
-    NPZ_NAME,
-    SHARD_NAME,
-    atomic_write_bytes,
-    atomic_write_parquet,
-    atomic_write_text,
-    npz_bytes,
-    shard_name,
-    write_npz_frame,
-    write_shard,
-)
+from gtrefine.io.atomic import atomic_write_bytes, atomic_write_parquet, atomic_write_text, npz_bytes
+from gtrefine.io.shards import FORMATS, NPZ_NAME, SHARD_NAME, shard_name, write_npz_frame, write_shard
 from gtrefine.pipeline.window import build_anchor, window_indices
 
 MANIFEST_NAME = "manifest.json"
 CONFIG_NAME = "config.toml"
 PARTS_DIR = ".parts"
-
-
-class BuildError(RuntimeError):
-    """The build cannot start or continue; the message says why and what to do."""
 
 
 @dataclass
@@ -84,23 +71,6 @@ def parse_frames(text: str | None, count: int) -> range:
     if not 0 <= start < stop <= count:
         raise BuildError(f"--frames {text!r}: the sequence has frames 0..{count - 1}")
     return range(start, stop)
-
-
-def code_version() -> str:
-    """Package version, plus the git commit when running from a checkout."""
-    here = Path(__file__).resolve().parent
-    try:
-        commit = subprocess.run(
-            ["git", "-C", str(here), "describe", "--always", "--dirty"],
-            capture_output=True, text=True, timeout=5, check=True,
-        ).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return __version__
-    return f"{__version__}+{commit}" if commit else __version__
-
-
-def file_sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def frame_ranges(frames: list[int]) -> list[list[int]]:
@@ -138,7 +108,7 @@ def run_chunk(
     Returns the anchors that failed with their error (the others are on disk), and the seconds
     each built anchor took (its share of scan preparation included).
     """
-    config = GtConfig(**config_values)
+    config = GtConfig.from_dict(config_values)
     sequence = Sequence(root, seq, poses_file)
     cache = ScanCache(sequence, config)
     failures: dict[int, str] = {}
@@ -146,7 +116,7 @@ def run_chunk(
     for anchor in anchors:
         started = time.perf_counter()
         try:
-            scans = cache.window(window_indices(anchor, len(sequence), config.half_window))
+            scans = cache.window(window_indices(anchor, len(sequence), config.window.half_window))
             result = build_anchor(anchor, scans, sequence.poses, config, threads)
             log = decision_columns(sequence.name, anchor, result.decisions)
             data = npz_bytes(points=result.points, **{f"log_{k}": v for k, v in log.items()})
@@ -272,14 +242,12 @@ def build_sequence(
     started = time.time()
     refinement = None
     if config.variant == "v3":  # v3 = the pose-only build on the poses refined once per sequence
-        from gtrefine.pipeline.poses import refine_poses
-
         refinement = refine_poses(root, seq, out, config, workers=workers, poses_file=poses_file, progress=progress)
         poses_file = refinement.poses_path
     sequence = Sequence(root, seq, poses_file)
     anchors = parse_frames(frames, len(sequence))
     folder = Path(out) / (name or config.variant) / sequence.name
-    output = OutputFolder(folder, fmt, config.frames_per_shard)
+    output = OutputFolder(folder, fmt, config.output.frames_per_shard)
     inputs = {
         "root": str(Path(root).resolve()),
         "sequence": sequence.name,
@@ -292,12 +260,12 @@ def build_sequence(
         inputs.update(pose_method=refinement.method, registration_log=str(refinement.log_path.resolve()))
     manifest = _open_manifest(folder, config, fmt, inputs, name or config.variant)
     folder.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(folder / CONFIG_NAME, to_toml(config))
+    atomic_write_text(folder / CONFIG_NAME, to_toml(config, CONFIG_HEADER))
 
     done_before = output.built_frames() | output.part_frames()
     todo = [a for a in anchors if a not in done_before]
     threads = threads_per_task(backend, workers)
-    chunks = chunk_anchors(todo, workers, config.frames_per_shard)
+    chunks = chunk_anchors(todo, workers, config.output.frames_per_shard)
     manifest["status"] = "running"
     atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
 
@@ -306,10 +274,10 @@ def build_sequence(
     merged: set[int] = set()
     new_logs: list[dict[str, np.ndarray]] = []
     # Shards holding parts of an earlier, interrupted run are merged too.
-    pending = {a // config.frames_per_shard for a in output.part_frames()}
+    pending = {a // config.output.frames_per_shard for a in output.part_frames()}
     chunks_left = {}
     for chunk in chunks:
-        shard = chunk[0] // config.frames_per_shard
+        shard = chunk[0] // config.output.frames_per_shard
         chunks_left[shard] = chunks_left.get(shard, 0) + 1
 
     def merge(shard: int) -> None:
@@ -340,7 +308,7 @@ def build_sequence(
             for chunk, (chunk_failures, chunk_seconds) in runner(run_chunk, tasks):
                 failures.update(chunk_failures)
                 frame_seconds.update(chunk_seconds)
-                shard = chunk[0] // config.frames_per_shard
+                shard = chunk[0] // config.output.frames_per_shard
                 chunks_left[shard] -= 1
                 if chunks_left[shard] == 0:
                     merge(shard)
@@ -414,22 +382,14 @@ def _open_manifest(folder: Path, config: GtConfig, fmt: str, inputs: dict[str, A
         "frames": {"done": [], "done_count": 0, "failed": {}},
         "runs": [],
     }
-    if not path.is_file():
+    manifest = read_manifest(path, BuildError, f"delete the folder {folder} to rebuild it")
+    if manifest is None:
         return fresh
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError:
-        raise BuildError(f"{path}: not valid JSON; delete the folder {folder} to rebuild it") from None
-    differences = [
-        f"config {key}: {manifest.get('config', {}).get(key)!r} -> {value!r}"
-        for key, value in config.to_dict().items()
-        if manifest.get("config", {}).get(key) != value
-    ]
+    saved_config = migrate_flat_keys(manifest.get("config", {}), str(path))
+    differences = setting_differences(saved_config, config.to_dict())
     if manifest.get("format") != fmt:
         differences.append(f"format: {manifest.get('format')!r} -> {fmt!r}")
-    for key in ("poses_sha256", "scans", "labels"):
-        if manifest.get("inputs", {}).get(key) != inputs[key]:
-            differences.append(f"input {key}: {manifest.get('inputs', {}).get(key)!r} -> {inputs[key]!r}")
+    differences += input_differences(manifest.get("inputs", {}), inputs, ("poses_sha256", "scans", "labels"))
     if differences:
         raise BuildError(
             f"{folder} holds a build made with other settings ({'; '.join(differences)}). "

@@ -28,10 +28,10 @@ def kiss_config(config: GtConfig, threads: int):
     from kiss_icp.config import load_config
 
     settings = load_config(None)
-    settings.data.max_range = config.kiss_max_range
-    settings.data.min_range = config.min_range
+    settings.data.max_range = config.kiss.max_range
+    settings.data.min_range = config.scan.min_range
     settings.data.deskew = False
-    settings.mapping.voxel_size = config.kiss_voxel_size
+    settings.mapping.voxel_size = config.kiss.voxel_size
     settings.registration.max_num_threads = threads
     return settings
 
@@ -49,7 +49,7 @@ def kiss_icp_poses(sequence: Sequence, config: GtConfig, progress: bool = True) 
 
         indices = tqdm(indices, desc=f"poses (kiss-icp) seq {sequence.name}", unit="scan", smoothing=0.1)
     for index in indices:
-        points = full_scan_points(sequence, index, config, config.kiss_max_range)
+        points = full_scan_points(sequence, index, config.scan, config.kiss.max_range)
         prediction = odometry.last_pose @ odometry.last_delta
         map_points = 0 if odometry.local_map.empty() else len(odometry.local_map.point_cloud())
         _, source = odometry.register_frame(points, np.zeros(0))

@@ -35,16 +35,20 @@ from typing import Any
 
 import numpy as np
 
-from gtrefine.config import GtConfig, to_toml
+from gtrefine.config import CONFIG_HEADER, GtConfig, migrate_flat_keys, to_toml
+from gtrefine.errors import PoseError
 from gtrefine.core.filters import voxel_downsample
 from gtrefine.core.geometry import rotation_angle_deg, transform_points, translation_norm
 from gtrefine.core.gicp import RegistrationCloud, align, registration_cloud, union_cloud
 from gtrefine.datasets.semantickitti import Sequence, camera_to_lidar_poses, lidar_to_camera_poses, read_camera_poses, write_camera_poses
 from gtrefine.core.posegraph import Edge, optimize, uncovered_gaps
+from gtrefine.pipeline.odometry import kiss_icp_poses
 from gtrefine.pipeline.preprocess import full_scan_points
 from gtrefine.core.icp import REASONS, gate
 from gtrefine.io.registration_log import LOG_NAME, Registration, log_table
-from gtrefine.io.shards import atomic_write_parquet, atomic_write_text
+from gtrefine.io.atomic import atomic_write_parquet, atomic_write_text
+from gtrefine.io.manifest import input_differences, read_manifest, setting_differences
+from gtrefine.io.provenance import code_version, file_sha256
 
 METHODS = ("graph", "sequential", "kiss-icp")
 DEFAULT_METHOD = "graph"
@@ -52,10 +56,6 @@ POSES_DIR = "poses"
 POSES_NAME = "poses_refined.txt"
 MANIFEST_NAME = "poses_manifest.json"
 CONFIG_NAME = "config.toml"
-
-
-class PoseError(RuntimeError):
-    """The refinement cannot start; the message says why and what to do."""
 
 
 @dataclass
@@ -81,8 +81,8 @@ class PoseRefinement:
 
 
 def scan_cloud(sequence: Sequence, index: int, config: GtConfig, threads: int = 1) -> RegistrationCloud:
-    points = full_scan_points(sequence, index, config, config.pose_crop_radius)
-    return registration_cloud(voxel_downsample(points, config.pose_voxel), config, threads)
+    points = full_scan_points(sequence, index, config.scan, config.poses.crop_radius)
+    return registration_cloud(voxel_downsample(points, config.poses.voxel), config.poses, threads)
 
 
 def not_registered(source: int, target: int, target_scans: int, source_points: int, target_points: int,
@@ -95,11 +95,11 @@ def register_pair(source: RegistrationCloud, target: RegistrationCloud, initial:
                   source_index: int, target_index: int, target_scans: int = 1) -> Registration:
     """GICP of ``source`` onto ``target`` from ``initial``, gated on the correction it makes to ``initial``
     (in the source scan's frame, as v2 gates its corrections)."""
-    if len(source) < config.icp_min_points or len(target) < config.icp_min_points:
+    if len(source) < config.gates.min_points or len(target) < config.gates.min_points:
         return not_registered(source_index, target_index, target_scans, len(source), len(target), initial, "too_few_points")
-    alignment = align(source, target, initial, config)
+    alignment = align(source, target, initial, config.poses)
     correction = np.linalg.inv(initial) @ alignment.transform
-    accepted, reason, translation, rotation, displacement = gate(correction, source.points, config)
+    accepted, reason, translation, rotation, displacement = gate(correction, source.points, config.gates)
     return Registration(
         source_index, target_index, target_scans, len(source), len(target), initial, alignment.transform,
         alignment.fitness, alignment.inlier_rmse, alignment.information, translation, rotation, displacement,
@@ -110,15 +110,15 @@ def register_pair(source: RegistrationCloud, target: RegistrationCloud, initial:
 def graph_chunk(root: str, seq: str, poses_file: str | None, config_values: dict[str, Any], sources: list[int],
                 threads: int) -> list[Registration]:
     """Worker task: the registrations of the scans ``sources`` (contiguous) with their next K scans."""
-    config = GtConfig(**config_values)
+    config = GtConfig.from_dict(config_values)
     sequence = Sequence(root, seq, poses_file)
-    stop = min(len(sequence), sources[-1] + config.pose_graph_neighbors + 1)
+    stop = min(len(sequence), sources[-1] + config.poses.graph_neighbors + 1)
     clouds = {i: scan_cloud(sequence, i, config, threads) for i in range(sources[0], stop)}
     poses = sequence.poses
     return [
         register_pair(clouds[i], clouds[j], np.linalg.inv(poses[j]) @ poses[i], config, i, j)
         for i in sources
-        for j in range(i + 1, min(len(sequence), i + config.pose_graph_neighbors + 1))
+        for j in range(i + 1, min(len(sequence), i + config.poses.graph_neighbors + 1))
     ]
 
 
@@ -141,7 +141,7 @@ def graph_poses(sequence: Sequence, config: GtConfig, workers: int, progress: bo
 
     count = len(sequence)
     threads = max(1, (os.cpu_count() or 1) // workers)
-    chunks = _graph_chunks(count, workers, config.pose_graph_neighbors)
+    chunks = _graph_chunks(count, workers, config.poses.graph_neighbors)
     tasks = [(str(sequence.root), sequence.name, str(sequence.poses_file), config.to_dict(), chunk, threads) for chunk in chunks]
     registrations: list[Registration] = []
     bar = _bar(count, f"poses (graph) seq {sequence.name}", progress)
@@ -162,7 +162,7 @@ def graph_poses(sequence: Sequence, config: GtConfig, workers: int, progress: bo
     if gaps:
         weight = _typical_information(edges)
         edges += [Edge(i, i + 1, np.linalg.inv(sequence.poses[i + 1]) @ sequence.poses[i], weight) for i in gaps]
-    poses = optimize(sequence.poses, edges, config.pose_max_correspondence, anchor=0) if count > 1 else sequence.poses.copy()
+    poses = optimize(sequence.poses, edges, config.poses.max_correspondence, anchor=0) if count > 1 else sequence.poses.copy()
     return poses, registrations, {"edges": len(edges), "bridged_gaps": gaps}
 
 
@@ -189,11 +189,11 @@ def sequential_poses(sequence: Sequence, config: GtConfig, progress: bool) -> tu
             bar.update(1)
         for i in range(1, len(sequence)):
             clouds[i] = scan_cloud(sequence, i, config, threads)
-            references = range(max(0, i - config.pose_reference_scans), i)
+            references = range(max(0, i - config.poses.reference_scans), i)
             for stale in [k for k in clouds if k < references.start]:
                 del clouds[stale]
             to_previous = np.linalg.inv(refined[i - 1])
-            target = union_cloud([transform_points(clouds[k].points, to_previous @ refined[k]) for k in references], config, threads)
+            target = union_cloud([transform_points(clouds[k].points, to_previous @ refined[k]) for k in references], config.poses, threads)
             initial = np.linalg.inv(dataset[i - 1]) @ dataset[i]
             registration = register_pair(clouds[i], target, initial, config, i, i - 1, len(references))
             registrations.append(registration)
@@ -223,8 +223,6 @@ def _summary(folder: Path, manifest: dict[str, Any], reused: bool) -> PoseRefine
 
 def _inputs(root: str | os.PathLike, sequence: Sequence, method: str) -> dict[str, Any]:
     """What a refinement by ``method`` reads: kiss-icp ignores the sequence's poses."""
-    from gtrefine.pipeline.build import file_sha256
-
     with_poses = sequence.poses is not None and method != "kiss-icp"
     return {
         "root": str(Path(root).resolve()),
@@ -242,27 +240,14 @@ def _check_existing(folder: Path, method: str | None, root: str | os.PathLike, s
     or it was interrupted; a finished one made otherwise is an error. ``method`` None accepts
     the method it was made with."""
     path = folder / MANIFEST_NAME
-    if not path.is_file():
+    manifest = read_manifest(path, PoseError, f"delete the folder {folder} to refine the poses again")
+    if manifest is None or manifest.get("status") != "complete" or manifest.get("method") not in METHODS:
         return None
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError:
-        raise PoseError(f"{path}: not valid JSON; delete the folder {folder} to refine the poses again") from None
-    if manifest.get("status") != "complete" or manifest.get("method") not in METHODS:
-        return None
-    from gtrefine.pipeline.build import file_sha256
-
-    differences = [
-        f"config {key}: {manifest.get('config', {}).get(key)!r} -> {value!r}"
-        for key, value in config.pose_settings().items()
-        if manifest.get("config", {}).get(key) != value
-    ]
+    differences = setting_differences(migrate_flat_keys(manifest.get("config", {}), str(path)), config.pose_settings())
     if method is not None and manifest["method"] != method:
         differences.append(f"method: {manifest['method']!r} -> {method!r}")
     inputs = _inputs(root, sequence, method or manifest["method"])
-    for key in ("poses_sha256", "scans", "labels"):
-        if manifest.get("inputs", {}).get(key) != inputs[key]:
-            differences.append(f"input {key}: {manifest.get('inputs', {}).get(key)!r} -> {inputs[key]!r}")
+    differences += input_differences(manifest.get("inputs", {}), inputs, ("poses_sha256", "scans", "labels"))
     poses_path = folder / POSES_NAME
     if not poses_path.is_file() or file_sha256(poses_path) != manifest.get("outputs", {}).get("poses_sha256"):
         differences.append(f"{POSES_NAME} is missing or was changed after the refinement")
@@ -291,8 +276,6 @@ def refine_poses(
     ``graph`` for a sequence with poses and ``kiss-icp`` for one without. ``poses_file`` replaces
     the sequence's ``poses.txt`` as the poses to refine.
     """
-    from gtrefine.pipeline.build import code_version, file_sha256
-
     if method is not None and method not in METHODS:
         raise PoseError(f"--method {method!r}: choose one of {', '.join(METHODS)}")
     if workers < 1:
@@ -322,7 +305,7 @@ def refine_poses(
         "config": config.pose_settings(),
     }
     atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
-    atomic_write_text(folder / CONFIG_NAME, to_toml(config))
+    atomic_write_text(folder / CONFIG_NAME, to_toml(config, CONFIG_HEADER))
 
     details: dict[str, Any] = {}
     if chosen == "graph":
@@ -330,9 +313,7 @@ def refine_poses(
     elif chosen == "sequential":
         poses, registrations, details = sequential_poses(sequence, config, progress)
     else:
-        from gtrefine.pipeline.odometry import kiss_icp_poses
-
-        poses, registrations = kiss_icp_poses(sequence, config, progress)
+                poses, registrations = kiss_icp_poses(sequence, config, progress)
     atomic_write_parquet(folder / LOG_NAME, log_table(sequence.name, chosen, registrations, None if chosen == "kiss-icp" else poses))
     write_camera_poses(folder / POSES_NAME, lidar_to_camera_poses(poses, sequence.calib.Tr))
 

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gtrefine.config import GtConfig
+from gtrefine.config import GtConfig, ScanConfig
 from gtrefine.core.filters import frustum_mask, range_mask, voxel_downsample
 from gtrefine.datasets.semantickitti import Sequence, moving_mask
 
@@ -17,7 +17,7 @@ class PreparedScan:
 
     index: int
     points: np.ndarray  # (N, 3): moving classes, ego-car returns, far points and out-of-frustum points removed
-    icp_points: np.ndarray  # (M, 3): ``points`` voxel-downsampled at ``icp_voxel`` for registration
+    icp_points: np.ndarray  # (M, 3): ``points`` voxel-downsampled at ``icp.voxel`` for registration
     raw_count: int
     moving_removed: int
 
@@ -27,10 +27,12 @@ def prepare_points(
     labels: np.ndarray | None,
     lidar_to_image: np.ndarray,
     image_size: tuple[int, int],
-    config: GtConfig,
+    config: ScanConfig,
 ) -> tuple[np.ndarray, int]:
-    """Applies the per-scan filters of SPEC 2 step 1 to an (N, 4) scan: (kept (K, 3) float64, moving removed)."""
-    keep = range_mask(scan, config.min_range, config.scan_crop_radius)
+    """Applies the per-scan filters (docs/method.md section 2, step 1) to an (N, 4) scan:
+    (kept (K, 3) float64, moving points removed). ``image_size`` is (width, height) of the camera
+    behind ``lidar_to_image``; both are unused when ``config.use_frustum`` is off."""
+    keep = range_mask(scan, config.min_range, config.crop_radius)
     moving_removed = 0
     if labels is not None and config.drop_moving:
         moving = moving_mask(labels)
@@ -45,9 +47,9 @@ def prepare_scan(sequence: Sequence, index: int, config: GtConfig) -> PreparedSc
     scan = sequence.scan(index)
     labels = sequence.labels(index, len(scan))
     points, moving_removed = prepare_points(
-        scan, labels, sequence.calib.lidar_to_image, config.image_size(sequence.image_size), config
+        scan, labels, sequence.calib.lidar_to_image, config.scan.image_size(sequence.image_size), config.scan
     )
-    return PreparedScan(index, points, voxel_downsample(points, config.icp_voxel), len(scan), moving_removed)
+    return PreparedScan(index, points, voxel_downsample(points, config.icp.voxel), len(scan), moving_removed)
 
 
 class ScanCache:
@@ -75,11 +77,11 @@ class ScanCache:
         return {i: self.get(i) for i in indices}
 
 
-def full_scan_points(sequence: Sequence, index: int, config: GtConfig, crop_radius: float) -> np.ndarray:
+def full_scan_points(sequence: Sequence, index: int, config: ScanConfig, crop_radius: float) -> np.ndarray:
     """Scan ``index`` for pose refinement: moving classes and ego-car returns removed as for the
     window, but the full 360 degrees (no frustum) within ``crop_radius``: (K, 3) float64."""
     scan = sequence.scan(index)
     labels = sequence.labels(index, len(scan))
-    settings = config.replace(scan_crop_radius=crop_radius, use_frustum=False)
-    points, _ = prepare_points(scan, labels, sequence.calib.lidar_to_image, config.image_size(sequence.image_size), settings)
+    settings = config.replace(crop_radius=crop_radius, use_frustum=False)
+    points, _ = prepare_points(scan, labels, sequence.calib.lidar_to_image, sequence.image_size, settings)
     return points

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gtrefine.config import GtConfig
+from gtrefine.config import FilterConfig, GtConfig, WindowConfig
 from gtrefine.core.filters import range_mask, remove_outliers, voxel_downsample
 from gtrefine.core.geometry import transform_points
 from gtrefine.pipeline.preprocess import PreparedScan
@@ -31,7 +31,7 @@ class ScanDecision:
 @dataclass
 class WindowResult:
     anchor: int
-    points: np.ndarray  # (K, 3) float32 in the output frame (see GtConfig.anchor_frame)
+    points: np.ndarray  # (K, 3) float32 in the output frame (see WindowConfig.anchor_frame)
     placements: dict[int, np.ndarray]  # scan -> (4, 4) final placement relative to the anchor's dataset pose
     decisions: list[ScanDecision] = field(default_factory=list)
 
@@ -62,11 +62,11 @@ def place_window(
                 source_count, reference_count = len(scans[index].icp_points), 0
                 decision = not_registered("no_reference")
             else:
-                reference = np.concatenate([reference_clouds[k] for k in processed[-config.reference_scans:]])
+                reference = np.concatenate([reference_clouds[k] for k in processed[-config.icp.reference_scans:]])
                 reference_count = len(reference)
                 source = transform_points(scans[index].icp_points, placement)
                 source_count = len(source)
-                decision = register(source, reference, scans[index].points, placement, config)
+                decision = register(source, reference, scans[index].points, placement, config.icp, config.gates)
             placement = decision.applied @ placement
             decisions.append(ScanDecision(index, source_count, reference_count, decision))
             reference_clouds[index] = transform_points(scans[index].icp_points, placement)
@@ -76,16 +76,17 @@ def place_window(
 
 
 def accumulate(
-    anchor: int, scans: dict[int, PreparedScan], placements: dict[int, np.ndarray], config: GtConfig, workers: int = 1
+    anchor: int, scans: dict[int, PreparedScan], placements: dict[int, np.ndarray], window: WindowConfig,
+    filters: FilterConfig, workers: int = 1,
 ) -> np.ndarray:
     """Merges the placed scans in the output frame, crops, voxelizes, removes outliers: (K, 3) float32."""
-    output_frame = np.eye(4) if config.anchor_frame == "pose" else placements[anchor]
+    output_frame = np.eye(4) if window.anchor_frame == "pose" else placements[anchor]
     to_output = np.linalg.inv(output_frame)
     cloud = np.concatenate([transform_points(scans[j].points, to_output @ placements[j]) for j in sorted(scans)])
-    cloud = cloud[range_mask(cloud, 0.0, config.anchor_crop_radius)]
-    cloud = voxel_downsample(cloud, config.voxel_size)
+    cloud = cloud[range_mask(cloud, 0.0, window.crop_radius)]
+    cloud = voxel_downsample(cloud, filters.voxel_size)
     cloud = cloud[remove_outliers(
-        cloud, config.sor_neighbors, config.sor_std_ratio, config.ror_min_points, config.ror_radius, workers
+        cloud, filters.sor_neighbors, filters.sor_std_ratio, filters.ror_min_points, filters.ror_radius, workers
     )]
     return cloud.astype(np.float32)
 
@@ -95,5 +96,5 @@ def build_anchor(
 ) -> WindowResult:
     """The ground truth of one anchor from its window's prepared scans (keys: the window's indices)."""
     placements, decisions = place_window(anchor, scans, poses, config)
-    points = accumulate(anchor, scans, placements, config, workers)
+    points = accumulate(anchor, scans, placements, config.window, config.filters, workers)
     return WindowResult(anchor, points, placements, decisions)

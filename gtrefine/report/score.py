@@ -85,7 +85,7 @@ def _corrections(folder: Path) -> dict[tuple[int, int], np.ndarray]:
 
 def score_folder(folder: Path, sequence: Sequence, truth: Truth, ghost_distance: float = 0.2) -> dict[str, Any]:
     manifest = json.loads((folder / "manifest.json").read_text())
-    config = GtConfig(**manifest["config"])
+    config = GtConfig.from_dict(manifest["config"])
     used_poses = camera_to_lidar_poses(read_camera_poses(manifest["inputs"]["poses_file"]), sequence.calib.Tr)
     corrections = _corrections(folder)
     store = FrameStore(folder)
@@ -99,8 +99,8 @@ def score_folder(folder: Path, sequence: Sequence, truth: Truth, ghost_distance:
         counts.append(len(points))
         to_anchor = np.linalg.inv(used_poses[anchor])
         to_true_anchor = np.linalg.inv(truth.poses[anchor])
-        output_frame = corrections.get((anchor, anchor), np.eye(4)) if config.anchor_frame == "refined" else np.eye(4)
-        for scan in window_indices(anchor, len(sequence), config.half_window):
+        output_frame = corrections.get((anchor, anchor), np.eye(4)) if config.window.anchor_frame == "refined" else np.eye(4)
+        for scan in window_indices(anchor, len(sequence), config.window.half_window):
             sample = cache.get(scan).icp_points
             true_place = transform_points(sample, to_true_anchor @ truth.poses[scan])
             pose_place = to_anchor @ used_poses[scan]

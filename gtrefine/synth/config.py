@@ -6,11 +6,11 @@ import os
 from dataclasses import dataclass
 from typing import Any
 
-from gtrefine.config import ConfigError, FlatConfig, read_toml
+from gtrefine.config import ConfigError, Section, read_toml
 
 
 @dataclass(frozen=True)
-class SynthConfig(FlatConfig):
+class SynthConfig(Section):
     # Sensor: a spinning 64-beam LiDAR like KITTI's Velodyne HDL-64E, rays in a beams x azimuth grid.
     beams: int = 64
     upper_beams: int = 32  # the upper block, from fov_up_deg down to upper_block_bottom_deg (denser)
