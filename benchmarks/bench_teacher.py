@@ -31,14 +31,15 @@ from cdmodels.teacher_train import load_teacher_config
 
 PAPER_MS = {"encoder": 129.0, "denoiser": 70.0, "densification": 10.0, "total": 209.0}
 STAGES = ("preparation", "transfers", "encoder", "denoiser", "densification")
-SHARED_SCAN = Path("/work/shared/data/semantickitti-mini/sequences/00/velodyne/000000.bin")
+# The real KITTI scan 00/000000 of the sample that ships with the tests (tests/data/semantickitti-mini).
+SAMPLE_SCAN = Path(__file__).resolve().parents[1] / "tests" / "data" / "semantickitti-mini" / "sequences" / "00" / "velodyne" / "000000.bin"
 
 
 def load_scan(path: str | None) -> tuple[np.ndarray, str]:
     """A raw scan (N, 4) and where it came from."""
     from gtrefine.kitti import read_scan
 
-    for candidate in [Path(path)] if path else [SHARED_SCAN]:
+    for candidate in [Path(path)] if path else [SAMPLE_SCAN]:
         if candidate.is_file():
             return read_scan(candidate), str(candidate)
     rng = np.random.default_rng(0)  # no KITTI scan at hand: a synthetic ground, wall and clutter
@@ -77,7 +78,7 @@ def time_knn(points: torch.Tensor, k: int, repeats: int) -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default="paper", help="preset or TOML file (default: paper)")
-    parser.add_argument("--scan", default=None, help=f"a KITTI .bin scan (default: {SHARED_SCAN} if present, else synthetic)")
+    parser.add_argument("--scan", default=None, help="a KITTI .bin scan (default: the sample's scan 00/000000 in tests/data, else synthetic)")
     parser.add_argument("--points", type=int, default=20000, help="points in (scaffold) and out")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")

@@ -1,4 +1,4 @@
-"""Shared fixtures: the real KITTI sample in ../shared and small copies of it to corrupt, a drifting
+"""Shared fixtures: the real KITTI sample in tests/data and small copies of it to corrupt, a drifting
 synthetic sequence, and a tiny VAE trained for two epochs on synthetic shards through the CLI."""
 
 from __future__ import annotations
@@ -15,28 +15,19 @@ from click.testing import CliRunner
 from cdmodels.cli import main
 from gtrefine.shards import shard_name, write_shard
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _find_mini() -> Path:
-    """``shared/`` lies beside the checkout (CI, the main checkout) or beside a parent folder (worktrees)."""
-    if "CLOUDDIFFUSION_MINI" in os.environ:
-        return Path(os.environ["CLOUDDIFFUSION_MINI"])
-    for folder in REPO.parents:
-        candidate = folder / "shared" / "data" / "semantickitti-mini"
-        if candidate.is_dir():
-            return candidate
-    return REPO.parent / "shared" / "data" / "semantickitti-mini"
-
-
-MINI = _find_mini()
+# The six real KITTI scans ship with the repository (tests/data/semantickitti-mini/README.md says
+# where they come from); CLOUDDIFFUSION_MINI may point the tests at another copy of the same layout.
+MINI_IN_REPO = Path(__file__).resolve().parent / "data" / "semantickitti-mini"
+MINI = Path(os.environ["CLOUDDIFFUSION_MINI"]) if os.environ.get("CLOUDDIFFUSION_MINI") else MINI_IN_REPO
 
 
 @pytest.fixture(scope="session")
 def mini_root() -> Path:
     """The six real KITTI scans of sequence 00 (read-only)."""
     if not (MINI / "sequences" / "00" / "velodyne").is_dir():
-        pytest.fail(f"{MINI}: the KITTI sample is missing (set CLOUDDIFFUSION_MINI to its folder)")
+        hint = ("it ships with the repository: restore tests/data" if MINI == MINI_IN_REPO
+                else "CLOUDDIFFUSION_MINI points here: unset it to use the copy in tests/data")
+        pytest.fail(f"{MINI}: the KITTI sample is missing ({hint})")
     return MINI
 
 
