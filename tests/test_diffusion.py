@@ -13,9 +13,9 @@ def schedule() -> CosineSchedule:
     return CosineSchedule(DiffusionConfig())
 
 
-def test_alpha_bar_at_200_matches_spec_and_paper(schedule: CosineSchedule) -> None:
+def test_alpha_bar_at_200_matches_the_method_and_the_paper(schedule: CosineSchedule) -> None:
     alpha_bar = schedule.alpha_bar[200].item()
-    assert abs(alpha_bar - 0.898) <= 0.002
+    assert abs(alpha_bar - 0.898) <= 0.002  # docs/method.md section 4
     assert abs(alpha_bar - 0.897) <= 0.0005  # the paper's figure, with t counted from 0
     assert abs(alpha_bar / (1 - alpha_bar) - 8.7) < 0.1  # the paper's SNR
 
