@@ -3,7 +3,7 @@
 Indexing convention: timesteps are ``t = 0 .. T-1`` and ``alpha_bar[t] = prod_{i <= t} (1 - beta_i)``,
 so ``t = 0`` already holds one noising step and ``t = 200`` is the 201st. This is the convention of
 improved DDPM and of diffusers, and the one that reproduces the paper's figures at t = 200:
-alpha_bar = 0.8974 and SNR = 8.75 (the paper: 0.897 and 8.7; SPEC: 0.898 +- 0.002). Counting
+alpha_bar = 0.8974 and SNR = 8.75 (the paper: 0.897 and 8.7; docs/method.md section 4: 0.898 +- 0.002). Counting
 ``t = 1 .. T`` instead would give alpha_bar = 0.8984 and SNR = 8.84 at t = 200.
 
 The schedule is held in float64; values are cast to the dtype of the points they scale.

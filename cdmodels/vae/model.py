@@ -1,4 +1,4 @@
-"""Multi-token Gaussian VAE for scene-scale LiDAR point clouds (SPEC section 3).
+"""Multi-token Gaussian VAE for scene-scale LiDAR point clouds (docs/method.md section 3).
 
 Reads top to bottom: the config, the per-frame normalisation, the building blocks (encoder,
 pooler, posterior, decoder), the model, the loss and the parameter count by part.
