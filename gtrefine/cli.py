@@ -11,10 +11,15 @@ import click
 from gtrefine import __version__
 from gtrefine.clitools import GuardedGroup, UserFacingError
 from gtrefine.config import load_config
-from gtrefine.datasets.semantickitti import normalize_sequence
-from gtrefine.errors import BuildError, ConfigError, DatasetError, PoseError
+from gtrefine.datasets import DATASETS, DEFAULT_DATASET, sequence_name
+from gtrefine.errors import ConfigError, DatasetError
 
 DEFAULT_OUT = "out/gtrefine"
+DATASET_OPTION = click.option(
+    "--dataset", type=click.Choice(list(DATASETS)), default=DEFAULT_DATASET, show_default=True,
+    help="Reader of --root: semantickitti (ROOT/sequences/SS/), or folder (ROOT/<seq>/ holding *.bin or *.npy scans, "
+         "optional poses.txt; see docs/gtrefine.md).",
+)
 
 
 def _fail(message: str) -> None:
@@ -29,7 +34,8 @@ def main() -> None:
 
 @main.command()
 @click.option("--root", envvar="SEMANTICKITTI_ROOT", type=click.Path(file_okay=False),
-              help="SemanticKITTI root holding sequences/ (default: $SEMANTICKITTI_ROOT).")
+              help="Dataset root: SemanticKITTI's holds sequences/ (default: $SEMANTICKITTI_ROOT).")
+@DATASET_OPTION
 @click.option("--seq", "seqs", multiple=True, required=True, help="Sequence to build; repeat for several.")
 @click.option("--out", default=DEFAULT_OUT, show_default=True, type=click.Path(file_okay=False),
               help="Output root; frames land in OUT/<name>/<seq>/.")
@@ -40,7 +46,7 @@ def main() -> None:
 @click.option("--format", "fmt", type=click.Choice(["parquet", "npz"]), default="parquet", show_default=True)
 @click.option("--frames", default=None, help="Anchor frames START:STOP (default: all).")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
-              help="TOML file of GtConfig keys (see pipelines/gtrefine/paper.toml).")
+              help="TOML file of settings in sections (see pipelines/gtrefine/paper.toml).")
 @click.option("--poses", "poses_file", type=click.Path(dir_okay=False), default=None,
               help="Camera-frame KITTI poses file replacing the sequence's poses.txt (one sequence only; "
                    "with v3, the poses to refine).")
@@ -49,7 +55,7 @@ def main() -> None:
               help="local: a process pool on this machine; dask: a Dask cluster (see docs/scaling.md).")
 @click.option("--scheduler", default=None, help="Dask scheduler address tcp://HOST:PORT (default: start a local cluster).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def build(root, seqs, out, workers, variant, fmt, frames, config_file, poses_file, name, backend, scheduler, quiet) -> None:
+def build(root, dataset, seqs, out, workers, variant, fmt, frames, config_file, poses_file, name, backend, scheduler, quiet) -> None:
     """Build ground truth for the anchors of one or more sequences (resumes an interrupted build)."""
     from gtrefine.pipeline.build import build_sequence
 
@@ -58,22 +64,20 @@ def build(root, seqs, out, workers, variant, fmt, frames, config_file, poses_fil
     if poses_file and len(seqs) > 1:
         _fail("--poses replaces one sequence's poses; build one --seq at a time with it")
     any_failed = False
-    try:
-        config = load_config(config_file, variant=variant)
-        for seq in seqs:
-            summary = build_sequence(
-                root, normalize_sequence(seq), out, config, workers=workers, frames=frames, fmt=fmt,
-                poses_file=poses_file, name=name, progress=not quiet, backend=backend, scheduler=scheduler,
-            )
-            click.echo(
-                f"{summary.folder}: {summary.built} frames built, {summary.skipped} already there, "
-                f"{len(summary.failed)} failed ({summary.wall_s:.1f} s, {summary.frames_per_s:.2f} frames/s)"
-            )
-            for frame, error in sorted(summary.failed.items()):
-                click.echo(f"  frame {frame}: {error}", err=True)
-            any_failed |= bool(summary.failed)
-    except (DatasetError, ConfigError, BuildError, PoseError) as error:
-        _fail(str(error))
+    config = load_config(config_file, variant=variant)
+    for seq in seqs:
+        summary = build_sequence(
+            root, sequence_name(seq, dataset), out, config, workers=workers, frames=frames, fmt=fmt,
+            poses_file=poses_file, name=name, progress=not quiet, backend=backend, scheduler=scheduler,
+            dataset=dataset,
+        )
+        click.echo(
+            f"{summary.folder}: {summary.built} frames built, {summary.skipped} already there, "
+            f"{len(summary.failed)} failed ({summary.wall_s:.1f} s, {summary.frames_per_s:.2f} frames/s)"
+        )
+        for frame, error in sorted(summary.failed.items()):
+            click.echo(f"  frame {frame}: {error}", err=True)
+        any_failed |= bool(summary.failed)
     if any_failed:
         click.echo("some frames failed (listed above and in manifest.json); fix the cause and rerun to build them", err=True)
         sys.exit(1)
@@ -81,7 +85,8 @@ def build(root, seqs, out, workers, variant, fmt, frames, config_file, poses_fil
 
 @main.command()
 @click.option("--root", envvar="SEMANTICKITTI_ROOT", type=click.Path(file_okay=False),
-              help="SemanticKITTI root holding sequences/ (default: $SEMANTICKITTI_ROOT).")
+              help="Dataset root: SemanticKITTI's holds sequences/ (default: $SEMANTICKITTI_ROOT).")
+@DATASET_OPTION
 @click.option("--seq", required=True, help="Sequence.")
 @click.option("--out", default=DEFAULT_OUT, show_default=True, type=click.Path(file_okay=False),
               help="Output root; the poses land in OUT/poses/<seq>/.")
@@ -91,23 +96,20 @@ def build(root, seqs, out, workers, variant, fmt, frames, config_file, poses_fil
                    "Default: graph, or kiss-icp where the sequence has no poses.")
 @click.option("--workers", default=1, show_default=True, type=int, help="Parallel worker processes (graph method).")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
-              help="TOML file of GtConfig keys (the pose_* and gate_* keys apply).")
+              help="TOML file of settings in sections (the [poses], [gates], [kiss] and [scan] ones apply).")
 @click.option("--poses", "poses_file", type=click.Path(dir_okay=False), default=None,
               help="Camera-frame KITTI poses file to refine instead of the sequence's poses.txt.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def poses(root, seq, out, method, workers, config_file, poses_file, quiet) -> None:
+def poses(root, dataset, seq, out, method, workers, config_file, poses_file, quiet) -> None:
     """Refine the poses of a sequence once, by GICP: OUT/poses/<seq>/poses_refined.txt and its registration log."""
     from gtrefine.pipeline.poses import refine_poses
     from gtrefine.report.tables import format_refinement
 
     if root is None:
         _fail("no dataset root: pass --root ROOT or set $SEMANTICKITTI_ROOT")
-    try:
-        config = load_config(config_file)
-        result = refine_poses(root, normalize_sequence(seq), out, config, method=method, workers=workers,
-                              poses_file=poses_file, progress=not quiet)
-    except (DatasetError, ConfigError, PoseError) as error:
-        _fail(str(error))
+    config = load_config(config_file)
+    result = refine_poses(root, sequence_name(seq, dataset), out, config, method=method, workers=workers,
+                          poses_file=poses_file, progress=not quiet, dataset=dataset)
     click.echo(format_refinement(result))
 
 
@@ -124,7 +126,7 @@ def inspect_command(out, seq, name, frame, as_json) -> None:
     from gtrefine.io.registration_log import pointer_of_build
     from gtrefine.report.tables import format_frame_rows, format_summary
 
-    folder = Path(out) / name / normalize_sequence(seq)
+    folder = Path(out) / name / sequence_name(seq)
     registration_log = pointer_of_build(folder)
     if registration_log is not None:
         _inspect_registrations(folder, registration_log, frame, as_json)
@@ -169,18 +171,16 @@ def _inspect_registrations(folder: Path, log_path: Path, scan: int | None, as_js
 @click.argument("out", type=click.Path(exists=True, file_okay=False))
 @click.option("--root", envvar="SEMANTICKITTI_ROOT", required=True, type=click.Path(file_okay=False),
               help="Dataset root of the sequence (it must hold poses_true.txt and surface.npz).")
+@DATASET_OPTION
 @click.option("--seq", required=True, help="Sequence.")
 @click.option("--ghost-distance", default=0.2, show_default=True, help="GT points farther from the truth count as ghosts (m).")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
-def score(out, root, seq, ghost_distance, as_json) -> None:
+def score(out, root, dataset, seq, ghost_distance, as_json) -> None:
     """Score every build of a sequence against the true poses and surfaces."""
     from gtrefine.report.tables import format_scores
     from gtrefine.report.score import score_builds
 
-    try:
-        rows = score_builds(out, root, normalize_sequence(seq), ghost_distance)
-    except (DatasetError, FileNotFoundError) as error:
-        _fail(str(error))
+    rows = score_builds(out, root, sequence_name(seq, dataset), ghost_distance, dataset=dataset)
     click.echo(json.dumps(rows, indent=2) if as_json else format_scores(rows))
 
 
@@ -196,7 +196,7 @@ def render(out, seq, frame, names, png) -> None:
     from gtrefine.report.render import render_bev
     from gtrefine.io.shards import FrameStore
 
-    seq = normalize_sequence(seq)
+    seq = sequence_name(seq)
     clouds = []
     for name in [n.strip() for n in names.split(",") if n.strip()]:
         folder = Path(out) / name / seq

@@ -1,4 +1,4 @@
-"""SemanticKITTI reader: scans, labels, calibration and LiDAR poses of one sequence.
+"""SemanticKITTI reader (dataset ``semantickitti``): scans, labels, calibration and LiDAR poses of one sequence.
 
 Layout: ``ROOT/sequences/SS/{velodyne/NNNNNN.bin, labels/NNNNNN.label, poses.txt, calib.txt}``.
 Poses in ``poses.txt`` are camera poses in the camera frame of scan 0; the LiDAR pose of scan j
@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from gtrefine.errors import DatasetError
+from gtrefine.io.atomic import atomic_write_text
 
 MOVING_CLASSES = np.arange(252, 260)
 SCAN_NAME = re.compile(r"^(\d{6})\.bin$")
@@ -117,8 +118,14 @@ def read_camera_poses(path: str | os.PathLike) -> np.ndarray:
             values = np.array(line.split(), dtype=np.float64)
         except ValueError:
             raise DatasetError(f"{path}:{number}: a value is not a number") from None
-        if values.size != 12 or not np.isfinite(values).all():
-            raise DatasetError(f"{path}:{number}: expected 12 finite numbers (a 3x4 pose), got {values.size}")
+        if values.size != 12:
+            raise DatasetError(f"{path}:{number}: expected 12 numbers (a 3x4 pose), got {values.size}")
+        if not np.isfinite(values).all():
+            raise DatasetError(f"{path}:{number}: holds NaN or infinite values; a pose is 12 finite numbers")
+        rotation = values.reshape(3, 4)[:, :3]
+        if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-3) or np.linalg.det(rotation) < 0:
+            raise DatasetError(f"{path}:{number}: the 3x3 part is not a rotation (rows must be orthonormal, "
+                               "determinant +1); the file is corrupt or not a poses file")
         rows.append(values)
     if not rows:
         raise DatasetError(f"{path}: holds no poses")
@@ -129,11 +136,8 @@ def read_camera_poses(path: str | os.PathLike) -> np.ndarray:
 
 def write_camera_poses(path: str | os.PathLike, poses: np.ndarray) -> None:
     """Writes (N, 4, 4) camera poses in KITTI format, atomically."""
-    path = Path(path)
     text = "".join(" ".join(f"{v:.9e}" for v in pose[:3].reshape(-1)) + "\n" for pose in poses)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    atomic_write_text(path, text)
 
 
 def camera_to_lidar_poses(camera_poses: np.ndarray, tr: np.ndarray) -> np.ndarray:
@@ -211,3 +215,14 @@ class Sequence:
     @property
     def image_size(self) -> tuple[int, int]:
         return image_size(self.name)
+
+    @property
+    def lidar_to_image(self) -> np.ndarray:
+        return self.calib.lidar_to_image
+
+    def read_poses(self, path: str | os.PathLike) -> np.ndarray:
+        """LiDAR poses from a KITTI camera-frame poses file (``poses.txt`` and the refined ones alike)."""
+        return camera_to_lidar_poses(read_camera_poses(path), self.calib.Tr)
+
+    def write_poses(self, path: str | os.PathLike, lidar_poses: np.ndarray) -> None:
+        write_camera_poses(path, lidar_to_camera_poses(lidar_poses, self.calib.Tr))

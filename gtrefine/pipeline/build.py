@@ -31,7 +31,7 @@ from gtrefine.io.manifest import input_differences, read_manifest, setting_diffe
 from gtrefine.io.provenance import code_version, file_sha256
 from gtrefine.pipeline.poses import refine_poses
 from gtrefine.io.icp_log import LOG_NAME, LOG_SCHEMA, columns_to_table, decision_columns
-from gtrefine.datasets.semantickitti import Sequence
+from gtrefine.datasets import DEFAULT_DATASET, SequenceSource
 from gtrefine.pipeline.runners import make_runner, threads_per_task
 from gtrefine.pipeline.preprocess import ScanCache
 from gtrefine.io.atomic import atomic_write_bytes, atomic_write_parquet, atomic_write_text, npz_bytes
@@ -100,8 +100,7 @@ def chunk_anchors(anchors: list[int], workers: int, frames_per_shard: int) -> li
 
 
 def run_chunk(
-    root: str, seq: str, poses_file: str | None, config_values: dict[str, Any], anchors: list[int],
-    parts_dir: str, threads: int,
+    source: SequenceSource, config_values: dict[str, Any], anchors: list[int], parts_dir: str, threads: int,
 ) -> tuple[dict[int, str], dict[int, float]]:
     """Worker task: builds the anchors (ascending, contiguous) and writes one part file each.
 
@@ -109,7 +108,7 @@ def run_chunk(
     each built anchor took (its share of scan preparation included).
     """
     config = GtConfig.from_dict(config_values)
-    sequence = Sequence(root, seq, poses_file)
+    sequence = source.open()
     cache = ScanCache(sequence, config)
     failures: dict[int, str] = {}
     seconds: dict[int, float] = {}
@@ -225,6 +224,7 @@ def build_sequence(
     progress: bool = True,
     backend: str = "local",
     scheduler: str | None = None,
+    dataset: str = DEFAULT_DATASET,
 ) -> BuildSummary:
     """Builds (or resumes) ``OUT/<name>/<seq>/``, ``name`` defaulting to the variant.
 
@@ -242,13 +242,16 @@ def build_sequence(
     started = time.time()
     refinement = None
     if config.variant == "v3":  # v3 = the pose-only build on the poses refined once per sequence
-        refinement = refine_poses(root, seq, out, config, workers=workers, poses_file=poses_file, progress=progress)
+        refinement = refine_poses(root, seq, out, config, workers=workers, poses_file=poses_file, progress=progress,
+                                  dataset=dataset)
         poses_file = refinement.poses_path
-    sequence = Sequence(root, seq, poses_file)
+    source = SequenceSource(str(root), str(seq), str(poses_file) if poses_file else None, dataset)
+    sequence = source.open()
     anchors = parse_frames(frames, len(sequence))
     folder = Path(out) / (name or config.variant) / sequence.name
     output = OutputFolder(folder, fmt, config.output.frames_per_shard)
     inputs = {
+        "dataset": dataset,
         "root": str(Path(root).resolve()),
         "sequence": sequence.name,
         "poses_file": str(sequence.poses_file.resolve()),
@@ -301,7 +304,7 @@ def build_sequence(
     try:
         output.parts.mkdir(parents=True, exist_ok=True)
         tasks = [
-            (str(root), sequence.name, str(poses_file) if poses_file else None, config.to_dict(), chunk, str(output.parts), threads)
+            (chunk, (source, config.to_dict(), chunk, str(output.parts), threads))
             for chunk in chunks
         ]
         try:

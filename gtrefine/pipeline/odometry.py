@@ -19,7 +19,7 @@ import numpy as np
 
 from gtrefine.config import GtConfig
 from gtrefine.core.geometry import mean_displacement, rotation_angle_deg, translation_norm
-from gtrefine.datasets.semantickitti import Sequence
+from gtrefine.datasets.base import LidarSequence
 from gtrefine.pipeline.preprocess import full_scan_points
 from gtrefine.io.registration_log import Registration
 
@@ -36,7 +36,7 @@ def kiss_config(config: GtConfig, threads: int):
     return settings
 
 
-def kiss_icp_poses(sequence: Sequence, config: GtConfig, progress: bool = True) -> tuple[np.ndarray, list[Registration]]:
+def kiss_icp_poses(sequence: LidarSequence, config: GtConfig, progress: bool = True) -> tuple[np.ndarray, list[Registration]]:
     """(N, 4, 4) LiDAR poses in the frame of scan 0, and one log row per scan."""
     from kiss_icp.kiss_icp import KissICP
 

@@ -40,7 +40,7 @@ from gtrefine.errors import PoseError
 from gtrefine.core.filters import voxel_downsample
 from gtrefine.core.geometry import rotation_angle_deg, transform_points, translation_norm
 from gtrefine.core.gicp import RegistrationCloud, align, registration_cloud, union_cloud
-from gtrefine.datasets.semantickitti import Sequence, camera_to_lidar_poses, lidar_to_camera_poses, read_camera_poses, write_camera_poses
+from gtrefine.datasets import DEFAULT_DATASET, LidarSequence, SequenceSource
 from gtrefine.core.posegraph import Edge, optimize, uncovered_gaps
 from gtrefine.pipeline.odometry import kiss_icp_poses
 from gtrefine.pipeline.preprocess import full_scan_points
@@ -80,7 +80,7 @@ class PoseRefinement:
         return self.folder / LOG_NAME
 
 
-def scan_cloud(sequence: Sequence, index: int, config: GtConfig, threads: int = 1) -> RegistrationCloud:
+def scan_cloud(sequence: LidarSequence, index: int, config: GtConfig, threads: int = 1) -> RegistrationCloud:
     points = full_scan_points(sequence, index, config.scan, config.poses.crop_radius)
     return registration_cloud(voxel_downsample(points, config.poses.voxel), config.poses, threads)
 
@@ -107,11 +107,10 @@ def register_pair(source: RegistrationCloud, target: RegistrationCloud, initial:
     )
 
 
-def graph_chunk(root: str, seq: str, poses_file: str | None, config_values: dict[str, Any], sources: list[int],
-                threads: int) -> list[Registration]:
+def graph_chunk(source: SequenceSource, config_values: dict[str, Any], sources: list[int], threads: int) -> list[Registration]:
     """Worker task: the registrations of the scans ``sources`` (contiguous) with their next K scans."""
     config = GtConfig.from_dict(config_values)
-    sequence = Sequence(root, seq, poses_file)
+    sequence = source.open()
     stop = min(len(sequence), sources[-1] + config.poses.graph_neighbors + 1)
     clouds = {i: scan_cloud(sequence, i, config, threads) for i in range(sources[0], stop)}
     poses = sequence.poses
@@ -136,13 +135,14 @@ def _bar(total: int, desc: str, progress: bool) -> Any:
     return tqdm(total=total, desc=desc, unit="scan", smoothing=0.1)
 
 
-def graph_poses(sequence: Sequence, config: GtConfig, workers: int, progress: bool) -> tuple[np.ndarray, list[Registration], dict[str, Any]]:
+def graph_poses(sequence: LidarSequence, dataset: str, config: GtConfig, workers: int, progress: bool) -> tuple[np.ndarray, list[Registration], dict[str, Any]]:
     from joblib import Parallel, delayed
 
     count = len(sequence)
     threads = max(1, (os.cpu_count() or 1) // workers)
     chunks = _graph_chunks(count, workers, config.poses.graph_neighbors)
-    tasks = [(str(sequence.root), sequence.name, str(sequence.poses_file), config.to_dict(), chunk, threads) for chunk in chunks]
+    source = SequenceSource(str(sequence.root), sequence.name, str(sequence.poses_file), dataset)
+    tasks = [(source, config.to_dict(), chunk, threads) for chunk in chunks]
     registrations: list[Registration] = []
     bar = _bar(count, f"poses (graph) seq {sequence.name}", progress)
     try:
@@ -167,7 +167,7 @@ def graph_poses(sequence: Sequence, config: GtConfig, workers: int, progress: bo
 
 
 def _with_size(function: Any, task: tuple) -> tuple[int, list[Registration]]:
-    return len(task[4]), function(*task)
+    return len(task[2]), function(*task)
 
 
 def _typical_information(edges: list[Edge]) -> np.ndarray:
@@ -177,7 +177,7 @@ def _typical_information(edges: list[Edge]) -> np.ndarray:
     return np.median(np.array(odometry), axis=0) if odometry else np.eye(6)
 
 
-def sequential_poses(sequence: Sequence, config: GtConfig, progress: bool) -> tuple[np.ndarray, list[Registration], dict[str, Any]]:
+def sequential_poses(sequence: LidarSequence, config: GtConfig, progress: bool) -> tuple[np.ndarray, list[Registration], dict[str, Any]]:
     threads = max(1, os.cpu_count() or 1)
     dataset = sequence.poses
     refined = dataset.copy()
@@ -221,7 +221,7 @@ def _summary(folder: Path, manifest: dict[str, Any], reused: bool) -> PoseRefine
     )
 
 
-def _inputs(root: str | os.PathLike, sequence: Sequence, method: str) -> dict[str, Any]:
+def _inputs(root: str | os.PathLike, sequence: LidarSequence, method: str) -> dict[str, Any]:
     """What a refinement by ``method`` reads: kiss-icp ignores the sequence's poses."""
     with_poses = sequence.poses is not None and method != "kiss-icp"
     return {
@@ -234,7 +234,7 @@ def _inputs(root: str | os.PathLike, sequence: Sequence, method: str) -> dict[st
     }
 
 
-def _check_existing(folder: Path, method: str | None, root: str | os.PathLike, sequence: Sequence,
+def _check_existing(folder: Path, method: str | None, root: str | os.PathLike, sequence: LidarSequence,
                     config: GtConfig) -> dict[str, Any] | None:
     """The manifest of a finished refinement made the same way (reuse it), None if there is none
     or it was interrupted; a finished one made otherwise is an error. ``method`` None accepts
@@ -269,6 +269,7 @@ def refine_poses(
     workers: int = 1,
     poses_file: str | os.PathLike | None = None,
     progress: bool = True,
+    dataset: str = DEFAULT_DATASET,
 ) -> PoseRefinement:
     """Refines (or reuses) the poses of a sequence into ``OUT/poses/<seq>/``.
 
@@ -281,7 +282,8 @@ def refine_poses(
     if workers < 1:
         raise PoseError(f"--workers {workers}: must be >= 1")
     started = time.time()
-    sequence = Sequence(root, seq, poses_file, require_poses=False)
+    source = SequenceSource(str(root), str(seq), str(poses_file) if poses_file else None, dataset, require_poses=False)
+    sequence = source.open()
     if method == "kiss-icp" and poses_file is not None:
         raise PoseError("--method kiss-icp estimates the poses from the scans alone; it takes no --poses file")
     folder = Path(out) / POSES_DIR / sequence.name
@@ -309,15 +311,15 @@ def refine_poses(
 
     details: dict[str, Any] = {}
     if chosen == "graph":
-        poses, registrations, details = graph_poses(sequence, config, workers, progress)
+        poses, registrations, details = graph_poses(sequence, dataset, config, workers, progress)
     elif chosen == "sequential":
         poses, registrations, details = sequential_poses(sequence, config, progress)
     else:
                 poses, registrations = kiss_icp_poses(sequence, config, progress)
     atomic_write_parquet(folder / LOG_NAME, log_table(sequence.name, chosen, registrations, None if chosen == "kiss-icp" else poses))
-    write_camera_poses(folder / POSES_NAME, lidar_to_camera_poses(poses, sequence.calib.Tr))
+    sequence.write_poses(folder / POSES_NAME, poses)
 
-    written = camera_to_lidar_poses(read_camera_poses(folder / POSES_NAME), sequence.calib.Tr)
+    written = sequence.read_poses(folder / POSES_NAME)
     max_t, max_r = _pose_change(sequence.poses, written) if sequence.poses is not None else (0.0, 0.0)
     reasons = Counter(r.reason for r in registrations)
     wall = time.time() - started

@@ -8,7 +8,9 @@ import numpy as np
 
 from gtrefine.config import GtConfig, ScanConfig
 from gtrefine.core.filters import frustum_mask, range_mask, voxel_downsample
-from gtrefine.datasets.semantickitti import Sequence, moving_mask
+from gtrefine.datasets.base import LidarSequence
+from gtrefine.datasets.semantickitti import moving_mask
+from gtrefine.errors import DatasetError
 
 
 @dataclass(frozen=True)
@@ -25,7 +27,7 @@ class PreparedScan:
 def prepare_points(
     scan: np.ndarray,
     labels: np.ndarray | None,
-    lidar_to_image: np.ndarray,
+    lidar_to_image: np.ndarray | None,
     image_size: tuple[int, int],
     config: ScanConfig,
 ) -> tuple[np.ndarray, int]:
@@ -43,11 +45,20 @@ def prepare_points(
     return scan[keep, :3].astype(np.float64), moving_removed
 
 
-def prepare_scan(sequence: Sequence, index: int, config: GtConfig) -> PreparedScan:
+def _camera(sequence: LidarSequence, config: ScanConfig) -> np.ndarray | None:
+    if config.use_frustum and sequence.lidar_to_image is None:
+        raise DatasetError(
+            f"{sequence.path}: no camera calibration, so no camera frustum to crop to: set [scan] use_frustum = false "
+            "in a --config file, or add the sequence's calib.txt"
+        )
+    return sequence.lidar_to_image
+
+
+def prepare_scan(sequence: LidarSequence, index: int, config: GtConfig) -> PreparedScan:
     scan = sequence.scan(index)
     labels = sequence.labels(index, len(scan))
     points, moving_removed = prepare_points(
-        scan, labels, sequence.calib.lidar_to_image, config.scan.image_size(sequence.image_size), config.scan
+        scan, labels, _camera(sequence, config.scan), config.scan.image_size(sequence.image_size), config.scan
     )
     return PreparedScan(index, points, voxel_downsample(points, config.icp.voxel), len(scan), moving_removed)
 
@@ -59,7 +70,7 @@ class ScanCache:
     one window of scans.
     """
 
-    def __init__(self, sequence: Sequence, config: GtConfig):
+    def __init__(self, sequence: LidarSequence, config: GtConfig):
         self.sequence = sequence
         self.config = config
         self._scans: dict[int, PreparedScan] = {}
@@ -77,11 +88,11 @@ class ScanCache:
         return {i: self.get(i) for i in indices}
 
 
-def full_scan_points(sequence: Sequence, index: int, config: ScanConfig, crop_radius: float) -> np.ndarray:
+def full_scan_points(sequence: LidarSequence, index: int, config: ScanConfig, crop_radius: float) -> np.ndarray:
     """Scan ``index`` for pose refinement: moving classes and ego-car returns removed as for the
     window, but the full 360 degrees (no frustum) within ``crop_radius``: (K, 3) float64."""
     scan = sequence.scan(index)
     labels = sequence.labels(index, len(scan))
     settings = config.replace(crop_radius=crop_radius, use_frustum=False)
-    points, _ = prepare_points(scan, labels, sequence.calib.lidar_to_image, sequence.image_size, settings)
+    points, _ = prepare_points(scan, labels, None, sequence.image_size, settings)
     return points

@@ -1,7 +1,8 @@
 """Where chunk tasks run: a local process pool (joblib) or a Dask cluster.
 
-A runner takes a task function and a list of argument tuples and yields ``(chunk, result)`` as
-tasks finish, in any order. Tasks write their frames to the shared output folder themselves, so a
+A runner takes a task function and a list of ``(label, arguments)`` pairs and yields
+``(label, result)`` as tasks finish, in any order (the label says which task it was: a chunk of
+anchors, a run of scans). Tasks write their frames to the shared output folder themselves, so a
 Dask cluster needs the dataset and the output folder at the same paths on every machine.
 """
 
@@ -12,7 +13,8 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 BACKENDS = ("local", "dask")
-Runner = Callable[[Callable[..., Any], list[tuple]], Iterator[tuple[list[int], Any]]]
+Task = tuple[Any, tuple]
+Runner = Callable[[Callable[..., Any], list[Task]], Iterator[tuple[Any, Any]]]
 
 
 def threads_per_task(backend: str, workers: int) -> int:
@@ -27,16 +29,16 @@ def threads_per_task(backend: str, workers: int) -> int:
     return max(1, (os.cpu_count() or 1) // workers)
 
 
-def _labelled(function: Callable[..., Any], task: tuple) -> tuple[list[int], Any]:
-    return task[4], function(*task)
+def _labelled(function: Callable[..., Any], label: Any, arguments: tuple) -> tuple[Any, Any]:
+    return label, function(*arguments)
 
 
 def local_runner(workers: int) -> Runner:
-    def run(function: Callable[..., Any], tasks: list[tuple]) -> Iterator[tuple[list[int], Any]]:
+    def run(function: Callable[..., Any], tasks: list[Task]) -> Iterator[tuple[Any, Any]]:
         from joblib import Parallel, delayed
 
         yield from Parallel(n_jobs=workers, return_as="generator_unordered")(
-            delayed(_labelled)(function, task) for task in tasks
+            delayed(_labelled)(function, label, arguments) for label, arguments in tasks
         )
 
     return run
@@ -46,7 +48,7 @@ def dask_runner(workers: int, scheduler: str | None = None) -> Runner:
     """Runs on the Dask cluster at ``scheduler`` (``tcp://HOST:PORT``), or on a local cluster of
     ``workers`` single-threaded processes on 127.0.0.1 that lives for the duration of the run."""
 
-    def run(function: Callable[..., Any], tasks: list[tuple]) -> Iterator[tuple[list[int], Any]]:
+    def run(function: Callable[..., Any], tasks: list[Task]) -> Iterator[tuple[Any, Any]]:
         try:
             from distributed import Client, LocalCluster, as_completed
         except ImportError:
@@ -59,7 +61,7 @@ def dask_runner(workers: int, scheduler: str | None = None) -> Runner:
             )
         client = Client(cluster if cluster is not None else scheduler, timeout="30s")
         try:
-            futures = [client.submit(_labelled, function, task, pure=False) for task in tasks]
+            futures = [client.submit(_labelled, function, label, arguments, pure=False) for label, arguments in tasks]
             for future in as_completed(futures):
                 yield future.result()
         finally:

@@ -25,7 +25,8 @@ import pyarrow.parquet as pq
 from gtrefine.config import GtConfig
 from gtrefine.core.geometry import transform_points
 from gtrefine.io.icp_log import LOG_NAME
-from gtrefine.datasets.semantickitti import DatasetError, Sequence, camera_to_lidar_poses, read_camera_poses
+from gtrefine.datasets import DEFAULT_DATASET, LidarSequence, open_sequence
+from gtrefine.errors import DatasetError, OutputError
 from gtrefine.pipeline.preprocess import ScanCache
 from gtrefine.io.shards import FrameStore
 from gtrefine.pipeline.window import window_indices
@@ -45,7 +46,7 @@ class Truth:
         return self.scene.compute_distance(query).numpy().astype(np.float64)
 
 
-def load_truth(sequence: Sequence) -> Truth:
+def load_truth(sequence: LidarSequence) -> Truth:
     poses_path, surface_path = sequence.path / TRUE_POSES, sequence.path / SURFACE
     for path in (poses_path, surface_path):
         if not path.is_file():
@@ -53,7 +54,7 @@ def load_truth(sequence: Sequence) -> Truth:
                 f"{path}: missing. Scoring needs the true poses and surfaces, which only synthetic "
                 "sequences have (gtrefine synth writes both)"
             )
-    poses = camera_to_lidar_poses(read_camera_poses(poses_path), sequence.calib.Tr)
+    poses = sequence.read_poses(poses_path)
     if len(poses) != len(sequence):
         raise DatasetError(f"{poses_path}: {len(poses)} poses but the sequence has {len(sequence)} scans")
     with np.load(surface_path, allow_pickle=False) as data:
@@ -83,10 +84,10 @@ def _corrections(folder: Path) -> dict[tuple[int, int], np.ndarray]:
     }
 
 
-def score_folder(folder: Path, sequence: Sequence, truth: Truth, ghost_distance: float = 0.2) -> dict[str, Any]:
+def score_folder(folder: Path, sequence: LidarSequence, truth: Truth, ghost_distance: float = 0.2) -> dict[str, Any]:
     manifest = json.loads((folder / "manifest.json").read_text())
     config = GtConfig.from_dict(manifest["config"])
-    used_poses = camera_to_lidar_poses(read_camera_poses(manifest["inputs"]["poses_file"]), sequence.calib.Tr)
+    used_poses = sequence.read_poses(manifest["inputs"]["poses_file"])
     corrections = _corrections(folder)
     store = FrameStore(folder)
     cache = ScanCache(sequence, config)
@@ -122,11 +123,12 @@ def score_folder(folder: Path, sequence: Sequence, truth: Truth, ghost_distance:
     }
 
 
-def score_builds(out: str | Path, root: str | Path, seq: str, ghost_distance: float = 0.2) -> list[dict[str, Any]]:
+def score_builds(out: str | Path, root: str | Path, seq: str, ghost_distance: float = 0.2,
+                 dataset: str = DEFAULT_DATASET) -> list[dict[str, Any]]:
     out = Path(out)
-    sequence = Sequence(root, seq)
+    sequence = open_sequence(root, seq, dataset=dataset)
     folders = built_folders(out, sequence.name)
     if not folders:
-        raise FileNotFoundError(f"{out}: no built folder for sequence {sequence.name} (expected OUT/<name>/{sequence.name}/manifest.json)")
+        raise OutputError(f"{out}: no built folder for sequence {sequence.name} (expected OUT/<name>/{sequence.name}/manifest.json)")
     truth = load_truth(sequence)
     return [score_folder(folder, sequence, truth, ghost_distance) for folder in folders]
