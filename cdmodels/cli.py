@@ -45,9 +45,10 @@ def main() -> None:
 @user_errors
 def train_vae(config_path: str | None, data: str | None, device: str, out: str | None, resume: bool) -> None:
     """Train the multi-token Gaussian VAE (torchrun --nproc-per-node N ... for several GPUs)."""
-    from cdmodels.vae.train import train_vae as run
+    from cdmodels.registry import MODELS
+    from cdmodels.train import train_model
 
-    run(config_path, data=data, device=device, out=out, resume=resume)
+    train_model(MODELS["vae"].spec, config_path, {"data.root": data}, device=device, out=out, resume=resume)
 
 
 @main.command("eval-vae")
@@ -89,9 +90,11 @@ def eval_vae(ckpt: str, data: str, sequence: str, frames: int, variant: str | No
 def train_teacher(config_path: str | None, gt: str | None, data: str | None, root: str | None, device: str,
                   out: str | None, resume: bool, init: str | None) -> None:
     """Train the diffusion teacher (torchrun --nproc-per-node N ... for several GPUs)."""
-    from cdmodels.teacher.train import train_teacher as run
+    from cdmodels.registry import MODELS
+    from cdmodels.train import train_model
 
-    run(config_path, gt=gt, data=data, root=root, device=device, out=out, resume=resume, init=init)
+    overrides = {"data.variant": gt, "data.root": data, "data.kitti_root": root, "init.checkpoint": init}
+    train_model(MODELS["teacher"].spec, config_path, overrides, device=device, out=out, resume=resume)
 
 
 @main.command("complete")

@@ -596,3 +596,45 @@ def fit(task: Task, run: Path, processes: Processes, resume: bool = False) -> No
             log.close()
     if processes.is_main:
         tqdm.write(f"run folder: {run}")
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """What the generic machinery needs of a model: its config tables, how to build its training task
+    (``task(tables, new_run)``), which settings may change on ``--resume``, and how to load its
+    checkpoints (``load(ckpt) -> (model in eval mode, tables, checkpoint)``). ``cdmodels.registry``
+    lists the models; a new one is one module with its spec and a preset TOML."""
+
+    kind: str
+    schema: dict[str, type]
+    task: Callable[[dict[str, Any], bool], Task]
+    load: Callable[[str | Path], tuple[nn.Module, dict[str, Any], dict[str, Any]]]
+    may_differ: tuple[str, ...] = ("data.root", "data.num_workers")
+
+
+def with_overrides(schema: dict[str, type], tables: dict[str, Any], overrides: dict[str, Any], source: str) -> dict[str, Any]:
+    """``tables`` with ``{"table.key": value}`` changes (None: left as is), validated again."""
+    values = tables_to_dict(tables)
+    for key, value in overrides.items():
+        if value is not None:
+            table, name = key.split(".")
+            values[table][name] = value
+    return tables_from_dict(schema, values, source)
+
+
+def train_model(spec: ModelSpec, config_path: str | Path | None, overrides: dict[str, Any] | None = None,
+                device: str = "auto", out: str | None = None, resume: bool = False) -> Path:
+    """A new run of ``spec``'s model from a config file (with command-line ``overrides``), or
+    ``resume`` the run in ``out`` (or runs/latest); returns the run folder."""
+    overrides = overrides or {}
+    given = with_overrides(spec.schema, load_tables(spec.schema, config_path), overrides, "the command line") if config_path else None
+    if given is None and not resume:
+        raise ConfigError(f"train-{spec.kind}: give --config FILE (for example pipelines/{spec.kind}/paper.toml), or --resume")
+    task = None if resume else spec.task(given, True)  # a new run checks its data before making its folder
+    with training_run(spec.kind, out, resume, device) as (processes, run):
+        if resume:
+            if given is None:
+                given = with_overrides(spec.schema, resume_tables(run, spec.schema, None), overrides, "the command line")
+            task = spec.task(resume_tables(run, spec.schema, given, spec.may_differ), False)
+        fit(task, run, processes, resume)
+    return run

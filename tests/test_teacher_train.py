@@ -10,13 +10,14 @@ from click.testing import CliRunner
 from cdmodels.cli import main
 from cdmodels.errors import ConfigError
 from cdmodels.config import load_tables
-from cdmodels.teacher.train import SCHEMA, teacher_task, with_overrides
+from cdmodels.teacher.train import SCHEMA, teacher_task
+from cdmodels.train import with_overrides
 from cdmodels.train import fit, load_checkpoint, training_run
 
 
 def tables_of(teacher_data, **changes):
     overrides = {"data.root": str(teacher_data / "gt"), "data.kitti_root": str(teacher_data / "kitti"), **changes}
-    return with_overrides(load_tables(SCHEMA, teacher_data / "tiny.toml"), overrides, "test")
+    return with_overrides(SCHEMA, load_tables(SCHEMA, teacher_data / "tiny.toml"), overrides, "test")
 
 
 class Interrupt(Exception):

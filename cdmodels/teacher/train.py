@@ -22,7 +22,7 @@ from cdmodels.errors import ConfigError
 from cdmodels.config import load_tables, tables_from_dict, tables_to_dict
 from cdmodels.teacher.model import MODEL_SCHEMA, PRESETS, Teacher, TeacherConfig
 from cdmodels.teacher.data import TeacherDataConfig, collate_pairs, pair_splits
-from cdmodels.train import Batch, Task, TrainConfig, fit, load_checkpoint, resume_tables, training_run
+from cdmodels.train import Batch, Task, TrainConfig, load_checkpoint
 
 
 @dataclass(frozen=True)
@@ -104,34 +104,6 @@ def teacher_task(tables: dict[str, Any], load_init: bool = True) -> Task:
     return Task(kind="teacher", model=model, train_set=train_set, val_set=val_set, collate=collate_pairs,
                 loss=training_loss, validate=validation_values, tables=tables,
                 monitor="val_loss_scan" if data.scaffold_mix > 0 else "val_loss", num_workers=data.num_workers)
-
-
-def with_overrides(tables: dict[str, Any], overrides: dict[str, str | None], source: str) -> dict[str, Any]:
-    """``tables`` with the ``{"table.key": value}`` given on the command line (None: left as is)."""
-    values = tables_to_dict(tables)
-    for key, value in overrides.items():
-        if value is not None:
-            table, name = key.split(".")
-            values[table][name] = value
-    return tables_from_dict(SCHEMA, values, source)
-
-
-def train_teacher(config_path: str | Path | None, gt: str | None = None, data: str | None = None,
-                  root: str | None = None, device: str = "auto", out: str | None = None, resume: bool = False,
-                  init: str | None = None) -> Path:
-    """``cdmodels train-teacher``: a new run from a config file, or ``resume`` the run in ``out`` (or runs/latest)."""
-    overrides = {"data.variant": gt, "data.root": data, "data.kitti_root": root, "init.checkpoint": init}
-    given = with_overrides(load_tables(SCHEMA, config_path), overrides, "the command line") if config_path else None
-    if given is None and not resume:
-        raise ValueError("train-teacher: give --config FILE (for example pipelines/teacher/paper.toml), or --resume")
-    task = None if resume else teacher_task(given)  # a new run checks its data before making its folder
-    with training_run("teacher", out, resume, device) as (processes, run):
-        if resume:
-            if given is None:
-                given = with_overrides(resume_tables(run, SCHEMA, None), overrides, "the command line")
-            task = teacher_task(resume_tables(run, SCHEMA, given, MAY_DIFFER), load_init=False)
-        fit(task, run, processes, resume)
-    return run
 
 
 def load_teacher(ckpt: str | Path) -> tuple[Teacher, dict[str, Any], dict[str, Any]]:

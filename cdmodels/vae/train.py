@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 from functools import partial
-from pathlib import Path
 
 import torch
 import torch.nn as nn
 
 from cdmodels.nn.chamfer import chamfer_loss
-from cdmodels.config import load_tables, tables_from_dict, tables_to_dict
 from cdmodels.data import DataConfig, collate_frames, split_datasets
-from cdmodels.train import Batch, Task, TrainConfig, fit, resume_tables, training_run
+from cdmodels.train import Batch, Task, TrainConfig
 from cdmodels.vae.model import VAE, VAEConfig, kl_divergence, normalize, vae_loss
 
 SCHEMA = {"model": VAEConfig, "data": DataConfig, "train": TrainConfig}
@@ -38,34 +36,10 @@ def validation_values(config: VAEConfig, model: VAE, batch: Batch) -> dict[str, 
     }
 
 
-def vae_task(tables: dict) -> Task:
+def vae_task(tables: dict, new_run: bool = True) -> Task:
     torch.manual_seed(tables["train"].seed)  # the initial weights follow the seed
     model_config: VAEConfig = tables["model"]
     train_set, val_set = split_datasets(tables["data"])
     return Task(kind="vae", model=VAE(model_config), train_set=train_set, val_set=val_set, collate=collate_frames,
                 loss=partial(training_loss, model_config), validate=partial(validation_values, model_config),
                 tables=tables, monitor="val_chamfer_m2", num_workers=tables["data"].num_workers)
-
-
-def with_data_root(tables: dict, data: str | None) -> dict:
-    if data is None:
-        return tables
-    values = tables_to_dict(tables)
-    values["data"]["root"] = str(data)
-    return tables_from_dict(SCHEMA, values, "--data")
-
-
-def train_vae(config_path: str | Path | None, data: str | None = None, device: str = "auto",
-              out: str | None = None, resume: bool = False) -> Path:
-    """``cdmodels train-vae``: a new run from a config file, or ``resume`` the run in ``out`` (or runs/latest)."""
-    given = with_data_root(load_tables(SCHEMA, config_path), data) if config_path is not None else None
-    if given is None and not resume:
-        raise ValueError("train-vae: give --config FILE (for example pipelines/vae/paper.toml), or --resume")
-    task = None if resume else vae_task(given)  # a new run checks its data before making its folder
-    with training_run("vae", out, resume, device) as (processes, run):
-        if resume:
-            tables = resume_tables(run, SCHEMA, given) if given is not None else with_data_root(
-                resume_tables(run, SCHEMA, None), data)
-            task = vae_task(tables)
-        fit(task, run, processes, resume)
-    return run
