@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cdmodels.errors import ConfigError
-from gtrefine import api as gtrefine
+import gtrefine.api as gtrefine
 
 NO_CAMERA = np.zeros((3, 4))  # the frustum filter is off: no projection is used
 

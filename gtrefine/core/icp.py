@@ -32,6 +32,16 @@ class IcpDecision:
         return self.transform if self.accepted else np.eye(4)
 
 
+@dataclass(frozen=True)
+class ScanDecision:
+    """One scan of a window and what its registration against the rolling reference decided."""
+
+    scan: int
+    source_points: int
+    reference_points: int
+    decision: IcpDecision
+
+
 def not_registered(reason: str) -> IcpDecision:
     return IcpDecision(np.eye(4), 0.0, 0.0, 0.0, 0.0, 0.0, False, reason)
 

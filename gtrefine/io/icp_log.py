@@ -12,7 +12,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from gtrefine.core.icp import REASONS
-from gtrefine.pipeline.window import ScanDecision
+from gtrefine.core.icp import ScanDecision
 
 LOG_NAME = "icp_log.parquet"
 LOG_SCHEMA = pa.schema(

@@ -17,15 +17,7 @@ from gtrefine.config import FilterConfig, GtConfig, WindowConfig
 from gtrefine.core.filters import range_mask, remove_outliers, voxel_downsample
 from gtrefine.core.geometry import transform_points
 from gtrefine.pipeline.preprocess import PreparedScan
-from gtrefine.core.icp import IcpDecision, not_registered, register
-
-
-@dataclass(frozen=True)
-class ScanDecision:
-    scan: int
-    source_points: int
-    reference_points: int
-    decision: IcpDecision
+from gtrefine.core.icp import ScanDecision, not_registered, register
 
 
 @dataclass
