@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from cdmodels.errors import EncoderError
-from cdmodels.teacher.encoders import BuiltinEncoder, EncoderConfig, SonataEncoder, build_encoder, prepare_scan
+from cdmodels.teacher.encoders import BuiltinEncoder, EncoderConfig, SonataEncoder, build_encoder, subsample_scan
 
 SMALL = EncoderConfig(
     channels=(16, 32, 32), depths=(2, 1, 1), heads=(2, 2, 4), decoder_depths=(1, 1), strides=(2, 4),
@@ -21,7 +21,7 @@ def _scan(count: int, seed: int = 0) -> torch.Tensor:
     rng = np.random.default_rng(seed)
     ground = np.c_[rng.uniform(-8, 8, (count, 2)), rng.normal(-1.7, 0.02, count)]
     wall = np.c_[rng.uniform(-8, 8, count // 3), rng.normal(5, 0.02, count // 3), rng.uniform(-1.7, 1.0, count // 3)]
-    return torch.from_numpy(prepare_scan(np.r_[ground, wall], EncoderConfig(max_points=count)))
+    return torch.from_numpy(subsample_scan(np.r_[ground, wall], EncoderConfig(max_points=count)))
 
 
 @pytest.fixture(scope="module")
@@ -63,17 +63,17 @@ def test_features_depend_on_the_other_points(encoder: BuiltinEncoder) -> None:
     assert (untouched > 1e-4).sum() > 10  # neighbours of the moved point see it
 
 
-def test_prepare_scan_is_a_deterministic_voxel_subsample() -> None:
+def test_subsample_scan_is_a_deterministic_voxel_subsample() -> None:
     rng = np.random.default_rng(2)
     scan = np.c_[rng.uniform(-20, 20, (60000, 3)), rng.uniform(0, 1, 60000)].astype(np.float32)
     config = EncoderConfig()
-    prepared = prepare_scan(scan, config)
+    prepared = subsample_scan(scan, config)
     assert prepared.shape == (20000, 3) and prepared.dtype == np.float32
-    np.testing.assert_array_equal(prepared, prepare_scan(scan, config))
-    np.testing.assert_allclose(prepared, prepare_scan(scan[rng.permutation(len(scan))], config), rtol=0, atol=1e-5)
+    np.testing.assert_array_equal(prepared, subsample_scan(scan, config))
+    np.testing.assert_allclose(prepared, subsample_scan(scan[rng.permutation(len(scan))], config), rtol=0, atol=1e-5)
     cells = np.floor(prepared.astype(np.float64) / 0.05).astype(np.int64)
     assert len(np.unique(cells, axis=0)) == len(prepared)
-    small = prepare_scan(scan[:500], config)
+    small = subsample_scan(scan[:500], config)
     assert len(small) == 500  # fewer voxels than max_points: all kept
 
 

@@ -9,7 +9,7 @@ import torch
 
 from cdmodels.errors import ConfigError
 from cdmodels.data import FrameIndex
-from cdmodels.teacher.encoders import prepare_scan
+from cdmodels.teacher.encoders import subsample_scan
 from cdmodels.teacher.partial_scan import sequence_partial_scan
 from cdmodels.teacher.model import TeacherConfig
 from cdmodels.teacher.data import ScanTargetPairs, collate_pairs
@@ -38,7 +38,7 @@ def test_items_pair_each_frames_own_scan_with_its_target(teacher_data, config):
     item = dataset[2]
     assert item["sequence"] == "00" and item["frame"] == 2
     sequence = Sequence(teacher_data / "kitti", "00", require_poses=False)
-    expected_scan = prepare_scan(sequence_partial_scan(sequence, 2, config.scan), config.encoder)
+    expected_scan = subsample_scan(sequence_partial_scan(sequence, 2, config.scan), config.encoder)
     np.testing.assert_array_equal(item["scan"].numpy(), expected_scan)
     target = item["target"].numpy()
     assert len(target) == config.scaffold.max_points

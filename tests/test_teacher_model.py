@@ -202,7 +202,7 @@ def test_overfit_one_frame_one_step_x0_is_3x_closer_than_its_scaffold() -> None:
     frame = np.r_[ground, wall].astype(np.float32)
     teacher = Teacher(TeacherConfig.preset("small"))
     target = torch.from_numpy(target_scaffold(frame, teacher.config.scaffold))
-    scan = torch.from_numpy(teacher.prepare_scan(frame[frame[:, 0] < 0.5]))  # a partial view
+    scan = torch.from_numpy(teacher.subsample_scan(frame[frame[:, 0] < 0.5]))  # a partial view
     # 200 steps at 6e-3 (16 s on one core): with model seeds 0, 1, 2 the ratio is 3.98, 3.29, 3.12
     # (500 steps at 3e-3, 35 s, gave 3.83 with seed 0).
     optimizer = torch.optim.AdamW(teacher.parameters(), lr=6e-3)

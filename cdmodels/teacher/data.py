@@ -34,7 +34,7 @@ from torch.utils.data import Dataset, Subset
 
 from cdmodels.errors import ConfigError
 from cdmodels.data import TRAIN_SEQUENCES, VAL_SEQUENCES, EpochSeededFrames, FrameIndex, frame_rng, spread_frames
-from cdmodels.teacher.encoders import prepare_scan
+from cdmodels.teacher.encoders import subsample_scan
 from cdmodels.teacher.partial_scan import sequence_partial_scan
 from cdmodels.teacher.scaffolds import SCAFFOLDS, ScaffoldError, extent_box, scaffold_targets, scan_scaffold, target_scaffold
 from cdmodels.teacher.model import TeacherConfig
@@ -97,7 +97,7 @@ def frame_views(scan: np.ndarray, target: np.ndarray, kinds: tuple[str, ...], co
         t = int(draw.integers(config.diffusion.timesteps))
         noise = draw.standard_normal(scaffold.shape, dtype=np.float32)
         views[kind] = {"scaffold": scaffold, "x0": x0, "noise": noise, "t": t}
-    return {"scan": prepare_scan(scan, config.encoder), "target": reference, "views": views}
+    return {"scan": subsample_scan(scan, config.encoder), "target": reference, "views": views}
 
 
 def _manifest_scans(folder: Path) -> int | None:

@@ -10,7 +10,7 @@
 - ``sonata``: the user's own install of Sonata (facebookresearch/sonata, a pre-trained PTv3) and a
   local checkpoint, frozen, plus a trainable linear map of its per-point features to ``feature_dim``.
 
-Both take the scan in metres in the anchor's LiDAR frame, prepared by :func:`prepare_scan`.
+Both take the scan in metres in the anchor's LiDAR frame, prepared by :func:`subsample_scan`.
 """
 
 from __future__ import annotations
@@ -80,7 +80,7 @@ class EncoderConfig:
             raise ConfigError("depths must be >= 1 and decoder_depths >= 0")
 
 
-def prepare_scan(scan: np.ndarray, config: EncoderConfig) -> np.ndarray:
+def subsample_scan(scan: np.ndarray, config: EncoderConfig) -> np.ndarray:
     """(M, 3) float32: the scan's xyz voxel-deduplicated at ``voxel_size``, at most ``max_points`` (seeded)."""
     return voxel_subsample(scan, config.voxel_size, config.max_points, config.seed)
 

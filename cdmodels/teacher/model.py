@@ -27,7 +27,7 @@ from torch import nn
 
 from cdmodels.teacher.denoiser import DenoiserConfig, PointUNet
 from cdmodels.teacher.diffusion import CosineSchedule, DiffusionConfig
-from cdmodels.teacher.encoders import BuiltinEncoder, EncoderConfig, build_encoder, prepare_scan
+from cdmodels.teacher.encoders import BuiltinEncoder, EncoderConfig, build_encoder, subsample_scan
 from cdmodels.teacher.partial_scan import ScanConfig
 from cdmodels.teacher.scaffolds import ScaffoldConfig, densify
 from cdmodels.errors import ConfigError
@@ -163,9 +163,9 @@ class Teacher(nn.Module):
     def device(self) -> torch.device:
         return self.denoiser.alpha_bar.device
 
-    def prepare_scan(self, scan: np.ndarray) -> np.ndarray:
+    def subsample_scan(self, scan: np.ndarray) -> np.ndarray:
         """(M, 3) float32: the scan as the encoder reads it (voxelized, at most max_points)."""
-        return prepare_scan(scan, self.config.encoder)
+        return subsample_scan(scan, self.config.encoder)
 
     def encode(self, scan: torch.Tensor) -> torch.Tensor:
         """(M, 3) prepared scan points in metres -> (M, feature_dim) conditioning features."""
@@ -258,7 +258,7 @@ class Teacher(nn.Module):
         """
         model = self.config.model
         with _maybe(timer, "preparation"):
-            prepared = self.prepare_scan(scan)
+            prepared = self.subsample_scan(scan)
         with _maybe(timer, "transfers"):
             scan_points = torch.from_numpy(prepared).to(self.device)
             scaffold_points = torch.from_numpy(np.ascontiguousarray(scaffold[:, :3], dtype=np.float32)).to(self.device)

@@ -14,8 +14,8 @@ import pyarrow.parquet as pq
 from gtrefine.core.icp import REASONS
 from gtrefine.core.icp import ScanDecision
 
-LOG_NAME = "icp_log.parquet"
-LOG_SCHEMA = pa.schema(
+ICP_LOG_NAME = "icp_log.parquet"
+ICP_LOG_SCHEMA = pa.schema(
     [
         ("sequence", pa.string()),
         ("anchor", pa.int32()),
@@ -59,18 +59,18 @@ def decision_columns(sequence: str, anchor: int, decisions: list[ScanDecision]) 
 
 def columns_to_table(columns: dict[str, np.ndarray]) -> pa.Table:
     arrays = []
-    for field in LOG_SCHEMA:
+    for field in ICP_LOG_SCHEMA:
         values = columns[field.name]
         if field.name == "correction":
             flat = pa.array(np.ascontiguousarray(values, dtype=np.float64).reshape(-1), pa.float64())
             arrays.append(pa.FixedSizeListArray.from_arrays(flat, 16))
         else:
             arrays.append(pa.array(values.tolist() if values.dtype.kind == "U" else values, field.type))
-    return pa.Table.from_arrays(arrays, schema=LOG_SCHEMA)
+    return pa.Table.from_arrays(arrays, schema=ICP_LOG_SCHEMA)
 
 
 def read_log(folder: str | Path) -> pa.Table:
-    path = Path(folder) / LOG_NAME
+    path = Path(folder) / ICP_LOG_NAME
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no ICP log here; build the sequence first (gtrefine build)")
     return pq.read_table(path)

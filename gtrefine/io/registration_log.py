@@ -16,8 +16,8 @@ import pyarrow.parquet as pq
 from gtrefine.core.geometry import rotation_angle_deg, translation_norm
 from gtrefine.core.icp import REASONS
 
-LOG_NAME = "registration_log.parquet"
-LOG_SCHEMA = pa.schema(
+REGISTRATION_LOG_NAME = "registration_log.parquet"
+REGISTRATION_LOG_SCHEMA = pa.schema(
     [
         ("sequence", pa.string()),
         ("method", pa.string()),
@@ -107,11 +107,11 @@ def log_table(sequence: str, method: str, registrations: list[Registration], pos
         "residual_translation": [t for t, _ in residuals],
         "residual_rotation_deg": [d for _, d in residuals],
     }
-    arrays = [pa.array(columns[f.name], f.type) for f in LOG_SCHEMA if f.name not in MATRIX_COLUMNS]
+    arrays = [pa.array(columns[f.name], f.type) for f in REGISTRATION_LOG_SCHEMA if f.name not in MATRIX_COLUMNS]
     for name, matrices in (("transform", [r.transform for r in rows]), ("correction", [r.correction for r in rows])):
         flat = np.ascontiguousarray(np.array(matrices, dtype=np.float64).reshape(-1))
         arrays.append(pa.FixedSizeListArray.from_arrays(pa.array(flat, pa.float64()), 16))
-    return pa.Table.from_arrays(arrays, schema=LOG_SCHEMA)
+    return pa.Table.from_arrays(arrays, schema=REGISTRATION_LOG_SCHEMA)
 
 
 def read_registration_log(path: str | Path) -> pa.Table:

@@ -30,7 +30,7 @@ from gtrefine.errors import BuildError
 from gtrefine.io.manifest import input_differences, read_manifest, setting_differences
 from gtrefine.io.provenance import code_version, file_sha256
 from gtrefine.pipeline.poses import refine_poses
-from gtrefine.io.icp_log import LOG_NAME, LOG_SCHEMA, columns_to_table, decision_columns
+from gtrefine.io.icp_log import ICP_LOG_NAME, ICP_LOG_SCHEMA, columns_to_table, decision_columns
 from gtrefine.datasets import DEFAULT_DATASET, SequenceSource
 from gtrefine.pipeline.runners import make_runner, threads_per_task
 from gtrefine.pipeline.preprocess import ScanCache
@@ -189,18 +189,18 @@ class OutputFolder:
 
     def write_log(self, new_logs: list[dict[str, np.ndarray]]) -> None:
         """Rewrites the ICP log: earlier rows of frames not rebuilt, plus the new ones, sorted."""
-        path = self.folder / LOG_NAME
+        path = self.folder / ICP_LOG_NAME
         tables = [columns_to_table(log) for log in new_logs]
         rebuilt = {int(log["anchor"][0]) for log in new_logs if len(log["anchor"])}
         if path.is_file():
             old = pq.read_table(path)
             keep = ~np.isin(np.asarray(old.column("anchor")), list(rebuilt)) if rebuilt else np.ones(old.num_rows, bool)
-            tables.insert(0, old.filter(pa.array(keep)).cast(LOG_SCHEMA))
-        table = pa.concat_tables(tables) if tables else LOG_SCHEMA.empty_table()
+            tables.insert(0, old.filter(pa.array(keep)).cast(ICP_LOG_SCHEMA))
+        table = pa.concat_tables(tables) if tables else ICP_LOG_SCHEMA.empty_table()
         if table.num_rows:
             order = np.lexsort((np.asarray(table.column("scan")), np.asarray(table.column("anchor"))))
             table = table.take(pa.array(order))
-        atomic_write_parquet(path, table.cast(LOG_SCHEMA).combine_chunks())
+        atomic_write_parquet(path, table.cast(ICP_LOG_SCHEMA).combine_chunks())
 
 
 def _progress_watcher(parts: Path, todo: set[int], merged: set[int], bar: Any, stop: threading.Event) -> None:

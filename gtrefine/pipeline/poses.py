@@ -45,7 +45,7 @@ from gtrefine.core.posegraph import Edge, optimize, uncovered_gaps
 from gtrefine.pipeline.odometry import kiss_icp_poses
 from gtrefine.pipeline.preprocess import full_scan_points
 from gtrefine.core.icp import REASONS, gate
-from gtrefine.io.registration_log import LOG_NAME, Registration, log_table
+from gtrefine.io.registration_log import REGISTRATION_LOG_NAME, Registration, log_table
 from gtrefine.io.atomic import atomic_write_parquet, atomic_write_text
 from gtrefine.io.manifest import input_differences, read_manifest, setting_differences
 from gtrefine.io.provenance import code_version, file_sha256
@@ -77,7 +77,7 @@ class PoseRefinement:
 
     @property
     def log_path(self) -> Path:
-        return self.folder / LOG_NAME
+        return self.folder / REGISTRATION_LOG_NAME
 
 
 def scan_cloud(sequence: LidarSequence, index: int, config: GtConfig, threads: int = 1) -> RegistrationCloud:
@@ -316,7 +316,7 @@ def refine_poses(
         poses, registrations, details = sequential_poses(sequence, config, progress)
     else:
                 poses, registrations = kiss_icp_poses(sequence, config, progress)
-    atomic_write_parquet(folder / LOG_NAME, log_table(sequence.name, chosen, registrations, None if chosen == "kiss-icp" else poses))
+    atomic_write_parquet(folder / REGISTRATION_LOG_NAME, log_table(sequence.name, chosen, registrations, None if chosen == "kiss-icp" else poses))
     sequence.write_poses(folder / POSES_NAME, poses)
 
     written = sequence.read_poses(folder / POSES_NAME)
@@ -325,7 +325,7 @@ def refine_poses(
     wall = time.time() - started
     manifest.update({
         "status": "complete",
-        "outputs": {"poses": POSES_NAME, "poses_sha256": file_sha256(folder / POSES_NAME), "registration_log": LOG_NAME},
+        "outputs": {"poses": POSES_NAME, "poses_sha256": file_sha256(folder / POSES_NAME), "registration_log": REGISTRATION_LOG_NAME},
         "registrations": {
             "total": len(registrations),
             "accepted": sum(r.accepted for r in registrations),

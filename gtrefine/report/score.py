@@ -24,7 +24,7 @@ import pyarrow.parquet as pq
 
 from gtrefine.config import GtConfig
 from gtrefine.core.geometry import transform_points
-from gtrefine.io.icp_log import LOG_NAME
+from gtrefine.io.icp_log import ICP_LOG_NAME
 from gtrefine.datasets import DEFAULT_DATASET, LidarSequence, open_sequence
 from gtrefine.errors import DatasetError, OutputError
 from gtrefine.pipeline.preprocess import ScanCache
@@ -73,7 +73,7 @@ def built_folders(out: Path, seq: str) -> list[Path]:
 
 
 def _corrections(folder: Path) -> dict[tuple[int, int], np.ndarray]:
-    path = folder / LOG_NAME
+    path = folder / ICP_LOG_NAME
     if not path.is_file():
         return {}
     log = pq.read_table(path, columns=["anchor", "scan", "accepted", "correction"]).to_pydict()
