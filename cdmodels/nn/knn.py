@@ -3,9 +3,18 @@
 On CPU tensors: a KD-tree (scipy). On other devices: brute force in query chunks, so that no
 more than ``chunk_elements`` distances exist at once (20,000 x 20,000 never does).
 Neighbours come sorted, nearest first.
+
+The brute force is exact whatever the caller's autocast: autocast is switched off inside, the
+points are cast to float32 and distances come from coordinate differences (``torch.cdist`` without
+the ``|a|^2 + |b|^2 - 2ab`` matrix-product form, which cancels catastrophically far from the
+origin and, under bf16 / fp16 autocast or TF32, picks wrong neighbours). On a real KITTI scan of
+20,000 points it returns the KD-tree's neighbour sets (tests/test_gpu_emulation.py).
 """
 
 from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import numpy as np
 import torch
@@ -36,20 +45,36 @@ def knn_kdtree(query: torch.Tensor, reference: torch.Tensor, k: int) -> torch.Te
 def knn_brute_force(query: torch.Tensor, reference: torch.Tensor, k: int, chunk_elements: int = DEFAULT_CHUNK_ELEMENTS) -> torch.Tensor:
     """(Q, k) int64 indices into ``reference``, exact squared distances chunk by chunk."""
     _check(query, reference, k)
-    centre = reference.mean(dim=0)  # distances of centred points lose less float32 precision
-    query, reference = query - centre, reference - centre
-    reference_norms = reference.square().sum(dim=1)
-    rows = max(1, chunk_elements // max(1, reference.shape[0]))
-    parts = []
-    for start in range(0, query.shape[0], rows):
-        chunk = query[start : start + rows]
-        distance = chunk.square().sum(dim=1, keepdim=True) - 2 * chunk @ reference.T + reference_norms
-        parts.append(distance.topk(k, dim=1, largest=False, sorted=True).indices)
+    with torch.autocast(device_type=query.device.type, enabled=False):
+        query, reference = query.float(), reference.float()
+        centre = reference.mean(dim=0)  # smaller coordinates: their differences lose fewer bits
+        query, reference = query - centre, reference - centre
+        rows = max(1, chunk_elements // max(1, reference.shape[0]))
+        parts = []
+        for start in range(0, query.shape[0], rows):
+            chunk = query[start : start + rows]
+            distance = torch.cdist(chunk, reference, compute_mode="donot_use_mm_for_euclid_dist")
+            parts.append(distance.topk(k, dim=1, largest=False, sorted=True).indices)
     return torch.cat(parts) if parts else torch.empty(0, k, dtype=torch.long, device=query.device)
+
+
+_FORCE_BRUTE_FORCE = False
+
+
+@contextmanager
+def brute_force_everywhere() -> Iterator[None]:
+    """Inside, ``knn`` takes the brute-force path on CPU tensors too: the path every GPU takes,
+    so that CPU tests (under ``torch.autocast("cpu", dtype=torch.bfloat16)``) emulate a GPU run."""
+    global _FORCE_BRUTE_FORCE
+    previous, _FORCE_BRUTE_FORCE = _FORCE_BRUTE_FORCE, True
+    try:
+        yield
+    finally:
+        _FORCE_BRUTE_FORCE = previous
 
 
 def knn(query: torch.Tensor, reference: torch.Tensor, k: int) -> torch.Tensor:
     """(Q, k) int64 indices of the k nearest ``reference`` points of each ``query`` point."""
-    if query.device.type == "cpu":
+    if query.device.type == "cpu" and not _FORCE_BRUTE_FORCE:
         return knn_kdtree(query, reference, k)
     return knn_brute_force(query, reference, k)

@@ -241,4 +241,5 @@ class PointUNet(nn.Module):
             features = self.up[l](features, levels[l + 1].positions, skips[l], levels[l].positions, config.up_neighbours)
             for block in self.decoder[l]:
                 features = block(features, levels[l], time)
-        return self.head(features)  # (N, 3) eps_hat
+        with torch.autocast(device_type=features.device.type, enabled=False):  # eps_hat in float32 under autocast too
+            return self.head(features.float())  # (N, 3) eps_hat

@@ -239,7 +239,10 @@ class PointDecoder(nn.Module):
         x = self.queries.expand(z.shape[0], -1, -1)  # (B, P, D)
         for block in self.blocks:
             x = block(x, tokens)
-        return self.head(self.head_norm(x))  # (B, P, 3)
+        # The coordinates come out in float32 under autocast too: bf16 would round them to 2^-8 of the
+        # frame's scale (centimetres at 20 m) before the Chamfer loss sees them.
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            return self.head(self.head_norm(x.float()))  # (B, P, 3)
 
 
 # ---------------------------------------------------------------------------------------------
