@@ -5,7 +5,7 @@ more than ``chunk_elements`` distances exist at once (20,000 x 20,000 never does
 Neighbours come sorted, nearest first.
 
 The brute force is exact whatever the caller's autocast: autocast is switched off inside, the
-points are cast to float32 and distances come from coordinate differences (``torch.cdist`` without
+points are cast to float32 (float64 stays) and distances come from coordinate differences (``torch.cdist`` without
 the ``|a|^2 + |b|^2 - 2ab`` matrix-product form, which cancels catastrophically far from the
 origin and, under bf16 / fp16 autocast or TF32, picks wrong neighbours). On a real KITTI scan of
 20,000 points it returns the KD-tree's neighbour sets (tests/test_gpu_emulation.py).
@@ -46,7 +46,8 @@ def knn_brute_force(query: torch.Tensor, reference: torch.Tensor, k: int, chunk_
     """(Q, k) int64 indices into ``reference``, exact squared distances chunk by chunk."""
     _check(query, reference, k)
     with torch.autocast(device_type=query.device.type, enabled=False):
-        query, reference = query.float(), reference.float()
+        dtype = query.dtype if query.dtype == torch.float64 else torch.float32  # half inputs: differences in fp32
+        query, reference = query.to(dtype), reference.to(dtype)
         centre = reference.mean(dim=0)  # smaller coordinates: their differences lose fewer bits
         query, reference = query - centre, reference - centre
         rows = max(1, chunk_elements // max(1, reference.shape[0]))

@@ -242,4 +242,4 @@ class PointUNet(nn.Module):
             for block in self.decoder[l]:
                 features = block(features, levels[l], time)
         with torch.autocast(device_type=features.device.type, enabled=False):  # eps_hat in float32 under autocast too
-            return self.head(features.float())  # (N, 3) eps_hat
+            return self.head(features if features.dtype == self.head[1].weight.dtype else features.to(self.head[1].weight.dtype))  # (N, 3) eps_hat

@@ -242,7 +242,7 @@ class PointDecoder(nn.Module):
         # The coordinates come out in float32 under autocast too: bf16 would round them to 2^-8 of the
         # frame's scale (centimetres at 20 m) before the Chamfer loss sees them.
         with torch.autocast(device_type=x.device.type, enabled=False):
-            return self.head(self.head_norm(x.float()))  # (B, P, 3)
+            return self.head(self.head_norm(x.to(self.head.weight.dtype)))  # (B, P, 3)
 
 
 # ---------------------------------------------------------------------------------------------
