@@ -44,12 +44,15 @@ def main() -> None:
 @click.option("--device", type=DEVICES, default="auto", show_default=True, help="auto: cuda when available.")
 @click.option("--out", type=click.Path(file_okay=False), help="Run folder [default: runs/vae-<timestamp>, linked as runs/latest].")
 @click.option("--resume", is_flag=True, help="Continue the run in --out (default runs/latest) from its last checkpoint.")
+@click.option("--deterministic", is_flag=True,
+              help="Deterministic torch algorithms for a reproducible run (sets train.deterministic; slower on CUDA, see docs/teacher.md).")
 @user_errors
-def train_vae(config_path: str | None, data: str | None, device: str, out: str | None, resume: bool) -> None:
+def train_vae(config_path: str | None, data: str | None, device: str, out: str | None, resume: bool,
+              deterministic: bool) -> None:
     """Train the multi-token Gaussian VAE (torchrun --nproc-per-node N ... for several GPUs)."""
     from cdmodels.vae.train import train_vae as run
 
-    run(config_path, data=data, device=device, out=out, resume=resume)
+    run(config_path, data=data, device=device, out=out, resume=resume, deterministic=deterministic)
 
 
 @main.command("eval-vae")
@@ -87,13 +90,16 @@ def eval_vae(ckpt: str, data: str, sequence: str, frames: int, variant: str | No
 @click.option("--resume", is_flag=True, help="Continue the run in --out (default runs/latest) from its last checkpoint.")
 @click.option("--init", type=click.Path(dir_okay=False),
               help="Start from this train-teacher checkpoint's weights (fine-tune, e.g. with data.scaffold_mix; sets init.checkpoint).")
+@click.option("--deterministic", is_flag=True,
+              help="Deterministic torch algorithms for a reproducible run (sets train.deterministic; slower on CUDA, see docs/teacher.md).")
 @user_errors
 def train_teacher(config_path: str | None, gt: str | None, data: str | None, root: str | None, device: str,
-                  out: str | None, resume: bool, init: str | None) -> None:
+                  out: str | None, resume: bool, init: str | None, deterministic: bool) -> None:
     """Train the diffusion teacher (torchrun --nproc-per-node N ... for several GPUs)."""
     from cdmodels.teacher.train import train_teacher as run
 
-    run(config_path, gt=gt, data=data, root=root, device=device, out=out, resume=resume, init=init)
+    run(config_path, gt=gt, data=data, root=root, device=device, out=out, resume=resume, init=init,
+        deterministic=deterministic)
 
 
 @main.command("complete")

@@ -50,6 +50,8 @@ from cdmodels.config import ConfigError, load_tables, save_toml, tables_from_dic
 from gtrefine.io.shards import atomic_write_text
 
 PRECISIONS = ("bf16", "fp16", "fp32")
+# [train] keys a resumed run may change (another device or precision, determinism, the skip limit).
+RESUME_MAY_DIFFER = ("train.precision", "train.deterministic", "train.max_skipped_steps")
 CHECKPOINT_FORMAT = 1
 
 
@@ -65,9 +67,13 @@ class TrainConfig:
     precision: str = "bf16"  # autocast on CUDA: bf16, fp16 (with a GradScaler) or fp32; CPU runs fp32
     seed: int = 0
     checkpoint_every: int = 0  # steps between extra checkpoints inside an epoch; 0: at each epoch's end only
+    # Steps whose gradients are not finite are skipped (no optimiser or scheduler step) and counted;
+    # this many in a row stop the run. fp16 skips a few at its start while the GradScaler finds its scale.
+    max_skipped_steps: int = 25
+    deterministic: bool = False  # torch's deterministic algorithms (slower on CUDA); --deterministic sets it
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size"):
+        for name in ("epochs", "batch_size", "max_skipped_steps"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"train.{name} = {getattr(self, name)}: must be >= 1")
         for name in ("warmup_epochs", "checkpoint_every"):
@@ -106,7 +112,8 @@ class Task:
 
 
 class TrainingDiverged(RuntimeError):
-    """The loss became NaN or infinite; the run stopped and its last good checkpoint is kept."""
+    """The loss, the gradients (``max_skipped_steps`` steps in a row) or the weights became NaN or
+    infinite; the run stopped and its last good checkpoint is kept."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -313,7 +320,7 @@ def resolve_run_dir(out: str | None, kind: str, resume: bool, runs_root: str | P
 
 
 def resume_tables(run: Path, schema: dict[str, type], given: dict[str, Any] | None,
-                  may_differ: tuple[str, ...] = ("data.root", "data.num_workers")) -> dict[str, Any]:
+                  may_differ: tuple[str, ...] = ("data.root", "data.num_workers", *RESUME_MAY_DIFFER)) -> dict[str, Any]:
     """The config a run was started with (its config.toml), with the ``may_differ`` keys taken from
     ``given``; any other difference between ``given`` and the saved config is an error."""
     saved = load_tables(schema, run / "config.toml")
@@ -401,6 +408,63 @@ def _gather_rng(processes: Processes) -> list[dict[str, Any]]:
 
 
 # ---------------------------------------------------------------------------------------------
+# Precision, determinism and the GradScaler across devices
+
+
+DETERMINISTIC_NOTE = (
+    "deterministic: torch.use_deterministic_algorithms(True), cuDNN autotuning off, CUBLAS_WORKSPACE_CONFIG=:4096:8. "
+    "On CUDA, index_add, scatter_add_ and the backward of indexing then run as sorted, serialised kernels "
+    "(slower; an op with no deterministic kernel stops the run at its first use). On CPU nothing changes."
+)
+
+
+@contextmanager
+def deterministic_algorithms(enabled: bool) -> Iterator[None]:
+    """Inside, torch uses deterministic algorithms only (when ``enabled``); the previous setting returns after."""
+    if not enabled:
+        yield
+        return
+    previous = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled(),
+                torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark)
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # read when cuBLAS makes its handle
+    torch.use_deterministic_algorithms(True)
+    torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = True, False
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(previous[0], warn_only=previous[1])
+        torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = previous[2], previous[3]
+
+
+def restore_scaler(scaler: torch.amp.GradScaler, state: dict[str, Any]) -> str | None:
+    """Loads a saved GradScaler state where it applies; returns a note when it cannot.
+
+    A run without fp16 on CUDA (a CPU run, bf16, fp32) saves an empty state; resumed under fp16
+    the scaler starts from its initial scale. A saved scale resumed without fp16 is not needed."""
+    if not scaler.is_enabled():
+        return None
+    if not state:
+        return "the checkpoint holds no GradScaler state (saved without fp16 on CUDA): the loss scale starts afresh"
+    scaler.load_state_dict(state)
+    return None
+
+
+def gradient_norm(params: list[torch.nn.Parameter], clip: float) -> float:
+    """The global gradient norm (inf or NaN when a gradient is not finite); clipped to ``clip`` when > 0."""
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return 0.0
+    if clip > 0:
+        return float(torch.nn.utils.clip_grad_norm_(params, clip))
+    return float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g.float()) for g in grads])))
+
+
+def non_finite_tensors(state: dict[str, torch.Tensor]) -> list[str]:
+    return [name for name, value in state.items()
+            if isinstance(value, torch.Tensor) and value.is_floating_point() and not torch.isfinite(value).all()]
+
+
+# ---------------------------------------------------------------------------------------------
 # The loop
 
 
@@ -469,9 +533,14 @@ def _agreed_run_dir(processes: Processes, out: str | None, kind: str, resume: bo
 def fit(task: Task, run: Path, processes: Processes, resume: bool = False) -> None:
     """Trains ``task.model`` into the folder ``run``; with ``resume`` continues exactly from its last checkpoint."""
     config: TrainConfig = task.tables["train"]
+    precision = config.precision if processes.device.type == "cuda" else "fp32"
+    with deterministic_algorithms(config.deterministic):
+        _fit(task, run, processes, resume, config, precision)
+
+
+def _fit(task: Task, run: Path, processes: Processes, resume: bool, config: TrainConfig, precision: str) -> None:
     num_workers = task.num_workers
     device = processes.device
-    precision = config.precision if device.type == "cuda" else "fp32"
     seed_everything(config.seed + processes.rank)
 
     model = task.model.to(device)
@@ -492,7 +561,9 @@ def fit(task: Task, run: Path, processes: Processes, resume: bool = False) -> No
     last_path, best_path = run / "checkpoints" / "last.pt", run / "checkpoints" / "best.pt"  # best: a copy of last
     epoch, step_in_epoch, step, best = 0, 0, 0, math.inf
     epoch_loss = [0.0, 0]
+    skipped, skipped_in_a_row = 0, 0
     saved_step: int | None = None
+    notes = [DETERMINISTIC_NOTE] if config.deterministic else []
     if resume:
         state = load_checkpoint(last_path)
         if state["kind"] != task.kind:
@@ -500,12 +571,16 @@ def fit(task: Task, run: Path, processes: Processes, resume: bool = False) -> No
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
-        scaler.load_state_dict(state["scaler"])
+        note = restore_scaler(scaler, state["scaler"])
+        notes += [f"{last_path}: {note}"] if note else []
         epoch, step_in_epoch, step, best = state["epoch"], state["step_in_epoch"], state["step"], state["best"]
         epoch_loss = list(state["epoch_loss"])
+        skipped = int(state.get("skipped_steps", 0))
         saved_step = step
         if len(state["rng"]) == processes.world:
             set_rng_state(state["rng"][processes.rank], device)
+            if device.type == "cuda" and "cuda" not in state["rng"][processes.rank]:  # saved on the CPU
+                torch.cuda.manual_seed(config.seed + processes.rank + step)
         else:  # another number of processes: the data order still holds, the noise stream cannot
             seed_everything(config.seed + processes.rank + step)
 
@@ -514,12 +589,25 @@ def fit(task: Task, run: Path, processes: Processes, resume: bool = False) -> No
         save_toml(run / "config.toml", task.tables, f"cdmodels {task.kind} run; resume: --out {run} --resume")
         log.write({"type": "start", "step": step, "epoch": epoch, "resumed": resume, "time": time.time(),
                    "device": str(device), "precision": precision, "world_size": processes.world, "torch": torch.__version__,
+                   "deterministic": config.deterministic,
                    "code_version": code_version(), "parameters": sum(p.numel() for p in model.parameters()),
                    "train_frames": len(task.train_set),
                    "val_frames": len(task.val_set) if task.val_set is not None else 0})
+        for note in notes:
+            tqdm.write(note)
+
+    def guard_weights(what: str) -> None:
+        """Nothing non-finite is ever written: the run stops instead, its last good checkpoint kept."""
+        bad = non_finite_tensors(model.state_dict())
+        if bad:
+            where = f"{last_path} (step {saved_step})" if saved_step is not None else "none yet"
+            raise TrainingDiverged(f"step {step} (epoch {epoch + 1}): the weights {', '.join(bad[:5])}"
+                                   f"{' ...' if len(bad) > 5 else ''} are not finite, so {what} was not written. "
+                                   f"Last good checkpoint: {where}. Lower train.lr or check the data, then --resume.")
 
     def checkpoint() -> None:
         nonlocal saved_step
+        guard_weights(str(last_path))  # the same weights on every rank: all stop or none
         rngs = _gather_rng(processes)  # every rank takes part; rank 0 writes
         if processes.is_main:
             save_checkpoint(last_path, {
@@ -527,7 +615,7 @@ def fit(task: Task, run: Path, processes: Processes, resume: bool = False) -> No
                 "model": model.state_dict(), "optimizer": optimizer.state_dict(),
                 "scheduler": scheduler.state_dict(), "scaler": scaler.state_dict(),
                 "epoch": epoch, "step_in_epoch": step_in_epoch, "step": step, "best": best,
-                "epoch_loss": epoch_loss, "rng": rngs, "world_size": processes.world,
+                "epoch_loss": epoch_loss, "rng": rngs, "world_size": processes.world, "skipped_steps": skipped,
             })
         saved_step = step
 
@@ -559,23 +647,36 @@ def fit(task: Task, run: Path, processes: Processes, resume: bool = False) -> No
                         f"or check the data, then continue with --resume.")
                 optimizer.zero_grad(set_to_none=True)
                 scaler.scale(loss).backward()
-                grad_norm = math.nan
-                if config.grad_clip > 0:
-                    scaler.unscale_(optimizer)
-                    grad_norm = float(torch.nn.utils.clip_grad_norm_(params, config.grad_clip))
+                scaler.unscale_(optimizer)  # a no-op without fp16; records the scaler's inf check with it
+                # Gradients are averaged over ranks by now: every rank takes the same branch.
+                grad_norm = gradient_norm(params, config.grad_clip)
                 lr = optimizer.param_groups[0]["lr"]
-                scaler.step(optimizer)
+                finite = math.isfinite(grad_norm)
+                if finite:
+                    scaler.step(optimizer)
+                    scheduler.step()
+                    skipped_in_a_row = 0
+                else:  # no optimiser step, no scheduler step; the GradScaler lowers its scale
+                    optimizer.zero_grad(set_to_none=True)
+                    skipped, skipped_in_a_row = skipped + 1, skipped_in_a_row + 1
                 scaler.update()
-                scheduler.step()
+                if skipped_in_a_row >= config.max_skipped_steps:
+                    where = f"{last_path} (step {saved_step})" if saved_step is not None else "none yet"
+                    raise TrainingDiverged(
+                        f"step {step + 1} (epoch {epoch + 1}): the gradients were not finite in {skipped_in_a_row} "
+                        f"steps in a row (train.max_skipped_steps = {config.max_skipped_steps}), so the run stopped "
+                        f"without saving. Last good checkpoint: {where}. Lower train.lr, try precision = \"bf16\" "
+                        f"or \"fp32\", or check the data, then continue with --resume.")
                 step += 1
                 step_in_epoch += 1
                 epoch_loss[0] += logged[0]
                 epoch_loss[1] += 1
                 if processes.is_main:
                     record = {"type": "step", "step": step, "epoch": epoch, "lr": lr, "loss": logged[0],
-                              **dict(zip(terms, logged[1:])), "seconds": round(time.time() - started, 3)}
-                    if config.grad_clip > 0:
-                        record["grad_norm"] = grad_norm
+                              **dict(zip(terms, logged[1:])), "skipped": not finite, "skipped_steps": skipped,
+                              "seconds": round(time.time() - started, 3)}
+                    if config.grad_clip > 0 or not finite:
+                        record["grad_norm"] = grad_norm if finite else None  # JSON has no NaN
                     log.write(record)
                     bar.set_postfix(loss=f"{logged[0]:.4g}", lr=f"{lr:.2e}", refresh=False)
                 bar.update(1)
@@ -583,7 +684,8 @@ def fit(task: Task, run: Path, processes: Processes, resume: bool = False) -> No
                     checkpoint()
             bar.close()
 
-            record = {"type": "epoch", "step": step, "epoch": epoch, "train_loss": epoch_loss[0] / max(1, epoch_loss[1])}
+            record = {"type": "epoch", "step": step, "epoch": epoch, "train_loss": epoch_loss[0] / max(1, epoch_loss[1]),
+                      "skipped_steps": skipped}
             if task.val_set is not None and task.validate is not None:
                 val_loader = _loader(task, task.val_set, ShardSampler(len(task.val_set), processes), config.batch_size,
                                      num_workers, config.seed, device, drop_last=False)

@@ -10,7 +10,9 @@ import torch.nn as nn
 from torch.utils.data import Dataset
 
 from cdmodels.data import DataConfig, collate_frames
-from cdmodels.train import Task, TrainConfig, TrainingDiverged, WarmupCosine, fit, load_checkpoint, training_run
+from cdmodels.train import (
+    Task, TrainConfig, TrainingDiverged, WarmupCosine, fit, load_checkpoint, restore_scaler, training_run,
+)
 
 
 class NoisyPoints(Dataset):
@@ -139,3 +141,138 @@ def test_warmup_cosine_schedule():
     assert schedule(0) == pytest.approx(0.1) and schedule(9) == pytest.approx(1.0)
     assert schedule(60) == pytest.approx(0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * 50 / 99)))
     assert schedule(109) == pytest.approx(0.01)
+
+
+# ----------------------------------------------------------------------------- non-finite gradients
+
+
+class NanGradient(torch.autograd.Function):
+    """Identity forward (the loss stays finite); NaN gradient backward."""
+
+    @staticmethod
+    def forward(ctx, x):
+        return x.clone()
+
+    @staticmethod
+    def backward(ctx, grad):
+        return grad * math.nan
+
+
+def nan_gradient_at(steps: set[int], seen: list | None = None):
+    calls = {"n": 0}
+
+    def loss(model, batch):
+        calls["n"] += 1
+        if seen is not None:
+            seen.append({k: v.detach().clone() for k, v in model.state_dict().items()})
+        prediction = model(batch["x"])
+        if calls["n"] in steps:
+            prediction = NanGradient.apply(prediction)
+        error = (prediction - batch["y"]).square().mean()
+        return error, {"mse": error.detach()}
+
+    return loss
+
+
+def test_a_nan_gradient_with_a_finite_loss_is_skipped_and_counted(tmp_path):
+    seen: list = []
+    run(toy_task(loss=nan_gradient_at({3}, seen), epochs=2), tmp_path / "nan")
+    run(toy_task(epochs=2), tmp_path / "clean")
+    steps, clean = records(tmp_path / "nan", "step"), records(tmp_path / "clean", "step")
+    assert all(math.isfinite(r["loss"]) for r in steps)  # only the gradient was bad
+    assert [r["skipped"] for r in steps[:4]] == [False, False, True, False]
+    assert [r["skipped_steps"] for r in steps[:4]] == [0, 0, 1, 1]
+    # The weights before step 3 are the weights after it: no optimiser step (nor weight decay) was taken.
+    assert all(torch.equal(seen[2][k], seen[3][k]) for k in seen[2])
+    assert not all(torch.equal(seen[1][k], seen[2][k]) for k in seen[1])  # control: other steps do move them
+    # The scheduler did not step either: the nan run's lr lags the clean run's by one step from there on.
+    assert [r["lr"] for r in steps[:3]] == [r["lr"] for r in clean[:3]]
+    assert [r["lr"] for r in steps[3:]] == [r["lr"] for r in clean[2:-1]]
+    assert records(tmp_path / "nan", "epoch")[-1]["skipped_steps"] == 1
+    state = load_checkpoint(tmp_path / "nan" / "checkpoints" / "last.pt")
+    assert state["skipped_steps"] == 1 and all(torch.isfinite(v).all() for v in state["model"].values())
+
+
+def test_non_finite_gradients_in_a_row_stop_the_run_with_a_clear_message(tmp_path):
+    with pytest.raises(TrainingDiverged, match=r"not finite in 3 steps in a row \(train.max_skipped_steps = 3\).*"
+                                               r"last\.pt \(step 6\)"):
+        run(toy_task(loss=nan_gradient_at(set(range(8, 100))), max_skipped_steps=3), tmp_path / "run")
+    state = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
+    assert state["step"] == 6 and all(torch.isfinite(v).all() for v in state["model"].values())
+
+
+def test_no_checkpoint_is_written_with_non_finite_weights(tmp_path):
+    calls = {"n": 0}
+
+    def corrupting(model, batch):  # a finite loss, then a weight turns NaN (as an overflowing update would)
+        calls["n"] += 1
+        loss, terms = squared_error(model, batch)
+        if calls["n"] == 6:
+            with torch.no_grad():
+                model.linear.bias.fill_(math.nan)
+        return loss, terms
+
+    with pytest.raises(TrainingDiverged, match=r"linear.bias are not finite.*last\.pt \(step 4\)"):
+        run(toy_task(loss=corrupting, checkpoint_every=4), tmp_path / "run")
+    state = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
+    assert state["step"] == 4 and all(torch.isfinite(v).all() for v in state["model"].values())
+    assert not (tmp_path / "run" / "checkpoints" / "best.pt").exists()
+
+
+# ----------------------------------------------------------------------------- devices and precisions
+
+
+def test_a_cpu_checkpoint_resumes_under_an_fp16_grad_scaler(tmp_path):
+    run(toy_task(epochs=1), tmp_path / "run")
+    saved = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")["scaler"]
+    assert saved == {}  # a CPU run has no loss scale to save
+    enabled = torch.amp.GradScaler("cpu", enabled=True)  # what fp16 on CUDA builds; CPU torch allows it
+    with pytest.raises(RuntimeError):
+        enabled.load_state_dict(saved)  # what resuming did before
+    assert "starts afresh" in restore_scaler(enabled, saved)
+    assert enabled.get_scale() == 65536.0
+    # A CUDA fp16 state: loaded by an fp16 scaler, ignored by a CPU / bf16 / fp32 one.
+    fp16 = {"scale": 512.0, "growth_factor": 2.0, "backoff_factor": 0.5, "growth_interval": 2000, "_growth_tracker": 7}
+    assert restore_scaler(enabled, fp16) is None and enabled.get_scale() == 512.0
+    assert restore_scaler(torch.amp.GradScaler("cpu", enabled=False), fp16) is None
+
+
+def test_resume_may_change_the_precision(tmp_path):
+    run(toy_task(epochs=2, precision="fp16"), tmp_path / "run")  # on the CPU fp16 trains in fp32
+    from cdmodels.train import resume_tables
+
+    schema = {"data": DataConfig, "train": TrainConfig}
+    tables = resume_tables(tmp_path / "run", schema, {"data": DataConfig(num_workers=0),
+                                                       "train": TrainConfig(**{**vars(toy_task().tables["train"]),
+                                                                               "epochs": 2, "precision": "bf16"})})
+    assert tables["train"].precision == "bf16"
+
+
+def test_deterministic_runs_repeat_exactly_and_leave_torch_as_it_was(tmp_path):
+    assert not torch.are_deterministic_algorithms_enabled()
+    run(toy_task(epochs=2, deterministic=True), tmp_path / "a")
+    assert not torch.are_deterministic_algorithms_enabled()
+    run(toy_task(epochs=2, deterministic=True), tmp_path / "b")
+    a = load_checkpoint(tmp_path / "a" / "checkpoints" / "last.pt")["model"]
+    b = load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert records(tmp_path / "a", "start")[0]["deterministic"] is True
+
+
+CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+
+
+def run_on(task: Task, out, device: str, resume: bool = False) -> None:
+    with training_run(task.kind, str(out), resume, device) as (processes, folder):
+        fit(task, folder, processes, resume)
+
+
+@CUDA
+@pytest.mark.parametrize("precision", ["fp16", "bf16", "fp32"])
+def test_cuda_resumes_cpu_runs_and_cpu_resumes_cuda_runs(tmp_path, precision):
+    run_on(toy_task(epochs=2, precision=precision), tmp_path / "a", "cpu")
+    run_on(toy_task(epochs=3, precision=precision), tmp_path / "a", "cuda", resume=True)
+    assert load_checkpoint(tmp_path / "a" / "checkpoints" / "last.pt")["step"] == 18
+    run_on(toy_task(epochs=2, precision=precision), tmp_path / "b", "cuda")
+    run_on(toy_task(epochs=3, precision=precision), tmp_path / "b", "cpu", resume=True)
+    assert load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")["step"] == 18

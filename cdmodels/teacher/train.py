@@ -21,7 +21,7 @@ from cdmodels.nn.chamfer import chamfer_loss
 from cdmodels.config import ConfigError, load_tables, tables_from_dict, tables_to_dict
 from cdmodels.teacher.model import MODEL_SCHEMA, PRESETS, Teacher, TeacherConfig
 from cdmodels.teacher.data import TeacherDataConfig, collate_pairs, pair_splits
-from cdmodels.train import Batch, Task, TrainConfig, fit, load_checkpoint, resume_tables, training_run
+from cdmodels.train import RESUME_MAY_DIFFER, Batch, Task, TrainConfig, fit, load_checkpoint, resume_tables, training_run
 
 
 @dataclass(frozen=True)
@@ -31,7 +31,7 @@ class InitConfig:
 
 SCHEMA: dict[str, type] = {**MODEL_SCHEMA, "data": TeacherDataConfig, "train": TrainConfig, "init": InitConfig}
 # What a resumed run may change: where the files are, how many readers, where the first weights came from.
-MAY_DIFFER = ("data.root", "data.kitti_root", "data.num_workers", "init.checkpoint")
+MAY_DIFFER = ("data.root", "data.kitti_root", "data.num_workers", "init.checkpoint", *RESUME_MAY_DIFFER)
 VIEW_NAMES = {"target": "", "scan": "_scan"}
 
 
@@ -117,9 +117,10 @@ def with_overrides(tables: dict[str, Any], overrides: dict[str, str | None], sou
 
 def train_teacher(config_path: str | Path | None, gt: str | None = None, data: str | None = None,
                   root: str | None = None, device: str = "auto", out: str | None = None, resume: bool = False,
-                  init: str | None = None) -> Path:
+                  init: str | None = None, deterministic: bool = False) -> Path:
     """``cdmodels train-teacher``: a new run from a config file, or ``resume`` the run in ``out`` (or runs/latest)."""
-    overrides = {"data.variant": gt, "data.root": data, "data.kitti_root": root, "init.checkpoint": init}
+    overrides = {"data.variant": gt, "data.root": data, "data.kitti_root": root, "init.checkpoint": init,
+                 "train.deterministic": True if deterministic else None}
     given = with_overrides(load_tables(SCHEMA, config_path), overrides, "the command line") if config_path else None
     if given is None and not resume:
         raise ValueError("train-teacher: give --config FILE (for example pipelines/teacher/paper.toml), or --resume")

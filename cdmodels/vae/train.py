@@ -47,25 +47,29 @@ def vae_task(tables: dict) -> Task:
                 tables=tables, monitor="val_chamfer_m2", num_workers=tables["data"].num_workers)
 
 
-def with_data_root(tables: dict, data: str | None) -> dict:
-    if data is None:
+def with_data_root(tables: dict, data: str | None, deterministic: bool = False) -> dict:
+    """``tables`` with the command line's --data (data.root) and --deterministic (train.deterministic)."""
+    if data is None and not deterministic:
         return tables
     values = tables_to_dict(tables)
-    values["data"]["root"] = str(data)
-    return tables_from_dict(SCHEMA, values, "--data")
+    if data is not None:
+        values["data"]["root"] = str(data)
+    if deterministic:
+        values["train"]["deterministic"] = True
+    return tables_from_dict(SCHEMA, values, "the command line")
 
 
 def train_vae(config_path: str | Path | None, data: str | None = None, device: str = "auto",
-              out: str | None = None, resume: bool = False) -> Path:
+              out: str | None = None, resume: bool = False, deterministic: bool = False) -> Path:
     """``cdmodels train-vae``: a new run from a config file, or ``resume`` the run in ``out`` (or runs/latest)."""
-    given = with_data_root(load_tables(SCHEMA, config_path), data) if config_path is not None else None
+    given = with_data_root(load_tables(SCHEMA, config_path), data, deterministic) if config_path is not None else None
     if given is None and not resume:
         raise ValueError("train-vae: give --config FILE (for example pipelines/vae/paper.toml), or --resume")
     task = None if resume else vae_task(given)  # a new run checks its data before making its folder
     with training_run("vae", out, resume, device) as (processes, run):
         if resume:
             tables = resume_tables(run, SCHEMA, given) if given is not None else with_data_root(
-                resume_tables(run, SCHEMA, None), data)
+                resume_tables(run, SCHEMA, None), data, deterministic)
             task = vae_task(tables)
         fit(task, run, processes, resume)
     return run
