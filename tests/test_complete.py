@@ -51,3 +51,45 @@ def test_complete_writes_the_requested_points_and_times_every_stage(teacher_runs
         refused = CliRunner().invoke(main, ["complete", "--ckpt", str(ckpt), "--scan", str(scan), "--out", str(out),
                                             "--device", "cpu", *arguments])
         assert refused.exit_code != 0 and message in refused.output
+
+
+def test_the_scan_scaffold_is_the_same_with_and_without_the_answer(teacher_runs, mini_root, tmp_path, monkeypatch):
+    """A real KITTI scan: ``complete`` without and with ``--target`` writes the identical completion
+    (the target only adds scores), and ``eval-teacher`` noises the identical scaffold for that scan."""
+    import cdmodels.teacher.eval as teacher_eval
+    from cdmodels.teacher.complete import complete_scan
+    from cdmodels.teacher.partial_scan import prepare_partial_scan
+    from gtrefine.io.shards import shard_name, write_shard
+
+    velodyne = mini_root / "sequences" / "00" / "velodyne"
+    frames = []
+    for frame in range(6):  # targets covering the half in front of the car only, as camera-frustum crops do
+        points = prepare_partial_scan(np.fromfile(velodyne / f"{frame:06d}.bin", np.float32).reshape(-1, 4), None)
+        front = points[points[:, 0] > 2.0]
+        frames.append((frame, front[np.random.default_rng(frame).choice(len(front), 3000, replace=False)]))
+    write_shard(tmp_path / "gt" / "v2" / "00" / shard_name(0, 6), frames)
+    ckpt = teacher_runs / "runs" / "v2" / "checkpoints" / "best.pt"
+    scan = velodyne / "000000.bin"
+
+    plain = CliRunner().invoke(main, ["complete", "--ckpt", str(ckpt), "--scan", str(scan), "--out",
+                                      str(tmp_path / "plain.ply"), "--device", "cpu"])
+    scored = CliRunner().invoke(main, ["complete", "--ckpt", str(ckpt), "--scan", str(scan), "--out",
+                                       str(tmp_path / "scored.ply"), "--device", "cpu",
+                                       "--target", str(tmp_path / "gt" / "v2" / "00"), "--frame", "0"])
+    assert plain.exit_code == 0 and scored.exit_code == 0, plain.output + scored.output
+    np.testing.assert_array_equal(read_cloud(tmp_path / "plain.ply"), read_cloud(tmp_path / "scored.ply"))
+    assert "squared CD" not in plain.output and "squared CD against the target" in scored.output
+    assert "evaluation volume: sphere of 20 m about the sensor" in scored.output
+    result = complete_scan(ckpt, scan, tmp_path / "api.ply", device="cpu")
+    # The scaffold lies all around the car, not only where the target does: nothing of the answer cut it.
+    assert (result.scaffold_cloud[:, 0] < -5).any()
+
+    noised = []
+    score_frame = teacher_eval.score_frame
+    monkeypatch.setattr(teacher_eval, "score_frame", lambda model, item, kind, steps: (
+        noised.append((item["frame"], item["views"][kind]["scaffold"].numpy())), score_frame(model, item, kind, steps))[1])
+    evaluation, _ = teacher_eval.evaluate_teacher(ckpt, tmp_path / "gt", mini_root, "v2", "00", "scan", frames=1,
+                                                  device="cpu", progress=False)
+    assert [frame for frame, _ in noised] == [0]
+    np.testing.assert_array_equal(noised[0][1], result.scaffold_cloud)
+    assert evaluation["evaluation_volume"].startswith("sphere of 20 m about the sensor")

@@ -102,3 +102,17 @@ def test_sonata_without_a_local_checkpoint_refuses_to_download(monkeypatch: pyte
     for checkpoint in ("", "sonata", str(tmp_path / "missing.pth")):
         with pytest.raises(EncoderError, match="nothing is downloaded at run time"):
             SonataEncoder(EncoderConfig(name="sonata", sonata_checkpoint=checkpoint))
+
+
+def test_sonata_grid_sampling_is_seeded_and_leaves_the_global_rng_alone() -> None:
+    from cdmodels.teacher.encoders import seeded_transform
+
+    def grid_sample_train(data):  # as Sonata's GridSample(mode="train"): a random point a voxel, numpy's global RNG
+        return {"picked": np.random.randint(0, 1000, size=50)}
+
+    np.random.seed(123)
+    expected_next = np.random.random()
+    np.random.seed(123)
+    first = seeded_transform(grid_sample_train, {})["picked"]
+    assert np.random.random() == expected_next  # the caller's stream went on untouched
+    np.testing.assert_array_equal(seeded_transform(grid_sample_train, {})["picked"], first)

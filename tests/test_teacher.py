@@ -58,8 +58,8 @@ def test_scan_scaffold_sizes_crop_and_seed() -> None:
     assert 0.03 < np.median(distance) < 0.12
     np.testing.assert_array_equal(scaffold, scan_scaffold(scan, config))
     assert not np.array_equal(scaffold, scan_scaffold(scan, dataclasses.replace(config, seed=1)))
-    boxed = scan_scaffold(scan, config, box=(np.array([-5, -5, -3]), np.array([5, 5, 3])))
-    assert np.abs(boxed[:, :2]).max() <= 5.0
+    near = scan_scaffold(scan, dataclasses.replace(config, crop_radius=5.0))  # the configured sphere, 3D
+    assert np.linalg.norm(near, axis=1).max() <= 5.0
     few = scan_scaffold(scan[:100], config)
     assert len(few) <= 100 * config.scan_repeats  # fewer copies than max_points: all kept
 

@@ -70,13 +70,19 @@ def test_draws_follow_seed_epoch_and_frame_only(teacher_data, config):
     assert both["views"]["target"]["t"] == first["views"]["target"]["t"]
 
 
-def test_scan_views_are_cropped_to_the_target_and_come_back_to_their_nearest_target_point(teacher_data, config):
+def test_scan_views_come_from_the_scan_alone_and_back_to_their_nearest_target_point(teacher_data, config):
     item = pairs(teacher_data, config, scaffold_mix=1.0)[0]
     (kind, view), = item["views"].items()
     assert kind == "scan"
     scaffold, x0, target = view["scaffold"].numpy(), view["x0"].numpy(), item["target"].numpy()
     assert (np.linalg.norm(scaffold, axis=1) <= config.scaffold.crop_radius).all()
-    assert (scaffold >= target.min(axis=0)).all() and (scaffold <= target.max(axis=0)).all()
+    # Another reference for the same scan (v1 instead of v2) gives the same scaffold, other x0.
+    other = pairs(teacher_data, config, variant="v1", scaffold_mix=1.0)[0]["views"]["scan"]
+    np.testing.assert_array_equal(other["scaffold"].numpy(), scaffold)
+    assert not np.array_equal(other["x0"].numpy(), x0)
+    fixed = [pairs(teacher_data, config, variant=v, kinds=("scan",), fixed_epoch=0)[0]["views"]["scan"]["scaffold"]
+             for v in ("v1", "v2")]  # validation / evaluation
+    np.testing.assert_array_equal(fixed[0].numpy(), fixed[1].numpy())
     brute = target[np.linalg.norm(scaffold[:, None] - target[None], axis=-1).argmin(axis=1)]
     np.testing.assert_array_equal(x0, brute)
     scan = sequence_partial_scan(Sequence(teacher_data / "kitti", "00", require_poses=False), 0, config.scan)

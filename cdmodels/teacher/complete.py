@@ -2,8 +2,9 @@
 
 The scan file (KITTI ``.bin``, ``.ply`` or ``.npz``; x, y, z in its LiDAR frame, metres) becomes
 the partial scan (``[scan]`` ranges of the checkpoint; no labels, so moving objects stay), then a
-scaffold: ``scan`` by default, built from the scan alone (cropped to the target's extent when a
-target is given), or ``target`` from ``--target`` (the answer: denoising, not completion). The
+scaffold: ``scan`` by default, built from the scan alone (the same with or without ``--target``:
+the target only adds scores), or ``target`` from ``--target`` (the answer: denoising, not
+completion). Scores are taken in the evaluation volume (``scaffolds.evaluation_volume``). The
 scaffold is noised to t = 200 with the seeded eps of ``[model] seed``, x0 is predicted in one step
 (or K DDIM steps) and densified to the requested count; the result is written as a binary PLY whose
 header comments name the scaffold and the checkpoint. Every stage is timed.
@@ -20,7 +21,9 @@ import torch
 from cdmodels.evaluation.clouds import read_cloud, write_ply
 from cdmodels.evaluation.metrics import squared_chamfer
 from cdmodels.teacher.partial_scan import prepare_partial_scan
-from cdmodels.teacher.scaffolds import SCAFFOLDS, ScaffoldError, build_scaffold, densify, extent_box, target_scaffold
+from cdmodels.teacher.scaffolds import (
+    SCAFFOLDS, ScaffoldError, build_scaffold, densify, evaluation_volume, in_evaluation_volume, target_scaffold,
+)
 from cdmodels.teacher.model import StageTimer
 from cdmodels.teacher.train import load_teacher
 from cdmodels.train import resolve_device
@@ -41,7 +44,9 @@ class Completion:
     scaffold_points: int
     milliseconds: dict[str, float]
     device: str
+    scaffold_cloud: np.ndarray | None = None  # (S, 3) float32, the scaffold that was noised
     squared_cd_m2: dict[str, float] = field(default_factory=dict)  # against the target, when one is given
+    evaluation_volume: str = ""  # where the scores were taken, when a target is given
     notes: list[str] = field(default_factory=list)
 
 
@@ -85,8 +90,7 @@ def complete_scan(ckpt: str | Path, scan_path: str | Path, out: str | Path, scaf
         raise ValueError(f"{scan_path}: no point lies within {config.scan.min_range} .. {config.scan.max_range} m "
                          "of the sensor; is it a scan in its own LiDAR frame, in metres?")
     with timer.stage("scaffold"):
-        box = extent_box(reference) if reference is not None and scaffold == "scan" else None
-        cloud = build_scaffold(scaffold, scan, reference, config.scaffold, box)
+        cloud = build_scaffold(scaffold, scan, reference, config.scaffold)
     noise = model.inference_noise(torch.from_numpy(cloud))
     completion = model.complete(scan, cloud, count, steps=steps, noise=noise, timer=timer)
 
@@ -94,16 +98,18 @@ def complete_scan(ckpt: str | Path, scan_path: str | Path, out: str | Path, scaf
                 f"t {config.diffusion.inference_t}, {steps} step(s), {len(completion)} points")
     write_ply(out, completion, comments)
     result = Completion(scaffold, completion, len(raw), len(scan), len(cloud),
-                        {stage: 1000 * seconds for stage, seconds in timer.seconds.items()}, device_name(torch_device))
-    if box is not None:
-        result.notes.append("the scan scaffold is cropped to the target's extent (its axis-aligned box)")
+                        {stage: 1000 * seconds for stage, seconds in timer.seconds.items()}, device_name(torch_device),
+                        scaffold_cloud=cloud)
     if reference is not None:
         signal, sigma = model.schedule.signal_noise(config.diffusion.inference_t, noise)
         noised = torch.from_numpy(cloud) + (sigma / signal) * noise * config.diffusion.data_scale
         noised = densify(noised, count, config.model.densify_neighbours, config.model.seed).numpy()
-        result.squared_cd_m2 = {"completion": squared_chamfer(completion, reference),
-                                "noised_scaffold": squared_chamfer(noised, reference),
-                                "scaffold": squared_chamfer(cloud, reference)}
+        volume = config.scaffold
+        scored_reference = in_evaluation_volume(reference, volume)
+        result.squared_cd_m2 = {name: squared_chamfer(in_evaluation_volume(points, volume), scored_reference)
+                                for name, points in (("completion", completion), ("noised_scaffold", noised),
+                                                     ("scaffold", cloud))}
+        result.evaluation_volume = evaluation_volume(volume)
     if png is not None:
         from gtrefine.report.render import render_bev
 
@@ -131,6 +137,7 @@ def report(result: Completion, out: str | Path, scan_path: str | Path, png: str 
         lines.append(f"squared CD against the target (scaffold {result.scaffold}): completion {cd['completion']:.4g} m², "
                      f"noised scaffold (eps_hat = 0) {cd['noised_scaffold']:.4g} m², scaffold without noise "
                      f"{cd['scaffold']:.4g} m²")
+        lines.append(f"  evaluation volume: {result.evaluation_volume}")
     lines.append(f"wrote {out}" + (f" and {png}" if png else ""))
     return "\n".join(lines)
 

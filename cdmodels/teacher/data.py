@@ -11,8 +11,10 @@ For a frame f of sequence s:
   the target scaffold, the x0 of training and the reference of evaluation;
 - a *view* per scaffold: the scaffold the noise is added to, the clean point x0 each scaffold
   point should come back to, the noise eps and the timestep t (uniform over 0 .. T-1).
-  ``target``: scaffold = x0 = the target. ``scan``: the scan scaffold cropped to the target's
-  extent, each point's x0 its nearest target point (``scaffold_targets``).
+  ``target``: scaffold = x0 = the target. ``scan``: the scan scaffold (the partial scan alone,
+  cropped to the ``[scaffold] crop_radius`` sphere), each point's x0 its nearest target point
+  (``scaffold_targets``). Training draws its jitter per frame and epoch; validation and evaluation
+  (``fixed_epoch``) build it with ``[scaffold] seed``, exactly as ``cdmodels complete`` does.
 
 Every draw comes from ``frame_rng(seed, epoch, sequence, frame, stream)``, one stream for each thing
 drawn, so an item does not depend on order, worker or rank, and the validation split (epoch pinned
@@ -36,7 +38,7 @@ from cdmodels.config import ConfigError
 from cdmodels.data import TRAIN_SEQUENCES, VAL_SEQUENCES, EpochSeededFrames, FrameIndex, frame_rng, spread_frames
 from cdmodels.teacher.encoders import prepare_scan
 from cdmodels.teacher.partial_scan import sequence_partial_scan
-from cdmodels.teacher.scaffolds import SCAFFOLDS, ScaffoldError, extent_box, scaffold_targets, scan_scaffold, target_scaffold
+from cdmodels.teacher.scaffolds import SCAFFOLDS, ScaffoldError, build_scaffold, scaffold_targets, scan_scaffold, target_scaffold
 from cdmodels.teacher.model import TeacherConfig
 from gtrefine.datasets.semantickitti import DatasetError, Sequence
 
@@ -75,11 +77,13 @@ def stream_seed(rng: np.random.Generator) -> int:
 
 
 def frame_views(scan: np.ndarray, target: np.ndarray, kinds: tuple[str, ...], config: TeacherConfig,
-                rng: Any) -> dict[str, Any]:
+                rng: Any, user_scaffold: bool = False) -> dict[str, Any]:
     """The arrays of one frame: the encoder's scan, the target (reference) and one view per kind.
 
     ``scan`` (K, 3) is the prepared partial scan, ``target`` (N, 3) the built frame, ``rng(stream)``
-    the frame's generator of a stream. Float32 numpy out; ``t`` an int.
+    the frame's generator of a stream. ``user_scaffold``: the scan scaffold a user gets from
+    ``cdmodels complete`` for this scan (``[scaffold] seed``), else one jittered per frame and epoch.
+    Float32 numpy out; ``t`` an int.
     """
     sizes = dataclasses.replace(config.scaffold, seed=stream_seed(rng(TARGET_STREAM)))
     reference = target_scaffold(target, sizes)
@@ -88,8 +92,10 @@ def frame_views(scan: np.ndarray, target: np.ndarray, kinds: tuple[str, ...], co
         if kind == "target":
             scaffold, x0 = reference, reference
         elif kind == "scan":
-            jitter = dataclasses.replace(config.scaffold, seed=stream_seed(rng(SCAFFOLD_STREAM)))
-            scaffold = scan_scaffold(scan, jitter, box=extent_box(reference))
+            if user_scaffold:
+                scaffold = build_scaffold("scan", scan, None, config.scaffold)  # the reference plays no part
+            else:
+                scaffold = scan_scaffold(scan, dataclasses.replace(config.scaffold, seed=stream_seed(rng(SCAFFOLD_STREAM))))
             x0 = scaffold_targets(scaffold, reference)
         else:
             raise ScaffoldError(f"scaffold {kind!r}: choose one of {', '.join(SCAFFOLDS)}")
@@ -174,7 +180,7 @@ class ScanTargetPairs(EpochSeededFrames):
         if kinds is None:
             kinds = ("scan",) if self.scaffold_mix > 0 and rng(MIX_STREAM).random() < self.scaffold_mix else ("target",)
         try:
-            arrays = frame_views(scan, target, kinds, self.config, rng)
+            arrays = frame_views(scan, target, kinds, self.config, rng, user_scaffold=self.fixed_epoch is not None)
         except ScaffoldError as error:
             raise ValueError(f"{where}: {error}") from None
         views = {kind: {key: value if key == "t" else torch.from_numpy(value) for key, value in view.items()}

@@ -20,6 +20,7 @@ import importlib.util
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -287,6 +288,22 @@ def _estimate_normals(coord: np.ndarray) -> np.ndarray:
     return np.asarray(cloud.normals, dtype=np.float32)
 
 
+SONATA_GRID_SEED = 0
+
+
+def seeded_transform(transform: Any, data: dict[str, Any], seed: int = SONATA_GRID_SEED) -> dict[str, Any]:
+    """``transform(data)`` with numpy's global RNG seeded for the call and restored after.
+
+    Sonata's ``GridSample(mode="train")`` keeps one random point per voxel, drawn from numpy's global
+    generator: unseeded, the same scan gave other features (and completions) from call to call."""
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        return transform(data)
+    finally:
+        np.random.set_state(state)
+
+
 class SonataEncoder(nn.Module):
     """Frozen Sonata backbone from a local checkpoint, and a trainable Linear to ``feature_dim``.
 
@@ -333,7 +350,7 @@ class SonataEncoder(nn.Module):
     def backbone_features(self, points: torch.Tensor) -> torch.Tensor:
         coord = points.detach().cpu().numpy().astype(np.float32)
         data = {"coord": coord, "color": np.zeros_like(coord), "normal": _estimate_normals(coord)}
-        data = self.transform(data)
+        data = seeded_transform(self.transform, data)
         data = {key: value.to(points.device) if isinstance(value, torch.Tensor) else value for key, value in data.items()}
         point = self.backbone(data)
         # Upcast to the finest stage as Sonata's README does: concatenate two levels, then broadcast.

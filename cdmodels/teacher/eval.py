@@ -34,7 +34,7 @@ from tqdm import tqdm
 from cdmodels.data import FrameIndex, spread_frames
 from cdmodels.evaluation.evaluate import UNITS, summarize
 from cdmodels.evaluation.metrics import METRIC_KEYS, frame_metrics
-from cdmodels.teacher.scaffolds import SCAFFOLDS, ScaffoldError, densify
+from cdmodels.teacher.scaffolds import SCAFFOLDS, ScaffoldError, densify, evaluation_volume, in_evaluation_volume
 from cdmodels.teacher.model import Teacher
 from cdmodels.teacher.data import ScanTargetPairs
 from cdmodels.teacher.train import load_teacher
@@ -62,11 +62,12 @@ def score_frame(model: Teacher, item: dict[str, Any], scaffold: str, steps: int)
         "noised_scaffold": view["scaffold"] + (sigma / signal) * view["noise"] * config.diffusion.data_scale,
         "scaffold": view["scaffold"],
     }
-    reference = target.cpu().numpy()
+    reference = in_evaluation_volume(target.cpu().numpy(), config.scaffold)  # both sides cropped alike
     scored = {}
     for name, cloud in clouds.items():
         dense = densify(cloud.float(), config.model.output_points, config.model.densify_neighbours, config.model.seed)
-        scored[name] = {"points": len(dense), **frame_metrics(dense.cpu().numpy(), reference)}
+        dense = in_evaluation_volume(dense.cpu().numpy(), config.scaffold)
+        scored[name] = {"points": len(dense), **frame_metrics(dense, reference)}
     return {"val_loss": float(loss), "reference_points": len(reference), "clouds": scored}
 
 
@@ -104,6 +105,7 @@ def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any]
     config = model.config
     result: dict[str, Any] = {
         "scaffold": scaffold,
+        "evaluation_volume": evaluation_volume(model.config.scaffold),
         "checkpoint": str(ckpt),
         "epoch": int(state["epoch"]),
         "step": int(state["step"]),
@@ -129,7 +131,7 @@ def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any]
         rows = table.filter(pc.equal(table.column("cloud"), name))
         result["metrics"][name] = summarize(rows)
         result["squared_cd_per_frame_m2"][name] = rows.column("squared_cd").to_pylist()
-    metadata = {key: result[key] for key in ("scaffold", "checkpoint", "epoch", "step", "trained_on", "reference",
+    metadata = {key: result[key] for key in ("scaffold", "evaluation_volume", "checkpoint", "epoch", "step", "trained_on", "reference",
                                              "data", "kitti_root", "sequence", "t", "steps", "output_points",
                                              "code_version")}
     table = table.replace_schema_metadata({METADATA_KEY: json.dumps(metadata)})
@@ -148,7 +150,8 @@ def title(result: dict[str, Any]) -> str:
     return (f"Teacher trained on {result['trained_on']}, scored against {result['data']} ({len(result['frames'])} "
             f"frames), scaffold: {result['scaffold']}; x0 in {result['steps']} step(s) from t = {result['t']}, "
             f"{result['output_points']:,} points; checkpoint {result['checkpoint']} (epoch {result['epoch']}, "
-            f"step {result['step']})")
+            f"step {result['step']}); scored in the evaluation volume: "
+            f"{result.get('evaluation_volume', 'not recorded (an older result)')}")
 
 
 def table_markdown(result: dict[str, Any]) -> str:

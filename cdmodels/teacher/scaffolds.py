@@ -6,10 +6,16 @@ Two scaffolds, and every completion result must say which one it used:
   cell, by gtrefine's voxelizer) and cut to ``max_points``. The paper's headline protocol; it
   needs the answer at inference time, so it measures denoising, not completion.
 - ``scan``: built from the partial scan alone: the voxel-deduplicated scan repeated
-  ``scan_repeats`` times with N(0, scan_jitter^2) jitter, cropped to the evaluated volume, cut to
-  ``max_points``. The only protocol a real user can run. The evaluated volume is the sphere of
-  ``crop_radius`` about the sensor (3D, gtrefine's ``range_mask``: the crop of every target) and,
-  where a reference is at hand (evaluation, training), its axis-aligned extent (``extent_box``).
+  ``scan_repeats`` times with N(0, scan_jitter^2) jitter, cropped to the sphere of ``crop_radius``
+  about the sensor (3D, gtrefine's ``range_mask``: the crop of every target), cut to
+  ``max_points``. The only protocol a real user can run, and nothing of the reference enters it:
+  ``complete`` (with or without ``--target``), ``eval-teacher`` and validation build the identical
+  scaffold for the same partial scan. (An earlier protocol also cut it to the reference's
+  axis-aligned box, six numbers of the answer; it is gone.)
+
+Scoring crops prediction and reference alike to the *evaluation volume*, the same sphere
+(``in_evaluation_volume``; ``evaluation_volume`` names it in every output): a configuration
+constant, not a property of the answer.
 
 Training with scan scaffolds needs, for each scaffold point, the clean point it should come back
 to: ``scaffold_targets`` gives each its nearest target point (the mixed-scaffold fine-tune).
@@ -62,40 +68,31 @@ def target_scaffold(target: np.ndarray, config: ScaffoldConfig = ScaffoldConfig(
     return voxel_subsample(target, config.voxel_size, config.max_points, config.seed)
 
 
-def scan_scaffold(
-    scan: np.ndarray, config: ScaffoldConfig = ScaffoldConfig(), box: tuple[np.ndarray, np.ndarray] | None = None
-) -> np.ndarray:
-    """(<= max_points, 3) float32 from the partial scan alone.
-
-    Cropped to the sphere of ``crop_radius`` about the sensor and, where given, to the axis-aligned
-    ``box`` = (low, high) corners of the evaluated volume (``extent_box`` of the reference).
-    """
+def scan_scaffold(scan: np.ndarray, config: ScaffoldConfig = ScaffoldConfig()) -> np.ndarray:
+    """(<= max_points, 3) float32 from the partial scan alone, cropped to the sphere of ``crop_radius``."""
     base = voxel_subsample(scan, config.voxel_size).astype(np.float64)
     rng = np.random.default_rng(config.seed)
     copies = np.repeat(base, config.scan_repeats, axis=0)
     copies += rng.normal(0.0, config.scan_jitter, size=copies.shape)
-    inside = range_mask(copies, 0.0, config.crop_radius)
-    if box is not None:
-        low, high = (np.asarray(corner, dtype=np.float64) for corner in box)
-        inside &= np.all((copies >= low) & (copies <= high), axis=1)
-    kept = copies[inside]
+    kept = copies[range_mask(copies, 0.0, config.crop_radius)]
     if len(kept) == 0:
         raise ScaffoldError(
-            f"no point of the scan ({len(scan)} points) lies inside the evaluated volume "
-            f"(radius {config.crop_radius} m{', box ' + str(box) if box is not None else ''})"
+            f"no point of the scan ({len(scan)} points) lies inside the sphere of {config.crop_radius} m "
+            "about the sensor"
         )
     return seeded_cut(kept, config.max_points, config.seed).astype(np.float32)
 
 
-def extent_box(reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(low, high) corners of the axis-aligned box of a reference cloud (N, 3): its evaluated volume.
+def evaluation_volume(config: ScaffoldConfig) -> str:
+    """The volume scores are taken in, in words, for every output that reports scores."""
+    return (f"sphere of {config.crop_radius:g} m about the sensor (3D), prediction and reference cropped alike; "
+            "from the configuration, not from the reference")
 
-    Six numbers of the answer and nothing inside it: the scan scaffold is cut to where the
-    reference lies (a ground truth made of camera-frustum crops covers only part of the sphere)."""
-    if len(reference) == 0:
-        raise ScaffoldError("the evaluated volume of an empty reference is undefined")
-    points = np.asarray(reference, dtype=np.float64)[:, :3]
-    return points.min(axis=0), points.max(axis=0)
+
+def in_evaluation_volume(points: np.ndarray, config: ScaffoldConfig) -> np.ndarray:
+    """The points (N, >= 3) inside the evaluation volume: applied to prediction and reference alike."""
+    points = np.asarray(points)
+    return points[range_mask(points[:, :3], 0.0, config.crop_radius)]
 
 
 def scaffold_targets(scaffold: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -111,8 +108,8 @@ def build_scaffold(
     scan: np.ndarray,
     target: np.ndarray | None = None,
     config: ScaffoldConfig = ScaffoldConfig(),
-    box: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
+    """The scaffold ``kind`` of a partial scan; ``target`` is used by the ``target`` scaffold only."""
     if kind == "target":
         if target is None:
             raise ScaffoldError(
@@ -121,7 +118,7 @@ def build_scaffold(
             )
         return target_scaffold(target, config)
     if kind == "scan":
-        return scan_scaffold(scan, config, box)
+        return scan_scaffold(scan, config)
     raise ScaffoldError(f"scaffold {kind!r}: choose one of {', '.join(SCAFFOLDS)}")
 
 

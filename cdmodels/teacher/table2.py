@@ -44,6 +44,7 @@ def assemble(results: list[dict[str, Any]]) -> dict[str, Any]:
     for result in results:
         grid = grids.setdefault(result["scaffold"], {
             "sequence": result["sequence"], "frames": result["frames"], "rows": [], "columns": [], "cells": {},
+            "evaluation_volume": result.get("evaluation_volume", "not recorded (an older result)"),
         })
         where = f"{result['checkpoint']} against {result['reference']} (scaffold {result['scaffold']})"
         if (result["sequence"], result["frames"]) != (grid["sequence"], grid["frames"]):
@@ -86,6 +87,7 @@ def markdown(grids: dict[str, Any]) -> str:
         columns = grid["columns"]
         lines += [f"### Table 2, scaffold `{scaffold}`: squared CD (m², mean ± std over {len(grid['frames'])} frames "
                   f"of sequence {grid['sequence']}), validation loss in brackets", "",
+                  f"Scored in the evaluation volume: {grid['evaluation_volume']}.", "",
                   "| trained on \\ scored against | " + " | ".join(columns) + " |",
                   "|---|" + "---:|" * len(columns)]
         for row in grid["rows"]:
