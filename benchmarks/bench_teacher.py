@@ -7,7 +7,9 @@ torch sees one, on CUDA; prints a table by stage (preparation, transfers, encode
 densification) and one JSON line. The reference printed beside it is the paper's RTX 4090 figure
 (129 encoder + 70 denoiser + 10 densification, 209 ms a frame): another device, so the ratio says
 how far this machine is from it, not whether the code is slower. A second, same-run comparison
-times the kNN that the CPU path uses (KD-tree) against the chunked brute force that CUDA uses.
+times the kNN that the CPU path uses (KD-tree) against the chunked brute force that CUDA uses,
+and checks the brute force under autocast (bf16 on the CPU; bf16 and fp16 on CUDA, where there is
+one) against the KD-tree: the share of identical neighbour sets, which must be 1.
 """
 
 from __future__ import annotations
@@ -63,15 +65,36 @@ def time_device(teacher: Teacher, scan: np.ndarray, scaffold: np.ndarray, points
 
 def time_knn(points: torch.Tensor, k: int, repeats: int) -> dict[str, float]:
     timings = {}
-    for name, method in (("kdtree", knn_kdtree), ("brute_force", knn_brute_force)):
-        method(points[:1000], points, k)
-        seconds = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            method(points, points, k)
-            seconds.append(time.perf_counter() - start)
+    methods = [("kdtree", knn_kdtree, points), ("brute_force", knn_brute_force, points)]
+    if torch.cuda.is_available():  # the path training takes on a GPU, under its autocast
+        methods.append(("brute_force_cuda_fp16_autocast", knn_brute_force, points.cuda()))
+    for name, method, where in methods:
+        sync = torch.cuda.synchronize if where.device.type == "cuda" else (lambda: None)
+        with torch.autocast(where.device.type, dtype=torch.float16, enabled=where.device.type == "cuda"):
+            method(where[:1000], where, k)
+            seconds = []
+            for _ in range(repeats):
+                sync()
+                start = time.perf_counter()
+                method(where, where, k)
+                sync()
+                seconds.append(time.perf_counter() - start)
         timings[name] = 1000 * statistics.median(seconds)
     return timings
+
+
+def knn_agreement(points: torch.Tensor, k: int) -> dict[str, float]:
+    """Share of points whose brute-force neighbour set under autocast equals the KD-tree's (must be 1)."""
+    exact = knn_kdtree(points, points, k).sort(dim=1).values
+    cases = [("cpu_bf16", "cpu", torch.bfloat16)]
+    if torch.cuda.is_available():
+        cases += [("cuda_bf16", "cuda", torch.bfloat16), ("cuda_fp16", "cuda", torch.float16)]
+    shares = {}
+    for name, device, dtype in cases:
+        with torch.autocast(device, dtype=dtype):
+            found = knn_brute_force(points.to(device), points.to(device), k).cpu().sort(dim=1).values
+        shares[name] = float((found == exact).all(dim=1).float().mean())
+    return shares
 
 
 def main() -> None:
@@ -101,6 +124,7 @@ def main() -> None:
 
     results = {device: time_device(teacher, scan, scaffold, args.points, args.repeats, device, args.fp16 and device == "cuda") for device in devices}
     knn_ms = time_knn(torch.from_numpy(scaffold), config.denoiser.neighbours, max(1, args.repeats // 2))
+    knn_same = knn_agreement(torch.from_numpy(scaffold), config.denoiser.neighbours)
 
     print(f"teacher latency, config {args.config}: denoiser {counts['denoiser']:,} / encoder {counts['encoder']:,} parameters")
     print(f"scan {scan_source} ({len(raw):,} points, {len(scan):,} within {config.scan.min_range:g} .. "
@@ -119,13 +143,18 @@ def main() -> None:
         row += "".join(f"{results[device][stage] / paper:>12.1f}" if paper else f"{'-':>12}" for device in devices)
         print(row)
     print(f"kNN {len(scaffold):,} x {len(scaffold):,}, k = {config.denoiser.neighbours} on CPU: KD-tree {knn_ms['kdtree']:.1f} ms, "
-          f"chunked brute force {knn_ms['brute_force']:.1f} ms (brute / KD-tree = {knn_ms['brute_force'] / knn_ms['kdtree']:.1f})")
+          f"chunked brute force {knn_ms['brute_force']:.1f} ms (brute / KD-tree = {knn_ms['brute_force'] / knn_ms['kdtree']:.1f})"
+          + (f"; CUDA brute force under fp16 autocast {knn_ms['brute_force_cuda_fp16_autocast']:.1f} ms"
+             if "brute_force_cuda_fp16_autocast" in knn_ms else ""))
+    print("brute-force neighbour sets equal to the KD-tree's under autocast: "
+          + ", ".join(f"{name} {100 * share:.2f} %" for name, share in knn_same.items()))
     print(json.dumps({
         "benchmark": "teacher_latency", "config": args.config, "scaffold": "scan", "points_in": len(scaffold),
         "points_out": args.points, "scan": scan_source, "scan_points": len(raw), "partial_scan_points": len(scan),
         "scan_filter_ms": filter_ms, "scaffold_ms": scaffold_ms, "threads": torch.get_num_threads(),
         "parameters": {"denoiser": counts["denoiser"], "encoder": counts["encoder"]},
         "ms": results, "paper_ms_rtx4090": PAPER_MS, "knn_ms": knn_ms,
+        "knn_same_sets_as_kdtree": knn_same,
     }))
 
 
