@@ -43,10 +43,11 @@ def same_sets(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a.sort(dim=1).values == b.sort(dim=1).values).all(dim=1)
 
 
-def test_brute_force_under_bf16_autocast_finds_the_kdtree_neighbours_on_kitti(mini_root):
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])  # the VAE's autocast, the teacher paper config's
+def test_brute_force_under_autocast_finds_the_kdtree_neighbours_on_kitti(mini_root, dtype):
     points = kitti_points(mini_root)
     exact = knn_kdtree(points, points, 16)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
+    with torch.autocast("cpu", dtype=dtype):
         found = knn_brute_force(points, points, 16)
     same = same_sets(exact, found)
     assert same.all(), f"only {float(same.float().mean()):.2%} of the 16-NN sets match the KD-tree's"
