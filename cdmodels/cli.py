@@ -45,7 +45,7 @@ def main() -> None:
 @click.option("--out", type=click.Path(file_okay=False), help="Run folder [default: runs/vae-<timestamp>, linked as runs/latest].")
 @click.option("--resume", is_flag=True, help="Continue the run in --out (default runs/latest) from its last checkpoint.")
 @click.option("--deterministic", is_flag=True,
-              help="Deterministic torch algorithms for a reproducible run (sets train.deterministic; slower on CUDA, see docs/teacher.md).")
+              help="Deterministic torch algorithms for a reproducible run (sets train.deterministic; slower on CUDA, see docs/vae.md, Training).")
 @user_errors
 def train_vae(config_path: str | None, data: str | None, device: str, out: str | None, resume: bool,
               deterministic: bool) -> None:
@@ -91,7 +91,7 @@ def eval_vae(ckpt: str, data: str, sequence: str, frames: int, variant: str | No
 @click.option("--init", type=click.Path(dir_okay=False),
               help="Start from this train-teacher checkpoint's weights (fine-tune, e.g. with data.scaffold_mix; sets init.checkpoint).")
 @click.option("--deterministic", is_flag=True,
-              help="Deterministic torch algorithms for a reproducible run (sets train.deterministic; slower on CUDA, see docs/teacher.md).")
+              help="Deterministic torch algorithms for a reproducible run (sets train.deterministic; slower on CUDA, see docs/vae.md, Training).")
 @user_errors
 def train_teacher(config_path: str | None, gt: str | None, data: str | None, root: str | None, device: str,
                   out: str | None, resume: bool, init: str | None, deterministic: bool) -> None:

@@ -276,3 +276,17 @@ def test_cuda_resumes_cpu_runs_and_cpu_resumes_cuda_runs(tmp_path, precision):
     run_on(toy_task(epochs=2, precision=precision), tmp_path / "b", "cuda")
     run_on(toy_task(epochs=3, precision=precision), tmp_path / "b", "cpu", resume=True)
     assert load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")["step"] == 18
+
+
+def test_the_deterministic_flag_reaches_the_run(tiny_run, tmp_path):
+    from click.testing import CliRunner
+
+    from cdmodels.cli import main
+
+    result = CliRunner().invoke(main, ["train-vae", "--config", str(tiny_run / "tiny.toml"), "--data", str(tiny_run / "gt"),
+                                       "--device", "cpu", "--out", str(tmp_path / "run"), "--deterministic"])
+    assert result.exit_code == 0, result.output
+    assert "deterministic: torch.use_deterministic_algorithms(True)" in result.output
+    assert records(tmp_path / "run", "start")[0]["deterministic"] is True
+    assert load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")["config"]["train"]["deterministic"] is True
+    assert not torch.are_deterministic_algorithms_enabled()
