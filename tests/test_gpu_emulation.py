@@ -20,6 +20,7 @@ from cdmodels.nn.knn import brute_force_everywhere, knn, knn_brute_force, knn_kd
 from cdmodels.teacher.data import collate_pairs
 from cdmodels.teacher.partial_scan import prepare_partial_scan
 from cdmodels.teacher.train import SCHEMA, teacher_task, training_loss, validation_values, with_overrides
+from cdmodels.train import to_device
 from cdmodels.vae.model import PRESETS, VAE
 from cdmodels.vae.train import training_loss as vae_training_loss
 from cdmodels.vae.train import validation_values as vae_validation_values
@@ -162,16 +163,14 @@ def test_cuda_knn_under_autocast_finds_the_kdtree_neighbours_on_kitti(mini_root)
 def test_cuda_teacher_step_and_validation_match_cpu_fp32(teacher_data, dtype):
     model, train, val = teacher_batch(teacher_data)
     loss32, grads32, values32, calls32 = teacher_pass(model, train, val, emulate=False)
-    cuda = lambda batch: {k: [v.cuda() if isinstance(v, torch.Tensor) else
-                              ({a: b.cuda() if isinstance(b, torch.Tensor) else b for a, b in v.items()}
-                               if isinstance(v, dict) else v) for v in values] for k, values in batch.items()}
-    model.cuda().zero_grad(set_to_none=True)
+    cuda = torch.device("cuda")
+    model.to(cuda).zero_grad(set_to_none=True)
     with recorded_knn() as calls:
         with torch.autocast("cuda", dtype=dtype):
-            loss, _ = training_loss(model, cuda(train))
+            loss, _ = training_loss(model, to_device(train, cuda))
         loss.backward()
         with torch.no_grad(), torch.autocast("cuda", dtype=dtype):
-            values = validation_values(model, cuda(val))
+            values = validation_values(model, to_device(val, cuda))
     for exact, found in zip(calls32, calls):
         assert same_sets(exact, found).all()
     assert float(loss) == pytest.approx(loss32, rel=LOSS_RTOL)
