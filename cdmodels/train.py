@@ -5,8 +5,12 @@ function ``loss(model, batch) -> (loss, {name: value})`` and a validation functi
 ``validate(model, batch) -> {name: per-frame values (B,)}``. ``fit`` then runs AdamW with a
 linear warm-up and a cosine decay to a floor, gradient clipping, autocast on CUDA (bf16, or fp16
 with a GradScaler), a tqdm bar, a JSONL metrics log (and TensorBoard when it is installed),
-validation each epoch and checkpoints that resume exactly. Launched by ``torchrun`` it runs
-DistributedDataParallel with the same command (NCCL on CUDA, gloo on CPU). Use::
+validation each epoch and checkpoints that resume exactly, on the same device or another (CPU and
+CUDA, any precision). Steps whose gradients are not finite are skipped (no optimiser or scheduler
+step) and counted; ``max_skipped_steps`` of them in a row, a non-finite loss, or non-finite weights
+at a checkpoint stop the run (``TrainingDiverged``) without writing. ``deterministic`` runs under
+torch's deterministic algorithms. Launched by ``torchrun`` it runs DistributedDataParallel with the
+same command (NCCL on CUDA, gloo on CPU); ``batch_size`` is per process. Use::
 
     with training_run("vae", out, resume, device) as (processes, run):
         fit(Task(...), run, processes, resume)
