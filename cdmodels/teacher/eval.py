@@ -2,8 +2,10 @@
 
 For each frame (spread evenly over the sequence): its validation item (``teacher_data``, epoch 0:
 the reference target, the scaffold, the fixed t and eps), then three clouds, each densified to
-``[model] output_points`` the same way and scored with every metric of
-``cdmodels.evaluation.metrics.frame_metrics`` against the reference:
+``[model] output_points`` the same way, cropped with the reference to the evaluation volume (the
+``[scaffold] crop_radius`` sphere, named in every output; ``scaffolds.evaluation_volume``) and
+scored with every metric of ``cdmodels.evaluation.metrics.frame_metrics`` against the reference.
+The ``scan`` scaffold is the one ``cdmodels complete`` builds from the frame's partial scan:
 
 - ``completion``: the model's x0 from the scaffold noised to t = 200 with that eps (one step, or K
   DDIM steps);
