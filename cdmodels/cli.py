@@ -42,13 +42,16 @@ def main() -> None:
 @click.option("--device", type=DEVICES, default="auto", show_default=True, help="auto: cuda when available.")
 @click.option("--out", type=click.Path(file_okay=False), help="Run folder [default: runs/vae-<timestamp>, linked as runs/latest].")
 @click.option("--resume", is_flag=True, help="Continue the run in --out (default runs/latest) from its last checkpoint.")
+@click.option("--deterministic", is_flag=True,
+              help="Deterministic torch algorithms for a reproducible run (sets train.deterministic; slower on CUDA, see docs/vae.md, Training).")
 @user_errors
-def train_vae(config_path: str | None, data: str | None, device: str, out: str | None, resume: bool) -> None:
+def train_vae(config_path: str | None, data: str | None, device: str, out: str | None, resume: bool,
+              deterministic: bool) -> None:
     """Train the multi-token Gaussian VAE (torchrun --nproc-per-node N ... for several GPUs)."""
     from cdmodels.registry import MODELS
     from cdmodels.train import train_model
 
-    train_model(MODELS["vae"].spec, config_path, {"data.root": data}, device=device, out=out, resume=resume)
+    train_model(MODELS["vae"].spec, config_path, {"data.root": data, "train.deterministic": True if deterministic else None}, device=device, out=out, resume=resume)
 
 
 @main.command("eval-vae")
@@ -86,14 +89,17 @@ def eval_vae(ckpt: str, data: str, sequence: str, frames: int, variant: str | No
 @click.option("--resume", is_flag=True, help="Continue the run in --out (default runs/latest) from its last checkpoint.")
 @click.option("--init", type=click.Path(dir_okay=False),
               help="Start from this train-teacher checkpoint's weights (fine-tune, e.g. with data.scaffold_mix; sets init.checkpoint).")
+@click.option("--deterministic", is_flag=True,
+              help="Deterministic torch algorithms for a reproducible run (sets train.deterministic; slower on CUDA, see docs/vae.md, Training).")
 @user_errors
 def train_teacher(config_path: str | None, gt: str | None, data: str | None, root: str | None, device: str,
-                  out: str | None, resume: bool, init: str | None) -> None:
+                  out: str | None, resume: bool, init: str | None, deterministic: bool) -> None:
     """Train the diffusion teacher (torchrun --nproc-per-node N ... for several GPUs)."""
     from cdmodels.registry import MODELS
     from cdmodels.train import train_model
 
-    overrides = {"data.variant": gt, "data.root": data, "data.kitti_root": root, "init.checkpoint": init}
+    overrides = {"data.variant": gt, "data.root": data, "data.kitti_root": root, "init.checkpoint": init,
+                 "train.deterministic": True if deterministic else None}
     train_model(MODELS["teacher"].spec, config_path, overrides, device=device, out=out, resume=resume)
 
 

@@ -16,7 +16,8 @@ class ScaffoldError(UserError, ValueError):
 
 
 class TrainingDiverged(UserError, RuntimeError):
-    """The loss became NaN or infinite; the run stopped and its last good checkpoint is kept."""
+    """The loss, the gradients (``max_skipped_steps`` steps in a row) or the weights became NaN or
+    infinite; the run stopped and its last good checkpoint is kept."""
 
 
 class CheckpointError(UserError, ValueError):

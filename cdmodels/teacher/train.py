@@ -22,7 +22,7 @@ from cdmodels.errors import ConfigError
 from cdmodels.config import load_tables, tables_from_dict, tables_to_dict
 from cdmodels.teacher.model import MODEL_SCHEMA, PRESETS, Teacher, TeacherConfig
 from cdmodels.teacher.data import TeacherDataConfig, collate_pairs, pair_splits
-from cdmodels.train import Batch, Task, TrainConfig, load_checkpoint
+from cdmodels.train import RESUME_MAY_DIFFER, Batch, Task, TrainConfig, load_checkpoint
 
 
 @dataclass(frozen=True)
@@ -32,7 +32,7 @@ class InitConfig:
 
 SCHEMA: dict[str, type] = {**MODEL_SCHEMA, "data": TeacherDataConfig, "train": TrainConfig, "init": InitConfig}
 # What a resumed run may change: where the files are, how many readers, where the first weights came from.
-MAY_DIFFER = ("data.root", "data.kitti_root", "data.num_workers", "init.checkpoint")
+MAY_DIFFER = ("data.root", "data.kitti_root", "data.num_workers", "init.checkpoint", *RESUME_MAY_DIFFER)
 VIEW_NAMES = {"target": "", "scan": "_scan"}
 
 
