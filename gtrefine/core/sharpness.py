@@ -1,0 +1,135 @@
+"""No-reference sharpness of a point cloud: mean map entropy (MME) and mean plane variance (MPV).
+
+For every query point p, the covariance Σ of the cloud's points within ``radius`` of p (p itself
+included, unbiased estimate: divided by n - 1) describes how thick the surface is there:
+
+- entropy h(p) = ½ ln det(2πe Σ), the differential entropy of a Gaussian of that covariance
+  (nats); MME is its mean over the points with at least ``min_neighbors`` points within the radius;
+- plane variance v(p) = λ₃, the smallest eigenvalue of Σ (m²); MPV is its mean over the points
+  whose neighbourhood is planar: λ₃ ≤ ``planarity`` · λ₂ and λ₂ ≥ ``min_spread`` · λ₁
+  (eigenvalues λ₁ ≥ λ₂ ≥ λ₃), i.e. flat, and spread in two directions rather than along a line
+  (a half disc, at the edge of a surface, has λ₂ / λ₁ = 0.28; a scan ring far less).
+
+A plane of Gaussian thickness σ gives v ≈ σ²; a plane doubled at a distance d gives about
+σ² + d²/4 (the exact value for a ball of radius r: σ² + w(1 - w) d² with w = r² / (2r² - d²)).
+Doubled walls and ghost surfaces raise both measures. Eigenvalues are floored at
+``eigenvalue_floor`` so that a perfectly flat neighbourhood has a finite entropy.
+
+One KD-tree pair query gives every (point, neighbour) pair; the covariances are summed through a
+sparse matrix product (no Python loop over points). Pure numpy and scipy:
+no configuration object, no file I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+LOG_2PIE = float(np.log(2.0 * np.pi * np.e))
+
+
+@dataclass(frozen=True)
+class SharpnessParams:
+    """Settings of the neighbourhoods: radius (m), minimum points within it (the point included),
+    the two eigenvalue ratios of MPV's planarity test and the eigenvalue floor (m²)."""
+
+    radius: float = 0.5
+    min_neighbors: int = 10
+    planarity: float = 0.5
+    min_spread: float = 0.1
+    eigenvalue_floor: float = 1e-10
+
+    def __post_init__(self) -> None:
+        if not self.radius > 0:
+            raise ValueError(f"radius = {self.radius}: must be > 0")
+        if self.min_neighbors < 4:
+            raise ValueError(f"min_neighbors = {self.min_neighbors}: must be >= 4 (a 3D covariance needs 4 points)")
+        if not 0 < self.planarity <= 1:
+            raise ValueError(f"planarity = {self.planarity}: must be in (0, 1]")
+        if not 0 < self.min_spread <= 1:
+            raise ValueError(f"min_spread = {self.min_spread}: must be in (0, 1]")
+        if not self.eigenvalue_floor > 0:
+            raise ValueError(f"eigenvalue_floor = {self.eigenvalue_floor}: must be > 0")
+
+
+@dataclass(frozen=True)
+class Sharpness:
+    """MME (nats) and MPV (m²) of a cloud, with how many query points each averages over."""
+
+    mme: float
+    mpv: float
+    points: int  # query points
+    measured: int  # with at least min_neighbors points within the radius (MME's points)
+    planar: int  # of those, planar (MPV's points)
+
+    @property
+    def planar_share(self) -> float:
+        return self.planar / self.measured if self.measured else float("nan")
+
+
+def neighbourhood_covariances(
+    points: np.ndarray, radius: float, queries: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 3, 3) covariances of the points within ``radius`` of each query point and (M,) counts.
+
+    ``queries`` defaults to ``points`` themselves (each point is then its own neighbour). Counts
+    below 2 give a zero covariance. The pairs form a sparse 0/1 matrix A (query x point); the
+    sums of 1, p and p pᵀ over each neighbourhood are A times those per-point values, in float64
+    on coordinates centred on the cloud's mean.
+    """
+    points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    centre = points.mean(axis=0) if len(points) else np.zeros(3)
+    centred = points - centre
+    x, y, z = centred.T
+    values = np.c_[np.ones(len(centred)), centred, x * x, x * y, x * z, y * y, y * z, z * z]
+    tree = cKDTree(centred)
+    if queries is None:
+        count = len(points)
+        pairs = tree.query_pairs(radius, output_type="ndarray")  # i < j, each unordered pair once
+        upper = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(count, count))
+        sums = upper @ values + upper.T @ values + values  # + values: the point itself
+    else:
+        queries = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3) - centre
+        count = len(queries)
+        found = cKDTree(queries).sparse_distance_matrix(tree, radius, output_type="ndarray")
+        near = sp.coo_matrix((np.ones(len(found)), (found["i"], found["j"])), shape=(count, len(points)))
+        sums = near @ values
+    counts = np.rint(sums[:, 0]).astype(np.int64)
+    n = np.maximum(sums[:, 0], 1.0)
+    mean = sums[:, 1:4] / n[:, None]
+    second = sums[:, [4, 5, 6, 5, 7, 8, 6, 8, 9]].reshape(-1, 3, 3) / n[:, None, None]
+    cov = (second - mean[:, :, None] * mean[:, None, :]) * (n / np.maximum(n - 1, 1))[:, None, None]
+    cov[counts < 2] = 0.0
+    return cov, counts
+
+
+def point_measures(cov: np.ndarray, params: SharpnessParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-point entropy (nats), plane variance (m²) and planarity flag from (M, 3, 3) covariances."""
+    eig = np.linalg.eigvalsh(cov) if len(cov) else np.zeros((0, 3))  # ascending: λ₃, λ₂, λ₁
+    eig = np.maximum(eig, params.eigenvalue_floor)
+    entropy = 0.5 * (3 * LOG_2PIE + np.log(eig).sum(axis=1))
+    planar = (eig[:, 0] <= params.planarity * eig[:, 1]) & (eig[:, 1] >= params.min_spread * eig[:, 2])
+    return entropy, eig[:, 0], planar
+
+
+def sharpness(
+    points: np.ndarray, params: SharpnessParams = SharpnessParams(), queries: np.ndarray | None = None
+) -> Sharpness:
+    """MME and MPV of ``points`` (N, 3), measured at ``queries`` (default: every point).
+
+    NaN where no query point has ``min_neighbors`` points within the radius (MME) or none of
+    those is planar (MPV).
+    """
+    cov, counts = neighbourhood_covariances(points, params.radius, queries)
+    enough = counts >= params.min_neighbors
+    entropy, variance, planar = point_measures(cov[enough], params)
+    return Sharpness(
+        mme=float(entropy.mean()) if len(entropy) else float("nan"),
+        mpv=float(variance[planar].mean()) if planar.any() else float("nan"),
+        points=len(counts),
+        measured=int(enough.sum()),
+        planar=int(planar.sum()),
+    )

@@ -1,0 +1,124 @@
+"""MME and MPV (gtrefine.core.sharpness) on hand-made clouds with known answers, against a
+brute-force reference, and under rigid motions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gtrefine.core.geometry import rotation_from_rotvec
+from gtrefine.core.sharpness import LOG_2PIE, SharpnessParams, neighbourhood_covariances, point_measures, sharpness
+
+SIGMA = 0.01
+RADIUS = 0.5
+
+
+def plane(rng: np.random.Generator, count: int, half: float, sigma: float, height: float = 0.0) -> np.ndarray:
+    """Uniform points on the square |x|, |y| <= half at z = height, with Gaussian thickness sigma."""
+    return np.c_[rng.uniform(-half, half, (count, 2)), rng.normal(height, sigma, count)]
+
+
+def interior(count: int, rng: np.random.Generator, half: float) -> np.ndarray:
+    """Query points well inside the square (their balls see no edge), on z = 0."""
+    return np.c_[rng.uniform(-half, half, (count, 2)), np.zeros(count)]
+
+
+def test_plane_with_gaussian_thickness_gives_sigma_squared_and_the_disc_entropy():
+    rng = np.random.default_rng(0)
+    cloud = plane(rng, 40_000, 4.0, SIGMA)  # 625 points a m²: about 490 within 0.5 m
+    params = SharpnessParams(radius=RADIUS)
+    result = sharpness(cloud, params, queries=interior(2000, rng, 3.0))
+    assert result.measured == result.points == 2000
+    assert result.planar == 2000
+    assert result.mpv == pytest.approx(SIGMA**2, rel=0.03)
+    # Neighbours uniform on a disc of radius r (variance r²/4 on each in-plane axis), Gaussian across.
+    expected = 0.5 * (3 * LOG_2PIE + np.log((RADIUS**2 / 4) ** 2 * SIGMA**2))
+    assert result.mme == pytest.approx(expected, abs=0.03)
+    # Every point of the cloud as its own query: the edges change the disc, not the thickness.
+    whole = sharpness(cloud, params)
+    assert whole.mpv == pytest.approx(SIGMA**2, rel=0.05)
+
+
+def test_doubled_plane_raises_both_measures_as_computed_by_hand():
+    rng = np.random.default_rng(1)
+    offset = 0.1
+    single = plane(rng, 40_000, 4.0, SIGMA)
+    doubled = np.r_[single, plane(rng, 40_000, 4.0, SIGMA, height=offset)]
+    params = SharpnessParams(radius=RADIUS)
+    queries = interior(2000, rng, 3.0)  # on the lower plane
+    # The ball about a point of the lower plane holds a disc of radius r of it and one of radius
+    # sqrt(r² - d²) of the upper plane: weights w and 1 - w of the mixture, w = r² / (2r² - d²).
+    w = RADIUS**2 / (2 * RADIUS**2 - offset**2)
+    normal = SIGMA**2 + w * (1 - w) * offset**2
+    in_plane = w * RADIUS**2 / 4 + (1 - w) * (RADIUS**2 - offset**2) / 4
+    result = sharpness(doubled, params, queries=queries)
+    assert result.planar == 2000
+    assert result.mpv == pytest.approx(normal, rel=0.03)
+    assert normal == pytest.approx(SIGMA**2 + offset**2 / 4, rel=0.01)  # 26 times a single plane's
+    expected_mme = 0.5 * (3 * LOG_2PIE + np.log(in_plane**2 * normal))
+    assert result.mme == pytest.approx(expected_mme, abs=0.03)
+    base = sharpness(single, params, queries=queries)
+    assert result.mme - base.mme == pytest.approx(0.5 * np.log(normal / SIGMA**2) + np.log(in_plane / (RADIUS**2 / 4)), abs=0.04)
+
+
+def brute_force(points: np.ndarray, queries: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    covs, counts = [], []
+    for q in queries:
+        near = points[np.linalg.norm(points - q, axis=1) <= radius]
+        counts.append(len(near))
+        covs.append(np.cov(near.T) if len(near) >= 2 else np.zeros((3, 3)))
+    return np.array(covs), np.array(counts)
+
+
+def test_covariances_equal_a_brute_force_reference():
+    rng = np.random.default_rng(2)
+    points = rng.uniform(-1, 1, (400, 3)) * [3, 3, 0.5] + [100.0, -50.0, 3.0]  # far from the origin
+    for queries in (None, rng.uniform(-1, 1, (50, 3)) * [3, 3, 0.5] + [100.0, -50.0, 3.0]):
+        cov, counts = neighbourhood_covariances(points, 0.6, queries)
+        want_cov, want_counts = brute_force(points, points if queries is None else queries, 0.6)
+        np.testing.assert_array_equal(counts, want_counts)
+        np.testing.assert_allclose(cov, want_cov, atol=1e-12)
+
+
+def test_measures_do_not_change_under_a_random_rigid_motion():
+    rng = np.random.default_rng(3)
+    cloud = np.r_[plane(rng, 6000, 3.0, 0.02), plane(rng, 6000, 3.0, 0.02)[:, [0, 2, 1]] + [0, 1.5, 1.5],
+                  rng.normal(0, 0.3, (2000, 3)) + [1, -1, 1]]
+    params = SharpnessParams(radius=0.4)
+    before = sharpness(cloud, params)
+    for seed in range(3):
+        motion = np.random.default_rng([3, seed])
+        rotation = rotation_from_rotvec(motion.normal(size=3))
+        moved = cloud @ rotation.T + motion.uniform(-50, 50, 3)
+        after = sharpness(moved, params)
+        assert (after.measured, after.planar) == (before.measured, before.planar)
+        assert after.mme == pytest.approx(before.mme, rel=1e-9)
+        assert after.mpv == pytest.approx(before.mpv, rel=1e-7)
+
+
+def test_lines_are_not_planar_and_sparse_points_are_not_measured():
+    rng = np.random.default_rng(4)
+    line = np.c_[rng.uniform(-3, 3, 3000), rng.normal(0, 0.005, (3000, 2))]
+    result = sharpness(line, SharpnessParams(radius=0.3))
+    assert result.measured == 3000 and result.planar == 0 and np.isnan(result.mpv)
+    sparse = rng.uniform(-50, 50, (200, 3))  # about 0.00003 points per 0.3 m ball
+    result = sharpness(sparse, SharpnessParams(radius=0.3))
+    assert result.measured == 0 and np.isnan(result.mme) and np.isnan(result.mpv)
+    empty = sharpness(np.zeros((0, 3)), SharpnessParams())
+    assert empty.points == 0 and np.isnan(empty.mme)
+
+
+def test_flat_neighbourhoods_have_a_finite_entropy_at_the_floor():
+    grid = np.stack(np.meshgrid(np.arange(20) * 0.05, np.arange(20) * 0.05, [0.0]), -1).reshape(-1, 3)
+    params = SharpnessParams(radius=0.2, eigenvalue_floor=1e-8)
+    cov, counts = neighbourhood_covariances(grid, params.radius)
+    entropy, variance, planar = point_measures(cov, params)
+    assert np.isfinite(entropy).all() and planar.all()  # edges and corners (half and quarter discs) too
+    np.testing.assert_allclose(variance, 1e-8)
+
+
+@pytest.mark.parametrize("change", [dict(radius=0.0), dict(min_neighbors=3), dict(planarity=0.0),
+                                    dict(planarity=1.5), dict(min_spread=0.0), dict(eigenvalue_floor=0.0)])
+def test_bad_parameters_are_refused(change):
+    with pytest.raises(ValueError):
+        SharpnessParams(**change)
