@@ -187,6 +187,36 @@ def score(out, root, seq, ghost_distance, as_json) -> None:
 @main.command()
 @click.argument("out", type=click.Path(exists=True, file_okay=False))
 @click.option("--seq", required=True, help="Sequence.")
+@click.option("--names", default=None, help="Built folders to measure, comma-separated (default: every build of the sequence).")
+@click.option("--frames", default=None, help="Anchor frames START:STOP (default: all built).")
+@click.option("--root", type=click.Path(file_okay=False), default=None,
+              help="Dataset root for the anchor scans (default: the one each build's manifest names).")
+@click.option("--radius", type=float, default=None, help="Neighbourhood radius in m (default 0.3).")
+@click.option("--min-neighbors", type=int, default=None, help="Fewest points within the radius (default 10).")
+@click.option("--window", is_flag=True, default=None, help="Also measure each window before voxelization (slower).")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
+              help="TOML file of quality settings (see quality.toml beside any report).")
+@click.option("--report", "report_dir", type=click.Path(file_okay=False), default=None,
+              help="Folder of the report (default: OUT/quality/<seq>/).")
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def quality(out, seq, names, frames, root, radius, min_neighbors, window, config_file, report_dir, as_json, quiet) -> None:
+    """Sharpness of every frame of each build, without truth: MME, MPV and a smear alarm (docs/quality.md)."""
+    from gtrefine.report.quality import QualityError, format_quality, load_quality_config, parse_frame_range, run_quality
+
+    seq = normalize_sequence(seq)
+    try:
+        config = load_quality_config(config_file, radius=radius, min_neighbors=min_neighbors, window=window)
+        chosen = [n.strip() for n in names.split(",") if n.strip()] if names else None
+        report = run_quality(out, seq, chosen, parse_frame_range(frames), config, root, report_dir, progress=not quiet)
+    except (ConfigError, QualityError, DatasetError, FileNotFoundError) as error:
+        _fail(str(error))
+    click.echo(json.dumps(report.summary, indent=2) if as_json else format_quality(report.summary))
+
+
+@main.command()
+@click.argument("out", type=click.Path(exists=True, file_okay=False))
+@click.option("--seq", required=True, help="Sequence.")
 @click.option("--frame", type=int, required=True, help="Anchor frame to draw.")
 @click.option("--names", default="v1,v2", show_default=True, help="Built folders to draw side by side.")
 @click.option("--png", type=click.Path(dir_okay=False), default=None,
