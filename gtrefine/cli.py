@@ -109,6 +109,11 @@ def poses(root, seq, out, method, workers, config_file, poses_file, quiet) -> No
     except (DatasetError, ConfigError, PoseError) as error:
         _fail(str(error))
     click.echo(format_refinement(result))
+    if result.method == "kiss-icp":  # no poses to compare with: check that the map they give is sharp
+        from gtrefine.report.quality import CHECK_NAME, check_poses, format_check
+
+        check = check_poses(root, normalize_sequence(seq), result.poses_path, config, write_to=result.folder / CHECK_NAME)
+        click.echo(format_check(check), err=check["smeared"])
 
 
 @main.command("inspect")

@@ -45,6 +45,7 @@ from gtrefine.pipeline.window import accumulate, build_anchor, window_indices
 QUALITY_DIR = "quality"
 FRAMES_NAME = "quality_frames.parquet"
 SUMMARY_NAME = "quality_summary.json"
+CHECK_NAME = "smear_check.json"  # beside the poses of gtrefine poses --method kiss-icp
 PLOT_NAME = "quality.png"
 CONFIG_NAME = "quality.toml"
 ALARM_MEASURES = ("mpv_ratio", "mme_gain")
@@ -446,10 +447,11 @@ def format_quality(summary: dict[str, Any]) -> str:
 
 def check_poses(
     root: str | Path, seq: str, poses_file: str | Path, build_config: GtConfig, config: QualityConfig = QualityConfig(),
-    samples: int = 8,
+    samples: int = 8, write_to: str | Path | None = None,
 ) -> dict[str, Any]:
     """The smear alarm on a pose-only (v1) build of ``samples`` evenly spaced anchors placed by
-    ``poses_file``, built in memory: median MPV ratio against the anchor scans alone, and the flag."""
+    ``poses_file``, built in memory: median MPV ratio against the anchor scans alone, and the flag
+    (also written as JSON to ``write_to``, for example beside the poses)."""
     sequence = Sequence(root, seq, poses_file)
     build = build_config.replace(variant="v1")
     anchors = sorted({int(a) for a in np.linspace(0, len(sequence) - 1, min(samples, len(sequence))).round()})
@@ -461,11 +463,14 @@ def check_poses(
         points = build_anchor(anchor, scans, sequence.poses, build).points
         rows.append(frame_row("check", anchor, points, params, sharpness(floor_cloud(scans[anchor], build), params)))
     summary = summarize_build("check", rows, config)
-    return {
+    check = {
         "poses_file": str(poses_file), "anchors": anchors, "alarm_measure": config.alarm_measure,
         "values": [row[config.alarm_measure] for row in rows], "median": _median(np.array([row[config.alarm_measure] for row in rows])),
-        "threshold": config.smear_threshold, "smeared": summary["smeared"],
+        "threshold": config.smear_threshold, "smeared": summary["smeared"], "settings": config.to_dict(),
     }
+    if write_to is not None:
+        atomic_write_text(write_to, json.dumps(check, indent=2))
+    return check
 
 
 def format_check(check: dict[str, Any]) -> str:
