@@ -85,6 +85,7 @@ demo-gt: $(SETUP)
 	$(GTREFINE) inspect $(DEMO_GT) --seq 00 --variant v2
 	$(GTREFINE) inspect $(DEMO_GT) --seq 00 --variant v3
 	$(GTREFINE) score $(DEMO_GT) --root $(DEMO_ROOT) --seq 00
+	$(GTREFINE) quality $(DEMO_GT) --seq 00 --quiet
 	$(GTREFINE) render $(DEMO_GT) --seq 00 --frame $(DEMO_FRAME) --names v1,v2,v3,oracle --png $(DEMO_GT)/bev_v1_v2_v3_oracle.png
 
 train-vae: $(SETUP)

@@ -428,6 +428,10 @@ def format_quality(summary: dict[str, Any]) -> str:
                      100 * b["planar_share_mean"], b["mpv_ratio_median"], b["mme_gain_median"],
                      "-" if b["smeared_frames"] is None else b["smeared_frames"],
                      "SMEARED" if b["smeared"] else ("-" if b["smeared_frames"] is None else "no")])
+    if any("window_mme_mean" in b for b in summary["builds"]):
+        headers += ["window MME", "window MPV"]
+        for row, b in zip(body, summary["builds"]):
+            row += [b.get("window_mme_mean", float("nan")), b.get("window_mpv_mean", float("nan"))]
     lines = [table(headers, body)]
     lines.append(f"(radius {settings['radius']:g} m, at least {settings['min_neighbors']} points; "
                  f"MPV / scan, MME - scan: medians over frames against each anchor scan alone; "
