@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from gtrefine.core.geometry import rotation_from_rotvec
-from gtrefine.core.sharpness import LOG_2PIE, SharpnessParams, neighbourhood_covariances, point_measures, sharpness
+from gtrefine.core.sharpness import (LOG_2PIE, SharpnessParams, neighbourhood_covariances, point_measures, sharpness,
+                                     symmetric_eigenvalues)
 
 SIGMA = 0.01
 RADIUS = 0.5
@@ -122,3 +123,19 @@ def test_flat_neighbourhoods_have_a_finite_entropy_at_the_floor():
 def test_bad_parameters_are_refused(change):
     with pytest.raises(ValueError):
         SharpnessParams(**change)
+
+
+def test_closed_form_eigenvalues_equal_numpys():
+    rng = np.random.default_rng(5)
+    samples = rng.normal(size=(3000, 12, 3)) * rng.uniform(1e-3, 1, (3000, 1, 3))
+    samples = samples @ np.linalg.qr(rng.normal(size=(3000, 3, 3)))[0]
+    centred = samples - samples.mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", centred, centred) / 11
+    want, got = np.linalg.eigvalsh(cov), symmetric_eigenvalues(cov)
+    np.testing.assert_allclose(got / want[:, 2:], want / want[:, 2:], atol=1e-12)
+    np.testing.assert_allclose(got[:, 0], want[:, 0], rtol=1e-6)  # the plane variance itself
+    # Repeated eigenvalues (a ball, a disc, a line) cost the trigonometric form digits: 1e-8 of the largest.
+    special = np.array([np.eye(3) * 0.3, np.diag([1.0, 1.0, 1e-6]), np.diag([1.0, 1e-6, 1e-6])])
+    want, got = np.linalg.eigvalsh(special), symmetric_eigenvalues(special)
+    np.testing.assert_allclose(got, want, atol=1e-8)
+    np.testing.assert_array_equal(symmetric_eigenvalues(np.zeros((1, 3, 3))), np.zeros((1, 3)))
