@@ -4,7 +4,6 @@ a kiss-icp refinement, the real sample, and a 1,000-frame build read one frame a
 from __future__ import annotations
 
 import json
-import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -163,24 +162,34 @@ def test_real_sample(mini_root, tmp_path):
     assert not v1["smeared"]
 
 
-def test_thousand_frames_are_read_one_at_a_time(tmp_path):
-    """A 1,000-frame build (16 shards of small frames, no dataset): memory stays far below the frames' total."""
+def test_thousand_frames_are_read_one_at_a_time(tmp_path, monkeypatch):
+    """A 1,000-frame build (16 shards, no dataset): each frame is read once and let go before the next."""
+    import weakref
+
     folder = tmp_path / "gt" / "big" / "00"
     rng = np.random.default_rng(0)
-    per_frame = 1500
+    per_frame = 1000
     for start in range(0, 1000, 64):
         stop = min(1000, start + 64)
         frames = [(f, np.c_[rng.uniform(-3, 3, (per_frame, 2)), rng.normal(0, 0.01 * (1 + f % 7), per_frame)].astype(np.float32))
                   for f in range(start, stop)]
         write_shard(folder / shard_name(start, start + 64), frames)
     (folder / "manifest.json").write_text(json.dumps({"variant": "v1", "config": GtConfig(variant="v1").to_dict(), "inputs": {}}))
-    total = 1000 * per_frame * 3 * 4
-    tracemalloc.start()
+    alive: list[weakref.ref] = []
+    most = [0]
+    original = FrameStore.read
+
+    def read(self, frame):
+        points = original(self, frame)
+        alive[:] = [ref for ref in alive if ref() is not None]
+        most[0] = max(most[0], len(alive))
+        alive.append(weakref.ref(points))
+        return points
+
+    monkeypatch.setattr(FrameStore, "read", read)
     report = run_quality(tmp_path / "gt", "00", config=QualityConfig(radius=0.4), progress=False)
-    _, peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
     big = by_name(report.summary)["big"]
     assert big["frames"] == 1000 and big["smeared_frames"] is None and "no dataset root" in big["note"]
-    assert peak < total / 4, (peak, total)
+    assert most[0] <= 1  # while a frame is read, only the one before it is still referenced (by the loop variable)
     # Thickness 1..7 cm by frame: the worst frames are those of 7 cm.
     assert all(w["frame"] % 7 == 6 for w in big["worst_frames"])

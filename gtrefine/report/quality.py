@@ -32,12 +32,14 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from gtrefine.config import ConfigError, FlatConfig, GtConfig, read_toml, to_toml
 from gtrefine.core.geometry import transform_points
 from gtrefine.core.filters import range_mask
 from gtrefine.core.sharpness import Sharpness, SharpnessParams, sharpness
 from gtrefine.datasets.semantickitti import DatasetError, Sequence, camera_to_lidar_poses, read_camera_poses
+from gtrefine.io.icp_log import LOG_NAME
 from gtrefine.io.shards import FrameStore, atomic_write_parquet, atomic_write_text
 from gtrefine.pipeline.preprocess import PreparedScan, ScanCache
 from gtrefine.pipeline.window import accumulate, build_anchor, window_indices
@@ -49,6 +51,7 @@ CHECK_NAME = "smear_check.json"  # beside the poses of gtrefine poses --method k
 PLOT_NAME = "quality.png"
 CONFIG_NAME = "quality.toml"
 ALARM_MEASURES = ("mpv_ratio", "mme_gain")
+ROW_ORDER = ("v1", "v2", "v3", "oracle")  # as gtrefine score orders its rows
 
 
 class QualityError(ValueError):
@@ -185,12 +188,17 @@ def _source(folder: Path, manifest: dict[str, Any], root: str | Path | None, nee
         sequence = Sequence(root, seq, poses_file, require_poses=need_poses)
     except (DatasetError, FileNotFoundError) as error:
         return _Source(None, config, f"dataset unavailable: {error}", {})
-    corrections: dict[tuple[int, int], np.ndarray] = {}
-    if need_poses:
-        from gtrefine.report.score import _corrections
+    return _Source(sequence, config, "", _corrections(folder) if need_poses else {})
 
-        corrections = _corrections(folder)
-    return _Source(sequence, config, "", corrections)
+
+def _corrections(folder: Path) -> dict[tuple[int, int], np.ndarray]:
+    """The accepted ICP corrections of a v2 build, by (anchor, scan); none for the other variants."""
+    path = folder / LOG_NAME
+    if not path.is_file():
+        return {}
+    log = pq.read_table(path, columns=["anchor", "scan", "accepted", "correction"]).to_pydict()
+    return {(a, s): np.array(c).reshape(4, 4)
+            for a, s, ok, c in zip(log["anchor"], log["scan"], log["accepted"], log["correction"]) if ok}
 
 
 def _window_view(source: _Source, cache: ScanCache, anchor: int, points: np.ndarray, config: QualityConfig) -> Sharpness:
@@ -365,10 +373,11 @@ class QualityReport:
 
 
 def build_folders(out: Path, seq: str, names: list[str] | None) -> list[Path]:
-    from gtrefine.report.score import built_folders
-
+    """The named builds, or every ``OUT/<name>/<seq>/`` with a manifest (v1, v2, v3, oracle first)."""
     if names is None:
-        folders = built_folders(out, seq)
+        rank = {name: i for i, name in enumerate(ROW_ORDER)}
+        folders = sorted((p.parent for p in out.glob(f"*/{seq}/manifest.json")),
+                         key=lambda p: (rank.get(p.parent.name, len(rank)), p.parent.name))
         if not folders:
             raise QualityError(f"{out}: no built folder for sequence {seq} (expected OUT/<name>/{seq}/manifest.json)")
         return folders
