@@ -115,6 +115,7 @@ def test_text_table_and_window_view(builds):
     (["--names", "v9"], "v9/00/manifest.json: missing"),
     (["--frames", "x:y"], "--frames 'x:y'"),
     (["--radius", "-1"], "radius = -1.0"),
+    (["--root", "/nonexistent"], "/nonexistent/sequences/00: --root holds no such sequence folder"),
 ])
 def test_user_errors_are_one_line(builds, args, message):
     result = CliRunner().invoke(main, ["quality", str(builds), "--seq", "00", "--quiet", *args])

@@ -397,6 +397,8 @@ def run_quality(
 ) -> QualityReport:
     """Measures every frame of the named builds (default: all) and writes the report's four files."""
     out = Path(out)
+    if root is not None and not (Path(root) / "sequences" / seq).is_dir():
+        raise QualityError(f"{Path(root) / 'sequences' / seq}: --root holds no such sequence folder")
     folders = build_folders(out, seq, names)
     floors: dict[tuple, Sharpness] = {}
     rows: list[dict[str, Any]] = []
@@ -415,12 +417,24 @@ def run_quality(
         "builds": builds,
         "files": {"frames": str(folder / FRAMES_NAME), "plot": str(folder / PLOT_NAME), "config": str(folder / CONFIG_NAME)},
     }
+    summary = _json_safe(summary)
     atomic_write_parquet(folder / FRAMES_NAME, frames_table(rows))
     atomic_write_text(folder / CONFIG_NAME, to_toml(config, "gtrefine quality settings (load with gtrefine quality --config FILE)"))
     plot_quality(rows, [b["build"] for b in builds], folder / PLOT_NAME, f"sequence {seq}: sharpness of each frame",
                  config.smear_threshold, config.alarm_measure)
     atomic_write_text(folder / SUMMARY_NAME, json.dumps(summary, indent=2))
     return QualityReport(folder, summary)
+
+
+def _json_safe(value: Any) -> Any:
+    """NaN (a measure with nothing to average, a ratio without the anchor scans) becomes null."""
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_json_safe(v) for v in value]
+    return value
 
 
 def format_quality(summary: dict[str, Any]) -> str:
@@ -434,20 +448,22 @@ def format_quality(summary: dict[str, Any]) -> str:
     body = []
     for b in summary["builds"]:
         body.append([b["build"], b["frames"], b["mme_mean"], b["mme_std"], b["mpv_mean"], b["mpv_std"],
-                     100 * b["planar_share_mean"], b["mpv_ratio_median"], b["mme_gain_median"],
+                     None if b["planar_share_mean"] is None else 100 * b["planar_share_mean"],
+                     b["mpv_ratio_median"], b["mme_gain_median"],
                      "-" if b["smeared_frames"] is None else b["smeared_frames"],
                      "SMEARED" if b["smeared"] else ("-" if b["smeared_frames"] is None else "no")])
     if any("window_mme_mean" in b for b in summary["builds"]):
         headers += ["window MME", "window MPV"]
         for row, b in zip(body, summary["builds"]):
-            row += [b.get("window_mme_mean", float("nan")), b.get("window_mpv_mean", float("nan"))]
+            row += [b.get("window_mme_mean"), b.get("window_mpv_mean")]
+    body = [["-" if value is None else value for value in row] for row in body]
     lines = [table(headers, body)]
     lines.append(f"(radius {settings['radius']:g} m, at least {settings['min_neighbors']} points; "
                  f"MPV / scan, MME - scan: medians over frames against each anchor scan alone; "
                  f"smeared: median {alarm} above {settings['smear_threshold']:g})")
     key = alarm if any(b["smeared_frames"] is not None for b in summary["builds"]) else "mpv"
     for b in summary["builds"]:
-        worst = ", ".join(f"{w['frame']} ({w[key]:.3g})" for w in b["worst_frames"])
+        worst = ", ".join(f"{w['frame']} ({w[key]:.3g})" for w in b["worst_frames"] if w[key] is not None)
         lines.append(f"  {b['build']}: worst frames by {key}: {worst or 'none'}")
         if b.get("note"):
             lines.append(f"  {b['build']}: {b['note']}")
@@ -481,6 +497,7 @@ def check_poses(
         "values": [row[config.alarm_measure] for row in rows], "median": _median(np.array([row[config.alarm_measure] for row in rows])),
         "threshold": config.smear_threshold, "smeared": summary["smeared"], "settings": config.to_dict(),
     }
+    check = _json_safe(check)
     if write_to is not None:
         atomic_write_text(write_to, json.dumps(check, indent=2))
     return check
@@ -490,4 +507,8 @@ def format_check(check: dict[str, Any]) -> str:
     verdict = ("SMEARED: the ground truth built on these poses would be blurred by drift (doubled walls); "
                "do not trust these poses" if check["smeared"] else "not smeared")
     return (f"smear check of {check['poses_file']} on {len(check['anchors'])} anchors (pose-only windows): "
-            f"median {check['alarm_measure']} {check['median']:.3g} (threshold {check['threshold']:g}): {verdict}")
+            f"median {check['alarm_measure']} {_number(check['median'])} (threshold {check['threshold']:g}): {verdict}")
+
+
+def _number(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.3g}"
