@@ -38,7 +38,7 @@ from gtrefine.config import ConfigError, FlatConfig, GtConfig, read_toml, to_tom
 from gtrefine.core.geometry import transform_points
 from gtrefine.core.filters import range_mask
 from gtrefine.core.sharpness import Sharpness, SharpnessParams, sharpness
-from gtrefine.datasets.semantickitti import DatasetError, Sequence, camera_to_lidar_poses, read_camera_poses
+from gtrefine.datasets.semantickitti import DatasetError, Sequence
 from gtrefine.io.icp_log import LOG_NAME
 from gtrefine.io.shards import FrameStore, atomic_write_parquet, atomic_write_text
 from gtrefine.pipeline.preprocess import PreparedScan, ScanCache
