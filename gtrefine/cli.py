@@ -114,7 +114,8 @@ def poses(root, dataset, seq, out, method, workers, config_file, poses_file, qui
     if result.method == "kiss-icp":  # no poses to compare with: check that the map they give is sharp
         from gtrefine.report.quality import CHECK_NAME, check_poses, format_check
 
-        check = check_poses(root, normalize_sequence(seq), result.poses_path, config, write_to=result.folder / CHECK_NAME)
+        check = check_poses(root, sequence_name(seq, dataset), result.poses_path, config,
+                            write_to=result.folder / CHECK_NAME, dataset=dataset)
         click.echo(format_check(check), err=check["smeared"])
 
 
@@ -209,7 +210,7 @@ def quality(out, seq, names, frames, root, radius, min_neighbors, window, config
     """Sharpness of every frame of each build, without truth: MME, MPV and a smear alarm (docs/quality.md)."""
     from gtrefine.report.quality import QualityError, format_quality, load_quality_config, parse_frame_range, run_quality
 
-    seq = normalize_sequence(seq)
+    seq = sequence_name(seq)
     try:
         config = load_quality_config(config_file, radius=radius, min_neighbors=min_neighbors, window=window)
         chosen = [n.strip() for n in names.split(",") if n.strip()] if names else None

@@ -16,7 +16,7 @@ from gtrefine.datasets.semantickitti import Sequence, camera_to_lidar_poses, lid
 from gtrefine.errors import PoseError
 from gtrefine.pipeline.poses import refine_poses
 from gtrefine.core.icp import REASONS
-from gtrefine.io.registration_log import LOG_SCHEMA
+from gtrefine.io.registration_log import REGISTRATION_LOG_SCHEMA
 
 V3 = GtConfig(variant="v3", window=WindowConfig(half_window=4))
 
@@ -91,7 +91,7 @@ def test_refined_poses_round_trip_through_the_reader(tmp_path, drifting_root):
 def test_registration_log_has_the_documented_columns(tmp_path, drifting_root):
     result = refine_poses(drifting_root, "00", tmp_path, V3.replace(poses={'graph_neighbors': 3}), progress=False)
     log = pq.read_table(result.log_path)
-    assert log.schema.equals(LOG_SCHEMA)
+    assert log.schema.equals(REGISTRATION_LOG_SCHEMA)
     assert log.column_names == [
         "sequence", "method", "source", "target", "target_scans", "source_points", "target_points", "fitness",
         "inlier_rmse", "translation", "rotation_deg", "displacement", "accepted", "reason",

@@ -12,7 +12,7 @@ import pytest
 from click.testing import CliRunner
 
 from gtrefine.cli import main
-from gtrefine.config import GtConfig
+from gtrefine.config import GtConfig, WindowConfig
 from gtrefine.core.sharpness import sharpness
 from gtrefine.datasets.semantickitti import Sequence, write_camera_poses
 from gtrefine.io.shards import FrameStore, shard_name, write_shard
@@ -36,7 +36,7 @@ def builds(drifting_root, tmp_path_factory) -> Path:
     true = drifting_root / "sequences" / "00" / "poses_true.txt"
     plans = [("v1", GtConfig(variant="v1"), None), ("v3", GtConfig(variant="v3"), None),
              ("oracle", GtConfig(variant="v1"), true), ("still", GtConfig(variant="v1"), still_poses(drifting_root)),
-             ("one", GtConfig(variant="v1", half_window=0), true)]
+             ("one", GtConfig(variant="v1", window=WindowConfig(half_window=0)), true)]
     for name, config, poses in plans:
         build_sequence(drifting_root, "00", out, config, workers=1, frames=FRAMES, poses_file=poses, name=name, progress=False)
     return out

@@ -34,13 +34,15 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from gtrefine.config import ConfigError, FlatConfig, GtConfig, read_toml, to_toml
+from gtrefine.config import ConfigError, GtConfig, Section, read_toml, to_toml
 from gtrefine.core.geometry import transform_points
 from gtrefine.core.filters import range_mask
 from gtrefine.core.sharpness import Sharpness, SharpnessParams, sharpness
-from gtrefine.datasets.semantickitti import DatasetError, Sequence
-from gtrefine.io.icp_log import LOG_NAME
-from gtrefine.io.shards import FrameStore, atomic_write_parquet, atomic_write_text
+from gtrefine.datasets import DEFAULT_DATASET, LidarSequence, open_sequence
+from gtrefine.errors import DatasetError, UserError
+from gtrefine.io.atomic import atomic_write_parquet, atomic_write_text
+from gtrefine.io.icp_log import ICP_LOG_NAME
+from gtrefine.io.shards import FrameStore
 from gtrefine.pipeline.preprocess import PreparedScan, ScanCache
 from gtrefine.pipeline.window import accumulate, build_anchor, window_indices
 
@@ -54,12 +56,12 @@ ALARM_MEASURES = ("mpv_ratio", "mme_gain")
 ROW_ORDER = ("v1", "v2", "v3", "oracle")  # as gtrefine score orders its rows
 
 
-class QualityError(ValueError):
+class QualityError(UserError, ValueError):
     """The quality report cannot be made; the one-line message names the file or option."""
 
 
 @dataclass(frozen=True)
-class QualityConfig(FlatConfig):
+class QualityConfig(Section):
     # Neighbourhoods of the sharpness measures (gtrefine.core.sharpness): radius (m), the fewest
     # points within it (the point included), MPV's planarity test (lambda3 <= planarity * lambda2,
     # lambda2 >= min_spread * lambda1).
@@ -123,7 +125,7 @@ def parse_frame_range(text: str | None) -> range | None:
 
 def floor_cloud(scan: PreparedScan, build_config: GtConfig) -> np.ndarray:
     """The anchor scan alone through the build's crop, voxel grid and outlier filters (a window of one)."""
-    return accumulate(scan.index, {scan.index: scan}, {scan.index: np.eye(4)}, build_config)
+    return accumulate(scan.index, {scan.index: scan}, {scan.index: np.eye(4)}, build_config.window, build_config.filters)
 
 
 def _as_row(prefix: str, result: Sharpness | None) -> dict[str, float]:
@@ -157,7 +159,7 @@ def frame_row(name: str, frame: int, points: np.ndarray, params: SharpnessParams
 class _Source:
     """What a build was made from, for the anchor scans and the window view (None: unavailable)."""
 
-    sequence: Sequence | None
+    sequence: LidarSequence | None
     config: GtConfig
     note: str
     corrections: dict[tuple[int, int], np.ndarray]
@@ -175,7 +177,7 @@ def _read_manifest(folder: Path) -> dict[str, Any]:
 
 def _source(folder: Path, manifest: dict[str, Any], root: str | Path | None, need_poses: bool) -> _Source:
     try:
-        config = GtConfig(**manifest["config"])
+        config = GtConfig.from_dict(manifest["config"])
     except (KeyError, TypeError, ConfigError) as error:
         raise QualityError(f"{folder / 'manifest.json'}: no usable config ({error})") from None
     inputs = manifest.get("inputs", {})
@@ -185,7 +187,8 @@ def _source(folder: Path, manifest: dict[str, Any], root: str | Path | None, nee
         return _Source(None, config, "the manifest names no dataset root (pass --root)", {})
     try:
         poses_file = inputs.get("poses_file") if need_poses else None
-        sequence = Sequence(root, seq, poses_file, require_poses=need_poses)
+        sequence = open_sequence(root, seq, poses_file, dataset=inputs.get("dataset", DEFAULT_DATASET),
+                                 require_poses=need_poses)
     except (DatasetError, FileNotFoundError) as error:
         return _Source(None, config, f"dataset unavailable: {error}", {})
     return _Source(sequence, config, "", _corrections(folder) if need_poses else {})
@@ -193,7 +196,7 @@ def _source(folder: Path, manifest: dict[str, Any], root: str | Path | None, nee
 
 def _corrections(folder: Path) -> dict[tuple[int, int], np.ndarray]:
     """The accepted ICP corrections of a v2 build, by (anchor, scan); none for the other variants."""
-    path = folder / LOG_NAME
+    path = folder / ICP_LOG_NAME
     if not path.is_file():
         return {}
     log = pq.read_table(path, columns=["anchor", "scan", "accepted", "correction"]).to_pydict()
@@ -207,14 +210,14 @@ def _window_view(source: _Source, cache: ScanCache, anchor: int, points: np.ndar
     build = source.config
     poses = source.sequence.poses
     to_anchor = np.linalg.inv(poses[anchor])
-    output = source.corrections.get((anchor, anchor), np.eye(4)) if build.anchor_frame == "refined" else np.eye(4)
+    output = source.corrections.get((anchor, anchor), np.eye(4)) if build.window.anchor_frame == "refined" else np.eye(4)
     to_output = np.linalg.inv(output)
-    scans = cache.window(window_indices(anchor, len(source.sequence), build.half_window))
+    scans = cache.window(window_indices(anchor, len(source.sequence), build.window.half_window))
     cloud = np.concatenate([
         transform_points(scans[j].points, to_output @ source.corrections.get((anchor, j), np.eye(4)) @ to_anchor @ poses[j])
         for j in sorted(scans)
     ])
-    cloud = cloud[range_mask(cloud, 0.0, build.anchor_crop_radius)]
+    cloud = cloud[range_mask(cloud, 0.0, build.window.crop_radius)]
     return sharpness(cloud, config.params(), queries=points[:: config.window_stride])
 
 
@@ -231,9 +234,7 @@ def measure_build(
     source = _source(folder, manifest, root, need_poses=config.window)
     params = config.params()
     build = source.config
-    prep_key = tuple(getattr(build, key) for key in (
-        "min_range", "scan_crop_radius", "use_frustum", "image_width", "image_height", "drop_moving",
-        "anchor_crop_radius", "voxel_size", "sor_neighbors", "sor_std_ratio", "ror_min_points", "ror_radius"))
+    prep_key = (build.scan, build.window.crop_radius, build.filters)  # what the anchor scan's floor depends on
     floors = {} if floors is None else floors
     cache = ScanCache(source.sequence, build) if source.sequence is not None else None
     chosen = [f for f in store.frames if frames is None or f in frames]
@@ -476,19 +477,19 @@ def format_quality(summary: dict[str, Any]) -> str:
 
 def check_poses(
     root: str | Path, seq: str, poses_file: str | Path, build_config: GtConfig, config: QualityConfig = QualityConfig(),
-    samples: int = 8, write_to: str | Path | None = None,
+    samples: int = 8, write_to: str | Path | None = None, dataset: str = DEFAULT_DATASET,
 ) -> dict[str, Any]:
     """The smear alarm on a pose-only (v1) build of ``samples`` evenly spaced anchors placed by
     ``poses_file``, built in memory: median MPV ratio against the anchor scans alone, and the flag
     (also written as JSON to ``write_to``, for example beside the poses)."""
-    sequence = Sequence(root, seq, poses_file)
+    sequence = open_sequence(root, seq, poses_file, dataset=dataset)
     build = build_config.replace(variant="v1")
     anchors = sorted({int(a) for a in np.linspace(0, len(sequence) - 1, min(samples, len(sequence))).round()})
     params = config.params()
     cache = ScanCache(sequence, build)
     rows = []
     for anchor in anchors:
-        scans = cache.window(window_indices(anchor, len(sequence), build.half_window))
+        scans = cache.window(window_indices(anchor, len(sequence), build.window.half_window))
         points = build_anchor(anchor, scans, sequence.poses, build).points
         rows.append(frame_row("check", anchor, points, params, sharpness(floor_cloud(scans[anchor], build), params)))
     summary = summarize_build("check", rows, config)
