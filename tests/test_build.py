@@ -18,7 +18,7 @@ SMALL = GtConfig(window=WindowConfig(half_window=1))  # windows of 3 scans: enou
 
 
 def _bytes(folder):
-    return {p.name: p.read_bytes() for p in sorted(folder.glob("*.parquet"))}
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*.parquet"))}
 
 
 def test_parse_frames_and_ranges():
@@ -69,7 +69,7 @@ def test_output_is_the_anchor_frame_gt_with_a_full_log(tmp_path, mini_root):
 def test_npz_format_holds_the_same_points(tmp_path, mini_root):
     parquet = build_sequence(mini_root, "00", tmp_path / "p", SMALL, progress=False)
     npz = build_sequence(mini_root, "00", tmp_path / "n", SMALL, fmt="npz", progress=False)
-    assert sorted(p.name for p in npz.folder.glob("*.npz")) == [f"{i:06d}.npz" for i in range(6)]
+    assert sorted(p.name for p in (npz.folder / "frames").glob("*.npz")) == [f"{i:06d}.npz" for i in range(6)]
     for (frame, a), (_, b) in zip(FrameStore(parquet.folder), FrameStore(npz.folder)):
         np.testing.assert_array_equal(a, b)
 
@@ -83,7 +83,7 @@ def test_failed_frames_are_reported_and_rebuilt_once_fixed(tmp_path, mini_copy):
     assert all("000005.bin" in message for message in summary.failed.values())
     manifest = json.loads((summary.folder / "manifest.json").read_text())
     assert manifest["status"] == "incomplete" and set(manifest["frames"]["failed"]) == {"4", "5"}
-    assert FrameStore(summary.folder).frames == [0, 1, 2, 3]
+    assert FrameStore(summary.folder, allow_partial=True).frames == [0, 1, 2, 3]
     scan.write_bytes(good)
     again = build_sequence(mini_copy, "00", tmp_path, SMALL, progress=False)
     assert (again.skipped, again.built, again.failed) == (4, 2, {})
@@ -180,7 +180,7 @@ def test_a_killed_build_resumes_to_identical_bytes(tmp_path, drifting_root, vict
     assert process.returncode != 0
     if victim == "worker":
         assert "rerun the same command to resume" in output
-    built_before = len(list((out / "v2" / "00" / ".parts").glob("*.npz"))) + len(list((out / "v2" / "00").glob("frames_*")))
+    built_before = len(list((out / "v2" / "00" / ".parts").glob("*.npz"))) + len(list((out / "v2" / "00" / "frames").glob("frames_*")))
     assert built_before >= 1
     resumed = _start_build(drifting_root, out, config)
     output = resumed.communicate(timeout=300)[0]

@@ -1,10 +1,16 @@
 """Ground-truth frame files: Parquet shards or NPZ frames, written atomically, and a lazy reader.
 
-A built sequence folder ``OUT/<variant>/<seq>/`` holds either
+A built sequence folder ``OUT/<name>/<seq>/`` holds ``manifest.json``, ``config.toml``, the ICP log
+and a folder ``frames/`` holding either
 - Parquet shards ``frames_SSSSSS-EEEEEE.parquet`` (anchor frames SSSSSS..EEEEEE), one row and one
   row group per frame, columns ``frame`` int32, ``num_points`` int32 and ``points``
-  list<float32> (x0 y0 z0 x1 ...), in the anchor's LiDAR frame; or
+  list<float32> (x0 y0 z0 x1 ...), in the anchor's LiDAR frame, so that ``frames/`` reads as one
+  table (``pyarrow.dataset.dataset(folder / "frames")``, duckdb, polars); or
 - one ``NNNNNN.npz`` per frame with key ``points``, (N, 3) float32.
+
+The old layout (the same files directly in ``OUT/<name>/<seq>/``) is still read. The manifest
+records every file's SHA-256; ``FrameStore`` checks each file against it the first time it reads
+from that file, and refuses a build whose manifest is not ``complete`` unless told ``allow_partial``.
 """
 
 from __future__ import annotations
@@ -16,16 +22,39 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from gtrefine.errors import OutputError
 from gtrefine.io.atomic import atomic_write_bytes, atomic_write_parquet, npz_bytes
+from gtrefine.io.manifest import read_manifest
+from gtrefine.io.provenance import file_sha256
 
 FORMATS = ("parquet", "npz")
 FRAME_SCHEMA = pa.schema(
     [("frame", pa.int32()), ("num_points", pa.int32()), ("points", pa.list_(pa.float32()))]
 )
-SHARD_NAME = re.compile(r"^frames_(\d{6})-(\d{6})\.parquet$")
-NPZ_NAME = re.compile(r"^(\d{6})\.npz$")
+SHARD_NAME = re.compile(r"^frames_(\d{6,})-(\d{6,})\.parquet$")
+NPZ_NAME = re.compile(r"^(\d{6,})\.npz$")
+FRAMES_DIR = "frames"
+MANIFEST_NAME = "manifest.json"
+PARTIAL_HINT = "pass --allow-partial to use the frames it holds"
+_ALLOW_PARTIAL = False
+
+
+def allow_partial_builds(allow: bool = True) -> None:
+    """Makes ``FrameStore`` (and every reader built on it) accept builds whose manifest is not
+    complete, for this process: what a command's ``--allow-partial`` sets."""
+    global _ALLOW_PARTIAL
+    _ALLOW_PARTIAL = bool(allow)
+
+
+def frame_of(path: Path) -> int:
+    """The first frame of a shard or NPZ frame file from its name."""
+    match = SHARD_NAME.match(path.name) or NPZ_NAME.match(path.name)
+    if match is None:
+        raise ValueError(f"{path}: not a frame file name")
+    return int(match.group(1))
 
 
 def shard_name(start: int, stop: int) -> str:
@@ -54,9 +83,72 @@ def write_npz_frame(folder: str | os.PathLike, frame: int, points: np.ndarray) -
     atomic_write_bytes(Path(folder) / f"{frame:06d}.npz", npz_bytes(points=np.asarray(points, np.float32)))
 
 
-def _points_of(row: pa.Table) -> np.ndarray:
+def _damaged(path: Path, why: str) -> OutputError:
+    return OutputError(f"{path}: damaged frame file ({why}); rebuild it (rerunning the same gtrefine build "
+                       "rebuilds damaged files) or restore it")
+
+
+def _points_of(row: pa.Table, path: Path, frame: int | None = None) -> np.ndarray:
     values = row.column("points").combine_chunks().flatten().to_numpy()
+    if values.size % 3:
+        raise _damaged(path, f"frame {frame}: {values.size} coordinates, not a multiple of 3")
     return values.astype(np.float32, copy=False).reshape(-1, 3)
+
+
+def read_npz_points(path: Path) -> np.ndarray:
+    """(N, 3) float32 of an NPZ frame file; a damaged or foreign file is an ``OutputError`` naming it."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            points = data["points"]
+    except Exception as error:  # zipfile, numpy and pickle refusals all mean: not a frame file
+        raise _damaged(path, f"{type(error).__name__}: {error}") from None
+    if points.dtype.kind != "f" or points.ndim != 2 or points.shape[1] != 3:
+        raise _damaged(path, f"points of shape {points.shape} and type {points.dtype}, expected (N, 3) float")
+    return points.astype(np.float32, copy=False)
+
+
+def shard_frames(path: Path) -> list[int]:
+    """The frames of a shard, in row-group order (reads the ``frame`` column only)."""
+    try:
+        return [int(f) for f in pq.read_table(path, columns=["frame"]).column("frame").to_pylist()]
+    except Exception as error:  # pyarrow raises several types for truncated or foreign files
+        raise _damaged(path, f"{type(error).__name__}: {error}") from None
+
+
+def check_frame_file(path: Path) -> dict[int, int]:
+    """Reads a whole shard or NPZ frame file; ``{frame: number of points}``, or ``OutputError`` naming it."""
+    if NPZ_NAME.match(path.name):
+        return {frame_of(path): len(read_npz_points(path))}
+    try:
+        table = pq.read_table(path)
+        if table.schema.names != FRAME_SCHEMA.names:
+            raise _damaged(path, f"columns {table.schema.names}, expected {FRAME_SCHEMA.names}")
+        frames = table.column("frame").to_pylist()
+        counts = table.column("num_points").to_pylist()
+        lengths = pc.list_value_length(table.column("points")).to_pylist()
+        values = table.column("points").combine_chunks().flatten()
+    except OutputError:
+        raise
+    except Exception as error:
+        raise _damaged(path, f"{type(error).__name__}: {error}") from None
+    for frame, count, length in zip(frames, counts, lengths):
+        if length != 3 * count:
+            raise _damaged(path, f"frame {frame}: {length} coordinates for {count} points")
+    if len(values) and not np.isfinite(values.to_numpy(zero_copy_only=False)).all():
+        raise _damaged(path, "non-finite coordinates")
+    return dict(zip((int(f) for f in frames), counts))
+
+
+def frame_files(folder: Path) -> list[Path]:
+    """The shard and NPZ frame files of a built sequence folder, new layout (``frames/``) or old."""
+    where = folder / FRAMES_DIR if (folder / FRAMES_DIR).is_dir() else folder
+    if not where.is_dir():
+        return []
+    return sorted(p for p in where.iterdir() if SHARD_NAME.match(p.name) or NPZ_NAME.match(p.name))
+
+
+def manifest_frames(manifest: dict) -> int:
+    return int(manifest.get("frames", {}).get("done_count", 0) or 0)
 
 
 class FrameStore:
@@ -64,20 +156,41 @@ class FrameStore:
 
     ``store.frames`` lists the frames present; ``store.read(frame)`` returns (N, 3) float32;
     iterating yields ``(frame, points)`` in frame order, reading a row group at a time.
+    A folder with a gtrefine manifest must be ``complete`` (else ``OutputError`` saying how many
+    frames it holds) unless ``allow_partial`` (default: ``allow_partial_builds``); each file is
+    checked against the SHA-256 the manifest records for it before its first read. A folder
+    without a manifest (frames written by other tools) is read as it is.
     """
 
-    def __init__(self, folder: str | os.PathLike):
+    def __init__(self, folder: str | os.PathLike, allow_partial: bool | None = None):
         self.folder = Path(folder)
         if not self.folder.is_dir():
             raise FileNotFoundError(f"{self.folder}: no such ground-truth folder (expected OUT/<variant>/<seq>)")
+        manifest = read_manifest(self.folder / MANIFEST_NAME, OutputError,
+                                 "rebuild the folder with gtrefine build")
+        self.manifest = manifest
+        self._checksums: dict[str, str] = {}
+        self._verified: set[Path] = set()
+        allow = _ALLOW_PARTIAL if allow_partial is None else allow_partial
+        if manifest is not None:
+            status = manifest.get("status")
+            if status != "complete" and not allow:
+                scans = manifest.get("inputs", {}).get("scans", "?")
+                how = {"running": "is still running, or was killed",
+                       "interrupted": "was interrupted", "failed": "failed"}.get(str(status), f"is {status!r}")
+                raise OutputError(
+                    f"{self.folder}: not a complete build: its manifest says the build {how} "
+                    f"({manifest_frames(manifest)} of {scans} frames built); rerun the same gtrefine build "
+                    f"to finish it, or {PARTIAL_HINT}"
+                )
+            self._checksums = dict(manifest.get("files", {}))
         self._where: dict[int, tuple[Path, int | None]] = {}
-        for path in sorted(self.folder.iterdir()):
+        for path in frame_files(self.folder):
             if SHARD_NAME.match(path.name):
-                frames = pq.read_table(path, columns=["frame"]).column("frame").to_pylist()
-                for group, frame in enumerate(frames):
-                    self._where[int(frame)] = (path, group)
-            elif NPZ_NAME.match(path.name):
-                self._where[int(path.name[:6])] = (path, None)
+                for group, frame in enumerate(shard_frames(path)):
+                    self._where[frame] = (path, group)
+            else:
+                self._where[frame_of(path)] = (path, None)
         self.frames = sorted(self._where)
 
     def __len__(self) -> int:
@@ -86,14 +199,27 @@ class FrameStore:
     def __contains__(self, frame: int) -> bool:
         return frame in self._where
 
+    def _verify(self, path: Path) -> None:
+        if path in self._verified:
+            return
+        key = path.relative_to(self.folder).as_posix()
+        expected = self._checksums.get(key)
+        if expected is not None and file_sha256(path) != expected:
+            raise _damaged(path, "its SHA-256 differs from the one recorded in manifest.json")
+        self._verified.add(path)
+
     def read(self, frame: int) -> np.ndarray:
         if frame not in self._where:
             raise KeyError(f"{self.folder}: frame {frame} is not built")
         path, group = self._where[frame]
+        self._verify(path)
         if group is None:
-            with np.load(path, allow_pickle=False) as data:
-                return data["points"].astype(np.float32, copy=False)
-        return _points_of(pq.ParquetFile(path).read_row_group(group, columns=["points"]))
+            return read_npz_points(path)
+        try:
+            row = pq.ParquetFile(path).read_row_group(group, columns=["points"])
+        except Exception as error:
+            raise _damaged(path, f"{type(error).__name__}: {error}") from None
+        return _points_of(row, path, frame)
 
     def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
         for frame in self.frames:

@@ -2,10 +2,11 @@
 
 Each worker takes a contiguous run of anchors, so that every scan is read and prepared once per
 worker (``ScanCache``), and writes each finished frame atomically to ``.parts/`` beside the output.
-The main process merges a shard's parts into its Parquet file (or NPZ files) as soon as all its
-chunks are back, and the ICP log once at the end. A rerun of the same command skips every frame
-already written, in a shard or a part, so an interrupted build resumes where it stopped and ends
-with the same bytes as an uninterrupted one.
+The main process merges a shard's parts into its Parquet file (or NPZ files) in ``frames/`` as soon
+as all its chunks are back, recording each file's SHA-256 in the manifest, and the ICP log once at
+the end. A rerun of the same command verifies and then skips every frame already written, in a
+shard or a part (a damaged file is named and rebuilt), so an interrupted build resumes where it
+stopped and ends with the same bytes as an uninterrupted one. One run at a time holds the folder.
 """
 
 from __future__ import annotations
@@ -13,6 +14,9 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
+import socket
+import sys
 import threading
 import time
 import traceback
@@ -26,7 +30,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from gtrefine.config import CONFIG_HEADER, GtConfig, migrate_flat_keys, to_toml
-from gtrefine.errors import BuildError
+from gtrefine.errors import BuildError, OutputError
+from gtrefine.io.lock import BuildLock
+from gtrefine.io.names import plain_name
 from gtrefine.io.manifest import input_differences, read_manifest, setting_differences
 from gtrefine.io.provenance import code_version, file_sha256
 from gtrefine.pipeline.poses import refine_poses
@@ -35,10 +41,12 @@ from gtrefine.datasets import DEFAULT_DATASET, SequenceSource
 from gtrefine.pipeline.runners import make_runner, threads_per_task
 from gtrefine.pipeline.preprocess import ScanCache
 from gtrefine.io.atomic import atomic_write_bytes, atomic_write_parquet, atomic_write_text, npz_bytes
-from gtrefine.io.shards import FORMATS, NPZ_NAME, SHARD_NAME, shard_name, write_npz_frame, write_shard
+from gtrefine.io.shards import (
+    FORMATS, FRAMES_DIR, MANIFEST_NAME, NPZ_NAME, SHARD_NAME, check_frame_file, frame_of, shard_frames, shard_name,
+    write_npz_frame, write_shard,
+)
 from gtrefine.pipeline.window import build_anchor, window_indices
 
-MANIFEST_NAME = "manifest.json"
 CONFIG_NAME = "config.toml"
 PARTS_DIR = ".parts"
 
@@ -99,13 +107,32 @@ def chunk_anchors(anchors: list[int], workers: int, frames_per_shard: int) -> li
     return chunks
 
 
+def parent_gone(parent: tuple[str, int] | None) -> bool:
+    """True when the build's main process (``(host, pid)``) has died: its workers stop then."""
+    if parent is None:
+        return False
+    host, pid = parent
+    if host != socket.gethostname():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
+
+
 def run_chunk(
     source: SequenceSource, config_values: dict[str, Any], anchors: list[int], parts_dir: str, threads: int,
+    parent: tuple[str, int] | None = None,
 ) -> tuple[dict[int, str], dict[int, float]]:
     """Worker task: builds the anchors (ascending, contiguous) and writes one part file each.
 
     Returns the anchors that failed with their error (the others are on disk), and the seconds
-    each built anchor took (its share of scan preparation included).
+    each built anchor took (its share of scan preparation included). A frame left with no points
+    fails with that reason. When ``parent`` (the main process's host and pid) has died, the worker
+    exits before its next anchor instead of computing for nobody.
     """
     config = GtConfig.from_dict(config_values)
     sequence = source.open()
@@ -113,10 +140,16 @@ def run_chunk(
     failures: dict[int, str] = {}
     seconds: dict[int, float] = {}
     for anchor in anchors:
+        if parent_gone(parent):
+            os._exit(1)
         started = time.perf_counter()
         try:
             scans = cache.window(window_indices(anchor, len(sequence), config.window.half_window))
             result = build_anchor(anchor, scans, sequence.poses, config, threads)
+            if len(result.points) == 0:
+                failures[anchor] = ("no points left after filtering: check the scans of its window and the "
+                                    "[scan], [filters] and [gates] settings")
+                continue
             log = decision_columns(sequence.name, anchor, result.decisions)
             data = npz_bytes(points=result.points, **{f"log_{k}": v for k, v in log.items()})
             atomic_write_bytes(Path(parts_dir) / f"{anchor:06d}.npz", data)
@@ -131,53 +164,146 @@ def _read_part(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     with np.load(path, allow_pickle=False) as data:
         points = data["points"]
         log = {key[4:]: data[key] for key in data.files if key.startswith("log_")}
+    if points.dtype != np.float32 or points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points of shape {points.shape} and type {points.dtype}")
     return points, log
 
 
-class OutputFolder:
-    """The files of one built sequence: shards or NPZ frames, parts, log, manifest, config."""
+def notice(message: str) -> None:
+    print(f"notice: {message}", file=sys.stderr)
 
-    def __init__(self, folder: Path, fmt: str, frames_per_shard: int):
+
+class OutputFolder:
+    """The files of one built sequence: ``frames/`` (shards or NPZ frames), parts, log, manifest, config.
+
+    ``files`` maps each output file (relative to the folder) to its SHA-256, as the manifest records it.
+    """
+
+    def __init__(self, folder: Path, fmt: str, frames_per_shard: int, files: dict[str, str] | None = None):
         self.folder = folder
+        self.frames_dir = folder / FRAMES_DIR
         self.fmt = fmt
         self.frames_per_shard = frames_per_shard
         self.parts = folder / PARTS_DIR
+        self.files: dict[str, str] = files if files is not None else {}
+
+    def key(self, path: Path) -> str:
+        return path.relative_to(self.folder).as_posix()
+
+    def record(self, path: Path) -> None:
+        self.files[self.key(path)] = file_sha256(path)
+
+    def old_layout(self) -> list[Path]:
+        if not self.folder.is_dir():
+            return []
+        return sorted(p for p in self.folder.iterdir() if SHARD_NAME.match(p.name) or NPZ_NAME.match(p.name))
+
+    def frame_files(self) -> list[Path]:
+        if not self.frames_dir.is_dir():
+            return []
+        return sorted(p for p in self.frames_dir.iterdir() if SHARD_NAME.match(p.name) or NPZ_NAME.match(p.name))
 
     def built_frames(self) -> set[int]:
         frames: set[int] = set()
-        if not self.folder.is_dir():
-            return frames
-        for path in self.folder.iterdir():
+        for path in self.frame_files():
             if SHARD_NAME.match(path.name):
-                frames.update(pq.read_table(path, columns=["frame"]).column("frame").to_pylist())
-            elif NPZ_NAME.match(path.name):
-                frames.add(int(path.name[:6]))
+                frames.update(shard_frames(path))
+            else:
+                frames.add(frame_of(path))
         return frames
+
+    def verify(self) -> list[str]:
+        """Checks every frame file and the log before a resume reuses them: a file whose SHA-256
+        differs from the recorded one, or one that does not read as a frame file, is deleted (so its
+        frames are rebuilt); a file not recorded yet (its run was killed before the manifest was
+        written) is read in full and recorded. Returns what was found, one line per file."""
+        found: list[str] = []
+        log = self.folder / LOG_NAME
+        log_key = self.key(log)
+        if log_key in self.files and (not log.is_file() or file_sha256(log) != self.files[log_key]):
+            found.append(f"{log}: damaged or missing (its SHA-256 differs from manifest.json); "
+                         "its frames are all rebuilt")
+            for path in self.frame_files():
+                path.unlink()
+            self.files.clear()
+            log.unlink(missing_ok=True)
+            return found
+        for path in self.frame_files():
+            key = self.key(path)
+            expected = self.files.get(key)
+            if expected is not None:
+                if file_sha256(path) == expected:
+                    continue
+                why = "its SHA-256 differs from the one recorded in manifest.json"
+            else:
+                try:
+                    check_frame_file(path)
+                    self.record(path)
+                    continue
+                except OutputError as error:
+                    why = str(error).split("damaged frame file (", 1)[-1].split("); rebuild")[0]
+            found.append(f"{path}: damaged ({why}); rebuilding its frames")
+            path.unlink()
+            self.files.pop(key, None)
+        for key in [k for k in self.files if k != log_key and not (self.folder / k).is_file()]:
+            found.append(f"{self.folder / key}: recorded in manifest.json but missing; rebuilding its frames")
+            del self.files[key]
+        return found
+
+    def clean_parts(self) -> list[str]:
+        """Discards what in ``.parts/`` is not a readable part (junk, truncated files, temporary files of
+        killed workers), so that those frames are built again. Returns one line per file discarded."""
+        found: list[str] = []
+        if not self.parts.is_dir():
+            return found
+        for path in sorted(self.parts.iterdir()):
+            if path.name.startswith(".") and ".tmp" in path.name:
+                path.unlink()  # a killed worker's unfinished write
+                continue
+            why = None
+            if not NPZ_NAME.match(path.name) or not path.is_file():
+                why = "not a part file"
+            else:
+                try:
+                    _read_part(path)
+                except Exception as error:  # truncated, damaged or foreign: built again
+                    why = f"unreadable: {type(error).__name__}: {error}"
+            if why is not None:
+                found.append(f"{path}: {why}; discarded, its frame is built again")
+                if path.is_dir():
+                    shutil.rmtree(path)
+                else:
+                    path.unlink()
+        return found
 
     def part_frames(self) -> set[int]:
         if not self.parts.is_dir():
             return set()
-        return {int(p.name[:6]) for p in self.parts.iterdir() if NPZ_NAME.match(p.name)}
+        return {frame_of(p) for p in self.parts.iterdir() if NPZ_NAME.match(p.name)}
 
     def shard_path(self, shard: int) -> Path:
         start = shard * self.frames_per_shard
-        return self.folder / shard_name(start, start + self.frames_per_shard)
+        return self.frames_dir / shard_name(start, start + self.frames_per_shard)
 
-    def merge_shard(self, shard: int) -> list[dict[str, np.ndarray]]:
-        """Moves the shard's parts into its output file(s); returns their log columns."""
+    def merge_shard(self, shard: int) -> tuple[set[int], list[dict[str, np.ndarray]]]:
+        """Moves the shard's parts into its output file(s), recording their checksums; returns the
+        frames merged and their log columns."""
         start, stop = shard * self.frames_per_shard, (shard + 1) * self.frames_per_shard
-        part_paths = sorted(p for p in self.parts.glob("*.npz") if start <= int(p.name[:6]) < stop) if self.parts.is_dir() else []
+        part_paths = sorted(p for p in self.parts.iterdir() if NPZ_NAME.match(p.name)
+                            and start <= frame_of(p) < stop) if self.parts.is_dir() else []
         if not part_paths:
-            return []
+            return set(), []
         frames: dict[int, np.ndarray] = {}
         logs = []
         for path in part_paths:
             points, log = _read_part(path)
-            frames[int(path.name[:6])] = points
+            frames[frame_of(path)] = points
             logs.append(log)
+        merged = set(frames)
         if self.fmt == "npz":
             for frame, points in frames.items():
-                write_npz_frame(self.folder, frame, points)
+                write_npz_frame(self.frames_dir, frame, points)
+                self.record(self.frames_dir / f"{frame:06d}.npz")
         else:
             path = self.shard_path(shard)
             if path.is_file():
@@ -185,7 +311,8 @@ class OutputFolder:
                 for frame, flat in zip(table.column("frame").to_pylist(), table.column("points").to_numpy(zero_copy_only=False)):
                     frames.setdefault(int(frame), np.asarray(flat, dtype=np.float32).reshape(-1, 3))
             write_shard(path, list(frames.items()))
-        return logs
+            self.record(path)
+        return merged, logs
 
     def write_log(self, new_logs: list[dict[str, np.ndarray]]) -> None:
         """Rewrites the ICP log: earlier rows of frames not rebuilt, plus the new ones, sorted."""
@@ -201,13 +328,18 @@ class OutputFolder:
             order = np.lexsort((np.asarray(table.column("scan")), np.asarray(table.column("anchor"))))
             table = table.take(pa.array(order))
         atomic_write_parquet(path, table.cast(LOG_SCHEMA).combine_chunks())
+        self.record(path)
 
 
 def _progress_watcher(parts: Path, todo: set[int], merged: set[int], bar: Any, stop: threading.Event) -> None:
     while not stop.wait(0.5):
-        present = {int(p.name[:6]) for p in parts.glob("*.npz")} if parts.is_dir() else set()
+        present = {frame_of(p) for p in parts.iterdir() if NPZ_NAME.match(p.name)} if parts.is_dir() else set()
         done = len((present | merged) & todo)
         bar.update(done - bar.n)
+
+
+def _write_manifest(folder: Path, manifest: dict[str, Any]) -> None:
+    atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
 
 
 def build_sequence(
@@ -230,11 +362,15 @@ def build_sequence(
 
     Chunks run on ``workers`` local processes (``backend="local"``, joblib) or on a Dask cluster
     (``backend="dask"``: the one at ``scheduler``, else a local one of ``workers`` processes).
+    The folder is locked for the run (``gtrefine.io.lock``); a resume first verifies what it
+    reuses (``OutputFolder.verify``, ``clean_parts``). An interrupted or failed run leaves the
+    manifest's status ``interrupted`` or ``failed``, never ``running``.
     """
     if fmt not in FORMATS:
         raise BuildError(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
     if workers < 1:
         raise BuildError(f"--workers {workers}: must be >= 1")
+    name = plain_name(name or config.variant, "--name", BuildError)
     try:
         runner = make_runner(backend, workers, scheduler)
     except ValueError as error:
@@ -248,8 +384,10 @@ def build_sequence(
     source = SequenceSource(str(root), str(seq), str(poses_file) if poses_file else None, dataset)
     sequence = source.open()
     anchors = parse_frames(frames, len(sequence))
-    folder = Path(out) / (name or config.variant) / sequence.name
-    output = OutputFolder(folder, fmt, config.output.frames_per_shard)
+    folder = Path(out) / name / plain_name(sequence.name, "sequence", BuildError)
+    for path in getattr(sequence, "scan_paths", []):
+        if path.stat().st_size == 0:
+            notice(f"{path}: an empty scan (0 points); the frames whose windows it is in have fewer points")
     inputs = {
         "dataset": dataset,
         "root": str(Path(root).resolve()),
@@ -261,16 +399,59 @@ def build_sequence(
     }
     if refinement is not None:  # v3's registrations are logged once per sequence, not per anchor
         inputs.update(pose_method=refinement.method, registration_log=str(refinement.log_path.resolve()))
-    manifest = _open_manifest(folder, config, fmt, inputs, name or config.variant)
-    folder.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(folder / CONFIG_NAME, to_toml(config, CONFIG_HEADER))
+    if folder.is_dir() and not os.access(folder, os.W_OK):
+        return _read_only_build(folder, config, fmt, inputs, name, anchors, started)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise BuildError(f"{error.filename}: cannot create the output folder ({error.strerror}); "
+                         "choose a writable --out") from None
+    with BuildLock(folder):
+        return _locked_build(source, sequence, folder, config, fmt, inputs, name, anchors, workers, runner,
+                             backend, scheduler, refinement, progress, started)
+
+
+def _read_only_build(folder: Path, config: GtConfig, fmt: str, inputs: dict[str, Any], name: str,
+                     anchors: range, started: float) -> BuildSummary:
+    """A build folder that cannot be written: fine when it already holds every requested frame, verified."""
+    manifest = _open_manifest(folder, config, fmt, inputs, name)
+    output = OutputFolder(folder, fmt, config.output.frames_per_shard, dict(manifest.get("files", {})))
+    damaged = [key for key, sha in output.files.items()
+               if not (folder / key).is_file() or file_sha256(folder / key) != sha]
+    missing = set(anchors) - output.built_frames()
+    if manifest.get("status") != "complete" or missing or damaged or not output.files:
+        raise BuildError(f"{folder}: not writable, and the build there is not complete for the frames asked "
+                         f"({len(missing)} missing, {len(damaged)} damaged files); choose a writable --out")
+    return BuildSummary(folder, len(anchors), len(anchors), 0, {}, time.time() - started, {})
+
+
+def _locked_build(source: SequenceSource, sequence: Any, folder: Path, config: GtConfig, fmt: str,
+                  inputs: dict[str, Any], name: str, anchors: range, workers: int, runner: Any, backend: str,
+                  scheduler: str | None, refinement: Any, progress: bool, started: float) -> BuildSummary:
+    manifest = _open_manifest(folder, config, fmt, inputs, name)
+    output = OutputFolder(folder, fmt, config.output.frames_per_shard, manifest.setdefault("files", {}))
+    old = output.old_layout()
+    if old:
+        raise BuildError(
+            f"{folder} holds frames in the old layout ({old[0].name} beside manifest.json); move them into "
+            f"{output.frames_dir}/ (mkdir {output.frames_dir} && mv {folder}/frames_*.parquet {folder}/[0-9]*.npz "
+            f"{output.frames_dir}/) and rerun, or delete the folder to rebuild it"
+        )
+    text = to_toml(config, CONFIG_HEADER)
+    config_path = folder / CONFIG_NAME
+    if not config_path.is_file() or config_path.read_bytes() != text.encode():
+        atomic_write_text(config_path, text)
+    for line in output.verify() + output.clean_parts():
+        notice(line)
 
     done_before = output.built_frames() | output.part_frames()
     todo = [a for a in anchors if a not in done_before]
     threads = threads_per_task(backend, workers)
     chunks = chunk_anchors(todo, workers, config.output.frames_per_shard)
     manifest["status"] = "running"
-    atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
+    manifest["pid"] = os.getpid()
+    manifest.pop("error", None)
+    _write_manifest(folder, manifest)
 
     failures: dict[int, str] = {}
     frame_seconds: dict[int, float] = {}
@@ -284,27 +465,28 @@ def build_sequence(
         chunks_left[shard] = chunks_left.get(shard, 0) + 1
 
     def merge(shard: int) -> None:
-        logs = output.merge_shard(shard)
+        frames_merged, logs = output.merge_shard(shard)
         new_logs.extend(logs)
-        merged.update(int(log["anchor"][0]) for log in logs if len(log["anchor"]))
-
-    for shard in sorted(pending - set(chunks_left)):
-        merge(shard)
+        merged.update(frames_merged)
+        _write_manifest(folder, manifest)  # the new file's checksum is on record before anything else
 
     bar = None
     stop = threading.Event()
-    if progress and todo:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(todo), desc=f"{name or config.variant} seq {sequence.name}", unit="frame", smoothing=0.1)
-        watcher = threading.Thread(
-            target=_progress_watcher, args=(output.parts, set(todo), merged, bar, stop), daemon=True
-        )
-        watcher.start()
     try:
+        for shard in sorted(pending - set(chunks_left)):
+            merge(shard)
+        if progress and todo:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(todo), desc=f"{name} seq {sequence.name}", unit="frame", smoothing=0.1)
+            watcher = threading.Thread(
+                target=_progress_watcher, args=(output.parts, set(todo), merged, bar, stop), daemon=True
+            )
+            watcher.start()
         output.parts.mkdir(parents=True, exist_ok=True)
+        parent = (socket.gethostname(), os.getpid())
         tasks = [
-            (chunk, (source, config.to_dict(), chunk, str(output.parts), threads))
+            (chunk, (source, config.to_dict(), chunk, str(output.parts), threads, parent))
             for chunk in chunks
         ]
         try:
@@ -320,18 +502,28 @@ def build_sequence(
                 f"the parallel run stopped ({type(error).__name__}: {error}). The frames finished so far "
                 f"are kept in {folder}; rerun the same command to resume"
             ) from error
+        if refinement is None:
+            output.write_log(new_logs)
+        for path in list(output.parts.iterdir()):
+            if NPZ_NAME.match(path.name) and frame_of(path) in merged:
+                path.unlink()
+        if output.parts.is_dir() and not any(output.parts.iterdir()):
+            output.parts.rmdir()
+    except BaseException as error:
+        interrupted = isinstance(error, (KeyboardInterrupt, SystemExit))
+        manifest["status"] = "interrupted" if interrupted else "failed"
+        manifest["error"] = f"{type(error).__name__}: {error}"
+        manifest["frames"] = _frames_record(output, failures)
+        manifest.pop("pid", None)
+        try:
+            _write_manifest(folder, manifest)
+        except OSError:
+            pass
+        raise
     finally:
         stop.set()
         if bar is not None:
             bar.close()
-
-    if refinement is None:
-        output.write_log(new_logs)
-    for path in list(output.parts.glob("*.npz")):
-        if int(path.name[:6]) in merged:
-            path.unlink()
-    if output.parts.is_dir() and not any(output.parts.iterdir()):
-        output.parts.rmdir()
 
     built = output.built_frames()
     wall = time.time() - started
@@ -339,11 +531,8 @@ def build_sequence(
         folder, len(anchors), len(anchors) - len(todo), len(set(todo) & built), failures, wall, frame_seconds
     )
     manifest["status"] = "complete" if set(anchors) <= built else "incomplete"
-    manifest["frames"] = {
-        "done": frame_ranges(sorted(built)),
-        "done_count": len(built),
-        "failed": {str(k): v for k, v in sorted(failures.items())},
-    }
+    manifest.pop("pid", None)
+    manifest["frames"] = _frames_record(output, failures, built)
     manifest["runs"].append(
         {
             "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -358,8 +547,21 @@ def build_sequence(
             "seconds_per_frame": _seconds_summary(frame_seconds),
         }
     )
-    atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
+    _write_manifest(folder, manifest)
     return summary
+
+
+def _frames_record(output: OutputFolder, failures: dict[int, str], built: set[int] | None = None) -> dict[str, Any]:
+    if built is None:
+        try:
+            built = output.built_frames()
+        except Exception:  # recording what is there must not hide the error being reported
+            built = set()
+    return {
+        "done": frame_ranges(sorted(built)),
+        "done_count": len(built),
+        "failed": {str(k): v for k, v in sorted(failures.items())},
+    }
 
 
 def _seconds_summary(seconds: dict[int, float]) -> dict[str, float]:
