@@ -16,6 +16,26 @@ from cdmodels.evaluation import evaluate as evaluation
 DEVICES = click.Choice(["auto", "cuda", "cpu"])
 
 
+def _allow_partial(ctx: click.Context, param: click.Parameter, value: bool) -> None:
+    from gtrefine.api import allow_partial_builds
+
+    allow_partial_builds(value)
+
+
+def _trust_sonata(ctx: click.Context, param: click.Parameter, value: str | None) -> None:
+    from cdmodels.teacher.train import trust_sonata_checkpoint
+
+    trust_sonata_checkpoint(value)
+
+
+ALLOW_PARTIAL = click.option(
+    "--allow-partial", is_flag=True, expose_value=False, callback=_allow_partial,
+    help="Read gtrefine builds whose manifest is not complete (interrupted, failed frames) as they are.")
+SONATA_CHECKPOINT = click.option(
+    "--sonata-checkpoint", type=click.Path(exists=True, dir_okay=False), expose_value=False, callback=_trust_sonata,
+    help="Your sonata.pth, for checkpoints of the sonata encoder (a path stored in a checkpoint is never loaded).")
+
+
 def user_errors(command: Callable) -> Callable:
     """Wrong files, configs, missing encoder packages and diverged runs end with their message, not a traceback."""
 
@@ -36,6 +56,7 @@ def main() -> None:
 
 
 @main.command("train-vae")
+@ALLOW_PARTIAL
 @click.option("--config", "config_path", type=click.Path(dir_okay=False),
               help="TOML with [model], [data], [train] tables, e.g. pipelines/vae/paper.toml (optional with --resume).")
 @click.option("--data", type=click.Path(file_okay=False), help="gtrefine output folder holding <variant>/<seq>/ (sets data.root).")
@@ -51,6 +72,7 @@ def train_vae(config_path: str | None, data: str | None, device: str, out: str |
 
 
 @main.command("eval-vae")
+@ALLOW_PARTIAL
 @click.option("--ckpt", required=True, type=click.Path(dir_okay=False), help="Checkpoint of train-vae (e.g. RUN/checkpoints/best.pt).")
 @click.option("--data", required=True, type=click.Path(file_okay=False), help="gtrefine output folder holding <variant>/<seq>/.")
 @click.option("--seq", "sequence", default="08", show_default=True)
@@ -74,6 +96,7 @@ def eval_vae(ckpt: str, data: str, sequence: str, frames: int, variant: str | No
 
 
 @main.command("train-teacher")
+@ALLOW_PARTIAL
 @click.option("--config", "config_path", type=click.Path(dir_okay=False),
               help="TOML with the model tables and [data], [train], e.g. pipelines/teacher/paper.toml (optional with --resume).")
 @click.option("--gt", help="Ground truth to train on: v1, v2 or v3, a folder of --data (sets data.variant).")
@@ -95,6 +118,8 @@ def train_teacher(config_path: str | None, gt: str | None, data: str | None, roo
 
 
 @main.command("complete")
+@ALLOW_PARTIAL
+@SONATA_CHECKPOINT
 @click.option("--ckpt", required=True, type=click.Path(dir_okay=False), help="Checkpoint of train-teacher.")
 @click.option("--scan", "scan_path", required=True, type=click.Path(dir_okay=False),
               help="The scan to complete: KITTI .bin (or .ply, .npz), x y z in its LiDAR frame, metres.")
@@ -119,6 +144,8 @@ def complete(ckpt: str, scan_path: str, out: str, scaffold: str, target: str | N
 
 
 @main.command("eval-teacher")
+@ALLOW_PARTIAL
+@SONATA_CHECKPOINT
 @click.option("--ckpt", required=True, type=click.Path(dir_okay=False), help="Checkpoint of train-teacher.")
 @click.option("--data", required=True, type=click.Path(file_okay=False), help="gtrefine output folder holding <variant>/<seq>/.")
 @click.option("--root", required=True, type=click.Path(file_okay=False), help="SemanticKITTI root (the partial scans).")
@@ -151,6 +178,8 @@ def eval_teacher(ckpt: str, data: str, root: str, gt: str, sequence: str, scaffo
 
 
 @main.command("table2")
+@ALLOW_PARTIAL
+@SONATA_CHECKPOINT
 @click.option("--ckpt", "checkpoints", required=True, multiple=True, type=click.Path(dir_okay=False),
               help="A train-teacher checkpoint; once for each ground truth trained on (v1 and v2 for the paper's table).")
 @click.option("--gt", "references", multiple=True, default=("v1", "v2"), show_default=True,
@@ -192,6 +221,7 @@ def info(model: str, config: str, as_json: bool) -> None:
 
 
 @main.command()
+@ALLOW_PARTIAL
 @click.option("--pred", "pred", required=True, type=click.Path(exists=True, path_type=Path),
               help="Predicted cloud: .npz (key points), .ply, KITTI .bin, or a folder of frames.")
 @click.option("--ref", "ref", required=True, type=click.Path(exists=True, path_type=Path),
@@ -206,7 +236,7 @@ def evaluate(pred: Path, ref: Path, as_json: bool, out: Path | None) -> None:
         table = evaluation.evaluate(pred, ref)
         summary = evaluation.summarize(table)
     except (ValueError, FileNotFoundError) as error:
-        raise click.ClickException(str(error)) from None
+        raise UserFacingError(str(error)) from None
     if out is not None:
         evaluation.write_frames(table, out)
     click.echo(json.dumps(summary) if as_json else evaluation.format_summary(summary))

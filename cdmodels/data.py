@@ -19,7 +19,7 @@ import torch
 from torch.utils.data import Dataset
 
 from cdmodels.errors import ConfigError
-from gtrefine.api import FrameStore
+from gtrefine.api import FrameStore, plain_name
 
 TRAIN_SEQUENCES = ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10")
 VAL_SEQUENCES = ("08",)
@@ -51,8 +51,9 @@ class FrameIndex:
         if not str(root):
             raise ConfigError("no data folder: pass --data OUT (the gtrefine output folder) or set data.root")
         self.root = Path(root)
-        self.variant = variant
-        self.sequences = tuple(sequences)
+        # Folder names from a config or a checkpoint: plain names only, never paths.
+        self.variant = plain_name(variant, "data.variant", ConfigError)
+        self.sequences = tuple(plain_name(seq, f"data.{split}_sequences", ConfigError) for seq in sequences)
         missing = [seq for seq in self.sequences if not (self.root / variant / seq).is_dir()]
         if missing:
             present = sorted(p.name for p in (self.root / variant).glob("*") if p.is_dir())

@@ -27,7 +27,9 @@ import itertools
 import json
 import math
 import os
+import pickle
 import random
+import re
 import shutil
 import time
 from collections.abc import Callable, Iterator
@@ -45,7 +47,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 from tqdm import tqdm
 
 import cdmodels
-from cdmodels.errors import ConfigError, TrainingDiverged
+from cdmodels.errors import CheckpointError, ConfigError, TrainingDiverged
 from cdmodels.config import load_tables, save_toml, tables_from_dict, tables_to_dict
 from gtrefine.api import atomic_write_text
 from gtrefine.api import code_version as provenance_version
@@ -370,17 +372,40 @@ def copy_checkpoint(source: Path, target: Path) -> None:
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """A checkpoint of ``fit``, loaded as data only (``weights_only=True``: no code from the file runs)."""
+    """A checkpoint of ``fit``, loaded as data only (``weights_only=True``: no code from the file runs).
+
+    A file holding anything but tensors and plain values is refused, naming what it tried to load;
+    the refusal never suggests loading it another way."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such checkpoint")
+        raise CheckpointError(f"{path}: no such checkpoint")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as error:  # weights-only loading met something that is not data
+        found = re.search(r"(?:GLOBAL|global)[: ]+([\w.]+)", str(error))
+        what = f" ({found.group(1)})" if found else ""
+        raise CheckpointError(f"{path}: refused: the checkpoint holds Python objects{what} that are not "
+                              "tensors or plain values, which could run code; it is not a cdmodels checkpoint") from None
     except Exception as error:  # torch raises several types for truncated or foreign files
-        raise ValueError(f"{path}: not a readable cdmodels checkpoint ({error})") from None
+        first = str(error).strip().split(".")[0][:160]
+        raise CheckpointError(f"{path}: not a readable cdmodels checkpoint, truncated or not a torch file "
+                              f"({type(error).__name__}: {first})") from None
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: not a cdmodels checkpoint (format {CHECKPOINT_FORMAT} expected)")
+        raise CheckpointError(f"{path}: not a cdmodels checkpoint (format {CHECKPOINT_FORMAT} expected)")
     return state
+
+
+def build_from_checkpoint(ckpt: str | Path, state: dict[str, Any], make: Any) -> Any:
+    """``make()`` (the model of a checkpoint's config, with its weights loaded), where a config that
+    does not fit its weights, or cannot be built, is a ``CheckpointError`` naming the file."""
+    try:
+        return make()
+    except (RuntimeError, ValueError, TypeError, KeyError, OverflowError, MemoryError) as error:
+        if isinstance(error, CheckpointError):
+            raise
+        first = str(error).strip().splitlines()[0][:200] if str(error).strip() else type(error).__name__
+        raise CheckpointError(f"{ckpt}: its config does not match its weights or cannot be built ({first}); "
+                              "the checkpoint is damaged or was edited") from None
 
 
 def _gather_rng(processes: Processes) -> list[dict[str, Any]]:

@@ -113,6 +113,23 @@ def poses(root, dataset, seq, out, method, workers, config_file, poses_file, qui
     click.echo(format_refinement(result))
 
 
+@main.command()
+@click.argument("out", type=click.Path(exists=True, file_okay=False))
+@click.option("--seq", required=True, help="Sequence.")
+@click.option("--name", default="v2", show_default=True, help="Built folder under OUT (variant or --name).")
+def verify(out, seq, name) -> None:
+    """Check a build end to end: complete manifest, every file's checksum, every frame readable (exit 2 if not)."""
+    from gtrefine.io.names import plain_name
+    from gtrefine.io.verify import verify_build
+
+    result = verify_build(Path(out) / plain_name(name, "--name") / sequence_name(seq))
+    if not result.ok:
+        for line in result.problems:
+            click.echo(f"error: {line}", err=True)
+        sys.exit(2)
+    click.echo(f"{result.folder}: ok ({result.frames} frames, {result.files} files match manifest.json)")
+
+
 @main.command("inspect")
 @click.argument("out", type=click.Path(exists=True, file_okay=False))
 @click.option("--seq", required=True, help="Sequence.")
@@ -126,7 +143,9 @@ def inspect_command(out, seq, name, frame, as_json) -> None:
     from gtrefine.io.registration_log import pointer_of_build
     from gtrefine.report.tables import format_frame_rows, format_summary
 
-    folder = Path(out) / name / sequence_name(seq)
+    from gtrefine.io.names import plain_name
+
+    folder = Path(out) / plain_name(name, "--variant") / sequence_name(seq)
     registration_log = pointer_of_build(folder)
     if registration_log is not None:
         _inspect_registrations(folder, registration_log, frame, as_json)
@@ -198,8 +217,10 @@ def render(out, seq, frame, names, png) -> None:
 
     seq = sequence_name(seq)
     clouds = []
+    from gtrefine.io.names import plain_name
+
     for name in [n.strip() for n in names.split(",") if n.strip()]:
-        folder = Path(out) / name / seq
+        folder = Path(out) / plain_name(name, "--names") / seq
         try:
             clouds.append((name, FrameStore(folder).read(frame)))
         except (FileNotFoundError, KeyError) as error:

@@ -18,7 +18,8 @@ import numpy as np
 
 from cdmodels.teacher.eval import evaluate_model, write_json
 from cdmodels.teacher.train import load_teacher
-from gtrefine.api import atomic_write_text
+from cdmodels.errors import CheckpointError, ConfigError
+from gtrefine.api import atomic_write_text, plain_name
 
 # The paper's Table 2, scaffold target, sequence 08 (4,071 frames): squared CD in m^2.
 PAPER = {"v1": {"v1": 0.362, "v2": 0.026}, "v2": {"v1": 0.396, "v2": 0.024}}
@@ -118,7 +119,11 @@ def run_table2(checkpoints: list[str | Path], references: list[str], scaffolds: 
     (``OUT/eval_<scaffold>_<trained>-trained_vs_<reference>.json``) and ``OUT/table2.{md,json}``."""
     out = Path(out)
     models = [(ckpt, *load_teacher(ckpt)) for ckpt in checkpoints]
-    trained = [tables["data"].variant for _, _, tables, _ in models]
+    # The variants become file names: a checkpoint's must be a plain name (CheckpointError otherwise).
+    trained = [plain_name(tables["data"].variant, f"{ckpt}: data.variant", CheckpointError)
+               for ckpt, _, tables, _ in models]
+    for reference in references:
+        plain_name(reference, "--gt", ConfigError)
     if len(set(trained)) < len(trained):
         raise ValueError(f"table2: the checkpoints were trained on {', '.join(trained)}; Table 2 compares "
                          "ground truths, so give one checkpoint per ground truth")

@@ -18,11 +18,13 @@ import torch
 import torch.nn as nn
 
 from cdmodels.nn.chamfer import chamfer_loss
-from cdmodels.errors import ConfigError
+from cdmodels.errors import CheckpointError, ConfigError
 from cdmodels.config import load_tables, tables_from_dict, tables_to_dict
 from cdmodels.teacher.model import MODEL_SCHEMA, PRESETS, Teacher, TeacherConfig
 from cdmodels.teacher.data import TeacherDataConfig, collate_pairs, pair_splits
-from cdmodels.train import Batch, Task, TrainConfig, fit, load_checkpoint, resume_tables, training_run
+from cdmodels.train import (
+    Batch, Task, TrainConfig, build_from_checkpoint, fit, load_checkpoint, resume_tables, training_run,
+)
 
 
 @dataclass(frozen=True)
@@ -134,12 +136,38 @@ def train_teacher(config_path: str | Path | None, gt: str | None = None, data: s
     return run
 
 
+# The Sonata checkpoint given on the command line (--sonata-checkpoint): the only path a checkpoint
+# that selects the sonata encoder may load; a path read from a checkpoint is never used.
+_TRUSTED_SONATA: list[str | None] = [None]
+
+
+def trust_sonata_checkpoint(path: str | None) -> None:
+    """Sets the Sonata checkpoint that ``load_teacher`` uses for checkpoints selecting the sonata encoder."""
+    _TRUSTED_SONATA[0] = str(path) if path else None
+
+
 def load_teacher(ckpt: str | Path) -> tuple[Teacher, dict[str, Any], dict[str, Any]]:
-    """The model of a train-teacher checkpoint (weights only, eval mode), its run's tables and the checkpoint."""
+    """The model of a train-teacher checkpoint (weights only, eval mode), its run's tables and the checkpoint.
+
+    A checkpoint's config names no file that is loaded: where it selects the ``sonata`` encoder,
+    its ``sonata_checkpoint`` is replaced by the one given on the command line, and refused without one."""
     state = load_checkpoint(ckpt)
     if state.get("kind") != "teacher":
-        raise ValueError(f"{ckpt}: a {state.get('kind')!r} checkpoint, not a teacher (train-teacher) checkpoint")
-    tables = tables_from_dict(SCHEMA, state["config"], f"{ckpt} (config)")
-    model = Teacher(TeacherConfig.from_tables(tables))
-    model.load_state_dict(state["model"])
-    return model.eval(), tables, state
+        raise CheckpointError(f"{ckpt}: a {state.get('kind')!r} checkpoint, not a teacher (train-teacher) checkpoint")
+    config = state.get("config")
+    encoder = config.get("encoder", {}) if isinstance(config, dict) else {}
+    if isinstance(encoder, dict) and encoder.get("name") == "sonata":
+        trusted = _TRUSTED_SONATA[0]
+        if trusted is None:
+            raise CheckpointError(
+                f"{ckpt}: selects the sonata encoder with sonata_checkpoint = {encoder.get('sonata_checkpoint')!r}; "
+                "a file named by a checkpoint is never loaded: pass --sonata-checkpoint PATH (your own sonata.pth)")
+        config = {**config, "encoder": {**encoder, "sonata_checkpoint": trusted}}
+    tables = tables_from_dict(SCHEMA, config, f"{ckpt} (config)")
+
+    def make() -> Teacher:
+        model = Teacher(TeacherConfig.from_tables(tables))
+        model.load_state_dict(state["model"])
+        return model
+
+    return build_from_checkpoint(ckpt, state, make).eval(), tables, state

@@ -15,7 +15,7 @@ import torch
 from cdmodels.config import tables_from_dict
 from cdmodels.data import FrameIndex, frame_rng, sample_points, spread_frames
 from cdmodels.evaluation.metrics import squared_chamfer
-from cdmodels.train import code_version, load_checkpoint, resolve_device
+from cdmodels.train import build_from_checkpoint, code_version, load_checkpoint, resolve_device
 from cdmodels.vae.model import VAE, denormalize, normalize
 from cdmodels.vae.train import SCHEMA
 from gtrefine.api import atomic_write_text
@@ -30,9 +30,13 @@ def load_vae(ckpt: str | Path) -> tuple[VAE, dict[str, Any], dict[str, Any]]:
     if state.get("kind") != "vae":
         raise ValueError(f"{ckpt}: a {state.get('kind')!r} checkpoint, not a VAE (train-vae) checkpoint")
     tables = tables_from_dict(SCHEMA, state["config"], f"{ckpt} (config)")
-    model = VAE(tables["model"])
-    model.load_state_dict(state["model"])
-    return model.eval(), tables, state
+
+    def make() -> VAE:
+        model = VAE(tables["model"])
+        model.load_state_dict(state["model"])
+        return model
+
+    return build_from_checkpoint(ckpt, state, make).eval(), tables, state
 
 
 def device_name(device: torch.device) -> str:

@@ -83,6 +83,13 @@ def write_npz_frame(folder: str | os.PathLike, frame: int, points: np.ndarray) -
     atomic_write_bytes(Path(folder) / f"{frame:06d}.npz", npz_bytes(points=np.asarray(points, np.float32)))
 
 
+def load_error(error: BaseException) -> str:
+    """Why a file did not load, in words that never suggest loading it unsafely."""
+    if "pickle" in str(error).lower():
+        return "it holds pickled Python objects, which are never loaded"
+    return f"{type(error).__name__}: {str(error).strip().splitlines()[0][:200] if str(error).strip() else ''}"
+
+
 def _damaged(path: Path, why: str) -> OutputError:
     return OutputError(f"{path}: damaged frame file ({why}); rebuild it (rerunning the same gtrefine build "
                        "rebuilds damaged files) or restore it")
@@ -101,7 +108,7 @@ def read_npz_points(path: Path) -> np.ndarray:
         with np.load(path, allow_pickle=False) as data:
             points = data["points"]
     except Exception as error:  # zipfile, numpy and pickle refusals all mean: not a frame file
-        raise _damaged(path, f"{type(error).__name__}: {error}") from None
+        raise _damaged(path, load_error(error)) from None
     if points.dtype.kind != "f" or points.ndim != 2 or points.shape[1] != 3:
         raise _damaged(path, f"points of shape {points.shape} and type {points.dtype}, expected (N, 3) float")
     return points.astype(np.float32, copy=False)
@@ -112,7 +119,7 @@ def shard_frames(path: Path) -> list[int]:
     try:
         return [int(f) for f in pq.read_table(path, columns=["frame"]).column("frame").to_pylist()]
     except Exception as error:  # pyarrow raises several types for truncated or foreign files
-        raise _damaged(path, f"{type(error).__name__}: {error}") from None
+        raise _damaged(path, load_error(error)) from None
 
 
 def check_frame_file(path: Path) -> dict[int, int]:
@@ -130,7 +137,7 @@ def check_frame_file(path: Path) -> dict[int, int]:
     except OutputError:
         raise
     except Exception as error:
-        raise _damaged(path, f"{type(error).__name__}: {error}") from None
+        raise _damaged(path, load_error(error)) from None
     for frame, count, length in zip(frames, counts, lengths):
         if length != 3 * count:
             raise _damaged(path, f"frame {frame}: {length} coordinates for {count} points")
@@ -218,7 +225,7 @@ class FrameStore:
         try:
             row = pq.ParquetFile(path).read_row_group(group, columns=["points"])
         except Exception as error:
-            raise _damaged(path, f"{type(error).__name__}: {error}") from None
+            raise _damaged(path, load_error(error)) from None
         return _points_of(row, path, frame)
 
     def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:

@@ -42,7 +42,8 @@ from gtrefine.pipeline.runners import make_runner, threads_per_task
 from gtrefine.pipeline.preprocess import ScanCache
 from gtrefine.io.atomic import atomic_write_bytes, atomic_write_parquet, atomic_write_text, npz_bytes
 from gtrefine.io.shards import (
-    FORMATS, FRAMES_DIR, MANIFEST_NAME, NPZ_NAME, SHARD_NAME, check_frame_file, frame_of, shard_frames, shard_name,
+    FORMATS, FRAMES_DIR, MANIFEST_NAME, NPZ_NAME, SHARD_NAME, check_frame_file, frame_of, load_error, shard_frames,
+    shard_name,
     write_npz_frame, write_shard,
 )
 from gtrefine.pipeline.window import build_anchor, window_indices
@@ -262,14 +263,14 @@ class OutputFolder:
                 continue
             why = None
             if not NPZ_NAME.match(path.name) or not path.is_file():
-                why = "not a part file"
+                why = "not a part file; discarded"
             else:
                 try:
                     _read_part(path)
                 except Exception as error:  # truncated, damaged or foreign: built again
-                    why = f"unreadable: {type(error).__name__}: {error}"
+                    why = f"unreadable ({load_error(error)}); discarded, its frame is built again"
             if why is not None:
-                found.append(f"{path}: {why}; discarded, its frame is built again")
+                found.append(f"{path}: {why}")
                 if path.is_dir():
                     shutil.rmtree(path)
                 else:
