@@ -26,6 +26,18 @@ def _fail(message: str) -> None:
     raise UserFacingError(message)
 
 
+def _stop_on_sigterm() -> None:
+    """SIGTERM (a job killer's first signal) stops a build as Ctrl-C does: its manifest says 'interrupted'."""
+    import signal
+    import threading
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, interrupt)
+
+
 @click.group(cls=GuardedGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="gtrefine")
 def main() -> None:
@@ -65,6 +77,7 @@ def build(root, dataset, seqs, out, workers, variant, fmt, frames, config_file, 
         _fail("--poses replaces one sequence's poses; build one --seq at a time with it")
     any_failed = False
     config = load_config(config_file, variant=variant)
+    _stop_on_sigterm()
     for seq in seqs:
         summary = build_sequence(
             root, sequence_name(seq, dataset), out, config, workers=workers, frames=frames, fmt=fmt,

@@ -504,3 +504,18 @@ def test_already_refused_inputs_stay_refused(tmp_path, mini_copy, mini_root):
     result = gt("build", "--root", mini_copy, "--seq", "00", "--out", tmp_path / "o", "--quiet")
     one_line_error(result, "000009.bin")
     assert not (tmp_path / "o").exists() or not any((tmp_path / "o").rglob("frames_*"))
+
+
+@pytest.mark.slow
+def test_sigterm_leaves_the_manifest_interrupted(tmp_path, drifting_root):
+    out = tmp_path / "out"
+    process = _start_build(drifting_root, out)
+    parts = out / "v2" / "00" / ".parts"
+    assert _wait(lambda: parts.is_dir() and any(parts.glob("*.npz"))), process.communicate()[0]
+    os.kill(process.pid, signal.SIGTERM)
+    process.communicate(timeout=60)
+    assert process.returncode != 0
+    manifest = _manifest(out / "v2" / "00")
+    assert manifest["status"] == "interrupted"
+    with pytest.raises(OutputError, match="was interrupted"):
+        FrameStore(out / "v2" / "00")
