@@ -519,3 +519,11 @@ def test_sigterm_leaves_the_manifest_interrupted(tmp_path, drifting_root):
     assert manifest["status"] == "interrupted"
     with pytest.raises(OutputError, match="was interrupted"):
         FrameStore(out / "v2" / "00")
+
+
+def test_readme_dataset_query_runs(v1_build):
+    import pyarrow.compute as pc
+
+    frames = ds.dataset(v1_build.folder / "frames", format="parquet")
+    table = frames.to_table(columns=["frame", "num_points"], filter=pc.field("num_points") > 0)
+    assert sorted(table.column("frame").to_pylist()) == list(range(6))
