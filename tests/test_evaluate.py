@@ -90,13 +90,13 @@ def test_errors_are_reported_without_a_traceback(folders, tmp_path):
     pred, ref = folders
     write_npz_frame(pred, 7, prediction(0))
     result = run("--pred", str(pred), "--ref", str(ref))
-    assert result.exit_code == 1
-    assert "Error: frames do not match: pred frames 7 have no ref" in result.output
+    assert result.exit_code == 2  # a user error, as in every command (issue #13)
+    assert "error: frames do not match: pred frames 7 have no ref" in result.output
 
     write_npz_frame(pred, 7, np.zeros((0, 3), np.float32))
     write_shard(ref / shard_name(7, 8), [(7, scene(7))])
     result = run("--pred", str(pred), "--ref", str(ref))
-    assert result.exit_code == 1
+    assert result.exit_code == 2
     assert f"pred {pred} frame 7 vs ref {ref} frame 7: pred: the cloud is empty" in result.output
 
     result = run("--pred", str(pred), "--ref", str(ref), "--out", str(tmp_path / "frames.csv"))

@@ -123,10 +123,10 @@ def test_v3_is_the_pose_only_build_on_the_refined_poses(tmp_path, drifting_root)
     refined = tmp_path / "poses" / "00" / "poses_refined.txt"
     pose_only = build_sequence(drifting_root, "00", tmp_path, V3.replace(variant="v1"), poses_file=refined,
                                name="v1_refined", progress=False)
-    shards = sorted(p.name for p in v3.folder.glob("frames_*.parquet"))
-    assert shards and shards == sorted(p.name for p in pose_only.folder.glob("frames_*.parquet"))
-    assert all((v3.folder / s).read_bytes() == (pose_only.folder / s).read_bytes() for s in shards)
-    assert not (v3.folder / "icp_log.parquet").exists()
+    shards = sorted(p.name for p in v3.folder.joinpath("frames").glob("frames_*.parquet"))
+    assert shards and shards == sorted(p.name for p in pose_only.folder.joinpath("frames").glob("frames_*.parquet"))
+    assert all((v3.folder / "frames" / s).read_bytes() == (pose_only.folder / "frames" / s).read_bytes() for s in shards)
+    assert not (v3.folder / "icp_log.parquet").exists() and not (v3.folder / ".parts").exists()
     inputs = json.loads((v3.folder / "manifest.json").read_text())["inputs"]
     assert inputs["poses_file"] == str(refined.resolve()) and inputs["pose_method"] == "graph"
     assert inputs["registration_log"] == str((tmp_path / "poses" / "00" / "registration_log.parquet").resolve())
