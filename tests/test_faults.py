@@ -527,3 +527,14 @@ def test_readme_dataset_query_runs(v1_build):
     frames = ds.dataset(v1_build.folder / "frames", format="parquet")
     table = frames.to_table(columns=["frame", "num_points"], filter=pc.field("num_points") > 0)
     assert sorted(table.column("frame").to_pylist()) == list(range(6))
+
+
+def test_object_array_and_truncated_npz_clouds_are_refused_by_name(tmp_path):
+    np.savez(tmp_path / "objects.npz", points=np.array([object()], dtype=object))
+    result = cd("evaluate", "--pred", tmp_path / "objects.npz", "--ref", tmp_path / "objects.npz")
+    one_line_error(result, "objects.npz", "refused")
+    assert "allow_pickle" not in result.output
+    np.savez(tmp_path / "good.npz", points=np.zeros((5, 3), np.float32))
+    (tmp_path / "cut.npz").write_bytes((tmp_path / "good.npz").read_bytes()[:60])
+    result = cd("evaluate", "--pred", tmp_path / "cut.npz", "--ref", tmp_path / "good.npz")
+    one_line_error(result, "cut.npz")

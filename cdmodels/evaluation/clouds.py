@@ -28,10 +28,21 @@ def _checked_points(points: np.ndarray, path: Path) -> np.ndarray:
 
 
 def _read_npz(path: Path) -> np.ndarray:
-    with np.load(path, allow_pickle=False) as data:
-        if "points" not in data:
-            raise ValueError(f"{path}: no 'points' array (it holds {sorted(data.files)}); save the cloud as points=(N, 3)")
-        return _checked_points(data["points"], path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if "points" not in data:
+                raise ValueError(f"{path}: no 'points' array (it holds {sorted(data.files)}); save the cloud as points=(N, 3)")
+            points = data["points"]
+    except ValueError as error:
+        if "pickle" in str(error).lower():  # numpy's words suggest loading it unsafely: never
+            raise ValueError(f"{path}: refused: its points are pickled Python objects, which are never loaded; "
+                             "save the cloud as points=(N, 3) float") from None
+        if str(path) in str(error):
+            raise
+        raise ValueError(f"{path}: not a readable .npz cloud ({error})") from None
+    except Exception as error:  # zipfile.BadZipFile, truncated members
+        raise ValueError(f"{path}: not a readable .npz cloud ({type(error).__name__}: {error})") from None
+    return _checked_points(points, path)
 
 
 def _read_ply(path: Path) -> np.ndarray:
