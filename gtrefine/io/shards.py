@@ -166,7 +166,7 @@ class FrameStore:
     A folder with a gtrefine manifest must be ``complete`` (else ``OutputError`` saying how many
     frames it holds) unless ``allow_partial`` (default: ``allow_partial_builds``); each file is
     checked against the SHA-256 the manifest records for it before its first read. A folder
-    without a manifest (frames written by other tools) is read as it is.
+    without a gtrefine manifest (frames written by other tools) is read as it is.
     """
 
     def __init__(self, folder: str | os.PathLike, allow_partial: bool | None = None):
@@ -179,7 +179,7 @@ class FrameStore:
         self._checksums: dict[str, str] = {}
         self._verified: set[Path] = set()
         allow = _ALLOW_PARTIAL if allow_partial is None else allow_partial
-        if manifest is not None:
+        if manifest is not None and (manifest.get("tool") == "gtrefine" or "status" in manifest):
             status = manifest.get("status")
             if status != "complete" and not allow:
                 scans = manifest.get("inputs", {}).get("scans", "?")
