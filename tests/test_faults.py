@@ -162,11 +162,13 @@ def test_pickled_npz_frame_is_refused_by_name(tmp_path):
 
 # ----------------------------------------------------------------------------- integrity of outputs
 
-def test_flipped_byte_in_one_shard_rebuilds_exactly_that_shard(tmp_path, mini_root, v1_build):
-    reference = _frame_bytes(v1_build.folder)
+@pytest.mark.parametrize("variant", ["v1", "v2"])
+def test_flipped_byte_in_one_shard_rebuilds_exactly_that_shard(tmp_path, mini_root, variant):
+    config = V1.replace(variant=variant)
+    reference = build_sequence(mini_root, "00", tmp_path / "reference", config, progress=False).folder
     out = tmp_path / "again"
-    build_sequence(mini_root, "00", out, V1, progress=False)
-    folder = out / "v1" / "00"
+    build_sequence(mini_root, "00", out, config, progress=False)
+    folder = out / variant / "00"
     frames = folder / "frames"
     damaged = frames / shard_name(2, 4)
     _flip(damaged)
@@ -174,18 +176,19 @@ def test_flipped_byte_in_one_shard_rebuilds_exactly_that_shard(tmp_path, mini_ro
     # readers and verify refuse it by name
     with pytest.raises(OutputError, match=damaged.name):
         FrameStore(folder).read(2)
-    result = gt("verify", out, "--seq", "00", "--name", "v1")
+    result = gt("verify", out, "--seq", "00", "--name", variant)
     one_line_error(result, damaged.name, "SHA-256")
-    result = cd("evaluate", "--pred", folder, "--ref", v1_build.folder)
+    result = cd("evaluate", "--pred", folder, "--ref", reference)
     one_line_error(result, damaged.name)
-    # a resume names it, rebuilds its two frames only, and ends byte-identical
-    result = gt("build", "--root", mini_root, "--seq", "00", "--out", out, "--variant", "v1", "--quiet",
+    # a resume names it, rebuilds its two frames only, and ends byte-identical (shards and ICP log)
+    result = gt("build", "--root", mini_root, "--seq", "00", "--out", out, "--variant", variant, "--quiet",
                 "--config", _write(tmp_path / "s.toml", "[window]\nhalf_window = 1\n[output]\nframes_per_shard = 2\n"))
     assert result.exit_code == 0, result.output
     assert f"{damaged.name}: damaged" in result.output and "2 frames built, 4 already there" in result.output
     assert {p.name: p.stat().st_mtime_ns for p in frames.iterdir() if p != damaged} == untouched
-    assert _frame_bytes(folder) == reference
-    assert gt("verify", out, "--seq", "00", "--name", "v1").exit_code == 0
+    assert _frame_bytes(folder) == _frame_bytes(reference)
+    assert "icp_log.parquet" in _frame_bytes(folder)
+    assert gt("verify", out, "--seq", "00", "--name", variant).exit_code == 0
 
 
 def _write(path: Path, text: str) -> Path:

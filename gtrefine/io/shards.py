@@ -90,9 +90,18 @@ def load_error(error: BaseException) -> str:
     return f"{type(error).__name__}: {str(error).strip().splitlines()[0][:200] if str(error).strip() else ''}"
 
 
-def _damaged(path: Path, why: str) -> OutputError:
-    return OutputError(f"{path}: damaged frame file ({why}); rebuild it (rerunning the same gtrefine build "
-                       "rebuilds damaged files) or restore it")
+class DamagedFile(OutputError):
+    """A frame file that does not read as one, or differs from its recorded checksum; names the file."""
+
+    def __init__(self, path: Path, why: str):
+        super().__init__(f"{path}: damaged frame file ({why}); rebuild it (rerunning the same gtrefine build "
+                         "rebuilds damaged files) or restore it")
+        self.path = path
+        self.why = why
+
+
+def _damaged(path: Path, why: str) -> DamagedFile:
+    return DamagedFile(path, why)
 
 
 def _points_of(row: pa.Table, path: Path, frame: int | None = None) -> np.ndarray:

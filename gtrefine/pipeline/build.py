@@ -30,7 +30,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from gtrefine.config import CONFIG_HEADER, GtConfig, migrate_flat_keys, to_toml
-from gtrefine.errors import BuildError, OutputError
+from gtrefine.errors import BuildError
 from gtrefine.io.lock import BuildLock
 from gtrefine.io.names import plain_name
 from gtrefine.io.manifest import input_differences, read_manifest, setting_differences
@@ -42,7 +42,7 @@ from gtrefine.pipeline.runners import make_runner, threads_per_task
 from gtrefine.pipeline.preprocess import ScanCache
 from gtrefine.io.atomic import atomic_write_bytes, atomic_write_parquet, atomic_write_text, npz_bytes
 from gtrefine.io.shards import (
-    FORMATS, FRAMES_DIR, MANIFEST_NAME, NPZ_NAME, SHARD_NAME, check_frame_file, frame_of, load_error, shard_frames,
+    DamagedFile, FORMATS, FRAMES_DIR, MANIFEST_NAME, NPZ_NAME, SHARD_NAME, check_frame_file, frame_of, load_error, shard_frames,
     shard_name,
     write_npz_frame, write_shard,
 )
@@ -241,8 +241,8 @@ class OutputFolder:
                     check_frame_file(path)
                     self.record(path)
                     continue
-                except OutputError as error:
-                    why = str(error).split("damaged frame file (", 1)[-1].split("); rebuild")[0]
+                except DamagedFile as error:
+                    why = error.why
             found.append(f"{path}: damaged ({why}); rebuilding its frames")
             path.unlink()
             self.files.pop(key, None)
@@ -334,7 +334,10 @@ class OutputFolder:
 
 def _progress_watcher(parts: Path, todo: set[int], merged: set[int], bar: Any, stop: threading.Event) -> None:
     while not stop.wait(0.5):
-        present = {frame_of(p) for p in parts.iterdir() if NPZ_NAME.match(p.name)} if parts.is_dir() else set()
+        try:
+            present = {frame_of(p) for p in parts.iterdir() if NPZ_NAME.match(p.name)}
+        except OSError:  # not made yet, or removed at the end
+            present = set()
         done = len((present | merged) & todo)
         bar.update(done - bar.n)
 
