@@ -541,3 +541,21 @@ def test_object_array_and_truncated_npz_clouds_are_refused_by_name(tmp_path):
     (tmp_path / "cut.npz").write_bytes((tmp_path / "good.npz").read_bytes()[:60])
     result = cd("evaluate", "--pred", tmp_path / "cut.npz", "--ref", tmp_path / "good.npz")
     one_line_error(result, "cut.npz")
+
+
+@pytest.mark.parametrize("name", ["poses.txt", "calib.txt"])
+def test_binary_poses_or_calib_is_one_line_naming_it(tmp_path, mini_copy, name):
+    (mini_copy / "sequences" / "00" / name).write_bytes(bytes(range(128, 256)))
+    result = gt("build", "--root", mini_copy, "--seq", "00", "--out", tmp_path / "out", "--variant", "v1", "--quiet")
+    one_line_error(result, name, "not UTF-8")
+    assert not (tmp_path / "out").exists()
+
+
+def test_damaged_manifest_is_one_line_naming_it(tmp_path, mini_root):
+    folder = tmp_path / "out" / "v1" / "00"
+    folder.mkdir(parents=True)
+    (folder / "manifest.json").write_bytes(bytes(range(256)))
+    result = gt("build", "--root", mini_root, "--seq", "00", "--out", tmp_path / "out", "--variant", "v1", "--quiet")
+    one_line_error(result, "manifest.json", "not a valid manifest")
+    with pytest.raises(OutputError, match="manifest.json"):
+        FrameStore(folder)

@@ -77,12 +77,20 @@ def moving_mask(labels: np.ndarray) -> np.ndarray:
     return np.isin(labels & 0xFFFF, MOVING_CLASSES)
 
 
+def read_text_lines(path: Path, what: str) -> list[str]:
+    """The lines of a text file; a file that is not UTF-8 text is a ``DatasetError`` naming it."""
+    try:
+        return path.read_bytes().decode("utf-8").splitlines()
+    except UnicodeDecodeError:
+        raise DatasetError(f"{path}: not a text file (not UTF-8); {what}") from None
+
+
 def read_calib(path: str | os.PathLike) -> Calibration:
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: calibration file not found (every sequence needs calib.txt with P2 and Tr)")
     entries: dict[str, np.ndarray] = {}
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(read_text_lines(path, "calib.txt is KITTI's text calibration"), start=1):
         if not line.strip():
             continue
         key, sep, values = line.partition(":")
@@ -111,7 +119,7 @@ def read_camera_poses(path: str | os.PathLike) -> np.ndarray:
     if not path.is_file():
         raise DatasetError(f"{path}: poses file not found (pass --poses FILE or add poses.txt to the sequence)")
     rows = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(read_text_lines(path, "a poses file holds 12 numbers a line"), start=1):
         if not line.strip():
             continue
         try:
