@@ -3,12 +3,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gtrefine.config import GtConfig, IcpConfig, ScanConfig, WindowConfig
+from scipy.spatial import cKDTree
+
+from gtrefine.config import FilterConfig, GtConfig, IcpConfig, ScanConfig, WindowConfig
 from gtrefine.core.filters import frustum_mask
 from gtrefine.core.geometry import transform_points
 from gtrefine.datasets.semantickitti import Sequence
 from gtrefine.pipeline.preprocess import ScanCache
-from gtrefine.pipeline.window import build_anchor, window_indices
+from gtrefine.pipeline.window import build_anchor, place_window, window_indices
 
 
 def test_window_is_clipped_at_the_sequence_ends():
@@ -61,20 +63,81 @@ def test_v1_is_pose_only_and_v2_logs_every_scan(sequence):
         np.testing.assert_allclose(v2.placements[item.scan], expected, atol=1e-12)
 
 
-def test_paper_icp_corrections_on_good_real_poses_stay_within_the_gates(sequence):
-    """The sample's poses agree with the scans to about 1 cm. What the paper's ICP makes of them:
-    every accepted correction stays under the gates, yet they reach 0.06-0.15 m: point-to-point
-    bias, not pose error (docs/gtrefine.md). Point-to-point ICP run to convergence on full 360°
-    scans with fine clouds finds corrections of a few centimetres (they accumulate along the
-    rolling reference)."""
-    paper = _build(sequence, 3, GtConfig())
-    for item in paper.decisions[1:]:
-        decision = item.decision
-        if decision.accepted:
-            assert decision.displacement < 0.15 and decision.translation <= 0.5 and decision.rotation_deg <= 5
-    converged = _build(sequence, 3, GtConfig(icp=IcpConfig(max_iterations=100, voxel=0.1, max_correspondence=0.3), scan=ScanConfig(use_frustum=False, crop_radius=30.0)))
-    assert all(item.decision.accepted for item in converged.decisions[1:])
-    assert max(item.decision.displacement for item in converged.decisions[1:]) < 0.08
+def _window_of(sequence, anchor, config):
+    cache = ScanCache(sequence, config)
+    scans = cache.window(window_indices(anchor, len(sequence), config.window.half_window))
+    return scans, build_anchor(anchor, scans, sequence.poses, config)
+
+
+def _hand_local_correction(transform, placement, points):
+    """Translation (m), rotation (deg) and mean point displacement (m) of a world-frame correction
+    judged in the scan's own frame, from first principles (not gtrefine's geometry helpers)."""
+    local = np.linalg.inv(placement) @ transform @ placement
+    rotation, translation = local[:3, :3], local[:3, 3]
+    angle = np.degrees(np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1, 1)))
+    moved = points @ rotation.T + translation
+    return float(np.sqrt(translation @ translation)), float(angle), float(np.sqrt(((moved - points) ** 2).sum(1)).mean())
+
+
+def _brute_residual(source, reference, reach):
+    """Fitness, inlier RMSE and truncated mean squared distance of source against reference, by
+    brute-force nearest neighbours."""
+    squared = ((source[:, None, :] - reference[None, :, :]) ** 2).sum(-1).min(axis=1)
+    inlier = squared <= reach * reach
+    return float(inlier.mean()), float(np.sqrt(squared[inlier].mean())), float(np.minimum(squared, reach * reach).mean())
+
+
+def test_paper_icp_decisions_on_real_scans_match_a_hand_computation(sequence):
+    """The sample's poses agree with the scans to about 1 cm; the paper's ICP still proposes
+    corrections of 0.06-0.23 m (point-to-point bias, docs/gtrefine.md). Each logged decision is
+    checked against first principles: the correction judged in the scan's own frame, the rolling
+    reference rebuilt from the final placements, the fit to it by brute force, the reason from the
+    gate thresholds; and every correction ICP proposes lowers the truncated residual."""
+    config = GtConfig()
+    gates = config.gates
+    scans, paper = _window_of(sequence, 3, config)
+    to_anchor = np.linalg.inv(sequence.poses[3])
+    reasons = []
+    for position, item in enumerate(paper.decisions[1:], start=1):
+        decision, index = item.decision, item.scan
+        pose_only = to_anchor @ sequence.poses[index]
+        translation, rotation, displacement = _hand_local_correction(decision.transform, pose_only, scans[index].points)
+        assert decision.translation == pytest.approx(translation, abs=1e-9)
+        assert decision.rotation_deg == pytest.approx(rotation, abs=1e-6)
+        assert decision.displacement == pytest.approx(displacement, abs=1e-9)
+        expected = ("motion" if translation > gates.max_translation or rotation > gates.max_rotation_deg
+                    else "ok" if displacement < gates.max_displacement else "displacement")
+        assert decision.reason == expected and decision.accepted == (expected == "ok")
+        reasons.append(expected)
+        previous = [d.scan for d in paper.decisions[:position]][-config.icp.reference_scans:]
+        reference = np.concatenate([transform_points(scans[k].icp_points, paper.placements[k]) for k in previous])
+        assert item.reference_points == len(reference)
+        source = transform_points(scans[index].icp_points, pose_only)
+        _, _, before = _brute_residual(source, reference, config.icp.max_correspondence)
+        fitness, rmse, after = _brute_residual(transform_points(source, decision.transform), reference,
+                                               config.icp.max_correspondence)
+        assert decision.fitness == pytest.approx(fitness, abs=1e-12)
+        assert decision.inlier_rmse == pytest.approx(rmse, rel=1e-9)
+        assert after < before  # ICP lowered the (truncated) residual it minimises
+    # on these scans both outcomes occur, so both branches above were exercised
+    assert "ok" in reasons and "displacement" in reasons
+
+
+def test_converged_icp_on_good_real_poses_moves_scans_by_centimetres(sequence):
+    """Point-to-point ICP run to convergence on full 360-degree scans with fine clouds finds
+    corrections of a few centimetres on poses good to about 1 cm (they accumulate along the rolling
+    reference), measured here point by point, half the displacement gate of 0.15 m."""
+    config = GtConfig(icp=IcpConfig(max_iterations=100, voxel=0.1, max_correspondence=0.3),
+                      scan=ScanConfig(use_frustum=False, crop_radius=30.0))
+    scans = ScanCache(sequence, config).window(window_indices(3, len(sequence), config.window.half_window))
+    placements, decisions = place_window(3, scans, sequence.poses, config)
+    to_anchor = np.linalg.inv(sequence.poses[3])
+    for item in decisions[1:]:
+        points = scans[item.scan].points
+        moved = transform_points(points, placements[item.scan])
+        displacement = np.linalg.norm(moved - transform_points(points, to_anchor @ sequence.poses[item.scan]), axis=1)
+        assert displacement.mean() < 0.08
+        assert item.decision.accepted
 
 
 def test_result_does_not_depend_on_what_the_worker_built_before(sequence):
@@ -87,14 +150,63 @@ def test_result_does_not_depend_on_what_the_worker_built_before(sequence):
     assert after_others.points.tobytes() == alone.points.tobytes()
 
 
-def test_refined_anchor_frame_differs_only_by_the_anchors_own_correction(sequence):
+def test_refined_anchor_frame_is_the_pose_frame_output_seen_from_the_refined_anchor(sequence):
     pose = _build(sequence, 0, GtConfig(window=WindowConfig(anchor_frame="pose")))
     refined = _build(sequence, 0, GtConfig(window=WindowConfig(anchor_frame="refined")))
     # Anchor 0 opens its window, so it is never moved: both frames coincide.
     assert pose.points.tobytes() == refined.points.tobytes()
-    moved = _build(sequence, 3, GtConfig(window=WindowConfig(anchor_frame="refined")))
-    correction = moved.placements[3]
-    assert not np.allclose(correction, np.eye(4))
+    # Anchor 3's correction is accepted (0.15 m). A 1 cm voxel keeps nearly every point as it is,
+    # so the two outputs can be compared point by point.
+    fine = FilterConfig(voxel_size=0.01)
+    pose = _build(sequence, 3, GtConfig(window=WindowConfig(anchor_frame="pose"), filters=fine))
+    refined = _build(sequence, 3, GtConfig(window=WindowConfig(anchor_frame="refined"), filters=fine))
+    correction = refined.placements[3]
+    np.testing.assert_allclose(correction, pose.placements[3], atol=1e-12)
+    assert np.linalg.norm(correction[:3, 3]) > 0.1
+    # x_refined = inv(anchor's placement) x_pose: mapped back, the refined cloud lies on the pose cloud
+    tree = cKDTree(pose.points)
+    back, _ = tree.query(transform_points(refined.points.astype(np.float64), correction))
+    as_is, _ = tree.query(refined.points)
+    assert (back < 1e-3).mean() > 0.95  # the same points, up to float32 rounding and a few voxel merges
+    assert (as_is < 1e-3).mean() < 0.01  # unmapped they are not: the frames differ by the correction
+    # the anchor's own scan, in its own LiDAR frame, lies in the refined cloud but not in the pose one
+    own = ScanCache(sequence, GtConfig()).get(3).points
+    in_refined, _ = cKDTree(refined.points).query(own)
+    in_pose, _ = tree.query(own)
+    assert (in_refined < 1e-3).mean() > 0.9 and (in_pose < 1e-3).mean() < 0.01
+
+
+def test_the_rolling_reference_is_the_last_scans_at_their_final_placements(sequence, monkeypatch):
+    """Each scan is registered against the union of the ``reference_scans`` scans processed just
+    before it, each where it was finally placed (refined where accepted), in temporal order."""
+    import gtrefine.pipeline.window as window
+
+    real = window.register
+    for count in (1, 2, 4):
+        seen = []
+
+        def spy(source, reference, *args):
+            seen.append(reference.copy())
+            return real(source, reference, *args)
+
+        monkeypatch.setattr(window, "register", spy)
+        scans, result = _window_of(sequence, 3, GtConfig(icp=IcpConfig(reference_scans=count)))
+        monkeypatch.undo()
+        order = [0, 1, 2, 3, 4, 5]
+        assert [d.scan for d in result.decisions] == order and len(seen) == 5
+        accepted = [d.scan for d in result.decisions if d.decision.accepted]
+        assert accepted  # some final placements differ from the pose-only ones
+        refined_members = 0
+        for position, reference in enumerate(seen, start=1):
+            members = order[max(0, position - count):position]
+            expected = np.concatenate([transform_points(scans[k].icp_points, result.placements[k]) for k in members])
+            np.testing.assert_allclose(reference, expected, atol=1e-9)
+            if any(k in accepted for k in members):  # and those are what the reference holds
+                pose_only = np.concatenate([transform_points(
+                    scans[k].icp_points, np.linalg.inv(sequence.poses[3]) @ sequence.poses[k]) for k in members])
+                assert np.abs(reference - pose_only).max() > 0.02
+                refined_members += 1
+        assert refined_members >= 1
 
 
 @pytest.fixture(scope="module")
@@ -141,12 +253,21 @@ def test_converging_icp_corrects_known_pose_offsets(perturbed):
 
 @pytest.mark.slow
 def test_paper_icp_on_known_offsets_stays_within_what_the_gates_allow(perturbed):
-    """Record of what the paper's settings do here: they do not correct the offsets reliably,
-    and they move exact scans; but no scan moves by more than the displacement gate allows."""
+    """Record of what the paper's settings do here, against the true poses: they reject the
+    corrections of both offset scans (which keep their errors of 0.10 m and 0.09 m), and where they
+    accept one for an exact scan, it moves the scan off the truth by exactly the mean displacement
+    the gate measured."""
     sequence, truth = perturbed
     config = GtConfig(window=WindowConfig(half_window=3))
     before, after, result = _placement_errors(sequence, truth, config)
+    assert before[4] > 0.09 and before[7] > 0.08
+    moved = 0
     for item in result.decisions:
-        if not item.decision.accepted:
+        decision = item.decision
+        if not decision.accepted:
             assert after[item.scan] == pytest.approx(before[item.scan], abs=1e-9)
-        assert after[item.scan] <= before[item.scan] + config.gates.max_displacement
+        else:
+            assert item.scan not in (4, 7) and before[item.scan] < 1e-6  # an exact pose
+            assert after[item.scan] == pytest.approx(decision.displacement, abs=1e-6)
+            moved += 1
+    assert moved >= 1
