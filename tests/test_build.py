@@ -13,6 +13,9 @@ from gtrefine.pipeline.build import build_sequence, chunk_anchors, frame_ranges,
 from gtrefine.cli import main
 from gtrefine.config import GtConfig, OutputConfig, WindowConfig
 from gtrefine.io.shards import FrameStore
+from gtrefine.datasets.semantickitti import Sequence
+from gtrefine.pipeline.preprocess import prepare_scan
+from scipy.spatial import cKDTree
 
 SMALL = GtConfig(window=WindowConfig(half_window=1))  # windows of 3 scans: enough to exercise everything, fast
 
@@ -62,8 +65,22 @@ def test_output_is_the_anchor_frame_gt_with_a_full_log(tmp_path, mini_root):
     assert log.num_rows == 2 + 4 * 3 + 2  # windows of 2, 3, 3, 3, 3, 2 scans
     assert set(log.column("reason").to_pylist()) <= {"ok", "motion", "displacement", "no_reference", "too_few_points"}
     assert log.column("offset").to_pylist()[:2] == [0, 1]
-    for _, points in store:
+    sequence = Sequence(mini_root, "00")
+    moved = 0
+    for frame, points in store:
         assert len(points) > 1000 and np.linalg.norm(points, axis=1).max() <= 20.0
+        # In the anchor's frame its own scan (in its own LiDAR coordinates) lies on the GT: within
+        # 0.2 m, the voxel plus ICP's correction of the anchor. Taken to the world by the anchor's
+        # pose, as a world-frame output would hold it, it no longer does once the car has moved.
+        own = prepare_scan(sequence, frame, SMALL).points
+        tree = cKDTree(points)
+        near, _ = tree.query(own)
+        assert (near < 0.2).mean() > 0.97, frame
+        if np.linalg.norm(sequence.poses[frame][:3, 3]) > 1.0:  # frames 2..5: 1.4 .. 3.6 m from scan 0
+            world, _ = tree.query(own @ sequence.poses[frame][:3, :3].T + sequence.poses[frame][:3, 3])
+            assert (world < 0.2).mean() < 0.7, frame
+            moved += 1
+    assert moved == 4
 
 
 def test_npz_format_holds_the_same_points(tmp_path, mini_root):
