@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
 
@@ -8,6 +9,7 @@ from gtrefine.pipeline.build import build_sequence
 from gtrefine.cli import main
 from gtrefine.config import GtConfig, WindowConfig
 from gtrefine.datasets.semantickitti import DatasetError, Sequence
+from gtrefine.pipeline.preprocess import ScanCache
 from gtrefine.report.score import load_truth, score_builds
 
 SMALL = GtConfig(window=WindowConfig(half_window=4))
@@ -33,17 +35,49 @@ def test_truth_places_the_scans_on_the_true_surfaces(drifting_root):
     assert np.median(truth.distance(world)) < 0.03  # the generator's range noise is 2 cm
 
 
-def test_oracle_is_exact_and_rows_come_in_order(scored):
-    _, rows = scored
+def _hand_placement_error(drifting_root, poses_file, corrections=None):
+    """The mean placement error of every (anchor, scan) of the windows, from its definition: the
+    mean distance between a scan's registration points placed by the used poses (and the accepted
+    world-frame correction) and by the true poses, both relative to the anchor."""
+    sequence = Sequence(drifting_root, "00")
+    used = Sequence(drifting_root, "00", poses_file).poses
+    true_rows = np.loadtxt(drifting_root / "sequences" / "00" / "poses_true.txt").reshape(-1, 3, 4)
+    true_camera = np.concatenate([true_rows, np.tile([[[0, 0, 0, 1.0]]], (len(true_rows), 1, 1))], axis=1)
+    tr = sequence.calib.Tr
+    truth = np.linalg.inv(tr) @ true_camera @ tr
+    cache = ScanCache(sequence, SMALL)
+    errors = []
+    for anchor in range(len(sequence)):
+        for scan in range(max(0, anchor - 4), min(len(sequence), anchor + 5)):
+            points = np.c_[cache.get(scan).icp_points, np.ones(len(cache.get(scan).icp_points))]
+            placed = (corrections or {}).get((anchor, scan), np.eye(4)) @ np.linalg.inv(used[anchor]) @ used[scan]
+            true_place = np.linalg.inv(truth[anchor]) @ truth[scan]
+            errors.append(np.linalg.norm((points @ placed.T - points @ true_place.T)[:, :3], axis=1).mean())
+    return float(np.mean(errors))
+
+
+def test_scores_follow_their_definitions_against_the_truth(scored, drifting_root):
+    out, rows = scored
     assert list(rows) == ["v1", "v2", "oracle"]
-    oracle = rows["oracle"]
-    assert oracle["placement_error_before_m"] == 0 and oracle["placement_error_after_m"] == 0
-    v1 = rows["v1"]
-    assert v1["placement_error_before_m"] > 0.02  # the written poses drift
-    assert v1["placement_error_after_m"] == v1["placement_error_before_m"]  # pose-only
-    assert oracle["accuracy_m2"] < v1["accuracy_m2"] and oracle["ghost_share"] <= v1["ghost_share"]
-    assert rows["v2"]["placement_error_before_m"] == pytest.approx(v1["placement_error_before_m"])
     assert all(row["frames"] == 16 for row in rows.values())
+    # placement error, by hand from the two pose files: the written poses drift
+    written = drifting_root / "sequences" / "00" / "poses.txt"
+    v1 = rows["v1"]
+    assert v1["placement_error_before_m"] == pytest.approx(_hand_placement_error(drifting_root, written), rel=1e-9)
+    assert v1["placement_error_before_m"] > 0.02
+    # v2: the accepted corrections of its ICP log, applied by hand
+    log = pq.read_table(out / "v2" / "00" / "icp_log.parquet").to_pydict()
+    corrections = {(a, s): np.reshape(c, (4, 4)) for a, s, ok, c in
+                   zip(log["anchor"], log["scan"], log["accepted"], log["correction"]) if ok}
+    assert corrections
+    assert rows["v2"]["placement_error_after_m"] == pytest.approx(
+        _hand_placement_error(drifting_root, written, corrections), rel=1e-9)
+    # accuracy against the true surfaces: the generator's range noise is 2 cm along the ray, and
+    # voxel centroids average it, so GT placed exactly (the oracle) lies within 0.02 m rms of them;
+    # the drifting poses of v1 put it farther
+    oracle = rows["oracle"]
+    assert oracle["accuracy_m2"] < 0.02**2 < v1["accuracy_m2"]
+    assert oracle["ghost_share"] == 0.0
 
 
 def test_score_cli_prints_the_table_and_json(scored, drifting_root):
