@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -118,23 +119,32 @@ def test_workers_do_not_change_the_refined_poses(tmp_path, drifting_root):
     assert one.poses_path.read_bytes() == two.poses_path.read_bytes()
 
 
-def test_v3_is_the_pose_only_build_on_the_refined_poses(tmp_path, drifting_root):
+def test_v3_is_built_on_refined_poses_that_match_the_truth(tmp_path, drifting_root):
     v3 = build_sequence(drifting_root, "00", tmp_path, V3, progress=False)
     refined = tmp_path / "poses" / "00" / "poses_refined.txt"
-    pose_only = build_sequence(drifting_root, "00", tmp_path, V3.replace(variant="v1"), poses_file=refined,
-                               name="v1_refined", progress=False)
-    shards = sorted(p.name for p in v3.folder.glob("frames_*.parquet"))
-    assert shards and shards == sorted(p.name for p in pose_only.folder.glob("frames_*.parquet"))
-    assert all((v3.folder / s).read_bytes() == (pose_only.folder / s).read_bytes() for s in shards)
-    assert not (v3.folder / "icp_log.parquet").exists()
+    assert not (v3.folder / "icp_log.parquet").exists()  # pose-only: no window ICP
     inputs = json.loads((v3.folder / "manifest.json").read_text())["inputs"]
-    assert inputs["poses_file"] == str(refined.resolve()) and inputs["pose_method"] == "graph"
+    assert Path(inputs["poses_file"]) == refined.resolve() and inputs["pose_method"] == "graph"
     assert inputs["registration_log"] == str((tmp_path / "poses" / "00" / "registration_log.parquet").resolve())
+    # The poses it was built on, read by hand (G = inv(Tr) P Tr), are the true ones to 1 cm and
+    # 0.03 degrees: the drifting poses of the dataset are not.
+    tr = Sequence(drifting_root, "00").calib.Tr
+
+    def lidar_poses(path):
+        rows = np.loadtxt(path).reshape(-1, 3, 4)
+        return np.linalg.inv(tr) @ np.concatenate([rows, np.tile([[[0, 0, 0, 1.0]]], (len(rows), 1, 1))], axis=1) @ tr
+
+    truth = lidar_poses(drifting_root / "sequences" / "00" / "poses_true.txt")
+    used_t, used_r = _errors(lidar_poses(inputs["poses_file"]), truth)
+    dataset_t, _ = _errors(lidar_poses(drifting_root / "sequences" / "00" / "poses.txt"), truth)
+    assert used_t.max() < 0.01 and used_r.max() < 0.03 and dataset_t.max() > 0.05, (used_t, used_r, dataset_t)
     from gtrefine.report.score import score_builds
 
     rows = {row["name"]: row for row in score_builds(tmp_path, drifting_root, "00")}
-    assert list(rows) == ["v3", "v1_refined"] and rows["v3"]["accuracy_m2"] == rows["v1_refined"]["accuracy_m2"]
+    assert list(rows) == ["v3"] and rows["v3"]["frames"] == 16
     assert rows["v3"]["placement_error_before_m"] < 0.01  # the dataset's poses: over 0.02 m (test_score)
+    # the GT lies on the true surfaces as closely as the oracle's does: within the 2 cm range noise
+    assert rows["v3"]["accuracy_m2"] < 0.02**2 and rows["v3"]["ghost_share"] == 0.0
     # a second build reuses the refinement; other pose settings are refused, naming the key
     assert refine_poses(drifting_root, "00", tmp_path, V3, progress=False).reused
     with pytest.raises(PoseError, match="poses.voxel: 0.3 -> 0.4"):
