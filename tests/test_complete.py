@@ -3,6 +3,8 @@ from __future__ import annotations
 import re
 
 import numpy as np
+import pytest
+import torch
 from click.testing import CliRunner
 
 from cdmodels.cli import main
@@ -38,13 +40,33 @@ def test_complete_writes_the_requested_points_and_times_every_stage(teacher_runs
     assert "squared CD against the target (scaffold scan): completion" in result.output
     assert png.stat().st_size > 10_000
 
+    # A target of known points: a 10 x 10 x 6 lattice of 4 m spacing (600 points, the checkpoint's
+    # output_points and scaffold size, so no cut and no densification). The target scaffold is the
+    # lattice; noised with eps_hat = 0 each point moves by (sigma / signal) * eps, eps ~ N(0, 1)^3,
+    # far less than half the spacing, so its nearest neighbour both ways is its own twin and the
+    # squared CD is the mean squared move: 3 (sigma / signal)^2 in expectation (1800 draws: 3% spread).
+    i, j, k = np.meshgrid(np.arange(10), np.arange(10), np.arange(6), indexing="ij")
+    lattice = (4.0 * np.c_[i.ravel(), j.ravel(), k.ravel()] - [18.0, 18.0, 10.0]).astype(np.float32)
+    np.savez(tmp_path / "lattice.npz", points=lattice)
     denoised = CliRunner().invoke(main, ["complete", "--ckpt", str(ckpt), "--scan", str(scan), "--out", str(out),
-                                         "--scaffold", "target", "--target", str(teacher_runs / "gt" / "v2" / "00"),
-                                         "--frame", "1", "--device", "cpu", "--steps", "2"])
+                                         "--scaffold", "target", "--target", str(tmp_path / "lattice.npz"),
+                                         "--device", "cpu", "--steps", "2"])
     assert denoised.exit_code == 0, denoised.output
     assert denoised.output.startswith("scaffold: target (built from the target, the answer")
-    assert len(open3d.io.read_point_cloud(str(out)).points) == 600  # the checkpoint's output_points
-    assert "scaffold without noise 0 m²" in denoised.output  # the target scaffold is the answer itself
+    completion = np.asarray(open3d.io.read_point_cloud(str(out)).points)
+    assert len(completion) == 600  # the checkpoint's output_points
+    from cdmodels.teacher.train import load_teacher
+
+    model = load_teacher(ckpt)[0]
+    signal, sigma = model.schedule.signal_noise(model.config.diffusion.inference_t, torch.zeros(1, 3))
+    spread = float(sigma.item() / signal.item() * model.config.diffusion.data_scale)
+    assert 0.2 < spread < 0.5  # 0.34 m at t = 200
+    line = re.search(r"completion ([\d.e+-]+) m², noised scaffold \(eps_hat = 0\) ([\d.e+-]+) m²", denoised.output)
+    assert float(line[2]) == pytest.approx(3 * spread**2, rel=0.15)
+    # the completion's reported CD is that of the written cloud against the lattice, by brute force
+    squared = ((completion[:, None, :] - lattice[None, :, :]) ** 2).sum(-1)
+    brute = 0.5 * (squared.min(axis=0).mean() + squared.min(axis=1).mean())
+    assert float(line[1]) == pytest.approx(brute, rel=1e-3)
 
     for arguments, message in ((["--scaffold", "target"], "--scaffold target needs the completion target"),
                                (["--target", str(teacher_runs / "gt" / "v2" / "00")], "say which frame is the target with --frame N")):
