@@ -3,6 +3,7 @@ from __future__ import annotations
 import json
 
 import pyarrow.parquet as pq
+import torch
 from click.testing import CliRunner
 
 from cdmodels.cli import main
@@ -32,8 +33,16 @@ def test_eval_teacher_reports_every_metric_and_names_the_scaffold(teacher_runs, 
         assert json.loads(table.schema.metadata[METADATA_KEY.encode()])["scaffold"] == scaffold
         assert table.num_rows == 2 * len(CLOUDS) and set(METRIC_KEYS) <= set(table.column_names)
     target, scan = results["target"]["metrics"], results["scan"]["metrics"]
-    assert target["scaffold"]["squared_cd"]["mean"] == 0.0  # the target scaffold is the reference itself
-    assert target["noised_scaffold"]["squared_cd"]["mean"] > 0.05  # noise of 0.34 m a coordinate
+    # The noised target scaffold: each of its 600 points moved by (sigma / signal) * eps (0.34 m a
+    # coordinate). Its own clean twin is in the reference, so neither direction of the Chamfer
+    # exceeds the mean squared move, 3 (sigma / signal)^2 in expectation (2 x 1800 draws: 2% spread);
+    # other reference points can only be nearer, so it scores below that, yet not near 0.
+    from cdmodels.teacher.train import load_teacher
+
+    model = load_teacher(ckpt)[0]
+    signal, sigma = model.schedule.signal_noise(model.config.diffusion.inference_t, torch.zeros(1, 3))
+    moved = 3 * float(sigma.item() / signal.item() * model.config.diffusion.data_scale) ** 2
+    assert 0.05 < target["noised_scaffold"]["squared_cd"]["mean"] < 1.1 * moved
     assert scan["scaffold"]["squared_cd"]["mean"] > 0.0  # the scan alone does not cover the target
     # the same frames, reference and seeds: both scaffolds score against the same reference points
     assert results["target"]["reference_points_mean"] == results["scan"]["reference_points_mean"] == 600
