@@ -40,13 +40,15 @@ def test_complete_writes_the_requested_points_and_times_every_stage(teacher_runs
     assert "squared CD against the target (scaffold scan): completion" in result.output
     assert png.stat().st_size > 10_000
 
-    # A target of known points: a 10 x 10 x 6 lattice of 4 m spacing (600 points, the checkpoint's
-    # output_points and scaffold size, so no cut and no densification). The target scaffold is the
-    # lattice; noised with eps_hat = 0 each point moves by (sigma / signal) * eps, eps ~ N(0, 1)^3,
-    # far less than half the spacing, so its nearest neighbour both ways is its own twin and the
-    # squared CD is the mean squared move: 3 (sigma / signal)^2 in expectation (1800 draws: 3% spread).
+    # A target of known points: a 10 x 10 x 6 lattice of 2.5 m spacing centred on the sensor (600
+    # points, the checkpoint's output_points and scaffold size, so no cut and no densification; all
+    # within 17.1 m, well inside the 20 m evaluation sphere). The target scaffold is the lattice;
+    # noised with eps_hat = 0 each point moves by (sigma / signal) * eps, eps ~ N(0, 1)^3, far less
+    # than half the spacing, so its nearest neighbour both ways is its own twin and the squared CD
+    # is the mean squared move: 3 (sigma / signal)^2 in expectation (1800 draws: 3% spread).
     i, j, k = np.meshgrid(np.arange(10), np.arange(10), np.arange(6), indexing="ij")
-    lattice = (4.0 * np.c_[i.ravel(), j.ravel(), k.ravel()] - [18.0, 18.0, 10.0]).astype(np.float32)
+    lattice = (2.5 * (np.c_[i.ravel(), j.ravel(), k.ravel()] - [4.5, 4.5, 2.5])).astype(np.float32)
+    assert np.linalg.norm(lattice, axis=1).max() < 17.2
     np.savez(tmp_path / "lattice.npz", points=lattice)
     denoised = CliRunner().invoke(main, ["complete", "--ckpt", str(ckpt), "--scan", str(scan), "--out", str(out),
                                          "--scaffold", "target", "--target", str(tmp_path / "lattice.npz"),
@@ -63,7 +65,9 @@ def test_complete_writes_the_requested_points_and_times_every_stage(teacher_runs
     assert 0.2 < spread < 0.5  # 0.34 m at t = 200
     line = re.search(r"completion ([\d.e+-]+) m², noised scaffold \(eps_hat = 0\) ([\d.e+-]+) m²", denoised.output)
     assert float(line[2]) == pytest.approx(3 * spread**2, rel=0.15)
-    # the completion's reported CD is that of the written cloud against the lattice, by brute force
+    # the completion's reported CD is that of the written cloud against the lattice, by brute force,
+    # in the evaluation volume (the 20 m sphere about the sensor, prediction and reference alike)
+    completion = completion[np.linalg.norm(completion, axis=1) <= 20.0]
     squared = ((completion[:, None, :] - lattice[None, :, :]) ** 2).sum(-1)
     brute = 0.5 * (squared.min(axis=0).mean() + squared.min(axis=1).mean())
     assert float(line[1]) == pytest.approx(brute, rel=1e-3)

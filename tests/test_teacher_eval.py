@@ -36,7 +36,8 @@ def test_eval_teacher_reports_every_metric_and_names_the_scaffold(teacher_runs, 
     # The noised target scaffold: each of its 600 points moved by (sigma / signal) * eps (0.34 m a
     # coordinate). Its own clean twin is in the reference, so neither direction of the Chamfer
     # exceeds the mean squared move, 3 (sigma / signal)^2 in expectation (2 x 1800 draws: 2% spread);
-    # other reference points can only be nearer, so it scores below that, yet not near 0.
+    # other reference points can only be nearer, so it scores below that (up to the few points the
+    # noise carries across the border of the 20 m evaluation sphere), yet not near 0.
     from cdmodels.teacher.train import load_teacher
 
     model = load_teacher(ckpt)[0]
