@@ -9,6 +9,9 @@ from typing import Any
 from gtrefine.config import ConfigError, Section, read_toml
 
 
+DRIFT_MODES = ("walk", "odometry")
+
+
 @dataclass(frozen=True)
 class SynthConfig(Section):
     # Sensor: a spinning 64-beam LiDAR like KITTI's Velodyne HDL-64E, rays in a beams x azimuth grid.
@@ -71,9 +74,17 @@ class SynthConfig(Section):
     bias_walk_rotation_deg: float = 0.002
     noise_translation: float = 0.004  # metres, white noise on each frame's motion
     noise_rotation_deg: float = 0.01
+    # "walk": the bias walks (drift over a window grows with the sequence's length); "odometry": the
+    # bias stays as drawn, so every written increment is the true one times a small error of the same
+    # statistics all along the sequence, as with real odometry (bias_walk_* are then unused).
+    drift_mode: str = "walk"
     # Dense samples of the true static surfaces written to surface.npz.
     surface_spacing: float = 0.05
     surface_radius: float = 22.0  # only surfaces within this horizontal distance of the true trajectory
+    # Frames "START:STOP" whose stretch of trajectory surface.npz samples ("": all). Long sequences
+    # (thousands of frames) are scored on a window of anchors; sampling the whole street would take
+    # gigabytes.
+    surface_frames: str = ""
 
     def __post_init__(self) -> None:
         self.validate()
@@ -101,6 +112,10 @@ class SynthConfig(Section):
         for name in ("dropout", "parked_car_probability", "gap_probability"):
             if not 0 <= getattr(self, name) < 1:
                 raise ConfigError(f"{name} = {getattr(self, name)}: must be in [0, 1)")
+        if self.drift_mode not in DRIFT_MODES:
+            raise ConfigError(f"drift_mode = {self.drift_mode!r}: choose one of {', '.join(DRIFT_MODES)}")
+        if self.surface_frames:
+            self.surface_range(1)
         if not 0 < self.upper_beams < self.beams:
             raise ConfigError(f"upper_beams = {self.upper_beams}: must be between 1 and beams - 1 = {self.beams - 1}")
         if not self.fov_up_deg > self.upper_block_bottom_deg >= self.lower_block_top_deg > self.fov_down_deg > -90:
@@ -141,6 +156,18 @@ class SynthConfig(Section):
     def street_half_width(self) -> float:
         """Lateral distance of the sidewalk's outer edge (the building line at zero setback)."""
         return self.kerb_offset + self.sidewalk_width
+
+    def surface_range(self, frames: int) -> range:
+        """The frames of a sequence of ``frames`` whose trajectory surface.npz samples."""
+        if not self.surface_frames:
+            return range(frames)
+        try:
+            start, stop = (int(v) for v in self.surface_frames.split(":"))
+        except ValueError:
+            raise ConfigError(f"surface_frames = {self.surface_frames!r}: expected START:STOP, e.g. \"2000:2060\"") from None
+        if not 0 <= start < stop:
+            raise ConfigError(f"surface_frames = {self.surface_frames!r}: need 0 <= START < STOP")
+        return range(min(start, frames - 1), min(stop, frames))
 
     @property
     def rays_per_scan(self) -> int:

@@ -3,7 +3,8 @@
 Each frame-to-frame motion of the true LiDAR poses is perturbed by a small rigid error in the
 LiDAR frame of the later scan: ``W_j = W_{j-1} @ inv(G_{j-1}) @ G_j @ exp(e_j)`` with
 ``e_j = drift * (b_j + n_j)``: a bias ``b`` (of a set size in a random direction, translation and
-rotation apart, drawn once per sequence, then walking slowly) plus white noise ``n``. Pose error is zero at frame 0 and grows roughly linearly (bias) with a random walk on top.
+rotation apart, drawn once per sequence, then walking slowly) plus white noise ``n``; with ``drift_mode = "odometry"`` the bias keeps its first value, so the
+error over a window does not grow with the sequence's length. Pose error is zero at frame 0 and grows roughly linearly (bias) with a random walk on top.
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ def drifted_poses(true_poses: np.ndarray, config: SynthConfig, rng: np.random.Ge
         error = config.drift * (bias + rng.normal(0.0, noise_sigma))
         step = make_transform(rotation_from_rotvec(error[3:]), error[:3])
         written[j] = written[j - 1] @ (np.linalg.inv(true_poses[j - 1]) @ true_poses[j]) @ step
-        bias = bias + rng.normal(0.0, walk_sigma)
+        if config.drift_mode == "walk":
+            bias = bias + rng.normal(0.0, walk_sigma)
     return written
 
 

@@ -138,8 +138,9 @@ def write_sequence(folder: Path, seq: str, frames: int, seed: int, config: Synth
     write_camera_poses(folder / "poses_true.txt", lidar_to_camera_poses(true_poses, tr))
     (folder / "times.txt").write_text("".join(f"{frame * config.frame_period:.6e}\n" for frame in range(frames)))
 
+    sampled = config.surface_range(frames)
     samples, sample_labels = sample_surface(
-        static, true_poses[:, :3, 3], config.surface_radius, config.surface_spacing, rng_for(seed, STREAM_SURFACE)
+        static, true_poses[sampled.start:sampled.stop, :3, 3], config.surface_radius, config.surface_spacing, rng_for(seed, STREAM_SURFACE)
     )
     write_surface(folder / "surface.npz", static, samples, sample_labels)
     title = (f"synthetic sequence {seq}: {frames} frames, seed {seed}, gtrefine {__version__} "
