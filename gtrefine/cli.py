@@ -77,7 +77,9 @@ def build(root, dataset, seqs, out, workers, variant, fmt, frames, config_file, 
         )
         for frame, error in sorted(summary.failed.items()):
             click.echo(f"  frame {frame}: {error}", err=True)
-        any_failed |= bool(summary.failed)
+        for scan, error in sorted(summary.failed_scans.items()):
+            click.echo(f"  pose refinement, scan {scan}: {error}", err=True)
+        any_failed |= bool(summary.failed) or bool(summary.failed_scans)
     if any_failed:
         click.echo("some frames failed (listed above and in manifest.json); fix the cause and rerun to build them", err=True)
         sys.exit(1)
@@ -99,8 +101,11 @@ def build(root, dataset, seqs, out, workers, variant, fmt, frames, config_file, 
               help="TOML file of settings in sections (the [poses], [gates], [kiss] and [scan] ones apply).")
 @click.option("--poses", "poses_file", type=click.Path(dir_okay=False), default=None,
               help="Camera-frame KITTI poses file to refine instead of the sequence's poses.txt.")
+@click.option("--backend", type=click.Choice(["local", "dask"]), default="local", show_default=True,
+              help="Where the graph method's registrations run: local processes or a Dask cluster (docs/scaling.md).")
+@click.option("--scheduler", default=None, help="Dask scheduler address tcp://HOST:PORT (default: start a local cluster).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def poses(root, dataset, seq, out, method, workers, config_file, poses_file, quiet) -> None:
+def poses(root, dataset, seq, out, method, workers, config_file, poses_file, backend, scheduler, quiet) -> None:
     """Refine the poses of a sequence once, by GICP: OUT/poses/<seq>/poses_refined.txt and its registration log."""
     from gtrefine.pipeline.poses import refine_poses
     from gtrefine.report.tables import format_refinement
@@ -109,8 +114,15 @@ def poses(root, dataset, seq, out, method, workers, config_file, poses_file, qui
         _fail("no dataset root: pass --root ROOT or set $SEMANTICKITTI_ROOT")
     config = load_config(config_file)
     result = refine_poses(root, sequence_name(seq, dataset), out, config, method=method, workers=workers,
-                          poses_file=poses_file, progress=not quiet, dataset=dataset)
+                          poses_file=poses_file, progress=not quiet, dataset=dataset, backend=backend,
+                          scheduler=scheduler)
     click.echo(format_refinement(result))
+    if result.failed_scans:
+        for scan, error in sorted(result.failed_scans.items()):
+            click.echo(f"  scan {scan}: {error}", err=True)
+        click.echo("some scans could not be read (listed above and in poses_manifest.json); their poses follow the "
+                   "dataset's motion. Fix the files and rerun to redo the registrations they touched", err=True)
+        sys.exit(1)
 
 
 @main.command("inspect")

@@ -94,13 +94,13 @@ def test_registration_log_has_the_documented_columns(tmp_path, drifting_root):
     assert log.schema.equals(LOG_SCHEMA)
     assert log.column_names == [
         "sequence", "method", "source", "target", "target_scans", "source_points", "target_points", "fitness",
-        "inlier_rmse", "translation", "rotation_deg", "displacement", "accepted", "reason",
+        "inlier_rmse", "translation", "rotation_deg", "displacement", "accepted", "reason", "error",
         "residual_translation", "residual_rotation_deg", "transform", "correction",
     ]
     rows = log.to_pydict()
     pairs = list(zip(rows["source"], rows["target"]))
     assert pairs == [(i, j) for i in range(16) for j in range(i + 1, min(16, i + 4))]
-    assert set(rows["reason"]) <= set(REASONS) and set(rows["method"]) == {"graph"}
+    assert set(rows["reason"]) <= set(REASONS) and set(rows["method"]) == {"graph"} and set(rows["error"]) == {""}
     for correction, transform, row in zip(rows["correction"], rows["transform"], range(len(pairs))):
         source, target = pairs[row]
         poses = Sequence(drifting_root, "00").poses
@@ -192,3 +192,82 @@ def test_a_recording_without_poses_builds_with_kiss_icp(tmp_path, drifting_root)
     estimated = Sequence(root, "00", out / "poses" / "00" / "poses_refined.txt").poses
     error_t, error_r = _errors(estimated, true_poses)
     assert error_t.max() < 0.2 and error_r.max() < 1.0, (error_t, error_r)  # 15 m driven, from scratch
+
+
+def _chunks(folder):
+    return sorted((folder / "registrations").glob("chunk_*.parquet"))
+
+
+def test_an_interrupted_refinement_resumes_to_the_same_bytes(tmp_path, drifting_root):
+    config = V3.replace(poses={"graph_neighbors": 2})  # 16 scans, chunks of 8: two chunks
+    whole = refine_poses(drifting_root, "00", tmp_path / "whole", config, workers=1, progress=False)
+    chunks = _chunks(whole.folder)
+    assert [c.name for c in chunks] == ["chunk_000000-000007.parquet", "chunk_000008-000015.parquet"]
+    # Interrupted after the first chunk: the running manifest and one chunk are left, nothing else.
+    resumed = tmp_path / "resumed" / "poses" / "00"
+    resumed.mkdir(parents=True)
+    shutil.copytree(whole.folder / "registrations", resumed / "registrations")
+    (resumed / "registrations" / chunks[1].name).unlink()
+    manifest = json.loads((whole.folder / "poses_manifest.json").read_text())
+    manifest["status"] = "running"
+    (resumed / "poses_manifest.json").write_text(json.dumps(manifest))
+    first = (resumed / "registrations" / chunks[0].name).stat().st_mtime_ns
+    again = refine_poses(drifting_root, "00", tmp_path / "resumed", config, workers=2, progress=False)
+    assert (resumed / "registrations" / chunks[0].name).stat().st_mtime_ns == first  # not redone
+    assert again.poses_path.read_bytes() == whole.poses_path.read_bytes()
+    assert json.loads((resumed / "poses_manifest.json").read_text())["graph"]["chunks_redone"] == 1
+    # Other settings are refused while the interrupted chunks are there.
+    manifest["status"] = "running"
+    (resumed / "poses_manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(PoseError, match="unfinished refinement made otherwise.*graph_neighbors"):
+        refine_poses(drifting_root, "00", tmp_path / "resumed", V3, progress=False)
+
+
+def test_a_corrupt_scan_is_reported_by_name_and_the_refinement_completes(tmp_path, drifting_root):
+    root = tmp_path / "root"
+    shutil.copytree(drifting_root, root)
+    scan = root / "sequences" / "00" / "velodyne" / "000007.bin"
+    good = scan.read_bytes()
+    scan.write_bytes(good[:-6])  # not a whole number of points
+    config = V3.replace(poses={"graph_neighbors": 2})
+    result = refine_poses(root, "00", tmp_path / "out", config, workers=2, progress=False)
+    assert list(result.failed_scans) == [7] and "000007.bin" in result.failed_scans[7]
+    log = pq.read_table(result.log_path).to_pydict()
+    failed = [(s, t) for s, t, r in zip(log["source"], log["target"], log["reason"]) if r == "scan_error"]
+    assert failed == [(5, 7), (6, 7), (7, 8), (7, 9)]
+    assert all("000007.bin" in e for e, r in zip(log["error"], log["reason"]) if r == "scan_error")
+    manifest = json.loads((result.folder / "poses_manifest.json").read_text())
+    assert manifest["status"] == "incomplete" and list(manifest["failed_scans"]) == ["7"]
+    assert manifest["graph"]["bridged_scans"] == [7]
+    # Scan 7 follows the dataset's motion from scan 6: its pose relative to 6 is the dataset's.
+    sequence = Sequence(root, "00")
+    refined = sequence.read_poses(result.poses_path)
+    np.testing.assert_allclose(np.linalg.inv(refined[6]) @ refined[7],
+                               np.linalg.inv(sequence.poses[6]) @ sequence.poses[7], atol=1e-6)
+    # The CLI names the file and exits non-zero.
+    cli = CliRunner().invoke(main, ["poses", "--root", str(root), "--seq", "00", "--out", str(tmp_path / "cli"),
+                                    "--quiet", "--config", str(_toml(tmp_path, config))])
+    assert cli.exit_code == 1 and "000007.bin" in cli.output
+    # Fixed, a rerun redoes the chunks that touched it and equals a clean refinement.
+    scan.write_bytes(good)
+    fixed = refine_poses(root, "00", tmp_path / "out", config, workers=1, progress=False)
+    clean = refine_poses(drifting_root, "00", tmp_path / "clean", config, workers=1, progress=False)
+    assert fixed.failed_scans == {} and fixed.poses_path.read_bytes() == clean.poses_path.read_bytes()
+
+
+def _toml(tmp_path, config):
+    from gtrefine.config import to_toml
+
+    path = tmp_path / "config.toml"
+    path.write_text(to_toml(config, "test"))
+    return path
+
+
+def test_dask_backend_refines_the_same_poses(tmp_path, drifting_root):
+    pytest.importorskip("distributed")
+    config = V3.replace(poses={"graph_neighbors": 2})
+    local = refine_poses(drifting_root, "00", tmp_path / "local", config, workers=1, progress=False)
+    dask = refine_poses(drifting_root, "00", tmp_path / "dask", config, workers=2, backend="dask", progress=False)
+    assert dask.poses_path.read_bytes() == local.poses_path.read_bytes()
+    with pytest.raises(PoseError, match="--scheduler needs --backend dask"):
+        refine_poses(drifting_root, "00", tmp_path / "x", config, scheduler="tcp://127.0.0.1:1", progress=False)

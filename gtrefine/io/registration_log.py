@@ -14,8 +14,13 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from gtrefine.core.geometry import rotation_angle_deg, translation_norm
-from gtrefine.core.icp import REASONS
+from gtrefine.core.icp import REASONS as GATE_REASONS
 
+# A registration that could not be made: a scan of the pair could not be read or prepared
+# (``scan_error``), or the registration itself raised (``registration_error``); ``error`` says why.
+FAILURE_REASONS = ("scan_error", "registration_error")
+REASONS = GATE_REASONS + FAILURE_REASONS
+NOT_REGISTERED = ("no_reference", "too_few_points") + FAILURE_REASONS
 LOG_NAME = "registration_log.parquet"
 LOG_SCHEMA = pa.schema(
     [
@@ -33,6 +38,7 @@ LOG_SCHEMA = pa.schema(
         ("displacement", pa.float64()),  # mean displacement of the source cloud's points by the correction (m)
         ("accepted", pa.bool_()),
         ("reason", pa.string()),
+        ("error", pa.string()),  # why a registration could not be made (scan_error, registration_error); "" otherwise
         # After refinement: how far the refined relative pose of source and target lies from this
         # registration's result (NaN for kiss-icp and where nothing was registered).
         ("residual_translation", pa.float64()),
@@ -65,6 +71,7 @@ class Registration:
     displacement: float
     accepted: bool
     reason: str
+    error: str = ""
 
     @property
     def correction(self) -> np.ndarray:
@@ -72,7 +79,7 @@ class Registration:
 
     @property
     def registered(self) -> bool:
-        return self.reason not in ("no_reference", "too_few_points")
+        return self.reason not in NOT_REGISTERED
 
 
 def residual(registration: Registration, poses: np.ndarray) -> tuple[float, float]:
@@ -104,6 +111,7 @@ def log_table(sequence: str, method: str, registrations: list[Registration], pos
         "displacement": [r.displacement for r in rows],
         "accepted": [r.accepted for r in rows],
         "reason": [r.reason for r in rows],
+        "error": [r.error for r in rows],
         "residual_translation": [t for t, _ in residuals],
         "residual_rotation_deg": [d for _, d in residuals],
     }
@@ -142,7 +150,7 @@ def summarize_registrations(log: pa.Table, top: int = 10) -> dict[str, Any]:
     data = log.drop_columns(list(MATRIX_COLUMNS)).to_pydict()
     reasons = data["reason"]
     accepted = np.array(data["accepted"], dtype=bool)
-    registered = np.array([r not in ("no_reference", "too_few_points") for r in reasons], dtype=bool)
+    registered = np.array([r not in NOT_REGISTERED for r in reasons], dtype=bool)
     counts = Counter(reasons)
 
     def column(name: str, mask: np.ndarray) -> np.ndarray:
@@ -161,7 +169,7 @@ def summarize_registrations(log: pa.Table, top: int = 10) -> dict[str, Any]:
         "accepted": int(accepted.sum()),
         "rejected": int((registered & ~accepted).sum()),
         "acceptance_rate": float(accepted.sum() / registered.sum()) if registered.any() else 0.0,
-        "by_reason": {reason: int(counts.get(reason, 0)) for reason in REASONS},
+        "by_reason": {reason: int(counts.get(reason, 0)) for reason in REASONS if reason in GATE_REASONS or counts.get(reason)},
         "correction_translation_m": _percentiles(column("translation", registered)),
         "correction_rotation_deg": _percentiles(column("rotation_deg", registered)),
         "displacement_m": _percentiles(column("displacement", registered)),

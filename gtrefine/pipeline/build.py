@@ -52,6 +52,7 @@ class BuildSummary:
     failed: dict[int, str] = field(default_factory=dict)
     wall_s: float = 0.0
     frame_seconds: dict[int, float] = field(default_factory=dict)  # worker time of each frame built
+    failed_scans: dict[int, str] = field(default_factory=dict)  # v3: scans its pose refinement could not read
 
     @property
     def frames_per_s(self) -> float:
@@ -243,7 +244,7 @@ def build_sequence(
     refinement = None
     if config.variant == "v3":  # v3 = the pose-only build on the poses refined once per sequence
         refinement = refine_poses(root, seq, out, config, workers=workers, poses_file=poses_file, progress=progress,
-                                  dataset=dataset)
+                                  dataset=dataset, backend=backend, scheduler=scheduler)
         poses_file = refinement.poses_path
     source = SequenceSource(str(root), str(seq), str(poses_file) if poses_file else None, dataset)
     sequence = source.open()
@@ -336,7 +337,8 @@ def build_sequence(
     built = output.built_frames()
     wall = time.time() - started
     summary = BuildSummary(
-        folder, len(anchors), len(anchors) - len(todo), len(set(todo) & built), failures, wall, frame_seconds
+        folder, len(anchors), len(anchors) - len(todo), len(set(todo) & built), failures, wall, frame_seconds,
+        refinement.failed_scans if refinement is not None else {},
     )
     manifest["status"] = "complete" if set(anchors) <= built else "incomplete"
     manifest["frames"] = {

@@ -28,7 +28,7 @@ import math
 import os
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -44,8 +44,10 @@ from gtrefine.datasets import DEFAULT_DATASET, LidarSequence, SequenceSource
 from gtrefine.core.posegraph import Edge, optimize, uncovered_gaps
 from gtrefine.pipeline.odometry import kiss_icp_poses
 from gtrefine.pipeline.preprocess import full_scan_points
-from gtrefine.core.icp import REASONS, gate
-from gtrefine.io.registration_log import LOG_NAME, Registration, log_table
+from gtrefine.core.icp import gate
+from gtrefine.io.registration_chunks import CHUNKS_DIR, chunk_files, chunk_metadata, chunk_name, read_chunk, write_chunk
+from gtrefine.io.registration_log import LOG_NAME, REASONS, Registration, log_table
+from gtrefine.pipeline.runners import Runner, make_runner, threads_per_task
 from gtrefine.io.atomic import atomic_write_parquet, atomic_write_text
 from gtrefine.io.manifest import input_differences, read_manifest, setting_differences
 from gtrefine.io.provenance import code_version, file_sha256
@@ -70,6 +72,7 @@ class PoseRefinement:
     max_change_m: float  # largest move of a scan's sensor from the sequence's poses (0 without any)
     max_change_deg: float
     wall_s: float
+    failed_scans: dict[int, str] = field(default_factory=dict)  # scans that could not be read: index -> error
 
     @property
     def poses_path(self) -> Path:
@@ -86,9 +89,9 @@ def scan_cloud(sequence: LidarSequence, index: int, config: GtConfig, threads: i
 
 
 def not_registered(source: int, target: int, target_scans: int, source_points: int, target_points: int,
-                   initial: np.ndarray, reason: str) -> Registration:
+                   initial: np.ndarray, reason: str, error: str = "") -> Registration:
     return Registration(source, target, target_scans, source_points, target_points, initial, initial,
-                        0.0, 0.0, np.zeros((6, 6)), 0.0, 0.0, 0.0, False, reason)
+                        0.0, 0.0, np.zeros((6, 6)), 0.0, 0.0, 0.0, False, reason, error)
 
 
 def register_pair(source: RegistrationCloud, target: RegistrationCloud, initial: np.ndarray, config: GtConfig,
@@ -107,67 +110,153 @@ def register_pair(source: RegistrationCloud, target: RegistrationCloud, initial:
     )
 
 
-def graph_chunk(source: SequenceSource, config_values: dict[str, Any], sources: list[int], threads: int) -> list[Registration]:
-    """Worker task: the registrations of the scans ``sources`` (contiguous) with their next K scans."""
+CHUNK_MAX_SCANS = 100  # source scans a chunk of registrations holds at most (see graph_chunks)
+
+
+def graph_chunks(count: int, neighbors: int) -> list[range]:
+    """Contiguous runs of source scans, a chunk each: at least 4K long (each chunk prepares K scans
+    its neighbour also prepares), at most CHUNK_MAX_SCANS (what an interruption loses), about an
+    eighth of a short sequence (to share it among workers). They depend on the sequence's length
+    and K only, so that a resumed run finds the chunks of the interrupted one whatever --workers."""
+    length = max(4 * neighbors, min(CHUNK_MAX_SCANS, math.ceil(count / 8)))
+    return [range(start, min(count, start + length)) for start in range(0, count, length)]
+
+
+def scan_error_text(sequence: LidarSequence, index: int, error: BaseException) -> str:
+    """One line naming the scan's file (where the reader knows it) and what went wrong."""
+    paths = getattr(sequence, "scan_paths", None)
+    name = str(paths[index]) if paths is not None and 0 <= index < len(paths) else f"scan {index}"
+    text = " ".join(str(error).split()) or type(error).__name__
+    return text if name in text else f"{name}: {type(error).__name__}: {text}"
+
+
+def graph_chunk(source: SequenceSource, config_values: dict[str, Any], sources: range, threads: int,
+                path: str, key: str) -> tuple[int, dict[int, str]]:
+    """Worker task: the registrations of the scans ``sources`` (contiguous) with their next K scans,
+    written to the chunk file ``path``; returns (scans, the scans that could not be read).
+
+    Streaming: it holds at most the K + 1 prepared clouds its current registrations need. A scan
+    that cannot be read or prepared fails the registrations it is in (``scan_error``), a
+    registration that raises fails alone (``registration_error``); the chunk is written anyway."""
     config = GtConfig.from_dict(config_values)
     sequence = source.open()
-    stop = min(len(sequence), sources[-1] + config.poses.graph_neighbors + 1)
-    clouds = {i: scan_cloud(sequence, i, config, threads) for i in range(sources[0], stop)}
-    poses = sequence.poses
-    return [
-        register_pair(clouds[i], clouds[j], np.linalg.inv(poses[j]) @ poses[i], config, i, j)
-        for i in sources
-        for j in range(i + 1, min(len(sequence), i + config.poses.graph_neighbors + 1))
-    ]
+    count, neighbors, poses = len(sequence), config.poses.graph_neighbors, sequence.poses
+    clouds: dict[int, RegistrationCloud | None] = {}
+    scan_errors: dict[int, str] = {}
+
+    def cloud(index: int) -> RegistrationCloud | None:
+        if index not in clouds:
+            try:
+                clouds[index] = scan_cloud(sequence, index, config, threads)
+            except Exception as error:  # noqa: BLE001 - reported by scan, the run goes on
+                clouds[index] = None
+                scan_errors[index] = scan_error_text(sequence, index, error)
+        return clouds[index]
+
+    rows: list[Registration] = []
+    for i in sources:
+        for stale in [k for k in clouds if k < i]:
+            del clouds[stale]
+        for j in range(i + 1, min(count, i + neighbors + 1)):
+            initial = np.linalg.inv(poses[j]) @ poses[i]
+            scan_i, scan_j = cloud(i), cloud(j)
+            if scan_i is None or scan_j is None:
+                bad = i if scan_i is None else j
+                rows.append(not_registered(i, j, 1, len(scan_i) if scan_i is not None else 0,
+                                           len(scan_j) if scan_j is not None else 0, initial, "scan_error",
+                                           scan_errors[bad]))
+                continue
+            try:
+                rows.append(register_pair(scan_i, scan_j, initial, config, i, j))
+            except Exception as error:  # noqa: BLE001
+                rows.append(not_registered(i, j, 1, len(scan_i), len(scan_j), initial, "registration_error",
+                                           f"{type(error).__name__}: {' '.join(str(error).split())}"))
+    clouds.clear()
+    write_chunk(path, rows, scan_errors, key)
+    return len(sources), scan_errors
 
 
-def _graph_chunks(count: int, workers: int, neighbors: int) -> list[list[int]]:
-    """Contiguous runs of source scans: a few per worker, long against the K scans each re-reads."""
-    length = max(4 * neighbors, math.ceil(count / (4 * workers)))
-    return [list(range(start, min(count, start + length))) for start in range(0, count, length)]
-
-
-def _bar(total: int, desc: str, progress: bool) -> Any:
+def _bar(total: int | None, desc: str, progress: bool, unit: str = "scan", initial: int = 0) -> Any:
     if not progress:
         return None
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit="scan", smoothing=0.1)
+    return tqdm(total=total, desc=desc, unit=unit, smoothing=0.1, initial=initial)
 
 
-def graph_poses(sequence: LidarSequence, dataset: str, config: GtConfig, workers: int, progress: bool) -> tuple[np.ndarray, list[Registration], dict[str, Any]]:
-    from joblib import Parallel, delayed
+def _chunk_key(config: GtConfig, inputs: dict[str, Any]) -> str:
+    """What a chunk's registrations depend on: the pose settings and the inputs."""
+    import hashlib
 
+    text = json.dumps({"config": config.pose_settings(), "inputs": inputs}, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def graph_poses(sequence: LidarSequence, source: SequenceSource, config: GtConfig, folder: Path, runner: Runner,
+                threads: int, key: str, progress: bool) -> tuple[np.ndarray, list[Registration], dict[str, Any], dict[int, str]]:
+    """(poses, registrations, graph details, scans that could not be read). Registrations are made
+    in chunks (:func:`graph_chunks`) written to ``folder/registrations``; chunks already there with
+    the same ``key`` and no scan errors are reused, so an interrupted run redoes only the rest."""
     count = len(sequence)
-    threads = max(1, (os.cpu_count() or 1) // workers)
-    chunks = _graph_chunks(count, workers, config.poses.graph_neighbors)
-    source = SequenceSource(str(sequence.root), sequence.name, str(sequence.poses_file), dataset)
-    tasks = [(source, config.to_dict(), chunk, threads) for chunk in chunks]
-    registrations: list[Registration] = []
-    bar = _bar(count, f"poses (graph) seq {sequence.name}", progress)
+    chunk_dir = folder / CHUNKS_DIR
+    chunk_dir.mkdir(parents=True, exist_ok=True)
+    chunks = graph_chunks(count, config.poses.graph_neighbors)
+    existing = chunk_files(chunk_dir)
+    todo = []
+    for chunk in chunks:
+        name = chunk_name(chunk)
+        metadata = chunk_metadata(existing[name]) if name in existing else None
+        if metadata is None or metadata[0] != key or metadata[1]:
+            todo.append(chunk)
+    bar = _bar(count, f"poses (graph) seq {sequence.name}: registrations", progress,
+               initial=count - sum(len(c) for c in todo))
+    tasks = [(chunk.start, (source, config.to_dict(), chunk, threads, str(chunk_dir / chunk_name(chunk)), key))
+             for chunk in todo]
     try:
-        jobs = Parallel(n_jobs=workers, return_as="generator_unordered")(
-            delayed(_with_size)(graph_chunk, task) for task in tasks
-        )
-        for size, rows in jobs:
-            registrations.extend(rows)
+        for _, (size, _errors) in runner(graph_chunk, tasks):
             if bar is not None:
                 bar.update(size)
+    except Exception as error:  # scan errors are caught in the workers: this is the machinery failing
+        raise PoseError(
+            f"the parallel run stopped ({type(error).__name__}: {error}). The registrations finished so far "
+            f"are kept in {chunk_dir}; rerun the same command to resume"
+        ) from error
     finally:
         if bar is not None:
             bar.close()
-    registrations.sort(key=lambda r: (r.source, r.target))  # chunks come back in any order; the graph must not
+    registrations: list[Registration] = []
+    scan_errors: dict[int, str] = {}
+    for chunk in chunks:  # in scan order: the graph must not depend on the order chunks finished in
+        path = chunk_dir / chunk_name(chunk)
+        registrations.extend(read_chunk(path))
+        metadata = chunk_metadata(path)
+        scan_errors.update(metadata[1] if metadata else {})
+    registrations.sort(key=lambda r: (r.source, r.target))
     edges = [Edge(r.source, r.target, r.transform, r.information) for r in registrations if r.accepted]
+    weight = _typical_information(edges)
+    touched = {e.source for e in edges} | {e.target for e in edges}
+    isolated = [i for i in range(count) if i not in touched] if count > 1 else []
+    for i in isolated:  # a scan without any accepted registration follows the dataset's motion
+        low = i - 1 if i > 0 else 0
+        edges.append(Edge(low, low + 1, np.linalg.inv(sequence.poses[low + 1]) @ sequence.poses[low], weight))
     gaps = uncovered_gaps(count, edges)
-    if gaps:
-        weight = _typical_information(edges)
-        edges += [Edge(i, i + 1, np.linalg.inv(sequence.poses[i + 1]) @ sequence.poses[i], weight) for i in gaps]
-    poses = optimize(sequence.poses, edges, config.poses.max_correspondence, anchor=0) if count > 1 else sequence.poses.copy()
-    return poses, registrations, {"edges": len(edges), "bridged_gaps": gaps}
+    edges += [Edge(i, i + 1, np.linalg.inv(sequence.poses[i + 1]) @ sequence.poses[i], weight) for i in gaps]
+    bar = _bar(None, f"poses (graph) seq {sequence.name}: optimisation", progress, unit="iteration")
 
+    def on_iteration(iteration: int, error: float) -> None:
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(error=f"{error:.4g}", refresh=False)
 
-def _with_size(function: Any, task: tuple) -> tuple[int, list[Registration]]:
-    return len(task[2]), function(*task)
+    try:
+        poses = optimize(sequence.poses, edges, config.poses.max_correspondence, anchor=0, on_iteration=on_iteration) \
+            if count > 1 else sequence.poses.copy()
+    finally:
+        if bar is not None:
+            bar.close()
+    details = {"edges": len(edges), "bridged_gaps": gaps, "bridged_scans": isolated, "chunks": len(chunks),
+               "chunks_redone": len(todo)}
+    return poses, registrations, details, scan_errors
 
 
 def _typical_information(edges: list[Edge]) -> np.ndarray:
@@ -217,7 +306,7 @@ def _summary(folder: Path, manifest: dict[str, Any], reused: bool) -> PoseRefine
     return PoseRefinement(
         folder, manifest["method"], reused, manifest["inputs"]["scans"], log["total"], log["accepted"],
         log["by_reason"], manifest["change"]["max_translation_m"], manifest["change"]["max_rotation_deg"],
-        manifest["run"]["wall_s"],
+        manifest["run"]["wall_s"], {int(k): v for k, v in manifest.get("failed_scans", {}).items()},
     )
 
 
@@ -237,11 +326,26 @@ def _inputs(root: str | os.PathLike, sequence: LidarSequence, method: str) -> di
 def _check_existing(folder: Path, method: str | None, root: str | os.PathLike, sequence: LidarSequence,
                     config: GtConfig) -> dict[str, Any] | None:
     """The manifest of a finished refinement made the same way (reuse it), None if there is none
-    or it was interrupted; a finished one made otherwise is an error. ``method`` None accepts
-    the method it was made with."""
+    or it was interrupted or left scans out (it is then resumed); one made otherwise is an error,
+    finished or, where it left chunks of registrations, interrupted. ``method`` None accepts the
+    method it was made with."""
     path = folder / MANIFEST_NAME
     manifest = read_manifest(path, PoseError, f"delete the folder {folder} to refine the poses again")
-    if manifest is None or manifest.get("status") != "complete" or manifest.get("method") not in METHODS:
+    if manifest is None or manifest.get("method") not in METHODS:
+        return None
+    if manifest.get("status") != "complete":
+        if not chunk_files(folder / CHUNKS_DIR):
+            return None
+        differences = setting_differences(migrate_flat_keys(manifest.get("config", {}), str(path)), config.pose_settings())
+        if method is not None and manifest["method"] != method:
+            differences.append(f"method: {manifest['method']!r} -> {method!r}")
+        differences += input_differences(manifest.get("inputs", {}), _inputs(root, sequence, method or manifest["method"]),
+                                         ("poses_sha256", "scans", "labels"))
+        if differences:
+            raise PoseError(
+                f"{folder} holds an unfinished refinement made otherwise ({'; '.join(differences)}). Resuming "
+                "would mix the two: rerun with its settings, choose another --out, or delete the folder"
+            )
         return None
     differences = setting_differences(migrate_flat_keys(manifest.get("config", {}), str(path)), config.pose_settings())
     if method is not None and manifest["method"] != method:
@@ -270,17 +374,27 @@ def refine_poses(
     poses_file: str | os.PathLike | None = None,
     progress: bool = True,
     dataset: str = DEFAULT_DATASET,
+    backend: str = "local",
+    scheduler: str | None = None,
 ) -> PoseRefinement:
     """Refines (or reuses) the poses of a sequence into ``OUT/poses/<seq>/``.
 
     ``method`` None takes the finished refinement already there whatever its method, or else
     ``graph`` for a sequence with poses and ``kiss-icp`` for one without. ``poses_file`` replaces
-    the sequence's ``poses.txt`` as the poses to refine.
+    the sequence's ``poses.txt`` as the poses to refine. The graph method's registrations run on
+    ``backend`` (local processes or a Dask cluster, :mod:`gtrefine.pipeline.runners`) and are kept
+    in chunks, so an interrupted refinement resumes; scans that cannot be read are bridged with the
+    dataset's motion and listed in ``failed_scans`` (the manifest then says ``incomplete``, and a
+    rerun redoes the registrations they touched).
     """
     if method is not None and method not in METHODS:
         raise PoseError(f"--method {method!r}: choose one of {', '.join(METHODS)}")
     if workers < 1:
         raise PoseError(f"--workers {workers}: must be >= 1")
+    try:
+        runner = make_runner(backend, workers, scheduler)
+    except ValueError as error:
+        raise PoseError(str(error)) from None
     started = time.time()
     source = SequenceSource(str(root), str(seq), str(poses_file) if poses_file else None, dataset, require_poses=False)
     sequence = source.open()
@@ -310,21 +424,30 @@ def refine_poses(
     atomic_write_text(folder / CONFIG_NAME, to_toml(config, CONFIG_HEADER))
 
     details: dict[str, Any] = {}
+    scan_errors: dict[int, str] = {}
     if chosen == "graph":
-        poses, registrations, details = graph_poses(sequence, dataset, config, workers, progress)
+        key = _chunk_key(config, manifest["inputs"])
+        poses, registrations, details, scan_errors = graph_poses(
+            sequence, source, config, folder, runner, threads_per_task(backend, workers), key, progress)
     elif chosen == "sequential":
         poses, registrations, details = sequential_poses(sequence, config, progress)
     else:
-                poses, registrations = kiss_icp_poses(sequence, config, progress)
+        poses, registrations = kiss_icp_poses(sequence, config, progress)
+    bar = _bar(3, f"poses ({chosen}) seq {sequence.name}: writing", progress, unit="file")
     atomic_write_parquet(folder / LOG_NAME, log_table(sequence.name, chosen, registrations, None if chosen == "kiss-icp" else poses))
+    if bar is not None:
+        bar.update(1)
     sequence.write_poses(folder / POSES_NAME, poses)
+    if bar is not None:
+        bar.update(1)
 
     written = sequence.read_poses(folder / POSES_NAME)
     max_t, max_r = _pose_change(sequence.poses, written) if sequence.poses is not None else (0.0, 0.0)
     reasons = Counter(r.reason for r in registrations)
     wall = time.time() - started
     manifest.update({
-        "status": "complete",
+        "status": "incomplete" if scan_errors else "complete",
+        "failed_scans": {str(k): v for k, v in sorted(scan_errors.items())},
         "outputs": {"poses": POSES_NAME, "poses_sha256": file_sha256(folder / POSES_NAME), "registration_log": LOG_NAME},
         "registrations": {
             "total": len(registrations),
@@ -336,9 +459,13 @@ def refine_poses(
         "run": {
             "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "workers": workers if chosen == "graph" else 1,
+            "backend": (backend if scheduler is None else f"dask at {scheduler}") if chosen == "graph" else "local",
             "wall_s": round(wall, 3),
             "seconds_per_scan": round(wall / len(sequence), 4),
         },
     })
     atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
+    if bar is not None:
+        bar.update(1)
+        bar.close()
     return _summary(folder, manifest, reused=False)
