@@ -85,7 +85,7 @@ def _solve(initial: np.ndarray, edges: list[Edge], robust_scale: float, anchor: 
         factors.append((factor, information))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(100)
-    params.setRelativeErrorTol(1e-12)
+    params.setRelativeErrorTol(1e-10)
     params.setAbsoluteErrorTol(1e-15)
     params.setErrorTol(0.0)
     if on_iteration is not None:

@@ -208,6 +208,7 @@ def graph_poses(sequence: LidarSequence, source: SequenceSource, config: GtConfi
         metadata = chunk_metadata(existing[name]) if name in existing else None
         if metadata is None or metadata[0] != key or metadata[1]:
             todo.append(chunk)
+    phase_started = time.time()
     bar = _bar(count, f"poses (graph) seq {sequence.name}: registrations", progress,
                initial=count - sum(len(c) for c in todo))
     tasks = [(chunk.start, (source, config.to_dict(), chunk, threads, str(chunk_dir / chunk_name(chunk)), key))
@@ -232,6 +233,7 @@ def graph_poses(sequence: LidarSequence, source: SequenceSource, config: GtConfi
         metadata = chunk_metadata(path)
         scan_errors.update(metadata[1] if metadata else {})
     registrations.sort(key=lambda r: (r.source, r.target))
+    registered_at = time.time()
     edges = [Edge(r.source, r.target, r.transform, r.information) for r in registrations if r.accepted]
     weight = _typical_information(edges)
     touched = {e.source for e in edges} | {e.target for e in edges}
@@ -255,7 +257,9 @@ def graph_poses(sequence: LidarSequence, source: SequenceSource, config: GtConfi
         if bar is not None:
             bar.close()
     details = {"edges": len(edges), "bridged_gaps": gaps, "bridged_scans": isolated, "chunks": len(chunks),
-               "chunks_redone": len(todo)}
+               "chunks_redone": len(todo),
+               "phases_s": {"registrations": round(registered_at - phase_started, 3),
+                            "optimisation": round(time.time() - registered_at, 3)}}
     return poses, registrations, details, scan_errors
 
 
@@ -433,6 +437,7 @@ def refine_poses(
         poses, registrations, details = sequential_poses(sequence, config, progress)
     else:
         poses, registrations = kiss_icp_poses(sequence, config, progress)
+    writing_started = time.time()
     bar = _bar(3, f"poses ({chosen}) seq {sequence.name}: writing", progress, unit="file")
     atomic_write_parquet(folder / LOG_NAME, log_table(sequence.name, chosen, registrations, None if chosen == "kiss-icp" else poses))
     if bar is not None:
@@ -445,6 +450,8 @@ def refine_poses(
     max_t, max_r = _pose_change(sequence.poses, written) if sequence.poses is not None else (0.0, 0.0)
     reasons = Counter(r.reason for r in registrations)
     wall = time.time() - started
+    if "phases_s" in details:
+        details["phases_s"]["writing"] = round(time.time() - writing_started, 3)
     manifest.update({
         "status": "incomplete" if scan_errors else "complete",
         "failed_scans": {str(k): v for k, v in sorted(scan_errors.items())},
