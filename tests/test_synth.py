@@ -245,3 +245,34 @@ def test_config_is_validated_with_named_keys(tmp_path):
     bad.write_text("range_nosie = 0.01\n")
     with pytest.raises(ConfigError, match=r"bad\.toml.*range_noise"):
         load_synth_config(bad)
+
+
+def _straight(count: int) -> np.ndarray:
+    poses = np.tile(np.eye(4), (count, 1, 1))
+    poses[:, 0, 3] = np.arange(count, dtype=np.float64)
+    return poses
+
+
+def test_odometry_drift_is_the_same_error_on_every_increment():
+    """Without noise, every written increment is the true one times the same bias: the error of a
+    window end is the same at frame 20 as at frame 1,900, where the walking bias has grown."""
+    truth = _straight(2000)
+    quiet = dict(noise_translation=0.0, noise_rotation_deg=0.0)
+    odometry = drifted_poses(truth, SynthConfig(drift_mode="odometry", **quiet), np.random.default_rng(0))
+    walk = drifted_poses(truth, SynthConfig(**quiet), np.random.default_rng(0))
+    steps = [np.linalg.inv(odometry[j - 1]) @ odometry[j] for j in (1, 999, 1999)]
+    np.testing.assert_allclose(steps[1], steps[0], atol=1e-12)
+    np.testing.assert_allclose(steps[2], steps[0], atol=1e-12)
+    error = relative_errors(truth, odometry, 17)[0]
+    assert error[1900] == pytest.approx(error[20], rel=1e-6)
+    assert abs(relative_errors(truth, walk, 17)[0][1900] - error[1900]) > 0.01
+
+
+def test_surface_frames_must_be_a_range():
+    assert SynthConfig(surface_frames="10:20").surface_range(100) == range(10, 20)
+    assert SynthConfig().surface_range(7) == range(7)
+    for text in ("10", "20:10", "a:b"):
+        with pytest.raises(ConfigError, match="surface_frames"):
+            SynthConfig(surface_frames=text)
+    with pytest.raises(ConfigError, match="drift_mode"):
+        SynthConfig(drift_mode="random")
