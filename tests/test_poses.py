@@ -271,3 +271,9 @@ def test_dask_backend_refines_the_same_poses(tmp_path, drifting_root):
     assert dask.poses_path.read_bytes() == local.poses_path.read_bytes()
     with pytest.raises(PoseError, match="--scheduler needs --backend dask"):
         refine_poses(drifting_root, "00", tmp_path / "x", config, scheduler="tcp://127.0.0.1:1", progress=False)
+
+
+def test_poses_cli_refuses_a_scheduler_without_dask(tmp_path, drifting_root):
+    result = CliRunner().invoke(main, ["poses", "--root", str(drifting_root), "--seq", "00", "--out", str(tmp_path),
+                                       "--scheduler", "tcp://127.0.0.1:8786", "--quiet"])
+    assert result.exit_code == 2 and "--scheduler needs --backend dask" in result.output
