@@ -287,3 +287,14 @@ def test_poses_cli_refuses_a_scheduler_without_dask(tmp_path, drifting_root):
     result = CliRunner().invoke(main, ["poses", "--root", str(drifting_root), "--seq", "00", "--out", str(tmp_path),
                                        "--scheduler", "tcp://127.0.0.1:8786", "--quiet"])
     assert result.exit_code == 2 and "--scheduler needs --backend dask" in result.output
+
+
+def test_a_second_refinement_of_the_same_sequence_refuses_at_once(tmp_path, drifting_root):
+    from gtrefine.io.lock import BuildLock
+
+    folder = tmp_path / "poses" / "00"
+    folder.mkdir(parents=True)
+    with BuildLock(folder):  # another process refining these poses holds the lock
+        with pytest.raises(PoseError, match=f"{folder}: another build is running into this folder"):
+            refine_poses(drifting_root, "00", tmp_path, V3, progress=False)
+    assert not (folder / "poses_refined.txt").exists()

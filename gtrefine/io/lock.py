@@ -14,7 +14,7 @@ import os
 import sys
 from pathlib import Path
 
-from gtrefine.errors import BuildError
+from gtrefine.errors import BuildError, UserError
 
 LOCK_NAME = ".lock"
 
@@ -32,7 +32,7 @@ def _pid_alive(pid: int) -> bool:
 class BuildLock:
     """Context manager: the exclusive lock of one build folder (``BuildError`` if another run holds it)."""
 
-    def __init__(self, folder: str | os.PathLike, error: type[BuildError] = BuildError):
+    def __init__(self, folder: str | os.PathLike, error: type[UserError] = BuildError):
         self.folder = Path(folder)
         self.path = self.folder / LOCK_NAME
         self.error = error

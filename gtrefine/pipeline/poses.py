@@ -48,6 +48,7 @@ from gtrefine.core.icp import gate
 from gtrefine.io.registration_chunks import CHUNKS_DIR, chunk_files, chunk_metadata, chunk_name, read_chunk, write_chunk
 from gtrefine.io.registration_log import REGISTRATION_LOG_NAME, REASONS, Registration, log_table
 from gtrefine.pipeline.runners import Runner, make_runner, threads_per_task
+from gtrefine.io.lock import BuildLock
 from gtrefine.io.atomic import atomic_write_parquet, atomic_write_text
 from gtrefine.io.manifest import input_differences, read_manifest, setting_differences
 from gtrefine.io.provenance import code_version, file_sha256
@@ -416,63 +417,67 @@ def refine_poses(
         )
 
     folder.mkdir(parents=True, exist_ok=True)
-    manifest: dict[str, Any] = {
-        "tool": "gtrefine poses",
-        "code_version": code_version(),
-        "method": chosen,
-        "status": "running",
-        "inputs": _inputs(root, sequence, chosen),
-        "config": config.pose_settings(),
-    }
-    atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
-    atomic_write_text(folder / CONFIG_NAME, to_toml(config, CONFIG_HEADER))
+    with BuildLock(folder, PoseError):  # one refinement of a sequence at a time
+        existing = _check_existing(folder, method, root, sequence, config)  # another run may have just finished it
+        if existing is not None:
+            return _summary(folder, existing, reused=True)
+        manifest: dict[str, Any] = {
+            "tool": "gtrefine poses",
+            "code_version": code_version(),
+            "method": chosen,
+            "status": "running",
+            "inputs": _inputs(root, sequence, chosen),
+            "config": config.pose_settings(),
+        }
+        atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
+        atomic_write_text(folder / CONFIG_NAME, to_toml(config, CONFIG_HEADER))
 
-    details: dict[str, Any] = {}
-    scan_errors: dict[int, str] = {}
-    if chosen == "graph":
-        key = _chunk_key(config, manifest["inputs"])
-        poses, registrations, details, scan_errors = graph_poses(
-            sequence, source, config, folder, runner, threads_per_task(backend, workers), key, progress)
-    elif chosen == "sequential":
-        poses, registrations, details = sequential_poses(sequence, config, progress)
-    else:
-        poses, registrations = kiss_icp_poses(sequence, config, progress)
-    writing_started = time.time()
-    bar = _bar(3, f"poses ({chosen}) seq {sequence.name}: writing", progress, unit="file")
-    atomic_write_parquet(folder / REGISTRATION_LOG_NAME, log_table(sequence.name, chosen, registrations, None if chosen == "kiss-icp" else poses))
-    if bar is not None:
-        bar.update(1)
-    sequence.write_poses(folder / POSES_NAME, poses)
-    if bar is not None:
-        bar.update(1)
+        details: dict[str, Any] = {}
+        scan_errors: dict[int, str] = {}
+        if chosen == "graph":
+            key = _chunk_key(config, manifest["inputs"])
+            poses, registrations, details, scan_errors = graph_poses(
+                sequence, source, config, folder, runner, threads_per_task(backend, workers), key, progress)
+        elif chosen == "sequential":
+            poses, registrations, details = sequential_poses(sequence, config, progress)
+        else:
+            poses, registrations = kiss_icp_poses(sequence, config, progress)
+        writing_started = time.time()
+        bar = _bar(3, f"poses ({chosen}) seq {sequence.name}: writing", progress, unit="file")
+        atomic_write_parquet(folder / REGISTRATION_LOG_NAME, log_table(sequence.name, chosen, registrations, None if chosen == "kiss-icp" else poses))
+        if bar is not None:
+            bar.update(1)
+        sequence.write_poses(folder / POSES_NAME, poses)
+        if bar is not None:
+            bar.update(1)
 
-    written = sequence.read_poses(folder / POSES_NAME)
-    max_t, max_r = _pose_change(sequence.poses, written) if sequence.poses is not None else (0.0, 0.0)
-    reasons = Counter(r.reason for r in registrations)
-    wall = time.time() - started
-    if "phases_s" in details:
-        details["phases_s"]["writing"] = round(time.time() - writing_started, 3)
-    manifest.update({
-        "status": "incomplete" if scan_errors else "complete",
-        "failed_scans": {str(k): v for k, v in sorted(scan_errors.items())},
-        "outputs": {"poses": POSES_NAME, "poses_sha256": file_sha256(folder / POSES_NAME), "registration_log": REGISTRATION_LOG_NAME},
-        "registrations": {
-            "total": len(registrations),
-            "accepted": sum(r.accepted for r in registrations),
-            "by_reason": {reason: reasons.get(reason, 0) for reason in REASONS},
-        },
-        "change": {"max_translation_m": max_t, "max_rotation_deg": max_r},
-        **({"graph": details} if details else {}),
-        "run": {
-            "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-            "workers": workers if chosen == "graph" else 1,
-            "backend": (backend if scheduler is None else f"dask at {scheduler}") if chosen == "graph" else "local",
-            "wall_s": round(wall, 3),
-            "seconds_per_scan": round(wall / len(sequence), 4),
-        },
-    })
-    atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
-    if bar is not None:
-        bar.update(1)
-        bar.close()
-    return _summary(folder, manifest, reused=False)
+        written = sequence.read_poses(folder / POSES_NAME)
+        max_t, max_r = _pose_change(sequence.poses, written) if sequence.poses is not None else (0.0, 0.0)
+        reasons = Counter(r.reason for r in registrations)
+        wall = time.time() - started
+        if "phases_s" in details:
+            details["phases_s"]["writing"] = round(time.time() - writing_started, 3)
+        manifest.update({
+            "status": "incomplete" if scan_errors else "complete",
+            "failed_scans": {str(k): v for k, v in sorted(scan_errors.items())},
+            "outputs": {"poses": POSES_NAME, "poses_sha256": file_sha256(folder / POSES_NAME), "registration_log": REGISTRATION_LOG_NAME},
+            "registrations": {
+                "total": len(registrations),
+                "accepted": sum(r.accepted for r in registrations),
+                "by_reason": {reason: reasons.get(reason, 0) for reason in REASONS},
+            },
+            "change": {"max_translation_m": max_t, "max_rotation_deg": max_r},
+            **({"graph": details} if details else {}),
+            "run": {
+                "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                "workers": workers if chosen == "graph" else 1,
+                "backend": (backend if scheduler is None else f"dask at {scheduler}") if chosen == "graph" else "local",
+                "wall_s": round(wall, 3),
+                "seconds_per_scan": round(wall / len(sequence), 4),
+            },
+        })
+        atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
+        if bar is not None:
+            bar.update(1)
+            bar.close()
+        return _summary(folder, manifest, reused=False)
