@@ -18,12 +18,15 @@ def test_sequence_name_refuses_what_is_not_a_plain_folder_name(name):
 
 
 def test_sequence_name_of_each_dataset():
-    assert sequence_name("8") == sequence_name(8) == sequence_name(" 08 ") == "08"
-    assert sequence_name("drive_2024-05", "folder") == "drive_2024-05"
+    assert sequence_name("8", "semantickitti") == sequence_name(8) == sequence_name(" 08 ") == "08"
+    assert sequence_name("drive_2024-05", "folder") == "drive_2024-05" == sequence_name("drive_2024-05")
+    assert sequence_name("7", "folder") == "7"  # a folder recording's name is taken as it is
     with pytest.raises(DatasetError, match="not a number"):
-        sequence_name("../00")  # semantickitti: numbers only
+        sequence_name("../00", "semantickitti")  # semantickitti: numbers only
     with pytest.raises(DatasetError, match="not a number"):
-        sequence_name("drive")
+        sequence_name("drive", "semantickitti")
+    with pytest.raises(DatasetError, match="plain folder name"):
+        sequence_name("../00")  # an output folder name is never a path either
 
 
 def test_open_sequence_picks_the_reader_by_name(tmp_path, mini_root):

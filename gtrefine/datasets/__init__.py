@@ -40,11 +40,13 @@ class SequenceSource:
         return open_sequence(self.root, self.seq, self.poses_file, dataset=self.dataset, require_poses=self.require_poses)
 
 
-def sequence_name(seq: str | int, dataset: str = DEFAULT_DATASET) -> str:
-    """The folder name of a sequence: SemanticKITTI's two digits (``8`` -> ``08``), else a plain name
-    (no path separators, not ``.`` or ``..``), so that a ``--seq`` value never leads out of a folder."""
+def sequence_name(seq: str | int, dataset: str | None = None) -> str:
+    """The folder name of a sequence, never a path: SemanticKITTI's two digits (``8`` -> ``08``); for
+    the folder dataset the name as given; for a build's output (``dataset`` None) two digits for a
+    number, else the name. Separators, ``.`` and ``..`` are refused, so a ``--seq`` value never
+    leads out of a folder."""
     text = str(seq).strip()
-    if dataset == DEFAULT_DATASET or text.isdigit():
+    if dataset == DEFAULT_DATASET or (dataset is None and text.isdigit()):
         return normalize_sequence(text)
     if not text or text in (".", "..") or "/" in text or "\\" in text or text != Path(text).name:
         raise DatasetError(f"--seq {seq!r}: a sequence is a plain folder name (no '/', not '.' or '..')")
