@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -47,3 +48,14 @@ def npz_bytes(**arrays: np.ndarray) -> bytes:
     sink = io.BytesIO()
     np.savez(sink, **arrays)
     return sink.getvalue()
+
+
+def atomic_save_figure(figure: Any, path: str | os.PathLike, dpi: int = 110) -> Path:
+    """Saves a matplotlib figure as PNG atomically, closes it, and returns the path."""
+    import matplotlib.pyplot as plt
+
+    sink = io.BytesIO()
+    figure.savefig(sink, format="png", dpi=dpi)
+    plt.close(figure)
+    atomic_write_bytes(path, sink.getvalue())
+    return Path(path)

@@ -40,7 +40,7 @@ from gtrefine.core.filters import range_mask
 from gtrefine.core.sharpness import Sharpness, SharpnessParams, sharpness
 from gtrefine.datasets import DEFAULT_DATASET, LidarSequence, open_sequence
 from gtrefine.errors import DatasetError, UserError
-from gtrefine.io.atomic import atomic_write_parquet, atomic_write_text
+from gtrefine.io.atomic import atomic_save_figure, atomic_write_parquet, atomic_write_text
 from gtrefine.io.icp_log import ICP_LOG_NAME
 from gtrefine.io.shards import FrameStore
 from gtrefine.pipeline.preprocess import PreparedScan, ScanCache
@@ -351,12 +351,7 @@ def plot_quality(rows: list[dict[str, Any]], names: list[str], path: Path, title
     axes[-1].set_xlabel("frame")
     axes[0].set_title(title)
     figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    figure.savefig(tmp, dpi=110)
-    plt.close(figure)
-    tmp.replace(path)
-    return path
+    return atomic_save_figure(figure, path)
 
 
 @dataclass

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from gtrefine.io.atomic import atomic_save_figure
+
 
 def densest_structure(points: np.ndarray, size: float, min_height: float = 0.5) -> tuple[float, float]:
     """Centre of the ``size`` x ``size`` m square holding the most points above the ground:
@@ -59,9 +61,4 @@ def render_bev(
     if title:
         figure.suptitle(title)
     figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    figure.savefig(tmp, dpi=110)
-    plt.close(figure)
-    tmp.replace(path)
-    return path
+    return atomic_save_figure(figure, path)
