@@ -50,6 +50,42 @@ def test_voxel_downsample_matches_brute_force_and_ignores_order():
     np.testing.assert_allclose(voxel_downsample(points[rng.permutation(len(points))], 0.5), result, atol=1e-12)
 
 
+def _voxel_before_issue_14(points, voxel_size):
+    """voxel_downsample as it was before issue 14: a stable argsort of the cell keys, reduceat on rows."""
+    points = np.asarray(points[:, :3], dtype=np.float64)
+    cells = np.floor(points / voxel_size).astype(np.int64)
+    cells -= cells.min(axis=0)
+    extent = cells.max(axis=0) + 1
+    keys = (cells[:, 0] * extent[1] + cells[:, 1]) * extent[2] + cells[:, 2]
+    order = np.argsort(keys, kind="stable")
+    sorted_keys = keys[order]
+    starts = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]])
+    sums = np.add.reduceat(points[order], starts, axis=0)
+    counts = np.diff(np.r_[starts, len(points)])
+    return sums / counts[:, None]
+
+
+@pytest.mark.parametrize("size", [0.1, 0.35, 2.0])
+def test_voxel_downsample_is_bit_identical_to_the_version_it_replaced(size, mini_root):
+    from gtrefine.datasets.semantickitti import Sequence
+
+    rng = np.random.default_rng(4)
+    scan = Sequence(mini_root, "00").scan(0)[:, :3].astype(np.float64)
+    clouds = [
+        scan,  # a real scan: a few points a cell at 0.1 m, hundreds at 2 m (pairwise sums in reduceat)
+        np.vstack([scan, scan[::3] + 1e-3]) - [30.0, -5.0, 2.0],  # negative coordinates, cells shared
+        rng.normal(scale=3.0, size=(50_000, 3)).astype(np.float32),  # float32 in
+    ]
+    for cloud in clouds:
+        np.testing.assert_array_equal(voxel_downsample(cloud, size), _voxel_before_issue_14(cloud, size))
+
+
+def test_voxel_downsample_on_a_grid_too_large_for_one_sort_key():
+    rng = np.random.default_rng(5)
+    points = np.vstack([rng.uniform(-1e6, 1e6, size=(2000, 3)), rng.normal(size=(2000, 3))])
+    np.testing.assert_array_equal(voxel_downsample(points, 1e-3), _voxel_before_issue_14(points, 1e-3))
+
+
 def test_voxel_downsample_of_nothing_is_empty():
     assert voxel_downsample(np.zeros((0, 3)), 0.1).shape == (0, 3)
 

@@ -49,6 +49,56 @@ def test_icp_matches_open3d_on_real_scans(mini_root, iterations):
     assert mine[2] == pytest.approx(theirs[2], abs=1e-10)
 
 
+def _icp_before_issue_14(source, target, max_correspondence, max_iterations):
+    """icp_point_to_point as it was before issue 14 (cKDTree correspondences)."""
+    from scipy.spatial import cKDTree
+
+    from gtrefine.core.icp import _rigid_fit
+
+    tree = cKDTree(target)
+
+    def correspondences(points):
+        distance, index = tree.query(points, k=1, distance_upper_bound=max_correspondence)
+        inlier = np.isfinite(distance)
+        count = int(inlier.sum())
+        rmse = float(np.sqrt(np.mean(distance[inlier] ** 2))) if count else 0.0
+        return inlier, index, count / len(points), rmse
+
+    transform = np.eye(4)
+    inlier, index, fitness, rmse = correspondences(source)
+    for _ in range(max_iterations):
+        if not inlier.any():
+            break
+        moved = transform_points(source, transform)
+        transform = _rigid_fit(moved[inlier], target[index[inlier]]) @ transform
+        previous = (fitness, rmse)
+        inlier, index, fitness, rmse = correspondences(transform_points(source, transform))
+        if abs(previous[0] - fitness) < 1e-6 and abs(previous[1] - rmse) < 1e-6:
+            break
+    return transform, fitness, rmse
+
+
+@pytest.mark.parametrize("iterations", [4, 30])
+def test_icp_equals_the_version_it_replaced_bit_for_bit(mini_root, iterations):
+    # Real scans registered against the union of the scans before them, as in a window.
+    from scipy.spatial import cKDTree
+
+    sequence = Sequence(mini_root, "00")
+    scans = [prepare_scan(sequence, i, CONFIG) for i in range(4)]
+    for moving in (1, 2, 3):
+        placement = np.linalg.inv(sequence.poses[0]) @ sequence.poses[moving]
+        source = transform_points(scans[moving].icp_points, placement)
+        target = np.vstack([transform_points(scans[k].icp_points, np.linalg.inv(sequence.poses[0]) @ sequence.poses[k])
+                            for k in range(moving)])
+        for distance in (1.0, 0.3):
+            mine = icp_point_to_point(source, target, distance, iterations)
+            before = _icp_before_issue_14(source, target, distance, iterations)
+            np.testing.assert_array_equal(mine[0], before[0])
+            assert mine[1:] == before[1:]
+            with_tree = icp_point_to_point(source, target, distance, iterations, target_tree=cKDTree(target))
+            np.testing.assert_array_equal(with_tree[0], before[0])
+
+
 def test_icp_recovers_a_known_offset():
     target = _box_room()
     truth = make_transform(rotation_from_rotvec([0.0, 0.0, np.radians(1.0)]), [0.12, -0.08, 0.03])

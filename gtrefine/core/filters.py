@@ -42,20 +42,40 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
 
     Cells are ``floor(p / voxel_size)``; the output is sorted by cell (x, then y, then z), so a
     permutation of the input changes nothing but the last bits of the sums. float64 out.
+
+    Each cell's points are summed in input order by ``np.add.reduceat``, as in the first version
+    (a stable argsort of the cell keys, then ``reduceat`` on the gathered rows): the bits are the
+    same (tested). It works on contiguous coordinate columns, and gets the stable order from a
+    plain sort of ``key * n + position`` (unique values, so any sort is stable), which is several
+    times faster than a stable argsort of int64 keys.
     """
     if len(points) == 0:
         return np.zeros((0, 3))
-    points = np.asarray(points[:, :3], dtype=np.float64)
-    cells = np.floor(points / voxel_size).astype(np.int64)
-    cells -= cells.min(axis=0)
-    extent = cells.max(axis=0) + 1
-    keys = (cells[:, 0] * extent[1] + cells[:, 1]) * extent[2] + cells[:, 2]
-    order = np.argsort(keys, kind="stable")
-    sorted_keys = keys[order]
+    columns = np.ascontiguousarray(np.asarray(points[:, :3], dtype=np.float64).T)  # (3, n)
+    count = columns.shape[1]
+    cells = np.floor(columns / voxel_size).astype(np.int64)
+    keys = np.zeros(count, dtype=np.int64)
+    capacity = 1
+    for axis in range(3):  # keys ordered by x, then y, then z
+        cell = cells[axis]
+        low = cell.min()
+        extent = int(cell.max() - low) + 1
+        keys *= extent
+        keys += cell - low
+        capacity *= extent
+    if capacity * count < 2**62:
+        composite = np.sort(keys * count + np.arange(count, dtype=np.int64))
+        order = composite % count
+        sorted_keys = composite // count
+    else:  # a grid too large for the composite key: the stable argsort gives the same order
+        order = np.argsort(keys, kind="stable")
+        sorted_keys = keys[order]
     starts = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]])
-    sums = np.add.reduceat(points[order], starts, axis=0)
-    counts = np.diff(np.r_[starts, len(points)])
-    return sums / counts[:, None]
+    counts = np.diff(np.r_[starts, count])
+    result = np.empty((len(starts), 3))
+    for axis in range(3):
+        result[:, axis] = np.add.reduceat(columns[axis].take(order), starts) / counts
+    return result
 
 
 def statistical_outlier_mask(points: np.ndarray, neighbors: int, std_ratio: float, workers: int = 1) -> np.ndarray:

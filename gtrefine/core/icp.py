@@ -9,6 +9,7 @@ from scipy.spatial import cKDTree
 
 from gtrefine.config import GateConfig, IcpConfig
 from gtrefine.core.geometry import mean_displacement, rotation_angle_deg, transform_points, translation_norm
+from gtrefine.core.nearest import NearestInReach
 
 REASONS = ("ok", "motion", "displacement", "no_reference", "too_few_points", "no_correspondences")
 
@@ -61,11 +62,18 @@ def icp_point_to_point(
     when fitness and RMSE change by less than 1e-6), which it matches to 1e-13 (tested). Written
     here because Open3D's multi-threaded correspondence search makes its result differ in the
     last bits from run to run, and a build must give the same bytes every time.
+
+    Correspondences come from ``target_tree`` (a ``cKDTree`` of ``target``) where given, else from
+    ``NearestInReach``, which returns exactly what ``cKDTree`` would, in about half the time.
     """
-    tree = target_tree if target_tree is not None else cKDTree(target)
+    if target_tree is not None:
+        def nearest(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return target_tree.query(points, k=1, distance_upper_bound=max_correspondence)
+    else:
+        nearest = NearestInReach(target, max_correspondence).query
 
     def correspondences(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
-        distance, index = tree.query(points, k=1, distance_upper_bound=max_correspondence)
+        distance, index = nearest(points)
         inlier = np.isfinite(distance)
         count = int(inlier.sum())
         rmse = float(np.sqrt(np.mean(distance[inlier] ** 2))) if count else 0.0
@@ -73,13 +81,14 @@ def icp_point_to_point(
 
     transform = np.eye(4)
     inlier, index, fitness, rmse = correspondences(source)
+    moved = transform_points(source, transform)
     for _ in range(max_iterations):
         if not inlier.any():
             break
-        moved = transform_points(source, transform)
         transform = _rigid_fit(moved[inlier], target[index[inlier]]) @ transform
         previous = (fitness, rmse)
-        inlier, index, fitness, rmse = correspondences(transform_points(source, transform))
+        moved = transform_points(source, transform)  # reused by the next iteration's fit
+        inlier, index, fitness, rmse = correspondences(moved)
         if abs(previous[0] - fitness) < 1e-6 and abs(previous[1] - rmse) < 1e-6:
             break
     return transform, fitness, rmse

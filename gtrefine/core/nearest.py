@@ -1,0 +1,67 @@
+"""The nearest point within reach, equal bit for bit to scipy's ``cKDTree.query(k=1, distance_upper_bound)``.
+
+ICP asks, at every iteration, for each source point's nearest reference point closer than
+``max_correspondence``. ``cKDTree`` answers with the point of least squared distance
+``dx*dx + dy*dy + dz*dz`` (summed in that order), keeps it where that squared distance is below
+``bound * bound`` (strictly), and returns its square root; ``inf`` and index ``n`` otherwise.
+
+``NearestInReach`` gets the same answer about twice as fast on ICP-sized clouds: small_gicp's
+KD-tree (single-threaded, deterministic) lists each query's two nearest points, their squared
+distances are recomputed exactly as ``cKDTree`` computes them, and the smaller wins. small_gicp
+rounds its own distances differently (by a few units in the last place), so the pair it lists
+holds ``cKDTree``'s nearest point whenever the two differ by more than that; where they are within
+a relative 1e-12 of each other (an exact tie, or a near one) the query is answered by ``cKDTree``
+itself, which settles ties its own way. So the result equals ``cKDTree``'s in every case (tested,
+ties included).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import small_gicp
+from scipy.spatial import cKDTree
+
+TIE_TOLERANCE = 1e-12  # relative; small_gicp's and cKDTree's squared distances differ by ~1e-16
+
+
+def squared_distances(queries: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Row-wise squared distances, rounded as ``cKDTree`` rounds them (x, then y, then z)."""
+    difference = queries - points
+    return difference[..., 0] * difference[..., 0] + difference[..., 1] * difference[..., 1] + difference[..., 2] * difference[..., 2]
+
+
+class NearestInReach:
+    """Nearest point of ``target`` (N, 3) closer than ``max_distance``, for many queries at once."""
+
+    def __init__(self, target: np.ndarray, max_distance: float):
+        self.target = np.ascontiguousarray(target, dtype=np.float64)
+        self.max_distance = float(max_distance)
+        self._bound = self.max_distance * self.max_distance  # cKDTree compares squared distances with bound ** 2
+        self._fast = small_gicp.KdTree(self.target, num_threads=1) if len(self.target) >= 2 else None
+        self._exact: cKDTree | None = None
+
+    def _exact_query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self._exact is None:
+            self._exact = cKDTree(self.target)
+        return self._exact.query(points, k=1, distance_upper_bound=self.max_distance)
+
+    def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(distance, index) of each point's nearest target point as ``cKDTree`` gives them:
+        ``inf`` and ``len(target)`` where none is closer than ``max_distance``."""
+        points = np.ascontiguousarray(points, dtype=np.float64)
+        if self._fast is None or len(points) == 0:
+            return self._exact_query(points)
+        pair, _ = self._fast.batch_knn_search(points, 2, num_threads=1)
+        pair = pair.astype(np.intp)
+        squared = squared_distances(points[:, None, :], self.target[pair])
+        second = squared[:, 1] < squared[:, 0]
+        rows = np.arange(len(points))
+        best = squared[rows, second.astype(np.intp)]
+        index = pair[rows, second.astype(np.intp)]
+        inside = best < self._bound
+        distance = np.where(inside, np.sqrt(best), np.inf)
+        index = np.where(inside, index, len(self.target))
+        tie = np.abs(squared[:, 0] - squared[:, 1]) <= TIE_TOLERANCE * np.maximum(squared[:, 0], squared[:, 1])
+        if tie.any():
+            distance[tie], index[tie] = self._exact_query(points[tie])
+        return distance, index
