@@ -151,3 +151,14 @@ def _separately(points, min_points, radius, neighbors=10):
     keep = np.zeros(len(points), dtype=bool)
     keep[np.flatnonzero(sor)[radius_outlier_mask(points[sor], min_points, radius)]] = True
     return keep
+
+
+def test_combined_outlier_removal_on_a_real_voxelized_scan_equals_sor_then_ror(mini_root):
+    # What the pipeline filters: voxel centroids of real scans, no two points coincide.
+    from gtrefine.core.filters import remove_outliers
+    from gtrefine.datasets.semantickitti import Sequence
+
+    sequence = Sequence(mini_root, "00")
+    cloud = voxel_downsample(np.vstack([sequence.scan(i)[:, :3] for i in (0, 1)]).astype(np.float64), 0.1)
+    for ror_radius in (0.5, 0.2):
+        np.testing.assert_array_equal(remove_outliers(cloud, 10, 2.0, 5, ror_radius), _separately(cloud, 5, ror_radius))

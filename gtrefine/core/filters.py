@@ -126,7 +126,10 @@ def remove_outliers(
         keep[np.flatnonzero(sor)[radius_outlier_mask(points[sor], min_points, radius, workers)]] = True
         return keep
     k = min(neighbors, count)
-    distances, index = cKDTree(points).query(points, k=k, workers=workers)
+    # The result depends on the neighbours' distances only (SOR) or is exact whichever of several
+    # equally near points a query lists (ROR: a point not settled is queried again), never on the
+    # tree's shape, so the tree is built by sliding midpoints (balanced_tree=False), which is faster.
+    distances, index = cKDTree(points, balanced_tree=False).query(points, k=k, workers=workers)
     distances, index = distances.reshape(count, k), index.reshape(count, k)
     mean_distance = distances.mean(axis=1)
     sor = mean_distance < mean_distance.mean() + std_ratio * mean_distance.std(ddof=1) if count > 1 else np.ones(1, bool)
