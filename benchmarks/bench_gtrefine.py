@@ -1,24 +1,32 @@
-"""Speed of ``gtrefine build`` against a plain reference of the same algorithm, on the same anchors.
+"""Speed of ``gtrefine build`` against a plain Open3D pipeline of the same method, per anchor, v1, v2 and v3.
 
-- product: ``gtrefine.pipeline.build.build_sequence`` with one worker (each scan prepared once and reused
-  by every window that contains it);
-- reference: the same algorithm written here without any sharing of work: each anchor loads and
-  prepares its 35 scans itself, Open3D for ICP, SOR and ROR, numpy for the rest.
+- product: ``gtrefine.pipeline.build.build_sequence`` with one worker (each scan prepared once and
+  reused by every window that contains it);
+- reference: what a user would write with Open3D's compiled operations: each anchor loads and
+  prepares its 35 scans afresh (numpy masks), ``voxel_down_sample`` (0.35 m for ICP, 0.1 m for the
+  map), ``registration_icp`` point to point (v2), ``remove_statistical_outlier`` and
+  ``remove_radius_outlier``. v3's reference reads the poses the product refined (the refinement
+  runs once per sequence, before any anchor; its time is reported on its own line).
 
-Both run in fresh subprocesses (peak RSS measured per process) on a full-size synthetic sequence
-(64 x 1875 rays a scan), and their clouds are compared point by point.
+Every run is a fresh subprocess pinned to ``--cores`` cores (``os.sched_setaffinity``; Open3D's
+threads and the product's KD-tree threads share them). The figure compared is the marginal cost
+of an anchor: (wall time of an N-anchor run - wall time of a one-anchor run) / (N - 1), process
+start included in both, so reading the first window and importing cancel out. The two sides run
+alternately ``--repeat`` times; the ratio of every alternate pair is printed, and the median of
+the pairs. Prints a table, the stage breakdown of both sides, and one JSON line.
 
-    python benchmarks/bench_gtrefine.py [--frames 60] [--anchors 20:40] [--root DIR] [--workers 1] [--repeat 2]
+Open3D's voxel grid starts half a voxel below the cloud's lower corner, not at the frame's origin,
+and its output order is a hash map's, so the reference's clouds are not the product's: the
+comparison states the point counts and the nearest-neighbour distances between the two.
 
-The two sides run alternately ``--repeat`` times; each side's best run is reported (other jobs on
-a shared machine only ever slow a run down), with the ratio of every pair. Prints a table, a
-stage breakdown of one anchor, and one JSON line.
+    python benchmarks/bench_gtrefine.py [--frames 60] [--anchors 5:35] [--variants v1,v2,v3] [--cores 1] [--repeat 2]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -37,23 +45,36 @@ def peak_rss_mb() -> float:
     return float("nan")
 
 
-# ---------------------------------------------------------------- the plain reference
+def pin(cores: int) -> None:
+    available = sorted(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, set(available[:cores]))
 
 
-def reference_voxel(points: np.ndarray, size: float) -> np.ndarray:
-    cells, inverse = np.unique(np.floor(points / size).astype(np.int64), axis=0, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    sums = np.zeros((len(cells), 3))
-    np.add.at(sums, inverse, points)
-    return sums / np.bincount(inverse)[:, None]
+# ---------------------------------------------------------------- the plain Open3D reference
 
 
-def reference_anchor(path: Path, anchor: int, poses: np.ndarray, projection: np.ndarray, image: tuple[int, int]) -> np.ndarray:
+class Clock:
+    """Adds the seconds between laps to named stages."""
+
+    def __init__(self, stages: dict[str, float] | None):
+        self.stages, self.last = stages, time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        if self.stages is not None:
+            self.stages[name] = self.stages.get(name, 0.0) + now - self.last
+        self.last = now
+
+
+def reference_anchor(
+    path: Path, anchor: int, poses: np.ndarray, projection: np.ndarray, image: tuple[int, int], icp: bool,
+    stages: dict[str, float] | None = None,
+) -> np.ndarray:
     import open3d as o3d
 
     registration = o3d.pipelines.registration
-    count = len(poses)
-    window = range(max(0, anchor - 17), min(count, anchor + 18))
+    clock = Clock(stages)
+    window = range(max(0, anchor - 17), min(len(poses), anchor + 18))
     scans = {}
     for j in window:
         raw = np.fromfile(path / "velodyne" / f"{j:06d}.bin", dtype=np.float32).reshape(-1, 4)
@@ -68,23 +89,22 @@ def reference_anchor(path: Path, anchor: int, poses: np.ndarray, projection: np.
         with np.errstate(divide="ignore", invalid="ignore"):
             u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
         keep &= (uvw[:, 2] > 0) & (u >= 0) & (u < image[0]) & (v >= 0) & (v < image[1])
-        points = xyz[keep]
-        scans[j] = (points, reference_voxel(points, 0.35))
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz[keep]))
+        scans[j] = (cloud, cloud.voxel_down_sample(0.35) if icp else None)
+    clock.lap("load + prepare 35 scans")
     to_anchor = np.linalg.inv(poses[anchor])
     placements, processed = {}, []
     for j in window:
         placement = to_anchor @ poses[j]
-        points, icp_points = scans[j]
-        if processed:
-            source = icp_points @ placement[:3, :3].T + placement[:3, 3]
-            reference = np.concatenate([
-                scans[k][1] @ placements[k][:3, :3].T + placements[k][:3, 3] for k in processed[-3:]
-            ])
-            if len(source) >= 20 and len(reference) >= 20:
+        cloud, icp_cloud = scans[j]
+        if icp and processed:
+            source = o3d.geometry.PointCloud(icp_cloud).transform(placement)
+            reference = o3d.geometry.PointCloud()
+            for k in processed[-3:]:
+                reference += o3d.geometry.PointCloud(scans[k][1]).transform(placements[k])
+            if len(source.points) >= 20 and len(reference.points) >= 20:
                 result = registration.registration_icp(
-                    o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source)),
-                    o3d.geometry.PointCloud(o3d.utility.Vector3dVector(reference)),
-                    1.0, np.eye(4), registration.TransformationEstimationPointToPoint(),
+                    source, reference, 1.0, np.eye(4), registration.TransformationEstimationPointToPoint(),
                     registration.ICPConvergenceCriteria(max_iteration=4),
                 )
                 correction = np.asarray(result.transformation)
@@ -92,130 +112,177 @@ def reference_anchor(path: Path, anchor: int, poses: np.ndarray, projection: np.
                 rotation = local[:3, :3]
                 skew = [rotation[2, 1] - rotation[1, 2], rotation[0, 2] - rotation[2, 0], rotation[1, 0] - rotation[0, 1]]
                 angle = np.degrees(np.arctan2(0.5 * np.linalg.norm(skew), 0.5 * (np.trace(rotation) - 1)))
-                moved = points @ local[:3, :3].T + local[:3, 3]
-                displacement = np.linalg.norm(moved - points, axis=1).mean()
-                if np.linalg.norm(local[:3, 3]) <= 0.5 and angle <= 5.0 and displacement < 0.15:
+                points = np.asarray(cloud.points)
+                displacement = np.linalg.norm(points @ local[:3, :3].T + local[:3, 3] - points, axis=1).mean()
+                if result.fitness > 0 and np.linalg.norm(local[:3, 3]) <= 0.5 and angle <= 5.0 and displacement < 0.15:
                     placement = correction @ placement
         placements[j] = placement
         processed.append(j)
-    cloud = np.concatenate([scans[j][0] @ placements[j][:3, :3].T + placements[j][:3, 3] for j in window])
-    cloud = cloud[np.linalg.norm(cloud, axis=1) <= 20.0]
-    cloud = reference_voxel(cloud, 0.1)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud))
-    pcd, _ = pcd.remove_statistical_outlier(nb_neighbors=10, std_ratio=2.0)
-    pcd, _ = pcd.remove_radius_outlier(nb_points=5, radius=0.5)
-    return np.asarray(pcd.points).astype(np.float32)
+    clock.lap("ICP + gates, 34 scans")
+    merged = o3d.geometry.PointCloud()
+    for j in window:
+        merged += o3d.geometry.PointCloud(scans[j][0]).transform(placements[j])
+    merged = merged.select_by_index(np.flatnonzero(np.linalg.norm(np.asarray(merged.points), axis=1) <= 20.0))
+    clock.lap("merge + crop")
+    merged = merged.voxel_down_sample(0.1)
+    clock.lap("voxel 0.1 m")
+    merged, _ = merged.remove_statistical_outlier(nb_neighbors=10, std_ratio=2.0)
+    clock.lap("SOR")
+    merged, _ = merged.remove_radius_outlier(nb_points=5, radius=0.5)
+    clock.lap("ROR")
+    return np.asarray(merged.points).astype(np.float32)
 
 
-def run_reference(root: Path, anchors: range, result_file: Path) -> dict:
+def run_reference(root: Path, anchors: range, variant: str, poses_file: Path | None, result_file: Path | None) -> dict:
     from gtrefine.datasets.semantickitti import Sequence  # only to read poses and calibration the same way
 
-    sequence = Sequence(root, "00")
+    sequence = Sequence(root, "00", poses_file)
     seconds, clouds = {}, {}
     for anchor in anchors:
         started = time.perf_counter()
         clouds[str(anchor)] = reference_anchor(
-            sequence.path, anchor, sequence.poses, sequence.calib.lidar_to_image, sequence.image_size
+            sequence.path, anchor, sequence.poses, sequence.calib.lidar_to_image, sequence.image_size, variant == "v2"
         )
         seconds[anchor] = time.perf_counter() - started
-    np.savez(result_file, **clouds)
+    if result_file is not None:
+        np.savez(result_file, **clouds)
     return {"seconds": seconds, "peak_rss_mb": peak_rss_mb()}
 
 
 # ---------------------------------------------------------------- the product
 
 
-def run_product(root: Path, anchors: range, out: Path, workers: int) -> dict:
-    from gtrefine.pipeline.build import build_sequence
+def run_product(root: Path, anchors: range, variant: str, out: Path, name: str) -> dict:
     from gtrefine.config import GtConfig
+    from gtrefine.pipeline.build import build_sequence
 
-    summary = build_sequence(root, "00", out, GtConfig(), workers=workers, frames=f"{anchors.start}:{anchors.stop}",
-                             progress=False)
+    summary = build_sequence(root, "00", out, GtConfig(variant=variant), workers=1, name=name,
+                             frames=f"{anchors.start}:{anchors.stop}", progress=False)
     return {"seconds": summary.frame_seconds, "wall_s": summary.wall_s, "peak_rss_mb": peak_rss_mb(),
             "folder": str(summary.folder)}
 
 
-def stage_breakdown(root: Path, anchor: int) -> dict[str, float]:
-    """Seconds of each stage of one anchor in the product (scans already prepared)."""
+def product_stages(root: Path, anchors: list[int], variant: str, poses_file: Path | None) -> dict[str, float]:
+    """Median seconds of each stage of the product over ``anchors`` (one thread, as on one core).
+    Preparing the one scan that enters the window is timed on the scan itself."""
     from gtrefine.config import GtConfig
     from gtrefine.core.filters import range_mask, remove_outliers, voxel_downsample
     from gtrefine.core.geometry import transform_points
     from gtrefine.datasets.semantickitti import Sequence
-    from gtrefine.pipeline.preprocess import ScanCache
+    from gtrefine.pipeline.preprocess import ScanCache, prepare_scan
     from gtrefine.pipeline.window import place_window, window_indices
 
-    config, sequence = GtConfig(), Sequence(root, "00")
+    config, sequence = GtConfig(variant=variant), Sequence(root, "00", poses_file)
     cache = ScanCache(sequence, config)
-    indices = window_indices(anchor, len(sequence), config.window.half_window)
-    stages = {}
-    started = time.perf_counter()
-    cache.get(anchor)
-    stages["prepare one scan"] = time.perf_counter() - started
-    scans = cache.window(indices)
-    clock = time.perf_counter()
+    laps: dict[str, list[float]] = {}
+    for anchor in anchors:
+        indices = window_indices(anchor, len(sequence), config.window.half_window)
+        scans = cache.window(indices)
+        clock = time.perf_counter()
 
-    def lap(name: str) -> None:
-        nonlocal clock
-        now = time.perf_counter()
-        stages[name] = now - clock
-        clock = now
+        def lap(name: str) -> None:
+            nonlocal clock
+            now = time.perf_counter()
+            laps.setdefault(name, []).append(now - clock)
+            clock = now
 
-    lap("prepare the other 34 scans (once per worker)")
-    placements, _ = place_window(anchor, scans, sequence.poses, config)
-    lap("ICP + gates, 34 scans")
-    cloud = np.concatenate([transform_points(scans[j].points, placements[j]) for j in indices])
-    cloud = cloud[range_mask(cloud, 0.0, config.window.crop_radius)]
-    lap(f"merge + crop ({len(cloud):,} points)")
-    cloud = voxel_downsample(cloud, config.filters.voxel_size)
-    lap(f"voxel 0.1 m ({len(cloud):,} cells)")
-    threads = 2
-    remove_outliers(cloud, 10, 2.0, 5, 0.5, threads)
-    lap("SOR + ROR")
-    return stages
+        prepare_scan(sequence, indices.stop - 1, config)
+        lap("prepare the scan entering the window")
+        placements, _ = place_window(anchor, scans, sequence.poses, config)
+        lap("ICP + gates, 34 scans" if config.uses_icp else "placement (poses only)")
+        cloud = np.concatenate([transform_points(scans[j].points, placements[j]) for j in indices])
+        cloud = cloud[range_mask(cloud, 0.0, config.window.crop_radius)]
+        lap("merge + crop")
+        cloud = voxel_downsample(cloud, config.filters.voxel_size)
+        lap("voxel 0.1 m")
+        remove_outliers(cloud, 10, 2.0, 5, 0.5, 1)
+        lap("SOR + ROR")
+    return {name: float(np.median(values)) for name, values in laps.items()}
+
+
+def reference_stages(root: Path, anchors: list[int], variant: str, poses_file: Path | None) -> dict[str, float]:
+    from gtrefine.datasets.semantickitti import Sequence
+
+    sequence = Sequence(root, "00", poses_file)
+    laps: dict[str, list[float]] = {}
+    for anchor in anchors:
+        stages: dict[str, float] = {}
+        reference_anchor(sequence.path, anchor, sequence.poses, sequence.calib.lidar_to_image, sequence.image_size,
+                         variant == "v2", stages)
+        for name, value in stages.items():
+            laps.setdefault(name, []).append(value)
+    return {name: float(np.median(values)) for name, values in laps.items()}
 
 
 # ---------------------------------------------------------------- driver
 
 
-def subprocess_json(arguments: list[str]) -> dict:
-    result = subprocess.run([sys.executable, __file__, *arguments], capture_output=True, text=True, cwd=REPO)
+def subprocess_json(arguments: list[str], code: Path = REPO) -> tuple[dict, float]:
+    """Runs this script with ``arguments`` on the ``gtrefine`` of checkout ``code``: (its JSON line,
+    its wall time including process start)."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(code), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
+    started = time.perf_counter()
+    result = subprocess.run([sys.executable, __file__, *arguments], capture_output=True, text=True, cwd=REPO, env=env)
+    wall = time.perf_counter() - started
     if result.returncode != 0:
         raise SystemExit(f"benchmark subprocess failed:\n{result.stderr[-3000:]}")
-    return json.loads(result.stdout.strip().splitlines()[-1])
+    return json.loads(result.stdout.strip().splitlines()[-1]), wall
 
 
 def compare(product_folder: Path, reference_file: Path, anchors: range) -> dict:
+    """Point counts and nearest-neighbour distances between the product's and the reference's clouds."""
+    from scipy.spatial import cKDTree
+
     from gtrefine.io.shards import FrameStore
 
     store = FrameStore(product_folder)
-    worst, same_counts = 0.0, True
+    count_ratio, to_reference, to_product, within = [], [], [], []
     with np.load(reference_file, allow_pickle=False) as reference:
         for anchor in anchors:
-            mine, theirs = store.read(anchor), reference[str(anchor)]
-            if len(mine) != len(theirs):
-                same_counts = False
-                continue
-            worst = max(worst, float(np.abs(mine - theirs).max()) if len(mine) else 0.0)
-    return {"same_point_counts": same_counts, "max_abs_difference_m": worst, "equal": same_counts and worst < 1e-5}
+            mine, theirs = store.read(anchor).astype(np.float64), reference[str(anchor)].astype(np.float64)
+            count_ratio.append(len(theirs) / len(mine))
+            forward, _ = cKDTree(theirs).query(mine, k=1)
+            backward, _ = cKDTree(mine).query(theirs, k=1)
+            to_reference.append(forward.mean())
+            to_product.append(backward.mean())
+            within.append(float((forward <= 0.1).mean()))
+    return {
+        "reference_points_per_product_point": round(float(np.median(count_ratio)), 4),
+        "mean_nn_distance_product_to_reference_m": round(float(np.median(to_reference)), 4),
+        "mean_nn_distance_reference_to_product_m": round(float(np.median(to_product)), 4),
+        "product_points_within_0.1m_of_reference": round(float(np.median(within)), 4),
+    }
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=60)
-    parser.add_argument("--anchors", default="20:40", help="anchor frames START:STOP timed on both sides")
+    parser.add_argument("--anchors", default="5:35", help="anchor frames START:STOP of the N-anchor runs")
+    parser.add_argument("--variants", default="v1,v2,v3")
     parser.add_argument("--root", type=Path, default=REPO / "out" / "bench" / "kitti")
-    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--cores", type=int, default=1, help="cores every run is pinned to")
     parser.add_argument("--repeat", type=int, default=2, help="alternate runs of each side")
-    parser.add_argument("--role", choices=["product", "reference"], help=argparse.SUPPRESS)
+    parser.add_argument("--before", type=Path, help="another checkout of the project, timed as a third side "
+                        "(the product before a change), alternately with the two others")
+    parser.add_argument("--role", choices=["product", "reference", "stages"], help=argparse.SUPPRESS)
+    parser.add_argument("--variant", default="v2", help=argparse.SUPPRESS)
     parser.add_argument("--scratch", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--name", default="run", help=argparse.SUPPRESS)
+    parser.add_argument("--poses", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
     start, stop = (int(x) for x in args.anchors.split(":"))
     anchors = range(start, stop)
-    if args.role == "product":
-        print(json.dumps(run_product(args.root, anchors, args.scratch, args.workers)))
-        return
-    if args.role == "reference":
-        print(json.dumps(run_reference(args.root, anchors, args.scratch)))
+    if args.role is not None:
+        pin(args.cores)
+        if args.role == "product":
+            result = run_product(args.root, anchors, args.variant, args.scratch, args.name)
+        elif args.role == "reference":
+            result = run_reference(args.root, anchors, args.variant, args.poses, args.scratch)
+        else:
+            picks = list(anchors)[:: max(1, len(anchors) // 5)][:5]
+            result = {"product": product_stages(args.root, picks, args.variant, args.poses),
+                      "reference": reference_stages(args.root, picks, args.variant, args.poses)}
+        print(json.dumps(result))
         return
 
     from gtrefine.datasets.semantickitti import Sequence
@@ -226,61 +293,103 @@ def main() -> None:
         print(f"synthesizing {args.frames} full-size frames into {args.root} ...", flush=True)
         synthesize(args.root, "00", frames=args.frames, seed=0, overwrite=True)
     points_per_scan = np.mean([len(Sequence(args.root, "00").scan(i)) for i in (0, args.frames // 2)])
+    variants = args.variants.split(",")
+    count = len(anchors)
+    one = f"{start}:{start + 1}"
+    report: dict = {"benchmark": "gtrefine_build", "frames": args.frames, "anchors": [start, stop], "cores": args.cores,
+                    "points_per_scan": round(float(points_per_scan)), "repeat": args.repeat, "variants": {}}
     with tempfile.TemporaryDirectory() as scratch:
         scratch = Path(scratch)
-        common = ["--root", str(args.root), "--anchors", args.anchors, "--frames", str(args.frames)]
-        products, references = [], []
-        for run in range(args.repeat):
-            products.append(subprocess_json(
-                ["--role", "product", "--scratch", str(scratch / f"out{run}"), "--workers", str(args.workers), *common]
-            ))
-            references.append(subprocess_json(["--role", "reference", "--scratch", str(scratch / "reference.npz"), *common]))
-        equality = compare(Path(products[-1]["folder"]), scratch / "reference.npz", anchors)
-    def median(run: dict) -> float:
-        return float(np.median(list(run["seconds"].values())))
+        base = ["--root", str(args.root), "--frames", str(args.frames), "--cores", str(args.cores)]
+        refine_s = None
+        sides = ("product", "before", "reference") if args.before else ("product", "reference")
+        for variant in variants:
+            out = scratch / variant
+            poses: list[str] = []
+            if variant == "v3":  # the refinement, once: every later v3 run reuses it
+                _, refine_s = subprocess_json(["--role", "product", "--variant", "v3", "--anchors", one,
+                                               "--scratch", str(out), "--name", "refine", *base])
+                from gtrefine.pipeline.poses import POSES_DIR, POSES_NAME
 
-    pair_ratios = [median(r) / median(p) for p, r in zip(products, references)]
-    product, reference = min(products, key=median), min(references, key=median)
-    stages = stage_breakdown(args.root, (start + stop) // 2)
+                poses = ["--poses", str(out / POSES_DIR / "00" / POSES_NAME)]
+            runs = []
+            for run in range(args.repeat):
+                row = {}
+                for side in sides:
+                    for label, frames in (("one", one), ("many", args.anchors)):
+                        extra = (["--scratch", str(out), "--name", f"r{run}-{side}-{label}"] if side != "reference"
+                                 else [*poses, *(["--scratch", str(out / "reference.npz")] if label == "many" else [])])
+                        role = "reference" if side == "reference" else "product"
+                        result, wall = subprocess_json(["--role", role, "--variant", variant, "--anchors", frames,
+                                                        *extra, *base], args.before if side == "before" else REPO)
+                        row[f"{side}_{label}"] = {"wall_s": wall, **result}
+                for side in sides:
+                    row[f"{side}_marginal_s"] = (row[f"{side}_many"]["wall_s"] - row[f"{side}_one"]["wall_s"]) / (count - 1)
+                row["ratio"] = row["reference_marginal_s"] / row["product_marginal_s"]
+                if args.before:
+                    row["before_ratio"] = row["before_marginal_s"] / row["product_marginal_s"]
+                runs.append(row)
+            product_folder = Path(runs[-1]["product_many"]["folder"])
+            equality = compare(product_folder, out / "reference.npz", anchors)
+            stages, _ = subprocess_json(["--role", "stages", "--variant", variant, "--anchors", args.anchors,
+                                         *poses, *base])
 
-    mine = np.array(list(product["seconds"].values()))
-    theirs = np.array(list(reference["seconds"].values()))
-    ratio = float(np.median(theirs) / np.median(mine))
-    rows = [
-        ("anchors timed", f"{len(anchors)} ({args.anchors}) of {args.frames} frames, {points_per_scan:,.0f} points a scan"),
-        (f"product, {args.workers} worker: s per anchor (median / max)", f"{np.median(mine):.3f} / {mine.max():.3f}"),
-        ("product: wall time of the build (s)", f"{product['wall_s']:.1f}"),
-        ("product: peak RSS (MB)", f"{product['peak_rss_mb']:.0f}"),
-        ("reference: s per anchor (median / max)", f"{np.median(theirs):.3f} / {theirs.max():.3f}"),
-        ("reference: peak RSS (MB)", f"{reference['peak_rss_mb']:.0f}"),
-        ("speed-up, best reference / best product (medians)", f"{ratio:.2f}x"),
-        ("speed-up of each alternate pair", ", ".join(f"{r:.2f}x" for r in pair_ratios)),
-        ("same clouds", f"{equality['equal']} (max |difference| {equality['max_abs_difference_m']:.2e} m)"),
-    ]
-    width = max(len(name) for name, _ in rows)
-    print("\ngtrefine build, v2 paper settings")
-    for name, value in rows:
-        print(f"  {name.ljust(width)}  {value}")
-    print(f"\nstages of anchor {(start + stop) // 2} in the product (s)")
-    for name, value in stages.items():
-        print(f"  {name.ljust(width)}  {value:.3f}")
-    print(json.dumps({
-        "benchmark": "gtrefine_build",
-        "frames": args.frames,
-        "anchors": [start, stop],
-        "points_per_scan": round(float(points_per_scan)),
-        "workers": args.workers,
-        "product_s_per_anchor_median": round(float(np.median(mine)), 4),
-        "product_s_per_anchor_max": round(float(mine.max()), 4),
-        "product_peak_rss_mb": round(product["peak_rss_mb"], 1),
-        "reference_s_per_anchor_median": round(float(np.median(theirs)), 4),
-        "reference_peak_rss_mb": round(reference["peak_rss_mb"], 1),
-        "speedup": round(ratio, 3),
-        "speedup_pairs": [round(r, 3) for r in pair_ratios],
-        "repeat": args.repeat,
-        **equality,
-        "stages_s": {k: round(v, 4) for k, v in stages.items()},
-    }))
+            def pick(key: str) -> list[float]:
+                return [row[key] for row in runs]
+
+            def median_frame(row: dict, side: str) -> float:
+                return float(np.median(list(row[f"{side}_many"]["seconds"].values())))
+
+            report["variants"][variant] = {
+                "product_marginal_s": [round(x, 4) for x in pick("product_marginal_s")],
+                "reference_marginal_s": [round(x, 4) for x in pick("reference_marginal_s")],
+                "ratio_per_pair": [round(x, 2) for x in pick("ratio")],
+                "ratio_median": round(float(np.median(pick("ratio"))), 2),
+                "product_median_frame_s": [round(median_frame(r, "product"), 4) for r in runs],
+                "reference_median_frame_s": [round(median_frame(r, "reference"), 4) for r in runs],
+                "product_wall_s": {"one": [round(r["product_one"]["wall_s"], 2) for r in runs],
+                                   "many": [round(r["product_many"]["wall_s"], 2) for r in runs]},
+                "reference_wall_s": {"one": [round(r["reference_one"]["wall_s"], 2) for r in runs],
+                                     "many": [round(r["reference_many"]["wall_s"], 2) for r in runs]},
+                "product_peak_rss_mb": round(max(r["product_many"]["peak_rss_mb"] for r in runs), 1),
+                "reference_peak_rss_mb": round(max(r["reference_many"]["peak_rss_mb"] for r in runs), 1),
+                "clouds": equality,
+                "stages_s": {side: {k: round(v, 4) for k, v in values.items()} for side, values in stages.items()},
+            }
+            if variant == "v3":
+                report["variants"][variant]["refinement_wall_s_once"] = round(refine_s, 2)
+            if args.before:
+                report["variants"][variant].update(
+                    before_marginal_s=[round(x, 4) for x in pick("before_marginal_s")],
+                    before_ratio_per_pair=[round(x, 2) for x in pick("before_ratio")],
+                    before_median_frame_s=[round(median_frame(r, "before"), 4) for r in runs],
+                    before_peak_rss_mb=round(max(r["before_many"]["peak_rss_mb"] for r in runs), 1),
+                )
+
+    print(f"\ngtrefine build against plain Open3D, {points_per_scan:,.0f} points a scan, anchors {args.anchors} of "
+          f"{args.frames} frames, one worker, pinned to {args.cores} core(s); marginal s per anchor")
+    header = ["variant", "product", "reference", "ratio per pair", "median ratio", "product RSS MB", "reference RSS MB"]
+    print("  " + " | ".join(header))
+    for variant, row in report["variants"].items():
+        print("  " + " | ".join([
+            variant, " / ".join(f"{x:.3f}" for x in row["product_marginal_s"]),
+            " / ".join(f"{x:.3f}" for x in row["reference_marginal_s"]),
+            " / ".join(f"{x:.2f}x" for x in row["ratio_per_pair"]), f"{row['ratio_median']:.2f}x",
+            f"{row['product_peak_rss_mb']:.0f}", f"{row['reference_peak_rss_mb']:.0f}",
+        ]))
+    if args.before:
+        print(f"\n  before ({args.before}): marginal s per anchor, speed-up of this checkout per pair, peak RSS MB")
+        for variant, row in report["variants"].items():
+            print(f"  {variant} | " + " / ".join(f"{x:.3f}" for x in row["before_marginal_s"]) + " | "
+                  + " / ".join(f"{x:.2f}x" for x in row["before_ratio_per_pair"]) + f" | {row['before_peak_rss_mb']:.0f}")
+    for variant, row in report["variants"].items():
+        print(f"\n{variant}: clouds {row['clouds']}")
+        if "refinement_wall_s_once" in row:
+            print(f"  pose refinement, once per sequence of {args.frames} frames (process included): "
+                  f"{row['refinement_wall_s_once']:.1f} s")
+        for side, values in row["stages_s"].items():
+            print(f"  {side} stages (median s): " + ", ".join(f"{k} {v:.3f}" for k, v in values.items()))
+    print(json.dumps(report))
 
 
 if __name__ == "__main__":
