@@ -150,3 +150,30 @@ def test_paper_icp_on_known_offsets_stays_within_what_the_gates_allow(perturbed)
         if not item.decision.accepted:
             assert after[item.scan] == pytest.approx(before[item.scan], abs=1e-9)
         assert after[item.scan] <= before[item.scan] + config.gates.max_displacement
+
+
+def _accumulate_before_issue_14(anchor, scans, placements, window, filters):
+    """accumulate as it was before issue 14: merge, then crop (the filters after it are tested against
+    their own earlier versions in test_filters.py)."""
+    from gtrefine.core.filters import range_mask, remove_outliers, voxel_downsample
+
+    output_frame = np.eye(4) if window.anchor_frame == "pose" else placements[anchor]
+    to_output = np.linalg.inv(output_frame)
+    cloud = np.concatenate([transform_points(scans[j].points, to_output @ placements[j]) for j in sorted(scans)])
+    cloud = cloud[range_mask(cloud, 0.0, window.crop_radius)]
+    cloud = voxel_downsample(cloud, filters.voxel_size)
+    cloud = cloud[remove_outliers(cloud, filters.sor_neighbors, filters.sor_std_ratio, filters.ror_min_points,
+                                  filters.ror_radius)]
+    return cloud.astype(np.float32)
+
+
+@pytest.mark.parametrize("anchor_frame, crop_radius", [("pose", 20.0), ("refined", 8.0)])
+def test_accumulate_equals_the_version_it_replaced(sequence, anchor_frame, crop_radius):
+    from gtrefine.pipeline.window import accumulate, place_window
+
+    config = GtConfig(variant="v2", window=WindowConfig(anchor_frame=anchor_frame, crop_radius=crop_radius))
+    scans = ScanCache(sequence, config).window(window_indices(3, len(sequence), config.window.half_window))
+    placements, _ = place_window(3, scans, sequence.poses, config)
+    mine = accumulate(3, scans, placements, config.window, config.filters)
+    before = _accumulate_before_issue_14(3, scans, placements, config.window, config.filters)
+    assert mine.tobytes() == before.tobytes() and mine.shape == before.shape

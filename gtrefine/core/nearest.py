@@ -6,13 +6,13 @@ ICP asks, at every iteration, for each source point's nearest reference point cl
 ``bound * bound`` (strictly), and returns its square root; ``inf`` and index ``n`` otherwise.
 
 ``NearestInReach`` gets the same answer about twice as fast on ICP-sized clouds: small_gicp's
-KD-tree (single-threaded, deterministic) lists each query's two nearest points, their squared
-distances are recomputed exactly as ``cKDTree`` computes them, and the smaller wins. small_gicp
-rounds its own distances differently (by a few units in the last place), so the pair it lists
-holds ``cKDTree``'s nearest point whenever the two differ by more than that; where they are within
-a relative 1e-12 of each other (an exact tie, or a near one) the query is answered by ``cKDTree``
-itself, which settles ties its own way. So the result equals ``cKDTree``'s in every case (tested,
-ties included).
+KD-tree (single-threaded, deterministic) lists each query's two nearest points with their squared
+distances. small_gicp rounds those differently from ``cKDTree`` (by a few units in the last place),
+so where the second is farther than the first by more than a relative 1e-12, the first is
+``cKDTree``'s nearest point too, and no other point comes within that margin: its distance is
+recomputed exactly as ``cKDTree`` computes it. Where the two are within 1e-12 of each other (an
+exact tie, or a near one) the query is answered by ``cKDTree`` itself, which settles ties its own
+way. So the result equals ``cKDTree``'s in every case (tested, ties included).
 """
 
 from __future__ import annotations
@@ -51,17 +51,13 @@ class NearestInReach:
         points = np.ascontiguousarray(points, dtype=np.float64)
         if self._fast is None or len(points) == 0:
             return self._exact_query(points)
-        pair, _ = self._fast.batch_knn_search(points, 2, num_threads=1)
-        pair = pair.astype(np.intp)
-        squared = squared_distances(points[:, None, :], self.target[pair])
-        second = squared[:, 1] < squared[:, 0]
-        rows = np.arange(len(points))
-        best = squared[rows, second.astype(np.intp)]
-        index = pair[rows, second.astype(np.intp)]
+        pair, fast_squared = self._fast.batch_knn_search(points, 2, num_threads=1)
+        nearest = pair[:, 0].astype(np.intp)
+        best = squared_distances(points, self.target[nearest])  # as cKDTree rounds it
         inside = best < self._bound
         distance = np.where(inside, np.sqrt(best), np.inf)
-        index = np.where(inside, index, len(self.target))
-        tie = np.abs(squared[:, 0] - squared[:, 1]) <= TIE_TOLERANCE * np.maximum(squared[:, 0], squared[:, 1])
+        index = np.where(inside, nearest, len(self.target))
+        tie = fast_squared[:, 1] - fast_squared[:, 0] <= TIE_TOLERANCE * fast_squared[:, 1]
         if tie.any():
             distance[tie], index[tie] = self._exact_query(points[tie])
         return distance, index

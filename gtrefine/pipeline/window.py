@@ -82,8 +82,11 @@ def accumulate(
     """Merges the placed scans in the output frame, crops, voxelizes, removes outliers: (K, 3) float32."""
     output_frame = np.eye(4) if window.anchor_frame == "pose" else placements[anchor]
     to_output = np.linalg.inv(output_frame)
-    cloud = np.concatenate([transform_points(scans[j].points, to_output @ placements[j]) for j in sorted(scans)])
-    cloud = cloud[range_mask(cloud, 0.0, window.crop_radius)]
+    parts = []
+    for j in sorted(scans):  # cropped scan by scan: the same points in the same order as after the merge
+        placed = transform_points(scans[j].points, to_output @ placements[j])
+        parts.append(placed[range_mask(placed, 0.0, window.crop_radius)])
+    cloud = np.concatenate(parts)
     cloud = voxel_downsample(cloud, filters.voxel_size)
     cloud = cloud[remove_outliers(
         cloud, filters.sor_neighbors, filters.sor_std_ratio, filters.ror_min_points, filters.ror_radius, workers
