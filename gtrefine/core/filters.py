@@ -14,6 +14,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from gtrefine.core.nearest import squared_distances
+
 
 def range_mask(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
     """True where min_range <= ||p|| <= max_range (distance from the origin of the points' frame)."""
@@ -117,7 +119,7 @@ def remove_outliers(
     (tested). The SOR query's neighbour lists settle ROR for nearly every point: a point with at
     least ``min_points`` surviving neighbours within ``radius`` among them is kept, and one whose
     ``neighbors``-th neighbour lies beyond ``radius`` has all its candidates listed. Only the few
-    others are queried again, among the survivors.
+    others are looked up again: their neighbours within ``radius``, counted among the survivors.
     """
     count = len(points)
     if count == 0 or neighbors < min_points + 1:
@@ -129,7 +131,8 @@ def remove_outliers(
     # The result depends on the neighbours' distances only (SOR) or is exact whichever of several
     # equally near points a query lists (ROR: a point not settled is queried again), never on the
     # tree's shape, so the tree is built by sliding midpoints (balanced_tree=False), which is faster.
-    distances, index = cKDTree(points, balanced_tree=False).query(points, k=k, workers=workers)
+    tree = cKDTree(points, balanced_tree=False)
+    distances, index = tree.query(points, k=k, workers=workers)
     distances, index = distances.reshape(count, k), index.reshape(count, k)
     mean_distance = distances.mean(axis=1)
     sor = mean_distance < mean_distance.mean() + std_ratio * mean_distance.std(ddof=1) if count > 1 else np.ones(1, bool)
@@ -138,10 +141,15 @@ def remove_outliers(
     keep = sor & (near_survivors >= min_points)
     unsettled = np.flatnonzero(sor & ~keep & ~complete)
     if len(unsettled):
-        survivors = points[sor]
-        bound = np.nextafter(radius, np.inf)
-        second, _ = cKDTree(survivors).query(points[unsettled], k=min(min_points + 1, len(survivors)),
-                                             distance_upper_bound=bound, workers=workers)
-        second = second.reshape(len(unsettled), -1)
-        keep[unsettled] = (second.shape[1] == min_points + 1) & (second[:, -1] <= radius)
+        # Every point a little beyond ``radius`` from the few unsettled ones, from the same tree;
+        # those within ``radius`` by cKDTree's own rounding of the distance (itself included) are
+        # counted among the survivors, as a query of a tree of the survivors would count them.
+        reach = radius * (1 + 1e-9) + 1e-300
+        lists = tree.query_ball_point(points[unsettled], reach, workers=workers)
+        lengths = np.fromiter((len(found) for found in lists), dtype=np.intp, count=len(lists))
+        candidates = np.concatenate([np.asarray(found, dtype=np.intp) for found in lists])
+        owner = np.repeat(np.arange(len(unsettled)), lengths)
+        within = np.sqrt(squared_distances(points[unsettled[owner]], points[candidates])) <= radius
+        counted = np.bincount(owner, weights=within & sor[candidates], minlength=len(unsettled))
+        keep[unsettled] = counted >= min_points + 1
     return keep
