@@ -280,8 +280,9 @@ def main() -> None:
             result = run_reference(args.root, anchors, args.variant, args.poses, args.scratch)
         else:
             picks = list(anchors)[:: max(1, len(anchors) // 5)][:5]
-            result = {"product": product_stages(args.root, picks, args.variant, args.poses),
-                      "reference": reference_stages(args.root, picks, args.variant, args.poses)}
+            result = {"product": product_stages(args.root, picks, args.variant, args.poses)}
+            if args.name != "before":
+                result["reference"] = reference_stages(args.root, picks, args.variant, args.poses)
         print(json.dumps(result))
         return
 
@@ -333,6 +334,10 @@ def main() -> None:
             equality = compare(product_folder, out / "reference.npz", anchors)
             stages, _ = subprocess_json(["--role", "stages", "--variant", variant, "--anchors", args.anchors,
                                          *poses, *base])
+            if args.before:  # the same stages on the other checkout, right after
+                before, _ = subprocess_json(["--role", "stages", "--variant", variant, "--anchors", args.anchors,
+                                             "--name", "before", *poses, *base], args.before)
+                stages["before"] = before["product"]
 
             def pick(key: str) -> list[float]:
                 return [row[key] for row in runs]
