@@ -64,7 +64,7 @@ def icp_point_to_point(
     last bits from run to run, and a build must give the same bytes every time.
 
     Correspondences come from ``target_tree`` (a ``cKDTree`` of ``target``) where given, else from
-    ``NearestInReach``, which returns exactly what ``cKDTree`` would, in about half the time.
+    ``NearestInReach``, which returns exactly what ``cKDTree`` would, faster.
     """
     if target_tree is not None:
         def nearest(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -5,12 +5,13 @@ ICP asks, at every iteration, for each source point's nearest reference point cl
 ``dx*dx + dy*dy + dz*dz`` (summed in that order), keeps it where that squared distance is below
 ``bound * bound`` (strictly), and returns its square root; ``inf`` and index ``n`` otherwise.
 
-``NearestInReach`` gets the same answer about twice as fast on ICP-sized clouds: small_gicp's
-KD-tree (single-threaded, deterministic) lists each query's two nearest points with their squared
-distances. small_gicp rounds those differently from ``cKDTree`` (by a few units in the last place),
-so where the second is farther than the first by more than a relative 1e-12, the first is
-``cKDTree``'s nearest point too, and no other point comes within that margin: its distance is
-recomputed exactly as ``cKDTree`` computes it. Where the two are within 1e-12 of each other (an
+``NearestInReach`` gets the same answer faster on ICP-sized clouds (1.1-2x a query on a shared
+machine; the ICP stage 1.3x, docs/scaling.md): small_gicp's KD-tree (single-threaded,
+deterministic) lists each query's two nearest points with their squared distances. small_gicp
+rounds those differently from ``cKDTree`` (by a few units in the last place), so where the second
+is farther than the first by more than a relative 1e-12, the first is ``cKDTree``'s nearest point
+too, and no other point comes within that margin: its distance is recomputed exactly as
+``cKDTree`` computes it. Where the two are within 1e-12 of each other (an
 exact tie, or a near one) the query is answered by ``cKDTree`` itself, which settles ties its own
 way. So the result equals ``cKDTree``'s in every case (tested, ties included).
 """
