@@ -14,6 +14,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from gtrefine.core.nearest import squared_distances
+
 
 def range_mask(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
     """True where min_range <= ||p|| <= max_range (distance from the origin of the points' frame)."""
@@ -42,20 +44,40 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
 
     Cells are ``floor(p / voxel_size)``; the output is sorted by cell (x, then y, then z), so a
     permutation of the input changes nothing but the last bits of the sums. float64 out.
+
+    Each cell's points are summed in input order by ``np.add.reduceat``, as in the first version
+    (a stable argsort of the cell keys, then ``reduceat`` on the gathered rows): the bits are the
+    same (tested). It works on contiguous coordinate columns, and gets the stable order from a
+    plain sort of ``key * n + position`` (unique values, so any sort is stable), which is several
+    times faster than a stable argsort of int64 keys.
     """
     if len(points) == 0:
         return np.zeros((0, 3))
-    points = np.asarray(points[:, :3], dtype=np.float64)
-    cells = np.floor(points / voxel_size).astype(np.int64)
-    cells -= cells.min(axis=0)
-    extent = cells.max(axis=0) + 1
-    keys = (cells[:, 0] * extent[1] + cells[:, 1]) * extent[2] + cells[:, 2]
-    order = np.argsort(keys, kind="stable")
-    sorted_keys = keys[order]
+    columns = np.ascontiguousarray(np.asarray(points[:, :3], dtype=np.float64).T)  # (3, n)
+    count = columns.shape[1]
+    cells = np.floor(columns / voxel_size).astype(np.int64)
+    keys = np.zeros(count, dtype=np.int64)
+    capacity = 1
+    for axis in range(3):  # keys ordered by x, then y, then z
+        cell = cells[axis]
+        low = cell.min()
+        extent = int(cell.max() - low) + 1
+        keys *= extent
+        keys += cell - low
+        capacity *= extent
+    if capacity * count < 2**62:
+        composite = np.sort(keys * count + np.arange(count, dtype=np.int64))
+        order = composite % count
+        sorted_keys = composite // count
+    else:  # a grid too large for the composite key: the stable argsort gives the same order
+        order = np.argsort(keys, kind="stable")
+        sorted_keys = keys[order]
     starts = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]])
-    sums = np.add.reduceat(points[order], starts, axis=0)
-    counts = np.diff(np.r_[starts, len(points)])
-    return sums / counts[:, None]
+    counts = np.diff(np.r_[starts, count])
+    result = np.empty((len(starts), 3))
+    for axis in range(3):
+        result[:, axis] = np.add.reduceat(columns[axis].take(order), starts) / counts
+    return result
 
 
 def statistical_outlier_mask(points: np.ndarray, neighbors: int, std_ratio: float, workers: int = 1) -> np.ndarray:
@@ -97,7 +119,7 @@ def remove_outliers(
     (tested). The SOR query's neighbour lists settle ROR for nearly every point: a point with at
     least ``min_points`` surviving neighbours within ``radius`` among them is kept, and one whose
     ``neighbors``-th neighbour lies beyond ``radius`` has all its candidates listed. Only the few
-    others are queried again, among the survivors.
+    others are looked up again: their neighbours within ``radius``, counted among the survivors.
     """
     count = len(points)
     if count == 0 or neighbors < min_points + 1:
@@ -106,7 +128,11 @@ def remove_outliers(
         keep[np.flatnonzero(sor)[radius_outlier_mask(points[sor], min_points, radius, workers)]] = True
         return keep
     k = min(neighbors, count)
-    distances, index = cKDTree(points).query(points, k=k, workers=workers)
+    # The result depends on the neighbours' distances only (SOR) or is exact whichever of several
+    # equally near points a query lists (ROR: a point not settled is queried again), never on the
+    # tree's shape, so the tree is built by sliding midpoints (balanced_tree=False), which is faster.
+    tree = cKDTree(points, balanced_tree=False)
+    distances, index = tree.query(points, k=k, workers=workers)
     distances, index = distances.reshape(count, k), index.reshape(count, k)
     mean_distance = distances.mean(axis=1)
     sor = mean_distance < mean_distance.mean() + std_ratio * mean_distance.std(ddof=1) if count > 1 else np.ones(1, bool)
@@ -115,10 +141,15 @@ def remove_outliers(
     keep = sor & (near_survivors >= min_points)
     unsettled = np.flatnonzero(sor & ~keep & ~complete)
     if len(unsettled):
-        survivors = points[sor]
-        bound = np.nextafter(radius, np.inf)
-        second, _ = cKDTree(survivors).query(points[unsettled], k=min(min_points + 1, len(survivors)),
-                                             distance_upper_bound=bound, workers=workers)
-        second = second.reshape(len(unsettled), -1)
-        keep[unsettled] = (second.shape[1] == min_points + 1) & (second[:, -1] <= radius)
+        # Every point a little beyond ``radius`` from the few unsettled ones, from the same tree;
+        # those within ``radius`` by cKDTree's own rounding of the distance (itself included) are
+        # counted among the survivors, as a query of a tree of the survivors would count them.
+        reach = radius * (1 + 1e-9) + 1e-300
+        lists = tree.query_ball_point(points[unsettled], reach, workers=workers)
+        lengths = np.fromiter((len(found) for found in lists), dtype=np.intp, count=len(lists))
+        candidates = np.concatenate([np.asarray(found, dtype=np.intp) for found in lists])
+        owner = np.repeat(np.arange(len(unsettled)), lengths)
+        within = np.sqrt(squared_distances(points[unsettled[owner]], points[candidates])) <= radius
+        counted = np.bincount(owner, weights=within & sor[candidates], minlength=len(unsettled))
+        keep[unsettled] = counted >= min_points + 1
     return keep
