@@ -20,7 +20,7 @@ def test_the_local_runner_returns_every_task_under_its_label():
 
 def test_threads_are_shared_out_and_bad_backends_refused():
     assert threads_per_task("dask", 8) == 1
-    assert threads_per_task("local", 1) == max(1, os.cpu_count() or 1)
+    assert threads_per_task("local", 1) == len(os.sched_getaffinity(0))
     with pytest.raises(ValueError, match="backend 'spark'"):
         make_runner("spark", 2)
     with pytest.raises(ValueError, match="--scheduler needs --backend dask"):

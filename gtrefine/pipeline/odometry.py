@@ -13,7 +13,6 @@ points). KISS-ICP reports no fitness or RMSE: those columns are NaN. Scans are n
 
 from __future__ import annotations
 
-import os
 
 import numpy as np
 
@@ -22,6 +21,7 @@ from gtrefine.core.geometry import mean_displacement, rotation_angle_deg, transl
 from gtrefine.datasets.base import LidarSequence
 from gtrefine.pipeline.preprocess import full_scan_points
 from gtrefine.io.registration_log import Registration
+from gtrefine.pipeline.runners import usable_cores
 
 
 def kiss_config(config: GtConfig, threads: int):
@@ -40,7 +40,7 @@ def kiss_icp_poses(sequence: LidarSequence, config: GtConfig, progress: bool = T
     """(N, 4, 4) LiDAR poses in the frame of scan 0, and one log row per scan."""
     from kiss_icp.kiss_icp import KissICP
 
-    odometry = KissICP(kiss_config(config, max(1, os.cpu_count() or 1)))
+    odometry = KissICP(kiss_config(config, usable_cores()))
     poses = np.tile(np.eye(4), (len(sequence), 1, 1))
     registrations: list[Registration] = []
     indices = range(len(sequence))

@@ -47,7 +47,7 @@ from gtrefine.pipeline.preprocess import full_scan_points
 from gtrefine.core.icp import gate
 from gtrefine.io.registration_chunks import CHUNKS_DIR, chunk_files, chunk_metadata, chunk_name, read_chunk, write_chunk
 from gtrefine.io.registration_log import REGISTRATION_LOG_NAME, REASONS, Registration, log_table
-from gtrefine.pipeline.runners import Runner, make_runner, threads_per_task
+from gtrefine.pipeline.runners import Runner, make_runner, threads_per_task, usable_cores
 from gtrefine.io.lock import BuildLock
 from gtrefine.io.atomic import atomic_write_parquet, atomic_write_text
 from gtrefine.io.manifest import input_differences, read_manifest, setting_differences
@@ -272,7 +272,7 @@ def _typical_information(edges: list[Edge]) -> np.ndarray:
 
 
 def sequential_poses(sequence: LidarSequence, config: GtConfig, progress: bool) -> tuple[np.ndarray, list[Registration], dict[str, Any]]:
-    threads = max(1, os.cpu_count() or 1)
+    threads = usable_cores()
     dataset = sequence.poses
     refined = dataset.copy()
     clouds: dict[int, RegistrationCloud] = {0: scan_cloud(sequence, 0, config, threads)}

@@ -17,6 +17,14 @@ Task = tuple[Any, tuple]
 Runner = Callable[[Callable[..., Any], list[Task]], Iterator[tuple[Any, Any]]]
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity, e.g. under taskset or a batch scheduler)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # platforms without sched_getaffinity
+        return max(1, os.cpu_count() or 1)
+
+
 def threads_per_task(backend: str, workers: int) -> int:
     """Threads each task may use so that ``workers`` parallel tasks do not oversubscribe the cores.
 
@@ -26,7 +34,7 @@ def threads_per_task(backend: str, workers: int) -> int:
     """
     if backend == "dask":
         return 1
-    return max(1, (os.cpu_count() or 1) // workers)
+    return max(1, usable_cores() // workers)
 
 
 def _labelled(function: Callable[..., Any], label: Any, arguments: tuple) -> tuple[Any, Any]:
