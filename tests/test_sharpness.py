@@ -7,8 +7,11 @@ import numpy as np
 import pytest
 
 from gtrefine.core.geometry import rotation_from_rotvec
-from gtrefine.core.sharpness import (LOG_2PIE, SharpnessParams, neighbourhood_covariances, point_measures, sharpness,
-                                     symmetric_eigenvalues)
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from gtrefine.core.sharpness import (LOG_2PIE, SharpnessParams, neighbourhood_covariances, neighbourhood_moments,
+                                     point_measures, sharpness, stack_symmetric, symmetric_eigenvalues)
 
 SIGMA = 0.01
 RADIUS = 0.5
@@ -139,3 +142,94 @@ def test_closed_form_eigenvalues_equal_numpys():
     want, got = np.linalg.eigvalsh(special), symmetric_eigenvalues(special)
     np.testing.assert_allclose(got, want, atol=1e-8)
     np.testing.assert_array_equal(symmetric_eigenvalues(np.zeros((1, 3, 3))), np.zeros((1, 3)))
+
+
+def previous_covariances(points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """The implementation before issue 15's speed work (balanced tree, 3x3 stack), kept as a reference."""
+    centred = points - points.mean(axis=0)
+    x, y, z = centred.T
+    values = np.c_[np.ones(len(centred)), centred, x * x, x * y, x * z, y * y, y * z, z * z]
+    count = len(points)
+    pairs = cKDTree(centred).query_pairs(radius, output_type="ndarray")
+    upper = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(count, count))
+    sums = upper @ values + upper.T @ values + values
+    counts = np.rint(sums[:, 0]).astype(np.int64)
+    n = np.maximum(sums[:, 0], 1.0)
+    mean = sums[:, 1:4] / n[:, None]
+    second = sums[:, [4, 5, 6, 5, 7, 8, 6, 8, 9]].reshape(-1, 3, 3) / n[:, None, None]
+    cov = (second - mean[:, :, None] * mean[:, None, :]) * (n / np.maximum(n - 1, 1))[:, None, None]
+    cov[counts < 2] = 0.0
+    return cov, counts
+
+
+def previous_sharpness(points: np.ndarray, params: SharpnessParams) -> tuple[float, float, int, int]:
+    cov, counts = previous_covariances(points, params.radius)
+    enough = counts >= params.min_neighbors
+    entropy, variance, planar = point_measures(cov[enough], params)
+    return (float(entropy.mean()) if len(entropy) else np.nan, float(variance[planar].mean()) if planar.any() else np.nan,
+            int(enough.sum()), int(planar.sum()))
+
+
+def voxelized(points: np.ndarray, size: float) -> np.ndarray:
+    """One point a voxel (the mean of its points), as the build's voxel grid gives."""
+    _, inverse, counts = np.unique(np.floor(points / size).astype(np.int64), axis=0, return_inverse=True, return_counts=True)
+    sums = np.zeros((len(counts), 3))
+    np.add.at(sums, inverse.ravel(), points)
+    return sums / counts[:, None]
+
+
+def clouds_for_equality() -> dict[str, tuple[np.ndarray, float]]:
+    rng = np.random.default_rng(6)
+    flat = plane(rng, 6000, 2.0, 0.01)
+    doubled = np.r_[flat, plane(rng, 6000, 2.0, 0.01, height=0.08)]
+    street = np.r_[plane(rng, 20_000, 6.0, 0.02), plane(rng, 8000, 6.0, 0.03)[:, [0, 2, 1]] + [0, 4, 2],
+                   rng.normal(0, 0.6, (4000, 3)) + [2, -2, 1.5]] + [350.0, -120.0, 4.0]
+    # Exact binary coordinates, symmetric about 0: neighbours at exactly the radius (ties) are common.
+    axis = (np.arange(-8, 8) + 0.5) * 0.125
+    grid = np.stack(np.meshgrid(axis, axis, axis[:6]), -1).reshape(-1, 3)
+    return {
+        "random": (rng.uniform(-1, 1, (3000, 3)) * [2, 2, 0.5] + [100.0, -50.0, 3.0], 0.3),
+        "planar": (flat, 0.3),
+        "doubled plane": (doubled, 0.3),
+        "voxelized street": (voxelized(street, 0.1), 0.3),
+        "not voxelized street": (street, 0.3),
+        "grid with ties": (grid, 0.375),
+    }
+
+
+@pytest.mark.parametrize("name", list(clouds_for_equality()))
+def test_moments_equal_the_previous_implementation_and_brute_force(name):
+    points, radius = clouds_for_equality()[name]
+    moments, counts = neighbourhood_moments(points, radius)
+    want_cov, want_counts = previous_covariances(points, radius)
+    np.testing.assert_array_equal(counts, want_counts)  # the same pairs, ties at the radius included
+    scale = np.abs(want_cov).max()
+    np.testing.assert_allclose(stack_symmetric(moments), want_cov, rtol=0, atol=1e-12 * scale)
+    cov, _ = neighbourhood_covariances(points, radius)
+    np.testing.assert_array_equal(cov, stack_symmetric(moments))
+    sample = np.random.default_rng(7).choice(len(points), 300, replace=False)
+    centred = points - points.mean(axis=0)  # the ties at the radius are decided on centred coordinates
+    brute_cov, brute_counts = brute_force(centred, centred[sample], radius)
+    np.testing.assert_array_equal(counts[sample], brute_counts)
+    np.testing.assert_allclose(cov[sample], brute_cov, rtol=0, atol=1e-11 * scale)
+
+
+@pytest.mark.parametrize("name", list(clouds_for_equality()))
+def test_measures_equal_the_previous_implementation(name):
+    points, radius = clouds_for_equality()[name]
+    params = SharpnessParams(radius=radius)
+    result = sharpness(points, params)
+    mme, mpv, measured, planar = previous_sharpness(points, params)
+    assert (result.measured, result.planar) == (measured, planar)
+    assert result.mme == pytest.approx(mme, rel=1e-11, nan_ok=True)
+    assert result.mpv == pytest.approx(mpv, rel=1e-9, nan_ok=True)
+
+
+def test_eigenvalues_of_the_six_entries_equal_those_of_the_3x3_stack():
+    rng = np.random.default_rng(8)
+    samples = rng.normal(size=(500, 12, 3)) * rng.uniform(1e-3, 1, (500, 1, 3))
+    centred = samples - samples.mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", centred, centred) / 11
+    moments = cov[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]]
+    np.testing.assert_array_equal(stack_symmetric(moments), cov)
+    np.testing.assert_array_equal(symmetric_eigenvalues(moments), symmetric_eigenvalues(cov))

@@ -70,22 +70,31 @@ class Sharpness:
         return self.planar / self.measured if self.measured else float("nan")
 
 
-def neighbourhood_covariances(
+# The six distinct entries of a symmetric 3x3 matrix, in the order of the sums' columns 4-9.
+PAIRS6 = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
+def neighbourhood_moments(
     points: np.ndarray, radius: float, queries: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(M, 3, 3) covariances of the points within ``radius`` of each query point and (M,) counts.
+    """(M, 6) covariances (entries xx, xy, xz, yy, yz, zz) of the points within ``radius`` of each
+    query point and (M,) counts; see ``neighbourhood_covariances``, which stacks them as 3x3.
 
-    ``queries`` defaults to ``points`` themselves (each point is then its own neighbour). Counts
-    below 2 give a zero covariance. The pairs form a sparse 0/1 matrix A (query x point); the
-    sums of 1, p and p pᵀ over each neighbourhood are A times those per-point values, in float64
-    on coordinates centred on the cloud's mean.
+    The KD-tree is built unbalanced and uncompacted (``balanced_tree=False, compact_nodes=False``):
+    the same pairs (the test is the squared distance <= radius², either way), faster to build; the
+    pairs come in another order, so the sums differ from a balanced tree's in the last bits only.
+    Each entry is (Σ ab / n - (Σ a / n)(Σ b / n)) · n / (n - 1), computed on six columns only
+    (the 3x3 stack repeated three of them).
     """
     points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
     centre = points.mean(axis=0) if len(points) else np.zeros(3)
     centred = points - centre
-    x, y, z = centred.T
-    values = np.c_[np.ones(len(centred)), centred, x * x, x * y, x * z, y * y, y * z, z * z]
-    tree = cKDTree(centred)
+    values = np.empty((len(centred), 10))
+    values[:, 0] = 1.0
+    values[:, 1:4] = centred
+    for column, (a, b) in enumerate(PAIRS6, start=4):
+        np.multiply(centred[:, a], centred[:, b], out=values[:, column])
+    tree = cKDTree(centred, balanced_tree=False, compact_nodes=False)
     if queries is None:
         count = len(points)
         pairs = tree.query_pairs(radius, output_type="ndarray")  # i < j, each unordered pair once
@@ -100,19 +109,43 @@ def neighbourhood_covariances(
     counts = np.rint(sums[:, 0]).astype(np.int64)
     n = np.maximum(sums[:, 0], 1.0)
     mean = sums[:, 1:4] / n[:, None]
-    second = sums[:, [4, 5, 6, 5, 7, 8, 6, 8, 9]].reshape(-1, 3, 3) / n[:, None, None]
-    cov = (second - mean[:, :, None] * mean[:, None, :]) * (n / np.maximum(n - 1, 1))[:, None, None]
-    cov[counts < 2] = 0.0
-    return cov, counts
+    scale = n / np.maximum(n - 1, 1)
+    moments = np.empty((count, 6))
+    for column, (a, b) in enumerate(PAIRS6):
+        moments[:, column] = (sums[:, 4 + column] / n - mean[:, a] * mean[:, b]) * scale
+    moments[counts < 2] = 0.0
+    return moments, counts
+
+
+def neighbourhood_covariances(
+    points: np.ndarray, radius: float, queries: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 3, 3) covariances of the points within ``radius`` of each query point and (M,) counts.
+
+    ``queries`` defaults to ``points`` themselves (each point is then its own neighbour). Counts
+    below 2 give a zero covariance. The pairs form a sparse 0/1 matrix A (query x point); the
+    sums of 1, p and p pᵀ over each neighbourhood are A times those per-point values, in float64
+    on coordinates centred on the cloud's mean.
+    """
+    moments, counts = neighbourhood_moments(points, radius, queries)
+    return stack_symmetric(moments), counts
+
+
+def stack_symmetric(moments: np.ndarray) -> np.ndarray:
+    """(M, 3, 3) symmetric matrices from their (M, 6) entries xx, xy, xz, yy, yz, zz."""
+    return moments[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(-1, 3, 3)
 
 
 def symmetric_eigenvalues(cov: np.ndarray) -> np.ndarray:
-    """(M, 3) eigenvalues, ascending, of (M, 3, 3) symmetric matrices in closed form (the
-    trigonometric solution of the characteristic cubic): 5-7x faster than ``np.linalg.eigvalsh``
-    on 3x3 stacks, equal to it within about 1e-14 of the largest eigenvalue, 1e-8 where two
-    eigenvalues coincide (a line's two small ones; tested)."""
-    a00, a11, a22 = cov[:, 0, 0], cov[:, 1, 1], cov[:, 2, 2]
-    a01, a02, a12 = cov[:, 0, 1], cov[:, 0, 2], cov[:, 1, 2]
+    """(M, 3) eigenvalues, ascending, of (M, 3, 3) symmetric matrices, or of their (M, 6) entries
+    xx, xy, xz, yy, yz, zz, in closed form (the trigonometric solution of the characteristic
+    cubic): 5-7x faster than ``np.linalg.eigvalsh`` on 3x3 stacks, equal to it within about 1e-14
+    of the largest eigenvalue, 1e-8 where two eigenvalues coincide (a line's two small ones; tested)."""
+    if cov.ndim == 2:
+        a00, a01, a02, a11, a12, a22 = cov.T
+    else:
+        a00, a11, a22 = cov[:, 0, 0], cov[:, 1, 1], cov[:, 2, 2]
+        a01, a02, a12 = cov[:, 0, 1], cov[:, 0, 2], cov[:, 1, 2]
     q = (a00 + a11 + a22) / 3
     b00, b11, b22 = a00 - q, a11 - q, a22 - q
     p = np.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6)
@@ -126,7 +159,8 @@ def symmetric_eigenvalues(cov: np.ndarray) -> np.ndarray:
 
 
 def point_measures(cov: np.ndarray, params: SharpnessParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-point entropy (nats), plane variance (m²) and planarity flag from (M, 3, 3) covariances."""
+    """Per-point entropy (nats), plane variance (m²) and planarity flag from (M, 3, 3) covariances
+    or their (M, 6) entries."""
     eig = symmetric_eigenvalues(cov) if len(cov) else np.zeros((0, 3))  # ascending: λ₃, λ₂, λ₁
     eig = np.maximum(eig, params.eigenvalue_floor)
     entropy = 0.5 * (3 * LOG_2PIE + np.log(eig).sum(axis=1))
@@ -142,9 +176,9 @@ def sharpness(
     NaN where no query point has ``min_neighbors`` points within the radius (MME) or none of
     those is planar (MPV).
     """
-    cov, counts = neighbourhood_covariances(points, params.radius, queries)
+    moments, counts = neighbourhood_moments(points, params.radius, queries)
     enough = counts >= params.min_neighbors
-    entropy, variance, planar = point_measures(cov[enough], params)
+    entropy, variance, planar = point_measures(moments[enough], params)
     return Sharpness(
         mme=float(entropy.mean()) if len(entropy) else float("nan"),
         mpv=float(variance[planar].mean()) if planar.any() else float("nan"),
