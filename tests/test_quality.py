@@ -194,3 +194,32 @@ def test_thousand_frames_are_read_one_at_a_time(tmp_path, monkeypatch):
     assert most[0] <= 1  # while a frame is read, only the one before it is still referenced (by the loop variable)
     # Thickness 1..7 cm by frame: the worst frames are those of 7 cm.
     assert all(w["frame"] % 7 == 6 for w in big["worst_frames"])
+
+
+def test_each_anchor_scan_is_prepared_once_and_not_kept(builds, monkeypatch):
+    """The floor needs only the anchor's own scan: prepared once a frame, the cache holding one scan
+    at a time (not every scan of the sequence), and not prepared again for a second build."""
+    import gtrefine.pipeline.preprocess as preprocess
+    from gtrefine.report.quality import measure_build
+
+    prepared, held = [], []
+    real = preprocess.prepare_scan
+    original_get = preprocess.ScanCache.get
+
+    def counting(sequence, index, config):
+        prepared.append(index)
+        return real(sequence, index, config)
+
+    def watching(self, index):
+        scan = original_get(self, index)
+        held.append(len(self._scans))
+        return scan
+
+    monkeypatch.setattr(preprocess, "prepare_scan", counting)
+    monkeypatch.setattr(preprocess.ScanCache, "get", watching)
+    floors: dict = {}
+    rows, _ = measure_build(builds / "oracle" / "00", QualityConfig(), progress=False, floors=floors)
+    assert sorted(prepared) == [row["frame"] for row in rows] == [6, 7, 8, 9]
+    assert max(held) == 1
+    measure_build(builds / "still" / "00", QualityConfig(), progress=False, floors=floors)  # same preparation
+    assert len(prepared) == 4

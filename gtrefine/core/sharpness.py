@@ -74,6 +74,10 @@ class Sharpness:
 PAIRS6 = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
+def _indices(index: np.ndarray, size: int) -> np.ndarray:
+    return np.ascontiguousarray(index, dtype=np.int32 if size < 2**31 - 1 else np.int64)
+
+
 def neighbourhood_moments(
     points: np.ndarray, radius: float, queries: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -98,13 +102,16 @@ def neighbourhood_moments(
     if queries is None:
         count = len(points)
         pairs = tree.query_pairs(radius, output_type="ndarray")  # i < j, each unordered pair once
-        upper = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(count, count))
+        # 32-bit indices, contiguous: scipy then neither copies nor scans them to pick an index type.
+        first, second = _indices(pairs[:, 0], count), _indices(pairs[:, 1], count)
+        upper = sp.coo_matrix((np.ones(len(pairs)), (first, second)), shape=(count, count))
         sums = upper @ values + upper.T @ values + values  # + values: the point itself
     else:
         queries = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3) - centre
         count = len(queries)
         found = cKDTree(queries).sparse_distance_matrix(tree, radius, output_type="ndarray")
-        near = sp.coo_matrix((np.ones(len(found)), (found["i"], found["j"])), shape=(count, len(points)))
+        near = sp.coo_matrix((np.ones(len(found)), (_indices(found["i"], count), _indices(found["j"], len(points)))),
+                             shape=(count, len(points)))
         sums = near @ values
     counts = np.rint(sums[:, 0]).astype(np.int64)
     n = np.maximum(sums[:, 0], 1.0)

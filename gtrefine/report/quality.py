@@ -251,7 +251,10 @@ def measure_build(
             if cache is not None and 0 <= frame < len(source.sequence):
                 key = (source.sequence.path.resolve(), frame, prep_key, params)
                 if key not in floors:
-                    floors[key] = sharpness(floor_cloud(cache.get(frame), build), params)
+                    # Without the window view only this anchor's scan is needed: window() drops the
+                    # earlier ones, so the cache holds one scan, not every scan of the sequence.
+                    scan = cache.get(frame) if config.window else cache.window(range(frame, frame + 1))[frame]
+                    floors[key] = sharpness(floor_cloud(scan, build), params)
                 floor = floors[key]
                 if config.window:
                     window = _window_view(source, cache, frame, points, config)
