@@ -3,7 +3,7 @@ smear alarm's calibration, and their speed.
 
     python benchmarks/bench_quality.py validate [--work DIR] [--seeds 0 1 2] [--drifts 0.5 1 2]
         [--frames 40] [--azimuth-steps 1000] [--radii 0.2 0.3 0.5] [--frame-step 2] [--window-step 4] [--workers 2]
-    python benchmarks/bench_quality.py speed [--work DIR] [--frames 40] [--azimuth-steps 1875] [--repeats 3]
+    python benchmarks/bench_quality.py speed [--work DIR] [--frames 40] [--azimuth-steps 1875] [--repeats 3] [--before CHECKOUT]
 
 ``validate``: for every seed and drift scale, a synthetic street (``gtrefine synth``, FRAMES
 frames, BEAMS x AZIMUTH_STEPS rays) and its builds v1, v2, v3, oracle (true poses, pose-only) and
@@ -19,12 +19,16 @@ out/bench_quality), so a rerun only adds what is missing; defaults are the reduc
 docs/quality.md (full size: --frames 60 --azimuth-steps 1875 --frame-step 1 --window-step 1).
 
 ``speed``: seconds a frame of the quality measures on the oracle build of a street at full size
-(radius 0.2, 0.3, 0.5), against the build's own seconds an anchor (from its manifest).
+(radius 0.2, 0.3, 0.5), measure alone and with the anchor scan's floor (``measure_build``), against
+the build's own seconds an anchor (the median of its manifest, a fresh 1-worker build timed in the
+same repeat), and the ratio; with --before, the other checkout's sharpness on the same frames too,
+the two sides alternating.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
 import statistics
@@ -211,31 +215,70 @@ def print_report(result: dict) -> None:
                   f"MME gain {stats['mme_gain_median']['min']:.3f}..{stats['mme_gain_median']['max']:.3f}")
 
 
+def _sharpness_of(checkout: Path):
+    """``sharpness`` and ``SharpnessParams`` of another checkout's gtrefine/core/sharpness.py."""
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location("before_sharpness", checkout / "gtrefine" / "core" / "sharpness.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module.sharpness, module.SharpnessParams
+
+
 def speed(args: argparse.Namespace) -> None:
+    """Per repeat, in turn: a fresh v1 build of the street (true poses, 1 worker; its manifest's
+    median s an anchor), then the quality measures of every frame (this checkout and, with
+    --before, the other one's sharpness on the same frames, the order of the two alternating)."""
+    import shutil
+
+    from gtrefine.core.sharpness import SharpnessParams, sharpness
+
     root = street(args.work, 0, 1.0, args.frames, args.azimuth_steps)
     out = root.parent / "gt"
-    build_sequence(root, "00", out, GtConfig(variant="v1"), workers=1, poses_file=root / "sequences/00/poses_true.txt",
-                   name="oracle_speed", progress=False)
-    manifest = json.loads((out / "oracle_speed" / "00" / "manifest.json").read_text())
-    build_s = manifest["runs"][0]["seconds_per_frame"]["median"] if manifest["runs"][0]["seconds_per_frame"] else float("nan")
-    store = FrameStore(out / "oracle_speed" / "00")
-    from gtrefine.core.sharpness import sharpness
-
-    figures = {"build_s_per_anchor_1_worker": build_s, "points_per_frame": float(np.mean([len(p) for _, p in store]))}
-    for radius in (0.2, 0.3, 0.5):
-        config = QualityConfig(radius=radius)
-        runs_measure, runs_total = [], []
-        for _ in range(args.repeats):
+    before = _sharpness_of(args.before) if args.before else None
+    radii = (0.2, 0.3, 0.5)
+    runs: dict[str, list[float]] = {"build_s_per_anchor": []}
+    for repeat in range(args.repeats):
+        shutil.rmtree(out / "oracle_speed", ignore_errors=True)
+        build_sequence(root, "00", out, GtConfig(variant="v1"), workers=1, poses_file=root / "sequences/00/poses_true.txt",
+                       name="oracle_speed", progress=False)
+        manifest = json.loads((out / "oracle_speed" / "00" / "manifest.json").read_text())
+        runs["build_s_per_anchor"].append(manifest["runs"][-1]["seconds_per_frame"]["median"])
+        store = FrameStore(out / "oracle_speed" / "00")
+        clouds = [points for _, points in store]
+        for radius in radii:
+            sides = [("after", sharpness, SharpnessParams)] + ([("before", *before)] if before else [])
+            if repeat % 2:
+                sides.reverse()
+            for side, measure, params_type in sides:
+                params = params_type(**dataclasses.asdict(QualityConfig(radius=radius).params()))
+                started = time.perf_counter()
+                for points in clouds:
+                    measure(points, params)
+                runs.setdefault(f"r{radius:g}_{side}_measure", []).append((time.perf_counter() - started) / len(clouds))
             started = time.perf_counter()
-            for _, points in store:
-                sharpness(points, config.params())
-            runs_measure.append((time.perf_counter() - started) / len(store))
-            started = time.perf_counter()
-            measure_build(out / "oracle_speed" / "00", config, progress=False)
-            runs_total.append((time.perf_counter() - started) / len(store))
-        figures[f"r{radius:g}"] = {"measure_s_per_frame": statistics.median(runs_measure),
-                                   "with_anchor_scan_s_per_frame": statistics.median(runs_total)}
+            measure_build(out / "oracle_speed" / "00", QualityConfig(radius=radius), progress=False)  # reads, floor
+            runs.setdefault(f"r{radius:g}_after_with_anchor_scan", []).append((time.perf_counter() - started) / len(clouds))
+    build_s = statistics.median(runs["build_s_per_anchor"])
+    figures = {"points_per_frame": float(np.mean([len(p) for p in clouds])), "repeats": args.repeats,
+               "build_s_per_anchor_1_worker": build_s}
+    for key, values in runs.items():
+        if key != "build_s_per_anchor":
+            # Each repeat's ratio to the build timed just before it: load on shared cores moves both.
+            ratios = [v / b for v, b in zip(values, runs["build_s_per_anchor"])]
+            figures[key] = {"s_per_frame": statistics.median(values), "to_build_per_anchor": statistics.median(ratios)}
+    if before:
+        for radius in radii:
+            pairs = zip(runs[f"r{radius:g}_after_measure"], runs[f"r{radius:g}_before_measure"])
+            figures[f"r{radius:g}_after_over_before_measure"] = statistics.median(a / b for a, b in pairs)
     print(json.dumps(figures, indent=2))
+    print(f"\n{'radius':>6} {'measure s/frame':>16} {'+ anchor scan':>14} {'build s/anchor':>15} {'ratio':>6}")
+    for radius in radii:
+        measure = figures[f"r{radius:g}_after_measure"]
+        total = figures[f"r{radius:g}_after_with_anchor_scan"]
+        print(f"{radius:6g} {measure['s_per_frame']:16.4f} {total['s_per_frame']:14.4f} {build_s:15.4f} {total['to_build_per_anchor']:6.2f}")
 
 
 def main() -> None:
@@ -251,6 +294,8 @@ def main() -> None:
     parser.add_argument("--window-step", type=int, default=4, help="0: no window view")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--before", type=Path, default=None,
+                        help="speed: also time this other checkout's gtrefine/core/sharpness.py on the same frames")
     parser.add_argument("--json", type=Path, default=None, help="Write the analysis here (default WORK/validation.json).")
     args = parser.parse_args()
     if args.mode == "speed":
