@@ -17,7 +17,7 @@ Doubled walls and ghost surfaces raise both measures. Eigenvalues are floored at
 
 One KD-tree pair query gives every (point, neighbour) pair; the covariances are summed through a
 sparse matrix product (no Python loop over points). Pure numpy and scipy:
-no configuration object, no file I/O.
+no configuration object, no file I/O. Speed and what was tried: docs/quality.md, "Speed".
 """
 
 from __future__ import annotations
