@@ -3,7 +3,8 @@
 ``GtConfig`` holds the variant and one frozen dataclass a section: ``[scan]`` (preparing each
 scan), ``[window]`` (which scans an anchor gathers and the output frame), ``[icp]`` (v2's window
 ICP), ``[gates]`` (which corrections are accepted), ``[filters]`` (the accumulated map),
-``[output]``, ``[poses]`` (v3's once-per-sequence refinement) and ``[kiss]`` (KISS-ICP odometry).
+``[output]``, ``[poses]`` (v3's once-per-sequence refinement), ``[kiss]`` (KISS-ICP odometry) and
+``[speed]`` (the opt-in fast mode, which gives up bit-identical output; off by default).
 Each part of the code is handed the section it reads; the math never sees the whole config.
 
 Files are TOML, parsed with ``tomllib`` and never evaluated; unknown tables or keys and wrong types
@@ -32,13 +33,14 @@ from gtrefine.errors import ConfigError
 
 __all__ = [
     "ConfigError", "GtConfig", "ScanConfig", "WindowConfig", "IcpConfig", "GateConfig", "FilterConfig",
-    "OutputConfig", "PoseConfig", "KissConfig", "load_config", "config_from_dict", "tables_from_dict",
+    "OutputConfig", "PoseConfig", "KissConfig", "SpeedConfig", "load_config", "config_from_dict", "tables_from_dict",
     "tables_to_dict", "read_toml", "to_toml", "unknown_key",
 ]
 
 VARIANTS = ("v1", "v2", "v3")
 POSE_BACKENDS = ("small_gicp", "open3d")
 ANCHOR_FRAMES = ("pose", "refined")
+SPEED_MODES = ("exact", "fast")
 CONFIG_HEADER = "gtrefine configuration (load with --config FILE)"
 MAX_TOML_DEPTH = 8  # tables of tables; deeper files are refused before they reach the loader
 MAX_FRAMES_PER_SHARD = 1_000_000  # shard names carry six-digit frame numbers
@@ -198,9 +200,27 @@ class KissConfig(Section):
         self._positive("max_range", "voxel_size")
 
 
+@dataclass(frozen=True)
+class SpeedConfig(Section):
+    """exact (the default): every build gives the same bytes, on any machine, run after run.
+    fast: the outlier filters' neighbours come from a compiled KD-tree whose distances are rounded
+    differently, so a few points on a threshold may be decided the other way (docs/scaling.md,
+    "Opt-in fast mode": what it gains and how much the output differs)."""
+
+    mode: str = "exact"
+
+    def __post_init__(self) -> None:
+        self._choice("mode", SPEED_MODES)
+
+    @property
+    def fast(self) -> bool:
+        return self.mode == "fast"
+
+
 SECTIONS: dict[str, type] = {
     "scan": ScanConfig, "window": WindowConfig, "icp": IcpConfig, "gates": GateConfig,
     "filters": FilterConfig, "output": OutputConfig, "poses": PoseConfig, "kiss": KissConfig,
+    "speed": SpeedConfig,
 }
 
 # The flat keys of files written before the sections, and where each lives now.
@@ -239,6 +259,7 @@ class GtConfig:
     output: OutputConfig = OutputConfig()
     poses: PoseConfig = PoseConfig()
     kiss: KissConfig = KissConfig()
+    speed: SpeedConfig = SpeedConfig()
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:

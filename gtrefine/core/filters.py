@@ -153,3 +153,69 @@ def remove_outliers(
         counted = np.bincount(owner, weights=within & sor[candidates], minlength=len(unsettled))
         keep[unsettled] = counted >= min_points + 1
     return keep
+
+
+# ---------------------------------------------------------------- opt-in fast mode ([speed] mode = "fast")
+
+
+class FastNeighbours:
+    """k-nearest-neighbour queries of one cloud on small_gicp's KD-tree (nanoflann's exact search,
+    compiled, ``workers`` threads), for the opt-in fast mode.
+
+    The same neighbours as a brute-force search, but small_gicp sums the squared distances in
+    another order than ``cKDTree``, so a distance can differ from ``cKDTree``'s in the last bits
+    (tested against brute force to 1e-12 m), and points at exactly equal distances may be listed in
+    another order. About 1.6x ``cKDTree``'s 10-nearest query on one core (docs/scaling.md).
+    """
+
+    def __init__(self, points: np.ndarray, workers: int = 1):
+        import small_gicp  # already a dependency (ICP correspondences)
+
+        self.points = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float64)
+        self.workers = workers
+        self._tree = small_gicp.KdTree(self.points, num_threads=workers) if len(self.points) else None
+
+    def query(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(distances, index), (M, min(k, N)) each, nearest first; a query point of the cloud lists itself."""
+        k = min(k, len(self.points))
+        if self._tree is None or k == 0 or len(queries) == 0:
+            return np.zeros((len(queries), k)), np.zeros((len(queries), k), dtype=np.intp)
+        queries = np.ascontiguousarray(np.asarray(queries)[:, :3], dtype=np.float64)
+        index, squared = self._tree.batch_knn_search(queries, k, num_threads=self.workers)
+        return np.sqrt(squared).reshape(len(queries), k), index.astype(np.intp).reshape(len(queries), k)
+
+
+def remove_outliers_fast(
+    points: np.ndarray, neighbors: int, std_ratio: float, min_points: int, radius: float, workers: int = 1
+) -> np.ndarray:
+    """SOR then ROR as ``remove_outliers`` defines them, from ``FastNeighbours`` (opt-in fast mode).
+
+    The same definitions on the same neighbours; only the rounding of the distances differs (see
+    ``FastNeighbours``), so a point whose SOR statistic lies within a few units in the last place of
+    the threshold, or one within as little of ``radius`` from its ``min_points``-th other neighbour,
+    may be decided the other way. The few points the first query leaves unsettled for ROR are asked
+    again for twice as many neighbours, until every neighbour within ``radius`` is listed.
+    """
+    count = len(points)
+    if count == 0:
+        return np.zeros(0, dtype=bool)
+    search = FastNeighbours(points, workers)
+    k = min(max(neighbors, min_points + 1), count)
+    distances, index = search.query(search.points, k)
+    sor_k = min(neighbors, count)
+    mean_distance = distances[:, :sor_k].mean(axis=1)
+    if count > 1:
+        sor = mean_distance < mean_distance.mean() + std_ratio * mean_distance.std(ddof=1)
+    else:
+        sor = np.ones(1, dtype=bool)
+    # Survivors within radius, the point itself included (it is a survivor wherever this matters).
+    keep = sor & (((distances <= radius) & sor[index]).sum(axis=1) >= min_points + 1)
+    complete = (k == count) | (distances[:, -1] > radius)  # every neighbour within radius is listed
+    unsettled = np.flatnonzero(sor & ~keep & ~complete)
+    while len(unsettled):
+        k = min(2 * k, count)
+        distances, index = search.query(search.points[unsettled], k)
+        keep[unsettled] = ((distances <= radius) & sor[index]).sum(axis=1) >= min_points + 1
+        complete = (k == count) | (distances[:, -1] > radius)
+        unsettled = unsettled[~keep[unsettled] & ~complete]
+    return keep

@@ -596,7 +596,10 @@ def _open_manifest(folder: Path, config: GtConfig, fmt: str, inputs: dict[str, A
     manifest = read_manifest(path, BuildError, f"delete the folder {folder} to rebuild it")
     if manifest is None:
         return fresh
-    saved_config = migrate_flat_keys(manifest.get("config", {}), str(path))
+    saved_config = dict(migrate_flat_keys(manifest.get("config", {}), str(path)))
+    for name, default in GtConfig().to_dict().items():  # a section added since (speed): its default is what ran
+        if isinstance(default, dict) and name not in saved_config:
+            saved_config[name] = default
     differences = setting_differences(saved_config, config.to_dict())
     if manifest.get("format") != fmt:
         differences.append(f"format: {manifest.get('format')!r} -> {fmt!r}")

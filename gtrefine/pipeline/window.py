@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gtrefine.config import FilterConfig, GtConfig, WindowConfig
-from gtrefine.core.filters import range_mask, remove_outliers, voxel_downsample
+from gtrefine.config import FilterConfig, GtConfig, SpeedConfig, WindowConfig
+from gtrefine.core.filters import range_mask, remove_outliers, remove_outliers_fast, voxel_downsample
 from gtrefine.core.geometry import transform_points
 from gtrefine.pipeline.preprocess import PreparedScan
 from gtrefine.core.icp import ScanDecision, not_registered, register
@@ -69,9 +69,12 @@ def place_window(
 
 def accumulate(
     anchor: int, scans: dict[int, PreparedScan], placements: dict[int, np.ndarray], window: WindowConfig,
-    filters: FilterConfig, workers: int = 1,
+    filters: FilterConfig, workers: int = 1, speed: SpeedConfig = SpeedConfig(),
 ) -> np.ndarray:
-    """Merges the placed scans in the output frame, crops, voxelizes, removes outliers: (K, 3) float32."""
+    """Merges the placed scans in the output frame, crops, voxelizes, removes outliers: (K, 3) float32.
+
+    ``speed.mode = "fast"`` (opt-in) takes the outlier filters' neighbours from small_gicp's tree
+    (``remove_outliers_fast``): faster, not bit-identical; the default is the exact path."""
     output_frame = np.eye(4) if window.anchor_frame == "pose" else placements[anchor]
     to_output = np.linalg.inv(output_frame)
     parts = []
@@ -80,7 +83,8 @@ def accumulate(
         parts.append(placed[range_mask(placed, 0.0, window.crop_radius)])
     cloud = np.concatenate(parts)
     cloud = voxel_downsample(cloud, filters.voxel_size)
-    cloud = cloud[remove_outliers(
+    outliers = remove_outliers_fast if speed.fast else remove_outliers
+    cloud = cloud[outliers(
         cloud, filters.sor_neighbors, filters.sor_std_ratio, filters.ror_min_points, filters.ror_radius, workers
     )]
     return cloud.astype(np.float32)
@@ -91,5 +95,5 @@ def build_anchor(
 ) -> WindowResult:
     """The ground truth of one anchor from its window's prepared scans (keys: the window's indices)."""
     placements, decisions = place_window(anchor, scans, poses, config)
-    points = accumulate(anchor, scans, placements, config.window, config.filters, workers)
+    points = accumulate(anchor, scans, placements, config.window, config.filters, workers, config.speed)
     return WindowResult(anchor, points, placements, decisions)

@@ -125,7 +125,8 @@ def parse_frame_range(text: str | None) -> range | None:
 
 def floor_cloud(scan: PreparedScan, build_config: GtConfig) -> np.ndarray:
     """The anchor scan alone through the build's crop, voxel grid and outlier filters (a window of one)."""
-    return accumulate(scan.index, {scan.index: scan}, {scan.index: np.eye(4)}, build_config.window, build_config.filters)
+    return accumulate(scan.index, {scan.index: scan}, {scan.index: np.eye(4)}, build_config.window, build_config.filters,
+                      speed=build_config.speed)
 
 
 def _as_row(prefix: str, result: Sharpness | None) -> dict[str, float]:
@@ -234,7 +235,7 @@ def measure_build(
     source = _source(folder, manifest, root, need_poses=config.window)
     params = config.params()
     build = source.config
-    prep_key = (build.scan, build.window.crop_radius, build.filters)  # what the anchor scan's floor depends on
+    prep_key = (build.scan, build.window.crop_radius, build.filters, build.speed)  # what the anchor scan's floor depends on
     floors = {} if floors is None else floors
     cache = ScanCache(source.sequence, build) if source.sequence is not None else None
     chosen = [f for f in store.frames if frames is None or f in frames]
