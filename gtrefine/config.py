@@ -203,9 +203,10 @@ class KissConfig(Section):
 @dataclass(frozen=True)
 class SpeedConfig(Section):
     """exact (the default): every build gives the same bytes, on any machine, run after run.
-    fast: the outlier filters' neighbours come from a compiled KD-tree whose distances are rounded
-    differently, so a few points on a threshold may be decided the other way (docs/scaling.md,
-    "Opt-in fast mode": what it gains and how much the output differs)."""
+    fast: the outlier filters' neighbours and v2's ICP correspondences come from small_gicp's
+    KD-tree alone, whose distances are rounded differently and whose ties are settled otherwise, so
+    a few points on a threshold may be decided the other way and ICP's corrections differ in the
+    last bits (docs/scaling.md, "Opt-in fast mode": what it gains and how much the output differs)."""
 
     mode: str = "exact"
 

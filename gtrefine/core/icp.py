@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 
 from gtrefine.config import GateConfig, IcpConfig
 from gtrefine.core.geometry import mean_displacement, rotation_angle_deg, transform_points, translation_norm
-from gtrefine.core.nearest import NearestInReach
+from gtrefine.core.nearest import NearestInReach, NearestInReachFast
 
 REASONS = ("ok", "motion", "displacement", "no_reference", "too_few_points", "no_correspondences")
 
@@ -63,7 +63,7 @@ def _rigid_fit(source: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 def icp_point_to_point(
     source: np.ndarray, target: np.ndarray, max_correspondence: float, max_iterations: int,
-    target_tree: cKDTree | None = None,
+    target_tree: cKDTree | None = None, fast: bool = False,
 ) -> tuple[np.ndarray, float, float]:
     """Point-to-point ICP from the identity: (transform, fitness, inlier RMSE).
 
@@ -74,13 +74,14 @@ def icp_point_to_point(
     last bits from run to run, and a build must give the same bytes every time.
 
     Correspondences come from ``target_tree`` (a ``cKDTree`` of ``target``) where given, else from
-    ``NearestInReach``, which returns exactly what ``cKDTree`` would, faster.
+    ``NearestInReach``, which returns exactly what ``cKDTree`` would, faster; with ``fast`` (the
+    opt-in fast mode) from ``NearestInReachFast``, which may settle ties another way.
     """
     if target_tree is not None:
         def nearest(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             return target_tree.query(points, k=1, distance_upper_bound=max_correspondence)
     else:
-        nearest = NearestInReach(target, max_correspondence).query
+        nearest = (NearestInReachFast if fast else NearestInReach)(target, max_correspondence).query
 
     def correspondences(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
         distance, index = nearest(points)
@@ -123,7 +124,7 @@ def gate(transform: np.ndarray, placed_points: np.ndarray, gates: GateConfig) ->
 
 def register(
     source: np.ndarray, reference: np.ndarray, scan_points: np.ndarray, placement: np.ndarray,
-    icp: IcpConfig, gates: GateConfig,
+    icp: IcpConfig, gates: GateConfig, fast: bool = False,
 ) -> IcpDecision:
     """ICP of ``source`` (the placed scan, downsampled) against ``reference``, then the gates.
 
@@ -131,10 +132,12 @@ def register(
     ``scan_points`` is the full scan in its LiDAR frame. The gates judge the correction expressed
     in the scan's own frame: its translation is the move of the sensor origin, independent of
     where the registration frame's origin lies; the mean displacement is frame independent.
+    ``fast``: the opt-in fast mode's correspondences (``icp_point_to_point``).
     """
     if len(source) < gates.min_points or len(reference) < gates.min_points:
         return not_registered("too_few_points")
-    correction, fitness, rmse = icp_point_to_point(source, reference, icp.max_correspondence, icp.max_iterations)
+    correction, fitness, rmse = icp_point_to_point(source, reference, icp.max_correspondence, icp.max_iterations,
+                                                 fast=fast)
     if fitness == 0.0:  # no point of the source within reach of the reference: nothing was registered
         return not_registered("no_correspondences")
     local = np.linalg.inv(placement) @ correction @ placement

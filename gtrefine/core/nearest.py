@@ -62,3 +62,31 @@ class NearestInReach:
         if tie.any():
             distance[tie], index[tie] = self._exact_query(points[tie])
         return distance, index
+
+
+class NearestInReachFast:
+    """The opt-in fast mode's ``NearestInReach``: small_gicp's single nearest point, its own squared
+    distance, no tie check (half the query time of the exact class's two-nearest query).
+
+    The same nearest point as a brute-force search except between points at equal distances (ties),
+    which it may settle another way than ``cKDTree``; distances can differ from ``cKDTree``'s in the
+    last bits (small_gicp sums the squares in another order), so a point exactly at ``max_distance``
+    may be counted the other way (tested against brute force).
+    """
+
+    def __init__(self, target: np.ndarray, max_distance: float):
+        self.target = np.ascontiguousarray(target, dtype=np.float64)
+        self.max_distance = float(max_distance)
+        self._bound = self.max_distance * self.max_distance
+        self._tree = small_gicp.KdTree(self.target, num_threads=1) if len(self.target) else None
+
+    def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(distance, index) of each point's nearest target point: ``inf`` and ``len(target)`` where
+        none is closer than ``max_distance``."""
+        points = np.ascontiguousarray(points, dtype=np.float64)
+        if self._tree is None or len(points) == 0:
+            return np.full(len(points), np.inf), np.full(len(points), len(self.target), dtype=np.intp)
+        nearest, squared = self._tree.batch_knn_search(points, 1, num_threads=1)
+        nearest, squared = nearest[:, 0].astype(np.intp), squared[:, 0]
+        inside = squared < self._bound
+        return np.where(inside, np.sqrt(squared), np.inf), np.where(inside, nearest, len(self.target))

@@ -41,6 +41,7 @@ def place_window(
     Scans are processed in temporal order; the first keeps its pose-only placement, every later
     one is registered against the union of the ``reference_scans`` most recently processed scans
     (refined or not) and keeps its pose-only placement where a gate rejects the correction.
+    ``config.speed.mode = "fast"`` (opt-in) takes the ICP correspondences from ``NearestInReachFast``.
     """
     to_anchor = np.linalg.inv(poses[anchor])
     placements: dict[int, np.ndarray] = {}
@@ -58,7 +59,8 @@ def place_window(
                 reference_count = len(reference)
                 source = transform_points(scans[index].icp_points, placement)
                 source_count = len(source)
-                decision = register(source, reference, scans[index].points, placement, config.icp, config.gates)
+                decision = register(source, reference, scans[index].points, placement, config.icp, config.gates,
+                                    fast=config.speed.fast)
             placement = decision.applied @ placement
             decisions.append(ScanDecision(index, source_count, reference_count, decision))
             reference_clouds[index] = transform_points(scans[index].icp_points, placement)
