@@ -80,6 +80,9 @@ def test_a_flat_key_and_its_section_key_together_are_refused(tmp_path):
         ("[scan]\nimage_width = 1226\n", "set both"),
         ("filters = 3\n", "filters must be a table"),
         ("[filters]\nvoxel_size = \n", "not valid TOML"),
+        ('[speed]\nmode = "turbo"\n', "mode = 'turbo': choose one of exact, fast"),
+        ("[speed]\nmode = true\n", "speed.mode = True must be a string"),
+        ('[speed]\nfast = true\n', "unknown key in \\[speed\\] 'fast'"),
     ],
 )
 def test_bad_config_files_name_the_file_and_key(tmp_path, text, message):
@@ -147,3 +150,14 @@ def test_every_section_is_in_the_paper_config_and_every_backend_is_registered():
     assert all(f"[{name}]" in text for name in SECTIONS)
     assert set(POSE_BACKENDS) == set(BACKENDS)
     assert WindowConfig().replace(half_window=2).half_window == 2
+
+
+def test_speed_mode_is_exact_unless_asked_and_is_saved(tmp_path):
+    assert GtConfig().speed.mode == "exact" and not GtConfig().speed.fast
+    path = tmp_path / "fast.toml"
+    path.write_text('[speed]\nmode = "fast"\n')
+    config = load_config(path, variant="v1")
+    assert config.speed.fast and config.variant == "v1"
+    saved = tmp_path / "saved.toml"
+    saved.write_text(to_toml(config))
+    assert '[speed]\nmode = "fast"' in saved.read_text() and load_config(saved) == config

@@ -162,3 +162,64 @@ def test_combined_outlier_removal_on_a_real_voxelized_scan_equals_sor_then_ror(m
     cloud = voxel_downsample(np.vstack([sequence.scan(i)[:, :3] for i in (0, 1)]).astype(np.float64), 0.1)
     for ror_radius in (0.5, 0.2):
         np.testing.assert_array_equal(remove_outliers(cloud, 10, 2.0, 5, ror_radius), _separately(cloud, 5, ror_radius))
+
+
+# ---------------------------------------------------------------- the opt-in fast mode
+
+
+def _brute_force_knn(points, k):
+    distances = np.sqrt(((points[:, None] - points[None]) ** 2).sum(-1))
+    order = np.argsort(distances, axis=1, kind="stable")[:, :k]
+    return np.take_along_axis(distances, order, axis=1), order
+
+
+@pytest.mark.parametrize("k", [1, 10, 37])
+def test_fast_neighbours_are_the_brute_force_neighbours(k):
+    from gtrefine.core.filters import FastNeighbours
+
+    points = _cloud_with_outliers(4)  # random floats: no two distances from a point are equal
+    expected_distances, expected_index = _brute_force_knn(points, k)
+    distances, index = FastNeighbours(points).query(points, k)
+    np.testing.assert_array_equal(index, expected_index)  # the same neighbours, nearest first
+    np.testing.assert_allclose(distances, expected_distances, rtol=0, atol=1e-12)
+    queries = np.random.default_rng(5).uniform(-1, 6, size=(50, 3))
+    distances, index = FastNeighbours(points).query(queries, k)
+    brute = np.sqrt(((queries[:, None] - points[None]) ** 2).sum(-1))
+    np.testing.assert_array_equal(index, np.argsort(brute, axis=1)[:, :k])
+    assert FastNeighbours(points[:3]).query(points[:3], 10)[0].shape == (3, 3)  # k is capped at the cloud's size
+
+
+def _brute_force_outliers(points, neighbors, std_ratio, min_points, radius):
+    """SOR then ROR on its survivors by their definitions (module doc), from all pairwise distances;
+    also how far each point's SOR statistic is from the threshold."""
+    distances = np.sqrt(((points[:, None] - points[None]) ** 2).sum(-1))
+    mean_knn = np.sort(distances, axis=1)[:, :neighbors].mean(axis=1)
+    threshold = mean_knn.mean() + std_ratio * mean_knn.std(ddof=1)
+    sor = mean_knn < threshold
+    others = (distances[:, sor] <= radius).sum(axis=1) - 1  # other surviving points within radius
+    return sor & (others >= min_points), np.abs(mean_knn - threshold) / threshold
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+@pytest.mark.parametrize("std_ratio, radius", [(2.0, 0.5), (2.0, 0.15), (0.0, 3.0)])
+def test_fast_outlier_removal_equals_brute_force_sor_then_ror(seed, std_ratio, radius):
+    # (0.0, 3.0): a harsh SOR and a wide radius leave points that the first query cannot settle,
+    # asked again for more neighbours. Tolerance: only a point whose SOR statistic lies within 1e-12
+    # (relative) of the threshold may be decided the other way (none does here).
+    from gtrefine.core.filters import remove_outliers_fast
+
+    rng = np.random.default_rng(seed)
+    points = np.vstack([_cloud_with_outliers(seed), rng.normal(scale=0.15, size=(300, 3)) + [2.5, 2.5, 0.3]])
+    expected, margin = _brute_force_outliers(points, 10, std_ratio, 5, radius)
+    kept = remove_outliers_fast(points, 10, std_ratio, 5, radius)
+    assert np.all((kept == expected) | (margin < 1e-12))
+    assert (kept != expected).sum() == 0
+
+
+def test_fast_outlier_removal_of_tiny_and_empty_clouds():
+    from gtrefine.core.filters import remove_outliers_fast
+
+    assert remove_outliers_fast(np.zeros((0, 3)), 10, 2.0, 5, 0.5).shape == (0,)
+    assert not remove_outliers_fast(np.eye(3), 10, 2.0, 5, 0.5).any()  # 3 points: none has 5 others
+    square = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0.1, 0.1, 0], [0.05, 0.05, 0], [0.05, 0, 0.05]])
+    assert remove_outliers_fast(square, 10, 2.0, 5, 0.5).all()  # 6 points, each with 5 others within 0.5 m

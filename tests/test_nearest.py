@@ -66,3 +66,25 @@ def test_squared_distances_round_as_ckdtree():
     target, points = rng.normal(size=(2000, 3)), rng.normal(size=(500, 3))
     distance, index = cKDTree(target).query(points, k=1)
     np.testing.assert_array_equal(np.sqrt(squared_distances(points, target[index])), distance)
+
+
+@pytest.mark.parametrize("bound", [1.0, 0.35, 0.07])
+def test_fast_mode_nearest_is_the_brute_force_nearest(bound):
+    # The fast mode's correspondences: the nearest target point within reach, as a brute-force
+    # search finds it (random floats: no ties), distances to 1e-12 m.
+    from gtrefine.core.nearest import NearestInReachFast
+
+    rng = np.random.default_rng(1)
+    target = rng.uniform(-5, 5, size=(800, 3))
+    points = np.vstack([target[:400] + rng.normal(scale=0.05, size=(400, 3)), rng.uniform(-6, 6, size=(200, 3))])
+    brute = np.sqrt(((points[:, None] - target[None]) ** 2).sum(-1))
+    nearest = brute.argmin(axis=1)
+    best = brute[np.arange(len(points)), nearest]
+    inside = best < bound
+    assert 0 < inside.sum() < len(points)
+    distance, index = NearestInReachFast(target, bound).query(points)
+    np.testing.assert_array_equal(index, np.where(inside, nearest, len(target)))
+    np.testing.assert_allclose(distance[inside], best[inside], rtol=0, atol=1e-12)
+    assert np.isinf(distance[~inside]).all()
+    empty = NearestInReachFast(np.zeros((0, 3)), bound).query(points[:4])
+    assert np.isinf(empty[0]).all() and (empty[1] == 0).all()

@@ -298,3 +298,42 @@ def test_accumulate_equals_the_version_it_replaced(sequence, anchor_frame, crop_
     mine = accumulate(3, scans, placements, config.window, config.filters)
     before = _accumulate_before_issue_14(3, scans, placements, config.window, config.filters)
     assert mine.tobytes() == before.tobytes() and mine.shape == before.shape
+
+
+@pytest.mark.parametrize("variant", ["v1", "v2"])
+def test_the_default_speed_mode_is_the_exact_path_to_the_bit(sequence, variant, monkeypatch):
+    """Without [speed], a build never calls the fast mode's searches, and gives the bytes of the exact
+    composition: ICP on cKDTree's own correspondences, then the exact merge and filters."""
+    import gtrefine.core.icp as icp
+    import gtrefine.pipeline.window as window
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("the fast mode ran in the default mode")
+
+    monkeypatch.setattr(window, "remove_outliers_fast", forbidden)
+    monkeypatch.setattr(icp, "NearestInReachFast", forbidden)
+    config = GtConfig(variant=variant)
+    assert config.speed.mode == "exact"
+    scans = ScanCache(sequence, config).window(window_indices(3, len(sequence), config.window.half_window))
+    result = build_anchor(3, scans, sequence.poses, config)
+    # The placements, refined by the plain cKDTree ICP (the definition NearestInReach is tested against).
+    real_icp = icp.icp_point_to_point
+    monkeypatch.setattr(icp, "icp_point_to_point", lambda source, target, reach, iterations, fast=False:
+                        real_icp(source, target, reach, iterations, target_tree=cKDTree(target)))
+    placements, _ = place_window(3, scans, sequence.poses, config)
+    assert all(np.array_equal(placements[j], result.placements[j]) for j in scans)
+    expected = _accumulate_before_issue_14(3, scans, placements, config.window, config.filters)
+    assert result.points.tobytes() == expected.tobytes() and result.points.shape == expected.shape
+
+
+def test_fast_mode_stays_within_a_voxel_of_the_exact_output(sequence):
+    config = GtConfig(variant="v2")
+    fast = config.replace(speed={"mode": "fast"})
+    cache = ScanCache(sequence, config)
+    for anchor in (0, 3):
+        exact, quick = _build(sequence, anchor, config, cache), _build(sequence, anchor, fast, cache)
+        assert abs(len(quick.points) - len(exact.points)) <= 0.001 * len(exact.points)
+        distance, _ = cKDTree(exact.points).query(quick.points)
+        assert np.mean(distance <= 0.1) >= 0.999
+        for j in exact.placements:  # ICP's corrections agree to far below a millimetre
+            np.testing.assert_allclose(quick.placements[j], exact.placements[j], atol=1e-6)

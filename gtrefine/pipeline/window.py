@@ -60,7 +60,7 @@ def place_window(
                 source = transform_points(scans[index].icp_points, placement)
                 source_count = len(source)
                 decision = register(source, reference, scans[index].points, placement, config.icp, config.gates,
-                                    fast=config.speed.fast)
+                                    config.speed.fast)
             placement = decision.applied @ placement
             decisions.append(ScanDecision(index, source_count, reference_count, decision))
             reference_clouds[index] = transform_points(scans[index].icp_points, placement)
