@@ -15,11 +15,16 @@ start included in both, so reading the first window and importing cancel out. Th
 alternately ``--repeat`` times; the ratio of every alternate pair is printed, and the median of
 the pairs. Prints a table, the stage breakdown of both sides, and one JSON line.
 
+``--fast`` adds the opt-in fast mode (``[speed] mode = "fast"``) as another side, alternating with
+the exact product and the reference, and states how its clouds differ from the exact product's
+(point counts, nearest distances, the share within 0.1 m) and both builds' ``gtrefine score``
+against the synthetic street's truth.
+
 Open3D's voxel grid starts half a voxel below the cloud's lower corner, not at the frame's origin,
 and its output order is a hash map's, so the reference's clouds are not the product's: the
 comparison states the point counts and the nearest-neighbour distances between the two.
 
-    python benchmarks/bench_gtrefine.py [--frames 60] [--anchors 5:35] [--variants v1,v2,v3] [--cores 1] [--repeat 2]
+    python benchmarks/bench_gtrefine.py [--frames 60] [--anchors 5:35] [--variants v1,v2,v3] [--cores 1] [--repeat 2] [--fast]
 """
 
 from __future__ import annotations
@@ -152,17 +157,21 @@ def run_reference(root: Path, anchors: range, variant: str, poses_file: Path | N
 # ---------------------------------------------------------------- the product
 
 
-def run_product(root: Path, anchors: range, variant: str, out: Path, name: str) -> dict:
+def run_product(root: Path, anchors: range, variant: str, out: Path, name: str, speed: str = "exact") -> dict:
     from gtrefine.config import GtConfig
     from gtrefine.pipeline.build import build_sequence
 
-    summary = build_sequence(root, "00", out, GtConfig(variant=variant), workers=1, name=name,
+    config = GtConfig(variant=variant)
+    if speed != "exact":  # an older checkout (--before) has no [speed] section
+        config = config.replace(speed={"mode": speed})
+    summary = build_sequence(root, "00", out, config, workers=1, name=name,
                              frames=f"{anchors.start}:{anchors.stop}", progress=False)
     return {"seconds": summary.frame_seconds, "wall_s": summary.wall_s, "peak_rss_mb": peak_rss_mb(),
             "folder": str(summary.folder)}
 
 
-def product_stages(root: Path, anchors: list[int], variant: str, poses_file: Path | None) -> dict[str, float]:
+def product_stages(root: Path, anchors: list[int], variant: str, poses_file: Path | None,
+                   speed: str = "exact") -> dict[str, float]:
     """Median seconds of each stage of the product over ``anchors`` (one thread, as on one core).
     Preparing the one scan that enters the window is timed on the scan itself."""
     from gtrefine.config import GtConfig
@@ -173,6 +182,11 @@ def product_stages(root: Path, anchors: list[int], variant: str, poses_file: Pat
     from gtrefine.pipeline.window import place_window, window_indices
 
     config, sequence = GtConfig(variant=variant), Sequence(root, "00", poses_file)
+    outliers = remove_outliers
+    if speed != "exact":
+        from gtrefine.core.filters import remove_outliers_fast
+
+        config, outliers = config.replace(speed={"mode": speed}), remove_outliers_fast
     cache = ScanCache(sequence, config)
     laps: dict[str, list[float]] = {}
     for anchor in anchors:
@@ -195,7 +209,7 @@ def product_stages(root: Path, anchors: list[int], variant: str, poses_file: Pat
         lap("merge + crop")
         cloud = voxel_downsample(cloud, config.filters.voxel_size)
         lap("voxel 0.1 m")
-        remove_outliers(cloud, 10, 2.0, 5, 0.5, 1)
+        outliers(cloud, 10, 2.0, 5, 0.5, 1)
         lap("SOR + ROR")
     return {name: float(np.median(values)) for name, values in laps.items()}
 
@@ -254,6 +268,43 @@ def compare(product_folder: Path, reference_file: Path, anchors: range) -> dict:
     }
 
 
+def compare_builds(fast_folder: Path, exact_folder: Path, anchors: range) -> dict:
+    """How the fast mode's clouds differ from the exact product's, per anchor (median; max where stated)."""
+    from scipy.spatial import cKDTree
+
+    from gtrefine.io.shards import FrameStore
+
+    fast_store, exact_store = FrameStore(fast_folder), FrameStore(exact_folder)
+    count_difference, distance, within, identical = [], [], [], 0
+    for anchor in anchors:
+        fast, exact = fast_store.read(anchor), exact_store.read(anchor)
+        identical += int(fast.shape == exact.shape and fast.tobytes() == exact.tobytes())
+        count_difference.append((len(fast) - len(exact)) / len(exact))
+        nearest, _ = cKDTree(exact.astype(np.float64)).query(fast.astype(np.float64), k=1)
+        distance.append(nearest.mean())
+        within.append(float((nearest <= 0.1).mean()))
+    return {
+        "anchors_byte_identical": f"{identical}/{len(anchors)}",
+        "point_count_difference_median": round(float(np.median(count_difference)), 6),
+        "point_count_difference_max_abs": round(float(np.max(np.abs(count_difference))), 6),
+        "mean_nn_distance_fast_to_exact_m_median": float(f"{np.median(distance):.3g}"),
+        "mean_nn_distance_fast_to_exact_m_max": float(f"{np.max(distance):.3g}"),
+        "fast_points_within_0.1m_of_exact_min": round(float(np.min(within)), 6),
+    }
+
+
+def score_pair(root: Path, folders: dict[str, Path]) -> dict:
+    """``gtrefine score`` of each build against the synthetic street's true poses and surfaces."""
+    from gtrefine.datasets import open_sequence
+    from gtrefine.report.score import load_truth, score_folder
+
+    sequence = open_sequence(root, "00")
+    truth = load_truth(sequence)
+    keys = ("accuracy_m2", "ghost_share", "placement_error_after_m", "points_per_frame")
+    return {side: {k: v for k, v in score_folder(folder, sequence, truth).items() if k in keys}
+            for side, folder in folders.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=60)
@@ -264,7 +315,10 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=2, help="alternate runs of each side")
     parser.add_argument("--before", type=Path, help="another checkout of the project, timed as a third side "
                         "(the product before a change), alternately with the two others")
+    parser.add_argument("--fast", action="store_true", help="time the opt-in fast mode ([speed] mode = \"fast\") "
+                        "as another side, alternately with the others, and compare its output with the exact one's")
     parser.add_argument("--role", choices=["product", "reference", "stages"], help=argparse.SUPPRESS)
+    parser.add_argument("--speed", default="exact", help=argparse.SUPPRESS)
     parser.add_argument("--variant", default="v2", help=argparse.SUPPRESS)
     parser.add_argument("--scratch", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--name", default="run", help=argparse.SUPPRESS)
@@ -275,13 +329,13 @@ def main() -> None:
     if args.role is not None:
         pin(args.cores)
         if args.role == "product":
-            result = run_product(args.root, anchors, args.variant, args.scratch, args.name)
+            result = run_product(args.root, anchors, args.variant, args.scratch, args.name, args.speed)
         elif args.role == "reference":
             result = run_reference(args.root, anchors, args.variant, args.poses, args.scratch)
         else:
             picks = list(anchors)[:: max(1, len(anchors) // 5)][:5]
-            result = {"product": product_stages(args.root, picks, args.variant, args.poses)}
-            if args.name != "before":
+            result = {"product": product_stages(args.root, picks, args.variant, args.poses, args.speed)}
+            if args.name not in ("before", "fast"):
                 result["reference"] = reference_stages(args.root, picks, args.variant, args.poses)
         print(json.dumps(result))
         return
@@ -303,7 +357,7 @@ def main() -> None:
         scratch = Path(scratch)
         base = ["--root", str(args.root), "--frames", str(args.frames), "--cores", str(args.cores)]
         refine_s = None
-        sides = ("product", "before", "reference") if args.before else ("product", "reference")
+        sides = ("product", *(["before"] if args.before else []), *(["fast"] if args.fast else []), "reference")
         for variant in variants:
             out = scratch / variant
             poses: list[str] = []
@@ -321,23 +375,36 @@ def main() -> None:
                         extra = (["--scratch", str(out), "--name", f"r{run}-{side}-{label}"] if side != "reference"
                                  else [*poses, *(["--scratch", str(out / "reference.npz")] if label == "many" else [])])
                         role = "reference" if side == "reference" else "product"
+                        speed = ["--speed", "fast"] if side == "fast" else []
                         result, wall = subprocess_json(["--role", role, "--variant", variant, "--anchors", frames,
-                                                        *extra, *base], args.before if side == "before" else REPO)
+                                                        *extra, *speed, *base], args.before if side == "before" else REPO)
                         row[f"{side}_{label}"] = {"wall_s": wall, **result}
                 for side in sides:
                     row[f"{side}_marginal_s"] = (row[f"{side}_many"]["wall_s"] - row[f"{side}_one"]["wall_s"]) / (count - 1)
                 row["ratio"] = row["reference_marginal_s"] / row["product_marginal_s"]
                 if args.before:
                     row["before_ratio"] = row["before_marginal_s"] / row["product_marginal_s"]
+                if args.fast:
+                    row["fast_ratio"] = row["reference_marginal_s"] / row["fast_marginal_s"]
+                    row["fast_speedup"] = row["product_marginal_s"] / row["fast_marginal_s"]
                 runs.append(row)
             product_folder = Path(runs[-1]["product_many"]["folder"])
             equality = compare(product_folder, out / "reference.npz", anchors)
             stages, _ = subprocess_json(["--role", "stages", "--variant", variant, "--anchors", args.anchors,
                                          *poses, *base])
+            if args.fast:
+                fast_folder = Path(runs[-1]["fast_many"]["folder"])
+                fast_difference = compare_builds(fast_folder, product_folder, anchors)
+                fast_vs_reference = compare(fast_folder, out / "reference.npz", anchors)
+                scores = score_pair(args.root, {"exact": product_folder, "fast": fast_folder})
             if args.before:  # the same stages on the other checkout, right after
                 before, _ = subprocess_json(["--role", "stages", "--variant", variant, "--anchors", args.anchors,
                                              "--name", "before", *poses, *base], args.before)
                 stages["before"] = before["product"]
+            if args.fast:
+                fast_stages, _ = subprocess_json(["--role", "stages", "--variant", variant, "--anchors", args.anchors,
+                                                  "--name", "fast", "--speed", "fast", *poses, *base])
+                stages["fast"] = fast_stages["product"]
 
             def pick(key: str) -> list[float]:
                 return [row[key] for row in runs]
@@ -361,6 +428,15 @@ def main() -> None:
                 "clouds": equality,
                 "stages_s": {side: {k: round(v, 4) for k, v in values.items()} for side, values in stages.items()},
             }
+            if args.fast:
+                report["variants"][variant].update(
+                    fast_marginal_s=[round(x, 4) for x in pick("fast_marginal_s")],
+                    fast_ratio_per_pair=[round(x, 2) for x in pick("fast_ratio")],
+                    fast_speedup_per_pair=[round(x, 2) for x in pick("fast_speedup")],
+                    fast_median_frame_s=[round(median_frame(r, "fast"), 4) for r in runs],
+                    fast_peak_rss_mb=round(max(r["fast_many"]["peak_rss_mb"] for r in runs), 1),
+                    fast_vs_exact=fast_difference, fast_clouds=fast_vs_reference, score=scores,
+                )
             if variant == "v3":
                 report["variants"][variant]["refinement_wall_s_once"] = round(refine_s, 2)
             if args.before:
@@ -387,6 +463,16 @@ def main() -> None:
         for variant, row in report["variants"].items():
             print(f"  {variant} | " + " / ".join(f"{x:.3f}" for x in row["before_marginal_s"]) + " | "
                   + " / ".join(f"{x:.2f}x" for x in row["before_ratio_per_pair"]) + f" | {row['before_peak_rss_mb']:.0f}")
+    if args.fast:
+        print("\n  fast mode ([speed] mode = \"fast\"): marginal s per anchor | Open3D / fast per pair | "
+              "exact / fast per pair | peak RSS MB")
+        for variant, row in report["variants"].items():
+            print(f"  {variant} | " + " / ".join(f"{x:.3f}" for x in row["fast_marginal_s"]) + " | "
+                  + " / ".join(f"{x:.2f}x" for x in row["fast_ratio_per_pair"]) + " | "
+                  + " / ".join(f"{x:.2f}x" for x in row["fast_speedup_per_pair"]) + f" | {row['fast_peak_rss_mb']:.0f}")
+        for variant, row in report["variants"].items():
+            print(f"  {variant} fast vs exact: {row['fast_vs_exact']}")
+            print(f"  {variant} score (against the truth): {row['score']}")
     for variant, row in report["variants"].items():
         print(f"\n{variant}: clouds {row['clouds']}")
         if "refinement_wall_s_once" in row:
