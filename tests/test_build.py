@@ -113,6 +113,19 @@ def test_resuming_with_other_settings_is_refused(tmp_path, mini_root):
         build_sequence(mini_root, "00", tmp_path, SMALL.replace(window={'half_window': 2}), progress=False)
 
 
+def test_a_build_saved_before_the_speed_section_resumes_as_exact_and_fast_is_refused(tmp_path, mini_root):
+    first = build_sequence(mini_root, "00", tmp_path, SMALL, frames="0:2", progress=False)
+    assert 'mode = "exact"' in (first.folder / "config.toml").read_text()
+    manifest_path = first.folder / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    del manifest["config"]["speed"]  # what a build made before [speed] existed saved
+    manifest_path.write_text(json.dumps(manifest))
+    with pytest.raises(BuildError, match="other settings .*speed.mode: 'exact' -> 'fast'"):
+        build_sequence(mini_root, "00", tmp_path, SMALL.replace(speed={"mode": "fast"}), progress=False)
+    second = build_sequence(mini_root, "00", tmp_path, SMALL, progress=False)
+    assert (second.skipped, second.built) == (2, 4)
+
+
 def test_cli_build_inspect_and_exit_codes(tmp_path, mini_root, mini_copy):
     runner = CliRunner()
     config = tmp_path / "small.toml"
