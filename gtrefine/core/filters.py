@@ -7,6 +7,10 @@ and ``remove_radius_outlier(nb_points, radius)``, the calls the published pipeli
 - ROR keeps points that have at least ``min_points`` *other* points within ``radius``.
 (Open3D also drops points whose ``k`` nearest all coincide with them; after voxelization no two
 points coincide, so on our maps both agree exactly.)
+
+``remove_outliers`` is the exact path (the same bits as cKDTree gives, every time);
+``remove_outliers_fast`` is the opt-in fast mode's (``[speed] mode = "fast"``): the same
+definitions on small_gicp's compiled KD-tree, whose distances are rounded differently.
 """
 
 from __future__ import annotations
