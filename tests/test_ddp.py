@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import socket
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -103,6 +105,26 @@ def free_ports(count: int) -> list[int]:
     return ports
 
 
+def run_two_ranks(folder, deadline_s: float = 180.0, tries: int = 2) -> None:
+    """The two ranks, killed and started again on fresh ports if they are not done by the deadline:
+    gloo waits 30 minutes for a peer that never comes (a port taken between ``free_ports`` and the
+    store's bind), which must not hang the suite. A rank that fails raises here."""
+    import time
+
+    for attempt in range(tries):
+        context = mp.start_processes(rank_main, args=(str(folder), free_ports(3)), nprocs=2, join=False,
+                                     start_method="spawn")
+        started = time.monotonic()
+        while time.monotonic() - started < deadline_s:
+            if context.join(timeout=2):
+                return
+        for process in context.processes:
+            process.kill()
+        for name in ("whole", "cut"):
+            shutil.rmtree(Path(folder) / name, ignore_errors=True)
+    pytest.fail(f"the two gloo ranks did not finish within {deadline_s:.0f} s, {tries} times")
+
+
 def steps(out) -> list[dict]:
     return [r for r in map(json.loads, (out / "metrics.jsonl").read_text().splitlines()) if r["type"] == "step"]
 
@@ -112,7 +134,7 @@ def test_two_ranks_with_half_the_batch_train_as_one_rank_with_the_whole_batch(tm
     assert "WORLD_SIZE" not in os.environ
     seen_one: list = []
     run(task(BATCH, seen_one), tmp_path / "one")
-    mp.start_processes(rank_main, args=(str(tmp_path), free_ports(3)), nprocs=2, start_method="spawn")
+    run_two_ranks(tmp_path)
 
     one = load_checkpoint(tmp_path / "one" / "checkpoints" / "last.pt")
     two = load_checkpoint(tmp_path / "whole" / "checkpoints" / "last.pt")
