@@ -204,3 +204,12 @@ def teacher_runs(teacher_data) -> Path:
         assert result.exit_code == 0, result.output
     torch.set_num_threads(threads)
     return teacher_data
+
+
+def ground_wall_box(count: int, seed: int = 0) -> np.ndarray:
+    """A synthetic frame: ground plane, a wall, a box (metres, sensor at the origin)."""
+    rng = np.random.default_rng(seed)
+    ground = np.c_[rng.uniform(-15, 15, (count, 2)), np.full(count, -1.7)]
+    wall = np.c_[rng.uniform(-15, 15, count // 4), np.full(count // 4, 8.0), rng.uniform(-1.7, 2.0, count // 4)]
+    box = np.c_[rng.uniform(3, 5, count // 8), rng.uniform(-1, 1, count // 8), rng.uniform(-1.7, 0, count // 8)]
+    return np.r_[ground, wall, box].astype(np.float32)

@@ -8,19 +8,11 @@ import torch
 
 from cdmodels.errors import ScaffoldError
 from cdmodels.teacher.scaffolds import ScaffoldConfig, build_scaffold, densify, scan_scaffold, target_scaffold
-
-
-def _scene(count: int, seed: int = 0) -> np.ndarray:
-    """A synthetic frame: ground plane, a wall, a box (metres, sensor at the origin)."""
-    rng = np.random.default_rng(seed)
-    ground = np.c_[rng.uniform(-15, 15, (count, 2)), np.full(count, -1.7)]
-    wall = np.c_[rng.uniform(-15, 15, count // 4), np.full(count // 4, 8.0), rng.uniform(-1.7, 2.0, count // 4)]
-    box = np.c_[rng.uniform(3, 5, count // 8), rng.uniform(-1, 1, count // 8), rng.uniform(-1.7, 0, count // 8)]
-    return np.r_[ground, wall, box].astype(np.float32)
+from conftest import ground_wall_box
 
 
 def test_target_scaffold_is_the_voxel_deduplicated_target_cut_to_size() -> None:
-    target = _scene(40000)
+    target = ground_wall_box(40000)
     config = ScaffoldConfig()
     scaffold = target_scaffold(target, config)
     assert scaffold.shape == (20000, 3) and scaffold.dtype == np.float32
@@ -36,7 +28,7 @@ def test_target_scaffold_is_the_voxel_deduplicated_target_cut_to_size() -> None:
 
 
 def test_scan_scaffold_sizes_crop_and_seed() -> None:
-    scan = _scene(6000, seed=2)
+    scan = ground_wall_box(6000, seed=2)
     scan = np.r_[scan, [[30.0, 0.0, 0.0]]]  # beyond the 20 m crop
     config = ScaffoldConfig(max_points=20000)
     scaffold = scan_scaffold(scan, config)
@@ -54,7 +46,7 @@ def test_scan_scaffold_sizes_crop_and_seed() -> None:
 
 
 def test_build_scaffold_says_target_needs_the_answer() -> None:
-    scan = _scene(1000)
+    scan = ground_wall_box(1000)
     with pytest.raises(ScaffoldError, match="needs the completion target"):
         build_scaffold("target", scan)
     with pytest.raises(ScaffoldError, match="choose one of target, scan"):
@@ -64,7 +56,7 @@ def test_build_scaffold_says_target_needs_the_answer() -> None:
 
 @pytest.mark.parametrize("count", [500, 2000, 5000, 30000])
 def test_densify_gives_the_requested_count_on_neighbour_edges(count: int) -> None:
-    points = torch.from_numpy(_scene(1600, seed=3))
+    points = torch.from_numpy(ground_wall_box(1600, seed=3))
     dense = densify(points, count, neighbours=8, seed=0)
     assert dense.shape == (count, 3)
     torch.testing.assert_close(dense, densify(points, count, neighbours=8, seed=0))

@@ -15,17 +15,9 @@ from cdmodels.config import load_tables, tables_from_dict, to_toml
 from cdmodels.teacher.encoders import EncoderConfig
 from cdmodels.teacher.model import PRESETS, StageTimer, Teacher, TeacherConfig, parameter_counts
 from cdmodels.teacher.train import SCHEMA, load_teacher_config
+from conftest import ground_wall_box
 
 PIPELINES = Path(__file__).resolve().parents[1] / "pipelines" / "teacher"
-
-
-def _scene(count: int, seed: int = 0) -> np.ndarray:
-    """A synthetic frame: ground plane, a wall, a box (metres, sensor at the origin)."""
-    rng = np.random.default_rng(seed)
-    ground = np.c_[rng.uniform(-15, 15, (count, 2)), np.full(count, -1.7)]
-    wall = np.c_[rng.uniform(-15, 15, count // 4), np.full(count // 4, 8.0), rng.uniform(-1.7, 2.0, count // 4)]
-    box = np.c_[rng.uniform(3, 5, count // 8), rng.uniform(-1, 1, count // 8), rng.uniform(-1.7, 0, count // 8)]
-    return np.r_[ground, wall, box].astype(np.float32)
 
 
 # ----------------------------------------------------------------------------- configuration
@@ -82,7 +74,7 @@ def test_sonata_parameter_count_needs_no_package() -> None:
 def test_predict_with_the_true_noise_returns_the_scaffold_in_metres(data_scale: float, steps: int) -> None:
     config = dataclasses.replace(TeacherConfig.preset("small"), diffusion=DiffusionConfig(data_scale=data_scale))
     teacher = Teacher(config).double()
-    scaffold = torch.from_numpy(_scene(300).astype(np.float64))
+    scaffold = torch.from_numpy(ground_wall_box(300).astype(np.float64))
     clean = scaffold / data_scale
 
     def true_eps(x_t, t, scan, features):
@@ -97,8 +89,8 @@ def test_predict_with_the_true_noise_returns_the_scaffold_in_metres(data_scale: 
 def test_forward_is_the_mean_of_per_frame_eps_losses() -> None:
     torch.manual_seed(0)
     teacher = Teacher(TeacherConfig.preset("small"))
-    scans = [torch.from_numpy(_scene(200)), torch.from_numpy(_scene(120, seed=4))]
-    targets = [torch.from_numpy(_scene(400, seed=1)), torch.from_numpy(_scene(250, seed=2))]  # sizes differ
+    scans = [torch.from_numpy(ground_wall_box(200)), torch.from_numpy(ground_wall_box(120, seed=4))]
+    targets = [torch.from_numpy(ground_wall_box(400, seed=1)), torch.from_numpy(ground_wall_box(250, seed=2))]  # sizes differ
     noise = [torch.randn(target.shape, generator=torch.Generator().manual_seed(k)) for k, target in enumerate(targets)]
     out = teacher(scans, targets, targets, noise, [30, 700])
     assert out["frame_loss"].shape == (2,)
@@ -118,7 +110,7 @@ def test_forward_is_the_mean_of_per_frame_eps_losses() -> None:
 def test_complete_times_every_stage() -> None:
     torch.manual_seed(0)
     teacher = Teacher(TeacherConfig.preset("small")).eval()
-    scan = _scene(3000)
+    scan = ground_wall_box(3000)
     scaffold = scan_scaffold(scan, teacher.config.scaffold)
     timer = StageTimer("cpu")
     completion = teacher.complete(scan, scaffold, points=1500, timer=timer)
