@@ -76,54 +76,74 @@ def run(t: Task, out, resume: bool = False) -> None:
         fit(t, folder, processes, resume)
 
 
-def rank_main(rank: int, folder: str, ports: list[int]) -> None:
-    """One of the two ranks: a whole run, a run killed after step 5, and its resume, each its own process group."""
+def rank_main(rank: int, folder: str, ports: list[int], phase: str) -> None:
+    """One of the two ranks, one process group a pair of processes, as torchrun starts them: phase
+    "whole" (a whole run), "cut" (a run killed in step 6) or "resume" (the killed run resumed).
+    (Two process groups one after the other in the same processes hung in about one run in four.)"""
     torch.set_num_threads(1)
-    os.environ.update({"RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": "2", "MASTER_ADDR": "127.0.0.1"})
-    seen: list = []
-    os.environ["MASTER_PORT"] = str(ports[0])
-    run(task(BATCH // 2, seen), f"{folder}/whole")
-    with open(f"{folder}/frames_rank{rank}.json", "w") as file:
-        json.dump(seen, file)
-    os.environ["MASTER_PORT"] = str(ports[1])
-    try:
-        run(task(BATCH // 2, stop_at=6), f"{folder}/cut")  # both ranks stop in step 6; last checkpoint: step 4
-    except Interrupt:
-        pass
-    assert not dist.is_initialized()
-    os.environ["MASTER_PORT"] = str(ports[2])
-    run(task(BATCH // 2), f"{folder}/cut", resume=True)
+    os.environ.update({"RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": "2", "MASTER_ADDR": "127.0.0.1",
+                       "MASTER_PORT": str(ports[0])})
+    if phase == "whole":
+        seen: list = []
+        run(task(BATCH // 2, seen), f"{folder}/whole")
+        with open(f"{folder}/frames_rank{rank}.json", "w") as file:
+            json.dump(seen, file)
+    elif phase == "cut":
+        try:
+            run(task(BATCH // 2, stop_at=6), f"{folder}/cut")  # both ranks stop in step 6; last checkpoint: step 4
+        except Interrupt:
+            assert not dist.is_initialized()
+    else:
+        run(task(BATCH // 2), f"{folder}/cut", resume=True)
 
 
 def free_ports(count: int) -> list[int]:
-    sockets = [socket.socket() for _ in range(count)]
-    for s in sockets:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in sockets]
-    for s in sockets:
-        s.close()
+    """Ports for the three process groups' stores, taken below the kernel's ephemeral range: gloo's own
+    connections get ephemeral ports, and one of them holding a store port (or its TIME_WAIT) left a
+    rendezvous waiting for good in about one run in three when the ports came from bind(0)."""
+    low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0]) \
+        if Path("/proc/sys/net/ipv4/ip_local_port_range").is_file() else 32768
+    rng = np.random.default_rng()
+    ports: list[int] = []
+    while len(ports) < count:
+        port = int(rng.integers(max(1024, low - 12000), low))
+        with socket.socket() as probe:
+            try:
+                probe.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        if port not in ports:
+            ports.append(port)
     return ports
 
 
-def run_two_ranks(folder, deadline_s: float = 180.0, tries: int = 2) -> None:
-    """The two ranks, killed and started again on fresh ports if they are not done by the deadline:
-    gloo waits 30 minutes for a peer that never comes (a port taken between ``free_ports`` and the
-    store's bind), which must not hang the suite. A rank that fails raises here."""
+def run_two_ranks(folder, deadline_s: float = 90.0, tries: int = 3) -> None:
+    """The three phases of the two ranks, each started again (on a fresh port) if it is not done by
+    the deadline or a rank dies of a signal: gloo waits 30 minutes for a peer's rendezvous, and a
+    gloo thread aborted a process at exit once in about twenty phases here; neither may hang or
+    fail the suite. A rank that raises an error of its own fails the test."""
     import time
 
-    for attempt in range(tries):
-        context = mp.start_processes(rank_main, args=(str(folder), free_ports(3)), nprocs=2, join=False,
-                                     start_method="spawn")
-        started = time.monotonic()
-        while time.monotonic() - started < deadline_s:
-            if context.join(timeout=2):
-                return
-        for process in context.processes:
-            process.kill()
-        for name in ("whole", "cut"):
-            shutil.rmtree(Path(folder) / name, ignore_errors=True)
-    pytest.fail(f"the two gloo ranks did not finish within {deadline_s:.0f} s, {tries} times")
-
+    for phase, dirs in (("whole", ("whole",)), ("cut", ("cut",)), ("resume", ())):
+        for attempt in range(tries):
+            context = mp.start_processes(rank_main, args=(str(folder), free_ports(1), phase), nprocs=2, join=False,
+                                         start_method="spawn")
+            started = time.monotonic()
+            try:
+                while time.monotonic() - started < deadline_s:
+                    if context.join(timeout=2):
+                        break
+                else:
+                    raise TimeoutError(phase)
+            except (TimeoutError, mp.ProcessExitedException):
+                for process in context.processes:
+                    process.kill()
+                for name in dirs:
+                    shutil.rmtree(Path(folder) / name, ignore_errors=True)
+                continue
+            break
+        else:
+            pytest.fail(f"the two gloo ranks ({phase}) did not finish within {deadline_s:.0f} s, {tries} times")
 
 def steps(out) -> list[dict]:
     return [r for r in map(json.loads, (out / "metrics.jsonl").read_text().splitlines()) if r["type"] == "step"]
