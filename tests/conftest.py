@@ -213,3 +213,16 @@ def ground_wall_box(count: int, seed: int = 0) -> np.ndarray:
     wall = np.c_[rng.uniform(-15, 15, count // 4), np.full(count // 4, 8.0), rng.uniform(-1.7, 2.0, count // 4)]
     box = np.c_[rng.uniform(3, 5, count // 8), rng.uniform(-1, 1, count // 8), rng.uniform(-1.7, 0, count // 8)]
     return np.r_[ground, wall, box].astype(np.float32)
+
+
+def child_pids(pid: int) -> list[int]:
+    """The pids of the processes whose parent is ``pid`` (from /proc)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            found.append(int(stat.parent.name))
+    return found

@@ -15,6 +15,7 @@ from gtrefine.config import GtConfig, OutputConfig, WindowConfig
 from gtrefine.io.shards import FrameStore
 from gtrefine.datasets.semantickitti import Sequence
 from gtrefine.pipeline.preprocess import prepare_scan
+from conftest import child_pids
 from scipy.spatial import cKDTree
 
 SMALL = GtConfig(window=WindowConfig(half_window=1))  # windows of 3 scans: enough to exercise everything, fast
@@ -148,20 +149,6 @@ def test_cli_build_inspect_and_exit_codes(tmp_path, mini_root, mini_copy):
     assert result.exit_code == 1 and "000001.bin" in result.output
 
 
-def _children(pid):
-    from pathlib import Path
-
-    children = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == pid:
-            children.append(int(stat.parent.name))
-    return children
-
-
 def _start_build(root, out, config):
     import os
     import subprocess
@@ -200,7 +187,7 @@ def test_a_killed_build_resumes_to_identical_bytes(tmp_path, drifting_root, vict
     process = _start_build(drifting_root, out, config)
     assert _wait_for_parts(out, process), process.communicate()[0]
     if victim == "worker":
-        workers = _children(process.pid)
+        workers = child_pids(process.pid)
         assert workers
         for pid in workers:
             os.kill(pid, signal.SIGKILL)

@@ -28,6 +28,7 @@ from gtrefine.errors import BuildError, OutputError
 from gtrefine.io.lock import BuildLock
 from gtrefine.io.shards import FrameStore, shard_name, write_shard
 from gtrefine.pipeline.build import build_sequence, parent_gone
+from conftest import child_pids
 
 REPO = Path(__file__).resolve().parents[1]
 V1 = GtConfig(variant="v1", window=WindowConfig(half_window=1), output=OutputConfig(frames_per_shard=2))
@@ -375,18 +376,6 @@ def test_workers_notice_their_parent_died():
     assert not parent_gone(("another-host", dead.pid)) and not parent_gone(None)
 
 
-def _children(pid: int) -> list[int]:
-    found = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == pid:
-            found.append(int(stat.parent.name))
-    return found
-
-
 def _alive(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
@@ -401,7 +390,7 @@ def test_workers_stop_soon_after_the_main_process_is_killed(tmp_path, drifting_r
     process = _start_build(drifting_root, out, "--workers", "2")
     parts = out / "v2" / "00" / ".parts"
     assert _wait(lambda: parts.is_dir() and any(parts.glob("*.npz"))), process.communicate()[0]
-    workers = [pid for pid in _children(process.pid)]
+    workers = [pid for pid in child_pids(process.pid)]
     assert workers
     os.kill(process.pid, signal.SIGKILL)  # the main process alone
     process.wait()
