@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import functools
-import json
 from collections.abc import Callable
 from pathlib import Path
 
 import click
 
 from cdmodels import __version__
-from gtrefine.api import GuardedGroup, UserFacingError
+from gtrefine.api import GuardedGroup, UserFacingError, json_text
 from cdmodels.evaluation import evaluate as evaluation
 
 DEVICES = click.Choice(["auto", "cuda", "cpu"])
@@ -226,7 +225,7 @@ def info(model: str, config: str, as_json: bool) -> None:
 
     described = MODELS[model]
     report = described.report(config)
-    click.echo(json.dumps(report, indent=2) if as_json else described.text(report))
+    click.echo(json_text(report) if as_json else described.text(report))
 
 
 @main.command()
@@ -248,7 +247,7 @@ def evaluate(pred: Path, ref: Path, as_json: bool, out: Path | None) -> None:
         raise UserFacingError(str(error)) from None
     if out is not None:
         evaluation.write_frames(table, out)
-    click.echo(json.dumps(summary) if as_json else evaluation.format_summary(summary))
+    click.echo(json_text(summary, None) if as_json else evaluation.format_summary(summary))
 
 
 if __name__ == "__main__":

@@ -53,7 +53,7 @@ from tqdm import tqdm
 import cdmodels
 from cdmodels.errors import CheckpointError, ConfigError, TrainingDiverged
 from cdmodels.config import load_tables, save_toml, tables_from_dict, tables_to_dict
-from gtrefine.api import atomic_write_text
+from gtrefine.api import atomic_write_text, json_text
 from gtrefine.api import code_version as provenance_version
 
 PRECISIONS = ("bf16", "fp16", "fp32")
@@ -355,7 +355,7 @@ class MetricsLog:
             self.tensorboard = SummaryWriter(str(run / "tensorboard"), purge_step=resume_step)
 
     def write(self, record: dict[str, Any]) -> None:
-        self.file.write(json.dumps(record) + "\n")
+        self.file.write(json_text(record, None) + "\n")
         if self.tensorboard is not None and record["type"] in ("step", "epoch"):
             for key, value in record.items():
                 if key not in ("type", "step", "epoch") and isinstance(value, (int, float)):

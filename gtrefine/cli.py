@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -13,6 +12,7 @@ from gtrefine.clitools import GuardedGroup, UserFacingError
 from gtrefine.config import load_config
 from gtrefine.datasets import DATASETS, DEFAULT_DATASET, sequence_name
 from gtrefine.errors import ConfigError, DatasetError
+from gtrefine.io.atomic import json_text
 
 DEFAULT_OUT = "out/gtrefine"
 DATASET_OPTION = click.option(
@@ -189,10 +189,10 @@ def inspect_command(out, seq, name, frame, as_json) -> None:
         rows = frame_rows(log, frame)
         if not rows:
             _fail(f"{folder}: no ICP decisions for frame {frame} (not built, or a pose-only variant)")
-        click.echo(json.dumps(rows, indent=2) if as_json else format_frame_rows(rows))
+        click.echo(json_text(rows) if as_json else format_frame_rows(rows))
         return
     summary = summarize(log)
-    click.echo(json.dumps(summary, indent=2) if as_json else format_summary(folder, summary))
+    click.echo(json_text(summary) if as_json else format_summary(folder, summary))
 
 
 def _inspect_registrations(folder: Path, log_path: Path, scan: int | None, as_json: bool) -> None:
@@ -207,11 +207,11 @@ def _inspect_registrations(folder: Path, log_path: Path, scan: int | None, as_js
         rows = scan_rows(log, scan)
         if not rows:
             _fail(f"{log_path}: no registration involves scan {scan}")
-        click.echo(json.dumps(rows, indent=2) if as_json else format_registration_rows(rows))
+        click.echo(json_text(rows) if as_json else format_registration_rows(rows))
         return
     summary = summarize_registrations(log)
     if as_json:
-        click.echo(json.dumps({"registration_log": str(log_path), **summary}, indent=2))
+        click.echo(json_text({"registration_log": str(log_path), **summary}))
         return
     click.echo(f"{folder} is built pose-only on poses refined once per sequence; their log is {log_path}")
     click.echo(format_registration_summary(summary))
@@ -231,7 +231,7 @@ def score(out, root, dataset, seq, ghost_distance, as_json) -> None:
     from gtrefine.report.score import score_builds
 
     rows = score_builds(out, root, sequence_name(seq, dataset), ghost_distance, dataset=dataset)
-    click.echo(json.dumps(rows, indent=2) if as_json else format_scores(rows))
+    click.echo(json_text(rows) if as_json else format_scores(rows))
 
 
 @main.command()
@@ -261,7 +261,7 @@ def quality(out, seq, names, frames, root, radius, min_neighbors, window, config
         report = run_quality(out, seq, chosen, parse_frame_range(frames), config, root, report_dir, progress=not quiet)
     except (ConfigError, QualityError, DatasetError, FileNotFoundError) as error:
         _fail(str(error))
-    click.echo(json.dumps(report.summary, indent=2) if as_json else format_quality(report.summary))
+    click.echo(json_text(report.summary) if as_json else format_quality(report.summary))
 
 
 @main.command()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -22,7 +21,7 @@ from cdmodels.evaluation.metrics import (
     frame_metrics,
     iou_key,
 )
-from gtrefine.api import atomic_write_parquet
+from gtrefine.api import atomic_write_parquet, json_text
 
 UNITS = {
     "squared_cd": "m²",
@@ -75,7 +74,7 @@ def evaluate(pred: str | os.PathLike, ref: str | os.PathLike, progress: bool = T
         "cdmodels_version": __version__,
         "protocol": protocol(),
     }
-    return table.replace_schema_metadata({"cdmodels.evaluation.evaluate": json.dumps(provenance)})
+    return table.replace_schema_metadata({"cdmodels.evaluation.evaluate": json_text(provenance, None)})
 
 
 def _mean_std(values: np.ndarray) -> dict[str, float]:

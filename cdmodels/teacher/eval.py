@@ -22,7 +22,6 @@ frames; the scaffold is named in the table title, the JSON (``"scaffold"``) and 
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Any
@@ -42,7 +41,7 @@ from cdmodels.teacher.data import ScanTargetPairs
 from cdmodels.teacher.train import load_teacher
 from cdmodels.train import code_version, resolve_device, to_device
 from cdmodels.vae.eval import device_name
-from gtrefine.api import atomic_write_parquet, atomic_write_text
+from gtrefine.api import atomic_write_json, atomic_write_parquet, json_text
 
 CLOUDS = ("completion", "noised_scaffold", "scaffold")
 CLOUD_TITLES = {"completion": "completion", "noised_scaffold": "noised scaffold (eps_hat = 0)",
@@ -136,7 +135,7 @@ def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any]
     metadata = {key: result[key] for key in ("scaffold", "evaluation_volume", "checkpoint", "epoch", "step", "trained_on", "reference",
                                              "data", "kitti_root", "sequence", "t", "steps", "output_points",
                                              "code_version")}
-    table = table.replace_schema_metadata({METADATA_KEY: json.dumps(metadata)})
+    table = table.replace_schema_metadata({METADATA_KEY: json_text(metadata, None)})
     return result, table
 
 
@@ -176,7 +175,7 @@ def table_markdown(result: dict[str, Any]) -> str:
 
 
 def write_json(path: str | Path, result: dict[str, Any]) -> None:
-    atomic_write_text(path, json.dumps(result, indent=2) + "\n")
+    atomic_write_json(path, result)
 
 
 def write_frames(path: str | Path, table: pa.Table) -> None:

@@ -10,7 +10,6 @@ mean over frames of (CD_other - CD_matched) / CD_other. ``run_table2`` runs the 
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +18,7 @@ import numpy as np
 from cdmodels.teacher.eval import evaluate_model, write_json
 from cdmodels.teacher.train import load_teacher
 from cdmodels.errors import CheckpointError, ConfigError
-from gtrefine.api import atomic_write_text, plain_name
+from gtrefine.api import atomic_write_json, atomic_write_text, plain_name
 
 # The paper's Table 2, scaffold target, sequence 08 (4,071 frames): squared CD in m^2.
 PAPER = {"v1": {"v1": 0.362, "v2": 0.026}, "v2": {"v1": 0.396, "v2": 0.024}}
@@ -140,5 +139,5 @@ def run_table2(checkpoints: list[str | Path], references: list[str], scaffolds: 
     grids = assemble(results)
     text = markdown(grids)
     atomic_write_text(out / "table2.md", text)
-    atomic_write_text(out / "table2.json", json.dumps({"tables": grids, "paper_target_scaffold_m2": PAPER}, indent=2) + "\n")
+    atomic_write_json(out / "table2.json", {"tables": grids, "paper_target_scaffold_m2": PAPER})
     return grids, text

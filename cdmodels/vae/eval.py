@@ -3,7 +3,6 @@ parameters, inference time per frame, decoded points and latent shape."""
 
 from __future__ import annotations
 
-import json
 import platform
 import time
 from pathlib import Path
@@ -18,7 +17,7 @@ from cdmodels.evaluation.metrics import squared_chamfer
 from cdmodels.train import build_from_checkpoint, code_version, load_checkpoint, resolve_device
 from cdmodels.vae.model import VAE, denormalize, normalize
 from cdmodels.vae.train import SCHEMA
-from gtrefine.api import atomic_write_text
+from gtrefine.api import atomic_write_json
 
 REFERENCES = ("input", "full")
 WARMUP_PASSES = 3
@@ -163,4 +162,4 @@ def table_markdown(result: dict[str, Any]) -> str:
 
 
 def write_json(path: str | Path, result: dict[str, Any]) -> None:
-    atomic_write_text(path, json.dumps(result, indent=2) + "\n")
+    atomic_write_json(path, result)

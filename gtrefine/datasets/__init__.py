@@ -13,6 +13,7 @@ from gtrefine.datasets.folder import FolderSequence
 from gtrefine.datasets.semantickitti import Sequence as SemanticKittiSequence
 from gtrefine.datasets.semantickitti import normalize_sequence
 from gtrefine.errors import DatasetError
+from gtrefine.io.names import plain_name
 
 DATASETS: dict[str, type] = {"semantickitti": SemanticKittiSequence, "folder": FolderSequence}
 DEFAULT_DATASET = "semantickitti"
@@ -50,4 +51,4 @@ def sequence_name(seq: str | int, dataset: str | None = None) -> str:
         return normalize_sequence(text)
     if not text or text in (".", "..") or "/" in text or "\\" in text or text != Path(text).name:
         raise DatasetError(f"--seq {seq!r}: a sequence is a plain folder name (no '/', not '.' or '..')")
-    return text
+    return plain_name(text, "--seq", DatasetError)  # it names output folders: checked before any work

@@ -19,7 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from gtrefine.datasets.semantickitti import read_calib, read_camera_poses, read_scan, write_camera_poses
+from gtrefine.datasets.semantickitti import (
+    check_scan_files, read_calib, read_camera_poses, read_scan, scans_digest, write_camera_poses,
+)
 from gtrefine.errors import DatasetError
 
 SCAN_SUFFIXES = (".bin", ".npy")
@@ -31,7 +33,19 @@ def _scan_order(path: Path) -> tuple:
     return (int(digits[-1]) if digits else -1, path.name)
 
 
+def _unique_numbers(paths: list[Path]) -> None:
+    """Two scans of one number (``000001.bin`` and ``1.bin``) would shift every later scan by one."""
+    seen: dict[int, Path] = {}
+    for path in paths:
+        number = _scan_order(path)[0]
+        if number >= 0 and number in seen:
+            raise DatasetError(f"{path}: has the number {number} of {seen[number].name} too; scans are "
+                               "ordered by the number in their names, so each number must be used once")
+        seen[number] = path
+
+
 def read_npy_scan(path: Path) -> np.ndarray:
+    check_scan_files([path])
     try:
         points = np.load(path, allow_pickle=False)
     except (ValueError, OSError) as error:
@@ -61,6 +75,8 @@ class FolderSequence:
         self.scan_paths = sorted((p for p in self.path.iterdir() if p.suffix in SCAN_SUFFIXES), key=_scan_order)
         if not self.scan_paths:
             raise DatasetError(f"{self.path}: holds no .bin or .npy scans")
+        _unique_numbers(self.scan_paths)
+        self.scans_digest = scans_digest(self.scan_paths, check_scan_files(self.scan_paths))
         calib = self.path / "calib.txt"
         self._calib = read_calib(calib) if calib.is_file() else None
         self.poses_file = Path(poses_file) if poses_file is not None else self.path / "poses.txt"

@@ -7,8 +7,10 @@ is ``G_j = inv(Tr) @ P_j @ Tr`` with ``Tr`` (velodyne -> camera) from ``calib.tx
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,7 +36,7 @@ class Calibration:
 
 def normalize_sequence(seq: str | int) -> str:
     text = str(seq).strip()
-    if not text.isdigit():
+    if not re.fullmatch(r"[0-9]{1,6}", text):  # ASCII digits: str.isdigit() also takes '²', int() does not
         raise DatasetError(f"sequence {seq!r} is not a number; sequences are named 00..21")
     return f"{int(text):02d}"
 
@@ -47,7 +49,7 @@ def image_size(seq: str) -> tuple[int, int]:
 def read_scan(path: str | os.PathLike) -> np.ndarray:
     """(N, 4) float32 rows x, y, z, remission of one ``.bin`` scan."""
     path = Path(path)
-    size = path.stat().st_size
+    size = check_scan_files([path])[0]
     if size % 16 != 0:
         raise DatasetError(
             f"{path}: {size} bytes is not a multiple of 16 (4 float32 a point); "
@@ -110,7 +112,47 @@ def read_calib(path: str | os.PathLike) -> Calibration:
             raise DatasetError(f"{path}: '{key}' must hold 12 finite numbers, got {entries[key].size}")
     tr = np.eye(4)
     tr[:3] = entries["Tr"].reshape(3, 4)
-    return Calibration(P2=entries["P2"].reshape(3, 4), Tr=tr)
+    p2 = entries["P2"].reshape(3, 4)
+    check_calibration(path, p2, tr)
+    return Calibration(P2=p2, Tr=tr)
+
+
+def check_calibration(path: Path, p2: np.ndarray, tr: np.ndarray) -> None:
+    """``Tr`` must be rigid (an orthonormal rotation of determinant +1, so invertible) and ``P2`` a
+    camera projection (its 3x3 part of rank 3); else a ``DatasetError`` naming the file and the key."""
+    rotation = tr[:3, :3]
+    if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-4) or np.linalg.det(rotation) < 0:
+        raise DatasetError(
+            f"{path}: 'Tr' is not a rigid transform (its 3x3 part must be a rotation: orthonormal rows, "
+            f"determinant +1; got determinant {np.linalg.det(rotation):.4g}); the file is corrupt or not "
+            "KITTI's velodyne -> camera calibration")
+    if np.linalg.matrix_rank(p2[:, :3]) < 3:
+        raise DatasetError(
+            f"{path}: 'P2' is not a camera projection (its 3x3 part has rank "
+            f"{np.linalg.matrix_rank(p2[:, :3])}, not 3); nothing could be projected into the image. "
+            "Copy P2 from the KITTI odometry calibration download")
+
+
+def check_scan_files(paths: list[Path]) -> list[int]:
+    """The sizes of the scan files, each checked to be a regular file by ``os.stat`` before anything
+    opens it (a named pipe or a device would block a reader): else a ``DatasetError`` naming it."""
+    sizes = []
+    for path in paths:
+        try:
+            info = os.stat(path)
+        except OSError as error:
+            raise DatasetError(f"{path}: cannot read the scan ({error.strerror})") from None
+        if not stat.S_ISREG(info.st_mode):
+            raise DatasetError(f"{path}: not a regular file (a pipe, device or folder); a scan is a file")
+        sizes.append(info.st_size)
+    return sizes
+
+
+def scans_digest(paths: list[Path], sizes: list[int]) -> str:
+    """SHA-256 of the scans' names and sizes, in order: cheap (no file read), and different for a
+    different recording of the same length in all but contrived cases. Builds record it."""
+    text = "".join(f"{path.name} {size}\n" for path, size in zip(paths, sizes))
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def read_camera_poses(path: str | os.PathLike) -> np.ndarray:
@@ -188,6 +230,7 @@ class Sequence:
                     f"expected {index:06d}.bin here"
                 )
         self.scan_paths = [velodyne / name for name in names]
+        self.scans_digest = scans_digest(self.scan_paths, check_scan_files(self.scan_paths))
         self.calib = read_calib(self.path / "calib.txt")
         self.poses_file = Path(poses_file) if poses_file is not None else self.path / "poses.txt"
         self.camera_poses: np.ndarray | None = None

@@ -4,6 +4,8 @@ so a reader (or a resumed run) never sees half a file. The one place both packag
 from __future__ import annotations
 
 import io
+import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -12,20 +14,38 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from gtrefine.io.safe import open_no_follow, refuse_link, write_error
+
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Writes ``data`` to ``path`` atomically. Never through a link: a link (or a folder) at ``path``
+    is refused, and the temporary file is created without following one. A full disk is a
+    ``DiskFullError`` naming ``path``; the temporary file is removed whatever happens."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    refuse_link(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
-        with open(tmp, "wb") as handle:
+        os.unlink(tmp)  # left by a killed process of the same pid; unlink never follows a link
+    except FileNotFoundError:
+        pass
+    try:
+        fd = open_no_follow(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        with os.fdopen(fd, "wb") as handle:
             handle.write(data)
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp, path)
+    except OSError as err:
+        user_error = write_error(path, err)
+        if user_error is None:
+            raise
+        raise user_error from None
     finally:
-        if tmp.exists():
-            tmp.unlink()
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
@@ -59,3 +79,33 @@ def atomic_save_figure(figure: Any, path: str | os.PathLike, dpi: int = 110) -> 
     plt.close(figure)
     atomic_write_bytes(path, sink.getvalue())
     return Path(path)
+
+
+NULL_REASONS = "null_reasons"
+
+
+def _finite(value: Any, where: str, nulls: dict[str, str]) -> Any:
+    if isinstance(value, dict):
+        return {key: _finite(item, f"{where}.{key}" if where else str(key), nulls) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(item, f"{where}[{index}]", nulls) for index, item in enumerate(value)]
+    if isinstance(value, (float, np.floating)) and not math.isfinite(float(value)):
+        nulls[where or "value"] = f"not a finite number ({float(value)}): nothing was measured there"
+        return None
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def json_text(value: Any, indent: int | None = 2) -> str:
+    """Strict JSON (no ``NaN`` or ``Infinity`` tokens, which strict parsers refuse): a non-finite
+    number becomes ``null``, and an object at the top gains ``null_reasons`` saying why, by key."""
+    nulls: dict[str, str] = {}
+    clean = _finite(value, "", nulls)
+    if nulls and isinstance(clean, dict):
+        clean = {**clean, NULL_REASONS: {**clean.get(NULL_REASONS, {}), **nulls}}
+    return json.dumps(clean, indent=indent, allow_nan=False)
+
+
+def atomic_write_json(path: str | os.PathLike, value: Any) -> None:
+    atomic_write_text(path, json_text(value) + "\n")

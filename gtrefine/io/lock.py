@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 from gtrefine.errors import BuildError, UserError
+from gtrefine.io.safe import open_no_follow
 
 LOCK_NAME = ".lock"
 
@@ -41,8 +42,8 @@ class BuildLock:
     def acquire(self) -> None:
         import fcntl
 
-        try:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:  # never through a link at .lock: a link there would have its target truncated
+            fd = open_no_follow(self.path, os.O_RDWR | os.O_CREAT, 0o644, self.error)
         except OSError as err:
             raise self.error(f"{self.folder}: cannot write in the output folder ({err.strerror}); "
                              "choose a writable --out") from None

@@ -21,3 +21,18 @@ def plain_name(value: object, what: str, error: type[UserError] = UserError) -> 
             "a dot; no '/', '\\' or '..'), since it becomes a file or folder name"
         )
     return text
+
+
+# Folders under an output root that are not builds: the poses refined once per sequence and the
+# quality reports. A build of one of these names would write into them.
+RESERVED_BUILD_NAMES = ("poses", "quality")
+
+
+def build_name(value: object, what: str, error: type[UserError] = UserError) -> str:
+    """A plain name (``plain_name``) that is not one of ``RESERVED_BUILD_NAMES`` (in any case)."""
+    name = plain_name(value, what, error)
+    if name.lower() in RESERVED_BUILD_NAMES:
+        raise error(f"{what} = {name!r}: reserved (OUT/{name.lower()}/ holds "
+                    f"{'the refined poses' if name.lower() == 'poses' else 'the quality reports'}); "
+                    "choose another name")
+    return name

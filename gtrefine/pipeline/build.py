@@ -11,7 +11,6 @@ stopped and ends with the same bytes as an uninterrupted one. One run at a time 
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import shutil
@@ -38,9 +37,9 @@ from gtrefine.io.provenance import code_version, file_sha256
 from gtrefine.pipeline.poses import refine_poses
 from gtrefine.io.icp_log import ICP_LOG_NAME, ICP_LOG_SCHEMA, columns_to_table, decision_columns
 from gtrefine.datasets import DEFAULT_DATASET, SequenceSource
-from gtrefine.pipeline.runners import make_runner, threads_per_task
+from gtrefine.pipeline.runners import make_runner, parent_gone, threads_per_task
 from gtrefine.pipeline.preprocess import ScanCache
-from gtrefine.io.atomic import atomic_write_bytes, atomic_write_parquet, atomic_write_text, npz_bytes
+from gtrefine.io.atomic import atomic_write_bytes, atomic_write_json, atomic_write_parquet, atomic_write_text, npz_bytes
 from gtrefine.io.shards import (
     DamagedFile, FORMATS, FRAMES_DIR, MANIFEST_NAME, NPZ_NAME, SHARD_NAME, check_frame_file, frame_of, load_error, shard_frames,
     shard_name,
@@ -107,22 +106,6 @@ def chunk_anchors(anchors: list[int], workers: int, frames_per_shard: int) -> li
         else:
             chunks.append([anchor])
     return chunks
-
-
-def parent_gone(parent: tuple[str, int] | None) -> bool:
-    """True when the build's main process (``(host, pid)``) has died: its workers stop then."""
-    if parent is None:
-        return False
-    host, pid = parent
-    if host != socket.gethostname():
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    except PermissionError:
-        return False
-    return False
 
 
 def run_chunk(
@@ -344,7 +327,7 @@ def _progress_watcher(parts: Path, todo: set[int], merged: set[int], bar: Any, s
 
 
 def _write_manifest(folder: Path, manifest: dict[str, Any]) -> None:
-    atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
+    atomic_write_json(folder / MANIFEST_NAME, manifest)
 
 
 def build_sequence(

@@ -49,7 +49,7 @@ from gtrefine.io.registration_chunks import CHUNKS_DIR, chunk_files, chunk_metad
 from gtrefine.io.registration_log import REGISTRATION_LOG_NAME, REASONS, Registration, log_table
 from gtrefine.pipeline.runners import Runner, make_runner, threads_per_task, usable_cores
 from gtrefine.io.lock import BuildLock
-from gtrefine.io.atomic import atomic_write_parquet, atomic_write_text
+from gtrefine.io.atomic import atomic_write_json, atomic_write_parquet, atomic_write_text
 from gtrefine.io.manifest import input_differences, read_manifest, setting_differences
 from gtrefine.io.provenance import code_version, file_sha256
 
@@ -429,7 +429,7 @@ def refine_poses(
             "inputs": _inputs(root, sequence, chosen),
             "config": config.pose_settings(),
         }
-        atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
+        atomic_write_json(folder / MANIFEST_NAME, manifest)
         atomic_write_text(folder / CONFIG_NAME, to_toml(config, CONFIG_HEADER))
 
         details: dict[str, Any] = {}
@@ -476,7 +476,7 @@ def refine_poses(
                 "seconds_per_scan": round(wall / len(sequence), 4),
             },
         })
-        atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
+        atomic_write_json(folder / MANIFEST_NAME, manifest)
         if bar is not None:
             bar.update(1)
             bar.close()

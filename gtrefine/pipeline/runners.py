@@ -9,6 +9,8 @@ Dask cluster needs the dataset and the output folder at the same paths on every 
 from __future__ import annotations
 
 import os
+import socket
+import threading
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -37,7 +39,46 @@ def threads_per_task(backend: str, workers: int) -> int:
     return max(1, usable_cores() // workers)
 
 
-def _labelled(function: Callable[..., Any], label: Any, arguments: tuple) -> tuple[Any, Any]:
+def parent_gone(parent: tuple[str, int] | None) -> bool:
+    """True when the run's main process (``(host, pid)``) has died: its workers stop then."""
+    if parent is None:
+        return False
+    host, pid = parent
+    if host != socket.gethostname():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
+
+
+def main_process() -> tuple[str, int]:
+    return socket.gethostname(), os.getpid()
+
+
+def _watch(parent: tuple[str, int], interval_s: float) -> None:
+    while not parent_gone(parent):
+        threading.Event().wait(interval_s)
+    os._exit(1)  # the main process is gone: nobody reads what this worker would compute or write
+
+
+def watch_parent(parent: tuple[str, int] | None, interval_s: float = 1.0) -> None:
+    """In a worker process: a daemon thread that ends the process once ``parent`` has died, busy or
+    idle, whatever the backend (joblib/loky, Dask), so that no worker outlives its run. Once per process."""
+    if parent is None or parent == main_process():
+        return
+    name = f"gtrefine-watch-{parent[0]}-{parent[1]}"
+    if any(thread.name == name for thread in threading.enumerate()):
+        return
+    threading.Thread(target=_watch, args=(parent, interval_s), name=name, daemon=True).start()
+
+
+def _labelled(function: Callable[..., Any], label: Any, arguments: tuple,
+              parent: tuple[str, int] | None = None) -> tuple[Any, Any]:
+    watch_parent(parent)
     return label, function(*arguments)
 
 
@@ -45,8 +86,9 @@ def local_runner(workers: int) -> Runner:
     def run(function: Callable[..., Any], tasks: list[Task]) -> Iterator[tuple[Any, Any]]:
         from joblib import Parallel, delayed
 
+        parent = main_process()
         yield from Parallel(n_jobs=workers, return_as="generator_unordered")(
-            delayed(_labelled)(function, label, arguments) for label, arguments in tasks
+            delayed(_labelled)(function, label, arguments, parent) for label, arguments in tasks
         )
 
     return run
@@ -69,7 +111,9 @@ def dask_runner(workers: int, scheduler: str | None = None) -> Runner:
             )
         client = Client(cluster if cluster is not None else scheduler, timeout="30s")
         try:
-            futures = [client.submit(_labelled, function, label, arguments, pure=False) for label, arguments in tasks]
+            parent = main_process()
+            futures = [client.submit(_labelled, function, label, arguments, parent, pure=False)
+                       for label, arguments in tasks]
             for future in as_completed(futures):
                 yield future.result()
         finally:

@@ -40,7 +40,7 @@ from gtrefine.core.filters import range_mask
 from gtrefine.core.sharpness import Sharpness, SharpnessParams, sharpness
 from gtrefine.datasets import DEFAULT_DATASET, LidarSequence, open_sequence
 from gtrefine.errors import DatasetError, UserError
-from gtrefine.io.atomic import atomic_save_figure, atomic_write_parquet, atomic_write_text
+from gtrefine.io.atomic import atomic_save_figure, atomic_write_json, atomic_write_parquet, atomic_write_text
 from gtrefine.io.icp_log import ICP_LOG_NAME
 from gtrefine.io.shards import FrameStore
 from gtrefine.pipeline.preprocess import PreparedScan, ScanCache
@@ -422,7 +422,7 @@ def run_quality(
     atomic_write_text(folder / CONFIG_NAME, to_toml(config, "gtrefine quality settings (load with gtrefine quality --config FILE)"))
     plot_quality(rows, [b["build"] for b in builds], folder / PLOT_NAME, f"sequence {seq}: sharpness of each frame",
                  config.smear_threshold, config.alarm_measure)
-    atomic_write_text(folder / SUMMARY_NAME, json.dumps(summary, indent=2))
+    atomic_write_json(folder / SUMMARY_NAME, summary)
     return QualityReport(folder, summary)
 
 
@@ -499,7 +499,7 @@ def check_poses(
     }
     check = _json_safe(check)
     if write_to is not None:
-        atomic_write_text(write_to, json.dumps(check, indent=2))
+        atomic_write_json(write_to, check)
     return check
 
 
