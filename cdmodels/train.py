@@ -27,6 +27,7 @@ Run folder: ``config.toml`` (the resolved config), ``metrics.jsonl`` (one JSON o
 
 from __future__ import annotations
 
+import io
 import itertools
 import json
 import math
@@ -34,7 +35,6 @@ import os
 import pickle
 import random
 import re
-import shutil
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, nullcontext
@@ -53,7 +53,10 @@ from tqdm import tqdm
 import cdmodels
 from cdmodels.errors import CheckpointError, ConfigError, TrainingDiverged
 from cdmodels.config import load_tables, save_toml, tables_from_dict, tables_to_dict
-from gtrefine.api import atomic_write_text, json_text
+from gtrefine.api import (
+    OutputError, atomic_write_bytes, atomic_write_text, check_writable, json_text, open_no_follow, real_dir,
+    refuse_link, refuse_links_inside,
+)
 from gtrefine.api import code_version as provenance_version
 
 PRECISIONS = ("bf16", "fp16", "fp32")
@@ -283,20 +286,30 @@ def to_device(value: Any, device: torch.device) -> Any:
 
 
 def new_run_dir(kind: str, runs_root: str | Path = "runs") -> Path:
-    """``runs/<kind>-<timestamp>``, with ``runs/latest`` pointing at it."""
-    root = Path(runs_root)
+    """``runs/<kind>-<timestamp>``, with ``runs/latest`` pointing at it. ``runs/latest`` must be that
+    link (or absent): anything else there is refused before the run folder is made."""
+    root = real_dir(runs_root)
+    latest = root / "latest"
+    if os.path.lexists(latest) and not latest.is_symlink():
+        raise OutputError(f"{latest}: not the link to the latest run that cdmodels keeps (a real file or "
+                          "folder is there); move it away, or pass --out RUN")
     stamp = time.strftime("%Y%m%d-%H%M%S")
     run = root / f"{kind}-{stamp}"
     for n in itertools.count(2):
-        if not run.exists():
+        if not os.path.lexists(run):
             break
         run = root / f"{kind}-{stamp}-{n}"
-    run.mkdir(parents=True)
-    latest = root / "latest"
+    run = real_dir(root, run.name)
     tmp = root / f".latest.tmp{os.getpid()}"
-    tmp.unlink(missing_ok=True)
-    tmp.symlink_to(run.name)
-    os.replace(tmp, latest)
+    try:
+        tmp.unlink(missing_ok=True)
+        tmp.symlink_to(run.name)
+        os.replace(tmp, latest)
+    except OSError as error:
+        tmp.unlink(missing_ok=True)
+        run.rmdir()
+        raise OutputError(f"{latest}: cannot point it at the new run ({error.strerror}); "
+                          "choose a writable runs folder or pass --out RUN") from None
     return run
 
 
@@ -306,13 +319,26 @@ def resolve_run_dir(out: str | None, kind: str, resume: bool, runs_root: str | P
         run = Path(out) if out else Path(runs_root) / "latest"
         if not (run / "checkpoints" / "last.pt").is_file():
             raise FileNotFoundError(f"{run}: no checkpoints/last.pt to resume from; pass --out RUN of an earlier run")
-        return run.resolve()
+        return checked_run_dir(run.resolve())
     if out is None:
-        return new_run_dir(kind, runs_root)
+        return checked_run_dir(new_run_dir(kind, runs_root))
     run = Path(out)
     if (run / "checkpoints" / "last.pt").exists():
         raise FileExistsError(f"{run}: holds a run already; add --resume to continue it or choose another --out")
-    run.mkdir(parents=True, exist_ok=True)
+    return checked_run_dir(real_dir(run))
+
+
+RUN_FILES = ("metrics.jsonl", "config.toml", "checkpoints/last.pt", "checkpoints/best.pt")
+
+
+def checked_run_dir(run: Path) -> Path:
+    """``run`` once its ``checkpoints/`` and ``tensorboard/`` are real folders (made now) and none of the
+    files a run writes is a link or a folder: found before any training, not after an epoch."""
+    real_dir(run, "checkpoints")
+    refuse_links_inside(run, "checkpoints", "tensorboard")
+    for name in RUN_FILES:
+        refuse_link(run / name)
+    check_writable(run / "checkpoints", "run folder")
     return run
 
 
@@ -346,7 +372,7 @@ class MetricsLog:
             kept = [line for line in self.path.read_text().splitlines()
                     if line.strip() and json.loads(line).get("step", 0) <= resume_step]
             atomic_write_text(self.path, "".join(line + "\n" for line in kept))
-        self.file = open(self.path, "a", buffering=1)
+        self.file = os.fdopen(open_no_follow(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT), "a", buffering=1)
         try:
             from torch.utils.tensorboard import SummaryWriter
         except ImportError:
@@ -368,17 +394,16 @@ class MetricsLog:
 
 
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
-    """Written to a temporary file and renamed: an interrupted save leaves the previous checkpoint intact."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    """Serialized in memory, then written atomically (``atomic_write_bytes``): an interrupted save
+    leaves the previous checkpoint intact, and a full disk is one line naming the file, with no
+    temporary file left behind."""
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    atomic_write_bytes(path, buffer.getvalue())
 
 
 def copy_checkpoint(source: Path, target: Path) -> None:
-    tmp = target.with_name(f".{target.name}.tmp{os.getpid()}")
-    shutil.copyfile(source, tmp)
-    os.replace(tmp, target)
+    atomic_write_bytes(target, source.read_bytes())
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:

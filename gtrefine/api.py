@@ -19,7 +19,9 @@ from gtrefine.core.filters import range_mask, voxel_downsample
 from gtrefine.datasets.semantickitti import Sequence, read_scan
 from gtrefine.errors import EXIT_USER_ERROR, ConfigError, DatasetError, OutputError, UserError
 from gtrefine.io.atomic import atomic_write_bytes, atomic_write_json, atomic_write_parquet, atomic_write_text, json_text
-from gtrefine.io.safe import DiskFullError, check_writable, open_no_follow, real_dir, refuse_link, write_error
+from gtrefine.io.safe import (
+    DiskFullError, check_writable, open_no_follow, real_dir, refuse_link, refuse_links_inside, write_error,
+)
 from gtrefine.io.provenance import code_version, file_sha256
 from gtrefine.io.names import plain_name
 from gtrefine.io.shards import FrameStore, allow_partial_builds
@@ -33,5 +35,5 @@ __all__ = [
     "read_scan", "read_toml", "render_bev", "tables_from_dict", "tables_to_dict", "to_toml", "unknown_key",
     "UserFacingError", "allow_partial_builds", "plain_name", "voxel_downsample",
     "DiskFullError", "atomic_write_json", "check_writable", "json_text", "open_no_follow", "real_dir",
-    "refuse_link", "write_error",
+    "refuse_link", "refuse_links_inside", "write_error",
 ]

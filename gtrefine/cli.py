@@ -26,6 +26,14 @@ def _fail(message: str) -> None:
     raise UserFacingError(message)
 
 
+def names_option(text: str) -> list[str]:
+    """``--names a,b``: the names, at least one (``","`` or ``""`` names no build)."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        _fail(f"--names {text!r}: names no build; give one or more built folder names, comma-separated")
+    return names
+
+
 def _stop_on_sigterm() -> None:
     """SIGTERM (a job killer's first signal) stops a build as Ctrl-C does: its manifest says 'interrupted'."""
     import signal
@@ -257,7 +265,7 @@ def quality(out, seq, names, frames, root, radius, min_neighbors, window, config
     seq = sequence_name(seq)
     try:
         config = load_quality_config(config_file, radius=radius, min_neighbors=min_neighbors, window=window)
-        chosen = [n.strip() for n in names.split(",") if n.strip()] if names else None
+        chosen = names_option(names) if names is not None else None
         report = run_quality(out, seq, chosen, parse_frame_range(frames), config, root, report_dir, progress=not quiet)
     except (ConfigError, QualityError, DatasetError, FileNotFoundError) as error:
         _fail(str(error))
@@ -280,7 +288,7 @@ def render(out, seq, frame, names, png) -> None:
     clouds = []
     from gtrefine.io.names import plain_name
 
-    for name in [n.strip() for n in names.split(",") if n.strip()]:
+    for name in names_option(names):
         folder = Path(out) / plain_name(name, "--names") / seq
         try:
             clouds.append((name, FrameStore(folder).read(frame)))

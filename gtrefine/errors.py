@@ -39,6 +39,9 @@ def user_error_message(error: BaseException) -> str | None:
     """The one-line message of a user error (an unreadable or unwritable file counts), else None."""
     if isinstance(error, UserError):
         return str(error)
+    if isinstance(error, MemoryError):
+        return (f"out of memory ({error or 'MemoryError'}); raise the memory limit (ulimit -v, the job's "
+                "memory) or ask for less at once (fewer --workers, a smaller batch), then rerun")
     if isinstance(error, OSError) and error.filename is not None:
         return f"{error.filename}: {error.strerror or error}"
     return None

@@ -8,6 +8,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from gtrefine.io import atomic
+from gtrefine.io.safe import DiskFullError
 
 
 def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path, monkeypatch):
@@ -19,7 +20,7 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path, monkeypat
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(atomic.os, "replace", broken_replace)
-    with pytest.raises(OSError):
+    with pytest.raises(DiskFullError, match=r"file\.txt: cannot write it: No space left"):
         atomic.atomic_write_text(path, "second")
     assert path.read_text() == "first"
     assert sorted(p.name for p in path.parent.iterdir()) == ["file.txt"]

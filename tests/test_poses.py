@@ -124,8 +124,9 @@ def test_v3_is_built_on_refined_poses_that_match_the_truth(tmp_path, drifting_ro
     refined = tmp_path / "poses" / "00" / "poses_refined.txt"
     assert not (v3.folder / "icp_log.parquet").exists() and not (v3.folder / ".parts").exists()  # pose-only: no window ICP
     inputs = json.loads((v3.folder / "manifest.json").read_text())["inputs"]
-    assert Path(inputs["poses_file"]) == refined.resolve() and inputs["pose_method"] == "graph"
-    assert inputs["registration_log"] == str((tmp_path / "poses" / "00" / "registration_log.parquet").resolve())
+    # paths inside the output root are recorded relative to it (a moved root reads its own files)
+    assert tmp_path / inputs["poses_file"] == refined and inputs["pose_method"] == "graph"
+    assert inputs["registration_log"] == "poses/00/registration_log.parquet"
     # The poses it was built on, read by hand (G = inv(Tr) P Tr), are the true ones to 1 cm and
     # 0.03 degrees: the drifting poses of the dataset are not.
     tr = Sequence(drifting_root, "00").calib.Tr
@@ -135,7 +136,7 @@ def test_v3_is_built_on_refined_poses_that_match_the_truth(tmp_path, drifting_ro
         return np.linalg.inv(tr) @ np.concatenate([rows, np.tile([[[0, 0, 0, 1.0]]], (len(rows), 1, 1))], axis=1) @ tr
 
     truth = lidar_poses(drifting_root / "sequences" / "00" / "poses_true.txt")
-    used_t, used_r = _errors(lidar_poses(inputs["poses_file"]), truth)
+    used_t, used_r = _errors(lidar_poses(tmp_path / inputs["poses_file"]), truth)
     dataset_t, _ = _errors(lidar_poses(drifting_root / "sequences" / "00" / "poses.txt"), truth)
     assert used_t.max() < 0.01 and used_r.max() < 0.03 and dataset_t.max() > 0.05, (used_t, used_r, dataset_t)
     from gtrefine.report.score import score_builds

@@ -9,10 +9,11 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from gtrefine.core.icp import REASONS
 from gtrefine.core.icp import ScanDecision
+from gtrefine.errors import OutputError
+from gtrefine.io.safe import read_parquet_of
 
 ICP_LOG_NAME = "icp_log.parquet"
 ICP_LOG_SCHEMA = pa.schema(
@@ -73,7 +74,13 @@ def read_log(folder: str | Path) -> pa.Table:
     path = Path(folder) / ICP_LOG_NAME
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no ICP log here; build the sequence first (gtrefine build)")
-    return pq.read_table(path)
+    table = read_parquet_of(path, ICP_LOG_SCHEMA.names, "ICP log",
+                            "rerun the same gtrefine build (a resume rebuilds a damaged log's frames)")
+    try:
+        return table.cast(ICP_LOG_SCHEMA)
+    except (pa.ArrowInvalid, pa.ArrowTypeError, ValueError) as error:
+        raise OutputError(f"{path}: not an ICP log of this version (columns of other types: "
+                          f"{str(error).splitlines()[0][:120]}); rebuild the sequence") from None
 
 
 def summarize(log: pa.Table, top: int = 10) -> dict[str, Any]:

@@ -41,3 +41,30 @@ def read_manifest(path: Path, error: type[UserError], fix: str) -> dict[str, Any
     if not isinstance(manifest, dict):
         raise error(f"{path}: not a valid manifest (not a JSON object); {fix}")
     return manifest
+
+
+class MarkedOnFailure:
+    """Context manager: when the block fails, the manifest at ``path``, if it still says ``running``,
+    is set to ``failed`` (``interrupted`` on Ctrl-C or SIGTERM) with the error, so that a full disk or
+    a crash never leaves a folder looking like a run in progress; the error goes on."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+
+    def __enter__(self) -> "MarkedOnFailure":
+        return self
+
+    def __exit__(self, kind: type | None, error: BaseException | None, trace: object) -> None:
+        if error is None:
+            return
+        from gtrefine.io.atomic import atomic_write_json
+
+        try:
+            manifest = json.loads(self.path.read_text(encoding="utf-8"))
+            if isinstance(manifest, dict) and manifest.get("status") == "running":
+                interrupted = isinstance(error, (KeyboardInterrupt, SystemExit))
+                manifest["status"] = "interrupted" if interrupted else "failed"
+                manifest["error"] = f"{type(error).__name__}: {error}"
+                atomic_write_json(self.path, manifest)
+        except (OSError, ValueError, UserError):  # recording the failure must not hide it
+            pass

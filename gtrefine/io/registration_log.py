@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -11,10 +10,12 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from gtrefine.core.geometry import rotation_angle_deg, translation_norm
 from gtrefine.core.icp import REASONS as GATE_REASONS
+from gtrefine.errors import OutputError
+from gtrefine.io.manifest import read_manifest
+from gtrefine.io.safe import read_parquet_of, recorded_path
 
 # A registration that could not be made: a scan of the pair could not be read or prepared
 # (``scan_error``), or the registration itself raised (``registration_error``); ``error`` says why.
@@ -126,16 +127,34 @@ def read_registration_log(path: str | Path) -> pa.Table:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no registration log here; refine the poses first (gtrefine poses)")
-    return pq.read_table(path)
+    table = read_parquet_of(path, REGISTRATION_LOG_SCHEMA.names, "registration log",
+                            "refine the poses again (delete the folder, then gtrefine poses)")
+    try:
+        return table.cast(REGISTRATION_LOG_SCHEMA)
+    except (pa.ArrowInvalid, pa.ArrowTypeError, ValueError) as error:
+        raise OutputError(f"{path}: not a registration log of this version (columns of other types: "
+                          f"{str(error).splitlines()[0][:120]}); refine the poses again") from None
 
 
 def pointer_of_build(folder: str | Path) -> Path | None:
     """The registration log a built folder points to (variant v3), or None."""
-    manifest = Path(folder) / "manifest.json"
-    if not manifest.is_file():
+    manifest = read_manifest(Path(folder) / "manifest.json", OutputError,
+                             "rebuild the folder with gtrefine build, or delete it")
+    if manifest is None:
         return None
-    inputs = json.loads(manifest.read_text()).get("inputs", {})
-    return Path(inputs["registration_log"]) if inputs.get("registration_log") else None
+    inputs = manifest.get("inputs", {})
+    value = inputs.get("registration_log") if isinstance(inputs, dict) else None
+    if not value:
+        return None
+    if not isinstance(value, str):
+        raise OutputError(f"{Path(folder) / 'manifest.json'}: inputs.registration_log is not a path")
+    root = Path(folder).parent.parent
+    path = recorded_path(value, root)  # recorded relative to OUT; older manifests: absolute
+    if Path(value).is_absolute():  # a moved or copied root reads its own log, where it has one
+        own = root.joinpath(*Path(value).parts[-3:])
+        if own.is_file():
+            return own
+    return path
 
 
 def _percentiles(values: np.ndarray) -> dict[str, float]:

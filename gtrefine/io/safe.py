@@ -147,3 +147,50 @@ def check_writable(folder: str | os.PathLike, what: str, error: type[UserError] 
     if not os.access(folder, os.W_OK | os.X_OK):
         raise error(f"{what} {folder}: not writable; choose a writable folder")
     return folder
+
+
+class OutOfMemoryError(UserError, MemoryError):
+    """Memory (or the address-space limit) ran out while reading or writing a file; names the file."""
+
+
+def read_parquet(path: str | os.PathLike):
+    """The whole Parquet file as a table, read on this thread only (no Arrow thread pool, which can
+    wait forever when a memory limit stops it from starting threads); out of memory is a user error."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        return pq.ParquetFile(path).read(use_threads=False)
+    except (MemoryError, pa.ArrowMemoryError) as err:
+        raise OutOfMemoryError(f"{path}: out of memory while reading it ({err or 'MemoryError'}); raise the "
+                               "memory limit or use fewer --workers, then rerun the same command") from None
+
+
+def relative_to_root(path: str | os.PathLike, root: str | os.PathLike) -> str:
+    """``path`` as manifests record it: relative to the output root when it is inside it, so a moved
+    or copied root reads its own files (``recorded_path`` reads it back); else absolute."""
+    path, root = Path(path).resolve(), Path(root).resolve()
+    return path.relative_to(root).as_posix() if path.is_relative_to(root) else str(path)
+
+
+def recorded_path(value: str, root: str | os.PathLike) -> Path:
+    """The file a manifest records as ``value``: under ``root`` when relative (absolute: as it is)."""
+    path = Path(value)
+    return path if path.is_absolute() else Path(root) / path
+
+
+def read_parquet_of(path: str | os.PathLike, columns: list[str], what: str, fix: str):
+    """``read_parquet`` of a file that must hold ``columns`` (a log, a frames table): a truncated,
+    foreign or differently shaped file is an ``OutputError`` naming it, its ``what`` and ``fix``."""
+    try:
+        table = read_parquet(path)
+    except OutOfMemoryError:
+        raise
+    except Exception as err:  # pyarrow raises several types for truncated or foreign files
+        first = str(err).strip().splitlines()[0][:160] if str(err).strip() else type(err).__name__
+        raise OutputError(f"{path}: not a readable {what} (truncated or not Parquet: {first}); {fix}") from None
+    missing = [name for name in columns if name not in table.schema.names]
+    if missing:
+        raise OutputError(f"{path}: not a {what}: no column {', '.join(missing)} "
+                          f"(it holds {', '.join(table.schema.names) or 'none'}); {fix}")
+    return table

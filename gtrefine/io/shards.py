@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 import re
+import stat
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -126,7 +127,7 @@ def read_npz_points(path: Path) -> np.ndarray:
 def shard_frames(path: Path) -> list[int]:
     """The frames of a shard, in row-group order (reads the ``frame`` column only)."""
     try:
-        return [int(f) for f in pq.read_table(path, columns=["frame"]).column("frame").to_pylist()]
+        return [int(f) for f in pq.ParquetFile(path).read(columns=["frame"], use_threads=False).column("frame").to_pylist()]
     except Exception as error:  # pyarrow raises several types for truncated or foreign files
         raise _damaged(path, load_error(error)) from None
 
@@ -136,7 +137,7 @@ def check_frame_file(path: Path) -> dict[int, int]:
     if NPZ_NAME.match(path.name):
         return {frame_of(path): len(read_npz_points(path))}
     try:
-        table = pq.read_table(path)
+        table = pq.ParquetFile(path).read(use_threads=False)
         if table.schema.names != FRAME_SCHEMA.names:
             raise _damaged(path, f"columns {table.schema.names}, expected {FRAME_SCHEMA.names}")
         frames = table.column("frame").to_pylist()
@@ -165,6 +166,50 @@ def frame_files(folder: Path) -> list[Path]:
 
 def manifest_frames(manifest: dict) -> int:
     return int(manifest.get("frames", {}).get("done_count", 0) or 0)
+
+
+def _recorded(manifest: dict, key: str) -> dict:
+    value = manifest.get(key, {})
+    return value if isinstance(value, dict) else {}
+
+
+def check_recorded_files(folder: Path, manifest: dict) -> None:
+    """Each file the manifest records is there, a regular file, with its recorded size (cheap: one
+    ``lstat`` a file; the SHA-256 is checked by ``verify``, a resume and before a file's first read)."""
+    sizes = _recorded(manifest, "sizes")
+    for key in _recorded(manifest, "files"):
+        path = folder / key
+        try:
+            info = os.lstat(path)
+        except FileNotFoundError:
+            raise OutputError(f"{path}: recorded in manifest.json but missing: the build is damaged; rerun the "
+                              "same gtrefine build to rebuild it (gtrefine verify lists every problem)") from None
+        if not stat.S_ISREG(info.st_mode):
+            raise OutputError(f"{path}: recorded in manifest.json but not a regular file (a link or folder); "
+                              "remove it and rerun the same gtrefine build")
+        if key in sizes and sizes[key] != info.st_size:
+            raise _damaged(path, f"{info.st_size} bytes, manifest.json records {sizes[key]}")
+
+
+def check_recorded_frames(folder: Path, manifest: dict, present: list[int], allow_partial: bool) -> None:
+    """The frame files hold what the manifest says: every frame file is recorded, and a complete
+    build holds exactly the frames it lists as done, all within its sequence's scans."""
+    files = _recorded(manifest, "files")
+    for path in frame_files(folder):
+        if path.relative_to(folder).as_posix() not in files:
+            raise OutputError(f"{path}: not recorded in manifest.json (copied in, or left by another run); "
+                              "remove it, or rerun the same gtrefine build")
+    scans = _recorded(manifest, "inputs").get("scans")
+    if isinstance(scans, int) and present and not 0 <= present[0] <= present[-1] < scans:
+        raise OutputError(f"{folder}: holds frames outside its sequence's 0..{scans - 1}; rebuild it")
+    if manifest.get("status") != "complete" or allow_partial:
+        return
+    said = {f for start, stop in _recorded(manifest, "frames").get("done", []) for f in range(int(start), int(stop))}
+    if said != set(present):
+        raise OutputError(
+            f"{folder}: manifest.json says 'complete' with {len(said)} frames, but its frame files hold "
+            f"{len(present)} ({len(set(present) - said)} not listed, {len(said - set(present))} missing); the "
+            f"manifest was edited or the build is damaged: rerun the same gtrefine build, or {PARTIAL_HINT}")
 
 
 class FrameStore:
@@ -200,6 +245,7 @@ class FrameStore:
                     f"to finish it, or {PARTIAL_HINT}"
                 )
             self._checksums = dict(manifest.get("files", {}))
+            check_recorded_files(self.folder, manifest)
         self._where: dict[int, tuple[Path, int | None]] = {}
         for path in frame_files(self.folder):
             if SHARD_NAME.match(path.name):
@@ -208,6 +254,23 @@ class FrameStore:
             else:
                 self._where[frame_of(path)] = (path, None)
         self.frames = sorted(self._where)
+        if self._checksums:
+            check_recorded_frames(self.folder, manifest, self.frames, allow)
+
+    def check_inputs(self, sequence: object, what: str = "--root") -> None:
+        """The build was made from ``sequence``: same number of scans, and the same scans' digest where
+        the manifest records one; else an ``OutputError`` naming both (frames would meet wrong scans)."""
+        inputs = (self.manifest or {}).get("inputs", {})
+        scans, digest = inputs.get("scans"), inputs.get("scans_digest")
+        path = getattr(sequence, "path", what)
+        if isinstance(scans, int) and scans != len(sequence):
+            raise OutputError(f"{self.folder}: built from a sequence of {scans} scans, but {path} holds "
+                              f"{len(sequence)}; pass the {what} the build was made from")
+        ours = getattr(sequence, "scans_digest", None)
+        if digest and ours and digest != ours:
+            raise OutputError(f"{self.folder}: built from other scans than those of {path} (the scans' names "
+                              f"and sizes differ from those manifest.json records); pass the {what} the "
+                              "build was made from")
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -232,7 +295,7 @@ class FrameStore:
         if group is None:
             return read_npz_points(path)
         try:
-            row = pq.ParquetFile(path).read_row_group(group, columns=["points"])
+            row = pq.ParquetFile(path).read_row_group(group, columns=["points"], use_threads=False)
         except Exception as error:
             raise _damaged(path, load_error(error)) from None
         return _points_of(row, path, frame)

@@ -26,17 +26,17 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from gtrefine.config import CONFIG_HEADER, GtConfig, migrate_flat_keys, to_toml
 from gtrefine.errors import BuildError
 from gtrefine.io.lock import BuildLock
-from gtrefine.io.names import plain_name
+from gtrefine.io.names import build_name, plain_name
+from gtrefine.io.safe import read_parquet, real_dir, refuse_links_inside, relative_to_root
 from gtrefine.io.manifest import input_differences, read_manifest, setting_differences
 from gtrefine.io.provenance import code_version, file_sha256
 from gtrefine.pipeline.poses import refine_poses
 from gtrefine.io.icp_log import ICP_LOG_NAME, ICP_LOG_SCHEMA, columns_to_table, decision_columns
-from gtrefine.datasets import DEFAULT_DATASET, SequenceSource
+from gtrefine.datasets import DEFAULT_DATASET, SequenceSource, sequence_name
 from gtrefine.pipeline.runners import make_runner, parent_gone, threads_per_task
 from gtrefine.pipeline.preprocess import ScanCache
 from gtrefine.io.atomic import atomic_write_bytes, atomic_write_json, atomic_write_parquet, atomic_write_text, npz_bytes
@@ -164,19 +164,26 @@ class OutputFolder:
     ``files`` maps each output file (relative to the folder) to its SHA-256, as the manifest records it.
     """
 
-    def __init__(self, folder: Path, fmt: str, frames_per_shard: int, files: dict[str, str] | None = None):
+    def __init__(self, folder: Path, fmt: str, frames_per_shard: int, files: dict[str, str] | None = None,
+                 sizes: dict[str, int] | None = None):
         self.folder = folder
         self.frames_dir = folder / FRAMES_DIR
         self.fmt = fmt
         self.frames_per_shard = frames_per_shard
         self.parts = folder / PARTS_DIR
         self.files: dict[str, str] = files if files is not None else {}
+        self.sizes: dict[str, int] = sizes if sizes is not None else {}  # bytes, what readers check
 
     def key(self, path: Path) -> str:
         return path.relative_to(self.folder).as_posix()
 
     def record(self, path: Path) -> None:
         self.files[self.key(path)] = file_sha256(path)
+        self.sizes[self.key(path)] = path.stat().st_size
+
+    def forget(self, key: str) -> None:
+        self.files.pop(key, None)
+        self.sizes.pop(key, None)
 
     def old_layout(self) -> list[Path]:
         if not self.folder.is_dir():
@@ -211,6 +218,7 @@ class OutputFolder:
             for path in self.frame_files():
                 path.unlink()
             self.files.clear()
+            self.sizes.clear()
             log.unlink(missing_ok=True)
             return found
         for path in self.frame_files():
@@ -229,10 +237,10 @@ class OutputFolder:
                     why = error.why
             found.append(f"{path}: damaged ({why}); rebuilding its frames")
             path.unlink()
-            self.files.pop(key, None)
+            self.forget(key)
         for key in [k for k in self.files if k != log_key and not (self.folder / k).is_file()]:
             found.append(f"{self.folder / key}: recorded in manifest.json but missing; rebuilding its frames")
-            del self.files[key]
+            self.forget(key)
         return found
 
     def clean_parts(self) -> list[str]:
@@ -292,7 +300,7 @@ class OutputFolder:
         else:
             path = self.shard_path(shard)
             if path.is_file():
-                table = pq.read_table(path)
+                table = read_parquet(path)
                 for frame, flat in zip(table.column("frame").to_pylist(), table.column("points").to_numpy(zero_copy_only=False)):
                     frames.setdefault(int(frame), np.asarray(flat, dtype=np.float32).reshape(-1, 3))
             write_shard(path, list(frames.items()))
@@ -305,7 +313,7 @@ class OutputFolder:
         tables = [columns_to_table(log) for log in new_logs]
         rebuilt = {int(log["anchor"][0]) for log in new_logs if len(log["anchor"])}
         if path.is_file():
-            old = pq.read_table(path)
+            old = read_parquet(path)
             keep = ~np.isin(np.asarray(old.column("anchor")), list(rebuilt)) if rebuilt else np.ones(old.num_rows, bool)
             tables.insert(0, old.filter(pa.array(keep)).cast(ICP_LOG_SCHEMA))
         table = pa.concat_tables(tables) if tables else ICP_LOG_SCHEMA.empty_table()
@@ -358,7 +366,8 @@ def build_sequence(
         raise BuildError(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
     if workers < 1:
         raise BuildError(f"--workers {workers}: must be >= 1")
-    name = plain_name(name or config.variant, "--name", BuildError)
+    name = build_name(name or config.variant, "--name", BuildError)
+    seq = sequence_name(seq, dataset)  # before any work: it names the output folders
     try:
         runner = make_runner(backend, workers, scheduler)
     except ValueError as error:
@@ -372,7 +381,7 @@ def build_sequence(
     source = SequenceSource(str(root), str(seq), str(poses_file) if poses_file else None, dataset)
     sequence = source.open()
     anchors = parse_frames(frames, len(sequence))
-    folder = Path(out) / name / plain_name(sequence.name, "sequence", BuildError)
+    folder = real_dir(out, name, plain_name(sequence.name, "sequence", BuildError), create=False)
     for path in getattr(sequence, "scan_paths", []):
         if path.stat().st_size == 0:
             notice(f"{path}: an empty scan (0 points); the frames whose windows it is in have fewer points")
@@ -380,20 +389,17 @@ def build_sequence(
         "dataset": dataset,
         "root": str(Path(root).resolve()),
         "sequence": sequence.name,
-        "poses_file": str(sequence.poses_file.resolve()),
+        "poses_file": relative_to_root(sequence.poses_file, out),
         "poses_sha256": file_sha256(sequence.poses_file),
         "scans": len(sequence),
+        "scans_digest": getattr(sequence, "scans_digest", None),
         "labels": sequence.has_labels,
     }
     if refinement is not None:  # v3's registrations are logged once per sequence, not per anchor
-        inputs.update(pose_method=refinement.method, registration_log=str(refinement.log_path.resolve()))
+        inputs.update(pose_method=refinement.method, registration_log=relative_to_root(refinement.log_path, out))
     if folder.is_dir() and not os.access(folder, os.W_OK):
         return _read_only_build(folder, config, fmt, inputs, name, anchors, started)
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise BuildError(f"{error.filename}: cannot create the output folder ({error.strerror}); "
-                         "choose a writable --out") from None
+    folder = real_dir(out, name, folder.name)
     with BuildLock(folder):
         return _locked_build(source, sequence, folder, config, fmt, inputs, name, anchors, workers, runner,
                              backend, scheduler, refinement, progress, started)
@@ -404,6 +410,7 @@ def _read_only_build(folder: Path, config: GtConfig, fmt: str, inputs: dict[str,
     """A build folder that cannot be written: fine when it already holds every requested frame, verified."""
     manifest = _open_manifest(folder, config, fmt, inputs, name)
     output = OutputFolder(folder, fmt, config.output.frames_per_shard, dict(manifest.get("files", {})))
+    refuse_links_inside(folder, FRAMES_DIR)
     damaged = [key for key, sha in output.files.items()
                if not (folder / key).is_file() or file_sha256(folder / key) != sha]
     missing = set(anchors) - output.built_frames()
@@ -416,8 +423,10 @@ def _read_only_build(folder: Path, config: GtConfig, fmt: str, inputs: dict[str,
 def _locked_build(source: SequenceSource, sequence: Any, folder: Path, config: GtConfig, fmt: str,
                   inputs: dict[str, Any], name: str, anchors: range, workers: int, runner: Any, backend: str,
                   scheduler: str | None, refinement: Any, progress: bool, started: float) -> BuildSummary:
+    refuse_links_inside(folder, FRAMES_DIR, PARTS_DIR)
     manifest = _open_manifest(folder, config, fmt, inputs, name)
-    output = OutputFolder(folder, fmt, config.output.frames_per_shard, manifest.setdefault("files", {}))
+    output = OutputFolder(folder, fmt, config.output.frames_per_shard, manifest.setdefault("files", {}),
+                          manifest.setdefault("sizes", {}))
     old = output.old_layout()
     if old:
         raise BuildError(

@@ -40,7 +40,7 @@ from gtrefine.errors import PoseError
 from gtrefine.core.filters import voxel_downsample
 from gtrefine.core.geometry import rotation_angle_deg, transform_points, translation_norm
 from gtrefine.core.gicp import RegistrationCloud, align, registration_cloud, union_cloud
-from gtrefine.datasets import DEFAULT_DATASET, LidarSequence, SequenceSource
+from gtrefine.datasets import DEFAULT_DATASET, LidarSequence, SequenceSource, sequence_name
 from gtrefine.core.posegraph import Edge, optimize, uncovered_gaps
 from gtrefine.pipeline.odometry import kiss_icp_poses
 from gtrefine.pipeline.preprocess import full_scan_points
@@ -50,7 +50,9 @@ from gtrefine.io.registration_log import REGISTRATION_LOG_NAME, REASONS, Registr
 from gtrefine.pipeline.runners import Runner, make_runner, threads_per_task, usable_cores
 from gtrefine.io.lock import BuildLock
 from gtrefine.io.atomic import atomic_write_json, atomic_write_parquet, atomic_write_text
-from gtrefine.io.manifest import input_differences, read_manifest, setting_differences
+from gtrefine.io.manifest import MarkedOnFailure, input_differences, read_manifest, setting_differences
+from gtrefine.io.names import plain_name
+from gtrefine.io.safe import real_dir, refuse_links_inside
 from gtrefine.io.provenance import code_version, file_sha256
 
 METHODS = ("graph", "sequential", "kiss-icp")
@@ -401,11 +403,12 @@ def refine_poses(
     except ValueError as error:
         raise PoseError(str(error)) from None
     started = time.time()
+    seq = sequence_name(seq, dataset)  # before any work: it names the output folder
     source = SequenceSource(str(root), str(seq), str(poses_file) if poses_file else None, dataset, require_poses=False)
     sequence = source.open()
     if method == "kiss-icp" and poses_file is not None:
         raise PoseError("--method kiss-icp estimates the poses from the scans alone; it takes no --poses file")
-    folder = Path(out) / POSES_DIR / sequence.name
+    folder = real_dir(out, POSES_DIR, plain_name(sequence.name, "sequence", PoseError), create=False)
     existing = _check_existing(folder, method, root, sequence, config)
     if existing is not None:
         return _summary(folder, existing, reused=True)
@@ -416,8 +419,9 @@ def refine_poses(
             "without poses use --method kiss-icp (or pass --poses FILE)"
         )
 
-    folder.mkdir(parents=True, exist_ok=True)
-    with BuildLock(folder, PoseError):  # one refinement of a sequence at a time
+    folder = real_dir(out, POSES_DIR, folder.name)
+    with BuildLock(folder, PoseError), MarkedOnFailure(folder / MANIFEST_NAME):  # one refinement at a time
+        refuse_links_inside(folder, CHUNKS_DIR)
         existing = _check_existing(folder, method, root, sequence, config)  # another run may have just finished it
         if existing is not None:
             return _summary(folder, existing, reused=True)

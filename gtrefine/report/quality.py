@@ -24,7 +24,6 @@ file, without writing a build: ``gtrefine poses`` calls it after a kiss-icp refi
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +31,6 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from gtrefine.config import ConfigError, GtConfig, Section, read_toml, to_toml
 from gtrefine.core.geometry import transform_points
@@ -41,7 +39,10 @@ from gtrefine.core.sharpness import Sharpness, SharpnessParams, sharpness
 from gtrefine.datasets import DEFAULT_DATASET, LidarSequence, open_sequence
 from gtrefine.errors import DatasetError, UserError
 from gtrefine.io.atomic import atomic_save_figure, atomic_write_json, atomic_write_parquet, atomic_write_text
-from gtrefine.io.icp_log import ICP_LOG_NAME
+from gtrefine.io.icp_log import ICP_LOG_NAME, read_log
+from gtrefine.io.safe import check_writable, real_dir, recorded_path
+from gtrefine.io.manifest import read_manifest
+from gtrefine.io.names import plain_name
 from gtrefine.io.shards import FrameStore
 from gtrefine.pipeline.preprocess import PreparedScan, ScanCache
 from gtrefine.pipeline.window import accumulate, build_anchor, window_indices
@@ -170,10 +171,7 @@ def _read_manifest(folder: Path) -> dict[str, Any]:
     path = folder / "manifest.json"
     if not path.is_file():
         raise QualityError(f"{path}: missing; {folder} is not a gtrefine build (expected OUT/<name>/<seq>/manifest.json)")
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError:
-        raise QualityError(f"{path}: not valid JSON") from None
+    return read_manifest(path, QualityError, f"rebuild {folder} with gtrefine build")
 
 
 def _source(folder: Path, manifest: dict[str, Any], root: str | Path | None, need_poses: bool) -> _Source:
@@ -188,6 +186,7 @@ def _source(folder: Path, manifest: dict[str, Any], root: str | Path | None, nee
         return _Source(None, config, "the manifest names no dataset root (pass --root)", {})
     try:
         poses_file = inputs.get("poses_file") if need_poses else None
+        poses_file = recorded_path(poses_file, folder.parent.parent) if poses_file else None
         sequence = open_sequence(root, seq, poses_file, dataset=inputs.get("dataset", DEFAULT_DATASET),
                                  require_poses=need_poses)
     except (DatasetError, FileNotFoundError) as error:
@@ -200,7 +199,7 @@ def _corrections(folder: Path) -> dict[tuple[int, int], np.ndarray]:
     path = folder / ICP_LOG_NAME
     if not path.is_file():
         return {}
-    log = pq.read_table(path, columns=["anchor", "scan", "accepted", "correction"]).to_pydict()
+    log = read_log(folder).select(["anchor", "scan", "accepted", "correction"]).to_pydict()
     return {(a, s): np.array(c).reshape(4, 4)
             for a, s, ok, c in zip(log["anchor"], log["scan"], log["accepted"], log["correction"]) if ok}
 
@@ -233,6 +232,8 @@ def measure_build(
     manifest = _read_manifest(folder)
     store = FrameStore(folder)
     source = _source(folder, manifest, root, need_poses=config.window)
+    if source.sequence is not None:  # the anchor scans must be those the build was made from
+        store.check_inputs(source.sequence)
     params = config.params()
     build = source.config
     prep_key = (build.scan, build.window.crop_radius, build.filters, build.speed)  # what the anchor scan's floor depends on
@@ -383,7 +384,7 @@ def build_folders(out: Path, seq: str, names: list[str] | None) -> list[Path]:
         return folders
     folders = []
     for name in names:
-        folder = out / name / seq
+        folder = out / plain_name(name, "--names", QualityError) / seq
         if not (folder / "manifest.json").is_file():
             raise QualityError(f"{folder / 'manifest.json'}: missing; no build named {name!r} for sequence {seq} in {out}")
         folders.append(folder)
@@ -400,6 +401,10 @@ def run_quality(
     if root is not None and not (Path(root) / "sequences" / seq).is_dir():
         raise QualityError(f"{Path(root) / 'sequences' / seq}: --root holds no such sequence folder")
     folders = build_folders(out, seq, names)
+    # never through a link inside OUT; checked writable before any work
+    folder = real_dir(report_dir) if report_dir is not None else real_dir(out, QUALITY_DIR, seq)
+    check_writable(folder, "--report", QualityError)
+    report_folder = folder
     floors: dict[tuple, Sharpness] = {}
     rows: list[dict[str, Any]] = []
     builds = []
@@ -407,8 +412,7 @@ def run_quality(
         mine, note = measure_build(folder, config, frames, root, progress, floors)
         rows.extend(mine)
         builds.append(summarize_build(folder.parent.name, mine, config, note))
-    folder = Path(report_dir) if report_dir is not None else out / QUALITY_DIR / seq
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = report_folder
     summary = {
         "sequence": seq,
         "out": str(out.resolve()),

@@ -13,21 +13,20 @@ For every built folder ``OUT/<name>/<seq>``:
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import open3d as o3d
-import pyarrow.parquet as pq
 
 from gtrefine.config import GtConfig
 from gtrefine.core.geometry import transform_points
-from gtrefine.io.icp_log import ICP_LOG_NAME
+from gtrefine.io.icp_log import ICP_LOG_NAME, read_log
 from gtrefine.datasets import DEFAULT_DATASET, LidarSequence, open_sequence
 from gtrefine.errors import DatasetError, OutputError
 from gtrefine.pipeline.preprocess import ScanCache
+from gtrefine.io.safe import recorded_path
 from gtrefine.io.shards import FrameStore
 from gtrefine.pipeline.window import window_indices
 
@@ -76,7 +75,7 @@ def _corrections(folder: Path) -> dict[tuple[int, int], np.ndarray]:
     path = folder / ICP_LOG_NAME
     if not path.is_file():
         return {}
-    log = pq.read_table(path, columns=["anchor", "scan", "accepted", "correction"]).to_pydict()
+    log = read_log(folder).select(["anchor", "scan", "accepted", "correction"]).to_pydict()
     return {
         (a, s): np.array(c).reshape(4, 4)
         for a, s, ok, c in zip(log["anchor"], log["scan"], log["accepted"], log["correction"])
@@ -85,11 +84,15 @@ def _corrections(folder: Path) -> dict[tuple[int, int], np.ndarray]:
 
 
 def score_folder(folder: Path, sequence: LidarSequence, truth: Truth, ghost_distance: float = 0.2) -> dict[str, Any]:
-    manifest = json.loads((folder / "manifest.json").read_text())
-    config = GtConfig.from_dict(manifest["config"])
-    used_poses = sequence.read_poses(manifest["inputs"]["poses_file"])
-    corrections = _corrections(folder)
     store = FrameStore(folder)
+    store.check_inputs(sequence)  # a build of another (say longer) sequence is refused by name
+    manifest = store.manifest or {}
+    config = GtConfig.from_dict(manifest["config"])
+    used_poses = sequence.read_poses(recorded_path(manifest["inputs"]["poses_file"], folder.parent.parent))
+    if len(used_poses) != len(sequence):
+        raise OutputError(f"{folder}: built on {len(used_poses)} poses, but {sequence.path} holds "
+                          f"{len(sequence)} scans; pass the --root the build was made from")
+    corrections = _corrections(folder)
     cache = ScanCache(sequence, config)
     accuracy, ghost, counts, before, after = [], [], [], [], []
     for anchor in store.frames:
