@@ -9,7 +9,7 @@ from pathlib import Path
 import click
 
 from cdmodels import __version__
-from gtrefine.api import GuardedGroup, UserFacingError, json_text
+from gtrefine.api import COUNT, INDEX, GuardedGroup, UserFacingError, json_text, output_file
 from cdmodels.evaluation import evaluate as evaluation
 
 DEVICES = click.Choice(["auto", "cuda", "cpu"])
@@ -79,12 +79,13 @@ def train_vae(config_path: str | None, data: str | None, device: str, out: str |
 @click.option("--ckpt", required=True, type=click.Path(dir_okay=False), help="Checkpoint of train-vae (e.g. RUN/checkpoints/best.pt).")
 @click.option("--data", required=True, type=click.Path(file_okay=False), help="gtrefine output folder holding <variant>/<seq>/.")
 @click.option("--seq", "sequence", default="08", show_default=True)
-@click.option("--frames", default=50, show_default=True, help="Frames spread evenly over the sequence.")
+@click.option("--frames", type=COUNT, default=50, show_default=True, help="Frames spread evenly over the sequence.")
 @click.option("--variant", help="Ground-truth variant folder [default: the checkpoint's data.variant].")
 @click.option("--reference", type=click.Choice(["input", "full"]), default="input", show_default=True,
               help="Score against the sampled input points or the full built frame.")
 @click.option("--device", type=DEVICES, default="auto", show_default=True)
-@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the result as JSON here.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), callback=output_file,
+              help="Also write the result as JSON here.")
 @user_errors
 def eval_vae(ckpt: str, data: str, sequence: str, frames: int, variant: str | None, reference: str, device: str,
              json_path: str | None) -> None:
@@ -131,16 +132,17 @@ def train_teacher(config_path: str | None, gt: str | None, data: str | None, roo
 @click.option("--ckpt", required=True, type=click.Path(dir_okay=False), help="Checkpoint of train-teacher.")
 @click.option("--scan", "scan_path", required=True, type=click.Path(dir_okay=False),
               help="The scan to complete: KITTI .bin (or .ply, .npz), x y z in its LiDAR frame, metres.")
-@click.option("--out", required=True, type=click.Path(dir_okay=False), help="The completion, written as PLY.")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), callback=output_file,
+              help="The completion, written as PLY.")
 @click.option("--scaffold", type=click.Choice(["scan", "target"]), default="scan", show_default=True,
               help="scan: from the scan alone; target: from --target (the answer: denoising, not completion).")
 @click.option("--target", type=click.Path(exists=True),
               help="The completion target: a cloud file, or a gtrefine folder OUT/<variant>/<seq> with --frame.")
-@click.option("--frame", type=int, help="The target's frame when --target is a gtrefine folder.")
-@click.option("--steps", type=int, help="x0 in K DDIM steps from t = 200 [default: the checkpoint's, 1].")
-@click.option("--points", type=int, help="Points of the completion [default: the checkpoint's output_points, 20,000].")
+@click.option("--frame", type=INDEX, help="The target's frame when --target is a gtrefine folder.")
+@click.option("--steps", type=COUNT, help="x0 in K DDIM steps from t = 200 [default: the checkpoint's, 1].")
+@click.option("--points", type=COUNT, help="Points of the completion [default: the checkpoint's output_points, 20,000].")
 @click.option("--device", type=DEVICES, default="auto", show_default=True)
-@click.option("--png", type=click.Path(dir_okay=False), help="Also render scan, completion (and target) from above.")
+@click.option("--png", type=click.Path(dir_okay=False), callback=output_file, help="Also render scan, completion (and target) from above.")
 @user_errors
 def complete(ckpt: str, scan_path: str, out: str, scaffold: str, target: str | None, frame: int | None,
              steps: int | None, points: int | None, device: str, png: str | None) -> None:
@@ -161,11 +163,12 @@ def complete(ckpt: str, scan_path: str, out: str, scaffold: str, target: str | N
 @click.option("--seq", "sequence", default="08", show_default=True)
 @click.option("--scaffold", type=click.Choice(["target", "scan"]), required=True,
               help="target: the paper's protocol (needs the answer); scan: from the partial scan alone.")
-@click.option("--frames", default=50, show_default=True, help="Frames spread evenly over the sequence.")
-@click.option("--steps", type=int, help="x0 in K DDIM steps from t = 200 [default: the checkpoint's, 1].")
+@click.option("--frames", type=COUNT, default=50, show_default=True, help="Frames spread evenly over the sequence.")
+@click.option("--steps", type=COUNT, help="x0 in K DDIM steps from t = 200 [default: the checkpoint's, 1].")
 @click.option("--device", type=DEVICES, default="auto", show_default=True)
-@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the result as JSON here.")
-@click.option("--out", "parquet_path", type=click.Path(dir_okay=False), help="Write the per-frame metrics to this .parquet file.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), callback=output_file,
+              help="Also write the result as JSON here.")
+@click.option("--out", "parquet_path", type=click.Path(dir_okay=False), callback=output_file, help="Write the per-frame metrics to this .parquet file.")
 @user_errors
 def eval_teacher(ckpt: str, data: str, root: str, gt: str, sequence: str, scaffold: str, frames: int,
                  steps: int | None, device: str, json_path: str | None, parquet_path: str | None) -> None:
@@ -197,8 +200,8 @@ def eval_teacher(ckpt: str, data: str, root: str, gt: str, sequence: str, scaffo
 @click.option("--data", required=True, type=click.Path(file_okay=False), help="gtrefine output folder holding <variant>/<seq>/.")
 @click.option("--root", required=True, type=click.Path(file_okay=False), help="SemanticKITTI root (the partial scans).")
 @click.option("--seq", "sequence", default="08", show_default=True)
-@click.option("--frames", default=50, show_default=True, help="Frames spread evenly over the sequence.")
-@click.option("--steps", type=int, help="x0 in K DDIM steps from t = 200 [default: the checkpoints', 1].")
+@click.option("--frames", type=COUNT, default=50, show_default=True, help="Frames spread evenly over the sequence.")
+@click.option("--steps", type=COUNT, help="x0 in K DDIM steps from t = 200 [default: the checkpoints', 1].")
 @click.option("--device", type=DEVICES, default="auto", show_default=True)
 @click.option("--out", required=True, type=click.Path(file_okay=False),
               help="Folder for table2.md, table2.json and each evaluation's JSON.")
@@ -235,7 +238,7 @@ def info(model: str, config: str, as_json: bool) -> None:
 @click.option("--ref", "ref", required=True, type=click.Path(exists=True, path_type=Path),
               help="Reference cloud or folder (e.g. a gtrefine output OUT/<variant>/<seq>), matched frame by frame.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (mean and std of each metric) instead of the table.")
-@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), help="Write the per-frame metrics to this .parquet file.")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), callback=output_file, help="Write the per-frame metrics to this .parquet file.")
 def evaluate(pred: Path, ref: Path, as_json: bool, out: Path | None) -> None:
     """Chamfer distances and LiDiff's metrics of PRED against REF, mean ± std over frames."""
     if out is not None and out.suffix != ".parquet":

@@ -54,6 +54,10 @@ class FrameIndex:
         # Folder names from a config or a checkpoint: plain names only, never paths.
         self.variant = plain_name(variant, "data.variant", ConfigError)
         self.sequences = tuple(plain_name(seq, f"data.{split}_sequences", ConfigError) for seq in sequences)
+        twice = sorted({seq for seq in self.sequences if self.sequences.count(seq) > 1})
+        if twice:  # every frame of it would be read twice an epoch, silently weighting it double
+            raise ConfigError(f"data.{split}_sequences lists {', '.join(twice)} more than once; name each "
+                              "sequence once")
         missing = [seq for seq in self.sequences if not (self.root / variant / seq).is_dir()]
         if missing:
             present = sorted(p.name for p in (self.root / variant).glob("*") if p.is_dir())

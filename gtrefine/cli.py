@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from gtrefine import __version__
-from gtrefine.clitools import GuardedGroup, UserFacingError
+from gtrefine.clitools import COUNT, INDEX, NON_NEGATIVE, POSITIVE, GuardedGroup, UserFacingError, output_file
 from gtrefine.config import load_config
 from gtrefine.datasets import DATASETS, DEFAULT_DATASET, sequence_name
 from gtrefine.errors import ConfigError, DatasetError
@@ -59,7 +59,7 @@ def main() -> None:
 @click.option("--seq", "seqs", multiple=True, required=True, help="Sequence to build; repeat for several.")
 @click.option("--out", default=DEFAULT_OUT, show_default=True, type=click.Path(file_okay=False),
               help="Output root; frames land in OUT/<name>/<seq>/.")
-@click.option("--workers", default=1, show_default=True, type=int, help="Parallel worker processes.")
+@click.option("--workers", default=1, show_default=True, type=COUNT, help="Parallel worker processes.")
 @click.option("--variant", type=click.Choice(["v1", "v2", "v3"]), default=None,
               help="v1: pose-only placement; v2: window ICP (the paper); v3: pose-only on poses refined "
                    "once per sequence (runs or reuses gtrefine poses). Default: the config's (v2).")
@@ -117,7 +117,7 @@ def build(root, dataset, seqs, out, workers, variant, fmt, frames, config_file, 
               help="graph: pairwise GICP and a pose graph; sequential: each scan against its last refined ones; "
                    "kiss-icp: poses from scratch for recordings without poses.txt. "
                    "Default: graph, or kiss-icp where the sequence has no poses.")
-@click.option("--workers", default=1, show_default=True, type=int, help="Parallel worker processes (graph method).")
+@click.option("--workers", default=1, show_default=True, type=COUNT, help="Parallel worker processes (graph method).")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="TOML file of settings in sections (the [poses], [gates], [kiss] and [scan] ones apply).")
 @click.option("--poses", "poses_file", type=click.Path(dir_okay=False), default=None,
@@ -173,7 +173,7 @@ def verify(out, seq, name) -> None:
 @click.argument("out", type=click.Path(exists=True, file_okay=False))
 @click.option("--seq", required=True, help="Sequence.")
 @click.option("--variant", "name", default="v2", show_default=True, help="Built folder under OUT (variant or --name).")
-@click.option("--frame", type=int, default=None,
+@click.option("--frame", type=INDEX, default=None,
               help="Show this anchor frame's ICP decisions (v3: the registrations of this scan).")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def inspect_command(out, seq, name, frame, as_json) -> None:
@@ -231,7 +231,7 @@ def _inspect_registrations(folder: Path, log_path: Path, scan: int | None, as_js
               help="Dataset root of the sequence (it must hold poses_true.txt and surface.npz).")
 @DATASET_OPTION
 @click.option("--seq", required=True, help="Sequence.")
-@click.option("--ghost-distance", default=0.2, show_default=True, help="GT points farther from the truth count as ghosts (m).")
+@click.option("--ghost-distance", type=POSITIVE, default=0.2, show_default=True, help="GT points farther from the truth count as ghosts (m).")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def score(out, root, dataset, seq, ghost_distance, as_json) -> None:
     """Score every build of a sequence against the true poses and surfaces."""
@@ -249,8 +249,8 @@ def score(out, root, dataset, seq, ghost_distance, as_json) -> None:
 @click.option("--frames", default=None, help="Anchor frames START:STOP (default: all built).")
 @click.option("--root", type=click.Path(file_okay=False), default=None,
               help="Dataset root for the anchor scans (default: the one each build's manifest names).")
-@click.option("--radius", type=float, default=None, help="Neighbourhood radius in m (default 0.3).")
-@click.option("--min-neighbors", type=int, default=None, help="Fewest points within the radius (default 10).")
+@click.option("--radius", type=POSITIVE, default=None, help="Neighbourhood radius in m (default 0.3).")
+@click.option("--min-neighbors", type=COUNT, default=None, help="Fewest points within the radius (default 10).")
 @click.option("--window", is_flag=True, default=None, help="Also measure each window before voxelization (slower).")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="TOML file of quality settings (see quality.toml beside any report).")
@@ -275,9 +275,9 @@ def quality(out, seq, names, frames, root, radius, min_neighbors, window, config
 @main.command()
 @click.argument("out", type=click.Path(exists=True, file_okay=False))
 @click.option("--seq", required=True, help="Sequence.")
-@click.option("--frame", type=int, required=True, help="Anchor frame to draw.")
+@click.option("--frame", type=INDEX, required=True, help="Anchor frame to draw.")
 @click.option("--names", default="v1,v2", show_default=True, help="Built folders to draw side by side.")
-@click.option("--png", type=click.Path(dir_okay=False), default=None,
+@click.option("--png", type=click.Path(dir_okay=False), default=None, callback=output_file,
               help="Picture to write (default: OUT/bev_<seq>_<frame>.png).")
 def render(out, seq, frame, names, png) -> None:
     """Bird's-eye picture of one frame of several builds, side by side."""
@@ -303,8 +303,8 @@ def render(out, seq, frame, names, png) -> None:
 @click.option("--seq", default="00", show_default=True, help="Sequence number to write (its image size picks the calibration).")
 @click.option("--frames", type=click.IntRange(min=1), default=60, show_default=True, help="Number of scans.")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the scene, drive, noise and drift.")
-@click.option("--drift", type=click.FloatRange(min=0), default=None, help="Scale of the drift in poses.txt (0: exact poses; default 1).")
-@click.option("--speed", type=click.FloatRange(min=0, min_open=True), default=None, help="Metres driven a frame (default 1.0).")
+@click.option("--drift", type=NON_NEGATIVE, default=None, help="Scale of the drift in poses.txt (0: exact poses; default 1).")
+@click.option("--speed", type=POSITIVE, default=None, help="Metres driven a frame (default 1.0).")
 @click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="TOML file of generator settings (see synth.toml in any generated sequence).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing sequence folder.")

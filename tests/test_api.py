@@ -14,7 +14,7 @@ ALLOWED = {
     "io": {"io", "core"},
     "pipeline": {"pipeline", "core", "datasets", "io"},
     "report": {"report", "pipeline", "core", "datasets", "io"},
-    "synth": {"synth", "core", "datasets"},
+    "synth": {"synth", "core", "datasets", "io"},
 }
 BASE = {"gtrefine", "gtrefine.errors", "gtrefine.config"}
 

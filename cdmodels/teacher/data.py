@@ -131,6 +131,7 @@ def open_sequences(index: FrameIndex, kitti_root: str | Path) -> dict[str, Seque
                 f"holds {len(sequence)}: the ground truth and the scans do not belong together. Pass the --root "
                 "the ground truth was built from"
             )
+        index.stores[name].check_inputs(sequence)  # the same scans too, where the build recorded their digest
         beyond = [frame for frame in index.stores[name].frames if frame >= len(sequence)]
         if beyond:
             raise DatasetError(

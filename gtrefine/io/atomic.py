@@ -48,6 +48,19 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
             pass
 
 
+def write_new_file(path: str | os.PathLike, data: bytes) -> None:
+    """Writes a new file inside a staging folder that is renamed into place whole (no rename or sync a
+    file): created exclusively without following a link; a full disk is a ``DiskFullError`` naming it."""
+    try:
+        with os.fdopen(open_no_follow(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL), "wb") as handle:
+            handle.write(data)
+    except OSError as err:
+        user_error = write_error(path, err)
+        if user_error is None:
+            raise
+        raise user_error from None
+
+
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write_bytes(path, text.encode())
 

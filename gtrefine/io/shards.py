@@ -127,9 +127,25 @@ def read_npz_points(path: Path) -> np.ndarray:
 def shard_frames(path: Path) -> list[int]:
     """The frames of a shard, in row-group order (reads the ``frame`` column only)."""
     try:
-        return [int(f) for f in pq.ParquetFile(path).read(columns=["frame"], use_threads=False).column("frame").to_pylist()]
+        file = pq.ParquetFile(path)
+        _check_frame_schema(path, file.schema_arrow)
+        return [int(f) for f in file.read(columns=["frame"], use_threads=False).column("frame").to_pylist()]
+    except OutputError:
+        raise
     except Exception as error:  # pyarrow raises several types for truncated or foreign files
         raise _damaged(path, load_error(error)) from None
+
+
+def _check_frame_schema(path: Path, schema: pa.Schema) -> None:
+    """A shard's columns: ``frame`` an integer and ``points`` a flat list of floats (from its footer
+    alone), so that a Parquet file of another shape is named, not read into a traceback."""
+    frame = schema.field("frame").type if "frame" in schema.names else None
+    points = schema.field("points").type if "points" in schema.names else None
+    flat_floats = (points is not None and (pa.types.is_list(points) or pa.types.is_large_list(points))
+                   and pa.types.is_floating(points.value_type))
+    if frame is None or not pa.types.is_integer(frame) or not flat_floats:
+        found = ", ".join(f"{field.name}: {field.type}" for field in schema) or "none"
+        raise _damaged(path, f"columns {found}; a frame shard holds frame: int32 and points: list<float>")
 
 
 def check_frame_file(path: Path) -> dict[int, int]:

@@ -10,6 +10,7 @@ from pathlib import Path
 from gtrefine.errors import OutputError
 from gtrefine.io.provenance import file_sha256
 from gtrefine.io.manifest import read_manifest
+from gtrefine.io.safe import links_inside
 from gtrefine.io.shards import FRAMES_DIR, MANIFEST_NAME, check_frame_file, frame_files
 
 
@@ -37,6 +38,9 @@ def verify_build(folder: str | Path) -> Verification:
     if not folder.is_dir():
         result.problems.append(f"{folder}: no such build folder")
         return result
+    for link in links_inside(folder, FRAMES_DIR, ".parts"):
+        result.problems.append(f"{link}: a symbolic link inside the build folder (builds never write through "
+                               "one, and its files are not this build's); remove it and rerun the build")
     try:
         manifest = read_manifest(path, OutputError, "rebuild the folder")
     except OutputError as error:

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 from gtrefine.config import ConfigError, Section, read_toml
 
 
 DRIFT_MODES = ("walk", "odometry")
+MAX_SPEED = 50.0  # metres a frame
 
 
 @dataclass(frozen=True)
@@ -90,6 +92,13 @@ class SynthConfig(Section):
         self.validate()
 
     def validate(self) -> None:
+        for item in fields(self):
+            value = getattr(self, item.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ConfigError(f"{item.name} = {value}: must be a finite number")
+        if self.speed > MAX_SPEED:
+            raise ConfigError(f"speed = {self.speed}: must be at most {MAX_SPEED} m a frame "
+                              f"({MAX_SPEED * 10:g} m/s at 10 Hz)")
         positive = (
             "beams", "azimuth_steps", "sensor_height", "max_range", "speed", "frame_period",
             "heading_wavelength", "grade_wavelength", "lanes_per_direction", "lane_width", "sidewalk_width",

@@ -21,6 +21,8 @@ from gtrefine.config import to_toml
 from gtrefine.datasets.semantickitti import (
     camera_to_lidar_poses, lidar_to_camera_poses, normalize_sequence, read_calib, read_camera_poses, write_camera_poses,
 )
+from gtrefine.io.atomic import atomic_write_text, write_new_file
+from gtrefine.io.safe import real_dir, refuse_link, write_error
 from gtrefine.synth.calibration import calibration_text
 from gtrefine.synth.config import SynthConfig
 from gtrefine.synth.drift import drift_summary, drifted_poses
@@ -54,7 +56,9 @@ def synthesize(
         raise ValueError(f"frames = {frames}: a sequence needs at least one frame")
     if seed < 0:
         raise ValueError(f"seed = {seed}: must be >= 0")
-    target = Path(root) / "sequences" / seq
+    target = real_dir(root, "sequences") / seq  # never through a link inside ROOT
+    if target.is_symlink():
+        refuse_link(target)
     if target.exists() and not target.is_dir():
         raise FileExistsError(f"{target}: exists and is not a folder; remove it or choose another OUT or --seq")
     if target.is_dir() and any(target.iterdir()) and not overwrite:
@@ -66,6 +70,12 @@ def synthesize(
     try:
         write_sequence(staging, seq, frames, seed, config, progress, threads)
         replace_folder(staging, target)
+    except OSError as error:  # a full disk: one line naming the file, and nothing half-written left
+        shutil.rmtree(staging, ignore_errors=True)
+        user_error = write_error(error.filename or staging, error)
+        if user_error is None:
+            raise
+        raise user_error from None
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
@@ -129,14 +139,14 @@ def write_sequence(folder: Path, seq: str, frames: int, seed: int, config: Synth
     for frame in tqdm(range(frames), desc=f"synth {seq}", unit="scan", disable=not progress):
         moving = street.moving_mesh(frame, float(ego_s[frame]), reach).transformed(to_world)
         points, labels = scanner.scan(true_poses[frame], moving, rng_for(seed, STREAM_SCAN, frame))
-        points.tofile(folder / "velodyne" / f"{frame:06d}.bin")
-        labels.tofile(folder / "labels" / f"{frame:06d}.label")
+        write_new_file(folder / "velodyne" / f"{frame:06d}.bin", points.astype("<f4", copy=False).tobytes())
+        write_new_file(folder / "labels" / f"{frame:06d}.label", labels.astype("<u4", copy=False).tobytes())
 
-    (folder / "calib.txt").write_text(calibration_text(seq))
+    atomic_write_text(folder / "calib.txt", calibration_text(seq))
     tr = read_calib(folder / "calib.txt").Tr
     write_camera_poses(folder / "poses.txt", lidar_to_camera_poses(written_poses(true_poses, config, seed), tr))
     write_camera_poses(folder / "poses_true.txt", lidar_to_camera_poses(true_poses, tr))
-    (folder / "times.txt").write_text("".join(f"{frame * config.frame_period:.6e}\n" for frame in range(frames)))
+    atomic_write_text(folder / "times.txt", "".join(f"{frame * config.frame_period:.6e}\n" for frame in range(frames)))
 
     sampled = config.surface_range(frames)
     samples, sample_labels = sample_surface(
@@ -145,7 +155,7 @@ def write_sequence(folder: Path, seq: str, frames: int, seed: int, config: Synth
     write_surface(folder / "surface.npz", static, samples, sample_labels)
     title = (f"synthetic sequence {seq}: {frames} frames, seed {seed}, gtrefine {__version__} "
              "(reproduce with gtrefine synth OUT --seq SS --frames N --seed S --config this-file)")
-    (folder / "synth.toml").write_text(to_toml(config, title))
+    atomic_write_text(folder / "synth.toml", to_toml(config, title))
 
 
 def sequence_drift(folder: str | os.PathLike, half_window: int = 17) -> dict[str, dict[str, float]]:
