@@ -332,13 +332,15 @@ RUN_FILES = ("metrics.jsonl", "config.toml", "checkpoints/last.pt", "checkpoints
 
 
 def checked_run_dir(run: Path) -> Path:
-    """``run`` once its ``checkpoints/`` and ``tensorboard/`` are real folders (made now) and none of the
-    files a run writes is a link or a folder: found before any training, not after an epoch."""
-    real_dir(run, "checkpoints")
+    """``run`` once it is writable, its ``checkpoints/`` and ``tensorboard/`` are real folders where they
+    exist, and none of the files a run writes is a link or a folder: found before any training, not
+    after an epoch."""
+    check_writable(run, "run folder")
+    real_dir(run, "checkpoints", create=False)
+    real_dir(run, "tensorboard", create=False)
     refuse_links_inside(run, "checkpoints", "tensorboard")
     for name in RUN_FILES:
         refuse_link(run / name)
-    check_writable(run / "checkpoints", "run folder")
     return run
 
 

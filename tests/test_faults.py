@@ -548,3 +548,563 @@ def test_damaged_manifest_is_one_line_naming_it(tmp_path, mini_root):
     one_line_error(result, "manifest.json", "not a valid manifest")
     with pytest.raises(OutputError, match="manifest.json"):
         FrameStore(folder)
+
+
+# ============================================================================= issue #24
+# Output folders are ours alone; readers check the whole record; inputs checked where they enter;
+# a full disk is a user error; JSON is strict. docs/reliability.md, cases 35 onwards.
+
+@pytest.fixture(scope="module")
+def v1_reference(tmp_path_factory, mini_root) -> Path:
+    """One complete v1 build of the real sample (three shards), built once for this module's copies."""
+    out = tmp_path_factory.mktemp("v1ref")
+    return build_sequence(mini_root, "00", out, V1, progress=False).folder
+
+
+@pytest.fixture
+def v1_copy(tmp_path, v1_reference) -> Path:
+    """A writable copy of that build at ``tmp_path/out/v1/00``, as a user would copy an output root."""
+    import shutil
+
+    target = tmp_path / "out" / "v1" / "00"
+    shutil.copytree(v1_reference, target)
+    return target
+
+
+def _outside(tmp_path: Path) -> Path:
+    """A file outside every output folder, whose bytes must survive."""
+    victim = tmp_path / "outside" / "precious.txt"
+    victim.parent.mkdir(parents=True, exist_ok=True)
+    victim.write_text("keep me\n")
+    return victim
+
+
+def _bytes_of(folder: Path) -> dict[str, bytes]:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+# ----------------------------------------------------------------------------- nothing through a link
+
+def test_lock_file_that_is_a_link_is_refused_and_its_target_kept(tmp_path, mini_root):
+    victim = _outside(tmp_path)
+    folder = tmp_path / "out" / "v1" / "00"
+    folder.mkdir(parents=True)
+    (folder / ".lock").symlink_to(victim)
+    result = gt("build", "--root", mini_root, "--seq", "00", "--out", tmp_path / "out", "--variant", "v1", "--quiet")
+    one_line_error(result, ".lock", "symbolic link")
+    assert victim.read_text() == "keep me\n" and not (folder / "manifest.json").exists()
+
+
+def test_pose_folder_lock_that_is_a_link_is_refused(tmp_path, mini_root):
+    victim = _outside(tmp_path)
+    folder = tmp_path / "out" / "poses" / "00"
+    folder.mkdir(parents=True)
+    (folder / ".lock").symlink_to(victim)
+    result = gt("poses", "--root", mini_root, "--seq", "00", "--out", tmp_path / "out", "--quiet")
+    one_line_error(result, ".lock", "symbolic link")
+    assert victim.read_text() == "keep me\n" and not (folder / "poses_manifest.json").exists()
+
+
+def test_parts_folder_that_is_a_link_is_refused_and_nothing_deleted(tmp_path, mini_root):
+    outside = tmp_path / "outside"
+    (outside / "sub").mkdir(parents=True)
+    (outside / "notes.txt").write_text("mine")
+    (outside / "sub" / "data.bin").write_bytes(b"\x00" * 10)
+    folder = tmp_path / "out" / "v1" / "00"
+    folder.mkdir(parents=True)
+    (folder / ".parts").symlink_to(outside, target_is_directory=True)
+    with pytest.raises(OutputError, match=r"\.parts: a symbolic link"):
+        build_sequence(mini_root, "00", tmp_path / "out", V1, progress=False)
+    assert (outside / "notes.txt").read_text() == "mine" and (outside / "sub" / "data.bin").stat().st_size == 10
+
+
+def test_frames_folder_linked_to_another_build_is_refused(tmp_path, mini_root, v1_reference):
+    other = _bytes_of(v1_reference)
+    folder = tmp_path / "out" / "v2" / "00"
+    folder.mkdir(parents=True)
+    (folder / "frames").symlink_to(v1_reference / "frames", target_is_directory=True)
+    with pytest.raises(OutputError, match=r"frames: a symbolic link"):
+        build_sequence(mini_root, "00", tmp_path / "out", V1.replace(variant="v2"), progress=False)
+    assert _bytes_of(v1_reference) == other
+    assert not (folder / "manifest.json").exists()
+    result = gt("verify", tmp_path / "out", "--seq", "00", "--name", "v2")
+    one_line_error(result, "frames", "symbolic link")
+
+
+def test_link_inside_frames_or_parts_or_at_the_manifest_is_refused(tmp_path, mini_root, v1_copy):
+    victim = _outside(tmp_path)
+    for place in (v1_copy / "frames" / shard_name(6, 8), v1_copy / ".parts" / "000001.npz", v1_copy / "manifest.json"):
+        place.parent.mkdir(exist_ok=True)
+        saved = place.read_bytes() if place.exists() else None
+        place.unlink(missing_ok=True)
+        place.symlink_to(victim)
+        with pytest.raises(OutputError, match=f"{place.name}: a symbolic link"):
+            build_sequence(mini_root, "00", tmp_path / "out", V1, progress=False)
+        place.unlink()
+        if saved is not None:
+            place.write_bytes(saved)
+    assert victim.read_text() == "keep me\n"
+
+
+def test_a_build_folder_below_out_that_is_a_link_is_refused(tmp_path, mini_root):
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "v1").symlink_to(elsewhere, target_is_directory=True)
+    result = gt("build", "--root", mini_root, "--seq", "00", "--out", tmp_path / "out", "--variant", "v1", "--quiet")
+    one_line_error(result, "v1", "symbolic link")
+    assert not any(elsewhere.iterdir())
+
+
+def test_out_itself_may_be_a_link_the_user_made(tmp_path, mini_root):
+    (tmp_path / "disk").mkdir()
+    (tmp_path / "out").symlink_to(tmp_path / "disk", target_is_directory=True)
+    summary = build_sequence(mini_root, "00", tmp_path / "out", V1, progress=False, frames="0:2")
+    assert summary.built == 2 and (tmp_path / "disk" / "v1" / "00" / "manifest.json").is_file()
+
+
+@pytest.mark.parametrize("name", ["poses", "quality", "Poses"])
+def test_reserved_names_are_refused_as_build_names(tmp_path, mini_root, name):
+    poses = tmp_path / "out" / "poses" / "00"
+    poses.mkdir(parents=True)
+    (poses / "config.toml").write_text("# the refinement's\n")
+    result = gt("build", "--root", mini_root, "--seq", "00", "--out", tmp_path / "out", "--variant", "v1",
+                "--name", name, "--quiet")
+    one_line_error(result, "--name", "reserved")
+    assert (poses / "config.toml").read_text() == "# the refinement's\n" and not (poses / "manifest.json").exists()
+
+
+def test_atomic_write_never_follows_a_planted_temporary_link(tmp_path):
+    from gtrefine.io.atomic import atomic_write_text
+
+    victim = _outside(tmp_path)
+    target = tmp_path / "out" / "manifest.json"
+    target.parent.mkdir()
+    (target.parent / f".manifest.json.tmp{os.getpid()}").symlink_to(victim)
+    atomic_write_text(target, "{}")
+    assert target.read_text() == "{}" and victim.read_text() == "keep me\n"
+    assert sorted(p.name for p in target.parent.iterdir()) == ["manifest.json"]
+
+
+def test_runs_latest_that_is_a_real_folder_is_refused_and_nothing_left(tmp_path):
+    from cdmodels.train import new_run_dir
+
+    (tmp_path / "runs" / "latest").mkdir(parents=True)
+    with pytest.raises(OutputError, match=r"runs/latest: not the link"):
+        new_run_dir("vae", tmp_path / "runs")
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["latest"]
+    assert not any((tmp_path / "runs" / "latest").iterdir())
+
+
+@pytest.mark.parametrize("place, resume", [("checkpoints", False), ("metrics.jsonl", False),
+                                           ("checkpoints/best.pt", False), ("checkpoints/last.pt", True)])
+def test_run_folder_parts_that_are_files_or_links_are_refused_before_training(tmp_path, place, resume):
+    from cdmodels.train import resolve_run_dir
+
+    victim = _outside(tmp_path)
+    run = tmp_path / "run"
+    (run / place).parent.mkdir(parents=True, exist_ok=True)
+    if place == "checkpoints":
+        (run / place).write_text("a file")
+        match = "checkpoints: exists and is not a folder"
+    else:
+        (run / place).symlink_to(victim)
+        match = f"{Path(place).name}: a symbolic link"
+    with pytest.raises(OutputError, match=match):
+        resolve_run_dir(str(run), "vae", resume=resume)
+    assert victim.read_text() == "keep me\n"
+
+
+def test_synth_and_quality_folders_that_are_links_are_refused(tmp_path, v1_copy):
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (tmp_path / "synth").mkdir()
+    (tmp_path / "synth" / "sequences").symlink_to(elsewhere, target_is_directory=True)
+    one_line_error(gt("synth", tmp_path / "synth", "--frames", "2"), "sequences", "symbolic link")
+    (tmp_path / "out" / "quality").symlink_to(elsewhere, target_is_directory=True)
+    one_line_error(gt("quality", tmp_path / "out", "--seq", "00", "--quiet"), "quality", "symbolic link")
+    assert not any(elsewhere.iterdir())
+
+
+# ----------------------------------------------------------------------------- readers check the whole record
+
+def test_a_recorded_frame_file_deleted_is_refused_by_readers(tmp_path, mini_root):
+    folder = build_sequence(mini_root, "00", tmp_path / "gt", V1, fmt="npz", progress=False).folder
+    (folder / "frames" / "000003.npz").unlink()
+    with pytest.raises(OutputError, match=r"000003\.npz: recorded in manifest.json but missing"):
+        FrameStore(folder)
+    result = cd("evaluate", "--pred", folder, "--ref", folder)
+    one_line_error(result, "000003.npz", "missing")
+
+
+def test_a_recorded_file_of_another_size_is_refused_without_hashing(v1_copy):
+    shard = v1_copy / "frames" / shard_name(2, 4)
+    shard.write_bytes(shard.read_bytes() + b"\x00")
+    with pytest.raises(OutputError, match=rf"{shard_name(2, 4)}: damaged .*bytes, manifest.json records"):
+        FrameStore(v1_copy)
+
+
+def test_a_manifest_hand_set_to_complete_is_refused(v1_copy):
+    manifest = _manifest(v1_copy)
+    # a build killed after its first shard: the manifest records one shard, and says no frames done
+    for key in (f"frames/{shard_name(2, 4)}", f"frames/{shard_name(4, 6)}"):
+        (v1_copy / key).unlink()
+        del manifest["files"][key]
+    manifest["frames"] = {"done": [[0, 6]], "done_count": 6, "failed": {}}
+    (v1_copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(OutputError, match=r"says 'complete' with 6 frames, but its frame files hold 2"):
+        FrameStore(v1_copy)
+    assert len(FrameStore(v1_copy, allow_partial=True)) == 2
+    manifest["frames"] = {"done": [], "done_count": 0, "failed": {}}
+    (v1_copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(OutputError, match=r"says 'complete' with 0 frames"):
+        FrameStore(v1_copy)
+
+
+def test_an_unrecorded_frame_file_copied_in_is_refused(v1_copy, tmp_path):
+    write_shard(v1_copy / "frames" / shard_name(6, 8), [(6, np.zeros((3, 3), np.float32))])
+    with pytest.raises(OutputError, match=rf"{shard_name(6, 8)}: not recorded in manifest.json"):
+        FrameStore(v1_copy)
+
+
+def test_quality_root_of_other_scans_is_refused(tmp_path, v1_copy, mini_copy):
+    velodyne = mini_copy / "sequences" / "00" / "velodyne"
+    (velodyne / "000005.bin").write_bytes((velodyne / "000005.bin").read_bytes()[:-16])  # same count, other scans
+    result = gt("quality", tmp_path / "out", "--seq", "00", "--root", mini_copy, "--quiet")
+    one_line_error(result, str(v1_copy), "other scans")
+    (velodyne / "000006.bin").write_bytes((velodyne / "000004.bin").read_bytes())  # one scan more
+    poses = mini_copy / "sequences" / "00" / "poses.txt"
+    poses.write_text(poses.read_text() + poses.read_text().splitlines()[-1] + "\n")
+    result = gt("quality", tmp_path / "out", "--seq", "00", "--root", mini_copy, "--quiet")
+    one_line_error(result, "6 scans", "holds 7")
+
+
+def test_score_root_of_a_longer_sequence_is_one_line(tmp_path, drifting_root):
+    from gtrefine.synth import SynthConfig, synthesize
+
+    build_sequence(drifting_root, "00", tmp_path / "out", V1, frames="0:2", progress=False)
+    longer = tmp_path / "longer"
+    synthesize(longer, "00", frames=18, seed=0, config=SynthConfig(azimuth_steps=200))
+    result = gt("score", tmp_path / "out", "--root", longer, "--seq", "00")
+    one_line_error(result, "16 scans", "holds 18")
+
+
+def test_moved_and_copied_roots_read_their_own_files(tmp_path, v1_reference):
+    import shutil
+
+    from gtrefine.io.registration_log import REGISTRATION_LOG_NAME, log_table, pointer_of_build
+
+    original = tmp_path / "original"
+    shutil.copytree(v1_reference, original / "v3" / "00")
+    log = original / "poses" / "00" / REGISTRATION_LOG_NAME
+    log.parent.mkdir(parents=True)
+    pq.write_table(log_table("00", "graph", [], None), log)
+    manifest = _manifest(original / "v3" / "00")
+    for recorded in ("poses/00/" + REGISTRATION_LOG_NAME, str(log.resolve())):  # new: relative; old: absolute
+        manifest["inputs"]["registration_log"] = recorded
+        (original / "v3" / "00" / "manifest.json").write_text(json.dumps(manifest))
+        copy = tmp_path / f"copy{len(recorded)}"
+        shutil.copytree(original, copy)
+        assert pointer_of_build(copy / "v3" / "00") == copy / "poses" / "00" / REGISTRATION_LOG_NAME
+        result = gt("inspect", copy, "--seq", "00", "--variant", "v3")
+        assert result.exit_code == 0 and str(copy / "poses") in result.output, result.output
+
+
+# ----------------------------------------------------------------------------- inputs checked where they enter
+
+def _set_calib(root: Path, key: str, values: list[float]) -> Path:
+    calib = root / "sequences" / "00" / "calib.txt"
+    lines = [f"{key}: " + " ".join(f"{v:g}" for v in values) if line.startswith(f"{key}:") else line
+             for line in calib.read_text().splitlines()]
+    calib.write_text("\n".join(lines) + "\n")
+    return calib
+
+
+@pytest.mark.parametrize("key, values, why", [
+    ("Tr", [2, 0, 0, 0, 0, 2, 0, 0, 0, 0, 2, 0], "'Tr' is not a rigid transform"),  # rotation x 2
+    ("Tr", [0] * 12, "'Tr' is not a rigid transform"),  # singular
+    ("Tr", [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, -1, 0], "'Tr' is not a rigid transform"),  # a reflection
+    ("P2", [0] * 12, "'P2' is not a camera projection"),
+    ("P2", [700, 0, 600, 0, 0, 700, 180, 0, 0, 0, 0, 0], "'P2' is not a camera projection"),  # rank 2
+])
+def test_calibration_that_is_not_rigid_or_not_a_projection_is_named(tmp_path, mini_copy, key, values, why):
+    _set_calib(mini_copy, key, values)
+    result = gt("build", "--root", mini_copy, "--seq", "00", "--out", tmp_path / "out", "--variant", "v1", "--quiet")
+    one_line_error(result, "calib.txt", why)
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_scan_that_is_a_named_pipe_is_refused_without_blocking(tmp_path, mini_copy):
+    scan = mini_copy / "sequences" / "00" / "velodyne" / "000002.bin"
+    scan.unlink()
+    os.mkfifo(scan)
+    previous = signal.signal(signal.SIGALRM, lambda *a: pytest.fail("blocked on the named pipe"))
+    signal.alarm(60)
+    try:
+        result = gt("build", "--root", mini_copy, "--seq", "00", "--out", tmp_path / "out", "--variant", "v1", "--quiet")
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+    one_line_error(result, "000002.bin", "not a regular file")
+
+
+def test_folder_scans_of_the_same_number_are_refused(tmp_path, mini_root):
+    folder = tmp_path / "rec" / "drive"
+    folder.mkdir(parents=True)
+    for index in range(3):
+        (folder / f"{index:06d}.bin").write_bytes((mini_root / "sequences" / "00" / "velodyne" / f"{index:06d}.bin").read_bytes())
+    (folder / "1.bin").write_bytes((folder / "000001.bin").read_bytes())
+    result = gt("poses", "--root", tmp_path / "rec", "--dataset", "folder", "--seq", "drive", "--out", tmp_path / "out",
+                "--quiet")
+    one_line_error(result, "000001.bin", "1.bin", "number 1")
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("command, seq", [("build", "²"), ("poses", "Fahrt ü 1"), ("build", "Fahrt ü 1")])
+def test_sequence_names_are_checked_before_any_work(tmp_path, mini_root, command, seq):
+    dataset = "semantickitti" if seq == "²" else "folder"
+    (tmp_path / "rec" / seq).mkdir(parents=True)
+    result = gt(command, "--root", tmp_path / "rec" if dataset == "folder" else mini_root, "--dataset", dataset,
+                "--seq", seq, "--out", tmp_path / "out", "--quiet")
+    one_line_error(result, repr(seq))
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("args, option", [
+    (["--drift", "nan"], "--drift"), (["--drift", "inf"], "--drift"), (["--speed", "inf"], "--speed"),
+    (["--speed", "nan"], "--speed"), (["--speed", "0"], "--speed"),
+])
+def test_synth_options_are_finite_and_in_range_before_any_work(tmp_path, args, option):
+    result = gt("synth", tmp_path / "synth", "--frames", "2", *args)
+    assert result.exit_code == 2 and "Traceback" not in result.output and option in result.output, result.output
+    assert not (tmp_path / "synth").exists()
+
+
+def test_synth_settings_of_a_config_file_are_finite_and_in_range(tmp_path):
+    for text, key in (("speed = 1e9\n", "speed"), ("drift = nan\n", "drift"), ("sensor_height = inf\n", "sensor_height")):
+        config = _write(tmp_path / "s.toml", text)
+        one_line_error(gt("synth", tmp_path / "synth", "--frames", "2", "--config", config), key)
+    assert not (tmp_path / "synth").exists()
+
+
+@pytest.mark.parametrize("args, option", [
+    (["eval-vae", "--ckpt", "x.pt", "--data", ".", "--frames", "0"], "--frames"),
+    (["eval-teacher", "--ckpt", "x.pt", "--data", ".", "--root", ".", "--gt", "v1", "--scaffold", "scan",
+      "--frames", "1", "--steps", "0"], "--steps"),
+    (["complete", "--ckpt", "x.pt", "--scan", "s.bin", "--out", "c.ply", "--points", "0"], "--points"),
+    (["complete", "--ckpt", "x.pt", "--scan", "s.bin", "--out", "c.ply", "--frame", "-1"], "--frame"),
+])
+def test_cdmodels_counts_are_checked_before_any_work(tmp_path, monkeypatch, args, option):
+    monkeypatch.chdir(tmp_path)
+    result = cd(*args)
+    assert result.exit_code == 2 and "Traceback" not in result.output and option in result.output, result.output
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("args, option", [
+    (["score", "OUT", "--root", "R", "--seq", "00", "--ghost-distance", "inf"], "--ghost-distance"),
+    (["quality", "OUT", "--seq", "00", "--radius", "nan"], "--radius"),
+    (["quality", "OUT", "--seq", "00", "--min-neighbors", "0"], "--min-neighbors"),
+    (["render", "OUT", "--seq", "00", "--frame", "-1"], "--frame"),
+    (["build", "--root", "R", "--seq", "00", "--workers", "0"], "--workers"),
+])
+def test_gtrefine_numeric_options_are_checked_before_any_work(tmp_path, args, option):
+    (tmp_path / "OUT").mkdir()
+    (tmp_path / "R").mkdir()
+    args = [str(tmp_path / a) if a in ("OUT", "R") else a for a in args]
+    result = gt(*args)
+    assert result.exit_code == 2 and "Traceback" not in result.output and option in result.output, result.output
+    assert not any((tmp_path / "OUT").iterdir())
+
+
+def test_output_files_that_cannot_be_written_are_refused_before_any_work(tmp_path, v1_copy):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    result = cd("complete", "--ckpt", tmp_path / "x.pt", "--scan", tmp_path / "s.bin", "--out", blocker / "c.ply")
+    assert result.exit_code == 2 and "file" in result.output and "Traceback" not in result.output, result.output
+    result = gt("render", tmp_path / "out", "--seq", "00", "--frame", "0", "--names", "v1", "--png", blocker / "b.png")
+    assert result.exit_code == 2 and "cannot create" in result.output, result.output
+
+
+def test_a_sequence_listed_twice_is_refused(tmp_path):
+    from cdmodels.data import FrameIndex
+    from gtrefine.errors import ConfigError
+
+    (tmp_path / "v1" / "00").mkdir(parents=True)
+    with pytest.raises(ConfigError, match="data.train_sequences lists 00 more than once"):
+        FrameIndex(tmp_path, "v1", ("00", "00"), "train")
+
+
+# ----------------------------------------------------------------------------- full disk, memory, orphans
+
+def _full_disk_for(monkeypatch, module, pattern: str) -> None:
+    """Writes through ``module.open_no_follow`` of files whose name matches ``pattern`` go to /dev/full,
+    which answers every write with ENOSPC, as a full disk does."""
+    import re
+
+    real = module.open_no_follow
+
+    def opener(path, flags, *args, **kwargs):
+        fd = real(path, flags, *args, **kwargs)
+        if re.search(pattern, Path(path).name):
+            os.close(fd)
+            return os.open("/dev/full", os.O_WRONLY)
+        return fd
+
+    monkeypatch.setattr(module, "open_no_follow", opener)
+
+
+def test_full_disk_in_a_build_is_one_line_and_the_manifest_failed(tmp_path, mini_root, monkeypatch):
+    import gtrefine.io.atomic as atomic
+
+    _full_disk_for(monkeypatch, atomic, r"^\.frames_000002")
+    result = gt("build", "--root", mini_root, "--seq", "00", "--out", tmp_path / "out", "--variant", "v1",
+                "--quiet", "--config", _write(tmp_path / "c.toml", "[window]\nhalf_window = 1\n[output]\nframes_per_shard = 2\n"))
+    one_line_error(result, shard_name(2, 4), "No space left on device")
+    folder = tmp_path / "out" / "v1" / "00"
+    assert _manifest(folder)["status"] == "failed" and not list(folder.rglob("*.tmp*"))
+
+
+def test_full_disk_in_poses_is_one_line_and_the_manifest_failed(tmp_path, mini_root, monkeypatch):
+    import gtrefine.io.atomic as atomic
+
+    _full_disk_for(monkeypatch, atomic, r"registration_log\.parquet")
+    result = gt("poses", "--root", mini_root, "--seq", "00", "--out", tmp_path / "out", "--quiet")
+    one_line_error(result, "registration_log.parquet", "No space left on device")
+    folder = tmp_path / "out" / "poses" / "00"
+    manifest = json.loads((folder / "poses_manifest.json").read_text())
+    assert manifest["status"] == "failed" and "No space" in manifest["error"]
+    assert not list(folder.glob(".*tmp*"))
+
+
+def test_full_disk_in_synth_is_one_line_and_leaves_nothing(tmp_path, monkeypatch):
+    import gtrefine.io.atomic as atomic
+
+    _full_disk_for(monkeypatch, atomic, r"^000001\.bin$")
+    result = gt("synth", tmp_path / "synth", "--frames", "3", "--threads", "1")
+    one_line_error(result, "000001.bin", "No space left on device")
+    assert not list((tmp_path / "synth" / "sequences").iterdir())
+
+
+def test_full_disk_in_a_checkpoint_save_is_one_line_and_leaves_no_temporary(tmp_path, monkeypatch):
+    import gtrefine.io.atomic as atomic
+    from cdmodels.train import save_checkpoint
+
+    path = tmp_path / "run" / "checkpoints" / "last.pt"
+    save_checkpoint(path, {"format": 1, "step": 1})
+    _full_disk_for(monkeypatch, atomic, r"last\.pt")
+    with pytest.raises(OutputError, match=r"last\.pt: cannot write it: No space left") as info:
+        save_checkpoint(path, {"format": 1, "step": 2, "weights": torch.zeros(1000)})
+    assert "RuntimeError" not in str(info.value)
+    assert torch.load(path, weights_only=True)["step"] == 1
+    assert sorted(p.name for p in path.parent.iterdir()) == ["last.pt"]
+
+
+def test_file_size_limit_is_a_full_disk_naming_the_file(tmp_path):
+    import resource
+
+    from gtrefine.io.atomic import atomic_write_bytes
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (4096, hard))
+    try:
+        with pytest.raises(OutputError, match=r"big\.bin: cannot write it: File too large"):
+            atomic_write_bytes(tmp_path / "big.bin", b"\x00" * 100_000)
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+    assert not list(tmp_path.iterdir())
+
+
+def test_out_of_memory_while_merging_is_one_line_naming_the_shard(tmp_path, v1_copy, monkeypatch):
+    from gtrefine.io.safe import read_parquet
+
+    class Starved:
+        def __init__(self, path):
+            pass
+
+        def read(self, **kwargs):
+            raise MemoryError
+
+    monkeypatch.setattr(pq, "ParquetFile", Starved)
+    with pytest.raises(MemoryError, match=rf"{shard_name(0, 2)}: out of memory while reading it"):
+        read_parquet(v1_copy / "frames" / shard_name(0, 2))
+
+
+def test_reading_a_shard_under_an_address_space_limit_does_not_hang(tmp_path, v1_copy):
+    script = (
+        "import resource, sys\n"
+        "from gtrefine.io.safe import read_parquet\n"
+        "soft, hard = resource.getrlimit(resource.RLIMIT_AS)\n"
+        "used = int(open('/proc/self/statm').read().split()[0]) * resource.getpagesize()\n"
+        "resource.setrlimit(resource.RLIMIT_AS, (used + 64 * 2**20, hard))\n"
+        f"print(read_parquet({str(v1_copy / 'frames' / shard_name(0, 2))!r}).num_rows)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
+                          env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert done.returncode == 0 and done.stdout.strip() == "2", done.stderr[-2000:]
+
+
+def test_a_worker_ends_soon_after_its_main_process_dies_even_when_idle(tmp_path):
+    parent = subprocess.Popen(["sleep", "30"])
+    script = ("import socket, sys, time\nfrom gtrefine.pipeline.runners import watch_parent\n"
+              f"watch_parent((socket.gethostname(), {parent.pid}), 0.05)\ntime.sleep(30)\n")
+    worker = subprocess.Popen([sys.executable, "-c", script], env={**os.environ, "PYTHONPATH": str(REPO)})
+    time.sleep(1.0)
+    assert worker.poll() is None  # alive while its parent is
+    parent.kill()
+    parent.wait()
+    assert worker.wait(timeout=10) == 1
+
+
+# ----------------------------------------------------------------------------- strict JSON, tracebacks made one line
+
+def test_json_has_no_nan_tokens_and_says_why_a_value_is_null():
+    from gtrefine.io.atomic import json_text
+
+    def refuse(token):
+        raise ValueError(token)
+
+    text = json_text({"chamfer": {"mean": float("nan"), "std": float("inf")}, "frames": 0})
+    parsed = json.loads(text, parse_constant=refuse)
+    assert parsed["chamfer"] == {"mean": None, "std": None}
+    assert set(parsed["null_reasons"]) == {"chamfer.mean", "chamfer.std"}
+
+
+@pytest.mark.parametrize("points", [
+    pa.array([["1 2 3"]], pa.list_(pa.string())),
+    pa.array([[[1.0, 2.0, 3.0]]], pa.list_(pa.list_(pa.float32()))),
+    None,
+])
+def test_frames_parquet_of_another_schema_is_one_line(tmp_path, points):
+    folder = tmp_path / "gt" / "v1" / "00"
+    (folder / "frames").mkdir(parents=True)
+    columns = {"frame": pa.array([0], pa.int32()), "num_points": pa.array([1], pa.int32())}
+    if points is not None:
+        columns["points"] = points
+    pq.write_table(pa.table(columns), folder / "frames" / shard_name(0, 1))
+    one_line_error(cd("evaluate", "--pred", folder, "--ref", folder), shard_name(0, 1), "points")
+    one_line_error(gt("render", tmp_path / "gt", "--seq", "00", "--frame", "0", "--names", "v1"), shard_name(0, 1))
+
+
+@pytest.mark.parametrize("content", ["not json {", "[1, 2]"])
+def test_inspect_on_a_manifest_that_is_not_an_object_is_one_line(tmp_path, v1_copy, content):
+    (v1_copy / "manifest.json").write_text(content)
+    one_line_error(gt("inspect", tmp_path / "out", "--seq", "00", "--variant", "v1"), "manifest.json")
+
+
+def test_inspect_on_truncated_logs_is_one_line(tmp_path, v1_copy):
+    log = v1_copy / "icp_log.parquet"
+    log.write_bytes(log.read_bytes()[: log.stat().st_size // 2])
+    one_line_error(gt("inspect", tmp_path / "out", "--seq", "00", "--variant", "v1"), "icp_log.parquet")
+    manifest = _manifest(v1_copy)
+    manifest["inputs"]["registration_log"] = "poses/00/registration_log.parquet"
+    (v1_copy / "manifest.json").write_text(json.dumps(manifest))
+    (tmp_path / "out" / "poses" / "00").mkdir(parents=True)
+    (tmp_path / "out" / "poses" / "00" / "registration_log.parquet").write_bytes(b"PAR1\x00\x00")
+    one_line_error(gt("inspect", tmp_path / "out", "--seq", "00", "--variant", "v1"), "registration_log.parquet")
+
+
+@pytest.mark.parametrize("names", [",", " , ", ""])
+def test_render_and_quality_names_that_name_nothing_are_one_line(tmp_path, v1_copy, names):
+    one_line_error(gt("render", tmp_path / "out", "--seq", "00", "--frame", "0", "--names", names), "--names")
+    one_line_error(gt("quality", tmp_path / "out", "--seq", "00", "--names", names, "--quiet"), "--names")

@@ -28,7 +28,7 @@ import numpy as np
 import pyarrow as pa
 
 from gtrefine.config import CONFIG_HEADER, GtConfig, migrate_flat_keys, to_toml
-from gtrefine.errors import BuildError
+from gtrefine.errors import BuildError, UserError
 from gtrefine.io.lock import BuildLock
 from gtrefine.io.names import build_name, plain_name
 from gtrefine.io.safe import read_parquet, real_dir, refuse_links_inside, relative_to_root
@@ -494,6 +494,8 @@ def _locked_build(source: SequenceSource, sequence: Any, folder: Path, config: G
                 chunks_left[shard] -= 1
                 if chunks_left[shard] == 0:
                     merge(shard)
+        except UserError:  # a full disk while merging, a damaged part: already one line naming the file
+            raise
         except Exception as error:  # frame errors are caught in the workers: this is the machinery failing
             raise BuildError(
                 f"the parallel run stopped ({type(error).__name__}: {error}). The frames finished so far "
