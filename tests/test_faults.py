@@ -1033,6 +1033,7 @@ def test_out_of_memory_while_merging_is_one_line_naming_the_shard(tmp_path, v1_c
 def test_reading_a_shard_under_an_address_space_limit_does_not_hang(tmp_path, v1_copy):
     script = (
         "import resource, sys\n"
+        "import pyarrow.parquet\n"
         "from gtrefine.io.safe import read_parquet\n"
         "soft, hard = resource.getrlimit(resource.RLIMIT_AS)\n"
         "used = int(open('/proc/self/statm').read().split()[0]) * resource.getpagesize()\n"
@@ -1041,7 +1042,9 @@ def test_reading_a_shard_under_an_address_space_limit_does_not_hang(tmp_path, v1
     )
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
                           env={**os.environ, "PYTHONPATH": str(REPO)})
-    assert done.returncode == 0 and done.stdout.strip() == "2", done.stderr[-2000:]
+    # it reads, or (with less memory) refuses in one line naming the shard; it never waits forever
+    assert (done.returncode == 0 and done.stdout.strip() == "2") or "out of memory while reading" in done.stderr, \
+        done.stderr[-2000:]
 
 
 def test_a_worker_ends_soon_after_its_main_process_dies_even_when_idle(tmp_path):

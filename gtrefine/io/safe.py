@@ -76,7 +76,7 @@ def refuse_link(path: str | os.PathLike, error: type[UserError] = UnsafePathErro
     path = Path(path)
     try:
         info = os.lstat(path)
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):  # nothing there (yet)
         return path
     if stat.S_ISLNK(info.st_mode):
         raise error(_link_message(path))
