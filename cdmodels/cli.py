@@ -9,7 +9,7 @@ from pathlib import Path
 import click
 
 from cdmodels import __version__
-from gtrefine.api import COUNT, INDEX, GuardedGroup, UserFacingError, json_text, output_file
+from gtrefine.api import COUNT, INDEX, GuardedGroup, UserFacingError, json_text, output_file, output_folder
 from cdmodels.evaluation import evaluate as evaluation
 
 DEVICES = click.Choice(["auto", "cuda", "cpu"])
@@ -203,7 +203,7 @@ def eval_teacher(ckpt: str, data: str, root: str, gt: str, sequence: str, scaffo
 @click.option("--frames", type=COUNT, default=50, show_default=True, help="Frames spread evenly over the sequence.")
 @click.option("--steps", type=COUNT, help="x0 in K DDIM steps from t = 200 [default: the checkpoints', 1].")
 @click.option("--device", type=DEVICES, default="auto", show_default=True)
-@click.option("--out", required=True, type=click.Path(file_okay=False),
+@click.option("--out", required=True, type=click.Path(file_okay=False), callback=output_folder,
               help="Folder for table2.md, table2.json and each evaluation's JSON.")
 @user_errors
 def table2(checkpoints: tuple[str, ...], references: tuple[str, ...], scaffolds: tuple[str, ...], data: str, root: str,

@@ -5,7 +5,10 @@ output, the built frames (``FrameStore``), the scan reader and datasets, and sca
 explicit arguments.
 """
 
-from gtrefine.clitools import COUNT, INDEX, NON_NEGATIVE, POSITIVE, FiniteFloat, GuardedGroup, UserFacingError, output_file
+from gtrefine.clitools import (
+    COUNT, INDEX, NON_NEGATIVE, POSITIVE, FiniteFloat, GuardedGroup, UserFacingError, output_file,
+    output_folder,
+)
 from gtrefine.config import (
     ScanConfig,
     config_from_dict,
@@ -34,6 +37,6 @@ __all__ = [
     "config_from_dict", "file_sha256", "full_scan_points", "prepare_points", "range_mask",
     "read_scan", "read_toml", "render_bev", "tables_from_dict", "tables_to_dict", "to_toml", "unknown_key",
     "UserFacingError", "allow_partial_builds", "plain_name", "voxel_downsample",
-    "COUNT", "INDEX", "NON_NEGATIVE", "POSITIVE", "FiniteFloat", "output_file", "DiskFullError", "atomic_write_json", "check_writable", "json_text", "open_no_follow", "real_dir",
+    "COUNT", "INDEX", "NON_NEGATIVE", "POSITIVE", "FiniteFloat", "output_file", "output_folder", "DiskFullError", "atomic_write_json", "check_writable", "json_text", "open_no_follow", "real_dir",
     "refuse_link", "refuse_links_inside", "write_error",
 ]

@@ -101,3 +101,13 @@ def output_file(ctx: click.Context, param: click.Parameter, value: Any) -> Any:
     except UserError as error:
         raise click.BadParameter(str(error), ctx, param) from None
     return value
+
+
+def output_folder(ctx: click.Context, param: click.Parameter, value: Any) -> Any:
+    """Click callback of an option naming a folder to write into: made and checked writable before any work."""
+    if value is not None:
+        try:
+            check_writable(value, f"--{param.name}")
+        except UserError as error:
+            raise click.BadParameter(str(error), ctx, param) from None
+    return value

@@ -368,6 +368,7 @@ def build_sequence(
         raise BuildError(f"--workers {workers}: must be >= 1")
     name = build_name(name or config.variant, "--name", BuildError)
     seq = sequence_name(seq, dataset)  # before any work: it names the output folders
+    real_dir(out, name, seq, create=False)  # a link below OUT is refused before v3 refines the poses
     try:
         runner = make_runner(backend, workers, scheduler)
     except ValueError as error:
