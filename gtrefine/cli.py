@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from gtrefine import __version__
-from gtrefine.clitools import COUNT, INDEX, NON_NEGATIVE, POSITIVE, GuardedGroup, UserFacingError, output_file
+from gtrefine.clitools import COUNT, INDEX, NON_NEGATIVE, POSITIVE, FiniteFloat, GuardedGroup, UserFacingError, output_file
 from gtrefine.config import load_config
 from gtrefine.datasets import DATASETS, DEFAULT_DATASET, sequence_name
 from gtrefine.errors import ConfigError, DatasetError
@@ -249,7 +249,7 @@ def score(out, root, dataset, seq, ghost_distance, as_json) -> None:
 @click.option("--frames", default=None, help="Anchor frames START:STOP (default: all built).")
 @click.option("--root", type=click.Path(file_okay=False), default=None,
               help="Dataset root for the anchor scans (default: the one each build's manifest names).")
-@click.option("--radius", type=POSITIVE, default=None, help="Neighbourhood radius in m (default 0.3).")
+@click.option("--radius", type=FiniteFloat(), default=None, help="Neighbourhood radius in m (default 0.3).")
 @click.option("--min-neighbors", type=COUNT, default=None, help="Fewest points within the radius (default 10).")
 @click.option("--window", is_flag=True, default=None, help="Also measure each window before voxelization (slower).")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,

@@ -32,6 +32,8 @@ class GuardedGroup(click.Group):
     def invoke(self, ctx: click.Context) -> Any:
         try:
             return super().invoke(ctx)
+        except click.BadParameter as error:  # a value out of range: one line, as every user error
+            raise UserFacingError(error.format_message()) from error
         except click.ClickException:
             raise
         except (click.exceptions.Exit, click.Abort, KeyboardInterrupt):

@@ -876,7 +876,7 @@ def test_sequence_names_are_checked_before_any_work(tmp_path, mini_root, command
 ])
 def test_synth_options_are_finite_and_in_range_before_any_work(tmp_path, args, option):
     result = gt("synth", tmp_path / "synth", "--frames", "2", *args)
-    assert result.exit_code == 2 and "Traceback" not in result.output and option in result.output, result.output
+    one_line_error(result, option)
     assert not (tmp_path / "synth").exists()
 
 
@@ -897,7 +897,7 @@ def test_synth_settings_of_a_config_file_are_finite_and_in_range(tmp_path):
 def test_cdmodels_counts_are_checked_before_any_work(tmp_path, monkeypatch, args, option):
     monkeypatch.chdir(tmp_path)
     result = cd(*args)
-    assert result.exit_code == 2 and "Traceback" not in result.output and option in result.output, result.output
+    one_line_error(result, option)
     assert not list(tmp_path.iterdir())
 
 
@@ -913,7 +913,7 @@ def test_gtrefine_numeric_options_are_checked_before_any_work(tmp_path, args, op
     (tmp_path / "R").mkdir()
     args = [str(tmp_path / a) if a in ("OUT", "R") else a for a in args]
     result = gt(*args)
-    assert result.exit_code == 2 and "Traceback" not in result.output and option in result.output, result.output
+    one_line_error(result, option)
     assert not any((tmp_path / "OUT").iterdir())
 
 
@@ -921,9 +921,9 @@ def test_output_files_that_cannot_be_written_are_refused_before_any_work(tmp_pat
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
     result = cd("complete", "--ckpt", tmp_path / "x.pt", "--scan", tmp_path / "s.bin", "--out", blocker / "c.ply")
-    assert result.exit_code == 2 and "file" in result.output and "Traceback" not in result.output, result.output
+    one_line_error(result, "--out", "cannot create")
     result = gt("render", tmp_path / "out", "--seq", "00", "--frame", "0", "--names", "v1", "--png", blocker / "b.png")
-    assert result.exit_code == 2 and "cannot create" in result.output, result.output
+    one_line_error(result, "--png", "cannot create")
 
 
 def test_a_sequence_listed_twice_is_refused(tmp_path):
