@@ -16,12 +16,6 @@ from cdmodels.evaluation import evaluate as evaluation
 DEVICES = click.Choice(["auto", "cuda", "cpu"])
 
 
-def _allow_partial(ctx: click.Context, param: click.Parameter, value: bool) -> None:
-    from gtrefine.api import allow_partial_builds
-
-    allow_partial_builds(value)
-
-
 def _trust_sonata(ctx: click.Context, param: click.Parameter, value: str | None) -> None:
     from cdmodels.teacher.train import trust_sonata_checkpoint
 
@@ -29,7 +23,7 @@ def _trust_sonata(ctx: click.Context, param: click.Parameter, value: str | None)
 
 
 ALLOW_PARTIAL = click.option(
-    "--allow-partial", is_flag=True, expose_value=False, callback=_allow_partial,
+    "--allow-partial", is_flag=True,
     help="Read gtrefine builds whose manifest is not complete (interrupted, failed frames) as they are.")
 SONATA_CHECKPOINT = click.option(
     "--sonata-checkpoint", type=click.Path(exists=True, dir_okay=False), expose_value=False, callback=_trust_sonata,
@@ -67,12 +61,13 @@ def main() -> None:
               help="Deterministic torch algorithms for a reproducible run (sets train.deterministic; slower on CUDA, see docs/vae.md, Training).")
 @user_errors
 def train_vae(config_path: str | None, data: str | None, device: str, out: str | None, resume: bool,
-              deterministic: bool) -> None:
+              deterministic: bool, allow_partial: bool) -> None:
     """Train the multi-token Gaussian VAE (torchrun --nproc-per-node N ... for several GPUs)."""
     from cdmodels.registry import MODELS
     from cdmodels.train import train_model
 
-    train_model(MODELS["vae"].spec, config_path, {"data.root": data, "train.deterministic": True if deterministic else None}, device=device, out=out, resume=resume)
+    train_model(MODELS["vae"].spec, config_path, {"data.root": data, "train.deterministic": True if deterministic else None}, device=device, out=out, resume=resume,
+                allow_partial=allow_partial)
 
 
 @main.command("eval-vae")
@@ -88,11 +83,12 @@ def train_vae(config_path: str | None, data: str | None, device: str, out: str |
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the result as JSON here.")
 @user_errors
 def eval_vae(ckpt: str, data: str, sequence: str, frames: int, variant: str | None, reference: str, device: str,
-             json_path: str | None) -> None:
+             json_path: str | None, allow_partial: bool) -> None:
     """Table 1 of the paper for a VAE checkpoint: squared CD (m²), parameters, ms/frame, shapes."""
     from cdmodels.vae.eval import evaluate_vae, table_markdown, write_json
 
-    result = evaluate_vae(ckpt, data, sequence, frames, device=device, reference=reference, variant=variant)
+    result = evaluate_vae(ckpt, data, sequence, frames, device=device, reference=reference, variant=variant,
+                          allow_partial=allow_partial)
     click.echo(table_markdown(result))
     if json_path:
         write_json(json_path, result)
@@ -116,14 +112,15 @@ def eval_vae(ckpt: str, data: str, sequence: str, frames: int, variant: str | No
               help="Deterministic torch algorithms for a reproducible run (sets train.deterministic; slower on CUDA, see docs/vae.md, Training).")
 @user_errors
 def train_teacher(config_path: str | None, gt: str | None, data: str | None, root: str | None, device: str,
-                  out: str | None, resume: bool, init: str | None, deterministic: bool) -> None:
+                  out: str | None, resume: bool, init: str | None, deterministic: bool, allow_partial: bool) -> None:
     """Train the diffusion teacher (torchrun --nproc-per-node N ... for several GPUs)."""
     from cdmodels.registry import MODELS
     from cdmodels.train import train_model
 
     overrides = {"data.variant": gt, "data.root": data, "data.kitti_root": root, "init.checkpoint": init,
                  "train.deterministic": True if deterministic else None}
-    train_model(MODELS["teacher"].spec, config_path, overrides, device=device, out=out, resume=resume)
+    train_model(MODELS["teacher"].spec, config_path, overrides, device=device, out=out, resume=resume,
+                allow_partial=allow_partial)
 
 
 @main.command("complete")
@@ -144,11 +141,11 @@ def train_teacher(config_path: str | None, gt: str | None, data: str | None, roo
 @click.option("--png", type=click.Path(dir_okay=False), help="Also render scan, completion (and target) from above.")
 @user_errors
 def complete(ckpt: str, scan_path: str, out: str, scaffold: str, target: str | None, frame: int | None,
-             steps: int | None, points: int | None, device: str, png: str | None) -> None:
+             steps: int | None, points: int | None, device: str, png: str | None, allow_partial: bool) -> None:
     """Complete one scan: scaffold, noised to t = 200, one x0 step, densified; prints each stage's latency."""
     from cdmodels.teacher.complete import complete_scan, report
 
-    result = complete_scan(ckpt, scan_path, out, scaffold, target, frame, steps, points, device, png)
+    result = complete_scan(ckpt, scan_path, out, scaffold, target, frame, steps, points, device, png, allow_partial)
     click.echo(report(result, out, scan_path, png))
 
 
@@ -169,14 +166,16 @@ def complete(ckpt: str, scan_path: str, out: str, scaffold: str, target: str | N
 @click.option("--out", "parquet_path", type=click.Path(dir_okay=False), help="Write the per-frame metrics to this .parquet file.")
 @user_errors
 def eval_teacher(ckpt: str, data: str, root: str, gt: str, sequence: str, scaffold: str, frames: int,
-                 steps: int | None, device: str, json_path: str | None, parquet_path: str | None) -> None:
+                 steps: int | None, device: str, json_path: str | None, parquet_path: str | None,
+                 allow_partial: bool) -> None:
     """Every metric per frame and mean ± std of a teacher checkpoint, naming its scaffold."""
     from cdmodels.teacher.eval import evaluate_teacher, table_markdown, write_frames, write_json
 
     if parquet_path is not None and not parquet_path.endswith(".parquet"):
         raise click.BadParameter(f"{parquet_path}: the per-frame table is written as Parquet; name it *.parquet",
                                  param_hint="--out")
-    result, table = evaluate_teacher(ckpt, data, root, gt, sequence, scaffold, frames, device, steps)
+    result, table = evaluate_teacher(ckpt, data, root, gt, sequence, scaffold, frames, device, steps,
+                                     allow_partial=allow_partial)
     click.echo(table_markdown(result))
     if json_path:
         write_json(json_path, result)
@@ -205,12 +204,12 @@ def eval_teacher(ckpt: str, data: str, root: str, gt: str, sequence: str, scaffo
               help="Folder for table2.md, table2.json and each evaluation's JSON.")
 @user_errors
 def table2(checkpoints: tuple[str, ...], references: tuple[str, ...], scaffolds: tuple[str, ...], data: str, root: str,
-           sequence: str, frames: int, steps: int | None, device: str, out: str) -> None:
+           sequence: str, frames: int, steps: int | None, device: str, out: str, allow_partial: bool) -> None:
     """The paper's Table 2: each checkpoint scored against each reference, a table for each scaffold."""
     from cdmodels.teacher.table2 import run_table2
 
     _, text = run_table2(list(checkpoints), list(references), list(scaffolds), data, root, sequence, frames, device,
-                         out, steps)
+                         out, steps, allow_partial)
     click.echo(text)
     click.echo(f"wrote {Path(out) / 'table2.md'} and {Path(out) / 'table2.json'}")
 
@@ -237,12 +236,12 @@ def info(model: str, config: str, as_json: bool) -> None:
               help="Reference cloud or folder (e.g. a gtrefine output OUT/<variant>/<seq>), matched frame by frame.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (mean and std of each metric) instead of the table.")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), help="Write the per-frame metrics to this .parquet file.")
-def evaluate(pred: Path, ref: Path, as_json: bool, out: Path | None) -> None:
+def evaluate(pred: Path, ref: Path, as_json: bool, out: Path | None, allow_partial: bool) -> None:
     """Chamfer distances and LiDiff's metrics of PRED against REF, mean ± std over frames."""
     if out is not None and out.suffix != ".parquet":
         raise click.BadParameter(f"{out}: the per-frame table is written as Parquet; name it *.parquet", param_hint="--out")
     try:
-        table = evaluation.evaluate(pred, ref)
+        table = evaluation.evaluate(pred, ref, allow_partial=allow_partial)
         summary = evaluation.summarize(table)
     except (ValueError, FileNotFoundError) as error:
         raise UserFacingError(str(error)) from None

@@ -47,7 +47,8 @@ class DataConfig:
 class FrameIndex:
     """The frames of some sequences of one variant, in (sequence, frame) order; reads one frame on demand."""
 
-    def __init__(self, root: str | Path, variant: str, sequences: tuple[str, ...], split: str = "data"):
+    def __init__(self, root: str | Path, variant: str, sequences: tuple[str, ...], split: str = "data",
+                 allow_partial: bool = False):
         if not str(root):
             raise ConfigError("no data folder: pass --data OUT (the gtrefine output folder) or set data.root")
         self.root = Path(root)
@@ -62,7 +63,7 @@ class FrameIndex:
                 f"which are not there (present: {', '.join(present) or 'none'}). Build them with gtrefine, "
                 f"or choose other sequences with data.{split}_sequences in the config."
             )
-        self.stores = {seq: FrameStore(self.root / variant / seq) for seq in self.sequences}
+        self.stores = {seq: FrameStore(self.root / variant / seq, allow_partial) for seq in self.sequences}
         empty = [seq for seq, store in self.stores.items() if len(store) == 0]
         if empty:
             raise FileNotFoundError(
@@ -155,12 +156,14 @@ def collate_frames(items: list[dict[str, Any]]) -> dict[str, Any]:
     return batch
 
 
-def split_datasets(config: DataConfig) -> tuple[PointCloudDataset, PointCloudDataset | None]:
-    """The train split (sampled anew each epoch) and the validation split (fixed points), if it names sequences."""
-    train = PointCloudDataset(FrameIndex(config.root, config.variant, config.train_sequences, "train"),
+def split_datasets(config: DataConfig,
+                   allow_partial: bool = False) -> tuple[PointCloudDataset, PointCloudDataset | None]:
+    """The train split (sampled anew each epoch) and the validation split (fixed points), if it names sequences;
+    ``allow_partial`` reads builds whose manifest is not complete (``--allow-partial``)."""
+    train = PointCloudDataset(FrameIndex(config.root, config.variant, config.train_sequences, "train", allow_partial),
                               config.num_points, config.seed)
     val = None
     if config.val_sequences:
-        val = PointCloudDataset(FrameIndex(config.root, config.variant, config.val_sequences, "val"),
+        val = PointCloudDataset(FrameIndex(config.root, config.variant, config.val_sequences, "val", allow_partial),
                                 config.num_points, config.seed, fixed_epoch=0)
     return train, val

@@ -753,18 +753,20 @@ def with_overrides(schema: dict[str, type], tables: dict[str, Any], overrides: d
 
 
 def train_model(spec: ModelSpec, config_path: str | Path | None, overrides: dict[str, Any] | None = None,
-                device: str = "auto", out: str | None = None, resume: bool = False) -> Path:
+                device: str = "auto", out: str | None = None, resume: bool = False,
+                allow_partial: bool = False) -> Path:
     """A new run of ``spec``'s model from a config file (with command-line ``overrides``), or
-    ``resume`` the run in ``out`` (or runs/latest); returns the run folder."""
+    ``resume`` the run in ``out`` (or runs/latest); returns the run folder. ``allow_partial`` reads
+    gtrefine builds whose manifest is not complete."""
     overrides = overrides or {}
     given = with_overrides(spec.schema, load_tables(spec.schema, config_path), overrides, "the command line") if config_path else None
     if given is None and not resume:
         raise ConfigError(f"train-{spec.kind}: give --config FILE (for example pipelines/{spec.kind}/paper.toml), or --resume")
-    task = None if resume else spec.task(given, True)  # a new run checks its data before making its folder
+    task = None if resume else spec.task(given, True, allow_partial)  # a new run checks its data first
     with training_run(spec.kind, out, resume, device) as (processes, run):
         if resume:
             if given is None:
                 given = with_overrides(spec.schema, resume_tables(run, spec.schema, None), overrides, "the command line")
-            task = spec.task(resume_tables(run, spec.schema, given, spec.may_differ), False)
+            task = spec.task(resume_tables(run, spec.schema, given, spec.may_differ), False, allow_partial)
         fit(task, run, processes, resume)
     return run

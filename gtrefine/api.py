@@ -21,7 +21,8 @@ from gtrefine.errors import EXIT_USER_ERROR, ConfigError, DatasetError, OutputEr
 from gtrefine.io.atomic import atomic_write_bytes, atomic_write_parquet, atomic_write_text
 from gtrefine.io.provenance import code_version, file_sha256
 from gtrefine.io.names import plain_name
-from gtrefine.io.shards import FrameStore, allow_partial_builds
+from gtrefine.io.shards import FrameStore
+from gtrefine.pipeline.options import RunOptions, parse_frame_range
 from gtrefine.pipeline.preprocess import full_scan_points, prepare_points
 from gtrefine.report.render import render_bev
 
@@ -30,5 +31,5 @@ __all__ = [
     "UserError", "atomic_write_bytes", "atomic_write_parquet", "atomic_write_text", "code_version",
     "config_from_dict", "file_sha256", "full_scan_points", "prepare_points", "range_mask",
     "read_scan", "read_toml", "render_bev", "tables_from_dict", "tables_to_dict", "to_toml", "unknown_key",
-    "UserFacingError", "allow_partial_builds", "plain_name", "voxel_downsample",
+    "UserFacingError", "RunOptions", "parse_frame_range", "plain_name", "voxel_downsample",
 ]

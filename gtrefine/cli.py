@@ -69,21 +69,20 @@ def main() -> None:
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def build(root, dataset, seqs, out, workers, variant, fmt, frames, config_file, poses_file, name, backend, scheduler, quiet) -> None:
     """Build ground truth for the anchors of one or more sequences (resumes an interrupted build)."""
-    from gtrefine.pipeline.build import build_sequence
+    from gtrefine.pipeline.build import SequenceBuild
+    from gtrefine.pipeline.options import RunOptions
 
     if root is None:
         _fail("no dataset root: pass --root ROOT or set $SEMANTICKITTI_ROOT")
     if poses_file and len(seqs) > 1:
         _fail("--poses replaces one sequence's poses; build one --seq at a time with it")
-    any_failed = False
+    options = RunOptions(root=root, dataset=dataset, out=out, workers=workers, backend=backend, scheduler=scheduler,
+                         fmt=fmt, frames=frames, name=name, poses_file=poses_file, progress=not quiet)
     config = load_config(config_file, variant=variant)
     _stop_on_sigterm()
+    any_failed = False
     for seq in seqs:
-        summary = build_sequence(
-            root, sequence_name(seq, dataset), out, config, workers=workers, frames=frames, fmt=fmt,
-            poses_file=poses_file, name=name, progress=not quiet, backend=backend, scheduler=scheduler,
-            dataset=dataset,
-        )
+        summary = SequenceBuild(config, options.replace(seq=sequence_name(seq, dataset))).run()
         click.echo(
             f"{summary.folder}: {summary.built} frames built, {summary.skipped} already there, "
             f"{len(summary.failed)} failed ({summary.wall_s:.1f} s, {summary.frames_per_s:.2f} frames/s)"
@@ -120,15 +119,17 @@ def build(root, dataset, seqs, out, workers, variant, fmt, frames, config_file, 
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def poses(root, dataset, seq, out, method, workers, config_file, poses_file, backend, scheduler, quiet) -> None:
     """Refine the poses of a sequence once, by GICP: OUT/poses/<seq>/poses_refined.txt and its registration log."""
-    from gtrefine.pipeline.poses import refine_poses
+    from gtrefine.pipeline.options import RunOptions
+    from gtrefine.pipeline.poses import PoseRefinement
     from gtrefine.report.tables import format_refinement
 
     if root is None:
         _fail("no dataset root: pass --root ROOT or set $SEMANTICKITTI_ROOT")
+    options = RunOptions(root=root, seq=sequence_name(seq, dataset), dataset=dataset, out=out, workers=workers,
+                         backend=backend, scheduler=scheduler, poses_file=poses_file, method=method,
+                         progress=not quiet)
     config = load_config(config_file)
-    result = refine_poses(root, sequence_name(seq, dataset), out, config, method=method, workers=workers,
-                          poses_file=poses_file, progress=not quiet, dataset=dataset, backend=backend,
-                          scheduler=scheduler)
+    result = PoseRefinement(config, options).run()
     click.echo(format_refinement(result))
     if result.failed_scans:
         for scan, error in sorted(result.failed_scans.items()):
@@ -252,7 +253,8 @@ def score(out, root, dataset, seq, ghost_distance, as_json) -> None:
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def quality(out, seq, names, frames, root, radius, min_neighbors, window, config_file, report_dir, as_json, quiet) -> None:
     """Sharpness of every frame of each build, without truth: MME, MPV and a smear alarm (docs/quality.md)."""
-    from gtrefine.report.quality import QualityError, format_quality, load_quality_config, parse_frame_range, run_quality
+    from gtrefine.pipeline.options import parse_frame_range
+    from gtrefine.report.quality import QualityError, format_quality, load_quality_config, run_quality
 
     seq = sequence_name(seq)
     try:

@@ -34,6 +34,9 @@ class OutputError(UserError, RuntimeError):
     """An output folder or file is damaged, partial or not of the expected kind."""
 
 
+class OptionError(UserError, ValueError):
+    """A run option (a command-line value: --workers, --frames, --backend ...) is wrong."""
+
 
 def user_error_message(error: BaseException) -> str | None:
     """The one-line message of a user error (an unreadable or unwritable file counts), else None."""

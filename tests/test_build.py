@@ -8,8 +8,8 @@ import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
 
-from gtrefine.errors import BuildError
-from gtrefine.pipeline.build import build_sequence, chunk_anchors, frame_ranges, parse_frames
+from gtrefine.errors import BuildError, OptionError
+from gtrefine.pipeline.build import build_sequence, chunk_anchors, frame_ranges
 from gtrefine.cli import main
 from gtrefine.config import GtConfig, OutputConfig, WindowConfig
 from gtrefine.io.shards import FrameStore
@@ -25,13 +25,14 @@ def _bytes(folder):
     return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*.parquet"))}
 
 
-def test_parse_frames_and_ranges():
-    assert parse_frames(None, 10) == range(10)
-    assert parse_frames("2:5", 10) == range(2, 5)
-    assert parse_frames(":3", 10) == range(0, 3) and parse_frames("7:", 10) == range(7, 10)
-    with pytest.raises(BuildError, match="frames 0..9"):
-        parse_frames("5:20", 10)
+def test_frame_ranges_are_half_open_runs():
     assert frame_ranges([0, 1, 2, 5, 7, 8]) == [[0, 3], [5, 6], [7, 9]]
+
+
+def test_frames_past_the_sequence_are_refused_before_anything_is_written(tmp_path, mini_root):
+    with pytest.raises(OptionError, match="frames 0..5"):
+        build_sequence(mini_root, "00", tmp_path, SMALL, frames="2:20", progress=False)
+    assert not (tmp_path / "v2").exists()
 
 
 def test_chunks_are_contiguous_and_stay_inside_shards():
@@ -228,5 +229,5 @@ def test_dask_local_cluster_writes_the_same_output(tmp_path, mini_root):
 
 
 def test_scheduler_without_dask_backend_is_refused(tmp_path, mini_root):
-    with pytest.raises(BuildError, match="--scheduler needs --backend dask"):
+    with pytest.raises(OptionError, match="--scheduler needs --backend dask"):
         build_sequence(mini_root, "00", tmp_path, SMALL, scheduler="tcp://127.0.0.1:8786", progress=False)

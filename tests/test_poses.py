@@ -14,7 +14,7 @@ from gtrefine.cli import main
 from gtrefine.config import GtConfig, WindowConfig
 from gtrefine.core.geometry import make_transform, rotation_angle_deg, rotation_from_rotvec, translation_norm
 from gtrefine.datasets.semantickitti import Sequence, camera_to_lidar_poses, lidar_to_camera_poses, read_camera_poses, write_camera_poses
-from gtrefine.errors import PoseError
+from gtrefine.errors import OptionError, PoseError
 from gtrefine.pipeline.poses import refine_poses
 from gtrefine.core.icp import REASONS
 from gtrefine.io.registration_log import REGISTRATION_LOG_SCHEMA
@@ -229,7 +229,7 @@ def test_an_interrupted_refinement_resumes_to_the_same_bytes(tmp_path, drifting_
     # Other settings are refused while the interrupted chunks are there.
     manifest["status"] = "running"
     (resumed / "poses_manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(PoseError, match="unfinished refinement made otherwise.*graph_neighbors"):
+    with pytest.raises(PoseError, match="unfinished refinement made with other settings.*graph_neighbors"):
         refine_poses(drifting_root, "00", tmp_path / "resumed", V3, progress=False)
 
 
@@ -279,7 +279,7 @@ def test_dask_backend_refines_the_same_poses(tmp_path, drifting_root):
     local = refine_poses(drifting_root, "00", tmp_path / "local", config, workers=1, progress=False)
     dask = refine_poses(drifting_root, "00", tmp_path / "dask", config, workers=2, backend="dask", progress=False)
     assert dask.poses_path.read_bytes() == local.poses_path.read_bytes()
-    with pytest.raises(PoseError, match="--scheduler needs --backend dask"):
+    with pytest.raises(OptionError, match="--scheduler needs --backend dask"):
         refine_poses(drifting_root, "00", tmp_path / "x", config, scheduler="tcp://127.0.0.1:1", progress=False)
 
 

@@ -139,13 +139,13 @@ def test_check_poses_flags_still_poses_not_true_ones(drifting_root):
 def test_poses_command_runs_the_check_after_kiss_icp(drifting_root, tmp_path, monkeypatch):
     """A kiss-icp run that stalls (here: its poses replaced by the identity) is flagged by gtrefine poses."""
     import gtrefine.pipeline.poses as poses_module
-    from gtrefine.pipeline.poses import PoseRefinement
+    from gtrefine.pipeline.poses import RefinedPoses
 
     folder = tmp_path / "poses" / "00"
     folder.mkdir(parents=True)
     write_camera_poses(folder / "poses_refined.txt", np.tile(np.eye(4), (16, 1, 1)))
-    stalled = PoseRefinement(folder, "kiss-icp", False, 16, 16, 16, {"ok": 15, "no_reference": 1}, 0.0, 0.0, 1.0)
-    monkeypatch.setattr(poses_module, "refine_poses", lambda *args, **kwargs: stalled)
+    stalled = RefinedPoses(folder, "kiss-icp", False, 16, 16, 16, {"ok": 15, "no_reference": 1}, 0.0, 0.0, 1.0)
+    monkeypatch.setattr(poses_module.PoseRefinement, "run", lambda self: stalled)
     result = CliRunner().invoke(main, ["poses", "--root", str(drifting_root), "--seq", "00", "--out",
                                                        str(tmp_path), "--method", "kiss-icp", "--quiet"])
     assert result.exit_code == 0, result.output

@@ -101,9 +101,9 @@ class CloudFile:
 class CloudFolder:
     """Numbered frames of a folder: ``.frames`` sorted, ``.read(frame)``, ``.describe(frame)`` for messages."""
 
-    def __init__(self, folder: str | os.PathLike):
+    def __init__(self, folder: str | os.PathLike, allow_partial: bool = False):
         self.path = Path(folder)
-        self._store = FrameStore(self.path)
+        self._store = FrameStore(self.path, allow_partial)
         self._files: dict[int, Path] = {}
         if len(self._store) == 0:
             self._files = _numbered_files(self.path)
@@ -149,11 +149,11 @@ def _no_frames_message(folder: Path) -> str:
 CloudSource = CloudFile | CloudFolder
 
 
-def open_clouds(path: str | os.PathLike) -> CloudSource:
+def open_clouds(path: str | os.PathLike, allow_partial: bool = False) -> CloudSource:
     """A cloud file or a folder of frames, checked to exist and to hold something readable."""
     path = Path(path)
     if path.is_dir():
-        return CloudFolder(path)
+        return CloudFolder(path, allow_partial)
     if path.is_file():
         if path.suffix.lower() not in CLOUD_SUFFIXES:
             raise ValueError(f"{path}: unknown cloud format {path.suffix!r}; expected one of {', '.join(CLOUD_SUFFIXES)} or a folder")

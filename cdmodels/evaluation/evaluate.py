@@ -65,9 +65,10 @@ def evaluate_frames(pairs: list[FramePair], progress: bool = True) -> pa.Table:
     return pa.table({key: pa.array(values, types.get(key, pa.float64())) for key, values in columns.items()})
 
 
-def evaluate(pred: str | os.PathLike, ref: str | os.PathLike, progress: bool = True) -> pa.Table:
+def evaluate(pred: str | os.PathLike, ref: str | os.PathLike, progress: bool = True,
+             allow_partial: bool = False) -> pa.Table:
     """Per-frame metrics of pred against ref (files or folders), with how they were made in the metadata."""
-    pairs = match_frames(open_clouds(pred), open_clouds(ref))
+    pairs = match_frames(open_clouds(pred, allow_partial), open_clouds(ref, allow_partial))
     table = evaluate_frames(pairs, progress)
     provenance = {
         "pred": str(Path(pred).resolve()),

@@ -50,13 +50,13 @@ class Completion:
     notes: list[str] = field(default_factory=list)
 
 
-def read_target(path: str | Path, frame: int | None) -> np.ndarray:
+def read_target(path: str | Path, frame: int | None, allow_partial: bool = False) -> np.ndarray:
     """(N, 3) of a cloud file, or of frame ``frame`` of a gtrefine output folder ``OUT/<variant>/<seq>``."""
     path = Path(path)
     if path.is_dir():
         if frame is None:
             raise ValueError(f"{path}: a ground-truth folder; say which frame is the target with --frame N")
-        store = FrameStore(path)
+        store = FrameStore(path, allow_partial)
         if frame not in store:
             raise ValueError(f"{path}: holds no frame {frame} (it holds {len(store)} frames: "
                              f"{', '.join(map(str, store.frames[:10]))}{' ...' if len(store) > 10 else ''})")
@@ -66,7 +66,8 @@ def read_target(path: str | Path, frame: int | None) -> np.ndarray:
 
 def complete_scan(ckpt: str | Path, scan_path: str | Path, out: str | Path, scaffold: str = "scan",
                   target: str | Path | None = None, frame: int | None = None, steps: int | None = None,
-                  points: int | None = None, device: str = "auto", png: str | Path | None = None) -> Completion:
+                  points: int | None = None, device: str = "auto", png: str | Path | None = None,
+                  allow_partial: bool = False) -> Completion:
     if scaffold not in SCAFFOLDS:
         raise ScaffoldError(f"scaffold {scaffold!r}: choose one of {', '.join(SCAFFOLDS)}")
     if scaffold == "target" and target is None:
@@ -82,7 +83,7 @@ def complete_scan(ckpt: str | Path, scan_path: str | Path, out: str | Path, scaf
     count = points or config.model.output_points
 
     raw = read_cloud(scan_path)
-    reference = target_scaffold(read_target(target, frame), config.scaffold) if target is not None else None
+    reference = target_scaffold(read_target(target, frame, allow_partial), config.scaffold) if target is not None else None
     timer = StageTimer(torch_device)
     with timer.stage("preparation"):
         scan = prepare_partial_scan(raw, None, config.scan)

@@ -194,16 +194,19 @@ def collate_pairs(items: list[dict[str, Any]]) -> dict[str, list[Any]]:
     return {key: [item[key] for item in items] for key in items[0]}
 
 
-def pair_splits(data: TeacherDataConfig, config: TeacherConfig) -> tuple[ScanTargetPairs, Dataset | None]:
+def pair_splits(data: TeacherDataConfig, config: TeacherConfig,
+                allow_partial: bool = False) -> tuple[ScanTargetPairs, Dataset | None]:
     """The train split (drawn anew each epoch, scaffolds mixed by ``scaffold_mix``) and the validation
     split (epoch 0 every time; the target view, and the scan view too when the training mixes;
     ``val_frames`` of its frames when set)."""
-    train = ScanTargetPairs(FrameIndex(data.root, data.variant, data.train_sequences, "train"), data.kitti_root,
+    train = ScanTargetPairs(FrameIndex(data.root, data.variant, data.train_sequences, "train", allow_partial),
+                            data.kitti_root,
                             config, data.seed, data.scaffold_mix)
     if not data.val_sequences:
         return train, None
     kinds = ("target", "scan") if data.scaffold_mix > 0 else ("target",)
-    val = ScanTargetPairs(FrameIndex(data.root, data.variant, data.val_sequences, "val"), data.kitti_root,
+    val = ScanTargetPairs(FrameIndex(data.root, data.variant, data.val_sequences, "val", allow_partial),
+                          data.kitti_root,
                           config, data.seed, kinds=kinds, fixed_epoch=0)
     if data.val_frames:
         return train, Subset(val, spread_frames(data.val_frames, len(val)).tolist())

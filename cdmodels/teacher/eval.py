@@ -76,14 +76,14 @@ def score_frame(model: Teacher, item: dict[str, Any], scaffold: str, steps: int)
 def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any], ckpt: str | Path,
                    data: str | Path, root: str | Path, gt: str, sequence: str = "08", scaffold: str = "target",
                    frames: int = 50, device: str = "auto", steps: int | None = None,
-                   progress: bool = True) -> tuple[dict[str, Any], pa.Table]:
+                   progress: bool = True, allow_partial: bool = False) -> tuple[dict[str, Any], pa.Table]:
     """The evaluation of a loaded checkpoint: (result for JSON and Markdown, per-frame table)."""
     if scaffold not in SCAFFOLDS:
         raise ScaffoldError(f"scaffold {scaffold!r}: choose one of {', '.join(SCAFFOLDS)}")
     torch_device = resolve_device(device)
     model.to(torch_device).eval()
     steps = model.config.diffusion.inference_steps if steps is None else steps
-    index = FrameIndex(data, gt, (sequence,), split="eval")
+    index = FrameIndex(data, gt, (sequence,), split="eval", allow_partial=allow_partial)
     pairs = ScanTargetPairs(index, root, model.config, tables["data"].seed, kinds=(scaffold,), fixed_epoch=0)
     chosen = spread_frames(frames, len(index))
     started = time.perf_counter()
@@ -142,10 +142,11 @@ def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any]
 
 def evaluate_teacher(ckpt: str | Path, data: str | Path, root: str | Path, gt: str, sequence: str = "08",
                      scaffold: str = "target", frames: int = 50, device: str = "auto", steps: int | None = None,
-                     progress: bool = True) -> tuple[dict[str, Any], pa.Table]:
+                     progress: bool = True, allow_partial: bool = False) -> tuple[dict[str, Any], pa.Table]:
     """``cdmodels eval-teacher``: loads the checkpoint and evaluates it (see ``evaluate_model``)."""
     model, tables, state = load_teacher(ckpt)
-    return evaluate_model(model, tables, state, ckpt, data, root, gt, sequence, scaffold, frames, device, steps, progress)
+    return evaluate_model(model, tables, state, ckpt, data, root, gt, sequence, scaffold, frames, device, steps, progress,
+                          allow_partial)
 
 
 def title(result: dict[str, Any]) -> str:

@@ -116,7 +116,7 @@ def markdown(grids: dict[str, Any]) -> str:
 
 def run_table2(checkpoints: list[str | Path], references: list[str], scaffolds: list[str], data: str | Path,
                root: str | Path, sequence: str, frames: int, device: str, out: str | Path,
-               steps: int | None = None) -> tuple[dict[str, Any], str]:
+               steps: int | None = None, allow_partial: bool = False) -> tuple[dict[str, Any], str]:
     """Evaluates every checkpoint against every reference under every scaffold, writes each evaluation
     (``OUT/eval_<scaffold>_<trained>-trained_vs_<reference>.json``) and ``OUT/table2.{md,json}``."""
     out = Path(out)
@@ -134,7 +134,7 @@ def run_table2(checkpoints: list[str | Path], references: list[str], scaffolds: 
         for ckpt, model, tables, state in models:
             for reference in references:
                 result, _ = evaluate_model(model, tables, state, ckpt, data, root, reference, sequence, scaffold,
-                                           frames, device, steps)
+                                           frames, device, steps, allow_partial=allow_partial)
                 write_json(out / f"eval_{scaffold}_{result['trained_on']}-trained_vs_{reference}.json", result)
                 results.append(result)
     grids = assemble(results)

@@ -93,11 +93,11 @@ def initialise(model: Teacher, tables: dict[str, Any], path: str | Path) -> None
     model.load_state_dict(state["model"])
 
 
-def teacher_task(tables: dict[str, Any], load_init: bool = True) -> Task:
+def teacher_task(tables: dict[str, Any], load_init: bool = True, allow_partial: bool = False) -> Task:
     torch.manual_seed(tables["train"].seed)  # the initial weights follow the seed
     config = TeacherConfig.from_tables(tables)
     data: TeacherDataConfig = tables["data"]
-    train_set, val_set = pair_splits(data, config)  # checks the data before anything is built
+    train_set, val_set = pair_splits(data, config, allow_partial)  # checks the data before anything is built
     model = Teacher(config)
     if load_init and tables["init"].checkpoint:
         initialise(model, tables, tables["init"].checkpoint)

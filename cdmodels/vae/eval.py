@@ -60,7 +60,7 @@ def _synchronize(device: torch.device) -> None:
 
 
 def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frames: int = 50, device: str = "auto",
-                 reference: str = "input", variant: str | None = None) -> dict[str, Any]:
+                 reference: str = "input", variant: str | None = None, allow_partial: bool = False) -> dict[str, Any]:
     """Reconstructs ``frames`` frames of ``sequence`` one at a time and scores them in metres against the
     frame's ``input`` points (the ``data.num_points`` the model encoded) or the ``full`` built frame:
 
@@ -78,7 +78,7 @@ def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frame
     model.to(torch_device)
     data_config = tables["data"]
     variant = variant or data_config.variant
-    index = FrameIndex(data, variant, (sequence,), split="eval")
+    index = FrameIndex(data, variant, (sequence,), split="eval", allow_partial=allow_partial)
     chosen = spread_frames(frames, len(index))
 
     chamfers, sampled_chamfers, latencies = [], [], []

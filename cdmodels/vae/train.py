@@ -36,10 +36,10 @@ def validation_values(config: VAEConfig, model: VAE, batch: Batch) -> dict[str, 
     }
 
 
-def vae_task(tables: dict, new_run: bool = True) -> Task:
+def vae_task(tables: dict, new_run: bool = True, allow_partial: bool = False) -> Task:
     torch.manual_seed(tables["train"].seed)  # the initial weights follow the seed
     model_config: VAEConfig = tables["model"]
-    train_set, val_set = split_datasets(tables["data"])
+    train_set, val_set = split_datasets(tables["data"], allow_partial)
     return Task(kind="vae", model=VAE(model_config), train_set=train_set, val_set=val_set, collate=collate_frames,
                 loss=partial(training_loss, model_config), validate=partial(validation_values, model_config),
                 tables=tables, monitor="val_chamfer_m2", num_workers=tables["data"].num_workers)

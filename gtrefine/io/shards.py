@@ -39,14 +39,6 @@ NPZ_NAME = re.compile(r"^(\d{6,})\.npz$")
 FRAMES_DIR = "frames"
 MANIFEST_NAME = "manifest.json"
 PARTIAL_HINT = "pass --allow-partial to use the frames it holds"
-_ALLOW_PARTIAL = False
-
-
-def allow_partial_builds(allow: bool = True) -> None:
-    """Makes ``FrameStore`` (and every reader built on it) accept builds whose manifest is not
-    complete, for this process: what a command's ``--allow-partial`` sets."""
-    global _ALLOW_PARTIAL
-    _ALLOW_PARTIAL = bool(allow)
 
 
 def frame_of(path: Path) -> int:
@@ -173,12 +165,12 @@ class FrameStore:
     ``store.frames`` lists the frames present; ``store.read(frame)`` returns (N, 3) float32;
     iterating yields ``(frame, points)`` in frame order, reading a row group at a time.
     A folder with a gtrefine manifest must be ``complete`` (else ``OutputError`` saying how many
-    frames it holds) unless ``allow_partial`` (default: ``allow_partial_builds``); each file is
+    frames it holds) unless ``allow_partial`` (a command's ``--allow-partial``); each file is
     checked against the SHA-256 the manifest records for it before its first read. A folder
     without a gtrefine manifest (frames written by other tools) is read as it is.
     """
 
-    def __init__(self, folder: str | os.PathLike, allow_partial: bool | None = None):
+    def __init__(self, folder: str | os.PathLike, allow_partial: bool = False):
         self.folder = Path(folder)
         if not self.folder.is_dir():
             raise FileNotFoundError(f"{self.folder}: no such ground-truth folder (expected OUT/<variant>/<seq>)")
@@ -187,10 +179,9 @@ class FrameStore:
         self.manifest = manifest
         self._checksums: dict[str, str] = {}
         self._verified: set[Path] = set()
-        allow = _ALLOW_PARTIAL if allow_partial is None else allow_partial
         if manifest is not None and (manifest.get("tool") == "gtrefine" or "status" in manifest):
             status = manifest.get("status")
-            if status != "complete" and not allow:
+            if status != "complete" and not allow_partial:
                 scans = manifest.get("inputs", {}).get("scans", "?")
                 how = {"running": "is still running, or was killed",
                        "interrupted": "was interrupted", "failed": "failed"}.get(str(status), f"is {status!r}")

@@ -11,7 +11,6 @@ stopped and ends with the same bytes as an uninterrupted one. One run at a time 
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import shutil
@@ -29,23 +28,33 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from gtrefine.config import CONFIG_HEADER, GtConfig, migrate_flat_keys, to_toml
+from gtrefine.config import CONFIG_HEADER, GtConfig, to_toml
+from gtrefine.datasets import SequenceSource
 from gtrefine.errors import BuildError
-from gtrefine.io.lock import BuildLock
-from gtrefine.io.names import plain_name
-from gtrefine.io.manifest import input_differences, read_manifest, setting_differences
-from gtrefine.io.provenance import code_version, file_sha256
-from gtrefine.pipeline.poses import refine_poses
-from gtrefine.io.icp_log import ICP_LOG_NAME, ICP_LOG_SCHEMA, columns_to_table, decision_columns
-from gtrefine.datasets import DEFAULT_DATASET, SequenceSource
-from gtrefine.pipeline.runners import make_runner, threads_per_task
-from gtrefine.pipeline.preprocess import ScanCache
 from gtrefine.io.atomic import atomic_write_bytes, atomic_write_parquet, atomic_write_text, npz_bytes
+from gtrefine.io.icp_log import ICP_LOG_NAME, ICP_LOG_SCHEMA, columns_to_table, decision_columns
+from gtrefine.io.names import plain_name
+from gtrefine.io.provenance import code_version, file_sha256
 from gtrefine.io.shards import (
-    DamagedFile, FORMATS, FRAMES_DIR, MANIFEST_NAME, NPZ_NAME, SHARD_NAME, check_frame_file, frame_of, load_error, shard_frames,
+    FRAMES_DIR,
+    MANIFEST_NAME,
+    NPZ_NAME,
+    SHARD_NAME,
+    DamagedFile,
+    check_frame_file,
+    frame_of,
+    load_error,
+    shard_frames,
     shard_name,
-    write_npz_frame, write_shard,
+    write_npz_frame,
+    write_shard,
 )
+from gtrefine.pipeline.job import ResumableJob
+from gtrefine.pipeline.options import RunOptions, frames_within
+from gtrefine.pipeline.poses import PoseRefinement, RefinedPoses
+from gtrefine.pipeline.preprocess import ScanCache
+from gtrefine.pipeline.progress import progress_bar
+from gtrefine.pipeline.runners import make_runner, threads_per_task
 from gtrefine.pipeline.window import build_anchor, window_indices
 
 CONFIG_NAME = "config.toml"
@@ -66,21 +75,6 @@ class BuildSummary:
     @property
     def frames_per_s(self) -> float:
         return self.built / self.wall_s if self.wall_s > 0 else 0.0
-
-
-def parse_frames(text: str | None, count: int) -> range:
-    """``START:STOP`` (either may be empty) to a range of anchors within 0 .. count."""
-    if not text:
-        return range(count)
-    start_text, sep, stop_text = text.partition(":")
-    try:
-        start = int(start_text) if start_text else 0
-        stop = (int(stop_text) if stop_text else count) if sep else start + 1
-    except ValueError:
-        raise BuildError(f"--frames {text!r}: expected START:STOP, for example 0:100") from None
-    if not 0 <= start < stop <= count:
-        raise BuildError(f"--frames {text!r}: the sequence has frames 0..{count - 1}")
-    return range(start, stop)
 
 
 def frame_ranges(frames: list[int]) -> list[list[int]]:
@@ -334,227 +328,15 @@ class OutputFolder:
 
 
 def _progress_watcher(parts: Path, todo: set[int], merged: set[int], bar: Any, stop: threading.Event) -> None:
+    shown = 0
     while not stop.wait(0.5):
         try:
             present = {frame_of(p) for p in parts.iterdir() if NPZ_NAME.match(p.name)}
         except OSError:  # not made yet, or removed at the end
             present = set()
         done = len((present | merged) & todo)
-        bar.update(done - bar.n)
-
-
-def _write_manifest(folder: Path, manifest: dict[str, Any]) -> None:
-    atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
-
-
-def build_sequence(
-    root: str | os.PathLike,
-    seq: str,
-    out: str | os.PathLike,
-    config: GtConfig,
-    *,
-    workers: int = 1,
-    frames: str | None = None,
-    fmt: str = "parquet",
-    poses_file: str | os.PathLike | None = None,
-    name: str | None = None,
-    progress: bool = True,
-    backend: str = "local",
-    scheduler: str | None = None,
-    dataset: str = DEFAULT_DATASET,
-) -> BuildSummary:
-    """Builds (or resumes) ``OUT/<name>/<seq>/``, ``name`` defaulting to the variant.
-
-    Chunks run on ``workers`` local processes (``backend="local"``, joblib) or on a Dask cluster
-    (``backend="dask"``: the one at ``scheduler``, else a local one of ``workers`` processes).
-    The folder is locked for the run (``gtrefine.io.lock``); a resume first verifies what it
-    reuses (``OutputFolder.verify``, ``clean_parts``). An interrupted or failed run leaves the
-    manifest's status ``interrupted`` or ``failed``, never ``running``.
-    """
-    if fmt not in FORMATS:
-        raise BuildError(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
-    if workers < 1:
-        raise BuildError(f"--workers {workers}: must be >= 1")
-    name = plain_name(name or config.variant, "--name", BuildError)
-    try:
-        runner = make_runner(backend, workers, scheduler)
-    except ValueError as error:
-        raise BuildError(str(error)) from None
-    started = time.time()
-    refinement = None
-    if config.variant == "v3":  # v3 = the pose-only build on the poses refined once per sequence
-        refinement = refine_poses(root, seq, out, config, workers=workers, poses_file=poses_file, progress=progress,
-                                  dataset=dataset, backend=backend, scheduler=scheduler)
-        poses_file = refinement.poses_path
-    source = SequenceSource(str(root), str(seq), str(poses_file) if poses_file else None, dataset)
-    sequence = source.open()
-    anchors = parse_frames(frames, len(sequence))
-    folder = Path(out) / name / plain_name(sequence.name, "sequence", BuildError)
-    for path in getattr(sequence, "scan_paths", []):
-        if path.stat().st_size == 0:
-            notice(f"{path}: an empty scan (0 points); the frames whose windows it is in have fewer points")
-    inputs = {
-        "dataset": dataset,
-        "root": str(Path(root).resolve()),
-        "sequence": sequence.name,
-        "poses_file": str(sequence.poses_file.resolve()),
-        "poses_sha256": file_sha256(sequence.poses_file),
-        "scans": len(sequence),
-        "labels": sequence.has_labels,
-    }
-    if refinement is not None:  # v3's registrations are logged once per sequence, not per anchor
-        inputs.update(pose_method=refinement.method, registration_log=str(refinement.log_path.resolve()))
-    if folder.is_dir() and not os.access(folder, os.W_OK):
-        return _read_only_build(folder, config, fmt, inputs, name, anchors, started)
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise BuildError(f"{error.filename}: cannot create the output folder ({error.strerror}); "
-                         "choose a writable --out") from None
-    with BuildLock(folder):
-        return _locked_build(source, sequence, folder, config, fmt, inputs, name, anchors, workers, runner,
-                             backend, scheduler, refinement, progress, started)
-
-
-def _read_only_build(folder: Path, config: GtConfig, fmt: str, inputs: dict[str, Any], name: str,
-                     anchors: range, started: float) -> BuildSummary:
-    """A build folder that cannot be written: fine when it already holds every requested frame, verified."""
-    manifest = _open_manifest(folder, config, fmt, inputs, name)
-    output = OutputFolder(folder, fmt, config.output.frames_per_shard, dict(manifest.get("files", {})))
-    damaged = [key for key, sha in output.files.items()
-               if not (folder / key).is_file() or file_sha256(folder / key) != sha]
-    missing = set(anchors) - output.built_frames()
-    if manifest.get("status") != "complete" or missing or damaged or not output.files:
-        raise BuildError(f"{folder}: not writable, and the build there is not complete for the frames asked "
-                         f"({len(missing)} missing, {len(damaged)} damaged files); choose a writable --out")
-    return BuildSummary(folder, len(anchors), len(anchors), 0, {}, time.time() - started, {})
-
-
-def _locked_build(source: SequenceSource, sequence: Any, folder: Path, config: GtConfig, fmt: str,
-                  inputs: dict[str, Any], name: str, anchors: range, workers: int, runner: Any, backend: str,
-                  scheduler: str | None, refinement: Any, progress: bool, started: float) -> BuildSummary:
-    manifest = _open_manifest(folder, config, fmt, inputs, name)
-    output = OutputFolder(folder, fmt, config.output.frames_per_shard, manifest.setdefault("files", {}))
-    old = output.old_layout()
-    if old:
-        raise BuildError(
-            f"{folder} holds frames in the old layout ({old[0].name} beside manifest.json); move them into "
-            f"{output.frames_dir}/ (mkdir {output.frames_dir} && mv {folder}/frames_*.parquet {folder}/[0-9]*.npz "
-            f"{output.frames_dir}/) and rerun, or delete the folder to rebuild it"
-        )
-    text = to_toml(config, CONFIG_HEADER)
-    config_path = folder / CONFIG_NAME
-    if not config_path.is_file() or config_path.read_bytes() != text.encode():
-        atomic_write_text(config_path, text)
-    for line in output.verify() + output.clean_parts():
-        notice(line)
-
-    done_before = output.built_frames() | output.part_frames()
-    todo = [a for a in anchors if a not in done_before]
-    threads = threads_per_task(backend, workers)
-    chunks = chunk_anchors(todo, workers, config.output.frames_per_shard)
-    manifest["status"] = "running"
-    manifest["pid"] = os.getpid()
-    manifest.pop("error", None)
-    _write_manifest(folder, manifest)
-
-    failures: dict[int, str] = {}
-    frame_seconds: dict[int, float] = {}
-    merged: set[int] = set()
-    new_logs: list[dict[str, np.ndarray]] = []
-    # Shards holding parts of an earlier, interrupted run are merged too.
-    pending = {a // config.output.frames_per_shard for a in output.part_frames()}
-    chunks_left = {}
-    for chunk in chunks:
-        shard = chunk[0] // config.output.frames_per_shard
-        chunks_left[shard] = chunks_left.get(shard, 0) + 1
-
-    def merge(shard: int) -> None:
-        frames_merged, logs = output.merge_shard(shard)
-        new_logs.extend(logs)
-        merged.update(frames_merged)
-        _write_manifest(folder, manifest)  # the new file's checksum is on record before anything else
-
-    bar = None
-    stop = threading.Event()
-    try:
-        for shard in sorted(pending - set(chunks_left)):
-            merge(shard)
-        if progress and todo:
-            from tqdm import tqdm
-
-            bar = tqdm(total=len(todo), desc=f"{name} seq {sequence.name}", unit="frame", smoothing=0.1)
-            watcher = threading.Thread(
-                target=_progress_watcher, args=(output.parts, set(todo), merged, bar, stop), daemon=True
-            )
-            watcher.start()
-        output.parts.mkdir(parents=True, exist_ok=True)
-        parent = (socket.gethostname(), os.getpid())
-        tasks = [
-            (chunk, (source, config.to_dict(), chunk, str(output.parts), threads, parent))
-            for chunk in chunks
-        ]
-        try:
-            for chunk, (chunk_failures, chunk_seconds) in runner(run_chunk, tasks):
-                failures.update(chunk_failures)
-                frame_seconds.update(chunk_seconds)
-                shard = chunk[0] // config.output.frames_per_shard
-                chunks_left[shard] -= 1
-                if chunks_left[shard] == 0:
-                    merge(shard)
-        except Exception as error:  # frame errors are caught in the workers: this is the machinery failing
-            raise BuildError(
-                f"the parallel run stopped ({type(error).__name__}: {error}). The frames finished so far "
-                f"are kept in {folder}; rerun the same command to resume"
-            ) from error
-        if refinement is None:
-            output.write_log(new_logs)
-        for path in list(output.parts.iterdir()):
-            if NPZ_NAME.match(path.name) and frame_of(path) in merged:
-                path.unlink()
-        if output.parts.is_dir() and not any(output.parts.iterdir()):
-            output.parts.rmdir()
-    except BaseException as error:
-        interrupted = isinstance(error, (KeyboardInterrupt, SystemExit))
-        manifest["status"] = "interrupted" if interrupted else "failed"
-        manifest["error"] = f"{type(error).__name__}: {error}"
-        manifest["frames"] = _frames_record(output, failures)
-        manifest.pop("pid", None)
-        try:
-            _write_manifest(folder, manifest)
-        except OSError:
-            pass
-        raise
-    finally:
-        stop.set()
-        if bar is not None:
-            bar.close()
-
-    built = output.built_frames()
-    wall = time.time() - started
-    summary = BuildSummary(
-        folder, len(anchors), len(anchors) - len(todo), len(set(todo) & built), failures, wall, frame_seconds,
-        refinement.failed_scans if refinement is not None else {},
-    )
-    manifest["status"] = "complete" if set(anchors) <= built else "incomplete"
-    manifest.pop("pid", None)
-    manifest["frames"] = _frames_record(output, failures, built)
-    manifest["runs"].append(
-        {
-            "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-            "requested": [anchors.start, anchors.stop],
-            "skipped": summary.skipped,
-            "built": summary.built,
-            "failed": len(failures),
-            "workers": workers,
-            "backend": backend if scheduler is None else f"dask at {scheduler}",
-            "wall_s": round(wall, 3),
-            "frames_per_s": round(summary.frames_per_s, 3),
-            "seconds_per_frame": _seconds_summary(frame_seconds),
-        }
-    )
-    _write_manifest(folder, manifest)
-    return summary
+        bar.update(done - shown)
+        shown = done
 
 
 def _frames_record(output: OutputFolder, failures: dict[int, str], built: set[int] | None = None) -> dict[str, Any]:
@@ -578,37 +360,250 @@ def _seconds_summary(seconds: dict[int, float]) -> dict[str, float]:
     return {"median": round(float(np.median(values)), 4), "max": round(float(values.max()), 4)}
 
 
-def _open_manifest(folder: Path, config: GtConfig, fmt: str, inputs: dict[str, Any], name: str) -> dict[str, Any]:
-    """The folder's manifest, checked against this run's settings, or a new one."""
-    path = folder / MANIFEST_NAME
-    fresh = {
-        "tool": "gtrefine",
-        "code_version": code_version(),
-        "name": name,
-        "variant": config.variant,
-        "format": fmt,
-        "inputs": inputs,
-        "config": config.to_dict(),
-        "status": "new",
-        "frames": {"done": [], "done_count": 0, "failed": {}},
-        "runs": [],
-    }
-    manifest = read_manifest(path, BuildError, f"delete the folder {folder} to rebuild it")
-    if manifest is None:
-        return fresh
-    saved_config = dict(migrate_flat_keys(manifest.get("config", {}), str(path)))
-    for name, default in GtConfig().to_dict().items():  # a section added since (speed): its default is what ran
-        if isinstance(default, dict) and name not in saved_config:
-            saved_config[name] = default
-    differences = setting_differences(saved_config, config.to_dict())
-    if manifest.get("format") != fmt:
-        differences.append(f"format: {manifest.get('format')!r} -> {fmt!r}")
-    differences += input_differences(manifest.get("inputs", {}), inputs, ("poses_sha256", "scans", "labels"))
-    if differences:
-        raise BuildError(
-            f"{folder} holds a build made with other settings ({'; '.join(differences)}). "
-            "Resuming would mix the two: choose another --out (or --name), or delete the folder"
+class SequenceBuild:
+    """The build (or resume) of one sequence into ``OUT/<name>/<seq>/``, ``name`` defaulting to the variant.
+
+    ``options`` (``RunOptions``) says how it runs: chunks of anchors on ``workers`` local processes
+    (``backend="local"``, joblib) or on a Dask cluster (``backend="dask"``: the one at
+    ``scheduler``, else a local one of ``workers`` processes), in ``fmt``, for ``frames``. The
+    folder is locked for the run; a resume first verifies what it reuses (``OutputFolder.verify``,
+    ``clean_parts``). An interrupted or failed run leaves the manifest's status ``interrupted`` or
+    ``failed``, never ``running``. ``run()`` lists the steps; each is a method using the state the
+    steps before it set.
+    """
+
+    def __init__(self, config: GtConfig, options: RunOptions):
+        if options.root is None or options.seq is None:
+            raise BuildError("a build needs a dataset root (--root) and a sequence (--seq)")
+        self.config = config
+        self.options = options
+        self.name = plain_name(options.name or config.variant, "--name", BuildError)
+        self.started = time.time()
+        self.refinement: RefinedPoses | None = None
+        self.failures: dict[int, str] = {}
+        self.frame_seconds: dict[int, float] = {}
+        self.merged: set[int] = set()
+        self.new_logs: list[dict[str, np.ndarray]] = []
+
+    def run(self) -> BuildSummary:
+        self.open_inputs()
+        if self.folder.is_dir() and not os.access(self.folder, os.W_OK):
+            return self.reuse_read_only()
+        self.make_folder()
+        with self.job.lock():
+            self.open_manifest()
+            self.verify_and_clean()
+            self.plan_chunks()
+            with self.job.running(self.manifest, on_stop=self.record_frames):
+                self.run_and_merge()
+                self.write_log()
+            return self.finish()
+
+    # ------------------------------------------------------------------ steps
+
+    def open_inputs(self) -> None:
+        """The sequence (v3: on the poses refined once per sequence, refined or reused first), the
+        anchors asked for, the output folder, and the inputs the manifest records."""
+        options = self.options
+        self.runner = make_runner(options.backend, options.workers, options.scheduler)
+        poses_file = options.poses_file
+        if self.config.variant == "v3":  # v3 = the pose-only build on the poses refined once per sequence
+            self.refinement = PoseRefinement(self.config, options.replace(method=None)).run()
+            poses_file = str(self.refinement.poses_path)
+        self.source = SequenceSource(str(options.root), str(options.seq), poses_file, options.dataset)
+        self.sequence = self.source.open()
+        self.anchors = frames_within(options.frames, len(self.sequence))
+        self.folder = Path(options.out) / self.name / plain_name(self.sequence.name, "sequence", BuildError)
+        self.job = ResumableJob(self.folder, MANIFEST_NAME, BuildError, "rebuild it")
+        for path in getattr(self.sequence, "scan_paths", []):
+            if path.stat().st_size == 0:
+                notice(f"{path}: an empty scan (0 points); the frames whose windows it is in have fewer points")
+        self.inputs = self._inputs()
+
+    def _inputs(self) -> dict[str, Any]:
+        sequence = self.sequence
+        inputs = {
+            "dataset": self.options.dataset,
+            "root": str(Path(self.options.root).resolve()),
+            "sequence": sequence.name,
+            "poses_file": str(sequence.poses_file.resolve()),
+            "poses_sha256": file_sha256(sequence.poses_file),
+            "scans": len(sequence),
+            "labels": sequence.has_labels,
+        }
+        if self.refinement is not None:  # v3's registrations are logged once per sequence, not per anchor
+            inputs.update(pose_method=self.refinement.method,
+                          registration_log=str(self.refinement.log_path.resolve()))
+        return inputs
+
+    def reuse_read_only(self) -> BuildSummary:
+        """A folder that cannot be written: fine when it already holds every requested frame, verified."""
+        manifest = self.checked_manifest()
+        output = OutputFolder(self.folder, self.options.fmt, self.config.output.frames_per_shard,
+                              dict(manifest.get("files", {})))
+        damaged = [key for key, sha in output.files.items()
+                   if not (self.folder / key).is_file() or file_sha256(self.folder / key) != sha]
+        missing = set(self.anchors) - output.built_frames()
+        if manifest.get("status") != "complete" or missing or damaged or not output.files:
+            raise BuildError(f"{self.folder}: not writable, and the build there is not complete for the frames "
+                             f"asked ({len(missing)} missing, {len(damaged)} damaged files); choose a writable --out")
+        return BuildSummary(self.folder, len(self.anchors), len(self.anchors), 0, {}, time.time() - self.started, {})
+
+    def make_folder(self) -> None:
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise BuildError(f"{error.filename}: cannot create the output folder ({error.strerror}); "
+                             "choose a writable --out") from None
+
+    def open_manifest(self) -> None:
+        """The manifest (checked against this run, or new), the frame files it records, and the
+        config saved beside them; frames in the old layout are refused with the move that fixes it."""
+        self.manifest = self.checked_manifest()
+        self.output = OutputFolder(self.folder, self.options.fmt, self.config.output.frames_per_shard,
+                                   self.manifest.setdefault("files", {}))
+        old = self.output.old_layout()
+        if old:
+            frames_dir, folder = self.output.frames_dir, self.folder
+            raise BuildError(
+                f"{folder} holds frames in the old layout ({old[0].name} beside manifest.json); move them into "
+                f"{frames_dir}/ (mkdir {frames_dir} && mv {folder}/frames_*.parquet {folder}/[0-9]*.npz "
+                f"{frames_dir}/) and rerun, or delete the folder to rebuild it"
+            )
+        text = to_toml(self.config, CONFIG_HEADER)
+        config_path = self.folder / CONFIG_NAME
+        if not config_path.is_file() or config_path.read_bytes() != text.encode():
+            atomic_write_text(config_path, text)
+
+    def checked_manifest(self) -> dict[str, Any]:
+        """The folder's manifest, refused if made with other settings or inputs, or a new one."""
+        manifest = self.job.read_manifest()
+        if manifest is None:
+            return self._fresh_manifest()
+        fmt = self.options.fmt
+        changed = [f"format: {manifest.get('format')!r} -> {fmt!r}"] if manifest.get("format") != fmt else []
+        self.job.refuse(
+            self.job.differences(manifest, self.config.to_dict(), GtConfig().to_dict(), self.inputs, changed),
+            "a build", "choose another --out (or --name), or delete the folder")
+        manifest["code_version"] = code_version()
+        manifest["inputs"] = self.inputs
+        return manifest
+
+    def _fresh_manifest(self) -> dict[str, Any]:
+        return {
+            "tool": "gtrefine",
+            "code_version": code_version(),
+            "name": self.name,
+            "variant": self.config.variant,
+            "format": self.options.fmt,
+            "inputs": self.inputs,
+            "config": self.config.to_dict(),
+            "status": "new",
+            "frames": {"done": [], "done_count": 0, "failed": {}},
+            "runs": [],
+        }
+
+    def verify_and_clean(self) -> None:
+        """Damaged or unrecorded frame files and unreadable parts are named, and their frames rebuilt."""
+        for line in self.output.verify() + self.output.clean_parts():
+            notice(line)
+
+    def plan_chunks(self) -> None:
+        """The anchors left to build, in chunks of contiguous anchors within one shard each, and the
+        shards to merge (those of the chunks, and those holding parts of an interrupted run)."""
+        per_shard = self.config.output.frames_per_shard
+        done_before = self.output.built_frames() | self.output.part_frames()
+        self.todo = [a for a in self.anchors if a not in done_before]
+        self.chunks = chunk_anchors(self.todo, self.options.workers, per_shard)
+        self.pending = {a // per_shard for a in self.output.part_frames()}
+        self.chunks_left: dict[int, int] = {}
+        for chunk in self.chunks:
+            shard = chunk[0] // per_shard
+            self.chunks_left[shard] = self.chunks_left.get(shard, 0) + 1
+
+    def run_and_merge(self) -> None:
+        """Runs the chunks on the runner and merges each shard as soon as its last chunk is back."""
+        for shard in sorted(self.pending - set(self.chunks_left)):
+            self.merge(shard)
+        stop = threading.Event()
+        description = f"{self.name} seq {self.sequence.name}"
+        with progress_bar(self.options.progress and bool(self.todo), len(self.todo), description, "frame") as bar:
+            if self.options.progress and self.todo:
+                threading.Thread(target=_progress_watcher, daemon=True,
+                                 args=(self.output.parts, set(self.todo), self.merged, bar, stop)).start()
+            try:
+                self.run_chunks()
+            finally:
+                stop.set()
+
+    def run_chunks(self) -> None:
+        self.output.parts.mkdir(parents=True, exist_ok=True)
+        parent = (socket.gethostname(), os.getpid())
+        threads = threads_per_task(self.options.backend, self.options.workers)
+        values = self.config.to_dict()
+        tasks = [(chunk, (self.source, values, chunk, str(self.output.parts), threads, parent)) for chunk in self.chunks]
+        try:
+            for chunk, (chunk_failures, chunk_seconds) in self.runner(run_chunk, tasks):
+                self.failures.update(chunk_failures)
+                self.frame_seconds.update(chunk_seconds)
+                shard = chunk[0] // self.config.output.frames_per_shard
+                self.chunks_left[shard] -= 1
+                if self.chunks_left[shard] == 0:
+                    self.merge(shard)
+        except Exception as error:  # frame errors are caught in the workers: this is the machinery failing
+            raise self.job.machinery_failed(error, "frames", self.folder) from error
+
+    def merge(self, shard: int) -> None:
+        frames_merged, logs = self.output.merge_shard(shard)
+        self.new_logs.extend(logs)
+        self.merged.update(frames_merged)
+        self.job.write_manifest(self.manifest)  # the new file's checksum is on record before anything else
+
+    def write_log(self) -> None:
+        """The ICP log (v3 has none per anchor: its registrations are logged once per sequence), then
+        the parts that are now in their shards are removed."""
+        if self.refinement is None:
+            self.output.write_log(self.new_logs)
+        parts = self.output.parts
+        for path in list(parts.iterdir()):
+            if NPZ_NAME.match(path.name) and frame_of(path) in self.merged:
+                path.unlink()
+        if parts.is_dir() and not any(parts.iterdir()):
+            parts.rmdir()
+
+    def record_frames(self, manifest: dict[str, Any]) -> None:
+        manifest["frames"] = _frames_record(self.output, self.failures)
+
+    def finish(self) -> BuildSummary:
+        """The summary, and the manifest's status, frames and record of this run."""
+        built = self.output.built_frames()
+        anchors, todo = self.anchors, self.todo
+        summary = BuildSummary(
+            self.folder, len(anchors), len(anchors) - len(todo), len(set(todo) & built), self.failures,
+            time.time() - self.started, self.frame_seconds,
+            self.refinement.failed_scans if self.refinement is not None else {},
         )
-    manifest["code_version"] = fresh["code_version"]
-    manifest["inputs"] = inputs
-    return manifest
+        manifest = self.manifest
+        manifest["status"] = "complete" if set(anchors) <= built else "incomplete"
+        manifest["frames"] = _frames_record(self.output, self.failures, built)
+        manifest["runs"].append({
+            "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "requested": [anchors.start, anchors.stop],
+            "skipped": summary.skipped,
+            "built": summary.built,
+            "failed": len(self.failures),
+            "workers": self.options.workers,
+            "backend": self.options.backend_description(),
+            "wall_s": round(summary.wall_s, 3),
+            "frames_per_s": round(summary.frames_per_s, 3),
+            "seconds_per_frame": _seconds_summary(self.frame_seconds),
+        })
+        self.job.write_manifest(manifest)
+        return summary
+
+
+def build_sequence(root: str | os.PathLike, seq: str, out: str | os.PathLike, config: GtConfig,
+                   **options: Any) -> BuildSummary:
+    """``SequenceBuild(config, RunOptions(root=root, seq=seq, out=out, **options)).run()``: a build
+    from Python with the run options as keywords (``workers=4, frames="0:100"``)."""
+    return SequenceBuild(config, RunOptions(root=root, seq=seq, out=out, **options)).run()

@@ -21,6 +21,7 @@ from gtrefine.core.geometry import mean_displacement, rotation_angle_deg, transl
 from gtrefine.datasets.base import LidarSequence
 from gtrefine.pipeline.preprocess import full_scan_points
 from gtrefine.io.registration_log import Registration
+from gtrefine.pipeline.progress import progress_bar
 from gtrefine.pipeline.runners import usable_cores
 
 
@@ -43,23 +44,20 @@ def kiss_icp_poses(sequence: LidarSequence, config: GtConfig, progress: bool = T
     odometry = KissICP(kiss_config(config, usable_cores()))
     poses = np.tile(np.eye(4), (len(sequence), 1, 1))
     registrations: list[Registration] = []
-    indices = range(len(sequence))
-    if progress:
-        from tqdm import tqdm
-
-        indices = tqdm(indices, desc=f"poses (kiss-icp) seq {sequence.name}", unit="scan", smoothing=0.1)
-    for index in indices:
-        points = full_scan_points(sequence, index, config.scan, config.kiss.max_range)
-        prediction = odometry.last_pose @ odometry.last_delta
-        map_points = 0 if odometry.local_map.empty() else len(odometry.local_map.point_cloud())
-        _, source = odometry.register_frame(points, np.zeros(0))
-        poses[index] = odometry.last_pose
-        deviation = np.linalg.inv(prediction) @ odometry.last_pose
-        to_previous = np.linalg.inv(poses[index - 1]) if index else np.eye(4)
-        reason = "ok" if map_points else "no_reference"
-        registrations.append(Registration(
-            index, index - 1, index, len(source), map_points, to_previous @ prediction, to_previous @ odometry.last_pose,
-            float("nan"), float("nan"), np.zeros((6, 6)), translation_norm(deviation), rotation_angle_deg(deviation),
-            mean_displacement(source, deviation), bool(map_points), reason,
-        ))
+    with progress_bar(progress, len(sequence), f"poses (kiss-icp) seq {sequence.name}") as bar:
+        for index in range(len(sequence)):
+            points = full_scan_points(sequence, index, config.scan, config.kiss.max_range)
+            prediction = odometry.last_pose @ odometry.last_delta
+            map_points = 0 if odometry.local_map.empty() else len(odometry.local_map.point_cloud())
+            _, source = odometry.register_frame(points, np.zeros(0))
+            poses[index] = odometry.last_pose
+            deviation = np.linalg.inv(prediction) @ odometry.last_pose
+            to_previous = np.linalg.inv(poses[index - 1]) if index else np.eye(4)
+            reason = "ok" if map_points else "no_reference"
+            registrations.append(Registration(
+                index, index - 1, index, len(source), map_points, to_previous @ prediction, to_previous @ odometry.last_pose,
+                float("nan"), float("nan"), np.zeros((6, 6)), translation_norm(deviation), rotation_angle_deg(deviation),
+                mean_displacement(source, deviation), bool(map_points), reason,
+            ))
+            bar.update(1)
     return poses, registrations

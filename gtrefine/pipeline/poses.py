@@ -1,28 +1,31 @@
 """Pose refinement once per sequence, the first half of variant v3: ``OUT/poses/<seq>/``.
 
 Every scan is registered by GICP on its full 360 degrees (no frustum), cropped to
-``pose_crop_radius`` and voxelized at ``pose_voxel`` (moving classes and ego-car returns removed
-as for the window). Methods:
+``[poses] crop_radius`` and voxelized at ``[poses] voxel`` (moving classes and ego-car returns
+removed as for the window, by the ``[scan]`` settings). Methods:
 
-- ``graph`` (default): each scan with each of its next ``pose_graph_neighbors`` scans, initialised
+- ``graph`` (default): each scan with each of its next ``[poses] graph_neighbors`` scans, initialised
   from the dataset's relative motion, every registration independent (parallel over workers),
-  gated on the correction it makes to that motion; then a global pose-graph optimisation of all
+  gated (``[gates]``) on the correction it makes to that motion; then a global pose-graph optimisation of all
   accepted registrations, scan 0 kept at its dataset pose. Where rejections leave the graph in two
   pieces, the dataset's relative motion bridges the gap.
-- ``sequential``: each scan against the union of its last ``pose_reference_scans`` refined scans,
+- ``sequential``: each scan against the union of its last ``[poses] reference_scans`` refined scans,
   initialised with its predecessor's correction applied to the dataset's relative motion, gated on
   the increment; a rejected scan keeps that initial guess.
-- ``kiss-icp``: poses from scratch by KISS-ICP, for sequences without ``poses.txt`` (see
-  :mod:`gtrefine.pipeline.odometry`).
+- ``kiss-icp``: poses from scratch by KISS-ICP (its ``[kiss]`` settings), for sequences without
+  ``poses.txt`` (see :mod:`gtrefine.pipeline.odometry`).
 
 Outputs: ``poses_refined.txt`` (KITTI camera-frame poses, usable as ``gtrefine build --poses``),
 ``registration_log.parquet`` (one row per registration, :mod:`gtrefine.io.registration_log`),
 ``config.toml`` and ``poses_manifest.json`` (written last: a folder without a complete manifest is
-refined again). Finished refinements are reused while inputs, method and pose settings stay the same.
+refined again). Finished refinements are reused while inputs, method and pose settings (the
+``[poses]``, ``[gates]``, ``[kiss]`` sections and ``[scan] min_range`` and ``drop_moving``) stay the
+same. ``PoseRefinement(config, options).run()`` runs it (see :class:`PoseRefinement`).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -35,23 +38,31 @@ from typing import Any
 
 import numpy as np
 
-from gtrefine.config import CONFIG_HEADER, GtConfig, migrate_flat_keys, to_toml
-from gtrefine.errors import PoseError
+from gtrefine.config import CONFIG_HEADER, GtConfig, to_toml
 from gtrefine.core.filters import voxel_downsample
 from gtrefine.core.geometry import rotation_angle_deg, transform_points, translation_norm
 from gtrefine.core.gicp import RegistrationCloud, align, registration_cloud, union_cloud
-from gtrefine.datasets import DEFAULT_DATASET, LidarSequence, SequenceSource
-from gtrefine.core.posegraph import Edge, optimize, uncovered_gaps
-from gtrefine.pipeline.odometry import kiss_icp_poses
-from gtrefine.pipeline.preprocess import full_scan_points
 from gtrefine.core.icp import gate
-from gtrefine.io.registration_chunks import CHUNKS_DIR, chunk_files, chunk_metadata, chunk_name, read_chunk, write_chunk
-from gtrefine.io.registration_log import REGISTRATION_LOG_NAME, REASONS, Registration, log_table
-from gtrefine.pipeline.runners import Runner, make_runner, threads_per_task, usable_cores
-from gtrefine.io.lock import BuildLock
+from gtrefine.core.posegraph import Edge, optimize, uncovered_gaps
+from gtrefine.datasets import LidarSequence, SequenceSource
+from gtrefine.errors import PoseError
 from gtrefine.io.atomic import atomic_write_parquet, atomic_write_text
-from gtrefine.io.manifest import input_differences, read_manifest, setting_differences
 from gtrefine.io.provenance import code_version, file_sha256
+from gtrefine.io.registration_chunks import (
+    CHUNKS_DIR,
+    chunk_files,
+    chunk_metadata,
+    chunk_name,
+    read_chunk,
+    write_chunk,
+)
+from gtrefine.io.registration_log import REASONS, REGISTRATION_LOG_NAME, Registration, log_table
+from gtrefine.pipeline.job import ResumableJob
+from gtrefine.pipeline.odometry import kiss_icp_poses
+from gtrefine.pipeline.options import RunOptions
+from gtrefine.pipeline.preprocess import full_scan_points
+from gtrefine.pipeline.progress import progress_bar
+from gtrefine.pipeline.runners import make_runner, threads_per_task, usable_cores
 
 METHODS = ("graph", "sequential", "kiss-icp")
 DEFAULT_METHOD = "graph"
@@ -62,7 +73,9 @@ CONFIG_NAME = "config.toml"
 
 
 @dataclass
-class PoseRefinement:
+class RefinedPoses:
+    """What a pose refinement made (or found already made): ``PoseRefinement.run()``'s result."""
+
     folder: Path
     method: str
     reused: bool
@@ -177,31 +190,14 @@ def graph_chunk(source: SequenceSource, config_values: dict[str, Any], sources: 
     return len(sources), scan_errors
 
 
-def _bar(total: int | None, desc: str, progress: bool, unit: str = "scan", initial: int = 0) -> Any:
-    if not progress:
-        return None
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit=unit, smoothing=0.1, initial=initial)
-
-
 def _chunk_key(config: GtConfig, inputs: dict[str, Any]) -> str:
     """What a chunk's registrations depend on: the pose settings and the inputs."""
-    import hashlib
-
     text = json.dumps({"config": config.pose_settings(), "inputs": inputs}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def graph_poses(sequence: LidarSequence, source: SequenceSource, config: GtConfig, folder: Path, runner: Runner,
-                threads: int, key: str, progress: bool) -> tuple[np.ndarray, list[Registration], dict[str, Any], dict[int, str]]:
-    """(poses, registrations, graph details, scans that could not be read). Registrations are made
-    in chunks (:func:`graph_chunks`) written to ``folder/registrations``; chunks already there with
-    the same ``key`` and no scan errors are reused, so an interrupted run redoes only the rest."""
-    count = len(sequence)
-    chunk_dir = folder / CHUNKS_DIR
-    chunk_dir.mkdir(parents=True, exist_ok=True)
-    chunks = graph_chunks(count, config.poses.graph_neighbors)
+def chunks_to_redo(chunk_dir: Path, chunks: list[range], key: str) -> list[range]:
+    """The chunks without a chunk file made with ``key`` and free of scan errors."""
     existing = chunk_files(chunk_dir)
     todo = []
     for chunk in chunks:
@@ -209,32 +205,28 @@ def graph_poses(sequence: LidarSequence, source: SequenceSource, config: GtConfi
         metadata = chunk_metadata(existing[name]) if name in existing else None
         if metadata is None or metadata[0] != key or metadata[1]:
             todo.append(chunk)
-    phase_started = time.time()
-    bar = _bar(count, f"poses (graph) seq {sequence.name}: registrations", progress,
-               initial=count - sum(len(c) for c in todo))
-    tasks = [(chunk.start, (source, config.to_dict(), chunk, threads, str(chunk_dir / chunk_name(chunk)), key))
-             for chunk in todo]
-    try:
-        for _, (size, _errors) in runner(graph_chunk, tasks):
-            if bar is not None:
-                bar.update(size)
-    except Exception as error:  # scan errors are caught in the workers: this is the machinery failing
-        raise PoseError(
-            f"the parallel run stopped ({type(error).__name__}: {error}). The registrations finished so far "
-            f"are kept in {chunk_dir}; rerun the same command to resume"
-        ) from error
-    finally:
-        if bar is not None:
-            bar.close()
+    return todo
+
+
+def read_chunks(chunk_dir: Path, chunks: list[range]) -> tuple[list[Registration], dict[int, str]]:
+    """Every registration of the chunks, in scan order (the graph must not depend on the order the
+    chunks finished in), and the scans that could not be read."""
     registrations: list[Registration] = []
     scan_errors: dict[int, str] = {}
-    for chunk in chunks:  # in scan order: the graph must not depend on the order chunks finished in
+    for chunk in chunks:
         path = chunk_dir / chunk_name(chunk)
         registrations.extend(read_chunk(path))
         metadata = chunk_metadata(path)
         scan_errors.update(metadata[1] if metadata else {})
     registrations.sort(key=lambda r: (r.source, r.target))
-    registered_at = time.time()
+    return registrations, scan_errors
+
+
+def graph_edges(sequence: LidarSequence, registrations: list[Registration]) -> tuple[list[Edge], list[int], list[int]]:
+    """The accepted registrations as edges, plus the dataset's relative motion (weighted as a typical
+    odometry registration) for each scan no accepted registration touches and across each gap;
+    returns (edges, gaps bridged, scans bridged)."""
+    count = len(sequence)
     edges = [Edge(r.source, r.target, r.transform, r.information) for r in registrations if r.accepted]
     weight = _typical_information(edges)
     touched = {e.source for e in edges} | {e.target for e in edges}
@@ -244,24 +236,7 @@ def graph_poses(sequence: LidarSequence, source: SequenceSource, config: GtConfi
         edges.append(Edge(low, low + 1, np.linalg.inv(sequence.poses[low + 1]) @ sequence.poses[low], weight))
     gaps = uncovered_gaps(count, edges)
     edges += [Edge(i, i + 1, np.linalg.inv(sequence.poses[i + 1]) @ sequence.poses[i], weight) for i in gaps]
-    bar = _bar(None, f"poses (graph) seq {sequence.name}: optimisation", progress, unit="iteration")
-
-    def on_iteration(iteration: int, error: float) -> None:
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(error=f"{error:.4g}", refresh=False)
-
-    try:
-        poses = optimize(sequence.poses, edges, config.poses.max_correspondence, anchor=0, on_iteration=on_iteration) \
-            if count > 1 else sequence.poses.copy()
-    finally:
-        if bar is not None:
-            bar.close()
-    details = {"edges": len(edges), "bridged_gaps": gaps, "bridged_scans": isolated, "chunks": len(chunks),
-               "chunks_redone": len(todo),
-               "phases_s": {"registrations": round(registered_at - phase_started, 3),
-                            "optimisation": round(time.time() - registered_at, 3)}}
-    return poses, registrations, details, scan_errors
+    return edges, gaps, isolated
 
 
 def _typical_information(edges: list[Edge]) -> np.ndarray:
@@ -271,32 +246,28 @@ def _typical_information(edges: list[Edge]) -> np.ndarray:
     return np.median(np.array(odometry), axis=0) if odometry else np.eye(6)
 
 
-def sequential_poses(sequence: LidarSequence, config: GtConfig, progress: bool) -> tuple[np.ndarray, list[Registration], dict[str, Any]]:
+def sequential_poses(sequence: LidarSequence, config: GtConfig,
+                     progress: bool) -> tuple[np.ndarray, list[Registration], dict[str, Any]]:
     threads = usable_cores()
     dataset = sequence.poses
     refined = dataset.copy()
     clouds: dict[int, RegistrationCloud] = {0: scan_cloud(sequence, 0, config, threads)}
     registrations = [not_registered(0, -1, 0, len(clouds[0]), 0, np.eye(4), "no_reference")]
-    bar = _bar(len(sequence), f"poses (sequential) seq {sequence.name}", progress)
-    try:
-        if bar is not None:
-            bar.update(1)
+    with progress_bar(progress, len(sequence), f"poses (sequential) seq {sequence.name}") as bar:
+        bar.update(1)
         for i in range(1, len(sequence)):
             clouds[i] = scan_cloud(sequence, i, config, threads)
             references = range(max(0, i - config.poses.reference_scans), i)
             for stale in [k for k in clouds if k < references.start]:
                 del clouds[stale]
             to_previous = np.linalg.inv(refined[i - 1])
-            target = union_cloud([transform_points(clouds[k].points, to_previous @ refined[k]) for k in references], config.poses, threads)
+            target = union_cloud([transform_points(clouds[k].points, to_previous @ refined[k]) for k in references],
+                                 config.poses, threads)
             initial = np.linalg.inv(dataset[i - 1]) @ dataset[i]
             registration = register_pair(clouds[i], target, initial, config, i, i - 1, len(references))
             registrations.append(registration)
             refined[i] = refined[i - 1] @ (registration.transform if registration.accepted else initial)
-            if bar is not None:
-                bar.update(1)
-    finally:
-        if bar is not None:
-            bar.close()
+            bar.update(1)
     return refined, registrations, {}
 
 
@@ -306,9 +277,9 @@ def _pose_change(before: np.ndarray, after: np.ndarray) -> tuple[float, float]:
             max((rotation_angle_deg(c) for c in changes), default=0.0))
 
 
-def _summary(folder: Path, manifest: dict[str, Any], reused: bool) -> PoseRefinement:
+def _summary(folder: Path, manifest: dict[str, Any], reused: bool) -> RefinedPoses:
     log = manifest["registrations"]
-    return PoseRefinement(
+    return RefinedPoses(
         folder, manifest["method"], reused, manifest["inputs"]["scans"], log["total"], log["accepted"],
         log["by_reason"], manifest["change"]["max_translation_m"], manifest["change"]["max_rotation_deg"],
         manifest["run"]["wall_s"], {int(k): v for k, v in manifest.get("failed_scans", {}).items()},
@@ -328,156 +299,206 @@ def _inputs(root: str | os.PathLike, sequence: LidarSequence, method: str) -> di
     }
 
 
-def _check_existing(folder: Path, method: str | None, root: str | os.PathLike, sequence: LidarSequence,
-                    config: GtConfig) -> dict[str, Any] | None:
-    """The manifest of a finished refinement made the same way (reuse it), None if there is none
-    or it was interrupted or left scans out (it is then resumed); one made otherwise is an error,
-    finished or, where it left chunks of registrations, interrupted. ``method`` None accepts the
-    method it was made with."""
-    path = folder / MANIFEST_NAME
-    manifest = read_manifest(path, PoseError, f"delete the folder {folder} to refine the poses again")
-    if manifest is None or manifest.get("method") not in METHODS:
-        return None
-    if manifest.get("status") != "complete":
-        if not chunk_files(folder / CHUNKS_DIR):
-            return None
-        differences = setting_differences(migrate_flat_keys(manifest.get("config", {}), str(path)), config.pose_settings())
-        if method is not None and manifest["method"] != method:
-            differences.append(f"method: {manifest['method']!r} -> {method!r}")
-        differences += input_differences(manifest.get("inputs", {}), _inputs(root, sequence, method or manifest["method"]),
-                                         ("poses_sha256", "scans", "labels"))
-        if differences:
-            raise PoseError(
-                f"{folder} holds an unfinished refinement made otherwise ({'; '.join(differences)}). Resuming "
-                "would mix the two: rerun with its settings, choose another --out, or delete the folder"
-            )
-        return None
-    differences = setting_differences(migrate_flat_keys(manifest.get("config", {}), str(path)), config.pose_settings())
-    if method is not None and manifest["method"] != method:
-        differences.append(f"method: {manifest['method']!r} -> {method!r}")
-    inputs = _inputs(root, sequence, method or manifest["method"])
-    differences += input_differences(manifest.get("inputs", {}), inputs, ("poses_sha256", "scans", "labels"))
-    poses_path = folder / POSES_NAME
-    if not poses_path.is_file() or file_sha256(poses_path) != manifest.get("outputs", {}).get("poses_sha256"):
-        differences.append(f"{POSES_NAME} is missing or was changed after the refinement")
-    if differences:
-        raise PoseError(
-            f"{folder} holds poses refined otherwise ({'; '.join(differences)}). Choose another --out, "
-            "or delete the folder to refine again"
-        )
-    return manifest
+class PoseRefinement:
+    """The refinement (or reuse) of a sequence's poses into ``OUT/poses/<seq>/``.
 
-
-def refine_poses(
-    root: str | os.PathLike,
-    seq: str,
-    out: str | os.PathLike,
-    config: GtConfig,
-    *,
-    method: str | None = None,
-    workers: int = 1,
-    poses_file: str | os.PathLike | None = None,
-    progress: bool = True,
-    dataset: str = DEFAULT_DATASET,
-    backend: str = "local",
-    scheduler: str | None = None,
-) -> PoseRefinement:
-    """Refines (or reuses) the poses of a sequence into ``OUT/poses/<seq>/``.
-
-    ``method`` None takes the finished refinement already there whatever its method, or else
-    ``graph`` for a sequence with poses and ``kiss-icp`` for one without. ``poses_file`` replaces
-    the sequence's ``poses.txt`` as the poses to refine. The graph method's registrations run on
-    ``backend`` (local processes or a Dask cluster, :mod:`gtrefine.pipeline.runners`) and are kept
-    in chunks, so an interrupted refinement resumes; scans that cannot be read are bridged with the
-    dataset's motion and listed in ``failed_scans`` (the manifest then says ``incomplete``, and a
-    rerun redoes the registrations they touched).
+    ``options.method`` None takes the finished refinement already there whatever its method, or
+    else ``graph`` for a sequence with poses and ``kiss-icp`` for one without;
+    ``options.poses_file`` replaces the sequence's ``poses.txt`` as the poses to refine. The graph
+    method's registrations run on ``options.backend`` (local processes or a Dask cluster,
+    :mod:`gtrefine.pipeline.runners`) and are kept in chunks, so an interrupted refinement
+    resumes; scans that cannot be read are bridged with the dataset's motion and listed in
+    ``failed_scans`` (the manifest then says ``incomplete``, and a rerun redoes the registrations
+    they touched). ``run()`` lists the steps.
     """
-    if method is not None and method not in METHODS:
-        raise PoseError(f"--method {method!r}: choose one of {', '.join(METHODS)}")
-    if workers < 1:
-        raise PoseError(f"--workers {workers}: must be >= 1")
-    try:
-        runner = make_runner(backend, workers, scheduler)
-    except ValueError as error:
-        raise PoseError(str(error)) from None
-    started = time.time()
-    source = SequenceSource(str(root), str(seq), str(poses_file) if poses_file else None, dataset, require_poses=False)
-    sequence = source.open()
-    if method == "kiss-icp" and poses_file is not None:
-        raise PoseError("--method kiss-icp estimates the poses from the scans alone; it takes no --poses file")
-    folder = Path(out) / POSES_DIR / sequence.name
-    existing = _check_existing(folder, method, root, sequence, config)
-    if existing is not None:
-        return _summary(folder, existing, reused=True)
-    chosen = method or (DEFAULT_METHOD if sequence.poses is not None else "kiss-icp")
-    if chosen != "kiss-icp" and sequence.poses is None:
-        raise PoseError(
-            f"{sequence.poses_file}: not found. The {chosen} method refines existing poses; for a recording "
-            "without poses use --method kiss-icp (or pass --poses FILE)"
-        )
 
-    folder.mkdir(parents=True, exist_ok=True)
-    with BuildLock(folder, PoseError):  # one refinement of a sequence at a time
-        existing = _check_existing(folder, method, root, sequence, config)  # another run may have just finished it
-        if existing is not None:
-            return _summary(folder, existing, reused=True)
-        manifest: dict[str, Any] = {
+    def __init__(self, config: GtConfig, options: RunOptions):
+        if options.method is not None and options.method not in METHODS:
+            raise PoseError(f"--method {options.method!r}: choose one of {', '.join(METHODS)}")
+        if options.root is None or options.seq is None:
+            raise PoseError("a pose refinement needs a dataset root (--root) and a sequence (--seq)")
+        if options.method == "kiss-icp" and options.poses_file is not None:
+            raise PoseError("--method kiss-icp estimates the poses from the scans alone; it takes no --poses file")
+        self.config = config
+        self.options = options
+        self.started = time.time()
+        self.details: dict[str, Any] = {}
+        self.scan_errors: dict[int, str] = {}
+
+    def run(self) -> RefinedPoses:
+        self.open_inputs()
+        finished = self.finished_refinement()
+        if finished is not None:
+            return _summary(self.folder, finished, reused=True)
+        self.choose_method()
+        self.folder.mkdir(parents=True, exist_ok=True)
+        with self.job.lock():  # one refinement of a sequence at a time
+            finished = self.finished_refinement()  # another run may have just finished it
+            if finished is not None:
+                return _summary(self.folder, finished, reused=True)
+            self.start_manifest()
+            with self.job.running(self.manifest):
+                self.register()
+                self.write_outputs()
+            return self.finish()
+
+    # ------------------------------------------------------------------ steps
+
+    def open_inputs(self) -> None:
+        options = self.options
+        self.runner = make_runner(options.backend, options.workers, options.scheduler)
+        self.source = SequenceSource(str(options.root), str(options.seq), options.poses_file, options.dataset,
+                                     require_poses=False)
+        self.sequence = self.source.open()
+        self.folder = Path(options.out) / POSES_DIR / self.sequence.name
+        self.job = ResumableJob(self.folder, MANIFEST_NAME, PoseError, "refine the poses again")
+
+    def finished_refinement(self) -> dict[str, Any] | None:
+        """The manifest of a finished refinement made the same way (to reuse), None if there is none
+        or it was interrupted or left scans out (it is then resumed); one made otherwise is refused,
+        finished or, where it left chunks of registrations, unfinished."""
+        manifest = self.job.read_manifest()
+        if manifest is None or manifest.get("method") not in METHODS:
+            return None
+        finished = manifest.get("status") == "complete"
+        if not finished and not chunk_files(self.folder / CHUNKS_DIR):
+            return None
+        method = self.options.method
+        changed = [f"method: {manifest['method']!r} -> {method!r}"] if method not in (None, manifest["method"]) else []
+        poses_path = self.folder / POSES_NAME
+        if finished and (not poses_path.is_file()
+                         or file_sha256(poses_path) != manifest.get("outputs", {}).get("poses_sha256")):
+            changed.append(f"{POSES_NAME} is missing or was changed after the refinement")
+        inputs = _inputs(self.options.root, self.sequence, method or manifest["method"])
+        differences = self.job.differences(manifest, self.config.pose_settings(), GtConfig().pose_settings(),
+                                           inputs, changed)
+        if finished:
+            self.job.refuse(differences, "poses refined", "choose another --out, or delete the folder to refine again")
+            return manifest
+        self.job.refuse(differences, "an unfinished refinement",
+                        "rerun with its settings, choose another --out, or delete the folder")
+        return None
+
+    def choose_method(self) -> None:
+        sequence = self.sequence
+        self.method = self.options.method or (DEFAULT_METHOD if sequence.poses is not None else "kiss-icp")
+        if self.method != "kiss-icp" and sequence.poses is None:
+            raise PoseError(
+                f"{sequence.poses_file}: not found. The {self.method} method refines existing poses; for a "
+                "recording without poses use --method kiss-icp (or pass --poses FILE)"
+            )
+
+    def start_manifest(self) -> None:
+        self.manifest: dict[str, Any] = {
             "tool": "gtrefine poses",
             "code_version": code_version(),
-            "method": chosen,
+            "method": self.method,
             "status": "running",
-            "inputs": _inputs(root, sequence, chosen),
-            "config": config.pose_settings(),
+            "inputs": _inputs(self.options.root, self.sequence, self.method),
+            "config": self.config.pose_settings(),
         }
-        atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
-        atomic_write_text(folder / CONFIG_NAME, to_toml(config, CONFIG_HEADER))
+        self.job.write_manifest(self.manifest)
+        atomic_write_text(self.folder / CONFIG_NAME, to_toml(self.config, CONFIG_HEADER))
 
-        details: dict[str, Any] = {}
-        scan_errors: dict[int, str] = {}
-        if chosen == "graph":
-            key = _chunk_key(config, manifest["inputs"])
-            poses, registrations, details, scan_errors = graph_poses(
-                sequence, source, config, folder, runner, threads_per_task(backend, workers), key, progress)
-        elif chosen == "sequential":
-            poses, registrations, details = sequential_poses(sequence, config, progress)
+    def register(self) -> None:
+        """The poses and every registration made for them, by the chosen method."""
+        if self.method == "graph":
+            self.register_graph()
+            self.optimise_graph()
+        elif self.method == "sequential":
+            self.poses, self.registrations, self.details = sequential_poses(
+                self.sequence, self.config, self.options.progress)
         else:
-            poses, registrations = kiss_icp_poses(sequence, config, progress)
-        writing_started = time.time()
-        bar = _bar(3, f"poses ({chosen}) seq {sequence.name}: writing", progress, unit="file")
-        atomic_write_parquet(folder / REGISTRATION_LOG_NAME, log_table(sequence.name, chosen, registrations, None if chosen == "kiss-icp" else poses))
-        if bar is not None:
-            bar.update(1)
-        sequence.write_poses(folder / POSES_NAME, poses)
-        if bar is not None:
-            bar.update(1)
+            self.poses, self.registrations = kiss_icp_poses(self.sequence, self.config, self.options.progress)
 
-        written = sequence.read_poses(folder / POSES_NAME)
-        max_t, max_r = _pose_change(sequence.poses, written) if sequence.poses is not None else (0.0, 0.0)
+    def register_graph(self) -> None:
+        """Each scan with its next K scans, in chunks (:func:`graph_chunks`) written to
+        ``registrations/``; chunks already there with the same key and no scan errors are reused,
+        so an interrupted run redoes only the rest."""
+        options, count = self.options, len(self.sequence)
+        chunk_dir = self.folder / CHUNKS_DIR
+        chunk_dir.mkdir(parents=True, exist_ok=True)
+        chunks = graph_chunks(count, self.config.poses.graph_neighbors)
+        key = _chunk_key(self.config, self.manifest["inputs"])
+        todo = chunks_to_redo(chunk_dir, chunks, key)
+        self.phase_started = time.time()
+        threads, values = threads_per_task(options.backend, options.workers), self.config.to_dict()
+        tasks = [(chunk.start, (self.source, values, chunk, threads, str(chunk_dir / chunk_name(chunk)), key))
+                 for chunk in todo]
+        description = f"poses (graph) seq {self.sequence.name}: registrations"
+        with progress_bar(options.progress, count, description, initial=count - sum(len(c) for c in todo)) as bar:
+            try:
+                for _, (size, _errors) in self.runner(graph_chunk, tasks):
+                    bar.update(size)
+            except Exception as error:  # scan errors are caught in the workers: this is the machinery failing
+                raise self.job.machinery_failed(error, "registrations", chunk_dir) from error
+        self.registrations, self.scan_errors = read_chunks(chunk_dir, chunks)
+        self.details = {"chunks": len(chunks), "chunks_redone": len(todo)}
+
+    def optimise_graph(self) -> None:
+        """The global pose-graph optimisation of the accepted registrations, scan 0 kept at its pose."""
+        registered_at = time.time()
+        sequence = self.sequence
+        edges, gaps, isolated = graph_edges(sequence, self.registrations)
+        description = f"poses (graph) seq {sequence.name}: optimisation"
+        with progress_bar(self.options.progress, None, description, unit="iteration") as bar:
+            def on_iteration(iteration: int, error: float) -> None:
+                bar.update(1)
+                bar.set_postfix(error=f"{error:.4g}", refresh=False)
+
+            self.poses = optimize(sequence.poses, edges, self.config.poses.max_correspondence, anchor=0,
+                                  on_iteration=on_iteration) if len(sequence) > 1 else sequence.poses.copy()
+        self.details = {"edges": len(edges), "bridged_gaps": gaps, "bridged_scans": isolated, **self.details,
+                        "phases_s": {"registrations": round(registered_at - self.phase_started, 3),
+                                     "optimisation": round(time.time() - registered_at, 3)}}
+
+    def write_outputs(self) -> None:
+        """The registration log and the refined poses (read back: the manifest describes the file)."""
+        self.writing_started = time.time()
+        sequence, method = self.sequence, self.method
+        with progress_bar(self.options.progress, 2, f"poses ({method}) seq {sequence.name}: writing", unit="file") as bar:
+            table = log_table(sequence.name, method, self.registrations, None if method == "kiss-icp" else self.poses)
+            atomic_write_parquet(self.folder / REGISTRATION_LOG_NAME, table)
+            bar.update(1)
+            sequence.write_poses(self.folder / POSES_NAME, self.poses)
+            bar.update(1)
+        self.written = sequence.read_poses(self.folder / POSES_NAME)
+
+    def finish(self) -> RefinedPoses:
+        """The manifest, written last: what was made, how the poses changed, and this run."""
+        sequence, registrations, options = self.sequence, self.registrations, self.options
+        max_t, max_r = _pose_change(sequence.poses, self.written) if sequence.poses is not None else (0.0, 0.0)
         reasons = Counter(r.reason for r in registrations)
-        wall = time.time() - started
-        if "phases_s" in details:
-            details["phases_s"]["writing"] = round(time.time() - writing_started, 3)
-        manifest.update({
-            "status": "incomplete" if scan_errors else "complete",
-            "failed_scans": {str(k): v for k, v in sorted(scan_errors.items())},
-            "outputs": {"poses": POSES_NAME, "poses_sha256": file_sha256(folder / POSES_NAME), "registration_log": REGISTRATION_LOG_NAME},
+        wall = time.time() - self.started
+        if "phases_s" in self.details:
+            self.details["phases_s"]["writing"] = round(time.time() - self.writing_started, 3)
+        graph = self.method == "graph"
+        self.manifest.update({
+            "status": "incomplete" if self.scan_errors else "complete",
+            "failed_scans": {str(k): v for k, v in sorted(self.scan_errors.items())},
+            "outputs": {"poses": POSES_NAME, "poses_sha256": file_sha256(self.folder / POSES_NAME),
+                        "registration_log": REGISTRATION_LOG_NAME},
             "registrations": {
                 "total": len(registrations),
                 "accepted": sum(r.accepted for r in registrations),
                 "by_reason": {reason: reasons.get(reason, 0) for reason in REASONS},
             },
             "change": {"max_translation_m": max_t, "max_rotation_deg": max_r},
-            **({"graph": details} if details else {}),
+            **({"graph": self.details} if self.details else {}),
             "run": {
                 "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                "workers": workers if chosen == "graph" else 1,
-                "backend": (backend if scheduler is None else f"dask at {scheduler}") if chosen == "graph" else "local",
+                "workers": options.workers if graph else 1,
+                "backend": options.backend_description() if graph else "local",
                 "wall_s": round(wall, 3),
                 "seconds_per_scan": round(wall / len(sequence), 4),
             },
         })
-        atomic_write_text(folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
-        if bar is not None:
-            bar.update(1)
-            bar.close()
-        return _summary(folder, manifest, reused=False)
+        self.job.write_manifest(self.manifest)
+        return _summary(self.folder, self.manifest, reused=False)
+
+
+def refine_poses(root: str | os.PathLike, seq: str, out: str | os.PathLike, config: GtConfig,
+                 **options: Any) -> RefinedPoses:
+    """``PoseRefinement(config, RunOptions(root=root, seq=seq, out=out, **options)).run()``: a
+    refinement from Python with the run options as keywords (``method="graph", workers=4``)."""
+    return PoseRefinement(config, RunOptions(root=root, seq=seq, out=out, **options)).run()

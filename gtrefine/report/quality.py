@@ -44,6 +44,7 @@ from gtrefine.io.atomic import atomic_save_figure, atomic_write_parquet, atomic_
 from gtrefine.io.icp_log import ICP_LOG_NAME
 from gtrefine.io.shards import FrameStore
 from gtrefine.pipeline.preprocess import PreparedScan, ScanCache
+from gtrefine.pipeline.progress import progress_bar
 from gtrefine.pipeline.window import accumulate, build_anchor, window_indices
 
 QUALITY_DIR = "quality"
@@ -103,21 +104,6 @@ def load_quality_config(path: str | Path | None = None, **overrides: Any) -> Qua
     values = read_toml(path) if path is not None else {}
     values.update({k: v for k, v in overrides.items() if v is not None})
     return QualityConfig.from_dict(values, source=str(path) if path else "quality config")
-
-
-def parse_frame_range(text: str | None) -> range | None:
-    """``A:B`` (either side may be empty) to a half-open range of frames; None for all."""
-    if not text:
-        return None
-    start, sep, stop = text.partition(":")
-    try:
-        low = int(start) if start else 0
-        high = (int(stop) if stop else 2**31 - 1) if sep else low + 1
-    except ValueError:
-        raise QualityError(f"--frames {text!r}: expected START:STOP, for example 0:100") from None
-    if not 0 <= low < high:
-        raise QualityError(f"--frames {text!r}: START must be >= 0 and below STOP")
-    return range(low, high)
 
 
 # ----------------------------------------------------------------------------- one frame
@@ -222,6 +208,20 @@ def _window_view(source: _Source, cache: ScanCache, anchor: int, points: np.ndar
     return sharpness(cloud, config.params(), queries=points[:: config.window_stride])
 
 
+def _anchor_floor(source: _Source, cache: ScanCache, frame: int, config: QualityConfig,
+                  floors: dict[tuple, Sharpness]) -> Sharpness:
+    """The measures of the anchor's own prepared scan, cached across builds prepared alike."""
+    build, params = source.config, config.params()
+    prep_key = (build.scan, build.window.crop_radius, build.filters, build.speed)  # what the floor depends on
+    key = (source.sequence.path.resolve(), frame, prep_key, params)
+    if key not in floors:
+        # Without the window view only this anchor's scan is needed: window() drops the earlier
+        # ones, so the cache holds one scan, not every scan of the sequence.
+        scan = cache.get(frame) if config.window else cache.window(range(frame, frame + 1))[frame]
+        floors[key] = sharpness(floor_cloud(scan, build), params)
+    return floors[key]
+
+
 def measure_build(
     folder: Path, config: QualityConfig, frames: range | None = None, root: str | Path | None = None,
     progress: bool = True, floors: dict[tuple, Sharpness] | None = None,
@@ -235,36 +235,20 @@ def measure_build(
     source = _source(folder, manifest, root, need_poses=config.window)
     params = config.params()
     build = source.config
-    prep_key = (build.scan, build.window.crop_radius, build.filters, build.speed)  # what the anchor scan's floor depends on
     floors = {} if floors is None else floors
     cache = ScanCache(source.sequence, build) if source.sequence is not None else None
     chosen = [f for f in store.frames if frames is None or f in frames]
-    bar = None
-    if progress and chosen:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(chosen), desc=f"quality {folder.parent.name}", unit="frame", smoothing=0.1)
     rows = []
-    try:
+    with progress_bar(progress and bool(chosen), len(chosen), f"quality {folder.parent.name}", "frame") as bar:
         for frame in chosen:
             points = store.read(frame)
             floor = window = None
             if cache is not None and 0 <= frame < len(source.sequence):
-                key = (source.sequence.path.resolve(), frame, prep_key, params)
-                if key not in floors:
-                    # Without the window view only this anchor's scan is needed: window() drops the
-                    # earlier ones, so the cache holds one scan, not every scan of the sequence.
-                    scan = cache.get(frame) if config.window else cache.window(range(frame, frame + 1))[frame]
-                    floors[key] = sharpness(floor_cloud(scan, build), params)
-                floor = floors[key]
+                floor = _anchor_floor(source, cache, frame, config, floors)
                 if config.window:
                     window = _window_view(source, cache, frame, points, config)
             rows.append(frame_row(folder.parent.name, frame, points, params, floor, window))
-            if bar is not None:
-                bar.update(1)
-    finally:
-        if bar is not None:
-            bar.close()
+            bar.update(1)
     note = source.note
     if config.window and source.sequence is None:
         note = note or "window view unavailable"
