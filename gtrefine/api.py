@@ -27,7 +27,8 @@ from gtrefine.io.safe import (
 )
 from gtrefine.io.provenance import code_version, file_sha256
 from gtrefine.io.names import plain_name
-from gtrefine.io.shards import FrameStore, allow_partial_builds
+from gtrefine.io.shards import FrameStore
+from gtrefine.pipeline.options import RunOptions, parse_frame_range
 from gtrefine.pipeline.preprocess import full_scan_points, prepare_points
 from gtrefine.report.render import render_bev
 
@@ -36,7 +37,8 @@ __all__ = [
     "UserError", "atomic_write_bytes", "atomic_write_parquet", "atomic_write_text", "code_version",
     "config_from_dict", "file_sha256", "full_scan_points", "prepare_points", "range_mask",
     "read_scan", "read_toml", "render_bev", "tables_from_dict", "tables_to_dict", "to_toml", "unknown_key",
-    "UserFacingError", "allow_partial_builds", "plain_name", "voxel_downsample",
-    "COUNT", "INDEX", "NON_NEGATIVE", "POSITIVE", "FiniteFloat", "output_file", "output_folder", "DiskFullError", "atomic_write_json", "check_writable", "json_text", "open_no_follow", "real_dir",
-    "refuse_link", "refuse_links_inside", "write_error",
+    "UserFacingError", "RunOptions", "parse_frame_range", "plain_name", "voxel_downsample",
+    "COUNT", "INDEX", "NON_NEGATIVE", "POSITIVE", "FiniteFloat", "output_file", "output_folder", "DiskFullError",
+    "atomic_write_json", "check_writable", "json_text", "open_no_follow", "real_dir", "refuse_link",
+    "refuse_links_inside", "write_error",
 ]
