@@ -65,7 +65,7 @@ def read_scan(path: str | os.PathLike) -> np.ndarray:
 def read_labels(path: str | os.PathLike, num_points: int) -> np.ndarray:
     """(N,) uint32 labels of one scan: semantic = v & 0xFFFF, instance = v >> 16."""
     path = Path(path)
-    size = path.stat().st_size
+    size = check_scan_files([path])[0]  # a regular file, checked before anything opens it
     if size != 4 * num_points:
         raise DatasetError(
             f"{path}: {size} bytes holds {size / 4:g} labels but its scan has {num_points} points; "
