@@ -7,13 +7,25 @@ SETUP := $(VENV)/.setup-done
 GTREFINE := $(VENV)/bin/gtrefine
 CDMODELS := $(VENV)/bin/cdmodels
 
-# Demo: a synthetic drifting street, its ground truth built four ways, scored against the truth.
+# Demo: a corpus of synthetic drifting streets (gtrefine synth-corpus: 00 and 01 for training, 02
+# held out). Street 00's ground truth is built four ways and scored against the truth; the models
+# train on 360-degree v1/v2 ground truth of the training streets (anchors DEMO_ANCHORS) and are
+# validated and reported on the held-out street.
 DEMO_OUT ?= out/demo
 DEMO_FRAMES ?= 40
 DEMO_FRAME ?= 20
+DEMO_ANCHORS ?= 8:32
 WORKERS ?= 2
 DEMO_ROOT := $(DEMO_OUT)/kitti
 DEMO_GT := $(DEMO_OUT)/gt
+DEMO_MODEL_GT := $(DEMO_OUT)/gt360
+DEMO_TRAIN := 00 01
+DEMO_VAL := 02
+# CPU runs that visibly learn (make cpu-vae, make cpu-teacher; not part of make test): a larger corpus.
+CPU_OUT ?= out/cpu
+CPU_ROOT := $(CPU_OUT)/corpus
+CPU_GT := $(CPU_OUT)/gt
+CPU_SEQS := 00 01 02 03
 
 # VAE: DATA is a gtrefine output folder (holding <variant>/<seq>/), CKPT a train-vae checkpoint;
 # VAE_ARGS adds options, e.g. VAE_ARGS="--out runs/vae-paper --resume". CONFIG defaults to the
@@ -37,7 +49,9 @@ TABLE2_OUT ?= out/table2
 TEACHER_ARGS ?=
 DEMO_SCAN := $(DEMO_ROOT)/sequences/00/velodyne/$(shell printf %06d $(DEMO_FRAME)).bin
 
-.PHONY: setup test test-fast demo demo-gt demo-vae demo-teacher clean train-vae eval-vae train-teacher eval-table2
+DEMO_SCAN_VAL := $(DEMO_ROOT)/sequences/$(DEMO_VAL)/velodyne/$(shell printf %06d $(DEMO_FRAME)).bin
+
+.PHONY: setup test test-fast demo demo-gt demo-model-gt demo-vae demo-teacher cpu-corpus cpu-vae cpu-teacher clean train-vae eval-vae train-teacher eval-table2
 
 $(SETUP): pyproject.toml scripts/setup_env.sh
 	bash scripts/setup_env.sh $(VENV) $(PYTHON)
@@ -54,29 +68,38 @@ test-fast: $(SETUP)
 demo: demo-gt demo-vae demo-teacher
 
 # A short CPU run of a small VAE on the demo's v2 shards, ending with its Table 1.
-demo-vae: demo-gt
+demo-vae: demo-model-gt
 	rm -rf $(DEMO_OUT)/vae
-	OMP_NUM_THREADS=1 $(CDMODELS) train-vae --config pipelines/vae/demo.toml --data $(DEMO_GT) --device cpu --out $(DEMO_OUT)/vae
-	OMP_NUM_THREADS=1 $(CDMODELS) eval-vae --ckpt $(DEMO_OUT)/vae/checkpoints/best.pt --data $(DEMO_GT) --seq 00 \
+	OMP_NUM_THREADS=1 $(CDMODELS) train-vae --config pipelines/vae/demo.toml --data $(DEMO_MODEL_GT) --device cpu --out $(DEMO_OUT)/vae
+	OMP_NUM_THREADS=1 $(CDMODELS) eval-vae --ckpt $(DEMO_OUT)/vae/checkpoints/best.pt --data $(DEMO_MODEL_GT) --seq $(DEMO_VAL) \
 		--frames 10 --device cpu --json $(DEMO_OUT)/vae/table1.json
 
 # A small teacher trained briefly on CPU on the demo's v1 and on its v2 shards, their Table 2 under
 # both scaffolds, and one completed scan rendered from above (scan, completion, target).
-demo-teacher: demo-gt
+demo-teacher: demo-model-gt
 	rm -rf $(DEMO_OUT)/teacher
 	for gt in v1 v2; do \
-		OMP_NUM_THREADS=1 $(CDMODELS) train-teacher --config pipelines/teacher/demo.toml --gt $$gt --data $(DEMO_GT) \
+		OMP_NUM_THREADS=1 $(CDMODELS) train-teacher --config pipelines/teacher/demo.toml --gt $$gt --data $(DEMO_MODEL_GT) \
 			--root $(DEMO_ROOT) --device cpu --out $(DEMO_OUT)/teacher/$$gt || exit 1; \
 	done
 	OMP_NUM_THREADS=1 $(CDMODELS) table2 --ckpt $(DEMO_OUT)/teacher/v1/checkpoints/best.pt \
 		--ckpt $(DEMO_OUT)/teacher/v2/checkpoints/best.pt --gt v1 --gt v2 --scaffold target --scaffold scan \
-		--data $(DEMO_GT) --root $(DEMO_ROOT) --seq 00 --frames 5 --device cpu --out $(DEMO_OUT)/teacher/table2
-	OMP_NUM_THREADS=1 $(CDMODELS) complete --ckpt $(DEMO_OUT)/teacher/v2/checkpoints/best.pt --scan $(DEMO_SCAN) \
-		--target $(DEMO_GT)/v2/00 --frame $(DEMO_FRAME) --device cpu --out $(DEMO_OUT)/teacher/completion.ply \
+		--data $(DEMO_MODEL_GT) --root $(DEMO_ROOT) --seq $(DEMO_VAL) --frames 5 --device cpu --out $(DEMO_OUT)/teacher/table2
+	OMP_NUM_THREADS=1 $(CDMODELS) complete --ckpt $(DEMO_OUT)/teacher/v2/checkpoints/best.pt --scan $(DEMO_SCAN_VAL) \
+		--target $(DEMO_MODEL_GT)/v2/$(DEMO_VAL) --frame $(DEMO_FRAME) --device cpu --out $(DEMO_OUT)/teacher/completion.ply \
 		--png $(DEMO_OUT)/teacher/completion_bev.png
 
-demo-gt: $(SETUP)
-	$(GTREFINE) synth $(DEMO_ROOT) --seq 00 --frames $(DEMO_FRAMES) --seed 0 --overwrite
+$(DEMO_ROOT)/corpus.json: $(SETUP)
+	$(GTREFINE) synth-corpus $(DEMO_ROOT) --train 2 --val 1 --frames $(DEMO_FRAMES) --seed 0 --overwrite
+
+# The models' ground truth: 360 degrees (no camera frustum), so that it covers what the scan sees.
+demo-model-gt: $(DEMO_ROOT)/corpus.json
+	for v in v1 v2; do \
+		$(GTREFINE) build --root $(DEMO_ROOT) $(foreach s,$(DEMO_TRAIN) $(DEMO_VAL),--seq $(s)) --out $(DEMO_MODEL_GT) \
+			--variant $$v --config pipelines/gtrefine/corpus.toml --frames $(DEMO_ANCHORS) --workers $(WORKERS) --quiet || exit 1; \
+	done
+
+demo-gt: $(DEMO_ROOT)/corpus.json
 	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v1 --workers $(WORKERS)
 	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v2 --workers $(WORKERS)
 	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v3 --workers $(WORKERS)
@@ -87,6 +110,33 @@ demo-gt: $(SETUP)
 	$(GTREFINE) score $(DEMO_GT) --root $(DEMO_ROOT) --seq 00
 	$(GTREFINE) quality $(DEMO_GT) --seq 00 --quiet
 	$(GTREFINE) render $(DEMO_GT) --seq 00 --frame $(DEMO_FRAME) --names v1,v2,v3,oracle --png $(DEMO_GT)/bev_v1_v2_v3_oracle.png
+
+# The corpus of the CPU runs: three training streets and one held out, 360-degree v2 ground truth.
+cpu-corpus: $(SETUP)
+	test -f $(CPU_ROOT)/corpus.json || $(GTREFINE) synth-corpus $(CPU_ROOT) --train 3 --val 1 --frames 40 --seed 0
+	$(GTREFINE) build --root $(CPU_ROOT) $(foreach s,$(CPU_SEQS),--seq $(s)) --out $(CPU_GT) --variant v2 \
+		--config pipelines/gtrefine/corpus.toml --workers $(WORKERS) --quiet
+
+# A small VAE that learns on 2 CPU cores in under 20 minutes; Table 1 on the held-out street 03.
+cpu-vae: cpu-corpus
+	rm -rf $(CPU_OUT)/vae
+	OMP_NUM_THREADS=2 $(CDMODELS) train-vae --config pipelines/vae/cpu.toml --data $(CPU_GT) --device cpu --out $(CPU_OUT)/vae
+	OMP_NUM_THREADS=2 $(CDMODELS) eval-vae --ckpt $(CPU_OUT)/vae/checkpoints/best.pt --data $(CPU_GT) --seq 03 \
+		--frames 20 --device cpu --json $(CPU_OUT)/vae/table1.json
+
+# A small teacher, its mixed-scaffold fine-tune, and both scored from the scan alone on the held-out
+# street 03, in one step and in 4 DDIM steps from the noised scan scaffold.
+cpu-teacher: cpu-corpus
+	rm -rf $(CPU_OUT)/teacher $(CPU_OUT)/teacher-mixed $(CPU_OUT)/eval
+	OMP_NUM_THREADS=2 $(CDMODELS) train-teacher --config pipelines/teacher/cpu.toml --gt v2 --data $(CPU_GT) \
+		--root $(CPU_ROOT) --device cpu --out $(CPU_OUT)/teacher
+	OMP_NUM_THREADS=2 $(CDMODELS) train-teacher --config pipelines/teacher/cpu-mixed.toml --gt v2 --data $(CPU_GT) \
+		--root $(CPU_ROOT) --device cpu --init $(CPU_OUT)/teacher/checkpoints/best.pt --out $(CPU_OUT)/teacher-mixed
+	for run in teacher teacher-mixed; do for k in 1 4; do \
+		OMP_NUM_THREADS=2 $(CDMODELS) eval-teacher --ckpt $(CPU_OUT)/$$run/checkpoints/best.pt --gt v2 --data $(CPU_GT) \
+			--root $(CPU_ROOT) --seq 03 --scaffold scan --frames 10 --steps $$k --device cpu \
+			--json $(CPU_OUT)/eval/$$run-steps$$k.json || exit 1; \
+	done; done
 
 train-vae: $(SETUP)
 	$(CDMODELS) train-vae --config $(or $(CONFIG),pipelines/vae/paper.toml) --data $(DATA) --device $(DEVICE) $(VAE_ARGS)

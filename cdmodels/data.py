@@ -9,6 +9,7 @@ the same epoch gives the same points in any order, on any worker or rank. Datase
 
 from __future__ import annotations
 
+import json
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,8 +41,25 @@ class DataConfig:
             raise ConfigError(f"data.num_points = {self.num_points}: must be >= 1")
         if self.num_workers < 0:
             raise ConfigError(f"data.num_workers = {self.num_workers}: must be >= 0")
-        if not self.train_sequences:
-            raise ConfigError("data.train_sequences is empty: name at least one sequence folder")
+        check_splits(self.train_sequences, self.val_sequences)
+
+
+def check_splits(train: tuple[str, ...], val: tuple[str, ...]) -> None:
+    """Refuses an empty or repeated training split and a validation split that shares a sequence
+    with it: a model is judged on streets it has not seen."""
+    if not train:
+        raise ConfigError("data.train_sequences is empty: name at least one sequence folder")
+    for name, split in (("train_sequences", train), ("val_sequences", val)):
+        repeated = sorted({seq for seq in split if split.count(seq) > 1})
+        if repeated:
+            raise ConfigError(f"data.{name} names {', '.join(repeated)} more than once: name each sequence once")
+    shared = sorted(set(train) & set(val))
+    if shared:
+        raise ConfigError(
+            f"data.val_sequences shares {', '.join(shared)} with data.train_sequences: the held-out split "
+            "must hold sequences the model is not trained on (gtrefine synth-corpus builds separate "
+            "training and validation streets)"
+        )
 
 
 class FrameIndex:
@@ -81,6 +99,20 @@ class FrameIndex:
     def describe(self, index: int) -> str:
         sequence, frame = self.items[index]
         return f"{self.root / self.variant / sequence} frame {frame}"
+
+
+def reference_view(folder: str | Path) -> str:
+    """What a built ground-truth folder covers, from its manifest: 360 degrees, or the camera frustum
+    only (then a 360-degree scan and its reference do not share a volume, and scores mix the two)."""
+    path = Path(folder) / "manifest.json"
+    try:
+        scan = json.loads(path.read_text())["config"]["scan"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return "unknown (no gtrefine manifest with a [scan] config)"
+    if scan.get("use_frustum", True):
+        return ("camera frustum only (built with [scan] use_frustum = true): the 360-degree scan sees "
+                "more than the reference holds")
+    return "360 degrees (built with [scan] use_frustum = false, as LiDiff's maps are)"
 
 
 def frame_rng(seed: int, epoch: int, sequence: str, frame: int, *streams: int) -> np.random.Generator:

@@ -4,7 +4,11 @@ import numpy as np
 import pytest
 import torch
 
+from cdmodels.config import load_tables
 from cdmodels.data import DataConfig, FrameIndex, PointCloudDataset, collate_frames, sample_points, split_datasets
+from cdmodels.errors import ConfigError
+from cdmodels.teacher.data import TeacherDataConfig
+from cdmodels.vae.train import SCHEMA as VAE_SCHEMA
 from gtrefine.io.shards import shard_name, write_npz_frame, write_shard
 
 
@@ -70,3 +74,22 @@ def test_collate_stacks_points_and_lists_the_rest(data_root):
     batch = collate_frames([dataset[0], dataset[2]])
     assert batch["points"].shape == (2, 80, 3) and batch["points"].dtype == torch.float32
     assert batch["frame"] == [0, 2] and batch["sequence"] == ["02", "02"]
+
+
+@pytest.mark.parametrize("make", [DataConfig, TeacherDataConfig])
+def test_a_held_out_split_that_overlaps_the_training_split_is_refused(make):
+    with pytest.raises(ConfigError, match=r"val_sequences shares 01, 03 with data.train_sequences"):
+        make(train_sequences=("00", "01", "03"), val_sequences=("03", "01"))
+    with pytest.raises(ConfigError, match=r"train_sequences names 00 more than once"):
+        make(train_sequences=("00", "00"), val_sequences=("01",))
+    with pytest.raises(ConfigError, match=r"val_sequences names 02 more than once"):
+        make(train_sequences=("00",), val_sequences=("02", "02"))
+    assert make(train_sequences=("00", "01"), val_sequences=("02",)).val_sequences == ("02",)
+    assert make(train_sequences=("00",), val_sequences=()).val_sequences == ()
+
+
+def test_an_overlapping_split_in_a_config_file_names_the_file(tmp_path):
+    path = tmp_path / "overlap.toml"
+    path.write_text('[data]\ntrain_sequences = ["00", "01"]\nval_sequences = ["01"]\n')
+    with pytest.raises(ConfigError, match=r"overlap\.toml.*shares 01"):
+        load_tables(VAE_SCHEMA, path)

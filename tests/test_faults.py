@@ -277,7 +277,7 @@ def test_interrupted_build_is_marked_and_training_refuses_it(tmp_path, mini_root
     folder = tmp_path / "gt" / "v1" / "00"
     manifest = _manifest(folder)
     assert manifest["status"] == "interrupted" and manifest["frames"]["done_count"] == 4
-    config = _write(tmp_path / "tiny.toml", "[data]\nvariant = \"v1\"\ntrain_sequences = [\"00\"]\nval_sequences = [\"00\"]\n"
+    config = _write(tmp_path / "tiny.toml", "[data]\nvariant = \"v1\"\ntrain_sequences = [\"00\"]\nval_sequences = []\n"
                     "num_points = 64\nnum_workers = 0\n[model]\nencoder_widths = [8]\nnum_tokens = 2\nlatent_dim = 2\n"
                     "ffn_hidden = 16\ndecoder_points = 16\ndecoder_blocks = 1\n[train]\nepochs = 1\nwarmup_epochs = 0\nbatch_size = 2\n")
     result = cd("train-vae", "--config", config, "--data", tmp_path / "gt", "--device", "cpu", "--out", tmp_path / "run")

@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from click.testing import CliRunner
 
 from cdmodels.cli import main
@@ -29,3 +30,60 @@ def test_eval_vae_names_a_missing_sequence(tiny_run):
     result = CliRunner().invoke(main, ["eval-vae", "--ckpt", str(tiny_run / "run" / "checkpoints" / "last.pt"),
                                        "--data", str(tiny_run / "gt"), "--seq", "05", "--device", "cpu"])
     assert result.exit_code != 0 and "05" in result.output and "Traceback" not in result.output
+
+
+def street_like_frames(count: int = 6, points: int = 400) -> list[np.ndarray]:
+    """Clouds of one scene kind that differ frame to frame: a plane and a box at a frame's own place."""
+    rng = np.random.default_rng(3)
+    frames = []
+    for k in range(count):
+        ground = np.c_[rng.uniform(-10, 10, (points // 2, 2)), np.zeros(points // 2)]
+        box = rng.uniform(-1, 1, (points - points // 2, 3)) + [8 * np.cos(k), 8 * np.sin(k), 2.0]
+        frames.append(np.concatenate([ground, box]).astype(np.float32))
+    return frames
+
+
+class IgnoresItsLatent(torch.nn.Module):
+    """Encodes a latent from the cloud, but decodes one fixed cloud whatever the latent: collapse."""
+
+    def __init__(self, cloud: np.ndarray):
+        super().__init__()
+        self.cloud = torch.from_numpy(cloud)
+
+    def encode(self, points):
+        return points[:, :8].reshape(1, 8, 3), torch.zeros(1, 8, 3)
+
+    def decode(self, z):
+        return self.cloud.unsqueeze(0).expand(len(z), -1, -1)
+
+
+class UsesItsLatent(torch.nn.Module):
+    """A lossy autoencoder that keeps every fourth point in its latent and decodes exactly those."""
+
+    def encode(self, points):
+        kept = points[:, ::4]
+        return kept, torch.zeros_like(kept)
+
+    def decode(self, z):
+        return z
+
+
+def test_the_collapse_check_fails_a_decoder_that_ignores_its_latent_and_passes_one_that_uses_it():
+    from cdmodels.vae.eval import collapse_check, latent_scores
+    from cdmodels.vae.model import normalize
+
+    frames = street_like_frames()
+    batches = [torch.from_numpy(frame).unsqueeze(0) for frame in frames]
+    mean_cloud = normalize(torch.from_numpy(frames[0]).unsqueeze(0))[0][0].numpy()
+    ignoring = latent_scores(IgnoresItsLatent(mean_cloud), batches, frames)
+    assert ignoring["own"] == pytest.approx(ignoring["other"]) and ignoring["own"] == pytest.approx(ignoring["zero"])
+    assert not collapse_check(ignoring["own"], ignoring["other"], ignoring["zero"])["passed"]
+
+    using = latent_scores(UsesItsLatent(), batches, frames)
+    # Independent reference: every fourth point of the frame itself, scored by brute force.
+    for k, frame in enumerate(frames):
+        kept = frame[::4].astype(np.float64)
+        d = ((frame[:, None, :] - kept[None]) ** 2).sum(-1)
+        assert using["own"][k] == pytest.approx(0.5 * (d.min(1).mean() + d.min(0).mean()), rel=1e-4)
+    check = collapse_check(using["own"], using["other"], using["zero"])
+    assert check["passed"] and check["own_over_other"] < 0.5

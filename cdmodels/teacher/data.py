@@ -35,7 +35,9 @@ import torch
 from torch.utils.data import Dataset, Subset
 
 from cdmodels.errors import ConfigError
-from cdmodels.data import TRAIN_SEQUENCES, VAL_SEQUENCES, EpochSeededFrames, FrameIndex, frame_rng, spread_frames
+from cdmodels.data import (
+    TRAIN_SEQUENCES, VAL_SEQUENCES, EpochSeededFrames, FrameIndex, check_splits, frame_rng, spread_frames,
+)
 from cdmodels.teacher.encoders import subsample_scan
 from cdmodels.teacher.partial_scan import sequence_partial_scan
 from cdmodels.teacher.scaffolds import SCAFFOLDS, ScaffoldError, build_scaffold, scaffold_targets, scan_scaffold, target_scaffold
@@ -66,8 +68,7 @@ class TeacherDataConfig:
             raise ConfigError(f"data.scaffold_mix = {self.scaffold_mix}: a share, in [0, 1]")
         if self.num_workers < 0 or self.val_frames < 0:
             raise ConfigError(f"data.num_workers = {self.num_workers}, data.val_frames = {self.val_frames}: must be >= 0")
-        if not self.train_sequences:
-            raise ConfigError("data.train_sequences is empty: name at least one sequence folder")
+        check_splits(self.train_sequences, self.val_sequences)
         if not self.variant:
             raise ConfigError("data.variant is empty: name the ground truth (v1, v2 or v3); --gt sets it")
 

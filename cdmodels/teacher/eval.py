@@ -33,7 +33,7 @@ import pyarrow.compute as pc
 import torch
 from tqdm import tqdm
 
-from cdmodels.data import FrameIndex, spread_frames
+from cdmodels.data import FrameIndex, reference_view, spread_frames
 from cdmodels.evaluation.evaluate import UNITS, summarize
 from cdmodels.evaluation.metrics import METRIC_KEYS, frame_metrics
 from cdmodels.teacher.scaffolds import SCAFFOLDS, ScaffoldError, densify, evaluation_volume, in_evaluation_volume
@@ -108,6 +108,9 @@ def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any]
     result: dict[str, Any] = {
         "scaffold": scaffold,
         "evaluation_volume": evaluation_volume(model.config.scaffold),
+        "reference_view": reference_view(Path(data) / gt / sequence),
+        "trained_on_sequences": list(tables["data"].train_sequences),
+        "held_out": sequence not in tables["data"].train_sequences,
         "checkpoint": str(ckpt),
         "epoch": int(state["epoch"]),
         "step": int(state["step"]),
@@ -148,8 +151,16 @@ def evaluate_teacher(ckpt: str | Path, data: str | Path, root: str | Path, gt: s
     return evaluate_model(model, tables, state, ckpt, data, root, gt, sequence, scaffold, frames, device, steps, progress)
 
 
+def split_line(result: dict[str, Any]) -> str:
+    """Which streets the model was trained on and which it is scored on, and what the reference covers."""
+    trained = ", ".join(result.get("trained_on_sequences", [])) or "not recorded"
+    held = "held out" if result.get("held_out") else "a TRAINING sequence: this measures fit, not generalisation"
+    return (f"trained on sequences {trained}; scored on sequence {result['sequence']} ({held}); "
+            f"reference covers: {result.get('reference_view', 'not recorded')}")
+
+
 def title(result: dict[str, Any]) -> str:
-    return (f"Teacher trained on {result['trained_on']}, scored against {result['data']} ({len(result['frames'])} "
+    return (f"Teacher trained on {result['trained_on']} ({split_line(result)}), scored against {result['data']} ({len(result['frames'])} "
             f"frames), scaffold: {result['scaffold']}; x0 in {result['steps']} step(s) from t = {result['t']}, "
             f"{result['output_points']:,} points; checkpoint {result['checkpoint']} (epoch {result['epoch']}, "
             f"step {result['step']}); scored in the evaluation volume: "

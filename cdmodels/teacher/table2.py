@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from cdmodels.teacher.eval import evaluate_model, write_json
+from cdmodels.teacher.eval import evaluate_model, split_line, write_json
 from cdmodels.teacher.train import load_teacher
 from cdmodels.errors import CheckpointError, ConfigError
 from gtrefine.api import atomic_write_text, plain_name
@@ -46,6 +46,7 @@ def assemble(results: list[dict[str, Any]]) -> dict[str, Any]:
         grid = grids.setdefault(result["scaffold"], {
             "sequence": result["sequence"], "frames": result["frames"], "rows": [], "columns": [], "cells": {},
             "evaluation_volume": result.get("evaluation_volume", "not recorded (an older result)"),
+            "split": split_line(result),
         })
         where = f"{result['checkpoint']} against {result['reference']} (scaffold {result['scaffold']})"
         if (result["sequence"], result["frames"]) != (grid["sequence"], grid["frames"]):
@@ -88,7 +89,8 @@ def markdown(grids: dict[str, Any]) -> str:
         columns = grid["columns"]
         lines += [f"### Table 2, scaffold `{scaffold}`: squared CD (m², mean ± std over {len(grid['frames'])} frames "
                   f"of sequence {grid['sequence']}), validation loss in brackets", "",
-                  f"Scored in the evaluation volume: {grid['evaluation_volume']}.", "",
+                  f"Scored in the evaluation volume: {grid['evaluation_volume']}.",
+                  f"Split: {grid.get('split', 'not recorded')}.", "",
                   "| trained on \\ scored against | " + " | ".join(columns) + " |",
                   "|---|" + "---:|" * len(columns)]
         for row in grid["rows"]:

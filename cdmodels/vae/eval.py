@@ -22,6 +22,7 @@ from gtrefine.api import atomic_write_text
 
 REFERENCES = ("input", "full")
 WARMUP_PASSES = 3
+OWN_OVER_OTHER = 0.5  # the collapse check: own latent at most half the squared CD of another frame's
 
 
 def load_vae(ckpt: str | Path) -> tuple[VAE, dict[str, Any], dict[str, Any]]:
@@ -59,6 +60,40 @@ def _synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def latent_scores(model: Any, batches: list[torch.Tensor], refs: list[np.ndarray]) -> dict[str, list[float]]:
+    """Squared CD (m^2) of each frame (``batches[k]``: (1, N, 3) metres) against ``refs[k]`` when the
+    decoder is given the frame's own posterior mean (``own``), the posterior mean of the frame half
+    the list away (``other``; NaN with a single frame) and the zero latent, the prior's mean
+    (``zero``: the one cloud the decoder gives whatever it is told), each placed with the frame's
+    own normalisation. ``model`` needs ``encode`` and ``decode`` on normalised clouds."""
+    with torch.inference_mode():
+        normalized = [normalize(batch) for batch in batches]
+        means = [model.encode(points)[0] for points, _ in normalized]
+
+        def score(k: int, z: torch.Tensor) -> float:
+            cloud = denormalize(model.decode(z).float(), normalized[k][1])[0].cpu().numpy()
+            return squared_chamfer(cloud, refs[k])
+
+        count = len(batches)
+        return {
+            "own": [score(k, means[k]) for k in range(count)],
+            "other": [score(k, means[(k + count // 2) % count]) for k in range(count)] if count > 1
+            else [float("nan")],
+            "zero": [score(k, torch.zeros_like(means[k])) for k in range(count)],
+        }
+
+
+def collapse_check(own: list[float], other: list[float], zero: list[float]) -> dict[str, Any]:
+    """Whether the decoder uses its latent: the frames' mean squared CD through their own posterior
+    mean is at most ``OWN_OVER_OTHER`` of that with another frame's latent, and below the decoder's
+    output for the zero latent. A decoder that ignores its latent scores the same all three ways."""
+    own_m2, other_m2, zero_m2 = (float(np.mean(values)) for values in (own, other, zero))
+    ratio = own_m2 / other_m2 if other_m2 > 0 else float("nan")
+    passed = bool(ratio <= OWN_OVER_OTHER and own_m2 < zero_m2)
+    return {"passed": passed, "own_over_other": ratio, "own_over_zero": own_m2 / zero_m2 if zero_m2 > 0 else float("nan"),
+            "rule": f"own latent <= {OWN_OVER_OTHER:g} x another frame's latent, and < zero latent"}
+
+
 def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frames: int = 50, device: str = "auto",
                  reference: str = "input", variant: str | None = None) -> dict[str, Any]:
     """Reconstructs ``frames`` frames of ``sequence`` one at a time and scores them in metres against the
@@ -81,8 +116,7 @@ def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frame
     index = FrameIndex(data, variant, (sequence,), split="eval")
     chosen = spread_frames(frames, len(index))
 
-    chamfers, sampled_chamfers, latencies = [], [], []
-    means, norms, refs = [], [], []
+    chamfers, sampled_chamfers, latencies, refs, batches = [], [], [], [], []
     with torch.inference_mode():
         for n, i in enumerate(chosen):
             _, frame = index.items[i]
@@ -101,15 +135,9 @@ def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frame
             refs.append(points if reference == "input" else full)
             chamfers.append(squared_chamfer(pred[0].cpu().numpy(), refs[-1]))
             sampled_chamfers.append(squared_chamfer(sampled[0].cpu().numpy(), refs[-1]))
-            normalized, norm = normalize(batch)
-            means.append(model.encode(normalized)[0])
-            norms.append(norm)
-        count = len(chosen)
-        swapped = [
-            squared_chamfer(denormalize(model.decode(means[(k + count // 2) % count]).float(), norms[k])[0].cpu().numpy(),
-                            refs[k])
-            for k in range(count)
-        ] if count > 1 else [float("nan")]
+            batches.append(batch)
+        scores = latent_scores(model, batches, refs)
+    swapped, zero = scores["other"], scores["zero"]
 
     config = tables["model"]
     return {
@@ -128,6 +156,12 @@ def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frame
         "squared_cd_sampled_std_m2": float(np.std(sampled_chamfers)),
         "squared_cd_other_latent_mean_m2": float(np.mean(swapped)),
         "squared_cd_other_latent_std_m2": float(np.std(swapped)),
+        "squared_cd_zero_latent_mean_m2": float(np.mean(zero)),
+        "squared_cd_zero_latent_std_m2": float(np.std(zero)),
+        "collapse_check": collapse_check(chamfers, swapped, zero),
+        "trained_on": {"variant": data_config.variant, "sequences": list(data_config.train_sequences),
+                       "validated_on": list(data_config.val_sequences)},
+        "held_out": sequence not in data_config.train_sequences,
         "parameters": sum(p.numel() for p in model.parameters()),
         "inference_ms_per_frame": float(np.mean(latencies)),
         "inference_ms_median": float(np.median(latencies)),
@@ -140,11 +174,17 @@ def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frame
 
 def table_markdown(result: dict[str, Any]) -> str:
     tokens, dims = result["latent_shape"]
+    check = result["collapse_check"]
+    trained = result["trained_on"]
     rows = [
         ("Squared Chamfer Distance (CD)", f"{result['squared_cd_mean_m2']:.4f} ± {result['squared_cd_std_m2']:.4f} m²"),
         ("Squared CD, sampled latent", f"{result['squared_cd_sampled_mean_m2']:.4f} ± {result['squared_cd_sampled_std_m2']:.4f} m²"),
         ("Squared CD, another frame's latent (collapse check)",
          f"{result['squared_cd_other_latent_mean_m2']:.4f} ± {result['squared_cd_other_latent_std_m2']:.4f} m²"),
+        ("Squared CD, zero latent (the decoder's one cloud)",
+         f"{result['squared_cd_zero_latent_mean_m2']:.4f} ± {result['squared_cd_zero_latent_std_m2']:.4f} m²"),
+        ("Collapse check", f"{'passed' if check['passed'] else 'FAILED'}: own / other {check['own_over_other']:.2f}, "
+                           f"own / zero {check['own_over_zero']:.2f} ({check['rule']})"),
         ("Parameters", f"{result['parameters']:,} ({result['parameters'] / 1e6:.1f} M)"),
         ("Inference time", f"{result['inference_ms_per_frame']:.1f} ms/frame ({result['device']}, batch 1, fp32)"),
         ("Decoded points", f"{result['decoded_points']:,}"),
@@ -154,6 +194,8 @@ def table_markdown(result: dict[str, Any]) -> str:
         f"VAE on {result['data']} ({len(result['frames'])} frames, reference: {result['reference']} points, "
         f"{result['input_points']:,} input points), checkpoint {result['checkpoint']} (after {result['epoch']} epochs, "
         f"step {result['step']})",
+        f"Trained on {trained['variant']} sequences {', '.join(trained['sequences'])}; evaluated on sequence "
+        f"{result['sequence']} ({'held out: not a training sequence' if result['held_out'] else 'a TRAINING sequence'})",
         "",
         "| Metric | Value |",
         "|---|---|",
