@@ -9,12 +9,12 @@ CDMODELS := $(VENV)/bin/cdmodels
 
 # Demo: a corpus of synthetic drifting streets (gtrefine synth-corpus: 00 and 01 for training, 02
 # held out). Street 00's ground truth is built four ways and scored against the truth; the models
-# train on 360-degree v1/v2 ground truth of the training streets (anchors DEMO_ANCHORS) and are
+# train on 360-degree v2 ground truth of the training streets (anchors DEMO_ANCHORS) and are
 # validated and reported on the held-out street.
 DEMO_OUT ?= out/demo
 DEMO_FRAMES ?= 40
 DEMO_FRAME ?= 20
-DEMO_ANCHORS ?= 8:32
+DEMO_ANCHORS ?= 10:30
 WORKERS ?= 2
 DEMO_ROOT := $(DEMO_OUT)/kitti
 DEMO_GT := $(DEMO_OUT)/gt
@@ -74,30 +74,28 @@ demo-vae: demo-model-gt
 	OMP_NUM_THREADS=1 $(CDMODELS) eval-vae --ckpt $(DEMO_OUT)/vae/checkpoints/best.pt --data $(DEMO_MODEL_GT) --seq $(DEMO_VAL) \
 		--frames 10 --device cpu --json $(DEMO_OUT)/vae/table1.json
 
-# A small teacher trained briefly on CPU on the demo's v1 and on its v2 shards, their Table 2 under
-# both scaffolds, and one completed scan rendered from above (scan, completion, target).
+# A small teacher trained briefly on CPU on the v2 ground truth of the demo's training streets,
+# scored from the scan alone on the held-out street (scan scaffold, 360-degree reference, 20 m
+# sphere), and one held-out scan completed and rendered from above (scan, completion, target).
+# Table 2 (v1- and v2-trained teachers) is make eval-table2.
 demo-teacher: demo-model-gt
 	rm -rf $(DEMO_OUT)/teacher
-	for gt in v1 v2; do \
-		OMP_NUM_THREADS=1 $(CDMODELS) train-teacher --config pipelines/teacher/demo.toml --gt $$gt --data $(DEMO_MODEL_GT) \
-			--root $(DEMO_ROOT) --device cpu --out $(DEMO_OUT)/teacher/$$gt || exit 1; \
-	done
-	OMP_NUM_THREADS=1 $(CDMODELS) table2 --ckpt $(DEMO_OUT)/teacher/v1/checkpoints/best.pt \
-		--ckpt $(DEMO_OUT)/teacher/v2/checkpoints/best.pt --gt v1 --gt v2 --scaffold target --scaffold scan \
-		--data $(DEMO_MODEL_GT) --root $(DEMO_ROOT) --seq $(DEMO_VAL) --frames 5 --device cpu --out $(DEMO_OUT)/teacher/table2
+	OMP_NUM_THREADS=1 $(CDMODELS) train-teacher --config pipelines/teacher/demo.toml --gt v2 --data $(DEMO_MODEL_GT) \
+		--root $(DEMO_ROOT) --device cpu --out $(DEMO_OUT)/teacher/v2
+	OMP_NUM_THREADS=1 $(CDMODELS) eval-teacher --ckpt $(DEMO_OUT)/teacher/v2/checkpoints/best.pt --gt v2 \
+		--data $(DEMO_MODEL_GT) --root $(DEMO_ROOT) --seq $(DEMO_VAL) --scaffold scan --frames 5 --device cpu \
+		--json $(DEMO_OUT)/teacher/eval_scan_v2.json
 	OMP_NUM_THREADS=1 $(CDMODELS) complete --ckpt $(DEMO_OUT)/teacher/v2/checkpoints/best.pt --scan $(DEMO_SCAN_VAL) \
 		--target $(DEMO_MODEL_GT)/v2/$(DEMO_VAL) --frame $(DEMO_FRAME) --device cpu --out $(DEMO_OUT)/teacher/completion.ply \
 		--png $(DEMO_OUT)/teacher/completion_bev.png
 
-$(DEMO_ROOT)/corpus.json: $(SETUP)
-	$(GTREFINE) synth-corpus $(DEMO_ROOT) --train 2 --val 1 --frames $(DEMO_FRAMES) --seed 0 --overwrite
-
 # The models' ground truth: 360 degrees (no camera frustum), so that it covers what the scan sees.
 demo-model-gt: $(DEMO_ROOT)/corpus.json
-	for v in v1 v2; do \
-		$(GTREFINE) build --root $(DEMO_ROOT) $(foreach s,$(DEMO_TRAIN) $(DEMO_VAL),--seq $(s)) --out $(DEMO_MODEL_GT) \
-			--variant $$v --config pipelines/gtrefine/corpus.toml --frames $(DEMO_ANCHORS) --workers $(WORKERS) --quiet || exit 1; \
-	done
+	$(GTREFINE) build --root $(DEMO_ROOT) $(foreach s,$(DEMO_TRAIN) $(DEMO_VAL),--seq $(s)) --out $(DEMO_MODEL_GT) \
+		--variant v2 --config pipelines/gtrefine/corpus.toml --frames $(DEMO_ANCHORS) --workers $(WORKERS) --quiet
+
+$(DEMO_ROOT)/corpus.json: $(SETUP)
+	$(GTREFINE) synth-corpus $(DEMO_ROOT) --train 2 --val 1 --frames $(DEMO_FRAMES) --seed 0 --overwrite
 
 demo-gt: $(DEMO_ROOT)/corpus.json
 	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v1 --workers $(WORKERS)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 from pathlib import Path
 
 import numpy as np
@@ -276,3 +277,30 @@ def test_surface_frames_must_be_a_range():
             SynthConfig(surface_frames=text)
     with pytest.raises(ConfigError, match="drift_mode"):
         SynthConfig(drift_mode="random")
+
+
+def test_synth_corpus_writes_separate_streets_and_names_the_splits(tmp_path):
+    from gtrefine.synth.corpus import STREET_RANGES
+
+    config_file = tmp_path / "small.toml"
+    config_file.write_text(to_toml(SMALL))
+    out = tmp_path / "corpus"
+    command = ["synth-corpus", str(out), "--train", "2", "--val", "1", "--frames", "2", "--seed", "5",
+               "--config", str(config_file)]
+    result = CliRunner().invoke(main, command)
+    assert result.exit_code == 0, result.output
+    corpus = json.loads((out / "corpus.json").read_text())
+    assert corpus["train_sequences"] == ["00", "01"] and corpus["val_sequences"] == ["02"]
+    settings = [load_synth_config(out / "sequences" / seq / "synth.toml") for seq in ("00", "01", "02")]
+    for k, (street, config) in enumerate(zip(corpus["streets"], settings)):
+        assert street["seed"] == 5 + k
+        assert (out / "sequences" / street["sequence"] / "synth.toml").read_text().startswith(
+            f"# synthetic sequence {street['sequence']}: 2 frames, seed {5 + k}")
+        for name, (low, high) in STREET_RANGES.items():
+            assert getattr(config, name) == street[name] and low <= street[name] <= high
+        assert config.azimuth_steps == SMALL.azimuth_steps  # the given config is every street's base
+    assert len({config.drift for config in settings}) == 3  # each street drifts its own way
+    scans = [(out / "sequences" / seq / "velodyne" / "000000.bin").read_bytes() for seq in ("00", "01", "02")]
+    assert len(set(scans)) == 3
+    refused = CliRunner().invoke(main, command)
+    assert refused.exit_code != 0 and "--overwrite" in refused.output
