@@ -93,3 +93,16 @@ def test_an_overlapping_split_in_a_config_file_names_the_file(tmp_path):
     path.write_text('[data]\ntrain_sequences = ["00", "01"]\nval_sequences = ["01"]\n')
     with pytest.raises(ConfigError, match=r"overlap\.toml.*shares 01"):
         load_tables(VAE_SCHEMA, path)
+
+
+def test_reference_view_reads_the_frustum_setting_of_the_build(tmp_path):
+    import json
+
+    from cdmodels.data import reference_view
+
+    for use_frustum, words in ((False, "360 degrees"), (True, "camera frustum only")):
+        folder = tmp_path / str(use_frustum)
+        folder.mkdir()
+        (folder / "manifest.json").write_text(json.dumps({"config": {"scan": {"use_frustum": use_frustum}}}))
+        assert reference_view(folder).startswith(words)
+    assert reference_view(tmp_path / "absent").startswith("unknown")
