@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 
-from gtrefine.io.atomic import atomic_write_text
 from gtrefine.synth.config import SynthConfig
 from gtrefine.synth.sequence import synthesize
 
@@ -76,7 +75,10 @@ def synthesize_corpus(root: str | os.PathLike, train: int, val: int, frames: int
                         "seed": street_seed, **{key: getattr(settings, key) for key in STREET_RANGES}})
     corpus = {"frames": frames, "seed": seed, "train_sequences": train_names, "val_sequences": val_names,
               "streets": streets}
-    atomic_write_text(Path(root) / CORPUS_FILE, json.dumps(corpus, indent=2) + "\n")
+    path = Path(root) / CORPUS_FILE
+    staging = path.with_name(f".{CORPUS_FILE}.tmp{os.getpid()}")
+    staging.write_text(json.dumps(corpus, indent=2) + "\n")
+    os.replace(staging, path)  # written last and whole: a corpus.json names only finished streets
     return corpus
 
 
