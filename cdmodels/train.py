@@ -60,6 +60,7 @@ PRECISIONS = ("bf16", "fp16", "fp32")
 # [train] keys a resumed run may change (another device or precision, determinism, the skip limit).
 RESUME_MAY_DIFFER = ("train.precision", "train.deterministic", "train.max_skipped_steps")
 CHECKPOINT_FORMAT = 1
+RETRY_HINT = 'Lower train.lr, try precision = "bf16" or "fp32", or check the data, then continue with --resume.'
 
 
 @dataclass(frozen=True)
@@ -552,180 +553,263 @@ def _agreed_run_dir(processes: Processes, out: str | None, kind: str, resume: bo
 
 def fit(task: Task, run: Path, processes: Processes, resume: bool = False) -> None:
     """Trains ``task.model`` into the folder ``run``; with ``resume`` continues exactly from its last checkpoint."""
-    config: TrainConfig = task.tables["train"]
-    precision = config.precision if processes.device.type == "cuda" else "fp32"
-    with deterministic_algorithms(config.deterministic):
-        _fit(task, run, processes, resume, config, precision)
+    TrainingRun(task, run, processes, resume).run()
 
 
-def _fit(task: Task, run: Path, processes: Processes, resume: bool, config: TrainConfig, precision: str) -> None:
-    num_workers = task.num_workers
-    device = processes.device
-    seed_everything(config.seed + processes.rank)
+class TrainingRun:
+    """One training of a ``Task`` in a run folder, by ``processes``, new or resumed; ``run()`` lists its steps.
 
-    model = task.model.to(device)
-    trained = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None) \
-        if processes.distributed else model
-    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    scaler = torch.amp.GradScaler("cuda", enabled=device.type == "cuda" and config.precision == "fp16")
+    The run's state (weights, optimiser, position, best value, skip counts) lives on the object, so
+    that each step is a method of a few lines and a checkpoint is the object's fields written out."""
 
-    sampler = EpochSampler(task.train_set, processes, config.seed)
-    steps_per_epoch = len(sampler) // config.batch_size
-    if steps_per_epoch == 0:
-        raise ValueError(f"the train split has {len(task.train_set)} frames: too few for one batch of "
-                         f"{config.batch_size} on each of {processes.world} process(es); lower train.batch_size")
-    total_steps = config.epochs * steps_per_epoch
-    schedule = WarmupCosine(config.warmup_epochs * steps_per_epoch, total_steps, config.min_lr / config.lr)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
+    def __init__(self, task: Task, folder: Path, processes: Processes, resume: bool = False):
+        self.task, self.folder, self.processes, self.resume = task, folder, processes, resume
+        self.config: TrainConfig = task.tables["train"]
+        self.device = processes.device
+        self.precision = self.config.precision if self.device.type == "cuda" else "fp32"
+        self.last_path = folder / "checkpoints" / "last.pt"
+        self.best_path = folder / "checkpoints" / "best.pt"  # a copy of last.pt at the best validation
+        self.epoch, self.step_in_epoch, self.step, self.best = 0, 0, 0, math.inf
+        self.epoch_loss = [0.0, 0]
+        self.skipped, self.skipped_in_a_row = 0, 0
+        self.saved_step: int | None = None
+        self.log: MetricsLog | None = None
 
-    last_path, best_path = run / "checkpoints" / "last.pt", run / "checkpoints" / "best.pt"  # best: a copy of last
-    epoch, step_in_epoch, step, best = 0, 0, 0, math.inf
-    epoch_loss = [0.0, 0]
-    skipped, skipped_in_a_row = 0, 0
-    saved_step: int | None = None
-    notes = [DETERMINISTIC_NOTE] if config.deterministic else []
-    if resume:
-        state = load_checkpoint(last_path)
-        if state["kind"] != task.kind:
-            raise ValueError(f"{last_path}: a {state['kind']} checkpoint, not {task.kind}")
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        note = restore_scaler(scaler, state["scaler"])
-        notes += [f"{last_path}: {note}"] if note else []
-        epoch, step_in_epoch, step, best = state["epoch"], state["step_in_epoch"], state["step"], state["best"]
-        epoch_loss = list(state["epoch_loss"])
-        skipped = int(state.get("skipped_steps", 0))
-        saved_step = step
-        if len(state["rng"]) == processes.world:
-            set_rng_state(state["rng"][processes.rank], device)
-            if device.type == "cuda" and "cuda" not in state["rng"][processes.rank]:  # saved on the CPU
-                torch.cuda.manual_seed(config.seed + processes.rank + step)
-        else:  # another number of processes: the data order still holds, the noise stream cannot
-            seed_everything(config.seed + processes.rank + step)
+    def run(self) -> None:
+        with deterministic_algorithms(self.config.deterministic):
+            seed_everything(self.config.seed + self.processes.rank)
+            self.build_model()
+            self.plan_epochs()
+            notes = self.restore() if self.resume else []
+            self.start_log(notes)
+            try:
+                while self.epoch < self.config.epochs:
+                    self.train_epoch()
+                    self.end_epoch()
+            finally:
+                if self.log is not None:
+                    self.log.close()
+            self.finish()
 
-    log = MetricsLog(run, step if resume else None) if processes.is_main else None
-    if processes.is_main:
-        save_toml(run / "config.toml", task.tables, f"cdmodels {task.kind} run; resume: --out {run} --resume")
-        log.write({"type": "start", "step": step, "epoch": epoch, "resumed": resume, "time": time.time(),
-                   "device": str(device), "precision": precision, "world_size": processes.world, "torch": torch.__version__,
-                   "deterministic": config.deterministic,
-                   "code_version": code_version(), "parameters": sum(p.numel() for p in model.parameters()),
-                   "train_frames": len(task.train_set),
-                   "val_frames": len(task.val_set) if task.val_set is not None else 0})
+    # ----------------------------------------------------------------------------- set-up
+
+    def build_model(self) -> None:
+        """The model on its device (wrapped in DDP under torchrun), its optimiser and GradScaler."""
+        device = self.device
+        self.model = self.task.model.to(device)
+        self.trained = self.model
+        if self.processes.distributed:
+            ids = [device.index] if device.type == "cuda" else None
+            self.trained = DistributedDataParallel(self.model, device_ids=ids)
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=self.config.lr,
+                                           weight_decay=self.config.weight_decay)
+        fp16 = device.type == "cuda" and self.config.precision == "fp16"
+        self.scaler = torch.amp.GradScaler("cuda", enabled=fp16)
+        self.params = list(self.model.parameters())
+
+    def plan_epochs(self) -> None:
+        """The sampler, the number of steps an epoch and the learning-rate schedule over the run."""
+        config = self.config
+        self.sampler = EpochSampler(self.task.train_set, self.processes, config.seed)
+        self.steps_per_epoch = len(self.sampler) // config.batch_size
+        if self.steps_per_epoch == 0:
+            raise ValueError(f"the train split has {len(self.task.train_set)} frames: too few for one batch "
+                             f"of {config.batch_size} on each of {self.processes.world} process(es); "
+                             "lower train.batch_size")
+        total_steps = config.epochs * self.steps_per_epoch
+        schedule = WarmupCosine(config.warmup_epochs * self.steps_per_epoch, total_steps,
+                                config.min_lr / config.lr)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, schedule)
+
+    def restore(self) -> list[str]:
+        """Weights, optimiser, schedule, position and RNG states of ``last.pt``; returns notes to show."""
+        state = load_checkpoint(self.last_path)
+        if state["kind"] != self.task.kind:
+            raise ValueError(f"{self.last_path}: a {state['kind']} checkpoint, not {self.task.kind}")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        note = restore_scaler(self.scaler, state["scaler"])
+        self.epoch, self.step_in_epoch = state["epoch"], state["step_in_epoch"]
+        self.step, self.best = state["step"], state["best"]
+        self.epoch_loss = list(state["epoch_loss"])
+        self.skipped = int(state.get("skipped_steps", 0))
+        self.saved_step = self.step
+        self.restore_rng(state["rng"])
+        return [f"{self.last_path}: {note}"] if note else []
+
+    def restore_rng(self, states: list[dict[str, Any]]) -> None:
+        rank, seed = self.processes.rank, self.config.seed
+        if len(states) != self.processes.world:
+            # another number of processes: the data order still holds, the noise stream cannot
+            seed_everything(seed + rank + self.step)
+            return
+        set_rng_state(states[rank], self.device)
+        if self.device.type == "cuda" and "cuda" not in states[rank]:  # saved on the CPU
+            torch.cuda.manual_seed(seed + rank + self.step)
+
+    def start_log(self, notes: list[str]) -> None:
+        """Rank 0 saves the config and opens the metrics log with a ``start`` record."""
+        if not self.processes.is_main:
+            return
+        task, config = self.task, self.config
+        notes = ([DETERMINISTIC_NOTE] if config.deterministic else []) + notes
+        self.log = MetricsLog(self.folder, self.step if self.resume else None)
+        save_toml(self.folder / "config.toml", task.tables,
+                  f"cdmodels {task.kind} run; resume: --out {self.folder} --resume")
+        self.log.write({
+            "type": "start", "step": self.step, "epoch": self.epoch, "resumed": self.resume,
+            "time": time.time(), "device": str(self.device), "precision": self.precision,
+            "world_size": self.processes.world, "torch": torch.__version__,
+            "deterministic": config.deterministic, "code_version": code_version(),
+            "parameters": sum(p.numel() for p in self.model.parameters()),
+            "train_frames": len(task.train_set),
+            "val_frames": len(task.val_set) if task.val_set is not None else 0,
+        })
         for note in notes:
             tqdm.write(note)
+        if self.epoch >= config.epochs:
+            tqdm.write(f"{self.folder}: all {config.epochs} epochs are done already; nothing to resume")
+        self.started = time.time()
 
-    def guard_weights(what: str) -> None:
-        """Nothing non-finite is ever written: the run stops instead, its last good checkpoint kept."""
-        bad = non_finite_tensors(model.state_dict())
-        if bad:
-            where = f"{last_path} (step {saved_step})" if saved_step is not None else "none yet"
-            raise TrainingDiverged(f"step {step} (epoch {epoch + 1}): the weights {', '.join(bad[:5])}"
-                                   f"{' ...' if len(bad) > 5 else ''} are not finite, so {what} was not written. "
-                                   f"Last good checkpoint: {where}. Lower train.lr or check the data, then --resume.")
+    # ----------------------------------------------------------------------------- the loop
 
-    def checkpoint() -> None:
-        nonlocal saved_step
-        guard_weights(str(last_path))  # the same weights on every rank: all stop or none
-        rngs = _gather_rng(processes)  # every rank takes part; rank 0 writes
-        if processes.is_main:
-            save_checkpoint(last_path, {
-                "format": CHECKPOINT_FORMAT, "kind": task.kind, "config": tables_to_dict(task.tables),
-                "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                "scheduler": scheduler.state_dict(), "scaler": scaler.state_dict(),
-                "epoch": epoch, "step_in_epoch": step_in_epoch, "step": step, "best": best,
-                "epoch_loss": epoch_loss, "rng": rngs, "world_size": processes.world, "skipped_steps": skipped,
+    def train_epoch(self) -> None:
+        """The rest of the current epoch, one batch a step, from where the run stands in it."""
+        config, epoch = self.config, self.epoch
+        self.sampler.set_epoch(epoch)
+        self.sampler.skip = self.step_in_epoch * config.batch_size
+        _set_epoch(self.task.train_set, epoch)
+        loader = _loader(self.task, self.task.train_set, self.sampler, config.batch_size,
+                         self.task.num_workers, config.seed * 100003 + epoch, self.device, drop_last=True)
+        self.bar = tqdm(total=self.steps_per_epoch, initial=self.step_in_epoch,
+                        desc=f"{self.task.kind} epoch {epoch + 1}/{config.epochs}", unit="step",
+                        disable=not self.processes.is_main, dynamic_ncols=True)
+        for batch in loader:
+            self.train_step(to_device(batch, self.device))
+            every = config.checkpoint_every
+            if every and self.step % every == 0 and self.step_in_epoch < self.steps_per_epoch:
+                self.checkpoint()
+        self.bar.close()
+
+    def train_step(self, batch: Batch) -> None:
+        """Loss, backward, clipping and an optimiser step (skipped where the gradients are not finite)."""
+        with _autocast(self.device, self.precision):
+            loss, terms = self.task.loss(self.trained, batch)
+        values = torch.stack([loss.detach().float()] + [t.float() for t in terms.values()])
+        logged = _mean_over_ranks(values, self.processes).tolist()
+        if not all(math.isfinite(v) for v in logged):
+            raise TrainingDiverged(
+                f"step {self.step + 1} (epoch {self.epoch + 1}): the loss is {logged[0]} and its terms "
+                f"{dict(zip(terms, logged[1:]))}: not finite, so the run stopped without saving. "
+                f"Last good checkpoint: {self.last_good()}. {RETRY_HINT}")
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        self.scaler.unscale_(self.optimizer)  # a no-op without fp16; records the scaler's inf check
+        # Gradients are averaged over ranks by now: every rank takes the same branch.
+        grad_norm = gradient_norm(self.params, self.config.grad_clip)
+        lr = self.optimizer.param_groups[0]["lr"]
+        finite = self.optimizer_step(grad_norm)
+        self.step += 1
+        self.step_in_epoch += 1
+        self.epoch_loss[0] += logged[0]
+        self.epoch_loss[1] += 1
+        self.log_step(lr, logged, list(terms), grad_norm if finite else None)
+        self.bar.update(1)
+
+    def optimizer_step(self, grad_norm: float) -> bool:
+        """Steps the optimiser and schedule where ``grad_norm`` is finite; counts a skip where not."""
+        finite = math.isfinite(grad_norm)
+        if finite:
+            self.scaler.step(self.optimizer)
+            self.scheduler.step()
+            self.skipped_in_a_row = 0
+        else:  # no optimiser step, no scheduler step; the GradScaler lowers its scale
+            self.optimizer.zero_grad(set_to_none=True)
+            self.skipped, self.skipped_in_a_row = self.skipped + 1, self.skipped_in_a_row + 1
+        self.scaler.update()
+        limit = self.config.max_skipped_steps
+        if self.skipped_in_a_row >= limit:
+            raise TrainingDiverged(
+                f"step {self.step + 1} (epoch {self.epoch + 1}): the gradients were not finite in "
+                f"{self.skipped_in_a_row} steps in a row (train.max_skipped_steps = {limit}), so the run "
+                f"stopped without saving. Last good checkpoint: {self.last_good()}. {RETRY_HINT}")
+        return finite
+
+    def log_step(self, lr: float, logged: list[float], names: list[str], grad_norm: float | None) -> None:
+        """A ``step`` record (``grad_norm`` None: the step was skipped) and the bar's postfix."""
+        if not self.processes.is_main:
+            return
+        record = {"type": "step", "step": self.step, "epoch": self.epoch, "lr": lr, "loss": logged[0],
+                  **dict(zip(names, logged[1:])), "skipped": grad_norm is None,
+                  "skipped_steps": self.skipped, "seconds": round(time.time() - self.started, 3)}
+        if self.config.grad_clip > 0 or grad_norm is None:
+            record["grad_norm"] = grad_norm  # JSON has no NaN: None for a skipped step
+        self.log.write(record)
+        self.bar.set_postfix(loss=f"{logged[0]:.4g}", lr=f"{lr:.2e}", refresh=False)
+
+    def end_epoch(self) -> None:
+        """Validation, the ``epoch`` record, the checkpoint and, when it improved, best.pt."""
+        record = {"type": "epoch", "step": self.step, "epoch": self.epoch,
+                  "train_loss": self.epoch_loss[0] / max(1, self.epoch_loss[1]),
+                  "skipped_steps": self.skipped}
+        record.update(self.validate())
+        monitor = self.task.monitor
+        improved = monitor is not None and monitor in record and record[monitor] < self.best
+        if improved:
+            self.best = record[monitor]
+        if self.processes.is_main:  # logged before the checkpoint: a crash in between redoes the epoch
+            self.log.write({**record, "seconds": round(time.time() - self.started, 3)})
+            tqdm.write(" ".join(f"{k}={v:.5g}" if isinstance(v, float) else f"{k}={v}"
+                                for k, v in record.items() if k != "type"))
+        self.epoch, self.step_in_epoch, self.epoch_loss = self.epoch + 1, 0, [0.0, 0]
+        self.checkpoint()
+        if improved and self.processes.is_main:
+            copy_checkpoint(self.last_path, self.best_path)
+
+    def validate(self) -> dict[str, float]:
+        task = self.task
+        if task.val_set is None or task.validate is None:
+            return {}
+        sampler = ShardSampler(len(task.val_set), self.processes)
+        loader = _loader(task, task.val_set, sampler, self.config.batch_size, task.num_workers,
+                         self.config.seed, self.device, drop_last=False)
+        return validate(task, self.model, loader, self.processes, self.precision)
+
+    # ----------------------------------------------------------------------------- checkpoints
+
+    def checkpoint(self) -> None:
+        """last.pt from every field of the run; every rank takes part (the RNG states), rank 0 writes."""
+        self.guard_weights(str(self.last_path))  # the same weights on every rank: all stop or none
+        rngs = _gather_rng(self.processes)
+        if self.processes.is_main:
+            save_checkpoint(self.last_path, {
+                "format": CHECKPOINT_FORMAT, "kind": self.task.kind,
+                "config": tables_to_dict(self.task.tables), "model": self.model.state_dict(),
+                "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                "scaler": self.scaler.state_dict(), "epoch": self.epoch,
+                "step_in_epoch": self.step_in_epoch, "step": self.step, "best": self.best,
+                "epoch_loss": self.epoch_loss, "rng": rngs, "world_size": self.processes.world,
+                "skipped_steps": self.skipped,
             })
-        saved_step = step
+        self.saved_step = self.step
 
-    params = list(model.parameters())
-    started = time.time()
-    if processes.is_main and epoch >= config.epochs:
-        tqdm.write(f"{run}: all {config.epochs} epochs are done already; nothing to resume")
-    try:
-        while epoch < config.epochs:
-            sampler.set_epoch(epoch)
-            sampler.skip = step_in_epoch * config.batch_size
-            _set_epoch(task.train_set, epoch)
-            loader = _loader(task, task.train_set, sampler, config.batch_size, num_workers,
-                             config.seed * 100003 + epoch, device, drop_last=True)
-            bar = tqdm(total=steps_per_epoch, initial=step_in_epoch, desc=f"{task.kind} epoch {epoch + 1}/{config.epochs}",
-                       unit="step", disable=not processes.is_main, dynamic_ncols=True)
-            for batch in loader:
-                batch = to_device(batch, device)
-                with _autocast(device, precision):
-                    loss, terms = task.loss(trained, batch)
-                logged = _mean_over_ranks(torch.stack([loss.detach().float()] + [t.float() for t in terms.values()]),
-                                          processes).tolist()
-                if not all(math.isfinite(v) for v in logged):
-                    where = f"{last_path} (step {saved_step})" if saved_step is not None else "none yet"
-                    raise TrainingDiverged(
-                        f"step {step + 1} (epoch {epoch + 1}): the loss is {logged[0]} and its terms "
-                        f"{dict(zip(terms, logged[1:]))}: not finite, so the run stopped without saving. "
-                        f"Last good checkpoint: {where}. Lower train.lr, try precision = \"bf16\" or \"fp32\", "
-                        f"or check the data, then continue with --resume.")
-                optimizer.zero_grad(set_to_none=True)
-                scaler.scale(loss).backward()
-                scaler.unscale_(optimizer)  # a no-op without fp16; records the scaler's inf check with it
-                # Gradients are averaged over ranks by now: every rank takes the same branch.
-                grad_norm = gradient_norm(params, config.grad_clip)
-                lr = optimizer.param_groups[0]["lr"]
-                finite = math.isfinite(grad_norm)
-                if finite:
-                    scaler.step(optimizer)
-                    scheduler.step()
-                    skipped_in_a_row = 0
-                else:  # no optimiser step, no scheduler step; the GradScaler lowers its scale
-                    optimizer.zero_grad(set_to_none=True)
-                    skipped, skipped_in_a_row = skipped + 1, skipped_in_a_row + 1
-                scaler.update()
-                if skipped_in_a_row >= config.max_skipped_steps:
-                    where = f"{last_path} (step {saved_step})" if saved_step is not None else "none yet"
-                    raise TrainingDiverged(
-                        f"step {step + 1} (epoch {epoch + 1}): the gradients were not finite in {skipped_in_a_row} "
-                        f"steps in a row (train.max_skipped_steps = {config.max_skipped_steps}), so the run stopped "
-                        f"without saving. Last good checkpoint: {where}. Lower train.lr, try precision = \"bf16\" "
-                        f"or \"fp32\", or check the data, then continue with --resume.")
-                step += 1
-                step_in_epoch += 1
-                epoch_loss[0] += logged[0]
-                epoch_loss[1] += 1
-                if processes.is_main:
-                    record = {"type": "step", "step": step, "epoch": epoch, "lr": lr, "loss": logged[0],
-                              **dict(zip(terms, logged[1:])), "skipped": not finite, "skipped_steps": skipped,
-                              "seconds": round(time.time() - started, 3)}
-                    if config.grad_clip > 0 or not finite:
-                        record["grad_norm"] = grad_norm if finite else None  # JSON has no NaN
-                    log.write(record)
-                    bar.set_postfix(loss=f"{logged[0]:.4g}", lr=f"{lr:.2e}", refresh=False)
-                bar.update(1)
-                if config.checkpoint_every and step % config.checkpoint_every == 0 and step_in_epoch < steps_per_epoch:
-                    checkpoint()
-            bar.close()
+    def guard_weights(self, what: str) -> None:
+        """Nothing non-finite is ever written: the run stops instead, its last good checkpoint kept."""
+        bad = non_finite_tensors(self.model.state_dict())
+        if bad:
+            more = " ..." if len(bad) > 5 else ""
+            raise TrainingDiverged(
+                f"step {self.step} (epoch {self.epoch + 1}): the weights {', '.join(bad[:5])}{more} are "
+                f"not finite, so {what} was not written. Last good checkpoint: {self.last_good()}. "
+                "Lower train.lr or check the data, then --resume.")
 
-            record = {"type": "epoch", "step": step, "epoch": epoch, "train_loss": epoch_loss[0] / max(1, epoch_loss[1]),
-                      "skipped_steps": skipped}
-            if task.val_set is not None and task.validate is not None:
-                val_loader = _loader(task, task.val_set, ShardSampler(len(task.val_set), processes), config.batch_size,
-                                     num_workers, config.seed, device, drop_last=False)
-                record.update(validate(task, model, val_loader, processes, precision))
-            improved = task.monitor is not None and task.monitor in record and record[task.monitor] < best
-            if improved:
-                best = record[task.monitor]
-            if processes.is_main:  # logged before the checkpoint: a crash in between redoes the epoch, record included
-                log.write({**record, "seconds": round(time.time() - started, 3)})
-                tqdm.write(" ".join(f"{k}={v:.5g}" if isinstance(v, float) else f"{k}={v}" for k, v in record.items()
-                                    if k != "type"))
-            epoch, step_in_epoch, epoch_loss = epoch + 1, 0, [0.0, 0]
-            checkpoint()
-            if improved and processes.is_main:
-                copy_checkpoint(last_path, best_path)
-    finally:
-        if log is not None:
-            log.close()
-    if processes.is_main:
-        tqdm.write(f"run folder: {run}")
+    def last_good(self) -> str:
+        return f"{self.last_path} (step {self.saved_step})" if self.saved_step is not None else "none yet"
+
+    def finish(self) -> None:
+        if self.processes.is_main:
+            tqdm.write(f"run folder: {self.folder}")
 
 
 @dataclass(frozen=True)
