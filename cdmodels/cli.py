@@ -12,6 +12,7 @@ import click
 from cdmodels import __version__
 from gtrefine.api import GuardedGroup, UserFacingError
 from cdmodels.evaluation import evaluate as evaluation
+from cdmodels.options import RunOptions
 
 DEVICES = click.Choice(["auto", "cuda", "cpu"])
 
@@ -22,17 +23,11 @@ def _allow_partial(ctx: click.Context, param: click.Parameter, value: bool) -> N
     allow_partial_builds(value)
 
 
-def _trust_sonata(ctx: click.Context, param: click.Parameter, value: str | None) -> None:
-    from cdmodels.teacher.train import trust_sonata_checkpoint
-
-    trust_sonata_checkpoint(value)
-
-
 ALLOW_PARTIAL = click.option(
     "--allow-partial", is_flag=True, expose_value=False, callback=_allow_partial,
     help="Read gtrefine builds whose manifest is not complete (interrupted, failed frames) as they are.")
 SONATA_CHECKPOINT = click.option(
-    "--sonata-checkpoint", type=click.Path(exists=True, dir_okay=False), expose_value=False, callback=_trust_sonata,
+    "--sonata-checkpoint", type=click.Path(exists=True, dir_okay=False),
     help="Your sonata.pth, for checkpoints of the sonata encoder (a path stored in a checkpoint is never loaded).")
 
 
@@ -144,11 +139,12 @@ def train_teacher(config_path: str | None, gt: str | None, data: str | None, roo
 @click.option("--png", type=click.Path(dir_okay=False), help="Also render scan, completion (and target) from above.")
 @user_errors
 def complete(ckpt: str, scan_path: str, out: str, scaffold: str, target: str | None, frame: int | None,
-             steps: int | None, points: int | None, device: str, png: str | None) -> None:
+             steps: int | None, points: int | None, device: str, png: str | None, sonata_checkpoint: str | None) -> None:
     """Complete one scan: scaffold, noised to t = 200, one x0 step, densified; prints each stage's latency."""
-    from cdmodels.teacher.complete import complete_scan, report
+    from cdmodels.teacher.complete import CompletionRequest, complete_scan, report
 
-    result = complete_scan(ckpt, scan_path, out, scaffold, target, frame, steps, points, device, png)
+    request = CompletionRequest(scaffold, target, frame, steps, points)
+    result = complete_scan(ckpt, scan_path, out, request, RunOptions(device, sonata_checkpoint), png)
     click.echo(report(result, out, scan_path, png))
 
 
@@ -169,14 +165,16 @@ def complete(ckpt: str, scan_path: str, out: str, scaffold: str, target: str | N
 @click.option("--out", "parquet_path", type=click.Path(dir_okay=False), help="Write the per-frame metrics to this .parquet file.")
 @user_errors
 def eval_teacher(ckpt: str, data: str, root: str, gt: str, sequence: str, scaffold: str, frames: int,
-                 steps: int | None, device: str, json_path: str | None, parquet_path: str | None) -> None:
+                 steps: int | None, device: str, json_path: str | None, parquet_path: str | None,
+                 sonata_checkpoint: str | None) -> None:
     """Every metric per frame and mean ± std of a teacher checkpoint, naming its scaffold."""
-    from cdmodels.teacher.eval import evaluate_teacher, table_markdown, write_frames, write_json
+    from cdmodels.teacher.eval import TeacherEvaluation, evaluate_teacher, table_markdown, write_frames, write_json
 
     if parquet_path is not None and not parquet_path.endswith(".parquet"):
         raise click.BadParameter(f"{parquet_path}: the per-frame table is written as Parquet; name it *.parquet",
                                  param_hint="--out")
-    result, table = evaluate_teacher(ckpt, data, root, gt, sequence, scaffold, frames, device, steps)
+    what = TeacherEvaluation(data, root, gt, sequence, scaffold, frames, steps)
+    result, table = evaluate_teacher(ckpt, what, RunOptions(device, sonata_checkpoint))
     click.echo(table_markdown(result))
     if json_path:
         write_json(json_path, result)
@@ -205,12 +203,14 @@ def eval_teacher(ckpt: str, data: str, root: str, gt: str, sequence: str, scaffo
               help="Folder for table2.md, table2.json and each evaluation's JSON.")
 @user_errors
 def table2(checkpoints: tuple[str, ...], references: tuple[str, ...], scaffolds: tuple[str, ...], data: str, root: str,
-           sequence: str, frames: int, steps: int | None, device: str, out: str) -> None:
+           sequence: str, frames: int, steps: int | None, device: str, out: str, sonata_checkpoint: str | None) -> None:
     """The paper's Table 2: each checkpoint scored against each reference, a table for each scaffold."""
+    from cdmodels.teacher.eval import TeacherEvaluation
     from cdmodels.teacher.table2 import run_table2
 
-    _, text = run_table2(list(checkpoints), list(references), list(scaffolds), data, root, sequence, frames, device,
-                         out, steps)
+    what = TeacherEvaluation(data, root, references[0], sequence, scaffolds[0], frames, steps)
+    _, text = run_table2(list(checkpoints), list(references), list(scaffolds), what, out,
+                         RunOptions(device, sonata_checkpoint))
     click.echo(text)
     click.echo(f"wrote {Path(out) / 'table2.md'} and {Path(out) / 'table2.json'}")
 

@@ -9,6 +9,7 @@ from click.testing import CliRunner
 
 from cdmodels.cli import main
 from cdmodels.evaluation.clouds import ply_bytes, read_cloud, write_ply
+from cdmodels.options import RunOptions
 
 
 def test_ply_round_trips_through_open3d(tmp_path):
@@ -106,7 +107,7 @@ def test_the_scan_scaffold_is_the_same_with_and_without_the_answer(teacher_runs,
     np.testing.assert_array_equal(read_cloud(tmp_path / "plain.ply"), read_cloud(tmp_path / "scored.ply"))
     assert "squared CD" not in plain.output and "squared CD against the target" in scored.output
     assert "evaluation volume: sphere of 20 m about the sensor" in scored.output
-    result = complete_scan(ckpt, scan, tmp_path / "api.ply", device="cpu")
+    result = complete_scan(ckpt, scan, tmp_path / "api.ply", options=RunOptions(device="cpu"))
     # The scaffold lies all around the car, not only where the target does: nothing of the answer cut it.
     assert (result.scaffold_cloud[:, 0] < -5).any()
 
@@ -114,8 +115,8 @@ def test_the_scan_scaffold_is_the_same_with_and_without_the_answer(teacher_runs,
     score_frame = teacher_eval.score_frame
     monkeypatch.setattr(teacher_eval, "score_frame", lambda model, item, kind, steps: (
         noised.append((item["frame"], item["views"][kind]["scaffold"].numpy())), score_frame(model, item, kind, steps))[1])
-    evaluation, _ = teacher_eval.evaluate_teacher(ckpt, tmp_path / "gt", mini_root, "v2", "00", "scan", frames=1,
-                                                  device="cpu", progress=False)
+    what = teacher_eval.TeacherEvaluation(tmp_path / "gt", mini_root, "v2", "00", "scan", frames=1)
+    evaluation, _ = teacher_eval.evaluate_teacher(ckpt, what, RunOptions(device="cpu", progress=False))
     assert [frame for frame, _ in noised] == [0]
     np.testing.assert_array_equal(noised[0][1], result.scaffold_cloud)
     assert evaluation["evaluation_volume"].startswith("sphere of 20 m about the sensor")

@@ -1,13 +1,13 @@
 """A GPU run emulated on the CPU: bf16 autocast and the brute-force kNN that every non-CPU device takes.
 
 ``torch.autocast("cpu", dtype=torch.bfloat16)`` puts matrix products in bf16 as CUDA autocast does,
-and ``brute_force_everywhere`` sends ``knn`` down the GPU path. Against that: the KD-tree (double
+and ``knn(..., brute_force=True)`` sends the kNN down the GPU path. Against that: the KD-tree (double
 precision, the exact neighbours) and the fp32 run. The CUDA twins at the end run where a GPU is.
 """
 
 from __future__ import annotations
 
-from contextlib import contextmanager, nullcontext
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -16,7 +16,7 @@ import torch
 import cdmodels.teacher.denoiser as denoiser_module
 import cdmodels.teacher.encoders as encoders_module
 from cdmodels.config import load_tables
-from cdmodels.nn.knn import brute_force_everywhere, knn, knn_brute_force, knn_kdtree
+from cdmodels.nn.knn import knn, knn_brute_force, knn_kdtree
 from cdmodels.teacher.data import collate_pairs
 from cdmodels.teacher.partial_scan import prepare_partial_scan
 from cdmodels.teacher.train import SCHEMA, teacher_task, training_loss, validation_values
@@ -56,12 +56,13 @@ def test_brute_force_under_autocast_finds_the_kdtree_neighbours_on_kitti(mini_ro
 
 
 @contextmanager
-def recorded_knn():
-    """Every kNN the teacher's encoder and denoiser ask for, in order, as (query, index) pairs."""
+def recorded_knn(brute_force: bool = False):
+    """Every kNN the teacher's encoder and denoiser ask for, in order, as (query, index) pairs; with
+    ``brute_force`` each takes the GPU's brute-force path on CPU tensors too."""
     calls: list[torch.Tensor] = []
 
     def recording(query, reference, k):
-        index = knn(query, reference, k)
+        index = knn(query, reference, k, brute_force=brute_force)
         calls.append(index.cpu())
         return index
 
@@ -87,8 +88,7 @@ def teacher_pass(model, train, val, emulate: bool, device="cpu"):
     """One training step's loss and gradients and one validation, fp32 (KD-tree on CPU) or the GPU path."""
     model.zero_grad(set_to_none=True)
     autocast = torch.autocast(device, dtype=torch.bfloat16, enabled=emulate)
-    forced = brute_force_everywhere() if emulate else nullcontext()
-    with recorded_knn() as calls, forced:
+    with recorded_knn(brute_force=emulate) as calls:
         with autocast:
             loss, _ = training_loss(model, train)
         loss.backward()
@@ -138,8 +138,7 @@ def test_vae_step_and_validation_under_bf16_emulation_match_fp32():
     model = VAE(PRESETS["small"])
     points = street_batch()
     loss32, grads32, values32 = vae_pass(model, points, emulate=False)
-    with brute_force_everywhere():
-        loss16, grads16, values16 = vae_pass(model, points, emulate=True)
+    loss16, grads16, values16 = vae_pass(model, points, emulate=True)  # the VAE asks for no kNN
     assert loss16 == pytest.approx(loss32, rel=LOSS_RTOL)
     assert float(torch.nn.functional.cosine_similarity(grads16, grads32, dim=0)) > 0.99
     for name in values32:

@@ -13,9 +13,6 @@ origin and, under bf16 / fp16 autocast or TF32, picks wrong neighbours). On a re
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
-
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
@@ -59,23 +56,11 @@ def knn_brute_force(query: torch.Tensor, reference: torch.Tensor, k: int, chunk_
     return torch.cat(parts) if parts else torch.empty(0, k, dtype=torch.long, device=query.device)
 
 
-_FORCE_BRUTE_FORCE = False
+def knn(query: torch.Tensor, reference: torch.Tensor, k: int, brute_force: bool = False) -> torch.Tensor:
+    """(Q, k) int64 indices of the k nearest ``reference`` points of each ``query`` point.
 
-
-@contextmanager
-def brute_force_everywhere() -> Iterator[None]:
-    """Inside, ``knn`` takes the brute-force path on CPU tensors too: the path every GPU takes,
-    so that CPU tests (under ``torch.autocast("cpu", dtype=torch.bfloat16)``) emulate a GPU run."""
-    global _FORCE_BRUTE_FORCE
-    previous, _FORCE_BRUTE_FORCE = _FORCE_BRUTE_FORCE, True
-    try:
-        yield
-    finally:
-        _FORCE_BRUTE_FORCE = previous
-
-
-def knn(query: torch.Tensor, reference: torch.Tensor, k: int) -> torch.Tensor:
-    """(Q, k) int64 indices of the k nearest ``reference`` points of each ``query`` point."""
-    if query.device.type == "cpu" and not _FORCE_BRUTE_FORCE:
+    CPU tensors go to the KD-tree, others to the brute force; ``brute_force`` sends CPU tensors
+    down the brute force too (the path every GPU takes, to emulate a GPU run on the CPU)."""
+    if query.device.type == "cpu" and not brute_force:
         return knn_kdtree(query, reference, k)
     return knn_brute_force(query, reference, k)

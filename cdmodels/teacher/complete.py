@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -25,6 +26,7 @@ from cdmodels.teacher.scaffolds import (
     SCAFFOLDS, ScaffoldError, build_scaffold, densify, evaluation_volume, in_evaluation_volume, target_scaffold,
 )
 from cdmodels.teacher.model import StageTimer
+from cdmodels.options import RunOptions
 from cdmodels.teacher.train import load_teacher
 from cdmodels.train import resolve_device
 from cdmodels.vae.eval import device_name
@@ -64,9 +66,22 @@ def read_target(path: str | Path, frame: int | None) -> np.ndarray:
     return read_cloud(path)
 
 
-def complete_scan(ckpt: str | Path, scan_path: str | Path, out: str | Path, scaffold: str = "scan",
-                  target: str | Path | None = None, frame: int | None = None, steps: int | None = None,
-                  points: int | None = None, device: str = "auto", png: str | Path | None = None) -> Completion:
+@dataclass(frozen=True)
+class CompletionRequest:
+    """How a scan is completed: its scaffold, the optional target (a cloud file, or a gtrefine folder
+    with ``frame``), the DDIM steps and the points of the completion (None: the checkpoint's)."""
+
+    scaffold: str = "scan"
+    target: str | Path | None = None
+    frame: int | None = None
+    steps: int | None = None
+    points: int | None = None
+
+
+def complete_scan(ckpt: str | Path, scan_path: str | Path, out: str | Path,
+                  request: CompletionRequest = CompletionRequest(), options: RunOptions = RunOptions(),
+                  png: str | Path | None = None) -> Completion:
+    scaffold, target = request.scaffold, request.target
     if scaffold not in SCAFFOLDS:
         raise ScaffoldError(f"scaffold {scaffold!r}: choose one of {', '.join(SCAFFOLDS)}")
     if scaffold == "target" and target is None:
@@ -74,15 +89,15 @@ def complete_scan(ckpt: str | Path, scan_path: str | Path, out: str | Path, scaf
                             "or use --scaffold scan, which needs the scan only")
     if Path(out).suffix.lower() != ".ply":
         raise ValueError(f"{out}: the completion is written as PLY; name it *.ply")
-    torch_device = resolve_device(device)
-    model, _, _ = load_teacher(ckpt)
+    torch_device = resolve_device(options.device)
+    model, _, _ = load_teacher(ckpt, options)
     model.to(torch_device)
     config = model.config
-    steps = config.diffusion.inference_steps if steps is None else steps
-    count = points or config.model.output_points
+    steps = config.diffusion.inference_steps if request.steps is None else request.steps
+    count = request.points or config.model.output_points
 
     raw = read_cloud(scan_path)
-    reference = target_scaffold(read_target(target, frame), config.scaffold) if target is not None else None
+    reference = target_scaffold(read_target(target, request.frame), config.scaffold) if target is not None else None
     timer = StageTimer(torch_device)
     with timer.stage("preparation"):
         scan = prepare_partial_scan(raw, None, config.scan)
@@ -101,15 +116,7 @@ def complete_scan(ckpt: str | Path, scan_path: str | Path, out: str | Path, scaf
                         {stage: 1000 * seconds for stage, seconds in timer.seconds.items()}, device_name(torch_device),
                         scaffold_cloud=cloud)
     if reference is not None:
-        signal, sigma = model.schedule.signal_noise(config.diffusion.inference_t, noise)
-        noised = torch.from_numpy(cloud) + (sigma / signal) * noise * config.diffusion.data_scale
-        noised = densify(noised, count, config.model.densify_neighbours, config.model.seed).numpy()
-        volume = config.scaffold
-        scored_reference = in_evaluation_volume(reference, volume)
-        result.squared_cd_m2 = {name: squared_chamfer(in_evaluation_volume(points, volume), scored_reference)
-                                for name, points in (("completion", completion), ("noised_scaffold", noised),
-                                                     ("scaffold", cloud))}
-        result.evaluation_volume = evaluation_volume(volume)
+        _score(result, model, noise, reference, count)
     if png is not None:
         from gtrefine.api import render_bev
 
@@ -118,6 +125,21 @@ def complete_scan(ckpt: str | Path, scan_path: str | Path, out: str | Path, scaf
         render_bev(clouds, png, title=f"teacher completion of {Path(scan_path).name}, scaffold {scaffold}, "
                                       f"{steps} step(s) from t = {config.diffusion.inference_t}")
     return result
+
+
+def _score(result: Completion, model: Any, noise: torch.Tensor, reference: np.ndarray, count: int) -> None:
+    """Squared CD against the target of the completion, the noised scaffold and the clean scaffold."""
+    config = model.config
+    cloud = result.scaffold_cloud
+    signal, sigma = model.schedule.signal_noise(config.diffusion.inference_t, noise)
+    noised = torch.from_numpy(cloud) + (sigma / signal) * noise * config.diffusion.data_scale
+    noised = densify(noised, count, config.model.densify_neighbours, config.model.seed).numpy()
+    volume = config.scaffold
+    scored_reference = in_evaluation_volume(reference, volume)
+    result.squared_cd_m2 = {name: squared_chamfer(in_evaluation_volume(points, volume), scored_reference)
+                            for name, points in (("completion", result.points), ("noised_scaffold", noised),
+                                                 ("scaffold", cloud))}
+    result.evaluation_volume = evaluation_volume(volume)
 
 
 def report(result: Completion, out: str | Path, scan_path: str | Path, png: str | Path | None = None) -> str:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +40,7 @@ from cdmodels.evaluation.metrics import METRIC_KEYS, frame_metrics
 from cdmodels.teacher.scaffolds import SCAFFOLDS, ScaffoldError, densify, evaluation_volume, in_evaluation_volume
 from cdmodels.teacher.model import Teacher
 from cdmodels.teacher.data import ScanTargetPairs
+from cdmodels.options import RunOptions
 from cdmodels.teacher.train import load_teacher
 from cdmodels.train import code_version, resolve_device, to_device
 from cdmodels.vae.eval import device_name
@@ -73,49 +75,48 @@ def score_frame(model: Teacher, item: dict[str, Any], scaffold: str, steps: int)
     return {"val_loss": float(loss), "reference_points": len(reference), "clouds": scored}
 
 
-def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any], ckpt: str | Path,
-                   data: str | Path, root: str | Path, gt: str, sequence: str = "08", scaffold: str = "target",
-                   frames: int = 50, device: str = "auto", steps: int | None = None,
-                   progress: bool = True) -> tuple[dict[str, Any], pa.Table]:
-    """The evaluation of a loaded checkpoint: (result for JSON and Markdown, per-frame table)."""
-    if scaffold not in SCAFFOLDS:
-        raise ScaffoldError(f"scaffold {scaffold!r}: choose one of {', '.join(SCAFFOLDS)}")
-    torch_device = resolve_device(device)
-    model.to(torch_device).eval()
-    steps = model.config.diffusion.inference_steps if steps is None else steps
-    index = FrameIndex(data, gt, (sequence,), split="eval")
-    pairs = ScanTargetPairs(index, root, model.config, tables["data"].seed, kinds=(scaffold,), fixed_epoch=0)
-    chosen = spread_frames(frames, len(index))
-    started = time.perf_counter()
-    columns: dict[str, list[Any]] = {"frame": [], "cloud": [], "points": [], "reference_points": [], "val_loss": []}
-    columns.update({key: [] for key in METRIC_KEYS})
-    losses = []
-    for i in tqdm(chosen, desc=f"eval-teacher {gt}/{sequence}, scaffold {scaffold}", unit="frame", disable=not progress):
-        item = to_device(pairs[int(i)], torch_device)
-        frame = score_frame(model, item, scaffold, steps)
-        losses.append(frame["val_loss"])
-        for name in CLOUDS:
-            cloud = frame["clouds"][name]
-            for key, value in (("frame", item["frame"]), ("cloud", name), ("points", cloud["points"]),
-                               ("reference_points", frame["reference_points"]), ("val_loss", frame["val_loss"])):
-                columns[key].append(value)
-            for key in METRIC_KEYS:
-                columns[key].append(cloud[key])
-    types = {"frame": pa.int32(), "cloud": pa.string(), "points": pa.int32(), "reference_points": pa.int32()}
-    table = pa.table({key: pa.array(values, types.get(key, pa.float64())) for key, values in columns.items()})
+@dataclass(frozen=True)
+class TeacherEvaluation:
+    """What a teacher is scored on: frames of one sequence of ``data`` against the reference ``gt``,
+    with the partial scans of the SemanticKITTI ``root``, under one scaffold."""
 
+    data: str | Path
+    root: str | Path
+    gt: str
+    sequence: str = "08"
+    scaffold: str = "target"
+    frames: int = 50  # spread evenly over the sequence
+    steps: int | None = None  # x0 in K DDIM steps [default: the checkpoint's]
+
+
+def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any], ckpt: str | Path,
+                   what: TeacherEvaluation, options: RunOptions = RunOptions()) -> tuple[dict[str, Any], pa.Table]:
+    """The evaluation of a loaded checkpoint: (result for JSON and Markdown, per-frame table)."""
+    if what.scaffold not in SCAFFOLDS:
+        raise ScaffoldError(f"scaffold {what.scaffold!r}: choose one of {', '.join(SCAFFOLDS)}")
+    torch_device = resolve_device(options.device)
+    model.to(torch_device).eval()
+    steps = model.config.diffusion.inference_steps if what.steps is None else what.steps
+    index = FrameIndex(what.data, what.gt, (what.sequence,), split="eval")
+    pairs = ScanTargetPairs(index, what.root, model.config, tables["data"].seed, kinds=(what.scaffold,),
+                            fixed_epoch=0)
+    chosen = spread_frames(what.frames, len(index))
+    started = time.perf_counter()
+    bar = tqdm(chosen, desc=f"eval-teacher {what.gt}/{what.sequence}, scaffold {what.scaffold}",
+               unit="frame", disable=not options.progress)
+    table, losses = _score_frames(model, pairs, bar, what.scaffold, steps, torch_device)
     config = model.config
     result: dict[str, Any] = {
-        "scaffold": scaffold,
+        "scaffold": what.scaffold,
         "evaluation_volume": evaluation_volume(model.config.scaffold),
         "checkpoint": str(ckpt),
         "epoch": int(state["epoch"]),
         "step": int(state["step"]),
         "trained_on": tables["data"].variant,
-        "reference": gt,
-        "data": str(Path(data) / gt / sequence),
-        "kitti_root": str(root),
-        "sequence": sequence,
+        "reference": what.gt,
+        "data": str(Path(what.data) / what.gt / what.sequence),
+        "kitti_root": str(what.root),
+        "sequence": what.sequence,
         "frames": [int(index.items[int(i)][1]) for i in chosen],
         "t": config.diffusion.inference_t,
         "steps": steps,
@@ -140,12 +141,33 @@ def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any]
     return result, table
 
 
-def evaluate_teacher(ckpt: str | Path, data: str | Path, root: str | Path, gt: str, sequence: str = "08",
-                     scaffold: str = "target", frames: int = 50, device: str = "auto", steps: int | None = None,
-                     progress: bool = True) -> tuple[dict[str, Any], pa.Table]:
+def _score_frames(model: Teacher, pairs: ScanTargetPairs, chosen: Any, scaffold: str, steps: int,
+                  device: torch.device) -> tuple[pa.Table, list[float]]:
+    """The per-frame table (a row per frame and cloud) and the frames' validation losses."""
+    columns: dict[str, list[Any]] = {"frame": [], "cloud": [], "points": [], "reference_points": [], "val_loss": []}
+    columns.update({key: [] for key in METRIC_KEYS})
+    losses = []
+    for i in chosen:
+        item = to_device(pairs[int(i)], device)
+        frame = score_frame(model, item, scaffold, steps)
+        losses.append(frame["val_loss"])
+        for name in CLOUDS:
+            cloud = frame["clouds"][name]
+            for key, value in (("frame", item["frame"]), ("cloud", name), ("points", cloud["points"]),
+                               ("reference_points", frame["reference_points"]), ("val_loss", frame["val_loss"])):
+                columns[key].append(value)
+            for key in METRIC_KEYS:
+                columns[key].append(cloud[key])
+    types = {"frame": pa.int32(), "cloud": pa.string(), "points": pa.int32(), "reference_points": pa.int32()}
+    table = pa.table({key: pa.array(values, types.get(key, pa.float64())) for key, values in columns.items()})
+    return table, losses
+
+
+def evaluate_teacher(ckpt: str | Path, what: TeacherEvaluation,
+                     options: RunOptions = RunOptions()) -> tuple[dict[str, Any], pa.Table]:
     """``cdmodels eval-teacher``: loads the checkpoint and evaluates it (see ``evaluate_model``)."""
-    model, tables, state = load_teacher(ckpt)
-    return evaluate_model(model, tables, state, ckpt, data, root, gt, sequence, scaffold, frames, device, steps, progress)
+    model, tables, state = load_teacher(ckpt, options)
+    return evaluate_model(model, tables, state, ckpt, what, options)
 
 
 def title(result: dict[str, Any]) -> str:

@@ -11,12 +11,14 @@ mean over frames of (CD_other - CD_matched) / CD_other. ``run_table2`` runs the 
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from cdmodels.teacher.eval import evaluate_model, write_json
+from cdmodels.options import RunOptions
+from cdmodels.teacher.eval import TeacherEvaluation, evaluate_model, write_json
 from cdmodels.teacher.train import load_teacher
 from cdmodels.errors import CheckpointError, ConfigError
 from gtrefine.api import atomic_write_text, plain_name
@@ -114,13 +116,15 @@ def markdown(grids: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run_table2(checkpoints: list[str | Path], references: list[str], scaffolds: list[str], data: str | Path,
-               root: str | Path, sequence: str, frames: int, device: str, out: str | Path,
-               steps: int | None = None) -> tuple[dict[str, Any], str]:
-    """Evaluates every checkpoint against every reference under every scaffold, writes each evaluation
-    (``OUT/eval_<scaffold>_<trained>-trained_vs_<reference>.json``) and ``OUT/table2.{md,json}``."""
+def run_table2(checkpoints: list[str | Path], references: list[str], scaffolds: list[str],
+               frames: TeacherEvaluation, out: str | Path,
+               options: RunOptions = RunOptions()) -> tuple[dict[str, Any], str]:
+    """Evaluates every checkpoint against every reference under every scaffold (``frames`` says
+    which data, sequence, frames and steps; its ``gt`` and ``scaffold`` are replaced), writes each
+    evaluation (``OUT/eval_<scaffold>_<trained>-trained_vs_<reference>.json``) and
+    ``OUT/table2.{md,json}``."""
     out = Path(out)
-    models = [(ckpt, *load_teacher(ckpt)) for ckpt in checkpoints]
+    models = [(ckpt, *load_teacher(ckpt, options)) for ckpt in checkpoints]
     # The variants become file names: a checkpoint's must be a plain name (CheckpointError otherwise).
     trained = [plain_name(tables["data"].variant, f"{ckpt}: data.variant", CheckpointError)
                for ckpt, _, tables, _ in models]
@@ -133,8 +137,8 @@ def run_table2(checkpoints: list[str | Path], references: list[str], scaffolds: 
     for scaffold in scaffolds:
         for ckpt, model, tables, state in models:
             for reference in references:
-                result, _ = evaluate_model(model, tables, state, ckpt, data, root, reference, sequence, scaffold,
-                                           frames, device, steps)
+                what = replace(frames, gt=reference, scaffold=scaffold)
+                result, _ = evaluate_model(model, tables, state, ckpt, what, options)
                 write_json(out / f"eval_{scaffold}_{result['trained_on']}-trained_vs_{reference}.json", result)
                 results.append(result)
     grids = assemble(results)

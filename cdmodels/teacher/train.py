@@ -22,6 +22,7 @@ from cdmodels.errors import CheckpointError, ConfigError
 from cdmodels.config import load_tables, tables_from_dict, tables_to_dict
 from cdmodels.teacher.model import MODEL_SCHEMA, PRESETS, Teacher, TeacherConfig
 from cdmodels.teacher.data import TeacherDataConfig, collate_pairs, pair_splits
+from cdmodels.options import RunOptions
 from cdmodels.train import RESUME_MAY_DIFFER, Batch, Task, TrainConfig, build_from_checkpoint, load_checkpoint
 
 
@@ -106,28 +107,20 @@ def teacher_task(tables: dict[str, Any], load_init: bool = True) -> Task:
                 monitor="val_loss_scan" if data.scaffold_mix > 0 else "val_loss", num_workers=data.num_workers)
 
 
-# The Sonata checkpoint given on the command line (--sonata-checkpoint): the only path a checkpoint
-# that selects the sonata encoder may load; a path read from a checkpoint is never used.
-_TRUSTED_SONATA: list[str | None] = [None]
-
-
-def trust_sonata_checkpoint(path: str | None) -> None:
-    """Sets the Sonata checkpoint that ``load_teacher`` uses for checkpoints selecting the sonata encoder."""
-    _TRUSTED_SONATA[0] = str(path) if path else None
-
-
-def load_teacher(ckpt: str | Path) -> tuple[Teacher, dict[str, Any], dict[str, Any]]:
+def load_teacher(ckpt: str | Path, options: RunOptions = RunOptions()
+                 ) -> tuple[Teacher, dict[str, Any], dict[str, Any]]:
     """The model of a train-teacher checkpoint (weights only, eval mode), its run's tables and the checkpoint.
 
     A checkpoint's config names no file that is loaded: where it selects the ``sonata`` encoder,
-    its ``sonata_checkpoint`` is replaced by the one given on the command line, and refused without one."""
+    its ``sonata_checkpoint`` is replaced by ``options.sonata_checkpoint`` (the one given on the
+    command line), and refused without one."""
     state = load_checkpoint(ckpt)
     if state.get("kind") != "teacher":
         raise CheckpointError(f"{ckpt}: a {state.get('kind')!r} checkpoint, not a teacher (train-teacher) checkpoint")
     config = state.get("config")
     encoder = config.get("encoder", {}) if isinstance(config, dict) else {}
     if isinstance(encoder, dict) and encoder.get("name") == "sonata":
-        trusted = _TRUSTED_SONATA[0]
+        trusted = options.sonata_checkpoint
         if trusted is None:
             raise CheckpointError(
                 f"{ckpt}: selects the sonata encoder with sonata_checkpoint = {encoder.get('sonata_checkpoint')!r}; "
