@@ -22,7 +22,9 @@ the same batches as an uninterrupted one.
 
 Run folder: ``config.toml`` (the resolved config), ``metrics.jsonl`` (one JSON object a line:
 ``"type"`` is ``start``, ``step`` or ``epoch``), ``checkpoints/last.pt`` and ``checkpoints/best.pt``
-(lowest validation value of ``task.monitor``), and ``tensorboard/`` when TensorBoard is installed.
+(lowest validation value of ``task.monitor``), the learning curves ``curves.csv`` (train loss per step and validation values per epoch,
+rewritten from the log at each epoch's end) and ``curves.png`` (drawn when the run finishes;
+``cdmodels.curves``), and ``tensorboard/`` when TensorBoard is installed.
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ from tqdm import tqdm
 import cdmodels
 from cdmodels.errors import CheckpointError, ConfigError, TrainingDiverged
 from cdmodels.config import load_tables, save_toml, tables_from_dict, tables_to_dict
+from cdmodels.curves import write_curves
 from gtrefine.api import atomic_write_text
 from gtrefine.api import code_version as provenance_version
 
@@ -766,6 +769,8 @@ class TrainingRun:
         self.checkpoint()
         if improved and self.processes.is_main:
             copy_checkpoint(self.last_path, self.best_path)
+        if self.processes.is_main:
+            write_curves(self.folder)
 
     def validate(self) -> dict[str, float]:
         task = self.task
@@ -808,7 +813,9 @@ class TrainingRun:
         return f"{self.last_path} (step {self.saved_step})" if self.saved_step is not None else "none yet"
 
     def finish(self) -> None:
+        """The learning curves (table and plot) and the run folder's name."""
         if self.processes.is_main:
+            write_curves(self.folder, f"cdmodels {self.task.kind}: {self.folder.name}")
             tqdm.write(f"run folder: {self.folder}")
 
 

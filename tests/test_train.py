@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import csv
 import json
 import math
 
@@ -103,6 +104,52 @@ def test_resume_continues_the_same_loss_curve(tmp_path):
     b = load_checkpoint(tmp_path / "cut" / "checkpoints" / "last.pt")["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert records(tmp_path / "whole", "step")[-1]["loss"] < records(tmp_path / "whole", "step")[0]["loss"]
+
+
+def read_curve(out) -> list[dict]:
+    with open(out / "curves.csv", newline="") as file:
+        return list(csv.DictReader(file))
+
+
+def test_learning_curve_table_holds_the_logged_losses_and_continues_on_resume(tmp_path):
+    run(toy_task(checkpoint_every=4), tmp_path / "whole")
+    with pytest.raises(Interrupt):
+        run(toy_task(loss=interrupted_at(11), checkpoint_every=4), tmp_path / "cut")
+    first = read_curve(tmp_path / "cut")  # written at the end of epoch 1, before the cut in epoch 2
+    assert [int(row["step"]) for row in first] == list(range(1, 7))
+    run(toy_task(checkpoint_every=4), tmp_path / "cut", resume=True)
+
+    for out in ("whole", "cut"):
+        lines = (tmp_path / out / "metrics.jsonl").read_text().splitlines()
+        logged = [json.loads(line) for line in lines]
+        steps = [r for r in logged if r["type"] == "step"]
+        epochs = {r["step"]: r for r in logged if r["type"] == "epoch"}
+        curve = read_curve(tmp_path / out)
+        assert [int(row["step"]) for row in curve] == [r["step"] for r in steps] == list(range(1, 25))
+        for row, record in zip(curve, steps):
+            assert float(row["train_loss"]) == record["loss"] and float(row["train_mse"]) == record["mse"]
+            if record["step"] in epochs:
+                assert float(row["val_mse"]) == epochs[record["step"]]["val_mse"]
+            else:
+                assert row["val_mse"] == ""
+        assert sorted(epochs) == [6, 12, 18, 24]
+    # the resumed run's curve is the uninterrupted one, step for step
+    assert read_curve(tmp_path / "cut") == read_curve(tmp_path / "whole")
+
+
+def test_learning_curve_png_is_drawn(tmp_path):
+    from matplotlib.image import imread
+
+    run(toy_task(epochs=2), tmp_path / "run")
+    image = imread(tmp_path / "run" / "curves.png")
+    assert image.shape[:2] == (400, 1000)
+    rgb = image[..., :3]
+    # The train loss in matplotlib's first colour (#1f77b4) on the left panel, the validation MSE in
+    # the first colour of the right panel: each is drawn where it belongs, on a white background.
+    first = np.array([0x1F, 0x77, 0xB4]) / 255
+    near = np.abs(rgb - first).max(axis=2) < 0.05
+    assert near[:, :500].sum() > 50 and near[:, 500:].sum() > 5
+    assert (rgb.min(axis=2) > 0.98).mean() > 0.5  # mostly white: not a filled or black image
 
 
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
