@@ -58,19 +58,19 @@ demo-vae: demo-gt
 	rm -rf $(DEMO_OUT)/vae
 	OMP_NUM_THREADS=1 $(CDMODELS) train-vae --config pipelines/vae/demo.toml --data $(DEMO_GT) --device cpu --out $(DEMO_OUT)/vae
 	OMP_NUM_THREADS=1 $(CDMODELS) eval-vae --ckpt $(DEMO_OUT)/vae/checkpoints/best.pt --data $(DEMO_GT) --seq 00 \
-		--frames 10 --device cpu --json $(DEMO_OUT)/vae/table1.json
+		--num-frames 10 --device cpu --json $(DEMO_OUT)/vae/table1.json
 
 # A small teacher trained briefly on CPU on the demo's v1 and on its v2 shards, their Table 2 under
 # both scaffolds, and one completed scan rendered from above (scan, completion, target).
 demo-teacher: demo-gt
 	rm -rf $(DEMO_OUT)/teacher
 	for gt in v1 v2; do \
-		OMP_NUM_THREADS=1 $(CDMODELS) train-teacher --config pipelines/teacher/demo.toml --gt $$gt --data $(DEMO_GT) \
+		OMP_NUM_THREADS=1 $(CDMODELS) train-teacher --config pipelines/teacher/demo.toml --name $$gt --data $(DEMO_GT) \
 			--root $(DEMO_ROOT) --device cpu --out $(DEMO_OUT)/teacher/$$gt || exit 1; \
 	done
 	OMP_NUM_THREADS=1 $(CDMODELS) table2 --ckpt $(DEMO_OUT)/teacher/v1/checkpoints/best.pt \
-		--ckpt $(DEMO_OUT)/teacher/v2/checkpoints/best.pt --gt v1 --gt v2 --scaffold target --scaffold scan \
-		--data $(DEMO_GT) --root $(DEMO_ROOT) --seq 00 --frames 5 --device cpu --out $(DEMO_OUT)/teacher/table2
+		--ckpt $(DEMO_OUT)/teacher/v2/checkpoints/best.pt --name v1 --name v2 --scaffold target --scaffold scan \
+		--data $(DEMO_GT) --root $(DEMO_ROOT) --seq 00 --num-frames 5 --device cpu --out $(DEMO_OUT)/teacher/table2
 	OMP_NUM_THREADS=1 $(CDMODELS) complete --ckpt $(DEMO_OUT)/teacher/v2/checkpoints/best.pt --scan $(DEMO_SCAN) \
 		--target $(DEMO_GT)/v2/00 --frame $(DEMO_FRAME) --device cpu --out $(DEMO_OUT)/teacher/completion.ply \
 		--png $(DEMO_OUT)/teacher/completion_bev.png
@@ -92,17 +92,17 @@ train-vae: $(SETUP)
 	$(CDMODELS) train-vae --config $(or $(CONFIG),pipelines/vae/paper.toml) --data $(DATA) --device $(DEVICE) $(VAE_ARGS)
 
 eval-vae: $(SETUP)
-	$(CDMODELS) eval-vae --ckpt $(CKPT) --data $(DATA) --seq $(SEQ) --frames $(FRAMES) --device $(DEVICE) \
+	$(CDMODELS) eval-vae --ckpt $(CKPT) --data $(DATA) --seq $(SEQ) --num-frames $(FRAMES) --device $(DEVICE) \
 		--json $(CKPT:.pt=-table1-$(SEQ).json) $(VAE_ARGS)
 
 train-teacher: $(SETUP)
-	$(CDMODELS) train-teacher --config $(or $(CONFIG),pipelines/teacher/paper.toml) --gt $(GT) --data "$(DATA)" \
+	$(CDMODELS) train-teacher --config $(or $(CONFIG),pipelines/teacher/paper.toml) --name $(GT) --data "$(DATA)" \
 		--root "$(ROOT)" --device $(DEVICE) $(TEACHER_ARGS)
 
 # The paper's Table 2 (each checkpoint against the v1 and v2 references), under the target and the scan scaffold.
 eval-table2: $(SETUP)
-	$(CDMODELS) table2 --ckpt $(CKPT_V1) --ckpt $(CKPT_V2) --gt v1 --gt v2 --scaffold target --scaffold scan \
-		--data "$(DATA)" --root "$(ROOT)" --seq $(SEQ) --frames $(FRAMES) --device $(DEVICE) --out $(TABLE2_OUT)
+	$(CDMODELS) table2 --ckpt $(CKPT_V1) --ckpt $(CKPT_V2) --name v1 --name v2 --scaffold target --scaffold scan \
+		--data "$(DATA)" --root "$(ROOT)" --seq $(SEQ) --num-frames $(FRAMES) --device $(DEVICE) --out $(TABLE2_OUT)
 
 clean:
 	rm -rf out runs .pytest_cache

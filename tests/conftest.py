@@ -198,7 +198,7 @@ def teacher_runs(teacher_data) -> Path:
     torch.set_num_threads(1)
     for variant in ("v1", "v2"):
         result = CliRunner().invoke(main, [
-            "train-teacher", "--config", str(teacher_data / "tiny.toml"), "--gt", variant,
+            "train-teacher", "--config", str(teacher_data / "tiny.toml"), "--name", variant,
             "--data", str(teacher_data / "gt"), "--root", str(teacher_data / "kitti"), "--device", "cpu",
             "--out", str(teacher_data / "runs" / variant)])
         assert result.exit_code == 0, result.output

@@ -123,7 +123,7 @@ def test_checkpoint_variant_cannot_write_outside_out(tmp_path, teacher_runs):
                                  lambda s: s["config"]["data"].update(variant="x/../../outside/T2ESCAPE"))
     out = tmp_path / "deep" / "er" / "t2"
     result = cd("table2", "--ckpt", crafted, "--ckpt", data / "runs" / "v2" / "checkpoints" / "last.pt",
-                "--data", data / "gt", "--root", data / "kitti", "--seq", "08", "--frames", "1",
+                "--data", data / "gt", "--root", data / "kitti", "--seq", "08", "--num-frames", "1",
                 "--device", "cpu", "--out", out)
     one_line_error(result, "evil.pt", "data.variant")
     assert not list(tmp_path.rglob("*T2ESCAPE*"))
@@ -133,7 +133,7 @@ def test_checkpoint_cannot_choose_the_sonata_file(tmp_path, teacher_runs):
     crafted = _edited_checkpoint(teacher_runs / "runs" / "v1" / "checkpoints" / "last.pt", tmp_path / "sonata.pt",
                                  lambda s: s["config"]["encoder"].update(name="sonata", sonata_checkpoint="/etc/passwd"))
     result = cd("eval-teacher", "--ckpt", crafted, "--data", teacher_runs / "gt", "--root", teacher_runs / "kitti",
-                "--gt", "v1", "--scaffold", "target", "--frames", "1", "--device", "cpu")
+                "--name", "v1", "--scaffold", "target", "--num-frames", "1", "--device", "cpu")
     one_line_error(result, "sonata.pt", "/etc/passwd", "--sonata-checkpoint")
 
 
@@ -461,7 +461,7 @@ def test_checkpoint_config_that_does_not_fit_its_weights_is_one_line(tmp_path, t
     for value in (8, 10**12):
         crafted = _edited_checkpoint(ckpt, tmp_path / f"edited{value}.pt",
                                      lambda s: s["config"]["model"].update(decoder_points=value))
-        result = cd("eval-vae", "--ckpt", crafted, "--data", tiny_run / "gt", "--frames", "1", "--device", "cpu")
+        result = cd("eval-vae", "--ckpt", crafted, "--data", tiny_run / "gt", "--num-frames", "1", "--device", "cpu")
         one_line_error(result, crafted.name)
         assert len(result.output.strip().splitlines()) <= 2
 

@@ -61,7 +61,7 @@ def test_table2_cli_runs_the_evaluations_for_both_scaffolds(teacher_runs, tmp_pa
     runs = teacher_runs / "runs"
     result = CliRunner().invoke(main, [
         "table2", "--ckpt", str(runs / "v1" / "checkpoints" / "best.pt"), "--ckpt", str(runs / "v2" / "checkpoints" / "best.pt"),
-        "--data", str(teacher_runs / "gt"), "--root", str(teacher_runs / "kitti"), "--seq", "08", "--frames", "1",
+        "--data", str(teacher_runs / "gt"), "--root", str(teacher_runs / "kitti"), "--seq", "08", "--num-frames", "1",
         "--device", "cpu", "--out", str(tmp_path)])
     assert result.exit_code == 0, result.output
     saved = json.loads((tmp_path / "table2.json").read_text())

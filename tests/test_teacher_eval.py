@@ -18,7 +18,7 @@ def test_eval_teacher_reports_every_metric_and_names_the_scaffold(teacher_runs, 
         json_path, parquet_path = tmp_path / f"{scaffold}.json", tmp_path / f"{scaffold}.parquet"
         output = CliRunner().invoke(main, [
             "eval-teacher", "--ckpt", str(ckpt), "--data", str(teacher_runs / "gt"), "--root", str(teacher_runs / "kitti"),
-            "--gt", "v1", "--seq", "08", "--scaffold", scaffold, "--frames", "2", "--device", "cpu",
+            "--name", "v1", "--seq", "08", "--scaffold", scaffold, "--num-frames", "2", "--device", "cpu",
             "--json", str(json_path), "--out", str(parquet_path)]).output
         title = next(line for line in output.splitlines() if "Teacher trained on v2" in line)
         assert f"scaffold: {scaffold};" in title and "| squared_cd (m²) |" in output

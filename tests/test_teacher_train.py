@@ -78,8 +78,12 @@ def test_train_teacher_cli_writes_a_run_and_resumes_only_the_same_run(teacher_ru
     assert state["kind"] == "teacher" and state["step"] == 4 and state["config"]["data"]["variant"] == "v2"
     result = CliRunner().invoke(main, ["train-teacher", "--out", str(run), "--resume", "--device", "cpu"])
     assert result.exit_code == 0 and "all 2 epochs are done already" in result.output
+    result = CliRunner().invoke(main, ["train-teacher", "--out", str(run), "--resume", "--name", "v1", "--device", "cpu"])
+    assert result.exit_code != 0 and "different config (data.variant)" in result.output
+    # the previous release's spelling sets the same key, with a notice
     result = CliRunner().invoke(main, ["train-teacher", "--out", str(run), "--resume", "--gt", "v1", "--device", "cpu"])
     assert result.exit_code != 0 and "different config (data.variant)" in result.output
+    assert "note: --gt is now --name" in result.output
 
 
 def test_init_starts_from_a_checkpoints_weights_and_refuses_another_architecture(teacher_runs):
@@ -94,7 +98,7 @@ def test_init_starts_from_a_checkpoints_weights_and_refuses_another_architecture
 
 def test_a_missing_root_leaves_no_run_folder(teacher_data, tmp_path):
     out = tmp_path / "run"
-    result = CliRunner().invoke(main, ["train-teacher", "--config", str(teacher_data / "tiny.toml"), "--gt", "v2",
+    result = CliRunner().invoke(main, ["train-teacher", "--config", str(teacher_data / "tiny.toml"), "--name", "v2",
                                        "--data", str(teacher_data / "gt"), "--device", "cpu", "--out", str(out)])
     assert result.exit_code != 0 and "no SemanticKITTI root: pass --root" in result.output
     assert not out.exists()
@@ -105,7 +109,7 @@ def test_a_sonata_run_without_the_package_says_what_to_install(teacher_data, tmp
     config = tmp_path / "sonata.toml"
     config.write_text((teacher_data / "tiny.toml").read_text().replace(
         "[encoder]\n", f'[encoder]\nname = "sonata"\nsonata_checkpoint = "{tmp_path / "sonata.pth"}"\n'))
-    result = CliRunner().invoke(main, ["train-teacher", "--config", str(config), "--gt", "v2", "--data", str(teacher_data / "gt"),
+    result = CliRunner().invoke(main, ["train-teacher", "--config", str(config), "--name", "v2", "--data", str(teacher_data / "gt"),
                                        "--root", str(teacher_data / "kitti"), "--device", "cpu", "--out", str(tmp_path / "run")])
     assert result.exit_code != 0 and "needs your own install of Sonata" in result.output
     assert "Traceback" not in result.output and not (tmp_path / "run").exists()

@@ -13,7 +13,7 @@ from cdmodels.train import load_checkpoint
 def test_eval_vae_prints_table_1_and_json(tiny_run):
     out = tiny_run / "table.json"
     result = CliRunner().invoke(main, ["eval-vae", "--ckpt", str(tiny_run / "run" / "checkpoints" / "last.pt"),
-                                       "--data", str(tiny_run / "gt"), "--seq", "08", "--frames", "5",
+                                       "--data", str(tiny_run / "gt"), "--seq", "08", "--num-frames", "5",
                                        "--device", "cpu", "--json", str(out)])
     assert result.exit_code == 0, result.output
     assert "| Squared Chamfer Distance (CD) |" in result.output and "| Latent tokens | 4 × 4-d (16-d total) |" in result.output
