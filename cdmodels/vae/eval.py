@@ -59,28 +59,10 @@ def _synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frames: int = 50, device: str = "auto",
-                 reference: str = "input", variant: str | None = None) -> dict[str, Any]:
-    """Reconstructs ``frames`` frames of ``sequence`` one at a time and scores them in metres against the
-    frame's ``input`` points (the ``data.num_points`` the model encoded) or the ``full`` built frame:
-
-    - through the posterior mean (timed: normalise, encode, decode, back to metres; the Table 1 value);
-    - through one latent sample, seeded by the frame number (the path the loss trains);
-    - through the posterior mean of *another* frame (the one half the list away), placed with this
-      frame's normalisation: a latent the decoder uses scores far worse here than with its own frame;
-      about the same score means the decoder ignores its input (posterior collapse).
-
-    Mean ± std are over frames (population std)."""
-    if reference not in REFERENCES:
-        raise ValueError(f"reference {reference!r}: choose one of {', '.join(REFERENCES)}")
-    torch_device = resolve_device(device)
-    model, tables, state = load_vae(ckpt)
-    model.to(torch_device)
-    data_config = tables["data"]
-    variant = variant or data_config.variant
-    index = FrameIndex(data, variant, (sequence,), split="eval")
-    chosen = spread_frames(frames, len(index))
-
+def _score_frames(model: VAE, index: FrameIndex, chosen: np.ndarray, data_config: Any, sequence: str,
+                  reference: str, torch_device: torch.device) -> tuple[list[float], ...]:
+    """Per chosen frame: squared CD through the posterior mean, through a sampled latent and through
+    another frame's mean, and the timed reconstruction's milliseconds (see ``evaluate_vae``)."""
     chamfers, sampled_chamfers, latencies = [], [], []
     means, norms, refs = [], [], []
     with torch.inference_mode():
@@ -110,6 +92,33 @@ def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frame
                             refs[k])
             for k in range(count)
         ] if count > 1 else [float("nan")]
+    return chamfers, sampled_chamfers, swapped, latencies
+
+
+def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frames: int = 50, device: str = "auto",
+                 reference: str = "input", variant: str | None = None) -> dict[str, Any]:
+    """Reconstructs ``frames`` frames of ``sequence`` one at a time and scores them in metres against the
+    frame's ``input`` points (the ``data.num_points`` the model encoded) or the ``full`` built frame:
+
+    - through the posterior mean (timed: normalise, encode, decode, back to metres; the Table 1 value);
+    - through one latent sample, seeded by the frame number (the path the loss trains);
+    - through the posterior mean of *another* frame (the one half the list away), placed with this
+      frame's normalisation: a latent the decoder uses scores far worse here than with its own frame;
+      about the same score means the decoder ignores its input (posterior collapse).
+
+    Mean ± std are over frames (population std)."""
+    if reference not in REFERENCES:
+        raise ValueError(f"reference {reference!r}: choose one of {', '.join(REFERENCES)}")
+    torch_device = resolve_device(device)
+    model, tables, state = load_vae(ckpt)
+    model.to(torch_device)
+    data_config = tables["data"]
+    variant = variant or data_config.variant
+    index = FrameIndex(data, variant, (sequence,), split="eval")
+    chosen = spread_frames(frames, len(index))
+
+    chamfers, sampled_chamfers, swapped, latencies = _score_frames(model, index, chosen, data_config, sequence,
+                                                                  reference, torch_device)
 
     config = tables["model"]
     return {
