@@ -37,34 +37,73 @@ def _allow_partial(ctx: click.Context, param: click.Parameter, value: bool) -> N
 
 
 ALLOW_PARTIAL = click.option(
-    "--allow-partial", is_flag=True, expose_value=False, callback=_allow_partial,
-    help="Read gtrefine builds whose manifest is not complete (interrupted, failed frames) as they are.")
+    "--allow-partial",
+    is_flag=True,
+    expose_value=False,
+    callback=_allow_partial,
+    help="Read gtrefine builds whose manifest is not complete (interrupted, failed frames) "
+    "as they are.",
+)
 SONATA_CHECKPOINT = click.option(
-    "--sonata-checkpoint", type=click.Path(exists=True, dir_okay=False),
+    "--sonata-checkpoint",
+    type=click.Path(exists=True, dir_okay=False),
     help="Your sonata.pth, for checkpoints of the sonata encoder (a path stored in a checkpoint is "
-         "never loaded).")
-DEVICE = click.option("--device", type=DEVICES, default="auto", show_default=True,
-                      help="auto: cuda when available.")
-SEQ = click.option("--seq", "sequence", default="08", show_default=True, help="Sequence to evaluate on.")
-ROOT = click.option("--root", required=True, type=click.Path(file_okay=False),
-                    help="SemanticKITTI root (the partial scans).")
-DATA = click.option("--data", required=True, type=click.Path(file_okay=False),
-                    help="gtrefine output folder holding <name>/<seq>/.")
-TRAIN_DATA = click.option("--data", type=click.Path(file_okay=False),
-                          help="gtrefine output folder holding <name>/<seq>/ (sets data.root).")
-NUM_FRAMES = click.option("--num-frames", type=click.IntRange(min=1),
-                          help=f"Frames spread evenly over the sequence [default: {DEFAULT_NUM_FRAMES}].")
-STEPS = click.option("--steps", type=click.IntRange(min=1),
-                     help="x0 in K DDIM steps from t = 200 [default: the checkpoint's, 1].")
+    "never loaded).",
+)
+DEVICE = click.option(
+    "--device", type=DEVICES, default="auto", show_default=True, help="auto: cuda when available."
+)
+SEQ = click.option(
+    "--seq", "sequence", default="08", show_default=True, help="Sequence to evaluate on."
+)
+ROOT = click.option(
+    "--root",
+    required=True,
+    type=click.Path(file_okay=False),
+    help="SemanticKITTI root (the partial scans).",
+)
+DATA = click.option(
+    "--data",
+    required=True,
+    type=click.Path(file_okay=False),
+    help="gtrefine output folder holding <name>/<seq>/.",
+)
+TRAIN_DATA = click.option(
+    "--data",
+    type=click.Path(file_okay=False),
+    help="gtrefine output folder holding <name>/<seq>/ (sets data.root).",
+)
+NUM_FRAMES = click.option(
+    "--num-frames",
+    type=click.IntRange(min=1),
+    help=f"Frames spread evenly over the sequence [default: {DEFAULT_NUM_FRAMES}].",
+)
+STEPS = click.option(
+    "--steps",
+    type=click.IntRange(min=1),
+    help="x0 in K DDIM steps from t = 200 [default: the checkpoint's, 1].",
+)
 JSON_TO = click.option(
-    "--json", "json_to", is_flag=False, flag_value="-", type=click.Path(dir_okay=False, allow_dash=True),
-    help="Write the result as JSON to this file; '--json -' (or --json alone) prints it instead of the table.")
-RESUME = click.option("--resume", is_flag=True,
-                      help="Continue the run in --out (default runs/latest) from its last checkpoint.")
+    "--json",
+    "json_to",
+    is_flag=False,
+    flag_value="-",
+    type=click.Path(dir_okay=False, allow_dash=True),
+    help="Write the result as JSON to this file; '--json -' (or --json alone) prints it instead "
+    "of the table.",
+)
+RESUME = click.option(
+    "--resume",
+    is_flag=True,
+    help="Continue the run in --out (default runs/latest) from its last checkpoint.",
+)
 DETERMINISTIC = click.option(
-    "--deterministic", is_flag=True,
-    help="Deterministic torch algorithms for a reproducible run (sets train.deterministic; slower on "
-         "CUDA, see docs/vae.md, Training).")
+    "--deterministic",
+    is_flag=True,
+    help="Deterministic torch algorithms for a reproducible run (sets train.deterministic; "
+    "slower on "
+    "CUDA, see docs/vae.md, Training).",
+)
 # The spellings of the previous release, hidden; each is accepted with a notice.
 OLD_FRAMES = click.option("--frames", "old_frames", hidden=True)
 OLD_GT = click.option("--gt", "old_gt", multiple=True, hidden=True)
@@ -72,17 +111,26 @@ OLD_VARIANT = click.option("--variant", "old_variant", hidden=True)
 
 
 def run_folder(kind: str) -> Callable:
-    return click.option("--out", type=click.Path(file_okay=False),
-                        help=f"Run folder [default: runs/{kind}-<timestamp>, linked as runs/latest].")
+    return click.option(
+        "--out",
+        type=click.Path(file_okay=False),
+        help=f"Run folder [default: runs/{kind}-<timestamp>, linked as runs/latest].",
+    )
 
 
 def config_file(tables: str, example: str) -> Callable:
-    return click.option("--config", "config_path", type=click.Path(dir_okay=False),
-                        help=f"TOML with {tables}, e.g. {example} (optional with --resume).")
+    return click.option(
+        "--config",
+        "config_path",
+        type=click.Path(dir_okay=False),
+        help=f"TOML with {tables}, e.g. {example} (optional with --resume).",
+    )
 
 
 def checkpoint(what: str) -> Callable:
-    return click.option("--ckpt", required=True, type=click.Path(dir_okay=False), help=f"Checkpoint of {what}.")
+    return click.option(
+        "--ckpt", required=True, type=click.Path(dir_okay=False), help=f"Checkpoint of {what}."
+    )
 
 
 def build_name(help: str, multiple: bool = False) -> Callable:
@@ -95,22 +143,26 @@ def renamed(value: Any, old_value: Any, old: str, new: str) -> Any:
         return value
     if value not in (None, ()):
         raise click.UsageError(f"give {new} only: {old} is its old spelling")
-    click.echo(f"note: {old} is now {new}; the old spelling is accepted until the next release", err=True)
+    click.echo(
+        f"note: {old} is now {new}; the old spelling is accepted until the next release", err=True
+    )
     return old_value
 
 
 def frame_count(count: int | None, old_frames: str | None) -> int:
     """``--num-frames``, or the old ``--frames N`` (``--frames`` now means a START:STOP range)."""
     if old_frames is not None and not old_frames.strip().isdigit():
-        raise click.UsageError(f"--frames {old_frames!r}: evaluations take a count of frames spread over the "
-                               "sequence, --num-frames N (--frames is a START:STOP range, in gtrefine)")
+        raise click.UsageError(
+            f"--frames {old_frames!r}: evaluations take a count of frames spread over the "
+            "sequence, --num-frames N (--frames is a START:STOP range, in gtrefine)"
+        )
     old = int(old_frames) if old_frames is not None else None
     count = renamed(count, old, "--frames N", "--num-frames N")
     return DEFAULT_NUM_FRAMES if count is None else count
 
 
 def show(text: str, result: Any, json_to: str | None) -> None:
-    """The table, or with ``--json -`` the JSON in its place; ``--json PATH`` also writes it there."""
+    """The table, or with ``--json -`` the JSON in its place; ``--json PATH`` also writes it."""
     if json_to == "-":
         click.echo(json.dumps(result, indent=2))
         return
@@ -122,12 +174,15 @@ def show(text: str, result: Any, json_to: str | None) -> None:
 
 def parquet_path(path: str | Path | None) -> None:
     if path is not None and not str(path).endswith(".parquet"):
-        raise click.BadParameter(f"{path}: the per-frame table is written as Parquet; name it *.parquet",
-                                 param_hint="--out")
+        raise click.BadParameter(
+            f"{path}: the per-frame table is written as Parquet; name it *.parquet",
+            param_hint="--out",
+        )
 
 
 def user_errors(command: Callable) -> Callable:
-    """Wrong files, configs, missing encoder packages and diverged runs end with their message, not a traceback."""
+    """Wrong files, configs, missing encoder packages and diverged runs end with their message,
+    not a traceback."""
 
     @functools.wraps(command)
     def wrapper(*args, **kwargs):
@@ -159,13 +214,24 @@ def main() -> None:
 @RESUME
 @DETERMINISTIC
 @user_errors
-def train_vae(config_path: str | None, data: str | None, name: str | None, device: str, out: str | None,
-              resume: bool, deterministic: bool) -> None:
+def train_vae(
+    config_path: str | None,
+    data: str | None,
+    name: str | None,
+    device: str,
+    out: str | None,
+    resume: bool,
+    deterministic: bool,
+) -> None:
     """Train the multi-token Gaussian VAE (torchrun --nproc-per-node N ... for several GPUs)."""
     from cdmodels.registry import MODELS
     from cdmodels.train import train_model
 
-    overrides = {"data.root": data, "data.variant": name, "train.deterministic": True if deterministic else None}
+    overrides = {
+        "data.root": data,
+        "data.variant": name,
+        "train.deterministic": True if deterministic else None,
+    }
     train_model(MODELS["vae"].spec, config_path, overrides, device=device, out=out, resume=resume)
 
 
@@ -175,22 +241,42 @@ def train_vae(config_path: str | None, data: str | None, name: str | None, devic
 @DATA
 @SEQ
 @NUM_FRAMES
-@build_name("Ground-truth build to score against, a folder of --data [default: the checkpoint's data.variant].")
-@click.option("--reference", type=click.Choice(["input", "full"]), default="input", show_default=True,
-              help="Score against the sampled input points or the full built frame.")
+@build_name(
+    "Ground-truth build to score against, a folder of --data "
+    "[default: the checkpoint's data.variant]."
+)
+@click.option(
+    "--reference",
+    type=click.Choice(["input", "full"]),
+    default="input",
+    show_default=True,
+    help="Score against the sampled input points or the full built frame.",
+)
 @DEVICE
 @JSON_TO
 @OLD_FRAMES
 @OLD_VARIANT
 @user_errors
-def eval_vae(ckpt: str, data: str, sequence: str, num_frames: int | None, name: str | None, reference: str,
-             device: str, json_to: str | None, old_frames: str | None, old_variant: str | None) -> None:
+def eval_vae(
+    ckpt: str,
+    data: str,
+    sequence: str,
+    num_frames: int | None,
+    name: str | None,
+    reference: str,
+    device: str,
+    json_to: str | None,
+    old_frames: str | None,
+    old_variant: str | None,
+) -> None:
     """Table 1 of the paper for a VAE checkpoint: squared CD (m²), parameters, ms/frame, shapes."""
     from cdmodels.vae.eval import evaluate_vae, table_markdown
 
     frames = frame_count(num_frames, old_frames)
     name = renamed(name, old_variant, "--variant", "--name")
-    result = evaluate_vae(ckpt, data, sequence, frames, device=device, reference=reference, variant=name)
+    result = evaluate_vae(
+        ckpt, data, sequence, frames, device=device, reference=reference, variant=name
+    )
     show(table_markdown(result), result, json_to)
 
 
@@ -203,54 +289,116 @@ def eval_vae(ckpt: str, data: str, sequence: str, num_frames: int | None, name: 
 @config_file("the model tables and [data], [train]", "pipelines/teacher/paper.toml")
 @build_name("Ground-truth build to train on: v1, v2 or v3, a folder of --data (sets data.variant).")
 @TRAIN_DATA
-@click.option("--root", type=click.Path(file_okay=False),
-              help="SemanticKITTI root holding sequences/<seq>/velodyne, the partial scans (sets data.kitti_root).")
+@click.option(
+    "--root",
+    type=click.Path(file_okay=False),
+    help="SemanticKITTI root holding sequences/<seq>/velodyne, the partial scans "
+    "(sets data.kitti_root).",
+)
 @DEVICE
 @run_folder("teacher")
 @RESUME
-@click.option("--init", type=click.Path(dir_okay=False),
-              help="Start from this train-teacher checkpoint's weights (fine-tune, e.g. with data.scaffold_mix; "
-                   "sets init.checkpoint).")
+@click.option(
+    "--init",
+    type=click.Path(dir_okay=False),
+    help="Start from this train-teacher checkpoint's weights (fine-tune, e.g. with "
+    "data.scaffold_mix; "
+    "sets init.checkpoint).",
+)
 @DETERMINISTIC
 @OLD_GT
 @user_errors
-def train_teacher(config_path: str | None, name: str | None, data: str | None, root: str | None, device: str,
-                  out: str | None, resume: bool, init: str | None, deterministic: bool,
-                  old_gt: tuple[str, ...]) -> None:
+def train_teacher(
+    config_path: str | None,
+    name: str | None,
+    data: str | None,
+    root: str | None,
+    device: str,
+    out: str | None,
+    resume: bool,
+    init: str | None,
+    deterministic: bool,
+    old_gt: tuple[str, ...],
+) -> None:
     """Train the diffusion teacher (torchrun --nproc-per-node N ... for several GPUs)."""
     from cdmodels.registry import MODELS
     from cdmodels.train import train_model
 
     name = renamed(name, old_gt[-1] if old_gt else None, "--gt", "--name")
-    overrides = {"data.variant": name, "data.root": data, "data.kitti_root": root, "init.checkpoint": init,
-                 "train.deterministic": True if deterministic else None}
-    train_model(MODELS["teacher"].spec, config_path, overrides, device=device, out=out, resume=resume)
+    overrides = {
+        "data.variant": name,
+        "data.root": data,
+        "data.kitti_root": root,
+        "init.checkpoint": init,
+        "train.deterministic": True if deterministic else None,
+    }
+    train_model(
+        MODELS["teacher"].spec, config_path, overrides, device=device, out=out, resume=resume
+    )
 
 
 @main.command("complete")
 @ALLOW_PARTIAL
 @SONATA_CHECKPOINT
 @checkpoint("train-teacher")
-@click.option("--scan", "scan_path", required=True, type=click.Path(dir_okay=False),
-              help="The scan to complete: KITTI .bin (or .ply, .npz), x y z in its LiDAR frame, metres.")
-@click.option("--out", required=True, type=click.Path(dir_okay=False), help="The completion, written as PLY.")
-@click.option("--scaffold", type=click.Choice(["scan", "target"]), default="scan", show_default=True,
-              help="scan: from the scan alone; target: from --target (the answer: denoising, not completion).")
-@click.option("--target", type=click.Path(exists=True),
-              help="The completion target: a cloud file, or a gtrefine folder OUT/<name>/<seq> with --frame.")
+@click.option(
+    "--scan",
+    "scan_path",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="The scan to complete: KITTI .bin (or .ply, .npz), x y z in its LiDAR frame, metres.",
+)
+@click.option(
+    "--out", required=True, type=click.Path(dir_okay=False), help="The completion, written as PLY."
+)
+@click.option(
+    "--scaffold",
+    type=click.Choice(["scan", "target"]),
+    default="scan",
+    show_default=True,
+    help="scan: from the scan alone; target: from --target (the answer: denoising, "
+    "not completion).",
+)
+@click.option(
+    "--target",
+    type=click.Path(exists=True),
+    help="The completion target: a cloud file, or a gtrefine folder OUT/<name>/<seq> with --frame.",
+)
 @click.option("--frame", type=int, help="The target's frame when --target is a gtrefine folder.")
 @STEPS
-@click.option("--points", type=int, help="Points of the completion [default: the checkpoint's output_points, 20,000].")
+@click.option(
+    "--points",
+    type=int,
+    help="Points of the completion [default: the checkpoint's output_points, 20,000].",
+)
 @DEVICE
-@click.option("--png", type=click.Path(dir_okay=False), help="Also render scan, completion (and target) from above.")
+@click.option(
+    "--png",
+    type=click.Path(dir_okay=False),
+    help="Also render scan, completion (and target) from above.",
+)
 @user_errors
-def complete(ckpt: str, scan_path: str, out: str, scaffold: str, target: str | None, frame: int | None,
-             steps: int | None, points: int | None, device: str, png: str | None, sonata_checkpoint: str | None) -> None:
-    """Complete one scan: scaffold, noised to t = 200, one x0 step, densified; prints each stage's latency."""
+def complete(
+    ckpt: str,
+    scan_path: str,
+    out: str,
+    scaffold: str,
+    target: str | None,
+    frame: int | None,
+    steps: int | None,
+    points: int | None,
+    device: str,
+    png: str | None,
+    sonata_checkpoint: str | None,
+) -> None:
+    """Complete one scan: scaffold, noised to t = 200, one x0 step, densified; prints each
+    stage's latency."""
     from cdmodels.teacher.complete import CompletionRequest, complete_scan, report
 
     request = CompletionRequest(scaffold, target, frame, steps, points)
-    result = complete_scan(ckpt, scan_path, out, request, RunOptions(device, sonata_checkpoint), png)
+    result = complete_scan(
+        ckpt, scan_path, out, request, RunOptions(device, sonata_checkpoint), png
+    )
     click.echo(report(result, out, scan_path, png))
 
 
@@ -262,21 +410,48 @@ def complete(ckpt: str, scan_path: str, out: str, scaffold: str, target: str | N
 @ROOT
 @build_name("Reference ground-truth build: v1, v2 or v3, a folder of --data (required).")
 @SEQ
-@click.option("--scaffold", type=click.Choice(["target", "scan"]), required=True,
-              help="target: the paper's protocol (needs the answer); scan: from the partial scan alone.")
+@click.option(
+    "--scaffold",
+    type=click.Choice(["target", "scan"]),
+    required=True,
+    help="target: the paper's protocol (needs the answer); scan: from the partial scan alone.",
+)
 @NUM_FRAMES
 @STEPS
 @DEVICE
 @JSON_TO
-@click.option("--out", "parquet", type=click.Path(dir_okay=False), help="Write the per-frame metrics to this .parquet file.")
+@click.option(
+    "--out",
+    "parquet",
+    type=click.Path(dir_okay=False),
+    help="Write the per-frame metrics to this .parquet file.",
+)
 @OLD_FRAMES
 @OLD_GT
 @user_errors
-def eval_teacher(ckpt: str, data: str, root: str, name: str | None, sequence: str, scaffold: str,
-                 num_frames: int | None, steps: int | None, device: str, json_to: str | None, parquet: str | None,
-                 sonata_checkpoint: str | None, old_frames: str | None, old_gt: tuple[str, ...]) -> None:
+def eval_teacher(
+    ckpt: str,
+    data: str,
+    root: str,
+    name: str | None,
+    sequence: str,
+    scaffold: str,
+    num_frames: int | None,
+    steps: int | None,
+    device: str,
+    json_to: str | None,
+    parquet: str | None,
+    sonata_checkpoint: str | None,
+    old_frames: str | None,
+    old_gt: tuple[str, ...],
+) -> None:
     """Every metric per frame and mean ± std of a teacher checkpoint, naming its scaffold."""
-    from cdmodels.teacher.eval import TeacherEvaluation, evaluate_teacher, table_markdown, write_frames
+    from cdmodels.teacher.eval import (
+        TeacherEvaluation,
+        evaluate_teacher,
+        table_markdown,
+        write_frames,
+    )
 
     parquet_path(parquet)
     name = renamed(name, old_gt[-1] if old_gt else None, "--gt", "--name")
@@ -294,34 +469,74 @@ def eval_teacher(ckpt: str, data: str, root: str, name: str | None, sequence: st
 @main.command("table2")
 @ALLOW_PARTIAL
 @SONATA_CHECKPOINT
-@click.option("--ckpt", "checkpoints", required=True, multiple=True, type=click.Path(dir_okay=False),
-              help="A train-teacher checkpoint; once for each ground truth trained on (v1 and v2 for the paper's table).")
-@build_name("A reference ground-truth build to score against; repeat for each [default: v1 and v2].", multiple=True)
-@click.option("--scaffold", "scaffolds", multiple=True, type=click.Choice(["target", "scan"]),
-              default=("target", "scan"), show_default=True, help="One table for each scaffold.")
+@click.option(
+    "--ckpt",
+    "checkpoints",
+    required=True,
+    multiple=True,
+    type=click.Path(dir_okay=False),
+    help="A train-teacher checkpoint; once for each ground truth trained on "
+    "(v1 and v2 for the paper's table).",
+)
+@build_name(
+    "A reference ground-truth build to score against; repeat for each [default: v1 and v2].",
+    multiple=True,
+)
+@click.option(
+    "--scaffold",
+    "scaffolds",
+    multiple=True,
+    type=click.Choice(["target", "scan"]),
+    default=("target", "scan"),
+    show_default=True,
+    help="One table for each scaffold.",
+)
 @DATA
 @ROOT
 @SEQ
 @NUM_FRAMES
 @STEPS
 @DEVICE
-@click.option("--out", required=True, type=click.Path(file_okay=False),
-              help="Folder for table2.md, table2.json and each evaluation's JSON.")
+@click.option(
+    "--out",
+    required=True,
+    type=click.Path(file_okay=False),
+    help="Folder for table2.md, table2.json and each evaluation's JSON.",
+)
 @OLD_FRAMES
 @OLD_GT
 @user_errors
-def table2(checkpoints: tuple[str, ...], names: tuple[str, ...], scaffolds: tuple[str, ...], data: str, root: str,
-           sequence: str, num_frames: int | None, steps: int | None, device: str, out: str,
-           sonata_checkpoint: str | None, old_frames: str | None, old_gt: tuple[str, ...]) -> None:
-    """The paper's Table 2: each checkpoint scored against each reference, a table for each scaffold."""
+def table2(
+    checkpoints: tuple[str, ...],
+    names: tuple[str, ...],
+    scaffolds: tuple[str, ...],
+    data: str,
+    root: str,
+    sequence: str,
+    num_frames: int | None,
+    steps: int | None,
+    device: str,
+    out: str,
+    sonata_checkpoint: str | None,
+    old_frames: str | None,
+    old_gt: tuple[str, ...],
+) -> None:
+    """The paper's Table 2: each checkpoint scored against each reference, a table for each
+    scaffold."""
     from cdmodels.teacher.eval import TeacherEvaluation
     from cdmodels.teacher.table2 import run_table2
 
     references = renamed(names, old_gt, "--gt", "--name") or ("v1", "v2")
     frames = frame_count(num_frames, old_frames)
     what = TeacherEvaluation(data, root, references[0], sequence, scaffolds[0], frames, steps)
-    _, text = run_table2(list(checkpoints), list(references), list(scaffolds), what, out,
-                         RunOptions(device, sonata_checkpoint))
+    _, text = run_table2(
+        list(checkpoints),
+        list(references),
+        list(scaffolds),
+        what,
+        out,
+        RunOptions(device, sonata_checkpoint),
+    )
     click.echo(text)
     click.echo(f"wrote {Path(out) / 'table2.md'} and {Path(out) / 'table2.json'}")
 
@@ -331,12 +546,25 @@ def table2(checkpoints: tuple[str, ...], names: tuple[str, ...], scaffolds: tupl
 
 
 @main.command("info")
-@click.option("--model", "model", type=click.Choice(["vae", "teacher"]), required=True, help="Which model to describe.")
-@click.option("--config", "config", default="paper", show_default=True, help="A preset (paper, demo, small) or a TOML file.")
+@click.option(
+    "--model",
+    "model",
+    type=click.Choice(["vae", "teacher"]),
+    required=True,
+    help="Which model to describe.",
+)
+@click.option(
+    "--config",
+    "config",
+    default="paper",
+    show_default=True,
+    help="A preset (paper, demo, small) or a TOML file.",
+)
 @JSON_TO
 @user_errors
 def info(model: str, config: str, json_to: str | None) -> None:
-    """Parameters of a model's parts for a configuration (built on the meta device: no memory, no weights)."""
+    """Parameters of a model's parts for a configuration (built on the meta device: no memory,
+    no weights)."""
     from cdmodels.registry import MODELS
 
     described = MODELS[model]
@@ -346,12 +574,27 @@ def info(model: str, config: str, json_to: str | None) -> None:
 
 @main.command()
 @ALLOW_PARTIAL
-@click.option("--pred", "pred", required=True, type=click.Path(exists=True, path_type=Path),
-              help="Predicted cloud: .npz (key points), .ply, KITTI .bin, or a folder of frames.")
-@click.option("--ref", "ref", required=True, type=click.Path(exists=True, path_type=Path),
-              help="Reference cloud or folder (e.g. a gtrefine output OUT/<name>/<seq>), matched frame by frame.")
+@click.option(
+    "--pred",
+    "pred",
+    required=True,
+    type=click.Path(exists=True, path_type=Path),
+    help="Predicted cloud: .npz (key points), .ply, KITTI .bin, or a folder of frames.",
+)
+@click.option(
+    "--ref",
+    "ref",
+    required=True,
+    type=click.Path(exists=True, path_type=Path),
+    help="Reference cloud or folder (e.g. a gtrefine output OUT/<name>/<seq>), matched frame "
+    "by frame.",
+)
 @JSON_TO
-@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), help="Write the per-frame metrics to this .parquet file.")
+@click.option(
+    "--out",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Write the per-frame metrics to this .parquet file.",
+)
 def evaluate(pred: Path, ref: Path, json_to: str | None, out: Path | None) -> None:
     """Chamfer distances and LiDiff's metrics of PRED against REF, mean ± std over frames."""
     parquet_path(out)

@@ -1,4 +1,4 @@
-"""Learning curves of a training run, read from its ``metrics.jsonl``: ``curves.csv`` and ``curves.png``.
+"""Learning curves of a training run from its ``metrics.jsonl``: ``curves.csv`` and ``curves.png``.
 
 ``curves.csv`` has one row per training step: ``step``, ``epoch``, ``lr``, ``train_loss`` (the
 step's loss, the mean over processes), ``train_<term>`` for each logged term of the loss, and at the
@@ -26,7 +26,17 @@ CURVES_PNG = "curves.png"
 FIGURE_INCHES = (10.0, 4.0)
 FIGURE_DPI = 100  # 1000 x 400 pixels
 # Fields of a step record that are not values of the loss.
-STEP_FIELDS = ("type", "step", "epoch", "lr", "loss", "skipped", "skipped_steps", "seconds", "grad_norm")
+STEP_FIELDS = (
+    "type",
+    "step",
+    "epoch",
+    "lr",
+    "loss",
+    "skipped",
+    "skipped_steps",
+    "seconds",
+    "grad_norm",
+)
 
 
 def read_records(metrics: Path) -> list[dict[str, Any]]:
@@ -40,15 +50,25 @@ def curve_rows(records: list[dict[str, Any]]) -> tuple[list[str], list[dict[str,
     val_names: list[str] = []
     for record in records:
         if record.get("type") == "step":
-            terms = {f"train_{k}": v for k, v in record.items()
-                     if k not in STEP_FIELDS and isinstance(v, (int, float)) and not isinstance(v, bool)}
+            terms = {
+                f"train_{k}": v
+                for k, v in record.items()
+                if k not in STEP_FIELDS and isinstance(v, (int, float)) and not isinstance(v, bool)
+            }
             train_terms += [name for name in terms if name not in train_terms]
-            rows[record["step"]] = {"step": record["step"], "epoch": record["epoch"], "lr": record["lr"],
-                                    "train_loss": record["loss"], **terms}
+            rows[record["step"]] = {
+                "step": record["step"],
+                "epoch": record["epoch"],
+                "lr": record["lr"],
+                "train_loss": record["loss"],
+                **terms,
+            }
         elif record.get("type") == "epoch":
             values = {k: v for k, v in record.items() if k.startswith("val_")}
             val_names += [name for name in values if name not in val_names]
-            rows.setdefault(record["step"], {"step": record["step"], "epoch": record["epoch"]}).update(values)
+            rows.setdefault(
+                record["step"], {"step": record["step"], "epoch": record["epoch"]}
+            ).update(values)
     columns = ["step", "epoch", "lr", "train_loss", *train_terms, *sorted(val_names)]
     return columns, [rows[step] for step in sorted(rows)]
 
@@ -63,8 +83,8 @@ def curves_csv(columns: list[str], rows: list[dict[str, Any]]) -> str:
 
 def curves_png(columns: list[str], rows: list[dict[str, Any]], title: str) -> bytes:
     """The two panels as PNG bytes (Agg canvas: no display, no global pyplot state)."""
-    # matplotlib is imported here, as gtrefine's renderer does: the training loop imports this module
-    # and most commands never draw.
+    # matplotlib is imported here, as gtrefine's renderer does: the training loop imports this
+    # module and most commands never draw.
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -78,7 +98,9 @@ def curves_png(columns: list[str], rows: list[dict[str, Any]], title: str) -> by
     for name in (n for n in val_columns if "loss" not in n):
         _plot(others, rows, name, "o-")
     losses.set(title="loss", xlabel="step")
-    others.set(title="validation values" if others.lines else "no other validation values", xlabel="step")
+    others.set(
+        title="validation values" if others.lines else "no other validation values", xlabel="step"
+    )
     for axes in (losses, others):
         if axes.lines:
             axes.legend(fontsize=8)
@@ -92,15 +114,18 @@ def curves_png(columns: list[str], rows: list[dict[str, Any]], title: str) -> by
 
 
 def _plot(axes: Any, rows: list[dict[str, Any]], column: str, style: str, **kwargs: Any) -> None:
-    points = [(row["step"], row[column]) for row in rows
-              if isinstance(row.get(column), (int, float)) and math.isfinite(row[column])]
+    points = [
+        (row["step"], row[column])
+        for row in rows
+        if isinstance(row.get(column), (int, float)) and math.isfinite(row[column])
+    ]
     if points:
         steps, values = zip(*points)
         axes.plot(steps, values, style, label=column, markersize=3, **kwargs)
 
 
 def write_curves(folder: Path, title: str | None = None) -> None:
-    """``folder/curves.csv`` from ``folder/metrics.jsonl``, and with a ``title`` ``folder/curves.png``."""
+    """``curves.csv`` from ``metrics.jsonl`` in ``folder``; with a ``title``, ``curves.png`` too."""
     columns, rows = curve_rows(read_records(folder / "metrics.jsonl"))
     atomic_write_text(folder / CURVES_CSV, curves_csv(columns, rows))
     if title is not None:

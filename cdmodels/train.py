@@ -2,18 +2,19 @@
 
 A model plugs in through a ``Task``: the module, its datasets and collate function, a loss
 function ``loss(model, batch) -> (loss, {name: value})`` and a validation function
-``validate(model, batch) -> {name: per-frame values (B,)}``. ``fit`` then runs AdamW with a
-linear warm-up and a cosine decay to a floor, gradient clipping, autocast on CUDA (bf16, or fp16
-with a GradScaler), a tqdm bar, a JSONL metrics log (and TensorBoard when it is installed),
-validation each epoch and checkpoints that resume exactly, on the same device or another (CPU and
-CUDA, any precision). Steps whose gradients are not finite are skipped (no optimiser or scheduler
-step) and counted; ``max_skipped_steps`` of them in a row, a non-finite loss, or non-finite weights
-at a checkpoint stop the run (``TrainingDiverged``) without writing. ``deterministic`` runs under
-torch's deterministic algorithms. Launched by ``torchrun`` it runs DistributedDataParallel with the
-same command (NCCL on CUDA, gloo on CPU); ``batch_size`` is per process. Use::
+``validate(model, batch) -> {name: per-frame values (B,)}``. ``TrainingRun(...).run()`` then runs
+AdamW with a linear warm-up and a cosine decay to a floor, gradient clipping, autocast on CUDA
+(bf16, or fp16 with a GradScaler), a tqdm bar, a JSONL metrics log and learning curves (and
+TensorBoard when it is installed), validation each epoch and checkpoints that resume exactly, on
+the same device or another (CPU and CUDA, any precision). Steps whose gradients are not finite are
+skipped (no optimiser or scheduler step) and counted; ``max_skipped_steps`` of them in a row, a
+non-finite loss, or non-finite weights at a checkpoint stop the run (``TrainingDiverged``) without
+writing. ``deterministic`` runs under torch's deterministic algorithms. Launched by ``torchrun`` it
+runs DistributedDataParallel with the same command (NCCL on CUDA, gloo on CPU); ``batch_size`` is
+per process. Use::
 
-    with training_run("vae", out, resume, device) as (processes, run):
-        fit(Task(...), run, processes, resume)
+    with training_run("vae", out, resume, device) as (processes, folder):
+        TrainingRun(Task(...), folder, processes, resume).run()   # fit(...) says the same
 
 Exact resume: the data order of an epoch comes from (seed, epoch) alone (the sampler's permutation,
 the DataLoader's worker seeds, and the datasets' per-frame sampling), and the checkpoint holds the
@@ -22,9 +23,10 @@ the same batches as an uninterrupted one.
 
 Run folder: ``config.toml`` (the resolved config), ``metrics.jsonl`` (one JSON object a line:
 ``"type"`` is ``start``, ``step`` or ``epoch``), ``checkpoints/last.pt`` and ``checkpoints/best.pt``
-(lowest validation value of ``task.monitor``), the learning curves ``curves.csv`` (train loss per step and validation values per epoch,
-rewritten from the log at each epoch's end) and ``curves.png`` (drawn when the run finishes;
-``cdmodels.curves``), and ``tensorboard/`` when TensorBoard is installed.
+(lowest validation value of ``task.monitor``), the learning curves ``curves.csv`` (train loss
+per step and validation values per epoch, rewritten from the log at each epoch's end) and
+``curves.png`` (drawn when the run finishes; ``cdmodels.curves``), and ``tensorboard/`` when
+TensorBoard is installed.
 """
 
 from __future__ import annotations
@@ -63,7 +65,8 @@ PRECISIONS = ("bf16", "fp16", "fp32")
 # [train] keys a resumed run may change (another device or precision, determinism, the skip limit).
 RESUME_MAY_DIFFER = ("train.precision", "train.deterministic", "train.max_skipped_steps")
 CHECKPOINT_FORMAT = 1
-RETRY_HINT = 'Lower train.lr, try precision = "bf16" or "fp32", or check the data, then continue with --resume.'
+RETRY_HINT = ('Lower train.lr, try precision = "bf16" or "fp32", or check the data, '
+              "then continue with --resume.")
 
 
 @dataclass(frozen=True)
@@ -560,10 +563,12 @@ def fit(task: Task, run: Path, processes: Processes, resume: bool = False) -> No
 
 
 class TrainingRun:
-    """One training of a ``Task`` in a run folder, by ``processes``, new or resumed; ``run()`` lists its steps.
+    """One training of a ``Task`` in a run folder by ``processes``, new or resumed; ``run()`` lists
+    its steps.
 
     The run's state (weights, optimiser, position, best value, skip counts) lives on the object, so
-    that each step is a method of a few lines and a checkpoint is the object's fields written out."""
+    that each step is a method of a few lines and a checkpoint is the object's fields written
+    out."""
 
     def __init__(self, task: Task, folder: Path, processes: Processes, resume: bool = False):
         self.task, self.folder, self.processes, self.resume = task, folder, processes, resume
@@ -571,7 +576,8 @@ class TrainingRun:
         self.device = processes.device
         self.precision = self.config.precision if self.device.type == "cuda" else "fp32"
         self.last_path = folder / "checkpoints" / "last.pt"
-        self.best_path = folder / "checkpoints" / "best.pt"  # a copy of last.pt at the best validation
+        # best.pt: a copy of last.pt at the best validation value
+        self.best_path = folder / "checkpoints" / "best.pt"
         self.epoch, self.step_in_epoch, self.step, self.best = 0, 0, 0, math.inf
         self.epoch_loss = [0.0, 0]
         self.skipped, self.skipped_in_a_row = 0, 0
@@ -604,8 +610,9 @@ class TrainingRun:
         if self.processes.distributed:
             ids = [device.index] if device.type == "cuda" else None
             self.trained = DistributedDataParallel(self.model, device_ids=ids)
-        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=self.config.lr,
-                                           weight_decay=self.config.weight_decay)
+        self.optimizer = torch.optim.AdamW(
+            self.model.parameters(), lr=self.config.lr, weight_decay=self.config.weight_decay
+        )
         fp16 = device.type == "cuda" and self.config.precision == "fp16"
         self.scaler = torch.amp.GradScaler("cuda", enabled=fp16)
         self.params = list(self.model.parameters())
@@ -616,19 +623,24 @@ class TrainingRun:
         self.sampler = EpochSampler(self.task.train_set, self.processes, config.seed)
         self.steps_per_epoch = len(self.sampler) // config.batch_size
         if self.steps_per_epoch == 0:
-            raise ValueError(f"the train split has {len(self.task.train_set)} frames: too few for one batch "
-                             f"of {config.batch_size} on each of {self.processes.world} process(es); "
-                             "lower train.batch_size")
+            raise ValueError(
+                f"the train split has {len(self.task.train_set)} frames: too few for one batch "
+                f"of {config.batch_size} on each of {self.processes.world} process(es); "
+                "lower train.batch_size"
+            )
         total_steps = config.epochs * self.steps_per_epoch
-        schedule = WarmupCosine(config.warmup_epochs * self.steps_per_epoch, total_steps,
-                                config.min_lr / config.lr)
+        schedule = WarmupCosine(
+            config.warmup_epochs * self.steps_per_epoch, total_steps, config.min_lr / config.lr
+        )
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, schedule)
 
     def restore(self) -> list[str]:
-        """Weights, optimiser, schedule, position and RNG states of ``last.pt``; returns notes to show."""
+        """Weights, optimiser, schedule, position and RNG states of ``last.pt``; returns notes."""
         state = load_checkpoint(self.last_path)
         if state["kind"] != self.task.kind:
-            raise ValueError(f"{self.last_path}: a {state['kind']} checkpoint, not {self.task.kind}")
+            raise ValueError(
+                f"{self.last_path}: a {state['kind']} checkpoint, not {self.task.kind}"
+            )
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
@@ -658,21 +670,35 @@ class TrainingRun:
         task, config = self.task, self.config
         notes = ([DETERMINISTIC_NOTE] if config.deterministic else []) + notes
         self.log = MetricsLog(self.folder, self.step if self.resume else None)
-        save_toml(self.folder / "config.toml", task.tables,
-                  f"cdmodels {task.kind} run; resume: --out {self.folder} --resume")
-        self.log.write({
-            "type": "start", "step": self.step, "epoch": self.epoch, "resumed": self.resume,
-            "time": time.time(), "device": str(self.device), "precision": self.precision,
-            "world_size": self.processes.world, "torch": torch.__version__,
-            "deterministic": config.deterministic, "code_version": code_version(),
-            "parameters": sum(p.numel() for p in self.model.parameters()),
-            "train_frames": len(task.train_set),
-            "val_frames": len(task.val_set) if task.val_set is not None else 0,
-        })
+        save_toml(
+            self.folder / "config.toml",
+            task.tables,
+            f"cdmodels {task.kind} run; resume: --out {self.folder} --resume",
+        )
+        self.log.write(
+            {
+                "type": "start",
+                "step": self.step,
+                "epoch": self.epoch,
+                "resumed": self.resume,
+                "time": time.time(),
+                "device": str(self.device),
+                "precision": self.precision,
+                "world_size": self.processes.world,
+                "torch": torch.__version__,
+                "deterministic": config.deterministic,
+                "code_version": code_version(),
+                "parameters": sum(p.numel() for p in self.model.parameters()),
+                "train_frames": len(task.train_set),
+                "val_frames": len(task.val_set) if task.val_set is not None else 0,
+            }
+        )
         for note in notes:
             tqdm.write(note)
         if self.epoch >= config.epochs:
-            tqdm.write(f"{self.folder}: all {config.epochs} epochs are done already; nothing to resume")
+            tqdm.write(
+                f"{self.folder}: all {config.epochs} epochs are done already; nothing to resume"
+            )
         self.started = time.time()
 
     # ----------------------------------------------------------------------------- the loop
@@ -683,11 +709,24 @@ class TrainingRun:
         self.sampler.set_epoch(epoch)
         self.sampler.skip = self.step_in_epoch * config.batch_size
         _set_epoch(self.task.train_set, epoch)
-        loader = _loader(self.task, self.task.train_set, self.sampler, config.batch_size,
-                         self.task.num_workers, config.seed * 100003 + epoch, self.device, drop_last=True)
-        self.bar = tqdm(total=self.steps_per_epoch, initial=self.step_in_epoch,
-                        desc=f"{self.task.kind} epoch {epoch + 1}/{config.epochs}", unit="step",
-                        disable=not self.processes.is_main, dynamic_ncols=True)
+        loader = _loader(
+            self.task,
+            self.task.train_set,
+            self.sampler,
+            config.batch_size,
+            self.task.num_workers,
+            config.seed * 100003 + epoch,
+            self.device,
+            drop_last=True,
+        )
+        self.bar = tqdm(
+            total=self.steps_per_epoch,
+            initial=self.step_in_epoch,
+            desc=f"{self.task.kind} epoch {epoch + 1}/{config.epochs}",
+            unit="step",
+            disable=not self.processes.is_main,
+            dynamic_ncols=True,
+        )
         for batch in loader:
             self.train_step(to_device(batch, self.device))
             every = config.checkpoint_every
@@ -696,16 +735,18 @@ class TrainingRun:
         self.bar.close()
 
     def train_step(self, batch: Batch) -> None:
-        """Loss, backward, clipping and an optimiser step (skipped where the gradients are not finite)."""
+        """Loss, backward, clipping and an optimiser step (skipped on non-finite gradients)."""
         with _autocast(self.device, self.precision):
             loss, terms = self.task.loss(self.trained, batch)
         values = torch.stack([loss.detach().float()] + [t.float() for t in terms.values()])
         logged = _mean_over_ranks(values, self.processes).tolist()
         if not all(math.isfinite(v) for v in logged):
             raise TrainingDiverged(
-                f"step {self.step + 1} (epoch {self.epoch + 1}): the loss is {logged[0]} and its terms "
+                f"step {self.step + 1} (epoch {self.epoch + 1}): the loss is {logged[0]} "
+                "and its terms "
                 f"{dict(zip(terms, logged[1:]))}: not finite, so the run stopped without saving. "
-                f"Last good checkpoint: {self.last_good()}. {RETRY_HINT}")
+                f"Last good checkpoint: {self.last_good()}. {RETRY_HINT}"
+            )
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
         self.scaler.unscale_(self.optimizer)  # a no-op without fp16; records the scaler's inf check
@@ -721,7 +762,7 @@ class TrainingRun:
         self.bar.update(1)
 
     def optimizer_step(self, grad_norm: float) -> bool:
-        """Steps the optimiser and schedule where ``grad_norm`` is finite; counts a skip where not."""
+        """Steps the optimiser and schedule where ``grad_norm`` is finite; else counts a skip."""
         finite = math.isfinite(grad_norm)
         if finite:
             self.scaler.step(self.optimizer)
@@ -735,17 +776,29 @@ class TrainingRun:
         if self.skipped_in_a_row >= limit:
             raise TrainingDiverged(
                 f"step {self.step + 1} (epoch {self.epoch + 1}): the gradients were not finite in "
-                f"{self.skipped_in_a_row} steps in a row (train.max_skipped_steps = {limit}), so the run "
-                f"stopped without saving. Last good checkpoint: {self.last_good()}. {RETRY_HINT}")
+                f"{self.skipped_in_a_row} steps in a row (train.max_skipped_steps = {limit}), "
+                "so the run "
+                f"stopped without saving. Last good checkpoint: {self.last_good()}. {RETRY_HINT}"
+            )
         return finite
 
-    def log_step(self, lr: float, logged: list[float], names: list[str], grad_norm: float | None) -> None:
+    def log_step(
+        self, lr: float, logged: list[float], names: list[str], grad_norm: float | None
+    ) -> None:
         """A ``step`` record (``grad_norm`` None: the step was skipped) and the bar's postfix."""
         if not self.processes.is_main:
             return
-        record = {"type": "step", "step": self.step, "epoch": self.epoch, "lr": lr, "loss": logged[0],
-                  **dict(zip(names, logged[1:])), "skipped": grad_norm is None,
-                  "skipped_steps": self.skipped, "seconds": round(time.time() - self.started, 3)}
+        record = {
+            "type": "step",
+            "step": self.step,
+            "epoch": self.epoch,
+            "lr": lr,
+            "loss": logged[0],
+            **dict(zip(names, logged[1:])),
+            "skipped": grad_norm is None,
+            "skipped_steps": self.skipped,
+            "seconds": round(time.time() - self.started, 3),
+        }
         if self.config.grad_clip > 0 or grad_norm is None:
             record["grad_norm"] = grad_norm  # JSON has no NaN: None for a skipped step
         self.log.write(record)
@@ -753,18 +806,29 @@ class TrainingRun:
 
     def end_epoch(self) -> None:
         """Validation, the ``epoch`` record, the checkpoint and, when it improved, best.pt."""
-        record = {"type": "epoch", "step": self.step, "epoch": self.epoch,
-                  "train_loss": self.epoch_loss[0] / max(1, self.epoch_loss[1]),
-                  "skipped_steps": self.skipped}
+        record = {
+            "type": "epoch",
+            "step": self.step,
+            "epoch": self.epoch,
+            "train_loss": self.epoch_loss[0] / max(1, self.epoch_loss[1]),
+            "skipped_steps": self.skipped,
+        }
         record.update(self.validate())
         monitor = self.task.monitor
         improved = monitor is not None and monitor in record and record[monitor] < self.best
         if improved:
             self.best = record[monitor]
-        if self.processes.is_main:  # logged before the checkpoint: a crash in between redoes the epoch
+        if (
+            self.processes.is_main
+        ):  # logged before the checkpoint: a crash in between redoes the epoch
             self.log.write({**record, "seconds": round(time.time() - self.started, 3)})
-            tqdm.write(" ".join(f"{k}={v:.5g}" if isinstance(v, float) else f"{k}={v}"
-                                for k, v in record.items() if k != "type"))
+            tqdm.write(
+                " ".join(
+                    f"{k}={v:.5g}" if isinstance(v, float) else f"{k}={v}"
+                    for k, v in record.items()
+                    if k != "type"
+                )
+            )
         self.epoch, self.step_in_epoch, self.epoch_loss = self.epoch + 1, 0, [0.0, 0]
         self.checkpoint()
         if improved and self.processes.is_main:
@@ -777,26 +841,45 @@ class TrainingRun:
         if task.val_set is None or task.validate is None:
             return {}
         sampler = ShardSampler(len(task.val_set), self.processes)
-        loader = _loader(task, task.val_set, sampler, self.config.batch_size, task.num_workers,
-                         self.config.seed, self.device, drop_last=False)
+        loader = _loader(
+            task,
+            task.val_set,
+            sampler,
+            self.config.batch_size,
+            task.num_workers,
+            self.config.seed,
+            self.device,
+            drop_last=False,
+        )
         return validate(task, self.model, loader, self.processes, self.precision)
 
     # ----------------------------------------------------------------------------- checkpoints
 
     def checkpoint(self) -> None:
-        """last.pt from every field of the run; every rank takes part (the RNG states), rank 0 writes."""
+        """last.pt from the run's fields: every rank takes part (RNG states), rank 0 writes."""
         self.guard_weights(str(self.last_path))  # the same weights on every rank: all stop or none
         rngs = _gather_rng(self.processes)
         if self.processes.is_main:
-            save_checkpoint(self.last_path, {
-                "format": CHECKPOINT_FORMAT, "kind": self.task.kind,
-                "config": tables_to_dict(self.task.tables), "model": self.model.state_dict(),
-                "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
-                "scaler": self.scaler.state_dict(), "epoch": self.epoch,
-                "step_in_epoch": self.step_in_epoch, "step": self.step, "best": self.best,
-                "epoch_loss": self.epoch_loss, "rng": rngs, "world_size": self.processes.world,
-                "skipped_steps": self.skipped,
-            })
+            save_checkpoint(
+                self.last_path,
+                {
+                    "format": CHECKPOINT_FORMAT,
+                    "kind": self.task.kind,
+                    "config": tables_to_dict(self.task.tables),
+                    "model": self.model.state_dict(),
+                    "optimizer": self.optimizer.state_dict(),
+                    "scheduler": self.scheduler.state_dict(),
+                    "scaler": self.scaler.state_dict(),
+                    "epoch": self.epoch,
+                    "step_in_epoch": self.step_in_epoch,
+                    "step": self.step,
+                    "best": self.best,
+                    "epoch_loss": self.epoch_loss,
+                    "rng": rngs,
+                    "world_size": self.processes.world,
+                    "skipped_steps": self.skipped,
+                },
+            )
         self.saved_step = self.step
 
     def guard_weights(self, what: str) -> None:
@@ -805,12 +888,18 @@ class TrainingRun:
         if bad:
             more = " ..." if len(bad) > 5 else ""
             raise TrainingDiverged(
-                f"step {self.step} (epoch {self.epoch + 1}): the weights {', '.join(bad[:5])}{more} are "
+                f"step {self.step} (epoch {self.epoch + 1}): the weights "
+                f"{', '.join(bad[:5])}{more} are "
                 f"not finite, so {what} was not written. Last good checkpoint: {self.last_good()}. "
-                "Lower train.lr or check the data, then --resume.")
+                "Lower train.lr or check the data, then --resume."
+            )
 
     def last_good(self) -> str:
-        return f"{self.last_path} (step {self.saved_step})" if self.saved_step is not None else "none yet"
+        return (
+            f"{self.last_path} (step {self.saved_step})"
+            if self.saved_step is not None
+            else "none yet"
+        )
 
     def finish(self) -> None:
         """The learning curves (table and plot) and the run folder's name."""

@@ -30,18 +30,38 @@ def test_info_names_a_bad_config() -> None:
 def test_json_dash_prints_and_json_path_writes_the_same_object(tmp_path) -> None:
     args = ["info", "--model", "vae", "--config", "demo"]
     printed = CliRunner().invoke(main, [*args, "--json", "-"])
-    alone = CliRunner().invoke(main, [*args, "--json"])  # the flag of the previous release: the same
+    alone = CliRunner().invoke(
+        main, [*args, "--json"]
+    )  # the flag of the previous release: the same
     written = CliRunner().invoke(main, [*args, "--json", str(tmp_path / "info.json")])
     assert printed.exit_code == alone.exit_code == written.exit_code == 0, written.output
     assert json.loads(printed.output) == json.loads(alone.output)
     assert json.loads((tmp_path / "info.json").read_text()) == json.loads(printed.output)
-    assert "| Part | Parameters |" in written.output and f"wrote {tmp_path / 'info.json'}" in written.output
+    assert (
+        "| Part | Parameters |" in written.output
+        and f"wrote {tmp_path / 'info.json'}" in written.output
+    )
 
 
 def vae_eval(tiny_run, *args: str):
     ckpt = tiny_run / "run" / "checkpoints" / "last.pt"
-    return CliRunner().invoke(main, ["eval-vae", "--ckpt", str(ckpt), "--data", str(tiny_run / "gt"), "--seq", "00",
-                                     "--device", "cpu", "--json", "-", *args])
+    return CliRunner().invoke(
+        main,
+        [
+            "eval-vae",
+            "--ckpt",
+            str(ckpt),
+            "--data",
+            str(tiny_run / "gt"),
+            "--seq",
+            "00",
+            "--device",
+            "cpu",
+            "--json",
+            "-",
+            *args,
+        ],
+    )
 
 
 def test_num_frames_counts_frames_and_old_spellings_still_work(tiny_run) -> None:
@@ -49,10 +69,16 @@ def test_num_frames_counts_frames_and_old_spellings_still_work(tiny_run) -> None
     old = vae_eval(tiny_run, "--frames", "2", "--variant", "v2")
     assert new.exit_code == old.exit_code == 0, old.output
     assert "note:" not in new.output
-    assert "note: --frames N is now --num-frames N" in old.output and "note: --variant is now --name" in old.output
+    assert (
+        "note: --frames N is now --num-frames N" in old.output
+        and "note: --variant is now --name" in old.output
+    )
     table = json.loads(new.output)
-    assert table["frames"] == [0, 3]  # 2 of the 4 frames of sequence 00, spread evenly: first and last
-    assert json.loads(old.output[old.output.index("{"):])["frames"] == table["frames"]
+    assert table["frames"] == [
+        0,
+        3,
+    ]  # 2 of the 4 frames of sequence 00, spread evenly: first and last
+    assert json.loads(old.output[old.output.index("{") :])["frames"] == table["frames"]
 
 
 def test_frames_range_or_both_spellings_are_refused_with_the_new_name(tiny_run) -> None:

@@ -116,7 +116,8 @@ def test_the_scan_scaffold_is_the_same_with_and_without_the_answer(teacher_runs,
     monkeypatch.setattr(teacher_eval, "score_frame", lambda model, item, kind, steps: (
         noised.append((item["frame"], item["views"][kind]["scaffold"].numpy())), score_frame(model, item, kind, steps))[1])
     what = teacher_eval.TeacherEvaluation(tmp_path / "gt", mini_root, "v2", "00", "scan", frames=1)
-    evaluation, _ = teacher_eval.evaluate_teacher(ckpt, what, RunOptions(device="cpu", progress=False))
+    options = RunOptions(device="cpu", progress=False)
+    evaluation, _ = teacher_eval.evaluate_teacher(ckpt, what, options)
     assert [frame for frame, _ in noised] == [0]
     np.testing.assert_array_equal(noised[0][1], result.scaffold_cloud)
     assert evaluation["evaluation_volume"].startswith("sphere of 20 m about the sensor")

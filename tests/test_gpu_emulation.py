@@ -1,8 +1,9 @@
 """A GPU run emulated on the CPU: bf16 autocast and the brute-force kNN that every non-CPU device takes.
 
 ``torch.autocast("cpu", dtype=torch.bfloat16)`` puts matrix products in bf16 as CUDA autocast does,
-and ``knn(..., brute_force=True)`` sends the kNN down the GPU path. Against that: the KD-tree (double
-precision, the exact neighbours) and the fp32 run. The CUDA twins at the end run where a GPU is.
+and ``knn(..., brute_force=True)`` sends the kNN down the GPU path. Against that: the KD-tree
+(double precision, the exact neighbours) and the fp32 run. The CUDA twins at the end run where a
+GPU is.
 """
 
 from __future__ import annotations

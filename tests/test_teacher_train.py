@@ -78,10 +78,11 @@ def test_train_teacher_cli_writes_a_run_and_resumes_only_the_same_run(teacher_ru
     assert state["kind"] == "teacher" and state["step"] == 4 and state["config"]["data"]["variant"] == "v2"
     result = CliRunner().invoke(main, ["train-teacher", "--out", str(run), "--resume", "--device", "cpu"])
     assert result.exit_code == 0 and "all 2 epochs are done already" in result.output
-    result = CliRunner().invoke(main, ["train-teacher", "--out", str(run), "--resume", "--name", "v1", "--device", "cpu"])
+    resume = ["train-teacher", "--out", str(run), "--resume", "--device", "cpu"]
+    result = CliRunner().invoke(main, [*resume, "--name", "v1"])
     assert result.exit_code != 0 and "different config (data.variant)" in result.output
     # the previous release's spelling sets the same key, with a notice
-    result = CliRunner().invoke(main, ["train-teacher", "--out", str(run), "--resume", "--gt", "v1", "--device", "cpu"])
+    result = CliRunner().invoke(main, [*resume, "--gt", "v1"])
     assert result.exit_code != 0 and "different config (data.variant)" in result.output
     assert "note: --gt is now --name" in result.output
 

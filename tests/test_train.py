@@ -125,9 +125,14 @@ def test_learning_curve_table_holds_the_logged_losses_and_continues_on_resume(tm
         steps = [r for r in logged if r["type"] == "step"]
         epochs = {r["step"]: r for r in logged if r["type"] == "epoch"}
         curve = read_curve(tmp_path / out)
-        assert [int(row["step"]) for row in curve] == [r["step"] for r in steps] == list(range(1, 25))
+        assert (
+            [int(row["step"]) for row in curve] == [r["step"] for r in steps] == list(range(1, 25))
+        )
         for row, record in zip(curve, steps):
-            assert float(row["train_loss"]) == record["loss"] and float(row["train_mse"]) == record["mse"]
+            assert (
+                float(row["train_loss"]) == record["loss"]
+                and float(row["train_mse"]) == record["mse"]
+            )
             if record["step"] in epochs:
                 assert float(row["val_mse"]) == epochs[record["step"]]["val_mse"]
             else:

@@ -66,16 +66,16 @@ def test_kl_matches_a_hand_computation():
 
 def test_loss_is_chamfer_plus_beta_kl_by_hand():
     """Two frames of a few points and posteriors whose KL has a closed form, worked out by hand."""
-    pred = torch.tensor([[[0.0, 0, 0], [1, 0, 0]],
-                         [[0.0, 0, 0], [0, 0, 0]]])
-    target = torch.tensor([[[0.0, 0, 0], [0, 2, 0], [3, 0, 0]],
-                           [[0.0, 0, 1], [0, 0, -3], [0, 0, 1]]])
+    pred = torch.tensor([[[0.0, 0, 0], [1, 0, 0]], [[0.0, 0, 0], [0, 0, 0]]])
+    target = torch.tensor(
+        [[[0.0, 0, 0], [0, 2, 0], [3, 0, 0]], [[0.0, 0, 1], [0, 0, -3], [0, 0, 1]]]
+    )
     # Frame 0: pred -> target squared distances 0, 1 (mean 1/2); target -> pred 0, 4, 4 (mean 8/3).
     # Frame 1: pred -> target 1, 1 (mean 1); target -> pred 1, 9, 1 (mean 11/3).
     # Chamfer = half the sum of the two means: 19/12 and 7/3; their batch mean 47/24.
     chamfer = 47 / 24
-    # KL(N(mu, s^2) || N(0, 1)) = ln(1/s) + (s^2 + mu^2)/2 - 1/2 per latent number: mu = 1, s = 1 gives
-    # 1/2; mu = 0, s^2 = 4 gives 3/2 - ln 2; mu = 0, s = 1 gives 0. Frame 0 holds one of each of the
+    # KL(N(mu, s^2) || N(0, 1)) = ln(1/s) + (s^2 + mu^2)/2 - 1/2 per latent number: mu = 1, s = 1
+    # gives 1/2; mu = 0, s^2 = 4 gives 3/2 - ln 2; mu = 0, s = 1 gives 0. Frame 0 holds one of each of the
     # first two among its 2 x 2 numbers, frame 1 only zeros: summed per frame 2 - ln 2 and 0.
     mu = torch.zeros(2, 2, 2)
     logvar = torch.zeros(2, 2, 2)
@@ -83,7 +83,9 @@ def test_loss_is_chamfer_plus_beta_kl_by_hand():
     logvar[0, 0, 1] = math.log(4.0)
     kl_sum = (2 - math.log(2)) / 2  # batch mean of the per-frame sums
     for reduction, kl in (("sum", kl_sum), ("mean", kl_sum / 4)):
-        loss, terms = vae_loss(VAEConfig(beta=0.25, kl_reduction=reduction), pred, target, mu, logvar)
+        loss, terms = vae_loss(
+            VAEConfig(beta=0.25, kl_reduction=reduction), pred, target, mu, logvar
+        )
         assert terms["chamfer"].item() == pytest.approx(chamfer, rel=1e-6)
         assert terms["kl"].item() == pytest.approx(kl, rel=1e-6)
         assert loss.item() == pytest.approx(chamfer + 0.25 * kl, rel=1e-6)
@@ -91,7 +93,10 @@ def test_loss_is_chamfer_plus_beta_kl_by_hand():
 
 def test_kl_matches_torch_distributions():
     torch.manual_seed(1)
-    mu, logvar = torch.randn(3, 4, 5, dtype=torch.float64), torch.randn(3, 4, 5, dtype=torch.float64)
+    mu, logvar = (
+        torch.randn(3, 4, 5, dtype=torch.float64),
+        torch.randn(3, 4, 5, dtype=torch.float64),
+    )
     posterior = torch.distributions.Normal(mu, (0.5 * logvar).exp())
     prior = torch.distributions.Normal(torch.zeros_like(mu), torch.ones_like(mu))
     reference = torch.distributions.kl_divergence(posterior, prior).flatten(1).sum(dim=1)  # (B,)

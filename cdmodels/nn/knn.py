@@ -56,7 +56,9 @@ def knn_brute_force(query: torch.Tensor, reference: torch.Tensor, k: int, chunk_
     return torch.cat(parts) if parts else torch.empty(0, k, dtype=torch.long, device=query.device)
 
 
-def knn(query: torch.Tensor, reference: torch.Tensor, k: int, brute_force: bool = False) -> torch.Tensor:
+def knn(
+    query: torch.Tensor, reference: torch.Tensor, k: int, brute_force: bool = False
+) -> torch.Tensor:
     """(Q, k) int64 indices of the k nearest ``reference`` points of each ``query`` point.
 
     CPU tensors go to the KD-tree, others to the brute force; ``brute_force`` sends CPU tensors

@@ -68,8 +68,9 @@ def read_target(path: str | Path, frame: int | None) -> np.ndarray:
 
 @dataclass(frozen=True)
 class CompletionRequest:
-    """How a scan is completed: its scaffold, the optional target (a cloud file, or a gtrefine folder
-    with ``frame``), the DDIM steps and the points of the completion (None: the checkpoint's)."""
+    """How a scan is completed: its scaffold, the optional target (a cloud file, or a gtrefine
+    folder with ``frame``), the DDIM steps and the points of the completion (None: the
+    checkpoint's)."""
 
     scaffold: str = "scan"
     target: str | Path | None = None
@@ -78,15 +79,22 @@ class CompletionRequest:
     points: int | None = None
 
 
-def complete_scan(ckpt: str | Path, scan_path: str | Path, out: str | Path,
-                  request: CompletionRequest = CompletionRequest(), options: RunOptions = RunOptions(),
-                  png: str | Path | None = None) -> Completion:
+def complete_scan(
+    ckpt: str | Path,
+    scan_path: str | Path,
+    out: str | Path,
+    request: CompletionRequest = CompletionRequest(),
+    options: RunOptions = RunOptions(),
+    png: str | Path | None = None,
+) -> Completion:
     scaffold, target = request.scaffold, request.target
     if scaffold not in SCAFFOLDS:
         raise ScaffoldError(f"scaffold {scaffold!r}: choose one of {', '.join(SCAFFOLDS)}")
     if scaffold == "target" and target is None:
-        raise ScaffoldError("--scaffold target needs the completion target (the answer): give --target FILE, "
-                            "or use --scaffold scan, which needs the scan only")
+        raise ScaffoldError(
+            "--scaffold target needs the completion target (the answer): give --target FILE, "
+            "or use --scaffold scan, which needs the scan only"
+        )
     if Path(out).suffix.lower() != ".ply":
         raise ValueError(f"{out}: the completion is written as PLY; name it *.ply")
     torch_device = resolve_device(options.device)
@@ -97,24 +105,42 @@ def complete_scan(ckpt: str | Path, scan_path: str | Path, out: str | Path,
     count = request.points or config.model.output_points
 
     raw = read_cloud(scan_path)
-    reference = target_scaffold(read_target(target, request.frame), config.scaffold) if target is not None else None
+    reference = (
+        target_scaffold(read_target(target, request.frame), config.scaffold)
+        if target is not None
+        else None
+    )
     timer = StageTimer(torch_device)
     with timer.stage("preparation"):
         scan = prepare_partial_scan(raw, None, config.scan)
     if len(scan) == 0:
-        raise ValueError(f"{scan_path}: no point lies within {config.scan.min_range} .. {config.scan.max_range} m "
-                         "of the sensor; is it a scan in its own LiDAR frame, in metres?")
+        raise ValueError(
+            f"{scan_path}: no point lies within "
+            f"{config.scan.min_range} .. {config.scan.max_range} m "
+            "of the sensor; is it a scan in its own LiDAR frame, in metres?"
+        )
     with timer.stage("scaffold"):
         cloud = build_scaffold(scaffold, scan, reference, config.scaffold)
     noise = model.inference_noise(torch.from_numpy(cloud))
     completion = model.complete(scan, cloud, count, steps=steps, noise=noise, timer=timer)
 
-    comments = (f"cdmodels teacher completion, scaffold {scaffold}", f"checkpoint {ckpt}", f"scan {scan_path}",
-                f"t {config.diffusion.inference_t}, {steps} step(s), {len(completion)} points")
+    comments = (
+        f"cdmodels teacher completion, scaffold {scaffold}",
+        f"checkpoint {ckpt}",
+        f"scan {scan_path}",
+        f"t {config.diffusion.inference_t}, {steps} step(s), {len(completion)} points",
+    )
     write_ply(out, completion, comments)
-    result = Completion(scaffold, completion, len(raw), len(scan), len(cloud),
-                        {stage: 1000 * seconds for stage, seconds in timer.seconds.items()}, device_name(torch_device),
-                        scaffold_cloud=cloud)
+    result = Completion(
+        scaffold,
+        completion,
+        len(raw),
+        len(scan),
+        len(cloud),
+        {stage: 1000 * seconds for stage, seconds in timer.seconds.items()},
+        device_name(torch_device),
+        scaffold_cloud=cloud,
+    )
     if reference is not None:
         _score(result, model, noise, reference, count)
     if png is not None:
@@ -122,13 +148,19 @@ def complete_scan(ckpt: str | Path, scan_path: str | Path, out: str | Path,
 
         clouds = [("scan", scan), (f"completion ({scaffold} scaffold)", completion)]
         clouds += [("target", reference)] if reference is not None else []
-        render_bev(clouds, png, title=f"teacher completion of {Path(scan_path).name}, scaffold {scaffold}, "
-                                      f"{steps} step(s) from t = {config.diffusion.inference_t}")
+        render_bev(
+            clouds,
+            png,
+            title=f"teacher completion of {Path(scan_path).name}, scaffold {scaffold}, "
+            f"{steps} step(s) from t = {config.diffusion.inference_t}",
+        )
     return result
 
 
-def _score(result: Completion, model: Any, noise: torch.Tensor, reference: np.ndarray, count: int) -> None:
-    """Squared CD against the target of the completion, the noised scaffold and the clean scaffold."""
+def _score(
+    result: Completion, model: Any, noise: torch.Tensor, reference: np.ndarray, count: int
+) -> None:
+    """Squared CD against the target: the completion, the noised scaffold, the clean scaffold."""
     config = model.config
     cloud = result.scaffold_cloud
     signal, sigma = model.schedule.signal_noise(config.diffusion.inference_t, noise)
@@ -136,9 +168,14 @@ def _score(result: Completion, model: Any, noise: torch.Tensor, reference: np.nd
     noised = densify(noised, count, config.model.densify_neighbours, config.model.seed).numpy()
     volume = config.scaffold
     scored_reference = in_evaluation_volume(reference, volume)
-    result.squared_cd_m2 = {name: squared_chamfer(in_evaluation_volume(points, volume), scored_reference)
-                            for name, points in (("completion", result.points), ("noised_scaffold", noised),
-                                                 ("scaffold", cloud))}
+    result.squared_cd_m2 = {
+        name: squared_chamfer(in_evaluation_volume(points, volume), scored_reference)
+        for name, points in (
+            ("completion", result.points),
+            ("noised_scaffold", noised),
+            ("scaffold", cloud),
+        )
+    }
     result.evaluation_volume = evaluation_volume(volume)
 
 

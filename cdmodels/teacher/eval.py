@@ -89,8 +89,14 @@ class TeacherEvaluation:
     steps: int | None = None  # x0 in K DDIM steps [default: the checkpoint's]
 
 
-def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any], ckpt: str | Path,
-                   what: TeacherEvaluation, options: RunOptions = RunOptions()) -> tuple[dict[str, Any], pa.Table]:
+def evaluate_model(
+    model: Teacher,
+    tables: dict[str, Any],
+    state: dict[str, Any],
+    ckpt: str | Path,
+    what: TeacherEvaluation,
+    options: RunOptions = RunOptions(),
+) -> tuple[dict[str, Any], pa.Table]:
     """The evaluation of a loaded checkpoint: (result for JSON and Markdown, per-frame table)."""
     if what.scaffold not in SCAFFOLDS:
         raise ScaffoldError(f"scaffold {what.scaffold!r}: choose one of {', '.join(SCAFFOLDS)}")
@@ -98,12 +104,17 @@ def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any]
     model.to(torch_device).eval()
     steps = model.config.diffusion.inference_steps if what.steps is None else what.steps
     index = FrameIndex(what.data, what.gt, (what.sequence,), split="eval")
-    pairs = ScanTargetPairs(index, what.root, model.config, tables["data"].seed, kinds=(what.scaffold,),
-                            fixed_epoch=0)
+    pairs = ScanTargetPairs(
+        index, what.root, model.config, tables["data"].seed, kinds=(what.scaffold,), fixed_epoch=0
+    )
     chosen = spread_frames(what.frames, len(index))
     started = time.perf_counter()
-    bar = tqdm(chosen, desc=f"eval-teacher {what.gt}/{what.sequence}, scaffold {what.scaffold}",
-               unit="frame", disable=not options.progress)
+    bar = tqdm(
+        chosen,
+        desc=f"eval-teacher {what.gt}/{what.sequence}, scaffold {what.scaffold}",
+        unit="frame",
+        disable=not options.progress,
+    )
     table, losses = _score_frames(model, pairs, bar, what.scaffold, steps, torch_device)
     config = model.config
     result: dict[str, Any] = {
@@ -121,7 +132,9 @@ def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any]
         "t": config.diffusion.inference_t,
         "steps": steps,
         "output_points": config.model.output_points,
-        "reference_points_mean": float(np.mean(table.column("reference_points").to_numpy())) if len(chosen) else 0.0,
+        "reference_points_mean": float(np.mean(table.column("reference_points").to_numpy()))
+        if len(chosen)
+        else 0.0,
         "val_loss": {"mean": float(np.mean(losses)), "std": float(np.std(losses))},
         "val_loss_per_frame": losses,
         "metrics": {},
@@ -134,17 +147,45 @@ def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any]
         rows = table.filter(pc.equal(table.column("cloud"), name))
         result["metrics"][name] = summarize(rows)
         result["squared_cd_per_frame_m2"][name] = rows.column("squared_cd").to_pylist()
-    metadata = {key: result[key] for key in ("scaffold", "evaluation_volume", "checkpoint", "epoch", "step", "trained_on", "reference",
-                                             "data", "kitti_root", "sequence", "t", "steps", "output_points",
-                                             "code_version")}
+    metadata = {
+        key: result[key]
+        for key in (
+            "scaffold",
+            "evaluation_volume",
+            "checkpoint",
+            "epoch",
+            "step",
+            "trained_on",
+            "reference",
+            "data",
+            "kitti_root",
+            "sequence",
+            "t",
+            "steps",
+            "output_points",
+            "code_version",
+        )
+    }
     table = table.replace_schema_metadata({METADATA_KEY: json.dumps(metadata)})
     return result, table
 
 
-def _score_frames(model: Teacher, pairs: ScanTargetPairs, chosen: Any, scaffold: str, steps: int,
-                  device: torch.device) -> tuple[pa.Table, list[float]]:
+def _score_frames(
+    model: Teacher,
+    pairs: ScanTargetPairs,
+    chosen: Any,
+    scaffold: str,
+    steps: int,
+    device: torch.device,
+) -> tuple[pa.Table, list[float]]:
     """The per-frame table (a row per frame and cloud) and the frames' validation losses."""
-    columns: dict[str, list[Any]] = {"frame": [], "cloud": [], "points": [], "reference_points": [], "val_loss": []}
+    columns: dict[str, list[Any]] = {
+        "frame": [],
+        "cloud": [],
+        "points": [],
+        "reference_points": [],
+        "val_loss": [],
+    }
     columns.update({key: [] for key in METRIC_KEYS})
     losses = []
     for i in chosen:
@@ -153,18 +194,31 @@ def _score_frames(model: Teacher, pairs: ScanTargetPairs, chosen: Any, scaffold:
         losses.append(frame["val_loss"])
         for name in CLOUDS:
             cloud = frame["clouds"][name]
-            for key, value in (("frame", item["frame"]), ("cloud", name), ("points", cloud["points"]),
-                               ("reference_points", frame["reference_points"]), ("val_loss", frame["val_loss"])):
+            for key, value in (
+                ("frame", item["frame"]),
+                ("cloud", name),
+                ("points", cloud["points"]),
+                ("reference_points", frame["reference_points"]),
+                ("val_loss", frame["val_loss"]),
+            ):
                 columns[key].append(value)
             for key in METRIC_KEYS:
                 columns[key].append(cloud[key])
-    types = {"frame": pa.int32(), "cloud": pa.string(), "points": pa.int32(), "reference_points": pa.int32()}
-    table = pa.table({key: pa.array(values, types.get(key, pa.float64())) for key, values in columns.items()})
+    types = {
+        "frame": pa.int32(),
+        "cloud": pa.string(),
+        "points": pa.int32(),
+        "reference_points": pa.int32(),
+    }
+    table = pa.table(
+        {key: pa.array(values, types.get(key, pa.float64())) for key, values in columns.items()}
+    )
     return table, losses
 
 
-def evaluate_teacher(ckpt: str | Path, what: TeacherEvaluation,
-                     options: RunOptions = RunOptions()) -> tuple[dict[str, Any], pa.Table]:
+def evaluate_teacher(
+    ckpt: str | Path, what: TeacherEvaluation, options: RunOptions = RunOptions()
+) -> tuple[dict[str, Any], pa.Table]:
     """``cdmodels eval-teacher``: loads the checkpoint and evaluates it (see ``evaluate_model``)."""
     model, tables, state = load_teacher(ckpt, options)
     return evaluate_model(model, tables, state, ckpt, what, options)

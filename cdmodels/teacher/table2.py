@@ -116,9 +116,14 @@ def markdown(grids: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run_table2(checkpoints: list[str | Path], references: list[str], scaffolds: list[str],
-               frames: TeacherEvaluation, out: str | Path,
-               options: RunOptions = RunOptions()) -> tuple[dict[str, Any], str]:
+def run_table2(
+    checkpoints: list[str | Path],
+    references: list[str],
+    scaffolds: list[str],
+    frames: TeacherEvaluation,
+    out: str | Path,
+    options: RunOptions = RunOptions(),
+) -> tuple[dict[str, Any], str]:
     """Evaluates every checkpoint against every reference under every scaffold (``frames`` says
     which data, sequence, frames and steps; its ``gt`` and ``scaffold`` are replaced), writes each
     evaluation (``OUT/eval_<scaffold>_<trained>-trained_vs_<reference>.json``) and
@@ -126,23 +131,33 @@ def run_table2(checkpoints: list[str | Path], references: list[str], scaffolds: 
     out = Path(out)
     models = [(ckpt, *load_teacher(ckpt, options)) for ckpt in checkpoints]
     # The variants become file names: a checkpoint's must be a plain name (CheckpointError otherwise).
-    trained = [plain_name(tables["data"].variant, f"{ckpt}: data.variant", CheckpointError)
-               for ckpt, _, tables, _ in models]
+    trained = [
+        plain_name(tables["data"].variant, f"{ckpt}: data.variant", CheckpointError)
+        for ckpt, _, tables, _ in models
+    ]
     for reference in references:
         plain_name(reference, "--gt", ConfigError)
     if len(set(trained)) < len(trained):
-        raise ValueError(f"table2: the checkpoints were trained on {', '.join(trained)}; Table 2 compares "
-                         "ground truths, so give one checkpoint per ground truth")
+        raise ValueError(
+            f"table2: the checkpoints were trained on {', '.join(trained)}; Table 2 compares "
+            "ground truths, so give one checkpoint per ground truth"
+        )
     results = []
     for scaffold in scaffolds:
         for ckpt, model, tables, state in models:
             for reference in references:
                 what = replace(frames, gt=reference, scaffold=scaffold)
                 result, _ = evaluate_model(model, tables, state, ckpt, what, options)
-                write_json(out / f"eval_{scaffold}_{result['trained_on']}-trained_vs_{reference}.json", result)
+                write_json(
+                    out / f"eval_{scaffold}_{result['trained_on']}-trained_vs_{reference}.json",
+                    result,
+                )
                 results.append(result)
     grids = assemble(results)
     text = markdown(grids)
     atomic_write_text(out / "table2.md", text)
-    atomic_write_text(out / "table2.json", json.dumps({"tables": grids, "paper_target_scaffold_m2": PAPER}, indent=2) + "\n")
+    atomic_write_text(
+        out / "table2.json",
+        json.dumps({"tables": grids, "paper_target_scaffold_m2": PAPER}, indent=2) + "\n",
+    )
     return grids, text

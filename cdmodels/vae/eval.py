@@ -59,8 +59,15 @@ def _synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _score_frames(model: VAE, index: FrameIndex, chosen: np.ndarray, data_config: Any, sequence: str,
-                  reference: str, torch_device: torch.device) -> tuple[list[float], ...]:
+def _score_frames(
+    model: VAE,
+    index: FrameIndex,
+    chosen: np.ndarray,
+    data_config: Any,
+    sequence: str,
+    reference: str,
+    torch_device: torch.device,
+) -> tuple[list[float], ...]:
     """Per chosen frame: squared CD through the posterior mean, through a sampled latent and through
     another frame's mean, and the timed reconstruction's milliseconds (see ``evaluate_vae``)."""
     chamfers, sampled_chamfers, latencies = [], [], []
@@ -69,7 +76,9 @@ def _score_frames(model: VAE, index: FrameIndex, chosen: np.ndarray, data_config
         for n, i in enumerate(chosen):
             _, frame = index.items[i]
             full = index.read(i)
-            points = sample_points(full, data_config.num_points, frame_rng(data_config.seed, 0, sequence, frame))
+            points = sample_points(
+                full, data_config.num_points, frame_rng(data_config.seed, 0, sequence, frame)
+            )
             batch = torch.from_numpy(points).unsqueeze(0).to(torch_device)  # (1, N, 3)
             for _ in range(WARMUP_PASSES if n == 0 else 0):
                 model.reconstruct(batch)
@@ -87,11 +96,19 @@ def _score_frames(model: VAE, index: FrameIndex, chosen: np.ndarray, data_config
             means.append(model.encode(normalized)[0])
             norms.append(norm)
         count = len(chosen)
-        swapped = [
-            squared_chamfer(denormalize(model.decode(means[(k + count // 2) % count]).float(), norms[k])[0].cpu().numpy(),
-                            refs[k])
-            for k in range(count)
-        ] if count > 1 else [float("nan")]
+        swapped = (
+            [
+                squared_chamfer(
+                    denormalize(model.decode(means[(k + count // 2) % count]).float(), norms[k])[0]
+                    .cpu()
+                    .numpy(),
+                    refs[k],
+                )
+                for k in range(count)
+            ]
+            if count > 1
+            else [float("nan")]
+        )
     return chamfers, sampled_chamfers, swapped, latencies
 
 
@@ -117,8 +134,9 @@ def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frame
     index = FrameIndex(data, variant, (sequence,), split="eval")
     chosen = spread_frames(frames, len(index))
 
-    chamfers, sampled_chamfers, swapped, latencies = _score_frames(model, index, chosen, data_config, sequence,
-                                                                  reference, torch_device)
+    chamfers, sampled_chamfers, swapped, latencies = _score_frames(
+        model, index, chosen, data_config, sequence, reference, torch_device
+    )
 
     config = tables["model"]
     return {
