@@ -26,12 +26,6 @@ DEVICES = click.Choice(["auto", "cuda", "cpu"])
 DEFAULT_NUM_FRAMES = 50
 
 
-def _allow_partial(ctx: click.Context, param: click.Parameter, value: bool) -> None:
-    from gtrefine.api import allow_partial_builds
-
-    allow_partial_builds(value)
-
-
 # ---------------------------------------------------------------------------------------------
 # Options shared by several commands, declared once
 
@@ -39,8 +33,6 @@ def _allow_partial(ctx: click.Context, param: click.Parameter, value: bool) -> N
 ALLOW_PARTIAL = click.option(
     "--allow-partial",
     is_flag=True,
-    expose_value=False,
-    callback=_allow_partial,
     help="Read gtrefine builds whose manifest is not complete (interrupted, failed frames) "
     "as they are.",
 )
@@ -222,6 +214,7 @@ def train_vae(
     out: str | None,
     resume: bool,
     deterministic: bool,
+    allow_partial: bool,
 ) -> None:
     """Train the multi-token Gaussian VAE (torchrun --nproc-per-node N ... for several GPUs)."""
     from cdmodels.registry import MODELS
@@ -232,7 +225,9 @@ def train_vae(
         "data.variant": name,
         "train.deterministic": True if deterministic else None,
     }
-    train_model(MODELS["vae"].spec, config_path, overrides, device=device, out=out, resume=resume)
+    train_model(
+        MODELS["vae"].spec, config_path, overrides, device, out, resume, allow_partial=allow_partial
+    )
 
 
 @main.command("eval-vae")
@@ -268,6 +263,7 @@ def eval_vae(
     json_to: str | None,
     old_frames: str | None,
     old_variant: str | None,
+    allow_partial: bool,
 ) -> None:
     """Table 1 of the paper for a VAE checkpoint: squared CD (m²), parameters, ms/frame, shapes."""
     from cdmodels.vae.eval import evaluate_vae, table_markdown
@@ -275,7 +271,7 @@ def eval_vae(
     frames = frame_count(num_frames, old_frames)
     name = renamed(name, old_variant, "--variant", "--name")
     result = evaluate_vae(
-        ckpt, data, sequence, frames, device=device, reference=reference, variant=name
+        ckpt, data, sequence, frames, device, reference, name, allow_partial=allow_partial
     )
     show(table_markdown(result), result, json_to)
 
@@ -319,6 +315,7 @@ def train_teacher(
     init: str | None,
     deterministic: bool,
     old_gt: tuple[str, ...],
+    allow_partial: bool,
 ) -> None:
     """Train the diffusion teacher (torchrun --nproc-per-node N ... for several GPUs)."""
     from cdmodels.registry import MODELS
@@ -333,7 +330,7 @@ def train_teacher(
         "train.deterministic": True if deterministic else None,
     }
     train_model(
-        MODELS["teacher"].spec, config_path, overrides, device=device, out=out, resume=resume
+        MODELS["teacher"].spec, config_path, overrides, device, out, resume, allow_partial=allow_partial
     )
 
 
@@ -390,15 +387,15 @@ def complete(
     device: str,
     png: str | None,
     sonata_checkpoint: str | None,
+    allow_partial: bool,
 ) -> None:
     """Complete one scan: scaffold, noised to t = 200, one x0 step, densified; prints each
     stage's latency."""
     from cdmodels.teacher.complete import CompletionRequest, complete_scan, report
 
     request = CompletionRequest(scaffold, target, frame, steps, points)
-    result = complete_scan(
-        ckpt, scan_path, out, request, RunOptions(device, sonata_checkpoint), png
-    )
+    options = RunOptions(device, sonata_checkpoint, allow_partial=allow_partial)
+    result = complete_scan(ckpt, scan_path, out, request, options, png)
     click.echo(report(result, out, scan_path, png))
 
 
@@ -444,6 +441,7 @@ def eval_teacher(
     sonata_checkpoint: str | None,
     old_frames: str | None,
     old_gt: tuple[str, ...],
+    allow_partial: bool,
 ) -> None:
     """Every metric per frame and mean ± std of a teacher checkpoint, naming its scaffold."""
     from cdmodels.teacher.eval import (
@@ -459,7 +457,8 @@ def eval_teacher(
         raise click.UsageError("Missing option '--name': the reference build (v1, v2, v3)")
     frames = frame_count(num_frames, old_frames)
     what = TeacherEvaluation(data, root, name, sequence, scaffold, frames, steps)
-    result, table = evaluate_teacher(ckpt, what, RunOptions(device, sonata_checkpoint))
+    options = RunOptions(device, sonata_checkpoint, allow_partial=allow_partial)
+    result, table = evaluate_teacher(ckpt, what, options)
     show(table_markdown(result), result, json_to)
     if parquet:
         write_frames(parquet, table)
@@ -520,6 +519,7 @@ def table2(
     sonata_checkpoint: str | None,
     old_frames: str | None,
     old_gt: tuple[str, ...],
+    allow_partial: bool,
 ) -> None:
     """The paper's Table 2: each checkpoint scored against each reference, a table for each
     scaffold."""
@@ -535,7 +535,7 @@ def table2(
         list(scaffolds),
         what,
         out,
-        RunOptions(device, sonata_checkpoint),
+        RunOptions(device, sonata_checkpoint, allow_partial=allow_partial),
     )
     click.echo(text)
     click.echo(f"wrote {Path(out) / 'table2.md'} and {Path(out) / 'table2.json'}")
@@ -595,11 +595,13 @@ def info(model: str, config: str, json_to: str | None) -> None:
     type=click.Path(dir_okay=False, path_type=Path),
     help="Write the per-frame metrics to this .parquet file.",
 )
-def evaluate(pred: Path, ref: Path, json_to: str | None, out: Path | None) -> None:
+def evaluate(
+    pred: Path, ref: Path, json_to: str | None, out: Path | None, allow_partial: bool
+) -> None:
     """Chamfer distances and LiDiff's metrics of PRED against REF, mean ± std over frames."""
     parquet_path(out)
     try:
-        table = evaluation.evaluate(pred, ref)
+        table = evaluation.evaluate(pred, ref, allow_partial=allow_partial)
         summary = evaluation.summarize(table)
     except (ValueError, FileNotFoundError) as error:
         raise UserFacingError(str(error)) from None

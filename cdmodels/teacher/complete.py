@@ -52,13 +52,13 @@ class Completion:
     notes: list[str] = field(default_factory=list)
 
 
-def read_target(path: str | Path, frame: int | None) -> np.ndarray:
+def read_target(path: str | Path, frame: int | None, allow_partial: bool = False) -> np.ndarray:
     """(N, 3) of a cloud file, or of frame ``frame`` of a gtrefine output folder ``OUT/<variant>/<seq>``."""
     path = Path(path)
     if path.is_dir():
         if frame is None:
             raise ValueError(f"{path}: a ground-truth folder; say which frame is the target with --frame N")
-        store = FrameStore(path)
+        store = FrameStore(path, allow_partial)
         if frame not in store:
             raise ValueError(f"{path}: holds no frame {frame} (it holds {len(store)} frames: "
                              f"{', '.join(map(str, store.frames[:10]))}{' ...' if len(store) > 10 else ''})")
@@ -87,16 +87,8 @@ def complete_scan(
     options: RunOptions = RunOptions(),
     png: str | Path | None = None,
 ) -> Completion:
+    _check_request(request, out)
     scaffold, target = request.scaffold, request.target
-    if scaffold not in SCAFFOLDS:
-        raise ScaffoldError(f"scaffold {scaffold!r}: choose one of {', '.join(SCAFFOLDS)}")
-    if scaffold == "target" and target is None:
-        raise ScaffoldError(
-            "--scaffold target needs the completion target (the answer): give --target FILE, "
-            "or use --scaffold scan, which needs the scan only"
-        )
-    if Path(out).suffix.lower() != ".ply":
-        raise ValueError(f"{out}: the completion is written as PLY; name it *.ply")
     torch_device = resolve_device(options.device)
     model, _, _ = load_teacher(ckpt, options)
     model.to(torch_device)
@@ -106,7 +98,7 @@ def complete_scan(
 
     raw = read_cloud(scan_path)
     reference = (
-        target_scaffold(read_target(target, request.frame), config.scaffold)
+        target_scaffold(read_target(target, request.frame, options.allow_partial), config.scaffold)
         if target is not None
         else None
     )
@@ -131,30 +123,38 @@ def complete_scan(
         f"t {config.diffusion.inference_t}, {steps} step(s), {len(completion)} points",
     )
     write_ply(out, completion, comments)
-    result = Completion(
-        scaffold,
-        completion,
-        len(raw),
-        len(scan),
-        len(cloud),
-        {stage: 1000 * seconds for stage, seconds in timer.seconds.items()},
-        device_name(torch_device),
-        scaffold_cloud=cloud,
-    )
+    milliseconds = {stage: 1000 * seconds for stage, seconds in timer.seconds.items()}
+    result = Completion(scaffold, completion, len(raw), len(scan), len(cloud), milliseconds,
+                        device_name(torch_device), scaffold_cloud=cloud)
     if reference is not None:
         _score(result, model, noise, reference, count)
     if png is not None:
-        from gtrefine.api import render_bev
-
-        clouds = [("scan", scan), (f"completion ({scaffold} scaffold)", completion)]
-        clouds += [("target", reference)] if reference is not None else []
-        render_bev(
-            clouds,
-            png,
-            title=f"teacher completion of {Path(scan_path).name}, scaffold {scaffold}, "
-            f"{steps} step(s) from t = {config.diffusion.inference_t}",
-        )
+        title = (f"teacher completion of {Path(scan_path).name}, scaffold {scaffold}, "
+                 f"{steps} step(s) from t = {config.diffusion.inference_t}")
+        _render(png, title, scan, result, reference)
     return result
+
+
+def _check_request(request: CompletionRequest, out: str | Path) -> None:
+    if request.scaffold not in SCAFFOLDS:
+        raise ScaffoldError(f"scaffold {request.scaffold!r}: choose one of {', '.join(SCAFFOLDS)}")
+    if request.scaffold == "target" and request.target is None:
+        raise ScaffoldError(
+            "--scaffold target needs the completion target (the answer): give --target FILE, "
+            "or use --scaffold scan, which needs the scan only"
+        )
+    if Path(out).suffix.lower() != ".ply":
+        raise ValueError(f"{out}: the completion is written as PLY; name it *.ply")
+
+
+def _render(png: str | Path, title: str, scan: np.ndarray, result: Completion,
+            reference: np.ndarray | None) -> None:
+    """Scan, completion (and target) from above."""
+    from gtrefine.api import render_bev
+
+    clouds = [("scan", scan), (f"completion ({result.scaffold} scaffold)", result.points)]
+    clouds += [("target", reference)] if reference is not None else []
+    render_bev(clouds, png, title=title)
 
 
 def _score(

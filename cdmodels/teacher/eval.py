@@ -50,6 +50,10 @@ CLOUDS = ("completion", "noised_scaffold", "scaffold")
 CLOUD_TITLES = {"completion": "completion", "noised_scaffold": "noised scaffold (eps_hat = 0)",
                 "scaffold": "scaffold, no noise"}
 METADATA_KEY = "cdmodels.eval_teacher"
+# What the per-frame table's metadata repeats of the result.
+METADATA_FIELDS = ("scaffold", "evaluation_volume", "checkpoint", "epoch", "step", "trained_on",
+                   "reference", "data", "kitti_root", "sequence", "t", "steps", "output_points",
+                   "code_version")
 
 
 @torch.no_grad()
@@ -103,7 +107,7 @@ def evaluate_model(
     torch_device = resolve_device(options.device)
     model.to(torch_device).eval()
     steps = model.config.diffusion.inference_steps if what.steps is None else what.steps
-    index = FrameIndex(what.data, what.gt, (what.sequence,), split="eval")
+    index = FrameIndex(what.data, what.gt, (what.sequence,), "eval", options.allow_partial)
     pairs = ScanTargetPairs(
         index, what.root, model.config, tables["data"].seed, kinds=(what.scaffold,), fixed_epoch=0
     )
@@ -147,27 +151,8 @@ def evaluate_model(
         rows = table.filter(pc.equal(table.column("cloud"), name))
         result["metrics"][name] = summarize(rows)
         result["squared_cd_per_frame_m2"][name] = rows.column("squared_cd").to_pylist()
-    metadata = {
-        key: result[key]
-        for key in (
-            "scaffold",
-            "evaluation_volume",
-            "checkpoint",
-            "epoch",
-            "step",
-            "trained_on",
-            "reference",
-            "data",
-            "kitti_root",
-            "sequence",
-            "t",
-            "steps",
-            "output_points",
-            "code_version",
-        )
-    }
-    table = table.replace_schema_metadata({METADATA_KEY: json.dumps(metadata)})
-    return result, table
+    metadata = {key: result[key] for key in METADATA_FIELDS}
+    return result, table.replace_schema_metadata({METADATA_KEY: json.dumps(metadata)})
 
 
 def _score_frames(
