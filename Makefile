@@ -72,7 +72,7 @@ demo-vae: demo-model-gt
 	rm -rf $(DEMO_OUT)/vae
 	OMP_NUM_THREADS=1 $(CDMODELS) train-vae --config pipelines/vae/demo.toml --data $(DEMO_MODEL_GT) --device cpu --out $(DEMO_OUT)/vae
 	OMP_NUM_THREADS=1 $(CDMODELS) eval-vae --ckpt $(DEMO_OUT)/vae/checkpoints/best.pt --data $(DEMO_MODEL_GT) --seq $(DEMO_VAL) \
-		--frames 10 --device cpu --json $(DEMO_OUT)/vae/table1.json
+		--num-frames 10 --device cpu --json $(DEMO_OUT)/vae/table1.json
 
 # A small teacher trained briefly on CPU on the v2 ground truth of the demo's training streets,
 # scored from the scan alone on the held-out street (scan scaffold, 360-degree reference, 20 m
@@ -80,10 +80,10 @@ demo-vae: demo-model-gt
 # Table 2 (v1- and v2-trained teachers) is make eval-table2.
 demo-teacher: demo-model-gt
 	rm -rf $(DEMO_OUT)/teacher
-	OMP_NUM_THREADS=1 $(CDMODELS) train-teacher --config pipelines/teacher/demo.toml --gt v2 --data $(DEMO_MODEL_GT) \
+	OMP_NUM_THREADS=1 $(CDMODELS) train-teacher --config pipelines/teacher/demo.toml --name v2 --data $(DEMO_MODEL_GT) \
 		--root $(DEMO_ROOT) --device cpu --out $(DEMO_OUT)/teacher/v2
-	OMP_NUM_THREADS=1 $(CDMODELS) eval-teacher --ckpt $(DEMO_OUT)/teacher/v2/checkpoints/best.pt --gt v2 \
-		--data $(DEMO_MODEL_GT) --root $(DEMO_ROOT) --seq $(DEMO_VAL) --scaffold scan --frames 5 --device cpu \
+	OMP_NUM_THREADS=1 $(CDMODELS) eval-teacher --ckpt $(DEMO_OUT)/teacher/v2/checkpoints/best.pt --name v2 \
+		--data $(DEMO_MODEL_GT) --root $(DEMO_ROOT) --seq $(DEMO_VAL) --scaffold scan --num-frames 5 --device cpu \
 		--json $(DEMO_OUT)/teacher/eval_scan_v2.json
 	OMP_NUM_THREADS=1 $(CDMODELS) complete --ckpt $(DEMO_OUT)/teacher/v2/checkpoints/best.pt --scan $(DEMO_SCAN_VAL) \
 		--target $(DEMO_MODEL_GT)/v2/$(DEMO_VAL) --frame $(DEMO_FRAME) --device cpu --out $(DEMO_OUT)/teacher/completion.ply \
@@ -120,19 +120,19 @@ cpu-vae: cpu-corpus
 	rm -rf $(CPU_OUT)/vae
 	OMP_NUM_THREADS=2 $(CDMODELS) train-vae --config pipelines/vae/cpu.toml --data $(CPU_GT) --device cpu --out $(CPU_OUT)/vae
 	OMP_NUM_THREADS=2 $(CDMODELS) eval-vae --ckpt $(CPU_OUT)/vae/checkpoints/best.pt --data $(CPU_GT) --seq 03 \
-		--frames 20 --device cpu --json $(CPU_OUT)/vae/table1.json
+		--num-frames 20 --device cpu --json $(CPU_OUT)/vae/table1.json
 
 # A small teacher, its mixed-scaffold fine-tune, and both scored from the scan alone on the held-out
 # street 03, in one step and in 4 DDIM steps from the noised scan scaffold.
 cpu-teacher: cpu-corpus
 	rm -rf $(CPU_OUT)/teacher $(CPU_OUT)/teacher-mixed $(CPU_OUT)/eval
-	OMP_NUM_THREADS=2 $(CDMODELS) train-teacher --config pipelines/teacher/cpu.toml --gt v2 --data $(CPU_GT) \
+	OMP_NUM_THREADS=2 $(CDMODELS) train-teacher --config pipelines/teacher/cpu.toml --name v2 --data $(CPU_GT) \
 		--root $(CPU_ROOT) --device cpu --out $(CPU_OUT)/teacher
-	OMP_NUM_THREADS=2 $(CDMODELS) train-teacher --config pipelines/teacher/cpu-mixed.toml --gt v2 --data $(CPU_GT) \
+	OMP_NUM_THREADS=2 $(CDMODELS) train-teacher --config pipelines/teacher/cpu-mixed.toml --name v2 --data $(CPU_GT) \
 		--root $(CPU_ROOT) --device cpu --init $(CPU_OUT)/teacher/checkpoints/best.pt --out $(CPU_OUT)/teacher-mixed
 	for run in teacher teacher-mixed; do for k in 1 4; do \
-		OMP_NUM_THREADS=2 $(CDMODELS) eval-teacher --ckpt $(CPU_OUT)/$$run/checkpoints/best.pt --gt v2 --data $(CPU_GT) \
-			--root $(CPU_ROOT) --seq 03 --scaffold scan --frames 10 --steps $$k --device cpu \
+		OMP_NUM_THREADS=2 $(CDMODELS) eval-teacher --ckpt $(CPU_OUT)/$$run/checkpoints/best.pt --name v2 --data $(CPU_GT) \
+			--root $(CPU_ROOT) --seq 03 --scaffold scan --num-frames 10 --steps $$k --device cpu \
 			--json $(CPU_OUT)/eval/$$run-steps$$k.json || exit 1; \
 	done; done
 
@@ -140,17 +140,17 @@ train-vae: $(SETUP)
 	$(CDMODELS) train-vae --config $(or $(CONFIG),pipelines/vae/paper.toml) --data $(DATA) --device $(DEVICE) $(VAE_ARGS)
 
 eval-vae: $(SETUP)
-	$(CDMODELS) eval-vae --ckpt $(CKPT) --data $(DATA) --seq $(SEQ) --frames $(FRAMES) --device $(DEVICE) \
+	$(CDMODELS) eval-vae --ckpt $(CKPT) --data $(DATA) --seq $(SEQ) --num-frames $(FRAMES) --device $(DEVICE) \
 		--json $(CKPT:.pt=-table1-$(SEQ).json) $(VAE_ARGS)
 
 train-teacher: $(SETUP)
-	$(CDMODELS) train-teacher --config $(or $(CONFIG),pipelines/teacher/paper.toml) --gt $(GT) --data "$(DATA)" \
+	$(CDMODELS) train-teacher --config $(or $(CONFIG),pipelines/teacher/paper.toml) --name $(GT) --data "$(DATA)" \
 		--root "$(ROOT)" --device $(DEVICE) $(TEACHER_ARGS)
 
 # The paper's Table 2 (each checkpoint against the v1 and v2 references), under the target and the scan scaffold.
 eval-table2: $(SETUP)
-	$(CDMODELS) table2 --ckpt $(CKPT_V1) --ckpt $(CKPT_V2) --gt v1 --gt v2 --scaffold target --scaffold scan \
-		--data "$(DATA)" --root "$(ROOT)" --seq $(SEQ) --frames $(FRAMES) --device $(DEVICE) --out $(TABLE2_OUT)
+	$(CDMODELS) table2 --ckpt $(CKPT_V1) --ckpt $(CKPT_V2) --name v1 --name v2 --scaffold target --scaffold scan \
+		--data "$(DATA)" --root "$(ROOT)" --seq $(SEQ) --num-frames $(FRAMES) --device $(DEVICE) --out $(TABLE2_OUT)
 
 clean:
 	rm -rf out runs .pytest_cache
