@@ -164,7 +164,9 @@ def frame_count(count: int | None, old_frames: str | None) -> int:
         )
     old = int(old_frames) if old_frames is not None else None
     if old is not None and old < 1:
-        raise click.UsageError(f"--frames {old_frames}: give at least one frame (--num-frames N)")
+        raise click.BadParameter(
+            f"{old_frames}: give at least one frame (--num-frames N)", param_hint="--frames"
+        )
     count = renamed(count, old, "--frames N", "--num-frames N")
     return DEFAULT_NUM_FRAMES if count is None else count
 
