@@ -144,6 +144,26 @@ def poses(root, dataset, seq, out, method, workers, config_file, poses_file, bac
         click.echo(format_check(check), err=check["smeared"])
 
 
+@main.command("map")
+@click.option("--root", envvar="SEMANTICKITTI_ROOT", type=click.Path(file_okay=False),
+              help="Dataset root: SemanticKITTI's holds sequences/ (default: $SEMANTICKITTI_ROOT).")
+@DATASET_OPTION
+@click.option("--seq", required=True, help="Sequence.")
+@click.option("--variant", type=click.Choice(["v1", "v3"]), default="v1", show_default=True,
+              help="v1: the dataset's poses (LiDiff's map itself); v3: the poses of gtrefine poses in OUT/poses/<seq>/.")
+@click.option("--out", default=DEFAULT_OUT, show_default=True, type=click.Path(file_okay=False),
+              help="Output root; the map lands in OUT/map/<variant>/sequences/<seq>/.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def map_command(root, dataset, seq, variant, out, quiet) -> None:
+    """The whole-sequence static map, a drop-in for LiDiff's map_clean.npy (and Parquet tiles)."""
+    from gtrefine.pipeline.static_map import StaticMapBuild, format_map_summary
+
+    if root is None:
+        _fail("no dataset root: pass --root ROOT or set $SEMANTICKITTI_ROOT")
+    build = StaticMapBuild(root, sequence_name(seq, dataset), out, variant, dataset=dataset, progress=not quiet)
+    click.echo(format_map_summary(build.run()))
+
+
 @main.command()
 @click.argument("out", type=click.Path(exists=True, file_okay=False))
 @click.option("--seq", required=True, help="Sequence.")
