@@ -233,14 +233,30 @@ def info(model: str, config: str, as_json: bool) -> None:
 @ALLOW_PARTIAL
 @click.option("--pred", "pred", required=True, type=click.Path(exists=True, path_type=Path),
               help="Predicted cloud: .npz (key points), .ply, KITTI .bin, or a folder of frames.")
-@click.option("--ref", "ref", required=True, type=click.Path(exists=True, path_type=Path),
-              help="Reference cloud or folder (e.g. a gtrefine output OUT/<variant>/<seq>), matched frame by frame.")
+@click.option("--ref", "ref", type=click.Path(exists=True, path_type=Path),
+              help="Reference cloud or folder (e.g. a gtrefine output OUT/<variant>/<seq>), matched frame by frame "
+                   "(--protocol direct).")
+@click.option("--protocol", type=click.Choice(["direct", "lidiff"]), default="direct", show_default=True,
+              help="direct: PRED against REF as given; lidiff: the published protocol, the reference cut from "
+                   "--map about each frame's sensor (docs/metrics.md).")
+@click.option("--map", "map_dir", type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="--protocol lidiff: folder of map_clean.npy, poses.txt, calib.txt (gtrefine map's, or LiDiff's).")
+@click.option("--scans", type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="--protocol lidiff: the sequence's velodyne/ folder [default: MAP/velodyne].")
+@click.option("--train-split", default="not stated (pass --train-split)", show_default=True,
+              help="--protocol lidiff: what the model was trained on, for the table.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (mean and std of each metric) instead of the table.")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), help="Write the per-frame metrics to this .parquet file.")
-def evaluate(pred: Path, ref: Path, as_json: bool, out: Path | None) -> None:
+def evaluate(pred: Path, ref: Path | None, protocol: str, map_dir: Path | None, scans: Path | None,
+             train_split: str, as_json: bool, out: Path | None) -> None:
     """Chamfer distances and LiDiff's metrics of PRED against REF, mean ± std over frames."""
     if out is not None and out.suffix != ".parquet":
         raise click.BadParameter(f"{out}: the per-frame table is written as Parquet; name it *.parquet", param_hint="--out")
+    if protocol == "lidiff":
+        _evaluate_lidiff(pred, map_dir, scans, train_split, as_json, out)
+        return
+    if ref is None:
+        raise click.UsageError("--protocol direct needs --ref (or choose --protocol lidiff with --map)")
     try:
         table = evaluation.evaluate(pred, ref)
         summary = evaluation.summarize(table)
@@ -249,6 +265,23 @@ def evaluate(pred: Path, ref: Path, as_json: bool, out: Path | None) -> None:
     if out is not None:
         evaluation.write_frames(table, out)
     click.echo(json.dumps(summary) if as_json else evaluation.format_summary(summary))
+
+
+def _evaluate_lidiff(pred: Path, map_dir: Path | None, scans: Path | None, train_split: str,
+                     as_json: bool, out: Path | None) -> None:
+    from cdmodels.evaluation import lidiff_protocol as lidiff
+
+    if map_dir is None:
+        raise click.UsageError("--protocol lidiff needs --map (the folder gtrefine map wrote, or LiDiff's)")
+    try:
+        table = lidiff.evaluate_lidiff(pred, lidiff.SequenceMap.open(map_dir, scans))
+        summary = lidiff.summarize_lidiff(table)
+    except (ValueError, FileNotFoundError) as error:
+        raise UserFacingError(str(error)) from None
+    if out is not None:
+        evaluation.write_frames(table, out)
+    text = lidiff.format_lidiff_table(summary, pred.name, f"{map_dir}", train_split)
+    click.echo(json.dumps(summary) if as_json else text)
 
 
 if __name__ == "__main__":

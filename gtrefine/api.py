@@ -16,12 +16,14 @@ from gtrefine.config import (
     unknown_key,
 )
 from gtrefine.core.filters import range_mask, voxel_downsample
-from gtrefine.datasets.semantickitti import Sequence, read_scan
+from gtrefine.core.static_map import lidiff_pose
+from gtrefine.datasets.semantickitti import Sequence, read_calib, read_camera_poses, read_scan
 from gtrefine.errors import EXIT_USER_ERROR, ConfigError, DatasetError, OutputError, UserError
 from gtrefine.io.atomic import atomic_write_bytes, atomic_write_parquet, atomic_write_text
 from gtrefine.io.provenance import code_version, file_sha256
 from gtrefine.io.names import plain_name
 from gtrefine.io.shards import FrameStore, allow_partial_builds
+from gtrefine.io.static_map_files import read_static_map
 from gtrefine.pipeline.preprocess import full_scan_points, prepare_points
 from gtrefine.report.render import render_bev
 
@@ -31,4 +33,5 @@ __all__ = [
     "config_from_dict", "file_sha256", "full_scan_points", "prepare_points", "range_mask",
     "read_scan", "read_toml", "render_bev", "tables_from_dict", "tables_to_dict", "to_toml", "unknown_key",
     "UserFacingError", "allow_partial_builds", "plain_name", "voxel_downsample",
+    "lidiff_pose", "read_calib", "read_camera_poses", "read_static_map",
 ]

@@ -211,12 +211,19 @@ def voxel_iou(pred: np.ndarray, ref: np.ndarray, voxel_size: float, box: tuple[t
     Coordinates are binned as they are (LiDiff divides them by the voxel size first, which
     shrinks its box to +-50 * voxel_size m); points outside the box are ignored. 0 when both are empty.
     """
+    both, ref_only, pred_only = occupancy_counts(pred, ref, voxel_size, box)
+    union = both + ref_only + pred_only
+    return both / union if union else 0.0
+
+
+def occupancy_counts(pred: np.ndarray, ref: np.ndarray, voxel_size: float,
+                     box: tuple[tuple[float, float], ...] = IOU_BOX) -> tuple[int, int, int]:
+    """Voxels of voxel_size m over box occupied by (both, ref only, pred only): LiDiff's tp, fn, fp."""
     edges = _checked_grid(voxel_size, box)
     pred_cells = np.unique(_cell_keys(_checked_cloud(pred, "pred"), edges))
     ref_cells = np.unique(_cell_keys(_checked_cloud(ref, "ref"), edges))
-    intersection = len(np.intersect1d(pred_cells, ref_cells, assume_unique=True))
-    union = len(pred_cells) + len(ref_cells) - intersection
-    return intersection / union if union else 0.0
+    both = len(np.intersect1d(pred_cells, ref_cells, assume_unique=True))
+    return both, len(ref_cells) - both, len(pred_cells) - both
 
 
 def iou_key(voxel_size: float) -> str:
