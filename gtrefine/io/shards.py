@@ -224,6 +224,12 @@ class FrameStore:
             raise _damaged(path, "its SHA-256 differs from the one recorded in manifest.json")
         self._verified.add(path)
 
+    def path_of(self, frame: int) -> Path:
+        """The file that holds ``frame`` (a shard of several frames, or its own NPZ)."""
+        if frame not in self._where:
+            raise KeyError(f"{self.folder}: frame {frame} is not built")
+        return self._where[frame][0]
+
     def read(self, frame: int) -> np.ndarray:
         if frame not in self._where:
             raise KeyError(f"{self.folder}: frame {frame} is not built")
