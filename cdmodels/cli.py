@@ -167,17 +167,33 @@ def complete(ckpt: str, scan_path: str, out: str, scaffold: str, target: str | N
 @click.option("--device", type=DEVICES, default="auto", show_default=True)
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the result as JSON here.")
 @click.option("--out", "parquet_path", type=click.Path(dir_okay=False), help="Write the per-frame metrics to this .parquet file.")
+@click.option("--protocol", type=click.Choice(["direct", "lidiff"]), default="direct", show_default=True,
+              help="direct: against the --gt frames in the evaluation volume; lidiff: against --map, the published protocol.")
+@click.option("--map", "map_dir", type=click.Path(exists=True, file_okay=False),
+              help="--protocol lidiff: folder of map_clean.npy, poses.txt, calib.txt (gtrefine map's, or LiDiff's).")
 @user_errors
 def eval_teacher(ckpt: str, data: str, root: str, gt: str, sequence: str, scaffold: str, frames: int,
-                 steps: int | None, device: str, json_path: str | None, parquet_path: str | None) -> None:
+                 steps: int | None, device: str, json_path: str | None, parquet_path: str | None,
+                 protocol: str, map_dir: str | None) -> None:
     """Every metric per frame and mean ± std of a teacher checkpoint, naming its scaffold."""
     from cdmodels.teacher.eval import evaluate_teacher, table_markdown, write_frames, write_json
 
     if parquet_path is not None and not parquet_path.endswith(".parquet"):
         raise click.BadParameter(f"{parquet_path}: the per-frame table is written as Parquet; name it *.parquet",
                                  param_hint="--out")
-    result, table = evaluate_teacher(ckpt, data, root, gt, sequence, scaffold, frames, device, steps)
-    click.echo(table_markdown(result))
+    if protocol == "lidiff":
+        from cdmodels.evaluation.lidiff_protocol import SequenceMap
+        from cdmodels.teacher.eval_lidiff import evaluate_teacher_lidiff, table_markdown_lidiff
+
+        if map_dir is None:
+            raise click.UsageError("--protocol lidiff needs --map (the folder gtrefine map wrote, or LiDiff's)")
+        scans = Path(root) / "sequences" / sequence / "velodyne"
+        result, table = evaluate_teacher_lidiff(ckpt, data, root, gt, SequenceMap.open(map_dir, scans), sequence,
+                                                scaffold, frames, device, steps)
+        click.echo(table_markdown_lidiff(result))
+    else:
+        result, table = evaluate_teacher(ckpt, data, root, gt, sequence, scaffold, frames, device, steps)
+        click.echo(table_markdown(result))
     if json_path:
         write_json(json_path, result)
         click.echo(f"wrote {json_path}")
@@ -280,7 +296,7 @@ def _evaluate_lidiff(pred: Path, map_dir: Path | None, scans: Path | None, train
         raise UserFacingError(str(error)) from None
     if out is not None:
         evaluation.write_frames(table, out)
-    text = lidiff.format_lidiff_table(summary, pred.name, f"{map_dir}", train_split)
+    text = lidiff.format_lidiff_table([(pred.name, summary)], f"{map_dir}", train_split)
     click.echo(json.dumps(summary) if as_json else text)
 
 

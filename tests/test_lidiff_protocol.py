@@ -129,3 +129,26 @@ def test_cli_refuses_lidiff_without_a_map(tmp_path):
     write_ply(tmp_path / "000000.ply", np.zeros((3, 3)))
     result = CliRunner().invoke(cdmodels_main, ["evaluate", "--protocol", "lidiff", "--pred", str(tmp_path)])
     assert result.exit_code == 2 and "--map" in result.output
+
+
+def test_eval_teacher_scores_its_clouds_on_the_protocol(teacher_runs, tmp_path):
+    kitti = teacher_runs / "kitti" / "sequences" / "08"
+    scans = [np.fromfile(p, dtype=np.float32).reshape(-1, 4)[:, :3] for p in sorted((kitti / "velodyne").iterdir())]
+    folder = tmp_path / "map"  # LiDiff's layout: the sequence stands still, its map is its two scans
+    folder.mkdir()
+    np.save(folder / "map_clean.npy", np.concatenate(scans))
+    (folder / "poses.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n" * len(scans))
+    (folder / "calib.txt").write_bytes((kitti / "calib.txt").read_bytes())
+    json_path = tmp_path / "result.json"
+    result = CliRunner().invoke(cdmodels_main, [
+        "eval-teacher", "--ckpt", str(teacher_runs / "runs" / "v2" / "checkpoints" / "last.pt"),
+        "--data", str(teacher_runs / "gt"), "--root", str(teacher_runs / "kitti"), "--gt", "v1", "--seq", "08",
+        "--scaffold", "scan", "--frames", "2", "--device", "cpu", "--protocol", "lidiff", "--map", str(folder),
+        "--json", str(json_path)])
+    assert result.exit_code == 0, result.output
+    assert "Protocol: LiDiff" in result.output and "quoted, seq 08" in result.output
+    assert "Trained on: v2 of sequences" in result.output
+    saved = json.loads(json_path.read_text())
+    assert saved["protocol"] == "lidiff" and saved["frames"] == [0, 1]
+    for name in ("completion", "noised_scaffold", "scaffold"):
+        assert 0 < saved["metrics"][name]["linear_cd"]["mean"] < 5.0

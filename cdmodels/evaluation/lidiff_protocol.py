@@ -188,16 +188,18 @@ def summarize_lidiff(table: pa.Table) -> dict[str, object]:
     return summary
 
 
-def format_lidiff_table(summary: dict[str, object], name: str, evaluation: str, training: str) -> str:
-    """Markdown: our row beside the published sequence 08 rows, in their units, labelled as quoted."""
-    iou = summary["iou"]
+def format_lidiff_table(rows: list[tuple[str, dict[str, object]]], evaluation: str, training: str) -> str:
+    """Markdown: our rows (name, summary) beside the published sequence 08 rows, in their units, labelled as quoted."""
+    frames = rows[0][1]["frames"] if rows else 0
     lines = [f"Protocol: LiDiff (eval_path.py). Volume: {VOLUME}.",
-             f"Evaluated on: {evaluation} ({summary['frames']} frames). Trained on: {training}.", "",
+             f"Evaluated on: {evaluation} ({frames} frames). Trained on: {training}.", "",
              "| method | CD (m) | JSD BEV | IoU 0.5 / 0.2 / 0.1 m (%) | F-score (%) | source |",
-             "|---|---:|---:|---:|---:|---|",
-             f"| {name} | {summary['linear_cd']['mean']:.3f} | {summary['jsd_bev']['mean']:.3f} | "
-             f"{100 * iou['0.5']:.1f} / {100 * iou['0.2']:.1f} / {100 * iou['0.1']:.1f} | "
-             f"{100 * summary['fscore']['mean']:.1f} | measured |"]
+             "|---|---:|---:|---:|---:|---|"]
+    for name, summary in rows:
+        iou = summary["iou"]
+        lines.append(f"| {name} | {summary['linear_cd']['mean']:.3f} | {summary['jsd_bev']['mean']:.3f} | "
+                     f"{100 * iou['0.5']:.1f} / {100 * iou['0.2']:.1f} / {100 * iou['0.1']:.1f} | "
+                     f"{100 * summary['fscore']['mean']:.1f} | measured |")
     for method, cd, note in PUBLISHED_SEQ08:
         lines.append(f"| {method} | {cd} | | | | quoted, seq 08{'; ' + note if note else ''} |")
     return "\n".join(lines)

@@ -51,26 +51,33 @@ METADATA_KEY = "cdmodels.eval_teacher"
 
 
 @torch.no_grad()
-def score_frame(model: Teacher, item: dict[str, Any], scaffold: str, steps: int) -> dict[str, Any]:
-    """The validation loss and the three clouds' metrics of one item (on the model's device)."""
+def frame_clouds(model: Teacher, item: dict[str, Any], scaffold: str, steps: int) -> tuple[float, dict[str, Any]]:
+    """The validation loss and the three clouds of one item, each densified to ``output_points``."""
     config = model.config
     view = item["views"][scaffold]
-    scan, target = item["scan"], item["target"]
-    loss = model([scan], [view["scaffold"]], [view["x0"]], [view["noise"]], [view["t"]])["frame_loss"][0]
+    loss = model([item["scan"]], [view["scaffold"]], [view["x0"]], [view["noise"]], [view["t"]])["frame_loss"][0]
     t = config.diffusion.inference_t
     signal, sigma = model.schedule.signal_noise(t, view["scaffold"])
     clouds = {
-        "completion": model.predict(scan, view["scaffold"], t=t, steps=steps, noise=view["noise"]),
+        "completion": model.predict(item["scan"], view["scaffold"], t=t, steps=steps, noise=view["noise"]),
         "noised_scaffold": view["scaffold"] + (sigma / signal) * view["noise"] * config.diffusion.data_scale,
         "scaffold": view["scaffold"],
     }
-    reference = in_evaluation_volume(target.cpu().numpy(), config.scaffold)  # both sides cropped alike
+    dense = {name: densify(cloud.float(), config.model.output_points, config.model.densify_neighbours,
+                           config.model.seed).cpu().numpy() for name, cloud in clouds.items()}
+    return float(loss), dense
+
+
+@torch.no_grad()
+def score_frame(model: Teacher, item: dict[str, Any], scaffold: str, steps: int) -> dict[str, Any]:
+    """The validation loss and the three clouds' metrics of one item (on the model's device)."""
+    loss, dense = frame_clouds(model, item, scaffold, steps)
+    reference = in_evaluation_volume(item["target"].cpu().numpy(), model.config.scaffold)  # both sides cropped alike
     scored = {}
-    for name, cloud in clouds.items():
-        dense = densify(cloud.float(), config.model.output_points, config.model.densify_neighbours, config.model.seed)
-        dense = in_evaluation_volume(dense.cpu().numpy(), config.scaffold)
-        scored[name] = {"points": len(dense), **frame_metrics(dense, reference)}
-    return {"val_loss": float(loss), "reference_points": len(reference), "clouds": scored}
+    for name, cloud in dense.items():
+        cloud = in_evaluation_volume(cloud, model.config.scaffold)
+        scored[name] = {"points": len(cloud), **frame_metrics(cloud, reference)}
+    return {"val_loss": loss, "reference_points": len(reference), "clouds": scored}
 
 
 def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any], ckpt: str | Path,

@@ -1,0 +1,78 @@
+"""``cdmodels eval-teacher --protocol lidiff``: the teacher's clouds scored on the published protocol.
+
+The frames, items and clouds are those of ``cdmodels.teacher.eval`` (completion, noised scaffold,
+clean scaffold, each densified to ``[model] output_points``); each cloud is cropped to 50 m and
+scored against the frame's reference cut from the whole-sequence static map about the sensor
+(:mod:`cdmodels.evaluation.lidiff_protocol`), not against the gtrefine target.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.compute as pc
+from tqdm import tqdm
+
+from cdmodels.data import FrameIndex, spread_frames
+from cdmodels.evaluation.lidiff_protocol import (
+    PROTOCOL,
+    VOLUME,
+    SequenceMap,
+    format_lidiff_table,
+    frame_scores,
+    summarize_lidiff,
+    within_range,
+)
+from cdmodels.teacher.data import ScanTargetPairs
+from cdmodels.teacher.eval import CLOUD_TITLES, CLOUDS, METADATA_KEY, frame_clouds
+from cdmodels.teacher.train import load_teacher
+from cdmodels.train import code_version, resolve_device, to_device
+
+
+def evaluate_teacher_lidiff(ckpt: str | Path, data: str | Path, root: str | Path, gt: str, sequence_map: SequenceMap,
+                            sequence: str = "08", scaffold: str = "target", frames: int = 50,
+                            device: str = "auto", steps: int | None = None,
+                            progress: bool = True) -> tuple[dict[str, Any], pa.Table]:
+    """(result for JSON and Markdown, per-frame table of every cloud's protocol scores)."""
+    model, tables, state = load_teacher(ckpt)
+    torch_device = resolve_device(device)
+    model.to(torch_device).eval()
+    steps = model.config.diffusion.inference_steps if steps is None else steps
+    index = FrameIndex(data, gt, (sequence,), split="eval")
+    pairs = ScanTargetPairs(index, root, model.config, tables["data"].seed, kinds=(scaffold,), fixed_epoch=0)
+    chosen = spread_frames(frames, len(index))
+    started = time.perf_counter()
+    rows: list[dict[str, Any]] = []
+    for i in tqdm(chosen, desc=f"eval-teacher (lidiff) {sequence}", unit="frame", disable=not progress):
+        item = to_device(pairs[int(i)], torch_device)
+        _, dense = frame_clouds(model, item, scaffold, steps)
+        _, reference = sequence_map.frame(item["frame"])
+        for name in CLOUDS:
+            cloud = within_range(dense[name])
+            rows.append({"frame": item["frame"], "cloud": name, "points": len(cloud),
+                         "reference_points": len(reference), **frame_scores(cloud, reference)})
+    table = pa.Table.from_pylist(rows)
+    data_tables = tables["data"]
+    result = {
+        "protocol": PROTOCOL, "volume": VOLUME, "scaffold": scaffold, "checkpoint": str(ckpt),
+        "epoch": int(state["epoch"]), "step": int(state["step"]),
+        "trained_on": f"{data_tables.variant} of sequences {', '.join(data_tables.train_sequences)}",
+        "map": str(sequence_map.folder), "sequence": sequence,
+        "frames": [int(index.items[int(i)][1]) for i in chosen], "steps": steps,
+        "metrics": {name: summarize_lidiff(table.filter(pc.equal(table.column("cloud"), name))) for name in CLOUDS},
+        "code_version": code_version(), "seconds": round(time.perf_counter() - started, 2),
+    }
+    metadata = {key: result[key] for key in ("protocol", "volume", "scaffold", "checkpoint", "trained_on", "map",
+                                             "sequence", "steps", "code_version")}
+    return result, table.replace_schema_metadata({METADATA_KEY: json.dumps(metadata)})
+
+
+def table_markdown_lidiff(result: dict[str, Any]) -> str:
+    rows = [(f"teacher: {CLOUD_TITLES[name]}, scaffold {result['scaffold']}", result["metrics"][name])
+            for name in CLOUDS]
+    evaluation = f"sequence {result['sequence']}, map {result['map']}"
+    return format_lidiff_table(rows, evaluation, result["trained_on"]) + "\n"
