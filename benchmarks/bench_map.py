@@ -87,10 +87,11 @@ class SyntheticSequence:
 def run_ours(length: int, points: int) -> dict:
     from gtrefine.core.static_map import one_torch_thread
     from gtrefine.io.static_map_files import MapStream
+    from gtrefine.pipeline.options import RunOptions
     from gtrefine.pipeline.static_map import StaticMapBuild
 
     with tempfile.TemporaryDirectory() as tmp:
-        build = StaticMapBuild(tmp, "bench", tmp, "v1", progress=False)
+        build = StaticMapBuild("v1", RunOptions(root=tmp, seq="bench", out=tmp, progress=False))
         build.folder.mkdir(parents=True)
         stream = MapStream(build.folder)
         started = time.perf_counter()

@@ -21,6 +21,7 @@ from cdmodels.evaluation.lidiff_protocol import (
     viewpoint_mask,
     within_range,
 )
+from gtrefine.pipeline.options import RunOptions
 from gtrefine.pipeline.static_map import StaticMapBuild
 
 
@@ -52,7 +53,7 @@ def lidiff_get_ground_truth(pose, cur_scan, seq_map, max_range=50.0):
 @pytest.fixture(scope="module")
 def sequence_map(mini_root, tmp_path_factory) -> SequenceMap:
     out = tmp_path_factory.mktemp("map")
-    summary = StaticMapBuild(mini_root, "00", out, "v1", progress=False).run()
+    summary = StaticMapBuild("v1", RunOptions(root=mini_root, seq="00", out=out, progress=False)).run()
     return SequenceMap.open(summary.folder, mini_root / "sequences" / "00" / "velodyne")
 
 

@@ -14,6 +14,7 @@ import torch
 from gtrefine.errors import PoseError
 from gtrefine.io.provenance import file_sha256
 from gtrefine.io.static_map_files import read_map_region, read_static_map
+from gtrefine.pipeline.options import RunOptions
 from gtrefine.pipeline.static_map import MapConfig, StaticMapBuild
 
 
@@ -75,6 +76,10 @@ def lidiff_map(seq_dir: Path, poses_file: Path, voxel_size: float = 0.1) -> np.n
 # --- end of the transcription
 
 
+def map_build(variant: str, root: Path, out: Path, config: MapConfig = MapConfig()) -> StaticMapBuild:
+    return StaticMapBuild(variant, RunOptions(root=root, seq="00", out=out, progress=False), config)
+
+
 def write_labels(root: Path, seed: int = 0) -> None:
     """Synthetic labels with instance ids in the upper 16 bits: unlabeled, outlier, static, moving."""
     rng = np.random.default_rng(seed)
@@ -97,7 +102,7 @@ def labelled(mini_copy: Path) -> Path:
 def test_v1_map_equals_lidiffs_point_for_point(labelled, tmp_path):
     # Small tiles forgotten after one idle scan: the map is assembled across evictions and reloads.
     config = MapConfig(tile_size=5.0, idle_scans=1)
-    build = StaticMapBuild(labelled, "00", tmp_path / "out", "v1", config, progress=False)
+    build = map_build("v1", labelled, tmp_path / "out", config)
     summary = build.run()
     ours = read_static_map(summary.folder)
     seq_dir = labelled / "sequences" / "00"
@@ -110,8 +115,7 @@ def test_v1_map_equals_lidiffs_point_for_point(labelled, tmp_path):
 
 
 def test_tiles_hold_the_map_and_a_region_reads_alone(labelled, tmp_path):
-    summary = StaticMapBuild(labelled, "00", tmp_path / "out", "v1", MapConfig(tile_size=10.0),
-                             progress=False).run()
+    summary = map_build("v1", labelled, tmp_path / "out", MapConfig(tile_size=10.0)).run()
     whole = np.asarray(read_static_map(summary.folder))
     region = read_map_region(summary.folder, (-12.0, 7.5), (-3.0, 20.0))
     inside = ((whole[:, 0] >= -12.0) & (whole[:, 0] < 7.5) & (whole[:, 1] >= -3.0) & (whole[:, 1] < 20.0))
@@ -141,22 +145,22 @@ def test_v3_map_is_placed_by_the_refined_poses(labelled, tmp_path):
     out = tmp_path / "out"
     seq_dir = labelled / "sequences" / "00"
     refined = fake_refinement(out, seq_dir)
-    summary = StaticMapBuild(labelled, "00", out, "v3", progress=False).run()
+    summary = map_build("v3", labelled, out).run()
     assert np.array_equal(read_static_map(summary.folder), lidiff_map(seq_dir, refined))
     assert (summary.folder / "poses.txt").read_bytes() == refined.read_bytes()
 
 
 def test_v3_without_a_finished_refinement_is_refused(labelled, tmp_path):
     with pytest.raises(PoseError, match="gtrefine poses"):
-        StaticMapBuild(labelled, "00", tmp_path / "out", "v3", progress=False).run()
+        map_build("v3", labelled, tmp_path / "out").run()
     refined = fake_refinement(tmp_path / "out", labelled / "sequences" / "00")
     refined.write_text(refined.read_text().replace("e+00", "e+01", 1))
     with pytest.raises(PoseError, match="changed"):
-        StaticMapBuild(labelled, "00", tmp_path / "out", "v3", progress=False).run()
+        map_build("v3", labelled, tmp_path / "out").run()
 
 
 def test_without_labels_every_point_stays_and_the_manifest_says_so(mini_copy, tmp_path):
-    summary = StaticMapBuild(mini_copy, "00", tmp_path / "out", "v1", progress=False).run()
+    summary = map_build("v1", mini_copy, tmp_path / "out").run()
     manifest = json.loads((summary.folder / "map_manifest.json").read_text())
     assert not summary.labels and manifest["moving_objects"].startswith("kept")
     seq_dir = mini_copy / "sequences" / "00"
@@ -167,12 +171,12 @@ def test_without_labels_every_point_stays_and_the_manifest_says_so(mini_copy, tm
 
 
 def test_a_finished_map_is_reused_and_a_damaged_one_rebuilt(labelled, tmp_path):
-    first = StaticMapBuild(labelled, "00", tmp_path / "out", "v1", progress=False).run()
-    again = StaticMapBuild(labelled, "00", tmp_path / "out", "v1", progress=False).run()
+    first = map_build("v1", labelled, tmp_path / "out").run()
+    again = map_build("v1", labelled, tmp_path / "out").run()
     assert again.reused and again.points == first.points
     path = first.folder / "map_clean.npy"
     data = path.read_bytes()
     path.write_bytes(data[:-12])
-    rebuilt = StaticMapBuild(labelled, "00", tmp_path / "out", "v1", progress=False).run()
+    rebuilt = map_build("v1", labelled, tmp_path / "out").run()
     assert not rebuilt.reused and path.read_bytes() == data
     shutil.rmtree(tmp_path / "out")

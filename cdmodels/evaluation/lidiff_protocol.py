@@ -147,9 +147,10 @@ def frame_scores(pred: np.ndarray, ref: np.ndarray) -> dict[str, float]:
     return scores
 
 
-def evaluate_lidiff(pred: str | os.PathLike, sequence_map: SequenceMap, progress: bool = True) -> pa.Table:
+def evaluate_lidiff(pred: str | os.PathLike, sequence_map: SequenceMap, progress: bool = True,
+                    allow_partial: bool = False) -> pa.Table:
     """One row per predicted frame (a folder of NNNNNN.ply/.bin/.npz or gtrefine frames, or one file)."""
-    source = open_clouds(pred)
+    source = open_clouds(pred, allow_partial)
     frames = [source.frame] if isinstance(source, CloudFile) else source.frames
     if frames == [None]:
         raise ValueError(f"{pred}: name the prediction by its frame number (e.g. 000123.ply)")

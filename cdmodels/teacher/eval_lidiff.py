@@ -36,13 +36,13 @@ from cdmodels.train import code_version, resolve_device, to_device
 def evaluate_teacher_lidiff(ckpt: str | Path, data: str | Path, root: str | Path, gt: str, sequence_map: SequenceMap,
                             sequence: str = "08", scaffold: str = "target", frames: int = 50,
                             device: str = "auto", steps: int | None = None,
-                            progress: bool = True) -> tuple[dict[str, Any], pa.Table]:
+                            progress: bool = True, allow_partial: bool = False) -> tuple[dict[str, Any], pa.Table]:
     """(result for JSON and Markdown, per-frame table of every cloud's protocol scores)."""
     model, tables, state = load_teacher(ckpt)
     torch_device = resolve_device(device)
     model.to(torch_device).eval()
     steps = model.config.diffusion.inference_steps if steps is None else steps
-    index = FrameIndex(data, gt, (sequence,), split="eval")
+    index = FrameIndex(data, gt, (sequence,), split="eval", allow_partial=allow_partial)
     pairs = ScanTargetPairs(index, root, model.config, tables["data"].seed, kinds=(scaffold,), fixed_epoch=0)
     chosen = spread_frames(frames, len(index))
     started = time.perf_counter()

@@ -29,13 +29,14 @@ from tqdm import tqdm
 from gtrefine.core.static_map import (
     LIDIFF_NEAR, LIDIFF_VOXEL, FirstVoxelTiles, lidiff_pose, one_torch_thread, static_points,
 )
-from gtrefine.datasets import DEFAULT_DATASET, LidarSequence, open_sequence
+from gtrefine.datasets import LidarSequence, open_sequence
 from gtrefine.errors import BuildError, OutputError, PoseError
 from gtrefine.io.atomic import atomic_write_text
 from gtrefine.io.lock import BuildLock
 from gtrefine.io.manifest import read_manifest
 from gtrefine.io.provenance import code_version, file_sha256
 from gtrefine.io.static_map_files import MANIFEST_NAME, MAP_NAME, TILES_DIR, MapStream
+from gtrefine.pipeline.options import RunOptions
 
 MAP_DIR = "map"
 VARIANTS = ("v1", "v3")
@@ -90,13 +91,14 @@ def refined_poses_file(out: str | os.PathLike, seq: str) -> Path:
 class StaticMapBuild:
     """One map of one sequence; ``run()`` lists its steps."""
 
-    def __init__(self, root: str | os.PathLike, seq: str, out: str | os.PathLike, variant: str,
-                 config: MapConfig = MapConfig(), *, dataset: str = DEFAULT_DATASET, progress: bool = True):
+    def __init__(self, variant: str, options: RunOptions, config: MapConfig = MapConfig()):
         if variant not in VARIANTS:
             raise BuildError(f"--variant {variant!r}: a map is v1 (dataset poses) or v3 (refined poses)")
-        self.root, self.seq, self.out = Path(root), seq, Path(out)
-        self.variant, self.config, self.dataset, self.progress = variant, config, dataset, progress
-        self.folder = self.out / MAP_DIR / variant / "sequences" / seq
+        if options.root is None or options.seq is None:
+            raise BuildError("a map needs a dataset root (--root) and a sequence (--seq)")
+        self.root, self.seq, self.out = Path(options.root), options.seq, Path(options.out)
+        self.variant, self.config, self.dataset, self.progress = variant, config, options.dataset, options.progress
+        self.folder = self.out / MAP_DIR / variant / "sequences" / self.seq
 
     def run(self) -> MapSummary:
         started = time.time()
