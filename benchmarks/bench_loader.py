@@ -1,4 +1,4 @@
-"""Frames a second the teacher's training DataLoader delivers from Parquet shards, against a GPU's appetite.
+"""Frames a second the teacher's training DataLoader delivers, against a GPU's appetite.
 
     PYTHONPATH=. python benchmarks/bench_loader.py [--frames 48] [--workers 0,2,4] [--batches 12]
 
@@ -38,21 +38,30 @@ from gtrefine.core.filters import voxel_downsample
 from gtrefine.datasets.semantickitti import Sequence
 from gtrefine.io.shards import shard_name, write_shard
 
-MINI = Path(__file__).resolve().parents[1] / "tests" / "data" / "semantickitti-mini" / "sequences" / "00"
-PAPER_FORWARD_S = (0.129 + 0.070)  # a frame, RTX 4090 (the paper), encoder + denoiser
+MINI = (
+    Path(__file__).resolve().parents[1]
+    / "tests"
+    / "data"
+    / "semantickitti-mini"
+    / "sequences"
+    / "00"
+)
+PAPER_FORWARD_S = 0.129 + 0.070  # a frame, RTX 4090 (the paper), encoder + denoiser
 BATCH = 2
 SHARD_FRAMES = 16
 
 
 def v2_like_targets() -> list[np.ndarray]:
-    """For each of the six real scans as anchor: all six placed in its frame, 20 m crop, 0.05 m voxels."""
+    """Each of the six real scans as anchor: all six in its frame, 20 m crop, 0.05 m voxels."""
     sequence = Sequence(MINI.parents[1], "00")
     scans = [sequence.scan(i)[:, :3].astype(np.float64) for i in range(len(sequence))]
     targets = []
     for anchor in range(len(sequence)):
         to_anchor = np.linalg.inv(sequence.poses[anchor])
-        placed = [s @ (to_anchor @ pose)[:3, :3].T + (to_anchor @ pose)[:3, 3]
-                  for s, pose in zip(scans, sequence.poses)]
+        placed = [
+            s @ (to_anchor @ pose)[:3, :3].T + (to_anchor @ pose)[:3, 3]
+            for s, pose in zip(scans, sequence.poses)
+        ]
         cloud = np.concatenate(placed)
         cloud = cloud[np.linalg.norm(cloud, axis=1) < 20.0]
         targets.append(voxel_downsample(cloud, 0.05).astype(np.float32))
@@ -66,20 +75,35 @@ def build_data(root: Path, frames: int) -> None:
     out.mkdir(parents=True)
     for start in range(0, frames, SHARD_FRAMES):
         stop = min(start + SHARD_FRAMES, frames)
-        write_shard(out / shard_name(start, stop), [(f, targets[f % len(targets)]) for f in range(start, stop)])
+        write_shard(
+            out / shard_name(start, stop),
+            [(f, targets[f % len(targets)]) for f in range(start, stop)],
+        )
     velodyne = root / "kitti" / "sequences" / "00" / "velodyne"
     velodyne.mkdir(parents=True)
     (velodyne.parent / "calib.txt").write_bytes((MINI / "calib.txt").read_bytes())
     for frame in range(frames):
-        (velodyne / f"{frame:06d}.bin").write_bytes((MINI / "velodyne" / f"{frame % 6:06d}.bin").read_bytes())
-    print(f"data: {frames} frames, targets of {min(map(len, targets)):,} .. {max(map(len, targets)):,} points, "
-          f"scans of about {os.path.getsize(MINI / 'velodyne' / '000000.bin') // 16:,} points")
+        (velodyne / f"{frame:06d}.bin").write_bytes(
+            (MINI / "velodyne" / f"{frame % 6:06d}.bin").read_bytes()
+        )
+    print(
+        f"data: {frames} frames, targets of {min(map(len, targets)):,} .. "
+        f"{max(map(len, targets)):,} points, "
+        f"scans of about {os.path.getsize(MINI / 'velodyne' / '000000.bin') // 16:,} points"
+    )
 
 
 def frames_per_second(dataset: ScanTargetPairs, workers: int, batches: int) -> float:
     """Frames a second over ``batches`` batches after the first (workers started, caches warm)."""
-    loader = DataLoader(dataset, batch_size=BATCH, shuffle=True, num_workers=workers, collate_fn=collate_pairs,
-                        generator=torch.Generator().manual_seed(0), persistent_workers=workers > 0)
+    loader = DataLoader(
+        dataset,
+        batch_size=BATCH,
+        shuffle=True,
+        num_workers=workers,
+        collate_fn=collate_pairs,
+        generator=torch.Generator().manual_seed(0),
+        persistent_workers=workers > 0,
+    )
     iterator = iter(loader)
     next(iterator)
     started = time.perf_counter()
@@ -97,7 +121,10 @@ def main() -> None:
     torch.set_num_threads(1)
     config = load_teacher_config("paper")
     forward_step = BATCH * PAPER_FORWARD_S
-    appetite = {"forward only": BATCH / forward_step, "forward + backward (3x)": BATCH / (3 * forward_step)}
+    appetite = {
+        "forward only": BATCH / forward_step,
+        "forward + backward (3x)": BATCH / (3 * forward_step),
+    }
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         build_data(root, args.frames)
@@ -107,10 +134,15 @@ def main() -> None:
         started = time.perf_counter()
         for i in range(len(cached)):  # the first epoch fills the cache
             cached[i]
-        print(f"first epoch with the cache (workers 0): {len(cached) / (time.perf_counter() - started):.2f} frames/s")
+        print(
+            f"first epoch with the cache (workers 0): "
+            f"{len(cached) / (time.perf_counter() - started):.2f} frames/s"
+        )
         print(f"cores: {os.cpu_count()} (shared with other work: figures are lower bounds)")
         names = [f"vs {k}" for k in appetite]
-        print(f"{'workers':>7} {'loader':<22} {'frames/s':>9} " + " ".join(f"{n:>26}" for n in names))
+        print(
+            f"{'workers':>7} {'loader':<22} {'frames/s':>9} " + " ".join(f"{n:>26}" for n in names)
+        )
         for workers in (int(w) for w in args.workers.split(",")):
             for name, dataset in (("Parquet, as is", plain), ("frame cache (mmap)", cached)):
                 rate = frames_per_second(dataset, workers, args.batches)

@@ -30,7 +30,7 @@ SEQUENCE_08 = 4661
 
 
 def street_pose(index: int) -> np.ndarray:
-    """LiDAR pose of scan ``index``: 1 m a scan along x, weaving 2 m across the street, 1.73 m up."""
+    """LiDAR pose of scan ``index``: 1 m a scan along x, weaving 2 m across the street."""
     pose = np.eye(4)
     pose[:3, 3] = [float(index), 2.0 * np.sin(index / 200.0), 0.0]
     return pose
@@ -41,8 +41,14 @@ def ray_directions(points: int) -> np.ndarray:
     rings = 64
     elevation = np.deg2rad(np.linspace(-25.0, 3.0, rings))[:, None]
     azimuth = np.linspace(0, 2 * np.pi, points // rings, endpoint=False)[None, :]
-    directions = np.stack(np.broadcast_arrays(np.cos(elevation) * np.cos(azimuth),
-                                              np.cos(elevation) * np.sin(azimuth), np.sin(elevation)), -1)
+    directions = np.stack(
+        np.broadcast_arrays(
+            np.cos(elevation) * np.cos(azimuth),
+            np.cos(elevation) * np.sin(azimuth),
+            np.sin(elevation),
+        ),
+        -1,
+    )
     return directions.reshape(-1, 3)
 
 
@@ -66,7 +72,7 @@ def synthetic_scan(index: int, points: int) -> np.ndarray:
 
 
 class SyntheticSequence:
-    """The ``LidarSequence`` surface ``StaticMapBuild.accumulate`` reads: scans, no labels, LiDAR poses."""
+    """What ``StaticMapBuild.accumulate`` reads of a ``LidarSequence``: scans, LiDAR poses."""
 
     def __init__(self, length: int, points: int):
         self.name = "bench"
@@ -110,8 +116,10 @@ def run_plain(length: int, points: int) -> dict:
     for index in range(length):
         scan = sequence.scan(index)
         scan = scan[np.linalg.norm(scan, axis=1) > 3.5]
-        placed.append(scan[:, :3] @ sequence.poses[index][:3, :3].T.astype(np.float32)
-                      + sequence.poses[index][:3, 3].astype(np.float32))
+        placed.append(
+            scan[:, :3] @ sequence.poses[index][:3, :3].T.astype(np.float32)
+            + sequence.poses[index][:3, 3].astype(np.float32)
+        )
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(placed)))
     down = cloud.voxel_down_sample(0.1)
     return {"points": len(down.points), "wall_s": time.perf_counter() - started}
@@ -124,7 +132,16 @@ def child(kind: str, length: int, points: int) -> None:
 
 
 def measure(kind: str, length: int, points: int) -> dict:
-    command = [sys.executable, __file__, "--child", kind, "--length", str(length), "--points", str(points)]
+    command = [
+        sys.executable,
+        __file__,
+        "--child",
+        kind,
+        "--length",
+        str(length),
+        "--points",
+        str(points),
+    ]
     output = subprocess.run(command, check=True, capture_output=True, text=True).stdout
     return json.loads(output.strip().splitlines()[-1])
 
@@ -146,15 +163,21 @@ def main() -> None:
         for length in (int(v) for v in lengths.split(",") if v):
             row = measure(kind, length, args.points)
             name = "gtrefine map (tiled)" if kind == "ours" else "plain list + open3d voxel"
-            print(f"{name:<28} {length:>6} {row['peak_mib']:>9.0f} {row['wall_s'] / length:>7.3f} "
-                  f"{row['points']:>12,}", flush=True)
+            print(
+                f"{name:<28} {length:>6} {row['peak_mib']:>9.0f} {row['wall_s'] / length:>7.3f} "
+                f"{row['points']:>12,}",
+                flush=True,
+            )
             if kind == "plain":
                 plain_rows.append((length, row["peak_mib"]))
     if len(plain_rows) >= 2:
         (l0, m0), (l1, m1) = plain_rows[0], plain_rows[-1]
         slope = (m1 - m0) / (l1 - l0)
-        print(f"plain version extrapolated to {SEQUENCE_08} scans: {m1 + slope * (SEQUENCE_08 - l1):,.0f} MiB "
-              f"({slope:.1f} MiB a scan)")
+        print(
+            f"plain version extrapolated to {SEQUENCE_08} scans: "
+            f"{m1 + slope * (SEQUENCE_08 - l1):,.0f} MiB "
+            f"({slope:.1f} MiB a scan)"
+        )
 
 
 if __name__ == "__main__":

@@ -164,10 +164,13 @@ def complete(ckpt: str, scan_path: str, out: str, scaffold: str, target: str | N
 @click.option("--device", type=DEVICES, default="auto", show_default=True)
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the result as JSON here.")
 @click.option("--out", "parquet_path", type=click.Path(dir_okay=False), help="Write the per-frame metrics to this .parquet file.")
-@click.option("--protocol", type=click.Choice(["direct", "lidiff"]), default="direct", show_default=True,
-              help="direct: against the --gt frames in the evaluation volume; lidiff: against --map, the published protocol.")
+@click.option("--protocol", type=click.Choice(["direct", "lidiff"]), default="direct",
+              show_default=True,
+              help="direct: against the --gt frames in the evaluation volume; lidiff: "
+                   "against --map, the published protocol.")
 @click.option("--map", "map_dir", type=click.Path(exists=True, file_okay=False),
-              help="--protocol lidiff: folder of map_clean.npy, poses.txt, calib.txt (gtrefine map's, or LiDiff's).")
+              help="--protocol lidiff: folder of map_clean.npy, poses.txt, calib.txt "
+                   "(gtrefine map's, or LiDiff's).")
 @user_errors
 def eval_teacher(ckpt: str, data: str, root: str, gt: str, sequence: str, scaffold: str, frames: int,
                  steps: int | None, device: str, json_path: str | None, parquet_path: str | None,
@@ -180,17 +183,20 @@ def eval_teacher(ckpt: str, data: str, root: str, gt: str, sequence: str, scaffo
                                  param_hint="--out")
     if protocol == "lidiff":
         from cdmodels.evaluation.lidiff_protocol import SequenceMap
-        from cdmodels.teacher.eval_lidiff import evaluate_teacher_lidiff, table_markdown_lidiff
+        from cdmodels.teacher.eval_lidiff import (
+            LidiffEvaluation, evaluate_teacher_lidiff, table_markdown_lidiff,
+        )
 
         if map_dir is None:
-            raise click.UsageError("--protocol lidiff needs --map (the folder gtrefine map wrote, or LiDiff's)")
+            raise click.UsageError("--protocol lidiff needs --map (gtrefine map's or LiDiff's)")
         scans = Path(root) / "sequences" / sequence / "velodyne"
-        result, table = evaluate_teacher_lidiff(ckpt, data, root, gt, SequenceMap.open(map_dir, scans), sequence,
-                                                scaffold, frames, device, steps, allow_partial=allow_partial)
+        request = LidiffEvaluation(ckpt, data, root, gt, sequence, scaffold, frames, device, steps,
+                                   allow_partial)
+        result, table = evaluate_teacher_lidiff(request, SequenceMap.open(map_dir, scans))
         click.echo(table_markdown_lidiff(result))
     else:
-        result, table = evaluate_teacher(ckpt, data, root, gt, sequence, scaffold, frames, device, steps,
-                                         allow_partial=allow_partial)
+        result, table = evaluate_teacher(ckpt, data, root, gt, sequence, scaffold, frames, device,
+                                         steps, allow_partial=allow_partial)
         click.echo(table_markdown(result))
     if json_path:
         write_json(json_path, result)
@@ -248,13 +254,15 @@ def info(model: str, config: str, as_json: bool) -> None:
 @click.option("--pred", "pred", required=True, type=click.Path(exists=True, path_type=Path),
               help="Predicted cloud: .npz (key points), .ply, KITTI .bin, or a folder of frames.")
 @click.option("--ref", "ref", type=click.Path(exists=True, path_type=Path),
-              help="Reference cloud or folder (e.g. a gtrefine output OUT/<variant>/<seq>), matched frame by frame "
-                   "(--protocol direct).")
-@click.option("--protocol", type=click.Choice(["direct", "lidiff"]), default="direct", show_default=True,
-              help="direct: PRED against REF as given; lidiff: the published protocol, the reference cut from "
-                   "--map about each frame's sensor (docs/metrics.md).")
+              help="Reference cloud or folder (e.g. a gtrefine output OUT/<variant>/<seq>), "
+                   "matched frame by frame (--protocol direct).")
+@click.option("--protocol", type=click.Choice(["direct", "lidiff"]), default="direct",
+              show_default=True,
+              help="direct: PRED against REF as given; lidiff: the published protocol, the "
+                   "reference cut from --map about each frame's sensor (docs/metrics.md).")
 @click.option("--map", "map_dir", type=click.Path(exists=True, file_okay=False, path_type=Path),
-              help="--protocol lidiff: folder of map_clean.npy, poses.txt, calib.txt (gtrefine map's, or LiDiff's).")
+              help="--protocol lidiff: folder of map_clean.npy, poses.txt, calib.txt "
+                   "(gtrefine map's, or LiDiff's).")
 @click.option("--scans", type=click.Path(exists=True, file_okay=False, path_type=Path),
               help="--protocol lidiff: the sequence's velodyne/ folder [default: MAP/velodyne].")
 @click.option("--train-split", default="not stated (pass --train-split)", show_default=True,
@@ -270,7 +278,7 @@ def evaluate(pred: Path, ref: Path | None, protocol: str, map_dir: Path | None, 
         _evaluate_lidiff(pred, map_dir, scans, train_split, as_json, out, allow_partial)
         return
     if ref is None:
-        raise click.UsageError("--protocol direct needs --ref (or choose --protocol lidiff with --map)")
+        raise click.UsageError("--protocol direct needs --ref (or --protocol lidiff with --map)")
     try:
         table = evaluation.evaluate(pred, ref, allow_partial=allow_partial)
         summary = evaluation.summarize(table)
@@ -286,9 +294,10 @@ def _evaluate_lidiff(pred: Path, map_dir: Path | None, scans: Path | None, train
     from cdmodels.evaluation import lidiff_protocol as lidiff
 
     if map_dir is None:
-        raise click.UsageError("--protocol lidiff needs --map (the folder gtrefine map wrote, or LiDiff's)")
+        raise click.UsageError("--protocol lidiff needs --map (gtrefine map's folder, or LiDiff's)")
     try:
-        table = lidiff.evaluate_lidiff(pred, lidiff.SequenceMap.open(map_dir, scans), allow_partial=allow_partial)
+        sequence_map = lidiff.SequenceMap.open(map_dir, scans)
+        table = lidiff.evaluate_lidiff(pred, sequence_map, allow_partial=allow_partial)
         summary = lidiff.summarize_lidiff(table)
     except (ValueError, FileNotFoundError) as error:
         raise UserFacingError(str(error)) from None

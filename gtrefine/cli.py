@@ -151,7 +151,8 @@ def poses(root, dataset, seq, out, method, workers, config_file, poses_file, bac
 @DATASET_OPTION
 @click.option("--seq", required=True, help="Sequence.")
 @click.option("--variant", type=click.Choice(["v1", "v3"]), default="v1", show_default=True,
-              help="v1: the dataset's poses (LiDiff's map itself); v3: the poses of gtrefine poses in OUT/poses/<seq>/.")
+              help="v1: the dataset's poses (LiDiff's map itself); v3: the poses of gtrefine poses "
+                   "in OUT/poses/<seq>/.")
 @click.option("--out", default=DEFAULT_OUT, show_default=True, type=click.Path(file_okay=False),
               help="Output root; the map lands in OUT/map/<variant>/sequences/<seq>/.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
@@ -162,7 +163,8 @@ def map_command(root, dataset, seq, variant, out, quiet) -> None:
 
     if root is None:
         _fail("no dataset root: pass --root ROOT or set $SEMANTICKITTI_ROOT")
-    options = RunOptions(root=root, seq=sequence_name(seq, dataset), dataset=dataset, out=out, progress=not quiet)
+    options = RunOptions(root=root, seq=sequence_name(seq, dataset), dataset=dataset, out=out,
+                         progress=not quiet)
     click.echo(format_map_summary(StaticMapBuild(variant, options).run()))
 
 

@@ -1,4 +1,4 @@
-"""The teacher's frame cache: cached items equal uncached ones, draw for draw, and stale arrays are redone."""
+"""The teacher's frame cache: cached items equal uncached ones, draw for draw; stale ones redone."""
 
 from __future__ import annotations
 
@@ -36,7 +36,9 @@ def assert_same(a, b):
 def test_cached_items_equal_uncached_ones_in_every_epoch(teacher_data, config, tmp_path, mix):
     index = FrameIndex(teacher_data / "gt", "v2", ("00",))
     plain = ScanTargetPairs(index, teacher_data / "kitti", config, seed=0, scaffold_mix=mix)
-    cached = ScanTargetPairs(index, teacher_data / "kitti", config, seed=0, scaffold_mix=mix, cache_dir=tmp_path)
+    cached = ScanTargetPairs(
+        index, teacher_data / "kitti", config, seed=0, scaffold_mix=mix, cache_dir=tmp_path
+    )
     for epoch in (0, 1):  # epoch 0 writes the cache, epoch 1 reads it
         for a, b in zip(items(plain, epoch), items(cached, epoch)):
             assert_same(a, b)

@@ -1,4 +1,4 @@
-"""gtrefine map against a direct transcription of LiDiff's map_from_scans.py on the real KITTI sample."""
+"""gtrefine map against a transcription of LiDiff's map_from_scans.py on the real KITTI sample."""
 
 from __future__ import annotations
 
@@ -73,15 +73,19 @@ def lidiff_map(seq_dir: Path, poses_file: Path, voxel_size: float = 0.1) -> np.n
         map_points = torch.cat((map_points, points[:, :3]), axis=0)
         map_points = map_points[me_cpu_sparse_quantize_index(map_points / voxel_size)]
     return map_points.numpy()
+
+
 # --- end of the transcription
 
 
-def map_build(variant: str, root: Path, out: Path, config: MapConfig = MapConfig()) -> StaticMapBuild:
+def map_build(
+    variant: str, root: Path, out: Path, config: MapConfig = MapConfig()
+) -> StaticMapBuild:
     return StaticMapBuild(variant, RunOptions(root=root, seq="00", out=out, progress=False), config)
 
 
 def write_labels(root: Path, seed: int = 0) -> None:
-    """Synthetic labels with instance ids in the upper 16 bits: unlabeled, outlier, static, moving."""
+    """Synthetic labels, instance ids in the upper 16 bits: unlabeled, outlier, static, moving."""
     rng = np.random.default_rng(seed)
     classes = np.array([0, 1, 10, 40, 44, 48, 50, 70, 80, 252, 253, 254, 255, 256, 257, 258, 259])
     velodyne = root / "sequences" / "00" / "velodyne"
@@ -118,7 +122,9 @@ def test_tiles_hold_the_map_and_a_region_reads_alone(labelled, tmp_path):
     summary = map_build("v1", labelled, tmp_path / "out", MapConfig(tile_size=10.0)).run()
     whole = np.asarray(read_static_map(summary.folder))
     region = read_map_region(summary.folder, (-12.0, 7.5), (-3.0, 20.0))
-    inside = ((whole[:, 0] >= -12.0) & (whole[:, 0] < 7.5) & (whole[:, 1] >= -3.0) & (whole[:, 1] < 20.0))
+    inside = (
+        (whole[:, 0] >= -12.0) & (whole[:, 0] < 7.5) & (whole[:, 1] >= -3.0) & (whole[:, 1] < 20.0)
+    )
     assert 0 < len(region) < len(whole)
     assert np.array_equal(np.unique(region, axis=0), np.unique(whole[inside], axis=0))
     everything = read_map_region(summary.folder, (-1e4, 1e4), (-1e4, 1e4))
@@ -136,7 +142,11 @@ def fake_refinement(out: Path, seq_dir: Path) -> Path:
         lines.append(" ".join(f"{v:.9e}" for v in values))
     path = folder / "poses_refined.txt"
     path.write_text("\n".join(lines) + "\n")
-    manifest = {"status": "complete", "method": "graph", "outputs": {"poses_sha256": file_sha256(path)}}
+    manifest = {
+        "status": "complete",
+        "method": "graph",
+        "outputs": {"poses_sha256": file_sha256(path)},
+    }
     (folder / "poses_manifest.json").write_text(json.dumps(manifest))
     return path
 
@@ -165,9 +175,15 @@ def test_without_labels_every_point_stays_and_the_manifest_says_so(mini_copy, tm
     assert not summary.labels and manifest["moving_objects"].startswith("kept")
     seq_dir = mini_copy / "sequences" / "00"
     (seq_dir / "labels").mkdir()
-    for scan in sorted((seq_dir / "velodyne").iterdir()):  # LiDiff needs labels: give it all-static ones
-        np.full(scan.stat().st_size // 16, 40, dtype=np.uint32).tofile(seq_dir / "labels" / f"{scan.stem}.label")
-    assert np.array_equal(read_static_map(summary.folder), lidiff_map(seq_dir, seq_dir / "poses.txt"))
+    for scan in sorted(
+        (seq_dir / "velodyne").iterdir()
+    ):  # LiDiff needs labels: give it all-static ones
+        np.full(scan.stat().st_size // 16, 40, dtype=np.uint32).tofile(
+            seq_dir / "labels" / f"{scan.stem}.label"
+        )
+    assert np.array_equal(
+        read_static_map(summary.folder), lidiff_map(seq_dir, seq_dir / "poses.txt")
+    )
 
 
 def test_a_finished_map_is_reused_and_a_damaged_one_rebuilt(labelled, tmp_path):

@@ -218,7 +218,7 @@ def voxel_iou(pred: np.ndarray, ref: np.ndarray, voxel_size: float, box: tuple[t
 
 def occupancy_counts(pred: np.ndarray, ref: np.ndarray, voxel_size: float,
                      box: tuple[tuple[float, float], ...] = IOU_BOX) -> tuple[int, int, int]:
-    """Voxels of voxel_size m over box occupied by (both, ref only, pred only): LiDiff's tp, fn, fp."""
+    """Voxels of voxel_size m over box held by (both, ref only, pred only): LiDiff's tp, fn, fp."""
     edges = _checked_grid(voxel_size, box)
     pred_cells = np.unique(_cell_keys(_checked_cloud(pred, "pred"), edges))
     ref_cells = np.unique(_cell_keys(_checked_cloud(ref, "ref"), edges))

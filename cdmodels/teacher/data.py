@@ -63,8 +63,8 @@ class TeacherDataConfig:
     val_frames: int = 0  # validate on this many frames spread evenly over the split; 0: all of them
     seed: int = 0
     num_workers: int = 2  # DataLoader worker processes; 0 reads in the training process
-    # Folder for the per-frame arrays that are the same every epoch (cdmodels/teacher/frame_cache.py);
-    # "": none, every epoch reads and voxelizes its frames again.
+    # Folder for the per-frame arrays that are the same every epoch
+    # (cdmodels/teacher/frame_cache.py); "": none, every epoch reads and voxelizes its frames again.
     cache_dir: str = ""
 
     def __post_init__(self) -> None:
@@ -83,20 +83,22 @@ def stream_seed(rng: np.random.Generator) -> int:
 
 
 def frame_views(scan: np.ndarray, target: np.ndarray, kinds: tuple[str, ...], config: TeacherConfig,
-                rng: Any, user_scaffold: bool = False, prepared: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+                rng: Any, user_scaffold: bool = False,
+                prepared: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
     """The arrays of one frame: the encoder's scan, the target (reference) and one view per kind.
 
     ``scan`` (K, 3) is the prepared partial scan, ``target`` (N, 3) the built frame, ``rng(stream)``
     the frame's generator of a stream. ``user_scaffold``: the scan scaffold a user gets from
     ``cdmodels complete`` for this scan (``[scaffold] seed``), else one jittered per frame and epoch.
-    Float32 numpy out; ``t`` an int. ``prepared`` (the frame cache's arrays) holds the target already
-    voxelized and the encoder's scan, which are then not computed again.
+    Float32 numpy out; ``t`` an int. ``prepared`` (the frame cache's arrays) holds the target
+    already voxelized and the encoder's scan, which are then not computed again.
     """
     sizes = dataclasses.replace(config.scaffold, seed=stream_seed(rng(TARGET_STREAM)))
     if prepared is None:
         reference = target_scaffold(target, sizes)
     else:
-        reference = seeded_cut(prepared["target_voxels"], sizes.max_points, sizes.seed).astype(np.float32)
+        cut = seeded_cut(prepared["target_voxels"], sizes.max_points, sizes.seed)
+        reference = cut.astype(np.float32)
     views = {}
     for kind in kinds:
         if kind == "target":
@@ -113,7 +115,10 @@ def frame_views(scan: np.ndarray, target: np.ndarray, kinds: tuple[str, ...], co
         t = int(draw.integers(config.diffusion.timesteps))
         noise = draw.standard_normal(scaffold.shape, dtype=np.float32)
         views[kind] = {"scaffold": scaffold, "x0": x0, "noise": noise, "t": t}
-    encoder_scan = subsample_scan(scan, config.encoder) if prepared is None else np.array(prepared["encoder_scan"])
+    if prepared is None:
+        encoder_scan = subsample_scan(scan, config.encoder)
+    else:
+        encoder_scan = np.array(prepared["encoder_scan"])
     return {"scan": encoder_scan, "target": reference, "views": views}
 
 
@@ -163,8 +168,8 @@ class ScanTargetPairs(EpochSeededFrames):
     """
 
     def __init__(self, index: FrameIndex, kitti_root: str | Path, config: TeacherConfig, seed: int,
-                 scaffold_mix: float = 0.0, kinds: tuple[str, ...] | None = None, fixed_epoch: int | None = None,
-                 cache_dir: str | Path = ""):
+                 scaffold_mix: float = 0.0, kinds: tuple[str, ...] | None = None,
+                 fixed_epoch: int | None = None, cache_dir: str | Path = ""):
         for kind in kinds or ():
             if kind not in SCAFFOLDS:
                 raise ScaffoldError(f"scaffold {kind!r}: choose one of {', '.join(SCAFFOLDS)}")
@@ -180,18 +185,20 @@ class ScanTargetPairs(EpochSeededFrames):
         """(target, partial scan, the cache's arrays or None) of item i."""
         sequence, frame = self.index.items[i]
         if self.cache is None:
-            return self.index.read(i), sequence_partial_scan(self.sequences[sequence], frame, self.config.scan), None
+            scan = sequence_partial_scan(self.sequences[sequence], frame, self.config.scan)
+            return self.index.read(i), scan, None
 
         def compute() -> dict[str, np.ndarray]:
             target = self.index.read(i)
             scan = sequence_partial_scan(self.sequences[sequence], frame, self.config.scan)
-            # float32 once the cells are found: the cut only picks rows, so this equals casting after it
-            voxels = target_voxels(target[:, :3], self.config.scaffold.voxel_size).astype(np.float32) \
-                if len(target) else target
-            return {"target_voxels": voxels, "partial_scan": scan,
-                    "encoder_scan": subsample_scan(scan, self.config.encoder) if len(scan) else scan}
+            # float32 once the cells are found: the cut only picks rows, as casting after it
+            voxel = self.config.scaffold.voxel_size
+            voxels = target_voxels(target[:, :3], voxel).astype(np.float32) if len(target) else target
+            encoder_scan = subsample_scan(scan, self.config.encoder) if len(scan) else scan
+            return {"target_voxels": voxels, "partial_scan": scan, "encoder_scan": encoder_scan}
 
-        sources = [self.index.stores[sequence].path_of(frame), self.sequences[sequence].scan_paths[frame]]
+        sources = [self.index.stores[sequence].path_of(frame),
+                   self.sequences[sequence].scan_paths[frame]]
         arrays = self.cache.arrays(sequence, frame, sources, compute)
         return arrays["target_voxels"], np.asarray(arrays["partial_scan"]), arrays
 
@@ -212,8 +219,8 @@ class ScanTargetPairs(EpochSeededFrames):
         if kinds is None:
             kinds = ("scan",) if self.scaffold_mix > 0 and rng(MIX_STREAM).random() < self.scaffold_mix else ("target",)
         try:
-            arrays = frame_views(scan, target, kinds, self.config, rng, user_scaffold=self.fixed_epoch is not None,
-                                 prepared=prepared)
+            arrays = frame_views(scan, target, kinds, self.config, rng,
+                                 user_scaffold=self.fixed_epoch is not None, prepared=prepared)
         except ScaffoldError as error:
             raise ValueError(f"{where}: {error}") from None
         views = {kind: {key: value if key == "t" else torch.from_numpy(value) for key, value in view.items()}
@@ -233,12 +240,14 @@ def pair_splits(data: TeacherDataConfig, config: TeacherConfig,
     split (epoch 0 every time; the target view, and the scan view too when the training mixes;
     ``val_frames`` of its frames when set)."""
     train = ScanTargetPairs(FrameIndex(data.root, data.variant, data.train_sequences, "train", allow_partial),
-                            data.kitti_root, config, data.seed, data.scaffold_mix, cache_dir=data.cache_dir)
+                            data.kitti_root, config, data.seed, data.scaffold_mix,
+                            cache_dir=data.cache_dir)
     if not data.val_sequences:
         return train, None
     kinds = ("target", "scan") if data.scaffold_mix > 0 else ("target",)
     val = ScanTargetPairs(FrameIndex(data.root, data.variant, data.val_sequences, "val", allow_partial),
-                          data.kitti_root, config, data.seed, kinds=kinds, fixed_epoch=0, cache_dir=data.cache_dir)
+                          data.kitti_root, config, data.seed, kinds=kinds, fixed_epoch=0,
+                          cache_dir=data.cache_dir)
     if data.val_frames:
         return train, Subset(val, spread_frames(data.val_frames, len(val)).tolist())
     return train, val

@@ -51,20 +51,22 @@ METADATA_KEY = "cdmodels.eval_teacher"
 
 
 @torch.no_grad()
-def frame_clouds(model: Teacher, item: dict[str, Any], scaffold: str, steps: int) -> tuple[float, dict[str, Any]]:
+def frame_clouds(model: Teacher, item: dict[str, Any], scaffold: str,
+                 steps: int) -> tuple[float, dict[str, Any]]:
     """The validation loss and the three clouds of one item, each densified to ``output_points``."""
     config = model.config
     view = item["views"][scaffold]
-    loss = model([item["scan"]], [view["scaffold"]], [view["x0"]], [view["noise"]], [view["t"]])["frame_loss"][0]
+    scan = item["scan"]
+    loss = model([scan], [view["scaffold"]], [view["x0"]], [view["noise"]], [view["t"]])["frame_loss"][0]
     t = config.diffusion.inference_t
     signal, sigma = model.schedule.signal_noise(t, view["scaffold"])
     clouds = {
-        "completion": model.predict(item["scan"], view["scaffold"], t=t, steps=steps, noise=view["noise"]),
+        "completion": model.predict(scan, view["scaffold"], t=t, steps=steps, noise=view["noise"]),
         "noised_scaffold": view["scaffold"] + (sigma / signal) * view["noise"] * config.diffusion.data_scale,
         "scaffold": view["scaffold"],
     }
-    dense = {name: densify(cloud.float(), config.model.output_points, config.model.densify_neighbours,
-                           config.model.seed).cpu().numpy() for name, cloud in clouds.items()}
+    sizes = (config.model.output_points, config.model.densify_neighbours, config.model.seed)
+    dense = {name: densify(cloud.float(), *sizes).cpu().numpy() for name, cloud in clouds.items()}
     return float(loss), dense
 
 
@@ -72,7 +74,8 @@ def frame_clouds(model: Teacher, item: dict[str, Any], scaffold: str, steps: int
 def score_frame(model: Teacher, item: dict[str, Any], scaffold: str, steps: int) -> dict[str, Any]:
     """The validation loss and the three clouds' metrics of one item (on the model's device)."""
     loss, dense = frame_clouds(model, item, scaffold, steps)
-    reference = in_evaluation_volume(item["target"].cpu().numpy(), model.config.scaffold)  # both sides cropped alike
+    # both sides cropped alike
+    reference = in_evaluation_volume(item["target"].cpu().numpy(), model.config.scaffold)
     scored = {}
     for name, cloud in dense.items():
         cloud = in_evaluation_volume(cloud, model.config.scaffold)

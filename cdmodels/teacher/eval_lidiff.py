@@ -1,4 +1,4 @@
-"""``cdmodels eval-teacher --protocol lidiff``: the teacher's clouds scored on the published protocol.
+"""``cdmodels eval-teacher --protocol lidiff``: the teacher's clouds on the published protocol.
 
 The frames, items and clouds are those of ``cdmodels.teacher.eval`` (completion, noised scaffold,
 clean scaffold, each densified to ``[model] output_points``); each cloud is cropped to 50 m and
@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,23 +34,42 @@ from cdmodels.teacher.train import load_teacher
 from cdmodels.train import code_version, resolve_device, to_device
 
 
-def evaluate_teacher_lidiff(ckpt: str | Path, data: str | Path, root: str | Path, gt: str, sequence_map: SequenceMap,
-                            sequence: str = "08", scaffold: str = "target", frames: int = 50,
-                            device: str = "auto", steps: int | None = None,
-                            progress: bool = True, allow_partial: bool = False) -> tuple[dict[str, Any], pa.Table]:
+@dataclass(frozen=True)
+class LidiffEvaluation:
+    """What ``eval-teacher --protocol lidiff`` evaluates: a checkpoint on frames of one sequence."""
+
+    ckpt: str | Path
+    data: str | Path  # gtrefine output folder: the items (scaffolds) come from <gt>/<sequence>
+    root: str | Path  # SemanticKITTI root: the partial scans
+    gt: str
+    sequence: str = "08"
+    scaffold: str = "target"
+    frames: int = 50
+    device: str = "auto"
+    steps: int | None = None
+    allow_partial: bool = False
+
+
+def evaluate_teacher_lidiff(
+    request: LidiffEvaluation, sequence_map: SequenceMap, progress: bool = True
+) -> tuple[dict[str, Any], pa.Table]:
     """(result for JSON and Markdown, per-frame table of every cloud's protocol scores)."""
-    model, tables, state = load_teacher(ckpt)
-    torch_device = resolve_device(device)
+    model, tables, state = load_teacher(request.ckpt)
+    torch_device = resolve_device(request.device)
     model.to(torch_device).eval()
-    steps = model.config.diffusion.inference_steps if steps is None else steps
-    index = FrameIndex(data, gt, (sequence,), split="eval", allow_partial=allow_partial)
-    pairs = ScanTargetPairs(index, root, model.config, tables["data"].seed, kinds=(scaffold,), fixed_epoch=0)
-    chosen = spread_frames(frames, len(index))
+    steps = model.config.diffusion.inference_steps if request.steps is None else request.steps
+    index = FrameIndex(request.data, request.gt, (request.sequence,), split="eval",
+                       allow_partial=request.allow_partial)
+    pairs = ScanTargetPairs(index, request.root, model.config, tables["data"].seed,
+                            kinds=(request.scaffold,), fixed_epoch=0)
+    chosen = spread_frames(request.frames, len(index))
     started = time.perf_counter()
     rows: list[dict[str, Any]] = []
-    for i in tqdm(chosen, desc=f"eval-teacher (lidiff) {sequence}", unit="frame", disable=not progress):
+    bar = tqdm(chosen, desc=f"eval-teacher (lidiff) {request.sequence}", unit="frame",
+               disable=not progress)
+    for i in bar:
         item = to_device(pairs[int(i)], torch_device)
-        _, dense = frame_clouds(model, item, scaffold, steps)
+        _, dense = frame_clouds(model, item, request.scaffold, steps)
         _, reference = sequence_map.frame(item["frame"])
         for name in CLOUDS:
             cloud = within_range(dense[name])
@@ -58,21 +78,26 @@ def evaluate_teacher_lidiff(ckpt: str | Path, data: str | Path, root: str | Path
     table = pa.Table.from_pylist(rows)
     data_tables = tables["data"]
     result = {
-        "protocol": PROTOCOL, "volume": VOLUME, "scaffold": scaffold, "checkpoint": str(ckpt),
-        "epoch": int(state["epoch"]), "step": int(state["step"]),
-        "trained_on": f"{data_tables.variant} of sequences {', '.join(data_tables.train_sequences)}",
-        "map": str(sequence_map.folder), "sequence": sequence,
+        "protocol": PROTOCOL, "volume": VOLUME, "scaffold": request.scaffold,
+        "checkpoint": str(request.ckpt), "epoch": int(state["epoch"]), "step": int(state["step"]),
+        "trained_on": f"{data_tables.variant} of sequences "
+                      f"{', '.join(data_tables.train_sequences)}",
+        "map": str(sequence_map.folder), "sequence": request.sequence,
         "frames": [int(index.items[int(i)][1]) for i in chosen], "steps": steps,
-        "metrics": {name: summarize_lidiff(table.filter(pc.equal(table.column("cloud"), name))) for name in CLOUDS},
+        "metrics": {name: summarize_lidiff(table.filter(pc.equal(table.column("cloud"), name)))
+                    for name in CLOUDS},
         "code_version": code_version(), "seconds": round(time.perf_counter() - started, 2),
     }
-    metadata = {key: result[key] for key in ("protocol", "volume", "scaffold", "checkpoint", "trained_on", "map",
-                                             "sequence", "steps", "code_version")}
+    keys = ("protocol", "volume", "scaffold", "checkpoint", "trained_on", "map", "sequence",
+            "steps", "code_version")
+    metadata = {key: result[key] for key in keys}
     return result, table.replace_schema_metadata({METADATA_KEY: json.dumps(metadata)})
 
 
 def table_markdown_lidiff(result: dict[str, Any]) -> str:
-    rows = [(f"teacher: {CLOUD_TITLES[name]}, scaffold {result['scaffold']}", result["metrics"][name])
-            for name in CLOUDS]
+    rows = [
+        (f"teacher: {CLOUD_TITLES[name]}, scaffold {result['scaffold']}", result["metrics"][name])
+        for name in CLOUDS
+    ]
     evaluation = f"sequence {result['sequence']}, map {result['map']}"
     return format_lidiff_table(rows, evaluation, result["trained_on"]) + "\n"

@@ -31,9 +31,19 @@ ARRAYS = ("target_voxels", "partial_scan", "encoder_scan")
 
 def settings_key(scan: object, encoder: object, scaffold_voxel: float) -> str:
     """16 hex digits of the settings the cached arrays depend on."""
-    encoder_settings = {k: v for k, v in asdict(encoder).items() if k in ("voxel_size", "max_points", "seed")}
-    text = json.dumps({"version": CACHE_VERSION, "scan": asdict(scan), "encoder": encoder_settings,
-                       "scaffold_voxel": scaffold_voxel}, sort_keys=True, default=str)
+    encoder_settings = {
+        k: v for k, v in asdict(encoder).items() if k in ("voxel_size", "max_points", "seed")
+    }
+    text = json.dumps(
+        {
+            "version": CACHE_VERSION,
+            "scan": asdict(scan),
+            "encoder": encoder_settings,
+            "scaffold_voxel": scaffold_voxel,
+        },
+        sort_keys=True,
+        default=str,
+    )
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -50,18 +60,26 @@ def npy_bytes(array: np.ndarray) -> bytes:
 
 
 class FrameCache:
-    """``arrays(sequence, frame, sources, compute)``: the cached arrays of a frame, or ``compute()``'s, stored."""
+    """``arrays(sequence, frame, sources, compute)``: a frame's cached arrays, else computed."""
 
     def __init__(self, folder: str | os.PathLike, key: str):
         self.folder = Path(folder) / key
 
-    def arrays(self, sequence: str, frame: int, sources: list[Path],
-               compute: Callable[[], dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    def arrays(
+        self,
+        sequence: str,
+        frame: int,
+        sources: list[Path],
+        compute: Callable[[], dict[str, np.ndarray]],
+    ) -> dict[str, np.ndarray]:
         where = self.folder / sequence / f"{frame:06d}"
         stamp = file_stamp(*sources)
         try:
             if json.loads((where / "stamp.json").read_text()) == stamp:
-                return {name: np.load(where / f"{name}.npy", mmap_mode="r", allow_pickle=False) for name in ARRAYS}
+                return {
+                    name: np.load(where / f"{name}.npy", mmap_mode="r", allow_pickle=False)
+                    for name in ARRAYS
+                }
         except (FileNotFoundError, ValueError, OSError):
             pass  # absent, half written or damaged: computed again below
         arrays = compute()

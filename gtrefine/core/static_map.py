@@ -1,4 +1,4 @@
-"""LiDiff's whole-sequence static map, one scan at a time: the arithmetic of its ``map_from_scans.py``.
+"""LiDiff's whole-sequence static map, one scan at a time: the arithmetic of ``map_from_scans.py``.
 
 LiDiff (PRBonn/LiDiff, ``lidiff/map_from_scans.py``) builds ``map_clean.npy`` per sequence thus:
 
@@ -47,15 +47,16 @@ def one_torch_thread() -> Iterator[None]:
 
 
 def lidiff_pose(camera_pose: np.ndarray, tr: np.ndarray | None) -> np.ndarray:
-    """(4, 4) float64 LiDAR pose as LiDiff computes it: ``inv(Tr) @ (P @ Tr)``, P itself without Tr."""
+    """(4, 4) float64 LiDAR pose as LiDiff computes it: ``inv(Tr) @ (P @ Tr)``; P without Tr."""
     if tr is None:
         return np.asarray(camera_pose, dtype=np.float64)
     return np.matmul(np.linalg.inv(tr), np.matmul(camera_pose, tr))
 
 
-def static_points(scan: np.ndarray, labels: np.ndarray | None, pose: np.ndarray,
-                  near: float = LIDIFF_NEAR) -> np.ndarray:
-    """(M, 3) float32 map-frame points of one (N, 4) float32 scan, filtered and placed as LiDiff does.
+def static_points(
+    scan: np.ndarray, labels: np.ndarray | None, pose: np.ndarray, near: float = LIDIFF_NEAR
+) -> np.ndarray:
+    """(M, 3) float32 map-frame points of one (N, 4) float32 scan, filtered and placed as LiDiff.
 
     ``labels`` None (a sequence without labels) keeps every point: moving objects then stay in.
     """
@@ -114,7 +115,7 @@ def _members(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
 
 
 class FirstVoxelTiles:
-    """Which voxels the map holds, as one sorted key set per tile, kept in memory only near the sensor.
+    """Which voxels the map holds: one sorted key set per tile, in memory only near the sensor.
 
     ``add(points)`` returns the indices of the points that open a voxel no earlier point filled
     (the first of each new voxel, in point order): LiDiff's map gains exactly those points. A tile
@@ -122,8 +123,13 @@ class FirstVoxelTiles:
     ``load_points(tile)`` returns the map points it holds (from disk), and its keys are rebuilt.
     """
 
-    def __init__(self, voxel: float, tile_voxels: int, idle_scans: int,
-                 load_points: Callable[[tuple[int, int]], np.ndarray]):
+    def __init__(
+        self,
+        voxel: float,
+        tile_voxels: int,
+        idle_scans: int,
+        load_points: Callable[[tuple[int, int]], np.ndarray],
+    ):
         self.voxel = voxel
         self.tile_voxels = tile_voxels
         self.idle_scans = idle_scans
@@ -160,7 +166,9 @@ class FirstVoxelTiles:
         return first[is_new], tiles[is_new]
 
     def _forget_idle(self) -> None:
-        for tile in [t for t, used in self.last_used.items() if self.calls - used >= self.idle_scans]:
+        for tile in [
+            t for t, used in self.last_used.items() if self.calls - used >= self.idle_scans
+        ]:
             del self.keys[tile], self.last_used[tile]
 
     def resident_keys(self) -> int:

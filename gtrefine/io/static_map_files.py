@@ -1,4 +1,4 @@
-"""Files of a whole-sequence static map (``gtrefine map``): LiDiff's ``map_clean.npy`` and Parquet tiles.
+"""Files of a whole-sequence static map (``gtrefine map``): ``map_clean.npy`` and Parquet tiles.
 
 A finished map folder ``OUT/map/<variant>/sequences/<seq>/`` holds:
 
@@ -44,12 +44,14 @@ def tile_name(tile: tuple[int, int]) -> str:
 
 
 class MapStream:
-    """Append-only raw float32 files of a map being built: the map in order and each tile's points."""
+    """Append-only raw float32 files of a map being built: the map in order, each tile's points."""
 
     def __init__(self, folder: Path):
         self.work = folder / WORK_DIR
         if self.work.is_symlink():
-            raise OutputError(f"{self.work} is a symbolic link; remove it (a map never follows links)")
+            raise OutputError(
+                f"{self.work} is a symbolic link; remove it (a map never follows links)"
+            )
         if self.work.exists():
             shutil.rmtree(self.work)
         (self.work / TILES_DIR).mkdir(parents=True)
@@ -78,10 +80,13 @@ class MapStream:
         return np.fromfile(self._tile_path(tile), dtype=np.float32).reshape(-1, 3)
 
     def write_npy(self, path: Path) -> None:
-        """The stream as an (M, 3) float32 ``.npy`` file, copied in chunks and renamed into place."""
+        """The stream as an (M, 3) float32 ``.npy`` file, copied in chunks, renamed into place."""
         tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        header = {"descr": np.lib.format.dtype_to_descr(np.dtype(np.float32)),
-                  "fortran_order": False, "shape": (self.points, 3)}
+        header = {
+            "descr": np.lib.format.dtype_to_descr(np.dtype(np.float32)),
+            "fortran_order": False,
+            "shape": (self.points, 3),
+        }
         try:
             with open(tmp, "wb") as out, open(self.work / STREAM_NAME, "rb") as stream:
                 np.lib.format.write_array_header_1_0(out, header)
@@ -99,14 +104,36 @@ class MapStream:
         for tile in sorted(self.tile_counts):
             points = self.tile_points(tile)
             table = pa.table({axis: points[:, i] for i, axis in enumerate("xyz")})
-            atomic_write_parquet(folder / f"{tile_name(tile)}.parquet", table, row_group_size=1 << 20)
-            rows.append({"ix": tile[0], "iy": tile[1], "file": f"{tile_name(tile)}.parquet",
-                         "x_min": tile[0] * tile_size, "x_max": (tile[0] + 1) * tile_size,
-                         "y_min": tile[1] * tile_size, "y_max": (tile[1] + 1) * tile_size,
-                         "points": len(points)})
-        index = pa.Table.from_pylist(rows, schema=pa.schema([
-            ("ix", pa.int32()), ("iy", pa.int32()), ("file", pa.string()), ("x_min", pa.float64()),
-            ("x_max", pa.float64()), ("y_min", pa.float64()), ("y_max", pa.float64()), ("points", pa.int64())]))
+            atomic_write_parquet(
+                folder / f"{tile_name(tile)}.parquet", table, row_group_size=1 << 20
+            )
+            rows.append(
+                {
+                    "ix": tile[0],
+                    "iy": tile[1],
+                    "file": f"{tile_name(tile)}.parquet",
+                    "x_min": tile[0] * tile_size,
+                    "x_max": (tile[0] + 1) * tile_size,
+                    "y_min": tile[1] * tile_size,
+                    "y_max": (tile[1] + 1) * tile_size,
+                    "points": len(points),
+                }
+            )
+        index = pa.Table.from_pylist(
+            rows,
+            schema=pa.schema(
+                [
+                    ("ix", pa.int32()),
+                    ("iy", pa.int32()),
+                    ("file", pa.string()),
+                    ("x_min", pa.float64()),
+                    ("x_max", pa.float64()),
+                    ("y_min", pa.float64()),
+                    ("y_max", pa.float64()),
+                    ("points", pa.int64()),
+                ]
+            ),
+        )
         atomic_write_parquet(folder / TILE_INDEX, index)
         return rows
 
@@ -120,9 +147,13 @@ def read_map_manifest(folder: str | os.PathLike) -> dict:
     try:
         manifest = json.loads(path.read_text())
     except FileNotFoundError:
-        raise OutputError(f"{path}: not found; {folder} is not a finished map (run gtrefine map)") from None
+        raise OutputError(
+            f"{path}: not found; {folder} is not a finished map (run gtrefine map)"
+        ) from None
     except (json.JSONDecodeError, UnicodeDecodeError):
-        raise OutputError(f"{path}: damaged (not JSON); delete {folder} and run gtrefine map again") from None
+        raise OutputError(
+            f"{path}: damaged (not JSON); delete {folder} and run gtrefine map again"
+        ) from None
     if manifest.get("status") != "complete":
         raise OutputError(f"{path}: the map was not finished; run gtrefine map again")
     return manifest
@@ -134,14 +165,17 @@ def read_static_map(folder: str | os.PathLike) -> np.ndarray:
     path = Path(folder) / MAP_NAME
     points = np.load(path, mmap_mode="r", allow_pickle=False)
     if points.shape != (manifest["outputs"]["points"], 3) or points.dtype != np.float32:
-        raise OutputError(f"{path}: holds {points.shape} {points.dtype}, its manifest says "
-                          f"({manifest['outputs']['points']}, 3) float32; the file was changed or truncated")
+        raise OutputError(
+            f"{path}: holds {points.shape} {points.dtype}, its manifest says "
+            f"({manifest['outputs']['points']}, 3) float32; the file was changed or truncated"
+        )
     return points
 
 
-def read_map_region(folder: str | os.PathLike, x_range: tuple[float, float],
-                    y_range: tuple[float, float]) -> np.ndarray:
-    """(K, 3) float32 map points with x_min <= x < x_max and y_min <= y < y_max, from the tiles only."""
+def read_map_region(
+    folder: str | os.PathLike, x_range: tuple[float, float], y_range: tuple[float, float]
+) -> np.ndarray:
+    """(K, 3) float32 map points with x0 <= x < x1 and y0 <= y < y1, read from the tiles only."""
     margin = read_map_manifest(folder)["config"]["voxel"]  # float32 rounding at a tile's edge
     tiles = Path(folder) / TILES_DIR
     index = pq.read_table(tiles / TILE_INDEX).to_pylist()
@@ -153,7 +187,11 @@ def read_map_region(folder: str | os.PathLike, x_range: tuple[float, float],
             continue
         table = pq.read_table(tiles / row["file"])
         points = np.stack([table.column(axis).to_numpy() for axis in "xyz"], axis=1)
-        inside = ((points[:, 0] >= x_range[0]) & (points[:, 0] < x_range[1])
-                  & (points[:, 1] >= y_range[0]) & (points[:, 1] < y_range[1]))
+        inside = (
+            (points[:, 0] >= x_range[0])
+            & (points[:, 0] < x_range[1])
+            & (points[:, 1] >= y_range[0])
+            & (points[:, 1] < y_range[1])
+        )
         parts.append(points[inside])
     return np.concatenate(parts)

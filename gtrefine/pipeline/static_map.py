@@ -27,7 +27,12 @@ import numpy as np
 from tqdm import tqdm
 
 from gtrefine.core.static_map import (
-    LIDIFF_NEAR, LIDIFF_VOXEL, FirstVoxelTiles, lidiff_pose, one_torch_thread, static_points,
+    LIDIFF_NEAR,
+    LIDIFF_VOXEL,
+    FirstVoxelTiles,
+    lidiff_pose,
+    one_torch_thread,
+    static_points,
 )
 from gtrefine.datasets import LidarSequence, open_sequence
 from gtrefine.errors import BuildError, OutputError, PoseError
@@ -51,13 +56,17 @@ class MapConfig:
     voxel: float = LIDIFF_VOXEL  # m
     near: float = LIDIFF_NEAR  # m, over the norm of (x, y, z, remission) as LiDiff
     tile_size: float = 51.2  # m, side of a Parquet tile and of a key set in memory
-    idle_scans: int = 50  # a tile's key set leaves memory after this many scans without a point in it
+    idle_scans: int = (
+        50  # a tile's key set leaves memory after this many scans without a point in it
+    )
 
     def __post_init__(self) -> None:
         if not (self.voxel > 0 and self.near >= 0 and self.idle_scans >= 1):
             raise BuildError(f"map settings {asdict(self)}: voxel > 0, near >= 0, idle_scans >= 1")
         if abs(round(self.tile_size / self.voxel) * self.voxel - self.tile_size) > 1e-9:
-            raise BuildError(f"tile_size {self.tile_size} m is not a whole number of {self.voxel} m voxels")
+            raise BuildError(
+                f"tile_size {self.tile_size} m is not a whole number of {self.voxel} m voxels"
+            )
 
     @property
     def tile_voxels(self) -> int:
@@ -77,14 +86,20 @@ class MapSummary:
 
 
 def refined_poses_file(out: str | os.PathLike, seq: str) -> Path:
-    """``OUT/poses/<seq>/poses_refined.txt`` of a finished refinement, else a ``PoseError`` saying what to run."""
+    """``OUT/poses/<seq>/poses_refined.txt`` of a finished refinement, else a ``PoseError``."""
     path = Path(out) / str(REFINED_POSES).format(seq=seq)
-    manifest = read_manifest(path.parent / REFINED_MANIFEST, PoseError, f"run gtrefine poses --seq {seq} again")
+    manifest = read_manifest(
+        path.parent / REFINED_MANIFEST, PoseError, f"run gtrefine poses --seq {seq} again"
+    )
     if manifest is None or manifest.get("status") != "complete":
-        raise PoseError(f"{path.parent}: no finished pose refinement; run gtrefine poses --seq {seq} "
-                        f"--out {out} first (v3 maps are placed by its poses)")
+        raise PoseError(
+            f"{path.parent}: no finished pose refinement; run gtrefine poses --seq {seq} "
+            f"--out {out} first (v3 maps are placed by its poses)"
+        )
     if not path.is_file() or file_sha256(path) != manifest.get("outputs", {}).get("poses_sha256"):
-        raise PoseError(f"{path}: missing or changed after its refinement; run gtrefine poses again")
+        raise PoseError(
+            f"{path}: missing or changed after its refinement; run gtrefine poses again"
+        )
     return path
 
 
@@ -93,11 +108,18 @@ class StaticMapBuild:
 
     def __init__(self, variant: str, options: RunOptions, config: MapConfig = MapConfig()):
         if variant not in VARIANTS:
-            raise BuildError(f"--variant {variant!r}: a map is v1 (dataset poses) or v3 (refined poses)")
+            raise BuildError(
+                f"--variant {variant!r}: a map is v1 (dataset poses) or v3 (refined poses)"
+            )
         if options.root is None or options.seq is None:
             raise BuildError("a map needs a dataset root (--root) and a sequence (--seq)")
         self.root, self.seq, self.out = Path(options.root), options.seq, Path(options.out)
-        self.variant, self.config, self.dataset, self.progress = variant, config, options.dataset, options.progress
+        self.variant, self.config, self.dataset, self.progress = (
+            variant,
+            config,
+            options.dataset,
+            options.progress,
+        )
         self.folder = self.out / MAP_DIR / variant / "sequences" / self.seq
 
     def run(self) -> MapSummary:
@@ -123,35 +145,53 @@ class StaticMapBuild:
         return sequence, Path(sequence.poses_file)
 
     def describe_inputs(self, sequence: LidarSequence, poses_file: Path) -> dict[str, Any]:
-        return {"root": str(self.root.resolve()), "sequence": sequence.name, "dataset": self.dataset,
-                "variant": self.variant, "poses_file": str(poses_file.resolve()),
-                "poses_sha256": file_sha256(poses_file), "scans": len(sequence), "labels": sequence.has_labels}
+        return {
+            "root": str(self.root.resolve()),
+            "sequence": sequence.name,
+            "dataset": self.dataset,
+            "variant": self.variant,
+            "poses_file": str(poses_file.resolve()),
+            "poses_sha256": file_sha256(poses_file),
+            "scans": len(sequence),
+            "labels": sequence.has_labels,
+        }
 
     def finished(self, inputs: dict[str, Any]) -> dict[str, Any] | None:
-        """The manifest of a finished map made from the same inputs and settings (reused), else None."""
+        """The manifest of a finished map of the same inputs and settings (reused), else None."""
         manifest = read_manifest(self.folder / MANIFEST_NAME, OutputError, f"delete {self.folder}")
         if manifest is None or manifest.get("status") != "complete":
             return None
         same = manifest.get("inputs") == inputs and manifest.get("config") == asdict(self.config)
         map_path = self.folder / MAP_NAME
-        intact = map_path.is_file() and file_sha256(map_path) == manifest["outputs"].get("map_sha256")
+        intact = map_path.is_file() and file_sha256(map_path) == manifest["outputs"].get(
+            "map_sha256"
+        )
         return manifest if same and intact else None
 
     def prepare_folder(self) -> None:
         for part in (self.out, self.out / MAP_DIR, self.folder.parent, self.folder):
             if part.is_symlink():
-                raise OutputError(f"{part} is a symbolic link; a map is written only into real folders under --out")
+                raise OutputError(
+                    f"{part} is a symbolic link; a map is written only into real folders"
+                )
         self.folder.mkdir(parents=True, exist_ok=True)
-        (self.folder / MANIFEST_NAME).unlink(missing_ok=True)  # from here on the folder is not a map
+        (self.folder / MANIFEST_NAME).unlink(
+            missing_ok=True
+        )  # from here on the folder is not a map
 
     def accumulate(self, sequence: LidarSequence, stream: MapStream) -> None:
         """Every scan, in order: filtered, placed, and its points of new voxels appended."""
         tr = sequence.calib.Tr if hasattr(sequence, "calib") else None
         camera_poses = getattr(sequence, "camera_poses", None)
-        voxels = FirstVoxelTiles(self.config.voxel, self.config.tile_voxels, self.config.idle_scans,
-                                 stream.tile_points)
-        bar = tqdm(total=len(sequence), desc=f"map {self.variant} seq {sequence.name}", unit="scan",
-                   disable=not self.progress)
+        voxels = FirstVoxelTiles(
+            self.config.voxel, self.config.tile_voxels, self.config.idle_scans, stream.tile_points
+        )
+        bar = tqdm(
+            total=len(sequence),
+            desc=f"map {self.variant} seq {sequence.name}",
+            unit="scan",
+            disable=not self.progress,
+        )
         for index in range(len(sequence)):
             scan = sequence.scan(index)
             labels = sequence.labels(index, len(scan))
@@ -176,29 +216,59 @@ class StaticMapBuild:
         if calib is not None and calib.is_file():
             atomic_write_text(self.folder / "calib.txt", calib.read_text())
 
-    def write_manifest(self, inputs: dict[str, Any], stream: MapStream, wall: float) -> dict[str, Any]:
+    def write_manifest(
+        self, inputs: dict[str, Any], stream: MapStream, wall: float
+    ) -> dict[str, Any]:
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         manifest = {
-            "tool": "gtrefine map", "code_version": code_version(), "status": "complete",
-            "inputs": inputs, "config": asdict(self.config),
+            "tool": "gtrefine map",
+            "code_version": code_version(),
+            "status": "complete",
+            "inputs": inputs,
+            "config": asdict(self.config),
             "frame": "LiDAR frame of scan 0 (inv(Tr) @ P @ Tr), metres, as LiDiff's map_clean.npy",
-            "moving_objects": "removed by label" if inputs["labels"] else "kept: the sequence has no labels",
-            "outputs": {"map": MAP_NAME, "map_sha256": file_sha256(self.folder / MAP_NAME),
-                        "points": stream.points, "tiles": len(self.tile_rows)},
-            "run": {"finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                    "wall_s": round(wall, 3), "peak_rss_mib": round(peak, 1), "tile_reloads": self.reloads},
+            "moving_objects": (
+                "removed by label" if inputs["labels"] else "kept: the sequence has no labels"
+            ),
+            "outputs": {
+                "map": MAP_NAME,
+                "map_sha256": file_sha256(self.folder / MAP_NAME),
+                "points": stream.points,
+                "tiles": len(self.tile_rows),
+            },
+            "run": {
+                "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                "wall_s": round(wall, 3),
+                "peak_rss_mib": round(peak, 1),
+                "tile_reloads": self.reloads,
+            },
         }
         atomic_write_text(self.folder / MANIFEST_NAME, json.dumps(manifest, indent=2))
         return manifest
 
     def summary(self, manifest: dict[str, Any], reused: bool) -> MapSummary:
         run, outputs = manifest["run"], manifest["outputs"]
-        return MapSummary(self.folder, reused, manifest["inputs"]["scans"], outputs["points"], outputs["tiles"],
-                          manifest["inputs"]["labels"], run["wall_s"], run["peak_rss_mib"])
+        return MapSummary(
+            self.folder,
+            reused,
+            manifest["inputs"]["scans"],
+            outputs["points"],
+            outputs["tiles"],
+            manifest["inputs"]["labels"],
+            run["wall_s"],
+            run["peak_rss_mib"],
+        )
 
 
 def format_map_summary(summary: MapSummary) -> str:
-    state = "reused" if summary.reused else f"built in {summary.wall_s:.1f} s, peak {summary.peak_rss_mib:.0f} MiB"
+    state = (
+        "reused"
+        if summary.reused
+        else f"built in {summary.wall_s:.1f} s, peak {summary.peak_rss_mib:.0f} MiB"
+    )
     labels = "" if summary.labels else "; no labels: moving objects were NOT removed"
-    return (f"{summary.folder}: {summary.points:,} points from {summary.scans} scans in {summary.tiles} tiles "
-            f"({state}){labels}")
+    return (
+        f"{summary.folder}: {summary.points:,} points from {summary.scans} scans, "
+        f"{summary.tiles} tiles "
+        f"({state}){labels}"
+    )
