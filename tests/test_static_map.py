@@ -196,3 +196,23 @@ def test_a_finished_map_is_reused_and_a_damaged_one_rebuilt(labelled, tmp_path):
     rebuilt = map_build("v1", labelled, tmp_path / "out").run()
     assert not rebuilt.reused and path.read_bytes() == data
     shutil.rmtree(tmp_path / "out")
+
+
+@pytest.mark.slow
+def test_cli_v3_map_after_gtrefine_poses_equals_lidiffs_on_the_refined_poses(labelled, tmp_path):
+    from click.testing import CliRunner
+
+    from gtrefine.cli import main
+
+    out = tmp_path / "out"
+    common = ["--root", str(labelled), "--seq", "0", "--out", str(out), "--quiet"]
+    refined = CliRunner().invoke(main, ["poses", *common])
+    assert refined.exit_code == 0, refined.output
+    mapped = CliRunner().invoke(main, ["map", "--variant", "v3", *common])
+    assert mapped.exit_code == 0, mapped.output
+    folder = out / "map" / "v3" / "sequences" / "00"
+    poses = out / "poses" / "00" / "poses_refined.txt"
+    seq_dir = labelled / "sequences" / "00"
+    assert np.array_equal(read_static_map(folder), lidiff_map(seq_dir, poses))
+    assert (folder / "poses.txt").read_bytes() == poses.read_bytes()
+    assert (folder / "poses.txt").read_bytes() != (seq_dir / "poses.txt").read_bytes()
