@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import functools
-import json
 from collections.abc import Callable
 from pathlib import Path
 
 import click
 
 from cdmodels import __version__
-from gtrefine.api import GuardedGroup, UserFacingError
+from gtrefine.api import COUNT, INDEX, GuardedGroup, UserFacingError, json_text, output_file, output_folder
 from cdmodels.evaluation import evaluate as evaluation
 
 DEVICES = click.Choice(["auto", "cuda", "cpu"])
@@ -75,12 +74,13 @@ def train_vae(config_path: str | None, data: str | None, device: str, out: str |
 @click.option("--ckpt", required=True, type=click.Path(dir_okay=False), help="Checkpoint of train-vae (e.g. RUN/checkpoints/best.pt).")
 @click.option("--data", required=True, type=click.Path(file_okay=False), help="gtrefine output folder holding <variant>/<seq>/.")
 @click.option("--seq", "sequence", default="08", show_default=True)
-@click.option("--frames", default=50, show_default=True, help="Frames spread evenly over the sequence.")
+@click.option("--frames", type=COUNT, default=50, show_default=True, help="Frames spread evenly over the sequence.")
 @click.option("--variant", help="Ground-truth variant folder [default: the checkpoint's data.variant].")
 @click.option("--reference", type=click.Choice(["input", "full"]), default="input", show_default=True,
               help="Score against the sampled input points or the full built frame.")
 @click.option("--device", type=DEVICES, default="auto", show_default=True)
-@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the result as JSON here.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), callback=output_file,
+              help="Also write the result as JSON here.")
 @user_errors
 def eval_vae(ckpt: str, data: str, sequence: str, frames: int, variant: str | None, reference: str, device: str,
              json_path: str | None, allow_partial: bool) -> None:
@@ -129,16 +129,17 @@ def train_teacher(config_path: str | None, gt: str | None, data: str | None, roo
 @click.option("--ckpt", required=True, type=click.Path(dir_okay=False), help="Checkpoint of train-teacher.")
 @click.option("--scan", "scan_path", required=True, type=click.Path(dir_okay=False),
               help="The scan to complete: KITTI .bin (or .ply, .npz), x y z in its LiDAR frame, metres.")
-@click.option("--out", required=True, type=click.Path(dir_okay=False), help="The completion, written as PLY.")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), callback=output_file,
+              help="The completion, written as PLY.")
 @click.option("--scaffold", type=click.Choice(["scan", "target"]), default="scan", show_default=True,
               help="scan: from the scan alone; target: from --target (the answer: denoising, not completion).")
 @click.option("--target", type=click.Path(exists=True),
               help="The completion target: a cloud file, or a gtrefine folder OUT/<variant>/<seq> with --frame.")
-@click.option("--frame", type=int, help="The target's frame when --target is a gtrefine folder.")
-@click.option("--steps", type=int, help="x0 in K DDIM steps from t = 200 [default: the checkpoint's, 1].")
-@click.option("--points", type=int, help="Points of the completion [default: the checkpoint's output_points, 20,000].")
+@click.option("--frame", type=INDEX, help="The target's frame when --target is a gtrefine folder.")
+@click.option("--steps", type=COUNT, help="x0 in K DDIM steps from t = 200 [default: the checkpoint's, 1].")
+@click.option("--points", type=COUNT, help="Points of the completion [default: the checkpoint's output_points, 20,000].")
 @click.option("--device", type=DEVICES, default="auto", show_default=True)
-@click.option("--png", type=click.Path(dir_okay=False), help="Also render scan, completion (and target) from above.")
+@click.option("--png", type=click.Path(dir_okay=False), callback=output_file, help="Also render scan, completion (and target) from above.")
 @user_errors
 def complete(ckpt: str, scan_path: str, out: str, scaffold: str, target: str | None, frame: int | None,
              steps: int | None, points: int | None, device: str, png: str | None, allow_partial: bool) -> None:
@@ -159,11 +160,12 @@ def complete(ckpt: str, scan_path: str, out: str, scaffold: str, target: str | N
 @click.option("--seq", "sequence", default="08", show_default=True)
 @click.option("--scaffold", type=click.Choice(["target", "scan"]), required=True,
               help="target: the paper's protocol (needs the answer); scan: from the partial scan alone.")
-@click.option("--frames", default=50, show_default=True, help="Frames spread evenly over the sequence.")
-@click.option("--steps", type=int, help="x0 in K DDIM steps from t = 200 [default: the checkpoint's, 1].")
+@click.option("--frames", type=COUNT, default=50, show_default=True, help="Frames spread evenly over the sequence.")
+@click.option("--steps", type=COUNT, help="x0 in K DDIM steps from t = 200 [default: the checkpoint's, 1].")
 @click.option("--device", type=DEVICES, default="auto", show_default=True)
-@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the result as JSON here.")
-@click.option("--out", "parquet_path", type=click.Path(dir_okay=False), help="Write the per-frame metrics to this .parquet file.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), callback=output_file,
+              help="Also write the result as JSON here.")
+@click.option("--out", "parquet_path", type=click.Path(dir_okay=False), callback=output_file, help="Write the per-frame metrics to this .parquet file.")
 @click.option("--protocol", type=click.Choice(["direct", "lidiff"]), default="direct",
               show_default=True,
               help="direct: against the --gt frames in the evaluation volume; lidiff: "
@@ -218,10 +220,10 @@ def eval_teacher(ckpt: str, data: str, root: str, gt: str, sequence: str, scaffo
 @click.option("--data", required=True, type=click.Path(file_okay=False), help="gtrefine output folder holding <variant>/<seq>/.")
 @click.option("--root", required=True, type=click.Path(file_okay=False), help="SemanticKITTI root (the partial scans).")
 @click.option("--seq", "sequence", default="08", show_default=True)
-@click.option("--frames", default=50, show_default=True, help="Frames spread evenly over the sequence.")
-@click.option("--steps", type=int, help="x0 in K DDIM steps from t = 200 [default: the checkpoints', 1].")
+@click.option("--frames", type=COUNT, default=50, show_default=True, help="Frames spread evenly over the sequence.")
+@click.option("--steps", type=COUNT, help="x0 in K DDIM steps from t = 200 [default: the checkpoints', 1].")
 @click.option("--device", type=DEVICES, default="auto", show_default=True)
-@click.option("--out", required=True, type=click.Path(file_okay=False),
+@click.option("--out", required=True, type=click.Path(file_okay=False), callback=output_folder,
               help="Folder for table2.md, table2.json and each evaluation's JSON.")
 @user_errors
 def table2(checkpoints: tuple[str, ...], references: tuple[str, ...], scaffolds: tuple[str, ...], data: str, root: str,
@@ -246,7 +248,7 @@ def info(model: str, config: str, as_json: bool) -> None:
 
     described = MODELS[model]
     report = described.report(config)
-    click.echo(json.dumps(report, indent=2) if as_json else described.text(report))
+    click.echo(json_text(report) if as_json else described.text(report))
 
 
 @main.command()
@@ -268,7 +270,8 @@ def info(model: str, config: str, as_json: bool) -> None:
 @click.option("--train-split", default="not stated (pass --train-split)", show_default=True,
               help="--protocol lidiff: what the model was trained on, for the table.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (mean and std of each metric) instead of the table.")
-@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), help="Write the per-frame metrics to this .parquet file.")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), callback=output_file,
+              help="Write the per-frame metrics to this .parquet file.")
 def evaluate(pred: Path, ref: Path | None, protocol: str, map_dir: Path | None, scans: Path | None,
              train_split: str, as_json: bool, out: Path | None, allow_partial: bool) -> None:
     """Chamfer distances and LiDiff's metrics of PRED against REF, mean ± std over frames."""
@@ -286,7 +289,7 @@ def evaluate(pred: Path, ref: Path | None, protocol: str, map_dir: Path | None, 
         raise UserFacingError(str(error)) from None
     if out is not None:
         evaluation.write_frames(table, out)
-    click.echo(json.dumps(summary) if as_json else evaluation.format_summary(summary))
+    click.echo(json_text(summary, None) if as_json else evaluation.format_summary(summary))
 
 
 def _evaluate_lidiff(pred: Path, map_dir: Path | None, scans: Path | None, train_split: str,
@@ -304,7 +307,7 @@ def _evaluate_lidiff(pred: Path, map_dir: Path | None, scans: Path | None, train
     if out is not None:
         evaluation.write_frames(table, out)
     text = lidiff.format_lidiff_table([(pred.name, summary)], f"{map_dir}", train_split)
-    click.echo(json.dumps(summary) if as_json else text)
+    click.echo(json_text(summary, None) if as_json else text)
 
 
 if __name__ == "__main__":

@@ -5,7 +5,10 @@ output, the built frames (``FrameStore``), the scan reader and datasets, and sca
 explicit arguments.
 """
 
-from gtrefine.clitools import GuardedGroup, UserFacingError
+from gtrefine.clitools import (
+    COUNT, INDEX, NON_NEGATIVE, POSITIVE, FiniteFloat, GuardedGroup, UserFacingError, output_file,
+    output_folder,
+)
 from gtrefine.config import (
     ScanConfig,
     config_from_dict,
@@ -19,7 +22,10 @@ from gtrefine.core.filters import range_mask, voxel_downsample
 from gtrefine.core.static_map import lidiff_pose
 from gtrefine.datasets.semantickitti import Sequence, read_calib, read_camera_poses, read_scan
 from gtrefine.errors import EXIT_USER_ERROR, ConfigError, DatasetError, OutputError, UserError
-from gtrefine.io.atomic import atomic_write_bytes, atomic_write_parquet, atomic_write_text
+from gtrefine.io.atomic import atomic_write_bytes, atomic_write_json, atomic_write_parquet, atomic_write_text, json_text
+from gtrefine.io.safe import (
+    DiskFullError, check_writable, open_no_follow, real_dir, refuse_link, refuse_links_inside, write_error,
+)
 from gtrefine.io.provenance import code_version, file_sha256
 from gtrefine.io.names import plain_name
 from gtrefine.io.shards import FrameStore
@@ -34,5 +40,8 @@ __all__ = [
     "config_from_dict", "file_sha256", "full_scan_points", "prepare_points", "range_mask",
     "read_scan", "read_toml", "render_bev", "tables_from_dict", "tables_to_dict", "to_toml", "unknown_key",
     "UserFacingError", "RunOptions", "parse_frame_range", "plain_name", "voxel_downsample",
+    "COUNT", "INDEX", "NON_NEGATIVE", "POSITIVE", "FiniteFloat", "output_file", "output_folder", "DiskFullError",
+    "atomic_write_json", "check_writable", "json_text", "open_no_follow", "real_dir", "refuse_link",
+    "refuse_links_inside", "write_error",
     "lidiff_pose", "read_calib", "read_camera_poses", "read_static_map",
 ]

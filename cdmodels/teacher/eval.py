@@ -22,7 +22,6 @@ frames; the scaffold is named in the table title, the JSON (``"scaffold"``) and 
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Any
@@ -33,7 +32,7 @@ import pyarrow.compute as pc
 import torch
 from tqdm import tqdm
 
-from cdmodels.data import FrameIndex, spread_frames
+from cdmodels.data import FrameIndex, reference_view, spread_frames
 from cdmodels.evaluation.evaluate import UNITS, summarize
 from cdmodels.evaluation.metrics import METRIC_KEYS, frame_metrics
 from cdmodels.teacher.scaffolds import SCAFFOLDS, ScaffoldError, densify, evaluation_volume, in_evaluation_volume
@@ -42,7 +41,7 @@ from cdmodels.teacher.data import ScanTargetPairs
 from cdmodels.teacher.train import load_teacher
 from cdmodels.train import code_version, resolve_device, to_device
 from cdmodels.vae.eval import device_name
-from gtrefine.api import atomic_write_parquet, atomic_write_text
+from gtrefine.api import atomic_write_json, atomic_write_parquet, json_text
 
 CLOUDS = ("completion", "noised_scaffold", "scaffold")
 CLOUD_TITLES = {"completion": "completion", "noised_scaffold": "noised scaffold (eps_hat = 0)",
@@ -118,6 +117,9 @@ def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any]
     result: dict[str, Any] = {
         "scaffold": scaffold,
         "evaluation_volume": evaluation_volume(model.config.scaffold),
+        "reference_view": reference_view(Path(data) / gt / sequence),
+        "trained_on_sequences": list(tables["data"].train_sequences),
+        "held_out": sequence not in tables["data"].train_sequences,
         "checkpoint": str(ckpt),
         "epoch": int(state["epoch"]),
         "step": int(state["step"]),
@@ -146,7 +148,7 @@ def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any]
     metadata = {key: result[key] for key in ("scaffold", "evaluation_volume", "checkpoint", "epoch", "step", "trained_on", "reference",
                                              "data", "kitti_root", "sequence", "t", "steps", "output_points",
                                              "code_version")}
-    table = table.replace_schema_metadata({METADATA_KEY: json.dumps(metadata)})
+    table = table.replace_schema_metadata({METADATA_KEY: json_text(metadata, None)})
     return result, table
 
 
@@ -159,8 +161,16 @@ def evaluate_teacher(ckpt: str | Path, data: str | Path, root: str | Path, gt: s
                           allow_partial)
 
 
+def split_line(result: dict[str, Any]) -> str:
+    """Which streets the model was trained on and which it is scored on, and what the reference covers."""
+    trained = ", ".join(result.get("trained_on_sequences", [])) or "not recorded"
+    held = "held out" if result.get("held_out") else "a TRAINING sequence: this measures fit, not generalisation"
+    return (f"trained on sequences {trained}; scored on sequence {result['sequence']} ({held}); "
+            f"reference covers: {result.get('reference_view', 'not recorded')}")
+
+
 def title(result: dict[str, Any]) -> str:
-    return (f"Teacher trained on {result['trained_on']}, scored against {result['data']} ({len(result['frames'])} "
+    return (f"Teacher trained on {result['trained_on']} ({split_line(result)}), scored against {result['data']} ({len(result['frames'])} "
             f"frames), scaffold: {result['scaffold']}; x0 in {result['steps']} step(s) from t = {result['t']}, "
             f"{result['output_points']:,} points; checkpoint {result['checkpoint']} (epoch {result['epoch']}, "
             f"step {result['step']}); scored in the evaluation volume: "
@@ -187,7 +197,7 @@ def table_markdown(result: dict[str, Any]) -> str:
 
 
 def write_json(path: str | Path, result: dict[str, Any]) -> None:
-    atomic_write_text(path, json.dumps(result, indent=2) + "\n")
+    atomic_write_json(path, result)
 
 
 def write_frames(path: str | Path, table: pa.Table) -> None:

@@ -10,16 +10,15 @@ mean over frames of (CD_other - CD_matched) / CD_other. ``run_table2`` runs the 
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from cdmodels.teacher.eval import evaluate_model, write_json
+from cdmodels.teacher.eval import evaluate_model, split_line, write_json
 from cdmodels.teacher.train import load_teacher
 from cdmodels.errors import CheckpointError, ConfigError
-from gtrefine.api import atomic_write_text, plain_name
+from gtrefine.api import atomic_write_json, atomic_write_text, plain_name
 
 # The paper's Table 2, scaffold target, sequence 08 (4,071 frames): squared CD in m^2.
 PAPER = {"v1": {"v1": 0.362, "v2": 0.026}, "v2": {"v1": 0.396, "v2": 0.024}}
@@ -46,6 +45,7 @@ def assemble(results: list[dict[str, Any]]) -> dict[str, Any]:
         grid = grids.setdefault(result["scaffold"], {
             "sequence": result["sequence"], "frames": result["frames"], "rows": [], "columns": [], "cells": {},
             "evaluation_volume": result.get("evaluation_volume", "not recorded (an older result)"),
+            "split": split_line(result),
         })
         where = f"{result['checkpoint']} against {result['reference']} (scaffold {result['scaffold']})"
         if (result["sequence"], result["frames"]) != (grid["sequence"], grid["frames"]):
@@ -88,7 +88,8 @@ def markdown(grids: dict[str, Any]) -> str:
         columns = grid["columns"]
         lines += [f"### Table 2, scaffold `{scaffold}`: squared CD (m², mean ± std over {len(grid['frames'])} frames "
                   f"of sequence {grid['sequence']}), validation loss in brackets", "",
-                  f"Scored in the evaluation volume: {grid['evaluation_volume']}.", "",
+                  f"Scored in the evaluation volume: {grid['evaluation_volume']}.",
+                  f"Split: {grid.get('split', 'not recorded')}.", "",
                   "| trained on \\ scored against | " + " | ".join(columns) + " |",
                   "|---|" + "---:|" * len(columns)]
         for row in grid["rows"]:
@@ -140,5 +141,5 @@ def run_table2(checkpoints: list[str | Path], references: list[str], scaffolds: 
     grids = assemble(results)
     text = markdown(grids)
     atomic_write_text(out / "table2.md", text)
-    atomic_write_text(out / "table2.json", json.dumps({"tables": grids, "paper_target_scaffold_m2": PAPER}, indent=2) + "\n")
+    atomic_write_json(out / "table2.json", {"tables": grids, "paper_target_scaffold_m2": PAPER})
     return grids, text

@@ -44,9 +44,11 @@ from gtrefine.core.geometry import rotation_angle_deg, transform_points, transla
 from gtrefine.core.gicp import RegistrationCloud, align, registration_cloud, union_cloud
 from gtrefine.core.icp import gate
 from gtrefine.core.posegraph import Edge, optimize, uncovered_gaps
-from gtrefine.datasets import LidarSequence, SequenceSource
+from gtrefine.datasets import LidarSequence, SequenceSource, sequence_name
 from gtrefine.errors import PoseError
 from gtrefine.io.atomic import atomic_write_parquet, atomic_write_text
+from gtrefine.io.names import plain_name
+from gtrefine.io.safe import real_dir, refuse_links_inside
 from gtrefine.io.provenance import code_version, file_sha256
 from gtrefine.io.registration_chunks import (
     CHUNKS_DIR,
@@ -319,6 +321,7 @@ class PoseRefinement:
             raise PoseError("a pose refinement needs a dataset root (--root) and a sequence (--seq)")
         if options.method == "kiss-icp" and options.poses_file is not None:
             raise PoseError("--method kiss-icp estimates the poses from the scans alone; it takes no --poses file")
+        sequence_name(options.seq, options.dataset)  # before any work: it names the output folder
         self.config = config
         self.options = options
         self.started = time.time()
@@ -331,8 +334,9 @@ class PoseRefinement:
         if finished is not None:
             return _summary(self.folder, finished, reused=True)
         self.choose_method()
-        self.folder.mkdir(parents=True, exist_ok=True)
+        self.folder = real_dir(self.options.out, POSES_DIR, self.folder.name)  # real folders, never links
         with self.job.lock():  # one refinement of a sequence at a time
+            refuse_links_inside(self.folder, CHUNKS_DIR)
             finished = self.finished_refinement()  # another run may have just finished it
             if finished is not None:
                 return _summary(self.folder, finished, reused=True)
@@ -350,7 +354,8 @@ class PoseRefinement:
         self.source = SequenceSource(str(options.root), str(options.seq), options.poses_file, options.dataset,
                                      require_poses=False)
         self.sequence = self.source.open()
-        self.folder = Path(options.out) / POSES_DIR / self.sequence.name
+        name = plain_name(self.sequence.name, "sequence", PoseError)
+        self.folder = real_dir(options.out, POSES_DIR, name, create=False)
         self.job = ResumableJob(self.folder, MANIFEST_NAME, PoseError, "refine the poses again")
 
     def finished_refinement(self) -> dict[str, Any] | None:
