@@ -65,6 +65,14 @@ def load_truth(sequence: LidarSequence) -> Truth:
     return Truth(poses, scene)
 
 
+def frame_accuracy(points: np.ndarray, truth: Truth, anchor: int,
+                   ghost_distance: float = 0.2) -> tuple[float, float]:
+    """(mean squared distance in m², ghost share) of a frame's GT points, taken to the world by the
+    anchor's true pose, to the true surfaces."""
+    distance = truth.distance(transform_points(np.asarray(points, np.float64), truth.poses[anchor]))
+    return float(np.mean(distance**2)), float(np.mean(distance > ghost_distance))
+
+
 def built_folders(out: Path, seq: str) -> list[Path]:
     """``OUT/<name>/<seq>`` folders holding a manifest, the usual variants first."""
     folders = [p.parent for p in sorted(out.glob(f"*/{seq}/manifest.json"))]
@@ -93,10 +101,10 @@ def score_folder(folder: Path, sequence: LidarSequence, truth: Truth, ghost_dist
     cache = ScanCache(sequence, config)
     accuracy, ghost, counts, before, after = [], [], [], [], []
     for anchor in store.frames:
-        points = store.read(anchor).astype(np.float64)
-        distance = truth.distance(transform_points(points, truth.poses[anchor]))
-        accuracy.append(float(np.mean(distance**2)))
-        ghost.append(float(np.mean(distance > ghost_distance)))
+        points = store.read(anchor)
+        frame_mse, frame_ghost = frame_accuracy(points, truth, anchor, ghost_distance)
+        accuracy.append(frame_mse)
+        ghost.append(frame_ghost)
         counts.append(len(points))
         to_anchor = np.linalg.inv(used_poses[anchor])
         to_true_anchor = np.linalg.inv(truth.poses[anchor])
