@@ -21,6 +21,7 @@ from gtrefine.errors import EXIT_USER_ERROR, ConfigError, DatasetError, OutputEr
 from gtrefine.io.atomic import atomic_write_bytes, atomic_write_parquet, atomic_write_text
 from gtrefine.io.provenance import code_version, file_sha256
 from gtrefine.io.names import plain_name
+from gtrefine.io.recording import DEFAULT_POINT_BUDGET, Recording, RerunMissing, cloud, require_rerun
 from gtrefine.io.shards import FrameStore, allow_partial_builds
 from gtrefine.pipeline.preprocess import full_scan_points, prepare_points
 from gtrefine.report.render import render_bev
@@ -31,4 +32,5 @@ __all__ = [
     "config_from_dict", "file_sha256", "full_scan_points", "prepare_points", "range_mask",
     "read_scan", "read_toml", "render_bev", "tables_from_dict", "tables_to_dict", "to_toml", "unknown_key",
     "UserFacingError", "allow_partial_builds", "plain_name", "voxel_downsample",
+    "DEFAULT_POINT_BUDGET", "Recording", "RerunMissing", "cloud", "require_rerun",
 ]

@@ -48,6 +48,17 @@ class Completion:
     squared_cd_m2: dict[str, float] = field(default_factory=dict)  # against the target, when one is given
     evaluation_volume: str = ""  # where the scores were taken, when a target is given
     notes: list[str] = field(default_factory=list)
+    partial_cloud: np.ndarray | None = None  # (M, 3) the partial scan the model saw
+    noised_cloud: np.ndarray | None = None  # (P, 3) the scaffold noised to t, eps_hat = 0, densified
+    reference_cloud: np.ndarray | None = None  # (R, 3) the target's scaffold, when one is given
+
+    def clouds(self) -> dict[str, np.ndarray | None]:
+        """The clouds a recording shows, by the names of ``cdmodels.teacher.recording``."""
+        return {"scan": self.partial_cloud, "scaffold": self.scaffold_cloud, "noised_scaffold": self.noised_cloud,
+                "completion": self.points, "reference": self.reference_cloud}
+
+    def metrics(self) -> dict[str, dict[str, float]]:
+        return {name: {"squared_cd": value} for name, value in self.squared_cd_m2.items()}
 
 
 def read_target(path: str | Path, frame: int | None) -> np.ndarray:
@@ -97,13 +108,13 @@ def complete_scan(ckpt: str | Path, scan_path: str | Path, out: str | Path, scaf
     comments = (f"cdmodels teacher completion, scaffold {scaffold}", f"checkpoint {ckpt}", f"scan {scan_path}",
                 f"t {config.diffusion.inference_t}, {steps} step(s), {len(completion)} points")
     write_ply(out, completion, comments)
+    signal, sigma = model.schedule.signal_noise(config.diffusion.inference_t, noise)
+    noised = torch.from_numpy(cloud) + (sigma / signal) * noise * config.diffusion.data_scale
+    noised = densify(noised, count, config.model.densify_neighbours, config.model.seed).numpy()
     result = Completion(scaffold, completion, len(raw), len(scan), len(cloud),
                         {stage: 1000 * seconds for stage, seconds in timer.seconds.items()}, device_name(torch_device),
-                        scaffold_cloud=cloud)
+                        scaffold_cloud=cloud, partial_cloud=scan, noised_cloud=noised, reference_cloud=reference)
     if reference is not None:
-        signal, sigma = model.schedule.signal_noise(config.diffusion.inference_t, noise)
-        noised = torch.from_numpy(cloud) + (sigma / signal) * noise * config.diffusion.data_scale
-        noised = densify(noised, count, config.model.densify_neighbours, config.model.seed).numpy()
         volume = config.scaffold
         scored_reference = in_evaluation_volume(reference, volume)
         result.squared_cd_m2 = {name: squared_chamfer(in_evaluation_volume(points, volume), scored_reference)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +49,7 @@ CLOUDS = ("completion", "noised_scaffold", "scaffold")
 CLOUD_TITLES = {"completion": "completion", "noised_scaffold": "noised scaffold (eps_hat = 0)",
                 "scaffold": "scaffold, no noise"}
 METADATA_KEY = "cdmodels.eval_teacher"
+FrameHook = Callable[[int, dict[str, Any]], None]
 
 
 @torch.no_grad()
@@ -69,15 +71,17 @@ def score_frame(model: Teacher, item: dict[str, Any], scaffold: str, steps: int)
     for name, cloud in clouds.items():
         dense = densify(cloud.float(), config.model.output_points, config.model.densify_neighbours, config.model.seed)
         dense = in_evaluation_volume(dense.cpu().numpy(), config.scaffold)
-        scored[name] = {"points": len(dense), **frame_metrics(dense, reference)}
-    return {"val_loss": float(loss), "reference_points": len(reference), "clouds": scored}
+        scored[name] = {"points": len(dense), **frame_metrics(dense, reference), "cloud": dense}
+    return {"val_loss": float(loss), "reference_points": len(reference), "clouds": scored,
+            "scan": scan.cpu().numpy(), "reference": reference}
 
 
 def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any], ckpt: str | Path,
                    data: str | Path, root: str | Path, gt: str, sequence: str = "08", scaffold: str = "target",
                    frames: int = 50, device: str = "auto", steps: int | None = None,
-                   progress: bool = True) -> tuple[dict[str, Any], pa.Table]:
-    """The evaluation of a loaded checkpoint: (result for JSON and Markdown, per-frame table)."""
+                   progress: bool = True, on_frame: FrameHook | None = None) -> tuple[dict[str, Any], pa.Table]:
+    """The evaluation of a loaded checkpoint: (result for JSON and Markdown, per-frame table);
+    ``on_frame(frame, scored)`` sees each frame's clouds and metrics (a recording keeps them)."""
     if scaffold not in SCAFFOLDS:
         raise ScaffoldError(f"scaffold {scaffold!r}: choose one of {', '.join(SCAFFOLDS)}")
     torch_device = resolve_device(device)
@@ -93,6 +97,8 @@ def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any]
     for i in tqdm(chosen, desc=f"eval-teacher {gt}/{sequence}, scaffold {scaffold}", unit="frame", disable=not progress):
         item = to_device(pairs[int(i)], torch_device)
         frame = score_frame(model, item, scaffold, steps)
+        if on_frame is not None:
+            on_frame(int(item["frame"]), frame)
         losses.append(frame["val_loss"])
         for name in CLOUDS:
             cloud = frame["clouds"][name]
@@ -142,10 +148,11 @@ def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any]
 
 def evaluate_teacher(ckpt: str | Path, data: str | Path, root: str | Path, gt: str, sequence: str = "08",
                      scaffold: str = "target", frames: int = 50, device: str = "auto", steps: int | None = None,
-                     progress: bool = True) -> tuple[dict[str, Any], pa.Table]:
+                     progress: bool = True, on_frame: FrameHook | None = None) -> tuple[dict[str, Any], pa.Table]:
     """``cdmodels eval-teacher``: loads the checkpoint and evaluates it (see ``evaluate_model``)."""
     model, tables, state = load_teacher(ckpt)
-    return evaluate_model(model, tables, state, ckpt, data, root, gt, sequence, scaffold, frames, device, steps, progress)
+    return evaluate_model(model, tables, state, ckpt, data, root, gt, sequence, scaffold, frames, device, steps, progress,
+                          on_frame)
 
 
 def title(result: dict[str, Any]) -> str:
