@@ -87,6 +87,7 @@ demo-gt: $(SETUP)
 	$(GTREFINE) score $(DEMO_GT) --root $(DEMO_ROOT) --seq 00
 	$(GTREFINE) quality $(DEMO_GT) --seq 00 --quiet
 	$(GTREFINE) render $(DEMO_GT) --seq 00 --frame $(DEMO_FRAME) --names v1,v2,v3,oracle --png $(DEMO_GT)/bev_v1_v2_v3_oracle.png
+	$(GTREFINE) view $(DEMO_GT) --seq 00 --names v1,v2,v3,oracle --rrd $(DEMO_OUT)/view.rrd --quiet
 
 train-vae: $(SETUP)
 	$(CDMODELS) train-vae --config $(or $(CONFIG),pipelines/vae/paper.toml) --data $(DATA) --device $(DEVICE) $(VAE_ARGS)

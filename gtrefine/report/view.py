@@ -48,6 +48,7 @@ from gtrefine.io.registration_log import pointer_of_build, read_registration_log
 from gtrefine.io.shards import FrameStore
 from gtrefine.pipeline.preprocess import ScanCache
 from gtrefine.pipeline.window import window_indices
+from gtrefine.report.render import densest_structure
 from gtrefine.report.quality import FRAMES_NAME, QUALITY_DIR, SUMMARY_NAME, build_folders
 from gtrefine.report.score import SURFACE, TRUE_POSES, Truth, frame_accuracy, load_truth
 
@@ -201,7 +202,7 @@ def log_window(view: SequenceView, build: BuildSource, frame: int, recording: Re
     for name, color in DECISIONS:
         points = np.concatenate(parts[name]) if parts[name] else np.zeros((0, 3))
         recording.log(f"builds/{build.name}/window/{name}",
-                      cloud(rr, points, view.options.point_budget, color=color, radius=0.03))
+                      cloud(rr, points, view.options.point_budget, color=color, radius=0.02))
     recording.log(f"builds/{build.name}/window/scans",
                   rr.Points3D(np.array(origins, np.float32), labels=labels, class_ids=classes, radii=0.15))
 
@@ -398,10 +399,33 @@ class SequenceView:
         return self._caches[key]
 
     def log_legend(self, recording: Recording) -> None:
+        """The decisions' names and colours, and the layout the viewer opens with: one 3D view per
+        build side by side (its cloud, window and the trajectories), the series and events below."""
         rr = recording.rr
         context = rr.AnnotationContext([(i, name, color) for i, (name, color) in enumerate(DECISIONS)])
         for build in self.builds:
             recording.log(f"builds/{build.name}/window", context, static=True)
+        import rerun.blueprint as rrb
+
+        x, y = self.look_target()
+        eye = rrb.archetypes.EyeControls3D(position=[x - 10.0, y - 6.0, 22.0], look_target=[x, y, 0.0],
+                                           eye_up=[0.0, 0.0, 1.0])
+        views = [rrb.Spatial3DView(name=b.name, contents=[f"/builds/{b.name}/**", "/world/**"], eye_controls=eye)
+                 for b in self.builds]
+        measures = ["mpv_ratio", "points"] + (["accuracy_m2"] if self.truth is not None else [])
+        below = [rrb.TimeSeriesView(name=m, contents=f"/series/{m}/**") for m in measures]
+        below.append(rrb.TextLogView(name="smear alarm", contents="/events/**"))
+        layout = rrb.Vertical(rrb.Horizontal(*views), rrb.Horizontal(*below), row_shares=[3, 1])
+        panels = [rrb.TimePanel(timeline="frame"), rrb.SelectionPanel(state="collapsed"),
+                  rrb.BlueprintPanel(state="collapsed")]
+        recording.stream.send_blueprint(rrb.Blueprint(layout, *panels))
+
+    def look_target(self) -> tuple[float, float]:
+        """Where the 3D views first look: the densest structure of the first build's first frame,
+        where doubled walls show best (as ``gtrefine render`` zooms)."""
+        build = self.builds[0]
+        first = next((f for f in self.frames() if f in build.store), None)
+        return densest_structure(build.store.read(first), 8.0) if first is not None else (8.0, 0.0)
 
     def progress(self, frames: list[int]) -> Any:
         from tqdm import tqdm
