@@ -41,8 +41,15 @@ def make_build(out: Path, frames: int, points: int) -> None:
     rng = np.random.default_rng(0)
     for start in range(0, frames, 64):
         stop = min(frames, start + 64)
-        chunk = [(f, np.c_[rng.uniform(-20, 20, (points, 2)), rng.normal(-1.7, 0.05, points)].astype(np.float32))
-                 for f in range(start, stop)]
+        chunk = [
+            (
+                f,
+                np.c_[rng.uniform(-20, 20, (points, 2)), rng.normal(-1.7, 0.05, points)].astype(
+                    np.float32
+                ),
+            )
+            for f in range(start, stop)
+        ]
         write_shard(folder / "frames" / shard_name(start, stop), chunk)
     manifest = {"variant": "v1", "config": GtConfig(variant="v1").to_dict(), "inputs": {}}
     (folder / "manifest.json").write_text(json.dumps(manifest))
@@ -75,7 +82,9 @@ def child(side: str, out: Path, rrd: Path, budget: int) -> None:
     (run_product if side == "product" else run_plain)(out, rrd, budget)
     wall = time.perf_counter() - started
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(json.dumps({"side": side, "wall_s": wall, "peak_mb": peak_mb, "bytes": rrd.stat().st_size}))
+    print(
+        json.dumps({"side": side, "wall_s": wall, "peak_mb": peak_mb, "bytes": rrd.stat().st_size})
+    )
 
 
 def main() -> None:
@@ -98,20 +107,53 @@ def main() -> None:
         for _ in range(args.repeat):
             for side in SIDES:
                 rrd = Path(tmp) / f"{side}.rrd"
-                line = subprocess.run([sys.executable, __file__, "--child", side, str(out), str(rrd),
-                                       str(DEFAULT_POINT_BUDGET)], check=True, capture_output=True, text=True)
+                line = subprocess.run(
+                    [
+                        sys.executable,
+                        __file__,
+                        "--child",
+                        side,
+                        str(out),
+                        str(rrd),
+                        str(DEFAULT_POINT_BUDGET),
+                    ],
+                    check=True,
+                    capture_output=True,
+                    text=True,
+                )
                 results[side].append(json.loads(line.stdout.strip().splitlines()[-1]))
                 rrd.unlink()
     best = {side: min(runs, key=lambda r: r["peak_mb"]) for side, runs in results.items()}
-    print(f"{args.frames} frames of {args.points:,} points, point budget {DEFAULT_POINT_BUDGET:,}, one build, no window")
-    print(f"{'side':<8} {'size (MB)':>10} {'per frame (MB)':>15} {'peak RSS (MB)':>14} {'wall (s)':>9}")
+    print(
+        f"{args.frames} frames of {args.points:,} points, point budget {DEFAULT_POINT_BUDGET:,}, "
+        "one build, no window"
+    )
+    print(
+        f"{'side':<8} {'size (MB)':>10} {'per frame (MB)':>15} {'peak RSS (MB)':>14} "
+        f"{'wall (s)':>9}"
+    )
     for side, r in best.items():
-        print(f"{side:<8} {r['bytes'] / 1e6:>10.1f} {r['bytes'] / 1e6 / args.frames:>15.3f} {r['peak_mb']:>14.0f} "
-              f"{r['wall_s']:>9.1f}")
+        print(
+            f"{side:<8} {r['bytes'] / 1e6:>10.1f} {r['bytes'] / 1e6 / args.frames:>15.3f} "
+            f"{r['peak_mb']:>14.0f} "
+            f"{r['wall_s']:>9.1f}"
+        )
     ratio = best["plain"]["peak_mb"] / best["product"]["peak_mb"]
-    print(f"peak memory plain / product: {ratio:.1f}x (machine shared with other jobs: times are indicative)")
-    print(json.dumps({"frames": args.frames, "points": args.points, "budget": DEFAULT_POINT_BUDGET,
-                      "results": results, "peak_ratio_plain_over_product": ratio}))
+    print(
+        f"peak memory plain / product: {ratio:.1f}x "
+        "(machine shared with other jobs: times are indicative)"
+    )
+    print(
+        json.dumps(
+            {
+                "frames": args.frames,
+                "points": args.points,
+                "budget": DEFAULT_POINT_BUDGET,
+                "results": results,
+                "peak_ratio_plain_over_product": ratio,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -143,16 +143,18 @@ def train_teacher(config_path: str | None, gt: str | None, data: str | None, roo
 @click.option("--device", type=DEVICES, default="auto", show_default=True)
 @click.option("--png", type=click.Path(dir_okay=False), help="Also render scan, completion (and target) from above.")
 @click.option("--rrd", type=click.Path(dir_okay=False),
-              help="Also write a Rerun recording: scan, scaffold, noised scaffold, completion, target (needs [view]).")
+              help="Also write a Rerun recording of the clouds and scores ([view] extra).")
 @user_errors
 def complete(ckpt: str, scan_path: str, out: str, scaffold: str, target: str | None, frame: int | None,
-             steps: int | None, points: int | None, device: str, png: str | None, rrd: str | None) -> None:
+             steps: int | None, points: int | None, device: str, png: str | None,
+             rrd: str | None) -> None:
     """Complete one scan: scaffold, noised to t = 200, one x0 step, densified; prints each stage's latency."""
     from cdmodels.teacher.complete import complete_scan, report
     from cdmodels.teacher.recording import optional_recording
 
     with optional_recording(rrd) as recording:
-        result = complete_scan(ckpt, scan_path, out, scaffold, target, frame, steps, points, device, png)
+        result = complete_scan(ckpt, scan_path, out, scaffold, target, frame, steps, points,
+                               device, png)
         if recording is not None:
             recording.log_frame(frame or 0, result.clouds(), result.metrics())
     click.echo(report(result, out, scan_path, png) + (f"\nwrote {rrd}" if rrd else ""))
@@ -174,7 +176,7 @@ def complete(ckpt: str, scan_path: str, out: str, scaffold: str, target: str | N
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the result as JSON here.")
 @click.option("--out", "parquet_path", type=click.Path(dir_okay=False), help="Write the per-frame metrics to this .parquet file.")
 @click.option("--rrd", type=click.Path(dir_okay=False),
-              help="Also write a Rerun recording of every frame's clouds and metrics (needs [view]).")
+              help="Also write a Rerun recording of each frame's clouds and scores ([view] extra).")
 @user_errors
 def eval_teacher(ckpt: str, data: str, root: str, gt: str, sequence: str, scaffold: str, frames: int,
                  steps: int | None, device: str, json_path: str | None, parquet_path: str | None,
@@ -188,8 +190,8 @@ def eval_teacher(ckpt: str, data: str, root: str, gt: str, sequence: str, scaffo
                                  param_hint="--out")
     with optional_recording(rrd) as recording:
         hook = recording.log_scored if recording is not None else None
-        result, table = evaluate_teacher(ckpt, data, root, gt, sequence, scaffold, frames, device, steps,
-                                         on_frame=hook)
+        result, table = evaluate_teacher(ckpt, data, root, gt, sequence, scaffold, frames,
+                                         device, steps, on_frame=hook)
     if rrd:
         click.echo(f"wrote {rrd}")
     click.echo(table_markdown(result))

@@ -21,7 +21,9 @@ from gtrefine.errors import EXIT_USER_ERROR, ConfigError, DatasetError, OutputEr
 from gtrefine.io.atomic import atomic_write_bytes, atomic_write_parquet, atomic_write_text
 from gtrefine.io.provenance import code_version, file_sha256
 from gtrefine.io.names import plain_name
-from gtrefine.io.recording import DEFAULT_POINT_BUDGET, Recording, RerunMissing, cloud, require_rerun
+from gtrefine.io.recording import (
+    DEFAULT_POINT_BUDGET, Recording, RerunMissing, cloud, require_rerun,
+)
 from gtrefine.io.shards import FrameStore, allow_partial_builds
 from gtrefine.pipeline.preprocess import full_scan_points, prepare_points
 from gtrefine.report.render import render_bev

@@ -294,30 +294,35 @@ def render(out, seq, frame, names, png) -> None:
 @main.command()
 @click.argument("out", type=click.Path(exists=True, file_okay=False))
 @click.option("--seq", required=True, help="Sequence.")
-@click.option("--names", default=None, help="Built folders to show, comma-separated (default: every build of the sequence).")
+@click.option("--names", default=None,
+              help="Built folders to show, comma-separated (default: every build of the sequence).")
 @click.option("--frames", default=None, help="Anchor frames START:STOP (default: all built).")
-@click.option("--every", type=click.IntRange(min=1), default=1, show_default=True, help="Record every K-th frame.")
-@click.option("--point-budget", type=click.IntRange(min=1), default=DEFAULT_POINT_BUDGET, show_default=True,
-              help="Most points of one cloud in the recording (every k-th point beyond).")
-@click.option("--no-window", is_flag=True, help="Leave out the window's placed scans (smaller, faster).")
+@click.option("--every", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Record every K-th frame.")
+@click.option("--point-budget", type=click.IntRange(min=1), default=DEFAULT_POINT_BUDGET,
+              show_default=True, help="Most points of one cloud (every k-th point beyond).")
+@click.option("--no-window", is_flag=True, help="Leave out the window's placed scans (smaller).")
 @click.option("--root", type=click.Path(file_okay=False), default=None,
-              help="Dataset root for the window's scans (default: the one each build's manifest names).")
-@click.option("--rrd", type=click.Path(dir_okay=False), default=None, help="Recording to write (default: OUT/view_<seq>.rrd).")
-@click.option("--serve", is_flag=True, help="Then open it in Rerun's viewer (with its analytics off).")
+              help="Dataset root for the window's scans (default: the one each manifest names).")
+@click.option("--rrd", type=click.Path(dir_okay=False), default=None,
+              help="Recording to write (default: OUT/view_<seq>.rrd).")
+@click.option("--serve", is_flag=True, help="Then serve it in Rerun's web viewer (analytics off).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def view(out, seq, names, frames, every, point_budget, no_window, root, rrd, serve, quiet) -> None:
-    """A Rerun recording of the builds, frame by frame: clouds, windows and every ICP decision (docs/gtrefine.md)."""
+    """A Rerun recording of the builds to scrub: clouds, windows, ICP decisions (see docs)."""
     from gtrefine.report.quality import parse_frame_range
     from gtrefine.report.view import ViewOptions, open_viewer, viewer_command, write_view
 
+    seq = sequence_name(seq)
     chosen = tuple(n.strip() for n in names.split(",") if n.strip()) if names else None
-    options = ViewOptions(chosen, parse_frame_range(frames), every, point_budget, window=not no_window, root=root,
-                          progress=not quiet)
-    summary = write_view(out, sequence_name(seq), rrd or Path(out) / f"view_{sequence_name(seq)}.rrd", options)
+    options = ViewOptions(chosen, parse_frame_range(frames), every, point_budget,
+                          window=not no_window, root=root, progress=not quiet)
+    summary = write_view(out, seq, rrd or Path(out) / f"view_{seq}.rrd", options)
     for note in summary.notes:
         click.echo(f"  note: {note}", err=True)
     click.echo(f"wrote {summary.path} ({summary.frames} frames of {', '.join(summary.builds)}, "
-               f"{summary.bytes / 1e6:.1f} MB); open it with: {Path(sys.executable).parent / 'rerun'} {summary.path}")
+               f"{summary.bytes / 1e6:.1f} MB); open it with: "
+               f"{Path(sys.executable).parent / 'rerun'} {summary.path}")
     if serve:
         click.echo(f"serving it: {' '.join(viewer_command(summary.path))} (Ctrl-C stops)")
         open_viewer(summary.path)

@@ -1,6 +1,6 @@
 """A picture of a Rerun recording for the docs: Rerun's web viewer in headless Chromium.
 
-    .venv/bin/python scripts/view_screenshot.py RECORDING.rrd PICTURE.png [--wait 25] [--size 1600x1000]
+    .venv/bin/python scripts/view_screenshot.py REC.rrd PICTURE.png [--wait 25] [--size 1600x1000]
 
 Starts ``rerun --web-viewer`` on 127.0.0.1 (with Rerun's analytics off: ``CI`` set for it, and the
 viewer page opened with ``analytics=off``), opens the page in Debian's ``chromium`` (headless,
@@ -30,9 +30,17 @@ from tornado.websocket import websocket_connect
 
 from gtrefine.io.recording import viewer_env
 
-CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                  "--disable-component-update", "--no-first-run", "--disable-sync",
-                  "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
+CHROMIUM_FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--no-first-run",
+    "--disable-sync",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+]
 
 
 def free_port() -> int:
@@ -62,13 +70,21 @@ async def capture(devtools: int, page: str, wait: float, size: tuple[int, int]) 
     async def call(method: str, **params) -> dict:
         nonlocal counter
         counter += 1
-        await connection.write_message(json.dumps({"id": counter, "method": method, "params": params}))
+        await connection.write_message(
+            json.dumps({"id": counter, "method": method, "params": params})
+        )
         while True:
             message = json.loads(await connection.read_message())
             if message.get("id") == counter:
                 return message.get("result", {})
 
-    await call("Emulation.setDeviceMetricsOverride", width=size[0], height=size[1], deviceScaleFactor=1, mobile=False)
+    await call(
+        "Emulation.setDeviceMetricsOverride",
+        width=size[0],
+        height=size[1],
+        deviceScaleFactor=1,
+        mobile=False,
+    )
     await call("Page.navigate", url=page)
     await asyncio.sleep(wait)
     shot = await call("Page.captureScreenshot", format="png")
@@ -80,27 +96,60 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("recording", type=Path)
     parser.add_argument("picture", type=Path)
-    parser.add_argument("--wait", type=float, default=25.0, help="Seconds for the viewer to load (default 25).")
-    parser.add_argument("--size", default="1600x1000", help="Page size WIDTHxHEIGHT (default 1600x1000).")
+    parser.add_argument(
+        "--wait", type=float, default=25.0, help="Seconds for the viewer to load (default 25)."
+    )
+    parser.add_argument(
+        "--size", default="1600x1000", help="Page size WIDTHxHEIGHT (default 1600x1000)."
+    )
     args = parser.parse_args()
     size = tuple(int(v) for v in args.size.split("x"))
     web, grpc, devtools = free_port(), free_port(), free_port()
-    viewer = subprocess.Popen([sys.executable, "-m", "rerun", "--web-viewer", "--bind", "127.0.0.1",
-                               "--web-viewer-port", str(web), "--port", str(grpc), "--renderer", "webgl",
-                               str(args.recording)], env=viewer_env(), stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, start_new_session=True)
+    viewer = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "rerun",
+            "--web-viewer",
+            "--bind",
+            "127.0.0.1",
+            "--web-viewer-port",
+            str(web),
+            "--port",
+            str(grpc),
+            "--renderer",
+            "webgl",
+            str(args.recording),
+        ],
+        env=viewer_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     with tempfile.TemporaryDirectory() as profile:
-        browser = subprocess.Popen(["chromium", *CHROMIUM_FLAGS, f"--user-data-dir={profile}",
-                                    f"--remote-debugging-port={devtools}", f"--window-size={size[0]},{size[1]}",
-                                    "about:blank"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                   start_new_session=True)
+        browser = subprocess.Popen(
+            [
+                "chromium",
+                *CHROMIUM_FLAGS,
+                f"--user-data-dir={profile}",
+                f"--remote-debugging-port={devtools}",
+                f"--window-size={size[0]},{size[1]}",
+                "about:blank",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
         try:
             wait_for(f"http://127.0.0.1:{web}/", 60)
             source = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe="")
             page = f"http://127.0.0.1:{web}/?url={source}&renderer=webgl&analytics=off"
             png = asyncio.run(capture(devtools, page, args.wait, size))
         finally:
-            for process in (browser, viewer):  # each in its own group: the viewer binary under python -m rerun too
+            for process in (
+                browser,
+                viewer,
+            ):  # each in its own group: the viewer binary under python -m rerun too
                 os.killpg(process.pid, signal.SIGTERM)
                 process.wait(timeout=20)
     args.picture.write_bytes(png)

@@ -22,16 +22,30 @@ from gtrefine.report.quality import QualityConfig, run_quality
 
 FRAMES = "6:9"  # three anchors of the 16-frame drifting street
 # Written out by hand from the issue: the decision (class id) each ICP reason is drawn as.
-CLASS_OF_REASON = {"ok": 0, "motion": 1, "displacement": 2, "no_correspondences": 3, "too_few_points": 3,
-                   "no_reference": 4}
+CLASS_OF_REASON = {
+    "ok": 0,
+    "motion": 1,
+    "displacement": 2,
+    "no_correspondences": 3,
+    "too_few_points": 3,
+    "no_reference": 4,
+}
 
 
 @pytest.fixture(scope="module")
 def builds(drifting_root, tmp_path_factory) -> Path:
-    """v1, v2 and v3 of anchors 6..8 and their quality report, the alarm at 0 (every frame flagged)."""
+    """v1, v2 and v3 of anchors 6..8 and their quality report, alarm at 0 (every frame flagged)."""
     out = tmp_path_factory.mktemp("view") / "gt"
     for variant in ("v1", "v2", "v3"):
-        build_sequence(drifting_root, "00", out, GtConfig(variant=variant), workers=1, frames=FRAMES, progress=False)
+        build_sequence(
+            drifting_root,
+            "00",
+            out,
+            GtConfig(variant=variant),
+            workers=1,
+            frames=FRAMES,
+            progress=False,
+        )
     run_quality(out, "00", config=QualityConfig(smear_threshold=0.0), progress=False)
     return out
 
@@ -40,7 +54,9 @@ def rerun_table(path: Path, entity: str):
     """The recording's rows of ``entity`` on the frame timeline, through Rerun's dataframe API."""
     rr = pytest.importorskip("rerun")
     store = rr.chunk.RrdReader(path).stream().collect()
-    return store.reader(index="frame", contents=entity, include_semantically_empty_columns=True).to_arrow_table()
+    return store.reader(
+        index="frame", contents=entity, include_semantically_empty_columns=True
+    ).to_arrow_table()
 
 
 def column(table, entity: str, component: str) -> dict[int, list]:
@@ -51,16 +67,30 @@ def column(table, entity: str, component: str) -> dict[int, list]:
 def shard_points(folder: Path) -> dict[int, np.ndarray]:
     """Every frame's points, straight from the Parquet shards (not through gtrefine's reader)."""
     table = pq.read_table(next((folder / "frames").glob("frames_*.parquet")))
-    return {int(f): np.array(p, np.float32).reshape(-1, 3)
-            for f, p in zip(table.column("frame").to_pylist(), table.column("points").to_pylist())}
+    return {
+        int(f): np.array(p, np.float32).reshape(-1, 3)
+        for f, p in zip(table.column("frame").to_pylist(), table.column("points").to_pylist())
+    }
 
 
 @pytest.fixture(scope="module")
 def recording(builds, tmp_path_factory) -> Path:
     pytest.importorskip("rerun")
     path = tmp_path_factory.mktemp("rrd") / "view.rrd"
-    result = CliRunner().invoke(main, ["view", str(builds), "--seq", "0", "--rrd", str(path),
-                                       "--point-budget", "1000000", "--quiet"])
+    result = CliRunner().invoke(
+        main,
+        [
+            "view",
+            str(builds),
+            "--seq",
+            "0",
+            "--rrd",
+            str(path),
+            "--point-budget",
+            "1000000",
+            "--quiet",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert f"wrote {path}" in result.output
     return path
@@ -76,8 +106,11 @@ def test_clouds_are_the_builds_points_exactly(recording, builds):
         assert sorted(positions) == [6, 7, 8]
         for frame, points in expected.items():
             np.testing.assert_array_equal(np.array(positions[frame], np.float32), points)
-        counts = column(rerun_table(recording, f"/series/points/{name}"), f"/series/points/{name}",
-                        "Scalars:scalars")
+        counts = column(
+            rerun_table(recording, f"/series/points/{name}"),
+            f"/series/points/{name}",
+            "Scalars:scalars",
+        )
         assert {f: c[0] for f, c in counts.items()} == {f: len(p) for f, p in expected.items()}
 
 
@@ -86,10 +119,16 @@ def test_window_scans_carry_the_logs_decisions(recording, builds, drifting_root)
     log = pq.read_table(builds / "v2" / "00" / "icp_log.parquet").to_pylist()
     entity = "/builds/v2/window/scans"
     table = rerun_table(recording, entity)
-    labels, classes = column(table, entity, "Points3D:labels"), column(table, entity, "Points3D:class_ids")
+    labels, classes = (
+        column(table, entity, "Points3D:labels"),
+        column(table, entity, "Points3D:class_ids"),
+    )
     for frame in (6, 8):
         rows = {r["scan"]: r for r in log if r["anchor"] == frame}
-        shown = {int(label.split(":")[0]): (label, cls) for label, cls in zip(labels[frame], classes[frame])}
+        shown = {
+            int(label.split(":")[0]): (label, cls)
+            for label, cls in zip(labels[frame], classes[frame])
+        }
         assert set(shown) == set(rows) == set(range(0, 16))  # the whole 16-scan street is in reach
         for scan, row in rows.items():
             label, cls = shown[scan]
@@ -98,7 +137,11 @@ def test_window_scans_carry_the_logs_decisions(recording, builds, drifting_root)
             if row["reason"] in ("ok", "motion", "displacement"):
                 assert f"Δ {row['displacement']:.3f} m" in label
     # pose-only builds: every scan of the window is drawn as pose only
-    v1 = column(rerun_table(recording, "/builds/v1/window/scans"), "/builds/v1/window/scans", "Points3D:class_ids")
+    v1 = column(
+        rerun_table(recording, "/builds/v1/window/scans"),
+        "/builds/v1/window/scans",
+        "Points3D:class_ids",
+    )
     assert all(set(ids) == {4} for ids in v1.values())
 
 
@@ -109,9 +152,17 @@ def test_window_clouds_hold_every_prepared_scan(recording, builds, drifting_root
     sequence = open_sequence(drifting_root, "00")
     expected = sum(len(prepare_scan(sequence, j, config).icp_points) for j in range(0, 16))
     total = 0
-    for name in ("accepted", "rejected_motion", "rejected_displacement", "no_correspondences", "pose_only"):
+    for name in (
+        "accepted",
+        "rejected_motion",
+        "rejected_displacement",
+        "no_correspondences",
+        "pose_only",
+    ):
         entity = f"/builds/v2/window/{name}"
-        total += len(column(rerun_table(recording, entity), entity, "Points3D:positions").get(7, []))
+        total += len(
+            column(rerun_table(recording, entity), entity, "Points3D:positions").get(7, [])
+        )
     assert total == expected
 
 
@@ -121,14 +172,18 @@ def test_smear_events_and_quality_series_follow_the_report(recording, builds):
     flagged = {(r["build"], r["frame"]) for r in rows if r["mpv_ratio"] > 0.0}
     seen = set()
     for name in ("v1", "v2", "v3"):
-        events = column(rerun_table(recording, f"/events/smear/{name}"), f"/events/smear/{name}", "TextLog:text")
+        events = column(
+            rerun_table(recording, f"/events/smear/{name}"), f"/events/smear/{name}", "TextLog:text"
+        )
         for frame, texts in events.items():
             match = re.match(r"(\w+) frame (\d+): mpv_ratio", texts[0])
             assert match.group(1) == name and int(match.group(2)) == frame
             seen.add((name, frame))
     assert seen == flagged and len(flagged) == 9
     mpv = column(rerun_table(recording, "/series/mpv/v2"), "/series/mpv/v2", "Scalars:scalars")
-    assert {f: v[0] for f, v in mpv.items()} == {r["frame"]: r["mpv"] for r in rows if r["build"] == "v2"}
+    assert {f: v[0] for f, v in mpv.items()} == {
+        r["frame"]: r["mpv"] for r in rows if r["build"] == "v2"
+    }
 
 
 @pytest.mark.slow
@@ -145,8 +200,25 @@ def test_registrations_and_trajectories(recording):
 def test_every_and_budget_bound_the_recording(builds, tmp_path):
     pytest.importorskip("rerun")
     path = tmp_path / "small.rrd"
-    result = CliRunner().invoke(main, ["view", str(builds), "--seq", "00", "--names", "v1", "--every", "2",
-                                       "--point-budget", "500", "--no-window", "--rrd", str(path), "--quiet"])
+    result = CliRunner().invoke(
+        main,
+        [
+            "view",
+            str(builds),
+            "--seq",
+            "00",
+            "--names",
+            "v1",
+            "--every",
+            "2",
+            "--point-budget",
+            "500",
+            "--no-window",
+            "--rrd",
+            str(path),
+            "--quiet",
+        ],
+    )
     assert result.exit_code == 0, result.output
     positions = column(rerun_table(path, "/builds/v1/gt"), "/builds/v1/gt", "Points3D:positions")
     expected = shard_points(builds / "v1" / "00")
@@ -162,7 +234,9 @@ def test_without_rerun_one_line_says_what_to_install(tmp_path, monkeypatch):
     """rerun-sdk absent (simulated: its import fails): exit 2, one line, nothing written."""
     monkeypatch.setitem(sys.modules, "rerun", None)
     (tmp_path / "gt").mkdir()
-    result = CliRunner().invoke(main, ["view", str(tmp_path / "gt"), "--seq", "00", "--rrd", str(tmp_path / "v.rrd")])
+    result = CliRunner().invoke(
+        main, ["view", str(tmp_path / "gt"), "--seq", "00", "--rrd", str(tmp_path / "v.rrd")]
+    )
     assert result.exit_code == 2
     lines = result.output.strip().splitlines()
     assert len(lines) == 1 and "pip install 'clouddiffusion[view]'" in lines[0]
@@ -171,7 +245,9 @@ def test_without_rerun_one_line_says_what_to_install(tmp_path, monkeypatch):
 
 def test_refuses_a_recording_name_that_is_not_rrd(tmp_path):
     pytest.importorskip("rerun")
-    result = CliRunner().invoke(main, ["view", str(tmp_path), "--seq", "00", "--rrd", str(tmp_path / "v.txt")])
+    result = CliRunner().invoke(
+        main, ["view", str(tmp_path), "--seq", "00", "--rrd", str(tmp_path / "v.txt")]
+    )
     assert result.exit_code == 2 and "name it *.rrd" in result.output
 
 

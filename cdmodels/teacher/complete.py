@@ -49,13 +49,14 @@ class Completion:
     evaluation_volume: str = ""  # where the scores were taken, when a target is given
     notes: list[str] = field(default_factory=list)
     partial_cloud: np.ndarray | None = None  # (M, 3) the partial scan the model saw
-    noised_cloud: np.ndarray | None = None  # (P, 3) the scaffold noised to t, eps_hat = 0, densified
+    noised_cloud: np.ndarray | None = None  # (P, 3) scaffold noised to t, eps_hat = 0, densified
     reference_cloud: np.ndarray | None = None  # (R, 3) the target's scaffold, when one is given
 
     def clouds(self) -> dict[str, np.ndarray | None]:
         """The clouds a recording shows, by the names of ``cdmodels.teacher.recording``."""
-        return {"scan": self.partial_cloud, "scaffold": self.scaffold_cloud, "noised_scaffold": self.noised_cloud,
-                "completion": self.points, "reference": self.reference_cloud}
+        return {"scan": self.partial_cloud, "scaffold": self.scaffold_cloud,
+                "noised_scaffold": self.noised_cloud, "completion": self.points,
+                "reference": self.reference_cloud}
 
     def metrics(self) -> dict[str, dict[str, float]]:
         return {name: {"squared_cd": value} for name, value in self.squared_cd_m2.items()}
@@ -113,7 +114,8 @@ def complete_scan(ckpt: str | Path, scan_path: str | Path, out: str | Path, scaf
     noised = densify(noised, count, config.model.densify_neighbours, config.model.seed).numpy()
     result = Completion(scaffold, completion, len(raw), len(scan), len(cloud),
                         {stage: 1000 * seconds for stage, seconds in timer.seconds.items()}, device_name(torch_device),
-                        scaffold_cloud=cloud, partial_cloud=scan, noised_cloud=noised, reference_cloud=reference)
+                        scaffold_cloud=cloud, partial_cloud=scan, noised_cloud=noised,
+                        reference_cloud=reference)
     if reference is not None:
         volume = config.scaffold
         scored_reference = in_evaluation_volume(reference, volume)

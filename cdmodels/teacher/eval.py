@@ -79,7 +79,8 @@ def score_frame(model: Teacher, item: dict[str, Any], scaffold: str, steps: int)
 def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any], ckpt: str | Path,
                    data: str | Path, root: str | Path, gt: str, sequence: str = "08", scaffold: str = "target",
                    frames: int = 50, device: str = "auto", steps: int | None = None,
-                   progress: bool = True, on_frame: FrameHook | None = None) -> tuple[dict[str, Any], pa.Table]:
+                   progress: bool = True,
+                   on_frame: FrameHook | None = None) -> tuple[dict[str, Any], pa.Table]:
     """The evaluation of a loaded checkpoint: (result for JSON and Markdown, per-frame table);
     ``on_frame(frame, scored)`` sees each frame's clouds and metrics (a recording keeps them)."""
     if scaffold not in SCAFFOLDS:
@@ -148,11 +149,12 @@ def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any]
 
 def evaluate_teacher(ckpt: str | Path, data: str | Path, root: str | Path, gt: str, sequence: str = "08",
                      scaffold: str = "target", frames: int = 50, device: str = "auto", steps: int | None = None,
-                     progress: bool = True, on_frame: FrameHook | None = None) -> tuple[dict[str, Any], pa.Table]:
+                     progress: bool = True,
+                     on_frame: FrameHook | None = None) -> tuple[dict[str, Any], pa.Table]:
     """``cdmodels eval-teacher``: loads the checkpoint and evaluates it (see ``evaluate_model``)."""
     model, tables, state = load_teacher(ckpt)
-    return evaluate_model(model, tables, state, ckpt, data, root, gt, sequence, scaffold, frames, device, steps, progress,
-                          on_frame)
+    return evaluate_model(model, tables, state, ckpt, data, root, gt, sequence, scaffold, frames,
+                          device, steps, progress, on_frame)
 
 
 def title(result: dict[str, Any]) -> str:

@@ -36,8 +36,9 @@ class CompletionRecording:
         self.recording = Recording(path, APPLICATION)
         self.point_budget = point_budget
 
-    def log_frame(self, frame: int, clouds: dict[str, np.ndarray | None],
-                  metrics: dict[str, dict[str, float]]) -> None:
+    def log_frame(
+        self, frame: int, clouds: dict[str, np.ndarray | None], metrics: dict[str, dict[str, float]]
+    ) -> None:
         """``clouds`` by name (``CLOUD_COLORS``; None: absent this frame, cleared); ``metrics``:
         {cloud: {metric: value}} of the clouds scored against the reference."""
         rr = self.recording.rr
@@ -48,19 +49,26 @@ class CompletionRecording:
             if points is None:
                 self.recording.log(entity, rr.Clear(recursive=False))
                 continue
-            self.recording.log(entity, cloud(rr, np.asarray(points), self.point_budget, color=color, radius=0.05))
+            self.recording.log(
+                entity, cloud(rr, np.asarray(points), self.point_budget, color=color, radius=0.05)
+            )
         for name, values in metrics.items():
             for key, value in values.items():
                 if isinstance(value, (int, float)) and np.isfinite(value):
                     self.recording.log(f"metrics/{name}/{key}", rr.Scalars(float(value)))
-        self.recording.log("completion/metrics", rr.TextDocument(metrics_markdown(frame, metrics),
-                                                                 media_type="text/markdown"))
+        self.recording.log(
+            "completion/metrics",
+            rr.TextDocument(metrics_markdown(frame, metrics), media_type="text/markdown"),
+        )
 
     def log_scored(self, frame: int, scored: dict[str, Any]) -> None:
         """One frame of ``eval-teacher`` (``eval.score_frame``'s result): its clouds and metrics."""
         clouds = {"scan": scored["scan"], "reference": scored["reference"]}
         clouds.update({name: result["cloud"] for name, result in scored["clouds"].items()})
-        metrics = {name: {k: v for k, v in result.items() if k != "cloud"} for name, result in scored["clouds"].items()}
+        metrics = {
+            name: {k: v for k, v in result.items() if k != "cloud"}
+            for name, result in scored["clouds"].items()
+        }
         self.log_frame(frame, clouds, metrics)
 
     def close(self) -> Path:
@@ -76,10 +84,23 @@ class CompletionRecording:
 def metrics_markdown(frame: int, metrics: dict[str, dict[str, float]]) -> str:
     if not metrics:
         return f"frame {frame}: no reference, no scores"
-    keys = [k for k in next(iter(metrics.values())) if isinstance(next(iter(metrics.values()))[k], (int, float))]
-    lines = [f"frame {frame}", "", "| metric | " + " | ".join(metrics) + " |", "|---|" + "---:|" * len(metrics)]
-    lines += [f"| {key} | " + " | ".join(f"{metrics[name].get(key, float('nan')):.4g}" for name in metrics) + " |"
-              for key in keys]
+    keys = [
+        k
+        for k in next(iter(metrics.values()))
+        if isinstance(next(iter(metrics.values()))[k], (int, float))
+    ]
+    lines = [
+        f"frame {frame}",
+        "",
+        "| metric | " + " | ".join(metrics) + " |",
+        "|---|" + "---:|" * len(metrics),
+    ]
+    lines += [
+        f"| {key} | "
+        + " | ".join(f"{metrics[name].get(key, float('nan')):.4g}" for name in metrics)
+        + " |"
+        for key in keys
+    ]
     return "\n".join(lines)
 
 

@@ -23,8 +23,10 @@ import numpy as np
 from gtrefine.errors import OutputError, UserError
 
 TIMELINE = "frame"
-INSTALL_HINT = ("rerun-sdk is not installed: pip install 'clouddiffusion[view]' "
-                "(in this checkout: .venv/bin/python -m pip install 'rerun-sdk>=0.46')")
+INSTALL_HINT = (
+    "rerun-sdk is not installed: pip install 'clouddiffusion[view]' "
+    "(in this checkout: .venv/bin/python -m pip install 'rerun-sdk>=0.46')"
+)
 PARTIAL_SUFFIX = ".partial"
 DEFAULT_POINT_BUDGET = 40_000
 
@@ -45,8 +47,9 @@ def require_rerun() -> Any:
 def viewer_env(base: dict[str, str] | None = None) -> dict[str, str]:
     """The environment of a viewer this project starts: Rerun's analytics switch off for it alone.
 
-    Rerun's analytics skip runs where ``CI`` is set (its re_analytics crate); ``FORCE_RERUN_ANALYTICS``
-    would override that, so it is dropped. The user's own ``rerun`` is left as they configured it.
+    Rerun's analytics skip runs where ``CI`` is set (its re_analytics crate);
+    ``FORCE_RERUN_ANALYTICS`` would override that, so it is dropped. The user's own ``rerun`` is
+    left as they configured it.
     """
     env = dict(os.environ if base is None else base)
     env["CI"] = "1"
@@ -55,12 +58,14 @@ def viewer_env(base: dict[str, str] | None = None) -> dict[str, str]:
 
 
 def check_rrd_path(path: str | os.PathLike) -> Path:
-    """``path`` if a recording may be written there: named ``*.rrd``, not a symlink, its folder there."""
+    """``path`` if a recording may go there: ``*.rrd``, not a link, in an existing folder."""
     path = Path(path)
     if path.suffix != ".rrd":
         raise OutputError(f"{path}: a Rerun recording is written as .rrd; name it *.rrd")
     if path.is_symlink():
-        raise OutputError(f"{path}: is a symbolic link; name a plain file (links are never followed)")
+        raise OutputError(
+            f"{path}: is a symbolic link; name a plain file (links are never followed)"
+        )
     if path.is_dir():
         raise OutputError(f"{path}: is a folder; name the .rrd file to write")
     if not path.parent.is_dir():
@@ -109,7 +114,7 @@ class Recording:
 
 
 def thin(points: np.ndarray, budget: int) -> np.ndarray:
-    """At most ``budget`` of ``points``, every k-th in stored order (deterministic; all if fewer)."""
+    """At most ``budget`` of ``points``: every k-th in stored order (all if fewer)."""
     if budget <= 0 or len(points) <= budget:
         return points
     step = -(-len(points) // budget)
@@ -125,9 +130,16 @@ def height_colors(points: np.ndarray, low: float = -2.5, high: float = 3.0) -> n
     return (np.stack([red, green, blue], axis=1) * 255).astype(np.uint8)
 
 
-def cloud(rr: Any, points: np.ndarray, budget: int, color: tuple[int, int, int] | None = None,
-          radius: float = 0.04) -> Any:
+def cloud(
+    rr: Any,
+    points: np.ndarray,
+    budget: int,
+    color: tuple[int, int, int] | None = None,
+    radius: float = 0.04,
+) -> Any:
     """A ``Points3D`` of at most ``budget`` points, coloured by height or all in ``color``."""
     kept = np.ascontiguousarray(thin(np.asarray(points), budget), dtype=np.float32)
-    colors = height_colors(kept) if color is None else [color]  # one colour: stored once, not per point
+    colors = (
+        height_colors(kept) if color is None else [color]
+    )  # one colour: stored once, not per point
     return rr.Points3D(kept, colors=colors, radii=radius)

@@ -5,9 +5,10 @@ keeps its ground truth; per frame it holds
 
 - ``builds/<name>/gt``: the build's ground-truth cloud, coloured by height;
 - ``builds/<name>/window/<decision>``: the window's scans as the build placed them (their
-  ``[icp] voxel`` clouds, what ICP registered), one cloud per ICP decision (``DECISIONS``: accepted; rejected by motion, by displacement Δ; no
-  correspondences; pose only), and ``builds/<name>/window/scans``: one point per scan at its
-  placed sensor origin, labelled with the decision's numbers;
+  ``[icp] voxel`` clouds, what ICP registered), one cloud per ICP decision (``DECISIONS``:
+  accepted; rejected by motion, by displacement Δ; no correspondences; pose only), and
+  ``builds/<name>/window/scans``: one point per scan at its placed sensor origin, labelled
+  with the decision's numbers;
 - ``world/...``: the trajectories (dataset poses, refined poses, truth), placed so that the
   anchor's dataset pose is the origin; v3's registrations as edges between refined sensor
   origins, the ones of the anchor labelled, and loop closures where the registration log has them;
@@ -42,7 +43,12 @@ from gtrefine.datasets import DEFAULT_DATASET, LidarSequence, open_sequence
 from gtrefine.errors import DatasetError, UserError
 from gtrefine.io.icp_log import ICP_LOG_NAME
 from gtrefine.io.recording import (
-    DEFAULT_POINT_BUDGET, Recording, check_rrd_path, cloud, require_rerun, viewer_env,
+    DEFAULT_POINT_BUDGET,
+    Recording,
+    check_rrd_path,
+    cloud,
+    require_rerun,
+    viewer_env,
 )
 from gtrefine.io.registration_log import pointer_of_build, read_registration_log
 from gtrefine.io.shards import FrameStore
@@ -61,9 +67,14 @@ DECISIONS = (
     ("no_correspondences", (170, 90, 220)),
     ("pose_only", (140, 140, 140)),
 )
-DECISION_OF_REASON = {"ok": "accepted", "motion": "rejected_motion", "displacement": "rejected_displacement",
-                      "no_correspondences": "no_correspondences", "too_few_points": "no_correspondences",
-                      "no_reference": "pose_only"}
+DECISION_OF_REASON = {
+    "ok": "accepted",
+    "motion": "rejected_motion",
+    "displacement": "rejected_displacement",
+    "no_correspondences": "no_correspondences",
+    "too_few_points": "no_correspondences",
+    "no_reference": "pose_only",
+}
 TRAJECTORY_COLORS = {"dataset": (200, 200, 200), "refined": (60, 140, 255), "truth": (255, 215, 0)}
 QUALITY_SERIES = ("mme", "mpv", "mpv_ratio")
 
@@ -74,7 +85,7 @@ class ViewError(UserError, ValueError):
 
 @dataclass(frozen=True)
 class ViewOptions:
-    """What ``gtrefine view`` records: the builds (None: all), frames, every k-th, points per cloud."""
+    """What ``gtrefine view`` records: builds (None: all), frames, every k-th, points a cloud."""
 
     names: tuple[str, ...] | None = None
     frames: range | None = None
@@ -122,8 +133,17 @@ def _read_decisions(folder: Path) -> dict[int, list[dict[str, Any]]]:
     path = folder / ICP_LOG_NAME
     if not path.is_file():
         return {}
-    columns = ["anchor", "scan", "accepted", "reason", "fitness", "translation", "rotation_deg",
-               "displacement", "correction"]
+    columns = [
+        "anchor",
+        "scan",
+        "accepted",
+        "reason",
+        "fitness",
+        "translation",
+        "rotation_deg",
+        "displacement",
+        "correction",
+    ]
     by_anchor: dict[int, list[dict[str, Any]]] = {}
     for row in pq.read_table(path, columns=columns).to_pylist():
         by_anchor.setdefault(int(row["anchor"]), []).append(row)
@@ -146,11 +166,17 @@ def open_build(folder: Path, root: str | None) -> BuildSource:
         note = "the manifest names no dataset root (pass --root)"
     else:
         try:
-            sequence = open_sequence(root, inputs.get("sequence", folder.name), inputs.get("poses_file"),
-                                     dataset=inputs.get("dataset", DEFAULT_DATASET))
+            sequence = open_sequence(
+                root,
+                inputs.get("sequence", folder.name),
+                inputs.get("poses_file"),
+                dataset=inputs.get("dataset", DEFAULT_DATASET),
+            )
         except (DatasetError, FileNotFoundError) as error:
             note = f"dataset unavailable, no window or trajectory: {error}"
-    return BuildSource(folder.parent.name, folder, store, config, sequence, _read_decisions(folder), note)
+    return BuildSource(
+        folder.parent.name, folder, store, config, sequence, _read_decisions(folder), note
+    )
 
 
 # ----------------------------------------------------------------------------- what a frame holds
@@ -163,11 +189,15 @@ def decision_label(scan: int, row: dict[str, Any] | None) -> tuple[str, str]:
     decision = DECISION_OF_REASON.get(row["reason"], "pose_only")
     if row["reason"] in ("no_reference", "too_few_points", "no_correspondences"):
         return decision, f"{scan}: {row['reason']}"
-    return decision, (f"{scan}: {row['reason']} Δ {row['displacement']:.3f} m, t {row['translation']:.3f} m, "
-                      f"r {row['rotation_deg']:.2f}°, fitness {row['fitness']:.2f}")
+    return decision, (
+        f"{scan}: {row['reason']} Δ {row['displacement']:.3f} m, t {row['translation']:.3f} m, "
+        f"r {row['rotation_deg']:.2f}°, fitness {row['fitness']:.2f}"
+    )
 
 
-def log_ground_truth(view: SequenceView, build: BuildSource, frame: int, recording: Recording) -> None:
+def log_ground_truth(
+    view: SequenceView, build: BuildSource, frame: int, recording: Recording
+) -> None:
     entity = f"builds/{build.name}/gt"
     if frame not in build.store:
         recording.log(entity, recording.rr.Clear(recursive=False))
@@ -188,7 +218,9 @@ def log_window(view: SequenceView, build: BuildSource, frame: int, recording: Re
         return
     rows = {int(r["scan"]): r for r in build.decisions.get(frame, [])}
     cache = view.scan_cache(build)
-    scans = cache.window(window_indices(frame, len(build.sequence), build.config.window.half_window))
+    scans = cache.window(
+        window_indices(frame, len(build.sequence), build.config.window.half_window)
+    )
     parts: dict[str, list[np.ndarray]] = {name: [] for name, _ in DECISIONS}
     origins, labels, classes = [], [], []
     names = [name for name, _ in DECISIONS]
@@ -201,10 +233,14 @@ def log_window(view: SequenceView, build: BuildSource, frame: int, recording: Re
         classes.append(names.index(decision))
     for name, color in DECISIONS:
         points = np.concatenate(parts[name]) if parts[name] else np.zeros((0, 3))
-        recording.log(f"builds/{build.name}/window/{name}",
-                      cloud(rr, points, view.options.point_budget, color=color, radius=0.02))
-    recording.log(f"builds/{build.name}/window/scans",
-                  rr.Points3D(np.array(origins, np.float32), labels=labels, class_ids=classes, radii=0.15))
+        recording.log(
+            f"builds/{build.name}/window/{name}",
+            cloud(rr, points, view.options.point_budget, color=color, radius=0.02),
+        )
+    recording.log(
+        f"builds/{build.name}/window/scans",
+        rr.Points3D(np.array(origins, np.float32), labels=labels, class_ids=classes, radii=0.15),
+    )
 
 
 def log_quality(view: SequenceView, build: BuildSource, frame: int, recording: Recording) -> None:
@@ -217,9 +253,14 @@ def log_quality(view: SequenceView, build: BuildSource, frame: int, recording: R
             recording.log(f"series/{measure}/{build.name}", recording.rr.Scalars(float(value)))
     alarm = row.get(view.alarm_measure)
     if alarm is not None and np.isfinite(alarm) and alarm > view.smear_threshold:
-        recording.log(f"events/smear/{build.name}", recording.rr.TextLog(
-            f"{build.name} frame {frame}: {view.alarm_measure} {alarm:.3g} > {view.smear_threshold:g} (smeared)",
-            level=recording.rr.TextLogLevel.WARN))
+        recording.log(
+            f"events/smear/{build.name}",
+            recording.rr.TextLog(
+                f"{build.name} frame {frame}: {view.alarm_measure} {alarm:.3g} > "
+                f"{view.smear_threshold:g} (smeared)",
+                level=recording.rr.TextLogLevel.WARN,
+            ),
+        )
 
 
 def log_anchor_pose(view: SequenceView, frame: int, recording: Recording) -> None:
@@ -227,7 +268,9 @@ def log_anchor_pose(view: SequenceView, frame: int, recording: Recording) -> Non
     if view.dataset_poses is None or not 0 <= frame < len(view.dataset_poses):
         return
     to_anchor = np.linalg.inv(view.dataset_poses[frame])
-    recording.log("world", recording.rr.Transform3D(translation=to_anchor[:3, 3], mat3x3=to_anchor[:3, :3]))
+    recording.log(
+        "world", recording.rr.Transform3D(translation=to_anchor[:3, 3], mat3x3=to_anchor[:3, :3])
+    )
     if view.registrations is not None:
         log_anchor_registrations(view, frame, recording)
 
@@ -237,9 +280,16 @@ def log_anchor_pose(view: SequenceView, frame: int, recording: Recording) -> Non
 
 def log_trajectories(view: SequenceView, recording: Recording) -> None:
     for kind, poses in view.trajectories.items():
-        recording.log(f"world/trajectory/{kind}", recording.rr.LineStrips3D(
-            [poses[:, :3, 3].astype(np.float32)], colors=[TRAJECTORY_COLORS[kind]], radii=0.05,
-            labels=[kind]), static=True)
+        recording.log(
+            f"world/trajectory/{kind}",
+            recording.rr.LineStrips3D(
+                [poses[:, :3, 3].astype(np.float32)],
+                colors=[TRAJECTORY_COLORS[kind]],
+                radii=0.05,
+                labels=[kind],
+            ),
+            static=True,
+        )
 
 
 def edge_kind(row: dict[str, Any], neighbors: int) -> str:
@@ -261,17 +311,32 @@ def log_registrations(view: SequenceView, recording: Recording) -> None:
         strips[edge_kind(row, view.graph_neighbors)].append(origins[[row["source"], row["target"]]])
     for kind, lines in strips.items():
         if lines:
-            recording.log(f"world/registrations/{kind}", recording.rr.LineStrips3D(
-                np.array(lines, np.float32), colors=[colors[kind]], radii=0.02), static=True)
+            recording.log(
+                f"world/registrations/{kind}",
+                recording.rr.LineStrips3D(
+                    np.array(lines, np.float32), colors=[colors[kind]], radii=0.02
+                ),
+                static=True,
+            )
 
 
 def log_anchor_registrations(view: SequenceView, frame: int, recording: Recording) -> None:
     origins = view.refined_poses[:, :3, 3]
     mine = view.registrations_of.get(frame, [])
-    labels = [f"{r['source']}→{r['target']}: {r['reason']} Δ {r['displacement']:.3f} m" for r in mine]
-    recording.log("world/registrations/of_anchor", recording.rr.LineStrips3D(
-        np.array([origins[[r["source"], r["target"]]] for r in mine], np.float32).reshape(-1, 2, 3),
-        labels=labels, colors=[(255, 255, 255)], radii=0.04))
+    labels = [
+        f"{r['source']}→{r['target']}: {r['reason']} Δ {r['displacement']:.3f} m" for r in mine
+    ]
+    recording.log(
+        "world/registrations/of_anchor",
+        recording.rr.LineStrips3D(
+            np.array([origins[[r["source"], r["target"]]] for r in mine], np.float32).reshape(
+                -1, 2, 3
+            ),
+            labels=labels,
+            colors=[(255, 255, 255)],
+            radii=0.04,
+        ),
+    )
 
 
 FRAME_LAYERS: tuple[Callable[..., None], ...] = (log_ground_truth, log_window, log_quality)
@@ -328,7 +393,9 @@ class SequenceView:
                     for layer in FRAME_LAYERS:
                         layer(self, build, frame, recording)
         path = Path(rrd)
-        return ViewSummary(path, [b.name for b in self.builds], len(frames), path.stat().st_size, self.notes)
+        return ViewSummary(
+            path, [b.name for b in self.builds], len(frames), path.stat().st_size, self.notes
+        )
 
     def open_builds(self) -> None:
         names = list(self.options.names) if self.options.names else None
@@ -340,23 +407,27 @@ class SequenceView:
         self.notes += [f"{b.name}: {b.note}" for b in self.builds if b.note]
 
     def open_trajectories(self) -> None:
-        """Dataset poses (the sequence's own file), refined (OUT/poses/<seq>) and truth, where they exist."""
+        """The dataset poses, refined ones (OUT/poses/<seq>) and truth, where they exist."""
         with_data = next((b for b in self.builds if b.sequence is not None), None)
         if with_data is None:
             return
         path = with_data.sequence.path
-        sequence = open_sequence(path.parent.parent, path.name) if (path / "poses.txt").is_file() else None
-        if sequence is not None:
-            self.dataset_poses = self.trajectories["dataset"] = sequence.poses
+        if (path / "poses.txt").is_file():  # the dataset's own poses, whatever a build used
+            self.dataset_poses = with_data.sequence.read_poses(path / "poses.txt")
+            self.trajectories["dataset"] = self.dataset_poses
         refined = self.out / "poses" / self.seq / "poses_refined.txt"
         if refined.is_file():
-            self.refined_poses = self.trajectories["refined"] = with_data.sequence.read_poses(refined)
+            self.refined_poses = self.trajectories["refined"] = with_data.sequence.read_poses(
+                refined
+            )
         if (path / TRUE_POSES).is_file() and (path / SURFACE).is_file():
             self.truth = load_truth(with_data.sequence)
             self.trajectories["truth"] = self.truth.poses
 
     def open_registrations(self) -> None:
-        pointer = next((p for p in (pointer_of_build(b.folder) for b in self.builds) if p is not None), None)
+        pointer = next(
+            (p for p in (pointer_of_build(b.folder) for b in self.builds) if p is not None), None
+        )
         if pointer is None or self.refined_poses is None:
             return
         try:
@@ -375,7 +446,9 @@ class SequenceView:
     def open_quality(self) -> None:
         folder = self.out / QUALITY_DIR / self.seq
         if not (folder / FRAMES_NAME).is_file():
-            self.notes.append(f"no quality series: {folder / FRAMES_NAME} missing (run gtrefine quality first)")
+            self.notes.append(
+                f"no quality series: {folder / FRAMES_NAME} missing (run gtrefine quality first)"
+            )
             return
         for row in pq.read_table(folder / FRAMES_NAME).to_pylist():
             self.quality[(row["build"], int(row["frame"]))] = row
@@ -388,11 +461,13 @@ class SequenceView:
         built = sorted(set().union(*(b.store.frames for b in self.builds)))
         chosen = [f for f in built if self.options.frames is None or f in self.options.frames]
         if not chosen:
-            raise ViewError(f"{self.out}: no built frame of sequence {self.seq} in the frames asked for")
+            raise ViewError(
+                f"{self.out}: no built frame of sequence {self.seq} in the frames asked for"
+            )
         return chosen[:: self.options.every]
 
     def scan_cache(self, build: BuildSource) -> ScanCache:
-        """One cache of prepared scans for the builds that prepare them alike (reading is the cost)."""
+        """One cache of prepared scans for builds that prepare them alike (reading costs most)."""
         key = (str(build.sequence.path), build.config.scan, build.config.icp.voxel)
         if key not in self._caches:
             self._caches[key] = ScanCache(build.sequence, build.config)
@@ -402,22 +477,32 @@ class SequenceView:
         """The decisions' names and colours, and the layout the viewer opens with: one 3D view per
         build side by side (its cloud, window and the trajectories), the series and events below."""
         rr = recording.rr
-        context = rr.AnnotationContext([(i, name, color) for i, (name, color) in enumerate(DECISIONS)])
+        context = rr.AnnotationContext(
+            [(i, name, color) for i, (name, color) in enumerate(DECISIONS)]
+        )
         for build in self.builds:
             recording.log(f"builds/{build.name}/window", context, static=True)
         import rerun.blueprint as rrb
 
         x, y = self.look_target()
-        eye = rrb.archetypes.EyeControls3D(position=[x - 10.0, y - 6.0, 22.0], look_target=[x, y, 0.0],
-                                           eye_up=[0.0, 0.0, 1.0])
-        views = [rrb.Spatial3DView(name=b.name, contents=[f"/builds/{b.name}/**", "/world/**"], eye_controls=eye)
-                 for b in self.builds]
+        eye = rrb.archetypes.EyeControls3D(
+            position=[x - 10.0, y - 6.0, 22.0], look_target=[x, y, 0.0], eye_up=[0.0, 0.0, 1.0]
+        )
+        views = [
+            rrb.Spatial3DView(
+                name=b.name, contents=[f"/builds/{b.name}/**", "/world/**"], eye_controls=eye
+            )
+            for b in self.builds
+        ]
         measures = ["mpv_ratio", "points"] + (["accuracy_m2"] if self.truth is not None else [])
         below = [rrb.TimeSeriesView(name=m, contents=f"/series/{m}/**") for m in measures]
         below.append(rrb.TextLogView(name="smear alarm", contents="/events/**"))
         layout = rrb.Vertical(rrb.Horizontal(*views), rrb.Horizontal(*below), row_shares=[3, 1])
-        panels = [rrb.TimePanel(timeline="frame"), rrb.SelectionPanel(state="collapsed"),
-                  rrb.BlueprintPanel(state="collapsed")]
+        panels = [
+            rrb.TimePanel(timeline="frame"),
+            rrb.SelectionPanel(state="collapsed"),
+            rrb.BlueprintPanel(state="collapsed"),
+        ]
         recording.stream.send_blueprint(rrb.Blueprint(layout, *panels))
 
     def look_target(self) -> tuple[float, float]:
@@ -430,10 +515,14 @@ class SequenceView:
     def progress(self, frames: list[int]) -> Any:
         from tqdm import tqdm
 
-        return tqdm(frames, desc=f"view {self.seq}", unit="frame", disable=not self.options.progress)
+        return tqdm(
+            frames, desc=f"view {self.seq}", unit="frame", disable=not self.options.progress
+        )
 
 
-def write_view(out: str | Path, seq: str, rrd: str | Path, options: ViewOptions = ViewOptions()) -> ViewSummary:
+def write_view(
+    out: str | Path, seq: str, rrd: str | Path, options: ViewOptions = ViewOptions()
+) -> ViewSummary:
     """``gtrefine view``: writes the recording ``rrd`` of the builds of ``OUT/*/<seq>``."""
     require_rerun()  # before any work: without the extra, one line saying what to install
     check_rrd_path(rrd)
