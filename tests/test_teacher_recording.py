@@ -4,6 +4,7 @@ API, hold each cloud as its own entity and the frame's metrics, equal to PLY and
 from __future__ import annotations
 
 import re
+import sys
 
 import numpy as np
 import pyarrow.compute as pc
@@ -120,3 +121,15 @@ def test_eval_teacher_records_every_frame_with_the_tables_metrics(teacher_runs, 
     assert {f: len(p) for f, p in references.items()} == {
         r["frame"]: r["reference_points"] for r in table.to_pylist()
     }
+
+
+def test_without_rerun_complete_says_what_to_install_before_any_work(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "rerun", None)
+    (tmp_path / "scan.bin").write_bytes(b"")
+    (tmp_path / "ckpt.pt").write_bytes(b"")
+    result = CliRunner().invoke(main, ["complete", "--ckpt", str(tmp_path / "ckpt.pt"), "--scan",
+                                       str(tmp_path / "scan.bin"), "--out", str(tmp_path / "c.ply"),
+                                       "--rrd", str(tmp_path / "c.rrd")])
+    assert result.exit_code == 2
+    assert result.output.strip().count("\n") == 0 and "clouddiffusion[view]" in result.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt.pt", "scan.bin"]

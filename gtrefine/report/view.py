@@ -239,7 +239,8 @@ def log_window(view: SequenceView, build: BuildSource, frame: int, recording: Re
         )
     recording.log(
         f"builds/{build.name}/window/scans",
-        rr.Points3D(np.array(origins, np.float32), labels=labels, class_ids=classes, radii=0.15),
+        rr.Points3D(np.array(origins, np.float32), labels=labels, class_ids=classes, radii=0.15,
+                    show_labels=True),  # the viewer hides labels beyond a few points otherwise
     )
 
 
