@@ -88,6 +88,9 @@ class Recording:
         self.stream.save(str(self.partial))
 
     def at(self, frame: int) -> None:
+        """Log what follows at ``frame``; what the previous frame logged is written out first, so
+        the SDK's queue holds one frame, however long the recording."""
+        self.stream.flush()
         self.stream.set_time(TIMELINE, sequence=int(frame))
 
     def log(self, entity: str, archetype: Any, static: bool = False) -> None:
