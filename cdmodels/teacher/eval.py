@@ -79,7 +79,7 @@ def score_frame(model: Teacher, item: dict[str, Any], scaffold: str, steps: int)
 def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any], ckpt: str | Path,
                    data: str | Path, root: str | Path, gt: str, sequence: str = "08", scaffold: str = "target",
                    frames: int = 50, device: str = "auto", steps: int | None = None,
-                   progress: bool = True,
+                   progress: bool = True, allow_partial: bool = False,
                    on_frame: FrameHook | None = None) -> tuple[dict[str, Any], pa.Table]:
     """The evaluation of a loaded checkpoint: (result for JSON and Markdown, per-frame table);
     ``on_frame(frame, scored)`` sees each frame's clouds and metrics (a recording keeps them)."""
@@ -88,7 +88,7 @@ def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any]
     torch_device = resolve_device(device)
     model.to(torch_device).eval()
     steps = model.config.diffusion.inference_steps if steps is None else steps
-    index = FrameIndex(data, gt, (sequence,), split="eval")
+    index = FrameIndex(data, gt, (sequence,), split="eval", allow_partial=allow_partial)
     pairs = ScanTargetPairs(index, root, model.config, tables["data"].seed, kinds=(scaffold,), fixed_epoch=0)
     chosen = spread_frames(frames, len(index))
     started = time.perf_counter()
@@ -149,12 +149,12 @@ def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any]
 
 def evaluate_teacher(ckpt: str | Path, data: str | Path, root: str | Path, gt: str, sequence: str = "08",
                      scaffold: str = "target", frames: int = 50, device: str = "auto", steps: int | None = None,
-                     progress: bool = True,
+                     progress: bool = True, allow_partial: bool = False,
                      on_frame: FrameHook | None = None) -> tuple[dict[str, Any], pa.Table]:
     """``cdmodels eval-teacher``: loads the checkpoint and evaluates it (see ``evaluate_model``)."""
     model, tables, state = load_teacher(ckpt)
     return evaluate_model(model, tables, state, ckpt, data, root, gt, sequence, scaffold, frames,
-                          device, steps, progress, on_frame)
+                          device, steps, progress, allow_partial, on_frame)
 
 
 def title(result: dict[str, Any]) -> str:

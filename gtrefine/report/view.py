@@ -53,6 +53,7 @@ from gtrefine.io.recording import (
 from gtrefine.io.registration_log import pointer_of_build, read_registration_log
 from gtrefine.io.shards import FrameStore
 from gtrefine.pipeline.preprocess import ScanCache
+from gtrefine.pipeline.progress import progress_bar
 from gtrefine.pipeline.window import window_indices
 from gtrefine.report.render import densest_structure
 from gtrefine.report.quality import FRAMES_NAME, QUALITY_DIR, SUMMARY_NAME, build_folders
@@ -387,12 +388,15 @@ class SequenceView:
             self.log_legend(recording)
             for layer in STATIC_LAYERS:
                 layer(self, recording)
-            for frame in self.progress(frames):
-                recording.at(frame)
-                log_anchor_pose(self, frame, recording)
-                for build in self.builds:
-                    for layer in FRAME_LAYERS:
-                        layer(self, build, frame, recording)
+            bar = progress_bar(self.options.progress, len(frames), f"view {self.seq}", "frame")
+            with bar:
+                for frame in frames:
+                    recording.at(frame)
+                    log_anchor_pose(self, frame, recording)
+                    for build in self.builds:
+                        for layer in FRAME_LAYERS:
+                            layer(self, build, frame, recording)
+                    bar.update(1)
         path = Path(rrd)
         return ViewSummary(
             path, [b.name for b in self.builds], len(frames), path.stat().st_size, self.notes
@@ -513,12 +517,6 @@ class SequenceView:
         first = next((f for f in self.frames() if f in build.store), None)
         return densest_structure(build.store.read(first), 8.0) if first is not None else (8.0, 0.0)
 
-    def progress(self, frames: list[int]) -> Any:
-        from tqdm import tqdm
-
-        return tqdm(
-            frames, desc=f"view {self.seq}", unit="frame", disable=not self.options.progress
-        )
 
 
 def write_view(
