@@ -26,14 +26,14 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from gtrefine.config import CONFIG_HEADER, GtConfig, to_toml
-from gtrefine.datasets import SequenceSource
-from gtrefine.errors import BuildError
+from gtrefine.datasets import SequenceSource, sequence_name
+from gtrefine.errors import BuildError, UserError
 from gtrefine.io.atomic import atomic_write_bytes, atomic_write_parquet, atomic_write_text, npz_bytes
 from gtrefine.io.icp_log import ICP_LOG_NAME, ICP_LOG_SCHEMA, columns_to_table, decision_columns
-from gtrefine.io.names import plain_name
+from gtrefine.io.names import build_name, plain_name
+from gtrefine.io.safe import read_parquet, real_dir, refuse_links_inside, relative_to_root
 from gtrefine.io.provenance import code_version, file_sha256
 from gtrefine.io.shards import (
     FRAMES_DIR,
@@ -54,7 +54,7 @@ from gtrefine.pipeline.options import RunOptions, frames_within
 from gtrefine.pipeline.poses import PoseRefinement, RefinedPoses
 from gtrefine.pipeline.preprocess import ScanCache
 from gtrefine.pipeline.progress import progress_bar
-from gtrefine.pipeline.runners import make_runner, threads_per_task
+from gtrefine.pipeline.runners import make_runner, parent_gone, threads_per_task
 from gtrefine.pipeline.window import build_anchor, window_indices
 
 CONFIG_NAME = "config.toml"
@@ -101,22 +101,6 @@ def chunk_anchors(anchors: list[int], workers: int, frames_per_shard: int) -> li
         else:
             chunks.append([anchor])
     return chunks
-
-
-def parent_gone(parent: tuple[str, int] | None) -> bool:
-    """True when the build's main process (``(host, pid)``) has died: its workers stop then."""
-    if parent is None:
-        return False
-    host, pid = parent
-    if host != socket.gethostname():
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    except PermissionError:
-        return False
-    return False
 
 
 def run_chunk(
@@ -175,19 +159,26 @@ class OutputFolder:
     ``files`` maps each output file (relative to the folder) to its SHA-256, as the manifest records it.
     """
 
-    def __init__(self, folder: Path, fmt: str, frames_per_shard: int, files: dict[str, str] | None = None):
+    def __init__(self, folder: Path, fmt: str, frames_per_shard: int, files: dict[str, str] | None = None,
+                 sizes: dict[str, int] | None = None):
         self.folder = folder
         self.frames_dir = folder / FRAMES_DIR
         self.fmt = fmt
         self.frames_per_shard = frames_per_shard
         self.parts = folder / PARTS_DIR
         self.files: dict[str, str] = files if files is not None else {}
+        self.sizes: dict[str, int] = sizes if sizes is not None else {}  # bytes, what readers check
 
     def key(self, path: Path) -> str:
         return path.relative_to(self.folder).as_posix()
 
     def record(self, path: Path) -> None:
         self.files[self.key(path)] = file_sha256(path)
+        self.sizes[self.key(path)] = path.stat().st_size
+
+    def forget(self, key: str) -> None:
+        self.files.pop(key, None)
+        self.sizes.pop(key, None)
 
     def old_layout(self) -> list[Path]:
         if not self.folder.is_dir():
@@ -222,6 +213,7 @@ class OutputFolder:
             for path in self.frame_files():
                 path.unlink()
             self.files.clear()
+            self.sizes.clear()
             log.unlink(missing_ok=True)
             return found
         for path in self.frame_files():
@@ -240,10 +232,10 @@ class OutputFolder:
                     why = error.why
             found.append(f"{path}: damaged ({why}); rebuilding its frames")
             path.unlink()
-            self.files.pop(key, None)
+            self.forget(key)
         for key in [k for k in self.files if k != log_key and not (self.folder / k).is_file()]:
             found.append(f"{self.folder / key}: recorded in manifest.json but missing; rebuilding its frames")
-            del self.files[key]
+            self.forget(key)
         return found
 
     def clean_parts(self) -> list[str]:
@@ -303,7 +295,7 @@ class OutputFolder:
         else:
             path = self.shard_path(shard)
             if path.is_file():
-                table = pq.read_table(path)
+                table = read_parquet(path)
                 for frame, flat in zip(table.column("frame").to_pylist(), table.column("points").to_numpy(zero_copy_only=False)):
                     frames.setdefault(int(frame), np.asarray(flat, dtype=np.float32).reshape(-1, 3))
             write_shard(path, list(frames.items()))
@@ -316,7 +308,7 @@ class OutputFolder:
         tables = [columns_to_table(log) for log in new_logs]
         rebuilt = {int(log["anchor"][0]) for log in new_logs if len(log["anchor"])}
         if path.is_file():
-            old = pq.read_table(path)
+            old = read_parquet(path)
             keep = ~np.isin(np.asarray(old.column("anchor")), list(rebuilt)) if rebuilt else np.ones(old.num_rows, bool)
             tables.insert(0, old.filter(pa.array(keep)).cast(ICP_LOG_SCHEMA))
         table = pa.concat_tables(tables) if tables else ICP_LOG_SCHEMA.empty_table()
@@ -377,7 +369,9 @@ class SequenceBuild:
             raise BuildError("a build needs a dataset root (--root) and a sequence (--seq)")
         self.config = config
         self.options = options
-        self.name = plain_name(options.name or config.variant, "--name", BuildError)
+        self.name = build_name(options.name or config.variant, "--name", BuildError)
+        seq = sequence_name(options.seq, options.dataset)  # before any work: it names the output folders
+        real_dir(options.out, self.name, seq, create=False)  # a link below OUT: refused before v3 refines
         self.started = time.time()
         self.refinement: RefinedPoses | None = None
         self.failures: dict[int, str] = {}
@@ -413,7 +407,8 @@ class SequenceBuild:
         self.source = SequenceSource(str(options.root), str(options.seq), poses_file, options.dataset)
         self.sequence = self.source.open()
         self.anchors = frames_within(options.frames, len(self.sequence))
-        self.folder = Path(options.out) / self.name / plain_name(self.sequence.name, "sequence", BuildError)
+        self.folder = real_dir(options.out, self.name, plain_name(self.sequence.name, "sequence", BuildError),
+                               create=False)
         self.job = ResumableJob(self.folder, MANIFEST_NAME, BuildError, "rebuild it")
         for path in getattr(self.sequence, "scan_paths", []):
             if path.stat().st_size == 0:
@@ -426,14 +421,15 @@ class SequenceBuild:
             "dataset": self.options.dataset,
             "root": str(Path(self.options.root).resolve()),
             "sequence": sequence.name,
-            "poses_file": str(sequence.poses_file.resolve()),
+            "poses_file": relative_to_root(sequence.poses_file, self.options.out),
             "poses_sha256": file_sha256(sequence.poses_file),
             "scans": len(sequence),
+            "scans_digest": getattr(sequence, "scans_digest", None),
             "labels": sequence.has_labels,
         }
         if self.refinement is not None:  # v3's registrations are logged once per sequence, not per anchor
             inputs.update(pose_method=self.refinement.method,
-                          registration_log=str(self.refinement.log_path.resolve()))
+                          registration_log=relative_to_root(self.refinement.log_path, self.options.out))
         return inputs
 
     def reuse_read_only(self) -> BuildSummary:
@@ -441,6 +437,7 @@ class SequenceBuild:
         manifest = self.checked_manifest()
         output = OutputFolder(self.folder, self.options.fmt, self.config.output.frames_per_shard,
                               dict(manifest.get("files", {})))
+        refuse_links_inside(self.folder, FRAMES_DIR)
         damaged = [key for key, sha in output.files.items()
                    if not (self.folder / key).is_file() or file_sha256(self.folder / key) != sha]
         missing = set(self.anchors) - output.built_frames()
@@ -450,18 +447,16 @@ class SequenceBuild:
         return BuildSummary(self.folder, len(self.anchors), len(self.anchors), 0, {}, time.time() - self.started, {})
 
     def make_folder(self) -> None:
-        try:
-            self.folder.mkdir(parents=True, exist_ok=True)
-        except OSError as error:
-            raise BuildError(f"{error.filename}: cannot create the output folder ({error.strerror}); "
-                             "choose a writable --out") from None
+        """Every folder below OUT a real folder (made where missing), never a link."""
+        self.folder = real_dir(self.options.out, self.name, self.folder.name)
 
     def open_manifest(self) -> None:
         """The manifest (checked against this run, or new), the frame files it records, and the
         config saved beside them; frames in the old layout are refused with the move that fixes it."""
+        refuse_links_inside(self.folder, FRAMES_DIR, PARTS_DIR)  # nothing is written through a link
         self.manifest = self.checked_manifest()
         self.output = OutputFolder(self.folder, self.options.fmt, self.config.output.frames_per_shard,
-                                   self.manifest.setdefault("files", {}))
+                                   self.manifest.setdefault("files", {}), self.manifest.setdefault("sizes", {}))
         old = self.output.old_layout()
         if old:
             frames_dir, folder = self.output.frames_dir, self.folder
@@ -550,6 +545,8 @@ class SequenceBuild:
                 self.chunks_left[shard] -= 1
                 if self.chunks_left[shard] == 0:
                     self.merge(shard)
+        except UserError:  # a full disk while merging, a damaged part: already one line naming the file
+            raise
         except Exception as error:  # frame errors are caught in the workers: this is the machinery failing
             raise self.job.machinery_failed(error, "frames", self.folder) from error
 
