@@ -28,6 +28,9 @@ from gtrefine.io.safe import (
 )
 from gtrefine.io.provenance import code_version, file_sha256
 from gtrefine.io.names import plain_name
+from gtrefine.io.recording import (
+    DEFAULT_POINT_BUDGET, Recording, RerunMissing, cloud, require_rerun,
+)
 from gtrefine.io.shards import FrameStore
 from gtrefine.io.static_map_files import read_static_map
 from gtrefine.pipeline.options import RunOptions, parse_frame_range
@@ -44,4 +47,5 @@ __all__ = [
     "atomic_write_json", "check_writable", "json_text", "open_no_follow", "real_dir", "refuse_link",
     "refuse_links_inside", "write_error",
     "lidiff_pose", "read_calib", "read_camera_poses", "read_static_map",
+    "DEFAULT_POINT_BUDGET", "Recording", "RerunMissing", "cloud", "require_rerun",
 ]
