@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import functools
 import json
-from collections.abc import Callable
 from pathlib import Path
 
 import click
 
 from cdmodels import __version__
-from gtrefine.api import GuardedGroup, UserFacingError
+from gtrefine.api import GuardedGroup
 from cdmodels.evaluation import evaluate as evaluation
 
 DEVICES = click.Choice(["auto", "cuda", "cpu"])
@@ -30,19 +28,6 @@ SONATA_CHECKPOINT = click.option(
     help="Your sonata.pth, for checkpoints of the sonata encoder (a path stored in a checkpoint is never loaded).")
 
 
-def user_errors(command: Callable) -> Callable:
-    """Wrong files, configs, missing encoder packages and diverged runs end with their message, not a traceback."""
-
-    @functools.wraps(command)
-    def wrapper(*args, **kwargs):
-        try:
-            return command(*args, **kwargs)
-        except (OSError, ValueError) as error:
-            raise UserFacingError(str(error)) from error
-
-    return wrapper
-
-
 @click.group(cls=GuardedGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="cdmodels")
 def main() -> None:
@@ -59,7 +44,6 @@ def main() -> None:
 @click.option("--resume", is_flag=True, help="Continue the run in --out (default runs/latest) from its last checkpoint.")
 @click.option("--deterministic", is_flag=True,
               help="Deterministic torch algorithms for a reproducible run (sets train.deterministic; slower on CUDA, see docs/vae.md, Training).")
-@user_errors
 def train_vae(config_path: str | None, data: str | None, device: str, out: str | None, resume: bool,
               deterministic: bool, allow_partial: bool) -> None:
     """Train the multi-token Gaussian VAE (torchrun --nproc-per-node N ... for several GPUs)."""
@@ -81,7 +65,6 @@ def train_vae(config_path: str | None, data: str | None, device: str, out: str |
               help="Score against the sampled input points or the full built frame.")
 @click.option("--device", type=DEVICES, default="auto", show_default=True)
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the result as JSON here.")
-@user_errors
 def eval_vae(ckpt: str, data: str, sequence: str, frames: int, variant: str | None, reference: str, device: str,
              json_path: str | None, allow_partial: bool) -> None:
     """Table 1 of the paper for a VAE checkpoint: squared CD (m²), parameters, ms/frame, shapes."""
@@ -110,7 +93,6 @@ def eval_vae(ckpt: str, data: str, sequence: str, frames: int, variant: str | No
               help="Start from this train-teacher checkpoint's weights (fine-tune, e.g. with data.scaffold_mix; sets init.checkpoint).")
 @click.option("--deterministic", is_flag=True,
               help="Deterministic torch algorithms for a reproducible run (sets train.deterministic; slower on CUDA, see docs/vae.md, Training).")
-@user_errors
 def train_teacher(config_path: str | None, gt: str | None, data: str | None, root: str | None, device: str,
                   out: str | None, resume: bool, init: str | None, deterministic: bool, allow_partial: bool) -> None:
     """Train the diffusion teacher (torchrun --nproc-per-node N ... for several GPUs)."""
@@ -139,7 +121,6 @@ def train_teacher(config_path: str | None, gt: str | None, data: str | None, roo
 @click.option("--points", type=int, help="Points of the completion [default: the checkpoint's output_points, 20,000].")
 @click.option("--device", type=DEVICES, default="auto", show_default=True)
 @click.option("--png", type=click.Path(dir_okay=False), help="Also render scan, completion (and target) from above.")
-@user_errors
 def complete(ckpt: str, scan_path: str, out: str, scaffold: str, target: str | None, frame: int | None,
              steps: int | None, points: int | None, device: str, png: str | None, allow_partial: bool) -> None:
     """Complete one scan: scaffold, noised to t = 200, one x0 step, densified; prints each stage's latency."""
@@ -164,7 +145,6 @@ def complete(ckpt: str, scan_path: str, out: str, scaffold: str, target: str | N
 @click.option("--device", type=DEVICES, default="auto", show_default=True)
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the result as JSON here.")
 @click.option("--out", "parquet_path", type=click.Path(dir_okay=False), help="Write the per-frame metrics to this .parquet file.")
-@user_errors
 def eval_teacher(ckpt: str, data: str, root: str, gt: str, sequence: str, scaffold: str, frames: int,
                  steps: int | None, device: str, json_path: str | None, parquet_path: str | None,
                  allow_partial: bool) -> None:
@@ -202,7 +182,6 @@ def eval_teacher(ckpt: str, data: str, root: str, gt: str, sequence: str, scaffo
 @click.option("--device", type=DEVICES, default="auto", show_default=True)
 @click.option("--out", required=True, type=click.Path(file_okay=False),
               help="Folder for table2.md, table2.json and each evaluation's JSON.")
-@user_errors
 def table2(checkpoints: tuple[str, ...], references: tuple[str, ...], scaffolds: tuple[str, ...], data: str, root: str,
            sequence: str, frames: int, steps: int | None, device: str, out: str, allow_partial: bool) -> None:
     """The paper's Table 2: each checkpoint scored against each reference, a table for each scaffold."""
@@ -218,7 +197,6 @@ def table2(checkpoints: tuple[str, ...], references: tuple[str, ...], scaffolds:
 @click.option("--model", "model", type=click.Choice(["vae", "teacher"]), required=True, help="Which model to describe.")
 @click.option("--config", "config", default="paper", show_default=True, help="A preset (paper, demo, small) or a TOML file.")
 @click.option("--json", "as_json", is_flag=True, help="One JSON object instead of a table.")
-@user_errors
 def info(model: str, config: str, as_json: bool) -> None:
     """Parameters of a model's parts for a configuration (built on the meta device: no memory, no weights)."""
     from cdmodels.registry import MODELS
@@ -240,11 +218,8 @@ def evaluate(pred: Path, ref: Path, as_json: bool, out: Path | None, allow_parti
     """Chamfer distances and LiDiff's metrics of PRED against REF, mean ± std over frames."""
     if out is not None and out.suffix != ".parquet":
         raise click.BadParameter(f"{out}: the per-frame table is written as Parquet; name it *.parquet", param_hint="--out")
-    try:
-        table = evaluation.evaluate(pred, ref, allow_partial=allow_partial)
-        summary = evaluation.summarize(table)
-    except (ValueError, FileNotFoundError) as error:
-        raise UserFacingError(str(error)) from None
+    table = evaluation.evaluate(pred, ref, allow_partial=allow_partial)
+    summary = evaluation.summarize(table)
     if out is not None:
         evaluation.write_frames(table, out)
     click.echo(json.dumps(summary) if as_json else evaluation.format_summary(summary))

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from cdmodels.errors import ConfigError
+from cdmodels.errors import ConfigError, DatasetError, MissingSequences
 from gtrefine.api import FrameStore, plain_name
 
 TRAIN_SEQUENCES = ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10")
@@ -58,7 +58,7 @@ class FrameIndex:
         missing = [seq for seq in self.sequences if not (self.root / variant / seq).is_dir()]
         if missing:
             present = sorted(p.name for p in (self.root / variant).glob("*") if p.is_dir())
-            raise FileNotFoundError(
+            raise MissingSequences(
                 f"{self.root / variant}: the {split} split needs sequence folder(s) {', '.join(missing)}, "
                 f"which are not there (present: {', '.join(present) or 'none'}). Build them with gtrefine, "
                 f"or choose other sequences with data.{split}_sequences in the config."
@@ -66,7 +66,7 @@ class FrameIndex:
         self.stores = {seq: FrameStore(self.root / variant / seq, allow_partial) for seq in self.sequences}
         empty = [seq for seq, store in self.stores.items() if len(store) == 0]
         if empty:
-            raise FileNotFoundError(
+            raise MissingSequences(
                 f"{self.root / variant}: sequence folder(s) {', '.join(empty)} hold no frames "
                 "(expected frames_*.parquet or NNNNNN.npz files from gtrefine)"
             )
@@ -141,7 +141,7 @@ class PointCloudDataset(EpochSeededFrames):
         sequence, frame = self.index.items[i]
         points = self.index.read(i)
         if len(points) == 0:
-            raise ValueError(f"{self.index.describe(i)}: the frame has no points; rebuild it with gtrefine")
+            raise DatasetError(f"{self.index.describe(i)}: the frame has no points; rebuild it with gtrefine")
         rng = frame_rng(self.seed, self.epoch, sequence, frame)
         sampled = sample_points(points, self.num_points, rng)
         return {"points": torch.from_numpy(np.ascontiguousarray(sampled, dtype=np.float32)), "sequence": sequence, "frame": frame}

@@ -51,7 +51,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 from tqdm import tqdm
 
 import cdmodels
-from cdmodels.errors import CheckpointError, ConfigError, TrainingDiverged
+from cdmodels.errors import CheckpointError, ConfigError, RunExists, TrainingDiverged
 from cdmodels.config import load_tables, save_toml, tables_from_dict, tables_to_dict
 from gtrefine.api import atomic_write_text
 from gtrefine.api import code_version as provenance_version
@@ -305,13 +305,13 @@ def resolve_run_dir(out: str | None, kind: str, resume: bool, runs_root: str | P
     if resume:
         run = Path(out) if out else Path(runs_root) / "latest"
         if not (run / "checkpoints" / "last.pt").is_file():
-            raise FileNotFoundError(f"{run}: no checkpoints/last.pt to resume from; pass --out RUN of an earlier run")
+            raise CheckpointError(f"{run}: no checkpoints/last.pt to resume from; pass --out RUN of an earlier run")
         return run.resolve()
     if out is None:
         return new_run_dir(kind, runs_root)
     run = Path(out)
     if (run / "checkpoints" / "last.pt").exists():
-        raise FileExistsError(f"{run}: holds a run already; add --resume to continue it or choose another --out")
+        raise RunExists(f"{run}: holds a run already; add --resume to continue it or choose another --out")
     run.mkdir(parents=True, exist_ok=True)
     return run
 
@@ -572,7 +572,7 @@ def _fit(task: Task, run: Path, processes: Processes, resume: bool, config: Trai
     sampler = EpochSampler(task.train_set, processes, config.seed)
     steps_per_epoch = len(sampler) // config.batch_size
     if steps_per_epoch == 0:
-        raise ValueError(f"the train split has {len(task.train_set)} frames: too few for one batch of "
+        raise ConfigError(f"the train split has {len(task.train_set)} frames: too few for one batch of "
                          f"{config.batch_size} on each of {processes.world} process(es); lower train.batch_size")
     total_steps = config.epochs * steps_per_epoch
     schedule = WarmupCosine(config.warmup_epochs * steps_per_epoch, total_steps, config.min_lr / config.lr)
@@ -587,7 +587,7 @@ def _fit(task: Task, run: Path, processes: Processes, resume: bool, config: Trai
     if resume:
         state = load_checkpoint(last_path)
         if state["kind"] != task.kind:
-            raise ValueError(f"{last_path}: a {state['kind']} checkpoint, not {task.kind}")
+            raise CheckpointError(f"{last_path}: a {state['kind']} checkpoint, not {task.kind}")
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])

@@ -12,7 +12,7 @@ from gtrefine import __version__
 from gtrefine.clitools import GuardedGroup, UserFacingError
 from gtrefine.config import load_config
 from gtrefine.datasets import DATASETS, DEFAULT_DATASET, sequence_name
-from gtrefine.errors import ConfigError, DatasetError
+from gtrefine.errors import MissingOutput
 
 DEFAULT_OUT = "out/gtrefine"
 DATASET_OPTION = click.option(
@@ -182,10 +182,7 @@ def inspect_command(out, seq, name, frame, as_json) -> None:
     if registration_log is not None:
         _inspect_registrations(folder, registration_log, frame, as_json)
         return
-    try:
-        log = read_log(folder)
-    except FileNotFoundError as error:
-        _fail(str(error))
+    log = read_log(folder)
     if frame is not None:
         rows = frame_rows(log, frame)
         if not rows:
@@ -202,7 +199,7 @@ def _inspect_registrations(folder: Path, log_path: Path, scan: int | None, as_js
 
     try:
         log = read_registration_log(log_path)
-    except FileNotFoundError as error:
+    except MissingOutput as error:
         _fail(f"{folder} points to its registration log, but: {error}")
     if scan is not None:
         rows = scan_rows(log, scan)
@@ -254,15 +251,12 @@ def score(out, root, dataset, seq, ghost_distance, as_json) -> None:
 def quality(out, seq, names, frames, root, radius, min_neighbors, window, config_file, report_dir, as_json, quiet) -> None:
     """Sharpness of every frame of each build, without truth: MME, MPV and a smear alarm (docs/quality.md)."""
     from gtrefine.pipeline.options import parse_frame_range
-    from gtrefine.report.quality import QualityError, format_quality, load_quality_config, run_quality
+    from gtrefine.report.quality import format_quality, load_quality_config, run_quality
 
     seq = sequence_name(seq)
-    try:
-        config = load_quality_config(config_file, radius=radius, min_neighbors=min_neighbors, window=window)
-        chosen = [n.strip() for n in names.split(",") if n.strip()] if names else None
-        report = run_quality(out, seq, chosen, parse_frame_range(frames), config, root, report_dir, progress=not quiet)
-    except (ConfigError, QualityError, DatasetError, FileNotFoundError) as error:
-        _fail(str(error))
+    config = load_quality_config(config_file, radius=radius, min_neighbors=min_neighbors, window=window)
+    chosen = [n.strip() for n in names.split(",") if n.strip()] if names else None
+    report = run_quality(out, seq, chosen, parse_frame_range(frames), config, root, report_dir, progress=not quiet)
     click.echo(json.dumps(report.summary, indent=2) if as_json else format_quality(report.summary))
 
 
@@ -284,10 +278,7 @@ def render(out, seq, frame, names, png) -> None:
 
     for name in [n.strip() for n in names.split(",") if n.strip()]:
         folder = Path(out) / plain_name(name, "--names") / seq
-        try:
-            clouds.append((name, FrameStore(folder).read(frame)))
-        except (FileNotFoundError, KeyError) as error:
-            _fail(str(error).strip("'\""))
+        clouds.append((name, FrameStore(folder).read(frame)))
     path = render_bev(clouds, png or Path(out) / f"bev_{seq}_{frame:06d}.png", title=f"sequence {seq}, frame {frame}")
     click.echo(f"wrote {path}")
 
@@ -309,11 +300,8 @@ def synth(out: Path, seq: str, frames: int, seed: int, drift: float | None, spee
     """Synthesize a SemanticKITTI-style street sequence with known truth into OUT/sequences/SEQ."""
     from gtrefine.synth import format_summary, load_synth_config, sequence_drift, synthesize
 
-    try:
-        config = load_synth_config(config_file, drift=drift, speed=speed)
-        folder = synthesize(out, seq, frames, seed, config, overwrite=overwrite, progress=True, threads=threads)
-    except (ConfigError, DatasetError, FileExistsError, ValueError) as error:
-        _fail(str(error))
+    config = load_synth_config(config_file, drift=drift, speed=speed)
+    folder = synthesize(out, seq, frames, seed, config, overwrite=overwrite, progress=True, threads=threads)
     click.echo(f"wrote {folder}")
     click.echo(format_summary(sequence_drift(folder)))
 

@@ -13,14 +13,7 @@ from typing import Any
 
 import click
 
-from gtrefine.errors import EXIT_USER_ERROR, user_error_message
-
-
-class UserFacingError(click.ClickException):
-    exit_code = EXIT_USER_ERROR
-
-    def show(self, file: Any = None) -> None:
-        click.echo(f"error: {self.format_message()}", err=True)
+from gtrefine.errors import UserFacingError, user_error_message
 
 
 class GuardedGroup(click.Group):

@@ -56,3 +56,40 @@ def test_the_base_modules_import_nothing_above_them():
     for module in ("errors.py", "config.py"):
         names = [n for n in _imports(REPO / "gtrefine" / module) if n.startswith("gtrefine")]
         assert set(names) <= {"gtrefine.errors"}, (module, names)
+
+
+def _exception_classes(path: Path, known: set[str]) -> list[str]:
+    """Classes of the module deriving (by name) from an exception class: a built-in one, or one in ``known``."""
+    import builtins
+
+    found = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if not isinstance(node, ast.ClassDef):
+            continue
+        bases = {base.attr if isinstance(base, ast.Attribute) else getattr(base, "id", "") for base in node.bases}
+        builtin = {name for name in bases if isinstance(getattr(builtins, name, None), type)
+                   and issubclass(getattr(builtins, name), BaseException)}
+        if builtin or bases & known or "ClickException" in bases:
+            found.append(node.name)
+    return found
+
+
+def test_every_error_class_lives_in_its_packages_errors_module():
+    import cdmodels.errors
+    import gtrefine.errors
+
+    known = {name for module in (gtrefine.errors, cdmodels.errors) for name, value in vars(module).items()
+             if isinstance(value, type) and issubclass(value, BaseException)}
+    assert {"UserError", "QualityError", "DamagedFile", "CloudError"} <= known
+    offenders = [f"{path.relative_to(REPO)}: {name}"
+                 for package in ("gtrefine", "cdmodels") for path in sorted((REPO / package).rglob("*.py"))
+                 if path.name != "errors.py" for name in _exception_classes(path, known)]
+    assert offenders == []
+
+
+def test_the_cdmodels_command_line_converts_no_builtin_error_wholesale():
+    """A ValueError or OSError raised by a bug keeps its traceback: no command catches them all."""
+    tree = ast.parse((REPO / "cdmodels" / "cli.py").read_text())
+    caught = [ast.unparse(handler.type) for handler in ast.walk(tree)
+              if isinstance(handler, ast.ExceptHandler) and handler.type is not None]
+    assert not [text for text in caught if "ValueError" in text or "OSError" in text], caught

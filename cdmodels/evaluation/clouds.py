@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from gtrefine.api import read_scan
+from cdmodels.errors import CloudError, MissingCloud
 from gtrefine.api import FrameStore, atomic_write_bytes
 
 CLOUD_SUFFIXES = (".npz", ".ply", ".bin")
@@ -23,7 +24,7 @@ NUMBERED_FILE = re.compile(r"^(\d+)\.(ply|bin)$")
 
 def _checked_points(points: np.ndarray, path: Path) -> np.ndarray:
     if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"{path}: expected (N, 3) points, got shape {points.shape}")
+        raise CloudError(f"{path}: expected (N, 3) points, got shape {points.shape}")
     return points.astype(np.float32, copy=False)
 
 
@@ -31,17 +32,17 @@ def _read_npz(path: Path) -> np.ndarray:
     try:
         with np.load(path, allow_pickle=False) as data:
             if "points" not in data:
-                raise ValueError(f"{path}: no 'points' array (it holds {sorted(data.files)}); save the cloud as points=(N, 3)")
+                raise CloudError(f"{path}: no 'points' array (it holds {sorted(data.files)}); save the cloud as points=(N, 3)")
             points = data["points"]
     except ValueError as error:
         if "pickle" in str(error).lower():  # numpy's words suggest loading it unsafely: never
-            raise ValueError(f"{path}: refused: its points are pickled Python objects, which are never loaded; "
+            raise CloudError(f"{path}: refused: its points are pickled Python objects, which are never loaded; "
                              "save the cloud as points=(N, 3) float") from None
         if str(path) in str(error):
             raise
-        raise ValueError(f"{path}: not a readable .npz cloud ({error})") from None
+        raise CloudError(f"{path}: not a readable .npz cloud ({error})") from None
     except Exception as error:  # zipfile.BadZipFile, truncated members
-        raise ValueError(f"{path}: not a readable .npz cloud ({type(error).__name__}: {error})") from None
+        raise CloudError(f"{path}: not a readable .npz cloud ({type(error).__name__}: {error})") from None
     return _checked_points(points, path)
 
 
@@ -51,7 +52,7 @@ def _read_ply(path: Path) -> np.ndarray:
     cloud = open3d.io.read_point_cloud(str(path))
     points = np.asarray(cloud.points)
     if len(points) == 0:
-        raise ValueError(f"{path}: open3d read no points; is it a PLY point cloud with x, y, z vertices?")
+        raise CloudError(f"{path}: open3d read no points; is it a PLY point cloud with x, y, z vertices?")
     return _checked_points(points, path)
 
 
@@ -59,7 +60,7 @@ def read_cloud(path: str | os.PathLike) -> np.ndarray:
     """(N, 3) float32 points of one .npz (key points), .ply or KITTI .bin file (x, y, z of each scan row)."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such cloud file")
+        raise MissingCloud(f"{path}: no such cloud file")
     suffix = path.suffix.lower()
     if suffix == ".npz":
         return _read_npz(path)
@@ -67,7 +68,7 @@ def read_cloud(path: str | os.PathLike) -> np.ndarray:
         return _read_ply(path)
     if suffix == ".bin":
         return np.ascontiguousarray(read_scan(path)[:, :3])
-    raise ValueError(f"{path}: unknown cloud format {suffix!r}; expected one of {', '.join(CLOUD_SUFFIXES)} or a folder")
+    raise CloudError(f"{path}: unknown cloud format {suffix!r}; expected one of {', '.join(CLOUD_SUFFIXES)} or a folder")
 
 
 def ply_bytes(points: np.ndarray, comments: tuple[str, ...] = ()) -> bytes:
@@ -109,7 +110,7 @@ class CloudFolder:
             self._files = _numbered_files(self.path)
         self.frames = sorted(self._files) if self._files else list(self._store.frames)
         if not self.frames:
-            raise ValueError(_no_frames_message(self.path))
+            raise CloudError(_no_frames_message(self.path))
 
     def read(self, frame: int) -> np.ndarray:
         if frame in self._files:
@@ -128,10 +129,10 @@ def _numbered_files(folder: Path) -> dict[int, Path]:
             frames = by_suffix.setdefault(match.group(2), {})
             frame = int(match.group(1))
             if frame in frames:
-                raise ValueError(f"{folder}: frame {frame} appears twice ({frames[frame].name}, {path.name}); keep one")
+                raise CloudError(f"{folder}: frame {frame} appears twice ({frames[frame].name}, {path.name}); keep one")
             frames[frame] = path
     if len(by_suffix) > 1:
-        raise ValueError(f"{folder}: holds both numbered .ply and .bin files; put each kind of cloud in its own folder")
+        raise CloudError(f"{folder}: holds both numbered .ply and .bin files; put each kind of cloud in its own folder")
     return next(iter(by_suffix.values()), {})
 
 
@@ -156,9 +157,9 @@ def open_clouds(path: str | os.PathLike, allow_partial: bool = False) -> CloudSo
         return CloudFolder(path, allow_partial)
     if path.is_file():
         if path.suffix.lower() not in CLOUD_SUFFIXES:
-            raise ValueError(f"{path}: unknown cloud format {path.suffix!r}; expected one of {', '.join(CLOUD_SUFFIXES)} or a folder")
+            raise CloudError(f"{path}: unknown cloud format {path.suffix!r}; expected one of {', '.join(CLOUD_SUFFIXES)} or a folder")
         return CloudFile(path)
-    raise FileNotFoundError(f"{path}: no such cloud file or folder")
+    raise MissingCloud(f"{path}: no such cloud file or folder")
 
 
 @dataclass(frozen=True)
@@ -202,12 +203,12 @@ def match_frames(pred: CloudSource, ref: CloudSource) -> list[FramePair]:
     if isinstance(pred, CloudFile) or isinstance(ref, CloudFile):
         file, folder = (pred, ref) if isinstance(pred, CloudFile) else (ref, pred)
         if file.frame is None:
-            raise ValueError(
+            raise CloudError(
                 f"{file.path}: cannot match this file to a frame of {folder.path}; "
                 f"name it by its frame number (e.g. 000123{file.path.suffix})"
             )
         if file.frame not in folder.frames:
-            raise ValueError(f"{folder.path}: holds no frame {file.frame} to match {file.path}")
+            raise CloudError(f"{folder.path}: holds no frame {file.frame} to match {file.path}")
         pred_frame = None if pred is file else file.frame
         ref_frame = None if ref is file else file.frame
         return [FramePair(file.frame, pred, pred_frame, ref, ref_frame)]
@@ -219,5 +220,5 @@ def match_frames(pred: CloudSource, ref: CloudSource) -> list[FramePair]:
             problems.append(f"pred frames {_listed(missing_in_ref)} have no ref in {ref.path}")
         if missing_in_pred:
             problems.append(f"ref frames {_listed(missing_in_pred)} have no pred in {pred.path}")
-        raise ValueError("frames do not match: " + "; ".join(problems) + ". Pass folders that hold the same frames")
+        raise CloudError("frames do not match: " + "; ".join(problems) + ". Pass folders that hold the same frames")
     return [FramePair(frame, pred, frame, ref, frame) for frame in pred.frames]

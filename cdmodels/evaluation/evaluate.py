@@ -22,6 +22,7 @@ from cdmodels.evaluation.metrics import (
     frame_metrics,
     iou_key,
 )
+from cdmodels.errors import CloudError
 from gtrefine.api import atomic_write_parquet
 
 UNITS = {
@@ -55,7 +56,7 @@ def evaluate_frames(pairs: list[FramePair], progress: bool = True) -> pa.Table:
         try:
             metrics = frame_metrics(pred, ref)
         except ValueError as error:
-            raise ValueError(f"{pair.describe()}: {error}") from None
+            raise CloudError(f"{pair.describe()}: {error}") from None
         columns["frame"].append(pair.frame)
         columns["pred_points"].append(len(pred))
         columns["ref_points"].append(len(ref))
@@ -87,7 +88,7 @@ def _mean_std(values: np.ndarray) -> dict[str, float]:
 def summarize(table: pa.Table) -> dict[str, object]:
     """Mean and std over frames of every metric; the IoUs grouped as iou: {mean: {"0.5": ...}, std: {...}}."""
     if table.num_rows == 0:
-        raise ValueError("no frames were evaluated")
+        raise CloudError("no frames were evaluated")
     summary: dict[str, object] = {}
     for key in METRIC_KEYS:
         if key not in IOU_KEYS:

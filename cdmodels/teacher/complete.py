@@ -28,6 +28,7 @@ from cdmodels.teacher.model import StageTimer
 from cdmodels.teacher.train import load_teacher
 from cdmodels.train import resolve_device
 from cdmodels.vae.eval import device_name
+from cdmodels.errors import CloudError
 from gtrefine.api import FrameStore
 
 MODEL_STAGES = ("transfers", "encoder", "denoiser", "densification")
@@ -55,10 +56,10 @@ def read_target(path: str | Path, frame: int | None, allow_partial: bool = False
     path = Path(path)
     if path.is_dir():
         if frame is None:
-            raise ValueError(f"{path}: a ground-truth folder; say which frame is the target with --frame N")
+            raise CloudError(f"{path}: a ground-truth folder; say which frame is the target with --frame N")
         store = FrameStore(path, allow_partial)
         if frame not in store:
-            raise ValueError(f"{path}: holds no frame {frame} (it holds {len(store)} frames: "
+            raise CloudError(f"{path}: holds no frame {frame} (it holds {len(store)} frames: "
                              f"{', '.join(map(str, store.frames[:10]))}{' ...' if len(store) > 10 else ''})")
         return store.read(frame)
     return read_cloud(path)
@@ -74,7 +75,7 @@ def complete_scan(ckpt: str | Path, scan_path: str | Path, out: str | Path, scaf
         raise ScaffoldError("--scaffold target needs the completion target (the answer): give --target FILE, "
                             "or use --scaffold scan, which needs the scan only")
     if Path(out).suffix.lower() != ".ply":
-        raise ValueError(f"{out}: the completion is written as PLY; name it *.ply")
+        raise CloudError(f"{out}: the completion is written as PLY; name it *.ply")
     torch_device = resolve_device(device)
     model, _, _ = load_teacher(ckpt)
     model.to(torch_device)
@@ -88,7 +89,7 @@ def complete_scan(ckpt: str | Path, scan_path: str | Path, out: str | Path, scaf
     with timer.stage("preparation"):
         scan = prepare_partial_scan(raw, None, config.scan)
     if len(scan) == 0:
-        raise ValueError(f"{scan_path}: no point lies within {config.scan.min_range} .. {config.scan.max_range} m "
+        raise CloudError(f"{scan_path}: no point lies within {config.scan.min_range} .. {config.scan.max_range} m "
                          "of the sensor; is it a scan in its own LiDAR frame, in metres?")
     with timer.stage("scaffold"):
         cloud = build_scaffold(scaffold, scan, reference, config.scaffold)

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Subset
 
-from cdmodels.errors import ConfigError
+from cdmodels.errors import ConfigError, OutputError
 from cdmodels.data import TRAIN_SEQUENCES, VAL_SEQUENCES, EpochSeededFrames, FrameIndex, frame_rng, spread_frames
 from cdmodels.teacher.encoders import subsample_scan
 from cdmodels.teacher.partial_scan import sequence_partial_scan
@@ -113,7 +113,7 @@ def _manifest_scans(folder: Path) -> int | None:
     try:
         return int(json.loads(path.read_text())["inputs"]["scans"])
     except (ValueError, KeyError, TypeError):
-        raise ValueError(f"{path}: not a gtrefine manifest (no inputs.scans); rebuild the sequence with gtrefine") from None
+        raise OutputError(f"{path}: not a gtrefine manifest (no inputs.scans); rebuild the sequence with gtrefine") from None
 
 
 def open_sequences(index: FrameIndex, kitti_root: str | Path) -> dict[str, Sequence]:
@@ -170,11 +170,11 @@ class ScanTargetPairs(EpochSeededFrames):
 
         target = self.index.read(i)
         if len(target) == 0:
-            raise ValueError(f"{self.index.describe(i)}: the frame has no points; rebuild it with gtrefine")
+            raise DatasetError(f"{self.index.describe(i)}: the frame has no points; rebuild it with gtrefine")
         scan = sequence_partial_scan(self.sequences[sequence], frame, self.config.scan)
         where = f"{self.sequences[sequence].scan_paths[frame]} with {self.index.describe(i)}"
         if len(scan) == 0:
-            raise ValueError(f"{where}: no scan point is left within {self.config.scan.min_range} .. "
+            raise DatasetError(f"{where}: no scan point is left within {self.config.scan.min_range} .. "
                              f"{self.config.scan.max_range} m of the sensor")
         kinds = self.kinds
         if kinds is None:

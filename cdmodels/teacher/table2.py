@@ -127,7 +127,7 @@ def run_table2(checkpoints: list[str | Path], references: list[str], scaffolds: 
     for reference in references:
         plain_name(reference, "--gt", ConfigError)
     if len(set(trained)) < len(trained):
-        raise ValueError(f"table2: the checkpoints were trained on {', '.join(trained)}; Table 2 compares "
+        raise CheckpointError(f"table2: the checkpoints were trained on {', '.join(trained)}; Table 2 compares "
                          "ground truths, so give one checkpoint per ground truth")
     results = []
     for scaffold in scaffolds:

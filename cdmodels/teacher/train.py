@@ -82,7 +82,7 @@ def initialise(model: Teacher, tables: dict[str, Any], path: str | Path) -> None
     """Loads the weights of a train-teacher checkpoint into ``model``; its architecture must be this run's."""
     state = load_checkpoint(path)
     if state.get("kind") != "teacher":
-        raise ValueError(f"{path}: a {state.get('kind')!r} checkpoint, not a teacher (train-teacher) checkpoint")
+        raise CheckpointError(f"{path}: a {state.get('kind')!r} checkpoint, not a teacher (train-teacher) checkpoint")
     saved = state["config"]
     mine = tables_to_dict(tables)
     changed = [f"{table}.{key}" for table in ("encoder", "denoiser", "diffusion")

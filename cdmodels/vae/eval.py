@@ -18,6 +18,7 @@ from cdmodels.evaluation.metrics import squared_chamfer
 from cdmodels.train import build_from_checkpoint, code_version, load_checkpoint, resolve_device
 from cdmodels.vae.model import VAE, denormalize, normalize
 from cdmodels.vae.train import SCHEMA
+from cdmodels.errors import CheckpointError, ConfigError
 from gtrefine.api import atomic_write_text
 
 REFERENCES = ("input", "full")
@@ -28,7 +29,7 @@ def load_vae(ckpt: str | Path) -> tuple[VAE, dict[str, Any], dict[str, Any]]:
     """The model of a train-vae checkpoint (weights only), its config tables and the checkpoint state."""
     state = load_checkpoint(ckpt)
     if state.get("kind") != "vae":
-        raise ValueError(f"{ckpt}: a {state.get('kind')!r} checkpoint, not a VAE (train-vae) checkpoint")
+        raise CheckpointError(f"{ckpt}: a {state.get('kind')!r} checkpoint, not a VAE (train-vae) checkpoint")
     tables = tables_from_dict(SCHEMA, state["config"], f"{ckpt} (config)")
 
     def make() -> VAE:
@@ -72,7 +73,7 @@ def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frame
 
     Mean ± std are over frames (population std)."""
     if reference not in REFERENCES:
-        raise ValueError(f"reference {reference!r}: choose one of {', '.join(REFERENCES)}")
+        raise ConfigError(f"reference {reference!r}: choose one of {', '.join(REFERENCES)}")
     torch_device = resolve_device(device)
     model, tables, state = load_vae(ckpt)
     model.to(torch_device)

@@ -13,6 +13,7 @@ import pyarrow.parquet as pq
 
 from gtrefine.core.icp import REASONS
 from gtrefine.core.icp import ScanDecision
+from gtrefine.errors import MissingOutput
 
 ICP_LOG_NAME = "icp_log.parquet"
 ICP_LOG_SCHEMA = pa.schema(
@@ -72,7 +73,7 @@ def columns_to_table(columns: dict[str, np.ndarray]) -> pa.Table:
 def read_log(folder: str | Path) -> pa.Table:
     path = Path(folder) / ICP_LOG_NAME
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no ICP log here; build the sequence first (gtrefine build)")
+        raise MissingOutput(f"{path}: no ICP log here; build the sequence first (gtrefine build)")
     return pq.read_table(path)
 
 

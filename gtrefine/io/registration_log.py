@@ -15,6 +15,7 @@ import pyarrow.parquet as pq
 
 from gtrefine.core.geometry import rotation_angle_deg, translation_norm
 from gtrefine.core.icp import REASONS as GATE_REASONS
+from gtrefine.errors import MissingOutput
 
 # A registration that could not be made: a scan of the pair could not be read or prepared
 # (``scan_error``), or the registration itself raised (``registration_error``); ``error`` says why.
@@ -125,7 +126,7 @@ def log_table(sequence: str, method: str, registrations: list[Registration], pos
 def read_registration_log(path: str | Path) -> pa.Table:
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no registration log here; refine the poses first (gtrefine poses)")
+        raise MissingOutput(f"{path}: no registration log here; refine the poses first (gtrefine poses)")
     return pq.read_table(path)
 
 

@@ -25,7 +25,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from gtrefine.errors import OutputError
+from gtrefine.errors import DamagedFile, MissingFrame, MissingOutput, OutputError
 from gtrefine.io.atomic import atomic_write_bytes, atomic_write_parquet, npz_bytes
 from gtrefine.io.manifest import read_manifest
 from gtrefine.io.provenance import file_sha256
@@ -80,16 +80,6 @@ def load_error(error: BaseException) -> str:
     if "pickle" in str(error).lower():
         return "it holds pickled Python objects, which are never loaded"
     return f"{type(error).__name__}: {str(error).strip().splitlines()[0][:200] if str(error).strip() else ''}"
-
-
-class DamagedFile(OutputError):
-    """A frame file that does not read as one, or differs from its recorded checksum; names the file."""
-
-    def __init__(self, path: Path, why: str):
-        super().__init__(f"{path}: damaged frame file ({why}); rebuild it (rerunning the same gtrefine build "
-                         "rebuilds damaged files) or restore it")
-        self.path = path
-        self.why = why
 
 
 def _damaged(path: Path, why: str) -> DamagedFile:
@@ -173,7 +163,7 @@ class FrameStore:
     def __init__(self, folder: str | os.PathLike, allow_partial: bool = False):
         self.folder = Path(folder)
         if not self.folder.is_dir():
-            raise FileNotFoundError(f"{self.folder}: no such ground-truth folder (expected OUT/<variant>/<seq>)")
+            raise MissingOutput(f"{self.folder}: no such ground-truth folder (expected OUT/<variant>/<seq>)")
         manifest = read_manifest(self.folder / MANIFEST_NAME, OutputError,
                                  "rebuild the folder with gtrefine build")
         self.manifest = manifest
@@ -217,7 +207,7 @@ class FrameStore:
 
     def read(self, frame: int) -> np.ndarray:
         if frame not in self._where:
-            raise KeyError(f"{self.folder}: frame {frame} is not built")
+            raise MissingFrame(f"{self.folder}: frame {frame} is not built")
         path, group = self._where[frame]
         self._verify(path)
         if group is None:

@@ -30,7 +30,7 @@ import pyarrow.parquet as pq
 
 from gtrefine.config import CONFIG_HEADER, GtConfig, to_toml
 from gtrefine.datasets import SequenceSource
-from gtrefine.errors import BuildError
+from gtrefine.errors import BuildError, DamagedFile
 from gtrefine.io.atomic import atomic_write_bytes, atomic_write_parquet, atomic_write_text, npz_bytes
 from gtrefine.io.icp_log import ICP_LOG_NAME, ICP_LOG_SCHEMA, columns_to_table, decision_columns
 from gtrefine.io.names import plain_name
@@ -40,7 +40,6 @@ from gtrefine.io.shards import (
     MANIFEST_NAME,
     NPZ_NAME,
     SHARD_NAME,
-    DamagedFile,
     check_frame_file,
     frame_of,
     load_error,

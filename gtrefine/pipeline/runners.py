@@ -12,6 +12,8 @@ import os
 from collections.abc import Callable, Iterator
 from typing import Any
 
+from gtrefine.errors import OptionError
+
 BACKENDS = ("local", "dask")
 Task = tuple[Any, tuple]
 Runner = Callable[[Callable[..., Any], list[Task]], Iterator[tuple[Any, Any]]]
@@ -60,7 +62,8 @@ def dask_runner(workers: int, scheduler: str | None = None) -> Runner:
         try:
             from distributed import Client, LocalCluster, as_completed
         except ImportError:
-            raise RuntimeError("--backend dask needs the 'distributed' package: pip install 'clouddiffusion[dask]'") from None
+            raise OptionError("--backend dask needs the 'distributed' package: "
+                              "pip install 'clouddiffusion[dask]'") from None
         cluster = None
         if scheduler is None:
             cluster = LocalCluster(

@@ -39,7 +39,7 @@ from gtrefine.core.geometry import transform_points
 from gtrefine.core.filters import range_mask
 from gtrefine.core.sharpness import Sharpness, SharpnessParams, sharpness
 from gtrefine.datasets import DEFAULT_DATASET, LidarSequence, open_sequence
-from gtrefine.errors import DatasetError, UserError
+from gtrefine.errors import DatasetError, QualityError
 from gtrefine.io.atomic import atomic_save_figure, atomic_write_parquet, atomic_write_text
 from gtrefine.io.icp_log import ICP_LOG_NAME
 from gtrefine.io.shards import FrameStore
@@ -55,10 +55,6 @@ PLOT_NAME = "quality.png"
 CONFIG_NAME = "quality.toml"
 ALARM_MEASURES = ("mpv_ratio", "mme_gain")
 ROW_ORDER = ("v1", "v2", "v3", "oracle")  # as gtrefine score orders its rows
-
-
-class QualityError(UserError, ValueError):
-    """The quality report cannot be made; the one-line message names the file or option."""
 
 
 @dataclass(frozen=True)

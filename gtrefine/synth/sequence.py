@@ -21,6 +21,7 @@ from gtrefine.config import to_toml
 from gtrefine.datasets.semantickitti import (
     camera_to_lidar_poses, lidar_to_camera_poses, normalize_sequence, read_calib, read_camera_poses, write_camera_poses,
 )
+from gtrefine.errors import SynthError
 from gtrefine.synth.calibration import calibration_text
 from gtrefine.synth.config import SynthConfig
 from gtrefine.synth.drift import drift_summary, drifted_poses
@@ -51,14 +52,14 @@ def synthesize(
     """
     seq = normalize_sequence(seq)
     if frames < 1:
-        raise ValueError(f"frames = {frames}: a sequence needs at least one frame")
+        raise SynthError(f"frames = {frames}: a sequence needs at least one frame")
     if seed < 0:
-        raise ValueError(f"seed = {seed}: must be >= 0")
+        raise SynthError(f"seed = {seed}: must be >= 0")
     target = Path(root) / "sequences" / seq
     if target.exists() and not target.is_dir():
-        raise FileExistsError(f"{target}: exists and is not a folder; remove it or choose another OUT or --seq")
+        raise SynthError(f"{target}: exists and is not a folder; remove it or choose another OUT or --seq")
     if target.is_dir() and any(target.iterdir()) and not overwrite:
-        raise FileExistsError(
+        raise SynthError(
             f"{target}: already holds a sequence; pass --overwrite to replace it, or choose another OUT or --seq"
         )
     staging = target.with_name(f".{seq}.synth-tmp{os.getpid()}")
