@@ -76,17 +76,17 @@ demo-teacher: demo-gt
 		--png $(DEMO_OUT)/teacher/completion_bev.png
 
 demo-gt: $(SETUP)
-	$(GTREFINE) synth $(DEMO_ROOT) --seq 00 --frames $(DEMO_FRAMES) --seed 0 --overwrite
+	$(GTREFINE) synth $(DEMO_ROOT) --seq 00 --scans $(DEMO_FRAMES) --seed 0 --overwrite
 	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v1 --workers $(WORKERS)
 	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v2 --workers $(WORKERS)
 	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v3 --workers $(WORKERS)
 	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v1 --name oracle \
 		--poses $(DEMO_ROOT)/sequences/00/poses_true.txt --workers $(WORKERS)
-	$(GTREFINE) inspect $(DEMO_GT) --seq 00 --variant v2
-	$(GTREFINE) inspect $(DEMO_GT) --seq 00 --variant v3
+	$(GTREFINE) inspect $(DEMO_GT) --seq 00 --name v2
+	$(GTREFINE) inspect $(DEMO_GT) --seq 00 --name v3
 	$(GTREFINE) score $(DEMO_GT) --root $(DEMO_ROOT) --seq 00
 	$(GTREFINE) quality $(DEMO_GT) --seq 00 --quiet
-	$(GTREFINE) render $(DEMO_GT) --seq 00 --frame $(DEMO_FRAME) --names v1,v2,v3,oracle --png $(DEMO_GT)/bev_v1_v2_v3_oracle.png
+	$(GTREFINE) render $(DEMO_GT) --seq 00 --frame $(DEMO_FRAME) --name v1,v2,v3,oracle --png $(DEMO_GT)/bev_v1_v2_v3_oracle.png
 
 train-vae: $(SETUP)
 	$(CDMODELS) train-vae --config $(or $(CONFIG),pipelines/vae/paper.toml) --data $(DATA) --device $(DEVICE) $(VAE_ARGS)

@@ -161,7 +161,7 @@ def poses(args: argparse.Namespace) -> None:
             out.mkdir(parents=True, exist_ok=True)
             config.write_text(LONG_SYNTH.format(window=surface))
         started = time.time()
-        gtrefine("synth", str(root), "--seq", "00", "--frames", str(args.frames), "--seed", str(args.seed),
+        gtrefine("synth", str(root), "--seq", "00", "--scans", str(args.frames), "--seed", str(args.seed),
                  "--config", str(config), "--threads", "1")
         synth_seconds = round(time.time() - started, 1)
     drift = sequence_drift(folder)

@@ -1,35 +1,62 @@
-"""Command line of gtrefine: parses arguments and hands over to the modules that do the work."""
+"""Command line of gtrefine: parses arguments and hands over to the modules that do the work.
+
+The options shared by several commands are declared once in ``gtrefine.clitools`` (docs/cli.md);
+each command builds its ``RunOptions`` or its arguments and calls one function or run object.
+"""
 
 from __future__ import annotations
 
 import json
+import signal
 import sys
+import threading
 from pathlib import Path
 
 import click
 
 from gtrefine import __version__
-from gtrefine.clitools import GuardedGroup, UserFacingError
+from gtrefine.clitools import (
+    BACKEND_OPTION,
+    JSON_OPTION,
+    POSES_OPTION,
+    QUIET_OPTION,
+    SCHEDULER_OPTION,
+    SEQ_OPTION,
+    WORKERS_OPTION,
+    GuardedGroup,
+    frames_option,
+    name_option,
+    names_of,
+    renamed,
+)
 from gtrefine.config import load_config
 from gtrefine.datasets import DATASETS, DEFAULT_DATASET, sequence_name
-from gtrefine.errors import MissingOutput
+from gtrefine.errors import MissingOutput, UserFacingError
+from gtrefine.io.names import plain_name
+from gtrefine.pipeline.options import DEFAULT_OUT, RunOptions, parse_frame_range
 
-DEFAULT_OUT = "out/gtrefine"
 DATASET_OPTION = click.option(
     "--dataset", type=click.Choice(list(DATASETS)), default=DEFAULT_DATASET, show_default=True,
-    help="Reader of --root: semantickitti (ROOT/sequences/SS/), or folder (ROOT/<seq>/ holding *.bin or *.npy scans, "
-         "optional poses.txt; see docs/gtrefine.md).",
+    help="Reader of --root: semantickitti (ROOT/sequences/SS/), or folder (ROOT/<seq>/ holding *.bin or "
+         "*.npy scans, optional poses.txt; see docs/gtrefine.md).",
 )
+ROOT_OPTION = click.option("--root", envvar="SEMANTICKITTI_ROOT", type=click.Path(file_okay=False),
+                           help="Dataset root: SemanticKITTI's holds sequences/ (default: $SEMANTICKITTI_ROOT).")
+BUILT_OUT = click.argument("out", type=click.Path(exists=True, file_okay=False))
 
 
 def _fail(message: str) -> None:
     raise UserFacingError(message)
 
 
+def _need_root(root: str | None) -> str:
+    if root is None:
+        _fail("no dataset root: pass --root ROOT or set $SEMANTICKITTI_ROOT")
+    return root
+
+
 def _stop_on_sigterm() -> None:
     """SIGTERM (a job killer's first signal) stops a build as Ctrl-C does: its manifest says 'interrupted'."""
-    import signal
-    import threading
 
     def interrupt(signum, frame):
         raise KeyboardInterrupt(f"signal {signum}")
@@ -45,44 +72,47 @@ def main() -> None:
 
 
 @main.command()
-@click.option("--root", envvar="SEMANTICKITTI_ROOT", type=click.Path(file_okay=False),
-              help="Dataset root: SemanticKITTI's holds sequences/ (default: $SEMANTICKITTI_ROOT).")
+@ROOT_OPTION
 @DATASET_OPTION
 @click.option("--seq", "seqs", multiple=True, required=True, help="Sequence to build; repeat for several.")
 @click.option("--out", default=DEFAULT_OUT, show_default=True, type=click.Path(file_okay=False),
               help="Output root; frames land in OUT/<name>/<seq>/.")
-@click.option("--workers", default=1, show_default=True, type=int, help="Parallel worker processes.")
+@WORKERS_OPTION
 @click.option("--variant", type=click.Choice(["v1", "v2", "v3"]), default=None,
               help="v1: pose-only placement; v2: window ICP (the paper); v3: pose-only on poses refined "
                    "once per sequence (runs or reuses gtrefine poses). Default: the config's (v2).")
 @click.option("--format", "fmt", type=click.Choice(["parquet", "npz"]), default="parquet", show_default=True)
-@click.option("--frames", default=None, help="Anchor frames START:STOP (default: all).")
+@frames_option("Anchor frames START:STOP (half-open, either end may be left out; default: all).")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="TOML file of settings in sections (see pipelines/gtrefine/paper.toml).")
-@click.option("--poses", "poses_file", type=click.Path(dir_okay=False), default=None,
-              help="Camera-frame KITTI poses file replacing the sequence's poses.txt (one sequence only; "
-                   "with v3, the poses to refine).")
-@click.option("--name", default=None, help="Output folder name under OUT (default: the variant).")
-@click.option("--backend", type=click.Choice(["local", "dask"]), default="local", show_default=True,
-              help="local: a process pool on this machine; dask: a Dask cluster (see docs/scaling.md).")
-@click.option("--scheduler", default=None, help="Dask scheduler address tcp://HOST:PORT (default: start a local cluster).")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
-def build(root, dataset, seqs, out, workers, variant, fmt, frames, config_file, poses_file, name, backend, scheduler, quiet) -> None:
+@POSES_OPTION
+@click.option("--name", default=None, help="Name of the build: its folder under OUT (default: the variant).")
+@BACKEND_OPTION
+@SCHEDULER_OPTION
+@QUIET_OPTION
+def build(root, dataset, seqs, out, workers, variant, fmt, frames, config_file, poses_file, name, backend,
+          scheduler, quiet) -> None:
     """Build ground truth for the anchors of one or more sequences (resumes an interrupted build)."""
     from gtrefine.pipeline.build import SequenceBuild
-    from gtrefine.pipeline.options import RunOptions
 
-    if root is None:
-        _fail("no dataset root: pass --root ROOT or set $SEMANTICKITTI_ROOT")
     if poses_file and len(seqs) > 1:
         _fail("--poses replaces one sequence's poses; build one --seq at a time with it")
-    options = RunOptions(root=root, dataset=dataset, out=out, workers=workers, backend=backend, scheduler=scheduler,
-                         fmt=fmt, frames=frames, name=name, poses_file=poses_file, progress=not quiet)
+    options = RunOptions(root=_need_root(root), dataset=dataset, out=out, workers=workers, backend=backend,
+                         scheduler=scheduler, fmt=fmt, frames=frames, name=name, poses_file=poses_file,
+                         progress=not quiet)
     config = load_config(config_file, variant=variant)
     _stop_on_sigterm()
+    summaries = [SequenceBuild(config, options.replace(seq=sequence_name(seq, dataset))).run() for seq in seqs]
+    if _report_builds(summaries):
+        click.echo("some frames failed (listed above and in manifest.json); fix the cause and rerun to build them",
+                   err=True)
+        sys.exit(1)
+
+
+def _report_builds(summaries: list) -> bool:
+    """Prints each build's line and its failures; True if any frame or scan failed."""
     any_failed = False
-    for seq in seqs:
-        summary = SequenceBuild(config, options.replace(seq=sequence_name(seq, dataset))).run()
+    for summary in summaries:
         click.echo(
             f"{summary.folder}: {summary.built} frames built, {summary.skipped} already there, "
             f"{len(summary.failed)} failed ({summary.wall_s:.1f} s, {summary.frames_per_s:.2f} frames/s)"
@@ -92,42 +122,34 @@ def build(root, dataset, seqs, out, workers, variant, fmt, frames, config_file, 
         for scan, error in sorted(summary.failed_scans.items()):
             click.echo(f"  pose refinement, scan {scan}: {error}", err=True)
         any_failed |= bool(summary.failed) or bool(summary.failed_scans)
-    if any_failed:
-        click.echo("some frames failed (listed above and in manifest.json); fix the cause and rerun to build them", err=True)
-        sys.exit(1)
+    return any_failed
 
 
 @main.command()
-@click.option("--root", envvar="SEMANTICKITTI_ROOT", type=click.Path(file_okay=False),
-              help="Dataset root: SemanticKITTI's holds sequences/ (default: $SEMANTICKITTI_ROOT).")
+@ROOT_OPTION
 @DATASET_OPTION
-@click.option("--seq", required=True, help="Sequence.")
+@SEQ_OPTION
 @click.option("--out", default=DEFAULT_OUT, show_default=True, type=click.Path(file_okay=False),
               help="Output root; the poses land in OUT/poses/<seq>/.")
 @click.option("--method", type=click.Choice(["graph", "sequential", "kiss-icp"]), default=None,
               help="graph: pairwise GICP and a pose graph; sequential: each scan against its last refined ones; "
                    "kiss-icp: poses from scratch for recordings without poses.txt. "
                    "Default: graph, or kiss-icp where the sequence has no poses.")
-@click.option("--workers", default=1, show_default=True, type=int, help="Parallel worker processes (graph method).")
+@WORKERS_OPTION
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="TOML file of settings in sections (the [poses], [gates], [kiss] and [scan] ones apply).")
-@click.option("--poses", "poses_file", type=click.Path(dir_okay=False), default=None,
-              help="Camera-frame KITTI poses file to refine instead of the sequence's poses.txt.")
-@click.option("--backend", type=click.Choice(["local", "dask"]), default="local", show_default=True,
-              help="Where the graph method's registrations run: local processes or a Dask cluster (docs/scaling.md).")
-@click.option("--scheduler", default=None, help="Dask scheduler address tcp://HOST:PORT (default: start a local cluster).")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@POSES_OPTION
+@BACKEND_OPTION
+@SCHEDULER_OPTION
+@QUIET_OPTION
 def poses(root, dataset, seq, out, method, workers, config_file, poses_file, backend, scheduler, quiet) -> None:
     """Refine the poses of a sequence once, by GICP: OUT/poses/<seq>/poses_refined.txt and its registration log."""
-    from gtrefine.pipeline.options import RunOptions
     from gtrefine.pipeline.poses import PoseRefinement
     from gtrefine.report.tables import format_refinement
 
-    if root is None:
-        _fail("no dataset root: pass --root ROOT or set $SEMANTICKITTI_ROOT")
-    options = RunOptions(root=root, seq=sequence_name(seq, dataset), dataset=dataset, out=out, workers=workers,
-                         backend=backend, scheduler=scheduler, poses_file=poses_file, method=method,
-                         progress=not quiet)
+    options = RunOptions(root=_need_root(root), seq=sequence_name(seq, dataset), dataset=dataset, out=out,
+                         workers=workers, backend=backend, scheduler=scheduler, poses_file=poses_file,
+                         method=method, progress=not quiet)
     config = load_config(config_file)
     result = PoseRefinement(config, options).run()
     click.echo(format_refinement(result))
@@ -140,18 +162,17 @@ def poses(root, dataset, seq, out, method, workers, config_file, poses_file, bac
     if result.method == "kiss-icp":  # no poses to compare with: check that the map they give is sharp
         from gtrefine.report.quality import CHECK_NAME, check_poses, format_check
 
-        check = check_poses(root, sequence_name(seq, dataset), result.poses_path, config,
+        check = check_poses(options.root, options.seq, result.poses_path, config,
                             write_to=result.folder / CHECK_NAME, dataset=dataset)
         click.echo(format_check(check), err=check["smeared"])
 
 
 @main.command()
-@click.argument("out", type=click.Path(exists=True, file_okay=False))
-@click.option("--seq", required=True, help="Sequence.")
-@click.option("--name", default="v2", show_default=True, help="Built folder under OUT (variant or --name).")
+@BUILT_OUT
+@SEQ_OPTION
+@name_option()
 def verify(out, seq, name) -> None:
     """Check a build end to end: complete manifest, every file's checksum, every frame readable (exit 2 if not)."""
-    from gtrefine.io.names import plain_name
     from gtrefine.io.verify import verify_build
 
     result = verify_build(Path(out) / plain_name(name, "--name") / sequence_name(seq))
@@ -163,21 +184,20 @@ def verify(out, seq, name) -> None:
 
 
 @main.command("inspect")
-@click.argument("out", type=click.Path(exists=True, file_okay=False))
-@click.option("--seq", required=True, help="Sequence.")
-@click.option("--variant", "name", default="v2", show_default=True, help="Built folder under OUT (variant or --name).")
+@BUILT_OUT
+@SEQ_OPTION
+@name_option()
 @click.option("--frame", type=int, default=None,
               help="Show this anchor frame's ICP decisions (v3: the registrations of this scan).")
-@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@JSON_OPTION
+@renamed({"--variant": "--name"})
 def inspect_command(out, seq, name, frame, as_json) -> None:
     """Which scans ICP corrected, which it rejected and why (v3: the registrations of its pose refinement)."""
     from gtrefine.io.icp_log import frame_rows, read_log, summarize
     from gtrefine.io.registration_log import pointer_of_build
     from gtrefine.report.tables import format_frame_rows, format_summary
 
-    from gtrefine.io.names import plain_name
-
-    folder = Path(out) / plain_name(name, "--variant") / sequence_name(seq)
+    folder = Path(out) / plain_name(name, "--name") / sequence_name(seq)
     registration_log = pointer_of_build(folder)
     if registration_log is not None:
         _inspect_registrations(folder, registration_log, frame, as_json)
@@ -216,27 +236,28 @@ def _inspect_registrations(folder: Path, log_path: Path, scan: int | None, as_js
 
 
 @main.command()
-@click.argument("out", type=click.Path(exists=True, file_okay=False))
+@BUILT_OUT
 @click.option("--root", envvar="SEMANTICKITTI_ROOT", required=True, type=click.Path(file_okay=False),
               help="Dataset root of the sequence (it must hold poses_true.txt and surface.npz).")
 @DATASET_OPTION
-@click.option("--seq", required=True, help="Sequence.")
-@click.option("--ghost-distance", default=0.2, show_default=True, help="GT points farther from the truth count as ghosts (m).")
-@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@SEQ_OPTION
+@click.option("--ghost-distance", default=0.2, show_default=True,
+              help="GT points farther from the truth count as ghosts (m).")
+@JSON_OPTION
 def score(out, root, dataset, seq, ghost_distance, as_json) -> None:
     """Score every build of a sequence against the true poses and surfaces."""
-    from gtrefine.report.tables import format_scores
     from gtrefine.report.score import score_builds
+    from gtrefine.report.tables import format_scores
 
     rows = score_builds(out, root, sequence_name(seq, dataset), ghost_distance, dataset=dataset)
     click.echo(json.dumps(rows, indent=2) if as_json else format_scores(rows))
 
 
 @main.command()
-@click.argument("out", type=click.Path(exists=True, file_okay=False))
-@click.option("--seq", required=True, help="Sequence.")
-@click.option("--names", default=None, help="Built folders to measure, comma-separated (default: every build of the sequence).")
-@click.option("--frames", default=None, help="Anchor frames START:STOP (default: all built).")
+@BUILT_OUT
+@SEQ_OPTION
+@name_option(default=None, several=True)
+@frames_option("Anchor frames START:STOP (half-open, either end may be left out; default: all built).")
 @click.option("--root", type=click.Path(file_okay=False), default=None,
               help="Dataset root for the anchor scans (default: the one each build's manifest names).")
 @click.option("--radius", type=float, default=None, help="Neighbourhood radius in m (default 0.3).")
@@ -246,62 +267,64 @@ def score(out, root, dataset, seq, ghost_distance, as_json) -> None:
               help="TOML file of quality settings (see quality.toml beside any report).")
 @click.option("--report", "report_dir", type=click.Path(file_okay=False), default=None,
               help="Folder of the report (default: OUT/quality/<seq>/).")
-@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
-def quality(out, seq, names, frames, root, radius, min_neighbors, window, config_file, report_dir, as_json, quiet) -> None:
+@JSON_OPTION
+@QUIET_OPTION
+@renamed({"--names": "--name"})
+def quality(out, seq, names, frames, root, radius, min_neighbors, window, config_file, report_dir, as_json,
+            quiet) -> None:
     """Sharpness of every frame of each build, without truth: MME, MPV and a smear alarm (docs/quality.md)."""
-    from gtrefine.pipeline.options import parse_frame_range
     from gtrefine.report.quality import format_quality, load_quality_config, run_quality
 
-    seq = sequence_name(seq)
     config = load_quality_config(config_file, radius=radius, min_neighbors=min_neighbors, window=window)
-    chosen = [n.strip() for n in names.split(",") if n.strip()] if names else None
-    report = run_quality(out, seq, chosen, parse_frame_range(frames), config, root, report_dir, progress=not quiet)
+    report = run_quality(out, sequence_name(seq), names_of(names), parse_frame_range(frames), config, root,
+                         report_dir, progress=not quiet)
     click.echo(json.dumps(report.summary, indent=2) if as_json else format_quality(report.summary))
 
 
 @main.command()
-@click.argument("out", type=click.Path(exists=True, file_okay=False))
-@click.option("--seq", required=True, help="Sequence.")
+@BUILT_OUT
+@SEQ_OPTION
 @click.option("--frame", type=int, required=True, help="Anchor frame to draw.")
-@click.option("--names", default="v1,v2", show_default=True, help="Built folders to draw side by side.")
+@name_option(default="v1,v2", several=True)
 @click.option("--png", type=click.Path(dir_okay=False), default=None,
               help="Picture to write (default: OUT/bev_<seq>_<frame>.png).")
+@renamed({"--names": "--name"})
 def render(out, seq, frame, names, png) -> None:
     """Bird's-eye picture of one frame of several builds, side by side."""
-    from gtrefine.report.render import render_bev
     from gtrefine.io.shards import FrameStore
+    from gtrefine.report.render import render_bev
 
     seq = sequence_name(seq)
-    clouds = []
-    from gtrefine.io.names import plain_name
-
-    for name in [n.strip() for n in names.split(",") if n.strip()]:
-        folder = Path(out) / plain_name(name, "--names") / seq
-        clouds.append((name, FrameStore(folder).read(frame)))
+    clouds = [(name, FrameStore(Path(out) / plain_name(name, "--name") / seq).read(frame))
+              for name in names_of(names) or []]
     path = render_bev(clouds, png or Path(out) / f"bev_{seq}_{frame:06d}.png", title=f"sequence {seq}, frame {frame}")
     click.echo(f"wrote {path}")
 
 
 @main.command()
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
-@click.option("--seq", default="00", show_default=True, help="Sequence number to write (its image size picks the calibration).")
-@click.option("--frames", type=click.IntRange(min=1), default=60, show_default=True, help="Number of scans.")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the scene, drive, noise and drift.")
-@click.option("--drift", type=click.FloatRange(min=0), default=None, help="Scale of the drift in poses.txt (0: exact poses; default 1).")
-@click.option("--speed", type=click.FloatRange(min=0, min_open=True), default=None, help="Metres driven a frame (default 1.0).")
+@click.option("--seq", default="00", show_default=True,
+              help="Sequence number to write (its image size picks the calibration).")
+@click.option("--scans", type=click.IntRange(min=1), default=60, show_default=True, help="Number of scans.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Seed of the scene, drive, noise and drift.")
+@click.option("--drift", type=click.FloatRange(min=0), default=None,
+              help="Scale of the drift in poses.txt (0: exact poses; default 1).")
+@click.option("--speed", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Metres driven a frame (default 1.0).")
 @click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="TOML file of generator settings (see synth.toml in any generated sequence).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing sequence folder.")
 @click.option("--threads", type=click.IntRange(min=0), default=0, show_default=True,
               help="Ray-casting threads (0: all cores); the output does not depend on it.")
-def synth(out: Path, seq: str, frames: int, seed: int, drift: float | None, speed: float | None,
+@renamed({"--frames": "--scans"})
+def synth(out: Path, seq: str, scans: int, seed: int, drift: float | None, speed: float | None,
           config_file: Path | None, overwrite: bool, threads: int) -> None:
     """Synthesize a SemanticKITTI-style street sequence with known truth into OUT/sequences/SEQ."""
     from gtrefine.synth import format_summary, load_synth_config, sequence_drift, synthesize
 
     config = load_synth_config(config_file, drift=drift, speed=speed)
-    folder = synthesize(out, seq, frames, seed, config, overwrite=overwrite, progress=True, threads=threads)
+    folder = synthesize(out, seq, scans, seed, config, overwrite=overwrite, progress=True, threads=threads)
     click.echo(f"wrote {folder}")
     click.echo(format_summary(sequence_drift(folder)))
 

@@ -151,10 +151,10 @@ def test_v3_is_built_on_refined_poses_that_match_the_truth(tmp_path, drifting_ro
         build_sequence(drifting_root, "00", tmp_path, V3.replace(poses={'voxel': 0.4}), name="other", progress=False)
 
     runner = CliRunner()
-    result = runner.invoke(main, ["inspect", str(tmp_path), "--seq", "00", "--variant", "v3"])
+    result = runner.invoke(main, ["inspect", str(tmp_path), "--seq", "00", "--name", "v3"])
     assert result.exit_code == 0, result.output
     assert "registration_log.parquet" in result.output and "accepted" in result.output
-    result = runner.invoke(main, ["inspect", str(tmp_path), "--seq", "00", "--variant", "v3", "--frame", "3", "--json"])
+    result = runner.invoke(main, ["inspect", str(tmp_path), "--seq", "00", "--name", "v3", "--frame", "3", "--json"])
     rows = json.loads(result.output)
     assert rows and all(3 in (row["source"], row["target"]) for row in rows)
 

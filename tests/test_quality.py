@@ -44,7 +44,7 @@ def builds(drifting_root, tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def report(builds):
-    result = CliRunner().invoke(main, ["quality", str(builds), "--seq", "0", "--names", "oracle,v3,v1,still,one",
+    result = CliRunner().invoke(main, ["quality", str(builds), "--seq", "0", "--name", "oracle,v3,v1,still,one",
                                        "--json", "--quiet"])
     assert result.exit_code == 0, result.output
     return json.loads(result.output)
@@ -92,7 +92,7 @@ def test_report_files_open_in_the_usual_tools(report, builds):
     assert image.shape[0] > 400 and image.shape[1] > 800
     assert json.loads((folder / "quality_summary.json").read_text()) == report
     # The saved settings reproduce the run.
-    again = CliRunner().invoke(main, ["quality", str(builds), "--seq", "00", "--names", "oracle", "--frames", "7:9",
+    again = CliRunner().invoke(main, ["quality", str(builds), "--seq", "00", "--name", "oracle", "--frames", "7:9",
                                       "--config", str(folder / "quality.toml"), "--report", str(folder.parent / "again"),
                                       "--json", "--quiet"])
     assert again.exit_code == 0, again.output
@@ -101,7 +101,7 @@ def test_report_files_open_in_the_usual_tools(report, builds):
 
 
 def test_text_table_and_window_view(builds):
-    result = CliRunner().invoke(main, ["quality", str(builds), "--seq", "00", "--names", "oracle,still", "--frames", "8:9",
+    result = CliRunner().invoke(main, ["quality", str(builds), "--seq", "00", "--name", "oracle,still", "--frames", "8:9",
                                        "--window", "--radius", "0.5", "--report", str(builds / "q_window"), "--quiet"])
     assert result.exit_code == 0, result.output
     assert "SMEARED" in result.output and "oracle" in result.output
@@ -112,7 +112,7 @@ def test_text_table_and_window_view(builds):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--names", "v9"], "v9/00/manifest.json: missing"),
+    (["--name", "v9"], "v9/00/manifest.json: missing"),
     (["--frames", "x:y"], "--frames 'x:y'"),
     (["--radius", "-1"], "radius = -1.0"),
     (["--root", "/nonexistent"], "/nonexistent/sequences/00: --root holds no such sequence folder"),

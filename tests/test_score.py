@@ -99,7 +99,7 @@ def test_sequences_without_truth_cannot_be_scored(tmp_path, mini_root):
 
 def test_render_writes_a_png(scored, tmp_path):
     out, _ = scored
-    result = CliRunner().invoke(main, ["render", str(out), "--seq", "00", "--frame", "8", "--names", "v1,v2,oracle",
+    result = CliRunner().invoke(main, ["render", str(out), "--seq", "00", "--frame", "8", "--name", "v1,v2,oracle",
                                        "--png", str(tmp_path / "bev.png")])
     assert result.exit_code == 0, result.output
     assert (tmp_path / "bev.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -219,7 +219,7 @@ def test_cli_writes_refuses_to_overwrite_and_replaces(tmp_path):
     config_file = tmp_path / "small.toml"
     config_file.write_text(to_toml(SMALL))
     out = tmp_path / "out"
-    command = ["synth", str(out), "--seq", "05", "--frames", "3", "--seed", "2", "--config", str(config_file)]
+    command = ["synth", str(out), "--seq", "05", "--scans", "3", "--seed", "2", "--config", str(config_file)]
     result = CliRunner().invoke(main, command + ["--drift", "0", "--speed", "0.8"])
     assert result.exit_code == 0, result.output
     folder = out / "sequences" / "05"
