@@ -93,3 +93,21 @@ def test_the_cdmodels_command_line_converts_no_builtin_error_wholesale():
     caught = [ast.unparse(handler.type) for handler in ast.walk(tree)
               if isinstance(handler, ast.ExceptHandler) and handler.type is not None]
     assert not [text for text in caught if "ValueError" in text or "OSError" in text], caught
+
+
+def test_gtrefine_functions_are_short_and_take_few_parameters():
+    """At most 60 lines and 8 parameters (self aside) a function; click commands are exempt."""
+    offenders = []
+    for path in sorted((REPO / "gtrefine").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                continue
+            if any(".command" in ast.unparse(d) for d in node.decorator_list):
+                continue
+            args = node.args
+            names = [a.arg for a in args.posonlyargs + args.args + args.kwonlyargs]
+            count = len([n for n in names if n not in ("self", "cls")]) + bool(args.vararg) + bool(args.kwarg)
+            length = node.end_lineno - node.lineno + 1
+            if length > 60 or count > 8:
+                offenders.append(f"{path.relative_to(REPO)}:{node.lineno} {node.name}: {length} lines, {count} parameters")
+    assert offenders == []

@@ -50,10 +50,28 @@ def verify_build(folder: str | Path) -> Verification:
         done = manifest.get("frames", {}).get("done_count", 0)
         result.problems.append(f"{path}: status {status!r}, not 'complete' ({done} of "
                                f"{manifest.get('inputs', {}).get('scans', '?')} frames built)")
+    _check_recorded_files(result, manifest)
+    present = _check_frame_files(result, manifest)
+    said = _ranges_to_set(manifest.get("frames", {}).get("done", []))
+    if set(present) != said:
+        lost, extra = sorted(said - set(present)), sorted(set(present) - said)
+        if lost:
+            result.problems.append(f"{folder}: {len(lost)} frames in manifest.json are not in any frame file "
+                                   f"(first: {lost[0]})")
+        if extra:
+            result.problems.append(f"{folder}: {len(extra)} frames in the frame files are not in manifest.json "
+                                   f"(first: {extra[0]})")
+    result.frames = len(present)
+    return result
+
+
+def _check_recorded_files(result: Verification, manifest: dict) -> None:
+    """Every file the manifest records is there with its SHA-256; the frames are in ``frames/``."""
+    folder = result.folder
     recorded: dict[str, str] = manifest.get("files", {})
     if not recorded:
-        result.problems.append(f"{path}: records no file checksums (a build of an older gtrefine); "
-                               "rerun the same build to record them")
+        result.problems.append(f"{folder / MANIFEST_NAME}: records no file checksums (a build of an older "
+                               "gtrefine); rerun the same build to record them")
     for key, sha in sorted(recorded.items()):
         file = folder / key
         if not file.is_file():
@@ -65,6 +83,13 @@ def verify_build(folder: str | Path) -> Verification:
     if not (folder / FRAMES_DIR).is_dir() and frame_files(folder):
         result.problems.append(f"{folder}: frames in the old layout (beside manifest.json); move them into "
                                f"{folder / FRAMES_DIR}/ and rerun the build to record their checksums")
+
+
+def _check_frame_files(result: Verification, manifest: dict) -> dict[int, Path]:
+    """Every frame file reads in full, is recorded, and holds frames of the sequence, each once and
+    not empty; returns the file of each frame present."""
+    folder = result.folder
+    recorded: dict[str, str] = manifest.get("files", {})
     scans = manifest.get("inputs", {}).get("scans")
     present: dict[int, Path] = {}
     for file in frame_files(folder):
@@ -84,14 +109,4 @@ def verify_build(folder: str | Path) -> Verification:
                 result.problems.append(f"{file}: frame {frame} holds no points")
             if isinstance(scans, int) and not 0 <= frame < scans:
                 result.problems.append(f"{file}: frame {frame} is outside the sequence's 0..{scans - 1}")
-    said = _ranges_to_set(manifest.get("frames", {}).get("done", []))
-    if set(present) != said:
-        lost, extra = sorted(said - set(present)), sorted(set(present) - said)
-        if lost:
-            result.problems.append(f"{folder}: {len(lost)} frames in manifest.json are not in any frame file "
-                                   f"(first: {lost[0]})")
-        if extra:
-            result.problems.append(f"{folder}: {len(extra)} frames in the frame files are not in manifest.json "
-                                   f"(first: {extra[0]})")
-    result.frames = len(present)
-    return result
+    return present

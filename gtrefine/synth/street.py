@@ -104,7 +104,7 @@ def build_street(config: SynthConfig, road: Road, s_min: float, s_max: float, eg
             pole_positions[side].append(s)
             s += config.pole_spacing * rng.uniform(0.6, 1.4)
     for side in (1, -1):
-        parts += trees_along(road, section, config, side, s_min, s_max, buildings, pole_positions[side],
+        parts += trees_along(road, section, config, side, (s_min, s_max), buildings, pole_positions[side],
                              rng_for(seed, STREAM_TREES, side + 1))
     instance = 1
     for side in (1, -1):
@@ -164,11 +164,13 @@ def buildings_along(road: Road, section: CrossSection, config: SynthConfig, side
             near = config.street_half_width + rng.uniform(0.0, 0.5)
             if kind < 0.4:
                 height = rng.uniform(1.0, 1.8)
-                meshes.append(strip(road, section, side, s, s + length, near, near + 0.05, height, label_value(FENCE), 0.35))
+                shape = StripShape(s, s + length, near, near + 0.05, height)
+                meshes.append(strip(road, section, side, shape, label_value(FENCE), 0.35))
             elif kind < 0.7:
                 height, thickness = rng.uniform(0.8, 1.6), rng.uniform(0.6, 1.0)
-                meshes.append(strip(road, section, side, s, s + length, near, near + thickness, height,
-                                    label_value(objects.VEGETATION), 0.5, rng, roughness=0.1))
+                shape = StripShape(s, s + length, near, near + thickness, height)
+                meshes.append(strip(road, section, side, shape, label_value(objects.VEGETATION), 0.5, rng,
+                                    roughness=0.1))
             s += length
             continue
         length = min(rng.uniform(config.building_length_min, config.building_length_max), s_max - s)
@@ -183,9 +185,21 @@ def buildings_along(road: Road, section: CrossSection, config: SynthConfig, side
     return buildings, meshes
 
 
-def strip(road: Road, section: CrossSection, side: int, s0: float, s1: float, near: float, far: float, height: float,
-          label: int, reflectivity: float, rng: np.random.Generator | None = None, roughness: float = 0.0) -> Mesh:
-    """A wall-like strip along the street (fence, hedge) between |d| = near and far, ``height`` tall."""
+@dataclass(frozen=True)
+class StripShape:
+    """Where a strip stands: along the street from s0 to s1, across it from |d| = near to far (m)."""
+
+    s0: float
+    s1: float
+    near: float
+    far: float
+    height: float
+
+
+def strip(road: Road, section: CrossSection, side: int, shape: StripShape, label: int, reflectivity: float,
+          rng: np.random.Generator | None = None, roughness: float = 0.0) -> Mesh:
+    """A wall-like strip along the street (fence, hedge) of ``shape``."""
+    s0, s1, near, far, height = shape.s0, shape.s1, shape.near, shape.far, shape.height
     count = max(1, math.ceil((s1 - s0) / STRIP_STEP))
     s = np.linspace(s0, s1, count + 1)
     offsets = np.array([near, near, far, far])
@@ -307,9 +321,11 @@ def facade_line(buildings: list[Building], side: int, s: float) -> float | None:
     return None
 
 
-def trees_along(road: Road, section: CrossSection, config: SynthConfig, side: int, s_min: float, s_max: float,
+def trees_along(road: Road, section: CrossSection, config: SynthConfig, side: int, span: tuple[float, float],
                 buildings: list[Building], poles: list[float], rng: np.random.Generator) -> list[Mesh]:
-    """Trees on the sidewalk near the kerb, or in front gardens where the facade stands far enough back."""
+    """Trees on the sidewalk near the kerb, or in front gardens where the facade stands far enough
+    back, along ``span`` (s_min, s_max)."""
+    s_min, s_max = span
     meshes = []
     s = s_min + rng.uniform(0, config.tree_spacing)
     poles_array = np.array(poles) if poles else np.zeros(0)
