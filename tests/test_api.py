@@ -111,3 +111,13 @@ def test_gtrefine_functions_are_short_and_take_few_parameters():
             if length > 60 or count > 8:
                 offenders.append(f"{path.relative_to(REPO)}:{node.lineno} {node.name}: {length} lines, {count} parameters")
     assert offenders == []
+
+
+def test_the_readme_layout_names_every_module():
+    """Each module of both packages is named in the README's layout (by its file name)."""
+    readme = (REPO / "README.md").read_text()
+    layout = readme[readme.index("## Layout"):]
+    missing = [path.relative_to(REPO).as_posix()
+               for package in ("gtrefine", "cdmodels") for path in sorted((REPO / package).rglob("*.py"))
+               if path.name != "__init__.py" and path.name not in layout]
+    assert missing == []

@@ -1,8 +1,8 @@
 """LiDAR odometry from scratch with KISS-ICP (PRBonn/kiss-icp), for sequences without poses.
 
 Each scan, with moving classes (where labels exist) and ego-car returns removed and the full
-360 degrees within ``kiss_max_range``, goes through KISS-ICP unchanged: voxelization at
-``kiss_voxel_size``, constant-velocity prediction, point-to-map ICP with its adaptive threshold
+360 degrees within ``[kiss] max_range``, goes through KISS-ICP unchanged: voxelization at
+``[kiss] voxel_size``, constant-velocity prediction, point-to-map ICP with its adaptive threshold
 and robust kernel, map update. Those take the place of gtrefine's gates (which would reject the
 first frames, whose prediction is standing still): every registered scan is accepted, and the log
 records its deviation from the prediction (translation, rotation, mean displacement of its

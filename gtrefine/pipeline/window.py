@@ -39,7 +39,7 @@ def place_window(
     """Placements of the window's scans relative to the anchor's pose, and the ICP decisions (v2).
 
     Scans are processed in temporal order; the first keeps its pose-only placement, every later
-    one is registered against the union of the ``reference_scans`` most recently processed scans
+    one is registered against the union of the ``[icp] reference_scans`` most recently processed scans
     (refined or not) and keeps its pose-only placement where a gate rejects the correction.
     ``config.speed.mode = "fast"`` (opt-in) takes the ICP correspondences from ``NearestInReachFast``.
     """
