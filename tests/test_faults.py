@@ -513,12 +513,21 @@ def test_sigterm_leaves_the_manifest_interrupted(tmp_path, drifting_root):
         FrameStore(out / "v2" / "00")
 
 
-def test_readme_dataset_query_runs(v1_build):
-    import pyarrow.compute as pc
+def test_readme_dataset_query_runs(v1_build, capsys):
+    """The README's Python block, run on a build (its folder and threshold substituted), prints what
+    reading every frame with FrameStore says."""
+    import re
 
-    frames = ds.dataset(v1_build.folder / "frames", format="parquet")
-    table = frames.to_table(columns=["frame", "num_points"], filter=pc.field("num_points") > 0)
-    assert sorted(table.column("frame").to_pylist()) == list(range(6))
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    code = re.search(r"```python\n(.*?)```", readme[readme.index("## Reading a build as a dataset"):], re.S).group(1)
+    assert '"out/gtrefine/v2/08/frames"' in code and "50_000" in code
+    counts = {frame: len(points) for frame, points in FrameStore(v1_build.folder)}
+    threshold = int(np.median(list(counts.values())))  # a threshold that some frames pass, not all
+    dense = sorted(frame for frame, count in counts.items() if count > threshold)
+    assert 0 < len(dense) < len(counts)
+    code = code.replace('"out/gtrefine/v2/08/frames"', repr(str(v1_build.folder / "frames")))
+    exec(code.replace("50_000", str(threshold)), {})
+    assert capsys.readouterr().out.strip() == f"{len(dense)} dense frames; the first: {dense[0]}"
 
 
 def test_object_array_and_truncated_npz_clouds_are_refused_by_name(tmp_path):

@@ -103,3 +103,13 @@ def test_render_writes_a_png(scored, tmp_path):
                                        "--png", str(tmp_path / "bev.png")])
     assert result.exit_code == 0, result.output
     assert (tmp_path / "bev.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    import matplotlib.image
+
+    image = matplotlib.image.imread(tmp_path / "bev.png")[..., :3]  # (H, W, 3) in 0..1
+    height, width = image.shape[:2]
+    assert abs(width / height - 3 * 5.2 / 10.4) < 0.02  # one column of two panels per build
+    coloured = image.max(axis=2) - image.min(axis=2) > 0.2  # viridis points, not white, grey or black text
+    for column in range(3):  # every build drawn, whole frame above and zoom below
+        for row in range(2):
+            panel = coloured[row * height // 2:(row + 1) * height // 2, column * width // 3:(column + 1) * width // 3]
+            assert panel.mean() > 0.002, (column, row, panel.mean())  # an empty panel has none
