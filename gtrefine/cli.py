@@ -6,7 +6,6 @@ each command builds its ``RunOptions`` or its arguments and calls one function o
 
 from __future__ import annotations
 
-import json
 import signal
 import sys
 import threading
@@ -17,21 +16,28 @@ import click
 from gtrefine import __version__
 from gtrefine.clitools import (
     BACKEND_OPTION,
+    COUNT,
+    INDEX,
     JSON_OPTION,
+    NON_NEGATIVE,
     POSES_OPTION,
+    POSITIVE,
     QUIET_OPTION,
     SCHEDULER_OPTION,
     SEQ_OPTION,
     WORKERS_OPTION,
+    FiniteFloat,
     GuardedGroup,
     frames_option,
     name_option,
     names_of,
+    output_file,
     renamed,
 )
 from gtrefine.config import load_config
 from gtrefine.datasets import DATASETS, DEFAULT_DATASET, sequence_name
 from gtrefine.errors import MissingOutput, UserFacingError
+from gtrefine.io.atomic import json_text
 from gtrefine.io.names import plain_name
 from gtrefine.pipeline.options import DEFAULT_OUT, RunOptions, parse_frame_range
 
@@ -187,7 +193,7 @@ def verify(out, seq, name) -> None:
 @BUILT_OUT
 @SEQ_OPTION
 @name_option()
-@click.option("--frame", type=int, default=None,
+@click.option("--frame", type=INDEX, default=None,
               help="Show this anchor frame's ICP decisions (v3: the registrations of this scan).")
 @JSON_OPTION
 @renamed({"--variant": "--name"})
@@ -207,10 +213,10 @@ def inspect_command(out, seq, name, frame, as_json) -> None:
         rows = frame_rows(log, frame)
         if not rows:
             _fail(f"{folder}: no ICP decisions for frame {frame} (not built, or a pose-only variant)")
-        click.echo(json.dumps(rows, indent=2) if as_json else format_frame_rows(rows))
+        click.echo(json_text(rows) if as_json else format_frame_rows(rows))
         return
     summary = summarize(log)
-    click.echo(json.dumps(summary, indent=2) if as_json else format_summary(folder, summary))
+    click.echo(json_text(summary) if as_json else format_summary(folder, summary))
 
 
 def _inspect_registrations(folder: Path, log_path: Path, scan: int | None, as_json: bool) -> None:
@@ -225,11 +231,11 @@ def _inspect_registrations(folder: Path, log_path: Path, scan: int | None, as_js
         rows = scan_rows(log, scan)
         if not rows:
             _fail(f"{log_path}: no registration involves scan {scan}")
-        click.echo(json.dumps(rows, indent=2) if as_json else format_registration_rows(rows))
+        click.echo(json_text(rows) if as_json else format_registration_rows(rows))
         return
     summary = summarize_registrations(log)
     if as_json:
-        click.echo(json.dumps({"registration_log": str(log_path), **summary}, indent=2))
+        click.echo(json_text({"registration_log": str(log_path), **summary}))
         return
     click.echo(f"{folder} is built pose-only on poses refined once per sequence; their log is {log_path}")
     click.echo(format_registration_summary(summary))
@@ -241,7 +247,7 @@ def _inspect_registrations(folder: Path, log_path: Path, scan: int | None, as_js
               help="Dataset root of the sequence (it must hold poses_true.txt and surface.npz).")
 @DATASET_OPTION
 @SEQ_OPTION
-@click.option("--ghost-distance", default=0.2, show_default=True,
+@click.option("--ghost-distance", type=POSITIVE, default=0.2, show_default=True,
               help="GT points farther from the truth count as ghosts (m).")
 @JSON_OPTION
 def score(out, root, dataset, seq, ghost_distance, as_json) -> None:
@@ -250,7 +256,7 @@ def score(out, root, dataset, seq, ghost_distance, as_json) -> None:
     from gtrefine.report.tables import format_scores
 
     rows = score_builds(out, root, sequence_name(seq, dataset), ghost_distance, dataset=dataset)
-    click.echo(json.dumps(rows, indent=2) if as_json else format_scores(rows))
+    click.echo(json_text(rows) if as_json else format_scores(rows))
 
 
 @main.command()
@@ -260,8 +266,8 @@ def score(out, root, dataset, seq, ghost_distance, as_json) -> None:
 @frames_option("Anchor frames START:STOP (half-open, either end may be left out; default: all built).")
 @click.option("--root", type=click.Path(file_okay=False), default=None,
               help="Dataset root for the anchor scans (default: the one each build's manifest names).")
-@click.option("--radius", type=float, default=None, help="Neighbourhood radius in m (default 0.3).")
-@click.option("--min-neighbors", type=int, default=None, help="Fewest points within the radius (default 10).")
+@click.option("--radius", type=FiniteFloat(), default=None, help="Neighbourhood radius in m (default 0.3).")
+@click.option("--min-neighbors", type=COUNT, default=None, help="Fewest points within the radius (default 10).")
 @click.option("--window", is_flag=True, default=None, help="Also measure each window before voxelization (slower).")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="TOML file of quality settings (see quality.toml beside any report).")
@@ -278,15 +284,15 @@ def quality(out, seq, names, frames, root, radius, min_neighbors, window, config
     config = load_quality_config(config_file, radius=radius, min_neighbors=min_neighbors, window=window)
     report = run_quality(out, sequence_name(seq), names_of(names), parse_frame_range(frames), config, root,
                          report_dir, progress=not quiet)
-    click.echo(json.dumps(report.summary, indent=2) if as_json else format_quality(report.summary))
+    click.echo(json_text(report.summary) if as_json else format_quality(report.summary))
 
 
 @main.command()
 @BUILT_OUT
 @SEQ_OPTION
-@click.option("--frame", type=int, required=True, help="Anchor frame to draw.")
+@click.option("--frame", type=INDEX, required=True, help="Anchor frame to draw.")
 @name_option(default="v1,v2", several=True)
-@click.option("--png", type=click.Path(dir_okay=False), default=None,
+@click.option("--png", type=click.Path(dir_okay=False), default=None, callback=output_file,
               help="Picture to write (default: OUT/bev_<seq>_<frame>.png).")
 @renamed({"--names": "--name"})
 def render(out, seq, frame, names, png) -> None:
@@ -308,10 +314,9 @@ def render(out, seq, frame, names, png) -> None:
 @click.option("--scans", type=click.IntRange(min=1), default=60, show_default=True, help="Number of scans.")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Seed of the scene, drive, noise and drift.")
-@click.option("--drift", type=click.FloatRange(min=0), default=None,
+@click.option("--drift", type=NON_NEGATIVE, default=None,
               help="Scale of the drift in poses.txt (0: exact poses; default 1).")
-@click.option("--speed", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="Metres driven a frame (default 1.0).")
+@click.option("--speed", type=POSITIVE, default=None, help="Metres driven a frame (default 1.0).")
 @click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="TOML file of generator settings (see synth.toml in any generated sequence).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing sequence folder.")
@@ -327,6 +332,34 @@ def synth(out: Path, seq: str, scans: int, seed: int, drift: float | None, speed
     folder = synthesize(out, seq, scans, seed, config, overwrite=overwrite, progress=True, threads=threads)
     click.echo(f"wrote {folder}")
     click.echo(format_summary(sequence_drift(folder)))
+
+
+@main.command("synth-corpus")
+@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--train", "train", type=click.IntRange(min=1), default=3, show_default=True,
+              help="Training streets: sequences 00 .. train-1.")
+@click.option("--val", "val", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Validation streets, held out: the sequences after the training ones.")
+@click.option("--scans", type=click.IntRange(min=1), default=40, show_default=True, help="Scans a street.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Street i gets seed SEED + i: its scene, drive, noise, drift, layout.")
+@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="TOML file of generator settings that every street starts from.")
+@click.option("--overwrite", is_flag=True, help="Replace existing sequence folders.")
+@click.option("--threads", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Ray-casting threads (0: all cores); the output does not depend on it.")
+@renamed({"--frames": "--scans"})
+def synth_corpus(out: Path, train: int, val: int, scans: int, seed: int, config_file: Path | None,
+                 overwrite: bool, threads: int) -> None:
+    """Synthesize streets of different seeds, layouts and drift: training ones and held-out ones (OUT/corpus.json)."""
+    from gtrefine.synth import load_synth_config
+    from gtrefine.synth.corpus import format_corpus, synthesize_corpus
+
+    config = load_synth_config(config_file)
+    corpus = synthesize_corpus(out, (train, val), scans, seed, config, overwrite=overwrite, progress=True,
+                               threads=threads)
+    click.echo(f"wrote {out / 'corpus.json'}")
+    click.echo(format_corpus(corpus))
 
 
 if __name__ == "__main__":

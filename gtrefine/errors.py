@@ -57,6 +57,18 @@ class DamagedFile(OutputError):
         self.why = why
 
 
+class DiskFullError(OutputError):
+    """The disk (or a quota, or the file-size limit) ran out while writing a file; names the file."""
+
+
+class UnsafePathError(OutputError):
+    """A place the tools write to is a symbolic link, or not a folder or file of its own."""
+
+
+class OutOfMemoryError(UserError, MemoryError):
+    """Memory (or the address-space limit) ran out while reading or writing a file; names the file."""
+
+
 class MissingOutput(OutputError, FileNotFoundError):
     """An output that should be there is not (a build folder, its ICP or registration log); the
     message says which command makes it."""
@@ -81,6 +93,9 @@ def user_error_message(error: BaseException) -> str | None:
     """The one-line message of a user error (an unreadable or unwritable file counts), else None."""
     if isinstance(error, UserError):
         return str(error)
+    if isinstance(error, MemoryError):
+        return (f"out of memory ({error or 'MemoryError'}); raise the memory limit (ulimit -v, the job's "
+                "memory) or ask for less at once (fewer --workers, a smaller batch), then rerun")
     if isinstance(error, OSError) and error.filename is not None:
         return f"{error.filename}: {error.strerror or error}"
     return None

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -25,6 +26,7 @@ from cdmodels.teacher.scaffolds import (
     SCAFFOLDS, ScaffoldError, build_scaffold, densify, evaluation_volume, in_evaluation_volume, target_scaffold,
 )
 from cdmodels.teacher.model import StageTimer
+from cdmodels.options import RunOptions
 from cdmodels.teacher.train import load_teacher
 from cdmodels.train import resolve_device
 from cdmodels.vae.eval import device_name
@@ -65,61 +67,117 @@ def read_target(path: str | Path, frame: int | None, allow_partial: bool = False
     return read_cloud(path)
 
 
-def complete_scan(ckpt: str | Path, scan_path: str | Path, out: str | Path, scaffold: str = "scan",
-                  target: str | Path | None = None, frame: int | None = None, steps: int | None = None,
-                  points: int | None = None, device: str = "auto", png: str | Path | None = None,
-                  allow_partial: bool = False) -> Completion:
-    if scaffold not in SCAFFOLDS:
-        raise ScaffoldError(f"scaffold {scaffold!r}: choose one of {', '.join(SCAFFOLDS)}")
-    if scaffold == "target" and target is None:
-        raise ScaffoldError("--scaffold target needs the completion target (the answer): give --target FILE, "
-                            "or use --scaffold scan, which needs the scan only")
-    if Path(out).suffix.lower() != ".ply":
-        raise CloudError(f"{out}: the completion is written as PLY; name it *.ply")
-    torch_device = resolve_device(device)
-    model, _, _ = load_teacher(ckpt)
+@dataclass(frozen=True)
+class CompletionRequest:
+    """How a scan is completed: its scaffold, the optional target (a cloud file, or a gtrefine
+    folder with ``frame``), the DDIM steps and the points of the completion (None: the
+    checkpoint's)."""
+
+    scaffold: str = "scan"
+    target: str | Path | None = None
+    frame: int | None = None
+    steps: int | None = None
+    points: int | None = None
+
+
+def complete_scan(
+    ckpt: str | Path,
+    scan_path: str | Path,
+    out: str | Path,
+    request: CompletionRequest = CompletionRequest(),
+    options: RunOptions = RunOptions(),
+    png: str | Path | None = None,
+) -> Completion:
+    _check_request(request, out)
+    scaffold, target = request.scaffold, request.target
+    torch_device = resolve_device(options.device)
+    model, _, _ = load_teacher(ckpt, options)
     model.to(torch_device)
     config = model.config
-    steps = config.diffusion.inference_steps if steps is None else steps
-    count = points or config.model.output_points
+    steps = config.diffusion.inference_steps if request.steps is None else request.steps
+    count = request.points or config.model.output_points
 
     raw = read_cloud(scan_path)
-    reference = target_scaffold(read_target(target, frame, allow_partial), config.scaffold) if target is not None else None
+    reference = (
+        target_scaffold(read_target(target, request.frame, options.allow_partial), config.scaffold)
+        if target is not None
+        else None
+    )
     timer = StageTimer(torch_device)
     with timer.stage("preparation"):
         scan = prepare_partial_scan(raw, None, config.scan)
     if len(scan) == 0:
-        raise CloudError(f"{scan_path}: no point lies within {config.scan.min_range} .. {config.scan.max_range} m "
-                         "of the sensor; is it a scan in its own LiDAR frame, in metres?")
+        raise ValueError(
+            f"{scan_path}: no point lies within "
+            f"{config.scan.min_range} .. {config.scan.max_range} m "
+            "of the sensor; is it a scan in its own LiDAR frame, in metres?"
+        )
     with timer.stage("scaffold"):
         cloud = build_scaffold(scaffold, scan, reference, config.scaffold)
     noise = model.inference_noise(torch.from_numpy(cloud))
     completion = model.complete(scan, cloud, count, steps=steps, noise=noise, timer=timer)
 
-    comments = (f"cdmodels teacher completion, scaffold {scaffold}", f"checkpoint {ckpt}", f"scan {scan_path}",
-                f"t {config.diffusion.inference_t}, {steps} step(s), {len(completion)} points")
+    comments = (
+        f"cdmodels teacher completion, scaffold {scaffold}",
+        f"checkpoint {ckpt}",
+        f"scan {scan_path}",
+        f"t {config.diffusion.inference_t}, {steps} step(s), {len(completion)} points",
+    )
     write_ply(out, completion, comments)
-    result = Completion(scaffold, completion, len(raw), len(scan), len(cloud),
-                        {stage: 1000 * seconds for stage, seconds in timer.seconds.items()}, device_name(torch_device),
-                        scaffold_cloud=cloud)
+    milliseconds = {stage: 1000 * seconds for stage, seconds in timer.seconds.items()}
+    result = Completion(scaffold, completion, len(raw), len(scan), len(cloud), milliseconds,
+                        device_name(torch_device), scaffold_cloud=cloud)
     if reference is not None:
-        signal, sigma = model.schedule.signal_noise(config.diffusion.inference_t, noise)
-        noised = torch.from_numpy(cloud) + (sigma / signal) * noise * config.diffusion.data_scale
-        noised = densify(noised, count, config.model.densify_neighbours, config.model.seed).numpy()
-        volume = config.scaffold
-        scored_reference = in_evaluation_volume(reference, volume)
-        result.squared_cd_m2 = {name: squared_chamfer(in_evaluation_volume(points, volume), scored_reference)
-                                for name, points in (("completion", completion), ("noised_scaffold", noised),
-                                                     ("scaffold", cloud))}
-        result.evaluation_volume = evaluation_volume(volume)
+        _score(result, model, noise, reference, count)
     if png is not None:
-        from gtrefine.api import render_bev
-
-        clouds = [("scan", scan), (f"completion ({scaffold} scaffold)", completion)]
-        clouds += [("target", reference)] if reference is not None else []
-        render_bev(clouds, png, title=f"teacher completion of {Path(scan_path).name}, scaffold {scaffold}, "
-                                      f"{steps} step(s) from t = {config.diffusion.inference_t}")
+        title = (f"teacher completion of {Path(scan_path).name}, scaffold {scaffold}, "
+                 f"{steps} step(s) from t = {config.diffusion.inference_t}")
+        _render(png, title, scan, result, reference)
     return result
+
+
+def _check_request(request: CompletionRequest, out: str | Path) -> None:
+    if request.scaffold not in SCAFFOLDS:
+        raise ScaffoldError(f"scaffold {request.scaffold!r}: choose one of {', '.join(SCAFFOLDS)}")
+    if request.scaffold == "target" and request.target is None:
+        raise ScaffoldError(
+            "--scaffold target needs the completion target (the answer): give --target FILE, "
+            "or use --scaffold scan, which needs the scan only"
+        )
+    if Path(out).suffix.lower() != ".ply":
+        raise ValueError(f"{out}: the completion is written as PLY; name it *.ply")
+
+
+def _render(png: str | Path, title: str, scan: np.ndarray, result: Completion,
+            reference: np.ndarray | None) -> None:
+    """Scan, completion (and target) from above."""
+    from gtrefine.api import render_bev
+
+    clouds = [("scan", scan), (f"completion ({result.scaffold} scaffold)", result.points)]
+    clouds += [("target", reference)] if reference is not None else []
+    render_bev(clouds, png, title=title)
+
+
+def _score(
+    result: Completion, model: Any, noise: torch.Tensor, reference: np.ndarray, count: int
+) -> None:
+    """Squared CD against the target: the completion, the noised scaffold, the clean scaffold."""
+    config = model.config
+    cloud = result.scaffold_cloud
+    signal, sigma = model.schedule.signal_noise(config.diffusion.inference_t, noise)
+    noised = torch.from_numpy(cloud) + (sigma / signal) * noise * config.diffusion.data_scale
+    noised = densify(noised, count, config.model.densify_neighbours, config.model.seed).numpy()
+    volume = config.scaffold
+    scored_reference = in_evaluation_volume(reference, volume)
+    result.squared_cd_m2 = {
+        name: squared_chamfer(in_evaluation_volume(points, volume), scored_reference)
+        for name, points in (
+            ("completion", result.points),
+            ("noised_scaffold", noised),
+            ("scaffold", cloud),
+        )
+    }
+    result.evaluation_volume = evaluation_volume(volume)
 
 
 def report(result: Completion, out: str | Path, scan_path: str | Path, png: str | Path | None = None) -> str:
