@@ -147,7 +147,7 @@ def renamed(value: Any, old_value: Any, old: str, new: str) -> Any:
     if old_value in (None, ()):
         return value
     if value not in (None, ()):
-        raise click.UsageError(f"give {new} only: {old} is its old spelling")
+        raise UserFacingError(f"give {new} only: {old} is its old spelling")
     click.echo(
         f"note: {old} is now {new}; the old spelling is accepted until the next release", err=True
     )
@@ -157,13 +157,13 @@ def renamed(value: Any, old_value: Any, old: str, new: str) -> Any:
 def frame_count(count: int | None, old_frames: str | None) -> int:
     """``--num-frames``, or the old ``--frames N`` (``--frames`` now means a START:STOP range)."""
     if old_frames is not None and not old_frames.strip().isdigit():
-        raise click.UsageError(
+        raise UserFacingError(
             f"--frames {old_frames!r}: evaluations take a count of frames spread over the "
             "sequence, --num-frames N (--frames is a START:STOP range, in gtrefine)"
         )
     old = int(old_frames) if old_frames is not None else None
     if old is not None and old < 1:
-        raise click.UsageError(f"--frames {old_frames}: give at least one frame (--num-frames N)")
+        raise UserFacingError(f"--frames {old_frames}: give at least one frame (--num-frames N)")
     count = renamed(count, old, "--frames N", "--num-frames N")
     return DEFAULT_NUM_FRAMES if count is None else count
 

@@ -23,7 +23,7 @@ from typing import Any
 
 import click
 
-from gtrefine.errors import UserError, UserFacingError, user_error_message
+from gtrefine.errors import OptionError, UserError, UserFacingError, user_error_message
 from gtrefine.io.safe import check_writable, refuse_link
 
 RENAMED_ATTRIBUTE = "__renamed_options__"
@@ -99,7 +99,10 @@ def names_of(values: tuple[str, ...] | str | None) -> list[str] | None:
     if not values:
         return None
     items = [values] if isinstance(values, str) else list(values)
-    return [name.strip() for item in items for name in item.split(",") if name.strip()] or None
+    names = [name.strip() for item in items for name in item.split(",") if name.strip()]
+    if not names:
+        raise OptionError(f"--name {','.join(items)!r}: names no build; give one or more built folder names")
+    return names
 
 
 def frames_option(help: str = "Frames START:STOP (half-open, either end may be left out; default: all).") -> Callable:

@@ -1118,5 +1118,5 @@ def test_inspect_on_truncated_logs_is_one_line(tmp_path, v1_copy):
 
 @pytest.mark.parametrize("names", [",", " , ", ""])
 def test_render_and_quality_names_that_name_nothing_are_one_line(tmp_path, v1_copy, names):
-    one_line_error(gt("render", tmp_path / "out", "--seq", "00", "--frame", "0", "--names", names), "--names")
-    one_line_error(gt("quality", tmp_path / "out", "--seq", "00", "--names", names, "--quiet"), "--names")
+    one_line_error(gt("render", tmp_path / "out", "--seq", "00", "--frame", "0", "--name", names), "--name")
+    one_line_error(gt("quality", tmp_path / "out", "--seq", "00", "--name", names, "--quiet"), "--name")

@@ -10,6 +10,7 @@ import pyarrow as pa
 from tqdm import tqdm
 
 from cdmodels import __version__
+from cdmodels.errors import CloudError
 from cdmodels.evaluation.clouds import FramePair, match_frames, open_clouds
 from cdmodels.evaluation.metrics import (
     HISTOGRAM_BIN,
