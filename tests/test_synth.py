@@ -220,7 +220,7 @@ def test_cli_writes_refuses_to_overwrite_and_replaces(tmp_path):
     config_file = tmp_path / "small.toml"
     config_file.write_text(to_toml(SMALL))
     out = tmp_path / "out"
-    command = ["synth", str(out), "--seq", "05", "--frames", "3", "--seed", "2", "--config", str(config_file)]
+    command = ["synth", str(out), "--seq", "05", "--scans", "3", "--seed", "2", "--config", str(config_file)]
     result = CliRunner().invoke(main, command + ["--drift", "0", "--speed", "0.8"])
     assert result.exit_code == 0, result.output
     folder = out / "sequences" / "05"
@@ -285,7 +285,7 @@ def test_synth_corpus_writes_separate_streets_and_names_the_splits(tmp_path):
     config_file = tmp_path / "small.toml"
     config_file.write_text(to_toml(SMALL))
     out = tmp_path / "corpus"
-    command = ["synth-corpus", str(out), "--train", "2", "--val", "1", "--frames", "2", "--seed", "5",
+    command = ["synth-corpus", str(out), "--train", "2", "--val", "1", "--scans", "2", "--seed", "5",
                "--config", str(config_file)]
     result = CliRunner().invoke(main, command)
     assert result.exit_code == 0, result.output

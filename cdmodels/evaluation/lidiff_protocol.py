@@ -29,6 +29,7 @@ import pyarrow as pa
 from tqdm import tqdm
 
 from cdmodels import __version__
+from cdmodels.errors import CloudError
 from cdmodels.evaluation.clouds import CloudFile, open_clouds
 from cdmodels.evaluation.metrics import (
     IOU_VOXEL_SIZES,
@@ -196,7 +197,7 @@ def evaluate_lidiff(
     source = open_clouds(pred, allow_partial)
     frames = [source.frame] if isinstance(source, CloudFile) else source.frames
     if frames == [None]:
-        raise ValueError(f"{pred}: name the prediction by its frame number (e.g. 000123.ply)")
+        raise CloudError(f"{pred}: name the prediction by its frame number (e.g. 000123.ply)")
     rows: dict[str, list] = {
         key: [] for key in ("frame", "pred_points", "ref_points", *FRAME_KEYS, *COUNT_KEYS)
     }
@@ -206,7 +207,7 @@ def evaluate_lidiff(
         _, ref = sequence_map.frame(frame)
         if len(ref) == 0 or len(prediction) == 0:
             side = "reference (map near the sensor)" if len(ref) == 0 else "prediction within 50 m"
-            raise ValueError(
+            raise CloudError(
                 f"frame {frame}: the {side} is empty; do the map and poses belong to the scans?"
             )
         scores = frame_scores(prediction, ref)
@@ -237,7 +238,7 @@ def evaluate_lidiff(
 def summarize_lidiff(table: pa.Table) -> dict[str, object]:
     """Mean and population std over frames of FRAME_KEYS; IoU per voxel size from summed counts."""
     if table.num_rows == 0:
-        raise ValueError("no frames were evaluated")
+        raise CloudError("no frames were evaluated: no prediction matched a frame of the map")
     summary: dict[str, object] = {"protocol": PROTOCOL, "frames": table.num_rows}
     for key in FRAME_KEYS:
         values = table.column(key).to_numpy()

@@ -45,7 +45,7 @@ from cdmodels.teacher.frame_cache import FrameCache, settings_key
 from cdmodels.teacher.partial_scan import sequence_partial_scan
 from cdmodels.teacher.scaffolds import SCAFFOLDS, ScaffoldError, build_scaffold, scaffold_targets, scan_scaffold, target_scaffold
 from cdmodels.teacher.model import TeacherConfig
-from gtrefine.api import DatasetError, Sequence
+from gtrefine.api import DatasetError, OutputError, Sequence
 
 # One random stream for each thing drawn of a frame.
 MIX_STREAM, TARGET_STREAM, SCAFFOLD_STREAM = 0, 1, 2
@@ -130,7 +130,7 @@ def _manifest_scans(folder: Path) -> int | None:
     try:
         return int(json.loads(path.read_text())["inputs"]["scans"])
     except (ValueError, KeyError, TypeError):
-        raise ValueError(f"{path}: not a gtrefine manifest (no inputs.scans); rebuild the sequence with gtrefine") from None
+        raise OutputError(f"{path}: not a gtrefine manifest (no inputs.scans); rebuild the sequence with gtrefine") from None
 
 
 def open_sequences(index: FrameIndex, kitti_root: str | Path) -> dict[str, Sequence]:
@@ -212,10 +212,10 @@ class ScanTargetPairs(EpochSeededFrames):
 
         target, scan, prepared = self._frame_arrays(i)
         if len(target) == 0:
-            raise ValueError(f"{self.index.describe(i)}: the frame has no points; rebuild it with gtrefine")
+            raise DatasetError(f"{self.index.describe(i)}: the frame has no points; rebuild it with gtrefine")
         where = f"{self.sequences[sequence].scan_paths[frame]} with {self.index.describe(i)}"
         if len(scan) == 0:
-            raise ValueError(f"{where}: no scan point is left within {self.config.scan.min_range} .. "
+            raise DatasetError(f"{where}: no scan point is left within {self.config.scan.min_range} .. "
                              f"{self.config.scan.max_range} m of the sensor")
         kinds = self.kinds
         if kinds is None:

@@ -12,7 +12,7 @@ import pyarrow.compute as pc
 
 from gtrefine.core.icp import REASONS
 from gtrefine.core.icp import ScanDecision
-from gtrefine.errors import OutputError
+from gtrefine.errors import MissingOutput, OutputError
 from gtrefine.io.safe import read_parquet_of
 
 ICP_LOG_NAME = "icp_log.parquet"
@@ -73,7 +73,7 @@ def columns_to_table(columns: dict[str, np.ndarray]) -> pa.Table:
 def read_log(folder: str | Path) -> pa.Table:
     path = Path(folder) / ICP_LOG_NAME
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no ICP log here; build the sequence first (gtrefine build)")
+        raise MissingOutput(f"{path}: no ICP log here; build the sequence first (gtrefine build)")
     table = read_parquet_of(path, ICP_LOG_SCHEMA.names, "ICP log",
                             "rerun the same gtrefine build (a resume rebuilds a damaged log's frames)")
     try:

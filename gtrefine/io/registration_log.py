@@ -13,7 +13,7 @@ import pyarrow.compute as pc
 
 from gtrefine.core.geometry import rotation_angle_deg, translation_norm
 from gtrefine.core.icp import REASONS as GATE_REASONS
-from gtrefine.errors import OutputError
+from gtrefine.errors import MissingOutput, OutputError
 from gtrefine.io.manifest import read_manifest
 from gtrefine.io.safe import read_parquet_of, recorded_path
 
@@ -126,7 +126,7 @@ def log_table(sequence: str, method: str, registrations: list[Registration], pos
 def read_registration_log(path: str | Path) -> pa.Table:
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no registration log here; refine the poses first (gtrefine poses)")
+        raise MissingOutput(f"{path}: no registration log here; refine the poses first (gtrefine poses)")
     table = read_parquet_of(path, REGISTRATION_LOG_SCHEMA.names, "registration log",
                             "refine the poses again (delete the folder, then gtrefine poses)")
     try:

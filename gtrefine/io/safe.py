@@ -16,17 +16,9 @@ import os
 import stat
 from pathlib import Path
 
-from gtrefine.errors import OutputError, UserError
+from gtrefine.errors import DiskFullError, OutOfMemoryError, OutputError, UnsafePathError, UserError
 
 FULL_DISK = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
-
-
-class DiskFullError(OutputError):
-    """The disk (or a quota, or the file-size limit) ran out while writing a file; names the file."""
-
-
-class UnsafePathError(OutputError):
-    """A place the tools write to is a symbolic link, or not a folder or file of its own."""
 
 
 def _link_message(path: Path) -> str:
@@ -147,10 +139,6 @@ def check_writable(folder: str | os.PathLike, what: str, error: type[UserError] 
     if not os.access(folder, os.W_OK | os.X_OK):
         raise error(f"{what} {folder}: not writable; choose a writable folder")
     return folder
-
-
-class OutOfMemoryError(UserError, MemoryError):
-    """Memory (or the address-space limit) ran out while reading or writing a file; names the file."""
 
 
 def read_parquet(path: str | os.PathLike):

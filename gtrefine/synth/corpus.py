@@ -1,6 +1,6 @@
 """A corpus of synthetic streets with separate training and validation streets (held-out evaluation).
 
-``synthesize_corpus(root, train, val, frames, seed, config)`` writes ``train + val`` sequences
+``synthesize_corpus(root, (train, val), frames, seed, config)`` writes ``train + val`` sequences
 ``00, 01, ...`` into ``root/sequences/``: the first ``train`` are the training streets, the rest the
 validation streets. Each street has its own seed (``seed + i``: its own buildings, furniture, drive,
 noise and drift) and its own layout and drift, drawn from the street's seed within the ranges of
@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from gtrefine.errors import SynthError
 from gtrefine.synth.config import SynthConfig
 from gtrefine.synth.sequence import synthesize
 
@@ -56,14 +57,16 @@ def corpus_sequences(train: int, val: int) -> tuple[list[str], list[str]]:
     return names[:train], names[train:]
 
 
-def synthesize_corpus(root: str | os.PathLike, train: int, val: int, frames: int, seed: int = 0,
+def synthesize_corpus(root: str | os.PathLike, streets: tuple[int, int], frames: int, seed: int = 0,
                       config: SynthConfig = SynthConfig(), *, overwrite: bool = False,
                       progress: bool = False, threads: int = 0) -> dict[str, Any]:
-    """Writes the corpus (see the module docstring) and returns what ``corpus.json`` holds."""
+    """Writes the corpus (see the module docstring) of ``streets`` = (training, validation)
+    streets and returns what ``corpus.json`` holds."""
+    train, val = streets
     if train < 1 or val < 1:
-        raise ValueError(f"--train {train} --val {val}: a corpus needs at least one street of each")
+        raise SynthError(f"--train {train} --val {val}: a corpus needs at least one street of each")
     if train + val > 100:
-        raise ValueError(f"--train {train} --val {val}: at most 100 streets (sequences 00 .. 99)")
+        raise SynthError(f"--train {train} --val {val}: at most 100 streets (sequences 00 .. 99)")
     train_names, val_names = corpus_sequences(train, val)
     streets = []
     for i, name in enumerate(train_names + val_names):
