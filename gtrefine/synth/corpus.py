@@ -11,13 +11,13 @@ each street's seed and settings, so a model config can name its splits and a tab
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from gtrefine.io.atomic import atomic_write_json
 from gtrefine.synth.config import SynthConfig
 from gtrefine.synth.sequence import synthesize
 
@@ -75,10 +75,8 @@ def synthesize_corpus(root: str | os.PathLike, train: int, val: int, frames: int
                         "seed": street_seed, **{key: getattr(settings, key) for key in STREET_RANGES}})
     corpus = {"frames": frames, "seed": seed, "train_sequences": train_names, "val_sequences": val_names,
               "streets": streets}
-    path = Path(root) / CORPUS_FILE
-    staging = path.with_name(f".{CORPUS_FILE}.tmp{os.getpid()}")
-    staging.write_text(json.dumps(corpus, indent=2) + "\n")
-    os.replace(staging, path)  # written last and whole: a corpus.json names only finished streets
+    # written last, whole and never through a link: a corpus.json names only finished streets
+    atomic_write_json(Path(root) / CORPUS_FILE, corpus)
     return corpus
 
 
