@@ -93,6 +93,43 @@ def collapse_check(own: list[float], other: list[float], zero: list[float]) -> d
             "rule": f"own latent <= {OWN_OVER_OTHER:g} x another frame's latent, and < zero latent"}
 
 
+def _score_frames(
+    model: VAE,
+    index: FrameIndex,
+    chosen: np.ndarray,
+    data_config: Any,
+    sequence: str,
+    reference: str,
+    torch_device: torch.device,
+) -> tuple[list, ...]:
+    """Per chosen frame: squared CD through the posterior mean and through a sampled latent, the
+    timed reconstruction's milliseconds, and the frame's reference and input batch (for
+    ``latent_scores``; see ``evaluate_vae``)."""
+    chamfers, sampled_chamfers, latencies, refs, batches = [], [], [], [], []
+    with torch.inference_mode():
+        for n, i in enumerate(chosen):
+            _, frame = index.items[i]
+            full = index.read(i)
+            points = sample_points(
+                full, data_config.num_points, frame_rng(data_config.seed, 0, sequence, frame)
+            )
+            batch = torch.from_numpy(points).unsqueeze(0).to(torch_device)  # (1, N, 3)
+            for _ in range(WARMUP_PASSES if n == 0 else 0):
+                model.reconstruct(batch)
+            _synchronize(torch_device)
+            start = time.perf_counter()
+            pred = model.reconstruct(batch)
+            _synchronize(torch_device)
+            latencies.append((time.perf_counter() - start) * 1e3)
+            torch.manual_seed(frame)
+            sampled = model.reconstruct(batch, sample=True)
+            refs.append(points if reference == "input" else full)
+            chamfers.append(squared_chamfer(pred[0].cpu().numpy(), refs[-1]))
+            sampled_chamfers.append(squared_chamfer(sampled[0].cpu().numpy(), refs[-1]))
+            batches.append(batch)
+    return chamfers, sampled_chamfers, latencies, refs, batches
+
+
 def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frames: int = 50, device: str = "auto",
                  reference: str = "input", variant: str | None = None, allow_partial: bool = False) -> dict[str, Any]:
     """Reconstructs ``frames`` frames of ``sequence`` one at a time and scores them in metres against the
@@ -115,27 +152,10 @@ def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frame
     index = FrameIndex(data, variant, (sequence,), split="eval", allow_partial=allow_partial)
     chosen = spread_frames(frames, len(index))
 
-    chamfers, sampled_chamfers, latencies, refs, batches = [], [], [], [], []
-    with torch.inference_mode():
-        for n, i in enumerate(chosen):
-            _, frame = index.items[i]
-            full = index.read(i)
-            points = sample_points(full, data_config.num_points, frame_rng(data_config.seed, 0, sequence, frame))
-            batch = torch.from_numpy(points).unsqueeze(0).to(torch_device)  # (1, N, 3)
-            for _ in range(WARMUP_PASSES if n == 0 else 0):
-                model.reconstruct(batch)
-            _synchronize(torch_device)
-            start = time.perf_counter()
-            pred = model.reconstruct(batch)
-            _synchronize(torch_device)
-            latencies.append((time.perf_counter() - start) * 1e3)
-            torch.manual_seed(frame)
-            sampled = model.reconstruct(batch, sample=True)
-            refs.append(points if reference == "input" else full)
-            chamfers.append(squared_chamfer(pred[0].cpu().numpy(), refs[-1]))
-            sampled_chamfers.append(squared_chamfer(sampled[0].cpu().numpy(), refs[-1]))
-            batches.append(batch)
-        scores = latent_scores(model, batches, refs)
+    chamfers, sampled_chamfers, latencies, refs, batches = _score_frames(
+        model, index, chosen, data_config, sequence, reference, torch_device
+    )
+    scores = latent_scores(model, batches, refs)
     swapped, zero = scores["other"], scores["zero"]
 
     config = tables["model"]
