@@ -9,6 +9,8 @@ Options shared by several commands are declared once below. The spellings of the
 
 from __future__ import annotations
 
+import re
+
 import functools
 from collections.abc import Callable
 from pathlib import Path
@@ -157,7 +159,7 @@ def renamed(value: Any, old_value: Any, old: str, new: str) -> Any:
 
 def frame_count(count: int | None, old_frames: str | None) -> int:
     """``--num-frames``, or the old ``--frames N`` (``--frames`` now means a START:STOP range)."""
-    if old_frames is not None and not old_frames.strip().isdigit():
+    if old_frames is not None and not re.fullmatch(r"[0-9]+", old_frames.strip()):  # isdigit() takes '²' too
         raise click.UsageError(
             f"--frames {old_frames!r}: evaluations take a count of frames spread over the "
             "sequence, --num-frames N (--frames is a START:STOP range, in gtrefine)"

@@ -888,9 +888,9 @@ def test_synth_settings_of_a_config_file_are_finite_and_in_range(tmp_path):
 
 
 @pytest.mark.parametrize("args, option", [
-    (["eval-vae", "--ckpt", "x.pt", "--data", ".", "--frames", "0"], "--frames"),
+    (["eval-vae", "--ckpt", "x.pt", "--data", ".", "--num-frames", "0"], "--num-frames"),
     (["eval-teacher", "--ckpt", "x.pt", "--data", ".", "--root", ".", "--gt", "v1", "--scaffold", "scan",
-      "--frames", "1", "--steps", "0"], "--steps"),
+      "--num-frames", "1", "--steps", "0"], "--steps"),
     (["complete", "--ckpt", "x.pt", "--scan", "s.bin", "--out", "c.ply", "--points", "0"], "--points"),
     (["complete", "--ckpt", "x.pt", "--scan", "s.bin", "--out", "c.ply", "--frame", "-1"], "--frame"),
 ])
@@ -898,6 +898,14 @@ def test_cdmodels_counts_are_checked_before_any_work(tmp_path, monkeypatch, args
     monkeypatch.chdir(tmp_path)
     result = cd(*args)
     one_line_error(result, option)
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("old", ["0", "²", "nan"])
+def test_the_old_frames_spelling_is_checked_too(tmp_path, monkeypatch, old):
+    monkeypatch.chdir(tmp_path)
+    result = cd("eval-vae", "--ckpt", "x.pt", "--data", ".", "--frames", old)
+    assert result.exit_code == 2 and "Traceback" not in result.output and "--frames" in result.output, result.output
     assert not list(tmp_path.iterdir())
 
 
