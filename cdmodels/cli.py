@@ -9,6 +9,7 @@ Options shared by several commands are declared once below. The spellings of the
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -156,7 +157,7 @@ def renamed(value: Any, old_value: Any, old: str, new: str) -> Any:
 
 def frame_count(count: int | None, old_frames: str | None) -> int:
     """``--num-frames``, or the old ``--frames N`` (``--frames`` now means a START:STOP range)."""
-    if old_frames is not None and not old_frames.strip().isdigit():
+    if old_frames is not None and not re.fullmatch(r"[0-9]+", old_frames.strip()):  # not isdigit: '²'
         raise UserFacingError(
             f"--frames {old_frames!r}: evaluations take a count of frames spread over the "
             "sequence, --num-frames N (--frames is a START:STOP range, in gtrefine)"
