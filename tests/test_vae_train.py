@@ -53,3 +53,8 @@ def test_a_bad_data_folder_leaves_no_run_folder(tmp_path):
 def test_pipeline_files_hold_the_presets(name):
     tables = load_tables(SCHEMA, PIPELINES / f"{name}.toml")
     assert tables["model"] == PRESETS[name]
+
+
+def test_the_cpu_config_validates_on_a_street_it_does_not_train_on():
+    data = load_tables(SCHEMA, PIPELINES / "cpu.toml")["data"]
+    assert data.train_sequences == ("00", "01", "02") and data.val_sequences == ("03",)
