@@ -12,7 +12,6 @@ is kept and that rerunning the same command resumes.
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -22,7 +21,7 @@ from typing import Any
 
 from gtrefine.config import migrate_flat_keys
 from gtrefine.errors import UserError
-from gtrefine.io.atomic import atomic_write_text
+from gtrefine.io.atomic import atomic_write_json
 from gtrefine.io.lock import BuildLock
 from gtrefine.io.manifest import input_differences, read_manifest, setting_differences
 
@@ -50,7 +49,7 @@ class ResumableJob:
         return read_manifest(self.manifest_path, self.error, f"delete the folder {self.folder} to {self.redo}")
 
     def write_manifest(self, manifest: dict[str, Any]) -> None:
-        atomic_write_text(self.manifest_path, json.dumps(manifest, indent=2))
+        atomic_write_json(self.manifest_path, manifest)  # strict JSON: no NaN tokens
 
     def lock(self) -> BuildLock:
         """One run of the job into its folder at a time (refused at once, naming the holder)."""
