@@ -52,13 +52,14 @@ def check_splits(train: tuple[str, ...], val: tuple[str, ...]) -> None:
     for name, split in (("train_sequences", train), ("val_sequences", val)):
         repeated = sorted({seq for seq in split if split.count(seq) > 1})
         if repeated:
-            raise ConfigError(f"data.{name} names {', '.join(repeated)} more than once: name each sequence once")
+            raise ConfigError(f"data.{name} names {', '.join(repeated)} more than once: "
+                              "name each sequence once")
     shared = sorted(set(train) & set(val))
     if shared:
         raise ConfigError(
-            f"data.val_sequences shares {', '.join(shared)} with data.train_sequences: the held-out split "
-            "must hold sequences the model is not trained on (gtrefine synth-corpus builds separate "
-            "training and validation streets)"
+            f"data.val_sequences shares {', '.join(shared)} with data.train_sequences: the "
+            "held-out split must hold sequences the model is not trained on (gtrefine "
+            "synth-corpus builds separate training and validation streets)"
         )
 
 
@@ -107,16 +108,16 @@ class FrameIndex:
 
 
 def reference_view(folder: str | Path) -> str:
-    """What a built ground-truth folder covers, from its manifest: 360 degrees, or the camera frustum
-    only (then a 360-degree scan and its reference do not share a volume, and scores mix the two)."""
+    """What a built ground-truth folder covers, from its manifest: 360 degrees, or the camera
+    frustum only (then a 360-degree scan and its reference do not share a volume)."""
     path = Path(folder) / "manifest.json"
     try:
         scan = json.loads(path.read_text())["config"]["scan"]
     except (OSError, ValueError, KeyError, TypeError):
         return "unknown (no gtrefine manifest with a [scan] config)"
     if scan.get("use_frustum", True):
-        return ("camera frustum only (built with [scan] use_frustum = true): the 360-degree scan sees "
-                "more than the reference holds")
+        return ("camera frustum only (built with [scan] use_frustum = true): the 360-degree scan "
+                "sees more than the reference holds")
     return "360 degrees (built with [scan] use_frustum = false, as LiDiff's maps are)"
 
 

@@ -332,24 +332,26 @@ def synth(out: Path, seq: str, frames: int, seed: int, drift: float | None, spee
               help="Training streets: sequences 00 .. train-1.")
 @click.option("--val", "val", type=click.IntRange(min=1), default=1, show_default=True,
               help="Validation streets, held out: the sequences after the training ones.")
-@click.option("--frames", type=click.IntRange(min=1), default=40, show_default=True, help="Scans a street.")
+@click.option("--frames", type=click.IntRange(min=1), default=40, show_default=True,
+              help="Scans a street.")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Street i gets seed SEED + i: its scene, drive, noise, drift, layout.")
-@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+@click.option("--config", "config_file",
+              type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="TOML file of generator settings that every street starts from.")
 @click.option("--overwrite", is_flag=True, help="Replace existing sequence folders.")
 @click.option("--threads", type=click.IntRange(min=0), default=0, show_default=True,
               help="Ray-casting threads (0: all cores); the output does not depend on it.")
 def synth_corpus(out: Path, train: int, val: int, frames: int, seed: int, config_file: Path | None,
                  overwrite: bool, threads: int) -> None:
-    """Synthesize streets of different seeds, layouts and drift: training ones and held-out ones (OUT/corpus.json)."""
+    """Synthesize streets of their own seed, layout and drift, for training and held out."""
     from gtrefine.synth import load_synth_config
     from gtrefine.synth.corpus import format_corpus, synthesize_corpus
 
     try:
         config = load_synth_config(config_file)
-        corpus = synthesize_corpus(out, train, val, frames, seed, config, overwrite=overwrite, progress=True,
-                                   threads=threads)
+        corpus = synthesize_corpus(out, train, val, frames, seed, config, overwrite=overwrite,
+                                   progress=True, threads=threads)
     except (ConfigError, DatasetError, FileExistsError, ValueError) as error:
         _fail(str(error))
     click.echo(f"wrote {out / 'corpus.json'}")

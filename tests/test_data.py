@@ -103,6 +103,7 @@ def test_reference_view_reads_the_frustum_setting_of_the_build(tmp_path):
     for use_frustum, words in ((False, "360 degrees"), (True, "camera frustum only")):
         folder = tmp_path / str(use_frustum)
         folder.mkdir()
-        (folder / "manifest.json").write_text(json.dumps({"config": {"scan": {"use_frustum": use_frustum}}}))
+        manifest = {"config": {"scan": {"use_frustum": use_frustum}}}
+        (folder / "manifest.json").write_text(json.dumps(manifest))
         assert reference_view(folder).startswith(words)
     assert reference_view(tmp_path / "absent").startswith("unknown")

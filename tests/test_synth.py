@@ -285,22 +285,23 @@ def test_synth_corpus_writes_separate_streets_and_names_the_splits(tmp_path):
     config_file = tmp_path / "small.toml"
     config_file.write_text(to_toml(SMALL))
     out = tmp_path / "corpus"
-    command = ["synth-corpus", str(out), "--train", "2", "--val", "1", "--frames", "2", "--seed", "5",
-               "--config", str(config_file)]
+    command = ["synth-corpus", str(out), "--train", "2", "--val", "1", "--frames", "2",
+               "--seed", "5", "--config", str(config_file)]
     result = CliRunner().invoke(main, command)
     assert result.exit_code == 0, result.output
     corpus = json.loads((out / "corpus.json").read_text())
     assert corpus["train_sequences"] == ["00", "01"] and corpus["val_sequences"] == ["02"]
-    settings = [load_synth_config(out / "sequences" / seq / "synth.toml") for seq in ("00", "01", "02")]
+    folders = [out / "sequences" / seq for seq in ("00", "01", "02")]
+    settings = [load_synth_config(folder / "synth.toml") for folder in folders]
     for k, (street, config) in enumerate(zip(corpus["streets"], settings)):
         assert street["seed"] == 5 + k
         assert (out / "sequences" / street["sequence"] / "synth.toml").read_text().startswith(
             f"# synthetic sequence {street['sequence']}: 2 frames, seed {5 + k}")
         for name, (low, high) in STREET_RANGES.items():
             assert getattr(config, name) == street[name] and low <= street[name] <= high
-        assert config.azimuth_steps == SMALL.azimuth_steps  # the given config is every street's base
+        assert config.azimuth_steps == SMALL.azimuth_steps  # every street starts from the config
     assert len({config.drift for config in settings}) == 3  # each street drifts its own way
-    scans = [(out / "sequences" / seq / "velodyne" / "000000.bin").read_bytes() for seq in ("00", "01", "02")]
+    scans = [(folder / "velodyne" / "000000.bin").read_bytes() for folder in folders]
     assert len(set(scans)) == 3
     refused = CliRunner().invoke(main, command)
     assert refused.exit_code != 0 and "--overwrite" in refused.output

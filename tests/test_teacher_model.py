@@ -156,7 +156,9 @@ def test_overfit_one_frame_one_step_x0_is_3x_closer_than_its_scaffold() -> None:
 def test_the_cpu_fine_tune_shares_the_cpu_model_and_both_hold_out_a_street() -> None:
     base = load_tables(SCHEMA, PIPELINES / "cpu.toml")
     mixed = load_tables(SCHEMA, PIPELINES / "cpu-mixed.toml")
-    assert TeacherConfig.from_tables(mixed) == TeacherConfig.from_tables(base)  # --init loads into it
+    # --init loads the first run's weights into the fine-tune's model
+    assert TeacherConfig.from_tables(mixed) == TeacherConfig.from_tables(base)
     assert mixed["data"].scaffold_mix == 0.5 and base["data"].scaffold_mix == 0.0
     for tables in (base, mixed):
-        assert tables["data"].val_sequences == ("03",) and "03" not in tables["data"].train_sequences
+        data = tables["data"]
+        assert data.val_sequences == ("03",) and "03" not in data.train_sequences

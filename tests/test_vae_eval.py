@@ -33,7 +33,7 @@ def test_eval_vae_names_a_missing_sequence(tiny_run):
 
 
 def street_like_frames(count: int = 6, points: int = 400) -> list[np.ndarray]:
-    """Clouds of one scene kind that differ frame to frame: a plane and a box at a frame's own place."""
+    """Clouds of one kind that differ frame to frame: a plane and a box at the frame's own place."""
     rng = np.random.default_rng(3)
     frames = []
     for k in range(count):
@@ -44,7 +44,7 @@ def street_like_frames(count: int = 6, points: int = 400) -> list[np.ndarray]:
 
 
 class IgnoresItsLatent(torch.nn.Module):
-    """Encodes a latent from the cloud, but decodes one fixed cloud whatever the latent: collapse."""
+    """Encodes a latent from the cloud but decodes one fixed cloud whatever the latent: collapse."""
 
     def __init__(self, cloud: np.ndarray):
         super().__init__()
@@ -76,7 +76,8 @@ def test_the_collapse_check_fails_a_decoder_that_ignores_its_latent_and_passes_o
     batches = [torch.from_numpy(frame).unsqueeze(0) for frame in frames]
     mean_cloud = normalize(torch.from_numpy(frames[0]).unsqueeze(0))[0][0].numpy()
     ignoring = latent_scores(IgnoresItsLatent(mean_cloud), batches, frames)
-    assert ignoring["own"] == pytest.approx(ignoring["other"]) and ignoring["own"] == pytest.approx(ignoring["zero"])
+    assert ignoring["own"] == pytest.approx(ignoring["other"])
+    assert ignoring["own"] == pytest.approx(ignoring["zero"])
     assert not collapse_check(ignoring["own"], ignoring["other"], ignoring["zero"])["passed"]
 
     using = latent_scores(UsesItsLatent(), batches, frames)

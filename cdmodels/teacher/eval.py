@@ -212,15 +212,17 @@ def evaluate_teacher(
 
 
 def split_line(result: dict[str, Any]) -> str:
-    """Which streets the model was trained on and which it is scored on, and what the reference covers."""
+    """The streets the model was trained on, the one it is scored on, what the reference covers."""
     trained = ", ".join(result.get("trained_on_sequences", [])) or "not recorded"
-    held = "held out" if result.get("held_out") else "a TRAINING sequence: this measures fit, not generalisation"
+    held = ("held out" if result.get("held_out")
+            else "a TRAINING sequence: this measures fit, not generalisation")
     return (f"trained on sequences {trained}; scored on sequence {result['sequence']} ({held}); "
             f"reference covers: {result.get('reference_view', 'not recorded')}")
 
 
 def title(result: dict[str, Any]) -> str:
-    return (f"Teacher trained on {result['trained_on']} ({split_line(result)}), scored against {result['data']} ({len(result['frames'])} "
+    return (f"Teacher trained on {result['trained_on']} ({split_line(result)}), "
+            f"scored against {result['data']} ({len(result['frames'])} "
             f"frames), scaffold: {result['scaffold']}; x0 in {result['steps']} step(s) from t = {result['t']}, "
             f"{result['output_points']:,} points; checkpoint {result['checkpoint']} (epoch {result['epoch']}, "
             f"step {result['step']}); scored in the evaluation volume: "

@@ -21,7 +21,8 @@ from gtrefine.api import atomic_write_json
 
 REFERENCES = ("input", "full")
 WARMUP_PASSES = 3
-OWN_OVER_OTHER = 0.5  # the collapse check: own latent at most half the squared CD of another frame's
+# The collapse check: the own latent's squared CD at most this share of another frame's latent's.
+OWN_OVER_OTHER = 0.5
 
 
 def load_vae(ckpt: str | Path) -> tuple[VAE, dict[str, Any], dict[str, Any]]:
@@ -59,12 +60,13 @@ def _synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def latent_scores(model: Any, batches: list[torch.Tensor], refs: list[np.ndarray]) -> dict[str, list[float]]:
-    """Squared CD (m^2) of each frame (``batches[k]``: (1, N, 3) metres) against ``refs[k]`` when the
-    decoder is given the frame's own posterior mean (``own``), the posterior mean of the frame half
-    the list away (``other``; NaN with a single frame) and the zero latent, the prior's mean
-    (``zero``: the one cloud the decoder gives whatever it is told), each placed with the frame's
-    own normalisation. ``model`` needs ``encode`` and ``decode`` on normalised clouds."""
+def latent_scores(model: Any, batches: list[torch.Tensor],
+                  refs: list[np.ndarray]) -> dict[str, list[float]]:
+    """Squared CD (m^2) of each frame (``batches[k]``: (1, N, 3) metres) against ``refs[k]``
+    when the decoder is given the frame's own posterior mean (``own``), the posterior mean of
+    the frame half the list away (``other``; NaN with a single frame) and the zero latent, the
+    prior's mean (``zero``: the one cloud the decoder gives whatever it is told), each placed with
+    the frame's own normalisation. ``model`` needs ``encode`` and ``decode`` on normalised clouds."""
     with torch.inference_mode():
         normalized = [normalize(batch) for batch in batches]
         means = [model.encode(points)[0] for points, _ in normalized]
@@ -89,7 +91,8 @@ def collapse_check(own: list[float], other: list[float], zero: list[float]) -> d
     own_m2, other_m2, zero_m2 = (float(np.mean(values)) for values in (own, other, zero))
     ratio = own_m2 / other_m2 if other_m2 > 0 else float("nan")
     passed = bool(ratio <= OWN_OVER_OTHER and own_m2 < zero_m2)
-    return {"passed": passed, "own_over_other": ratio, "own_over_zero": own_m2 / zero_m2 if zero_m2 > 0 else float("nan"),
+    return {"passed": passed, "own_over_other": ratio,
+            "own_over_zero": own_m2 / zero_m2 if zero_m2 > 0 else float("nan"),
             "rule": f"own latent <= {OWN_OVER_OTHER:g} x another frame's latent, and < zero latent"}
 
 
@@ -178,7 +181,8 @@ def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frame
         "squared_cd_zero_latent_mean_m2": float(np.mean(zero)),
         "squared_cd_zero_latent_std_m2": float(np.std(zero)),
         "collapse_check": collapse_check(chamfers, swapped, zero),
-        "trained_on": {"variant": data_config.variant, "sequences": list(data_config.train_sequences),
+        "trained_on": {"variant": data_config.variant,
+                       "sequences": list(data_config.train_sequences),
                        "validated_on": list(data_config.val_sequences)},
         "held_out": sequence not in data_config.train_sequences,
         "parameters": sum(p.numel() for p in model.parameters()),
@@ -201,8 +205,10 @@ def table_markdown(result: dict[str, Any]) -> str:
         ("Squared CD, another frame's latent (collapse check)",
          f"{result['squared_cd_other_latent_mean_m2']:.4f} ± {result['squared_cd_other_latent_std_m2']:.4f} m²"),
         ("Squared CD, zero latent (the decoder's one cloud)",
-         f"{result['squared_cd_zero_latent_mean_m2']:.4f} ± {result['squared_cd_zero_latent_std_m2']:.4f} m²"),
-        ("Collapse check", f"{'passed' if check['passed'] else 'FAILED'}: own / other {check['own_over_other']:.2f}, "
+         f"{result['squared_cd_zero_latent_mean_m2']:.4f} ± "
+         f"{result['squared_cd_zero_latent_std_m2']:.4f} m²"),
+        ("Collapse check", f"{'passed' if check['passed'] else 'FAILED'}: "
+                           f"own / other {check['own_over_other']:.2f}, "
                            f"own / zero {check['own_over_zero']:.2f} ({check['rule']})"),
         ("Parameters", f"{result['parameters']:,} ({result['parameters'] / 1e6:.1f} M)"),
         ("Inference time", f"{result['inference_ms_per_frame']:.1f} ms/frame ({result['device']}, batch 1, fp32)"),
@@ -213,8 +219,9 @@ def table_markdown(result: dict[str, Any]) -> str:
         f"VAE on {result['data']} ({len(result['frames'])} frames, reference: {result['reference']} points, "
         f"{result['input_points']:,} input points), checkpoint {result['checkpoint']} (after {result['epoch']} epochs, "
         f"step {result['step']})",
-        f"Trained on {trained['variant']} sequences {', '.join(trained['sequences'])}; evaluated on sequence "
-        f"{result['sequence']} ({'held out: not a training sequence' if result['held_out'] else 'a TRAINING sequence'})",
+        f"Trained on {trained['variant']} sequences {', '.join(trained['sequences'])}; "
+        f"evaluated on sequence {result['sequence']} "
+        f"({'held out: not a training sequence' if result['held_out'] else 'a TRAINING sequence'})",
         "",
         "| Metric | Value |",
         "|---|---|",

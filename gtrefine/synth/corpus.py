@@ -1,4 +1,4 @@
-"""A corpus of synthetic streets with separate training and validation streets (held-out evaluation).
+"""A corpus of synthetic streets: training streets and held-out validation streets.
 
 ``synthesize_corpus(root, train, val, frames, seed, config)`` writes ``train + val`` sequences
 ``00, 01, ...`` into ``root/sequences/``: the first ``train`` are the training streets, the rest the
@@ -23,7 +23,7 @@ from gtrefine.synth.sequence import synthesize
 
 CORPUS_FILE = "corpus.json"
 CORPUS_STREAM = 1_000_003  # the random stream of the layout draws, apart from the generator's own
-# Per street, uniform in [low, high] (integers for int fields): layout and drift vary street to street.
+# Per street, uniform in [low, high] (integers for int fields): layout and drift vary by street.
 STREET_RANGES: dict[str, tuple[float, float]] = {
     "drift": (0.5, 2.0),
     "heading_amplitude_deg": (5.0, 25.0),
@@ -69,12 +69,13 @@ def synthesize_corpus(root: str | os.PathLike, train: int, val: int, frames: int
     for i, name in enumerate(train_names + val_names):
         street_seed = seed + i
         settings = street_config(config, street_seed)
-        synthesize(root, name, frames, street_seed, settings, overwrite=overwrite, progress=progress,
-                   threads=threads)
-        streets.append({"sequence": name, "split": "train" if name in train_names else "val",
-                        "seed": street_seed, **{key: getattr(settings, key) for key in STREET_RANGES}})
-    corpus = {"frames": frames, "seed": seed, "train_sequences": train_names, "val_sequences": val_names,
-              "streets": streets}
+        synthesize(root, name, frames, street_seed, settings, overwrite=overwrite,
+                   progress=progress, threads=threads)
+        drawn = {key: getattr(settings, key) for key in STREET_RANGES}
+        split = "train" if name in train_names else "val"
+        streets.append({"sequence": name, "split": split, "seed": street_seed, **drawn})
+    corpus = {"frames": frames, "seed": seed, "train_sequences": train_names,
+              "val_sequences": val_names, "streets": streets}
     path = Path(root) / CORPUS_FILE
     staging = path.with_name(f".{CORPUS_FILE}.tmp{os.getpid()}")
     staging.write_text(json.dumps(corpus, indent=2) + "\n")
@@ -84,8 +85,11 @@ def synthesize_corpus(root: str | os.PathLike, train: int, val: int, frames: int
 
 def format_corpus(corpus: dict[str, Any]) -> str:
     lines = [f"{len(corpus['streets'])} streets of {corpus['frames']} frames: train "
-             f"{', '.join(corpus['train_sequences'])}; validation {', '.join(corpus['val_sequences'])}"]
+             f"{', '.join(corpus['train_sequences'])}; validation "
+             f"{', '.join(corpus['val_sequences'])}"]
     for street in corpus["streets"]:
-        lines.append(f"  {street['sequence']} ({street['split']}): seed {street['seed']}, drift x{street['drift']:g}, "
-                     f"{street['lanes_per_direction']} lane(s) each way, heading ±{street['heading_amplitude_deg']:g}°")
+        lines.append(f"  {street['sequence']} ({street['split']}): seed {street['seed']}, "
+                     f"drift x{street['drift']:g}, "
+                     f"{street['lanes_per_direction']} lane(s) each way, "
+                     f"heading ±{street['heading_amplitude_deg']:g}°")
     return "\n".join(lines)
