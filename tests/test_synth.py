@@ -298,8 +298,10 @@ def test_synth_corpus_writes_separate_streets_and_names_the_splits(tmp_path):
         assert (out / "sequences" / street["sequence"] / "synth.toml").read_text().startswith(
             f"# synthetic sequence {street['sequence']}: 2 frames, seed {5 + k}")
         for name, (low, high) in STREET_RANGES.items():
-            assert getattr(config, name) == street[name] and low <= street[name] <= high
+            assert getattr(config, name) == street[name]
+            assert low <= street[name] <= high or k == 0
         assert config.azimuth_steps == SMALL.azimuth_steps  # every street starts from the config
+    assert settings[0] == SMALL  # street 00 is the config itself
     assert len({config.drift for config in settings}) == 3  # each street drifts its own way
     scans = [(folder / "velodyne" / "000000.bin").read_bytes() for folder in folders]
     assert len(set(scans)) == 3

@@ -3,8 +3,8 @@
 ``synthesize_corpus(root, train, val, frames, seed, config)`` writes ``train + val`` sequences
 ``00, 01, ...`` into ``root/sequences/``: the first ``train`` are the training streets, the rest the
 validation streets. Each street has its own seed (``seed + i``: its own buildings, furniture, drive,
-noise and drift) and its own layout and drift, drawn from the street's seed within the ranges of
-``STREET_RANGES`` on top of ``config``. ``root/corpus.json`` says which sequence is which, with
+noise and drift); street 00 takes ``config`` as it is, every other street its own layout and drift,
+drawn from the street's seed within the ranges of ``STREET_RANGES`` on top of ``config``. ``root/corpus.json`` says which sequence is which, with
 each street's seed and settings, so a model config can name its splits and a table its streets.
 """
 
@@ -68,7 +68,8 @@ def synthesize_corpus(root: str | os.PathLike, train: int, val: int, frames: int
     streets = []
     for i, name in enumerate(train_names + val_names):
         street_seed = seed + i
-        settings = street_config(config, street_seed)
+        # Street 00 is the given config itself: with seed 0 it is `gtrefine synth --seed 0`'s street.
+        settings = config if i == 0 else street_config(config, street_seed)
         synthesize(root, name, frames, street_seed, settings, overwrite=overwrite,
                    progress=progress, threads=threads)
         drawn = {key: getattr(settings, key) for key in STREET_RANGES}
