@@ -164,7 +164,9 @@ def frame_count(count: int | None, old_frames: str | None) -> int:
         )
     old = int(old_frames) if old_frames is not None else None
     if old is not None and old < 1:
-        raise click.UsageError(f"--frames {old_frames}: give at least one frame (--num-frames N)")
+        raise click.BadParameter(
+            f"{old_frames}: give at least one frame (--num-frames N)", param_hint="--frames"
+        )
     count = renamed(count, old, "--frames N", "--num-frames N")
     return DEFAULT_NUM_FRAMES if count is None else count
 
@@ -445,6 +447,21 @@ def complete(
     callback=output_file,
     help="Write the per-frame metrics to this .parquet file.",
 )
+@click.option(
+    "--protocol",
+    type=click.Choice(["direct", "lidiff"]),
+    default="direct",
+    show_default=True,
+    help="direct: against the --name frames in the evaluation volume; lidiff: against --map, "
+    "the published protocol.",
+)
+@click.option(
+    "--map",
+    "map_dir",
+    type=click.Path(exists=True, file_okay=False),
+    help="--protocol lidiff: folder of map_clean.npy, poses.txt, calib.txt (gtrefine map's, or "
+    "LiDiff's).",
+)
 @OLD_FRAMES
 @OLD_GT
 @user_errors
@@ -464,6 +481,8 @@ def eval_teacher(
     old_frames: str | None,
     old_gt: tuple[str, ...],
     allow_partial: bool,
+    protocol: str,
+    map_dir: str | None,
 ) -> None:
     """Every metric per frame and mean ± std of a teacher checkpoint, naming its scaffold."""
     from cdmodels.teacher.eval import (
@@ -480,11 +499,37 @@ def eval_teacher(
     frames = frame_count(num_frames, old_frames)
     what = TeacherEvaluation(data, root, name, sequence, scaffold, frames, steps)
     options = RunOptions(device, sonata_checkpoint, allow_partial=allow_partial)
-    result, table = evaluate_teacher(ckpt, what, options)
-    show(table_markdown(result), result, json_to)
+    if protocol == "lidiff":
+        result, table, text = _eval_teacher_lidiff(ckpt, what, options, map_dir)
+    else:
+        result, table = evaluate_teacher(ckpt, what, options)
+        text = table_markdown(result)
+    show(text, result, json_to)
     if parquet:
         write_frames(parquet, table)
         click.echo(f"wrote {parquet}")
+
+
+def _eval_teacher_lidiff(
+    ckpt: str, what: Any, options: RunOptions, map_dir: str | None
+) -> tuple[Any, Any, str]:
+    """``eval-teacher --protocol lidiff``: the teacher scored against the whole-sequence map."""
+    from cdmodels.evaluation.lidiff_protocol import SequenceMap
+    from cdmodels.teacher.eval_lidiff import (
+        LidiffEvaluation,
+        evaluate_teacher_lidiff,
+        table_markdown_lidiff,
+    )
+
+    if map_dir is None:
+        raise click.UsageError("--protocol lidiff needs --map (gtrefine map's or LiDiff's)")
+    scans = Path(what.root) / "sequences" / what.sequence / "velodyne"
+    request = LidiffEvaluation(
+        ckpt, what.data, what.root, what.gt, what.sequence, what.scaffold, what.frames,
+        options.device, what.steps, options.allow_partial,
+    )
+    result, table = evaluate_teacher_lidiff(request, SequenceMap.open(map_dir, scans))
+    return result, table, table_markdown_lidiff(result)
 
 
 @main.command("table2")
@@ -607,10 +652,35 @@ def info(model: str, config: str, json_to: str | None) -> None:
 @click.option(
     "--ref",
     "ref",
-    required=True,
     type=click.Path(exists=True, path_type=Path),
     help="Reference cloud or folder (e.g. a gtrefine output OUT/<name>/<seq>), matched frame "
-    "by frame.",
+    "by frame (--protocol direct).",
+)
+@click.option(
+    "--protocol",
+    type=click.Choice(["direct", "lidiff"]),
+    default="direct",
+    show_default=True,
+    help="direct: PRED against REF as given; lidiff: the published protocol, the reference cut "
+    "from --map about each frame's sensor (docs/metrics.md).",
+)
+@click.option(
+    "--map",
+    "map_dir",
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
+    help="--protocol lidiff: folder of map_clean.npy, poses.txt, calib.txt (gtrefine map's, or "
+    "LiDiff's).",
+)
+@click.option(
+    "--scans",
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
+    help="--protocol lidiff: the sequence's velodyne/ folder [default: MAP/velodyne].",
+)
+@click.option(
+    "--train-split",
+    default="not stated (pass --train-split)",
+    show_default=True,
+    help="--protocol lidiff: what the model was trained on, for the table.",
 )
 @JSON_TO
 @click.option(
@@ -620,10 +690,23 @@ def info(model: str, config: str, json_to: str | None) -> None:
     help="Write the per-frame metrics to this .parquet file.",
 )
 def evaluate(
-    pred: Path, ref: Path, json_to: str | None, out: Path | None, allow_partial: bool
+    pred: Path,
+    ref: Path | None,
+    protocol: str,
+    map_dir: Path | None,
+    scans: Path | None,
+    train_split: str,
+    json_to: str | None,
+    out: Path | None,
+    allow_partial: bool,
 ) -> None:
     """Chamfer distances and LiDiff's metrics of PRED against REF, mean ± std over frames."""
     parquet_path(out)
+    if protocol == "lidiff":
+        _evaluate_lidiff(pred, map_dir, scans, train_split, json_to, out, allow_partial)
+        return
+    if ref is None:
+        raise click.UsageError("--protocol direct needs --ref (or --protocol lidiff with --map)")
     try:
         table = evaluation.evaluate(pred, ref, allow_partial=allow_partial)
         summary = evaluation.summarize(table)
@@ -632,6 +715,24 @@ def evaluate(
     if out is not None:
         evaluation.write_frames(table, out)
     show(evaluation.format_summary(summary), summary, json_to)
+
+
+def _evaluate_lidiff(pred: Path, map_dir: Path | None, scans: Path | None, train_split: str,
+                     json_to: str | None, out: Path | None, allow_partial: bool) -> None:
+    from cdmodels.evaluation import lidiff_protocol as lidiff
+
+    if map_dir is None:
+        raise click.UsageError("--protocol lidiff needs --map (gtrefine map's folder, or LiDiff's)")
+    try:
+        sequence_map = lidiff.SequenceMap.open(map_dir, scans)
+        table = lidiff.evaluate_lidiff(pred, sequence_map, allow_partial=allow_partial)
+        summary = lidiff.summarize_lidiff(table)
+    except (ValueError, FileNotFoundError) as error:
+        raise UserFacingError(str(error)) from None
+    if out is not None:
+        evaluation.write_frames(table, out)
+    text = lidiff.format_lidiff_table([(pred.name, summary)], f"{map_dir}", train_split)
+    show(text, summary, json_to)
 
 
 if __name__ == "__main__":

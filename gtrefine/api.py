@@ -19,7 +19,8 @@ from gtrefine.config import (
     unknown_key,
 )
 from gtrefine.core.filters import range_mask, voxel_downsample
-from gtrefine.datasets.semantickitti import Sequence, read_scan
+from gtrefine.core.static_map import lidiff_pose
+from gtrefine.datasets.semantickitti import Sequence, read_calib, read_camera_poses, read_scan
 from gtrefine.errors import EXIT_USER_ERROR, ConfigError, DatasetError, OutputError, UserError
 from gtrefine.io.atomic import atomic_write_bytes, atomic_write_json, atomic_write_parquet, atomic_write_text, json_text
 from gtrefine.io.safe import (
@@ -28,6 +29,7 @@ from gtrefine.io.safe import (
 from gtrefine.io.provenance import code_version, file_sha256
 from gtrefine.io.names import plain_name
 from gtrefine.io.shards import FrameStore
+from gtrefine.io.static_map_files import read_static_map
 from gtrefine.pipeline.options import RunOptions, parse_frame_range
 from gtrefine.pipeline.preprocess import full_scan_points, prepare_points
 from gtrefine.report.render import render_bev
@@ -41,4 +43,5 @@ __all__ = [
     "COUNT", "INDEX", "NON_NEGATIVE", "POSITIVE", "FiniteFloat", "output_file", "output_folder", "DiskFullError",
     "atomic_write_json", "check_writable", "json_text", "open_no_follow", "real_dir", "refuse_link",
     "refuse_links_inside", "write_error",
+    "lidiff_pose", "read_calib", "read_camera_poses", "read_static_map",
 ]
