@@ -108,6 +108,7 @@ demo-gt: $(DEMO_ROOT)/corpus.json
 	$(GTREFINE) score $(DEMO_GT) --root $(DEMO_ROOT) --seq 00
 	$(GTREFINE) quality $(DEMO_GT) --seq 00 --quiet
 	$(GTREFINE) render $(DEMO_GT) --seq 00 --frame $(DEMO_FRAME) --names v1,v2,v3,oracle --png $(DEMO_GT)/bev_v1_v2_v3_oracle.png
+	$(GTREFINE) view $(DEMO_GT) --seq 00 --names v1,v2,v3,oracle --rrd $(DEMO_OUT)/view.rrd --quiet
 
 # The corpus of the CPU runs: three training streets and one held out, 360-degree v2 ground truth.
 cpu-corpus: $(SETUP)

@@ -397,6 +397,12 @@ def train_teacher(
     callback=output_file,
     help="Also render scan, completion (and target) from above.",
 )
+@click.option(
+    "--rrd",
+    type=click.Path(dir_okay=False),
+    callback=output_file,
+    help="Also write a Rerun recording of the clouds and scores ([view] extra).",
+)
 @user_errors
 def complete(
     ckpt: str,
@@ -409,17 +415,22 @@ def complete(
     points: int | None,
     device: str,
     png: str | None,
+    rrd: str | None,
     sonata_checkpoint: str | None,
     allow_partial: bool,
 ) -> None:
     """Complete one scan: scaffold, noised to t = 200, one x0 step, densified; prints each
     stage's latency."""
     from cdmodels.teacher.complete import CompletionRequest, complete_scan, report
+    from cdmodels.teacher.recording import optional_recording
 
     request = CompletionRequest(scaffold, target, frame, steps, points)
     options = RunOptions(device, sonata_checkpoint, allow_partial=allow_partial)
-    result = complete_scan(ckpt, scan_path, out, request, options, png)
-    click.echo(report(result, out, scan_path, png))
+    with optional_recording(rrd) as recording:
+        result = complete_scan(ckpt, scan_path, out, request, options, png)
+        if recording is not None:
+            recording.log_frame(frame or 0, result.clouds(), result.metrics())
+    click.echo(report(result, out, scan_path, png) + (f"\nwrote {rrd}" if rrd else ""))
 
 
 @main.command("eval-teacher")
@@ -462,6 +473,12 @@ def complete(
     help="--protocol lidiff: folder of map_clean.npy, poses.txt, calib.txt (gtrefine map's, or "
     "LiDiff's).",
 )
+@click.option(
+    "--rrd",
+    type=click.Path(dir_okay=False),
+    callback=output_file,
+    help="Also write a Rerun recording of each frame's clouds and scores ([view] extra).",
+)
 @OLD_FRAMES
 @OLD_GT
 @user_errors
@@ -477,6 +494,7 @@ def eval_teacher(
     device: str,
     json_to: str | None,
     parquet: str | None,
+    rrd: str | None,
     sonata_checkpoint: str | None,
     old_frames: str | None,
     old_gt: tuple[str, ...],
@@ -502,7 +520,13 @@ def eval_teacher(
     if protocol == "lidiff":
         result, table, text = _eval_teacher_lidiff(ckpt, what, options, map_dir)
     else:
-        result, table = evaluate_teacher(ckpt, what, options)
+        from cdmodels.teacher.recording import optional_recording
+
+        with optional_recording(rrd) as recording:
+            hook = recording.log_scored if recording is not None else None
+            result, table = evaluate_teacher(ckpt, what, options, hook)
+        if rrd:
+            click.echo(f"wrote {rrd}")
         text = table_markdown(result)
     show(text, result, json_to)
     if parquet:

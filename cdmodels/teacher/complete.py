@@ -50,6 +50,18 @@ class Completion:
     squared_cd_m2: dict[str, float] = field(default_factory=dict)  # against the target, when one is given
     evaluation_volume: str = ""  # where the scores were taken, when a target is given
     notes: list[str] = field(default_factory=list)
+    partial_cloud: np.ndarray | None = None  # (M, 3) the partial scan the model saw
+    noised_cloud: np.ndarray | None = None  # (P, 3) scaffold noised to t, eps_hat = 0, densified
+    reference_cloud: np.ndarray | None = None  # (R, 3) the target's scaffold, when one is given
+
+    def clouds(self) -> dict[str, np.ndarray | None]:
+        """The clouds a recording shows, by the names of ``cdmodels.teacher.recording``."""
+        return {"scan": self.partial_cloud, "scaffold": self.scaffold_cloud,
+                "noised_scaffold": self.noised_cloud, "completion": self.points,
+                "reference": self.reference_cloud}
+
+    def metrics(self) -> dict[str, dict[str, float]]:
+        return {name: {"squared_cd": value} for name, value in self.squared_cd_m2.items()}
 
 
 def read_target(path: str | Path, frame: int | None, allow_partial: bool = False) -> np.ndarray:
@@ -125,9 +137,10 @@ def complete_scan(
     write_ply(out, completion, comments)
     milliseconds = {stage: 1000 * seconds for stage, seconds in timer.seconds.items()}
     result = Completion(scaffold, completion, len(raw), len(scan), len(cloud), milliseconds,
-                        device_name(torch_device), scaffold_cloud=cloud)
+                        device_name(torch_device), scaffold_cloud=cloud, partial_cloud=scan,
+                        noised_cloud=_noised(model, cloud, noise, count), reference_cloud=reference)
     if reference is not None:
-        _score(result, model, noise, reference, count)
+        _score(result, model, reference)
     if png is not None:
         title = (f"teacher completion of {Path(scan_path).name}, scaffold {scaffold}, "
                  f"{steps} step(s) from t = {config.diffusion.inference_t}")
@@ -157,15 +170,18 @@ def _render(png: str | Path, title: str, scan: np.ndarray, result: Completion,
     render_bev(clouds, png, title=title)
 
 
-def _score(
-    result: Completion, model: Any, noise: torch.Tensor, reference: np.ndarray, count: int
-) -> None:
-    """Squared CD against the target: the completion, the noised scaffold, the clean scaffold."""
+def _noised(model: Any, cloud: np.ndarray, noise: torch.Tensor, count: int) -> np.ndarray:
+    """The scaffold noised to t and mapped back with eps_hat = 0, densified to ``count`` points."""
     config = model.config
-    cloud = result.scaffold_cloud
     signal, sigma = model.schedule.signal_noise(config.diffusion.inference_t, noise)
     noised = torch.from_numpy(cloud) + (sigma / signal) * noise * config.diffusion.data_scale
-    noised = densify(noised, count, config.model.densify_neighbours, config.model.seed).numpy()
+    return densify(noised, count, config.model.densify_neighbours, config.model.seed).numpy()
+
+
+def _score(result: Completion, model: Any, reference: np.ndarray) -> None:
+    """Squared CD against the target: the completion, the noised scaffold, the clean scaffold."""
+    config = model.config
+    cloud, noised = result.scaffold_cloud, result.noised_cloud
     volume = config.scaffold
     scored_reference = in_evaluation_volume(reference, volume)
     result.squared_cd_m2 = {

@@ -23,6 +23,7 @@ frames; the scaffold is named in the table title, the JSON (``"scaffold"``) and 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -49,6 +50,8 @@ CLOUDS = ("completion", "noised_scaffold", "scaffold")
 CLOUD_TITLES = {"completion": "completion", "noised_scaffold": "noised scaffold (eps_hat = 0)",
                 "scaffold": "scaffold, no noise"}
 METADATA_KEY = "cdmodels.eval_teacher"
+# Sees each frame's scores and clouds as they are made (a Rerun recording keeps them).
+FrameHook = Callable[[int, dict[str, Any]], None]
 # What the per-frame table's metadata repeats of the result.
 METADATA_FIELDS = ("scaffold", "evaluation_volume", "checkpoint", "epoch", "step", "trained_on",
                    "reference", "data", "kitti_root", "sequence", "t", "steps", "output_points",
@@ -84,8 +87,10 @@ def score_frame(model: Teacher, item: dict[str, Any], scaffold: str, steps: int)
     scored = {}
     for name, cloud in dense.items():
         cloud = in_evaluation_volume(cloud, model.config.scaffold)
-        scored[name] = {"points": len(cloud), **frame_metrics(cloud, reference)}
-    return {"val_loss": loss, "reference_points": len(reference), "clouds": scored}
+        scored[name] = {"points": len(cloud), **frame_metrics(cloud, reference), "cloud": cloud}
+    scan = item["scan"].cpu().numpy()
+    return {"val_loss": loss, "reference_points": len(reference), "clouds": scored, "scan": scan,
+            "reference": reference}
 
 
 @dataclass(frozen=True)
@@ -109,8 +114,10 @@ def evaluate_model(
     ckpt: str | Path,
     what: TeacherEvaluation,
     options: RunOptions = RunOptions(),
+    on_frame: FrameHook | None = None,
 ) -> tuple[dict[str, Any], pa.Table]:
-    """The evaluation of a loaded checkpoint: (result for JSON and Markdown, per-frame table)."""
+    """The evaluation of a loaded checkpoint: (result for JSON and Markdown, per-frame table);
+    ``on_frame(frame, scored)`` sees each frame's clouds and metrics."""
     if what.scaffold not in SCAFFOLDS:
         raise ScaffoldError(f"scaffold {what.scaffold!r}: choose one of {', '.join(SCAFFOLDS)}")
     torch_device = resolve_device(options.device)
@@ -128,7 +135,7 @@ def evaluate_model(
         unit="frame",
         disable=not options.progress,
     )
-    table, losses = _score_frames(model, pairs, bar, what.scaffold, steps, torch_device)
+    table, losses = _score_frames(model, pairs, bar, what.scaffold, steps, torch_device, on_frame)
     config = model.config
     result: dict[str, Any] = {
         "scaffold": what.scaffold,
@@ -174,6 +181,7 @@ def _score_frames(
     scaffold: str,
     steps: int,
     device: torch.device,
+    on_frame: FrameHook | None = None,
 ) -> tuple[pa.Table, list[float]]:
     """The per-frame table (a row per frame and cloud) and the frames' validation losses."""
     columns: dict[str, list[Any]] = {
@@ -188,6 +196,8 @@ def _score_frames(
     for i in chosen:
         item = to_device(pairs[int(i)], device)
         frame = score_frame(model, item, scaffold, steps)
+        if on_frame is not None:
+            on_frame(int(item["frame"]), frame)
         losses.append(frame["val_loss"])
         for name in CLOUDS:
             cloud = frame["clouds"][name]
@@ -214,11 +224,12 @@ def _score_frames(
 
 
 def evaluate_teacher(
-    ckpt: str | Path, what: TeacherEvaluation, options: RunOptions = RunOptions()
+    ckpt: str | Path, what: TeacherEvaluation, options: RunOptions = RunOptions(),
+    on_frame: FrameHook | None = None,
 ) -> tuple[dict[str, Any], pa.Table]:
     """``cdmodels eval-teacher``: loads the checkpoint and evaluates it (see ``evaluate_model``)."""
     model, tables, state = load_teacher(ckpt, options)
-    return evaluate_model(model, tables, state, ckpt, what, options)
+    return evaluate_model(model, tables, state, ckpt, what, options, on_frame)
 
 
 def split_line(result: dict[str, Any]) -> str:
