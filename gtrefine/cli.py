@@ -404,7 +404,8 @@ def synth(out: Path, seq: str, scans: int, seed: int, drift: float | None, speed
 @click.option("--scans", type=click.IntRange(min=1), default=40, show_default=True, help="Scans a street.")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Street i gets seed SEED + i: its scene, drive, noise, drift, layout.")
-@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+@click.option("--config", "config_file",
+              type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="TOML file of generator settings that every street starts from.")
 @click.option("--overwrite", is_flag=True, help="Replace existing sequence folders.")
 @click.option("--threads", type=click.IntRange(min=0), default=0, show_default=True,
@@ -412,7 +413,7 @@ def synth(out: Path, seq: str, scans: int, seed: int, drift: float | None, speed
 @renamed({"--frames": "--scans"})
 def synth_corpus(out: Path, train: int, val: int, scans: int, seed: int, config_file: Path | None,
                  overwrite: bool, threads: int) -> None:
-    """Synthesize streets of different seeds, layouts and drift: training ones and held-out ones (OUT/corpus.json)."""
+    """Synthesize streets of their own seed, layout and drift, for training and held out."""
     from gtrefine.synth import load_synth_config
     from gtrefine.synth.corpus import format_corpus, synthesize_corpus
 

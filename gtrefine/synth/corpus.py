@@ -1,10 +1,10 @@
-"""A corpus of synthetic streets with separate training and validation streets (held-out evaluation).
+"""A corpus of synthetic streets: training streets and held-out validation streets.
 
 ``synthesize_corpus(root, (train, val), frames, seed, config)`` writes ``train + val`` sequences
 ``00, 01, ...`` into ``root/sequences/``: the first ``train`` are the training streets, the rest the
 validation streets. Each street has its own seed (``seed + i``: its own buildings, furniture, drive,
-noise and drift) and its own layout and drift, drawn from the street's seed within the ranges of
-``STREET_RANGES`` on top of ``config``. ``root/corpus.json`` says which sequence is which, with
+noise and drift); street 00 takes ``config`` as it is, every other street its own layout and drift,
+drawn from the street's seed within the ranges of ``STREET_RANGES`` on top of ``config``. ``root/corpus.json`` says which sequence is which, with
 each street's seed and settings, so a model config can name its splits and a table its streets.
 """
 
@@ -24,7 +24,7 @@ from gtrefine.synth.sequence import synthesize
 
 CORPUS_FILE = "corpus.json"
 CORPUS_STREAM = 1_000_003  # the random stream of the layout draws, apart from the generator's own
-# Per street, uniform in [low, high] (integers for int fields): layout and drift vary street to street.
+# Per street, uniform in [low, high] (integers for int fields): layout and drift vary by street.
 STREET_RANGES: dict[str, tuple[float, float]] = {
     "drift": (0.5, 2.0),
     "heading_amplitude_deg": (5.0, 25.0),
@@ -71,7 +71,8 @@ def synthesize_corpus(root: str | os.PathLike, streets: tuple[int, int], frames:
     streets = []
     for i, name in enumerate(train_names + val_names):
         street_seed = seed + i
-        settings = street_config(config, street_seed)
+        # Street 00 is the given config itself: with seed 0 it is `gtrefine synth --seed 0`'s street.
+        settings = config if i == 0 else street_config(config, street_seed)
         synthesize(root, name, frames, street_seed, settings, overwrite=overwrite, progress=progress,
                    threads=threads)
         streets.append({"sequence": name, "split": "train" if name in train_names else "val",
@@ -85,8 +86,11 @@ def synthesize_corpus(root: str | os.PathLike, streets: tuple[int, int], frames:
 
 def format_corpus(corpus: dict[str, Any]) -> str:
     lines = [f"{len(corpus['streets'])} streets of {corpus['frames']} frames: train "
-             f"{', '.join(corpus['train_sequences'])}; validation {', '.join(corpus['val_sequences'])}"]
+             f"{', '.join(corpus['train_sequences'])}; validation "
+             f"{', '.join(corpus['val_sequences'])}"]
     for street in corpus["streets"]:
-        lines.append(f"  {street['sequence']} ({street['split']}): seed {street['seed']}, drift x{street['drift']:g}, "
-                     f"{street['lanes_per_direction']} lane(s) each way, heading ±{street['heading_amplitude_deg']:g}°")
+        lines.append(f"  {street['sequence']} ({street['split']}): seed {street['seed']}, "
+                     f"drift x{street['drift']:g}, "
+                     f"{street['lanes_per_direction']} lane(s) each way, "
+                     f"heading ±{street['heading_amplitude_deg']:g}°")
     return "\n".join(lines)
