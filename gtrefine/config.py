@@ -4,7 +4,7 @@
 scan), ``[window]`` (which scans an anchor gathers and the output frame), ``[icp]`` (v2's window
 ICP), ``[gates]`` (which corrections are accepted), ``[filters]`` (the accumulated map),
 ``[output]``, ``[poses]`` (v3's once-per-sequence refinement), ``[kiss]`` (KISS-ICP odometry) and
-``[speed]`` (the opt-in fast mode, which gives up bit-identical output; off by default).
+``[speed]`` (how much of the output's last bits may change for speed; docs/scaling.md).
 Each part of the code is handed the section it reads; the math never sees the whole config.
 
 Files are TOML, parsed with ``tomllib`` and never evaluated; unknown tables or keys and wrong types
@@ -40,7 +40,9 @@ __all__ = [
 VARIANTS = ("v1", "v2", "v3")
 POSE_BACKENDS = ("small_gicp", "open3d")
 ANCHOR_FRAMES = ("pose", "refined")
-SPEED_MODES = ("exact", "fast")
+SPEED_MODES = ("exact", "fast", "compiled")
+# What a build saved before a section existed ran with (its manifest has no such section).
+SECTIONS_BEFORE_THEY_EXISTED = {"speed": {"mode": "exact"}}
 CONFIG_HEADER = "gtrefine configuration (load with --config FILE)"
 MAX_TOML_DEPTH = 8  # tables of tables; deeper files are refused before they reach the loader
 MAX_FRAMES_PER_SHARD = 1_000_000  # shard names carry six-digit frame numbers
@@ -202,20 +204,25 @@ class KissConfig(Section):
 
 @dataclass(frozen=True)
 class SpeedConfig(Section):
-    """exact (the default): every build gives the same bytes, on any machine, run after run.
+    """Each mode gives the same bytes run after run on one machine; they differ from each other in
+    the last bits (docs/scaling.md, "Speed modes": what each gains and how much the output differs).
+
+    compiled (the default): "fast", and v2's ICP as one compiled call per scan (numba) with the
+    displacement gate's mean in one compiled loop: the same algorithm, rounded otherwise.
     fast: the outlier filters' neighbours and v2's ICP correspondences come from small_gicp's
     KD-tree alone, whose distances are rounded differently and whose ties are settled otherwise, so
-    a few points on a threshold may be decided the other way and ICP's corrections differ in the
-    last bits (docs/scaling.md, "Opt-in fast mode": what it gains and how much the output differs)."""
+    a few points on a threshold may be decided the other way; ICP is the exact path's loop.
+    exact: issue 14's bits: every build gives the same bytes, on any machine."""
 
-    mode: str = "exact"
+    mode: str = "compiled"
 
     def __post_init__(self) -> None:
         self._choice("mode", SPEED_MODES)
 
     @property
     def fast(self) -> bool:
-        return self.mode == "fast"
+        """The outlier filters' neighbours from small_gicp's KD-tree ("fast" and "compiled")."""
+        return self.mode != "exact"
 
 
 SECTIONS: dict[str, type] = {

@@ -114,17 +114,30 @@ def test_resuming_with_other_settings_is_refused(tmp_path, mini_root):
         build_sequence(mini_root, "00", tmp_path, SMALL.replace(window={'half_window': 2}), progress=False)
 
 
-def test_a_build_saved_before_the_speed_section_resumes_as_exact_and_fast_is_refused(tmp_path, mini_root):
-    first = build_sequence(mini_root, "00", tmp_path, SMALL, frames="0:2", progress=False)
+def test_a_build_saved_before_the_speed_section_resumes_as_exact_and_other_modes_are_refused(tmp_path, mini_root):
+    exact = SMALL.replace(speed={"mode": "exact"})
+    first = build_sequence(mini_root, "00", tmp_path, exact, frames="0:2", progress=False)
     assert 'mode = "exact"' in (first.folder / "config.toml").read_text()
     manifest_path = first.folder / "manifest.json"
     manifest = json.loads(manifest_path.read_text())
     del manifest["config"]["speed"]  # what a build made before [speed] existed saved
     manifest_path.write_text(json.dumps(manifest))
-    with pytest.raises(BuildError, match="other settings .*speed.mode: 'exact' -> 'fast'"):
-        build_sequence(mini_root, "00", tmp_path, SMALL.replace(speed={"mode": "fast"}), progress=False)
-    second = build_sequence(mini_root, "00", tmp_path, SMALL, progress=False)
+    for mode in ("fast", "compiled"):  # "compiled" is the default now: a plain resume is refused
+        with pytest.raises(BuildError, match=f"other settings .*speed.mode: 'exact' -> '{mode}'"):
+            build_sequence(mini_root, "00", tmp_path, SMALL.replace(speed={"mode": mode}), progress=False)
+    with pytest.raises(BuildError, match="speed.mode: 'exact' -> 'compiled'"):
+        build_sequence(mini_root, "00", tmp_path, SMALL, progress=False)
+    second = build_sequence(mini_root, "00", tmp_path, exact, progress=False)
     assert (second.skipped, second.built) == (2, 4)
+
+
+def test_a_build_in_an_older_mode_resumes_in_it_and_the_default_is_refused(tmp_path, mini_root):
+    fast = SMALL.replace(speed={"mode": "fast"})
+    build_sequence(mini_root, "00", tmp_path, fast, frames="0:2", progress=False)
+    with pytest.raises(BuildError, match="speed.mode: 'fast' -> 'compiled'"):
+        build_sequence(mini_root, "00", tmp_path, SMALL, progress=False)
+    resumed = build_sequence(mini_root, "00", tmp_path, fast, progress=False)
+    assert (resumed.skipped, resumed.built) == (2, 4)
 
 
 def test_cli_build_inspect_and_exit_codes(tmp_path, mini_root, mini_copy):

@@ -80,7 +80,7 @@ def test_a_flat_key_and_its_section_key_together_are_refused(tmp_path):
         ("[scan]\nimage_width = 1226\n", "set both"),
         ("filters = 3\n", "filters must be a table"),
         ("[filters]\nvoxel_size = \n", "not valid TOML"),
-        ('[speed]\nmode = "turbo"\n', "mode = 'turbo': choose one of exact, fast"),
+        ('[speed]\nmode = "turbo"\n', "mode = 'turbo': choose one of exact, fast, compiled"),
         ("[speed]\nmode = true\n", "speed.mode = True must be a string"),
         ('[speed]\nfast = true\n', "unknown key in \\[speed\\] 'fast'"),
     ],
@@ -152,12 +152,13 @@ def test_every_section_is_in_the_paper_config_and_every_backend_is_registered():
     assert WindowConfig().replace(half_window=2).half_window == 2
 
 
-def test_speed_mode_is_exact_unless_asked_and_is_saved(tmp_path):
-    assert GtConfig().speed.mode == "exact" and not GtConfig().speed.fast
-    path = tmp_path / "fast.toml"
-    path.write_text('[speed]\nmode = "fast"\n')
+@pytest.mark.parametrize("mode, fast_filters", [("exact", False), ("fast", True), ("compiled", True)])
+def test_speed_mode_is_compiled_unless_asked_and_is_saved(tmp_path, mode, fast_filters):
+    assert GtConfig().speed.mode == "compiled" and GtConfig().speed.fast
+    path = tmp_path / "speed.toml"
+    path.write_text(f'[speed]\nmode = "{mode}"\n')
     config = load_config(path, variant="v1")
-    assert config.speed.fast and config.variant == "v1"
+    assert config.speed.mode == mode and config.speed.fast == fast_filters and config.variant == "v1"
     saved = tmp_path / "saved.toml"
     saved.write_text(to_toml(config))
-    assert '[speed]\nmode = "fast"' in saved.read_text() and load_config(saved) == config
+    assert f'[speed]\nmode = "{mode}"' in saved.read_text() and load_config(saved) == config

@@ -5,7 +5,7 @@ import pytest
 
 from scipy.spatial import cKDTree
 
-from gtrefine.config import FilterConfig, GtConfig, IcpConfig, ScanConfig, WindowConfig
+from gtrefine.config import FilterConfig, GtConfig, IcpConfig, ScanConfig, SpeedConfig, WindowConfig
 from gtrefine.core.filters import frustum_mask
 from gtrefine.core.geometry import transform_points
 from gtrefine.datasets.semantickitti import Sequence
@@ -292,28 +292,29 @@ def _accumulate_before_issue_14(anchor, scans, placements, window, filters):
 def test_accumulate_equals_the_version_it_replaced(sequence, anchor_frame, crop_radius):
     from gtrefine.pipeline.window import accumulate, place_window
 
-    config = GtConfig(variant="v2", window=WindowConfig(anchor_frame=anchor_frame, crop_radius=crop_radius))
+    config = GtConfig(variant="v2", window=WindowConfig(anchor_frame=anchor_frame, crop_radius=crop_radius),
+                      speed=SpeedConfig(mode="exact"))
     scans = ScanCache(sequence, config).window(window_indices(3, len(sequence), config.window.half_window))
     placements, _ = place_window(3, scans, sequence.poses, config)
-    mine = accumulate(3, scans, placements, config.window, config.filters)
+    mine = accumulate(3, scans, placements, config.window, config.filters, speed=config.speed)
     before = _accumulate_before_issue_14(3, scans, placements, config.window, config.filters)
     assert mine.tobytes() == before.tobytes() and mine.shape == before.shape
 
 
 @pytest.mark.parametrize("variant", ["v1", "v2"])
-def test_the_default_speed_mode_is_the_exact_path_to_the_bit(sequence, variant, monkeypatch):
-    """Without [speed], a build never calls the fast mode's searches, and gives the bytes of the exact
-    composition: ICP on cKDTree's own correspondences, then the exact merge and filters."""
+def test_exact_mode_is_the_exact_path_to_the_bit(sequence, variant, monkeypatch):
+    """[speed] mode = "exact" never calls the fast or compiled searches, and gives the bytes of the
+    exact composition: ICP on cKDTree's own correspondences, then the exact merge and filters."""
     import gtrefine.core.icp as icp
     import gtrefine.pipeline.window as window
 
     def forbidden(*args, **kwargs):
-        raise AssertionError("the fast mode ran in the default mode")
+        raise AssertionError("a faster mode ran in exact mode")
 
     monkeypatch.setattr(window, "remove_outliers_fast", forbidden)
-    monkeypatch.setattr(icp, "NearestInReachFast", forbidden)
-    config = GtConfig(variant=variant)
-    assert config.speed.mode == "exact"
+    for name in ("NearestInReachFast", "icp_point_to_point_compiled", "mean_displacement_compiled"):
+        monkeypatch.setattr(icp, name, forbidden)
+    config = GtConfig(variant=variant, speed=SpeedConfig(mode="exact"))
     scans = ScanCache(sequence, config).window(window_indices(3, len(sequence), config.window.half_window))
     result = build_anchor(3, scans, sequence.poses, config)
     # The placements, refined by the plain cKDTree ICP (the definition NearestInReach is tested against).
@@ -327,7 +328,7 @@ def test_the_default_speed_mode_is_the_exact_path_to_the_bit(sequence, variant, 
 
 
 def test_fast_mode_stays_within_a_voxel_of_the_exact_output(sequence):
-    config = GtConfig(variant="v2")
+    config = GtConfig(variant="v2", speed=SpeedConfig(mode="exact"))
     fast = config.replace(speed={"mode": "fast"})
     cache = ScanCache(sequence, config)
     for anchor in (0, 3):
@@ -337,3 +338,22 @@ def test_fast_mode_stays_within_a_voxel_of_the_exact_output(sequence):
         assert np.mean(distance <= 0.1) >= 0.999
         for j in exact.placements:  # ICP's corrections agree to far below a millimetre
             np.testing.assert_allclose(quick.placements[j], exact.placements[j], atol=1e-6)
+
+
+def test_compiled_mode_makes_the_exact_decisions_within_a_voxel_of_the_exact_output(sequence):
+    """The default mode: the same ICP decision for every scan as the exact path, the same
+    corrections to far below a micrometre, the same cloud within a voxel."""
+    exact = GtConfig(variant="v2", speed=SpeedConfig(mode="exact"))
+    compiled = exact.replace(speed={"mode": "compiled"})
+    assert GtConfig().speed == compiled.speed
+    cache = ScanCache(sequence, exact)
+    for anchor in (0, 3):
+        reference, quick = _build(sequence, anchor, exact, cache), _build(sequence, anchor, compiled, cache)
+        assert [(d.scan, d.decision.accepted, d.decision.reason) for d in quick.decisions] == [
+            (d.scan, d.decision.accepted, d.decision.reason) for d in reference.decisions]
+        assert sum(d.decision.accepted for d in reference.decisions) > 0  # a correction was compared
+        for j in reference.placements:
+            np.testing.assert_allclose(quick.placements[j], reference.placements[j], atol=1e-9)
+        assert abs(len(quick.points) - len(reference.points)) <= 0.001 * len(reference.points)
+        distance, _ = cKDTree(reference.points).query(quick.points)
+        assert np.mean(distance <= 0.1) >= 0.999

@@ -9,6 +9,7 @@ from scipy.spatial import cKDTree
 
 from gtrefine.config import GateConfig, IcpConfig
 from gtrefine.core.geometry import mean_displacement, rotation_angle_deg, transform_points, translation_norm
+from gtrefine.core.icp_compiled import icp_point_to_point_compiled, mean_displacement_compiled
 from gtrefine.core.nearest import NearestInReach, NearestInReachFast
 
 REASONS = ("ok", "motion", "displacement", "no_reference", "too_few_points", "no_correspondences")
@@ -105,16 +106,19 @@ def icp_point_to_point(
     return transform, fitness, rmse
 
 
-def gate(transform: np.ndarray, placed_points: np.ndarray, gates: GateConfig) -> tuple[bool, str, float, float, float]:
+def gate(
+    transform: np.ndarray, placed_points: np.ndarray, gates: GateConfig, compiled: bool = False
+) -> tuple[bool, str, float, float, float]:
     """Applies the motion gate, then the displacement gate: (accepted, reason, t, r, delta).
 
     Motion: rejected if the translation exceeds ``gates.max_translation`` or the rotation
     ``gates.max_rotation_deg``. Displacement: accepted only if the mean per-point displacement of
-    the placed scan is below ``gates.max_displacement``.
+    the placed scan is below ``gates.max_displacement`` (``compiled``: the same mean from one
+    compiled loop, equal in all but the last bits).
     """
     translation = translation_norm(transform)
     rotation = rotation_angle_deg(transform)
-    displacement = mean_displacement(placed_points, transform)
+    displacement = (mean_displacement_compiled if compiled else mean_displacement)(placed_points, transform)
     if translation > gates.max_translation or rotation > gates.max_rotation_deg:
         return False, "motion", translation, rotation, displacement
     if not displacement < gates.max_displacement:
@@ -124,7 +128,7 @@ def gate(transform: np.ndarray, placed_points: np.ndarray, gates: GateConfig) ->
 
 def register(
     source: np.ndarray, reference: np.ndarray, scan_points: np.ndarray, placement: np.ndarray,
-    icp: IcpConfig, gates: GateConfig, fast: bool = False,
+    icp: IcpConfig, gates: GateConfig, mode: str = "exact",
 ) -> IcpDecision:
     """ICP of ``source`` (the placed scan, downsampled) against ``reference``, then the gates.
 
@@ -132,14 +136,21 @@ def register(
     ``scan_points`` is the full scan in its LiDAR frame. The gates judge the correction expressed
     in the scan's own frame: its translation is the move of the sensor origin, independent of
     where the registration frame's origin lies; the mean displacement is frame independent.
-    ``fast``: the opt-in fast mode's correspondences (``icp_point_to_point``).
+    ``mode`` is ``[speed] mode``: "exact" (``icp_point_to_point``, the bits of issue 14), "fast"
+    (the same with ``NearestInReachFast``'s correspondences) or "compiled" (ICP in one compiled
+    call, ``icp_point_to_point_compiled``, and the displacement gate's mean in one compiled loop).
     """
     if len(source) < gates.min_points or len(reference) < gates.min_points:
         return not_registered("too_few_points")
-    correction, fitness, rmse = icp_point_to_point(source, reference, icp.max_correspondence, icp.max_iterations,
-                                                 fast=fast)
+    compiled = mode == "compiled"
+    if compiled:
+        correction, fitness, rmse, _ = icp_point_to_point_compiled(
+            source, reference, icp.max_correspondence, icp.max_iterations)
+    else:
+        correction, fitness, rmse = icp_point_to_point(
+            source, reference, icp.max_correspondence, icp.max_iterations, fast=mode == "fast")
     if fitness == 0.0:  # no point of the source within reach of the reference: nothing was registered
         return not_registered("no_correspondences")
     local = np.linalg.inv(placement) @ correction @ placement
-    accepted, reason, translation, rotation, displacement = gate(local, scan_points, gates)
+    accepted, reason, translation, rotation, displacement = gate(local, scan_points, gates, compiled)
     return IcpDecision(correction, fitness, rmse, translation, rotation, displacement, accepted, reason)

@@ -29,7 +29,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from gtrefine.config import CONFIG_HEADER, GtConfig, migrate_flat_keys, to_toml
+from gtrefine.config import CONFIG_HEADER, SECTIONS_BEFORE_THEY_EXISTED, GtConfig, migrate_flat_keys, to_toml
 from gtrefine.errors import BuildError
 from gtrefine.io.lock import BuildLock
 from gtrefine.io.names import plain_name
@@ -597,9 +597,9 @@ def _open_manifest(folder: Path, config: GtConfig, fmt: str, inputs: dict[str, A
     if manifest is None:
         return fresh
     saved_config = dict(migrate_flat_keys(manifest.get("config", {}), str(path)))
-    for name, default in GtConfig().to_dict().items():  # a section added since (speed): its default is what ran
+    for name, default in GtConfig().to_dict().items():  # a section added since: what ran before it existed
         if isinstance(default, dict) and name not in saved_config:
-            saved_config[name] = default
+            saved_config[name] = SECTIONS_BEFORE_THEY_EXISTED.get(name, default)
     differences = setting_differences(saved_config, config.to_dict())
     if manifest.get("format") != fmt:
         differences.append(f"format: {manifest.get('format')!r} -> {fmt!r}")

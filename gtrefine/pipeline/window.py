@@ -41,7 +41,8 @@ def place_window(
     Scans are processed in temporal order; the first keeps its pose-only placement, every later
     one is registered against the union of the ``reference_scans`` most recently processed scans
     (refined or not) and keeps its pose-only placement where a gate rejects the correction.
-    ``config.speed.mode = "fast"`` (opt-in) takes the ICP correspondences from ``NearestInReachFast``.
+    ``config.speed.mode`` picks the ICP: "compiled" (the default) one compiled call a scan, "fast"
+    the exact path's loop on ``NearestInReachFast``'s correspondences, "exact" issue 14's bits.
     """
     to_anchor = np.linalg.inv(poses[anchor])
     placements: dict[int, np.ndarray] = {}
@@ -60,7 +61,7 @@ def place_window(
                 source = transform_points(scans[index].icp_points, placement)
                 source_count = len(source)
                 decision = register(source, reference, scans[index].points, placement, config.icp, config.gates,
-                                    config.speed.fast)
+                                    config.speed.mode)
             placement = decision.applied @ placement
             decisions.append(ScanDecision(index, source_count, reference_count, decision))
             reference_clouds[index] = transform_points(scans[index].icp_points, placement)
@@ -75,8 +76,8 @@ def accumulate(
 ) -> np.ndarray:
     """Merges the placed scans in the output frame, crops, voxelizes, removes outliers: (K, 3) float32.
 
-    ``speed.mode = "fast"`` (opt-in) takes the outlier filters' neighbours from small_gicp's tree
-    (``remove_outliers_fast``): faster, not bit-identical; the default is the exact path."""
+    ``speed.mode`` "fast" or "compiled" (the default) takes the outlier filters' neighbours from
+    small_gicp's tree (``remove_outliers_fast``): faster, not bit-identical; "exact" does not."""
     output_frame = np.eye(4) if window.anchor_frame == "pose" else placements[anchor]
     to_output = np.linalg.inv(output_frame)
     parts = []
