@@ -15,16 +15,17 @@ start included in both, so reading the first window and importing cancel out. Th
 alternately ``--repeat`` times; the ratio of every alternate pair is printed, and the median of
 the pairs. Prints a table, the stage breakdown of both sides, and one JSON line.
 
-``--fast`` adds the opt-in fast mode (``[speed] mode = "fast"``) as another side, alternating with
-the exact product and the reference, and states how its clouds differ from the exact product's
-(point counts, nearest distances, the share within 0.1 m) and both builds' ``gtrefine score``
-against the synthetic street's truth.
+The product runs in the checkout's default ``[speed]`` mode ("compiled"). ``--modes exact,fast``
+adds other modes as sides, alternating with the product and the reference, and states how their
+clouds differ from the product's (point counts, nearest distances, the share within 0.1 m) and
+every build's ``gtrefine score`` against the synthetic street's truth.
 
 Open3D's voxel grid starts half a voxel below the cloud's lower corner, not at the frame's origin,
 and its output order is a hash map's, so the reference's clouds are not the product's: the
 comparison states the point counts and the nearest-neighbour distances between the two.
 
-    python benchmarks/bench_gtrefine.py [--frames 60] [--anchors 5:35] [--variants v1,v2,v3] [--cores 1] [--repeat 2] [--fast]
+    python benchmarks/bench_gtrefine.py [--frames 60] [--anchors 5:35] [--variants v1,v2,v3] [--cores 1] [--repeat 2]
+        [--modes exact,fast]
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -157,13 +159,19 @@ def run_reference(root: Path, anchors: range, variant: str, poses_file: Path | N
 # ---------------------------------------------------------------- the product
 
 
-def run_product(root: Path, anchors: range, variant: str, out: Path, name: str, speed: str = "exact") -> dict:
+def product_config(variant: str, speed: str):
+    """The product's config: the checkout's default ``[speed]`` mode unless ``speed`` names one
+    (an older checkout, ``--before``, may have no [speed] section)."""
     from gtrefine.config import GtConfig
-    from gtrefine.pipeline.build import build_sequence
 
     config = GtConfig(variant=variant)
-    if speed != "exact":  # an older checkout (--before) has no [speed] section
-        config = config.replace(speed={"mode": speed})
+    return config.replace(speed={"mode": speed}) if speed else config
+
+
+def run_product(root: Path, anchors: range, variant: str, out: Path, name: str, speed: str = "") -> dict:
+    from gtrefine.pipeline.build import build_sequence
+
+    config = product_config(variant, speed)
     summary = build_sequence(root, "00", out, config, workers=1, name=name,
                              frames=f"{anchors.start}:{anchors.stop}", progress=False)
     return {"seconds": summary.frame_seconds, "wall_s": summary.wall_s, "peak_rss_mb": peak_rss_mb(),
@@ -171,22 +179,18 @@ def run_product(root: Path, anchors: range, variant: str, out: Path, name: str, 
 
 
 def product_stages(root: Path, anchors: list[int], variant: str, poses_file: Path | None,
-                   speed: str = "exact") -> dict[str, float]:
+                   speed: str = "") -> dict[str, float]:
     """Median seconds of each stage of the product over ``anchors`` (one thread, as on one core).
     Preparing the one scan that enters the window is timed on the scan itself."""
-    from gtrefine.config import GtConfig
-    from gtrefine.core.filters import range_mask, remove_outliers, voxel_downsample
+    from gtrefine.core import filters
     from gtrefine.core.geometry import transform_points
     from gtrefine.datasets.semantickitti import Sequence
     from gtrefine.pipeline.preprocess import ScanCache, prepare_scan
     from gtrefine.pipeline.window import place_window, window_indices
 
-    config, sequence = GtConfig(variant=variant), Sequence(root, "00", poses_file)
-    outliers = remove_outliers
-    if speed != "exact":
-        from gtrefine.core.filters import remove_outliers_fast
-
-        config, outliers = config.replace(speed={"mode": speed}), remove_outliers_fast
+    config, sequence = product_config(variant, speed), Sequence(root, "00", poses_file)
+    fast = getattr(getattr(config, "speed", None), "fast", False)
+    outliers = filters.remove_outliers_fast if fast else filters.remove_outliers
     cache = ScanCache(sequence, config)
     laps: dict[str, list[float]] = {}
     for anchor in anchors:
@@ -205,9 +209,9 @@ def product_stages(root: Path, anchors: list[int], variant: str, poses_file: Pat
         placements, _ = place_window(anchor, scans, sequence.poses, config)
         lap("ICP + gates, 34 scans" if config.uses_icp else "placement (poses only)")
         cloud = np.concatenate([transform_points(scans[j].points, placements[j]) for j in indices])
-        cloud = cloud[range_mask(cloud, 0.0, config.window.crop_radius)]
+        cloud = cloud[filters.range_mask(cloud, 0.0, config.window.crop_radius)]
         lap("merge + crop")
-        cloud = voxel_downsample(cloud, config.filters.voxel_size)
+        cloud = filters.voxel_downsample(cloud, config.filters.voxel_size)
         lap("voxel 0.1 m")
         outliers(cloud, 10, 2.0, 5, 0.5, 1)
         lap("SOR + ROR")
@@ -232,15 +236,19 @@ def reference_stages(root: Path, anchors: list[int], variant: str, poses_file: P
 
 
 def subprocess_json(arguments: list[str], code: Path = REPO) -> tuple[dict, float]:
-    """Runs this script with ``arguments`` on the ``gtrefine`` of checkout ``code``: (its JSON line,
-    its wall time including process start)."""
+    """Runs this script with ``arguments`` on the ``gtrefine`` of checkout ``code``: (its JSON line
+    with ``cpu_s``, the CPU seconds it used, user + system, added; its wall time including process
+    start)."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(code), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     started = time.perf_counter()
     result = subprocess.run([sys.executable, __file__, *arguments], capture_output=True, text=True, cwd=REPO, env=env)
     wall = time.perf_counter() - started
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if result.returncode != 0:
         raise SystemExit(f"benchmark subprocess failed:\n{result.stderr[-3000:]}")
-    return json.loads(result.stdout.strip().splitlines()[-1]), wall
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return {**json.loads(result.stdout.strip().splitlines()[-1]), "cpu_s": cpu}, wall
 
 
 def compare(product_folder: Path, reference_file: Path, anchors: range) -> dict:
@@ -268,28 +276,28 @@ def compare(product_folder: Path, reference_file: Path, anchors: range) -> dict:
     }
 
 
-def compare_builds(fast_folder: Path, exact_folder: Path, anchors: range) -> dict:
-    """How the fast mode's clouds differ from the exact product's, per anchor (median; max where stated)."""
+def compare_builds(other_folder: Path, product_folder: Path, anchors: range) -> dict:
+    """How another mode's clouds differ from the product's, per anchor (median; max where stated)."""
     from scipy.spatial import cKDTree
 
     from gtrefine.io.shards import FrameStore
 
-    fast_store, exact_store = FrameStore(fast_folder), FrameStore(exact_folder)
+    other_store, product_store = FrameStore(other_folder), FrameStore(product_folder)
     count_difference, distance, within, identical = [], [], [], 0
     for anchor in anchors:
-        fast, exact = fast_store.read(anchor), exact_store.read(anchor)
-        identical += int(fast.shape == exact.shape and fast.tobytes() == exact.tobytes())
-        count_difference.append((len(fast) - len(exact)) / len(exact))
-        nearest, _ = cKDTree(exact.astype(np.float64)).query(fast.astype(np.float64), k=1)
+        other, product = other_store.read(anchor), product_store.read(anchor)
+        identical += int(other.shape == product.shape and other.tobytes() == product.tobytes())
+        count_difference.append((len(other) - len(product)) / len(product))
+        nearest, _ = cKDTree(product.astype(np.float64)).query(other.astype(np.float64), k=1)
         distance.append(nearest.mean())
         within.append(float((nearest <= 0.1).mean()))
     return {
         "anchors_byte_identical": f"{identical}/{len(anchors)}",
         "point_count_difference_median": round(float(np.median(count_difference)), 6),
         "point_count_difference_max_abs": round(float(np.max(np.abs(count_difference))), 6),
-        "mean_nn_distance_fast_to_exact_m_median": float(f"{np.median(distance):.3g}"),
-        "mean_nn_distance_fast_to_exact_m_max": float(f"{np.max(distance):.3g}"),
-        "fast_points_within_0.1m_of_exact_min": round(float(np.min(within)), 6),
+        "mean_nn_distance_to_product_m_median": float(f"{np.median(distance):.3g}"),
+        "mean_nn_distance_to_product_m_max": float(f"{np.max(distance):.3g}"),
+        "points_within_0.1m_of_product_min": round(float(np.min(within)), 6),
     }
 
 
@@ -315,10 +323,10 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=2, help="alternate runs of each side")
     parser.add_argument("--before", type=Path, help="another checkout of the project, timed as a third side "
                         "(the product before a change), alternately with the two others")
-    parser.add_argument("--fast", action="store_true", help="time the opt-in fast mode ([speed] mode = \"fast\") "
-                        "as another side, alternately with the others, and compare its output with the exact one's")
+    parser.add_argument("--modes", default="", help="other [speed] modes (exact, fast), each timed as another side, "
+                        "alternately with the others, its output compared with the product's")
     parser.add_argument("--role", choices=["product", "reference", "stages"], help=argparse.SUPPRESS)
-    parser.add_argument("--speed", default="exact", help=argparse.SUPPRESS)
+    parser.add_argument("--speed", default="", help=argparse.SUPPRESS)
     parser.add_argument("--variant", default="v2", help=argparse.SUPPRESS)
     parser.add_argument("--scratch", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--name", default="run", help=argparse.SUPPRESS)
@@ -335,7 +343,7 @@ def main() -> None:
         else:
             picks = list(anchors)[:: max(1, len(anchors) // 5)][:5]
             result = {"product": product_stages(args.root, picks, args.variant, args.poses, args.speed)}
-            if args.name not in ("before", "fast"):
+            if args.name == "run":
                 result["reference"] = reference_stages(args.root, picks, args.variant, args.poses)
         print(json.dumps(result))
         return
@@ -357,7 +365,8 @@ def main() -> None:
         scratch = Path(scratch)
         base = ["--root", str(args.root), "--frames", str(args.frames), "--cores", str(args.cores)]
         refine_s = None
-        sides = ("product", *(["before"] if args.before else []), *(["fast"] if args.fast else []), "reference")
+        modes = [m for m in args.modes.split(",") if m]
+        sides = ("product", *(["before"] if args.before else []), *modes, "reference")
         for variant in variants:
             out = scratch / variant
             poses: list[str] = []
@@ -375,36 +384,37 @@ def main() -> None:
                         extra = (["--scratch", str(out), "--name", f"r{run}-{side}-{label}"] if side != "reference"
                                  else [*poses, *(["--scratch", str(out / "reference.npz")] if label == "many" else [])])
                         role = "reference" if side == "reference" else "product"
-                        speed = ["--speed", "fast"] if side == "fast" else []
+                        speed = ["--speed", side] if side in modes else []
                         result, wall = subprocess_json(["--role", role, "--variant", variant, "--anchors", frames,
                                                         *extra, *speed, *base], args.before if side == "before" else REPO)
                         row[f"{side}_{label}"] = {"wall_s": wall, **result}
                 for side in sides:
-                    row[f"{side}_marginal_s"] = (row[f"{side}_many"]["wall_s"] - row[f"{side}_one"]["wall_s"]) / (count - 1)
+                    for clock, key in (("wall_s", "marginal_s"), ("cpu_s", "marginal_cpu_s")):
+                        row[f"{side}_{key}"] = (row[f"{side}_many"][clock] - row[f"{side}_one"][clock]) / (count - 1)
                 row["ratio"] = row["reference_marginal_s"] / row["product_marginal_s"]
+                row["cpu_ratio"] = row["reference_marginal_cpu_s"] / row["product_marginal_cpu_s"]
                 if args.before:
                     row["before_ratio"] = row["before_marginal_s"] / row["product_marginal_s"]
-                if args.fast:
-                    row["fast_ratio"] = row["reference_marginal_s"] / row["fast_marginal_s"]
-                    row["fast_speedup"] = row["product_marginal_s"] / row["fast_marginal_s"]
+                for mode in modes:
+                    row[f"{mode}_ratio"] = row["reference_marginal_s"] / row[f"{mode}_marginal_s"]
+                    row[f"{mode}_over_product"] = row[f"{mode}_marginal_s"] / row["product_marginal_s"]
+                    row[f"{mode}_cpu_ratio"] = row["reference_marginal_cpu_s"] / row[f"{mode}_marginal_cpu_s"]
                 runs.append(row)
             product_folder = Path(runs[-1]["product_many"]["folder"])
             equality = compare(product_folder, out / "reference.npz", anchors)
             stages, _ = subprocess_json(["--role", "stages", "--variant", variant, "--anchors", args.anchors,
                                          *poses, *base])
-            if args.fast:
-                fast_folder = Path(runs[-1]["fast_many"]["folder"])
-                fast_difference = compare_builds(fast_folder, product_folder, anchors)
-                fast_vs_reference = compare(fast_folder, out / "reference.npz", anchors)
-                scores = score_pair(args.root, {"exact": product_folder, "fast": fast_folder})
+            mode_folders = {mode: Path(runs[-1][f"{mode}_many"]["folder"]) for mode in modes}
+            if modes:
+                scores = score_pair(args.root, {"product": product_folder, **mode_folders})
             if args.before:  # the same stages on the other checkout, right after
                 before, _ = subprocess_json(["--role", "stages", "--variant", variant, "--anchors", args.anchors,
                                              "--name", "before", *poses, *base], args.before)
                 stages["before"] = before["product"]
-            if args.fast:
-                fast_stages, _ = subprocess_json(["--role", "stages", "--variant", variant, "--anchors", args.anchors,
-                                                  "--name", "fast", "--speed", "fast", *poses, *base])
-                stages["fast"] = fast_stages["product"]
+            for mode in modes:
+                mode_stages, _ = subprocess_json(["--role", "stages", "--variant", variant, "--anchors", args.anchors,
+                                                  "--name", mode, "--speed", mode, *poses, *base])
+                stages[mode] = mode_stages["product"]
 
             def pick(key: str) -> list[float]:
                 return [row[key] for row in runs]
@@ -417,6 +427,9 @@ def main() -> None:
                 "reference_marginal_s": [round(x, 4) for x in pick("reference_marginal_s")],
                 "ratio_per_pair": [round(x, 2) for x in pick("ratio")],
                 "ratio_median": round(float(np.median(pick("ratio"))), 2),
+                "product_marginal_cpu_s": [round(x, 4) for x in pick("product_marginal_cpu_s")],
+                "reference_marginal_cpu_s": [round(x, 4) for x in pick("reference_marginal_cpu_s")],
+                "cpu_ratio_per_pair": [round(x, 2) for x in pick("cpu_ratio")],
                 "product_median_frame_s": [round(median_frame(r, "product"), 4) for r in runs],
                 "reference_median_frame_s": [round(median_frame(r, "reference"), 4) for r in runs],
                 "product_wall_s": {"one": [round(r["product_one"]["wall_s"], 2) for r in runs],
@@ -428,15 +441,20 @@ def main() -> None:
                 "clouds": equality,
                 "stages_s": {side: {k: round(v, 4) for k, v in values.items()} for side, values in stages.items()},
             }
-            if args.fast:
-                report["variants"][variant].update(
-                    fast_marginal_s=[round(x, 4) for x in pick("fast_marginal_s")],
-                    fast_ratio_per_pair=[round(x, 2) for x in pick("fast_ratio")],
-                    fast_speedup_per_pair=[round(x, 2) for x in pick("fast_speedup")],
-                    fast_median_frame_s=[round(median_frame(r, "fast"), 4) for r in runs],
-                    fast_peak_rss_mb=round(max(r["fast_many"]["peak_rss_mb"] for r in runs), 1),
-                    fast_vs_exact=fast_difference, fast_clouds=fast_vs_reference, score=scores,
-                )
+            for mode, folder in mode_folders.items():
+                report["variants"][variant][mode] = {
+                    "marginal_s": [round(x, 4) for x in pick(f"{mode}_marginal_s")],
+                    "reference_ratio_per_pair": [round(x, 2) for x in pick(f"{mode}_ratio")],
+                    "over_product_per_pair": [round(x, 2) for x in pick(f"{mode}_over_product")],
+                    "marginal_cpu_s": [round(x, 4) for x in pick(f"{mode}_marginal_cpu_s")],
+                    "reference_cpu_ratio_per_pair": [round(x, 2) for x in pick(f"{mode}_cpu_ratio")],
+                    "median_frame_s": [round(median_frame(r, mode), 4) for r in runs],
+                    "peak_rss_mb": round(max(r[f"{mode}_many"]["peak_rss_mb"] for r in runs), 1),
+                    "vs_product": compare_builds(folder, product_folder, anchors),
+                    "clouds": compare(folder, out / "reference.npz", anchors),
+                }
+            if modes:
+                report["variants"][variant]["score"] = scores
             if variant == "v3":
                 report["variants"][variant]["refinement_wall_s_once"] = round(refine_s, 2)
             if args.before:
@@ -458,20 +476,31 @@ def main() -> None:
             " / ".join(f"{x:.2f}x" for x in row["ratio_per_pair"]), f"{row['ratio_median']:.2f}x",
             f"{row['product_peak_rss_mb']:.0f}", f"{row['reference_peak_rss_mb']:.0f}",
         ]))
+    print("  CPU seconds (user + system) per anchor, the same runs: product | reference | ratio per pair")
+    for variant, row in report["variants"].items():
+        print(f"  {variant} | " + " / ".join(f"{x:.3f}" for x in row["product_marginal_cpu_s"]) + " | "
+              + " / ".join(f"{x:.3f}" for x in row["reference_marginal_cpu_s"]) + " | "
+              + " / ".join(f"{x:.2f}x" for x in row["cpu_ratio_per_pair"]))
     if args.before:
         print(f"\n  before ({args.before}): marginal s per anchor, speed-up of this checkout per pair, peak RSS MB")
         for variant, row in report["variants"].items():
             print(f"  {variant} | " + " / ".join(f"{x:.3f}" for x in row["before_marginal_s"]) + " | "
                   + " / ".join(f"{x:.2f}x" for x in row["before_ratio_per_pair"]) + f" | {row['before_peak_rss_mb']:.0f}")
-    if args.fast:
-        print("\n  fast mode ([speed] mode = \"fast\"): marginal s per anchor | Open3D / fast per pair | "
-              "exact / fast per pair | peak RSS MB")
+    for mode in modes:
+        print(f"\n  [speed] mode = \"{mode}\": marginal s per anchor | Open3D / {mode} per pair | "
+              f"{mode} / product per pair | peak RSS MB")
         for variant, row in report["variants"].items():
-            print(f"  {variant} | " + " / ".join(f"{x:.3f}" for x in row["fast_marginal_s"]) + " | "
-                  + " / ".join(f"{x:.2f}x" for x in row["fast_ratio_per_pair"]) + " | "
-                  + " / ".join(f"{x:.2f}x" for x in row["fast_speedup_per_pair"]) + f" | {row['fast_peak_rss_mb']:.0f}")
+            side = row[mode]
+            print(f"  {variant} | " + " / ".join(f"{x:.3f}" for x in side["marginal_s"]) + " | "
+                  + " / ".join(f"{x:.2f}x" for x in side["reference_ratio_per_pair"]) + " | "
+                  + " / ".join(f"{x:.2f}x" for x in side["over_product_per_pair"]) + f" | {side['peak_rss_mb']:.0f}")
         for variant, row in report["variants"].items():
-            print(f"  {variant} fast vs exact: {row['fast_vs_exact']}")
+            print(f"  {variant} {mode} CPU s per anchor: " + " / ".join(f"{x:.3f}" for x in row[mode]["marginal_cpu_s"])
+                  + ", Open3D / " + mode + " per pair: "
+                  + " / ".join(f"{x:.2f}x" for x in row[mode]["reference_cpu_ratio_per_pair"]))
+            print(f"  {variant} {mode} vs product: {row[mode]['vs_product']}")
+    for variant, row in report["variants"].items():
+        if "score" in row:
             print(f"  {variant} score (against the truth): {row['score']}")
     for variant, row in report["variants"].items():
         print(f"\n{variant}: clouds {row['clouds']}")
