@@ -304,6 +304,12 @@ class GtConfig:
         }
 
     @classmethod
+    def from_saved(cls, values: dict[str, Any], source: str = "config") -> GtConfig:
+        """The config a build saved (its manifest's): a section it lacks is read as what ran before
+        the section existed (``SECTIONS_BEFORE_THEY_EXISTED``), not as today's default."""
+        return cls.from_dict({**SECTIONS_BEFORE_THEY_EXISTED, **values}, source)
+
+    @classmethod
     def from_dict(cls, values: dict[str, Any], source: str = "config") -> GtConfig:
         """From ``{"variant": ..., "<section>": {...}}``; flat keys of old files are moved to their sections."""
         values = migrate_flat_keys(values, source)

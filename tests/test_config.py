@@ -162,3 +162,11 @@ def test_speed_mode_is_compiled_unless_asked_and_is_saved(tmp_path, mode, fast_f
     saved = tmp_path / "saved.toml"
     saved.write_text(to_toml(config))
     assert f'[speed]\nmode = "{mode}"' in saved.read_text() and load_config(saved) == config
+
+
+def test_a_saved_config_without_speed_reads_as_exact_and_a_file_without_it_as_the_default(tmp_path):
+    saved = GtConfig().to_dict()
+    del saved["speed"]  # a manifest written before [speed] existed
+    assert GtConfig.from_saved(saved).speed.mode == "exact"
+    assert GtConfig.from_saved({**saved, "speed": {"mode": "fast"}}).speed.mode == "fast"
+    assert GtConfig.from_dict(saved).speed.mode == "compiled"

@@ -178,7 +178,7 @@ def _read_manifest(folder: Path) -> dict[str, Any]:
 
 def _source(folder: Path, manifest: dict[str, Any], root: str | Path | None, need_poses: bool) -> _Source:
     try:
-        config = GtConfig.from_dict(manifest["config"])
+        config = GtConfig.from_saved(manifest["config"])
     except (KeyError, TypeError, ConfigError) as error:
         raise QualityError(f"{folder / 'manifest.json'}: no usable config ({error})") from None
     inputs = manifest.get("inputs", {})
