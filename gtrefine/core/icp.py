@@ -118,7 +118,8 @@ def gate(
     """
     translation = translation_norm(transform)
     rotation = rotation_angle_deg(transform)
-    displacement = (mean_displacement_compiled if compiled else mean_displacement)(placed_points, transform)
+    mean = mean_displacement_compiled if compiled else mean_displacement
+    displacement = mean(placed_points, transform)
     if translation > gates.max_translation or rotation > gates.max_rotation_deg:
         return False, "motion", translation, rotation, displacement
     if not displacement < gates.max_displacement:
@@ -152,5 +153,6 @@ def register(
     if fitness == 0.0:  # no point of the source within reach of the reference: nothing was registered
         return not_registered("no_correspondences")
     local = np.linalg.inv(placement) @ correction @ placement
-    accepted, reason, translation, rotation, displacement = gate(local, scan_points, gates, compiled)
+    accepted, reason, translation, rotation, displacement = gate(
+        local, scan_points, gates, compiled)
     return IcpDecision(correction, fitness, rmse, translation, rotation, displacement, accepted, reason)
