@@ -400,6 +400,9 @@ def main() -> None:
                     row[f"{mode}_over_product"] = row[f"{mode}_marginal_s"] / row["product_marginal_s"]
                     row[f"{mode}_cpu_ratio"] = row["reference_marginal_cpu_s"] / row[f"{mode}_marginal_cpu_s"]
                 runs.append(row)
+                print(f"  {variant} pair {run + 1}: marginal s per anchor (wall / CPU) " + ", ".join(
+                    f"{side} {row[f'{side}_marginal_s']:.3f} / {row[f'{side}_marginal_cpu_s']:.3f}" for side in sides),
+                    flush=True)
             product_folder = Path(runs[-1]["product_many"]["folder"])
             equality = compare(product_folder, out / "reference.npz", anchors)
             stages, _ = subprocess_json(["--role", "stages", "--variant", variant, "--anchors", args.anchors,
@@ -439,7 +442,8 @@ def main() -> None:
                 "product_peak_rss_mb": round(max(r["product_many"]["peak_rss_mb"] for r in runs), 1),
                 "reference_peak_rss_mb": round(max(r["reference_many"]["peak_rss_mb"] for r in runs), 1),
                 "clouds": equality,
-                "stages_s": {side: {k: round(v, 4) for k, v in values.items()} for side, values in stages.items()},
+                "stages_s": {side: {k: round(v, 4) for k, v in values.items()} for side, values in stages.items()
+                             if isinstance(values, dict)},  # not the stage run's own cpu_s
             }
             for mode, folder in mode_folders.items():
                 report["variants"][variant][mode] = {

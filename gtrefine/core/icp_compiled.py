@@ -56,9 +56,9 @@ def _partition(points, order, start, stop, axis, split):
 
 @numba.njit(cache=True)
 def _build_tree(points):
-    """(order, axis, split, child, start, stop, depth): per node (node 0 the root) a leaf holding
-    ``order[start:stop]`` where ``axis < 0``, else children ``child`` (below ``split`` on ``axis``)
-    and ``child + 1``; and the tree's depth. Split at the middle of the node's box, on its
+    """(order, axis, split, child, start, stop, depth, ordered): per node (node 0 the root) a leaf
+    holding ``order[start:stop]`` where ``axis < 0``, else children ``child`` (below ``split`` on
+    ``axis``) and ``child + 1``; the tree's depth; the points in tree order. Split at the middle of the node's box, on its
     longest side (both sides hold points, so at most 2n - 1 nodes)."""
     n = len(points)
     order = np.arange(n).astype(np.int32)
@@ -88,7 +88,8 @@ def _build_tree(points):
         split = 0.5 * (low[axis] + high[axis])
         middle = _partition(points, order, start[node], stop[node], axis, split)
         axis_of[node], split_of[node], child[node] = axis, split, count
-        start[count], stop[count], start[count + 1], stop[count + 1] = start[node], middle, middle, stop[node]
+        start[count], stop[count] = start[node], middle
+        start[count + 1], stop[count + 1] = middle, stop[node]
         level[count] = level[count + 1] = level[node] + 1
         pending[top], pending[top + 1] = count, count + 1
         top += 2
@@ -96,12 +97,12 @@ def _build_tree(points):
     ordered = np.empty((n, 3))
     for p in range(n):
         ordered[p] = points[order[p]]
-    return (order, axis_of[:count], split_of[:count], child[:count], start[:count], stop[:count], level.max(),
-            ordered)
+    return (order, axis_of[:count], split_of[:count], child[:count], start[:count], stop[:count],
+            level.max(), ordered)
 
 
 @numba.njit(cache=True)
-def _nearest(query, points, tree, best, best_index, nodes, gaps):
+def _nearest(query, tree, best, best_index, nodes, gaps):
     """The target point nearest ``query`` if nearer than ``best`` (squared), or at ``best`` with
     a lower index than ``best_index``: (index, squared distance); the inputs where none is.
     ``nodes`` and ``gaps``: scratch for the search stack."""
@@ -120,7 +121,9 @@ def _nearest(query, points, tree, best, best_index, nodes, gaps):
                 top += 1
             node = near
         for p in range(start[node], stop[node]):
-            dx, dy, dz = query[0] - ordered[p, 0], query[1] - ordered[p, 1], query[2] - ordered[p, 2]
+            dx = query[0] - ordered[p, 0]
+            dy = query[1] - ordered[p, 1]
+            dz = query[2] - ordered[p, 2]
             squared = dx * dx + dy * dy + dz * dz
             if squared < best or (squared == best and order[p] < best_index):
                 best, best_index = squared, order[p]
@@ -143,7 +146,7 @@ def _correspondences(moved, target, tree, bound, pairs):
             squared = dx * dx + dy * dy + dz * dz
             if squared < bound:
                 best, best_index = squared, j
-        index, squared = _nearest(query, target, tree, best, best_index, nodes, gaps)
+        index, squared = _nearest(query, tree, best, best_index, nodes, gaps)
         pairs[i] = index if index < len(target) else -1
         if pairs[i] >= 0:
             count += 1
@@ -209,7 +212,8 @@ def _icp(source, target, max_correspondence, max_iterations):
         _apply(source, transform, moved)
         previous_fitness, previous_rmse = fitness, rmse
         fitness, rmse, count = _correspondences(moved, target, tree, bound, pairs)
-        if abs(previous_fitness - fitness) < CONVERGENCE and abs(previous_rmse - rmse) < CONVERGENCE:
+        if (abs(previous_fitness - fitness) < CONVERGENCE
+                and abs(previous_rmse - rmse) < CONVERGENCE):
             break
     return transform, fitness, rmse, iterations
 
@@ -221,7 +225,8 @@ def icp_point_to_point_compiled(
     compiled call: (transform, fitness, inlier RMSE, fits made)."""
     source = np.ascontiguousarray(source, dtype=np.float64)
     target = np.ascontiguousarray(target, dtype=np.float64)
-    transform, fitness, rmse, iterations = _icp(source, target, float(max_correspondence), int(max_iterations))
+    transform, fitness, rmse, iterations = _icp(
+        source, target, float(max_correspondence), int(max_iterations))
     return transform, float(fitness), float(rmse), int(iterations)
 
 
