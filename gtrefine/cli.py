@@ -2,17 +2,17 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
 import click
 
 from gtrefine import __version__
-from gtrefine.clitools import GuardedGroup, UserFacingError
+from gtrefine.clitools import COUNT, INDEX, NON_NEGATIVE, POSITIVE, FiniteFloat, GuardedGroup, UserFacingError, output_file
 from gtrefine.config import load_config
 from gtrefine.datasets import DATASETS, DEFAULT_DATASET, sequence_name
 from gtrefine.errors import ConfigError, DatasetError
+from gtrefine.io.atomic import json_text
 
 DEFAULT_OUT = "out/gtrefine"
 DATASET_OPTION = click.option(
@@ -24,6 +24,14 @@ DATASET_OPTION = click.option(
 
 def _fail(message: str) -> None:
     raise UserFacingError(message)
+
+
+def names_option(text: str) -> list[str]:
+    """``--names a,b``: the names, at least one (``","`` or ``""`` names no build)."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        _fail(f"--names {text!r}: names no build; give one or more built folder names, comma-separated")
+    return names
 
 
 def _stop_on_sigterm() -> None:
@@ -51,7 +59,7 @@ def main() -> None:
 @click.option("--seq", "seqs", multiple=True, required=True, help="Sequence to build; repeat for several.")
 @click.option("--out", default=DEFAULT_OUT, show_default=True, type=click.Path(file_okay=False),
               help="Output root; frames land in OUT/<name>/<seq>/.")
-@click.option("--workers", default=1, show_default=True, type=int, help="Parallel worker processes.")
+@click.option("--workers", default=1, show_default=True, type=COUNT, help="Parallel worker processes.")
 @click.option("--variant", type=click.Choice(["v1", "v2", "v3"]), default=None,
               help="v1: pose-only placement; v2: window ICP (the paper); v3: pose-only on poses refined "
                    "once per sequence (runs or reuses gtrefine poses). Default: the config's (v2).")
@@ -69,21 +77,20 @@ def main() -> None:
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def build(root, dataset, seqs, out, workers, variant, fmt, frames, config_file, poses_file, name, backend, scheduler, quiet) -> None:
     """Build ground truth for the anchors of one or more sequences (resumes an interrupted build)."""
-    from gtrefine.pipeline.build import build_sequence
+    from gtrefine.pipeline.build import SequenceBuild
+    from gtrefine.pipeline.options import RunOptions
 
     if root is None:
         _fail("no dataset root: pass --root ROOT or set $SEMANTICKITTI_ROOT")
     if poses_file and len(seqs) > 1:
         _fail("--poses replaces one sequence's poses; build one --seq at a time with it")
-    any_failed = False
+    options = RunOptions(root=root, dataset=dataset, out=out, workers=workers, backend=backend, scheduler=scheduler,
+                         fmt=fmt, frames=frames, name=name, poses_file=poses_file, progress=not quiet)
     config = load_config(config_file, variant=variant)
     _stop_on_sigterm()
+    any_failed = False
     for seq in seqs:
-        summary = build_sequence(
-            root, sequence_name(seq, dataset), out, config, workers=workers, frames=frames, fmt=fmt,
-            poses_file=poses_file, name=name, progress=not quiet, backend=backend, scheduler=scheduler,
-            dataset=dataset,
-        )
+        summary = SequenceBuild(config, options.replace(seq=sequence_name(seq, dataset))).run()
         click.echo(
             f"{summary.folder}: {summary.built} frames built, {summary.skipped} already there, "
             f"{len(summary.failed)} failed ({summary.wall_s:.1f} s, {summary.frames_per_s:.2f} frames/s)"
@@ -109,7 +116,7 @@ def build(root, dataset, seqs, out, workers, variant, fmt, frames, config_file, 
               help="graph: pairwise GICP and a pose graph; sequential: each scan against its last refined ones; "
                    "kiss-icp: poses from scratch for recordings without poses.txt. "
                    "Default: graph, or kiss-icp where the sequence has no poses.")
-@click.option("--workers", default=1, show_default=True, type=int, help="Parallel worker processes (graph method).")
+@click.option("--workers", default=1, show_default=True, type=COUNT, help="Parallel worker processes (graph method).")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="TOML file of settings in sections (the [poses], [gates], [kiss] and [scan] ones apply).")
 @click.option("--poses", "poses_file", type=click.Path(dir_okay=False), default=None,
@@ -120,15 +127,17 @@ def build(root, dataset, seqs, out, workers, variant, fmt, frames, config_file, 
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def poses(root, dataset, seq, out, method, workers, config_file, poses_file, backend, scheduler, quiet) -> None:
     """Refine the poses of a sequence once, by GICP: OUT/poses/<seq>/poses_refined.txt and its registration log."""
-    from gtrefine.pipeline.poses import refine_poses
+    from gtrefine.pipeline.options import RunOptions
+    from gtrefine.pipeline.poses import PoseRefinement
     from gtrefine.report.tables import format_refinement
 
     if root is None:
         _fail("no dataset root: pass --root ROOT or set $SEMANTICKITTI_ROOT")
+    options = RunOptions(root=root, seq=sequence_name(seq, dataset), dataset=dataset, out=out, workers=workers,
+                         backend=backend, scheduler=scheduler, poses_file=poses_file, method=method,
+                         progress=not quiet)
     config = load_config(config_file)
-    result = refine_poses(root, sequence_name(seq, dataset), out, config, method=method, workers=workers,
-                          poses_file=poses_file, progress=not quiet, dataset=dataset, backend=backend,
-                          scheduler=scheduler)
+    result = PoseRefinement(config, options).run()
     click.echo(format_refinement(result))
     if result.failed_scans:
         for scan, error in sorted(result.failed_scans.items()):
@@ -165,7 +174,7 @@ def verify(out, seq, name) -> None:
 @click.argument("out", type=click.Path(exists=True, file_okay=False))
 @click.option("--seq", required=True, help="Sequence.")
 @click.option("--variant", "name", default="v2", show_default=True, help="Built folder under OUT (variant or --name).")
-@click.option("--frame", type=int, default=None,
+@click.option("--frame", type=INDEX, default=None,
               help="Show this anchor frame's ICP decisions (v3: the registrations of this scan).")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def inspect_command(out, seq, name, frame, as_json) -> None:
@@ -189,10 +198,10 @@ def inspect_command(out, seq, name, frame, as_json) -> None:
         rows = frame_rows(log, frame)
         if not rows:
             _fail(f"{folder}: no ICP decisions for frame {frame} (not built, or a pose-only variant)")
-        click.echo(json.dumps(rows, indent=2) if as_json else format_frame_rows(rows))
+        click.echo(json_text(rows) if as_json else format_frame_rows(rows))
         return
     summary = summarize(log)
-    click.echo(json.dumps(summary, indent=2) if as_json else format_summary(folder, summary))
+    click.echo(json_text(summary) if as_json else format_summary(folder, summary))
 
 
 def _inspect_registrations(folder: Path, log_path: Path, scan: int | None, as_json: bool) -> None:
@@ -207,11 +216,11 @@ def _inspect_registrations(folder: Path, log_path: Path, scan: int | None, as_js
         rows = scan_rows(log, scan)
         if not rows:
             _fail(f"{log_path}: no registration involves scan {scan}")
-        click.echo(json.dumps(rows, indent=2) if as_json else format_registration_rows(rows))
+        click.echo(json_text(rows) if as_json else format_registration_rows(rows))
         return
     summary = summarize_registrations(log)
     if as_json:
-        click.echo(json.dumps({"registration_log": str(log_path), **summary}, indent=2))
+        click.echo(json_text({"registration_log": str(log_path), **summary}))
         return
     click.echo(f"{folder} is built pose-only on poses refined once per sequence; their log is {log_path}")
     click.echo(format_registration_summary(summary))
@@ -223,7 +232,7 @@ def _inspect_registrations(folder: Path, log_path: Path, scan: int | None, as_js
               help="Dataset root of the sequence (it must hold poses_true.txt and surface.npz).")
 @DATASET_OPTION
 @click.option("--seq", required=True, help="Sequence.")
-@click.option("--ghost-distance", default=0.2, show_default=True, help="GT points farther from the truth count as ghosts (m).")
+@click.option("--ghost-distance", type=POSITIVE, default=0.2, show_default=True, help="GT points farther from the truth count as ghosts (m).")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def score(out, root, dataset, seq, ghost_distance, as_json) -> None:
     """Score every build of a sequence against the true poses and surfaces."""
@@ -231,7 +240,7 @@ def score(out, root, dataset, seq, ghost_distance, as_json) -> None:
     from gtrefine.report.score import score_builds
 
     rows = score_builds(out, root, sequence_name(seq, dataset), ghost_distance, dataset=dataset)
-    click.echo(json.dumps(rows, indent=2) if as_json else format_scores(rows))
+    click.echo(json_text(rows) if as_json else format_scores(rows))
 
 
 @main.command()
@@ -241,8 +250,8 @@ def score(out, root, dataset, seq, ghost_distance, as_json) -> None:
 @click.option("--frames", default=None, help="Anchor frames START:STOP (default: all built).")
 @click.option("--root", type=click.Path(file_okay=False), default=None,
               help="Dataset root for the anchor scans (default: the one each build's manifest names).")
-@click.option("--radius", type=float, default=None, help="Neighbourhood radius in m (default 0.3).")
-@click.option("--min-neighbors", type=int, default=None, help="Fewest points within the radius (default 10).")
+@click.option("--radius", type=FiniteFloat(), default=None, help="Neighbourhood radius in m (default 0.3).")
+@click.option("--min-neighbors", type=COUNT, default=None, help="Fewest points within the radius (default 10).")
 @click.option("--window", is_flag=True, default=None, help="Also measure each window before voxelization (slower).")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="TOML file of quality settings (see quality.toml beside any report).")
@@ -252,24 +261,25 @@ def score(out, root, dataset, seq, ghost_distance, as_json) -> None:
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def quality(out, seq, names, frames, root, radius, min_neighbors, window, config_file, report_dir, as_json, quiet) -> None:
     """Sharpness of every frame of each build, without truth: MME, MPV and a smear alarm (docs/quality.md)."""
-    from gtrefine.report.quality import QualityError, format_quality, load_quality_config, parse_frame_range, run_quality
+    from gtrefine.pipeline.options import parse_frame_range
+    from gtrefine.report.quality import QualityError, format_quality, load_quality_config, run_quality
 
     seq = sequence_name(seq)
     try:
         config = load_quality_config(config_file, radius=radius, min_neighbors=min_neighbors, window=window)
-        chosen = [n.strip() for n in names.split(",") if n.strip()] if names else None
+        chosen = names_option(names) if names is not None else None
         report = run_quality(out, seq, chosen, parse_frame_range(frames), config, root, report_dir, progress=not quiet)
     except (ConfigError, QualityError, DatasetError, FileNotFoundError) as error:
         _fail(str(error))
-    click.echo(json.dumps(report.summary, indent=2) if as_json else format_quality(report.summary))
+    click.echo(json_text(report.summary) if as_json else format_quality(report.summary))
 
 
 @main.command()
 @click.argument("out", type=click.Path(exists=True, file_okay=False))
 @click.option("--seq", required=True, help="Sequence.")
-@click.option("--frame", type=int, required=True, help="Anchor frame to draw.")
+@click.option("--frame", type=INDEX, required=True, help="Anchor frame to draw.")
 @click.option("--names", default="v1,v2", show_default=True, help="Built folders to draw side by side.")
-@click.option("--png", type=click.Path(dir_okay=False), default=None,
+@click.option("--png", type=click.Path(dir_okay=False), default=None, callback=output_file,
               help="Picture to write (default: OUT/bev_<seq>_<frame>.png).")
 def render(out, seq, frame, names, png) -> None:
     """Bird's-eye picture of one frame of several builds, side by side."""
@@ -280,7 +290,7 @@ def render(out, seq, frame, names, png) -> None:
     clouds = []
     from gtrefine.io.names import plain_name
 
-    for name in [n.strip() for n in names.split(",") if n.strip()]:
+    for name in names_option(names):
         folder = Path(out) / plain_name(name, "--names") / seq
         try:
             clouds.append((name, FrameStore(folder).read(frame)))
@@ -295,8 +305,8 @@ def render(out, seq, frame, names, png) -> None:
 @click.option("--seq", default="00", show_default=True, help="Sequence number to write (its image size picks the calibration).")
 @click.option("--frames", type=click.IntRange(min=1), default=60, show_default=True, help="Number of scans.")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the scene, drive, noise and drift.")
-@click.option("--drift", type=click.FloatRange(min=0), default=None, help="Scale of the drift in poses.txt (0: exact poses; default 1).")
-@click.option("--speed", type=click.FloatRange(min=0, min_open=True), default=None, help="Metres driven a frame (default 1.0).")
+@click.option("--drift", type=NON_NEGATIVE, default=None, help="Scale of the drift in poses.txt (0: exact poses; default 1).")
+@click.option("--speed", type=POSITIVE, default=None, help="Metres driven a frame (default 1.0).")
 @click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="TOML file of generator settings (see synth.toml in any generated sequence).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing sequence folder.")
@@ -314,6 +324,36 @@ def synth(out: Path, seq: str, frames: int, seed: int, drift: float | None, spee
         _fail(str(error))
     click.echo(f"wrote {folder}")
     click.echo(format_summary(sequence_drift(folder)))
+
+
+@main.command("synth-corpus")
+@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--train", "train", type=click.IntRange(min=1), default=3, show_default=True,
+              help="Training streets: sequences 00 .. train-1.")
+@click.option("--val", "val", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Validation streets, held out: the sequences after the training ones.")
+@click.option("--frames", type=click.IntRange(min=1), default=40, show_default=True, help="Scans a street.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Street i gets seed SEED + i: its scene, drive, noise, drift, layout.")
+@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="TOML file of generator settings that every street starts from.")
+@click.option("--overwrite", is_flag=True, help="Replace existing sequence folders.")
+@click.option("--threads", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Ray-casting threads (0: all cores); the output does not depend on it.")
+def synth_corpus(out: Path, train: int, val: int, frames: int, seed: int, config_file: Path | None,
+                 overwrite: bool, threads: int) -> None:
+    """Synthesize streets of different seeds, layouts and drift: training ones and held-out ones (OUT/corpus.json)."""
+    from gtrefine.synth import load_synth_config
+    from gtrefine.synth.corpus import format_corpus, synthesize_corpus
+
+    try:
+        config = load_synth_config(config_file)
+        corpus = synthesize_corpus(out, train, val, frames, seed, config, overwrite=overwrite, progress=True,
+                                   threads=threads)
+    except (ConfigError, DatasetError, FileExistsError, ValueError) as error:
+        _fail(str(error))
+    click.echo(f"wrote {out / 'corpus.json'}")
+    click.echo(format_corpus(corpus))
 
 
 if __name__ == "__main__":

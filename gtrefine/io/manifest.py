@@ -41,3 +41,4 @@ def read_manifest(path: Path, error: type[UserError], fix: str) -> dict[str, Any
     if not isinstance(manifest, dict):
         raise error(f"{path}: not a valid manifest (not a JSON object); {fix}")
     return manifest
+

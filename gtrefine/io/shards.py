@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 import re
+import stat
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -39,14 +40,6 @@ NPZ_NAME = re.compile(r"^(\d{6,})\.npz$")
 FRAMES_DIR = "frames"
 MANIFEST_NAME = "manifest.json"
 PARTIAL_HINT = "pass --allow-partial to use the frames it holds"
-_ALLOW_PARTIAL = False
-
-
-def allow_partial_builds(allow: bool = True) -> None:
-    """Makes ``FrameStore`` (and every reader built on it) accept builds whose manifest is not
-    complete, for this process: what a command's ``--allow-partial`` sets."""
-    global _ALLOW_PARTIAL
-    _ALLOW_PARTIAL = bool(allow)
 
 
 def frame_of(path: Path) -> int:
@@ -126,9 +119,25 @@ def read_npz_points(path: Path) -> np.ndarray:
 def shard_frames(path: Path) -> list[int]:
     """The frames of a shard, in row-group order (reads the ``frame`` column only)."""
     try:
-        return [int(f) for f in pq.read_table(path, columns=["frame"]).column("frame").to_pylist()]
+        file = pq.ParquetFile(path)
+        _check_frame_schema(path, file.schema_arrow)
+        return [int(f) for f in file.read(columns=["frame"], use_threads=False).column("frame").to_pylist()]
+    except OutputError:
+        raise
     except Exception as error:  # pyarrow raises several types for truncated or foreign files
         raise _damaged(path, load_error(error)) from None
+
+
+def _check_frame_schema(path: Path, schema: pa.Schema) -> None:
+    """A shard's columns: ``frame`` an integer and ``points`` a flat list of floats (from its footer
+    alone), so that a Parquet file of another shape is named, not read into a traceback."""
+    frame = schema.field("frame").type if "frame" in schema.names else None
+    points = schema.field("points").type if "points" in schema.names else None
+    flat_floats = (points is not None and (pa.types.is_list(points) or pa.types.is_large_list(points))
+                   and pa.types.is_floating(points.value_type))
+    if frame is None or not pa.types.is_integer(frame) or not flat_floats:
+        found = ", ".join(f"{field.name}: {field.type}" for field in schema) or "none"
+        raise _damaged(path, f"columns {found}; a frame shard holds frame: int32 and points: list<float>")
 
 
 def check_frame_file(path: Path) -> dict[int, int]:
@@ -136,7 +145,7 @@ def check_frame_file(path: Path) -> dict[int, int]:
     if NPZ_NAME.match(path.name):
         return {frame_of(path): len(read_npz_points(path))}
     try:
-        table = pq.read_table(path)
+        table = pq.ParquetFile(path).read(use_threads=False)
         if table.schema.names != FRAME_SCHEMA.names:
             raise _damaged(path, f"columns {table.schema.names}, expected {FRAME_SCHEMA.names}")
         frames = table.column("frame").to_pylist()
@@ -167,18 +176,62 @@ def manifest_frames(manifest: dict) -> int:
     return int(manifest.get("frames", {}).get("done_count", 0) or 0)
 
 
+def _recorded(manifest: dict, key: str) -> dict:
+    value = manifest.get(key, {})
+    return value if isinstance(value, dict) else {}
+
+
+def check_recorded_files(folder: Path, manifest: dict) -> None:
+    """Each file the manifest records is there, a regular file, with its recorded size (cheap: one
+    ``lstat`` a file; the SHA-256 is checked by ``verify``, a resume and before a file's first read)."""
+    sizes = _recorded(manifest, "sizes")
+    for key in _recorded(manifest, "files"):
+        path = folder / key
+        try:
+            info = os.lstat(path)
+        except FileNotFoundError:
+            raise OutputError(f"{path}: recorded in manifest.json but missing: the build is damaged; rerun the "
+                              "same gtrefine build to rebuild it (gtrefine verify lists every problem)") from None
+        if not stat.S_ISREG(info.st_mode):
+            raise OutputError(f"{path}: recorded in manifest.json but not a regular file (a link or folder); "
+                              "remove it and rerun the same gtrefine build")
+        if key in sizes and sizes[key] != info.st_size:
+            raise _damaged(path, f"{info.st_size} bytes, manifest.json records {sizes[key]}")
+
+
+def check_recorded_frames(folder: Path, manifest: dict, present: list[int], allow_partial: bool) -> None:
+    """The frame files hold what the manifest says: every frame file is recorded, and a complete
+    build holds exactly the frames it lists as done, all within its sequence's scans."""
+    files = _recorded(manifest, "files")
+    for path in frame_files(folder):
+        if path.relative_to(folder).as_posix() not in files:
+            raise OutputError(f"{path}: not recorded in manifest.json (copied in, or left by another run); "
+                              "remove it, or rerun the same gtrefine build")
+    scans = _recorded(manifest, "inputs").get("scans")
+    if isinstance(scans, int) and present and not 0 <= present[0] <= present[-1] < scans:
+        raise OutputError(f"{folder}: holds frames outside its sequence's 0..{scans - 1}; rebuild it")
+    if manifest.get("status") != "complete" or allow_partial:
+        return
+    said = {f for start, stop in _recorded(manifest, "frames").get("done", []) for f in range(int(start), int(stop))}
+    if said != set(present):
+        raise OutputError(
+            f"{folder}: manifest.json says 'complete' with {len(said)} frames, but its frame files hold "
+            f"{len(present)} ({len(set(present) - said)} not listed, {len(said - set(present))} missing); the "
+            f"manifest was edited or the build is damaged: rerun the same gtrefine build, or {PARTIAL_HINT}")
+
+
 class FrameStore:
     """Read access to a built sequence folder, Parquet or NPZ, one frame at a time.
 
     ``store.frames`` lists the frames present; ``store.read(frame)`` returns (N, 3) float32;
     iterating yields ``(frame, points)`` in frame order, reading a row group at a time.
     A folder with a gtrefine manifest must be ``complete`` (else ``OutputError`` saying how many
-    frames it holds) unless ``allow_partial`` (default: ``allow_partial_builds``); each file is
+    frames it holds) unless ``allow_partial`` (a command's ``--allow-partial``); each file is
     checked against the SHA-256 the manifest records for it before its first read. A folder
     without a gtrefine manifest (frames written by other tools) is read as it is.
     """
 
-    def __init__(self, folder: str | os.PathLike, allow_partial: bool | None = None):
+    def __init__(self, folder: str | os.PathLike, allow_partial: bool = False):
         self.folder = Path(folder)
         if not self.folder.is_dir():
             raise FileNotFoundError(f"{self.folder}: no such ground-truth folder (expected OUT/<variant>/<seq>)")
@@ -187,10 +240,9 @@ class FrameStore:
         self.manifest = manifest
         self._checksums: dict[str, str] = {}
         self._verified: set[Path] = set()
-        allow = _ALLOW_PARTIAL if allow_partial is None else allow_partial
         if manifest is not None and (manifest.get("tool") == "gtrefine" or "status" in manifest):
             status = manifest.get("status")
-            if status != "complete" and not allow:
+            if status != "complete" and not allow_partial:
                 scans = manifest.get("inputs", {}).get("scans", "?")
                 how = {"running": "is still running, or was killed",
                        "interrupted": "was interrupted", "failed": "failed"}.get(str(status), f"is {status!r}")
@@ -200,6 +252,7 @@ class FrameStore:
                     f"to finish it, or {PARTIAL_HINT}"
                 )
             self._checksums = dict(manifest.get("files", {}))
+            check_recorded_files(self.folder, manifest)
         self._where: dict[int, tuple[Path, int | None]] = {}
         for path in frame_files(self.folder):
             if SHARD_NAME.match(path.name):
@@ -208,6 +261,23 @@ class FrameStore:
             else:
                 self._where[frame_of(path)] = (path, None)
         self.frames = sorted(self._where)
+        if self._checksums:
+            check_recorded_frames(self.folder, manifest, self.frames, allow_partial)
+
+    def check_inputs(self, sequence: object, what: str = "--root") -> None:
+        """The build was made from ``sequence``: same number of scans, and the same scans' digest where
+        the manifest records one; else an ``OutputError`` naming both (frames would meet wrong scans)."""
+        inputs = (self.manifest or {}).get("inputs", {})
+        scans, digest = inputs.get("scans"), inputs.get("scans_digest")
+        path = getattr(sequence, "path", what)
+        if isinstance(scans, int) and scans != len(sequence):
+            raise OutputError(f"{self.folder}: built from a sequence of {scans} scans, but {path} holds "
+                              f"{len(sequence)}; pass the {what} the build was made from")
+        ours = getattr(sequence, "scans_digest", None)
+        if digest and ours and digest != ours:
+            raise OutputError(f"{self.folder}: built from other scans than those of {path} (the scans' names "
+                              f"and sizes differ from those manifest.json records); pass the {what} the "
+                              "build was made from")
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -232,7 +302,7 @@ class FrameStore:
         if group is None:
             return read_npz_points(path)
         try:
-            row = pq.ParquetFile(path).read_row_group(group, columns=["points"])
+            row = pq.ParquetFile(path).read_row_group(group, columns=["points"], use_threads=False)
         except Exception as error:
             raise _damaged(path, load_error(error)) from None
         return _points_of(row, path, frame)
