@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -22,7 +21,7 @@ from cdmodels.evaluation.metrics import (
     frame_metrics,
     iou_key,
 )
-from gtrefine.api import atomic_write_parquet
+from gtrefine.api import atomic_write_parquet, json_text
 
 UNITS = {
     "squared_cd": "m²",
@@ -65,9 +64,10 @@ def evaluate_frames(pairs: list[FramePair], progress: bool = True) -> pa.Table:
     return pa.table({key: pa.array(values, types.get(key, pa.float64())) for key, values in columns.items()})
 
 
-def evaluate(pred: str | os.PathLike, ref: str | os.PathLike, progress: bool = True) -> pa.Table:
+def evaluate(pred: str | os.PathLike, ref: str | os.PathLike, progress: bool = True,
+             allow_partial: bool = False) -> pa.Table:
     """Per-frame metrics of pred against ref (files or folders), with how they were made in the metadata."""
-    pairs = match_frames(open_clouds(pred), open_clouds(ref))
+    pairs = match_frames(open_clouds(pred, allow_partial), open_clouds(ref, allow_partial))
     table = evaluate_frames(pairs, progress)
     provenance = {
         "pred": str(Path(pred).resolve()),
@@ -75,7 +75,7 @@ def evaluate(pred: str | os.PathLike, ref: str | os.PathLike, progress: bool = T
         "cdmodels_version": __version__,
         "protocol": protocol(),
     }
-    return table.replace_schema_metadata({"cdmodels.evaluation.evaluate": json.dumps(provenance)})
+    return table.replace_schema_metadata({"cdmodels.evaluation.evaluate": json_text(provenance, None)})
 
 
 def _mean_std(values: np.ndarray) -> dict[str, float]:

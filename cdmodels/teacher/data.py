@@ -35,7 +35,9 @@ import torch
 from torch.utils.data import Dataset, Subset
 
 from cdmodels.errors import ConfigError
-from cdmodels.data import TRAIN_SEQUENCES, VAL_SEQUENCES, EpochSeededFrames, FrameIndex, frame_rng, spread_frames
+from cdmodels.data import (
+    TRAIN_SEQUENCES, VAL_SEQUENCES, EpochSeededFrames, FrameIndex, check_splits, frame_rng, spread_frames,
+)
 from cdmodels.teacher.encoders import subsample_scan
 from cdmodels.teacher.partial_scan import sequence_partial_scan
 from cdmodels.teacher.scaffolds import SCAFFOLDS, ScaffoldError, build_scaffold, scaffold_targets, scan_scaffold, target_scaffold
@@ -66,8 +68,7 @@ class TeacherDataConfig:
             raise ConfigError(f"data.scaffold_mix = {self.scaffold_mix}: a share, in [0, 1]")
         if self.num_workers < 0 or self.val_frames < 0:
             raise ConfigError(f"data.num_workers = {self.num_workers}, data.val_frames = {self.val_frames}: must be >= 0")
-        if not self.train_sequences:
-            raise ConfigError("data.train_sequences is empty: name at least one sequence folder")
+        check_splits(self.train_sequences, self.val_sequences)
         if not self.variant:
             raise ConfigError("data.variant is empty: name the ground truth (v1, v2 or v3); --gt sets it")
 
@@ -131,6 +132,7 @@ def open_sequences(index: FrameIndex, kitti_root: str | Path) -> dict[str, Seque
                 f"holds {len(sequence)}: the ground truth and the scans do not belong together. Pass the --root "
                 "the ground truth was built from"
             )
+        index.stores[name].check_inputs(sequence)  # the same scans too, where the build recorded their digest
         beyond = [frame for frame in index.stores[name].frames if frame >= len(sequence)]
         if beyond:
             raise DatasetError(
@@ -194,16 +196,19 @@ def collate_pairs(items: list[dict[str, Any]]) -> dict[str, list[Any]]:
     return {key: [item[key] for item in items] for key in items[0]}
 
 
-def pair_splits(data: TeacherDataConfig, config: TeacherConfig) -> tuple[ScanTargetPairs, Dataset | None]:
+def pair_splits(data: TeacherDataConfig, config: TeacherConfig,
+                allow_partial: bool = False) -> tuple[ScanTargetPairs, Dataset | None]:
     """The train split (drawn anew each epoch, scaffolds mixed by ``scaffold_mix``) and the validation
     split (epoch 0 every time; the target view, and the scan view too when the training mixes;
     ``val_frames`` of its frames when set)."""
-    train = ScanTargetPairs(FrameIndex(data.root, data.variant, data.train_sequences, "train"), data.kitti_root,
+    train = ScanTargetPairs(FrameIndex(data.root, data.variant, data.train_sequences, "train", allow_partial),
+                            data.kitti_root,
                             config, data.seed, data.scaffold_mix)
     if not data.val_sequences:
         return train, None
     kinds = ("target", "scan") if data.scaffold_mix > 0 else ("target",)
-    val = ScanTargetPairs(FrameIndex(data.root, data.variant, data.val_sequences, "val"), data.kitti_root,
+    val = ScanTargetPairs(FrameIndex(data.root, data.variant, data.val_sequences, "val", allow_partial),
+                          data.kitti_root,
                           config, data.seed, kinds=kinds, fixed_epoch=0)
     if data.val_frames:
         return train, Subset(val, spread_frames(data.val_frames, len(val)).tolist())

@@ -22,8 +22,8 @@ frames; the scaffold is named in the table title, the JSON (``"scaffold"``) and 
 
 from __future__ import annotations
 
-import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,21 +33,26 @@ import pyarrow.compute as pc
 import torch
 from tqdm import tqdm
 
-from cdmodels.data import FrameIndex, spread_frames
+from cdmodels.data import FrameIndex, reference_view, spread_frames
 from cdmodels.evaluation.evaluate import UNITS, summarize
 from cdmodels.evaluation.metrics import METRIC_KEYS, frame_metrics
 from cdmodels.teacher.scaffolds import SCAFFOLDS, ScaffoldError, densify, evaluation_volume, in_evaluation_volume
 from cdmodels.teacher.model import Teacher
 from cdmodels.teacher.data import ScanTargetPairs
+from cdmodels.options import RunOptions
 from cdmodels.teacher.train import load_teacher
 from cdmodels.train import code_version, resolve_device, to_device
 from cdmodels.vae.eval import device_name
-from gtrefine.api import atomic_write_parquet, atomic_write_text
+from gtrefine.api import atomic_write_json, atomic_write_parquet, json_text
 
 CLOUDS = ("completion", "noised_scaffold", "scaffold")
 CLOUD_TITLES = {"completion": "completion", "noised_scaffold": "noised scaffold (eps_hat = 0)",
                 "scaffold": "scaffold, no noise"}
 METADATA_KEY = "cdmodels.eval_teacher"
+# What the per-frame table's metadata repeats of the result.
+METADATA_FIELDS = ("scaffold", "evaluation_volume", "checkpoint", "epoch", "step", "trained_on",
+                   "reference", "data", "kitti_root", "sequence", "t", "steps", "output_points",
+                   "code_version")
 
 
 @torch.no_grad()
@@ -73,54 +78,69 @@ def score_frame(model: Teacher, item: dict[str, Any], scaffold: str, steps: int)
     return {"val_loss": float(loss), "reference_points": len(reference), "clouds": scored}
 
 
-def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any], ckpt: str | Path,
-                   data: str | Path, root: str | Path, gt: str, sequence: str = "08", scaffold: str = "target",
-                   frames: int = 50, device: str = "auto", steps: int | None = None,
-                   progress: bool = True) -> tuple[dict[str, Any], pa.Table]:
-    """The evaluation of a loaded checkpoint: (result for JSON and Markdown, per-frame table)."""
-    if scaffold not in SCAFFOLDS:
-        raise ScaffoldError(f"scaffold {scaffold!r}: choose one of {', '.join(SCAFFOLDS)}")
-    torch_device = resolve_device(device)
-    model.to(torch_device).eval()
-    steps = model.config.diffusion.inference_steps if steps is None else steps
-    index = FrameIndex(data, gt, (sequence,), split="eval")
-    pairs = ScanTargetPairs(index, root, model.config, tables["data"].seed, kinds=(scaffold,), fixed_epoch=0)
-    chosen = spread_frames(frames, len(index))
-    started = time.perf_counter()
-    columns: dict[str, list[Any]] = {"frame": [], "cloud": [], "points": [], "reference_points": [], "val_loss": []}
-    columns.update({key: [] for key in METRIC_KEYS})
-    losses = []
-    for i in tqdm(chosen, desc=f"eval-teacher {gt}/{sequence}, scaffold {scaffold}", unit="frame", disable=not progress):
-        item = to_device(pairs[int(i)], torch_device)
-        frame = score_frame(model, item, scaffold, steps)
-        losses.append(frame["val_loss"])
-        for name in CLOUDS:
-            cloud = frame["clouds"][name]
-            for key, value in (("frame", item["frame"]), ("cloud", name), ("points", cloud["points"]),
-                               ("reference_points", frame["reference_points"]), ("val_loss", frame["val_loss"])):
-                columns[key].append(value)
-            for key in METRIC_KEYS:
-                columns[key].append(cloud[key])
-    types = {"frame": pa.int32(), "cloud": pa.string(), "points": pa.int32(), "reference_points": pa.int32()}
-    table = pa.table({key: pa.array(values, types.get(key, pa.float64())) for key, values in columns.items()})
+@dataclass(frozen=True)
+class TeacherEvaluation:
+    """What a teacher is scored on: frames of one sequence of ``data`` against the reference ``gt``,
+    with the partial scans of the SemanticKITTI ``root``, under one scaffold."""
 
+    data: str | Path
+    root: str | Path
+    gt: str
+    sequence: str = "08"
+    scaffold: str = "target"
+    frames: int = 50  # spread evenly over the sequence
+    steps: int | None = None  # x0 in K DDIM steps [default: the checkpoint's]
+
+
+def evaluate_model(
+    model: Teacher,
+    tables: dict[str, Any],
+    state: dict[str, Any],
+    ckpt: str | Path,
+    what: TeacherEvaluation,
+    options: RunOptions = RunOptions(),
+) -> tuple[dict[str, Any], pa.Table]:
+    """The evaluation of a loaded checkpoint: (result for JSON and Markdown, per-frame table)."""
+    if what.scaffold not in SCAFFOLDS:
+        raise ScaffoldError(f"scaffold {what.scaffold!r}: choose one of {', '.join(SCAFFOLDS)}")
+    torch_device = resolve_device(options.device)
+    model.to(torch_device).eval()
+    steps = model.config.diffusion.inference_steps if what.steps is None else what.steps
+    index = FrameIndex(what.data, what.gt, (what.sequence,), "eval", options.allow_partial)
+    pairs = ScanTargetPairs(
+        index, what.root, model.config, tables["data"].seed, kinds=(what.scaffold,), fixed_epoch=0
+    )
+    chosen = spread_frames(what.frames, len(index))
+    started = time.perf_counter()
+    bar = tqdm(
+        chosen,
+        desc=f"eval-teacher {what.gt}/{what.sequence}, scaffold {what.scaffold}",
+        unit="frame",
+        disable=not options.progress,
+    )
+    table, losses = _score_frames(model, pairs, bar, what.scaffold, steps, torch_device)
     config = model.config
     result: dict[str, Any] = {
-        "scaffold": scaffold,
+        "scaffold": what.scaffold,
         "evaluation_volume": evaluation_volume(model.config.scaffold),
+        "reference_view": reference_view(Path(what.data) / what.gt / what.sequence),
+        "trained_on_sequences": list(tables["data"].train_sequences),
+        "held_out": what.sequence not in tables["data"].train_sequences,
         "checkpoint": str(ckpt),
         "epoch": int(state["epoch"]),
         "step": int(state["step"]),
         "trained_on": tables["data"].variant,
-        "reference": gt,
-        "data": str(Path(data) / gt / sequence),
-        "kitti_root": str(root),
-        "sequence": sequence,
+        "reference": what.gt,
+        "data": str(Path(what.data) / what.gt / what.sequence),
+        "kitti_root": str(what.root),
+        "sequence": what.sequence,
         "frames": [int(index.items[int(i)][1]) for i in chosen],
         "t": config.diffusion.inference_t,
         "steps": steps,
         "output_points": config.model.output_points,
-        "reference_points_mean": float(np.mean(table.column("reference_points").to_numpy())) if len(chosen) else 0.0,
+        "reference_points_mean": float(np.mean(table.column("reference_points").to_numpy()))
+        if len(chosen)
+        else 0.0,
         "val_loss": {"mean": float(np.mean(losses)), "std": float(np.std(losses))},
         "val_loss_per_frame": losses,
         "metrics": {},
@@ -133,23 +153,74 @@ def evaluate_model(model: Teacher, tables: dict[str, Any], state: dict[str, Any]
         rows = table.filter(pc.equal(table.column("cloud"), name))
         result["metrics"][name] = summarize(rows)
         result["squared_cd_per_frame_m2"][name] = rows.column("squared_cd").to_pylist()
-    metadata = {key: result[key] for key in ("scaffold", "evaluation_volume", "checkpoint", "epoch", "step", "trained_on", "reference",
-                                             "data", "kitti_root", "sequence", "t", "steps", "output_points",
-                                             "code_version")}
-    table = table.replace_schema_metadata({METADATA_KEY: json.dumps(metadata)})
-    return result, table
+    metadata = {key: result[key] for key in METADATA_FIELDS}
+    return result, table.replace_schema_metadata({METADATA_KEY: json_text(metadata, None)})
 
 
-def evaluate_teacher(ckpt: str | Path, data: str | Path, root: str | Path, gt: str, sequence: str = "08",
-                     scaffold: str = "target", frames: int = 50, device: str = "auto", steps: int | None = None,
-                     progress: bool = True) -> tuple[dict[str, Any], pa.Table]:
+def _score_frames(
+    model: Teacher,
+    pairs: ScanTargetPairs,
+    chosen: Any,
+    scaffold: str,
+    steps: int,
+    device: torch.device,
+) -> tuple[pa.Table, list[float]]:
+    """The per-frame table (a row per frame and cloud) and the frames' validation losses."""
+    columns: dict[str, list[Any]] = {
+        "frame": [],
+        "cloud": [],
+        "points": [],
+        "reference_points": [],
+        "val_loss": [],
+    }
+    columns.update({key: [] for key in METRIC_KEYS})
+    losses = []
+    for i in chosen:
+        item = to_device(pairs[int(i)], device)
+        frame = score_frame(model, item, scaffold, steps)
+        losses.append(frame["val_loss"])
+        for name in CLOUDS:
+            cloud = frame["clouds"][name]
+            for key, value in (
+                ("frame", item["frame"]),
+                ("cloud", name),
+                ("points", cloud["points"]),
+                ("reference_points", frame["reference_points"]),
+                ("val_loss", frame["val_loss"]),
+            ):
+                columns[key].append(value)
+            for key in METRIC_KEYS:
+                columns[key].append(cloud[key])
+    types = {
+        "frame": pa.int32(),
+        "cloud": pa.string(),
+        "points": pa.int32(),
+        "reference_points": pa.int32(),
+    }
+    table = pa.table(
+        {key: pa.array(values, types.get(key, pa.float64())) for key, values in columns.items()}
+    )
+    return table, losses
+
+
+def evaluate_teacher(
+    ckpt: str | Path, what: TeacherEvaluation, options: RunOptions = RunOptions()
+) -> tuple[dict[str, Any], pa.Table]:
     """``cdmodels eval-teacher``: loads the checkpoint and evaluates it (see ``evaluate_model``)."""
-    model, tables, state = load_teacher(ckpt)
-    return evaluate_model(model, tables, state, ckpt, data, root, gt, sequence, scaffold, frames, device, steps, progress)
+    model, tables, state = load_teacher(ckpt, options)
+    return evaluate_model(model, tables, state, ckpt, what, options)
+
+
+def split_line(result: dict[str, Any]) -> str:
+    """Which streets the model was trained on and which it is scored on, and what the reference covers."""
+    trained = ", ".join(result.get("trained_on_sequences", [])) or "not recorded"
+    held = "held out" if result.get("held_out") else "a TRAINING sequence: this measures fit, not generalisation"
+    return (f"trained on sequences {trained}; scored on sequence {result['sequence']} ({held}); "
+            f"reference covers: {result.get('reference_view', 'not recorded')}")
 
 
 def title(result: dict[str, Any]) -> str:
-    return (f"Teacher trained on {result['trained_on']}, scored against {result['data']} ({len(result['frames'])} "
+    return (f"Teacher trained on {result['trained_on']} ({split_line(result)}), scored against {result['data']} ({len(result['frames'])} "
             f"frames), scaffold: {result['scaffold']}; x0 in {result['steps']} step(s) from t = {result['t']}, "
             f"{result['output_points']:,} points; checkpoint {result['checkpoint']} (epoch {result['epoch']}, "
             f"step {result['step']}); scored in the evaluation volume: "
@@ -176,7 +247,7 @@ def table_markdown(result: dict[str, Any]) -> str:
 
 
 def write_json(path: str | Path, result: dict[str, Any]) -> None:
-    atomic_write_text(path, json.dumps(result, indent=2) + "\n")
+    atomic_write_json(path, result)
 
 
 def write_frames(path: str | Path, table: pa.Table) -> None:

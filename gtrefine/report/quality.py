@@ -24,7 +24,6 @@ file, without writing a build: ``gtrefine poses`` calls it after a kiss-icp refi
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +31,6 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from gtrefine.config import ConfigError, GtConfig, Section, read_toml, to_toml
 from gtrefine.core.geometry import transform_points
@@ -40,10 +38,14 @@ from gtrefine.core.filters import range_mask
 from gtrefine.core.sharpness import Sharpness, SharpnessParams, sharpness
 from gtrefine.datasets import DEFAULT_DATASET, LidarSequence, open_sequence
 from gtrefine.errors import DatasetError, UserError
-from gtrefine.io.atomic import atomic_save_figure, atomic_write_parquet, atomic_write_text
-from gtrefine.io.icp_log import ICP_LOG_NAME
+from gtrefine.io.atomic import atomic_save_figure, atomic_write_json, atomic_write_parquet, atomic_write_text
+from gtrefine.io.icp_log import ICP_LOG_NAME, read_log
+from gtrefine.io.safe import check_writable, real_dir, recorded_path
+from gtrefine.io.manifest import read_manifest
+from gtrefine.io.names import plain_name
 from gtrefine.io.shards import FrameStore
 from gtrefine.pipeline.preprocess import PreparedScan, ScanCache
+from gtrefine.pipeline.progress import progress_bar
 from gtrefine.pipeline.window import accumulate, build_anchor, window_indices
 
 QUALITY_DIR = "quality"
@@ -105,21 +107,6 @@ def load_quality_config(path: str | Path | None = None, **overrides: Any) -> Qua
     return QualityConfig.from_dict(values, source=str(path) if path else "quality config")
 
 
-def parse_frame_range(text: str | None) -> range | None:
-    """``A:B`` (either side may be empty) to a half-open range of frames; None for all."""
-    if not text:
-        return None
-    start, sep, stop = text.partition(":")
-    try:
-        low = int(start) if start else 0
-        high = (int(stop) if stop else 2**31 - 1) if sep else low + 1
-    except ValueError:
-        raise QualityError(f"--frames {text!r}: expected START:STOP, for example 0:100") from None
-    if not 0 <= low < high:
-        raise QualityError(f"--frames {text!r}: START must be >= 0 and below STOP")
-    return range(low, high)
-
-
 # ----------------------------------------------------------------------------- one frame
 
 
@@ -170,10 +157,7 @@ def _read_manifest(folder: Path) -> dict[str, Any]:
     path = folder / "manifest.json"
     if not path.is_file():
         raise QualityError(f"{path}: missing; {folder} is not a gtrefine build (expected OUT/<name>/<seq>/manifest.json)")
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError:
-        raise QualityError(f"{path}: not valid JSON") from None
+    return read_manifest(path, QualityError, f"rebuild {folder} with gtrefine build")
 
 
 def _source(folder: Path, manifest: dict[str, Any], root: str | Path | None, need_poses: bool) -> _Source:
@@ -188,6 +172,7 @@ def _source(folder: Path, manifest: dict[str, Any], root: str | Path | None, nee
         return _Source(None, config, "the manifest names no dataset root (pass --root)", {})
     try:
         poses_file = inputs.get("poses_file") if need_poses else None
+        poses_file = recorded_path(poses_file, folder.parent.parent) if poses_file else None
         sequence = open_sequence(root, seq, poses_file, dataset=inputs.get("dataset", DEFAULT_DATASET),
                                  require_poses=need_poses)
     except (DatasetError, FileNotFoundError) as error:
@@ -200,7 +185,7 @@ def _corrections(folder: Path) -> dict[tuple[int, int], np.ndarray]:
     path = folder / ICP_LOG_NAME
     if not path.is_file():
         return {}
-    log = pq.read_table(path, columns=["anchor", "scan", "accepted", "correction"]).to_pydict()
+    log = read_log(folder).select(["anchor", "scan", "accepted", "correction"]).to_pydict()
     return {(a, s): np.array(c).reshape(4, 4)
             for a, s, ok, c in zip(log["anchor"], log["scan"], log["accepted"], log["correction"]) if ok}
 
@@ -222,6 +207,20 @@ def _window_view(source: _Source, cache: ScanCache, anchor: int, points: np.ndar
     return sharpness(cloud, config.params(), queries=points[:: config.window_stride])
 
 
+def _anchor_floor(source: _Source, cache: ScanCache, frame: int, config: QualityConfig,
+                  floors: dict[tuple, Sharpness]) -> Sharpness:
+    """The measures of the anchor's own prepared scan, cached across builds prepared alike."""
+    build, params = source.config, config.params()
+    prep_key = (build.scan, build.window.crop_radius, build.filters, build.speed)  # what the floor depends on
+    key = (source.sequence.path.resolve(), frame, prep_key, params)
+    if key not in floors:
+        # Without the window view only this anchor's scan is needed: window() drops the earlier
+        # ones, so the cache holds one scan, not every scan of the sequence.
+        scan = cache.get(frame) if config.window else cache.window(range(frame, frame + 1))[frame]
+        floors[key] = sharpness(floor_cloud(scan, build), params)
+    return floors[key]
+
+
 def measure_build(
     folder: Path, config: QualityConfig, frames: range | None = None, root: str | Path | None = None,
     progress: bool = True, floors: dict[tuple, Sharpness] | None = None,
@@ -233,38 +232,24 @@ def measure_build(
     manifest = _read_manifest(folder)
     store = FrameStore(folder)
     source = _source(folder, manifest, root, need_poses=config.window)
+    if source.sequence is not None:  # the anchor scans must be those the build was made from
+        store.check_inputs(source.sequence)
     params = config.params()
     build = source.config
-    prep_key = (build.scan, build.window.crop_radius, build.filters, build.speed)  # what the anchor scan's floor depends on
     floors = {} if floors is None else floors
     cache = ScanCache(source.sequence, build) if source.sequence is not None else None
     chosen = [f for f in store.frames if frames is None or f in frames]
-    bar = None
-    if progress and chosen:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(chosen), desc=f"quality {folder.parent.name}", unit="frame", smoothing=0.1)
     rows = []
-    try:
+    with progress_bar(progress and bool(chosen), len(chosen), f"quality {folder.parent.name}", "frame") as bar:
         for frame in chosen:
             points = store.read(frame)
             floor = window = None
             if cache is not None and 0 <= frame < len(source.sequence):
-                key = (source.sequence.path.resolve(), frame, prep_key, params)
-                if key not in floors:
-                    # Without the window view only this anchor's scan is needed: window() drops the
-                    # earlier ones, so the cache holds one scan, not every scan of the sequence.
-                    scan = cache.get(frame) if config.window else cache.window(range(frame, frame + 1))[frame]
-                    floors[key] = sharpness(floor_cloud(scan, build), params)
-                floor = floors[key]
+                floor = _anchor_floor(source, cache, frame, config, floors)
                 if config.window:
                     window = _window_view(source, cache, frame, points, config)
             rows.append(frame_row(folder.parent.name, frame, points, params, floor, window))
-            if bar is not None:
-                bar.update(1)
-    finally:
-        if bar is not None:
-            bar.close()
+            bar.update(1)
     note = source.note
     if config.window and source.sequence is None:
         note = note or "window view unavailable"
@@ -383,7 +368,7 @@ def build_folders(out: Path, seq: str, names: list[str] | None) -> list[Path]:
         return folders
     folders = []
     for name in names:
-        folder = out / name / seq
+        folder = out / plain_name(name, "--names", QualityError) / seq
         if not (folder / "manifest.json").is_file():
             raise QualityError(f"{folder / 'manifest.json'}: missing; no build named {name!r} for sequence {seq} in {out}")
         folders.append(folder)
@@ -400,6 +385,10 @@ def run_quality(
     if root is not None and not (Path(root) / "sequences" / seq).is_dir():
         raise QualityError(f"{Path(root) / 'sequences' / seq}: --root holds no such sequence folder")
     folders = build_folders(out, seq, names)
+    # never through a link inside OUT; checked writable before any work
+    folder = real_dir(report_dir) if report_dir is not None else real_dir(out, QUALITY_DIR, seq)
+    check_writable(folder, "--report", QualityError)
+    report_folder = folder
     floors: dict[tuple, Sharpness] = {}
     rows: list[dict[str, Any]] = []
     builds = []
@@ -407,8 +396,7 @@ def run_quality(
         mine, note = measure_build(folder, config, frames, root, progress, floors)
         rows.extend(mine)
         builds.append(summarize_build(folder.parent.name, mine, config, note))
-    folder = Path(report_dir) if report_dir is not None else out / QUALITY_DIR / seq
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = report_folder
     summary = {
         "sequence": seq,
         "out": str(out.resolve()),
@@ -422,7 +410,7 @@ def run_quality(
     atomic_write_text(folder / CONFIG_NAME, to_toml(config, "gtrefine quality settings (load with gtrefine quality --config FILE)"))
     plot_quality(rows, [b["build"] for b in builds], folder / PLOT_NAME, f"sequence {seq}: sharpness of each frame",
                  config.smear_threshold, config.alarm_measure)
-    atomic_write_text(folder / SUMMARY_NAME, json.dumps(summary, indent=2))
+    atomic_write_json(folder / SUMMARY_NAME, summary)
     return QualityReport(folder, summary)
 
 
@@ -499,7 +487,7 @@ def check_poses(
     }
     check = _json_safe(check)
     if write_to is not None:
-        atomic_write_text(write_to, json.dumps(check, indent=2))
+        atomic_write_json(write_to, check)
     return check
 
 
