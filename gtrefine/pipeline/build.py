@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from gtrefine.config import CONFIG_HEADER, GtConfig, to_toml
+from gtrefine.config import CONFIG_HEADER, SECTIONS_BEFORE_THEY_EXISTED, GtConfig, to_toml
 from gtrefine.datasets import SequenceSource, sequence_name
 from gtrefine.errors import BuildError, DamagedFile, UserError
 from gtrefine.io.atomic import atomic_write_bytes, atomic_write_parquet, atomic_write_text, npz_bytes
@@ -57,6 +57,8 @@ from gtrefine.pipeline.runners import make_runner, parent_gone, threads_per_task
 from gtrefine.pipeline.window import build_anchor, window_indices
 
 CONFIG_NAME = "config.toml"
+# A section missing from a saved manifest ran with what it had before the section existed.
+SAVED_DEFAULTS = {**GtConfig().to_dict(), **SECTIONS_BEFORE_THEY_EXISTED}
 PARTS_DIR = ".parts"
 
 
@@ -477,7 +479,7 @@ class SequenceBuild:
         fmt = self.options.fmt
         changed = [f"format: {manifest.get('format')!r} -> {fmt!r}"] if manifest.get("format") != fmt else []
         self.job.refuse(
-            self.job.differences(manifest, self.config.to_dict(), GtConfig().to_dict(), self.inputs, changed),
+            self.job.differences(manifest, self.config.to_dict(), SAVED_DEFAULTS, self.inputs, changed),
             "a build", "choose another --out (or --name), or delete the folder")
         manifest["code_version"] = code_version()
         manifest["inputs"] = self.inputs
