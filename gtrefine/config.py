@@ -4,7 +4,8 @@
 scan), ``[window]`` (which scans an anchor gathers and the output frame), ``[icp]`` (v2's window
 ICP), ``[gates]`` (which corrections are accepted), ``[filters]`` (the accumulated map),
 ``[output]``, ``[poses]`` (v3's once-per-sequence refinement), ``[kiss]`` (KISS-ICP odometry) and
-``[speed]`` (the opt-in fast mode, which gives up bit-identical output; off by default).
+``[speed]`` (the opt-in fast mode, which gives up bit-identical output; off by default) and
+``[dynamics]`` (what removes moving objects: labels, free space, both or nothing).
 Each part of the code is handed the section it reads; the math never sees the whole config.
 
 Files are TOML, parsed with ``tomllib`` and never evaluated; unknown tables or keys and wrong types
@@ -33,7 +34,7 @@ from gtrefine.errors import ConfigError
 
 __all__ = [
     "ConfigError", "GtConfig", "ScanConfig", "WindowConfig", "IcpConfig", "GateConfig", "FilterConfig",
-    "OutputConfig", "PoseConfig", "KissConfig", "SpeedConfig", "load_config", "config_from_dict", "tables_from_dict",
+    "OutputConfig", "PoseConfig", "KissConfig", "SpeedConfig", "DynamicsConfig", "load_config", "config_from_dict", "tables_from_dict",
     "tables_to_dict", "read_toml", "to_toml", "unknown_key",
 ]
 
@@ -41,6 +42,7 @@ VARIANTS = ("v1", "v2", "v3")
 POSE_BACKENDS = ("small_gicp", "open3d")
 ANCHOR_FRAMES = ("pose", "refined")
 SPEED_MODES = ("exact", "fast")
+DYNAMICS_METHODS = ("auto", "labels", "free-space", "both", "none")
 CONFIG_HEADER = "gtrefine configuration (load with --config FILE)"
 MAX_TOML_DEPTH = 8  # tables of tables; deeper files are refused before they reach the loader
 MAX_FRAMES_PER_SHARD = 1_000_000  # shard names carry six-digit frame numbers
@@ -218,10 +220,53 @@ class SpeedConfig(Section):
         return self.mode == "fast"
 
 
+@dataclass(frozen=True)
+class DynamicsConfig(Section):
+    """What removes moving objects from the scans a build accumulates (docs/gtrefine.md, "Moving
+    objects"). ``labels``: the moving classes 252..259 where labels exist; ``free-space``: points in
+    space that another scan's rays passed through (DUFOMap); ``both``; ``none``. ``auto`` (the
+    default) is ``labels`` where the sequence has labels and ``free-space`` where it has none; a
+    build saves the method it resolved to."""
+
+    method: str = "auto"
+    resolution: float = 0.1  # metres, DUFOMap's voxel size
+    inflate_hits: float = 0.2  # metres, d_s: free space this close to a hit is not trusted
+    inflate_unknown: int = 1  # voxels, d_p: free voxels this close to unknown ones are not trusted
+    max_range: float = 30.0  # metres: each scan casts its rays to the points within this range
+    context_scans: int = 17  # a scan is judged by the free space of the scans up to this far from it
+    block_scans: int = 64  # scans judged together by one map (the map holds them and their context)
+
+    def __post_init__(self) -> None:
+        self._choice("method", DYNAMICS_METHODS)
+        self._positive("resolution", "max_range")
+        if not (math.isfinite(self.inflate_hits) and self.inflate_hits >= 0):
+            raise ConfigError(f"inflate_hits = {self.inflate_hits}: must be a finite number >= 0")
+        self._at_least(0, "inflate_unknown", "context_scans")
+        self._at_least(1, "block_scans")
+
+    def resolved(self, has_labels: bool) -> DynamicsConfig:
+        """``auto`` made concrete for a sequence with or without labels."""
+        if self.method != "auto":
+            return self
+        return self.replace(method="labels" if has_labels else "free-space")
+
+    @property
+    def uses_labels(self) -> bool:
+        return self.method in ("labels", "both", "auto")
+
+    @property
+    def uses_free_space(self) -> bool:
+        return self.method in ("free-space", "both")
+
+    def map_settings(self) -> dict[str, Any]:
+        """What a free-space mask depends on (besides the scans and their poses)."""
+        return {k: v for k, v in self.to_dict().items() if k != "method"}
+
+
 SECTIONS: dict[str, type] = {
     "scan": ScanConfig, "window": WindowConfig, "icp": IcpConfig, "gates": GateConfig,
     "filters": FilterConfig, "output": OutputConfig, "poses": PoseConfig, "kiss": KissConfig,
-    "speed": SpeedConfig,
+    "speed": SpeedConfig, "dynamics": DynamicsConfig,
 }
 
 # The flat keys of files written before the sections, and where each lives now.
@@ -261,6 +306,7 @@ class GtConfig:
     poses: PoseConfig = PoseConfig()
     kiss: KissConfig = KissConfig()
     speed: SpeedConfig = SpeedConfig()
+    dynamics: DynamicsConfig = DynamicsConfig()
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -276,6 +322,13 @@ class GtConfig:
     @property
     def uses_icp(self) -> bool:
         return self.variant == "v2"
+
+    def for_sequence(self, has_labels: bool) -> GtConfig:
+        """The config a build of a sequence with or without labels runs: ``[dynamics] method`` made
+        concrete, and ``[scan] drop_moving`` off where the method does not use labels."""
+        dynamics = self.dynamics.resolved(has_labels)
+        scan = self.scan if dynamics.uses_labels else self.scan.replace(drop_moving=False)
+        return dataclasses.replace(self, dynamics=dynamics, scan=scan)
 
     def replace(self, **changes: Any) -> GtConfig:
         """A copy with ``variant`` or whole sections replaced, or ``section={"key": value}`` changes."""
@@ -294,6 +347,7 @@ class GtConfig:
         return {
             "scan": {"min_range": self.scan.min_range, "drop_moving": self.scan.drop_moving},
             "gates": self.gates.to_dict(), "poses": self.poses.to_dict(), "kiss": self.kiss.to_dict(),
+            **({"dynamics": self.dynamics.to_dict()} if self.dynamics.uses_free_space else {}),
         }
 
     @classmethod

@@ -47,6 +47,8 @@ from gtrefine.io.shards import (
     write_npz_frame, write_shard,
 )
 from gtrefine.pipeline.window import build_anchor, window_indices
+from gtrefine.pipeline.dynamics import dynamics_step, record_dynamics, report_dynamics
+from gtrefine.io.dynamic_masks import DynamicMasks
 
 CONFIG_NAME = "config.toml"
 PARTS_DIR = ".parts"
@@ -127,18 +129,19 @@ def parent_gone(parent: tuple[str, int] | None) -> bool:
 
 def run_chunk(
     source: SequenceSource, config_values: dict[str, Any], anchors: list[int], parts_dir: str, threads: int,
-    parent: tuple[str, int] | None = None,
+    parent: tuple[str, int] | None = None, dynamic: DynamicMasks | None = None,
 ) -> tuple[dict[int, str], dict[int, float]]:
     """Worker task: builds the anchors (ascending, contiguous) and writes one part file each.
 
     Returns the anchors that failed with their error (the others are on disk), and the seconds
     each built anchor took (its share of scan preparation included). A frame left with no points
     fails with that reason. When ``parent`` (the main process's host and pid) has died, the worker
-    exits before its next anchor instead of computing for nobody.
+    exits before its next anchor instead of computing for nobody. ``dynamic``: the free-space masks
+    of the dynamics step, where it uses free space.
     """
     config = GtConfig.from_dict(config_values)
     sequence = source.open()
-    cache = ScanCache(sequence, config)
+    cache = ScanCache(sequence, config, dynamic)
     failures: dict[int, str] = {}
     seconds: dict[int, float] = {}
     for anchor in anchors:
@@ -388,6 +391,7 @@ def build_sequence(
         poses_file = refinement.poses_path
     source = SequenceSource(str(root), str(seq), str(poses_file) if poses_file else None, dataset)
     sequence = source.open()
+    config = config.for_sequence(sequence.has_labels)
     anchors = parse_frames(frames, len(sequence))
     folder = Path(out) / name / plain_name(sequence.name, "sequence", BuildError)
     for path in getattr(sequence, "scan_paths", []):
@@ -448,10 +452,11 @@ def _locked_build(source: SequenceSource, sequence: Any, folder: Path, config: G
         atomic_write_text(config_path, text)
     for line in output.verify() + output.clean_parts():
         notice(line)
+    threads = threads_per_task(backend, workers)
+    dynamics = dynamics_step(source, len(sequence), anchors, folder, config, runner, threads, inputs, progress)
 
     done_before = output.built_frames() | output.part_frames()
     todo = [a for a in anchors if a not in done_before]
-    threads = threads_per_task(backend, workers)
     chunks = chunk_anchors(todo, workers, config.output.frames_per_shard)
     manifest["status"] = "running"
     manifest["pid"] = os.getpid()
@@ -491,7 +496,8 @@ def _locked_build(source: SequenceSource, sequence: Any, folder: Path, config: G
         output.parts.mkdir(parents=True, exist_ok=True)
         parent = (socket.gethostname(), os.getpid())
         tasks = [
-            (chunk, (source, config.to_dict(), chunk, str(output.parts), threads, parent))
+            (chunk, (source, config.to_dict(), chunk, str(output.parts), threads, parent,
+                     dynamics.masks if dynamics is not None else None))
             for chunk in chunks
         ]
         try:
@@ -553,6 +559,10 @@ def _locked_build(source: SequenceSource, sequence: Any, folder: Path, config: G
             "seconds_per_frame": _seconds_summary(frame_seconds),
         }
     )
+    if dynamics is not None:
+        manifest["dynamics"] = record_dynamics(dynamics, folder, sequence.name, sorted(set(anchors) & built),
+                                               config.window.half_window)
+        report_dynamics(manifest["dynamics"])
     _write_manifest(folder, manifest)
     return summary
 
@@ -600,6 +610,8 @@ def _open_manifest(folder: Path, config: GtConfig, fmt: str, inputs: dict[str, A
     for name, default in GtConfig().to_dict().items():  # a section added since (speed): its default is what ran
         if isinstance(default, dict) and name not in saved_config:
             saved_config[name] = default
+    if "dynamics" not in manifest.get("config", {}):  # before [dynamics], labels (where there were any) ran
+        saved_config["dynamics"] = {**saved_config["dynamics"], "method": "labels"}
     differences = setting_differences(saved_config, config.to_dict())
     if manifest.get("format") != fmt:
         differences.append(f"format: {manifest.get('format')!r} -> {fmt!r}")
