@@ -3,7 +3,8 @@
 ``dynamics/block_SSSSSS-EEEEEE.npz`` (scans SSSSSS .. EEEEEE - 1), written atomically, no pickle:
 
 - ``key``: what the masks depend on (settings, poses, inputs); a file of another key is stale;
-- ``points`` (K,) int64: each scan's raw point count;
+- ``points`` (K,) int64: each scan's raw point count (-1: the scan did not read; the block is
+  made again by the next run);
 - ``bits`` (uint8) and ``offsets`` (K + 1,): each scan's mask over its raw points, ``np.packbits``
   of it at ``bits[offsets[k]:offsets[k + 1]]`` (empty where the method does not use free space);
 - ``stats`` (K, 4) int64, over each scan's prepared points before any removal: points judged
@@ -58,7 +59,7 @@ class BlockFile:
     def mask(self, index: int) -> np.ndarray | None:
         k = index - self.scans.start
         start, stop = int(self.offsets[k]), int(self.offsets[k + 1])
-        if start == stop and self.points[k] > 0:
+        if self.points[k] < 0 or (start == stop and self.points[k] > 0):  # unreadable, or not judged
             return None
         return np.unpackbits(self.bits[start:stop], count=int(self.points[k])).astype(bool)
 

@@ -75,7 +75,7 @@ def judge_block(source: SequenceSource, config_values: dict[str, Any], scan_valu
     scan_config = ScanConfig.from_dict(scan_values)
     settings = config.dynamics
     sequence = source.open()
-    scans = {j: sequence.scan(j) for j in mapped if settings.uses_free_space or j in judged}
+    scans = {j: _read_scan(sequence, j) for j in mapped if settings.uses_free_space or j in judged}
     masks: dict[int, np.ndarray | None] = {j: None for j in judged}
     if settings.uses_free_space:
         if sequence.poses is None:
@@ -89,10 +89,22 @@ def judge_block(source: SequenceSource, config_values: dict[str, Any], scan_valu
         for j in judged:  # points beyond the preparation's crop are never kept: not judged
             masks[j] = np.zeros(len(scans[j]), dtype=bool)
             masks[j][near[j]] = found[j - mapped.start]
+    readable = {j: scans[j] is not UNREADABLE for j in judged}
     stats = np.array([_scan_stats(sequence, j, scans[j], masks[j], scan_config, settings.uses_labels)
-                      for j in judged], dtype=np.int64)
-    write_block(Path(path), key, [masks[j] for j in judged], [len(scans[j]) for j in judged], stats)
+                      if readable[j] else [0, 0, 0, 0] for j in judged], dtype=np.int64).reshape(-1, 4)
+    write_block(Path(path), key, [masks[j] if readable[j] else None for j in judged],
+                [len(scans[j]) if readable[j] else -1 for j in judged], stats)
     return len(judged)
+
+
+UNREADABLE = np.zeros((0, 4), np.float32)  # a scan that does not read: no rays, no mask (its frames fail)
+
+
+def _read_scan(sequence: Any, index: int) -> np.ndarray:
+    try:
+        return sequence.scan(index)
+    except Exception:  # noqa: BLE001 - the frames that need it fail with its error; a rerun redoes the block
+        return UNREADABLE
 
 
 def _ray_points(scan: np.ndarray, min_range: float, max_range: float, resolution: float) -> np.ndarray:
@@ -132,7 +144,7 @@ def run_dynamics(source: SequenceSource, count: int, needed: range, folder: Path
         if stale.name not in names and (stale.is_file() or stale.is_symlink()):
             stale.unlink()
     blocks = [(judged, mapped) for judged, mapped in blocks if judged.start < needed.stop and needed.start < judged.stop]
-    todo = [(judged, mapped) for judged, mapped in blocks if read_block(folder / block_name(judged), key) is None]
+    todo = [(judged, mapped) for judged, mapped in blocks if not _reusable(folder / block_name(judged), key)]
     tasks = [(judged.start, (source, config.to_dict(), scan.to_dict(), judged, mapped,
                              str(folder / block_name(judged)), key, threads)) for judged, mapped in todo]
     total = sum(len(judged) for judged, _ in blocks)
@@ -153,6 +165,12 @@ def run_dynamics(source: SequenceSource, count: int, needed: range, folder: Path
     masks = DynamicMasks(folder, key, settings.block_scans, count) if settings.uses_free_space else None
     return DynamicsStep(settings.method, folder, key, masks, stats, total, len(blocks), len(todo),
                         time.time() - started)
+
+
+def _reusable(path: Path, key: str) -> bool:
+    """A block made with ``key`` in which every scan read (one with unreadable scans is redone)."""
+    block = read_block(path, key)
+    return block is not None and bool((block.points >= 0).all())
 
 
 def _bar(total: int, initial: int, progress: bool) -> Any:

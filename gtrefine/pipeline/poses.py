@@ -44,6 +44,8 @@ from gtrefine.datasets import DEFAULT_DATASET, LidarSequence, SequenceSource
 from gtrefine.core.posegraph import Edge, optimize, uncovered_gaps
 from gtrefine.pipeline.odometry import kiss_icp_poses
 from gtrefine.pipeline.preprocess import full_scan_points
+from gtrefine.pipeline.dynamics import DYNAMICS_DIR, run_dynamics
+from gtrefine.io.dynamic_masks import DynamicMasks
 from gtrefine.core.icp import gate
 from gtrefine.io.registration_chunks import CHUNKS_DIR, chunk_files, chunk_metadata, chunk_name, read_chunk, write_chunk
 from gtrefine.io.registration_log import REGISTRATION_LOG_NAME, REASONS, Registration, log_table
@@ -84,8 +86,9 @@ class PoseRefinement:
         return self.folder / REGISTRATION_LOG_NAME
 
 
-def scan_cloud(sequence: LidarSequence, index: int, config: GtConfig, threads: int = 1) -> RegistrationCloud:
-    points = full_scan_points(sequence, index, config.scan, config.poses.crop_radius)
+def scan_cloud(sequence: LidarSequence, index: int, config: GtConfig, threads: int = 1,
+               dynamic: DynamicMasks | None = None) -> RegistrationCloud:
+    points = full_scan_points(sequence, index, config.scan, config.poses.crop_radius, dynamic)
     return registration_cloud(voxel_downsample(points, config.poses.voxel), config.poses, threads)
 
 
@@ -132,7 +135,7 @@ def scan_error_text(sequence: LidarSequence, index: int, error: BaseException) -
 
 
 def graph_chunk(source: SequenceSource, config_values: dict[str, Any], sources: range, threads: int,
-                path: str, key: str) -> tuple[int, dict[int, str]]:
+                path: str, key: str, dynamic: DynamicMasks | None = None) -> tuple[int, dict[int, str]]:
     """Worker task: the registrations of the scans ``sources`` (contiguous) with their next K scans,
     written to the chunk file ``path``; returns (scans, the scans that could not be read).
 
@@ -148,7 +151,7 @@ def graph_chunk(source: SequenceSource, config_values: dict[str, Any], sources: 
     def cloud(index: int) -> RegistrationCloud | None:
         if index not in clouds:
             try:
-                clouds[index] = scan_cloud(sequence, index, config, threads)
+                clouds[index] = scan_cloud(sequence, index, config, threads, dynamic)
             except Exception as error:  # noqa: BLE001 - reported by scan, the run goes on
                 clouds[index] = None
                 scan_errors[index] = scan_error_text(sequence, index, error)
@@ -194,7 +197,8 @@ def _chunk_key(config: GtConfig, inputs: dict[str, Any]) -> str:
 
 
 def graph_poses(sequence: LidarSequence, source: SequenceSource, config: GtConfig, folder: Path, runner: Runner,
-                threads: int, key: str, progress: bool) -> tuple[np.ndarray, list[Registration], dict[str, Any], dict[int, str]]:
+                threads: int, key: str, progress: bool, dynamic: DynamicMasks | None = None,
+                ) -> tuple[np.ndarray, list[Registration], dict[str, Any], dict[int, str]]:
     """(poses, registrations, graph details, scans that could not be read). Registrations are made
     in chunks (:func:`graph_chunks`) written to ``folder/registrations``; chunks already there with
     the same ``key`` and no scan errors are reused, so an interrupted run redoes only the rest."""
@@ -212,8 +216,8 @@ def graph_poses(sequence: LidarSequence, source: SequenceSource, config: GtConfi
     phase_started = time.time()
     bar = _bar(count, f"poses (graph) seq {sequence.name}: registrations", progress,
                initial=count - sum(len(c) for c in todo))
-    tasks = [(chunk.start, (source, config.to_dict(), chunk, threads, str(chunk_dir / chunk_name(chunk)), key))
-             for chunk in todo]
+    tasks = [(chunk.start, (source, config.to_dict(), chunk, threads, str(chunk_dir / chunk_name(chunk)), key,
+                            dynamic)) for chunk in todo]
     try:
         for _, (size, _errors) in runner(graph_chunk, tasks):
             if bar is not None:
@@ -271,18 +275,19 @@ def _typical_information(edges: list[Edge]) -> np.ndarray:
     return np.median(np.array(odometry), axis=0) if odometry else np.eye(6)
 
 
-def sequential_poses(sequence: LidarSequence, config: GtConfig, progress: bool) -> tuple[np.ndarray, list[Registration], dict[str, Any]]:
+def sequential_poses(sequence: LidarSequence, config: GtConfig, progress: bool, dynamic: DynamicMasks | None = None,
+                     ) -> tuple[np.ndarray, list[Registration], dict[str, Any]]:
     threads = usable_cores()
     dataset = sequence.poses
     refined = dataset.copy()
-    clouds: dict[int, RegistrationCloud] = {0: scan_cloud(sequence, 0, config, threads)}
+    clouds: dict[int, RegistrationCloud] = {0: scan_cloud(sequence, 0, config, threads, dynamic)}
     registrations = [not_registered(0, -1, 0, len(clouds[0]), 0, np.eye(4), "no_reference")]
     bar = _bar(len(sequence), f"poses (sequential) seq {sequence.name}", progress)
     try:
         if bar is not None:
             bar.update(1)
         for i in range(1, len(sequence)):
-            clouds[i] = scan_cloud(sequence, i, config, threads)
+            clouds[i] = scan_cloud(sequence, i, config, threads, dynamic)
             references = range(max(0, i - config.poses.reference_scans), i)
             for stale in [k for k in clouds if k < references.start]:
                 del clouds[stale]
@@ -368,6 +373,25 @@ def _check_existing(folder: Path, method: str | None, root: str | os.PathLike, s
     return manifest
 
 
+def static_points_step(source: SequenceSource, sequence: LidarSequence, folder: Path, config: GtConfig, method: str,
+                       runner: Runner, threads: int, manifest: dict[str, Any], progress: bool) -> DynamicMasks | None:
+    """Free-space masks of the scans placed by the poses being refined, so that registration sees
+    static points only (``[dynamics]`` free-space or both; kiss-icp has no poses to place them by)."""
+    if not config.dynamics.uses_free_space or method == "kiss-icp":
+        return None
+    scan = config.scan.replace(crop_radius=config.poses.crop_radius, use_frustum=False)
+    try:
+        step = run_dynamics(source, len(sequence), range(len(sequence)), folder / DYNAMICS_DIR, config, scan,
+                            runner, threads, manifest["inputs"], progress)
+    except Exception as error:
+        raise PoseError(f"the dynamics step stopped ({type(error).__name__}: {error}); rerun the same command "
+                        "to resume") from error
+    manifest["dynamics"] = {"method": step.method, "blocks": step.blocks, "blocks_made": step.blocks_made,
+                            "wall_s": round(step.wall_s, 3),
+                            "points_judged_dynamic": int(np.maximum(step.stats[:, 0], 0).sum())}
+    return step.masks
+
+
 def refine_poses(
     root: str | os.PathLike,
     seq: str,
@@ -403,6 +427,7 @@ def refine_poses(
     started = time.time()
     source = SequenceSource(str(root), str(seq), str(poses_file) if poses_file else None, dataset, require_poses=False)
     sequence = source.open()
+    config = config.for_sequence(sequence.has_labels)
     if method == "kiss-icp" and poses_file is not None:
         raise PoseError("--method kiss-icp estimates the poses from the scans alone; it takes no --poses file")
     folder = Path(out) / POSES_DIR / sequence.name
@@ -434,12 +459,14 @@ def refine_poses(
 
         details: dict[str, Any] = {}
         scan_errors: dict[int, str] = {}
+        dynamic = static_points_step(source, sequence, folder, config, chosen, runner,
+                                     threads_per_task(backend, workers), manifest, progress)
         if chosen == "graph":
             key = _chunk_key(config, manifest["inputs"])
             poses, registrations, details, scan_errors = graph_poses(
-                sequence, source, config, folder, runner, threads_per_task(backend, workers), key, progress)
+                sequence, source, config, folder, runner, threads_per_task(backend, workers), key, progress, dynamic)
         elif chosen == "sequential":
-            poses, registrations, details = sequential_poses(sequence, config, progress)
+            poses, registrations, details = sequential_poses(sequence, config, progress, dynamic)
         else:
             poses, registrations = kiss_icp_poses(sequence, config, progress)
         writing_started = time.time()

@@ -66,6 +66,13 @@ class SynthConfig(Section):
     moving_car_spacing: float = 45.0
     moving_speed_min: float = 0.6
     moving_speed_max: float = 1.4
+    # Things that move for part of the sequence, with per-point truth (gtrefine.synth.movers): parked
+    # cars that drive off half-way, pedestrians (the last one crossing beyond the drive's end),
+    # cyclists on the sidewalks, trucks in the oncoming lane.
+    departing_cars: int = 0
+    pedestrians: int = 0
+    cyclists: int = 0
+    trucks: int = 0
     # Drift of the written poses: a random walk with bias on the frame-to-frame motion (LiDAR frame).
     drift: float = 1.0  # scales all drift terms: 0 writes the true poses, 2 doubles the drift
     bias_translation: float = 0.012  # metres a frame: size of the initial bias, in a random direction
@@ -109,6 +116,9 @@ class SynthConfig(Section):
         for name in non_negative:
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} = {getattr(self, name)}: must be >= 0")
+        for name in ("departing_cars", "pedestrians", "cyclists", "trucks"):
+            if not 0 <= getattr(self, name) <= 1000:
+                raise ConfigError(f"{name} = {getattr(self, name)}: must be between 0 and 1000")
         for name in ("dropout", "parked_car_probability", "gap_probability"):
             if not 0 <= getattr(self, name) < 1:
                 raise ConfigError(f"{name} = {getattr(self, name)}: must be in [0, 1)")

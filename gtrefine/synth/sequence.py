@@ -8,6 +8,7 @@ complete, so a half-written sequence never looks like a finished one.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 from dataclasses import dataclass
@@ -27,10 +28,13 @@ from gtrefine.synth.drift import drift_summary, drifted_poses
 from gtrefine.synth.lidar import Scanner
 from gtrefine.synth.road import CrossSection, Road
 from gtrefine.synth.street import (
-    STREAM_DRIFT, STREAM_DRIVE, STREAM_ROAD, STREAM_SCAN, STREAM_SURFACE, build_street, rng_for,
+    STREAM_DRIFT, STREAM_DRIVE, STREAM_MOVERS, STREAM_ROAD, STREAM_SCAN, STREAM_SURFACE, build_street, rng_for,
 )
+from gtrefine.synth.movers import motion_truth, movers_along
 from gtrefine.synth.surface import sample_surface, write_surface
 from gtrefine.synth.trajectory import Drive, lidar_poses
+
+MOVED_DIR = "moved"  # per scan, uint8 per point: 0 static, 1 moving now, 2 at rest now, moving at another frame
 
 
 def synthesize(
@@ -119,8 +123,11 @@ def replace_folder(source: Path, target: Path) -> None:
 def write_sequence(folder: Path, seq: str, frames: int, seed: int, config: SynthConfig, progress: bool, threads: int) -> None:
     (folder / "velodyne").mkdir(parents=True)
     (folder / "labels").mkdir()
+    (folder / MOVED_DIR).mkdir()
     route = plan_route(config, frames, seed)
     street = build_street(config, route.road, route.s_min, route.s_max, route.drive.lane, 0.0, frames, seed)
+    movers = movers_along(config, route.ego_s, route.drive.lane, rng_for(seed, STREAM_MOVERS))
+    street = dataclasses.replace(street, movers=tuple(movers))
     true_poses, to_world = route.world_poses, route.map_to_world
     static = street.static.transformed(to_world)
     ego_s = route.ego_s
@@ -131,6 +138,7 @@ def write_sequence(folder: Path, seq: str, frames: int, seed: int, config: Synth
         points, labels = scanner.scan(true_poses[frame], moving, rng_for(seed, STREAM_SCAN, frame))
         points.tofile(folder / "velodyne" / f"{frame:06d}.bin")
         labels.tofile(folder / "labels" / f"{frame:06d}.label")
+        motion_truth(labels, movers, frame, frames).tofile(folder / MOVED_DIR / f"{frame:06d}.bin")
 
     (folder / "calib.txt").write_text(calibration_text(seq))
     tr = read_calib(folder / "calib.txt").Tr

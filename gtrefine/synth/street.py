@@ -14,6 +14,7 @@ import numpy as np
 from gtrefine.core.geometry import make_transform, rotation_about_z
 from gtrefine.synth import objects
 from gtrefine.synth.config import SynthConfig
+from gtrefine.synth.movers import Mover
 from gtrefine.synth.mesh import MAX_EDGE, Mesh, concatenate, grid_quads, label_value, quads
 from gtrefine.synth.road import DASH_LENGTH, ROAD, ROAD_REFLECTIVITY, TERRAIN, TERRAIN_BUMP, CrossSection, Road
 
@@ -24,7 +25,7 @@ WINDOW_REFLECTIVITY = 0.08
 DEPTH_GRID = 0.05  # metres: facade reliefs are snapped to it
 # Independent random streams, one per kind of draw (np.random.default_rng([seed, stream, ...])).
 (STREAM_ROAD, STREAM_BUILDINGS, STREAM_POLES, STREAM_TREES, STREAM_PARKED, STREAM_MOVING, STREAM_GROUND,
- STREAM_DRIVE, STREAM_SCAN, STREAM_DRIFT, STREAM_SURFACE) = range(1, 12)
+ STREAM_DRIVE, STREAM_SCAN, STREAM_DRIFT, STREAM_SURFACE, STREAM_MOVERS) = range(1, 13)
 
 
 @dataclass(frozen=True)
@@ -52,6 +53,7 @@ class Street:
     s_max: float
     static: Mesh  # map frame
     moving_cars: list[MovingCar]
+    movers: tuple[Mover, ...] = ()  # things moving for part of the sequence (gtrefine.synth.movers)
 
     def placement(self, s: float, d: float, yaw: float = 0.0, follow_slope: bool = False) -> np.ndarray:
         """(4, 4) map pose of an object standing on the ground at (s, d), turned by ``yaw`` from the street."""
@@ -65,6 +67,10 @@ class Street:
             if self.s_min + 3 < s < self.s_max - 3 and abs(s - centre_s) < reach:
                 yaw = 0.0 if car.velocity > 0 else math.pi
                 placed.append(car.mesh.transformed(self.placement(s, car.d, yaw, follow_slope=True)))
+        for mover in self.movers:
+            s, d, moving = mover.state(frame)
+            if self.s_min + 3 < s < self.s_max - 3 and abs(s - centre_s) < reach:
+                placed.append(mover.labelled(moving).transformed(self.placement(s, d, mover.yaw(), True)))
         return concatenate(placed)
 
 
