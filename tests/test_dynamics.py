@@ -1,0 +1,123 @@
+"""The dynamics step: free space judged by DUFOMap on a hand-made scene, and in the build."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from gtrefine.config import ConfigError, DynamicsConfig, GtConfig, WindowConfig
+from gtrefine.core.dynamics import block_ranges, free_space_dynamic
+from gtrefine.errors import BuildError
+from gtrefine.pipeline.build import build_sequence
+from gtrefine.synth import SynthConfig
+from gtrefine.synth.lidar import Scanner
+from gtrefine.synth.mesh import box, concatenate, label_value
+
+WALL, BOX = label_value(50), label_value(252, 1)
+SCANNER = SynthConfig(beams=32, upper_beams=16, azimuth_steps=720, fov_up_deg=15.0, upper_block_bottom_deg=0.0,
+                      lower_block_top_deg=-1.0, fov_down_deg=-30.0, dropout=0.0)
+
+
+def corridor_scans(frames: int = 21) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+    """A sensor driving along a 40 m corridor (walls at y = +-3 m, no floor or ceiling) while a
+    1 m box floating 0.5-1.5 m up drives the other way 1.5 m to its left: per frame the points
+    (sensor frame), their labels, and the sensor poses."""
+    walls = concatenate([box(np.array([-25.0, y0, -2.0]), np.array([25.0, y1, 4.0]), WALL, 0.5)
+                         for y0, y1 in ((3.0, 3.2), (-3.2, -3.0))])
+    scanner = Scanner(walls, SCANNER, threads=1)
+    points, labels, poses = [], [], []
+    for frame in range(frames):
+        pose = np.eye(4)
+        pose[:3, 3] = [-10.0 + frame, 0.0, 1.0]
+        x = 10.0 - 1.0 * frame
+        moving = box(np.array([x - 0.5, 1.0, 0.5]), np.array([x + 0.5, 2.0, 1.5]), BOX, 0.5)
+        scan, label = scanner.scan(pose, moving, np.random.default_rng(frame))
+        points.append(scan[:, :3].astype(np.float64))
+        labels.append(label)
+        poses.append(pose)
+    return points, labels, np.array(poses)
+
+
+def test_a_box_moving_through_a_corridor_is_removed_and_no_wall_point(tmp_path):
+    points, labels, poses = corridor_scans()
+    masks = free_space_dynamic(points, points, poses, DynamicsConfig(), threads=1)
+    dynamic = np.concatenate(masks)
+    label = np.concatenate(labels)
+    on_box, on_wall = label == BOX, label == WALL
+    assert on_box.sum() > 1000 and on_wall.sum() > 100_000  # the scene is what the test says
+    assert dynamic[on_box].all(), f"{(~dynamic[on_box]).sum()} of {on_box.sum()} box points kept"
+    assert not dynamic[on_wall].any(), f"{dynamic[on_wall].sum()} wall points removed"
+
+
+def test_the_map_frame_does_not_change_the_verdict():
+    """The map is built in the first pose's frame: moving the whole scene changes nothing."""
+    points, _, poses = corridor_scans(9)
+    shift = np.eye(4)
+    shift[:3, 3] = [3000.0, -1200.0, 40.0]
+    here = free_space_dynamic(points, points, poses, DynamicsConfig(), threads=1)
+    there = free_space_dynamic(points, points, shift @ poses, DynamicsConfig(), threads=1)
+    assert all(np.array_equal(a, b) for a, b in zip(here, there))
+
+
+def test_blocks_cover_every_scan_once_with_their_context():
+    blocks = block_ranges(150, 64, 17)
+    assert [list(j) for j, _ in blocks] == [list(range(0, 64)), list(range(64, 128)), list(range(128, 150))]
+    assert [(m.start, m.stop) for _, m in blocks] == [(0, 81), (47, 145), (111, 150)]
+
+
+def test_dynamics_config_is_checked_and_auto_resolves_by_labels():
+    with pytest.raises(ConfigError, match="method"):
+        DynamicsConfig(method="free_space")
+    with pytest.raises(ConfigError, match="resolution"):
+        DynamicsConfig(resolution=0.0)
+    assert GtConfig().for_sequence(True).dynamics.method == "labels"
+    folder = GtConfig().for_sequence(False)
+    assert folder.dynamics.method == "free-space" and not folder.scan.drop_moving
+    assert GtConfig(dynamics=DynamicsConfig(method="none")).for_sequence(True).scan.drop_moving is False
+
+
+FAST = GtConfig(variant="v1", window=WindowConfig(half_window=2),
+                dynamics=DynamicsConfig(method="both", block_scans=3, context_scans=2))
+
+
+def _bytes(folder: Path) -> dict[str, bytes]:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*.parquet"))}
+
+
+def test_free_space_removes_moving_points_labels_do_not_see(tmp_path, drifting_root):
+    """Against the labels of a synthetic street: what free space removes is nearly all moving."""
+    true_poses = drifting_root / "sequences" / "00" / "poses_true.txt"
+    config = FAST.replace(dynamics={"method": "free-space"})
+    summary = build_sequence(drifting_root, "00", tmp_path, config, frames="4:7", poses_file=true_poses,
+                             progress=False)
+    manifest = json.loads((summary.folder / "manifest.json").read_text())
+    record = manifest["dynamics"]
+    assert manifest["config"]["dynamics"]["method"] == "free-space" and record["method"] == "free-space"
+    log = pq.read_table(summary.folder / "dynamics_log.parquet").to_pydict()
+    assert log["frame"] == [4, 5, 6] == record["per_frame"]["frame"]
+    moving, static = np.array(log["free_space_labelled_moving"]), np.array(log["free_space_labelled_static"])
+    assert (np.array(log["free_space"]) == moving + static).all() and moving.sum() > 0
+    assert static.sum() < 0.05 * moving.sum()
+    assert log["labels"] == [-1, -1, -1]  # labels were not used to remove anything
+
+
+@pytest.mark.slow
+def test_a_build_with_dynamics_resumes_to_identical_bytes_and_refuses_changed_settings(tmp_path, drifting_root):
+    reference = build_sequence(drifting_root, "00", tmp_path / "reference", FAST, frames="0:9", progress=False)
+    out = tmp_path / "resumed"
+    first = build_sequence(drifting_root, "00", out, FAST, frames="0:4", progress=False)
+    block = sorted((first.folder / "dynamics").glob("block_*.npz"))[-1]
+    block.write_bytes(block.read_bytes()[:100])  # a block cut short by the interruption
+    second = build_sequence(drifting_root, "00", out, FAST, frames="0:9", workers=2, progress=False)
+    assert (second.skipped, second.built) == (4, 5)
+    assert _bytes(second.folder) == _bytes(reference.folder)
+    for path in sorted((reference.folder / "dynamics").glob("block_*.npz")):
+        assert (second.folder / "dynamics" / path.name).read_bytes() == path.read_bytes()
+    with pytest.raises(BuildError, match="other settings .*dynamics.inflate_hits: 0.2 -> 0.3"):
+        build_sequence(drifting_root, "00", out, FAST.replace(dynamics={"inflate_hits": 0.3}), progress=False)
+    with pytest.raises(BuildError, match="other settings .*dynamics.method: 'both' -> 'labels'"):
+        build_sequence(drifting_root, "00", out, FAST.replace(dynamics={"method": "labels"}), progress=False)
