@@ -39,6 +39,7 @@ from gtrefine.errors import BuildError
 from gtrefine.io.atomic import atomic_write_parquet
 from gtrefine.io.dynamic_masks import STAT_COLUMNS, DynamicMasks, block_name, read_block, write_block
 from gtrefine.pipeline.preprocess import prepared_mask
+from gtrefine.pipeline.progress import progress_bar
 from gtrefine.pipeline.runners import Runner
 
 DYNAMICS_DIR = "dynamics"
@@ -148,14 +149,10 @@ def run_dynamics(source: SequenceSource, count: int, needed: range, folder: Path
     tasks = [(judged.start, (source, config.to_dict(), scan.to_dict(), judged, mapped,
                              str(folder / block_name(judged)), key, threads)) for judged, mapped in todo]
     total = sum(len(judged) for judged, _ in blocks)
-    bar = _bar(total, total - sum(len(judged) for judged, _ in todo), progress)
-    try:
+    initial = total - sum(len(judged) for judged, _ in todo)
+    with progress_bar(progress, total, "dynamics (free space)", initial=initial) as bar:
         for _, judged_count in runner(judge_block, tasks):
-            if bar is not None:
-                bar.update(judged_count)
-    finally:
-        if bar is not None:
-            bar.close()
+            bar.update(judged_count)
     stats = np.zeros((count, 4), dtype=np.int64)
     for judged, _ in blocks:
         block = read_block(folder / block_name(judged), key)
@@ -171,14 +168,6 @@ def _reusable(path: Path, key: str) -> bool:
     """A block made with ``key`` in which every scan read (one with unreadable scans is redone)."""
     block = read_block(path, key)
     return block is not None and bool((block.points >= 0).all())
-
-
-def _bar(total: int, initial: int, progress: bool) -> Any:
-    if not progress:
-        return None
-    from tqdm import tqdm
-
-    return tqdm(total=total, initial=initial, desc="dynamics (free space)", unit="scan", smoothing=0.1)
 
 
 def frame_figures(stats: np.ndarray, anchors: list[int], half_window: int) -> dict[str, list[int]]:
