@@ -232,7 +232,7 @@ class DynamicsConfig(Section):
     resolution: float = 0.1  # metres, DUFOMap's voxel size
     inflate_hits: float = 0.2  # metres, d_s: free space this close to a hit is not trusted
     inflate_unknown: int = 1  # voxels, d_p: free voxels this close to unknown ones are not trusted
-    max_range: float = 30.0  # metres: each scan casts its rays to the points within this range
+    max_range: float = 50.0  # metres: each scan casts its rays to the points within this range
     context_scans: int = 17  # a scan is judged by the free space of the scans up to this far from it
     block_scans: int = 64  # scans judged together by one map (the map holds them and their context)
 

@@ -121,3 +121,23 @@ def test_a_build_with_dynamics_resumes_to_identical_bytes_and_refuses_changed_se
         build_sequence(drifting_root, "00", out, FAST.replace(dynamics={"inflate_hits": 0.3}), progress=False)
     with pytest.raises(BuildError, match="other settings .*dynamics.method: 'both' -> 'labels'"):
         build_sequence(drifting_root, "00", out, FAST.replace(dynamics={"method": "labels"}), progress=False)
+
+
+def test_a_sigterm_after_free_space_still_reaches_the_python_handler():
+    """DUFOMap's logging installs its own SIGTERM handler (a stack dump, then death); the build's
+    handler, which records an interrupted run, must still be the one called."""
+    import subprocess
+    import sys
+
+    script = (
+        "import os, signal, time, numpy as np\n"
+        "from gtrefine.config import DynamicsConfig\n"
+        "from gtrefine.core.dynamics import free_space_dynamic\n"
+        "signal.signal(signal.SIGTERM, lambda *a: (print('handled', flush=True), os._exit(3)))\n"
+        "points = [np.random.default_rng(0).normal(size=(200, 3)) * 5]\n"
+        "free_space_dynamic(points, points, np.eye(4)[None], DynamicsConfig())\n"
+        "os.kill(os.getpid(), signal.SIGTERM)\n"
+        "time.sleep(5)\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 3 and "handled" in result.stdout, result.stderr[-500:]

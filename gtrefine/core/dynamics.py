@@ -14,6 +14,10 @@ sequence has driven (DUFOMap stores float32).
 from __future__ import annotations
 
 import os
+import signal
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -40,8 +44,9 @@ def free_space_dynamic(
 
     to_local = np.linalg.inv(poses[0]) if len(poses) else np.eye(4)
     placements = [to_local @ pose for pose in poses]
-    mapper = dufomap(settings.resolution, settings.inflate_hits, settings.inflate_unknown,
-                     num_threads=max(1, threads))
+    with _signal_handlers_kept():
+        mapper = dufomap(settings.resolution, settings.inflate_hits, settings.inflate_unknown,
+                         num_threads=max(1, threads))
     for rays, placement in zip(ray_points, placements):
         if len(rays):
             mapper.run(_float32(transform_points(rays, placement)), placement, cloud_transform=False)
@@ -55,6 +60,23 @@ def free_space_dynamic(
                                            cloud_transform=False))
         masks.append(labels.astype(bool))
     return masks
+
+
+@contextmanager
+def _signal_handlers_kept() -> Iterator[None]:
+    """DUFOMap starts Google logging, which installs its own handler of SIGTERM (it prints a stack
+    and kills the process): the handler Python had (the CLI's, that records an interrupted run)
+    is put back. Only the main thread can set handlers; elsewhere (a Dask worker's thread) there
+    is none of ours to keep."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    saved = signal.getsignal(signal.SIGTERM)
+    try:
+        yield
+    finally:
+        if saved is not None:
+            signal.signal(signal.SIGTERM, saved)
 
 
 def _float32(points: np.ndarray) -> np.ndarray:
