@@ -53,7 +53,9 @@ BUILDS = {  # name: (variant, dynamics method, poses: "true" or "written")
 }
 
 
-def judged_figures(folder: Path, sequence: Sequence, scans: range, config: GtConfig) -> dict[str, float]:
+def judged_figures(
+    folder: Path, sequence: Sequence, scans: range, config: GtConfig
+) -> dict[str, float]:
     """SA, DA, AA over the prepared points of ``scans``, from the build's own block files."""
     masks = {}
     for path in sorted((folder / "dynamics").glob("block_*.npz")):
@@ -71,12 +73,21 @@ def judged_figures(folder: Path, sequence: Sequence, scans: range, config: GtCon
         resting += np.bincount(judged[truth == 2].astype(int), minlength=2)
     sa = counts[0, 0] / max(1, counts[0].sum())
     da = counts[1, 1] / max(1, counts[1].sum())
-    return {"SA": 100 * sa, "DA": 100 * da, "AA": 100 * math.sqrt(sa * da), "static_points": int(counts[0].sum()),
-            "dynamic_points": int(counts[1].sum()), "static_removed": int(counts[0, 1]),
-            "resting_points": int(resting.sum()), "DA_resting": 100 * resting[1] / max(1, resting.sum())}
+    return {
+        "SA": 100 * sa,
+        "DA": 100 * da,
+        "AA": 100 * math.sqrt(sa * da),
+        "static_points": int(counts[0].sum()),
+        "dynamic_points": int(counts[1].sum()),
+        "static_removed": int(counts[0, 1]),
+        "resting_points": int(resting.sum()),
+        "DA_resting": 100 * resting[1] / max(1, resting.sum()),
+    }
 
 
-def run_seed(root: Path, out: Path, seed: int, frames: int, anchors: str, builds: list[str]) -> dict[str, dict]:
+def run_seed(
+    root: Path, out: Path, seed: int, frames: int, anchors: str, builds: list[str]
+) -> dict[str, dict]:
     if not (root / "sequences" / "00" / "moved").is_dir():
         synthesize(root, "00", frames, seed=seed, config=MOVERS, overwrite=True)
     folder = root / "sequences" / "00"
@@ -89,24 +100,47 @@ def run_seed(root: Path, out: Path, seed: int, frames: int, anchors: str, builds
         config = GtConfig(variant=variant, dynamics=DynamicsConfig(method=method))
         poses_file = folder / "poses_true.txt" if poses == "true" else None
         started = time.perf_counter()
-        summary = build_sequence(root, "00", out / name, config, frames=anchors, poses_file=poses_file, name=name,
-                                 progress=False)
+        summary = build_sequence(
+            root,
+            "00",
+            out / name,
+            config,
+            frames=anchors,
+            poses_file=poses_file,
+            name=name,
+            progress=False,
+        )
         wall = time.perf_counter() - started
         manifest = json.loads((summary.folder / "manifest.json").read_text())
         score = score_folder(summary.folder, sequence, truth)
-        row = {"accuracy_m2": score["accuracy_m2"], "ghost_pct": 100 * score["ghost_share"], "wall_s": wall,
-               "frame_s_median": manifest["runs"][-1]["seconds_per_frame"]["median"],
-               "points_per_frame": score["points_per_frame"]}
+        row = {
+            "accuracy_m2": score["accuracy_m2"],
+            "ghost_pct": 100 * score["ghost_share"],
+            "wall_s": wall,
+            "frame_s_median": manifest["runs"][-1]["seconds_per_frame"]["median"],
+            "points_per_frame": score["points_per_frame"],
+        }
         dynamics = manifest.get("dynamics")
         if dynamics is not None and method != "labels":
             row["dynamics_s_per_frame"] = dynamics["wall_s"] / (stop - start)
             row["dynamics_s_per_scan"] = dynamics["seconds_per_scan"]
             built = GtConfig.from_dict(manifest["config"])
-            row.update(judged_figures(summary.folder, sequence, range(max(0, start - 17), min(frames, stop + 17)),
-                                      built))
+            row.update(
+                judged_figures(
+                    summary.folder,
+                    sequence,
+                    range(max(0, start - 17), min(frames, stop + 17)),
+                    built,
+                )
+            )
         results[name] = row
-        print(f"seed {seed} {name:10s} " + " ".join(
-            f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()), flush=True)
+        print(
+            f"seed {seed} {name:10s} "
+            + " ".join(
+                f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()
+            ),
+            flush=True,
+        )
     return results
 
 
@@ -116,14 +150,22 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=50)
     parser.add_argument("--anchors", default="15:35")
     parser.add_argument("--builds", default=",".join(BUILDS), help=f"some of {', '.join(BUILDS)}")
-    parser.add_argument("--out", type=Path, help="keep the sequences and builds here (default: a temporary folder)")
+    parser.add_argument(
+        "--out", type=Path, help="keep the sequences and builds here (default: a temporary folder)"
+    )
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as scratch:
         base = args.out or Path(scratch)
         results = {}
         for seed in (int(s) for s in args.seeds.split(",")):
-            results[seed] = run_seed(base / f"street{seed}", base / f"out{seed}", seed, args.frames, args.anchors,
-                                     args.builds.split(","))
+            results[seed] = run_seed(
+                base / f"street{seed}",
+                base / f"out{seed}",
+                seed,
+                args.frames,
+                args.anchors,
+                args.builds.split(","),
+            )
     print(json.dumps({"frames": args.frames, "anchors": args.anchors, "results": results}))
 
 

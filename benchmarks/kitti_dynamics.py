@@ -1,6 +1,7 @@
-"""What free space removes from real scans: the KITTI sample (tests/data/semantickitti-mini, no labels).
+"""What free space removes from real scans: the KITTI sample (no labels).
 
-    python benchmarks/kitti_dynamics.py [--root tests/data/semantickitti-mini] [--png docs/img/kitti_dynamics.png]
+    python benchmarks/kitti_dynamics.py [--root tests/data/semantickitti-mini]
+                                        [--png docs/img/kitti_dynamics.png]
 
 Builds v1 of every frame with the default ``[dynamics]`` (free space, as for any sequence without
 labels), prints the points judged dynamic per scan (within the 15 m the build prepares and, of
@@ -37,7 +38,9 @@ def render(points: np.ndarray, removed: np.ndarray, path: Path, title: str) -> N
 
     figure, axis = plt.subplots(figsize=(9, 7))
     axis.scatter(points[~removed, 0], points[~removed, 1], s=0.05, c="0.6", linewidths=0)
-    axis.scatter(points[removed, 0], points[removed, 1], s=0.8, c="red", linewidths=0, label="judged dynamic")
+    axis.scatter(
+        points[removed, 0], points[removed, 1], s=0.8, c="red", linewidths=0, label="judged dynamic"
+    )
     axis.set_aspect("equal")
     axis.set_xlabel("x (m), scan 0's LiDAR frame")
     axis.set_ylabel("y (m)")
@@ -64,21 +67,41 @@ def main() -> None:
                 scan = sequence.scan(j)
                 mask = block.mask(j)
                 near = range_mask(scan, config.scan.min_range, config.scan.crop_radius)
-                keep, _ = prepared_mask(scan, None, sequence.lidar_to_image,
-                                        config.scan.image_size(sequence.image_size), config.scan)
-                print(f"scan {j}: {len(scan):,} points, {int((mask & near).sum()):,} of the "
-                      f"{int(near.sum()):,} within 3.5-15 m judged dynamic, {int((mask & keep).sum()):,} of "
-                      f"the {int(keep.sum()):,} the build prepares (frustum)")
+                keep, _ = prepared_mask(
+                    scan,
+                    None,
+                    sequence.lidar_to_image,
+                    config.scan.image_size(sequence.image_size),
+                    config.scan,
+                )
+                print(
+                    f"scan {j}: {len(scan):,} points, {int((mask & near).sum()):,} of the "
+                    f"{int(near.sum()):,} within 3.5-15 m judged dynamic, "
+                    f"{int((mask & keep).sum()):,} of "
+                    f"the {int(keep.sum()):,} the build prepares (frustum)"
+                )
                 world = transform_points(scan[near, :3].astype(np.float64), sequence.poses[j])
                 placed.append(world)
                 removed.append(mask[near])
         record = manifest["dynamics"]
         print("per frame, window points judged dynamic:", record["per_frame"]["free_space"])
-        print(json.dumps({"method": record["method"], "summary": record["summary"], "wall_s": record["wall_s"]}))
+        print(
+            json.dumps(
+                {
+                    "method": record["method"],
+                    "summary": record["summary"],
+                    "wall_s": record["wall_s"],
+                }
+            )
+        )
         points, removed_all = np.concatenate(placed), np.concatenate(removed)
-        render(points, removed_all, args.png,
-               f"KITTI sample, {len(sequence)} scans: {int(removed_all.sum()):,} of "
-               f"{len(points):,} points within 15 m judged dynamic by free space")
+        render(
+            points,
+            removed_all,
+            args.png,
+            f"KITTI sample, {len(sequence)} scans: {int(removed_all.sum()):,} of "
+            f"{len(points):,} points within 15 m judged dynamic by free space",
+        )
         print(f"wrote {args.png}")
 
 

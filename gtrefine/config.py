@@ -34,7 +34,8 @@ from gtrefine.errors import ConfigError
 
 __all__ = [
     "ConfigError", "GtConfig", "ScanConfig", "WindowConfig", "IcpConfig", "GateConfig", "FilterConfig",
-    "OutputConfig", "PoseConfig", "KissConfig", "SpeedConfig", "DynamicsConfig", "load_config", "config_from_dict", "tables_from_dict",
+    "OutputConfig", "PoseConfig", "KissConfig", "SpeedConfig", "DynamicsConfig",
+    "load_config", "config_from_dict", "tables_from_dict",
     "tables_to_dict", "read_toml", "to_toml", "unknown_key",
 ]
 
@@ -233,7 +234,7 @@ class DynamicsConfig(Section):
     inflate_hits: float = 0.2  # metres, d_s: free space this close to a hit is not trusted
     inflate_unknown: int = 1  # voxels, d_p: free voxels this close to unknown ones are not trusted
     max_range: float = 50.0  # metres: each scan casts its rays to the points within this range
-    context_scans: int = 17  # a scan is judged by the free space of the scans up to this far from it
+    context_scans: int = 17  # a scan is judged by the free space of scans up to this far from it
     block_scans: int = 64  # scans judged together by one map (the map holds them and their context)
 
     def __post_init__(self) -> None:

@@ -18,16 +18,28 @@ from gtrefine.synth.lidar import Scanner
 from gtrefine.synth.mesh import box, concatenate, label_value
 
 WALL, BOX = label_value(50), label_value(252, 1)
-SCANNER = SynthConfig(beams=32, upper_beams=16, azimuth_steps=720, fov_up_deg=15.0, upper_block_bottom_deg=0.0,
-                      lower_block_top_deg=-1.0, fov_down_deg=-30.0, dropout=0.0)
+SCANNER = SynthConfig(
+    beams=32,
+    upper_beams=16,
+    azimuth_steps=720,
+    fov_up_deg=15.0,
+    upper_block_bottom_deg=0.0,
+    lower_block_top_deg=-1.0,
+    fov_down_deg=-30.0,
+    dropout=0.0,
+)
 
 
 def corridor_scans(frames: int = 21) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
     """A sensor driving along a 40 m corridor (walls at y = +-3 m, no floor or ceiling) while a
     1 m box floating 0.5-1.5 m up drives the other way 1.5 m to its left: per frame the points
     (sensor frame), their labels, and the sensor poses."""
-    walls = concatenate([box(np.array([-25.0, y0, -2.0]), np.array([25.0, y1, 4.0]), WALL, 0.5)
-                         for y0, y1 in ((3.0, 3.2), (-3.2, -3.0))])
+    walls = concatenate(
+        [
+            box(np.array([-25.0, y0, -2.0]), np.array([25.0, y1, 4.0]), WALL, 0.5)
+            for y0, y1 in ((3.0, 3.2), (-3.2, -3.0))
+        ]
+    )
     scanner = Scanner(walls, SCANNER, threads=1)
     points, labels, poses = [], [], []
     for frame in range(frames):
@@ -65,7 +77,11 @@ def test_the_map_frame_does_not_change_the_verdict():
 
 def test_blocks_cover_every_scan_once_with_their_context():
     blocks = block_ranges(150, 64, 17)
-    assert [list(j) for j, _ in blocks] == [list(range(0, 64)), list(range(64, 128)), list(range(128, 150))]
+    assert [list(j) for j, _ in blocks] == [
+        list(range(0, 64)),
+        list(range(64, 128)),
+        list(range(128, 150)),
+    ]
     assert [(m.start, m.stop) for _, m in blocks] == [(0, 81), (47, 145), (111, 150)]
 
 
@@ -77,37 +93,56 @@ def test_dynamics_config_is_checked_and_auto_resolves_by_labels():
     assert GtConfig().for_sequence(True).dynamics.method == "labels"
     folder = GtConfig().for_sequence(False)
     assert folder.dynamics.method == "free-space" and not folder.scan.drop_moving
-    assert GtConfig(dynamics=DynamicsConfig(method="none")).for_sequence(True).scan.drop_moving is False
+    assert (
+        GtConfig(dynamics=DynamicsConfig(method="none")).for_sequence(True).scan.drop_moving
+        is False
+    )
 
 
-FAST = GtConfig(variant="v1", window=WindowConfig(half_window=2),
-                dynamics=DynamicsConfig(method="both", block_scans=3, context_scans=2))
+FAST = GtConfig(
+    variant="v1",
+    window=WindowConfig(half_window=2),
+    dynamics=DynamicsConfig(method="both", block_scans=3, context_scans=2),
+)
 
 
 def _bytes(folder: Path) -> dict[str, bytes]:
-    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*.parquet"))}
+    return {
+        p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*.parquet"))
+    }
 
 
 def test_free_space_removes_moving_points_labels_do_not_see(tmp_path, drifting_root):
     """Against the labels of a synthetic street: what free space removes is nearly all moving."""
     true_poses = drifting_root / "sequences" / "00" / "poses_true.txt"
     config = FAST.replace(dynamics={"method": "free-space"})
-    summary = build_sequence(drifting_root, "00", tmp_path, config, frames="4:7", poses_file=true_poses,
-                             progress=False)
+    summary = build_sequence(
+        drifting_root, "00", tmp_path, config, frames="4:7", poses_file=true_poses, progress=False
+    )
     manifest = json.loads((summary.folder / "manifest.json").read_text())
     record = manifest["dynamics"]
-    assert manifest["config"]["dynamics"]["method"] == "free-space" and record["method"] == "free-space"
+    assert (
+        manifest["config"]["dynamics"]["method"] == "free-space"
+        and record["method"] == "free-space"
+    )
     log = pq.read_table(summary.folder / "dynamics_log.parquet").to_pydict()
     assert log["frame"] == [4, 5, 6] == record["per_frame"]["frame"]
-    moving, static = np.array(log["free_space_labelled_moving"]), np.array(log["free_space_labelled_static"])
+    moving, static = (
+        np.array(log["free_space_labelled_moving"]),
+        np.array(log["free_space_labelled_static"]),
+    )
     assert (np.array(log["free_space"]) == moving + static).all() and moving.sum() > 0
     assert static.sum() < 0.05 * moving.sum()
     assert log["labels"] == [-1, -1, -1]  # labels were not used to remove anything
 
 
 @pytest.mark.slow
-def test_a_build_with_dynamics_resumes_to_identical_bytes_and_refuses_changed_settings(tmp_path, drifting_root):
-    reference = build_sequence(drifting_root, "00", tmp_path / "reference", FAST, frames="0:9", progress=False)
+def test_a_build_with_dynamics_resumes_to_identical_bytes_and_refuses_changed_settings(
+    tmp_path, drifting_root
+):
+    reference = build_sequence(
+        drifting_root, "00", tmp_path / "reference", FAST, frames="0:9", progress=False
+    )
     out = tmp_path / "resumed"
     first = build_sequence(drifting_root, "00", out, FAST, frames="0:4", progress=False)
     block = sorted((first.folder / "dynamics").glob("block_*.npz"))[-1]
@@ -118,9 +153,13 @@ def test_a_build_with_dynamics_resumes_to_identical_bytes_and_refuses_changed_se
     for path in sorted((reference.folder / "dynamics").glob("block_*.npz")):
         assert (second.folder / "dynamics" / path.name).read_bytes() == path.read_bytes()
     with pytest.raises(BuildError, match="other settings .*dynamics.inflate_hits: 0.2 -> 0.3"):
-        build_sequence(drifting_root, "00", out, FAST.replace(dynamics={"inflate_hits": 0.3}), progress=False)
+        build_sequence(
+            drifting_root, "00", out, FAST.replace(dynamics={"inflate_hits": 0.3}), progress=False
+        )
     with pytest.raises(BuildError, match="other settings .*dynamics.method: 'both' -> 'labels'"):
-        build_sequence(drifting_root, "00", out, FAST.replace(dynamics={"method": "labels"}), progress=False)
+        build_sequence(
+            drifting_root, "00", out, FAST.replace(dynamics={"method": "labels"}), progress=False
+        )
 
 
 def test_a_sigterm_after_free_space_still_reaches_the_python_handler():
@@ -139,5 +178,7 @@ def test_a_sigterm_after_free_space_still_reaches_the_python_handler():
         "os.kill(os.getpid(), signal.SIGTERM)\n"
         "time.sleep(5)\n"
     )
-    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120
+    )
     assert result.returncode == 3 and "handled" in result.stdout, result.stderr[-500:]

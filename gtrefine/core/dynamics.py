@@ -26,7 +26,10 @@ from gtrefine.core.geometry import transform_points
 
 
 def free_space_dynamic(
-    ray_points: list[np.ndarray], judged_points: list[np.ndarray], poses: np.ndarray, settings: DynamicsConfig,
+    ray_points: list[np.ndarray],
+    judged_points: list[np.ndarray],
+    poses: np.ndarray,
+    settings: DynamicsConfig,
     threads: int = 1,
 ) -> list[np.ndarray]:
     """For each scan k, the (N_k,) bool mask of ``judged_points[k]`` lying in free space.
@@ -39,25 +42,36 @@ def free_space_dynamic(
     """
     if len(ray_points) != len(poses) or len(judged_points) != len(poses):
         raise ValueError("one ray cloud, one judged cloud and one pose per scan")
-    os.environ.setdefault("GLOG_minloglevel", "2")  # DUFOMap logs its settings at every map otherwise
+    os.environ.setdefault(
+        "GLOG_minloglevel", "2"
+    )  # DUFOMap logs its settings at every map otherwise
     from dufomap import dufomap  # a compiled extension: imported where it is used
 
     to_local = np.linalg.inv(poses[0]) if len(poses) else np.eye(4)
     placements = [to_local @ pose for pose in poses]
     with _signal_handlers_kept():
-        mapper = dufomap(settings.resolution, settings.inflate_hits, settings.inflate_unknown,
-                         num_threads=max(1, threads))
+        mapper = dufomap(
+            settings.resolution,
+            settings.inflate_hits,
+            settings.inflate_unknown,
+            num_threads=max(1, threads),
+        )
     for rays, placement in zip(ray_points, placements):
         if len(rays):
-            mapper.run(_float32(transform_points(rays, placement)), placement, cloud_transform=False)
+            mapper.run(
+                _float32(transform_points(rays, placement)), placement, cloud_transform=False
+            )
     mapper.oncePropagateCluster(if_propagate=True, if_cluster=False)
     masks = []
     for points, placement in zip(judged_points, placements):
         if not len(points):
             masks.append(np.zeros(0, dtype=bool))
             continue
-        labels = np.asarray(mapper.segment(_float32(transform_points(points, placement)), placement,
-                                           cloud_transform=False))
+        labels = np.asarray(
+            mapper.segment(
+                _float32(transform_points(points, placement)), placement, cloud_transform=False
+            )
+        )
         masks.append(labels.astype(bool))
     return masks
 

@@ -29,13 +29,22 @@ def block_name(scans: range) -> str:
     return f"block_{scans.start:06d}-{scans.stop:06d}.npz"
 
 
-def write_block(path: Path, key: str, masks: list[np.ndarray | None], points: list[int],
-                stats: np.ndarray) -> None:
+def write_block(
+    path: Path, key: str, masks: list[np.ndarray | None], points: list[int], stats: np.ndarray
+) -> None:
     packed = [np.packbits(m) if m is not None else np.zeros(0, np.uint8) for m in masks]
     offsets = np.concatenate([[0], np.cumsum([len(p) for p in packed])]).astype(np.int64)
     bits = np.concatenate(packed) if packed else np.zeros(0, np.uint8)
-    atomic_write_bytes(path, npz_bytes(key=np.array(key), points=np.asarray(points, np.int64), bits=bits,
-                                       offsets=offsets, stats=np.asarray(stats, np.int64).reshape(-1, 4)))
+    atomic_write_bytes(
+        path,
+        npz_bytes(
+            key=np.array(key),
+            points=np.asarray(points, np.int64),
+            bits=bits,
+            offsets=offsets,
+            stats=np.asarray(stats, np.int64).reshape(-1, 4),
+        ),
+    )
 
 
 class BlockFile:
@@ -53,13 +62,19 @@ class BlockFile:
             self.offsets = data["offsets"]
             self.stats = data["stats"]
         count = len(self.scans)
-        if self.points.shape != (count,) or self.offsets.shape != (count + 1,) or self.stats.shape != (count, 4):
+        if (
+            self.points.shape != (count,)
+            or self.offsets.shape != (count + 1,)
+            or self.stats.shape != (count, 4)
+        ):
             raise ValueError(f"{path.name}: arrays of the wrong shape for {count} scans")
 
     def mask(self, index: int) -> np.ndarray | None:
         k = index - self.scans.start
         start, stop = int(self.offsets[k]), int(self.offsets[k + 1])
-        if self.points[k] < 0 or (start == stop and self.points[k] > 0):  # unreadable, or not judged
+        if self.points[k] < 0 or (
+            start == stop and self.points[k] > 0
+        ):  # unreadable, or not judged
             return None
         return np.unpackbits(self.bits[start:stop], count=int(self.points[k])).astype(bool)
 
@@ -90,11 +105,15 @@ class DynamicMasks:
             path = self.folder / block_name(range(start, min(self.scans, start + self.block_scans)))
             block = read_block(path, self.key)
             if block is None or index not in block.scans:
-                raise FileNotFoundError(f"{path}: the free-space masks of scan {index} are missing or stale; "
-                                        "rerun the same command to make them again")
+                raise FileNotFoundError(
+                    f"{path}: the free-space masks of scan {index} are missing or stale; "
+                    "rerun the same command to make them again"
+                )
             self._block = block
         mask = self._block.mask(index)
         if mask is not None and len(mask) != points:
-            raise ValueError(f"scan {index}: {points} points, but its free-space mask has {len(mask)}; "
-                             "the scan changed since the masks were made: delete the dynamics folder")
+            raise ValueError(
+                f"scan {index}: {points} points, but its free-space mask has {len(mask)}; "
+                "the scan changed since the masks were made: delete the dynamics folder"
+            )
         return mask

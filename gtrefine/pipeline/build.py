@@ -416,7 +416,7 @@ class SequenceBuild:
             poses_file = str(self.refinement.poses_path)
         self.source = SequenceSource(str(options.root), str(options.seq), poses_file, options.dataset)
         self.sequence = self.source.open()
-        self.config = self.config.for_sequence(self.sequence.has_labels)  # [dynamics] auto made concrete
+        self.config = self.config.for_sequence(self.sequence.has_labels)  # [dynamics] auto resolved
         self.anchors = frames_within(options.frames, len(self.sequence))
         self.folder = Path(options.out) / self.name / plain_name(self.sequence.name, "sequence", BuildError)
         self.job = ResumableJob(self.folder, MANIFEST_NAME, BuildError, "rebuild it")
@@ -488,7 +488,8 @@ class SequenceBuild:
         fmt = self.options.fmt
         changed = [f"format: {manifest.get('format')!r} -> {fmt!r}"] if manifest.get("format") != fmt else []
         self.job.refuse(
-            self.job.differences(manifest, self.config.to_dict(), saved_defaults(), self.inputs, changed),
+            self.job.differences(manifest, self.config.to_dict(), saved_defaults(), self.inputs,
+                                 changed),
             "a build", "choose another --out (or --name), or delete the folder")
         manifest["code_version"] = code_version()
         manifest["inputs"] = self.inputs
@@ -517,8 +518,9 @@ class SequenceBuild:
         """Free-space masks (and per-scan counts) of the scans of the anchors' windows, once per
         sequence, reused from an interrupted run (:mod:`gtrefine.pipeline.dynamics`)."""
         threads = threads_per_task(self.options.backend, self.options.workers)
-        self.dynamics = dynamics_step(self.source, len(self.sequence), self.anchors, self.folder, self.config,
-                                      self.runner, threads, self.inputs, self.options.progress)
+        self.dynamics = dynamics_step(self.source, len(self.sequence), self.anchors, self.folder,
+                                      self.config, self.runner, threads, self.inputs,
+                                      self.options.progress)
 
     def plan_chunks(self) -> None:
         """The anchors left to build, in chunks of contiguous anchors within one shard each, and the
@@ -554,7 +556,8 @@ class SequenceBuild:
         threads = threads_per_task(self.options.backend, self.options.workers)
         values = self.config.to_dict()
         masks = self.dynamics.masks if self.dynamics is not None else None
-        tasks = [(chunk, (self.source, values, chunk, str(self.output.parts), threads, parent, masks))
+        parts = str(self.output.parts)
+        tasks = [(chunk, (self.source, values, chunk, parts, threads, parent, masks))
                  for chunk in self.chunks]
         try:
             for chunk, (chunk_failures, chunk_seconds) in self.runner(run_chunk, tasks):
@@ -613,8 +616,9 @@ class SequenceBuild:
             "seconds_per_frame": _seconds_summary(self.frame_seconds),
         })
         if self.dynamics is not None:
+            frames = sorted(set(anchors) & built)
             manifest["dynamics"] = record_dynamics(self.dynamics, self.folder, self.sequence.name,
-                                                   sorted(set(anchors) & built), self.config.window.half_window)
+                                                   frames, self.config.window.half_window)
             report_dynamics(manifest["dynamics"])
         self.job.write_manifest(manifest)
         return summary

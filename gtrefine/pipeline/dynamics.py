@@ -37,7 +37,13 @@ from gtrefine.datasets import SequenceSource
 from gtrefine.datasets.semantickitti import moving_mask
 from gtrefine.errors import BuildError
 from gtrefine.io.atomic import atomic_write_parquet
-from gtrefine.io.dynamic_masks import STAT_COLUMNS, DynamicMasks, block_name, read_block, write_block
+from gtrefine.io.dynamic_masks import (
+    STAT_COLUMNS,
+    DynamicMasks,
+    block_name,
+    read_block,
+    write_block,
+)
 from gtrefine.pipeline.preprocess import prepared_mask
 from gtrefine.pipeline.progress import progress_bar
 from gtrefine.pipeline.runners import Runner
@@ -63,13 +69,24 @@ class DynamicsStep:
 
 def dynamics_key(config: GtConfig, scan: ScanConfig, inputs: dict[str, Any]) -> str:
     """What the masks and counts of a sequence depend on."""
-    text = json.dumps({"dynamics": config.dynamics.to_dict(), "scan": scan.to_dict(), "inputs": inputs},
-                      sort_keys=True, default=str)
+    text = json.dumps(
+        {"dynamics": config.dynamics.to_dict(), "scan": scan.to_dict(), "inputs": inputs},
+        sort_keys=True,
+        default=str,
+    )
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def judge_block(source: SequenceSource, config_values: dict[str, Any], scan_values: dict[str, Any],
-                judged: range, mapped: range, path: str, key: str, threads: int) -> int:
+def judge_block(
+    source: SequenceSource,
+    config_values: dict[str, Any],
+    scan_values: dict[str, Any],
+    judged: range,
+    mapped: range,
+    path: str,
+    key: str,
+    threads: int,
+) -> int:
     """Worker task: the masks and counts of the scans ``judged``, by a map of the scans ``mapped``,
     written to the block file ``path``; returns the number of scans judged."""
     config = GtConfig.from_dict(config_values)
@@ -80,41 +97,73 @@ def judge_block(source: SequenceSource, config_values: dict[str, Any], scan_valu
     masks: dict[int, np.ndarray | None] = {j: None for j in judged}
     if settings.uses_free_space:
         if sequence.poses is None:
-            raise BuildError(f"{sequence.poses_file}: free-space dynamics needs poses to place the scans")
-        rays = [_ray_points(scans[j], scan_config.min_range, settings.max_range, settings.resolution)
-                for j in mapped]
+            raise BuildError(
+                f"{sequence.poses_file}: free-space dynamics needs poses to place the scans"
+            )
+        rays = [
+            _ray_points(scans[j], scan_config.min_range, settings.max_range, settings.resolution)
+            for j in mapped
+        ]
         near = {j: range_mask(scans[j], 0.0, scan_config.crop_radius) for j in judged}
-        judged_points = [scans[j][near[j], :3].astype(np.float64) if j in judged else np.zeros((0, 3))
-                         for j in mapped]
-        found = free_space_dynamic(rays, judged_points, sequence.poses[mapped.start:mapped.stop], settings, threads)
+        judged_points = [
+            scans[j][near[j], :3].astype(np.float64) if j in judged else np.zeros((0, 3))
+            for j in mapped
+        ]
+        found = free_space_dynamic(
+            rays, judged_points, sequence.poses[mapped.start : mapped.stop], settings, threads
+        )
         for j in judged:  # points beyond the preparation's crop are never kept: not judged
             masks[j] = np.zeros(len(scans[j]), dtype=bool)
             masks[j][near[j]] = found[j - mapped.start]
     readable = {j: scans[j] is not UNREADABLE for j in judged}
-    stats = np.array([_scan_stats(sequence, j, scans[j], masks[j], scan_config, settings.uses_labels)
-                      if readable[j] else [0, 0, 0, 0] for j in judged], dtype=np.int64).reshape(-1, 4)
-    write_block(Path(path), key, [masks[j] if readable[j] else None for j in judged],
-                [len(scans[j]) if readable[j] else -1 for j in judged], stats)
+    stats = np.array(
+        [
+            _scan_stats(sequence, j, scans[j], masks[j], scan_config, settings.uses_labels)
+            if readable[j]
+            else [0, 0, 0, 0]
+            for j in judged
+        ],
+        dtype=np.int64,
+    ).reshape(-1, 4)
+    write_block(
+        Path(path),
+        key,
+        [masks[j] if readable[j] else None for j in judged],
+        [len(scans[j]) if readable[j] else -1 for j in judged],
+        stats,
+    )
     return len(judged)
 
 
-UNREADABLE = np.zeros((0, 4), np.float32)  # a scan that does not read: no rays, no mask (its frames fail)
+UNREADABLE = np.zeros(
+    (0, 4), np.float32
+)  # a scan that does not read: no rays, no mask (its frames fail)
 
 
 def _read_scan(sequence: Any, index: int) -> np.ndarray:
     try:
         return sequence.scan(index)
-    except Exception:  # noqa: BLE001 - the frames that need it fail with its error; a rerun redoes the block
+    except Exception:  # noqa: BLE001 - its frames fail with its error; a rerun redoes the block
         return UNREADABLE
 
 
-def _ray_points(scan: np.ndarray, min_range: float, max_range: float, resolution: float) -> np.ndarray:
+def _ray_points(
+    scan: np.ndarray, min_range: float, max_range: float, resolution: float
+) -> np.ndarray:
     """The points a scan casts rays to: within [min_range, max_range] of its sensor, one a voxel."""
-    return voxel_downsample(scan[range_mask(scan, min_range, max_range), :3].astype(np.float64), resolution)
+    return voxel_downsample(
+        scan[range_mask(scan, min_range, max_range), :3].astype(np.float64), resolution
+    )
 
 
-def _scan_stats(sequence: Any, index: int, scan: np.ndarray, dynamic: np.ndarray | None, config: ScanConfig,
-                uses_labels: bool) -> list[int]:
+def _scan_stats(
+    sequence: Any,
+    index: int,
+    scan: np.ndarray,
+    dynamic: np.ndarray | None,
+    config: ScanConfig,
+    uses_labels: bool,
+) -> list[int]:
     labels = sequence.labels(index, len(scan))
     camera = sequence.lidar_to_image if config.use_frustum else None
     keep, _ = prepared_mask(scan, None, camera, config.image_size(sequence.image_size), config)
@@ -125,13 +174,24 @@ def _scan_stats(sequence: Any, index: int, scan: np.ndarray, dynamic: np.ndarray
         free = [int((dynamic & keep).sum()), -1, -1]
     else:
         free = [int((dynamic & keep).sum()), *split_against_labels(dynamic & keep, moving)]
-    by_labels = int(moving.sum()) if moving is not None and uses_labels and config.drop_moving else -1
+    by_labels = (
+        int(moving.sum()) if moving is not None and uses_labels and config.drop_moving else -1
+    )
     return [*free, by_labels]
 
 
-def run_dynamics(source: SequenceSource, count: int, needed: range, folder: Path, config: GtConfig,
-                 scan: ScanConfig, runner: Runner, threads: int, inputs: dict[str, Any],
-                 progress: bool) -> DynamicsStep:
+def run_dynamics(
+    source: SequenceSource,
+    count: int,
+    needed: range,
+    folder: Path,
+    config: GtConfig,
+    scan: ScanConfig,
+    runner: Runner,
+    threads: int,
+    inputs: dict[str, Any],
+    progress: bool,
+) -> DynamicsStep:
     """Judges (or reuses) the blocks holding the scans ``needed`` of a sequence of ``count`` scans
     into ``folder``; ``scan`` are the preparation settings the masks and counts refer to. Blocks of
     another key are made again. Scans of blocks not needed have counts of 0."""
@@ -144,10 +204,32 @@ def run_dynamics(source: SequenceSource, count: int, needed: range, folder: Path
     for stale in folder.iterdir():  # blocks of a sequence of another length, temporary files
         if stale.name not in names and (stale.is_file() or stale.is_symlink()):
             stale.unlink()
-    blocks = [(judged, mapped) for judged, mapped in blocks if judged.start < needed.stop and needed.start < judged.stop]
-    todo = [(judged, mapped) for judged, mapped in blocks if not _reusable(folder / block_name(judged), key)]
-    tasks = [(judged.start, (source, config.to_dict(), scan.to_dict(), judged, mapped,
-                             str(folder / block_name(judged)), key, threads)) for judged, mapped in todo]
+    blocks = [
+        (judged, mapped)
+        for judged, mapped in blocks
+        if judged.start < needed.stop and needed.start < judged.stop
+    ]
+    todo = [
+        (judged, mapped)
+        for judged, mapped in blocks
+        if not _reusable(folder / block_name(judged), key)
+    ]
+    tasks = [
+        (
+            judged.start,
+            (
+                source,
+                config.to_dict(),
+                scan.to_dict(),
+                judged,
+                mapped,
+                str(folder / block_name(judged)),
+                key,
+                threads,
+            ),
+        )
+        for judged, mapped in todo
+    ]
     total = sum(len(judged) for judged, _ in blocks)
     initial = total - sum(len(judged) for judged, _ in todo)
     with progress_bar(progress, total, "dynamics (free space)", initial=initial) as bar:
@@ -157,11 +239,24 @@ def run_dynamics(source: SequenceSource, count: int, needed: range, folder: Path
     for judged, _ in blocks:
         block = read_block(folder / block_name(judged), key)
         if block is None:
-            raise BuildError(f"{folder / block_name(judged)}: not written by the dynamics step; rerun to resume")
-        stats[judged.start:judged.stop] = block.stats
-    masks = DynamicMasks(folder, key, settings.block_scans, count) if settings.uses_free_space else None
-    return DynamicsStep(settings.method, folder, key, masks, stats, total, len(blocks), len(todo),
-                        time.time() - started)
+            raise BuildError(
+                f"{folder / block_name(judged)}: not written by the dynamics step; rerun to resume"
+            )
+        stats[judged.start : judged.stop] = block.stats
+    masks = (
+        DynamicMasks(folder, key, settings.block_scans, count) if settings.uses_free_space else None
+    )
+    return DynamicsStep(
+        settings.method,
+        folder,
+        key,
+        masks,
+        stats,
+        total,
+        len(blocks),
+        len(todo),
+        time.time() - started,
+    )
 
 
 def _reusable(path: Path, key: str) -> bool:
@@ -177,15 +272,22 @@ def frame_figures(stats: np.ndarray, anchors: list[int], half_window: int) -> di
     applies = (stats >= 0).all(axis=0) if count else np.zeros(4, bool)
     figures: dict[str, list[int]] = {"frame": [int(a) for a in anchors]}
     for column, name in enumerate(STAT_COLUMNS):
-        values = [int(sums[min(count, a + half_window + 1), column] - sums[max(0, a - half_window), column])
-                  for a in anchors]
+        values = [
+            int(
+                sums[min(count, a + half_window + 1), column]
+                - sums[max(0, a - half_window), column]
+            )
+            for a in anchors
+        ]
         figures[name] = values if applies[column] else [-1] * len(anchors)
     return figures
 
 
 def figures_table(sequence: str, figures: dict[str, list[int]]) -> pa.Table:
-    columns = {"sequence": pa.array([sequence] * len(figures["frame"]), pa.string()),
-               "frame": pa.array(figures["frame"], pa.int32())}
+    columns = {
+        "sequence": pa.array([sequence] * len(figures["frame"]), pa.string()),
+        "frame": pa.array(figures["frame"], pa.int32()),
+    }
     columns.update({name: pa.array(figures[name], pa.int64()) for name in STAT_COLUMNS})
     return pa.table(columns)
 
@@ -196,14 +298,25 @@ def figures_summary(figures: dict[str, list[int]]) -> dict[str, Any]:
     for name in STAT_COLUMNS:
         values = np.array(figures[name])
         if len(values) and (values >= 0).all():
-            summary[name] = {"total": int(values.sum()), "median_per_frame": float(np.median(values)),
-                             "max_per_frame": int(values.max())}
+            summary[name] = {
+                "total": int(values.sum()),
+                "median_per_frame": float(np.median(values)),
+                "max_per_frame": int(values.max()),
+            }
     return summary
 
 
-def dynamics_step(source: SequenceSource, count: int, anchors: range, folder: Path, config: GtConfig,
-                  runner: Runner, threads: int, inputs: dict[str, Any],
-                  progress: bool) -> DynamicsStep | None:
+def dynamics_step(
+    source: SequenceSource,
+    count: int,
+    anchors: range,
+    folder: Path,
+    config: GtConfig,
+    runner: Runner,
+    threads: int,
+    inputs: dict[str, Any],
+    progress: bool,
+) -> DynamicsStep | None:
     """The build's dynamics step into ``folder/dynamics`` for the windows of ``anchors`` (None for
     ``method = "none"``)."""
     if config.dynamics.method == "none":
@@ -211,17 +324,30 @@ def dynamics_step(source: SequenceSource, count: int, anchors: range, folder: Pa
     half = config.window.half_window
     needed = range(max(0, anchors.start - half), min(count, anchors.stop + half))
     try:
-        return run_dynamics(source, count, needed, folder / DYNAMICS_DIR, config, config.scan, runner, threads,
-                            inputs, progress)
+        return run_dynamics(
+            source,
+            count,
+            needed,
+            folder / DYNAMICS_DIR,
+            config,
+            config.scan,
+            runner,
+            threads,
+            inputs,
+            progress,
+        )
     except BuildError:
         raise
     except Exception as error:  # the machinery or a scan failing: nothing of the frames is lost
-        raise BuildError(f"the dynamics step stopped ({type(error).__name__}: {error}); the blocks finished "
-                         f"so far are kept in {folder / DYNAMICS_DIR}: rerun the same command to resume") from error
+        raise BuildError(
+            f"the dynamics step stopped ({type(error).__name__}: {error}); the blocks finished "
+            f"so far are kept in {folder / DYNAMICS_DIR}: rerun the same command to resume"
+        ) from error
 
 
-def record_dynamics(step: DynamicsStep, folder: Path, sequence: str, frames: list[int],
-                    half_window: int) -> dict[str, Any]:
+def record_dynamics(
+    step: DynamicsStep, folder: Path, sequence: str, frames: list[int], half_window: int
+) -> dict[str, Any]:
     """Writes ``dynamics_log.parquet`` (one row a frame) and returns the manifest's record."""
     figures = frame_figures(step.stats, frames, half_window)
     atomic_write_parquet(folder / DYNAMICS_LOG_NAME, figures_table(sequence, figures))
@@ -232,7 +358,9 @@ def record_dynamics(step: DynamicsStep, folder: Path, sequence: str, frames: lis
         "blocks": step.blocks,
         "blocks_made": step.blocks_made,
         "wall_s": round(step.wall_s, 3),
-        "seconds_per_scan": round(step.wall_s / scans, 4) if scans and step.blocks_made == step.blocks else None,
+        "seconds_per_scan": round(step.wall_s / scans, 4)
+        if scans and step.blocks_made == step.blocks
+        else None,
         "summary": figures_summary(figures),
         "per_frame": figures,
     }
@@ -245,12 +373,19 @@ def report_dynamics(record: dict[str, Any]) -> None:
     parts = []
     if "free_space" in summary:
         free = summary["free_space"]
-        parts.append(f"{free['total']:,} window points judged dynamic by free space over {frames} frames "
-                     f"(median {free['median_per_frame']:,.0f} a frame)")
+        parts.append(
+            f"{free['total']:,} window points judged dynamic by free space over {frames} frames "
+            f"(median {free['median_per_frame']:,.0f} a frame)"
+        )
         if "free_space_labelled_moving" in summary:
-            parts.append(f"against the labels: {summary['free_space_labelled_moving']['total']:,} labelled "
-                         f"moving, {summary['free_space_labelled_static']['total']:,} labelled static")
+            parts.append(
+                f"against the labels: {summary['free_space_labelled_moving']['total']:,} labelled "
+                f"moving, {summary['free_space_labelled_static']['total']:,} labelled static"
+            )
     if "labels" in summary:
         parts.append(f"{summary['labels']['total']:,} window points removed by label")
-    print(f"notice: dynamics ({record['method']}): {'; '.join(parts) or 'nothing removed'} "
-          f"({record['log']})", file=sys.stderr)
+    print(
+        f"notice: dynamics ({record['method']}): {'; '.join(parts) or 'nothing removed'} "
+        f"({record['log']})",
+        file=sys.stderr,
+    )

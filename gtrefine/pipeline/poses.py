@@ -148,7 +148,8 @@ def scan_error_text(sequence: LidarSequence, index: int, error: BaseException) -
 
 
 def graph_chunk(source: SequenceSource, config_values: dict[str, Any], sources: range, threads: int,
-                path: str, key: str, dynamic: DynamicMasks | None = None) -> tuple[int, dict[int, str]]:
+                path: str, key: str,
+                dynamic: DynamicMasks | None = None) -> tuple[int, dict[int, str]]:
     """Worker task: the registrations of the scans ``sources`` (contiguous) with their next K scans,
     written to the chunk file ``path``; returns (scans, the scans that could not be read).
 
@@ -250,7 +251,8 @@ def _typical_information(edges: list[Edge]) -> np.ndarray:
 
 
 def sequential_poses(sequence: LidarSequence, config: GtConfig, progress: bool,
-                     dynamic: DynamicMasks | None = None) -> tuple[np.ndarray, list[Registration], dict[str, Any]]:
+                     dynamic: DynamicMasks | None = None,
+                     ) -> tuple[np.ndarray, list[Registration], dict[str, Any]]:
     threads = usable_cores()
     dataset = sequence.poses
     refined = dataset.copy()
@@ -354,7 +356,7 @@ class PoseRefinement:
         self.source = SequenceSource(str(options.root), str(options.seq), options.poses_file, options.dataset,
                                      require_poses=False)
         self.sequence = self.source.open()
-        self.config = self.config.for_sequence(self.sequence.has_labels)  # [dynamics] auto made concrete
+        self.config = self.config.for_sequence(self.sequence.has_labels)  # [dynamics] auto resolved
         self.folder = Path(options.out) / POSES_DIR / self.sequence.name
         self.job = ResumableJob(self.folder, MANIFEST_NAME, PoseError, "refine the poses again")
 
@@ -412,18 +414,21 @@ class PoseRefinement:
         self.dynamic = None
         if not self.config.dynamics.uses_free_space or self.method == "kiss-icp":
             return
-        scan = self.config.scan.replace(crop_radius=self.config.poses.crop_radius, use_frustum=False)
+        config, count, folder = self.config, len(self.sequence), self.folder / DYNAMICS_DIR
+        scan = config.scan.replace(crop_radius=config.poses.crop_radius, use_frustum=False)
         threads = threads_per_task(self.options.backend, self.options.workers)
         try:
-            step = run_dynamics(self.source, len(self.sequence), range(len(self.sequence)), self.folder / DYNAMICS_DIR,
-                                self.config, scan, self.runner, threads, self.manifest["inputs"], self.options.progress)
+            step = run_dynamics(self.source, count, range(count), folder, config, scan, self.runner,
+                                threads, self.manifest["inputs"], self.options.progress)
         except PoseError:
             raise
         except Exception as error:  # the machinery or a scan failing: the blocks done are kept
-            raise self.job.machinery_failed(error, "free-space blocks", self.folder / DYNAMICS_DIR) from error
-        self.manifest["dynamics"] = {"method": step.method, "blocks": step.blocks, "blocks_made": step.blocks_made,
-                                     "wall_s": round(step.wall_s, 3),
-                                     "points_judged_dynamic": int(np.maximum(step.stats[:, 0], 0).sum())}
+            raise self.job.machinery_failed(error, "free-space blocks", folder) from error
+        self.manifest["dynamics"] = {
+            "method": step.method, "blocks": step.blocks, "blocks_made": step.blocks_made,
+            "wall_s": round(step.wall_s, 3),
+            "points_judged_dynamic": int(np.maximum(step.stats[:, 0], 0).sum()),
+        }
         self.dynamic = step.masks
 
     def register(self) -> None:
@@ -449,8 +454,9 @@ class PoseRefinement:
         todo = chunks_to_redo(chunk_dir, chunks, key)
         self.phase_started = time.time()
         threads, values = threads_per_task(options.backend, options.workers), self.config.to_dict()
-        tasks = [(chunk.start, (self.source, values, chunk, threads, str(chunk_dir / chunk_name(chunk)), key,
-                                self.dynamic)) for chunk in todo]
+        tasks = [(chunk.start, (self.source, values, chunk, threads,
+                                str(chunk_dir / chunk_name(chunk)), key, self.dynamic))
+                 for chunk in todo]
         description = f"poses (graph) seq {self.sequence.name}: registrations"
         with progress_bar(options.progress, count, description, initial=count - sum(len(c) for c in todo)) as bar:
             try:

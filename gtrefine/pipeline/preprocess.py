@@ -77,8 +77,8 @@ def prepare_scan(sequence: LidarSequence, index: int, config: GtConfig,
     scan = sequence.scan(index)
     labels = sequence.labels(index, len(scan))
     points, moving_removed = prepare_points(
-        scan, labels, _camera(sequence, config.scan), config.scan.image_size(sequence.image_size), config.scan,
-        dynamic.mask(index, len(scan)) if dynamic is not None else None,
+        scan, labels, _camera(sequence, config.scan), config.scan.image_size(sequence.image_size),
+        config.scan, dynamic.mask(index, len(scan)) if dynamic is not None else None,
     )
     return PreparedScan(index, points, voxel_downsample(points, config.icp.voxel), len(scan), moving_removed)
 
@@ -90,7 +90,8 @@ class ScanCache:
     one window of scans.
     """
 
-    def __init__(self, sequence: LidarSequence, config: GtConfig, dynamic: DynamicMasks | None = None):
+    def __init__(self, sequence: LidarSequence, config: GtConfig,
+                 dynamic: DynamicMasks | None = None):
         self.sequence = sequence
         self.config = config
         self.dynamic = dynamic

@@ -66,8 +66,9 @@ class SynthConfig(Section):
     moving_car_spacing: float = 45.0
     moving_speed_min: float = 0.6
     moving_speed_max: float = 1.4
-    # Things that move for part of the sequence, with per-point truth (gtrefine.synth.movers): parked
-    # cars that drive off half-way, pedestrians (the last one crossing beyond the drive's end),
+    # Things that move for part of the sequence, with per-point truth (gtrefine.synth.movers):
+    # parked cars that drive off half-way, pedestrians (the last one crossing beyond the drive's
+    # end),
     # cyclists on the sidewalks, trucks in the oncoming lane.
     departing_cars: int = 0
     pedestrians: int = 0

@@ -62,8 +62,12 @@ class Mover:
 
     def labelled(self, moving: bool) -> Mesh:
         label = label_value(self.moving_class if moving else self.rest_class, self.instance)
-        return Mesh(self.mesh.vertices, self.mesh.triangles, np.full(len(self.mesh.triangles), label, np.uint32),
-                    self.mesh.reflectivity)
+        return Mesh(
+            self.mesh.vertices,
+            self.mesh.triangles,
+            np.full(len(self.mesh.triangles), label, np.uint32),
+            self.mesh.reflectivity,
+        )
 
 
 def person(rng: np.random.Generator) -> Mesh:
@@ -71,8 +75,13 @@ def person(rng: np.random.Generator) -> Mesh:
     height = rng.uniform(1.6, 1.9)
     shade = rng.uniform(0.1, 0.5)
     leg = 0.47 * height
-    parts = [box(np.array([-0.08, y - 0.07, 0.0]), np.array([0.08, y + 0.07, leg]), 0, shade) for y in (-0.1, 0.1)]
-    parts.append(box(np.array([-0.12, -0.22, leg]), np.array([0.12, 0.22, 0.86 * height]), 0, shade))
+    parts = [
+        box(np.array([-0.08, y - 0.07, 0.0]), np.array([0.08, y + 0.07, leg]), 0, shade)
+        for y in (-0.1, 0.1)
+    ]
+    parts.append(
+        box(np.array([-0.12, -0.22, leg]), np.array([0.12, 0.22, 0.86 * height]), 0, shade)
+    )
     parts.append(box(np.array([-0.1, -0.09, 0.87 * height]), np.array([0.1, 0.09, height]), 0, 0.3))
     return concatenate(parts)
 
@@ -82,53 +91,120 @@ def cyclist(rng: np.random.Generator) -> Mesh:
     wheel = regular_polygon(0.34, 10) + [0.0, 0.34]
     parts = [extrusion(wheel + [x, 0.0], 1, -0.03, 0.03, 0, 0.1) for x in (-0.55, 0.55)]
     parts.append(box(np.array([-0.55, -0.04, 0.5]), np.array([0.55, 0.04, 0.75]), 0, 0.4))
-    parts.append(box(np.array([-0.25, -0.22, 0.75]), np.array([0.1, 0.22, rng.uniform(1.6, 1.8)]), 0, 0.3))
+    parts.append(
+        box(np.array([-0.25, -0.22, 0.75]), np.array([0.1, 0.22, rng.uniform(1.6, 1.8)]), 0, 0.3)
+    )
     return concatenate(parts)
 
 
 def truck(rng: np.random.Generator) -> Mesh:
     """A box truck 7-9 m long, 2.4 m wide, 3-3.4 m high, with a lower cabin in front."""
     length, height = rng.uniform(7.0, 9.0), rng.uniform(3.0, 3.4)
-    cargo = box(np.array([-length / 2, -1.2, 0.6]), np.array([length / 2 - 2.0, 1.2, height]), 0, 0.6)
+    cargo = box(
+        np.array([-length / 2, -1.2, 0.6]), np.array([length / 2 - 2.0, 1.2, height]), 0, 0.6
+    )
     cabin = box(np.array([length / 2 - 1.9, -1.15, 0.5]), np.array([length / 2, 1.15, 2.6]), 0, 0.3)
     return concatenate([cargo, cabin])
 
 
-def movers_along(config: SynthConfig, ego_s: np.ndarray, ego_lane: float, rng: np.random.Generator) -> list[Mover]:
+def movers_along(
+    config: SynthConfig, ego_s: np.ndarray, ego_lane: float, rng: np.random.Generator
+) -> list[Mover]:
     """The sequence's movers (none with the default counts), placed about the drive ``ego_s``."""
     frames = len(ego_s)
     instance = iter(range(MOVER_INSTANCE_BASE, MOVER_INSTANCE_BASE + 10_000))
-    movers = [_departing(config, ego_s, ego_lane, k, next(instance), rng) for k in range(config.departing_cars)]
+    movers = [
+        _departing(config, ego_s, ego_lane, k, next(instance), rng)
+        for k in range(config.departing_cars)
+    ]
     sidewalk = config.kerb_offset + 0.5
     for k in range(config.pedestrians):
         crossing = k == config.pedestrians - 1 and config.pedestrians > 1
         if crossing:  # beyond the end of the drive: never in the ego car's way
-            movers.append(Mover(next(instance), person(rng), PERSON, MOVING_PERSON, float(ego_s[-1]) + 12.0,
-                                -sidewalk, 0.0, 0.13, 0, frames + 1_000, sidewalk))
+            movers.append(
+                Mover(
+                    next(instance),
+                    person(rng),
+                    PERSON,
+                    MOVING_PERSON,
+                    float(ego_s[-1]) + 12.0,
+                    -sidewalk,
+                    0.0,
+                    0.13,
+                    0,
+                    frames + 1_000,
+                    sidewalk,
+                )
+            )
             continue
         side = 1 if k % 2 else -1
         speed = rng.uniform(0.10, 0.16) * rng.choice([-1.0, 1.0])
         start = int(rng.integers(0, max(1, frames // 2))) if rng.random() < 0.5 else 0
         s0 = rng.uniform(float(ego_s[0]), float(ego_s[-1]) + 15.0)
         d0 = side * (sidewalk + rng.uniform(0.0, config.sidewalk_width - 1.0))
-        movers.append(Mover(next(instance), person(rng), PERSON, MOVING_PERSON, s0, d0, speed, 0.0, start,
-                            frames + 1_000, d0))
+        movers.append(
+            Mover(
+                next(instance),
+                person(rng),
+                PERSON,
+                MOVING_PERSON,
+                s0,
+                d0,
+                speed,
+                0.0,
+                start,
+                frames + 1_000,
+                d0,
+            )
+        )
     for k in range(config.cyclists):
         side = 1 if k % 2 else -1
         d0 = side * (config.street_half_width - 0.5)
         s0 = rng.uniform(float(ego_s[0]) - 20.0, float(ego_s[-1]) + 20.0)
         speed = rng.uniform(0.35, 0.55) * side * -1
-        movers.append(Mover(next(instance), cyclist(rng), BICYCLIST, MOVING_BICYCLIST, s0, d0, speed, 0.0, 0,
-                            frames + 1_000, d0))
+        movers.append(
+            Mover(
+                next(instance),
+                cyclist(rng),
+                BICYCLIST,
+                MOVING_BICYCLIST,
+                s0,
+                d0,
+                speed,
+                0.0,
+                0,
+                frames + 1_000,
+                d0,
+            )
+        )
     for _ in range(config.trucks):
         s0 = float(ego_s[-1]) + rng.uniform(10.0, 40.0)
-        movers.append(Mover(next(instance), truck(rng), TRUCK, MOVING_TRUCK, s0, -ego_lane,
-                            -rng.uniform(0.6, 1.2), 0.0, 0, frames + 1_000, -ego_lane))
+        movers.append(
+            Mover(
+                next(instance),
+                truck(rng),
+                TRUCK,
+                MOVING_TRUCK,
+                s0,
+                -ego_lane,
+                -rng.uniform(0.6, 1.2),
+                0.0,
+                0,
+                frames + 1_000,
+                -ego_lane,
+            )
+        )
     return movers
 
 
-def _departing(config: SynthConfig, ego_s: np.ndarray, ego_lane: float, k: int, instance: int,
-               rng: np.random.Generator) -> Mover:
+def _departing(
+    config: SynthConfig,
+    ego_s: np.ndarray,
+    ego_lane: float,
+    k: int,
+    instance: int,
+    rng: np.random.Generator,
+) -> Mover:
     """Car k: parked until half-way (or later), a few metres ahead of the ego car when it leaves.
     On the right it merges into the ego car's lane ahead of it, faster than it; on the left it
     pulls out into the oncoming lane towards the ego car and past it."""
@@ -139,11 +215,33 @@ def _departing(config: SynthConfig, ego_s: np.ndarray, ego_lane: float, k: int, 
     if k % 2 == 0:
         s0 = float(ego_s[start]) + rng.uniform(6.0, 9.0)
         speed = 1.4 * config.speed * (1 + config.speed_variation)
-        return Mover(instance, mesh, objects.CAR, objects.MOVING_CAR, s0, -parking, speed, 0.25, start,
-                     frames + 1_000, ego_lane)
+        return Mover(
+            instance,
+            mesh,
+            objects.CAR,
+            objects.MOVING_CAR,
+            s0,
+            -parking,
+            speed,
+            0.25,
+            start,
+            frames + 1_000,
+            ego_lane,
+        )
     s0 = float(ego_s[start]) + rng.uniform(12.0, 18.0)
-    return Mover(instance, mesh, objects.CAR, objects.MOVING_CAR, s0, parking, -0.8, -0.2, start, frames + 1_000,
-                 -ego_lane)
+    return Mover(
+        instance,
+        mesh,
+        objects.CAR,
+        objects.MOVING_CAR,
+        s0,
+        parking,
+        -0.8,
+        -0.2,
+        start,
+        frames + 1_000,
+        -ego_lane,
+    )
 
 
 def motion_truth(labels: np.ndarray, movers: list[Mover], frame: int, frames: int) -> np.ndarray:

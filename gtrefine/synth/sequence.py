@@ -28,13 +28,15 @@ from gtrefine.synth.drift import drift_summary, drifted_poses
 from gtrefine.synth.lidar import Scanner
 from gtrefine.synth.road import CrossSection, Road
 from gtrefine.synth.street import (
-    STREAM_DRIFT, STREAM_DRIVE, STREAM_MOVERS, STREAM_ROAD, STREAM_SCAN, STREAM_SURFACE, build_street, rng_for,
+    STREAM_DRIFT, STREAM_DRIVE, STREAM_MOVERS, STREAM_ROAD, STREAM_SCAN, STREAM_SURFACE,
+    build_street, rng_for,
 )
 from gtrefine.synth.movers import motion_truth, movers_along
 from gtrefine.synth.surface import sample_surface, write_surface
 from gtrefine.synth.trajectory import Drive, lidar_poses
 
-MOVED_DIR = "moved"  # per scan, uint8 per point: 0 static, 1 moving now, 2 at rest now, moving at another frame
+# per scan, uint8 per point: 0 static, 1 moving now, 2 at rest now but moving at another frame
+MOVED_DIR = "moved"
 
 
 def synthesize(

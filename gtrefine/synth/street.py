@@ -70,7 +70,8 @@ class Street:
         for mover in self.movers:
             s, d, moving = mover.state(frame)
             if self.s_min + 3 < s < self.s_max - 3 and abs(s - centre_s) < reach:
-                placed.append(mover.labelled(moving).transformed(self.placement(s, d, mover.yaw(), True)))
+                pose = self.placement(s, d, mover.yaw(), follow_slope=True)
+                placed.append(mover.labelled(moving).transformed(pose))
         return concatenate(placed)
 
 
