@@ -396,9 +396,9 @@ class SequenceBuild:
         with self.job.lock():
             self.open_manifest()
             self.verify_and_clean()
-            self.judge_dynamics()
             self.plan_chunks()
             with self.job.running(self.manifest, on_stop=self.record_frames):
+                self.judge_dynamics()
                 self.run_and_merge()
                 self.write_log()
             return self.finish()
