@@ -206,9 +206,9 @@ def test_each_anchor_scan_is_prepared_once_and_not_kept(builds, monkeypatch):
     real = preprocess.prepare_scan
     original_get = preprocess.ScanCache.get
 
-    def counting(sequence, index, config):
+    def counting(sequence, index, config, dynamic=None):
         prepared.append(index)
-        return real(sequence, index, config)
+        return real(sequence, index, config, dynamic)
 
     def watching(self, index):
         scan = original_get(self, index)
