@@ -10,16 +10,17 @@ mean over frames of (CD_other - CD_matched) / CD_other. ``run_table2`` runs the 
 
 from __future__ import annotations
 
-import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from cdmodels.teacher.eval import evaluate_model, write_json
+from cdmodels.options import RunOptions
+from cdmodels.teacher.eval import TeacherEvaluation, evaluate_model, split_line, write_json
 from cdmodels.teacher.train import load_teacher
 from cdmodels.errors import CheckpointError, ConfigError
-from gtrefine.api import atomic_write_text, plain_name
+from gtrefine.api import atomic_write_json, atomic_write_text, plain_name
 
 # The paper's Table 2, scaffold target, sequence 08 (4,071 frames): squared CD in m^2.
 PAPER = {"v1": {"v1": 0.362, "v2": 0.026}, "v2": {"v1": 0.396, "v2": 0.024}}
@@ -46,6 +47,7 @@ def assemble(results: list[dict[str, Any]]) -> dict[str, Any]:
         grid = grids.setdefault(result["scaffold"], {
             "sequence": result["sequence"], "frames": result["frames"], "rows": [], "columns": [], "cells": {},
             "evaluation_volume": result.get("evaluation_volume", "not recorded (an older result)"),
+            "split": split_line(result),
         })
         where = f"{result['checkpoint']} against {result['reference']} (scaffold {result['scaffold']})"
         if (result["sequence"], result["frames"]) != (grid["sequence"], grid["frames"]):
@@ -88,7 +90,8 @@ def markdown(grids: dict[str, Any]) -> str:
         columns = grid["columns"]
         lines += [f"### Table 2, scaffold `{scaffold}`: squared CD (m², mean ± std over {len(grid['frames'])} frames "
                   f"of sequence {grid['sequence']}), validation loss in brackets", "",
-                  f"Scored in the evaluation volume: {grid['evaluation_volume']}.", "",
+                  f"Scored in the evaluation volume: {grid['evaluation_volume']}.",
+                  f"Split: {grid.get('split', 'not recorded')}.", "",
                   "| trained on \\ scored against | " + " | ".join(columns) + " |",
                   "|---|" + "---:|" * len(columns)]
         for row in grid["rows"]:
@@ -114,31 +117,45 @@ def markdown(grids: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run_table2(checkpoints: list[str | Path], references: list[str], scaffolds: list[str], data: str | Path,
-               root: str | Path, sequence: str, frames: int, device: str, out: str | Path,
-               steps: int | None = None, allow_partial: bool = False) -> tuple[dict[str, Any], str]:
-    """Evaluates every checkpoint against every reference under every scaffold, writes each evaluation
-    (``OUT/eval_<scaffold>_<trained>-trained_vs_<reference>.json``) and ``OUT/table2.{md,json}``."""
+def run_table2(
+    checkpoints: list[str | Path],
+    references: list[str],
+    scaffolds: list[str],
+    frames: TeacherEvaluation,
+    out: str | Path,
+    options: RunOptions = RunOptions(),
+) -> tuple[dict[str, Any], str]:
+    """Evaluates every checkpoint against every reference under every scaffold (``frames`` says
+    which data, sequence, frames and steps; its ``gt`` and ``scaffold`` are replaced), writes each
+    evaluation (``OUT/eval_<scaffold>_<trained>-trained_vs_<reference>.json``) and
+    ``OUT/table2.{md,json}``."""
     out = Path(out)
-    models = [(ckpt, *load_teacher(ckpt)) for ckpt in checkpoints]
+    models = [(ckpt, *load_teacher(ckpt, options)) for ckpt in checkpoints]
     # The variants become file names: a checkpoint's must be a plain name (CheckpointError otherwise).
-    trained = [plain_name(tables["data"].variant, f"{ckpt}: data.variant", CheckpointError)
-               for ckpt, _, tables, _ in models]
+    trained = [
+        plain_name(tables["data"].variant, f"{ckpt}: data.variant", CheckpointError)
+        for ckpt, _, tables, _ in models
+    ]
     for reference in references:
         plain_name(reference, "--gt", ConfigError)
     if len(set(trained)) < len(trained):
-        raise ValueError(f"table2: the checkpoints were trained on {', '.join(trained)}; Table 2 compares "
-                         "ground truths, so give one checkpoint per ground truth")
+        raise ValueError(
+            f"table2: the checkpoints were trained on {', '.join(trained)}; Table 2 compares "
+            "ground truths, so give one checkpoint per ground truth"
+        )
     results = []
     for scaffold in scaffolds:
         for ckpt, model, tables, state in models:
             for reference in references:
-                result, _ = evaluate_model(model, tables, state, ckpt, data, root, reference, sequence, scaffold,
-                                           frames, device, steps, allow_partial=allow_partial)
-                write_json(out / f"eval_{scaffold}_{result['trained_on']}-trained_vs_{reference}.json", result)
+                what = replace(frames, gt=reference, scaffold=scaffold)
+                result, _ = evaluate_model(model, tables, state, ckpt, what, options)
+                write_json(
+                    out / f"eval_{scaffold}_{result['trained_on']}-trained_vs_{reference}.json",
+                    result,
+                )
                 results.append(result)
     grids = assemble(results)
     text = markdown(grids)
     atomic_write_text(out / "table2.md", text)
-    atomic_write_text(out / "table2.json", json.dumps({"tables": grids, "paper_target_scaffold_m2": PAPER}, indent=2) + "\n")
+    atomic_write_json(out / "table2.json", {"tables": grids, "paper_target_scaffold_m2": PAPER})
     return grids, text
