@@ -55,10 +55,11 @@ from gtrefine.pipeline.preprocess import ScanCache
 from gtrefine.pipeline.progress import progress_bar
 from gtrefine.pipeline.runners import make_runner, parent_gone, threads_per_task
 from gtrefine.pipeline.window import build_anchor, window_indices
+from gtrefine.pipeline.dynamics import dynamics_step, record_dynamics, report_dynamics
+from gtrefine.io.dynamic_masks import DynamicMasks
 
 CONFIG_NAME = "config.toml"
 # A section missing from a saved manifest ran with what it had before the section existed.
-SAVED_DEFAULTS = {**GtConfig().to_dict(), **SECTIONS_BEFORE_THEY_EXISTED}
 PARTS_DIR = ".parts"
 
 
@@ -106,18 +107,19 @@ def chunk_anchors(anchors: list[int], workers: int, frames_per_shard: int) -> li
 
 def run_chunk(
     source: SequenceSource, config_values: dict[str, Any], anchors: list[int], parts_dir: str, threads: int,
-    parent: tuple[str, int] | None = None,
+    parent: tuple[str, int] | None = None, dynamic: DynamicMasks | None = None,
 ) -> tuple[dict[int, str], dict[int, float]]:
     """Worker task: builds the anchors (ascending, contiguous) and writes one part file each.
 
     Returns the anchors that failed with their error (the others are on disk), and the seconds
     each built anchor took (its share of scan preparation included). A frame left with no points
     fails with that reason. When ``parent`` (the main process's host and pid) has died, the worker
-    exits before its next anchor instead of computing for nobody.
+    exits before its next anchor instead of computing for nobody. ``dynamic``: the free-space masks
+    of the dynamics step, where it uses free space.
     """
     config = GtConfig.from_dict(config_values)
     sequence = source.open()
-    cache = ScanCache(sequence, config)
+    cache = ScanCache(sequence, config, dynamic)
     failures: dict[int, str] = {}
     seconds: dict[int, float] = {}
     for anchor in anchors:
@@ -390,6 +392,7 @@ class SequenceBuild:
             self.verify_and_clean()
             self.plan_chunks()
             with self.job.running(self.manifest, on_stop=self.record_frames):
+                self.judge_dynamics()
                 self.run_and_merge()
                 self.write_log()
             return self.finish()
@@ -407,6 +410,7 @@ class SequenceBuild:
             poses_file = str(self.refinement.poses_path)
         self.source = SequenceSource(str(options.root), str(options.seq), poses_file, options.dataset)
         self.sequence = self.source.open()
+        self.config = self.config.for_sequence(self.sequence.has_labels)  # [dynamics] auto resolved
         self.anchors = frames_within(options.frames, len(self.sequence))
         self.folder = real_dir(options.out, self.name, plain_name(self.sequence.name, "sequence", BuildError),
                                create=False)
@@ -479,7 +483,8 @@ class SequenceBuild:
         fmt = self.options.fmt
         changed = [f"format: {manifest.get('format')!r} -> {fmt!r}"] if manifest.get("format") != fmt else []
         self.job.refuse(
-            self.job.differences(manifest, self.config.to_dict(), SAVED_DEFAULTS, self.inputs, changed),
+            self.job.differences(manifest, self.config.to_dict(), saved_defaults(), self.inputs,
+                                 changed),
             "a build", "choose another --out (or --name), or delete the folder")
         manifest["code_version"] = code_version()
         manifest["inputs"] = self.inputs
@@ -503,6 +508,14 @@ class SequenceBuild:
         """Damaged or unrecorded frame files and unreadable parts are named, and their frames rebuilt."""
         for line in self.output.verify() + self.output.clean_parts():
             notice(line)
+
+    def judge_dynamics(self) -> None:
+        """Free-space masks (and per-scan counts) of the scans of the anchors' windows, once per
+        sequence, reused from an interrupted run (:mod:`gtrefine.pipeline.dynamics`)."""
+        threads = threads_per_task(self.options.backend, self.options.workers)
+        self.dynamics = dynamics_step(self.source, len(self.sequence), self.anchors, self.folder,
+                                      self.config, self.runner, threads, self.inputs,
+                                      self.options.progress)
 
     def plan_chunks(self) -> None:
         """The anchors left to build, in chunks of contiguous anchors within one shard each, and the
@@ -537,7 +550,10 @@ class SequenceBuild:
         parent = (socket.gethostname(), os.getpid())
         threads = threads_per_task(self.options.backend, self.options.workers)
         values = self.config.to_dict()
-        tasks = [(chunk, (self.source, values, chunk, str(self.output.parts), threads, parent)) for chunk in self.chunks]
+        masks = self.dynamics.masks if self.dynamics is not None else None
+        parts = str(self.output.parts)
+        tasks = [(chunk, (self.source, values, chunk, parts, threads, parent, masks))
+                 for chunk in self.chunks]
         try:
             for chunk, (chunk_failures, chunk_seconds) in self.runner(run_chunk, tasks):
                 self.failures.update(chunk_failures)
@@ -596,8 +612,22 @@ class SequenceBuild:
             "frames_per_s": round(summary.frames_per_s, 3),
             "seconds_per_frame": _seconds_summary(self.frame_seconds),
         })
+        if self.dynamics is not None:
+            frames = sorted(set(anchors) & built)
+            manifest["dynamics"] = record_dynamics(self.dynamics, self.folder, self.sequence.name,
+                                                   frames, self.config.window.half_window)
+            report_dynamics(manifest["dynamics"])
         self.job.write_manifest(manifest)
         return summary
+
+
+def saved_defaults() -> dict[str, Any]:
+    """What a manifest saved before a section existed ran with: today's defaults, with the sections
+    of ``SECTIONS_BEFORE_THEY_EXISTED`` as they ran then."""
+    defaults = GtConfig().to_dict()
+    for section, values in SECTIONS_BEFORE_THEY_EXISTED.items():
+        defaults[section] = {**defaults[section], **values}
+    return defaults
 
 
 def build_sequence(root: str | os.PathLike, seq: str, out: str | os.PathLike, config: GtConfig,

@@ -59,6 +59,8 @@ from gtrefine.io.registration_chunks import (
     write_chunk,
 )
 from gtrefine.io.registration_log import REASONS, REGISTRATION_LOG_NAME, Registration, log_table
+from gtrefine.io.dynamic_masks import DynamicMasks
+from gtrefine.pipeline.dynamics import DYNAMICS_DIR, run_dynamics
 from gtrefine.pipeline.job import ResumableJob
 from gtrefine.pipeline.odometry import kiss_icp_poses
 from gtrefine.pipeline.options import RunOptions
@@ -99,8 +101,9 @@ class RefinedPoses:
         return self.folder / REGISTRATION_LOG_NAME
 
 
-def scan_cloud(sequence: LidarSequence, index: int, config: GtConfig, threads: int = 1) -> RegistrationCloud:
-    points = full_scan_points(sequence, index, config.scan, config.poses.crop_radius)
+def scan_cloud(sequence: LidarSequence, index: int, config: GtConfig, threads: int = 1,
+               dynamic: DynamicMasks | None = None) -> RegistrationCloud:
+    points = full_scan_points(sequence, index, config.scan, config.poses.crop_radius, dynamic)
     return registration_cloud(voxel_downsample(points, config.poses.voxel), config.poses, threads)
 
 
@@ -147,7 +150,8 @@ def scan_error_text(sequence: LidarSequence, index: int, error: BaseException) -
 
 
 def graph_chunk(source: SequenceSource, config_values: dict[str, Any], sources: range, threads: int,
-                path: str, key: str) -> tuple[int, dict[int, str]]:
+                path: str, key: str,
+                dynamic: DynamicMasks | None = None) -> tuple[int, dict[int, str]]:
     """Worker task: the registrations of the scans ``sources`` (contiguous) with their next K scans,
     written to the chunk file ``path``; returns (scans, the scans that could not be read).
 
@@ -163,7 +167,7 @@ def graph_chunk(source: SequenceSource, config_values: dict[str, Any], sources: 
     def cloud(index: int) -> RegistrationCloud | None:
         if index not in clouds:
             try:
-                clouds[index] = scan_cloud(sequence, index, config, threads)
+                clouds[index] = scan_cloud(sequence, index, config, threads, dynamic)
             except Exception as error:  # noqa: BLE001 - reported by scan, the run goes on
                 clouds[index] = None
                 scan_errors[index] = scan_error_text(sequence, index, error)
@@ -248,17 +252,18 @@ def _typical_information(edges: list[Edge]) -> np.ndarray:
     return np.median(np.array(odometry), axis=0) if odometry else np.eye(6)
 
 
-def sequential_poses(sequence: LidarSequence, config: GtConfig,
-                     progress: bool) -> tuple[np.ndarray, list[Registration], dict[str, Any]]:
+def sequential_poses(sequence: LidarSequence, config: GtConfig, progress: bool,
+                     dynamic: DynamicMasks | None = None,
+                     ) -> tuple[np.ndarray, list[Registration], dict[str, Any]]:
     threads = usable_cores()
     dataset = sequence.poses
     refined = dataset.copy()
-    clouds: dict[int, RegistrationCloud] = {0: scan_cloud(sequence, 0, config, threads)}
+    clouds: dict[int, RegistrationCloud] = {0: scan_cloud(sequence, 0, config, threads, dynamic)}
     registrations = [not_registered(0, -1, 0, len(clouds[0]), 0, np.eye(4), "no_reference")]
     with progress_bar(progress, len(sequence), f"poses (sequential) seq {sequence.name}") as bar:
         bar.update(1)
         for i in range(1, len(sequence)):
-            clouds[i] = scan_cloud(sequence, i, config, threads)
+            clouds[i] = scan_cloud(sequence, i, config, threads, dynamic)
             references = range(max(0, i - config.poses.reference_scans), i)
             for stale in [k for k in clouds if k < references.start]:
                 del clouds[stale]
@@ -342,6 +347,7 @@ class PoseRefinement:
                 return _summary(self.folder, finished, reused=True)
             self.start_manifest()
             with self.job.running(self.manifest):
+                self.judge_dynamics()
                 self.register()
                 self.write_outputs()
             return self.finish()
@@ -354,6 +360,7 @@ class PoseRefinement:
         self.source = SequenceSource(str(options.root), str(options.seq), options.poses_file, options.dataset,
                                      require_poses=False)
         self.sequence = self.source.open()
+        self.config = self.config.for_sequence(self.sequence.has_labels)  # [dynamics] auto resolved
         name = plain_name(self.sequence.name, "sequence", PoseError)
         self.folder = real_dir(options.out, POSES_DIR, name, create=False)
         self.job = ResumableJob(self.folder, MANIFEST_NAME, PoseError, "refine the poses again")
@@ -405,6 +412,30 @@ class PoseRefinement:
         self.job.write_manifest(self.manifest)
         atomic_write_text(self.folder / CONFIG_NAME, to_toml(self.config, CONFIG_HEADER))
 
+    def judge_dynamics(self) -> None:
+        """Free-space masks of the scans placed by the poses being refined, so that registration
+        sees static points only ([dynamics] free-space or both; kiss-icp has no poses to place the
+        scans by), over the full 360 degrees and ``[poses] crop_radius`` the registration uses."""
+        self.dynamic = None
+        if not self.config.dynamics.uses_free_space or self.method == "kiss-icp":
+            return
+        config, count, folder = self.config, len(self.sequence), self.folder / DYNAMICS_DIR
+        scan = config.scan.replace(crop_radius=config.poses.crop_radius, use_frustum=False)
+        threads = threads_per_task(self.options.backend, self.options.workers)
+        try:
+            step = run_dynamics(self.source, count, range(count), folder, config, scan, self.runner,
+                                threads, self.manifest["inputs"], self.options.progress)
+        except PoseError:
+            raise
+        except Exception as error:  # the machinery or a scan failing: the blocks done are kept
+            raise self.job.machinery_failed(error, "free-space blocks", folder) from error
+        self.manifest["dynamics"] = {
+            "method": step.method, "blocks": step.blocks, "blocks_made": step.blocks_made,
+            "wall_s": round(step.wall_s, 3),
+            "points_judged_dynamic": int(np.maximum(step.stats[:, 0], 0).sum()),
+        }
+        self.dynamic = step.masks
+
     def register(self) -> None:
         """The poses and every registration made for them, by the chosen method."""
         if self.method == "graph":
@@ -412,7 +443,7 @@ class PoseRefinement:
             self.optimise_graph()
         elif self.method == "sequential":
             self.poses, self.registrations, self.details = sequential_poses(
-                self.sequence, self.config, self.options.progress)
+                self.sequence, self.config, self.options.progress, self.dynamic)
         else:
             self.poses, self.registrations = kiss_icp_poses(self.sequence, self.config, self.options.progress)
 
@@ -428,7 +459,8 @@ class PoseRefinement:
         todo = chunks_to_redo(chunk_dir, chunks, key)
         self.phase_started = time.time()
         threads, values = threads_per_task(options.backend, options.workers), self.config.to_dict()
-        tasks = [(chunk.start, (self.source, values, chunk, threads, str(chunk_dir / chunk_name(chunk)), key))
+        tasks = [(chunk.start, (self.source, values, chunk, threads,
+                                str(chunk_dir / chunk_name(chunk)), key, self.dynamic))
                  for chunk in todo]
         description = f"poses (graph) seq {self.sequence.name}: registrations"
         with progress_bar(options.progress, count, description, initial=count - sum(len(c) for c in todo)) as bar:
