@@ -55,7 +55,7 @@ from gtrefine.pipeline.preprocess import ScanCache
 from gtrefine.pipeline.progress import progress_bar
 from gtrefine.pipeline.runners import make_runner, parent_gone, threads_per_task
 from gtrefine.pipeline.window import build_anchor, window_indices
-from gtrefine.pipeline.dynamics import dynamics_step, record_dynamics, report_dynamics
+from gtrefine.pipeline.dynamics import DynamicsJob, dynamics_step, record_dynamics, report_dynamics
 from gtrefine.io.dynamic_masks import DynamicMasks
 
 CONFIG_NAME = "config.toml"
@@ -513,9 +513,9 @@ class SequenceBuild:
         """Free-space masks (and per-scan counts) of the scans of the anchors' windows, once per
         sequence, reused from an interrupted run (:mod:`gtrefine.pipeline.dynamics`)."""
         threads = threads_per_task(self.options.backend, self.options.workers)
-        self.dynamics = dynamics_step(self.source, len(self.sequence), self.anchors, self.folder,
-                                      self.config, self.runner, threads, self.inputs,
-                                      self.options.progress)
+        job = DynamicsJob(self.source, self.runner, threads, self.options.progress)
+        self.dynamics = dynamics_step(job, len(self.sequence), self.anchors, self.folder,
+                                      self.config, self.inputs)
 
     def plan_chunks(self) -> None:
         """The anchors left to build, in chunks of contiguous anchors within one shard each, and the

@@ -180,17 +180,25 @@ def _scan_stats(
     return [*free, by_labels]
 
 
+@dataclass(frozen=True)
+class DynamicsJob:
+    """How the step's blocks are judged: the sequence's source, the runner of the block tasks,
+    threads a task, and whether to show a progress bar."""
+
+    source: SequenceSource
+    runner: Runner
+    threads: int
+    progress: bool
+
+
 def run_dynamics(
-    source: SequenceSource,
+    job: DynamicsJob,
     count: int,
     needed: range,
     folder: Path,
     config: GtConfig,
     scan: ScanConfig,
-    runner: Runner,
-    threads: int,
     inputs: dict[str, Any],
-    progress: bool,
 ) -> DynamicsStep:
     """Judges (or reuses) the blocks holding the scans ``needed`` of a sequence of ``count`` scans
     into ``folder``; ``scan`` are the preparation settings the masks and counts refer to. Blocks of
@@ -199,50 +207,19 @@ def run_dynamics(
     settings = config.dynamics
     key = dynamics_key(config, scan, inputs)
     folder.mkdir(parents=True, exist_ok=True)
-    blocks = block_ranges(count, settings.block_scans, settings.context_scans)
-    names = {block_name(judged) for judged, _ in blocks}
-    for stale in folder.iterdir():  # blocks of a sequence of another length, temporary files
-        if stale.name not in names and (stale.is_file() or stale.is_symlink()):
-            stale.unlink()
-    blocks = [
-        (judged, mapped)
-        for judged, mapped in blocks
-        if judged.start < needed.stop and needed.start < judged.stop
-    ]
+    blocks = _needed_blocks(folder, count, needed, settings.block_scans, settings.context_scans)
     todo = [
         (judged, mapped)
         for judged, mapped in blocks
         if not _reusable(folder / block_name(judged), key)
     ]
-    tasks = [
-        (
-            judged.start,
-            (
-                source,
-                config.to_dict(),
-                scan.to_dict(),
-                judged,
-                mapped,
-                str(folder / block_name(judged)),
-                key,
-                threads,
-            ),
-        )
-        for judged, mapped in todo
-    ]
+    tasks = _block_tasks(job, todo, folder, config, scan, key)
     total = sum(len(judged) for judged, _ in blocks)
     initial = total - sum(len(judged) for judged, _ in todo)
-    with progress_bar(progress, total, "dynamics (free space)", initial=initial) as bar:
-        for _, judged_count in runner(judge_block, tasks):
+    with progress_bar(job.progress, total, "dynamics (free space)", initial=initial) as bar:
+        for _, judged_count in job.runner(judge_block, tasks):
             bar.update(judged_count)
-    stats = np.zeros((count, 4), dtype=np.int64)
-    for judged, _ in blocks:
-        block = read_block(folder / block_name(judged), key)
-        if block is None:
-            raise BuildError(
-                f"{folder / block_name(judged)}: not written by the dynamics step; rerun to resume"
-            )
-        stats[judged.start : judged.stop] = block.stats
+    stats = _block_stats(folder, key, blocks, count)
     masks = (
         DynamicMasks(folder, key, settings.block_scans, count) if settings.uses_free_space else None
     )
@@ -257,6 +234,65 @@ def run_dynamics(
         len(todo),
         time.time() - started,
     )
+
+
+def _needed_blocks(
+    folder: Path, count: int, needed: range, block_scans: int, context_scans: int
+) -> list[tuple[range, range]]:
+    """The (judged, mapped) blocks of a sequence of ``count`` scans that hold scans ``needed``;
+    files in ``folder`` that are no block of the sequence are removed."""
+    blocks = block_ranges(count, block_scans, context_scans)
+    names = {block_name(judged) for judged, _ in blocks}
+    for stale in folder.iterdir():  # blocks of a sequence of another length, temporary files
+        if stale.name not in names and (stale.is_file() or stale.is_symlink()):
+            stale.unlink()
+    return [
+        (judged, mapped)
+        for judged, mapped in blocks
+        if judged.start < needed.stop and needed.start < judged.stop
+    ]
+
+
+def _block_tasks(
+    job: DynamicsJob,
+    todo: list[tuple[range, range]],
+    folder: Path,
+    config: GtConfig,
+    scan: ScanConfig,
+    key: str,
+) -> list[tuple[int, tuple]]:
+    """The runner's tasks of ``judge_block`` for the blocks ``todo``, by their first scan."""
+    return [
+        (
+            judged.start,
+            (
+                job.source,
+                config.to_dict(),
+                scan.to_dict(),
+                judged,
+                mapped,
+                str(folder / block_name(judged)),
+                key,
+                job.threads,
+            ),
+        )
+        for judged, mapped in todo
+    ]
+
+
+def _block_stats(
+    folder: Path, key: str, blocks: list[tuple[range, range]], count: int
+) -> np.ndarray:
+    """The per-scan counts of the ``blocks`` written with ``key`` (0 for scans of other blocks)."""
+    stats = np.zeros((count, 4), dtype=np.int64)
+    for judged, _ in blocks:
+        block = read_block(folder / block_name(judged), key)
+        if block is None:
+            raise BuildError(
+                f"{folder / block_name(judged)}: not written by the dynamics step; rerun to resume"
+            )
+        stats[judged.start : judged.stop] = block.stats
+    return stats
 
 
 def _reusable(path: Path, key: str) -> bool:
@@ -307,15 +343,12 @@ def figures_summary(figures: dict[str, list[int]]) -> dict[str, Any]:
 
 
 def dynamics_step(
-    source: SequenceSource,
+    job: DynamicsJob,
     count: int,
     anchors: range,
     folder: Path,
     config: GtConfig,
-    runner: Runner,
-    threads: int,
     inputs: dict[str, Any],
-    progress: bool,
 ) -> DynamicsStep | None:
     """The build's dynamics step into ``folder/dynamics`` for the windows of ``anchors`` (None for
     ``method = "none"``)."""
@@ -324,18 +357,7 @@ def dynamics_step(
     half = config.window.half_window
     needed = range(max(0, anchors.start - half), min(count, anchors.stop + half))
     try:
-        return run_dynamics(
-            source,
-            count,
-            needed,
-            folder / DYNAMICS_DIR,
-            config,
-            config.scan,
-            runner,
-            threads,
-            inputs,
-            progress,
-        )
+        return run_dynamics(job, count, needed, folder / DYNAMICS_DIR, config, config.scan, inputs)
     except BuildError:
         raise
     except Exception as error:  # the machinery or a scan failing: nothing of the frames is lost

@@ -60,7 +60,7 @@ from gtrefine.io.registration_chunks import (
 )
 from gtrefine.io.registration_log import REASONS, REGISTRATION_LOG_NAME, Registration, log_table
 from gtrefine.io.dynamic_masks import DynamicMasks
-from gtrefine.pipeline.dynamics import DYNAMICS_DIR, run_dynamics
+from gtrefine.pipeline.dynamics import DYNAMICS_DIR, DynamicsJob, run_dynamics
 from gtrefine.pipeline.job import ResumableJob
 from gtrefine.pipeline.odometry import kiss_icp_poses
 from gtrefine.pipeline.options import RunOptions
@@ -423,8 +423,9 @@ class PoseRefinement:
         scan = config.scan.replace(crop_radius=config.poses.crop_radius, use_frustum=False)
         threads = threads_per_task(self.options.backend, self.options.workers)
         try:
-            step = run_dynamics(self.source, count, range(count), folder, config, scan, self.runner,
-                                threads, self.manifest["inputs"], self.options.progress)
+            job = DynamicsJob(self.source, self.runner, threads, self.options.progress)
+            step = run_dynamics(job, count, range(count), folder, config, scan,
+                                self.manifest["inputs"])
         except PoseError:
             raise
         except Exception as error:  # the machinery or a scan failing: the blocks done are kept

@@ -100,6 +100,11 @@ class SynthConfig(Section):
         self.validate()
 
     def validate(self) -> None:
+        self._check_each_value()
+        self._check_choices_and_relations()
+
+    def _check_each_value(self) -> None:
+        """Each value on its own: finite, of the right sign, within its bounds."""
         for item in fields(self):
             value = getattr(self, item.name)
             if isinstance(value, float) and not math.isfinite(value):
@@ -132,6 +137,9 @@ class SynthConfig(Section):
         for name in ("dropout", "parked_car_probability", "gap_probability"):
             if not 0 <= getattr(self, name) < 1:
                 raise ConfigError(f"{name} = {getattr(self, name)}: must be in [0, 1)")
+
+    def _check_choices_and_relations(self) -> None:
+        """The named choices, and the values that must agree with one another."""
         if self.drift_mode not in DRIFT_MODES:
             raise ConfigError(f"drift_mode = {self.drift_mode!r}: choose one of {', '.join(DRIFT_MODES)}")
         if self.surface_frames:

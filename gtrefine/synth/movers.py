@@ -111,90 +111,67 @@ def movers_along(
     config: SynthConfig, ego_s: np.ndarray, ego_lane: float, rng: np.random.Generator
 ) -> list[Mover]:
     """The sequence's movers (none with the default counts), placed about the drive ``ego_s``."""
-    frames = len(ego_s)
     instance = iter(range(MOVER_INSTANCE_BASE, MOVER_INSTANCE_BASE + 10_000))
     movers = [
         _departing(config, ego_s, ego_lane, k, next(instance), rng)
         for k in range(config.departing_cars)
     ]
-    sidewalk = config.kerb_offset + 0.5
-    for k in range(config.pedestrians):
-        crossing = k == config.pedestrians - 1 and config.pedestrians > 1
-        if crossing:  # beyond the end of the drive: never in the ego car's way
-            movers.append(
-                Mover(
-                    next(instance),
-                    person(rng),
-                    PERSON,
-                    MOVING_PERSON,
-                    float(ego_s[-1]) + 12.0,
-                    -sidewalk,
-                    0.0,
-                    0.13,
-                    0,
-                    frames + 1_000,
-                    sidewalk,
-                )
-            )
-            continue
-        side = 1 if k % 2 else -1
-        speed = rng.uniform(0.10, 0.16) * rng.choice([-1.0, 1.0])
-        start = int(rng.integers(0, max(1, frames // 2))) if rng.random() < 0.5 else 0
-        s0 = rng.uniform(float(ego_s[0]), float(ego_s[-1]) + 15.0)
-        d0 = side * (sidewalk + rng.uniform(0.0, config.sidewalk_width - 1.0))
-        movers.append(
-            Mover(
-                next(instance),
-                person(rng),
-                PERSON,
-                MOVING_PERSON,
-                s0,
-                d0,
-                speed,
-                0.0,
-                start,
-                frames + 1_000,
-                d0,
-            )
-        )
-    for k in range(config.cyclists):
-        side = 1 if k % 2 else -1
-        d0 = side * (config.street_half_width - 0.5)
-        s0 = rng.uniform(float(ego_s[0]) - 20.0, float(ego_s[-1]) + 20.0)
-        speed = rng.uniform(0.35, 0.55) * side * -1
-        movers.append(
-            Mover(
-                next(instance),
-                cyclist(rng),
-                BICYCLIST,
-                MOVING_BICYCLIST,
-                s0,
-                d0,
-                speed,
-                0.0,
-                0,
-                frames + 1_000,
-                d0,
-            )
-        )
-    for _ in range(config.trucks):
-        s0 = float(ego_s[-1]) + rng.uniform(10.0, 40.0)
-        movers.append(
-            Mover(
-                next(instance),
-                truck(rng),
-                TRUCK,
-                MOVING_TRUCK,
-                s0,
-                -ego_lane,
-                -rng.uniform(0.6, 1.2),
-                0.0,
-                0,
-                frames + 1_000,
-                -ego_lane,
-            )
-        )
+    movers += [
+        _pedestrian_mover(config, ego_s, k, next(instance), rng) for k in range(config.pedestrians)
+    ]
+    movers += [
+        _cyclist_mover(config, ego_s, k, next(instance), rng) for k in range(config.cyclists)
+    ]
+    movers += [_truck_mover(ego_s, ego_lane, next(instance), rng) for _ in range(config.trucks)]
     return movers
+
+
+def _pedestrian_mover(
+    config: SynthConfig, ego_s: np.ndarray, k: int, instance: int, rng: np.random.Generator
+) -> Mover:
+    """Person k: walking along a sidewalk (some standing first); the last of several crosses the
+    street beyond the end of the drive, never in the ego car's way."""
+    frames = len(ego_s)
+    sidewalk = config.kerb_offset + 0.5
+    if k == config.pedestrians - 1 and config.pedestrians > 1:
+        return Mover(
+            instance, person(rng), PERSON, MOVING_PERSON,
+            float(ego_s[-1]) + 12.0, -sidewalk, 0.0, 0.13, 0, frames + 1_000, sidewalk,
+        )
+    side = 1 if k % 2 else -1
+    speed = rng.uniform(0.10, 0.16) * rng.choice([-1.0, 1.0])
+    start = int(rng.integers(0, max(1, frames // 2))) if rng.random() < 0.5 else 0
+    s0 = rng.uniform(float(ego_s[0]), float(ego_s[-1]) + 15.0)
+    d0 = side * (sidewalk + rng.uniform(0.0, config.sidewalk_width - 1.0))
+    return Mover(
+        instance, person(rng), PERSON, MOVING_PERSON, s0, d0, speed, 0.0, start, frames + 1_000, d0
+    )
+
+
+def _cyclist_mover(
+    config: SynthConfig, ego_s: np.ndarray, k: int, instance: int, rng: np.random.Generator
+) -> Mover:
+    """Cyclist k: riding the outer half of a sidewalk, against the traffic of its side."""
+    side = 1 if k % 2 else -1
+    d0 = side * (config.street_half_width - 0.5)
+    s0 = rng.uniform(float(ego_s[0]) - 20.0, float(ego_s[-1]) + 20.0)
+    speed = rng.uniform(0.35, 0.55) * side * -1
+    return Mover(
+        instance, cyclist(rng), BICYCLIST, MOVING_BICYCLIST,
+        s0, d0, speed, 0.0, 0, len(ego_s) + 1_000, d0,
+    )
+
+
+def _truck_mover(
+    ego_s: np.ndarray, ego_lane: float, instance: int, rng: np.random.Generator
+) -> Mover:
+    """A truck in the oncoming lane, starting ahead of the end of the drive."""
+    s0 = float(ego_s[-1]) + rng.uniform(10.0, 40.0)
+    mesh = truck(rng)
+    return Mover(
+        instance, mesh, TRUCK, MOVING_TRUCK,
+        s0, -ego_lane, -rng.uniform(0.6, 1.2), 0.0, 0, len(ego_s) + 1_000, -ego_lane,
+    )
 
 
 def _departing(
