@@ -293,3 +293,23 @@ def test_register_in_compiled_mode_decides_as_the_exact_path(mini_root):
         assert (compiled.accepted, compiled.reason) == (exact.accepted, exact.reason)
         _assert_same_transform(compiled.transform, exact.transform, 1e-9, 1e-9)
         assert compiled.displacement == pytest.approx(exact.displacement, rel=1e-12)
+
+
+def test_an_interrupt_inside_compiled_code_stops_the_run_not_the_frame():
+    """numba reports a signal handler's KeyboardInterrupt as a SystemError caused by it; a real
+    SystemError stays what it is."""
+    from gtrefine.core.icp_compiled import interruptible
+
+    def interrupted():
+        try:
+            raise KeyboardInterrupt("signal 15")
+        except KeyboardInterrupt as interrupt:
+            raise SystemError("returned a result with an exception set") from interrupt
+
+    def broken():
+        raise SystemError("a real error")
+
+    with pytest.raises(KeyboardInterrupt, match="signal 15"):
+        interruptible(interrupted)
+    with pytest.raises(SystemError, match="a real error"):
+        interruptible(broken)

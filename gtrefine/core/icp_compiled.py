@@ -218,6 +218,18 @@ def _icp(source, target, max_correspondence, max_iterations):
     return transform, fitness, rmse, iterations
 
 
+def interruptible(kernel, *args):
+    """``kernel(*args)``, where a signal's handler (Ctrl-C, SIGTERM) raising while compiled code
+    runs, which surfaces as a SystemError caused by it, re-raises the interrupt itself: it stops
+    the build, it is not a failed frame."""
+    try:
+        return kernel(*args)
+    except SystemError as error:
+        if isinstance(error.__cause__, (KeyboardInterrupt, SystemExit)):
+            raise error.__cause__ from None
+        raise
+
+
 def icp_point_to_point_compiled(
     source: np.ndarray, target: np.ndarray, max_correspondence: float, max_iterations: int
 ) -> tuple[np.ndarray, float, float, int]:
@@ -225,8 +237,8 @@ def icp_point_to_point_compiled(
     compiled call: (transform, fitness, inlier RMSE, fits made)."""
     source = np.ascontiguousarray(source, dtype=np.float64)
     target = np.ascontiguousarray(target, dtype=np.float64)
-    transform, fitness, rmse, iterations = _icp(
-        source, target, float(max_correspondence), int(max_iterations))
+    transform, fitness, rmse, iterations = interruptible(
+        _icp, source, target, float(max_correspondence), int(max_iterations))
     return transform, float(fitness), float(rmse), int(iterations)
 
 
@@ -247,4 +259,5 @@ def mean_displacement_compiled(points: np.ndarray, transform: np.ndarray) -> flo
     """``gtrefine.core.geometry.mean_displacement`` (mean ||T x - x||) in one compiled loop, with no
     temporary arrays; summed in order, so it differs from numpy's pairwise mean in the last bits."""
     points = np.ascontiguousarray(points, dtype=np.float64)
-    return float(_mean_displacement(points, np.ascontiguousarray(transform, dtype=np.float64)))
+    transform = np.ascontiguousarray(transform, dtype=np.float64)
+    return float(interruptible(_mean_displacement, points, transform))
