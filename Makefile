@@ -51,13 +51,22 @@ DEMO_SCAN := $(DEMO_ROOT)/sequences/00/velodyne/$(shell printf %06d $(DEMO_FRAME
 
 DEMO_SCAN_VAL := $(DEMO_ROOT)/sequences/$(DEMO_VAL)/velodyne/$(shell printf %06d $(DEMO_FRAME)).bin
 
-.PHONY: setup test test-fast demo demo-gt demo-model-gt demo-vae demo-teacher cpu-corpus cpu-vae cpu-teacher clean train-vae eval-vae train-teacher eval-table2
+.PHONY: setup lint format test test-fast demo demo-gt demo-model-gt demo-vae demo-teacher cpu-corpus cpu-vae cpu-teacher clean train-vae eval-vae train-teacher eval-table2
 
 $(SETUP): pyproject.toml scripts/setup_env.sh
 	bash scripts/setup_env.sh $(VENV) $(PYTHON)
 	@touch $@
 
 setup: $(SETUP)
+
+# Format and lint at 100 columns with sorted imports (ruff, configured in pyproject.toml).
+lint: $(SETUP)
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/ruff check .
+
+format: $(SETUP)
+	$(VENV)/bin/ruff format .
+	$(VENV)/bin/ruff check --fix .
 
 test: $(SETUP)
 	$(PY) -m pytest -q
