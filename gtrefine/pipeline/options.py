@@ -90,7 +90,9 @@ class RunOptions:
             value = getattr(self, key)
             if isinstance(value, os.PathLike):
                 object.__setattr__(self, key, os.fspath(value))
-        object.__setattr__(self, "trusted_checkpoints", tuple(str(p) for p in self.trusted_checkpoints))
+        object.__setattr__(
+            self, "trusted_checkpoints", tuple(str(p) for p in self.trusted_checkpoints)
+        )
         if self.fmt not in FORMATS:
             raise OptionError(f"--format {self.fmt!r}: choose one of {', '.join(FORMATS)}")
         if not isinstance(self.workers, int) or self.workers < 1:

@@ -135,8 +135,17 @@ def _pedestrian_mover(
     sidewalk = config.kerb_offset + 0.5
     if k == config.pedestrians - 1 and config.pedestrians > 1:
         return Mover(
-            instance, person(rng), PERSON, MOVING_PERSON,
-            float(ego_s[-1]) + 12.0, -sidewalk, 0.0, 0.13, 0, frames + 1_000, sidewalk,
+            instance,
+            person(rng),
+            PERSON,
+            MOVING_PERSON,
+            float(ego_s[-1]) + 12.0,
+            -sidewalk,
+            0.0,
+            0.13,
+            0,
+            frames + 1_000,
+            sidewalk,
         )
     side = 1 if k % 2 else -1
     speed = rng.uniform(0.10, 0.16) * rng.choice([-1.0, 1.0])
@@ -157,8 +166,17 @@ def _cyclist_mover(
     s0 = rng.uniform(float(ego_s[0]) - 20.0, float(ego_s[-1]) + 20.0)
     speed = rng.uniform(0.35, 0.55) * side * -1
     return Mover(
-        instance, cyclist(rng), BICYCLIST, MOVING_BICYCLIST,
-        s0, d0, speed, 0.0, 0, len(ego_s) + 1_000, d0,
+        instance,
+        cyclist(rng),
+        BICYCLIST,
+        MOVING_BICYCLIST,
+        s0,
+        d0,
+        speed,
+        0.0,
+        0,
+        len(ego_s) + 1_000,
+        d0,
     )
 
 
@@ -169,8 +187,17 @@ def _truck_mover(
     s0 = float(ego_s[-1]) + rng.uniform(10.0, 40.0)
     mesh = truck(rng)
     return Mover(
-        instance, mesh, TRUCK, MOVING_TRUCK,
-        s0, -ego_lane, -rng.uniform(0.6, 1.2), 0.0, 0, len(ego_s) + 1_000, -ego_lane,
+        instance,
+        mesh,
+        TRUCK,
+        MOVING_TRUCK,
+        s0,
+        -ego_lane,
+        -rng.uniform(0.6, 1.2),
+        0.0,
+        0,
+        len(ego_s) + 1_000,
+        -ego_lane,
     )
 
 
