@@ -75,10 +75,15 @@ def main() -> None:
 @click.option("--backend", type=click.Choice(["local", "dask"]), default="local", show_default=True,
               help="local: a process pool on this machine; dask: a Dask cluster (see docs/scaling.md).")
 @click.option("--scheduler", default=None, help="Dask scheduler address tcp://HOST:PORT (default: start a local cluster).")
+@click.option("--accept-smeared-poses", is_flag=True,
+              help="Build on estimated poses (v3 without poses.txt) although their smear check flagged "
+                   "them; recorded in the manifest.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def build(root, dataset, seqs, out, workers, variant, fmt, frames, config_file, poses_file, name, backend, scheduler, quiet) -> None:
+def build(root, dataset, seqs, out, workers, variant, fmt, frames, config_file, poses_file, name, backend, scheduler,
+          accept_smeared_poses, quiet) -> None:
     """Build ground truth for the anchors of one or more sequences (resumes an interrupted build)."""
     from gtrefine.pipeline.build import SequenceBuild
+    from gtrefine.pipeline.pose_check import format_check
     from gtrefine.pipeline.options import RunOptions
 
     if root is None:
@@ -86,12 +91,15 @@ def build(root, dataset, seqs, out, workers, variant, fmt, frames, config_file, 
     if poses_file and len(seqs) > 1:
         _fail("--poses replaces one sequence's poses; build one --seq at a time with it")
     options = RunOptions(root=root, dataset=dataset, out=out, workers=workers, backend=backend, scheduler=scheduler,
-                         fmt=fmt, frames=frames, name=name, poses_file=poses_file, progress=not quiet)
+                         fmt=fmt, frames=frames, name=name, poses_file=poses_file,
+                         accept_smeared_poses=accept_smeared_poses, progress=not quiet)
     config = load_config(config_file, variant=variant)
     _stop_on_sigterm()
     any_failed = False
     for seq in seqs:
         summary = SequenceBuild(config, options.replace(seq=sequence_name(seq, dataset))).run()
+        if summary.pose_check is not None:
+            click.echo(format_check(summary.pose_check), err=summary.pose_check["smeared"])
         click.echo(
             f"{summary.folder}: {summary.built} frames built, {summary.skipped} already there, "
             f"{len(summary.failed)} failed ({summary.wall_s:.1f} s, {summary.frames_per_s:.2f} frames/s)"
@@ -146,12 +154,10 @@ def poses(root, dataset, seq, out, method, workers, config_file, poses_file, bac
         click.echo("some scans could not be read (listed above and in poses_manifest.json); their poses follow the "
                    "dataset's motion. Fix the files and rerun to redo the registrations they touched", err=True)
         sys.exit(1)
-    if result.method == "kiss-icp":  # no poses to compare with: check that the map they give is sharp
-        from gtrefine.report.quality import CHECK_NAME, check_poses, format_check
+    if result.smear_check is not None:  # estimated poses: the check of the map they give
+        from gtrefine.pipeline.pose_check import format_check
 
-        check = check_poses(root, sequence_name(seq, dataset), result.poses_path, config,
-                            write_to=result.folder / CHECK_NAME, dataset=dataset)
-        click.echo(format_check(check), err=check["smeared"])
+        click.echo(format_check(result.smear_check), err=result.smear_check["smeared"])
 
 
 @main.command("map")
@@ -183,6 +189,8 @@ def map_command(root, dataset, seq, variant, out, quiet) -> None:
 @click.option("--name", default="v2", show_default=True, help="Built folder under OUT (variant or --name).")
 def verify(out, seq, name) -> None:
     """Check a build end to end: complete manifest, every file's checksum, every frame readable (exit 2 if not)."""
+    from gtrefine.errors import OutputError
+    from gtrefine.io.manifest import read_manifest
     from gtrefine.io.names import plain_name
     from gtrefine.io.verify import verify_build
 
@@ -192,6 +200,11 @@ def verify(out, seq, name) -> None:
             click.echo(f"error: {line}", err=True)
         sys.exit(2)
     click.echo(f"{result.folder}: ok ({result.frames} frames, {result.files} files match manifest.json)")
+    check = read_manifest(result.folder / "manifest.json", OutputError, "rebuild the folder").get("pose_check")
+    if check is not None:  # built on estimated poses: their smear check, as the build recorded it
+        from gtrefine.pipeline.pose_check import format_check
+
+        click.echo(f"{result.folder}: built on estimated poses, {format_check(check)}")
 
 
 @main.command("inspect")

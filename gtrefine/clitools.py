@@ -42,7 +42,9 @@ class GuardedGroup(click.Group):
             message = user_error_message(error)
             if message is None:
                 raise
-            raise UserFacingError(message) from error
+            failure = UserFacingError(message)
+            failure.exit_code = getattr(error, "exit_code", EXIT_USER_ERROR)
+            raise failure from error
 
     def main(self, *args: Any, **kwargs: Any) -> Any:
         try:

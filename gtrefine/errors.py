@@ -26,6 +26,13 @@ class BuildError(UserError, RuntimeError):
     """The build cannot start or continue; the message says why and what to do."""
 
 
+class SmearedPosesError(BuildError):
+    """Estimated poses failed their smear check: the build refuses them before writing any frame.
+    Not a wrong input but a failed result, so the command line exits 1 rather than 2."""
+
+    exit_code = 1
+
+
 class PoseError(UserError, RuntimeError):
     """The once-per-sequence pose refinement cannot run or be reused; the message says why."""
 

@@ -51,6 +51,32 @@ def drifting_root(tmp_path_factory) -> Path:
     return root
 
 
+def without_poses(tmp_path: Path, drifting_root: Path) -> Path:
+    """The drifting street as a recording without poses: scans and calib.txt only."""
+    root = tmp_path / "recording"
+    shutil.copytree(drifting_root / "sequences" / "00", root / "sequences" / "00",
+                    ignore=shutil.ignore_patterns("poses*.txt"))
+    return root
+
+
+@pytest.fixture
+def stalled_odometry(monkeypatch, drifting_root):
+    """KISS-ICP replaced, inside the pose refinement's kiss-icp step, by an odometry that stalls on
+    the drifting street as KISS-ICP did on issue 25's: 2 % of the true motion between scans."""
+    import gtrefine.pipeline.poses as poses_module
+    from gtrefine.datasets.semantickitti import camera_to_lidar_poses, read_camera_poses
+
+    def stalled(sequence, config, progress=True):
+        true = camera_to_lidar_poses(read_camera_poses(drifting_root / "sequences/00/poses_true.txt"),
+                                     sequence.calib.Tr)
+        poses = np.linalg.inv(true[0]) @ true
+        poses[:, :3, 3] *= 0.02
+        return poses, []
+
+    monkeypatch.setattr(poses_module, "kiss_icp_poses", stalled)
+    return stalled
+
+
 @pytest.fixture(autouse=True)
 def one_torch_thread():
     """Torch on one thread: on a busy 2-core machine its spinning threads make small models 10x slower."""

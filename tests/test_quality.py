@@ -18,6 +18,7 @@ from gtrefine.datasets.semantickitti import Sequence, write_camera_poses
 from gtrefine.io.shards import FrameStore, shard_name, write_shard
 from gtrefine.pipeline.build import build_sequence
 from gtrefine.report.quality import QualityConfig, check_poses, run_quality
+from conftest import without_poses
 
 FRAMES = "6:10"  # four anchors of the 16-frame street: the builds stay small
 
@@ -136,21 +137,36 @@ def test_check_poses_flags_still_poses_not_true_ones(drifting_root):
     assert check_poses(drifting_root, "00", still_poses(drifting_root, "still2.txt"), GtConfig(variant="v1"), samples=2)["smeared"]
 
 
-def test_poses_command_runs_the_check_after_kiss_icp(drifting_root, tmp_path, monkeypatch):
-    """A kiss-icp run that stalls (here: its poses replaced by the identity) is flagged by gtrefine poses."""
-    import gtrefine.pipeline.poses as poses_module
-    from gtrefine.pipeline.poses import RefinedPoses
-
-    folder = tmp_path / "poses" / "00"
-    folder.mkdir(parents=True)
-    write_camera_poses(folder / "poses_refined.txt", np.tile(np.eye(4), (16, 1, 1)))
-    stalled = RefinedPoses(folder, "kiss-icp", False, 16, 16, 16, {"ok": 15, "no_reference": 1}, 0.0, 0.0, 1.0)
-    monkeypatch.setattr(poses_module.PoseRefinement, "run", lambda self: stalled)
-    result = CliRunner().invoke(main, ["poses", "--root", str(drifting_root), "--seq", "00", "--out",
-                                                       str(tmp_path), "--method", "kiss-icp", "--quiet"])
+def test_poses_command_runs_the_check_after_kiss_icp(drifting_root, tmp_path, stalled_odometry):
+    """A kiss-icp run that stalls (2 % of the true motion) is flagged by gtrefine poses."""
+    root = without_poses(tmp_path, drifting_root)
+    result = CliRunner().invoke(main, ["poses", "--root", str(root), "--seq", "00", "--out",
+                                       str(tmp_path / "out"), "--method", "kiss-icp", "--quiet"])
     assert result.exit_code == 0, result.output
     assert "SMEARED" in result.stderr
-    assert json.loads((folder / "smear_check.json").read_text())["smeared"] is True
+    check = json.loads((tmp_path / "out" / "poses" / "00" / "smear_check.json").read_text())
+    assert check["smeared"] is True and check["median"] > check["threshold"] == 1.0
+
+
+def test_quality_and_verify_show_the_check_a_build_recorded(drifting_root, tmp_path, stalled_odometry):
+    """A v3 build accepted on stalled poses: quality and verify print the check the build recorded,
+    with the build's own figure, and quality's own alarm over the built frames agrees."""
+    root, out = without_poses(tmp_path, drifting_root), tmp_path / "out"
+    runner = CliRunner()
+    built = runner.invoke(main, ["build", "--root", str(root), "--seq", "00", "--out", str(out), "--variant", "v3",
+                                 "--frames", FRAMES, "--accept-smeared-poses", "--quiet"])
+    assert built.exit_code == 0, built.output
+    check = json.loads((out / "poses" / "00" / "smear_check.json").read_text())
+    figure = f"median mpv_ratio {check['median']:.3g} (threshold 1)"
+    assert figure in built.stderr and "built anyway" in built.stderr
+    quality = runner.invoke(main, ["quality", str(out), "--seq", "00", "--root", str(root)])
+    assert quality.exit_code == 0, quality.output
+    assert "v3: built on estimated poses, smear check" in quality.output and figure in quality.output
+    summary = json.loads((out / "quality" / "00" / "quality_summary.json").read_text())
+    (v3,) = summary["builds"]
+    assert v3["pose_check"]["median"] == check["median"] and v3["smeared"] is True
+    verified = runner.invoke(main, ["verify", str(out), "--seq", "00", "--name", "v3"])
+    assert verified.exit_code == 0 and figure in verified.output and "SMEARED" in verified.output
 
 
 def test_real_sample(mini_root, tmp_path):

@@ -29,7 +29,7 @@ import pyarrow as pa
 
 from gtrefine.config import CONFIG_HEADER, GtConfig, to_toml
 from gtrefine.datasets import SequenceSource, sequence_name
-from gtrefine.errors import BuildError, UserError
+from gtrefine.errors import BuildError, SmearedPosesError, UserError
 from gtrefine.io.atomic import atomic_write_bytes, atomic_write_parquet, atomic_write_text, npz_bytes
 from gtrefine.io.icp_log import ICP_LOG_NAME, ICP_LOG_SCHEMA, columns_to_table, decision_columns
 from gtrefine.io.names import build_name, plain_name
@@ -51,6 +51,7 @@ from gtrefine.io.shards import (
 )
 from gtrefine.pipeline.job import ResumableJob
 from gtrefine.pipeline.options import RunOptions, frames_within
+from gtrefine.pipeline.pose_check import CHECK_NAME, refusal_text
 from gtrefine.pipeline.poses import PoseRefinement, RefinedPoses
 from gtrefine.pipeline.preprocess import ScanCache
 from gtrefine.pipeline.progress import progress_bar
@@ -71,6 +72,7 @@ class BuildSummary:
     wall_s: float = 0.0
     frame_seconds: dict[int, float] = field(default_factory=dict)  # worker time of each frame built
     failed_scans: dict[int, str] = field(default_factory=dict)  # v3: scans its pose refinement could not read
+    pose_check: dict[str, Any] | None = None  # v3 on estimated poses: their smear check (pose_check.py)
 
     @property
     def frames_per_s(self) -> float:
@@ -381,6 +383,7 @@ class SequenceBuild:
 
     def run(self) -> BuildSummary:
         self.open_inputs()
+        self.check_poses()
         if self.folder.is_dir() and not os.access(self.folder, os.W_OK):
             return self.reuse_read_only()
         self.make_folder()
@@ -414,6 +417,16 @@ class SequenceBuild:
             if path.stat().st_size == 0:
                 notice(f"{path}: an empty scan (0 points); the frames whose windows it is in have fewer points")
         self.inputs = self._inputs()
+
+    def check_poses(self) -> None:
+        """Poses estimated from the scans (v3 without poses.txt: kiss-icp) are refused before any
+        frame is written when their smear check flagged them, unless the run options accept them;
+        the check goes into the manifest (``pose_check``) either way."""
+        check = self.refinement.smear_check if self.refinement is not None else None
+        self.pose_check = None if check is None else {**check, "accepted": bool(check["smeared"])}
+        if check is not None and check["smeared"] and not self.options.accept_smeared_poses:
+            raise SmearedPosesError(refusal_text(check, self.refinement.method,
+                                                 self.refinement.folder / CHECK_NAME))
 
     def _inputs(self) -> dict[str, Any]:
         sequence = self.sequence
@@ -455,6 +468,9 @@ class SequenceBuild:
         config saved beside them; frames in the old layout are refused with the move that fixes it."""
         refuse_links_inside(self.folder, FRAMES_DIR, PARTS_DIR)  # nothing is written through a link
         self.manifest = self.checked_manifest()
+        self.manifest.pop("pose_check", None)
+        if self.pose_check is not None:
+            self.manifest["pose_check"] = self.pose_check
         self.output = OutputFolder(self.folder, self.options.fmt, self.config.output.frames_per_shard,
                                    self.manifest.setdefault("files", {}), self.manifest.setdefault("sizes", {}))
         old = self.output.old_layout()
@@ -578,7 +594,7 @@ class SequenceBuild:
         summary = BuildSummary(
             self.folder, len(anchors), len(anchors) - len(todo), len(set(todo) & built), self.failures,
             time.time() - self.started, self.frame_seconds,
-            self.refinement.failed_scans if self.refinement is not None else {},
+            self.refinement.failed_scans if self.refinement is not None else {}, self.pose_check,
         )
         manifest = self.manifest
         manifest["status"] = "complete" if set(anchors) <= built else "incomplete"

@@ -62,7 +62,8 @@ class RunOptions:
     anchors (``START:STOP`` text or a range; None for all); ``name``: the build's folder under
     ``out`` (default: the variant); ``poses_file``: poses replacing the sequence's own;
     ``method``: the pose refinement's method (None: graph, or kiss-icp without poses);
-    ``progress``: progress bars on stderr; ``allow_partial``: readers accept builds whose
+    ``accept_smeared_poses``: a build goes on although its estimated poses failed the smear check
+    (recorded in its manifest); ``progress``: progress bars on stderr; ``allow_partial``: readers accept builds whose
     manifest is not complete; ``trusted_checkpoints``: files a reader may load weights from
     although no checkpoint names them (cdmodels' ``--sonata-checkpoint``).
     """
@@ -79,6 +80,7 @@ class RunOptions:
     name: str | None = None
     poses_file: str | None = None
     method: str | None = None
+    accept_smeared_poses: bool = False
     progress: bool = True
     allow_partial: bool = False
     trusted_checkpoints: tuple[str, ...] = field(default_factory=tuple)

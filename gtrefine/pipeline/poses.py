@@ -62,6 +62,7 @@ from gtrefine.io.registration_log import REASONS, REGISTRATION_LOG_NAME, Registr
 from gtrefine.pipeline.job import ResumableJob
 from gtrefine.pipeline.odometry import kiss_icp_poses
 from gtrefine.pipeline.options import RunOptions
+from gtrefine.pipeline.pose_check import CHECK_NAME, smear_check
 from gtrefine.pipeline.preprocess import full_scan_points
 from gtrefine.pipeline.progress import progress_bar
 from gtrefine.pipeline.runners import make_runner, threads_per_task, usable_cores
@@ -89,6 +90,7 @@ class RefinedPoses:
     max_change_deg: float
     wall_s: float
     failed_scans: dict[int, str] = field(default_factory=dict)  # scans that could not be read: index -> error
+    smear_check: dict[str, Any] | None = None  # the check of estimated (kiss-icp) poses, pose_check.py
 
     @property
     def poses_path(self) -> Path:
@@ -285,6 +287,7 @@ def _summary(folder: Path, manifest: dict[str, Any], reused: bool) -> RefinedPos
         folder, manifest["method"], reused, manifest["inputs"]["scans"], log["total"], log["accepted"],
         log["by_reason"], manifest["change"]["max_translation_m"], manifest["change"]["max_rotation_deg"],
         manifest["run"]["wall_s"], {int(k): v for k, v in manifest.get("failed_scans", {}).items()},
+        manifest.get("smear_check"),
     )
 
 
@@ -332,18 +335,19 @@ class PoseRefinement:
         self.open_inputs()
         finished = self.finished_refinement()
         if finished is not None:
-            return _summary(self.folder, finished, reused=True)
+            return self.recorded_check(_summary(self.folder, finished, reused=True))
         self.choose_method()
         self.folder = real_dir(self.options.out, POSES_DIR, self.folder.name)  # real folders, never links
         with self.job.lock():  # one refinement of a sequence at a time
             refuse_links_inside(self.folder, CHUNKS_DIR)
             finished = self.finished_refinement()  # another run may have just finished it
             if finished is not None:
-                return _summary(self.folder, finished, reused=True)
+                return self.recorded_check(_summary(self.folder, finished, reused=True))
             self.start_manifest()
             with self.job.running(self.manifest):
                 self.register()
                 self.write_outputs()
+                self.check_estimate()
             return self.finish()
 
     # ------------------------------------------------------------------ steps
@@ -468,6 +472,24 @@ class PoseRefinement:
             sequence.write_poses(self.folder / POSES_NAME, self.poses)
             bar.update(1)
         self.written = sequence.read_poses(self.folder / POSES_NAME)
+
+    def check_estimate(self) -> None:
+        """Poses estimated from the scans alone (kiss-icp) have no poses to be compared with: the
+        smear check of the map they give (:mod:`gtrefine.pipeline.pose_check`), written as
+        ``smear_check.json`` and recorded in the manifest."""
+        if self.method == "kiss-icp":
+            self.manifest["smear_check"] = self.smear_check(self.folder / POSES_NAME)
+
+    def recorded_check(self, summary: RefinedPoses) -> RefinedPoses:
+        """A reused kiss-icp refinement made before the check was recorded is checked now."""
+        if summary.method == "kiss-icp" and summary.smear_check is None:
+            summary.smear_check = self.smear_check(summary.poses_path)
+        return summary
+
+    def smear_check(self, poses_path: Path) -> dict[str, Any]:
+        options = self.options
+        placed = SequenceSource(str(options.root), str(options.seq), str(poses_path), options.dataset).open()
+        return smear_check(placed, self.config, write_to=self.folder / CHECK_NAME)
 
     def finish(self) -> RefinedPoses:
         """The manifest, written last: what was made, how the poses changed, and this run."""

@@ -44,17 +44,16 @@ from gtrefine.io.safe import check_writable, real_dir, recorded_path
 from gtrefine.io.manifest import read_manifest
 from gtrefine.io.names import plain_name
 from gtrefine.io.shards import FrameStore
-from gtrefine.pipeline.preprocess import PreparedScan, ScanCache
+from gtrefine.pipeline.preprocess import ScanCache
 from gtrefine.pipeline.progress import progress_bar
-from gtrefine.pipeline.window import accumulate, build_anchor, window_indices
+from gtrefine.pipeline.pose_check import ALARM_MEASURES, SmearAlarm, floor_cloud, format_check, smear_check
+from gtrefine.pipeline.window import window_indices
 
 QUALITY_DIR = "quality"
 FRAMES_NAME = "quality_frames.parquet"
 SUMMARY_NAME = "quality_summary.json"
-CHECK_NAME = "smear_check.json"  # beside the poses of gtrefine poses --method kiss-icp
 PLOT_NAME = "quality.png"
 CONFIG_NAME = "quality.toml"
-ALARM_MEASURES = ("mpv_ratio", "mme_gain")
 ROW_ORDER = ("v1", "v2", "v3", "oracle")  # as gtrefine score orders its rows
 
 
@@ -99,6 +98,10 @@ class QualityConfig(Section):
     def params(self) -> SharpnessParams:
         return SharpnessParams(self.radius, self.min_neighbors, self.planarity, self.min_spread)
 
+    def alarm(self, samples: int = SmearAlarm.samples) -> SmearAlarm:
+        """The smear alarm of these settings, as a pose check runs it on ``samples`` anchors."""
+        return SmearAlarm(self.params(), self.alarm_measure, self.smear_threshold, samples)
+
 
 def load_quality_config(path: str | Path | None = None, **overrides: Any) -> QualityConfig:
     """Defaults, then the TOML file's keys, then ``overrides`` (CLI options), validated once."""
@@ -108,12 +111,6 @@ def load_quality_config(path: str | Path | None = None, **overrides: Any) -> Qua
 
 
 # ----------------------------------------------------------------------------- one frame
-
-
-def floor_cloud(scan: PreparedScan, build_config: GtConfig) -> np.ndarray:
-    """The anchor scan alone through the build's crop, voxel grid and outlier filters (a window of one)."""
-    return accumulate(scan.index, {scan.index: scan}, {scan.index: np.eye(4)}, build_config.window, build_config.filters,
-                      speed=build_config.speed)
 
 
 def _as_row(prefix: str, result: Sharpness | None) -> dict[str, float]:
@@ -396,6 +393,7 @@ def run_quality(
         mine, note = measure_build(folder, config, frames, root, progress, floors)
         rows.extend(mine)
         builds.append(summarize_build(folder.parent.name, mine, config, note))
+        builds[-1]["pose_check"] = _read_manifest(folder).get("pose_check")
     folder = report_folder
     summary = {
         "sequence": seq,
@@ -455,6 +453,8 @@ def format_quality(summary: dict[str, Any]) -> str:
         lines.append(f"  {b['build']}: worst frames by {key}: {worst or 'none'}")
         if b.get("note"):
             lines.append(f"  {b['build']}: {b['note']}")
+        if b.get("pose_check"):
+            lines.append(f"  {b['build']}: built on estimated poses, {format_check(b['pose_check'])}")
     lines.append(f"per-frame table {summary['files']['frames']}, plot {summary['files']['plot']}")
     return "\n".join(lines)
 
@@ -466,37 +466,7 @@ def check_poses(
     root: str | Path, seq: str, poses_file: str | Path, build_config: GtConfig, config: QualityConfig = QualityConfig(),
     samples: int = 8, write_to: str | Path | None = None, dataset: str = DEFAULT_DATASET,
 ) -> dict[str, Any]:
-    """The smear alarm on a pose-only (v1) build of ``samples`` evenly spaced anchors placed by
-    ``poses_file``, built in memory: median MPV ratio against the anchor scans alone, and the flag
-    (also written as JSON to ``write_to``, for example beside the poses)."""
+    """:func:`gtrefine.pipeline.pose_check.smear_check` of the sequence placed by ``poses_file``,
+    with this config's alarm, on ``samples`` anchors."""
     sequence = open_sequence(root, seq, poses_file, dataset=dataset)
-    build = build_config.replace(variant="v1")
-    anchors = sorted({int(a) for a in np.linspace(0, len(sequence) - 1, min(samples, len(sequence))).round()})
-    params = config.params()
-    cache = ScanCache(sequence, build)
-    rows = []
-    for anchor in anchors:
-        scans = cache.window(window_indices(anchor, len(sequence), build.window.half_window))
-        points = build_anchor(anchor, scans, sequence.poses, build).points
-        rows.append(frame_row("check", anchor, points, params, sharpness(floor_cloud(scans[anchor], build), params)))
-    summary = summarize_build("check", rows, config)
-    check = {
-        "poses_file": str(poses_file), "anchors": anchors, "alarm_measure": config.alarm_measure,
-        "values": [row[config.alarm_measure] for row in rows], "median": _median(np.array([row[config.alarm_measure] for row in rows])),
-        "threshold": config.smear_threshold, "smeared": summary["smeared"], "settings": config.to_dict(),
-    }
-    check = _json_safe(check)
-    if write_to is not None:
-        atomic_write_json(write_to, check)
-    return check
-
-
-def format_check(check: dict[str, Any]) -> str:
-    verdict = ("SMEARED: the ground truth built on these poses would be blurred by drift (doubled walls); "
-               "do not trust these poses" if check["smeared"] else "not smeared")
-    return (f"smear check of {check['poses_file']} on {len(check['anchors'])} anchors (pose-only windows): "
-            f"median {check['alarm_measure']} {_number(check['median'])} (threshold {check['threshold']:g}): {verdict}")
-
-
-def _number(value: float | None) -> str:
-    return "n/a" if value is None else f"{value:.3g}"
+    return smear_check(sequence, build_config, config.alarm(samples), write_to)

@@ -1,0 +1,113 @@
+"""The smear check of estimated poses, before anything is built on them.
+
+Poses estimated from the scans alone (``kiss-icp``) have nothing to be compared with; what can be
+checked is the map they give. ``smear_check`` builds, in memory, a pose-only (v1) frame at a few
+evenly spaced anchors and measures each frame's mean plane variance (MPV, ``gtrefine.core.sharpness``)
+against that of its anchor scan alone (a window of one scan: no drift between scans, so the sharp
+floor for that place). Where the median of ``mpv_ratio`` (or ``mme_gain``) over the anchors
+exceeds the threshold, the poses are flagged as smeared: a build on them would double its walls.
+``gtrefine quality`` runs the same alarm on every frame of a finished build.
+
+The result is written as ``smear_check.json`` beside the poses (``OUT/poses/<seq>/``), recorded in
+the poses' manifest, and checked by ``SequenceBuild`` before any frame is written.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gtrefine.config import GtConfig
+from gtrefine.core.sharpness import SharpnessParams, sharpness
+from gtrefine.datasets.base import LidarSequence
+from gtrefine.io.atomic import atomic_write_json
+from gtrefine.pipeline.preprocess import PreparedScan, ScanCache
+from gtrefine.pipeline.window import accumulate, build_anchor, window_indices
+
+CHECK_NAME = "smear_check.json"
+ALARM_MEASURES = ("mpv_ratio", "mme_gain")
+ACCEPT_OPTION = "--accept-smeared-poses"
+
+
+@dataclass(frozen=True)
+class SmearAlarm:
+    """The alarm's settings (``gtrefine quality``'s defaults, docs/quality.md): the sharpness
+    neighbourhoods, the measure, its threshold and the anchors a pose check samples."""
+
+    params: SharpnessParams = field(default_factory=lambda: SharpnessParams(radius=0.3))
+    measure: str = "mpv_ratio"
+    threshold: float = 1.0
+    samples: int = 8
+
+
+def floor_cloud(scan: PreparedScan, build_config: GtConfig) -> np.ndarray:
+    """The anchor scan alone through the build's crop, voxel grid and outlier filters (a window of one)."""
+    return accumulate(scan.index, {scan.index: scan}, {scan.index: np.eye(4)}, build_config.window,
+                      build_config.filters, speed=build_config.speed)
+
+
+def _finite_median(values: list[float]) -> float | None:
+    finite = [v for v in values if math.isfinite(v)]
+    return float(np.median(finite)) if finite else None
+
+
+def _alarm_value(points: np.ndarray, floor: np.ndarray, alarm: SmearAlarm) -> float:
+    frame, alone = sharpness(points, alarm.params), sharpness(floor, alarm.params)
+    if alarm.measure == "mme_gain":
+        return float(frame.mme - alone.mme)
+    return float(frame.mpv / alone.mpv) if alone.mpv > 0 else float("nan")
+
+
+def smear_check(sequence: LidarSequence, build_config: GtConfig, alarm: SmearAlarm = SmearAlarm(),
+                write_to: str | Path | None = None) -> dict[str, Any]:
+    """The smear alarm on pose-only frames at ``alarm.samples`` evenly spaced anchors placed by the
+    sequence's poses: each anchor's value, their median, the threshold and the flag (also written as
+    JSON to ``write_to``). A median that cannot be measured (no planar points) is not flagged."""
+    build = build_config.replace(variant="v1")
+    count = len(sequence)
+    anchors = sorted({int(a) for a in np.linspace(0, count - 1, min(alarm.samples, count)).round()})
+    cache = ScanCache(sequence, build)
+    values = []
+    for anchor in anchors:
+        scans = cache.window(window_indices(anchor, count, build.window.half_window))
+        points = build_anchor(anchor, scans, sequence.poses, build).points
+        values.append(_alarm_value(points, floor_cloud(scans[anchor], build), alarm))
+    median = _finite_median(values)
+    check = {
+        "check": "smear check", "poses_file": str(sequence.poses_file), "anchors": anchors,
+        "alarm_measure": alarm.measure, "values": [v if math.isfinite(v) else None for v in values],
+        "median": median, "threshold": alarm.threshold,
+        "smeared": bool(median is not None and median > alarm.threshold),
+        "settings": {"radius": alarm.params.radius, "min_neighbors": alarm.params.min_neighbors,
+                     "planarity": alarm.params.planarity, "min_spread": alarm.params.min_spread,
+                     "samples": alarm.samples},
+    }
+    if write_to is not None:
+        atomic_write_json(write_to, check)
+    return check
+
+
+def _number(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.3g}"
+
+
+def format_check(check: dict[str, Any]) -> str:
+    """One line: what was checked, the figure, the threshold and the verdict."""
+    verdict = ("SMEARED: the ground truth built on these poses would be blurred by drift (doubled walls); "
+               "do not trust these poses" if check["smeared"] else "not smeared")
+    accepted = " (built anyway: --accept-smeared-poses)" if check.get("accepted") else ""
+    return (f"smear check of {check['poses_file']} on {len(check['anchors'])} anchors (pose-only windows): "
+            f"median {check['alarm_measure']} {_number(check['median'])} (threshold {check['threshold']:g}): "
+            f"{verdict}{accepted}")
+
+
+def refusal_text(check: dict[str, Any], method: str, check_path: Path) -> str:
+    """The build's one line when it refuses poses the check flagged."""
+    return (f"smear check failed: median {check['alarm_measure']} {_number(check['median'])} above the "
+            f"threshold {check['threshold']:g} on the poses estimated by {method} ({check_path}); "
+            f"nothing was built. Give the recording's poses (poses.txt in the sequence folder, or "
+            f"--poses FILE), or pass {ACCEPT_OPTION} to build on them anyway")
