@@ -15,7 +15,7 @@ from gtrefine.config import GtConfig, OutputConfig, WindowConfig
 from gtrefine.io.shards import FrameStore
 from gtrefine.datasets.semantickitti import Sequence
 from gtrefine.pipeline.preprocess import prepare_scan
-from conftest import child_pids
+from conftest import child_pids, without_poses
 from scipy.spatial import cKDTree
 
 SMALL = GtConfig(window=WindowConfig(half_window=1))  # windows of 3 scans: enough to exercise everything, fast
@@ -231,3 +231,33 @@ def test_dask_local_cluster_writes_the_same_output(tmp_path, mini_root):
 def test_scheduler_without_dask_backend_is_refused(tmp_path, mini_root):
     with pytest.raises(OptionError, match="--scheduler needs --backend dask"):
         build_sequence(mini_root, "00", tmp_path, SMALL, scheduler="tcp://127.0.0.1:8786", progress=False)
+
+
+def test_v3_refuses_stalled_estimated_poses_before_writing_a_frame(tmp_path, drifting_root, stalled_odometry):
+    """A recording without poses whose odometry stalls (2 % of the true motion): v3 stops with one
+    line naming the check, its figure, the threshold and what to try, and writes no build."""
+    root, out = without_poses(tmp_path, drifting_root), tmp_path / "out"
+    result = CliRunner().invoke(main, ["build", "--root", str(root), "--seq", "00", "--out", str(out),
+                                       "--variant", "v3", "--frames", "6:10", "--quiet"])
+    check = json.loads((out / "poses" / "00" / "smear_check.json").read_text())
+    assert result.exit_code == 1, result.output
+    (line,) = [line for line in result.stderr.splitlines() if line.startswith("error:")]
+    assert f"smear check failed: median mpv_ratio {check['median']:.3g} above the threshold 1 " in line
+    assert "poses.txt" in line and "--accept-smeared-poses" in line
+    assert check["smeared"] and check["median"] > 1.0
+    assert not (out / "v3").exists()
+    manifest = json.loads((out / "poses" / "00" / "poses_manifest.json").read_text())
+    assert manifest["smear_check"] == check
+
+
+def test_accept_smeared_poses_builds_and_the_manifest_says_so(tmp_path, drifting_root, stalled_odometry):
+    root, out = without_poses(tmp_path, drifting_root), tmp_path / "out"
+    options = ["build", "--root", str(root), "--seq", "00", "--out", str(out), "--variant", "v3", "--frames", "6:8",
+               "--quiet"]
+    result = CliRunner().invoke(main, [*options, "--accept-smeared-poses"])
+    assert result.exit_code == 0, result.output
+    assert "2 frames built" in result.output and "SMEARED" in result.stderr
+    manifest = json.loads((out / "v3" / "00" / "manifest.json").read_text())
+    assert manifest["pose_check"]["smeared"] and manifest["pose_check"]["accepted"]
+    again = CliRunner().invoke(main, options)  # the resume without the option is refused as well
+    assert again.exit_code == 1 and "smear check failed" in again.stderr

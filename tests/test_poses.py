@@ -11,6 +11,7 @@ from click.testing import CliRunner
 
 from gtrefine.pipeline.build import build_sequence
 from gtrefine.cli import main
+from conftest import without_poses
 from gtrefine.config import GtConfig, WindowConfig
 from gtrefine.core.geometry import make_transform, rotation_angle_deg, rotation_from_rotvec, translation_norm
 from gtrefine.datasets.semantickitti import Sequence, camera_to_lidar_poses, lidar_to_camera_poses, read_camera_poses, write_camera_poses
@@ -177,27 +178,27 @@ def test_real_sample_poses_stay_put_and_every_registration_is_explained(tmp_path
             assert row["reason"] == "displacement" and row["displacement"] >= config.gates.max_displacement
 
 
-def _without_poses(tmp_path, drifting_root):
-    root = tmp_path / "recording"
-    shutil.copytree(drifting_root / "sequences" / "00", root / "sequences" / "00", ignore=shutil.ignore_patterns("poses*.txt"))
-    return root
-
-
 def test_a_recording_without_poses_builds_with_kiss_icp(tmp_path, drifting_root):
-    root = _without_poses(tmp_path, drifting_root)
+    root = without_poses(tmp_path, drifting_root)
     out = tmp_path / "out"
     runner = CliRunner()
     result = runner.invoke(main, ["poses", "--root", str(root), "--seq", "00", "--out", str(out), "--method", "graph", "--quiet"])
     assert result.exit_code == 2 and "poses.txt: not found" in result.output and "kiss-icp" in result.output
     result = runner.invoke(main, ["poses", "--root", str(root), "--seq", "00", "--out", str(out), "--method", "kiss-icp", "--quiet"])
     assert result.exit_code == 0, result.output
+    check = json.loads((out / "poses" / "00" / "smear_check.json").read_text())
+    figure = f"median mpv_ratio {check['median']:.3g} (threshold 1): not smeared"
+    assert not check["smeared"] and figure in result.output
     config = tmp_path / "v3.toml"
     config.write_text('variant = "v3"\n[window]\nhalf_window = 4\n')
     result = runner.invoke(main, ["build", "--root", str(root), "--seq", "00", "--out", str(out), "--config", str(config), "--quiet"])
     assert result.exit_code == 0, result.output
-    assert "16 frames built" in result.output
+    assert "16 frames built" in result.output and figure in result.output  # the check the poses recorded
     manifest = json.loads((out / "v3" / "00" / "manifest.json").read_text())
     assert manifest["inputs"]["pose_method"] == "kiss-icp" and manifest["status"] == "complete"
+    assert manifest["pose_check"] == {**check, "accepted": False}
+    quality = runner.invoke(main, ["quality", str(out), "--seq", "00", "--root", str(root), "--frames", "6:8", "--quiet"])
+    assert quality.exit_code == 0 and figure in quality.output, quality.output
     truth = Sequence(drifting_root, "00")
     true_poses = camera_to_lidar_poses(read_camera_poses(drifting_root / "sequences/00/poses_true.txt"), truth.calib.Tr)
     estimated = Sequence(root, "00", out / "poses" / "00" / "poses_refined.txt").poses

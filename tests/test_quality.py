@@ -239,3 +239,12 @@ def test_each_anchor_scan_is_prepared_once_and_not_kept(builds, monkeypatch):
     assert max(held) == 1
     measure_build(builds / "still" / "00", QualityConfig(), progress=False, floors=floors)  # same preparation
     assert len(prepared) == 4
+
+
+def test_the_pose_check_and_quality_share_one_alarm():
+    """The build's check and gtrefine quality flag at the same settings (radius, threshold)."""
+    from gtrefine.pipeline.pose_check import SmearAlarm
+
+    assert QualityConfig().alarm() == SmearAlarm()
+    assert QualityConfig(smear_threshold=2.0, radius=0.4).alarm(samples=3) == SmearAlarm(
+        QualityConfig(radius=0.4).params(), "mpv_ratio", 2.0, 3)
