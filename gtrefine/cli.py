@@ -170,8 +170,10 @@ def poses(root, dataset, seq, out, method, workers, config_file, poses_file, bac
                    "in OUT/poses/<seq>/.")
 @click.option("--out", default=DEFAULT_OUT, show_default=True, type=click.Path(file_okay=False),
               help="Output root; the map lands in OUT/map/<variant>/sequences/<seq>/.")
+@click.option("--accept-smeared-poses", is_flag=True,
+              help="v3: place the map by estimated poses although their smear check flagged them.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def map_command(root, dataset, seq, variant, out, quiet) -> None:
+def map_command(root, dataset, seq, variant, out, accept_smeared_poses, quiet) -> None:
     """The whole-sequence static map, a drop-in for LiDiff's map_clean.npy (and Parquet tiles)."""
     from gtrefine.pipeline.options import RunOptions
     from gtrefine.pipeline.static_map import StaticMapBuild, format_map_summary
@@ -179,7 +181,7 @@ def map_command(root, dataset, seq, variant, out, quiet) -> None:
     if root is None:
         _fail("no dataset root: pass --root ROOT or set $SEMANTICKITTI_ROOT")
     options = RunOptions(root=root, seq=sequence_name(seq, dataset), dataset=dataset, out=out,
-                         progress=not quiet)
+                         accept_smeared_poses=accept_smeared_poses, progress=not quiet)
     click.echo(format_map_summary(StaticMapBuild(variant, options).run()))
 
 

@@ -17,6 +17,7 @@ from gtrefine.core.sharpness import sharpness
 from gtrefine.datasets.semantickitti import Sequence, write_camera_poses
 from gtrefine.io.shards import FrameStore, shard_name, write_shard
 from gtrefine.pipeline.build import build_sequence
+from gtrefine.pipeline.pose_check import SmearAlarm
 from gtrefine.report.quality import QualityConfig, check_poses, run_quality
 from conftest import without_poses
 
@@ -243,8 +244,6 @@ def test_each_anchor_scan_is_prepared_once_and_not_kept(builds, monkeypatch):
 
 def test_the_pose_check_and_quality_share_one_alarm():
     """The build's check and gtrefine quality flag at the same settings (radius, threshold)."""
-    from gtrefine.pipeline.pose_check import SmearAlarm
-
     assert QualityConfig().alarm() == SmearAlarm()
     assert QualityConfig(smear_threshold=2.0, radius=0.4).alarm(samples=3) == SmearAlarm(
         QualityConfig(radius=0.4).params(), "mpv_ratio", 2.0, 3)

@@ -10,7 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from click.testing import CliRunner
 
+from conftest import without_poses
+from gtrefine.cli import main
 from gtrefine.errors import PoseError
 from gtrefine.io.provenance import file_sha256
 from gtrefine.io.static_map_files import read_map_region, read_static_map
@@ -216,3 +219,15 @@ def test_cli_v3_map_after_gtrefine_poses_equals_lidiffs_on_the_refined_poses(lab
     assert np.array_equal(read_static_map(folder), lidiff_map(seq_dir, poses))
     assert (folder / "poses.txt").read_bytes() == poses.read_bytes()
     assert (folder / "poses.txt").read_bytes() != (seq_dir / "poses.txt").read_bytes()
+
+
+def test_v3_map_refuses_poses_the_smear_check_flagged(drifting_root, tmp_path, stalled_odometry):
+    """Stalled estimated poses: gtrefine map --variant v3 stops as the build does, unless accepted."""
+    root, out = without_poses(tmp_path, drifting_root), tmp_path / "out"
+    runner = CliRunner()
+    assert runner.invoke(main, ["poses", "--root", str(root), "--seq", "00", "--out", str(out), "--quiet"]).exit_code == 0
+    command = ["map", "--root", str(root), "--seq", "00", "--variant", "v3", "--out", str(out), "--quiet"]
+    refused = runner.invoke(main, command)
+    assert refused.exit_code == 1 and "smear check failed" in refused.stderr
+    assert not (out / "map").exists()
+    assert runner.invoke(main, [*command, "--accept-smeared-poses"]).exit_code == 0

@@ -35,13 +35,14 @@ from gtrefine.core.static_map import (
     static_points,
 )
 from gtrefine.datasets import LidarSequence, open_sequence
-from gtrefine.errors import BuildError, OutputError, PoseError
+from gtrefine.errors import BuildError, OutputError, PoseError, SmearedPosesError
 from gtrefine.io.atomic import atomic_write_text
 from gtrefine.io.lock import BuildLock
 from gtrefine.io.manifest import read_manifest
 from gtrefine.io.provenance import code_version, file_sha256
 from gtrefine.io.static_map_files import MANIFEST_NAME, MAP_NAME, TILES_DIR, MapStream
 from gtrefine.pipeline.options import RunOptions
+from gtrefine.pipeline.pose_check import CHECK_NAME, refusal_text
 
 MAP_DIR = "map"
 VARIANTS = ("v1", "v3")
@@ -85,8 +86,9 @@ class MapSummary:
     peak_rss_mib: float
 
 
-def refined_poses_file(out: str | os.PathLike, seq: str) -> Path:
-    """``OUT/poses/<seq>/poses_refined.txt`` of a finished refinement, else a ``PoseError``."""
+def refined_poses_file(out: str | os.PathLike, seq: str, accept_smeared: bool = False) -> Path:
+    """``OUT/poses/<seq>/poses_refined.txt`` of a finished refinement, else a ``PoseError``;
+    estimated poses their smear check flagged are a ``SmearedPosesError`` unless accepted."""
     path = Path(out) / str(REFINED_POSES).format(seq=seq)
     manifest = read_manifest(
         path.parent / REFINED_MANIFEST, PoseError, f"run gtrefine poses --seq {seq} again"
@@ -100,6 +102,9 @@ def refined_poses_file(out: str | os.PathLike, seq: str) -> Path:
         raise PoseError(
             f"{path}: missing or changed after its refinement; run gtrefine poses again"
         )
+    check = manifest.get("smear_check")
+    if check is not None and check["smeared"] and not accept_smeared:
+        raise SmearedPosesError(refusal_text(check, manifest["method"], path.parent / CHECK_NAME))
     return path
 
 
@@ -121,6 +126,7 @@ class StaticMapBuild:
             options.progress,
         )
         self.folder = self.out / MAP_DIR / variant / "sequences" / self.seq
+        self.accept_smeared_poses = options.accept_smeared_poses
 
     def run(self) -> MapSummary:
         started = time.time()
@@ -140,7 +146,8 @@ class StaticMapBuild:
         return self.summary(manifest, reused=False)
 
     def open_inputs(self) -> tuple[LidarSequence, Path]:
-        poses_file = refined_poses_file(self.out, self.seq) if self.variant == "v3" else None
+        poses_file = (refined_poses_file(self.out, self.seq, self.accept_smeared_poses)
+                      if self.variant == "v3" else None)
         sequence = open_sequence(self.root, self.seq, poses_file, dataset=self.dataset)
         return sequence, Path(sequence.poses_file)
 
