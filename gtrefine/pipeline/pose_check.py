@@ -2,14 +2,16 @@
 
 Poses estimated from the scans alone (``kiss-icp``) have nothing to be compared with; what can be
 checked is the map they give. ``smear_check`` builds, in memory, a pose-only (v1) frame at a few
-evenly spaced anchors and measures each frame's mean plane variance (MPV, ``gtrefine.core.sharpness``)
-against that of its anchor scan alone (a window of one scan: no drift between scans, so the sharp
-floor for that place). Where the median of ``mpv_ratio`` (or ``mme_gain``) over the anchors
-exceeds the threshold, the poses are flagged as smeared: a build on them would double its walls.
-``gtrefine quality`` runs the same alarm on every frame of a finished build.
+evenly spaced anchors and measures each frame's mean plane variance (MPV,
+``gtrefine.core.sharpness``) against that of its anchor scan alone (a window of one scan: no
+drift between scans, so the sharp floor for that place). Where the median of ``mpv_ratio`` (or
+``mme_gain``) over the anchors exceeds the threshold, the poses are flagged as smeared: a build
+on them would double its walls. ``gtrefine quality`` runs the same alarm on every frame of a
+finished build.
 
 The result is written as ``smear_check.json`` beside the poses (``OUT/poses/<seq>/``), recorded in
-the poses' manifest, and checked by ``SequenceBuild`` before any frame is written.
+the poses' manifest, and checked by ``SequenceBuild`` (and ``StaticMapBuild``) before any frame
+is written.
 """
 
 from __future__ import annotations
@@ -45,7 +47,8 @@ class SmearAlarm:
 
 
 def floor_cloud(scan: PreparedScan, build_config: GtConfig) -> np.ndarray:
-    """The anchor scan alone through the build's crop, voxel grid and outlier filters (a window of one)."""
+    """The anchor scan alone through the build's crop, voxel grid and outlier filters (a window
+    of one scan)."""
     return accumulate(scan.index, {scan.index: scan}, {scan.index: np.eye(4)}, build_config.window,
                       build_config.filters, speed=build_config.speed)
 
@@ -97,17 +100,19 @@ def _number(value: float | None) -> str:
 
 def format_check(check: dict[str, Any]) -> str:
     """One line: what was checked, the figure, the threshold and the verdict."""
-    verdict = ("SMEARED: the ground truth built on these poses would be blurred by drift (doubled walls); "
-               "do not trust these poses" if check["smeared"] else "not smeared")
-    accepted = " (built anyway: --accept-smeared-poses)" if check.get("accepted") else ""
-    return (f"smear check of {check['poses_file']} on {len(check['anchors'])} anchors (pose-only windows): "
-            f"median {check['alarm_measure']} {_number(check['median'])} (threshold {check['threshold']:g}): "
+    verdict = ("SMEARED: the ground truth built on these poses would be blurred by drift "
+               "(doubled walls); do not trust these poses" if check["smeared"] else "not smeared")
+    accepted = f" (built anyway: {ACCEPT_OPTION})" if check.get("accepted") else ""
+    figure = f"median {check['alarm_measure']} {_number(check['median'])}"
+    return (f"smear check of {check['poses_file']} on {len(check['anchors'])} anchors "
+            f"(pose-only windows): {figure} (threshold {check['threshold']:g}): "
             f"{verdict}{accepted}")
 
 
 def refusal_text(check: dict[str, Any], method: str, check_path: Path) -> str:
     """The build's one line when it refuses poses the check flagged."""
-    return (f"smear check failed: median {check['alarm_measure']} {_number(check['median'])} above the "
-            f"threshold {check['threshold']:g} on the poses estimated by {method} ({check_path}); "
-            f"nothing was built. Give the recording's poses (poses.txt in the sequence folder, or "
+    figure = f"median {check['alarm_measure']} {_number(check['median'])}"
+    return (f"smear check failed: {figure} above the threshold {check['threshold']:g} on the poses "
+            f"estimated by {method} ({check_path}); nothing was built. Give the recording's poses "
+            f"(poses.txt in the sequence folder, or "
             f"--poses FILE), or pass {ACCEPT_OPTION} to build on them anyway")
