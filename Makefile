@@ -95,7 +95,7 @@ demo-model-gt: $(DEMO_ROOT)/corpus.json
 		--variant v2 --config pipelines/gtrefine/corpus.toml --frames $(DEMO_ANCHORS) --workers $(WORKERS) --quiet
 
 $(DEMO_ROOT)/corpus.json: $(SETUP)
-	$(GTREFINE) synth-corpus $(DEMO_ROOT) --train 2 --val 1 --frames $(DEMO_FRAMES) --seed 0 --overwrite
+	$(GTREFINE) synth-corpus $(DEMO_ROOT) --train 2 --val 1 --scans $(DEMO_FRAMES) --seed 0 --overwrite
 
 demo-gt: $(DEMO_ROOT)/corpus.json
 	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v1 --workers $(WORKERS)
@@ -103,16 +103,16 @@ demo-gt: $(DEMO_ROOT)/corpus.json
 	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v3 --workers $(WORKERS)
 	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v1 --name oracle \
 		--poses $(DEMO_ROOT)/sequences/00/poses_true.txt --workers $(WORKERS)
-	$(GTREFINE) inspect $(DEMO_GT) --seq 00 --variant v2
-	$(GTREFINE) inspect $(DEMO_GT) --seq 00 --variant v3
+	$(GTREFINE) inspect $(DEMO_GT) --seq 00 --name v2
+	$(GTREFINE) inspect $(DEMO_GT) --seq 00 --name v3
 	$(GTREFINE) score $(DEMO_GT) --root $(DEMO_ROOT) --seq 00
 	$(GTREFINE) quality $(DEMO_GT) --seq 00 --quiet
-	$(GTREFINE) render $(DEMO_GT) --seq 00 --frame $(DEMO_FRAME) --names v1,v2,v3,oracle --png $(DEMO_GT)/bev_v1_v2_v3_oracle.png
-	$(GTREFINE) view $(DEMO_GT) --seq 00 --names v1,v2,v3,oracle --rrd $(DEMO_OUT)/view.rrd --quiet
+	$(GTREFINE) render $(DEMO_GT) --seq 00 --frame $(DEMO_FRAME) --name v1,v2,v3,oracle --png $(DEMO_GT)/bev_v1_v2_v3_oracle.png
+	$(GTREFINE) view $(DEMO_GT) --seq 00 --name v1,v2,v3,oracle --rrd $(DEMO_OUT)/view.rrd --quiet
 
 # The corpus of the CPU runs: three training streets and one held out, 360-degree v2 ground truth.
 cpu-corpus: $(SETUP)
-	test -f $(CPU_ROOT)/corpus.json || $(GTREFINE) synth-corpus $(CPU_ROOT) --train 3 --val 1 --frames 40 --seed 0
+	test -f $(CPU_ROOT)/corpus.json || $(GTREFINE) synth-corpus $(CPU_ROOT) --train 3 --val 1 --scans 40 --seed 0
 	$(GTREFINE) build --root $(CPU_ROOT) $(foreach s,$(CPU_SEQS),--seq $(s)) --out $(CPU_GT) --variant v2 \
 		--config pipelines/gtrefine/corpus.toml --workers $(WORKERS) --quiet
 

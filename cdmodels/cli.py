@@ -9,7 +9,7 @@ Options shared by several commands are declared once below. The spellings of the
 
 from __future__ import annotations
 
-import functools
+import re
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -148,7 +148,7 @@ def renamed(value: Any, old_value: Any, old: str, new: str) -> Any:
     if old_value in (None, ()):
         return value
     if value not in (None, ()):
-        raise click.UsageError(f"give {new} only: {old} is its old spelling")
+        raise UserFacingError(f"give {new} only: {old} is its old spelling")
     click.echo(
         f"note: {old} is now {new}; the old spelling is accepted until the next release", err=True
     )
@@ -157,16 +157,14 @@ def renamed(value: Any, old_value: Any, old: str, new: str) -> Any:
 
 def frame_count(count: int | None, old_frames: str | None) -> int:
     """``--num-frames``, or the old ``--frames N`` (``--frames`` now means a START:STOP range)."""
-    if old_frames is not None and not old_frames.strip().isdigit():
-        raise click.UsageError(
+    if old_frames is not None and not re.fullmatch(r"[0-9]+", old_frames.strip()):  # not isdigit: '²'
+        raise UserFacingError(
             f"--frames {old_frames!r}: evaluations take a count of frames spread over the "
             "sequence, --num-frames N (--frames is a START:STOP range, in gtrefine)"
         )
     old = int(old_frames) if old_frames is not None else None
     if old is not None and old < 1:
-        raise click.BadParameter(
-            f"{old_frames}: give at least one frame (--num-frames N)", param_hint="--frames"
-        )
+        raise UserFacingError(f"--frames {old_frames}: give at least one frame (--num-frames N)")
     count = renamed(count, old, "--frames N", "--num-frames N")
     return DEFAULT_NUM_FRAMES if count is None else count
 
@@ -190,20 +188,6 @@ def parquet_path(path: str | Path | None) -> None:
         )
 
 
-def user_errors(command: Callable) -> Callable:
-    """Wrong files, configs, missing encoder packages and diverged runs end with their message,
-    not a traceback."""
-
-    @functools.wraps(command)
-    def wrapper(*args, **kwargs):
-        try:
-            return command(*args, **kwargs)
-        except (OSError, ValueError) as error:
-            raise UserFacingError(str(error)) from error
-
-    return wrapper
-
-
 @click.group(cls=GuardedGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="cdmodels")
 def main() -> None:
@@ -223,7 +207,6 @@ def main() -> None:
 @run_folder("vae")
 @RESUME
 @DETERMINISTIC
-@user_errors
 def train_vae(
     config_path: str | None,
     data: str | None,
@@ -269,7 +252,6 @@ def train_vae(
 @JSON_TO
 @OLD_FRAMES
 @OLD_VARIANT
-@user_errors
 def eval_vae(
     ckpt: str,
     data: str,
@@ -321,7 +303,6 @@ def eval_vae(
 )
 @DETERMINISTIC
 @OLD_GT
-@user_errors
 def train_teacher(
     config_path: str | None,
     name: str | None,
@@ -403,7 +384,6 @@ def train_teacher(
     callback=output_file,
     help="Also write a Rerun recording of the clouds and scores ([view] extra).",
 )
-@user_errors
 def complete(
     ckpt: str,
     scan_path: str,
@@ -481,7 +461,6 @@ def complete(
 )
 @OLD_FRAMES
 @OLD_GT
-@user_errors
 def eval_teacher(
     ckpt: str,
     data: str,
@@ -513,7 +492,7 @@ def eval_teacher(
     parquet_path(parquet)
     name = renamed(name, old_gt[-1] if old_gt else None, "--gt", "--name")
     if name is None:
-        raise click.UsageError("Missing option '--name': the reference build (v1, v2, v3)")
+        raise UserFacingError("Missing option '--name': the reference build (v1, v2, v3)")
     frames = frame_count(num_frames, old_frames)
     what = TeacherEvaluation(data, root, name, sequence, scaffold, frames, steps)
     options = RunOptions(device, sonata_checkpoint, allow_partial=allow_partial)
@@ -546,7 +525,7 @@ def _eval_teacher_lidiff(
     )
 
     if map_dir is None:
-        raise click.UsageError("--protocol lidiff needs --map (gtrefine map's or LiDiff's)")
+        raise UserFacingError("--protocol lidiff needs --map (gtrefine map's or LiDiff's)")
     scans = Path(what.root) / "sequences" / what.sequence / "velodyne"
     request = LidiffEvaluation(
         ckpt, what.data, what.root, what.gt, what.sequence, what.scaffold, what.frames,
@@ -596,7 +575,6 @@ def _eval_teacher_lidiff(
 )
 @OLD_FRAMES
 @OLD_GT
-@user_errors
 def table2(
     checkpoints: tuple[str, ...],
     names: tuple[str, ...],
@@ -653,7 +631,6 @@ def table2(
     help="A preset (paper, demo, small) or a TOML file.",
 )
 @JSON_TO
-@user_errors
 def info(model: str, config: str, json_to: str | None) -> None:
     """Parameters of a model's parts for a configuration (built on the meta device: no memory,
     no weights)."""
@@ -730,12 +707,9 @@ def evaluate(
         _evaluate_lidiff(pred, map_dir, scans, train_split, json_to, out, allow_partial)
         return
     if ref is None:
-        raise click.UsageError("--protocol direct needs --ref (or --protocol lidiff with --map)")
-    try:
-        table = evaluation.evaluate(pred, ref, allow_partial=allow_partial)
-        summary = evaluation.summarize(table)
-    except (ValueError, FileNotFoundError) as error:
-        raise UserFacingError(str(error)) from None
+        raise UserFacingError("--protocol direct needs --ref (or --protocol lidiff with --map)")
+    table = evaluation.evaluate(pred, ref, allow_partial=allow_partial)
+    summary = evaluation.summarize(table)
     if out is not None:
         evaluation.write_frames(table, out)
     show(evaluation.format_summary(summary), summary, json_to)
@@ -746,13 +720,10 @@ def _evaluate_lidiff(pred: Path, map_dir: Path | None, scans: Path | None, train
     from cdmodels.evaluation import lidiff_protocol as lidiff
 
     if map_dir is None:
-        raise click.UsageError("--protocol lidiff needs --map (gtrefine map's folder, or LiDiff's)")
-    try:
-        sequence_map = lidiff.SequenceMap.open(map_dir, scans)
-        table = lidiff.evaluate_lidiff(pred, sequence_map, allow_partial=allow_partial)
-        summary = lidiff.summarize_lidiff(table)
-    except (ValueError, FileNotFoundError) as error:
-        raise UserFacingError(str(error)) from None
+        raise UserFacingError("--protocol lidiff needs --map (gtrefine map's folder, or LiDiff's)")
+    sequence_map = lidiff.SequenceMap.open(map_dir, scans)
+    table = lidiff.evaluate_lidiff(pred, sequence_map, allow_partial=allow_partial)
+    summary = lidiff.summarize_lidiff(table)
     if out is not None:
         evaluation.write_frames(table, out)
     text = lidiff.format_lidiff_table([(pred.name, summary)], f"{map_dir}", train_split)

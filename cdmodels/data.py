@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from cdmodels.errors import ConfigError
+from cdmodels.errors import ConfigError, DatasetError, MissingSequences
 from gtrefine.api import FrameStore, plain_name
 
 TRAIN_SEQUENCES = ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10")
@@ -52,13 +52,14 @@ def check_splits(train: tuple[str, ...], val: tuple[str, ...]) -> None:
     for name, split in (("train_sequences", train), ("val_sequences", val)):
         repeated = sorted({seq for seq in split if split.count(seq) > 1})
         if repeated:
-            raise ConfigError(f"data.{name} names {', '.join(repeated)} more than once: name each sequence once")
+            raise ConfigError(f"data.{name} names {', '.join(repeated)} more than once: "
+                              "name each sequence once")
     shared = sorted(set(train) & set(val))
     if shared:
         raise ConfigError(
-            f"data.val_sequences shares {', '.join(shared)} with data.train_sequences: the held-out split "
-            "must hold sequences the model is not trained on (gtrefine synth-corpus builds separate "
-            "training and validation streets)"
+            f"data.val_sequences shares {', '.join(shared)} with data.train_sequences: the "
+            "held-out split must hold sequences the model is not trained on (gtrefine "
+            "synth-corpus builds separate training and validation streets)"
         )
 
 
@@ -80,7 +81,7 @@ class FrameIndex:
         missing = [seq for seq in self.sequences if not (self.root / variant / seq).is_dir()]
         if missing:
             present = sorted(p.name for p in (self.root / variant).glob("*") if p.is_dir())
-            raise FileNotFoundError(
+            raise MissingSequences(
                 f"{self.root / variant}: the {split} split needs sequence folder(s) {', '.join(missing)}, "
                 f"which are not there (present: {', '.join(present) or 'none'}). Build them with gtrefine, "
                 f"or choose other sequences with data.{split}_sequences in the config."
@@ -88,7 +89,7 @@ class FrameIndex:
         self.stores = {seq: FrameStore(self.root / variant / seq, allow_partial) for seq in self.sequences}
         empty = [seq for seq, store in self.stores.items() if len(store) == 0]
         if empty:
-            raise FileNotFoundError(
+            raise MissingSequences(
                 f"{self.root / variant}: sequence folder(s) {', '.join(empty)} hold no frames "
                 "(expected frames_*.parquet or NNNNNN.npz files from gtrefine)"
             )
@@ -107,16 +108,16 @@ class FrameIndex:
 
 
 def reference_view(folder: str | Path) -> str:
-    """What a built ground-truth folder covers, from its manifest: 360 degrees, or the camera frustum
-    only (then a 360-degree scan and its reference do not share a volume, and scores mix the two)."""
+    """What a built ground-truth folder covers, from its manifest: 360 degrees, or the camera
+    frustum only (then a 360-degree scan and its reference do not share a volume)."""
     path = Path(folder) / "manifest.json"
     try:
         scan = json.loads(path.read_text())["config"]["scan"]
     except (OSError, ValueError, KeyError, TypeError):
         return "unknown (no gtrefine manifest with a [scan] config)"
     if scan.get("use_frustum", True):
-        return ("camera frustum only (built with [scan] use_frustum = true): the 360-degree scan sees "
-                "more than the reference holds")
+        return ("camera frustum only (built with [scan] use_frustum = true): the 360-degree scan "
+                "sees more than the reference holds")
     return "360 degrees (built with [scan] use_frustum = false, as LiDiff's maps are)"
 
 
@@ -177,7 +178,7 @@ class PointCloudDataset(EpochSeededFrames):
         sequence, frame = self.index.items[i]
         points = self.index.read(i)
         if len(points) == 0:
-            raise ValueError(f"{self.index.describe(i)}: the frame has no points; rebuild it with gtrefine")
+            raise DatasetError(f"{self.index.describe(i)}: the frame has no points; rebuild it with gtrefine")
         rng = frame_rng(self.seed, self.epoch, sequence, frame)
         sampled = sample_points(points, self.num_points, rng)
         return {"points": torch.from_numpy(np.ascontiguousarray(sampled, dtype=np.float32)), "sequence": sequence, "frame": frame}

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 import torch
 
-from cdmodels.nn.chamfer import chamfer_loss
 from cdmodels.evaluation.metrics import squared_chamfer
 from cdmodels.vae.model import (
     PRESETS, VAE, VAEConfig, denormalize, kl_divergence, normalize, parameter_counts, reparameterize, vae_loss,

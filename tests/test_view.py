@@ -207,7 +207,7 @@ def test_every_and_budget_bound_the_recording(builds, tmp_path):
             str(builds),
             "--seq",
             "00",
-            "--names",
+            "--name",
             "v1",
             "--every",
             "2",

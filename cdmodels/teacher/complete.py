@@ -30,6 +30,7 @@ from cdmodels.options import RunOptions
 from cdmodels.teacher.train import load_teacher
 from cdmodels.train import resolve_device
 from cdmodels.vae.eval import device_name
+from cdmodels.errors import CloudError
 from gtrefine.api import FrameStore
 
 MODEL_STAGES = ("transfers", "encoder", "denoiser", "densification")
@@ -69,10 +70,10 @@ def read_target(path: str | Path, frame: int | None, allow_partial: bool = False
     path = Path(path)
     if path.is_dir():
         if frame is None:
-            raise ValueError(f"{path}: a ground-truth folder; say which frame is the target with --frame N")
+            raise CloudError(f"{path}: a ground-truth folder; say which frame is the target with --frame N")
         store = FrameStore(path, allow_partial)
         if frame not in store:
-            raise ValueError(f"{path}: holds no frame {frame} (it holds {len(store)} frames: "
+            raise CloudError(f"{path}: holds no frame {frame} (it holds {len(store)} frames: "
                              f"{', '.join(map(str, store.frames[:10]))}{' ...' if len(store) > 10 else ''})")
         return store.read(frame)
     return read_cloud(path)

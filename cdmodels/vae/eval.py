@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from cdmodels.config import tables_from_dict
+from cdmodels.errors import CheckpointError, ConfigError
 from cdmodels.data import FrameIndex, frame_rng, sample_points, spread_frames
 from cdmodels.evaluation.metrics import squared_chamfer
 from cdmodels.train import build_from_checkpoint, code_version, load_checkpoint, resolve_device
@@ -21,14 +22,15 @@ from gtrefine.api import atomic_write_json
 
 REFERENCES = ("input", "full")
 WARMUP_PASSES = 3
-OWN_OVER_OTHER = 0.5  # the collapse check: own latent at most half the squared CD of another frame's
+# The collapse check: the own latent's squared CD at most this share of another frame's latent's.
+OWN_OVER_OTHER = 0.5
 
 
 def load_vae(ckpt: str | Path) -> tuple[VAE, dict[str, Any], dict[str, Any]]:
     """The model of a train-vae checkpoint (weights only), its config tables and the checkpoint state."""
     state = load_checkpoint(ckpt)
     if state.get("kind") != "vae":
-        raise ValueError(f"{ckpt}: a {state.get('kind')!r} checkpoint, not a VAE (train-vae) checkpoint")
+        raise CheckpointError(f"{ckpt}: a {state.get('kind')!r} checkpoint, not a VAE (train-vae) checkpoint")
     tables = tables_from_dict(SCHEMA, state["config"], f"{ckpt} (config)")
 
     def make() -> VAE:
@@ -59,12 +61,13 @@ def _synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def latent_scores(model: Any, batches: list[torch.Tensor], refs: list[np.ndarray]) -> dict[str, list[float]]:
-    """Squared CD (m^2) of each frame (``batches[k]``: (1, N, 3) metres) against ``refs[k]`` when the
-    decoder is given the frame's own posterior mean (``own``), the posterior mean of the frame half
-    the list away (``other``; NaN with a single frame) and the zero latent, the prior's mean
-    (``zero``: the one cloud the decoder gives whatever it is told), each placed with the frame's
-    own normalisation. ``model`` needs ``encode`` and ``decode`` on normalised clouds."""
+def latent_scores(model: Any, batches: list[torch.Tensor],
+                  refs: list[np.ndarray]) -> dict[str, list[float]]:
+    """Squared CD (m^2) of each frame (``batches[k]``: (1, N, 3) metres) against ``refs[k]``
+    when the decoder is given the frame's own posterior mean (``own``), the posterior mean of
+    the frame half the list away (``other``; NaN with a single frame) and the zero latent, the
+    prior's mean (``zero``: the one cloud the decoder gives whatever it is told), each placed with
+    the frame's own normalisation. ``model`` needs ``encode`` and ``decode`` on normalised clouds."""
     with torch.inference_mode():
         normalized = [normalize(batch) for batch in batches]
         means = [model.encode(points)[0] for points, _ in normalized]
@@ -89,7 +92,8 @@ def collapse_check(own: list[float], other: list[float], zero: list[float]) -> d
     own_m2, other_m2, zero_m2 = (float(np.mean(values)) for values in (own, other, zero))
     ratio = own_m2 / other_m2 if other_m2 > 0 else float("nan")
     passed = bool(ratio <= OWN_OVER_OTHER and own_m2 < zero_m2)
-    return {"passed": passed, "own_over_other": ratio, "own_over_zero": own_m2 / zero_m2 if zero_m2 > 0 else float("nan"),
+    return {"passed": passed, "own_over_other": ratio,
+            "own_over_zero": own_m2 / zero_m2 if zero_m2 > 0 else float("nan"),
             "rule": f"own latent <= {OWN_OVER_OTHER:g} x another frame's latent, and < zero latent"}
 
 
@@ -143,7 +147,7 @@ def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frame
 
     Mean ± std are over frames (population std)."""
     if reference not in REFERENCES:
-        raise ValueError(f"reference {reference!r}: choose one of {', '.join(REFERENCES)}")
+        raise ConfigError(f"reference {reference!r}: choose one of {', '.join(REFERENCES)}")
     torch_device = resolve_device(device)
     model, tables, state = load_vae(ckpt)
     model.to(torch_device)
@@ -178,7 +182,8 @@ def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frame
         "squared_cd_zero_latent_mean_m2": float(np.mean(zero)),
         "squared_cd_zero_latent_std_m2": float(np.std(zero)),
         "collapse_check": collapse_check(chamfers, swapped, zero),
-        "trained_on": {"variant": data_config.variant, "sequences": list(data_config.train_sequences),
+        "trained_on": {"variant": data_config.variant,
+                       "sequences": list(data_config.train_sequences),
                        "validated_on": list(data_config.val_sequences)},
         "held_out": sequence not in data_config.train_sequences,
         "parameters": sum(p.numel() for p in model.parameters()),
@@ -201,8 +206,10 @@ def table_markdown(result: dict[str, Any]) -> str:
         ("Squared CD, another frame's latent (collapse check)",
          f"{result['squared_cd_other_latent_mean_m2']:.4f} ± {result['squared_cd_other_latent_std_m2']:.4f} m²"),
         ("Squared CD, zero latent (the decoder's one cloud)",
-         f"{result['squared_cd_zero_latent_mean_m2']:.4f} ± {result['squared_cd_zero_latent_std_m2']:.4f} m²"),
-        ("Collapse check", f"{'passed' if check['passed'] else 'FAILED'}: own / other {check['own_over_other']:.2f}, "
+         f"{result['squared_cd_zero_latent_mean_m2']:.4f} ± "
+         f"{result['squared_cd_zero_latent_std_m2']:.4f} m²"),
+        ("Collapse check", f"{'passed' if check['passed'] else 'FAILED'}: "
+                           f"own / other {check['own_over_other']:.2f}, "
                            f"own / zero {check['own_over_zero']:.2f} ({check['rule']})"),
         ("Parameters", f"{result['parameters']:,} ({result['parameters'] / 1e6:.1f} M)"),
         ("Inference time", f"{result['inference_ms_per_frame']:.1f} ms/frame ({result['device']}, batch 1, fp32)"),
@@ -213,8 +220,9 @@ def table_markdown(result: dict[str, Any]) -> str:
         f"VAE on {result['data']} ({len(result['frames'])} frames, reference: {result['reference']} points, "
         f"{result['input_points']:,} input points), checkpoint {result['checkpoint']} (after {result['epoch']} epochs, "
         f"step {result['step']})",
-        f"Trained on {trained['variant']} sequences {', '.join(trained['sequences'])}; evaluated on sequence "
-        f"{result['sequence']} ({'held out: not a training sequence' if result['held_out'] else 'a TRAINING sequence'})",
+        f"Trained on {trained['variant']} sequences {', '.join(trained['sequences'])}; "
+        f"evaluated on sequence {result['sequence']} "
+        f"({'held out: not a training sequence' if result['held_out'] else 'a TRAINING sequence'})",
         "",
         "| Metric | Value |",
         "|---|---|",

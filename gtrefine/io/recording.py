@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from gtrefine.errors import OutputError, UserError
+from gtrefine.errors import OutputError, RerunMissing
 
 TIMELINE = "frame"
 INSTALL_HINT = (
@@ -30,9 +30,6 @@ INSTALL_HINT = (
 PARTIAL_SUFFIX = ".partial"
 DEFAULT_POINT_BUDGET = 40_000
 
-
-class RerunMissing(UserError, ImportError):
-    """rerun-sdk, the optional extra behind recordings, is not installed."""
 
 
 def require_rerun() -> Any:

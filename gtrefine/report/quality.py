@@ -37,7 +37,7 @@ from gtrefine.core.geometry import transform_points
 from gtrefine.core.filters import range_mask
 from gtrefine.core.sharpness import Sharpness, SharpnessParams, sharpness
 from gtrefine.datasets import DEFAULT_DATASET, LidarSequence, open_sequence
-from gtrefine.errors import DatasetError, UserError
+from gtrefine.errors import DatasetError, QualityError
 from gtrefine.io.atomic import atomic_save_figure, atomic_write_json, atomic_write_parquet, atomic_write_text
 from gtrefine.io.icp_log import ICP_LOG_NAME, read_log
 from gtrefine.io.safe import check_writable, real_dir, recorded_path
@@ -55,10 +55,6 @@ SUMMARY_NAME = "quality_summary.json"
 PLOT_NAME = "quality.png"
 CONFIG_NAME = "quality.toml"
 ROW_ORDER = ("v1", "v2", "v3", "oracle")  # as gtrefine score orders its rows
-
-
-class QualityError(UserError, ValueError):
-    """The quality report cannot be made; the one-line message names the file or option."""
 
 
 @dataclass(frozen=True)
@@ -159,7 +155,7 @@ def _read_manifest(folder: Path) -> dict[str, Any]:
 
 def _source(folder: Path, manifest: dict[str, Any], root: str | Path | None, need_poses: bool) -> _Source:
     try:
-        config = GtConfig.from_dict(manifest["config"])
+        config = GtConfig.from_saved(manifest["config"])
     except (KeyError, TypeError, ConfigError) as error:
         raise QualityError(f"{folder / 'manifest.json'}: no usable config ({error})") from None
     inputs = manifest.get("inputs", {})

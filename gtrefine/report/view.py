@@ -40,7 +40,7 @@ import pyarrow.parquet as pq
 from gtrefine.config import GtConfig
 from gtrefine.core.geometry import transform_points
 from gtrefine.datasets import DEFAULT_DATASET, LidarSequence, open_sequence
-from gtrefine.errors import DatasetError, UserError
+from gtrefine.errors import DatasetError, UserError, ViewError
 from gtrefine.io.icp_log import ICP_LOG_NAME
 from gtrefine.io.recording import (
     DEFAULT_POINT_BUDGET,
@@ -79,9 +79,6 @@ DECISION_OF_REASON = {
 TRAJECTORY_COLORS = {"dataset": (200, 200, 200), "refined": (60, 140, 255), "truth": (255, 215, 0)}
 QUALITY_SERIES = ("mme", "mpv", "mpv_ratio")
 
-
-class ViewError(UserError, ValueError):
-    """The recording cannot be made; the one-line message names the file or option."""
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,7 @@ complete, so a half-written sequence never looks like a finished one.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 from dataclasses import dataclass
@@ -21,6 +22,7 @@ from gtrefine.config import to_toml
 from gtrefine.datasets.semantickitti import (
     camera_to_lidar_poses, lidar_to_camera_poses, normalize_sequence, read_calib, read_camera_poses, write_camera_poses,
 )
+from gtrefine.errors import SynthError
 from gtrefine.io.atomic import atomic_write_text, write_new_file
 from gtrefine.io.safe import real_dir, refuse_link, write_error
 from gtrefine.synth.calibration import calibration_text
@@ -29,10 +31,15 @@ from gtrefine.synth.drift import drift_summary, drifted_poses
 from gtrefine.synth.lidar import Scanner
 from gtrefine.synth.road import CrossSection, Road
 from gtrefine.synth.street import (
-    STREAM_DRIFT, STREAM_DRIVE, STREAM_ROAD, STREAM_SCAN, STREAM_SURFACE, build_street, rng_for,
+    STREAM_DRIFT, STREAM_DRIVE, STREAM_MOVERS, STREAM_ROAD, STREAM_SCAN, STREAM_SURFACE,
+    build_street, rng_for,
 )
+from gtrefine.synth.movers import motion_truth, movers_along
 from gtrefine.synth.surface import sample_surface, write_surface
 from gtrefine.synth.trajectory import Drive, lidar_poses
+
+# per scan, uint8 per point: 0 static, 1 moving now, 2 at rest now but moving at another frame
+MOVED_DIR = "moved"
 
 
 def synthesize(
@@ -53,16 +60,16 @@ def synthesize(
     """
     seq = normalize_sequence(seq)
     if frames < 1:
-        raise ValueError(f"frames = {frames}: a sequence needs at least one frame")
+        raise SynthError(f"frames = {frames}: a sequence needs at least one frame")
     if seed < 0:
-        raise ValueError(f"seed = {seed}: must be >= 0")
+        raise SynthError(f"seed = {seed}: must be >= 0")
     target = real_dir(root, "sequences") / seq  # never through a link inside ROOT
     if target.is_symlink():
         refuse_link(target)
     if target.exists() and not target.is_dir():
-        raise FileExistsError(f"{target}: exists and is not a folder; remove it or choose another OUT or --seq")
+        raise SynthError(f"{target}: exists and is not a folder; remove it or choose another OUT or --seq")
     if target.is_dir() and any(target.iterdir()) and not overwrite:
-        raise FileExistsError(
+        raise SynthError(
             f"{target}: already holds a sequence; pass --overwrite to replace it, or choose another OUT or --seq"
         )
     staging = target.with_name(f".{seq}.synth-tmp{os.getpid()}")
@@ -129,8 +136,11 @@ def replace_folder(source: Path, target: Path) -> None:
 def write_sequence(folder: Path, seq: str, frames: int, seed: int, config: SynthConfig, progress: bool, threads: int) -> None:
     (folder / "velodyne").mkdir(parents=True)
     (folder / "labels").mkdir()
+    (folder / MOVED_DIR).mkdir()
     route = plan_route(config, frames, seed)
     street = build_street(config, route.road, route.s_min, route.s_max, route.drive.lane, 0.0, frames, seed)
+    movers = movers_along(config, route.ego_s, route.drive.lane, rng_for(seed, STREAM_MOVERS))
+    street = dataclasses.replace(street, movers=tuple(movers))
     true_poses, to_world = route.world_poses, route.map_to_world
     static = street.static.transformed(to_world)
     ego_s = route.ego_s
@@ -141,6 +151,8 @@ def write_sequence(folder: Path, seq: str, frames: int, seed: int, config: Synth
         points, labels = scanner.scan(true_poses[frame], moving, rng_for(seed, STREAM_SCAN, frame))
         write_new_file(folder / "velodyne" / f"{frame:06d}.bin", points.astype("<f4", copy=False).tobytes())
         write_new_file(folder / "labels" / f"{frame:06d}.label", labels.astype("<u4", copy=False).tobytes())
+        truth = motion_truth(labels, movers, frame, frames)
+        write_new_file(folder / MOVED_DIR / f"{frame:06d}.bin", truth.tobytes())
 
     atomic_write_text(folder / "calib.txt", calibration_text(seq))
     tr = read_calib(folder / "calib.txt").Tr
