@@ -23,7 +23,7 @@ from typing import Any
 
 import click
 
-from gtrefine.errors import OptionError, UserError, UserFacingError, user_error_message
+from gtrefine.errors import EXIT_USER_ERROR, OptionError, UserError, UserFacingError, user_error_message
 from gtrefine.io.safe import check_writable, refuse_link
 
 RENAMED_ATTRIBUTE = "__renamed_options__"
