@@ -1,4 +1,5 @@
-"""Speed of ``gtrefine build`` against a plain Open3D pipeline of the same method, per anchor, v1, v2 and v3.
+"""Speed of ``gtrefine build`` against a plain Open3D pipeline of the same method, per anchor, v1,
+v2 and v3.
 
 - product: ``gtrefine.pipeline.build.build_sequence`` with one worker (each scan prepared once and
   reused by every window that contains it);
@@ -24,7 +25,8 @@ Open3D's voxel grid starts half a voxel below the cloud's lower corner, not at t
 and its output order is a hash map's, so the reference's clouds are not the product's: the
 comparison states the point counts and the nearest-neighbour distances between the two.
 
-    python benchmarks/bench_gtrefine.py [--frames 60] [--anchors 5:35] [--variants v1,v2,v3] [--cores 1] [--repeat 2]
+    python benchmarks/bench_gtrefine.py [--frames 60] [--anchors 5:35] [--variants v1,v2,v3]
+    [--cores 1] [--repeat 2]
         [--modes exact,fast]
 """
 
@@ -74,7 +76,12 @@ class Clock:
 
 
 def reference_anchor(
-    path: Path, anchor: int, poses: np.ndarray, projection: np.ndarray, image: tuple[int, int], icp: bool,
+    path: Path,
+    anchor: int,
+    poses: np.ndarray,
+    projection: np.ndarray,
+    image: tuple[int, int],
+    icp: bool,
     stages: dict[str, float] | None = None,
 ) -> np.ndarray:
     import open3d as o3d
@@ -111,17 +118,34 @@ def reference_anchor(
                 reference += o3d.geometry.PointCloud(scans[k][1]).transform(placements[k])
             if len(source.points) >= 20 and len(reference.points) >= 20:
                 result = registration.registration_icp(
-                    source, reference, 1.0, np.eye(4), registration.TransformationEstimationPointToPoint(),
+                    source,
+                    reference,
+                    1.0,
+                    np.eye(4),
+                    registration.TransformationEstimationPointToPoint(),
                     registration.ICPConvergenceCriteria(max_iteration=4),
                 )
                 correction = np.asarray(result.transformation)
                 local = np.linalg.inv(placement) @ correction @ placement
                 rotation = local[:3, :3]
-                skew = [rotation[2, 1] - rotation[1, 2], rotation[0, 2] - rotation[2, 0], rotation[1, 0] - rotation[0, 1]]
-                angle = np.degrees(np.arctan2(0.5 * np.linalg.norm(skew), 0.5 * (np.trace(rotation) - 1)))
+                skew = [
+                    rotation[2, 1] - rotation[1, 2],
+                    rotation[0, 2] - rotation[2, 0],
+                    rotation[1, 0] - rotation[0, 1],
+                ]
+                angle = np.degrees(
+                    np.arctan2(0.5 * np.linalg.norm(skew), 0.5 * (np.trace(rotation) - 1))
+                )
                 points = np.asarray(cloud.points)
-                displacement = np.linalg.norm(points @ local[:3, :3].T + local[:3, 3] - points, axis=1).mean()
-                if result.fitness > 0 and np.linalg.norm(local[:3, 3]) <= 0.5 and angle <= 5.0 and displacement < 0.15:
+                displacement = np.linalg.norm(
+                    points @ local[:3, :3].T + local[:3, 3] - points, axis=1
+                ).mean()
+                if (
+                    result.fitness > 0
+                    and np.linalg.norm(local[:3, 3]) <= 0.5
+                    and angle <= 5.0
+                    and displacement < 0.15
+                ):
                     placement = correction @ placement
         placements[j] = placement
         processed.append(j)
@@ -129,7 +153,9 @@ def reference_anchor(
     merged = o3d.geometry.PointCloud()
     for j in window:
         merged += o3d.geometry.PointCloud(scans[j][0]).transform(placements[j])
-    merged = merged.select_by_index(np.flatnonzero(np.linalg.norm(np.asarray(merged.points), axis=1) <= 20.0))
+    merged = merged.select_by_index(
+        np.flatnonzero(np.linalg.norm(np.asarray(merged.points), axis=1) <= 20.0)
+    )
     clock.lap("merge + crop")
     merged = merged.voxel_down_sample(0.1)
     clock.lap("voxel 0.1 m")
@@ -140,15 +166,24 @@ def reference_anchor(
     return np.asarray(merged.points).astype(np.float32)
 
 
-def run_reference(root: Path, anchors: range, variant: str, poses_file: Path | None, result_file: Path | None) -> dict:
-    from gtrefine.datasets.semantickitti import Sequence  # only to read poses and calibration the same way
+def run_reference(
+    root: Path, anchors: range, variant: str, poses_file: Path | None, result_file: Path | None
+) -> dict:
+    from gtrefine.datasets.semantickitti import (
+        Sequence,
+    )  # only to read poses and calibration the same way
 
     sequence = Sequence(root, "00", poses_file)
     seconds, clouds = {}, {}
     for anchor in anchors:
         started = time.perf_counter()
         clouds[str(anchor)] = reference_anchor(
-            sequence.path, anchor, sequence.poses, sequence.calib.lidar_to_image, sequence.image_size, variant == "v2"
+            sequence.path,
+            anchor,
+            sequence.poses,
+            sequence.calib.lidar_to_image,
+            sequence.image_size,
+            variant == "v2",
         )
         seconds[anchor] = time.perf_counter() - started
     if result_file is not None:
@@ -168,18 +203,33 @@ def product_config(variant: str, speed: str):
     return config.replace(speed={"mode": speed}) if speed else config
 
 
-def run_product(root: Path, anchors: range, variant: str, out: Path, name: str, speed: str = "") -> dict:
+def run_product(
+    root: Path, anchors: range, variant: str, out: Path, name: str, speed: str = ""
+) -> dict:
     from gtrefine.pipeline.build import build_sequence
 
     config = product_config(variant, speed)
-    summary = build_sequence(root, "00", out, config, workers=1, name=name,
-                             frames=f"{anchors.start}:{anchors.stop}", progress=False)
-    return {"seconds": summary.frame_seconds, "wall_s": summary.wall_s, "peak_rss_mb": peak_rss_mb(),
-            "folder": str(summary.folder)}
+    summary = build_sequence(
+        root,
+        "00",
+        out,
+        config,
+        workers=1,
+        name=name,
+        frames=f"{anchors.start}:{anchors.stop}",
+        progress=False,
+    )
+    return {
+        "seconds": summary.frame_seconds,
+        "wall_s": summary.wall_s,
+        "peak_rss_mb": peak_rss_mb(),
+        "folder": str(summary.folder),
+    }
 
 
-def product_stages(root: Path, anchors: list[int], variant: str, poses_file: Path | None,
-                   speed: str = "") -> dict[str, float]:
+def product_stages(
+    root: Path, anchors: list[int], variant: str, poses_file: Path | None, speed: str = ""
+) -> dict[str, float]:
     """Median seconds of each stage of the product over ``anchors`` (one thread, as on one core).
     Preparing the one scan that enters the window is timed on the scan itself."""
     from gtrefine.core import filters
@@ -218,15 +268,24 @@ def product_stages(root: Path, anchors: list[int], variant: str, poses_file: Pat
     return {name: float(np.median(values)) for name, values in laps.items()}
 
 
-def reference_stages(root: Path, anchors: list[int], variant: str, poses_file: Path | None) -> dict[str, float]:
+def reference_stages(
+    root: Path, anchors: list[int], variant: str, poses_file: Path | None
+) -> dict[str, float]:
     from gtrefine.datasets.semantickitti import Sequence
 
     sequence = Sequence(root, "00", poses_file)
     laps: dict[str, list[float]] = {}
     for anchor in anchors:
         stages: dict[str, float] = {}
-        reference_anchor(sequence.path, anchor, sequence.poses, sequence.calib.lidar_to_image, sequence.image_size,
-                         variant == "v2", stages)
+        reference_anchor(
+            sequence.path,
+            anchor,
+            sequence.poses,
+            sequence.calib.lidar_to_image,
+            sequence.image_size,
+            variant == "v2",
+            stages,
+        )
         for name, value in stages.items():
             laps.setdefault(name, []).append(value)
     return {name: float(np.median(values)) for name, values in laps.items()}
@@ -239,10 +298,17 @@ def subprocess_json(arguments: list[str], code: Path = REPO) -> tuple[dict, floa
     """Runs this script with ``arguments`` on the ``gtrefine`` of checkout ``code``: (its JSON line
     with ``cpu_s``, the CPU seconds it used, user + system, added; its wall time including process
     start)."""
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(code), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(code), os.environ.get("PYTHONPATH", "")]).rstrip(
+            os.pathsep
+        ),
+    }
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     started = time.perf_counter()
-    result = subprocess.run([sys.executable, __file__, *arguments], capture_output=True, text=True, cwd=REPO, env=env)
+    result = subprocess.run(
+        [sys.executable, __file__, *arguments], capture_output=True, text=True, cwd=REPO, env=env
+    )
     wall = time.perf_counter() - started
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if result.returncode != 0:
@@ -252,7 +318,8 @@ def subprocess_json(arguments: list[str], code: Path = REPO) -> tuple[dict, floa
 
 
 def compare(product_folder: Path, reference_file: Path, anchors: range) -> dict:
-    """Point counts and nearest-neighbour distances between the product's and the reference's clouds."""
+    """Point counts and nearest-neighbour distances between the product's and the reference's
+    clouds."""
     from scipy.spatial import cKDTree
 
     from gtrefine.io.shards import FrameStore
@@ -261,7 +328,10 @@ def compare(product_folder: Path, reference_file: Path, anchors: range) -> dict:
     count_ratio, to_reference, to_product, within = [], [], [], []
     with np.load(reference_file, allow_pickle=False) as reference:
         for anchor in anchors:
-            mine, theirs = store.read(anchor).astype(np.float64), reference[str(anchor)].astype(np.float64)
+            mine, theirs = (
+                store.read(anchor).astype(np.float64),
+                reference[str(anchor)].astype(np.float64),
+            )
             count_ratio.append(len(theirs) / len(mine))
             forward, _ = cKDTree(theirs).query(mine, k=1)
             backward, _ = cKDTree(mine).query(theirs, k=1)
@@ -277,7 +347,8 @@ def compare(product_folder: Path, reference_file: Path, anchors: range) -> dict:
 
 
 def compare_builds(other_folder: Path, product_folder: Path, anchors: range) -> dict:
-    """How another mode's clouds differ from the product's, per anchor (median; max where stated)."""
+    """How another mode's clouds differ from the product's, per anchor (median; max where
+    stated)."""
     from scipy.spatial import cKDTree
 
     from gtrefine.io.shards import FrameStore
@@ -309,23 +380,39 @@ def score_pair(root: Path, folders: dict[str, Path]) -> dict:
     sequence = open_sequence(root, "00")
     truth = load_truth(sequence)
     keys = ("accuracy_m2", "ghost_share", "placement_error_after_m", "points_per_frame")
-    return {side: {k: v for k, v in score_folder(folder, sequence, truth).items() if k in keys}
-            for side, folder in folders.items()}
+    return {
+        side: {k: v for k, v in score_folder(folder, sequence, truth).items() if k in keys}
+        for side, folder in folders.items()
+    }
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--frames", type=int, default=60)
-    parser.add_argument("--anchors", default="5:35", help="anchor frames START:STOP of the N-anchor runs")
+    parser.add_argument(
+        "--anchors", default="5:35", help="anchor frames START:STOP of the N-anchor runs"
+    )
     parser.add_argument("--variants", default="v1,v2,v3")
     parser.add_argument("--root", type=Path, default=REPO / "out" / "bench" / "kitti")
     parser.add_argument("--cores", type=int, default=1, help="cores every run is pinned to")
     parser.add_argument("--repeat", type=int, default=2, help="alternate runs of each side")
-    parser.add_argument("--before", type=Path, help="another checkout of the project, timed as a third side "
-                        "(the product before a change), alternately with the two others")
-    parser.add_argument("--modes", default="", help="other [speed] modes (exact, fast), each timed as another side, "
-                        "alternately with the others, its output compared with the product's")
-    parser.add_argument("--role", choices=["product", "reference", "stages"], help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--before",
+        type=Path,
+        help="another checkout of the project, timed as a third side "
+        "(the product before a change), alternately with the two others",
+    )
+    parser.add_argument(
+        "--modes",
+        default="",
+        help="other [speed] modes (exact, fast), each timed as another side, "
+        "alternately with the others, its output compared with the product's",
+    )
+    parser.add_argument(
+        "--role", choices=["product", "reference", "stages"], help=argparse.SUPPRESS
+    )
     parser.add_argument("--speed", default="", help=argparse.SUPPRESS)
     parser.add_argument("--variant", default="v2", help=argparse.SUPPRESS)
     parser.add_argument("--scratch", type=Path, help=argparse.SUPPRESS)
@@ -337,12 +424,16 @@ def main() -> None:
     if args.role is not None:
         pin(args.cores)
         if args.role == "product":
-            result = run_product(args.root, anchors, args.variant, args.scratch, args.name, args.speed)
+            result = run_product(
+                args.root, anchors, args.variant, args.scratch, args.name, args.speed
+            )
         elif args.role == "reference":
             result = run_reference(args.root, anchors, args.variant, args.poses, args.scratch)
         else:
             picks = list(anchors)[:: max(1, len(anchors) // 5)][:5]
-            result = {"product": product_stages(args.root, picks, args.variant, args.poses, args.speed)}
+            result = {
+                "product": product_stages(args.root, picks, args.variant, args.poses, args.speed)
+            }
             if args.name == "run":
                 result["reference"] = reference_stages(args.root, picks, args.variant, args.poses)
         print(json.dumps(result))
@@ -352,15 +443,27 @@ def main() -> None:
     from gtrefine.synth import synthesize
 
     sequence_path = args.root / "sequences" / "00"
-    if not sequence_path.is_dir() or len(list((sequence_path / "velodyne").glob("*.bin"))) != args.frames:
+    if (
+        not sequence_path.is_dir()
+        or len(list((sequence_path / "velodyne").glob("*.bin"))) != args.frames
+    ):
         print(f"synthesizing {args.frames} full-size frames into {args.root} ...", flush=True)
         synthesize(args.root, "00", frames=args.frames, seed=0, overwrite=True)
-    points_per_scan = np.mean([len(Sequence(args.root, "00").scan(i)) for i in (0, args.frames // 2)])
+    points_per_scan = np.mean(
+        [len(Sequence(args.root, "00").scan(i)) for i in (0, args.frames // 2)]
+    )
     variants = args.variants.split(",")
     count = len(anchors)
     one = f"{start}:{start + 1}"
-    report: dict = {"benchmark": "gtrefine_build", "frames": args.frames, "anchors": [start, stop], "cores": args.cores,
-                    "points_per_scan": round(float(points_per_scan)), "repeat": args.repeat, "variants": {}}
+    report: dict = {
+        "benchmark": "gtrefine_build",
+        "frames": args.frames,
+        "anchors": [start, stop],
+        "cores": args.cores,
+        "points_per_scan": round(float(points_per_scan)),
+        "repeat": args.repeat,
+        "variants": {},
+    }
     with tempfile.TemporaryDirectory() as scratch:
         scratch = Path(scratch)
         base = ["--root", str(args.root), "--frames", str(args.frames), "--cores", str(args.cores)]
@@ -371,8 +474,21 @@ def main() -> None:
             out = scratch / variant
             poses: list[str] = []
             if variant == "v3":  # the refinement, once: every later v3 run reuses it
-                _, refine_s = subprocess_json(["--role", "product", "--variant", "v3", "--anchors", one,
-                                               "--scratch", str(out), "--name", "refine", *base])
+                _, refine_s = subprocess_json(
+                    [
+                        "--role",
+                        "product",
+                        "--variant",
+                        "v3",
+                        "--anchors",
+                        one,
+                        "--scratch",
+                        str(out),
+                        "--name",
+                        "refine",
+                        *base,
+                    ]
+                )
                 from gtrefine.pipeline.poses import POSES_DIR, POSES_NAME
 
                 poses = ["--poses", str(out / POSES_DIR / "00" / POSES_NAME)]
@@ -381,42 +497,104 @@ def main() -> None:
                 row = {}
                 for side in sides:
                     for label, frames in (("one", one), ("many", args.anchors)):
-                        extra = (["--scratch", str(out), "--name", f"r{run}-{side}-{label}"] if side != "reference"
-                                 else [*poses, *(["--scratch", str(out / "reference.npz")] if label == "many" else [])])
+                        extra = (
+                            ["--scratch", str(out), "--name", f"r{run}-{side}-{label}"]
+                            if side != "reference"
+                            else [
+                                *poses,
+                                *(
+                                    ["--scratch", str(out / "reference.npz")]
+                                    if label == "many"
+                                    else []
+                                ),
+                            ]
+                        )
                         role = "reference" if side == "reference" else "product"
                         speed = ["--speed", side] if side in modes else []
-                        result, wall = subprocess_json(["--role", role, "--variant", variant, "--anchors", frames,
-                                                        *extra, *speed, *base], args.before if side == "before" else REPO)
+                        result, wall = subprocess_json(
+                            [
+                                "--role",
+                                role,
+                                "--variant",
+                                variant,
+                                "--anchors",
+                                frames,
+                                *extra,
+                                *speed,
+                                *base,
+                            ],
+                            args.before if side == "before" else REPO,
+                        )
                         row[f"{side}_{label}"] = {"wall_s": wall, **result}
                 for side in sides:
                     for clock, key in (("wall_s", "marginal_s"), ("cpu_s", "marginal_cpu_s")):
-                        row[f"{side}_{key}"] = (row[f"{side}_many"][clock] - row[f"{side}_one"][clock]) / (count - 1)
+                        row[f"{side}_{key}"] = (
+                            row[f"{side}_many"][clock] - row[f"{side}_one"][clock]
+                        ) / (count - 1)
                 row["ratio"] = row["reference_marginal_s"] / row["product_marginal_s"]
                 row["cpu_ratio"] = row["reference_marginal_cpu_s"] / row["product_marginal_cpu_s"]
                 if args.before:
                     row["before_ratio"] = row["before_marginal_s"] / row["product_marginal_s"]
                 for mode in modes:
                     row[f"{mode}_ratio"] = row["reference_marginal_s"] / row[f"{mode}_marginal_s"]
-                    row[f"{mode}_over_product"] = row[f"{mode}_marginal_s"] / row["product_marginal_s"]
-                    row[f"{mode}_cpu_ratio"] = row["reference_marginal_cpu_s"] / row[f"{mode}_marginal_cpu_s"]
+                    row[f"{mode}_over_product"] = (
+                        row[f"{mode}_marginal_s"] / row["product_marginal_s"]
+                    )
+                    row[f"{mode}_cpu_ratio"] = (
+                        row["reference_marginal_cpu_s"] / row[f"{mode}_marginal_cpu_s"]
+                    )
                 runs.append(row)
-                print(f"  {variant} pair {run + 1}: marginal s per anchor (wall / CPU) " + ", ".join(
-                    f"{side} {row[f'{side}_marginal_s']:.3f} / {row[f'{side}_marginal_cpu_s']:.3f}" for side in sides),
-                    flush=True)
+                print(
+                    f"  {variant} pair {run + 1}: marginal s per anchor (wall / CPU) "
+                    + ", ".join(
+                        f"{side} {row[f'{side}_marginal_s']:.3f} / "
+                        f"{row[f'{side}_marginal_cpu_s']:.3f}"
+                        for side in sides
+                    ),
+                    flush=True,
+                )
             product_folder = Path(runs[-1]["product_many"]["folder"])
             equality = compare(product_folder, out / "reference.npz", anchors)
-            stages, _ = subprocess_json(["--role", "stages", "--variant", variant, "--anchors", args.anchors,
-                                         *poses, *base])
+            stages, _ = subprocess_json(
+                ["--role", "stages", "--variant", variant, "--anchors", args.anchors, *poses, *base]
+            )
             mode_folders = {mode: Path(runs[-1][f"{mode}_many"]["folder"]) for mode in modes}
             if modes:
                 scores = score_pair(args.root, {"product": product_folder, **mode_folders})
             if args.before:  # the same stages on the other checkout, right after
-                before, _ = subprocess_json(["--role", "stages", "--variant", variant, "--anchors", args.anchors,
-                                             "--name", "before", *poses, *base], args.before)
+                before, _ = subprocess_json(
+                    [
+                        "--role",
+                        "stages",
+                        "--variant",
+                        variant,
+                        "--anchors",
+                        args.anchors,
+                        "--name",
+                        "before",
+                        *poses,
+                        *base,
+                    ],
+                    args.before,
+                )
                 stages["before"] = before["product"]
             for mode in modes:
-                mode_stages, _ = subprocess_json(["--role", "stages", "--variant", variant, "--anchors", args.anchors,
-                                                  "--name", mode, "--speed", mode, *poses, *base])
+                mode_stages, _ = subprocess_json(
+                    [
+                        "--role",
+                        "stages",
+                        "--variant",
+                        variant,
+                        "--anchors",
+                        args.anchors,
+                        "--name",
+                        mode,
+                        "--speed",
+                        mode,
+                        *poses,
+                        *base,
+                    ]
+                )
                 stages[mode] = mode_stages["product"]
 
             def pick(key: str) -> list[float]:
@@ -435,15 +613,26 @@ def main() -> None:
                 "cpu_ratio_per_pair": [round(x, 2) for x in pick("cpu_ratio")],
                 "product_median_frame_s": [round(median_frame(r, "product"), 4) for r in runs],
                 "reference_median_frame_s": [round(median_frame(r, "reference"), 4) for r in runs],
-                "product_wall_s": {"one": [round(r["product_one"]["wall_s"], 2) for r in runs],
-                                   "many": [round(r["product_many"]["wall_s"], 2) for r in runs]},
-                "reference_wall_s": {"one": [round(r["reference_one"]["wall_s"], 2) for r in runs],
-                                     "many": [round(r["reference_many"]["wall_s"], 2) for r in runs]},
-                "product_peak_rss_mb": round(max(r["product_many"]["peak_rss_mb"] for r in runs), 1),
-                "reference_peak_rss_mb": round(max(r["reference_many"]["peak_rss_mb"] for r in runs), 1),
+                "product_wall_s": {
+                    "one": [round(r["product_one"]["wall_s"], 2) for r in runs],
+                    "many": [round(r["product_many"]["wall_s"], 2) for r in runs],
+                },
+                "reference_wall_s": {
+                    "one": [round(r["reference_one"]["wall_s"], 2) for r in runs],
+                    "many": [round(r["reference_many"]["wall_s"], 2) for r in runs],
+                },
+                "product_peak_rss_mb": round(
+                    max(r["product_many"]["peak_rss_mb"] for r in runs), 1
+                ),
+                "reference_peak_rss_mb": round(
+                    max(r["reference_many"]["peak_rss_mb"] for r in runs), 1
+                ),
                 "clouds": equality,
-                "stages_s": {side: {k: round(v, 4) for k, v in values.items()} for side, values in stages.items()
-                             if isinstance(values, dict)},  # not the stage run's own cpu_s
+                "stages_s": {
+                    side: {k: round(v, 4) for k, v in values.items()}
+                    for side, values in stages.items()
+                    if isinstance(values, dict)
+                },  # not the stage run's own cpu_s
             }
             for mode, folder in mode_folders.items():
                 report["variants"][variant][mode] = {
@@ -451,7 +640,9 @@ def main() -> None:
                     "reference_ratio_per_pair": [round(x, 2) for x in pick(f"{mode}_ratio")],
                     "over_product_per_pair": [round(x, 2) for x in pick(f"{mode}_over_product")],
                     "marginal_cpu_s": [round(x, 4) for x in pick(f"{mode}_marginal_cpu_s")],
-                    "reference_cpu_ratio_per_pair": [round(x, 2) for x in pick(f"{mode}_cpu_ratio")],
+                    "reference_cpu_ratio_per_pair": [
+                        round(x, 2) for x in pick(f"{mode}_cpu_ratio")
+                    ],
                     "median_frame_s": [round(median_frame(r, mode), 4) for r in runs],
                     "peak_rss_mb": round(max(r[f"{mode}_many"]["peak_rss_mb"] for r in runs), 1),
                     "vs_product": compare_builds(folder, product_folder, anchors),
@@ -469,39 +660,87 @@ def main() -> None:
                     before_peak_rss_mb=round(max(r["before_many"]["peak_rss_mb"] for r in runs), 1),
                 )
 
-    print(f"\ngtrefine build against plain Open3D, {points_per_scan:,.0f} points a scan, anchors {args.anchors} of "
-          f"{args.frames} frames, one worker, pinned to {args.cores} core(s); marginal s per anchor")
-    header = ["variant", "product", "reference", "ratio per pair", "median ratio", "product RSS MB", "reference RSS MB"]
+    print(
+        f"\ngtrefine build against plain Open3D, {points_per_scan:,.0f} points a scan, anchors "
+        f"{args.anchors} of "
+        f"{args.frames} frames, one worker, pinned to {args.cores} core(s); marginal s per anchor"
+    )
+    header = [
+        "variant",
+        "product",
+        "reference",
+        "ratio per pair",
+        "median ratio",
+        "product RSS MB",
+        "reference RSS MB",
+    ]
     print("  " + " | ".join(header))
     for variant, row in report["variants"].items():
-        print("  " + " | ".join([
-            variant, " / ".join(f"{x:.3f}" for x in row["product_marginal_s"]),
-            " / ".join(f"{x:.3f}" for x in row["reference_marginal_s"]),
-            " / ".join(f"{x:.2f}x" for x in row["ratio_per_pair"]), f"{row['ratio_median']:.2f}x",
-            f"{row['product_peak_rss_mb']:.0f}", f"{row['reference_peak_rss_mb']:.0f}",
-        ]))
-    print("  CPU seconds (user + system) per anchor, the same runs: product | reference | ratio per pair")
+        print(
+            "  "
+            + " | ".join(
+                [
+                    variant,
+                    " / ".join(f"{x:.3f}" for x in row["product_marginal_s"]),
+                    " / ".join(f"{x:.3f}" for x in row["reference_marginal_s"]),
+                    " / ".join(f"{x:.2f}x" for x in row["ratio_per_pair"]),
+                    f"{row['ratio_median']:.2f}x",
+                    f"{row['product_peak_rss_mb']:.0f}",
+                    f"{row['reference_peak_rss_mb']:.0f}",
+                ]
+            )
+        )
+    print(
+        "  CPU seconds (user + system) per anchor, the same runs: product | reference | ratio per "
+        "pair"
+    )
     for variant, row in report["variants"].items():
-        print(f"  {variant} | " + " / ".join(f"{x:.3f}" for x in row["product_marginal_cpu_s"]) + " | "
-              + " / ".join(f"{x:.3f}" for x in row["reference_marginal_cpu_s"]) + " | "
-              + " / ".join(f"{x:.2f}x" for x in row["cpu_ratio_per_pair"]))
+        print(
+            f"  {variant} | "
+            + " / ".join(f"{x:.3f}" for x in row["product_marginal_cpu_s"])
+            + " | "
+            + " / ".join(f"{x:.3f}" for x in row["reference_marginal_cpu_s"])
+            + " | "
+            + " / ".join(f"{x:.2f}x" for x in row["cpu_ratio_per_pair"])
+        )
     if args.before:
-        print(f"\n  before ({args.before}): marginal s per anchor, speed-up of this checkout per pair, peak RSS MB")
+        print(
+            f"\n  before ({args.before}): marginal s per anchor, speed-up of this checkout per "
+            "pair, peak RSS MB"
+        )
         for variant, row in report["variants"].items():
-            print(f"  {variant} | " + " / ".join(f"{x:.3f}" for x in row["before_marginal_s"]) + " | "
-                  + " / ".join(f"{x:.2f}x" for x in row["before_ratio_per_pair"]) + f" | {row['before_peak_rss_mb']:.0f}")
+            print(
+                f"  {variant} | "
+                + " / ".join(f"{x:.3f}" for x in row["before_marginal_s"])
+                + " | "
+                + " / ".join(f"{x:.2f}x" for x in row["before_ratio_per_pair"])
+                + f" | {row['before_peak_rss_mb']:.0f}"
+            )
     for mode in modes:
-        print(f"\n  [speed] mode = \"{mode}\": marginal s per anchor | Open3D / {mode} per pair | "
-              f"{mode} / product per pair | peak RSS MB")
+        print(
+            f'\n  [speed] mode = "{mode}": marginal s per anchor | Open3D / {mode} per pair | '
+            f"{mode} / product per pair | peak RSS MB"
+        )
         for variant, row in report["variants"].items():
             side = row[mode]
-            print(f"  {variant} | " + " / ".join(f"{x:.3f}" for x in side["marginal_s"]) + " | "
-                  + " / ".join(f"{x:.2f}x" for x in side["reference_ratio_per_pair"]) + " | "
-                  + " / ".join(f"{x:.2f}x" for x in side["over_product_per_pair"]) + f" | {side['peak_rss_mb']:.0f}")
+            print(
+                f"  {variant} | "
+                + " / ".join(f"{x:.3f}" for x in side["marginal_s"])
+                + " | "
+                + " / ".join(f"{x:.2f}x" for x in side["reference_ratio_per_pair"])
+                + " | "
+                + " / ".join(f"{x:.2f}x" for x in side["over_product_per_pair"])
+                + f" | {side['peak_rss_mb']:.0f}"
+            )
         for variant, row in report["variants"].items():
-            print(f"  {variant} {mode} CPU s per anchor: " + " / ".join(f"{x:.3f}" for x in row[mode]["marginal_cpu_s"])
-                  + ", Open3D / " + mode + " per pair: "
-                  + " / ".join(f"{x:.2f}x" for x in row[mode]["reference_cpu_ratio_per_pair"]))
+            print(
+                f"  {variant} {mode} CPU s per anchor: "
+                + " / ".join(f"{x:.3f}" for x in row[mode]["marginal_cpu_s"])
+                + ", Open3D / "
+                + mode
+                + " per pair: "
+                + " / ".join(f"{x:.2f}x" for x in row[mode]["reference_cpu_ratio_per_pair"])
+            )
             print(f"  {variant} {mode} vs product: {row[mode]['vs_product']}")
     for variant, row in report["variants"].items():
         if "score" in row:
@@ -509,10 +748,15 @@ def main() -> None:
     for variant, row in report["variants"].items():
         print(f"\n{variant}: clouds {row['clouds']}")
         if "refinement_wall_s_once" in row:
-            print(f"  pose refinement, once per sequence of {args.frames} frames (process included): "
-                  f"{row['refinement_wall_s_once']:.1f} s")
+            print(
+                f"  pose refinement, once per sequence of {args.frames} frames (process included): "
+                f"{row['refinement_wall_s_once']:.1f} s"
+            )
         for side, values in row["stages_s"].items():
-            print(f"  {side} stages (median s): " + ", ".join(f"{k} {v:.3f}" for k, v in values.items()))
+            print(
+                f"  {side} stages (median s): "
+                + ", ".join(f"{k} {v:.3f}" for k, v in values.items())
+            )
     print(json.dumps(report))
 
 

@@ -1,7 +1,8 @@
 """v3 at the length of a real sequence: the pose graph alone, and gtrefine poses on a long street.
 
     python benchmarks/bench_long.py graph [--nodes 4661] [--neighbors 5] [--solver sparse|dense]
-    python benchmarks/bench_long.py poses --out DIR [--frames 4000] [--workers 2] [--window 2000:2020]
+    python benchmarks/bench_long.py poses --out DIR [--frames 4000] [--workers 2] [--window
+    2000:2020]
                                           [--config SYNTH_TOML] [--seed 0] [--no-score]
 
 ``graph``: a chain of NODES poses along a curving drive with NEIGHBORS between-edges a node (each
@@ -51,7 +52,10 @@ def chain(nodes: int, neighbors: int, seed: int = 0):
     rng = np.random.default_rng(seed)
     truth, pose = [np.eye(4)], np.eye(4)
     for i in range(1, nodes):
-        step = make_transform(rotation_from_rotvec([0.0005 * np.sin(i / 50), 0.0003, 0.01 * np.sin(i / 200)]), [1.0, 0.0, 0.01])
+        step = make_transform(
+            rotation_from_rotvec([0.0005 * np.sin(i / 50), 0.0003, 0.01 * np.sin(i / 200)]),
+            [1.0, 0.0, 0.01],
+        )
         pose = pose @ step
         truth.append(pose)
     truth = np.array(truth)
@@ -60,10 +64,19 @@ def chain(nodes: int, neighbors: int, seed: int = 0):
     edges = []
     for i in range(nodes):
         for j in range(i + 1, min(nodes, i + neighbors + 1)):
-            noise = make_transform(rotation_from_rotvec(rng.normal(0, np.radians(0.01), 3)), rng.normal(0, 0.003, 3))
+            noise = make_transform(
+                rotation_from_rotvec(rng.normal(0, np.radians(0.01), 3)), rng.normal(0, 0.003, 3)
+            )
             edges.append(Edge(i, j, np.linalg.inv(truth[j]) @ truth[i] @ noise, information))
-    initial = np.array([p @ make_transform(rotation_from_rotvec(rng.normal(0, np.radians(0.2), 3)), rng.normal(0, 0.05, 3))
-                        for p in truth])
+    initial = np.array(
+        [
+            p
+            @ make_transform(
+                rotation_from_rotvec(rng.normal(0, np.radians(0.2), 3)), rng.normal(0, 0.05, 3)
+            )
+            for p in truth
+        ]
+    )
     initial[0] = truth[0]
     return truth, initial, edges
 
@@ -78,22 +91,51 @@ def graph_child(args: argparse.Namespace) -> None:
     poses = solve(initial, edges, 0.6)
     wall = time.perf_counter() - start
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
     def window_end_error(estimate: np.ndarray, offset: int = 17) -> float:
         """Largest translation error (m) of a pose relative to the one ``offset`` scans earlier."""
-        return max(float(np.linalg.norm((np.linalg.inv(np.linalg.inv(estimate[i]) @ estimate[i + offset])
-                                         @ (np.linalg.inv(truth[i]) @ truth[i + offset]))[:3, 3]))
-                   for i in range(len(truth) - offset))
+        return max(
+            float(
+                np.linalg.norm(
+                    (
+                        np.linalg.inv(np.linalg.inv(estimate[i]) @ estimate[i + offset])
+                        @ (np.linalg.inv(truth[i]) @ truth[i + offset])
+                    )[:3, 3]
+                )
+            )
+            for i in range(len(truth) - offset)
+        )
 
-    print(json.dumps({
-        "nodes": args.nodes, "edges": len(edges), "solver": args.solver, "wall_s": round(wall, 3),
-        "peak_rss_mb": round(peak, 1), "rss_before_solve_mb": round(before, 1),
-        "window_end_error_max_m": {"initial": round(window_end_error(initial), 4), "optimised": round(window_end_error(poses), 4)},
-    }))
+    print(
+        json.dumps(
+            {
+                "nodes": args.nodes,
+                "edges": len(edges),
+                "solver": args.solver,
+                "wall_s": round(wall, 3),
+                "peak_rss_mb": round(peak, 1),
+                "rss_before_solve_mb": round(before, 1),
+                "window_end_error_max_m": {
+                    "initial": round(window_end_error(initial), 4),
+                    "optimised": round(window_end_error(poses), 4),
+                },
+            }
+        )
+    )
 
 
 def graph(args: argparse.Namespace) -> None:
-    command = [sys.executable, __file__, "graph-child", "--nodes", str(args.nodes), "--neighbors", str(args.neighbors),
-               "--solver", args.solver]
+    command = [
+        sys.executable,
+        __file__,
+        "graph-child",
+        "--nodes",
+        str(args.nodes),
+        "--neighbors",
+        str(args.neighbors),
+        "--solver",
+        args.solver,
+    ]
     result = subprocess.run(command, capture_output=True, text=True, check=True)
     print(result.stdout.strip())
 
@@ -130,8 +172,11 @@ class TreeSampler:
         return round(max(values), 1) if values else float("nan")
 
 
-def window_error(true_poses: np.ndarray, poses: np.ndarray, anchors: range, half: int = 17) -> float:
-    """Mean translation error (m) of the relative pose of every (anchor, scan) pair of the windows."""
+def window_error(
+    true_poses: np.ndarray, poses: np.ndarray, anchors: range, half: int = 17
+) -> float:
+    """Mean translation error (m) of the relative pose of every (anchor, scan) pair of the
+    windows."""
     errors = []
     for a in anchors:
         for k in range(max(0, a - half), min(len(poses), a + half + 1)):
@@ -161,14 +206,41 @@ def poses(args: argparse.Namespace) -> None:
             out.mkdir(parents=True, exist_ok=True)
             config.write_text(LONG_SYNTH.format(window=surface))
         started = time.time()
-        gtrefine("synth", str(root), "--seq", "00", "--scans", str(args.frames), "--seed", str(args.seed),
-                 "--config", str(config), "--threads", "1")
+        gtrefine(
+            "synth",
+            str(root),
+            "--seq",
+            "00",
+            "--scans",
+            str(args.frames),
+            "--seed",
+            str(args.seed),
+            "--config",
+            str(config),
+            "--threads",
+            "1",
+        )
         synth_seconds = round(time.time() - started, 1)
     drift = sequence_drift(folder)
     refined_out = out / f"gt_{args.workers}w"
     started = time.time()
-    child = subprocess.Popen([sys.executable, "-m", "gtrefine.cli", "poses", "--root", str(root), "--seq", "00",
-                              "--out", str(refined_out), "--workers", str(args.workers), "--quiet"])
+    child = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "gtrefine.cli",
+            "poses",
+            "--root",
+            str(root),
+            "--seq",
+            "00",
+            "--out",
+            str(refined_out),
+            "--workers",
+            str(args.workers),
+            "--quiet",
+        ]
+    )
     sampler = TreeSampler(child.pid)
     child.wait()
     finished = time.time()
@@ -185,30 +257,100 @@ def poses(args: argparse.Namespace) -> None:
     refined = sequence.read_poses(refined_out / "poses" / "00" / "poses_refined.txt")
     anchors = range(start_w, stop_w)
     result = {
-        "frames": len(sequence), "workers": args.workers, "cores": os.cpu_count(), "synth_s": synth_seconds,
-        "points_per_scan": int(np.median([sequence.scan(i).shape[0] for i in range(0, len(sequence), max(1, len(sequence) // 20))])),
-        "drift_window_end_m": {"median": round(drift["window_end"]["translation_median_m"], 3),
-                               "max": round(drift["window_end"]["translation_max_m"], 3)},
-        "wall_s": round(finished - started, 1), "seconds_per_scan": round((finished - started) / len(sequence), 4),
+        "frames": len(sequence),
+        "workers": args.workers,
+        "cores": os.cpu_count(),
+        "synth_s": synth_seconds,
+        "points_per_scan": int(
+            np.median(
+                [
+                    sequence.scan(i).shape[0]
+                    for i in range(0, len(sequence), max(1, len(sequence) // 20))
+                ]
+            )
+        ),
+        "drift_window_end_m": {
+            "median": round(drift["window_end"]["translation_median_m"], 3),
+            "max": round(drift["window_end"]["translation_max_m"], 3),
+        },
+        "wall_s": round(finished - started, 1),
+        "seconds_per_scan": round((finished - started) / len(sequence), 4),
         "phases_s": phases,
-        "peak_rss_mb": {"all": sampler.peak(started, finished), "registrations": sampler.peak(started, t_registered),
-                        "optimisation": sampler.peak(t_registered, t_optimised), "writing": sampler.peak(t_optimised, finished)},
-        "accepted": manifest["registrations"]["accepted"], "registrations": manifest["registrations"]["total"],
+        "peak_rss_mb": {
+            "all": sampler.peak(started, finished),
+            "registrations": sampler.peak(started, t_registered),
+            "optimisation": sampler.peak(t_registered, t_optimised),
+            "writing": sampler.peak(t_optimised, finished),
+        },
+        "accepted": manifest["registrations"]["accepted"],
+        "registrations": manifest["registrations"]["total"],
         "window": args.window,
-        "window_pose_error_mm": {"written": round(1000 * window_error(true_poses, sequence.poses, anchors), 2),
-                                 "refined": round(1000 * window_error(true_poses, refined, anchors), 2)},
+        "window_pose_error_mm": {
+            "written": round(1000 * window_error(true_poses, sequence.poses, anchors), 2),
+            "refined": round(1000 * window_error(true_poses, refined, anchors), 2),
+        },
     }
     if not args.no_score:
-        for variant, extra in (("v1", []), ("v3", []), ("oracle", ["--variant", "v1", "--name", "oracle", "--poses", str(folder / "poses_true.txt")])):
+        for variant, extra in (
+            ("v1", []),
+            ("v3", []),
+            (
+                "oracle",
+                ["--variant", "v1", "--name", "oracle", "--poses", str(folder / "poses_true.txt")],
+            ),
+        ):
             arguments = extra or ["--variant", variant]
-            gtrefine("build", "--root", str(root), "--seq", "00", "--out", str(refined_out), *arguments,
-                     "--frames", args.window, "--workers", str(args.workers), "--quiet")
-        scored = subprocess.run([sys.executable, "-m", "gtrefine.cli", "score", str(refined_out), "--root", str(root),
-                                 "--seq", "00", "--json"], capture_output=True, text=True, check=True)
+            gtrefine(
+                "build",
+                "--root",
+                str(root),
+                "--seq",
+                "00",
+                "--out",
+                str(refined_out),
+                *arguments,
+                "--frames",
+                args.window,
+                "--workers",
+                str(args.workers),
+                "--quiet",
+            )
+        scored = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "gtrefine.cli",
+                "score",
+                str(refined_out),
+                "--root",
+                str(root),
+                "--seq",
+                "00",
+                "--json",
+            ],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
         rows = json.loads(scored.stdout)
         result["score"] = rows
-        print(subprocess.run([sys.executable, "-m", "gtrefine.cli", "score", str(refined_out), "--root", str(root), "--seq", "00"],
-                             capture_output=True, text=True).stdout)
+        print(
+            subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "gtrefine.cli",
+                    "score",
+                    str(refined_out),
+                    "--root",
+                    str(root),
+                    "--seq",
+                    "00",
+                ],
+                capture_output=True,
+                text=True,
+            ).stdout
+        )
     print(json.dumps(result))
 
 

@@ -28,18 +28,21 @@ import time
 import numpy as np
 import torch
 
-from cdmodels.nn.chamfer import chamfer_loss
 from cdmodels.evaluation.metrics import squared_chamfer
+from cdmodels.nn.chamfer import chamfer_loss
 
 SEED = 0
 
 
 def street(rng: np.random.Generator, count: int) -> np.ndarray:
-    """Points on LiDAR-like surfaces over 100 m x 100 m: a ground plane (70 %) and two facades along x."""
+    """Points on LiDAR-like surfaces over 100 m x 100 m: a ground plane (70 %) and two facades along
+    x."""
     ground = count * 7 // 10
     points = rng.uniform([-50, -50, -1.75], [50, 50, -1.70], size=(count, 3))
     facade = points[ground:]
-    facade[:, 1] = np.where(rng.random(len(facade)) < 0.5, -12.0, 12.0) + rng.normal(scale=0.02, size=len(facade))
+    facade[:, 1] = np.where(rng.random(len(facade)) < 0.5, -12.0, 12.0) + rng.normal(
+        scale=0.02, size=len(facade)
+    )
     facade[:, 2] = rng.uniform(-1.7, 8.0, size=len(facade))
     return points
 
@@ -53,13 +56,16 @@ def metric_clouds(num_pred: int = 20_000, num_ref: int = 180_000) -> tuple[np.nd
 
 
 def brute_force_squared_chamfer(pred: np.ndarray, ref: np.ndarray, chunk: int = 128) -> float:
-    """Every pair in float64, pred rows in chunks; each chunk gives pred -> ref row minima and ref -> pred column minima."""
+    """Every pair in float64, pred rows in chunks; each chunk gives pred -> ref row minima and ref
+    -> pred column minima."""
     pred_t = torch.from_numpy(pred.astype(np.float64))
     ref_t = torch.from_numpy(ref.astype(np.float64))
     ref_to_pred = torch.full((len(ref),), float("inf"), dtype=torch.float64)
     pred_to_ref = []
     for start in range(0, len(pred), chunk):
-        squared = torch.cdist(pred_t[start : start + chunk], ref_t, compute_mode="donot_use_mm_for_euclid_dist").square_()
+        squared = torch.cdist(
+            pred_t[start : start + chunk], ref_t, compute_mode="donot_use_mm_for_euclid_dist"
+        ).square_()
         pred_to_ref.append(squared.min(dim=1).values)
         ref_to_pred = torch.minimum(ref_to_pred, squared.min(dim=0).values)
     return 0.5 * (ref_to_pred.mean().item() + torch.cat(pred_to_ref).mean().item())
@@ -77,7 +83,9 @@ def best_time(function, repeats: int) -> tuple[float, object]:
 def loss_inputs() -> tuple[torch.Tensor, torch.Tensor]:
     generator = torch.Generator().manual_seed(SEED)
     pred = (torch.rand(1, 8_000, 3, generator=generator) - 0.5) * torch.tensor([100.0, 100.0, 6.0])
-    target = (torch.rand(1, 20_000, 3, generator=generator) - 0.5) * torch.tensor([100.0, 100.0, 6.0])
+    target = (torch.rand(1, 20_000, 3, generator=generator) - 0.5) * torch.tensor(
+        [100.0, 100.0, 6.0]
+    )
     return pred, target
 
 
@@ -112,7 +120,12 @@ def measure_loss(variant: str, repeats: int) -> dict[str, float]:
     first = time.perf_counter() - start
     peak = _status_mib("VmHWM")
     seconds = best_time(forward_backward, repeats - 1)[0] if repeats > 1 else first
-    return {"seconds": min(first, seconds), "peak_growth_mib": peak - before, "peak_rss_mib": peak, "loss": value}
+    return {
+        "seconds": min(first, seconds),
+        "peak_growth_mib": peak - before,
+        "peak_rss_mib": peak,
+        "loss": value,
+    }
 
 
 def loss_in_subprocess(variant: str, repeats: int) -> dict[str, float]:
@@ -123,7 +136,12 @@ def loss_in_subprocess(variant: str, repeats: int) -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=3, help="timed runs of each fast variant (the fastest is kept)")
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="timed runs of each fast variant (the fastest is kept)",
+    )
     parser.add_argument("--measure-loss", choices=["chunked", "dense"], help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.measure_loss:
@@ -155,12 +173,31 @@ def main() -> None:
     }
     rows = [
         ("squared CD 20k vs 180k, KD-tree", f"{kd_seconds:.3f} s", f"{kd_value:.6g} m²"),
-        ("squared CD 20k vs 180k, brute-force torch", f"{brute_seconds:.3f} s", f"{brute_value:.6g} m²"),
-        ("  ratio brute-force / KD-tree", f"{figures['cd_speedup']:.1f}x", f"rel. diff {figures['cd_relative_difference']:.1e}"),
-        ("loss fwd+bwd 8k x 20k, chunked", f"{chunked['seconds']:.3f} s", f"peak +{chunked['peak_growth_mib']:.0f} MiB"),
-        ("loss fwd+bwd 8k x 20k, dense cdist", f"{dense['seconds']:.3f} s", f"peak +{dense['peak_growth_mib']:.0f} MiB"),
-        ("  ratio dense / chunked", f"{dense['seconds'] / chunked['seconds']:.2f}x",
-         f"memory {dense['peak_growth_mib'] / max(chunked['peak_growth_mib'], 1e-9):.1f}x"),
+        (
+            "squared CD 20k vs 180k, brute-force torch",
+            f"{brute_seconds:.3f} s",
+            f"{brute_value:.6g} m²",
+        ),
+        (
+            "  ratio brute-force / KD-tree",
+            f"{figures['cd_speedup']:.1f}x",
+            f"rel. diff {figures['cd_relative_difference']:.1e}",
+        ),
+        (
+            "loss fwd+bwd 8k x 20k, chunked",
+            f"{chunked['seconds']:.3f} s",
+            f"peak +{chunked['peak_growth_mib']:.0f} MiB",
+        ),
+        (
+            "loss fwd+bwd 8k x 20k, dense cdist",
+            f"{dense['seconds']:.3f} s",
+            f"peak +{dense['peak_growth_mib']:.0f} MiB",
+        ),
+        (
+            "  ratio dense / chunked",
+            f"{dense['seconds'] / chunked['seconds']:.2f}x",
+            f"memory {dense['peak_growth_mib'] / max(chunked['peak_growth_mib'], 1e-9):.1f}x",
+        ),
     ]
     print(f"CPU threads: {figures['cpu_threads']}")
     for name, time_text, extra in rows:

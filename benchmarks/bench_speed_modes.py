@@ -43,8 +43,9 @@ def build(root: Path, out: Path, mode: str, workers: int) -> Path:
     from gtrefine.pipeline.build import build_sequence
 
     config = GtConfig(variant="v2").replace(speed={"mode": mode})
-    summary = build_sequence(root, "00", out, config, workers=workers, name=f"v2-{mode}",
-                             progress=False)
+    summary = build_sequence(
+        root, "00", out, config, workers=workers, name=f"v2-{mode}", progress=False
+    )
     return Path(summary.folder)
 
 
@@ -65,8 +66,9 @@ def compare_logs(baseline: dict, other: dict) -> dict:
         a, b = baseline[key], other[key]
         if (a["accepted"], a["reason"]) != (b["accepted"], b["reason"]):
             numbers = {n: [a[n], b[n]] for n in DECISION_NUMBERS}
-            differences.append({"anchor": key[0], "scan": key[1],
-                                "reasons": [a["reason"], b["reason"]], **numbers})
+            differences.append(
+                {"anchor": key[0], "scan": key[1], "reasons": [a["reason"], b["reason"]], **numbers}
+            )
         elif a["accepted"]:
             both_accepted += 1
             base, mine = (np.reshape(row["correction"], (4, 4)) for row in (a, b))
@@ -74,9 +76,15 @@ def compare_logs(baseline: dict, other: dict) -> dict:
             largest_t = max(largest_t, translation_norm(change))
             largest_r = max(largest_r, np.radians(rotation_angle_deg(change)))
     same = len(keys) - len(differences)
-    return {"rows": len(keys), "same_decision": same, "same_decision_share": same / len(keys),
-            "both_accepted": both_accepted, "largest_accepted_change_m": largest_t,
-            "largest_accepted_change_rad": largest_r, "differences": differences}
+    return {
+        "rows": len(keys),
+        "same_decision": same,
+        "same_decision_share": same / len(keys),
+        "both_accepted": both_accepted,
+        "largest_accepted_change_m": largest_t,
+        "largest_accepted_change_rad": largest_r,
+        "differences": differences,
+    }
 
 
 def score(out: Path, root: Path) -> dict[str, dict]:
@@ -101,7 +109,8 @@ def street_row(name: str, seed: int, args: argparse.Namespace, modes: list[str])
     for mode in modes:
         mine = scores[f"v2-{mode}"]
         row["score"][mode] = {
-            "accuracy_m2": mine["accuracy_m2"], "ghost_share": mine["ghost_share"],
+            "accuracy_m2": mine["accuracy_m2"],
+            "ghost_share": mine["ghost_share"],
             "accuracy_change": relative_change(mine["accuracy_m2"], base["accuracy_m2"]),
             "ghost_share_change": relative_change(mine["ghost_share"], base["ghost_share"]),
             "placement_error_after_m": mine["placement_error_after_m"],
@@ -115,35 +124,46 @@ def print_street(name: str, row: dict, modes: list[str], frames: int) -> None:
     print(f"\n{name} (seed {row['seed']}, {frames} frames), v2, against {modes[0]}:")
     for mode in modes:
         s = row["score"][mode]
-        line = (f"  {mode:9s} accuracy {s['accuracy_m2']:.6f} m2 ({s['accuracy_change']:+.3%}), "
-                f"ghost share {s['ghost_share']:.5f} ({s['ghost_share_change']:+.3%})")
+        line = (
+            f"  {mode:9s} accuracy {s['accuracy_m2']:.6f} m2 ({s['accuracy_change']:+.3%}), "
+            f"ghost share {s['ghost_share']:.5f} ({s['ghost_share_change']:+.3%})"
+        )
         if mode in row["logs"]:
             log = row["logs"][mode]
-            line += (f", same ICP decision {log['same_decision']}/{log['rows']} "
-                     f"({log['same_decision_share']:.2%}); "
-                     f"accepted in both {log['both_accepted']}, "
-                     f"largest change {log['largest_accepted_change_m']:.2e} m, "
-                     f"{log['largest_accepted_change_rad']:.2e} rad")
+            line += (
+                f", same ICP decision {log['same_decision']}/{log['rows']} "
+                f"({log['same_decision_share']:.2%}); "
+                f"accepted in both {log['both_accepted']}, "
+                f"largest change {log['largest_accepted_change_m']:.2e} m, "
+                f"{log['largest_accepted_change_rad']:.2e} rad"
+            )
         print(line)
         for difference in row["logs"].get(mode, {}).get("differences", []):
             print(f"    differs: {json.dumps(difference)}")
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--out", type=Path, default=REPO / "out" / "bench" / "modes")
     parser.add_argument("--frames", type=int, default=40)
-    parser.add_argument("--seeds", default="1,2,3",
-                        help="synthetic streets besides the demo's (seed 0)")
-    parser.add_argument("--modes", default="exact,compiled",
-                        help="[speed] modes; the first is the baseline")
+    parser.add_argument(
+        "--seeds", default="1,2,3", help="synthetic streets besides the demo's (seed 0)"
+    )
+    parser.add_argument(
+        "--modes", default="exact,compiled", help="[speed] modes; the first is the baseline"
+    )
     parser.add_argument("--workers", type=int, default=1)
     args = parser.parse_args()
     modes = args.modes.split(",")
     streets = {"demo": 0, **{f"seed{s}": int(s) for s in args.seeds.split(",") if s}}
-    report: dict = {"benchmark": "speed_modes", "frames": args.frames, "modes": modes,
-                    "streets": {}}
+    report: dict = {
+        "benchmark": "speed_modes",
+        "frames": args.frames,
+        "modes": modes,
+        "streets": {},
+    }
     for name, seed in streets.items():
         report["streets"][name] = street_row(name, seed, args, modes)
         print_street(name, report["streets"][name], modes, args.frames)

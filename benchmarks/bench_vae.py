@@ -1,6 +1,7 @@
 """Speed of the paper VAE (7.1 M parameters): inference latency and training step time.
 
-    PYTHONPATH=. python benchmarks/bench_vae.py [--config pipelines/vae/paper.toml] [--repeats 5] [--steps 2]
+    PYTHONPATH=. python benchmarks/bench_vae.py [--config pipelines/vae/paper.toml] [--repeats 5]
+    [--steps 2]
 
 CPU, always:
 1. Inference, batch 1 (``VAE.reconstruct``: normalise, encode, posterior mean, decode, back to
@@ -28,17 +29,18 @@ from contextlib import nullcontext
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from cdmodels.nn.chamfer import chamfer_loss
 from cdmodels.config import load_tables
-from cdmodels.vae.model import VAE, normalize, vae_loss
+from cdmodels.nn.chamfer import chamfer_loss
 from cdmodels.vae.eval import device_name
+from cdmodels.vae.model import VAE, normalize, vae_loss
 from cdmodels.vae.train import SCHEMA
 
 SEED = 0
 
 
 def timed(fn: Callable[[], object], repeats: int, device: torch.device, warmup: int = 1) -> float:
-    """Median seconds of ``fn`` over ``repeats`` runs after ``warmup`` runs (synchronised on CUDA)."""
+    """Median seconds of ``fn`` over ``repeats`` runs after ``warmup`` runs (synchronised on
+    CUDA)."""
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     for _ in range(warmup):
         fn()
@@ -59,10 +61,14 @@ def autocast(device: torch.device, dtype: torch.dtype | None):
 def street_points(batch: int, count: int, device: torch.device) -> torch.Tensor:
     """(B, N, 3) metres: a ground plane and two facades, 40 m x 30 m."""
     g = torch.Generator().manual_seed(SEED)
-    points = torch.rand(batch, count, 3, generator=g) * torch.tensor([40.0, 30.0, 0.05]) - torch.tensor([20.0, 15.0, 1.7])
+    points = torch.rand(batch, count, 3, generator=g) * torch.tensor(
+        [40.0, 30.0, 0.05]
+    ) - torch.tensor([20.0, 15.0, 1.7])
     facade = torch.rand(batch, count, generator=g) < 0.3
     points[..., 1] = torch.where(facade, torch.sign(points[..., 1]) * 12.0, points[..., 1])
-    points[..., 2] = torch.where(facade, torch.rand(batch, count, generator=g) * 10.0 - 1.7, points[..., 2])
+    points[..., 2] = torch.where(
+        facade, torch.rand(batch, count, generator=g) * 10.0 - 1.7, points[..., 2]
+    )
     return points.to(device)
 
 
@@ -75,7 +81,9 @@ def matmul_gflops(device: torch.device, size: int = 2048) -> float:
 
 def forward_flops(model: VAE, points: torch.Tensor) -> int:
     normalized, _ = normalize(points)
-    with FlopCounterMode(display=False) as counter:  # grad mode on: the counter's module hooks need it
+    with FlopCounterMode(
+        display=False
+    ) as counter:  # grad mode on: the counter's module hooks need it
         model.decode(model.encode(normalized)[0])
     return counter.get_total_flops()
 
@@ -85,15 +93,24 @@ def inference_figures(model: VAE, num_points: int, device: torch.device, repeats
     figures = {}
     with torch.inference_mode():
         for name, dtype in (("fp32", None), ("bf16", torch.bfloat16)):
+
             def run(dtype=dtype):
                 with autocast(device, dtype):
                     model.reconstruct(points)
+
             figures[f"inference_ms_{name}"] = timed(run, repeats, device, warmup=2) * 1e3
     return figures
 
 
-def training_figures(model: VAE, config, batch: int, num_points: int, device: torch.device, steps: int,
-                     dtype: torch.dtype | None) -> dict:
+def training_figures(
+    model: VAE,
+    config,
+    batch: int,
+    num_points: int,
+    device: torch.device,
+    steps: int,
+    dtype: torch.dtype | None,
+) -> dict:
     points = street_points(batch, num_points, device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=3e-4, weight_decay=1e-4)
     model.train()
@@ -117,7 +134,11 @@ def training_figures(model: VAE, config, batch: int, num_points: int, device: to
     step_s = timed(step, steps, device)
     chamfer_s = timed(chamfer_only, steps, device)
     model.eval()
-    return {"train_step_s": step_s, "chamfer_fwd_bwd_s": chamfer_s, "chamfer_share": chamfer_s / step_s}
+    return {
+        "train_step_s": step_s,
+        "chamfer_fwd_bwd_s": chamfer_s,
+        "chamfer_share": chamfer_s / step_s,
+    }
 
 
 def main() -> None:
@@ -128,37 +149,72 @@ def main() -> None:
     args = parser.parse_args()
 
     tables = load_tables(SCHEMA, args.config)
-    config, num_points, batch = tables["model"], tables["data"].num_points, tables["train"].batch_size
+    config, num_points, batch = (
+        tables["model"],
+        tables["data"].num_points,
+        tables["train"].batch_size,
+    )
     torch.manual_seed(SEED)
     model = VAE(config).eval()
     parameters = sum(p.numel() for p in model.parameters())
     cpu = torch.device("cpu")
 
-    result = {"config": args.config, "parameters": parameters, "input_points": num_points,
-              "decoded_points": config.decoder_points, "batch_size": batch, "torch": torch.__version__,
-              "cpu": device_name(cpu), "machine": platform.machine()}
+    result = {
+        "config": args.config,
+        "parameters": parameters,
+        "input_points": num_points,
+        "decoded_points": config.decoder_points,
+        "batch_size": batch,
+        "torch": torch.__version__,
+        "cpu": device_name(cpu),
+        "machine": platform.machine(),
+    }
     flops = forward_flops(model, street_points(1, num_points, cpu))
     result["forward_gflop"] = flops / 1e9
     result["cpu_matmul_gflops"] = matmul_gflops(cpu)
-    result.update({f"cpu_{k}": v for k, v in inference_figures(model, num_points, cpu, args.repeats).items()})
+    result.update(
+        {f"cpu_{k}": v for k, v in inference_figures(model, num_points, cpu, args.repeats).items()}
+    )
     result["cpu_fp32_model_gflops"] = flops / (result["cpu_inference_ms_fp32"] / 1e3) / 1e9
-    result["cpu_fp32_share_of_matmul"] = result["cpu_fp32_model_gflops"] / result["cpu_matmul_gflops"]
-    result.update({f"cpu_{k}": v for k, v in training_figures(model, config, batch, num_points, cpu, args.steps, None).items()})
+    result["cpu_fp32_share_of_matmul"] = (
+        result["cpu_fp32_model_gflops"] / result["cpu_matmul_gflops"]
+    )
+    result.update(
+        {
+            f"cpu_{k}": v
+            for k, v in training_figures(
+                model, config, batch, num_points, cpu, args.steps, None
+            ).items()
+        }
+    )
 
     if torch.cuda.is_available():
         gpu = torch.device("cuda")
         model = model.to(gpu)
         result["gpu"] = device_name(gpu)
         result["gpu_matmul_gflops"] = matmul_gflops(gpu)
-        result.update({f"gpu_{k}": v for k, v in inference_figures(model, num_points, gpu, args.repeats * 4).items()})
-        result.update({f"gpu_{k}": v for k, v in
-                       training_figures(model, config, batch, num_points, gpu, args.steps * 5, torch.bfloat16).items()})
+        result.update(
+            {
+                f"gpu_{k}": v
+                for k, v in inference_figures(model, num_points, gpu, args.repeats * 4).items()
+            }
+        )
+        result.update(
+            {
+                f"gpu_{k}": v
+                for k, v in training_figures(
+                    model, config, batch, num_points, gpu, args.steps * 5, torch.bfloat16
+                ).items()
+            }
+        )
         result["gpu_peak_memory_gib"] = torch.cuda.max_memory_allocated(gpu) / 2**30
     else:
         result["gpu"] = None
 
-    print(f"VAE {args.config}: {parameters:,} parameters, {num_points:,} input points, "
-          f"{config.decoder_points:,} decoded, torch {torch.__version__}")
+    print(
+        f"VAE {args.config}: {parameters:,} parameters, {num_points:,} input points, "
+        f"{config.decoder_points:,} decoded, torch {torch.__version__}"
+    )
     print(f"CPU: {result['cpu']}")
     print(f"| figure | CPU |{' GPU |' if result['gpu'] else ''}")
     print(f"|---|---:|{'---:|' if result['gpu'] else ''}")
@@ -175,12 +231,19 @@ def main() -> None:
         if result["gpu"]:
             line += f" {fmt.format(result['gpu_' + key])} |"
         print(line)
-    print(f"forward {result['forward_gflop']:.2f} GFLOP a frame; fp32 CPU inference runs at "
-          f"{result['cpu_fp32_model_gflops']:.1f} GFLOP/s, {result['cpu_fp32_share_of_matmul']:.0%} of the matmul reference; "
-          f"bf16/fp32 time ratio {result['cpu_inference_ms_bf16'] / result['cpu_inference_ms_fp32']:.2f}")
+    print(
+        f"forward {result['forward_gflop']:.2f} GFLOP a frame; fp32 CPU inference runs at "
+        f"{result['cpu_fp32_model_gflops']:.1f} GFLOP/s, {result['cpu_fp32_share_of_matmul']:.0%} "
+        "of the matmul reference; "
+        "bf16/fp32 time ratio "
+        f"{result['cpu_inference_ms_bf16'] / result['cpu_inference_ms_fp32']:.2f}"
+    )
     if result["gpu"]:
-        print(f"GPU: {result['gpu']} (training step under bf16 autocast); peak memory {result['gpu_peak_memory_gib']:.2f} GiB; "
-              f"the paper: 1.6 ms/frame on an RTX 4090")
+        print(
+            f"GPU: {result['gpu']} (training step under bf16 autocast); peak memory "
+            f"{result['gpu_peak_memory_gib']:.2f} GiB; "
+            f"the paper: 1.6 ms/frame on an RTX 4090"
+        )
     else:
         print("GPU: CUDA is not available on this machine; the GPU section did not run")
     print(json.dumps(result))

@@ -39,7 +39,9 @@ def time_synthesis(out: Path, frames: int, seed: int, config: SynthConfig) -> tu
 
 def time_bare_cast(frames: int, seed: int, config: SynthConfig) -> float:
     route = plan_route(config, frames, seed)
-    street = build_street(config, route.road, route.s_min, route.s_max, route.drive.lane, 0.0, frames, seed)
+    street = build_street(
+        config, route.road, route.s_min, route.s_max, route.drive.lane, 0.0, frames, seed
+    )
     scene = raycasting_scene(street.static.transformed(route.map_to_world), 0)
     directions = ray_directions(config)
     start = time.perf_counter()
@@ -60,19 +62,31 @@ def offset_table(folder: Path) -> str:
         keep = ~moving_mask(true.labels(index, len(scan)))
         keep &= np.linalg.norm(scan[:, :3], axis=1) < GATE_CROP
         clouds.append(scan[keep, :3].astype(np.float64))
-    lines = [f"{'offset':>6}{'pairs':>6}{'t median m':>12}{'t max m':>9}{'r median deg':>14}{'r max deg':>10}"
-             f"{'Δ median m':>12}{'Δ max m':>9}"]
+    lines = [
+        f"{'offset':>6}{'pairs':>6}{'t median m':>12}{'t max m':>9}{'r median deg':>14}{'r max deg':>10}"
+        f"{'Δ median m':>12}{'Δ max m':>9}"
+    ]
     for offset in OFFSETS:
         rows = []
         for i in range(len(true) - offset):
             j = i + offset
-            error = np.linalg.inv(np.linalg.inv(written.poses[i]) @ written.poses[j]) @ (np.linalg.inv(true.poses[i]) @ true.poses[j])
-            rows.append((np.linalg.norm(error[:3, 3]), rotation_angle_deg(error), mean_displacement(clouds[j], error)))
+            error = np.linalg.inv(np.linalg.inv(written.poses[i]) @ written.poses[j]) @ (
+                np.linalg.inv(true.poses[i]) @ true.poses[j]
+            )
+            rows.append(
+                (
+                    np.linalg.norm(error[:3, 3]),
+                    rotation_angle_deg(error),
+                    mean_displacement(clouds[j], error),
+                )
+            )
         if not rows:
             continue
         t, r, delta = np.array(rows).T
-        lines.append(f"{offset:>6}{len(rows):>6}{np.median(t):>12.3f}{t.max():>9.3f}{np.median(r):>14.3f}{r.max():>10.3f}"
-                     f"{np.median(delta):>12.3f}{delta.max():>9.3f}")
+        lines.append(
+            f"{offset:>6}{len(rows):>6}{np.median(t):>12.3f}{t.max():>9.3f}{np.median(r):>14.3f}{r.max():>10.3f}"
+            f"{np.median(delta):>12.3f}{delta.max():>9.3f}"
+        )
     return "\n".join(lines)
 
 
@@ -80,12 +94,35 @@ def seed_table(frames: int, seeds: int, config: SynthConfig) -> str:
     rows = []
     for seed in range(seeds):
         summary = drift_summary(*true_and_written_poses(config, frames, seed))
-        rows.append([summary[k][m] for k in ("frame_to_frame", "window_end")
-                     for m in ("translation_median_m", "translation_max_m", "rotation_median_deg", "rotation_max_deg")])
+        rows.append(
+            [
+                summary[k][m]
+                for k in ("frame_to_frame", "window_end")
+                for m in (
+                    "translation_median_m",
+                    "translation_max_m",
+                    "rotation_median_deg",
+                    "rotation_max_deg",
+                )
+            ]
+        )
     rows = np.array(rows)
-    names = ["f2f t med", "f2f t max", "f2f r med", "f2f r max", "end t med", "end t max", "end r med", "end r max"]
+    names = [
+        "f2f t med",
+        "f2f t max",
+        "f2f r med",
+        "f2f r max",
+        "end t med",
+        "end t max",
+        "end r med",
+        "end r max",
+    ]
     lines = [f"{'over seeds':<14}" + "".join(f"{n:>11}" for n in names)]
-    for label, values in (("min", rows.min(0)), ("median", np.median(rows, 0)), ("max", rows.max(0))):
+    for label, values in (
+        ("min", rows.min(0)),
+        ("median", np.median(rows, 0)),
+        ("max", rows.max(0)),
+    ):
         lines.append(f"{label:<14}" + "".join(f"{v:>11.3f}" for v in values))
     return "\n".join(lines)
 
@@ -103,16 +140,22 @@ def main() -> None:
         out = args.out or Path(scratch)
         folder, seconds = time_synthesis(out, args.frames, args.seed, config)
         bare = time_bare_cast(args.frames, args.seed, config)
-        print(f"synthesize {args.frames} frames ({config.rays_per_scan} rays a scan): {seconds:.2f} s, "
-              f"{seconds / args.frames:.3f} s a frame (scene, scans, surface.npz and all)")
-        print(f"bare static ray cast of the same rays: {bare / args.frames:.3f} s a frame; "
-              f"ratio {seconds / bare:.1f}")
+        print(
+            f"synthesize {args.frames} frames ({config.rays_per_scan} rays a scan): {seconds:.2f} s, "
+            f"{seconds / args.frames:.3f} s a frame (scene, scans, surface.npz and all)"
+        )
+        print(
+            f"bare static ray cast of the same rays: {bare / args.frames:.3f} s a frame; "
+            f"ratio {seconds / bare:.1f}"
+        )
         print(f"surface.npz: {(folder / 'surface.npz').stat().st_size / 1e6:.1f} MB")
         print()
         print(format_summary(sequence_drift(folder)))
         print()
-        print("error of the written placement of scan i + offset relative to scan i "
-              f"(Δ: mean displacement of its points within {GATE_CROP:g} m)")
+        print(
+            "error of the written placement of scan i + offset relative to scan i "
+            f"(Δ: mean displacement of its points within {GATE_CROP:g} m)"
+        )
         print(offset_table(folder))
     print()
     print(seed_table(args.frames, args.seeds, config))

@@ -83,6 +83,8 @@ STEPS = click.option(
     type=COUNT,
     help="x0 in K DDIM steps from t = 200 [default: the checkpoint's, 1].",
 )
+
+
 def json_output(ctx: click.Context, param: click.Parameter, value: Any) -> Any:
     """``--json -`` prints; any other value is a file to write, checked before any work."""
     return value if value in (None, "-") else output_file(ctx, param, value)
@@ -157,7 +159,9 @@ def renamed(value: Any, old_value: Any, old: str, new: str) -> Any:
 
 def frame_count(count: int | None, old_frames: str | None) -> int:
     """``--num-frames``, or the old ``--frames N`` (``--frames`` now means a START:STOP range)."""
-    if old_frames is not None and not re.fullmatch(r"[0-9]+", old_frames.strip()):  # not isdigit: '²'
+    if old_frames is not None and not re.fullmatch(
+        r"[0-9]+", old_frames.strip()
+    ):  # not isdigit: '²'
         raise UserFacingError(
             f"--frames {old_frames!r}: evaluations take a count of frames spread over the "
             "sequence, --num-frames N (--frames is a START:STOP range, in gtrefine)"
@@ -329,7 +333,13 @@ def train_teacher(
         "train.deterministic": True if deterministic else None,
     }
     train_model(
-        MODELS["teacher"].spec, config_path, overrides, device, out, resume, allow_partial=allow_partial
+        MODELS["teacher"].spec,
+        config_path,
+        overrides,
+        device,
+        out,
+        resume,
+        allow_partial=allow_partial,
     )
 
 
@@ -528,8 +538,16 @@ def _eval_teacher_lidiff(
         raise UserFacingError("--protocol lidiff needs --map (gtrefine map's or LiDiff's)")
     scans = Path(what.root) / "sequences" / what.sequence / "velodyne"
     request = LidiffEvaluation(
-        ckpt, what.data, what.root, what.gt, what.sequence, what.scaffold, what.frames,
-        options.device, what.steps, options.allow_partial,
+        ckpt,
+        what.data,
+        what.root,
+        what.gt,
+        what.sequence,
+        what.scaffold,
+        what.frames,
+        options.device,
+        what.steps,
+        options.allow_partial,
     )
     result, table = evaluate_teacher_lidiff(request, SequenceMap.open(map_dir, scans))
     return result, table, table_markdown_lidiff(result)
@@ -715,8 +733,15 @@ def evaluate(
     show(evaluation.format_summary(summary), summary, json_to)
 
 
-def _evaluate_lidiff(pred: Path, map_dir: Path | None, scans: Path | None, train_split: str,
-                     json_to: str | None, out: Path | None, allow_partial: bool) -> None:
+def _evaluate_lidiff(
+    pred: Path,
+    map_dir: Path | None,
+    scans: Path | None,
+    train_split: str,
+    json_to: str | None,
+    out: Path | None,
+    allow_partial: bool,
+) -> None:
     from cdmodels.evaluation import lidiff_protocol as lidiff
 
     if map_dir is None:

@@ -1,4 +1,5 @@
-"""Typed configs from TOML: each table (``[model]``, ``[data]``, ``[train]``, ...) fills one dataclass.
+"""Typed configs from TOML: each table (``[model]``, ``[data]``, ``[train]``, ...) fills one
+dataclass.
 
 A run's config is a ``schema`` mapping table names to frozen dataclasses; a table left out of the
 file takes the dataclass defaults. Unknown tables or keys are errors naming the file and the key;
@@ -12,10 +13,23 @@ from __future__ import annotations
 import os
 from typing import Any
 
-from gtrefine.api import atomic_write_text, config_from_dict, read_toml, tables_from_dict, tables_to_dict
+from gtrefine.api import (
+    atomic_write_text,
+    config_from_dict,
+    read_toml,
+    tables_from_dict,
+    tables_to_dict,
+)
 from gtrefine.api import to_toml as _values_to_toml
 
-__all__ = ["from_table", "load_tables", "tables_from_dict", "tables_to_dict", "to_toml", "save_toml"]
+__all__ = [
+    "from_table",
+    "load_tables",
+    "tables_from_dict",
+    "tables_to_dict",
+    "to_toml",
+    "save_toml",
+]
 
 Schema = dict[str, type]
 

@@ -1,4 +1,5 @@
-"""Training data from gtrefine output: ``DATA/<variant>/<seq>/`` folders read through ``FrameStore``.
+"""Training data from gtrefine output: ``DATA/<variant>/<seq>/`` folders read through
+``FrameStore``.
 
 ``FrameIndex`` lists the (sequence, frame) items of a split without reading any points; a dataset
 reads one frame (one Parquet row group or NPZ file) per item, so no sequence is ever held in
@@ -32,7 +33,9 @@ class DataConfig:
     variant: str = "v2"
     train_sequences: tuple[str, ...] = TRAIN_SEQUENCES
     val_sequences: tuple[str, ...] = VAL_SEQUENCES
-    num_points: int = 20000  # points sampled per frame (with replacement only when a frame has fewer)
+    num_points: int = (
+        20000  # points sampled per frame (with replacement only when a frame has fewer)
+    )
     seed: int = 0
     num_workers: int = 2  # DataLoader worker processes; 0 reads in the training process
 
@@ -52,8 +55,9 @@ def check_splits(train: tuple[str, ...], val: tuple[str, ...]) -> None:
     for name, split in (("train_sequences", train), ("val_sequences", val)):
         repeated = sorted({seq for seq in split if split.count(seq) > 1})
         if repeated:
-            raise ConfigError(f"data.{name} names {', '.join(repeated)} more than once: "
-                              "name each sequence once")
+            raise ConfigError(
+                f"data.{name} names {', '.join(repeated)} more than once: name each sequence once"
+            )
     shared = sorted(set(train) & set(val))
     if shared:
         raise ConfigError(
@@ -64,29 +68,46 @@ def check_splits(train: tuple[str, ...], val: tuple[str, ...]) -> None:
 
 
 class FrameIndex:
-    """The frames of some sequences of one variant, in (sequence, frame) order; reads one frame on demand."""
+    """The frames of some sequences of one variant, in (sequence, frame) order; reads one frame on
+    demand."""
 
-    def __init__(self, root: str | Path, variant: str, sequences: tuple[str, ...], split: str = "data",
-                 allow_partial: bool = False):
+    def __init__(
+        self,
+        root: str | Path,
+        variant: str,
+        sequences: tuple[str, ...],
+        split: str = "data",
+        allow_partial: bool = False,
+    ):
         if not str(root):
-            raise ConfigError("no data folder: pass --data OUT (the gtrefine output folder) or set data.root")
+            raise ConfigError(
+                "no data folder: pass --data OUT (the gtrefine output folder) or set data.root"
+            )
         self.root = Path(root)
         # Folder names from a config or a checkpoint: plain names only, never paths.
         self.variant = plain_name(variant, "data.variant", ConfigError)
-        self.sequences = tuple(plain_name(seq, f"data.{split}_sequences", ConfigError) for seq in sequences)
+        self.sequences = tuple(
+            plain_name(seq, f"data.{split}_sequences", ConfigError) for seq in sequences
+        )
         twice = sorted({seq for seq in self.sequences if self.sequences.count(seq) > 1})
         if twice:  # every frame of it would be read twice an epoch, silently weighting it double
-            raise ConfigError(f"data.{split}_sequences lists {', '.join(twice)} more than once; name each "
-                              "sequence once")
+            raise ConfigError(
+                f"data.{split}_sequences lists {', '.join(twice)} more than once; name each "
+                "sequence once"
+            )
         missing = [seq for seq in self.sequences if not (self.root / variant / seq).is_dir()]
         if missing:
             present = sorted(p.name for p in (self.root / variant).glob("*") if p.is_dir())
             raise MissingSequences(
-                f"{self.root / variant}: the {split} split needs sequence folder(s) {', '.join(missing)}, "
-                f"which are not there (present: {', '.join(present) or 'none'}). Build them with gtrefine, "
+                f"{self.root / variant}: the {split} split needs sequence folder(s) "
+                f"{', '.join(missing)}, "
+                f"which are not there (present: {', '.join(present) or 'none'}). Build them with "
+                "gtrefine, "
                 f"or choose other sequences with data.{split}_sequences in the config."
             )
-        self.stores = {seq: FrameStore(self.root / variant / seq, allow_partial) for seq in self.sequences}
+        self.stores = {
+            seq: FrameStore(self.root / variant / seq, allow_partial) for seq in self.sequences
+        }
         empty = [seq for seq, store in self.stores.items() if len(store) == 0]
         if empty:
             raise MissingSequences(
@@ -116,12 +137,16 @@ def reference_view(folder: str | Path) -> str:
     except (OSError, ValueError, KeyError, TypeError):
         return "unknown (no gtrefine manifest with a [scan] config)"
     if scan.get("use_frustum", True):
-        return ("camera frustum only (built with [scan] use_frustum = true): the 360-degree scan "
-                "sees more than the reference holds")
+        return (
+            "camera frustum only (built with [scan] use_frustum = true): the 360-degree scan "
+            "sees more than the reference holds"
+        )
     return "360 degrees (built with [scan] use_frustum = false, as LiDiff's maps are)"
 
 
-def frame_rng(seed: int, epoch: int, sequence: str, frame: int, *streams: int) -> np.random.Generator:
+def frame_rng(
+    seed: int, epoch: int, sequence: str, frame: int, *streams: int
+) -> np.random.Generator:
     """The generator of one frame in one epoch: independent of order, worker and rank.
 
     ``streams`` name independent draws of the same frame (one for each thing drawn), so that one
@@ -130,14 +155,16 @@ def frame_rng(seed: int, epoch: int, sequence: str, frame: int, *streams: int) -
 
 
 def spread_frames(count: int, available: int) -> np.ndarray:
-    """``count`` item indices spread evenly over ``available`` items (all of them when there are fewer)."""
+    """``count`` item indices spread evenly over ``available`` items (all of them when there are
+    fewer)."""
     if count >= available:
         return np.arange(available)
     return np.unique(np.linspace(0, available - 1, count).round().astype(int))
 
 
 def sample_points(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
-    """``count`` points of (N, 3): without replacement when N >= count, else all N plus random repeats."""
+    """``count`` points of (N, 3): without replacement when N >= count, else all N plus random
+    repeats."""
     n = len(points)
     if n >= count:
         chosen = rng.choice(n, size=count, replace=False)
@@ -168,9 +195,12 @@ class EpochSeededFrames(Dataset):
 
 
 class PointCloudDataset(EpochSeededFrames):
-    """Item i: ``{"points": (num_points, 3) float32 tensor in metres, "sequence": str, "frame": int}``."""
+    """Item i: ``{"points": (num_points, 3) float32 tensor in metres, "sequence": str, "frame":
+    int}``."""
 
-    def __init__(self, index: FrameIndex, num_points: int, seed: int, fixed_epoch: int | None = None):
+    def __init__(
+        self, index: FrameIndex, num_points: int, seed: int, fixed_epoch: int | None = None
+    ):
         super().__init__(index, seed, fixed_epoch)
         self.num_points = num_points
 
@@ -178,10 +208,16 @@ class PointCloudDataset(EpochSeededFrames):
         sequence, frame = self.index.items[i]
         points = self.index.read(i)
         if len(points) == 0:
-            raise DatasetError(f"{self.index.describe(i)}: the frame has no points; rebuild it with gtrefine")
+            raise DatasetError(
+                f"{self.index.describe(i)}: the frame has no points; rebuild it with gtrefine"
+            )
         rng = frame_rng(self.seed, self.epoch, sequence, frame)
         sampled = sample_points(points, self.num_points, rng)
-        return {"points": torch.from_numpy(np.ascontiguousarray(sampled, dtype=np.float32)), "sequence": sequence, "frame": frame}
+        return {
+            "points": torch.from_numpy(np.ascontiguousarray(sampled, dtype=np.float32)),
+            "sequence": sequence,
+            "frame": frame,
+        }
 
 
 def collate_frames(items: list[dict[str, Any]]) -> dict[str, Any]:
@@ -193,14 +229,23 @@ def collate_frames(items: list[dict[str, Any]]) -> dict[str, Any]:
     return batch
 
 
-def split_datasets(config: DataConfig,
-                   allow_partial: bool = False) -> tuple[PointCloudDataset, PointCloudDataset | None]:
-    """The train split (sampled anew each epoch) and the validation split (fixed points), if it names sequences;
+def split_datasets(
+    config: DataConfig, allow_partial: bool = False
+) -> tuple[PointCloudDataset, PointCloudDataset | None]:
+    """The train split (sampled anew each epoch) and the validation split (fixed points), if it
+    names sequences;
     ``allow_partial`` reads builds whose manifest is not complete (``--allow-partial``)."""
-    train = PointCloudDataset(FrameIndex(config.root, config.variant, config.train_sequences, "train", allow_partial),
-                              config.num_points, config.seed)
+    train = PointCloudDataset(
+        FrameIndex(config.root, config.variant, config.train_sequences, "train", allow_partial),
+        config.num_points,
+        config.seed,
+    )
     val = None
     if config.val_sequences:
-        val = PointCloudDataset(FrameIndex(config.root, config.variant, config.val_sequences, "val", allow_partial),
-                                config.num_points, config.seed, fixed_epoch=0)
+        val = PointCloudDataset(
+            FrameIndex(config.root, config.variant, config.val_sequences, "val", allow_partial),
+            config.num_points,
+            config.seed,
+            fixed_epoch=0,
+        )
     return train, val

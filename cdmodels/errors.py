@@ -8,8 +8,20 @@ also derives from it, so callers catching the built-in still work."""
 
 from gtrefine.api import ConfigError, DatasetError, OutputError, UserError
 
-__all__ = ["CheckpointError", "CloudError", "ConfigError", "DatasetError", "EncoderError", "MissingCloud",
-           "MissingSequences", "OutputError", "RunExists", "ScaffoldError", "TrainingDiverged", "UserError"]
+__all__ = [
+    "CheckpointError",
+    "CloudError",
+    "ConfigError",
+    "DatasetError",
+    "EncoderError",
+    "MissingCloud",
+    "MissingSequences",
+    "OutputError",
+    "RunExists",
+    "ScaffoldError",
+    "TrainingDiverged",
+    "UserError",
+]
 
 
 class EncoderError(UserError, RuntimeError):

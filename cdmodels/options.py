@@ -13,4 +13,6 @@ class RunOptions:
     # load (--sonata-checkpoint). A path stored in a checkpoint is never loaded.
     sonata_checkpoint: str | None = None
     progress: bool = True  # progress bars on long loops
-    allow_partial: bool = False  # read gtrefine builds whose manifest is not complete (--allow-partial)
+    allow_partial: bool = (
+        False  # read gtrefine builds whose manifest is not complete (--allow-partial)
+    )

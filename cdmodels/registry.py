@@ -14,14 +14,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cdmodels.teacher import model as teacher
-from cdmodels.vae import model as vae
 from cdmodels.config import load_tables
 from cdmodels.errors import ConfigError
+from cdmodels.teacher import model as teacher
 from cdmodels.teacher.train import MAY_DIFFER as TEACHER_MAY_DIFFER
 from cdmodels.teacher.train import SCHEMA as TEACHER_SCHEMA
 from cdmodels.teacher.train import load_teacher, load_teacher_config, teacher_task
 from cdmodels.train import ModelSpec, load_checkpoint
+from cdmodels.vae import model as vae
 from cdmodels.vae.eval import load_vae
 from cdmodels.vae.train import SCHEMA as VAE_SCHEMA
 from cdmodels.vae.train import vae_task
@@ -68,14 +68,18 @@ MODELS: dict[str, ModelInfo] = {
     "vae": ModelInfo(ModelSpec("vae", VAE_SCHEMA, vae_task, load_vae), vae_report, vae_text),
     "teacher": ModelInfo(
         ModelSpec("teacher", TEACHER_SCHEMA, teacher_task, load_teacher, TEACHER_MAY_DIFFER),
-        teacher_report, teacher.format_parameter_report,
+        teacher_report,
+        teacher.format_parameter_report,
     ),
 }
 
 
 def load_model(ckpt: str | Path) -> tuple[Any, dict[str, Any], dict[str, Any]]:
-    """Any cdmodels checkpoint: (model in eval mode, its run's tables, the checkpoint), by its kind."""
+    """Any cdmodels checkpoint: (model in eval mode, its run's tables, the checkpoint), by its
+    kind."""
     kind = load_checkpoint(ckpt).get("kind")
     if kind not in MODELS:
-        raise ConfigError(f"{ckpt}: a checkpoint of kind {kind!r}; cdmodels knows {', '.join(MODELS)}")
+        raise ConfigError(
+            f"{ckpt}: a checkpoint of kind {kind!r}; cdmodels knows {', '.join(MODELS)}"
+        )
     return MODELS[kind].spec.load(ckpt)

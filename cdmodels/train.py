@@ -55,12 +55,19 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 from tqdm import tqdm
 
 import cdmodels
-from cdmodels.errors import CheckpointError, ConfigError, TrainingDiverged
 from cdmodels.config import load_tables, save_toml, tables_from_dict, tables_to_dict
 from cdmodels.curves import write_curves
+from cdmodels.errors import CheckpointError, ConfigError, TrainingDiverged
 from gtrefine.api import (
-    OutputError, atomic_write_bytes, atomic_write_text, check_writable, json_text, open_no_follow, real_dir,
-    refuse_link, refuse_links_inside,
+    OutputError,
+    atomic_write_bytes,
+    atomic_write_text,
+    check_writable,
+    json_text,
+    open_no_follow,
+    real_dir,
+    refuse_link,
+    refuse_links_inside,
 )
 from gtrefine.api import code_version as provenance_version
 
@@ -68,26 +75,37 @@ PRECISIONS = ("bf16", "fp16", "fp32")
 # [train] keys a resumed run may change (another device or precision, determinism, the skip limit).
 RESUME_MAY_DIFFER = ("train.precision", "train.deterministic", "train.max_skipped_steps")
 CHECKPOINT_FORMAT = 1
-RETRY_HINT = ('Lower train.lr, try precision = "bf16" or "fp32", or check the data, '
-              "then continue with --resume.")
+RETRY_HINT = (
+    'Lower train.lr, try precision = "bf16" or "fp32", or check the data, '
+    "then continue with --resume."
+)
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     epochs: int = 100
-    batch_size: int = 4  # per process; torchrun with P processes trains on P * batch_size frames a step
+    batch_size: int = (
+        4  # per process; torchrun with P processes trains on P * batch_size frames a step
+    )
     lr: float = 3e-4
     weight_decay: float = 1e-4
     warmup_epochs: int = 10  # linear warm-up from lr / warm-up steps to lr, then cosine to min_lr
     min_lr: float = 1e-6
     grad_clip: float = 1.0  # max global gradient norm; 0 turns clipping off
-    precision: str = "bf16"  # autocast on CUDA: bf16, fp16 (with a GradScaler) or fp32; CPU runs fp32
+    precision: str = (
+        "bf16"  # autocast on CUDA: bf16, fp16 (with a GradScaler) or fp32; CPU runs fp32
+    )
     seed: int = 0
-    checkpoint_every: int = 0  # steps between extra checkpoints inside an epoch; 0: at each epoch's end only
+    checkpoint_every: int = (
+        0  # steps between extra checkpoints inside an epoch; 0: at each epoch's end only
+    )
     # Steps whose gradients are not finite are skipped (no optimiser or scheduler step) and counted;
-    # this many in a row stop the run. fp16 skips a few at its start while the GradScaler finds its scale.
+    # this many in a row stop the run. fp16 skips a few at its start while the GradScaler finds its
+    # scale.
     max_skipped_steps: int = 25
-    deterministic: bool = False  # torch's deterministic algorithms (slower on CUDA); --deterministic sets it
+    deterministic: bool = (
+        False  # torch's deterministic algorithms (slower on CUDA); --deterministic sets it
+    )
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "max_skipped_steps"):
@@ -97,13 +115,21 @@ class TrainConfig:
             if getattr(self, name) < 0:
                 raise ConfigError(f"train.{name} = {getattr(self, name)}: must be >= 0")
         if self.warmup_epochs > self.epochs:
-            raise ConfigError(f"train.warmup_epochs = {self.warmup_epochs}: must not exceed train.epochs = {self.epochs}")
+            raise ConfigError(
+                f"train.warmup_epochs = {self.warmup_epochs}: must not exceed train.epochs = "
+                f"{self.epochs}"
+            )
         if not self.lr > 0 or not 0 <= self.min_lr <= self.lr:
-            raise ConfigError(f"train.lr = {self.lr}, train.min_lr = {self.min_lr}: need lr > 0 and 0 <= min_lr <= lr")
+            raise ConfigError(
+                f"train.lr = {self.lr}, train.min_lr = {self.min_lr}: need lr > 0 and 0 <= min_lr "
+                "<= lr"
+            )
         if self.weight_decay < 0 or self.grad_clip < 0:
             raise ConfigError("train.weight_decay and train.grad_clip must be >= 0")
         if self.precision not in PRECISIONS:
-            raise ConfigError(f"train.precision = {self.precision!r}: choose one of {', '.join(PRECISIONS)}")
+            raise ConfigError(
+                f"train.precision = {self.precision!r}: choose one of {', '.join(PRECISIONS)}"
+            )
 
 
 Batch = dict[str, Any]
@@ -133,7 +159,8 @@ class Task:
 
 
 class WarmupCosine:
-    """Factor of the base lr at a step: linear warm-up to 1, then a cosine to ``floor`` at the last step.
+    """Factor of the base lr at a step: linear warm-up to 1, then a cosine to ``floor`` at the last
+    step.
 
     A callable object (not a lambda) so that LambdaLR saves its fields in the scheduler state."""
 
@@ -177,7 +204,9 @@ def resolve_device(name: str) -> torch.device:
         name = "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda":
         if not torch.cuda.is_available():
-            raise ConfigError("device cuda: this torch build or machine has no CUDA GPU; use --device cpu")
+            raise ConfigError(
+                "device cuda: this torch build or machine has no CUDA GPU; use --device cpu"
+            )
         return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
     return torch.device("cpu")
 
@@ -195,14 +224,24 @@ def start_processes(device_name: str) -> Processes:
 
 
 def rng_state(device: torch.device) -> dict[str, Any]:
-    """Every RNG this process draws from, as tensors and plain values (loadable with weights_only=True)."""
+    """Every RNG this process draws from, as tensors and plain values (loadable with
+    weights_only=True)."""
     version, mt_state, gauss = random.getstate()
     name, keys, pos, has_gauss, cached = np.random.get_state()
     state = {
         "torch": torch.get_rng_state(),
-        "numpy": {"name": name, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
-                  "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
-        "python": {"version": version, "state": torch.tensor(mt_state, dtype=torch.int64), "gauss": gauss},
+        "numpy": {
+            "name": name,
+            "keys": torch.from_numpy(keys.astype(np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached_gaussian": float(cached),
+        },
+        "python": {
+            "version": version,
+            "state": torch.tensor(mt_state, dtype=torch.int64),
+            "gauss": gauss,
+        },
     }
     if device.type == "cuda":
         state["cuda"] = torch.cuda.get_rng_state(device)
@@ -212,10 +251,19 @@ def rng_state(device: torch.device) -> dict[str, Any]:
 def set_rng_state(state: dict[str, Any], device: torch.device) -> None:
     torch.set_rng_state(state["torch"])
     numpy = state["numpy"]
-    np.random.set_state((numpy["name"], numpy["keys"].numpy().astype(np.uint32), numpy["pos"],
-                         numpy["has_gauss"], numpy["cached_gaussian"]))
+    np.random.set_state(
+        (
+            numpy["name"],
+            numpy["keys"].numpy().astype(np.uint32),
+            numpy["pos"],
+            numpy["has_gauss"],
+            numpy["cached_gaussian"],
+        )
+    )
     python = state["python"]
-    random.setstate((python["version"], tuple(int(v) for v in python["state"].tolist()), python["gauss"]))
+    random.setstate(
+        (python["version"], tuple(int(v) for v in python["state"].tolist()), python["gauss"])
+    )
     if device.type == "cuda" and "cuda" in state:
         torch.cuda.set_rng_state(state["cuda"], device)
 
@@ -240,8 +288,14 @@ class EpochSampler(DistributedSampler):
     start part-way into an epoch, for resuming from a checkpoint taken inside it."""
 
     def __init__(self, dataset: Dataset, processes: Processes, seed: int):
-        super().__init__(dataset, num_replicas=processes.world, rank=processes.rank, shuffle=True, seed=seed,
-                         drop_last=True)
+        super().__init__(
+            dataset,
+            num_replicas=processes.world,
+            rank=processes.rank,
+            shuffle=True,
+            seed=seed,
+            drop_last=True,
+        )
         self.skip = 0
 
     def __iter__(self) -> Iterator[int]:
@@ -264,13 +318,29 @@ class ShardSampler(Sampler[int]):
         return len(self.indices)
 
 
-def _loader(task: Task, dataset: Dataset, sampler: Sampler, batch_size: int, num_workers: int, epoch_seed: int,
-            device: torch.device, drop_last: bool) -> DataLoader:
-    # An own generator for the workers' base seed: the loader then draws nothing from the global torch RNG.
+def _loader(
+    task: Task,
+    dataset: Dataset,
+    sampler: Sampler,
+    batch_size: int,
+    num_workers: int,
+    epoch_seed: int,
+    device: torch.device,
+    drop_last: bool,
+) -> DataLoader:
+    # An own generator for the workers' base seed: the loader then draws nothing from the global
+    # torch RNG.
     generator = torch.Generator().manual_seed(epoch_seed)
-    return DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=num_workers,
-                      collate_fn=task.collate, drop_last=drop_last, pin_memory=device.type == "cuda",
-                      generator=generator)
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        sampler=sampler,
+        num_workers=num_workers,
+        collate_fn=task.collate,
+        drop_last=drop_last,
+        pin_memory=device.type == "cuda",
+        generator=generator,
+    )
 
 
 def _set_epoch(dataset: Dataset | None, epoch: int) -> None:
@@ -293,13 +363,16 @@ def to_device(value: Any, device: torch.device) -> Any:
 
 
 def new_run_dir(kind: str, runs_root: str | Path = "runs") -> Path:
-    """``runs/<kind>-<timestamp>``, with ``runs/latest`` pointing at it. ``runs/latest`` must be that
+    """``runs/<kind>-<timestamp>``, with ``runs/latest`` pointing at it. ``runs/latest`` must be
+    that
     link (or absent): anything else there is refused before the run folder is made."""
     root = real_dir(runs_root)
     latest = root / "latest"
     if os.path.lexists(latest) and not latest.is_symlink():
-        raise OutputError(f"{latest}: not the link to the latest run that cdmodels keeps (a real file or "
-                          "folder is there); move it away, or pass --out RUN")
+        raise OutputError(
+            f"{latest}: not the link to the latest run that cdmodels keeps (a real file or "
+            "folder is there); move it away, or pass --out RUN"
+        )
     stamp = time.strftime("%Y%m%d-%H%M%S")
     run = root / f"{kind}-{stamp}"
     for n in itertools.count(2):
@@ -315,23 +388,32 @@ def new_run_dir(kind: str, runs_root: str | Path = "runs") -> Path:
     except OSError as error:
         tmp.unlink(missing_ok=True)
         run.rmdir()
-        raise OutputError(f"{latest}: cannot point it at the new run ({error.strerror}); "
-                          "choose a writable runs folder or pass --out RUN") from None
+        raise OutputError(
+            f"{latest}: cannot point it at the new run ({error.strerror}); "
+            "choose a writable runs folder or pass --out RUN"
+        ) from None
     return run
 
 
-def resolve_run_dir(out: str | None, kind: str, resume: bool, runs_root: str | Path = "runs") -> Path:
-    """The run folder: ``out``, a fresh ``runs/<kind>-<timestamp>``, or when resuming ``runs/latest``."""
+def resolve_run_dir(
+    out: str | None, kind: str, resume: bool, runs_root: str | Path = "runs"
+) -> Path:
+    """The run folder: ``out``, a fresh ``runs/<kind>-<timestamp>``, or when resuming
+    ``runs/latest``."""
     if resume:
         run = Path(out) if out else Path(runs_root) / "latest"
         if not (run / "checkpoints" / "last.pt").is_file():
-            raise FileNotFoundError(f"{run}: no checkpoints/last.pt to resume from; pass --out RUN of an earlier run")
+            raise FileNotFoundError(
+                f"{run}: no checkpoints/last.pt to resume from; pass --out RUN of an earlier run"
+            )
         return checked_run_dir(run.resolve())
     if out is None:
         return checked_run_dir(new_run_dir(kind, runs_root))
     run = Path(out)
     if (run / "checkpoints" / "last.pt").exists():
-        raise FileExistsError(f"{run}: holds a run already; add --resume to continue it or choose another --out")
+        raise FileExistsError(
+            f"{run}: holds a run already; add --resume to continue it or choose another --out"
+        )
     return checked_run_dir(real_dir(run))
 
 
@@ -339,7 +421,8 @@ RUN_FILES = ("metrics.jsonl", "config.toml", "checkpoints/last.pt", "checkpoints
 
 
 def checked_run_dir(run: Path) -> Path:
-    """``run`` once it is writable, its ``checkpoints/`` and ``tensorboard/`` are real folders where they
+    """``run`` once it is writable, its ``checkpoints/`` and ``tensorboard/`` are real folders where
+    they
     exist, and none of the files a run writes is a link or a folder: found before any training, not
     after an epoch."""
     check_writable(run, "run folder")
@@ -351,19 +434,30 @@ def checked_run_dir(run: Path) -> Path:
     return run
 
 
-def resume_tables(run: Path, schema: dict[str, type], given: dict[str, Any] | None,
-                  may_differ: tuple[str, ...] = ("data.root", "data.num_workers", *RESUME_MAY_DIFFER)) -> dict[str, Any]:
+def resume_tables(
+    run: Path,
+    schema: dict[str, type],
+    given: dict[str, Any] | None,
+    may_differ: tuple[str, ...] = ("data.root", "data.num_workers", *RESUME_MAY_DIFFER),
+) -> dict[str, Any]:
     """The config a run was started with (its config.toml), with the ``may_differ`` keys taken from
     ``given``; any other difference between ``given`` and the saved config is an error."""
     saved = load_tables(schema, run / "config.toml")
     if given is None:
         return saved
     saved_dict, given_dict = tables_to_dict(saved), tables_to_dict(given)
-    changed = [f"{t}.{k}" for t in saved_dict for k in saved_dict[t] if saved_dict[t][k] != given_dict[t][k]]
+    changed = [
+        f"{t}.{k}"
+        for t in saved_dict
+        for k in saved_dict[t]
+        if saved_dict[t][k] != given_dict[t][k]
+    ]
     fixed = [key for key in changed if key not in may_differ]
     if fixed:
-        raise ConfigError(f"{run / 'config.toml'}: --resume with a different config ({', '.join(fixed)}); "
-                          "resume without --config, or start a new run")
+        raise ConfigError(
+            f"{run / 'config.toml'}: --resume with a different config ({', '.join(fixed)}); "
+            "resume without --config, or start a new run"
+        )
     for key in may_differ:
         table, name = key.split(".")
         if table in saved_dict:
@@ -377,11 +471,17 @@ class MetricsLog:
     def __init__(self, run: Path, resume_step: int | None):
         self.path = run / "metrics.jsonl"
         if resume_step is not None and self.path.exists():
-            # Records past the checkpoint were made by the interrupted run; the resumed run redoes them.
-            kept = [line for line in self.path.read_text().splitlines()
-                    if line.strip() and json.loads(line).get("step", 0) <= resume_step]
+            # Records past the checkpoint were made by the interrupted run; the resumed run redoes
+            # them.
+            kept = [
+                line
+                for line in self.path.read_text().splitlines()
+                if line.strip() and json.loads(line).get("step", 0) <= resume_step
+            ]
             atomic_write_text(self.path, "".join(line + "\n" for line in kept))
-        self.file = os.fdopen(open_no_follow(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT), "a", buffering=1)
+        self.file = os.fdopen(
+            open_no_follow(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT), "a", buffering=1
+        )
         try:
             from torch.utils.tensorboard import SummaryWriter
         except ImportError:
@@ -416,7 +516,8 @@ def copy_checkpoint(source: Path, target: Path) -> None:
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """A checkpoint of ``fit``, loaded as data only (``weights_only=True``: no code from the file runs).
+    """A checkpoint of ``fit``, loaded as data only (``weights_only=True``: no code from the file
+    runs).
 
     A file holding anything but tensors and plain values is refused, naming what it tried to load;
     the refusal never suggests loading it another way."""
@@ -428,14 +529,20 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     except pickle.UnpicklingError as error:  # weights-only loading met something that is not data
         found = re.search(r"(?:GLOBAL|global)[: ]+([\w.]+)", str(error))
         what = f" ({found.group(1)})" if found else ""
-        raise CheckpointError(f"{path}: refused: the checkpoint holds Python objects{what} that are not "
-                              "tensors or plain values, which could run code; it is not a cdmodels checkpoint") from None
+        raise CheckpointError(
+            f"{path}: refused: the checkpoint holds Python objects{what} that are not "
+            "tensors or plain values, which could run code; it is not a cdmodels checkpoint"
+        ) from None
     except Exception as error:  # torch raises several types for truncated or foreign files
         first = str(error).strip().split(".")[0][:160]
-        raise CheckpointError(f"{path}: not a readable cdmodels checkpoint, truncated or not a torch file "
-                              f"({type(error).__name__}: {first})") from None
+        raise CheckpointError(
+            f"{path}: not a readable cdmodels checkpoint, truncated or not a torch file "
+            f"({type(error).__name__}: {first})"
+        ) from None
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path}: not a cdmodels checkpoint (format {CHECKPOINT_FORMAT} expected)")
+        raise CheckpointError(
+            f"{path}: not a cdmodels checkpoint (format {CHECKPOINT_FORMAT} expected)"
+        )
     return state
 
 
@@ -447,9 +554,13 @@ def build_from_checkpoint(ckpt: str | Path, state: dict[str, Any], make: Any) ->
     except (RuntimeError, ValueError, TypeError, KeyError, OverflowError, MemoryError) as error:
         if isinstance(error, CheckpointError):
             raise
-        first = str(error).strip().splitlines()[0][:200] if str(error).strip() else type(error).__name__
-        raise CheckpointError(f"{ckpt}: its config does not match its weights or cannot be built ({first}); "
-                              "the checkpoint is damaged or was edited") from None
+        first = (
+            str(error).strip().splitlines()[0][:200] if str(error).strip() else type(error).__name__
+        )
+        raise CheckpointError(
+            f"{ckpt}: its config does not match its weights or cannot be built ({first}); "
+            "the checkpoint is damaged or was edited"
+        ) from None
 
 
 def _gather_rng(processes: Processes) -> list[dict[str, Any]]:
@@ -466,20 +577,28 @@ def _gather_rng(processes: Processes) -> list[dict[str, Any]]:
 
 
 DETERMINISTIC_NOTE = (
-    "deterministic: torch.use_deterministic_algorithms(True), cuDNN autotuning off, CUBLAS_WORKSPACE_CONFIG=:4096:8. "
-    "On CUDA, index_add, scatter_add_ and the backward of indexing then run as sorted, serialised kernels "
-    "(slower; an op with no deterministic kernel stops the run at its first use). On CPU nothing changes."
+    "deterministic: torch.use_deterministic_algorithms(True), cuDNN autotuning off, "
+    "CUBLAS_WORKSPACE_CONFIG=:4096:8. "
+    "On CUDA, index_add, scatter_add_ and the backward of indexing then run as sorted, serialised "
+    "kernels "
+    "(slower; an op with no deterministic kernel stops the run at its first use). On CPU nothing "
+    "changes."
 )
 
 
 @contextmanager
 def deterministic_algorithms(enabled: bool) -> Iterator[None]:
-    """Inside, torch uses deterministic algorithms only (when ``enabled``); the previous setting returns after."""
+    """Inside, torch uses deterministic algorithms only (when ``enabled``); the previous setting
+    returns after."""
     if not enabled:
         yield
         return
-    previous = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled(),
-                torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark)
+    previous = (
+        torch.are_deterministic_algorithms_enabled(),
+        torch.is_deterministic_algorithms_warn_only_enabled(),
+        torch.backends.cudnn.deterministic,
+        torch.backends.cudnn.benchmark,
+    )
     os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # read when cuBLAS makes its handle
     torch.use_deterministic_algorithms(True)
     torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = True, False
@@ -487,7 +606,10 @@ def deterministic_algorithms(enabled: bool) -> Iterator[None]:
         yield
     finally:
         torch.use_deterministic_algorithms(previous[0], warn_only=previous[1])
-        torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = previous[2], previous[3]
+        torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = (
+            previous[2],
+            previous[3],
+        )
 
 
 def restore_scaler(scaler: torch.amp.GradScaler, state: dict[str, Any]) -> str | None:
@@ -504,18 +626,26 @@ def restore_scaler(scaler: torch.amp.GradScaler, state: dict[str, Any]) -> str |
 
 
 def gradient_norm(params: list[torch.nn.Parameter], clip: float) -> float:
-    """The global gradient norm (inf or NaN when a gradient is not finite); clipped to ``clip`` when > 0."""
+    """The global gradient norm (inf or NaN when a gradient is not finite); clipped to ``clip`` when
+    > 0."""
     grads = [p.grad for p in params if p.grad is not None]
     if not grads:
         return 0.0
     if clip > 0:
         return float(torch.nn.utils.clip_grad_norm_(params, clip))
-    return float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g.float()) for g in grads])))
+    return float(
+        torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g.float()) for g in grads]))
+    )
 
 
 def non_finite_tensors(state: dict[str, torch.Tensor]) -> list[str]:
-    return [name for name, value in state.items()
-            if isinstance(value, torch.Tensor) and value.is_floating_point() and not torch.isfinite(value).all()]
+    return [
+        name
+        for name, value in state.items()
+        if isinstance(value, torch.Tensor)
+        and value.is_floating_point()
+        and not torch.isfinite(value).all()
+    ]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -536,7 +666,9 @@ def _mean_over_ranks(values: torch.Tensor, processes: Processes) -> torch.Tensor
 
 
 @torch.no_grad()
-def validate(task: Task, model: nn.Module, loader: DataLoader, processes: Processes, precision: str) -> dict[str, float]:
+def validate(
+    task: Task, model: nn.Module, loader: DataLoader, processes: Processes, precision: str
+) -> dict[str, float]:
     """Means of the task's per-frame validation values over the whole split (all ranks together)."""
     model.eval()
     sums: dict[str, torch.Tensor] = {}
@@ -557,9 +689,11 @@ def validate(task: Task, model: nn.Module, loader: DataLoader, processes: Proces
 
 
 @contextmanager
-def training_run(kind: str, out: str | None, resume: bool, device: str = "auto",
-                 runs_root: str | Path = "runs") -> Iterator[tuple[Processes, Path]]:
-    """Starts the process(es) and agrees on one run folder (chosen by rank 0); ends the process group after."""
+def training_run(
+    kind: str, out: str | None, resume: bool, device: str = "auto", runs_root: str | Path = "runs"
+) -> Iterator[tuple[Processes, Path]]:
+    """Starts the process(es) and agrees on one run folder (chosen by rank 0); ends the process
+    group after."""
     processes = start_processes(device)
     try:
         yield processes, _agreed_run_dir(processes, out, kind, resume, runs_root)
@@ -568,7 +702,9 @@ def training_run(kind: str, out: str | None, resume: bool, device: str = "auto",
             dist.destroy_process_group()
 
 
-def _agreed_run_dir(processes: Processes, out: str | None, kind: str, resume: bool, runs_root: str | Path) -> Path:
+def _agreed_run_dir(
+    processes: Processes, out: str | None, kind: str, resume: bool, runs_root: str | Path
+) -> Path:
     if not processes.distributed:
         return resolve_run_dir(out, kind, resume, runs_root)
     choice: list[Any] = [None]
@@ -585,7 +721,8 @@ def _agreed_run_dir(processes: Processes, out: str | None, kind: str, resume: bo
 
 
 def fit(task: Task, run: Path, processes: Processes, resume: bool = False) -> None:
-    """Trains ``task.model`` into the folder ``run``; with ``resume`` continues exactly from its last checkpoint."""
+    """Trains ``task.model`` into the folder ``run``; with ``resume`` continues exactly from its
+    last checkpoint."""
     TrainingRun(task, run, processes, resume).run()
 
 
@@ -910,7 +1047,8 @@ class TrainingRun:
         self.saved_step = self.step
 
     def guard_weights(self, what: str) -> None:
-        """Nothing non-finite is ever written: the run stops instead, its last good checkpoint kept."""
+        """Nothing non-finite is ever written: the run stops instead, its last good checkpoint
+        kept."""
         bad = non_finite_tensors(self.model.state_dict())
         if bad:
             more = " ..." if len(bad) > 5 else ""
@@ -937,7 +1075,8 @@ class TrainingRun:
 
 @dataclass(frozen=True)
 class ModelSpec:
-    """What the generic machinery needs of a model: its config tables, how to build its training task
+    """What the generic machinery needs of a model: its config tables, how to build its training
+    task
     (``task(tables, new_run)``), which settings may change on ``--resume``, and how to load its
     checkpoints (``load(ckpt) -> (model in eval mode, tables, checkpoint)``). ``cdmodels.registry``
     lists the models; a new one is one module with its spec and a preset TOML."""
@@ -949,7 +1088,9 @@ class ModelSpec:
     may_differ: tuple[str, ...] = ("data.root", "data.num_workers", *RESUME_MAY_DIFFER)
 
 
-def with_overrides(schema: dict[str, type], tables: dict[str, Any], overrides: dict[str, Any], source: str) -> dict[str, Any]:
+def with_overrides(
+    schema: dict[str, type], tables: dict[str, Any], overrides: dict[str, Any], source: str
+) -> dict[str, Any]:
     """``tables`` with ``{"table.key": value}`` changes (None: left as is), validated again."""
     values = tables_to_dict(tables)
     for key, value in overrides.items():
@@ -959,21 +1100,45 @@ def with_overrides(schema: dict[str, type], tables: dict[str, Any], overrides: d
     return tables_from_dict(schema, values, source)
 
 
-def train_model(spec: ModelSpec, config_path: str | Path | None, overrides: dict[str, Any] | None = None,
-                device: str = "auto", out: str | None = None, resume: bool = False,
-                allow_partial: bool = False) -> Path:
+def train_model(
+    spec: ModelSpec,
+    config_path: str | Path | None,
+    overrides: dict[str, Any] | None = None,
+    device: str = "auto",
+    out: str | None = None,
+    resume: bool = False,
+    allow_partial: bool = False,
+) -> Path:
     """A new run of ``spec``'s model from a config file (with command-line ``overrides``), or
     ``resume`` the run in ``out`` (or runs/latest); returns the run folder. ``allow_partial`` reads
     gtrefine builds whose manifest is not complete."""
     overrides = overrides or {}
-    given = with_overrides(spec.schema, load_tables(spec.schema, config_path), overrides, "the command line") if config_path else None
+    given = (
+        with_overrides(
+            spec.schema, load_tables(spec.schema, config_path), overrides, "the command line"
+        )
+        if config_path
+        else None
+    )
     if given is None and not resume:
-        raise ConfigError(f"train-{spec.kind}: give --config FILE (for example pipelines/{spec.kind}/paper.toml), or --resume")
-    task = None if resume else spec.task(given, True, allow_partial)  # a new run checks its data first
+        raise ConfigError(
+            f"train-{spec.kind}: give --config FILE (for example "
+            f"pipelines/{spec.kind}/paper.toml), or --resume"
+        )
+    task = (
+        None if resume else spec.task(given, True, allow_partial)
+    )  # a new run checks its data first
     with training_run(spec.kind, out, resume, device) as (processes, run):
         if resume:
             if given is None:
-                given = with_overrides(spec.schema, resume_tables(run, spec.schema, None), overrides, "the command line")
-            task = spec.task(resume_tables(run, spec.schema, given, spec.may_differ), False, allow_partial)
+                given = with_overrides(
+                    spec.schema,
+                    resume_tables(run, spec.schema, None),
+                    overrides,
+                    "the command line",
+                )
+            task = spec.task(
+                resume_tables(run, spec.schema, given, spec.may_differ), False, allow_partial
+            )
         fit(task, run, processes, resume)
     return run

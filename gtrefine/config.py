@@ -24,19 +24,35 @@ import difflib
 import math
 import os
 import sys
-import tomllib
 import typing
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
+import tomllib
+
 from gtrefine.errors import ConfigError
 
 __all__ = [
-    "ConfigError", "GtConfig", "ScanConfig", "WindowConfig", "IcpConfig", "GateConfig", "FilterConfig",
-    "OutputConfig", "PoseConfig", "KissConfig", "SpeedConfig", "DynamicsConfig",
-    "load_config", "config_from_dict", "tables_from_dict",
-    "tables_to_dict", "read_toml", "to_toml", "unknown_key",
+    "ConfigError",
+    "GtConfig",
+    "ScanConfig",
+    "WindowConfig",
+    "IcpConfig",
+    "GateConfig",
+    "FilterConfig",
+    "OutputConfig",
+    "PoseConfig",
+    "KissConfig",
+    "SpeedConfig",
+    "DynamicsConfig",
+    "load_config",
+    "config_from_dict",
+    "tables_from_dict",
+    "tables_to_dict",
+    "read_toml",
+    "to_toml",
+    "unknown_key",
 ]
 
 VARIANTS = ("v1", "v2", "v3")
@@ -78,7 +94,9 @@ class Section:
 
     def _choice(self, name: str, choices: tuple[str, ...]) -> None:
         if getattr(self, name) not in choices:
-            raise ConfigError(f"{name} = {getattr(self, name)!r}: choose one of {', '.join(choices)}")
+            raise ConfigError(
+                f"{name} = {getattr(self, name)!r}: choose one of {', '.join(choices)}"
+            )
 
 
 @dataclass(frozen=True)
@@ -88,7 +106,9 @@ class ScanConfig(Section):
     min_range: float = 3.5  # drops the ego car's own returns
     crop_radius: float = 15.0
     use_frustum: bool = True  # keep points seen by the left colour camera
-    image_width: int = 0  # 0: the dataset's size for the sequence (KITTI: 1241x376 on 00-02, 1226x370 after)
+    image_width: int = (
+        0  # 0: the dataset's size for the sequence (KITTI: 1241x376 on 00-02, 1226x370 after)
+    )
     image_height: int = 0
     drop_moving: bool = True  # where labels exist: drops the moving classes 252..259
 
@@ -96,9 +116,14 @@ class ScanConfig(Section):
         self._positive("crop_radius")
         self._at_least(0, "image_width", "image_height")
         if not (math.isfinite(self.min_range) and 0 <= self.min_range < self.crop_radius):
-            raise ConfigError(f"min_range = {self.min_range}: must be >= 0 and below crop_radius ({self.crop_radius})")
+            raise ConfigError(
+                f"min_range = {self.min_range}: must be >= 0 and below crop_radius "
+                f"({self.crop_radius})"
+            )
         if (self.image_width == 0) != (self.image_height == 0):
-            raise ConfigError("image_width and image_height: set both (pixels) or neither (the dataset's size)")
+            raise ConfigError(
+                "image_width and image_height: set both (pixels) or neither (the dataset's size)"
+            )
 
     def image_size(self, default: tuple[int, int]) -> tuple[int, int]:
         return (self.image_width, self.image_height) if self.image_width else default
@@ -110,7 +135,9 @@ class WindowConfig(Section):
 
     half_window: int = 17
     crop_radius: float = 20.0  # the accumulated map, about the anchor
-    anchor_frame: str = "pose"  # output frame: the anchor's dataset pose (the paper) or its ICP-refined placement
+    anchor_frame: str = (
+        "pose"  # output frame: the anchor's dataset pose (the paper) or its ICP-refined placement
+    )
 
     def __post_init__(self) -> None:
         self._at_least(0, "half_window")
@@ -122,7 +149,9 @@ class WindowConfig(Section):
 class IcpConfig(Section):
     """v2: point-to-point ICP of each placed scan against the rolling reference."""
 
-    reference_scans: int = 3  # the rolling reference: the union of this many most recently processed scans
+    reference_scans: int = (
+        3  # the rolling reference: the union of this many most recently processed scans
+    )
     voxel: float = 0.35  # source and reference are downsampled to this voxel size
     max_iterations: int = 4
     max_correspondence: float = 1.0
@@ -180,10 +209,14 @@ class PoseConfig(Section):
 
     crop_radius: float = 30.0  # each scan cropped to this radius about its sensor, no frustum
     voxel: float = 0.3  # then voxel-downsampled for registration
-    covariance_neighbors: int = 10  # nearest points of each point's GICP covariance (use 20 with open3d)
+    covariance_neighbors: int = (
+        10  # nearest points of each point's GICP covariance (use 20 with open3d)
+    )
     max_iterations: int = 30
     max_correspondence: float = 0.6
-    backend: str = "small_gicp"  # GICP implementation: small_gicp or open3d (docs/v3.md compares them)
+    backend: str = (
+        "small_gicp"  # GICP implementation: small_gicp or open3d (docs/v3.md compares them)
+    )
     graph_neighbors: int = 5  # graph method: each scan is registered with its next K scans
     reference_scans: int = 3  # sequential method: the union of this many last refined scans
 
@@ -192,7 +225,10 @@ class PoseConfig(Section):
         self._at_least(1, "max_iterations", "graph_neighbors", "reference_scans")
         self._positive("crop_radius", "voxel", "max_correspondence")
         if self.covariance_neighbors < 3:
-            raise ConfigError(f"covariance_neighbors = {self.covariance_neighbors}: must be >= 3 (a covariance needs 3 points)")
+            raise ConfigError(
+                f"covariance_neighbors = {self.covariance_neighbors}: must be >= 3 (a covariance "
+                "needs 3 points)"
+            )
 
 
 @dataclass(frozen=True)
@@ -273,29 +309,52 @@ class DynamicsConfig(Section):
 
 
 SECTIONS: dict[str, type] = {
-    "scan": ScanConfig, "window": WindowConfig, "icp": IcpConfig, "gates": GateConfig,
-    "filters": FilterConfig, "output": OutputConfig, "poses": PoseConfig, "kiss": KissConfig,
-    "speed": SpeedConfig, "dynamics": DynamicsConfig,
+    "scan": ScanConfig,
+    "window": WindowConfig,
+    "icp": IcpConfig,
+    "gates": GateConfig,
+    "filters": FilterConfig,
+    "output": OutputConfig,
+    "poses": PoseConfig,
+    "kiss": KissConfig,
+    "speed": SpeedConfig,
+    "dynamics": DynamicsConfig,
 }
 
 # The flat keys of files written before the sections, and where each lives now.
 FLAT_KEYS: dict[str, tuple[str, str]] = {
-    "half_window": ("window", "half_window"), "anchor_crop_radius": ("window", "crop_radius"),
-    "anchor_frame": ("window", "anchor_frame"), "reference_scans": ("icp", "reference_scans"),
-    "min_range": ("scan", "min_range"), "scan_crop_radius": ("scan", "crop_radius"),
-    "use_frustum": ("scan", "use_frustum"), "image_width": ("scan", "image_width"),
-    "image_height": ("scan", "image_height"), "drop_moving": ("scan", "drop_moving"),
-    "icp_voxel": ("icp", "voxel"), "icp_max_iterations": ("icp", "max_iterations"),
-    "icp_max_correspondence": ("icp", "max_correspondence"), "icp_min_points": ("gates", "min_points"),
-    "gate_max_translation": ("gates", "max_translation"), "gate_max_rotation_deg": ("gates", "max_rotation_deg"),
-    "gate_max_displacement": ("gates", "max_displacement"), "voxel_size": ("filters", "voxel_size"),
-    "sor_neighbors": ("filters", "sor_neighbors"), "sor_std_ratio": ("filters", "sor_std_ratio"),
-    "ror_min_points": ("filters", "ror_min_points"), "ror_radius": ("filters", "ror_radius"),
-    "frames_per_shard": ("output", "frames_per_shard"), "pose_crop_radius": ("poses", "crop_radius"),
-    "pose_voxel": ("poses", "voxel"), "pose_covariance_neighbors": ("poses", "covariance_neighbors"),
-    "pose_max_iterations": ("poses", "max_iterations"), "pose_max_correspondence": ("poses", "max_correspondence"),
-    "pose_backend": ("poses", "backend"), "pose_graph_neighbors": ("poses", "graph_neighbors"),
-    "pose_reference_scans": ("poses", "reference_scans"), "kiss_max_range": ("kiss", "max_range"),
+    "half_window": ("window", "half_window"),
+    "anchor_crop_radius": ("window", "crop_radius"),
+    "anchor_frame": ("window", "anchor_frame"),
+    "reference_scans": ("icp", "reference_scans"),
+    "min_range": ("scan", "min_range"),
+    "scan_crop_radius": ("scan", "crop_radius"),
+    "use_frustum": ("scan", "use_frustum"),
+    "image_width": ("scan", "image_width"),
+    "image_height": ("scan", "image_height"),
+    "drop_moving": ("scan", "drop_moving"),
+    "icp_voxel": ("icp", "voxel"),
+    "icp_max_iterations": ("icp", "max_iterations"),
+    "icp_max_correspondence": ("icp", "max_correspondence"),
+    "icp_min_points": ("gates", "min_points"),
+    "gate_max_translation": ("gates", "max_translation"),
+    "gate_max_rotation_deg": ("gates", "max_rotation_deg"),
+    "gate_max_displacement": ("gates", "max_displacement"),
+    "voxel_size": ("filters", "voxel_size"),
+    "sor_neighbors": ("filters", "sor_neighbors"),
+    "sor_std_ratio": ("filters", "sor_std_ratio"),
+    "ror_min_points": ("filters", "ror_min_points"),
+    "ror_radius": ("filters", "ror_radius"),
+    "frames_per_shard": ("output", "frames_per_shard"),
+    "pose_crop_radius": ("poses", "crop_radius"),
+    "pose_voxel": ("poses", "voxel"),
+    "pose_covariance_neighbors": ("poses", "covariance_neighbors"),
+    "pose_max_iterations": ("poses", "max_iterations"),
+    "pose_max_correspondence": ("poses", "max_correspondence"),
+    "pose_backend": ("poses", "backend"),
+    "pose_graph_neighbors": ("poses", "graph_neighbors"),
+    "pose_reference_scans": ("poses", "reference_scans"),
+    "kiss_max_range": ("kiss", "max_range"),
     "kiss_voxel_size": ("kiss", "voxel_size"),
 }
 
@@ -326,7 +385,10 @@ class GtConfig:
         for name in ("poses", "kiss"):
             limit = self.poses.crop_radius if name == "poses" else self.kiss.max_range
             if self.scan.min_range >= limit:
-                raise ConfigError(f"scan.min_range = {self.scan.min_range}: must be below the {name} range ({limit})")
+                raise ConfigError(
+                    f"scan.min_range = {self.scan.min_range}: must be below the {name} range "
+                    f"({limit})"
+                )
 
     @property
     def uses_icp(self) -> bool:
@@ -340,7 +402,8 @@ class GtConfig:
         return dataclasses.replace(self, dynamics=dynamics, scan=scan)
 
     def replace(self, **changes: Any) -> GtConfig:
-        """A copy with ``variant`` or whole sections replaced, or ``section={"key": value}`` changes."""
+        """A copy with ``variant`` or whole sections replaced, or ``section={"key": value}``
+        changes."""
         resolved = {
             key: getattr(self, key).replace(**value) if isinstance(value, dict) else value
             for key, value in changes.items()
@@ -349,13 +412,19 @@ class GtConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """``{"variant": ..., "scan": {...}, ...}``: what manifests and config.toml hold."""
-        return {"variant": self.variant, **{name: getattr(self, name).to_dict() for name in SECTIONS}}
+        return {
+            "variant": self.variant,
+            **{name: getattr(self, name).to_dict() for name in SECTIONS},
+        }
 
     def pose_settings(self) -> dict[str, Any]:
-        """What the pose refinement depends on: refined poses are reused while these stay the same."""
+        """What the pose refinement depends on: refined poses are reused while these stay the
+        same."""
         return {
             "scan": {"min_range": self.scan.min_range, "drop_moving": self.scan.drop_moving},
-            "gates": self.gates.to_dict(), "poses": self.poses.to_dict(), "kiss": self.kiss.to_dict(),
+            "gates": self.gates.to_dict(),
+            "poses": self.poses.to_dict(),
+            "kiss": self.kiss.to_dict(),
             **({"dynamics": self.dynamics.to_dict()} if self.dynamics.uses_free_space else {}),
         }
 
@@ -367,7 +436,8 @@ class GtConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any], source: str = "config") -> GtConfig:
-        """From ``{"variant": ..., "<section>": {...}}``; flat keys of old files are moved to their sections."""
+        """From ``{"variant": ..., "<section>": {...}}``; flat keys of old files are moved to their
+        sections."""
         values = migrate_flat_keys(values, source)
         known = ["variant", *SECTIONS]
         tables: dict[str, Any] = {}
@@ -391,14 +461,18 @@ def migrate_flat_keys(values: dict[str, Any], source: str) -> dict[str, Any]:
     flat = [key for key in values if key in FLAT_KEYS and not isinstance(values[key], dict)]
     if not flat:
         return values
-    moved: dict[str, Any] = {k: (dict(v) if isinstance(v, dict) else v) for k, v in values.items() if k not in flat}
+    moved: dict[str, Any] = {
+        k: (dict(v) if isinstance(v, dict) else v) for k, v in values.items() if k not in flat
+    }
     for key in flat:
         section, name = FLAT_KEYS[key]
         table = moved.setdefault(section, {})
         if not isinstance(table, dict):
             raise ConfigError(f"{source}: {section} must be a table ([{section}]), not a value")
         if name in table:
-            raise ConfigError(f"{source}: {key} and [{section}] {name} are the same setting; keep one")
+            raise ConfigError(
+                f"{source}: {key} and [{section}] {name} are the same setting; keep one"
+            )
         table[name] = values[key]
     if source != "config":  # a file: tell its owner once how to write it now
         places = ", ".join(f"{key} -> [{FLAT_KEYS[key][0]}] {FLAT_KEYS[key][1]}" for key in flat)
@@ -407,7 +481,12 @@ def migrate_flat_keys(values: dict[str, Any], source: str) -> dict[str, Any]:
 
 
 SCALARS = (bool, int, float, str)
-TYPE_NAMES = {bool: "a boolean (true or false)", int: "an integer", float: "a number", str: "a string"}
+TYPE_NAMES = {
+    bool: "a boolean (true or false)",
+    int: "an integer",
+    float: "a number",
+    str: "a string",
+}
 
 
 def unknown_key(kind: str, key: str, known: list[str], source: str) -> ConfigError:
@@ -430,12 +509,18 @@ def _check(value: Any, annotation: Any, where: str) -> Any:
     if typing.get_origin(annotation) is tuple:
         item_type = typing.get_args(annotation)[0]
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where} = {value!r} must be an array (each item {TYPE_NAMES[item_type]})")
+            raise ConfigError(
+                f"{where} = {value!r} must be an array (each item {TYPE_NAMES[item_type]})"
+            )
         return tuple(_check_scalar(v, item_type, f"{where}[{i}]") for i, v in enumerate(value))
-    raise TypeError(f"{where}: config fields must be bool, int, float, str or tuple[...]; got {annotation}")
+    raise TypeError(
+        f"{where}: config fields must be bool, int, float, str or tuple[...]; got {annotation}"
+    )
 
 
-def config_from_dict(cls: type, values: dict[str, Any], source: str = "config", table: str | None = None) -> Any:
+def config_from_dict(
+    cls: type, values: dict[str, Any], source: str = "config", table: str | None = None
+) -> Any:
     """The config dataclass ``cls`` from plain values (a flat file, or one ``[table]`` of a file).
 
     Unknown keys and wrong types are errors naming ``source`` (the file) and the key; ints are
@@ -453,24 +538,33 @@ def config_from_dict(cls: type, values: dict[str, Any], source: str = "config", 
         return cls(**clean)
     except ConfigError as error:
         message = str(error)
-        where = f"[{table}] " if table and not message.startswith(prefix) else ""  # a class that names its own table
+        where = (
+            f"[{table}] " if table and not message.startswith(prefix) else ""
+        )  # a class that names its own table
         raise ConfigError(f"{source}: {where}{message}") from None
 
 
-def tables_from_dict(schema: dict[str, type], values: dict[str, Any], source: str) -> dict[str, Any]:
+def tables_from_dict(
+    schema: dict[str, type], values: dict[str, Any], source: str
+) -> dict[str, Any]:
     """One dataclass a table of ``schema``; a table left out takes the defaults."""
     for name, table in values.items():
         if name not in schema:
             raise unknown_key("table", f"[{name}]", [f"[{n}]" for n in schema], source)
         if not isinstance(table, dict):
             raise ConfigError(f"{source}: {name} must be a table ([{name}]), not a value")
-    return {name: config_from_dict(cls, values.get(name, {}), source, name) for name, cls in schema.items()}
+    return {
+        name: config_from_dict(cls, values.get(name, {}), source, name)
+        for name, cls in schema.items()
+    }
 
 
 def tables_to_dict(tables: dict[str, Any]) -> dict[str, dict[str, Any]]:
     """Plain dicts (lists for tuples): what goes into a checkpoint or a manifest."""
     return {
-        name: {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(obj).items()}
+        name: {
+            k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(obj).items()
+        }
         for name, obj in tables.items()
     }
 
@@ -497,13 +591,17 @@ def read_toml(path: str | os.PathLike) -> dict[str, Any]:
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:
-        raise ConfigError(f"{path}: not a text file (not UTF-8); a config is a TOML text file") from None
+        raise ConfigError(
+            f"{path}: not a text file (not UTF-8); a config is a TOML text file"
+        ) from None
     try:
         values = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"{path}: not valid TOML: {error}") from None
     except RecursionError:
-        raise ConfigError(f"{path}: nested too deeply (more than {MAX_TOML_DEPTH} levels)") from None
+        raise ConfigError(
+            f"{path}: nested too deeply (more than {MAX_TOML_DEPTH} levels)"
+        ) from None
     if _depth(values) > MAX_TOML_DEPTH:
         raise ConfigError(f"{path}: nested too deeply (more than {MAX_TOML_DEPTH} levels)")
     return values
@@ -521,12 +619,19 @@ def _toml_value(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, str):
-        escaped = value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n").replace("\t", "\\t")
+        escaped = (
+            value.replace("\\", "\\\\")
+            .replace('"', '\\"')
+            .replace("\n", "\\n")
+            .replace("\t", "\\t")
+        )
         return f'"{escaped}"'
     if isinstance(value, (list, tuple)):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     if isinstance(value, float):
-        return repr(value)  # always has a '.' or an exponent (or is inf/nan), so it reads back as a float
+        return repr(
+            value
+        )  # always has a '.' or an exponent (or is inf/nan), so it reads back as a float
     return str(value)
 
 
@@ -540,5 +645,7 @@ def to_toml(values: dict[str, Any] | Any, header: str = "") -> str:
     lines += [f"{key} = {_toml_value(value)}" for key, value in scalars.items()]
     for name, table in values.items():
         if isinstance(table, dict):
-            lines += ["", f"[{name}]"] + [f"{key} = {_toml_value(value)}" for key, value in table.items()]
+            lines += ["", f"[{name}]"] + [
+                f"{key} = {_toml_value(value)}" for key, value in table.items()
+            ]
     return "\n".join(lines).lstrip("\n") + "\n"

@@ -20,7 +20,8 @@ EXIT_USER_ERROR = 2
 
 
 class UserError(Exception):
-    """A problem with the user's input, settings or folders; the message names the file and the fix."""
+    """A problem with the user's input, settings or folders; the message names the file and the
+    fix."""
 
 
 class ConfigError(UserError, ValueError):
@@ -55,17 +56,21 @@ class OptionError(UserError, ValueError):
 
 
 class DamagedFile(OutputError):
-    """A frame file that does not read as one, or differs from its recorded checksum; names the file."""
+    """A frame file that does not read as one, or differs from its recorded checksum; names the
+    file."""
 
     def __init__(self, path: Path, why: str):
-        super().__init__(f"{path}: damaged frame file ({why}); rebuild it (rerunning the same gtrefine build "
-                         "rebuilds damaged files) or restore it")
+        super().__init__(
+            f"{path}: damaged frame file ({why}); rebuild it (rerunning the same gtrefine build "
+            "rebuilds damaged files) or restore it"
+        )
         self.path = path
         self.why = why
 
 
 class DiskFullError(OutputError):
-    """The disk (or a quota, or the file-size limit) ran out while writing a file; names the file."""
+    """The disk (or a quota, or the file-size limit) ran out while writing a file; names the
+    file."""
 
 
 class UnsafePathError(OutputError):
@@ -73,7 +78,8 @@ class UnsafePathError(OutputError):
 
 
 class OutOfMemoryError(UserError, MemoryError):
-    """Memory (or the address-space limit) ran out while reading or writing a file; names the file."""
+    """Memory (or the address-space limit) ran out while reading or writing a file; names the
+    file."""
 
 
 class MissingOutput(OutputError, FileNotFoundError):
@@ -101,8 +107,11 @@ def user_error_message(error: BaseException) -> str | None:
     if isinstance(error, UserError):
         return str(error)
     if isinstance(error, MemoryError):
-        return (f"out of memory ({error or 'MemoryError'}); raise the memory limit (ulimit -v, the job's "
-                "memory) or ask for less at once (fewer --workers, a smaller batch), then rerun")
+        return (
+            f"out of memory ({error or 'MemoryError'}); raise the memory limit (ulimit -v, the "
+            "job's "
+            "memory) or ask for less at once (fewer --workers, a smaller batch), then rerun"
+        )
     if isinstance(error, OSError) and error.filename is not None:
         return f"{error.filename}: {error.strerror or error}"
     return None

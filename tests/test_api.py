@@ -59,16 +59,24 @@ def test_the_base_modules_import_nothing_above_them():
 
 
 def _exception_classes(path: Path, known: set[str]) -> list[str]:
-    """Classes of the module deriving (by name) from an exception class: a built-in one, or one in ``known``."""
+    """Classes of the module deriving (by name) from an exception class: a built-in one, or one in
+    ``known``."""
     import builtins
 
     found = []
     for node in ast.walk(ast.parse(path.read_text())):
         if not isinstance(node, ast.ClassDef):
             continue
-        bases = {base.attr if isinstance(base, ast.Attribute) else getattr(base, "id", "") for base in node.bases}
-        builtin = {name for name in bases if isinstance(getattr(builtins, name, None), type)
-                   and issubclass(getattr(builtins, name), BaseException)}
+        bases = {
+            base.attr if isinstance(base, ast.Attribute) else getattr(base, "id", "")
+            for base in node.bases
+        }
+        builtin = {
+            name
+            for name in bases
+            if isinstance(getattr(builtins, name, None), type)
+            and issubclass(getattr(builtins, name), BaseException)
+        }
         if builtin or bases & known or "ClickException" in bases:
             found.append(node.name)
     return found
@@ -78,20 +86,31 @@ def test_every_error_class_lives_in_its_packages_errors_module():
     import cdmodels.errors
     import gtrefine.errors
 
-    known = {name for module in (gtrefine.errors, cdmodels.errors) for name, value in vars(module).items()
-             if isinstance(value, type) and issubclass(value, BaseException)}
+    known = {
+        name
+        for module in (gtrefine.errors, cdmodels.errors)
+        for name, value in vars(module).items()
+        if isinstance(value, type) and issubclass(value, BaseException)
+    }
     assert {"UserError", "QualityError", "DamagedFile", "CloudError"} <= known
-    offenders = [f"{path.relative_to(REPO)}: {name}"
-                 for package in ("gtrefine", "cdmodels") for path in sorted((REPO / package).rglob("*.py"))
-                 if path.name != "errors.py" for name in _exception_classes(path, known)]
+    offenders = [
+        f"{path.relative_to(REPO)}: {name}"
+        for package in ("gtrefine", "cdmodels")
+        for path in sorted((REPO / package).rglob("*.py"))
+        if path.name != "errors.py"
+        for name in _exception_classes(path, known)
+    ]
     assert offenders == []
 
 
 def test_the_cdmodels_command_line_converts_no_builtin_error_wholesale():
     """A ValueError or OSError raised by a bug keeps its traceback: no command catches them all."""
     tree = ast.parse((REPO / "cdmodels" / "cli.py").read_text())
-    caught = [ast.unparse(handler.type) for handler in ast.walk(tree)
-              if isinstance(handler, ast.ExceptHandler) and handler.type is not None]
+    caught = [
+        ast.unparse(handler.type)
+        for handler in ast.walk(tree)
+        if isinstance(handler, ast.ExceptHandler) and handler.type is not None
+    ]
     assert not [text for text in caught if "ValueError" in text or "OSError" in text], caught
 
 
@@ -106,18 +125,28 @@ def test_gtrefine_functions_are_short_and_take_few_parameters():
                 continue
             args = node.args
             names = [a.arg for a in args.posonlyargs + args.args + args.kwonlyargs]
-            count = len([n for n in names if n not in ("self", "cls")]) + bool(args.vararg) + bool(args.kwarg)
+            count = (
+                len([n for n in names if n not in ("self", "cls")])
+                + bool(args.vararg)
+                + bool(args.kwarg)
+            )
             length = node.end_lineno - node.lineno + 1
             if length > 60 or count > 8:
-                offenders.append(f"{path.relative_to(REPO)}:{node.lineno} {node.name}: {length} lines, {count} parameters")
+                offenders.append(
+                    f"{path.relative_to(REPO)}:{node.lineno} {node.name}: {length} lines, {count} "
+                    "parameters"
+                )
     assert offenders == []
 
 
 def test_the_readme_layout_names_every_module():
     """Each module of both packages is named in the README's layout (by its file name)."""
     readme = (REPO / "README.md").read_text()
-    layout = readme[readme.index("## Layout"):]
-    missing = [path.relative_to(REPO).as_posix()
-               for package in ("gtrefine", "cdmodels") for path in sorted((REPO / package).rglob("*.py"))
-               if path.name != "__init__.py" and path.name not in layout]
+    layout = readme[readme.index("## Layout") :]
+    missing = [
+        path.relative_to(REPO).as_posix()
+        for package in ("gtrefine", "cdmodels")
+        for path in sorted((REPO / package).rglob("*.py"))
+        if path.name != "__init__.py" and path.name not in layout
+    ]
     assert missing == []

@@ -7,22 +7,26 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
-
-from gtrefine.errors import BuildError, OptionError
-from gtrefine.pipeline.build import build_sequence, chunk_anchors, frame_ranges
-from gtrefine.cli import main
-from gtrefine.config import GtConfig, OutputConfig, WindowConfig
-from gtrefine.io.shards import FrameStore
-from gtrefine.datasets.semantickitti import Sequence
-from gtrefine.pipeline.preprocess import prepare_scan
 from conftest import child_pids, without_poses
 from scipy.spatial import cKDTree
 
-SMALL = GtConfig(window=WindowConfig(half_window=1))  # windows of 3 scans: enough to exercise everything, fast
+from gtrefine.cli import main
+from gtrefine.config import GtConfig, OutputConfig, WindowConfig
+from gtrefine.datasets.semantickitti import Sequence
+from gtrefine.errors import BuildError, OptionError
+from gtrefine.io.shards import FrameStore
+from gtrefine.pipeline.build import build_sequence, chunk_anchors, frame_ranges
+from gtrefine.pipeline.preprocess import prepare_scan
+
+SMALL = GtConfig(
+    window=WindowConfig(half_window=1)
+)  # windows of 3 scans: enough to exercise everything, fast
 
 
 def _bytes(folder):
-    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*.parquet"))}
+    return {
+        p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*.parquet"))
+    }
 
 
 def test_frame_ranges_are_half_open_runs():
@@ -47,7 +51,9 @@ def test_parallel_and_resumed_builds_give_the_same_bytes(tmp_path, mini_root):
     two = build_sequence(mini_root, "00", tmp_path / "two", SMALL, workers=2, progress=False)
     assert one.built == two.built == 6 and not one.failed
     assert _bytes(one.folder) == _bytes(two.folder)
-    first = build_sequence(mini_root, "00", tmp_path / "resumed", SMALL, frames="0:2", progress=False)
+    first = build_sequence(
+        mini_root, "00", tmp_path / "resumed", SMALL, frames="0:2", progress=False
+    )
     assert first.built == 2
     second = build_sequence(mini_root, "00", tmp_path / "resumed", SMALL, workers=2, progress=False)
     assert (second.skipped, second.built) == (2, 4)
@@ -65,7 +71,13 @@ def test_output_is_the_anchor_frame_gt_with_a_full_log(tmp_path, mini_root):
     assert store.frames == list(range(6))
     log = pq.read_table(summary.folder / "icp_log.parquet")
     assert log.num_rows == 2 + 4 * 3 + 2  # windows of 2, 3, 3, 3, 3, 2 scans
-    assert set(log.column("reason").to_pylist()) <= {"ok", "motion", "displacement", "no_reference", "too_few_points"}
+    assert set(log.column("reason").to_pylist()) <= {
+        "ok",
+        "motion",
+        "displacement",
+        "no_reference",
+        "too_few_points",
+    }
     assert log.column("offset").to_pylist()[:2] == [0, 1]
     sequence = Sequence(mini_root, "00")
     moved = 0
@@ -78,8 +90,12 @@ def test_output_is_the_anchor_frame_gt_with_a_full_log(tmp_path, mini_root):
         tree = cKDTree(points)
         near, _ = tree.query(own)
         assert (near < 0.2).mean() > 0.97, frame
-        if np.linalg.norm(sequence.poses[frame][:3, 3]) > 1.0:  # frames 2..5: 1.4 .. 3.6 m from scan 0
-            world, _ = tree.query(own @ sequence.poses[frame][:3, :3].T + sequence.poses[frame][:3, 3])
+        if (
+            np.linalg.norm(sequence.poses[frame][:3, 3]) > 1.0
+        ):  # frames 2..5: 1.4 .. 3.6 m from scan 0
+            world, _ = tree.query(
+                own @ sequence.poses[frame][:3, :3].T + sequence.poses[frame][:3, 3]
+            )
             assert (world < 0.2).mean() < 0.7, frame
             moved += 1
     assert moved == 4
@@ -88,7 +104,9 @@ def test_output_is_the_anchor_frame_gt_with_a_full_log(tmp_path, mini_root):
 def test_npz_format_holds_the_same_points(tmp_path, mini_root):
     parquet = build_sequence(mini_root, "00", tmp_path / "p", SMALL, progress=False)
     npz = build_sequence(mini_root, "00", tmp_path / "n", SMALL, fmt="npz", progress=False)
-    assert sorted(p.name for p in (npz.folder / "frames").glob("*.npz")) == [f"{i:06d}.npz" for i in range(6)]
+    assert sorted(p.name for p in (npz.folder / "frames").glob("*.npz")) == [
+        f"{i:06d}.npz" for i in range(6)
+    ]
     for (frame, a), (_, b) in zip(FrameStore(parquet.folder), FrameStore(npz.folder)):
         np.testing.assert_array_equal(a, b)
 
@@ -112,10 +130,14 @@ def test_failed_frames_are_reported_and_rebuilt_once_fixed(tmp_path, mini_copy):
 def test_resuming_with_other_settings_is_refused(tmp_path, mini_root):
     build_sequence(mini_root, "00", tmp_path, SMALL, frames="0:1", progress=False)
     with pytest.raises(BuildError, match="other settings .*window.half_window: 1 -> 2"):
-        build_sequence(mini_root, "00", tmp_path, SMALL.replace(window={'half_window': 2}), progress=False)
+        build_sequence(
+            mini_root, "00", tmp_path, SMALL.replace(window={"half_window": 2}), progress=False
+        )
 
 
-def test_a_build_saved_before_the_speed_section_resumes_as_exact_and_other_modes_are_refused(tmp_path, mini_root):
+def test_a_build_saved_before_the_speed_section_resumes_as_exact_and_other_modes_are_refused(
+    tmp_path, mini_root
+):
     exact = SMALL.replace(speed={"mode": "exact"})
     first = build_sequence(mini_root, "00", tmp_path, exact, frames="0:2", progress=False)
     assert 'mode = "exact"' in (first.folder / "config.toml").read_text()
@@ -125,7 +147,9 @@ def test_a_build_saved_before_the_speed_section_resumes_as_exact_and_other_modes
     manifest_path.write_text(json.dumps(manifest))
     for mode in ("fast", "compiled"):  # "compiled" is the default now: a plain resume is refused
         with pytest.raises(BuildError, match=f"other settings .*speed.mode: 'exact' -> '{mode}'"):
-            build_sequence(mini_root, "00", tmp_path, SMALL.replace(speed={"mode": mode}), progress=False)
+            build_sequence(
+                mini_root, "00", tmp_path, SMALL.replace(speed={"mode": mode}), progress=False
+            )
     with pytest.raises(BuildError, match="speed.mode: 'exact' -> 'compiled'"):
         build_sequence(mini_root, "00", tmp_path, SMALL, progress=False)
     second = build_sequence(mini_root, "00", tmp_path, exact, progress=False)
@@ -146,20 +170,52 @@ def test_cli_build_inspect_and_exit_codes(tmp_path, mini_root, mini_copy):
     config = tmp_path / "small.toml"
     config.write_text("[window]\nhalf_window = 1\n")
     out = tmp_path / "out"
-    result = runner.invoke(main, ["build", "--root", str(mini_root), "--seq", "0", "--out", str(out),
-                                  "--config", str(config), "--quiet"])
+    result = runner.invoke(
+        main,
+        [
+            "build",
+            "--root",
+            str(mini_root),
+            "--seq",
+            "0",
+            "--out",
+            str(out),
+            "--config",
+            str(config),
+            "--quiet",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert "6 frames built" in result.output
     result = runner.invoke(main, ["inspect", str(out), "--seq", "00", "--json"])
     summary = json.loads(result.output)
-    assert summary["frames"] == 6 and summary["decisions"] == 16 and summary["by_reason"]["no_reference"] == 6
+    assert (
+        summary["frames"] == 6
+        and summary["decisions"] == 16
+        and summary["by_reason"]["no_reference"] == 6
+    )
     result = runner.invoke(main, ["inspect", str(out), "--seq", "00", "--frame", "2"])
     assert result.exit_code == 0 and "no_reference" in result.output
-    result = runner.invoke(main, ["build", "--seq", "00", "--out", str(out)], env={"SEMANTICKITTI_ROOT": ""})
+    result = runner.invoke(
+        main, ["build", "--seq", "00", "--out", str(out)], env={"SEMANTICKITTI_ROOT": ""}
+    )
     assert result.exit_code == 2 and "--root" in result.output
     (mini_copy / "sequences/00/velodyne/000001.bin").write_bytes(b"\0" * 17)
-    result = runner.invoke(main, ["build", "--root", str(mini_copy), "--seq", "00", "--out", str(tmp_path / "bad"),
-                                  "--config", str(config), "--quiet"])
+    result = runner.invoke(
+        main,
+        [
+            "build",
+            "--root",
+            str(mini_copy),
+            "--seq",
+            "00",
+            "--out",
+            str(tmp_path / "bad"),
+            "--config",
+            str(config),
+            "--quiet",
+        ],
+    )
     assert result.exit_code == 1 and "000001.bin" in result.output
 
 
@@ -168,11 +224,32 @@ def _start_build(root, out, config):
     import subprocess
     import sys
 
-    command = [sys.executable, "-m", "gtrefine.cli", "build", "--root", str(root), "--seq", "00",
-               "--out", str(out), "--config", str(config), "--workers", "2", "--quiet"]
+    command = [
+        sys.executable,
+        "-m",
+        "gtrefine.cli",
+        "build",
+        "--root",
+        str(root),
+        "--seq",
+        "00",
+        "--out",
+        str(out),
+        "--config",
+        str(config),
+        "--workers",
+        "2",
+        "--quiet",
+    ]
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-    return subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
+    return subprocess.Popen(
+        command,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
 
 
 def _wait_for_parts(out, process, count=2, timeout=120):
@@ -195,8 +272,13 @@ def test_a_killed_build_resumes_to_identical_bytes(tmp_path, drifting_root, vict
 
     config = tmp_path / "config.toml"
     config.write_text("[window]\nhalf_window = 4\n[output]\nframes_per_shard = 8\n")
-    reference = build_sequence(drifting_root, "00", tmp_path / "reference", GtConfig(window=WindowConfig(half_window=4), output=OutputConfig(frames_per_shard=8)),
-                               progress=False)
+    reference = build_sequence(
+        drifting_root,
+        "00",
+        tmp_path / "reference",
+        GtConfig(window=WindowConfig(half_window=4), output=OutputConfig(frames_per_shard=8)),
+        progress=False,
+    )
     out = tmp_path / "interrupted"
     process = _start_build(drifting_root, out, config)
     assert _wait_for_parts(out, process), process.communicate()[0]
@@ -211,7 +293,9 @@ def test_a_killed_build_resumes_to_identical_bytes(tmp_path, drifting_root, vict
     assert process.returncode != 0
     if victim == "worker":
         assert "rerun the same command to resume" in output
-    built_before = len(list((out / "v2" / "00" / ".parts").glob("*.npz"))) + len(list((out / "v2" / "00" / "frames").glob("frames_*")))
+    built_before = len(list((out / "v2" / "00" / ".parts").glob("*.npz"))) + len(
+        list((out / "v2" / "00" / "frames").glob("frames_*"))
+    )
     assert built_before >= 1
     resumed = _start_build(drifting_root, out, config)
     output = resumed.communicate(timeout=300)[0]
@@ -223,7 +307,9 @@ def test_a_killed_build_resumes_to_identical_bytes(tmp_path, drifting_root, vict
 @pytest.mark.slow
 def test_dask_local_cluster_writes_the_same_output(tmp_path, mini_root):
     local = build_sequence(mini_root, "00", tmp_path / "local", SMALL, workers=2, progress=False)
-    dask = build_sequence(mini_root, "00", tmp_path / "dask", SMALL, workers=2, progress=False, backend="dask")
+    dask = build_sequence(
+        mini_root, "00", tmp_path / "dask", SMALL, workers=2, progress=False, backend="dask"
+    )
     assert dask.built == 6 and not dask.failed
     assert _bytes(dask.folder) == _bytes(local.folder)
     manifest = json.loads((dask.folder / "manifest.json").read_text())
@@ -232,30 +318,68 @@ def test_dask_local_cluster_writes_the_same_output(tmp_path, mini_root):
 
     config = tmp_path / "small.toml"
     config.write_text("[window]\nhalf_window = 1\n")
-    with LocalCluster(n_workers=2, threads_per_worker=1, host="127.0.0.1", dashboard_address=None) as cluster:
-        result = CliRunner().invoke(main, [
-            "build", "--root", str(mini_root), "--seq", "00", "--out", str(tmp_path / "remote"), "--config", str(config),
-            "--backend", "dask", "--scheduler", cluster.scheduler_address, "--quiet",
-        ])
+    with LocalCluster(
+        n_workers=2, threads_per_worker=1, host="127.0.0.1", dashboard_address=None
+    ) as cluster:
+        result = CliRunner().invoke(
+            main,
+            [
+                "build",
+                "--root",
+                str(mini_root),
+                "--seq",
+                "00",
+                "--out",
+                str(tmp_path / "remote"),
+                "--config",
+                str(config),
+                "--backend",
+                "dask",
+                "--scheduler",
+                cluster.scheduler_address,
+                "--quiet",
+            ],
+        )
     assert result.exit_code == 0, result.output
     assert _bytes(tmp_path / "remote" / "v2" / "00") == _bytes(local.folder)
 
 
 def test_scheduler_without_dask_backend_is_refused(tmp_path, mini_root):
     with pytest.raises(OptionError, match="--scheduler needs --backend dask"):
-        build_sequence(mini_root, "00", tmp_path, SMALL, scheduler="tcp://127.0.0.1:8786", progress=False)
+        build_sequence(
+            mini_root, "00", tmp_path, SMALL, scheduler="tcp://127.0.0.1:8786", progress=False
+        )
 
 
-def test_v3_refuses_stalled_estimated_poses_before_writing_a_frame(tmp_path, drifting_root, stalled_odometry):
+def test_v3_refuses_stalled_estimated_poses_before_writing_a_frame(
+    tmp_path, drifting_root, stalled_odometry
+):
     """A recording without poses whose odometry stalls (2 % of the true motion): v3 stops with one
     line naming the check, its figure, the threshold and what to try, and writes no build."""
     root, out = without_poses(tmp_path, drifting_root), tmp_path / "out"
-    result = CliRunner().invoke(main, ["build", "--root", str(root), "--seq", "00", "--out", str(out),
-                                       "--variant", "v3", "--frames", "6:10", "--quiet"])
+    result = CliRunner().invoke(
+        main,
+        [
+            "build",
+            "--root",
+            str(root),
+            "--seq",
+            "00",
+            "--out",
+            str(out),
+            "--variant",
+            "v3",
+            "--frames",
+            "6:10",
+            "--quiet",
+        ],
+    )
     check = json.loads((out / "poses" / "00" / "smear_check.json").read_text())
     assert result.exit_code == 1, result.output
     (line,) = [line for line in result.stderr.splitlines() if line.startswith("error:")]
-    assert f"smear check failed: median mpv_ratio {check['median']:.3g} above the threshold 1 " in line
+    assert (
+        f"smear check failed: median mpv_ratio {check['median']:.3g} above the threshold 1 " in line
+    )
     assert "poses.txt" in line and "--accept-smeared-poses" in line
     assert check["smeared"] and check["median"] > 1.0
     assert not (out / "v3").exists()
@@ -263,10 +387,24 @@ def test_v3_refuses_stalled_estimated_poses_before_writing_a_frame(tmp_path, dri
     assert manifest["smear_check"] == check
 
 
-def test_accept_smeared_poses_builds_and_the_manifest_says_so(tmp_path, drifting_root, stalled_odometry):
+def test_accept_smeared_poses_builds_and_the_manifest_says_so(
+    tmp_path, drifting_root, stalled_odometry
+):
     root, out = without_poses(tmp_path, drifting_root), tmp_path / "out"
-    options = ["build", "--root", str(root), "--seq", "00", "--out", str(out), "--variant", "v3", "--frames", "6:8",
-               "--quiet"]
+    options = [
+        "build",
+        "--root",
+        str(root),
+        "--seq",
+        "00",
+        "--out",
+        str(out),
+        "--variant",
+        "v3",
+        "--frames",
+        "6:8",
+        "--quiet",
+    ]
     result = CliRunner().invoke(main, [*options, "--accept-smeared-poses"])
     assert result.exit_code == 0, result.output
     assert "2 frames built" in result.output and "SMEARED" in result.stderr

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from cdmodels.nn.chamfer import chamfer_loss
 from cdmodels.evaluation.metrics import squared_chamfer
+from cdmodels.nn.chamfer import chamfer_loss
 
 
 def dense_chamfer(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -44,7 +44,9 @@ def test_gradient_passes_gradcheck():
     generator = torch.Generator().manual_seed(0)
     pred = torch.randn(2, 5, 3, generator=generator, dtype=torch.float64, requires_grad=True)
     target = torch.randn(2, 7, 3, generator=generator, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda p, t: chamfer_loss(p, t, reduction="none", chunk_size=2), (pred, target))
+    assert torch.autograd.gradcheck(
+        lambda p, t: chamfer_loss(p, t, reduction="none", chunk_size=2), (pred, target)
+    )
 
 
 def test_value_and_gradient_match_dense_autograd(batch):
@@ -98,7 +100,9 @@ def test_autocast_computes_in_float32(batch):
         loss = chamfer_loss(half_pred, target)
     loss.backward()
     assert loss.dtype == torch.float32 and half_pred.grad.dtype == torch.bfloat16
-    assert loss.item() == pytest.approx(chamfer_loss(half_pred.detach().float(), target).item(), rel=1e-6)
+    assert loss.item() == pytest.approx(
+        chamfer_loss(half_pred.detach().float(), target).item(), rel=1e-6
+    )
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
@@ -106,7 +110,9 @@ def test_cuda_under_autocast_matches_cpu(batch):
     pred, target = batch
     with torch.autocast(device_type="cuda", dtype=torch.float16):
         loss = chamfer_loss(pred.cuda(), target.cuda(), reduction="none")
-    torch.testing.assert_close(loss.cpu(), chamfer_loss(pred, target, reduction="none"), rtol=1e-5, atol=0)
+    torch.testing.assert_close(
+        loss.cpu(), chamfer_loss(pred, target, reduction="none"), rtol=1e-5, atol=0
+    )
 
 
 @pytest.mark.parametrize(

@@ -26,7 +26,8 @@ def test_info_names_a_bad_config() -> None:
 
 def test_a_bug_keeps_its_traceback_and_a_user_error_is_one_line(tmp_path, monkeypatch) -> None:
     """The error policy of both packages: a ValueError from inside a command is a bug (exit 1, its
-    traceback and a line saying so); a UserError raised where its cause is known is one line (exit 2)."""
+    traceback and a line saying so); a UserError raised where its cause is known is one line (exit
+    2)."""
     import numpy as np
 
     import cdmodels.evaluation.evaluate as evaluation
@@ -50,6 +51,8 @@ def test_a_bug_keeps_its_traceback_and_a_user_error_is_one_line(tmp_path, monkey
     monkeypatch.setattr(evaluation, "evaluate", user_error)
     wrong = CliRunner().invoke(main, ["evaluate", "--pred", str(cloud), "--ref", str(cloud)])
     assert wrong.exit_code == 2 and wrong.output.strip() == f"error: {cloud}: not a cloud"
+
+
 # ----------------------------------------------------------------------------- one vocabulary
 
 

@@ -30,7 +30,10 @@ def bug() -> None:
 def test_a_user_error_is_one_line_with_exit_code_2():
     result = CliRunner().invoke(cli, ["user"])
     assert result.exit_code == EXIT_USER_ERROR == 2
-    assert result.output == "error: settings.toml: [filters] voxel_size = inf: must be a finite number > 0\n"
+    assert (
+        result.output
+        == "error: settings.toml: [filters] voxel_size = inf: must be a finite number > 0\n"
+    )
 
 
 def test_an_unwritable_file_is_a_user_error_naming_it():
@@ -60,7 +63,9 @@ def test_an_old_spelling_is_read_as_the_new_one_with_a_notice() -> None:
     old = runner.invoke(cli, ["take", "--names", "v1,v3", "--frames=7"])
     assert old.exit_code == 0, old.output
     assert old.stdout.strip() == "['v1', 'v3'] 7"
-    assert "take --names is now --name" in old.stderr and "take --frames is now --scans" in old.stderr
+    assert (
+        "take --names is now --name" in old.stderr and "take --frames is now --scans" in old.stderr
+    )
     new = runner.invoke(cli, ["take", "--name", "v1", "--name", "v2,oracle"])
     assert new.stdout.strip() == "['v1', 'v2', 'oracle'] 60" and new.stderr == ""
     after_separator = runner.invoke(cli, ["take", "--", "--names"])

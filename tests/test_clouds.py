@@ -77,7 +77,9 @@ def test_folders_of_numbered_files(tmp_path):
 
 def test_empty_folder_names_its_subfolders(tmp_path):
     (tmp_path / "08").mkdir()
-    with pytest.raises(ValueError, match=r"no frames found.*holds the folders 08: pass one of them"):
+    with pytest.raises(
+        ValueError, match=r"no frames found.*holds the folders 08: pass one of them"
+    ):
         open_clouds(tmp_path)
 
 
@@ -97,7 +99,9 @@ def test_unmatched_frames_are_an_error(tmp_path):
         write_npz_frame(tmp_path / "pred", frame, cloud(frame))
     for frame in (1, 2, 3, 4):
         write_npz_frame(tmp_path / "ref", frame, cloud(frame))
-    with pytest.raises(ValueError, match=r"pred frames 0 have no ref in .*ref; ref frames 3, 4 have no pred"):
+    with pytest.raises(
+        ValueError, match=r"pred frames 0 have no ref in .*ref; ref frames 3, 4 have no pred"
+    ):
         match_frames(open_clouds(tmp_path / "pred"), open_clouds(tmp_path / "ref"))
 
 

@@ -5,7 +5,14 @@ import pytest
 import torch
 
 from cdmodels.config import load_tables
-from cdmodels.data import DataConfig, FrameIndex, PointCloudDataset, collate_frames, sample_points, split_datasets
+from cdmodels.data import (
+    DataConfig,
+    FrameIndex,
+    PointCloudDataset,
+    collate_frames,
+    sample_points,
+    split_datasets,
+)
 from cdmodels.errors import ConfigError
 from cdmodels.teacher.data import TeacherDataConfig
 from cdmodels.vae.train import SCHEMA as VAE_SCHEMA
@@ -20,17 +27,26 @@ def frame_points(seq: str, frame: int, n: int = 300) -> np.ndarray:
 @pytest.fixture
 def data_root(tmp_path):
     for seq, frames in (("00", range(0, 5)), ("01", range(10, 13)), ("08", range(0, 4))):
-        write_shard(tmp_path / "v2" / seq / shard_name(frames[0], frames[-1] + 1),
-                    [(f, frame_points(seq, f)) for f in frames])
+        write_shard(
+            tmp_path / "v2" / seq / shard_name(frames[0], frames[-1] + 1),
+            [(f, frame_points(seq, f)) for f in frames],
+        )
     for f in range(3):  # an NPZ-format sequence
         write_npz_frame(tmp_path / "v2" / "02", f, frame_points("02", f, n=50))
     return tmp_path
 
 
 def test_splits_hold_their_sequences_frames(data_root):
-    config = DataConfig(root=str(data_root), train_sequences=("00", "01", "02"), val_sequences=("08",), num_points=64)
+    config = DataConfig(
+        root=str(data_root),
+        train_sequences=("00", "01", "02"),
+        val_sequences=("08",),
+        num_points=64,
+    )
     train, val = split_datasets(config)
-    assert train.index.items == [("00", f) for f in range(5)] + [("01", f) for f in range(10, 13)] + [("02", f) for f in range(3)]
+    assert train.index.items == [("00", f) for f in range(5)] + [
+        ("01", f) for f in range(10, 13)
+    ] + [("02", f) for f in range(3)]
     assert val.index.items == [("08", f) for f in range(4)]
     item = train[5]
     assert item["sequence"] == "01" and item["frame"] == 10 and item["points"].shape == (64, 3)
@@ -39,8 +55,14 @@ def test_splits_hold_their_sequences_frames(data_root):
 
 
 def test_a_missing_split_folder_is_named(data_root):
-    with pytest.raises(FileNotFoundError, match=r"val split needs sequence folder\(s\) 05.*present: 00, 01, 02, 08.*data\.val_sequences"):
-        split_datasets(DataConfig(root=str(data_root), train_sequences=("00",), val_sequences=("05",)))
+    with pytest.raises(
+        FileNotFoundError,
+        match=r"val split needs sequence folder\(s\) 05.*present: 00, 01, 02, "
+        r"08.*data\.val_sequences",
+    ):
+        split_datasets(
+            DataConfig(root=str(data_root), train_sequences=("00",), val_sequences=("05",))
+        )
     with pytest.raises(FileNotFoundError, match=r"train split needs"):
         split_datasets(DataConfig(root=str(data_root / "elsewhere"), train_sequences=("00",)))
 

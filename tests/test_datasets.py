@@ -1,4 +1,5 @@
-"""The dataset registry (gtrefine/datasets/__init__.py): open_sequence, SequenceSource, sequence_name."""
+"""The dataset registry (gtrefine/datasets/__init__.py): open_sequence, SequenceSource,
+sequence_name."""
 
 from __future__ import annotations
 
@@ -19,7 +20,11 @@ def test_sequence_name_refuses_what_is_not_a_plain_folder_name(name):
 
 def test_sequence_name_of_each_dataset():
     assert sequence_name("8", "semantickitti") == sequence_name(8) == sequence_name(" 08 ") == "08"
-    assert sequence_name("drive_2024-05", "folder") == "drive_2024-05" == sequence_name("drive_2024-05")
+    assert (
+        sequence_name("drive_2024-05", "folder")
+        == "drive_2024-05"
+        == sequence_name("drive_2024-05")
+    )
     assert sequence_name("7", "folder") == "7"  # a folder recording's name is taken as it is
     with pytest.raises(DatasetError, match="not a number"):
         sequence_name("../00", "semantickitti")  # semantickitti: numbers only
@@ -38,7 +43,9 @@ def test_open_sequence_picks_the_reader_by_name(tmp_path, mini_root):
     folder = open_sequence(tmp_path, "drive", dataset="folder", require_poses=False)
     assert folder.path == tmp_path / "drive" and len(folder) == 1 and folder.poses is None
     np.testing.assert_array_equal(folder.scan(0), scan)
-    with pytest.raises(DatasetError, match="--dataset 'nuscenes': choose one of semantickitti, folder"):
+    with pytest.raises(
+        DatasetError, match="--dataset 'nuscenes': choose one of semantickitti, folder"
+    ):
         open_sequence(tmp_path, "drive", dataset="nuscenes")
 
 
@@ -50,7 +57,8 @@ def test_a_given_poses_file_replaces_the_sequences_own(tmp_path, mini_root):
     own = open_sequence(mini_root, "00")
     other = open_sequence(mini_root, "00", poses)
     assert other.poses_file == poses
-    # a camera translation t is the LiDAR translation inv(R_Tr) t: the same 1 m, in another direction
+    # a camera translation t is the LiDAR translation inv(R_Tr) t: the same 1 m, in another
+    # direction
     moved = other.poses[:, :3, 3] - own.poses[:, :3, 3]
     np.testing.assert_allclose(np.linalg.norm(moved, axis=1), 1.0, atol=1e-9)
 

@@ -1,4 +1,5 @@
-"""DistributedDataParallel on the CPU (gloo, 2 processes): the same training as one process with twice the batch.
+"""DistributedDataParallel on the CPU (gloo, 2 processes): the same training as one process with
+twice the batch.
 
 Two ranks with ``batch_size`` B/2 each take, step by step, the frames one rank takes with B (the
 sampler deals a step's B frames out by rank), and DDP averages their gradients: the mean of two
@@ -65,10 +66,25 @@ def task(batch_size: int, seen: list | None = None, stop_at: int | None = None) 
     def validate(model, batch):
         return {"mse": (model(batch["x"]).squeeze(-1) - batch["y"]).square().mean(dim=1)}
 
-    config = TrainConfig(epochs=EPOCHS, batch_size=batch_size, lr=0.05, warmup_epochs=1, min_lr=1e-3, checkpoint_every=2)
-    return Task(kind="toy", model=nn.Linear(3, 1), train_set=Frames(FRAMES), val_set=Frames(6), collate=collate_frames,
-                loss=loss, validate=validate, tables={"data": DataConfig(num_workers=0), "train": config},
-                monitor="val_mse")
+    config = TrainConfig(
+        epochs=EPOCHS,
+        batch_size=batch_size,
+        lr=0.05,
+        warmup_epochs=1,
+        min_lr=1e-3,
+        checkpoint_every=2,
+    )
+    return Task(
+        kind="toy",
+        model=nn.Linear(3, 1),
+        train_set=Frames(FRAMES),
+        val_set=Frames(6),
+        collate=collate_frames,
+        loss=loss,
+        validate=validate,
+        tables={"data": DataConfig(num_workers=0), "train": config},
+        monitor="val_mse",
+    )
 
 
 def run(t: Task, out, resume: bool = False) -> None:
@@ -81,8 +97,15 @@ def rank_main(rank: int, folder: str, ports: list[int], phase: str) -> None:
     "whole" (a whole run), "cut" (a run killed in step 6) or "resume" (the killed run resumed).
     (Two process groups one after the other in the same processes hung in about one run in four.)"""
     torch.set_num_threads(1)
-    os.environ.update({"RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": "2", "MASTER_ADDR": "127.0.0.1",
-                       "MASTER_PORT": str(ports[0])})
+    os.environ.update(
+        {
+            "RANK": str(rank),
+            "LOCAL_RANK": str(rank),
+            "WORLD_SIZE": "2",
+            "MASTER_ADDR": "127.0.0.1",
+            "MASTER_PORT": str(ports[0]),
+        }
+    )
     if phase == "whole":
         seen: list = []
         run(task(BATCH // 2, seen), f"{folder}/whole")
@@ -90,7 +113,9 @@ def rank_main(rank: int, folder: str, ports: list[int], phase: str) -> None:
             json.dump(seen, file)
     elif phase == "cut":
         try:
-            run(task(BATCH // 2, stop_at=6), f"{folder}/cut")  # both ranks stop in step 6; last checkpoint: step 4
+            run(
+                task(BATCH // 2, stop_at=6), f"{folder}/cut"
+            )  # both ranks stop in step 6; last checkpoint: step 4
         except Interrupt:
             assert not dist.is_initialized()
     else:
@@ -98,11 +123,15 @@ def rank_main(rank: int, folder: str, ports: list[int], phase: str) -> None:
 
 
 def free_ports(count: int) -> list[int]:
-    """Ports for the three process groups' stores, taken below the kernel's ephemeral range: gloo's own
+    """Ports for the three process groups' stores, taken below the kernel's ephemeral range: gloo's
+    own
     connections get ephemeral ports, and one of them holding a store port (or its TIME_WAIT) left a
     rendezvous waiting for good in about one run in three when the ports came from bind(0)."""
-    low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0]) \
-        if Path("/proc/sys/net/ipv4/ip_local_port_range").is_file() else 32768
+    low = (
+        int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+        if Path("/proc/sys/net/ipv4/ip_local_port_range").is_file()
+        else 32768
+    )
     rng = np.random.default_rng()
     ports: list[int] = []
     while len(ports) < count:
@@ -126,8 +155,13 @@ def run_two_ranks(folder, deadline_s: float = 90.0, tries: int = 3) -> None:
 
     for phase, dirs in (("whole", ("whole",)), ("cut", ("cut",)), ("resume", ())):
         for attempt in range(tries):
-            context = mp.start_processes(rank_main, args=(str(folder), free_ports(1), phase), nprocs=2, join=False,
-                                         start_method="spawn")
+            context = mp.start_processes(
+                rank_main,
+                args=(str(folder), free_ports(1), phase),
+                nprocs=2,
+                join=False,
+                start_method="spawn",
+            )
             started = time.monotonic()
             try:
                 while time.monotonic() - started < deadline_s:
@@ -143,10 +177,18 @@ def run_two_ranks(folder, deadline_s: float = 90.0, tries: int = 3) -> None:
                 continue
             break
         else:
-            pytest.fail(f"the two gloo ranks ({phase}) did not finish within {deadline_s:.0f} s, {tries} times")
+            pytest.fail(
+                f"the two gloo ranks ({phase}) did not finish within {deadline_s:.0f} s, {tries} "
+                "times"
+            )
+
 
 def steps(out) -> list[dict]:
-    return [r for r in map(json.loads, (out / "metrics.jsonl").read_text().splitlines()) if r["type"] == "step"]
+    return [
+        r
+        for r in map(json.loads, (out / "metrics.jsonl").read_text().splitlines())
+        if r["type"] == "step"
+    ]
 
 
 @pytest.mark.skipif(not dist.is_gloo_available(), reason="torch without gloo")
@@ -161,20 +203,32 @@ def test_two_ranks_with_half_the_batch_train_as_one_rank_with_the_whole_batch(tm
     assert one["step"] == two["step"] == EPOCHS * FRAMES // BATCH and two["world_size"] == 2
     for name in one["model"]:
         torch.testing.assert_close(two["model"][name], one["model"][name], rtol=1e-5, atol=1e-6)
-    assert [r["lr"] for r in steps(tmp_path / "whole")] == pytest.approx([r["lr"] for r in steps(tmp_path / "one")])
-    assert [r["loss"] for r in steps(tmp_path / "whole")] == pytest.approx([r["loss"] for r in steps(tmp_path / "one")],
-                                                                           rel=1e-5)
-    # Each step, the two ranks took disjoint halves of the one-rank batch; each epoch covers every frame.
+    assert [r["lr"] for r in steps(tmp_path / "whole")] == pytest.approx(
+        [r["lr"] for r in steps(tmp_path / "one")]
+    )
+    assert [r["loss"] for r in steps(tmp_path / "whole")] == pytest.approx(
+        [r["loss"] for r in steps(tmp_path / "one")], rel=1e-5
+    )
+    # Each step, the two ranks took disjoint halves of the one-rank batch; each epoch covers every
+    # frame.
     ranks = [json.loads((tmp_path / f"frames_rank{r}.json").read_text()) for r in range(2)]
     for step, (a, b) in enumerate(zip(*ranks)):
         assert not set(a) & set(b) and sorted(a + b) == sorted(seen_one[step])
     per_epoch = FRAMES // BATCH
     for epoch in range(EPOCHS):
-        frames = [f for r in ranks for batch in r[epoch * per_epoch:(epoch + 1) * per_epoch] for f in batch]
+        frames = [
+            f
+            for r in ranks
+            for batch in r[epoch * per_epoch : (epoch + 1) * per_epoch]
+            for f in batch
+        ]
         assert sorted(frames) == list(range(FRAMES))
-    # The 2-rank run killed in step 6 and resumed from its step-4 checkpoint ends where the whole one did.
+    # The 2-rank run killed in step 6 and resumed from its step-4 checkpoint ends where the whole
+    # one did.
     cut = load_checkpoint(tmp_path / "cut" / "checkpoints" / "last.pt")
     assert cut["step"] == two["step"]
     for name in two["model"]:
         torch.testing.assert_close(cut["model"][name], two["model"][name], rtol=0, atol=0)
-    assert [r["loss"] for r in steps(tmp_path / "cut")] == [r["loss"] for r in steps(tmp_path / "whole")]
+    assert [r["loss"] for r in steps(tmp_path / "cut")] == [
+        r["loss"] for r in steps(tmp_path / "whole")
+    ]

@@ -6,9 +6,9 @@ import math
 import numpy as np
 import torch
 
+from cdmodels.nn.knn import knn
 from cdmodels.teacher.denoiser import DenoiserConfig, LocalAttention, PointUNet
 from cdmodels.teacher.diffusion import CosineSchedule
-from cdmodels.nn.knn import knn
 from cdmodels.teacher.model import Teacher, TeacherConfig, parameter_counts
 
 
@@ -23,7 +23,13 @@ def test_paper_denoiser_has_8_9_million_parameters() -> None:
 
 
 def test_denoiser_sees_no_target_argument() -> None:
-    assert list(inspect.signature(PointUNet.forward).parameters) == ["self", "x_t", "t", "scan", "scan_features"]
+    assert list(inspect.signature(PointUNet.forward).parameters) == [
+        "self",
+        "x_t",
+        "t",
+        "scan",
+        "scan_features",
+    ]
 
 
 def _frame(count: int, seed: int) -> torch.Tensor:
@@ -42,13 +48,21 @@ def test_no_leak_the_clean_target_changes_nothing_for_the_same_x_t() -> None:
     signal, sigma = teacher.schedule.signal_noise(t, target_a)
     x_t = signal * target_a + sigma * noise_a
     noise_b = (x_t - signal * target_b) / sigma  # the noise that makes target_b give the same x_t
-    # Through the training forward, the path the training loop takes: target scaffolds (scaffold = x0).
-    out = teacher([scan, scan], [target_a, target_b], [target_a, target_b], [noise_a, noise_b], [t, t])
+    # Through the training forward, the path the training loop takes: target scaffolds (scaffold =
+    # x0).
+    out = teacher(
+        [scan, scan], [target_a, target_b], [target_a, target_b], [noise_a, noise_b], [t, t]
+    )
     torch.testing.assert_close(out["x_t"][0], out["x_t"][1], rtol=0, atol=1e-12)
     torch.testing.assert_close(out["eps_hat"][0], out["eps_hat"][1], rtol=0, atol=1e-9)
-    assert abs(out["frame_loss"][0].item() - out["frame_loss"][1].item()) > 0.1  # the targets differ, so do the losses
-    # A scan scaffold: the same scaffold and noise with another clean x0 changes the loss, not the output.
-    scan_view = teacher([scan, scan], [target_a, target_a], [target_a, target_b], [noise_a, noise_a], [t, t])
+    assert (
+        abs(out["frame_loss"][0].item() - out["frame_loss"][1].item()) > 0.1
+    )  # the targets differ, so do the losses
+    # A scan scaffold: the same scaffold and noise with another clean x0 changes the loss, not the
+    # output.
+    scan_view = teacher(
+        [scan, scan], [target_a, target_a], [target_a, target_b], [noise_a, noise_a], [t, t]
+    )
     torch.testing.assert_close(scan_view["eps_hat"][0], scan_view["eps_hat"][1], rtol=0, atol=1e-9)
     assert abs(scan_view["frame_loss"][0].item() - scan_view["frame_loss"][1].item()) > 0.1
     # control: the output does follow x_t, so the equalities above are not a constant network's

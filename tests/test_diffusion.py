@@ -53,7 +53,9 @@ def test_noising_then_x0_from_true_eps_returns_the_input(schedule: CosineSchedul
     for step in (0, 200, 999):
         x_t = schedule.q_sample(x0[0], step, noise[0])
         # at t = 999 sqrt(alpha_bar) is 1.6e-5: the division magnifies rounding by 6e4
-        torch.testing.assert_close(schedule.x0_from_eps(x_t, step, noise[0]), x0[0], rtol=0, atol=1e-9)
+        torch.testing.assert_close(
+            schedule.x0_from_eps(x_t, step, noise[0]), x0[0], rtol=0, atol=1e-9
+        )
 
 
 def test_q_sample_uses_per_item_timesteps(schedule: CosineSchedule) -> None:
@@ -76,7 +78,9 @@ def test_ddim_with_the_true_eps_returns_x0(schedule: CosineSchedule, steps: int)
         signal, sigma = schedule.signal_noise(t, x)
         return (x - signal * x0) / sigma
 
-    torch.testing.assert_close(schedule.ddim_sample(true_eps, x_t, 200, steps), x0, rtol=0, atol=1e-10)
+    torch.testing.assert_close(
+        schedule.ddim_sample(true_eps, x_t, 200, steps), x0, rtol=0, atol=1e-10
+    )
     assert seen == schedule.ddim_timesteps(200, steps)
     assert len(set(seen)) == steps and seen[0] == 200
 

@@ -185,7 +185,9 @@ def test_a_sigterm_after_free_space_still_reaches_the_python_handler():
 
 
 @pytest.mark.slow
-def test_pose_refinement_registers_static_points_and_refuses_other_dynamics(tmp_path, drifting_root):
+def test_pose_refinement_registers_static_points_and_refuses_other_dynamics(
+    tmp_path, drifting_root
+):
     from gtrefine.errors import PoseError
     from gtrefine.pipeline.poses import refine_poses
 
@@ -196,7 +198,14 @@ def test_pose_refinement_registers_static_points_and_refuses_other_dynamics(tmp_
     assert manifest["config"]["scan"]["drop_moving"] is False  # no label removes anything
     assert manifest["dynamics"]["points_judged_dynamic"] > 0
     assert sorted(p.name for p in (refined.folder / "dynamics").glob("block_*.npz")) == [
-        "block_000000-000008.npz", "block_000008-000016.npz"]
+        "block_000000-000008.npz",
+        "block_000008-000016.npz",
+    ]
     with pytest.raises(PoseError, match="dynamics.context_scans: 4 -> 5"):
-        refine_poses(drifting_root, "00", tmp_path, config.replace(dynamics={"context_scans": 5}),
-                     progress=False)
+        refine_poses(
+            drifting_root,
+            "00",
+            tmp_path,
+            config.replace(dynamics={"context_scans": 5}),
+            progress=False,
+        )

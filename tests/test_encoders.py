@@ -8,11 +8,22 @@ import pytest
 import torch
 
 from cdmodels.errors import EncoderError
-from cdmodels.teacher.encoders import BuiltinEncoder, EncoderConfig, SonataEncoder, build_encoder, subsample_scan
+from cdmodels.teacher.encoders import (
+    BuiltinEncoder,
+    EncoderConfig,
+    SonataEncoder,
+    build_encoder,
+    subsample_scan,
+)
 
 SMALL = EncoderConfig(
-    channels=(16, 32, 32), depths=(2, 1, 1), heads=(2, 2, 4), decoder_depths=(1, 1), strides=(2, 4),
-    patch_size=48, neighbours=8,
+    channels=(16, 32, 32),
+    depths=(2, 1, 1),
+    heads=(2, 2, 4),
+    decoder_depths=(1, 1),
+    strides=(2, 4),
+    patch_size=48,
+    neighbours=8,
 )
 
 
@@ -20,7 +31,11 @@ def _scan(count: int, seed: int = 0) -> torch.Tensor:
     """Points on a ground plane and a wall, like a LiDAR scan, voxel-deduplicated at 0.05 m."""
     rng = np.random.default_rng(seed)
     ground = np.c_[rng.uniform(-8, 8, (count, 2)), rng.normal(-1.7, 0.02, count)]
-    wall = np.c_[rng.uniform(-8, 8, count // 3), rng.normal(5, 0.02, count // 3), rng.uniform(-1.7, 1.0, count // 3)]
+    wall = np.c_[
+        rng.uniform(-8, 8, count // 3),
+        rng.normal(5, 0.02, count // 3),
+        rng.uniform(-1.7, 1.0, count // 3),
+    ]
     return torch.from_numpy(subsample_scan(np.r_[ground, wall], EncoderConfig(max_points=count)))
 
 
@@ -70,7 +85,9 @@ def test_subsample_scan_is_a_deterministic_voxel_subsample() -> None:
     prepared = subsample_scan(scan, config)
     assert prepared.shape == (20000, 3) and prepared.dtype == np.float32
     np.testing.assert_array_equal(prepared, subsample_scan(scan, config))
-    np.testing.assert_allclose(prepared, subsample_scan(scan[rng.permutation(len(scan))], config), rtol=0, atol=1e-5)
+    np.testing.assert_allclose(
+        prepared, subsample_scan(scan[rng.permutation(len(scan))], config), rtol=0, atol=1e-5
+    )
     cells = np.floor(prepared.astype(np.float64) / 0.05).astype(np.int64)
     assert len(np.unique(cells, axis=0)) == len(prepared)
     small = subsample_scan(scan[:500], config)
@@ -96,9 +113,13 @@ def test_sonata_without_the_package_says_what_to_install(monkeypatch: pytest.Mon
     assert "nothing is downloaded" in message and 'name = "builtin"' in message
 
 
-def test_sonata_without_a_local_checkpoint_refuses_to_download(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
+def test_sonata_without_a_local_checkpoint_refuses_to_download(
+    monkeypatch: pytest.MonkeyPatch, tmp_path
+) -> None:
     fake = types.ModuleType("sonata")
-    fake.load = lambda *args, **kwargs: pytest.fail("sonata.load must not be reached without a local file")
+    fake.load = lambda *args, **kwargs: pytest.fail(
+        "sonata.load must not be reached without a local file"
+    )
     monkeypatch.setitem(sys.modules, "sonata", fake)
     for checkpoint in ("", "sonata", str(tmp_path / "missing.pth")):
         with pytest.raises(EncoderError, match="nothing is downloaded at run time"):
@@ -108,7 +129,9 @@ def test_sonata_without_a_local_checkpoint_refuses_to_download(monkeypatch: pyte
 def test_sonata_grid_sampling_is_seeded_and_leaves_the_global_rng_alone() -> None:
     from cdmodels.teacher.encoders import seeded_transform
 
-    def grid_sample_train(data):  # as Sonata's GridSample(mode="train"): a random point a voxel, numpy's global RNG
+    def grid_sample_train(
+        data,
+    ):  # as Sonata's GridSample(mode="train"): a random point a voxel, numpy's global RNG
         return {"picked": np.random.randint(0, 1000, size=50)}
 
     np.random.seed(123)

@@ -1,4 +1,5 @@
-"""The fault corpus (issue #13): damaged, partial or hostile input is refused by name, or rebuilt, and
+"""The fault corpus (issue #13): damaged, partial or hostile input is refused by name, or rebuilt,
+and
 never taken for good output. Each case asserts the exit code, that the message names the file or
 setting, and that nothing is left looking complete. docs/reliability.md lists the cases."""
 
@@ -20,6 +21,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 from click.testing import CliRunner
+from conftest import child_pids
 
 from cdmodels.cli import main as cd_main
 from gtrefine.cli import main as gt_main
@@ -28,10 +30,11 @@ from gtrefine.errors import BuildError, OutputError
 from gtrefine.io.lock import BuildLock
 from gtrefine.io.shards import FrameStore, shard_name, write_shard
 from gtrefine.pipeline.build import build_sequence, parent_gone
-from conftest import child_pids
 
 REPO = Path(__file__).resolve().parents[1]
-V1 = GtConfig(variant="v1", window=WindowConfig(half_window=1), output=OutputConfig(frames_per_shard=2))
+V1 = GtConfig(
+    variant="v1", window=WindowConfig(half_window=1), output=OutputConfig(frames_per_shard=2)
+)
 
 
 def gt(*args: str):
@@ -51,8 +54,11 @@ def one_line_error(result, *names: str, code: int = 2) -> None:
 
 
 def _frame_bytes(folder: Path) -> dict[str, bytes]:
-    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*.parquet"))
-            if ".parts" not in p.parts}
+    return {
+        p.relative_to(folder).as_posix(): p.read_bytes()
+        for p in sorted(folder.rglob("*.parquet"))
+        if ".parts" not in p.parts
+    }
 
 
 def _manifest(folder: Path) -> dict:
@@ -73,11 +79,20 @@ def v1_build(tmp_path, mini_root):
 
 # ----------------------------------------------------------------------------- output as a dataset
 
+
 def test_frames_folder_reads_as_one_table(v1_build):
     folder = v1_build.folder
     assert sorted(p.name for p in (folder / "frames").iterdir()) == [
-        shard_name(0, 2), shard_name(2, 4), shard_name(4, 6)]
-    assert {p.name for p in folder.iterdir()} >= {"frames", "manifest.json", "config.toml", "icp_log.parquet"}
+        shard_name(0, 2),
+        shard_name(2, 4),
+        shard_name(4, 6),
+    ]
+    assert {p.name for p in folder.iterdir()} >= {
+        "frames",
+        "manifest.json",
+        "config.toml",
+        "icp_log.parquet",
+    }
     table = ds.dataset(folder / "frames", format="parquet").to_table()
     assert sorted(table.column("frame").to_pylist()) == list(range(6))
     store = FrameStore(folder)
@@ -99,12 +114,26 @@ def test_old_layout_is_read_and_a_build_into_it_says_how_to_convert(tmp_path, mi
         build_sequence(mini_root, "00", tmp_path / "old", V1, progress=False)
 
 
-# ----------------------------------------------------------------------------- security: names are never paths
+# ----------------------------------------------------------------------------- security: names are
+# never paths
+
 
 @pytest.mark.parametrize("name", ["../../x", "/abs/path", "a/b", "..", ".hidden"])
 def test_name_that_is_a_path_is_refused(tmp_path, mini_root, name):
-    result = gt("build", "--root", mini_root, "--seq", "00", "--out", tmp_path / "out", "--name", name,
-                "--variant", "v1", "--quiet")
+    result = gt(
+        "build",
+        "--root",
+        mini_root,
+        "--seq",
+        "00",
+        "--out",
+        tmp_path / "out",
+        "--name",
+        name,
+        "--variant",
+        "v1",
+        "--quiet",
+    )
     one_line_error(result, "--name", repr(name))
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").rglob("manifest.json"))
     assert not Path("/abs/path").exists() and not (tmp_path.parent / "x").exists()
@@ -119,21 +148,58 @@ def _edited_checkpoint(source: Path, target: Path, edit) -> Path:
 
 def test_checkpoint_variant_cannot_write_outside_out(tmp_path, teacher_runs):
     data = teacher_runs
-    crafted = _edited_checkpoint(data / "runs" / "v1" / "checkpoints" / "last.pt", tmp_path / "evil.pt",
-                                 lambda s: s["config"]["data"].update(variant="x/../../outside/T2ESCAPE"))
+    crafted = _edited_checkpoint(
+        data / "runs" / "v1" / "checkpoints" / "last.pt",
+        tmp_path / "evil.pt",
+        lambda s: s["config"]["data"].update(variant="x/../../outside/T2ESCAPE"),
+    )
     out = tmp_path / "deep" / "er" / "t2"
-    result = cd("table2", "--ckpt", crafted, "--ckpt", data / "runs" / "v2" / "checkpoints" / "last.pt",
-                "--data", data / "gt", "--root", data / "kitti", "--seq", "08", "--num-frames", "1",
-                "--device", "cpu", "--out", out)
+    result = cd(
+        "table2",
+        "--ckpt",
+        crafted,
+        "--ckpt",
+        data / "runs" / "v2" / "checkpoints" / "last.pt",
+        "--data",
+        data / "gt",
+        "--root",
+        data / "kitti",
+        "--seq",
+        "08",
+        "--num-frames",
+        "1",
+        "--device",
+        "cpu",
+        "--out",
+        out,
+    )
     one_line_error(result, "evil.pt", "data.variant")
     assert not list(tmp_path.rglob("*T2ESCAPE*"))
 
 
 def test_checkpoint_cannot_choose_the_sonata_file(tmp_path, teacher_runs):
-    crafted = _edited_checkpoint(teacher_runs / "runs" / "v1" / "checkpoints" / "last.pt", tmp_path / "sonata.pt",
-                                 lambda s: s["config"]["encoder"].update(name="sonata", sonata_checkpoint="/etc/passwd"))
-    result = cd("eval-teacher", "--ckpt", crafted, "--data", teacher_runs / "gt", "--root", teacher_runs / "kitti",
-                "--name", "v1", "--scaffold", "target", "--num-frames", "1", "--device", "cpu")
+    crafted = _edited_checkpoint(
+        teacher_runs / "runs" / "v1" / "checkpoints" / "last.pt",
+        tmp_path / "sonata.pt",
+        lambda s: s["config"]["encoder"].update(name="sonata", sonata_checkpoint="/etc/passwd"),
+    )
+    result = cd(
+        "eval-teacher",
+        "--ckpt",
+        crafted,
+        "--data",
+        teacher_runs / "gt",
+        "--root",
+        teacher_runs / "kitti",
+        "--name",
+        "v1",
+        "--scaffold",
+        "target",
+        "--num-frames",
+        "1",
+        "--device",
+        "cpu",
+    )
     one_line_error(result, "sonata.pt", "/etc/passwd", "--sonata-checkpoint")
 
 
@@ -145,7 +211,15 @@ class _Payload:
 def test_pickled_checkpoint_is_refused_without_suggesting_unsafe_loading(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     torch.save({"format": 1, "model": _Payload()}, tmp_path / "evil.pt")
-    result = cd("complete", "--ckpt", tmp_path / "evil.pt", "--scan", tmp_path / "scan.bin", "--out", tmp_path / "c.ply")
+    result = cd(
+        "complete",
+        "--ckpt",
+        tmp_path / "evil.pt",
+        "--scan",
+        tmp_path / "scan.bin",
+        "--out",
+        tmp_path / "c.ply",
+    )
     one_line_error(result, "evil.pt", "refused")
     assert "weights_only" not in result.output and "allow_pickle" not in result.output
     assert not (tmp_path / "PWNED").exists()
@@ -163,10 +237,13 @@ def test_pickled_npz_frame_is_refused_by_name(tmp_path):
 
 # ----------------------------------------------------------------------------- integrity of outputs
 
+
 @pytest.mark.parametrize("variant", ["v1", "v2"])
 def test_flipped_byte_in_one_shard_rebuilds_exactly_that_shard(tmp_path, mini_root, variant):
     config = V1.replace(variant=variant)
-    reference = build_sequence(mini_root, "00", tmp_path / "reference", config, progress=False).folder
+    reference = build_sequence(
+        mini_root, "00", tmp_path / "reference", config, progress=False
+    ).folder
     out = tmp_path / "again"
     build_sequence(mini_root, "00", out, config, progress=False)
     folder = out / variant / "00"
@@ -182,10 +259,25 @@ def test_flipped_byte_in_one_shard_rebuilds_exactly_that_shard(tmp_path, mini_ro
     result = cd("evaluate", "--pred", folder, "--ref", reference)
     one_line_error(result, damaged.name)
     # a resume names it, rebuilds its two frames only, and ends byte-identical (shards and ICP log)
-    result = gt("build", "--root", mini_root, "--seq", "00", "--out", out, "--variant", variant, "--quiet",
-                "--config", _write(tmp_path / "s.toml", "[window]\nhalf_window = 1\n[output]\nframes_per_shard = 2\n"))
+    result = gt(
+        "build",
+        "--root",
+        mini_root,
+        "--seq",
+        "00",
+        "--out",
+        out,
+        "--variant",
+        variant,
+        "--quiet",
+        "--config",
+        _write(tmp_path / "s.toml", "[window]\nhalf_window = 1\n[output]\nframes_per_shard = 2\n"),
+    )
     assert result.exit_code == 0, result.output
-    assert f"{damaged.name}: damaged" in result.output and "2 frames built, 4 already there" in result.output
+    assert (
+        f"{damaged.name}: damaged" in result.output
+        and "2 frames built, 4 already there" in result.output
+    )
     assert {p.name: p.stat().st_mtime_ns for p in frames.iterdir() if p != damaged} == untouched
     assert _frame_bytes(folder) == _frame_bytes(reference)
     assert "icp_log.parquet" in _frame_bytes(folder)
@@ -248,7 +340,11 @@ def test_parts_are_removed_after_a_complete_build(tmp_path, mini_root, variant):
 def test_a_failed_run_leaves_status_failed_and_readers_refuse_it(tmp_path, mini_root, monkeypatch):
     import gtrefine.pipeline.build as build
 
-    monkeypatch.setattr(build, "make_runner", lambda *a: lambda f, tasks: (_ for _ in ()).throw(RuntimeError("gone")))
+    monkeypatch.setattr(
+        build,
+        "make_runner",
+        lambda *a: lambda f, tasks: (_ for _ in ()).throw(RuntimeError("gone")),
+    )
     with pytest.raises(BuildError, match="rerun the same command"):
         build_sequence(mini_root, "00", tmp_path, V1, progress=False)
     folder = tmp_path / "v1" / "00"
@@ -277,10 +373,25 @@ def test_interrupted_build_is_marked_and_training_refuses_it(tmp_path, mini_root
     folder = tmp_path / "gt" / "v1" / "00"
     manifest = _manifest(folder)
     assert manifest["status"] == "interrupted" and manifest["frames"]["done_count"] == 4
-    config = _write(tmp_path / "tiny.toml", "[data]\nvariant = \"v1\"\ntrain_sequences = [\"00\"]\nval_sequences = []\n"
-                    "num_points = 64\nnum_workers = 0\n[model]\nencoder_widths = [8]\nnum_tokens = 2\nlatent_dim = 2\n"
-                    "ffn_hidden = 16\ndecoder_points = 16\ndecoder_blocks = 1\n[train]\nepochs = 1\nwarmup_epochs = 0\nbatch_size = 2\n")
-    result = cd("train-vae", "--config", config, "--data", tmp_path / "gt", "--device", "cpu", "--out", tmp_path / "run")
+    config = _write(
+        tmp_path / "tiny.toml",
+        '[data]\nvariant = "v1"\ntrain_sequences = ["00"]\nval_sequences = []\n'
+        "num_points = 64\nnum_workers = 0\n[model]\nencoder_widths = [8]\nnum_tokens = "
+        "2\nlatent_dim = 2\n"
+        "ffn_hidden = 16\ndecoder_points = 16\ndecoder_blocks = 1\n[train]\nepochs = "
+        "1\nwarmup_epochs = 0\nbatch_size = 2\n",
+    )
+    result = cd(
+        "train-vae",
+        "--config",
+        config,
+        "--data",
+        tmp_path / "gt",
+        "--device",
+        "cpu",
+        "--out",
+        tmp_path / "run",
+    )
     one_line_error(result, str(folder), "interrupted", "4 of 6 frames", "--allow-partial")
     assert not (tmp_path / "run" / "checkpoints").exists()
     # SIGKILL leaves "running": readers refuse that too
@@ -291,17 +402,33 @@ def test_interrupted_build_is_marked_and_training_refuses_it(tmp_path, mini_root
     assert len(FrameStore(folder, allow_partial=True)) == 4
 
 
-# ----------------------------------------------------------------------------- settings that produce nothing
+# ----------------------------------------------------------------------------- settings that
+# produce nothing
 
-@pytest.mark.parametrize("text, key", [
-    ("[filters]\nvoxel_size = inf\n", "voxel_size"),
-    ("[filters]\nvoxel_size = -1.0\n", "voxel_size"),
-    ("[output]\nframes_per_shard = 1000001\n", "frames_per_shard"),
-    ("[output]\nframes_per_shard = 0\n", "frames_per_shard"),
-])
+
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ("[filters]\nvoxel_size = inf\n", "voxel_size"),
+        ("[filters]\nvoxel_size = -1.0\n", "voxel_size"),
+        ("[output]\nframes_per_shard = 1000001\n", "frames_per_shard"),
+        ("[output]\nframes_per_shard = 0\n", "frames_per_shard"),
+    ],
+)
 def test_settings_that_would_build_nothing_are_refused(tmp_path, mini_root, text, key):
     config = _write(tmp_path / "bad.toml", text)
-    result = gt("build", "--root", mini_root, "--seq", "00", "--out", tmp_path / "out", "--config", config, "--quiet")
+    result = gt(
+        "build",
+        "--root",
+        mini_root,
+        "--seq",
+        "00",
+        "--out",
+        tmp_path / "out",
+        "--config",
+        config,
+        "--quiet",
+    )
     one_line_error(result, "bad.toml", key)
     assert not (tmp_path / "out").exists()
 
@@ -309,21 +436,55 @@ def test_settings_that_would_build_nothing_are_refused(tmp_path, mini_root, text
 def test_empty_scans_warn_by_name_and_empty_frames_fail(tmp_path, mini_copy):
     for index in range(6):
         (mini_copy / "sequences" / "00" / "velodyne" / f"{index:06d}.bin").write_bytes(b"")
-    result = gt("build", "--root", mini_copy, "--seq", "00", "--out", tmp_path / "out", "--variant", "v1", "--quiet")
+    result = gt(
+        "build",
+        "--root",
+        mini_copy,
+        "--seq",
+        "00",
+        "--out",
+        tmp_path / "out",
+        "--variant",
+        "v1",
+        "--quiet",
+    )
     assert result.exit_code == 1, result.output
     assert "000003.bin: an empty scan" in result.output
-    assert "0 frames built" in result.output and "6 failed" in result.output and "no points left" in result.output
+    assert (
+        "0 frames built" in result.output
+        and "6 failed" in result.output
+        and "no points left" in result.output
+    )
     assert _manifest(tmp_path / "out" / "v1" / "00")["status"] == "incomplete"
 
 
 # ----------------------------------------------------------------------------- runs that collide
 
+
 def _start_build(root: Path, out: Path, *extra: str) -> subprocess.Popen:
-    command = [sys.executable, "-m", "gtrefine.cli", "build", "--root", str(root), "--seq", "00", "--out", str(out),
-               "--quiet", *extra]
+    command = [
+        sys.executable,
+        "-m",
+        "gtrefine.cli",
+        "build",
+        "--root",
+        str(root),
+        "--seq",
+        "00",
+        "--out",
+        str(out),
+        "--quiet",
+        *extra,
+    ]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    return subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
+    return subprocess.Popen(
+        command,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
 
 
 def _wait(condition, timeout: float = 120.0) -> bool:
@@ -339,14 +500,24 @@ def test_two_builds_into_one_folder_one_refuses(tmp_path, drifting_root):
     out = tmp_path / "out"
     lock = out / "v2" / "00" / ".lock"
     first = _start_build(drifting_root, out, "--frames", "0:6")
-    assert _wait(lambda: lock.is_file() and lock.read_text().strip() == str(first.pid)), first.communicate()[0]
+    assert _wait(lambda: lock.is_file() and lock.read_text().strip() == str(first.pid)), (
+        first.communicate()[0]
+    )
     second = _start_build(drifting_root, out, "--frames", "0:6")
     output = second.communicate(timeout=120)[0]
     assert second.returncode == 2, output
-    assert "another build is running" in output and str(first.pid) in output and str(out / "v2" / "00") in output
+    assert (
+        "another build is running" in output
+        and str(first.pid) in output
+        and str(out / "v2" / "00") in output
+    )
     assert first.communicate(timeout=300)[0] and first.returncode == 0
     manifest = _manifest(out / "v2" / "00")
-    assert manifest["status"] == "complete" and len(manifest["runs"]) == 1 and manifest["runs"][0]["built"] == 6
+    assert (
+        manifest["status"] == "complete"
+        and len(manifest["runs"]) == 1
+        and manifest["runs"][0]["built"] == 6
+    )
 
 
 def test_stale_lock_of_a_dead_process_is_taken_over(tmp_path, mini_root, capfd):
@@ -397,28 +568,64 @@ def test_workers_stop_soon_after_the_main_process_is_killed(tmp_path, drifting_r
     assert _wait(lambda: not any(_alive(pid) for pid in workers), timeout=15)
 
 
-# ----------------------------------------------------------------------------- errors name the file, no traceback
+# ----------------------------------------------------------------------------- errors name the
+# file, no traceback
+
 
 def test_pose_line_of_zeros_and_nan_are_refused_by_line(tmp_path, mini_copy):
     poses = mini_copy / "sequences" / "00" / "poses.txt"
     lines = poses.read_text().splitlines()
     for bad in (" ".join(["0"] * 12), lines[3].rsplit(" ", 1)[0] + " nan"):
         poses.write_text("\n".join(lines[:3] + [bad] + lines[4:]) + "\n")
-        result = gt("build", "--root", mini_copy, "--seq", "00", "--out", tmp_path / "out", "--variant", "v1", "--quiet")
+        result = gt(
+            "build",
+            "--root",
+            mini_copy,
+            "--seq",
+            "00",
+            "--out",
+            tmp_path / "out",
+            "--variant",
+            "v1",
+            "--quiet",
+        )
         one_line_error(result, "poses.txt:4")
 
 
 @pytest.mark.parametrize("command", ["gtrefine build", "gtrefine synth", "cdmodels train-vae"])
-@pytest.mark.parametrize("content", [bytes(range(256)), b"a = " + b"[" * 3000 + b"]" * 3000, b"a = = 1\n"])
+@pytest.mark.parametrize(
+    "content", [bytes(range(256)), b"a = " + b"[" * 3000 + b"]" * 3000, b"a = = 1\n"]
+)
 def test_bad_config_files_are_one_line_naming_them(tmp_path, mini_root, command, content):
     config = tmp_path / "bad.toml"
     config.write_bytes(content)
     if command == "gtrefine build":
-        result = gt("build", "--root", mini_root, "--seq", "00", "--out", tmp_path / "out", "--config", config, "--quiet")
+        result = gt(
+            "build",
+            "--root",
+            mini_root,
+            "--seq",
+            "00",
+            "--out",
+            tmp_path / "out",
+            "--config",
+            config,
+            "--quiet",
+        )
     elif command == "gtrefine synth":
         result = gt("synth", tmp_path / "synth", "--config", config)
     else:
-        result = cd("train-vae", "--config", config, "--data", tmp_path, "--device", "cpu", "--out", tmp_path / "run")
+        result = cd(
+            "train-vae",
+            "--config",
+            config,
+            "--data",
+            tmp_path,
+            "--device",
+            "cpu",
+            "--out",
+            tmp_path / "run",
+        )
     one_line_error(result, "bad.toml")
     assert len(result.output.strip().splitlines()) <= 2
 
@@ -426,16 +633,33 @@ def test_bad_config_files_are_one_line_naming_them(tmp_path, mini_root, command,
 def test_unwritable_out_is_one_line(tmp_path, mini_root):
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
-    result = gt("build", "--root", mini_root, "--seq", "00", "--out", blocker / "out", "--variant", "v1", "--quiet")
+    result = gt(
+        "build",
+        "--root",
+        mini_root,
+        "--seq",
+        "00",
+        "--out",
+        blocker / "out",
+        "--variant",
+        "v1",
+        "--quiet",
+    )
     one_line_error(result, str(blocker), "cannot create the output folder")
 
 
-def test_complete_build_in_a_read_only_folder_is_not_rewritten(tmp_path, mini_root, v1_build, monkeypatch):
+def test_complete_build_in_a_read_only_folder_is_not_rewritten(
+    tmp_path, mini_root, v1_build, monkeypatch
+):
     import gtrefine.pipeline.build as build
 
     before = {p: p.stat().st_mtime_ns for p in v1_build.folder.rglob("*")}
     real = os.access
-    monkeypatch.setattr(build.os, "access", lambda path, mode: False if Path(path) == v1_build.folder else real(path, mode))
+    monkeypatch.setattr(
+        build.os,
+        "access",
+        lambda path, mode: False if Path(path) == v1_build.folder else real(path, mode),
+    )
     again = build_sequence(mini_root, "00", tmp_path / "out", V1, progress=False)
     assert again.skipped == 6 and again.built == 0
     assert {p: p.stat().st_mtime_ns for p in v1_build.folder.rglob("*")} == before
@@ -446,8 +670,16 @@ def test_complete_build_in_a_read_only_folder_is_not_rewritten(tmp_path, mini_ro
 
 def test_malformed_shard_is_refused_by_name(tmp_path):
     folder = tmp_path / "v2" / "00"
-    points = pa.ListArray.from_arrays(pa.array([0, 4], pa.int32()), pa.array([1, 2, 3, 4], pa.float32()))
-    table = pa.table({"frame": pa.array([0], pa.int32()), "num_points": pa.array([1], pa.int32()), "points": points})
+    points = pa.ListArray.from_arrays(
+        pa.array([0, 4], pa.int32()), pa.array([1, 2, 3, 4], pa.float32())
+    )
+    table = pa.table(
+        {
+            "frame": pa.array([0], pa.int32()),
+            "num_points": pa.array([1], pa.int32()),
+            "points": points,
+        }
+    )
     folder.mkdir(parents=True)
     pq.write_table(table, folder / shard_name(0, 1))
     with pytest.raises(OutputError, match=f"{shard_name(0, 1)}.*4 coordinates"):
@@ -459,9 +691,22 @@ def test_malformed_shard_is_refused_by_name(tmp_path):
 def test_checkpoint_config_that_does_not_fit_its_weights_is_one_line(tmp_path, tiny_run):
     ckpt = tiny_run / "run" / "checkpoints" / "last.pt"
     for value in (8, 10**12):
-        crafted = _edited_checkpoint(ckpt, tmp_path / f"edited{value}.pt",
-                                     lambda s: s["config"]["model"].update(decoder_points=value))
-        result = cd("eval-vae", "--ckpt", crafted, "--data", tiny_run / "gt", "--num-frames", "1", "--device", "cpu")
+        crafted = _edited_checkpoint(
+            ckpt,
+            tmp_path / f"edited{value}.pt",
+            lambda s: s["config"]["model"].update(decoder_points=value),
+        )
+        result = cd(
+            "eval-vae",
+            "--ckpt",
+            crafted,
+            "--data",
+            tiny_run / "gt",
+            "--num-frames",
+            "1",
+            "--device",
+            "cpu",
+        )
         one_line_error(result, crafted.name)
         assert len(result.output.strip().splitlines()) <= 2
 
@@ -476,20 +721,60 @@ def test_verify_names_each_problem(tmp_path, v1_build):
     (folder / "manifest.json").write_text(json.dumps(manifest))
     result = gt("verify", tmp_path / "out", "--seq", "00", "--name", "v1")
     assert result.exit_code == 2
-    for expected in ("status 'running'", f"{shard_name(0, 2)}: recorded in manifest.json but missing",
-                     f"{shard_name(6, 8)}: not recorded", "frame 6 holds no points", "outside the sequence"):
+    for expected in (
+        "status 'running'",
+        f"{shard_name(0, 2)}: recorded in manifest.json but missing",
+        f"{shard_name(6, 8)}: not recorded",
+        "frame 6 holds no points",
+        "outside the sequence",
+    ):
         assert expected in result.output, (expected, result.output)
 
 
-# ----------------------------------------------------------------------------- what already held (kept held)
+# ----------------------------------------------------------------------------- what already held
+# (kept held)
+
 
 def test_already_refused_inputs_stay_refused(tmp_path, mini_copy, mini_root):
-    result = gt("build", "--root", mini_root, "--seq", "00", "--out", tmp_path / "o", "--frames", "4:99", "--quiet")
+    result = gt(
+        "build",
+        "--root",
+        mini_root,
+        "--seq",
+        "00",
+        "--out",
+        tmp_path / "o",
+        "--frames",
+        "4:99",
+        "--quiet",
+    )
     one_line_error(result, "--frames")
-    result = gt("build", "--root", mini_root, "--seq", "00", "--out", tmp_path / "o", "--workers", "0", "--quiet")
+    result = gt(
+        "build",
+        "--root",
+        mini_root,
+        "--seq",
+        "00",
+        "--out",
+        tmp_path / "o",
+        "--workers",
+        "0",
+        "--quiet",
+    )
     one_line_error(result, "--workers")
     config = _write(tmp_path / "typo.toml", "[filters]\nvoxl_size = 0.1\n")
-    result = gt("build", "--root", mini_root, "--seq", "00", "--out", tmp_path / "o", "--config", config, "--quiet")
+    result = gt(
+        "build",
+        "--root",
+        mini_root,
+        "--seq",
+        "00",
+        "--out",
+        tmp_path / "o",
+        "--config",
+        config,
+        "--quiet",
+    )
     one_line_error(result, "typo.toml", "voxl_size")
     velodyne = mini_copy / "sequences" / "00" / "velodyne"
     (velodyne / "000005.bin").rename(velodyne / "000009.bin")
@@ -519,7 +804,9 @@ def test_readme_dataset_query_runs(v1_build, capsys):
     import re
 
     readme = (Path(__file__).parents[1] / "README.md").read_text()
-    code = re.search(r"```python\n(.*?)```", readme[readme.index("## Reading a build as a dataset"):], re.S).group(1)
+    code = re.search(
+        r"```python\n(.*?)```", readme[readme.index("## Reading a build as a dataset") :], re.S
+    ).group(1)
     assert '"out/gtrefine/v2/08/frames"' in code and "50_000" in code
     counts = {frame: len(points) for frame, points in FrameStore(v1_build.folder)}
     threshold = int(np.median(list(counts.values())))  # a threshold that some frames pass, not all
@@ -544,7 +831,18 @@ def test_object_array_and_truncated_npz_clouds_are_refused_by_name(tmp_path):
 @pytest.mark.parametrize("name", ["poses.txt", "calib.txt"])
 def test_binary_poses_or_calib_is_one_line_naming_it(tmp_path, mini_copy, name):
     (mini_copy / "sequences" / "00" / name).write_bytes(bytes(range(128, 256)))
-    result = gt("build", "--root", mini_copy, "--seq", "00", "--out", tmp_path / "out", "--variant", "v1", "--quiet")
+    result = gt(
+        "build",
+        "--root",
+        mini_copy,
+        "--seq",
+        "00",
+        "--out",
+        tmp_path / "out",
+        "--variant",
+        "v1",
+        "--quiet",
+    )
     one_line_error(result, name, "not UTF-8")
     assert not (tmp_path / "out").exists()
 
@@ -553,7 +851,18 @@ def test_damaged_manifest_is_one_line_naming_it(tmp_path, mini_root):
     folder = tmp_path / "out" / "v1" / "00"
     folder.mkdir(parents=True)
     (folder / "manifest.json").write_bytes(bytes(range(256)))
-    result = gt("build", "--root", mini_root, "--seq", "00", "--out", tmp_path / "out", "--variant", "v1", "--quiet")
+    result = gt(
+        "build",
+        "--root",
+        mini_root,
+        "--seq",
+        "00",
+        "--out",
+        tmp_path / "out",
+        "--variant",
+        "v1",
+        "--quiet",
+    )
     one_line_error(result, "manifest.json", "not a valid manifest")
     with pytest.raises(OutputError, match="manifest.json"):
         FrameStore(folder)
@@ -563,16 +872,19 @@ def test_damaged_manifest_is_one_line_naming_it(tmp_path, mini_root):
 # Output folders are ours alone; readers check the whole record; inputs checked where they enter;
 # a full disk is a user error; JSON is strict. docs/reliability.md, cases 35 onwards.
 
+
 @pytest.fixture(scope="module")
 def v1_reference(tmp_path_factory, mini_root) -> Path:
-    """One complete v1 build of the real sample (three shards), built once for this module's copies."""
+    """One complete v1 build of the real sample (three shards), built once for this module's
+    copies."""
     out = tmp_path_factory.mktemp("v1ref")
     return build_sequence(mini_root, "00", out, V1, progress=False).folder
 
 
 @pytest.fixture
 def v1_copy(tmp_path, v1_reference) -> Path:
-    """A writable copy of that build at ``tmp_path/out/v1/00``, as a user would copy an output root."""
+    """A writable copy of that build at ``tmp_path/out/v1/00``, as a user would copy an output
+    root."""
     import shutil
 
     target = tmp_path / "out" / "v1" / "00"
@@ -589,17 +901,34 @@ def _outside(tmp_path: Path) -> Path:
 
 
 def _bytes_of(folder: Path) -> dict[str, bytes]:
-    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        p.relative_to(folder).as_posix(): p.read_bytes()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
-# ----------------------------------------------------------------------------- nothing through a link
+# ----------------------------------------------------------------------------- nothing through a
+# link
+
 
 def test_lock_file_that_is_a_link_is_refused_and_its_target_kept(tmp_path, mini_root):
     victim = _outside(tmp_path)
     folder = tmp_path / "out" / "v1" / "00"
     folder.mkdir(parents=True)
     (folder / ".lock").symlink_to(victim)
-    result = gt("build", "--root", mini_root, "--seq", "00", "--out", tmp_path / "out", "--variant", "v1", "--quiet")
+    result = gt(
+        "build",
+        "--root",
+        mini_root,
+        "--seq",
+        "00",
+        "--out",
+        tmp_path / "out",
+        "--variant",
+        "v1",
+        "--quiet",
+    )
     one_line_error(result, ".lock", "symbolic link")
     assert victim.read_text() == "keep me\n" and not (folder / "manifest.json").exists()
 
@@ -624,7 +953,9 @@ def test_parts_folder_that_is_a_link_is_refused_and_nothing_deleted(tmp_path, mi
     (folder / ".parts").symlink_to(outside, target_is_directory=True)
     with pytest.raises(OutputError, match=r"\.parts: a symbolic link"):
         build_sequence(mini_root, "00", tmp_path / "out", V1, progress=False)
-    assert (outside / "notes.txt").read_text() == "mine" and (outside / "sub" / "data.bin").stat().st_size == 10
+    assert (outside / "notes.txt").read_text() == "mine" and (
+        outside / "sub" / "data.bin"
+    ).stat().st_size == 10
 
 
 def test_frames_folder_linked_to_another_build_is_refused(tmp_path, mini_root, v1_reference):
@@ -642,7 +973,11 @@ def test_frames_folder_linked_to_another_build_is_refused(tmp_path, mini_root, v
 
 def test_link_inside_frames_or_parts_or_at_the_manifest_is_refused(tmp_path, mini_root, v1_copy):
     victim = _outside(tmp_path)
-    for place in (v1_copy / "frames" / shard_name(6, 8), v1_copy / ".parts" / "000001.npz", v1_copy / "manifest.json"):
+    for place in (
+        v1_copy / "frames" / shard_name(6, 8),
+        v1_copy / ".parts" / "000001.npz",
+        v1_copy / "manifest.json",
+    ):
         place.parent.mkdir(exist_ok=True)
         saved = place.read_bytes() if place.exists() else None
         place.unlink(missing_ok=True)
@@ -660,7 +995,18 @@ def test_a_build_folder_below_out_that_is_a_link_is_refused(tmp_path, mini_root)
     elsewhere.mkdir()
     (tmp_path / "out").mkdir()
     (tmp_path / "out" / "v1").symlink_to(elsewhere, target_is_directory=True)
-    result = gt("build", "--root", mini_root, "--seq", "00", "--out", tmp_path / "out", "--variant", "v1", "--quiet")
+    result = gt(
+        "build",
+        "--root",
+        mini_root,
+        "--seq",
+        "00",
+        "--out",
+        tmp_path / "out",
+        "--variant",
+        "v1",
+        "--quiet",
+    )
     one_line_error(result, "v1", "symbolic link")
     assert not any(elsewhere.iterdir())
 
@@ -677,10 +1023,24 @@ def test_reserved_names_are_refused_as_build_names(tmp_path, mini_root, name):
     poses = tmp_path / "out" / "poses" / "00"
     poses.mkdir(parents=True)
     (poses / "config.toml").write_text("# the refinement's\n")
-    result = gt("build", "--root", mini_root, "--seq", "00", "--out", tmp_path / "out", "--variant", "v1",
-                "--name", name, "--quiet")
+    result = gt(
+        "build",
+        "--root",
+        mini_root,
+        "--seq",
+        "00",
+        "--out",
+        tmp_path / "out",
+        "--variant",
+        "v1",
+        "--name",
+        name,
+        "--quiet",
+    )
     one_line_error(result, "--name", "reserved")
-    assert (poses / "config.toml").read_text() == "# the refinement's\n" and not (poses / "manifest.json").exists()
+    assert (poses / "config.toml").read_text() == "# the refinement's\n" and not (
+        poses / "manifest.json"
+    ).exists()
 
 
 def test_atomic_write_never_follows_a_planted_temporary_link(tmp_path):
@@ -705,9 +1065,18 @@ def test_runs_latest_that_is_a_real_folder_is_refused_and_nothing_left(tmp_path)
     assert not any((tmp_path / "runs" / "latest").iterdir())
 
 
-@pytest.mark.parametrize("place, resume", [("checkpoints", False), ("metrics.jsonl", False),
-                                           ("checkpoints/best.pt", False), ("checkpoints/last.pt", True)])
-def test_run_folder_parts_that_are_files_or_links_are_refused_before_training(tmp_path, place, resume):
+@pytest.mark.parametrize(
+    "place, resume",
+    [
+        ("checkpoints", False),
+        ("metrics.jsonl", False),
+        ("checkpoints/best.pt", False),
+        ("checkpoints/last.pt", True),
+    ],
+)
+def test_run_folder_parts_that_are_files_or_links_are_refused_before_training(
+    tmp_path, place, resume
+):
     from cdmodels.train import resolve_run_dir
 
     victim = _outside(tmp_path)
@@ -731,11 +1100,15 @@ def test_synth_and_quality_folders_that_are_links_are_refused(tmp_path, v1_copy)
     (tmp_path / "synth" / "sequences").symlink_to(elsewhere, target_is_directory=True)
     one_line_error(gt("synth", tmp_path / "synth", "--frames", "2"), "sequences", "symbolic link")
     (tmp_path / "out" / "quality").symlink_to(elsewhere, target_is_directory=True)
-    one_line_error(gt("quality", tmp_path / "out", "--seq", "00", "--quiet"), "quality", "symbolic link")
+    one_line_error(
+        gt("quality", tmp_path / "out", "--seq", "00", "--quiet"), "quality", "symbolic link"
+    )
     assert not any(elsewhere.iterdir())
 
 
-# ----------------------------------------------------------------------------- readers check the whole record
+# ----------------------------------------------------------------------------- readers check the
+# whole record
+
 
 def test_a_recorded_frame_file_deleted_is_refused_by_readers(tmp_path, mini_root):
     folder = build_sequence(mini_root, "00", tmp_path / "gt", V1, fmt="npz", progress=False).folder
@@ -749,7 +1122,9 @@ def test_a_recorded_frame_file_deleted_is_refused_by_readers(tmp_path, mini_root
 def test_a_recorded_file_of_another_size_is_refused_without_hashing(v1_copy):
     shard = v1_copy / "frames" / shard_name(2, 4)
     shard.write_bytes(shard.read_bytes() + b"\x00")
-    with pytest.raises(OutputError, match=rf"{shard_name(2, 4)}: damaged .*bytes, manifest.json records"):
+    with pytest.raises(
+        OutputError, match=rf"{shard_name(2, 4)}: damaged .*bytes, manifest.json records"
+    ):
         FrameStore(v1_copy)
 
 
@@ -761,7 +1136,9 @@ def test_a_manifest_hand_set_to_complete_is_refused(v1_copy):
         del manifest["files"][key]
     manifest["frames"] = {"done": [[0, 6]], "done_count": 6, "failed": {}}
     (v1_copy / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(OutputError, match=r"says 'complete' with 6 frames, but its frame files hold 2"):
+    with pytest.raises(
+        OutputError, match=r"says 'complete' with 6 frames, but its frame files hold 2"
+    ):
         FrameStore(v1_copy)
     assert len(FrameStore(v1_copy, allow_partial=True)) == 2
     manifest["frames"] = {"done": [], "done_count": 0, "failed": {}}
@@ -778,7 +1155,9 @@ def test_an_unrecorded_frame_file_copied_in_is_refused(v1_copy, tmp_path):
 
 def test_quality_root_of_other_scans_is_refused(tmp_path, v1_copy, mini_copy):
     velodyne = mini_copy / "sequences" / "00" / "velodyne"
-    (velodyne / "000005.bin").write_bytes((velodyne / "000005.bin").read_bytes()[:-16])  # same count, other scans
+    (velodyne / "000005.bin").write_bytes(
+        (velodyne / "000005.bin").read_bytes()[:-16]
+    )  # same count, other scans
     result = gt("quality", tmp_path / "out", "--seq", "00", "--root", mini_copy, "--quiet")
     one_line_error(result, str(v1_copy), "other scans")
     (velodyne / "000006.bin").write_bytes((velodyne / "000004.bin").read_bytes())  # one scan more
@@ -809,7 +1188,10 @@ def test_moved_and_copied_roots_read_their_own_files(tmp_path, v1_reference):
     log.parent.mkdir(parents=True)
     pq.write_table(log_table("00", "graph", [], None), log)
     manifest = _manifest(original / "v3" / "00")
-    for recorded in ("poses/00/" + REGISTRATION_LOG_NAME, str(log.resolve())):  # new: relative; old: absolute
+    for recorded in (
+        "poses/00/" + REGISTRATION_LOG_NAME,
+        str(log.resolve()),
+    ):  # new: relative; old: absolute
         manifest["inputs"]["registration_log"] = recorded
         (original / "v3" / "00" / "manifest.json").write_text(json.dumps(manifest))
         copy = tmp_path / f"copy{len(recorded)}"
@@ -819,26 +1201,58 @@ def test_moved_and_copied_roots_read_their_own_files(tmp_path, v1_reference):
         assert result.exit_code == 0 and str(copy / "poses") in result.output, result.output
 
 
-# ----------------------------------------------------------------------------- inputs checked where they enter
+# ----------------------------------------------------------------------------- inputs checked where
+# they enter
+
 
 def _set_calib(root: Path, key: str, values: list[float]) -> Path:
     calib = root / "sequences" / "00" / "calib.txt"
-    lines = [f"{key}: " + " ".join(f"{v:g}" for v in values) if line.startswith(f"{key}:") else line
-             for line in calib.read_text().splitlines()]
+    lines = [
+        f"{key}: " + " ".join(f"{v:g}" for v in values) if line.startswith(f"{key}:") else line
+        for line in calib.read_text().splitlines()
+    ]
     calib.write_text("\n".join(lines) + "\n")
     return calib
 
 
-@pytest.mark.parametrize("key, values, why", [
-    ("Tr", [2, 0, 0, 0, 0, 2, 0, 0, 0, 0, 2, 0], "'Tr' is not a rigid transform"),  # rotation x 2
-    ("Tr", [0] * 12, "'Tr' is not a rigid transform"),  # singular
-    ("Tr", [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, -1, 0], "'Tr' is not a rigid transform"),  # a reflection
-    ("P2", [0] * 12, "'P2' is not a camera projection"),
-    ("P2", [700, 0, 600, 0, 0, 700, 180, 0, 0, 0, 0, 0], "'P2' is not a camera projection"),  # rank 2
-])
-def test_calibration_that_is_not_rigid_or_not_a_projection_is_named(tmp_path, mini_copy, key, values, why):
+@pytest.mark.parametrize(
+    "key, values, why",
+    [
+        (
+            "Tr",
+            [2, 0, 0, 0, 0, 2, 0, 0, 0, 0, 2, 0],
+            "'Tr' is not a rigid transform",
+        ),  # rotation x 2
+        ("Tr", [0] * 12, "'Tr' is not a rigid transform"),  # singular
+        (
+            "Tr",
+            [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, -1, 0],
+            "'Tr' is not a rigid transform",
+        ),  # a reflection
+        ("P2", [0] * 12, "'P2' is not a camera projection"),
+        (
+            "P2",
+            [700, 0, 600, 0, 0, 700, 180, 0, 0, 0, 0, 0],
+            "'P2' is not a camera projection",
+        ),  # rank 2
+    ],
+)
+def test_calibration_that_is_not_rigid_or_not_a_projection_is_named(
+    tmp_path, mini_copy, key, values, why
+):
     _set_calib(mini_copy, key, values)
-    result = gt("build", "--root", mini_copy, "--seq", "00", "--out", tmp_path / "out", "--variant", "v1", "--quiet")
+    result = gt(
+        "build",
+        "--root",
+        mini_copy,
+        "--seq",
+        "00",
+        "--out",
+        tmp_path / "out",
+        "--variant",
+        "v1",
+        "--quiet",
+    )
     one_line_error(result, "calib.txt", why)
     assert not (tmp_path / "out").exists()
 
@@ -850,7 +1264,18 @@ def test_a_scan_that_is_a_named_pipe_is_refused_without_blocking(tmp_path, mini_
     previous = signal.signal(signal.SIGALRM, lambda *a: pytest.fail("blocked on the named pipe"))
     signal.alarm(60)
     try:
-        result = gt("build", "--root", mini_copy, "--seq", "00", "--out", tmp_path / "out", "--variant", "v1", "--quiet")
+        result = gt(
+            "build",
+            "--root",
+            mini_copy,
+            "--seq",
+            "00",
+            "--out",
+            tmp_path / "out",
+            "--variant",
+            "v1",
+            "--quiet",
+        )
     finally:
         signal.alarm(0)
         signal.signal(signal.SIGALRM, previous)
@@ -861,28 +1286,58 @@ def test_folder_scans_of_the_same_number_are_refused(tmp_path, mini_root):
     folder = tmp_path / "rec" / "drive"
     folder.mkdir(parents=True)
     for index in range(3):
-        (folder / f"{index:06d}.bin").write_bytes((mini_root / "sequences" / "00" / "velodyne" / f"{index:06d}.bin").read_bytes())
+        (folder / f"{index:06d}.bin").write_bytes(
+            (mini_root / "sequences" / "00" / "velodyne" / f"{index:06d}.bin").read_bytes()
+        )
     (folder / "1.bin").write_bytes((folder / "000001.bin").read_bytes())
-    result = gt("poses", "--root", tmp_path / "rec", "--dataset", "folder", "--seq", "drive", "--out", tmp_path / "out",
-                "--quiet")
+    result = gt(
+        "poses",
+        "--root",
+        tmp_path / "rec",
+        "--dataset",
+        "folder",
+        "--seq",
+        "drive",
+        "--out",
+        tmp_path / "out",
+        "--quiet",
+    )
     one_line_error(result, "000001.bin", "1.bin", "number 1")
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("command, seq", [("build", "²"), ("poses", "Fahrt ü 1"), ("build", "Fahrt ü 1")])
+@pytest.mark.parametrize(
+    "command, seq", [("build", "²"), ("poses", "Fahrt ü 1"), ("build", "Fahrt ü 1")]
+)
 def test_sequence_names_are_checked_before_any_work(tmp_path, mini_root, command, seq):
     dataset = "semantickitti" if seq == "²" else "folder"
     (tmp_path / "rec" / seq).mkdir(parents=True)
-    result = gt(command, "--root", tmp_path / "rec" if dataset == "folder" else mini_root, "--dataset", dataset,
-                "--seq", seq, "--out", tmp_path / "out", "--quiet")
+    result = gt(
+        command,
+        "--root",
+        tmp_path / "rec" if dataset == "folder" else mini_root,
+        "--dataset",
+        dataset,
+        "--seq",
+        seq,
+        "--out",
+        tmp_path / "out",
+        "--quiet",
+    )
     one_line_error(result, repr(seq))
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("args, option", [
-    (["--drift", "nan"], "--drift"), (["--drift", "inf"], "--drift"), (["--speed", "inf"], "--speed"),
-    (["--speed", "nan"], "--speed"), (["--speed", "0"], "--speed"),
-])
+@pytest.mark.parametrize(
+    "args, option",
+    [
+        (["--drift", "nan"], "--drift"),
+        (["--drift", "inf"], "--drift"),
+        (["--speed", "inf"], "--speed"),
+        (["--speed", "nan"], "--speed"),
+        (["--speed", "0"], "--speed"),
+    ],
+)
 def test_synth_options_are_finite_and_in_range_before_any_work(tmp_path, args, option):
     result = gt("synth", tmp_path / "synth", "--frames", "2", *args)
     one_line_error(result, option)
@@ -890,19 +1345,50 @@ def test_synth_options_are_finite_and_in_range_before_any_work(tmp_path, args, o
 
 
 def test_synth_settings_of_a_config_file_are_finite_and_in_range(tmp_path):
-    for text, key in (("speed = 1e9\n", "speed"), ("drift = nan\n", "drift"), ("sensor_height = inf\n", "sensor_height")):
+    for text, key in (
+        ("speed = 1e9\n", "speed"),
+        ("drift = nan\n", "drift"),
+        ("sensor_height = inf\n", "sensor_height"),
+    ):
         config = _write(tmp_path / "s.toml", text)
         one_line_error(gt("synth", tmp_path / "synth", "--frames", "2", "--config", config), key)
     assert not (tmp_path / "synth").exists()
 
 
-@pytest.mark.parametrize("args, option", [
-    (["eval-vae", "--ckpt", "x.pt", "--data", ".", "--num-frames", "0"], "--num-frames"),
-    (["eval-teacher", "--ckpt", "x.pt", "--data", ".", "--root", ".", "--gt", "v1", "--scaffold", "scan",
-      "--num-frames", "1", "--steps", "0"], "--steps"),
-    (["complete", "--ckpt", "x.pt", "--scan", "s.bin", "--out", "c.ply", "--points", "0"], "--points"),
-    (["complete", "--ckpt", "x.pt", "--scan", "s.bin", "--out", "c.ply", "--frame", "-1"], "--frame"),
-])
+@pytest.mark.parametrize(
+    "args, option",
+    [
+        (["eval-vae", "--ckpt", "x.pt", "--data", ".", "--num-frames", "0"], "--num-frames"),
+        (
+            [
+                "eval-teacher",
+                "--ckpt",
+                "x.pt",
+                "--data",
+                ".",
+                "--root",
+                ".",
+                "--gt",
+                "v1",
+                "--scaffold",
+                "scan",
+                "--num-frames",
+                "1",
+                "--steps",
+                "0",
+            ],
+            "--steps",
+        ),
+        (
+            ["complete", "--ckpt", "x.pt", "--scan", "s.bin", "--out", "c.ply", "--points", "0"],
+            "--points",
+        ),
+        (
+            ["complete", "--ckpt", "x.pt", "--scan", "s.bin", "--out", "c.ply", "--frame", "-1"],
+            "--frame",
+        ),
+    ],
+)
 def test_cdmodels_counts_are_checked_before_any_work(tmp_path, monkeypatch, args, option):
     monkeypatch.chdir(tmp_path)
     result = cd(*args)
@@ -914,17 +1400,25 @@ def test_cdmodels_counts_are_checked_before_any_work(tmp_path, monkeypatch, args
 def test_the_old_frames_spelling_is_checked_too(tmp_path, monkeypatch, old):
     monkeypatch.chdir(tmp_path)
     result = cd("eval-vae", "--ckpt", "x.pt", "--data", ".", "--frames", old)
-    assert result.exit_code == 2 and "Traceback" not in result.output and "--frames" in result.output, result.output
+    assert (
+        result.exit_code == 2 and "Traceback" not in result.output and "--frames" in result.output
+    ), result.output
     assert not list(tmp_path.iterdir())
 
 
-@pytest.mark.parametrize("args, option", [
-    (["score", "OUT", "--root", "R", "--seq", "00", "--ghost-distance", "inf"], "--ghost-distance"),
-    (["quality", "OUT", "--seq", "00", "--radius", "nan"], "--radius"),
-    (["quality", "OUT", "--seq", "00", "--min-neighbors", "0"], "--min-neighbors"),
-    (["render", "OUT", "--seq", "00", "--frame", "-1"], "--frame"),
-    (["build", "--root", "R", "--seq", "00", "--workers", "0"], "--workers"),
-])
+@pytest.mark.parametrize(
+    "args, option",
+    [
+        (
+            ["score", "OUT", "--root", "R", "--seq", "00", "--ghost-distance", "inf"],
+            "--ghost-distance",
+        ),
+        (["quality", "OUT", "--seq", "00", "--radius", "nan"], "--radius"),
+        (["quality", "OUT", "--seq", "00", "--min-neighbors", "0"], "--min-neighbors"),
+        (["render", "OUT", "--seq", "00", "--frame", "-1"], "--frame"),
+        (["build", "--root", "R", "--seq", "00", "--workers", "0"], "--workers"),
+    ],
+)
 def test_gtrefine_numeric_options_are_checked_before_any_work(tmp_path, args, option):
     (tmp_path / "OUT").mkdir()
     (tmp_path / "R").mkdir()
@@ -937,9 +1431,28 @@ def test_gtrefine_numeric_options_are_checked_before_any_work(tmp_path, args, op
 def test_output_files_that_cannot_be_written_are_refused_before_any_work(tmp_path, v1_copy):
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
-    result = cd("complete", "--ckpt", tmp_path / "x.pt", "--scan", tmp_path / "s.bin", "--out", blocker / "c.ply")
+    result = cd(
+        "complete",
+        "--ckpt",
+        tmp_path / "x.pt",
+        "--scan",
+        tmp_path / "s.bin",
+        "--out",
+        blocker / "c.ply",
+    )
     one_line_error(result, "--out", "cannot create")
-    result = gt("render", tmp_path / "out", "--seq", "00", "--frame", "0", "--names", "v1", "--png", blocker / "b.png")
+    result = gt(
+        "render",
+        tmp_path / "out",
+        "--seq",
+        "00",
+        "--frame",
+        "0",
+        "--names",
+        "v1",
+        "--png",
+        blocker / "b.png",
+    )
     one_line_error(result, "--png", "cannot create")
 
 
@@ -952,10 +1465,13 @@ def test_a_sequence_listed_twice_is_refused(tmp_path):
         FrameIndex(tmp_path, "v1", ("00", "00"), "train")
 
 
-# ----------------------------------------------------------------------------- full disk, memory, orphans
+# ----------------------------------------------------------------------------- full disk, memory,
+# orphans
+
 
 def _full_disk_for(monkeypatch, module, pattern: str) -> None:
-    """Writes through ``module.open_no_follow`` of files whose name matches ``pattern`` go to /dev/full,
+    """Writes through ``module.open_no_follow`` of files whose name matches ``pattern`` go to
+    /dev/full,
     which answers every write with ENOSPC, as a full disk does."""
     import re
 
@@ -975,8 +1491,20 @@ def test_full_disk_in_a_build_is_one_line_and_the_manifest_failed(tmp_path, mini
     import gtrefine.io.atomic as atomic
 
     _full_disk_for(monkeypatch, atomic, r"^\.frames_000002")
-    result = gt("build", "--root", mini_root, "--seq", "00", "--out", tmp_path / "out", "--variant", "v1",
-                "--quiet", "--config", _write(tmp_path / "c.toml", "[window]\nhalf_window = 1\n[output]\nframes_per_shard = 2\n"))
+    result = gt(
+        "build",
+        "--root",
+        mini_root,
+        "--seq",
+        "00",
+        "--out",
+        tmp_path / "out",
+        "--variant",
+        "v1",
+        "--quiet",
+        "--config",
+        _write(tmp_path / "c.toml", "[window]\nhalf_window = 1\n[output]\nframes_per_shard = 2\n"),
+    )
     one_line_error(result, shard_name(2, 4), "No space left on device")
     folder = tmp_path / "out" / "v1" / "00"
     assert _manifest(folder)["status"] == "failed" and not list(folder.rglob("*.tmp*"))
@@ -1057,18 +1585,28 @@ def test_reading_a_shard_under_an_address_space_limit_does_not_hang(tmp_path, v1
         "resource.setrlimit(resource.RLIMIT_AS, (used + 64 * 2**20, hard))\n"
         f"print(read_parquet({str(v1_copy / 'frames' / shard_name(0, 2))!r}).num_rows)\n"
     )
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
-                          env={**os.environ, "PYTHONPATH": str(REPO)})
+    done = subprocess.run(
+        [sys.executable, "-c", script],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )
     # it reads, or (with less memory) refuses in one line naming the shard; it never waits forever
-    assert (done.returncode == 0 and done.stdout.strip() == "2") or "out of memory while reading" in done.stderr, \
-        done.stderr[-2000:]
+    assert (
+        done.returncode == 0 and done.stdout.strip() == "2"
+    ) or "out of memory while reading" in done.stderr, done.stderr[-2000:]
 
 
 def test_a_worker_ends_soon_after_its_main_process_dies_even_when_idle(tmp_path):
     parent = subprocess.Popen(["sleep", "30"])
-    script = ("import socket, sys, time\nfrom gtrefine.pipeline.runners import watch_parent\n"
-              f"watch_parent((socket.gethostname(), {parent.pid}), 0.05)\ntime.sleep(30)\n")
-    worker = subprocess.Popen([sys.executable, "-c", script], env={**os.environ, "PYTHONPATH": str(REPO)})
+    script = (
+        "import socket, sys, time\nfrom gtrefine.pipeline.runners import watch_parent\n"
+        f"watch_parent((socket.gethostname(), {parent.pid}), 0.05)\ntime.sleep(30)\n"
+    )
+    worker = subprocess.Popen(
+        [sys.executable, "-c", script], env={**os.environ, "PYTHONPATH": str(REPO)}
+    )
     time.sleep(1.0)
     assert worker.poll() is None  # alive while its parent is
     parent.kill()
@@ -1076,7 +1614,9 @@ def test_a_worker_ends_soon_after_its_main_process_dies_even_when_idle(tmp_path)
     assert worker.wait(timeout=10) == 1
 
 
-# ----------------------------------------------------------------------------- strict JSON, tracebacks made one line
+# ----------------------------------------------------------------------------- strict JSON,
+# tracebacks made one line
+
 
 def test_json_has_no_nan_tokens_and_says_why_a_value_is_null():
     from gtrefine.io.atomic import json_text
@@ -1090,11 +1630,14 @@ def test_json_has_no_nan_tokens_and_says_why_a_value_is_null():
     assert set(parsed["null_reasons"]) == {"chamfer.mean", "chamfer.std"}
 
 
-@pytest.mark.parametrize("points", [
-    pa.array([["1 2 3"]], pa.list_(pa.string())),
-    pa.array([[[1.0, 2.0, 3.0]]], pa.list_(pa.list_(pa.float32()))),
-    None,
-])
+@pytest.mark.parametrize(
+    "points",
+    [
+        pa.array([["1 2 3"]], pa.list_(pa.string())),
+        pa.array([[[1.0, 2.0, 3.0]]], pa.list_(pa.list_(pa.float32()))),
+        None,
+    ],
+)
 def test_frames_parquet_of_another_schema_is_one_line(tmp_path, points):
     folder = tmp_path / "gt" / "v1" / "00"
     (folder / "frames").mkdir(parents=True)
@@ -1103,28 +1646,42 @@ def test_frames_parquet_of_another_schema_is_one_line(tmp_path, points):
         columns["points"] = points
     pq.write_table(pa.table(columns), folder / "frames" / shard_name(0, 1))
     one_line_error(cd("evaluate", "--pred", folder, "--ref", folder), shard_name(0, 1), "points")
-    one_line_error(gt("render", tmp_path / "gt", "--seq", "00", "--frame", "0", "--names", "v1"), shard_name(0, 1))
+    one_line_error(
+        gt("render", tmp_path / "gt", "--seq", "00", "--frame", "0", "--names", "v1"),
+        shard_name(0, 1),
+    )
 
 
 @pytest.mark.parametrize("content", ["not json {", "[1, 2]"])
 def test_inspect_on_a_manifest_that_is_not_an_object_is_one_line(tmp_path, v1_copy, content):
     (v1_copy / "manifest.json").write_text(content)
-    one_line_error(gt("inspect", tmp_path / "out", "--seq", "00", "--variant", "v1"), "manifest.json")
+    one_line_error(
+        gt("inspect", tmp_path / "out", "--seq", "00", "--variant", "v1"), "manifest.json"
+    )
 
 
 def test_inspect_on_truncated_logs_is_one_line(tmp_path, v1_copy):
     log = v1_copy / "icp_log.parquet"
     log.write_bytes(log.read_bytes()[: log.stat().st_size // 2])
-    one_line_error(gt("inspect", tmp_path / "out", "--seq", "00", "--variant", "v1"), "icp_log.parquet")
+    one_line_error(
+        gt("inspect", tmp_path / "out", "--seq", "00", "--variant", "v1"), "icp_log.parquet"
+    )
     manifest = _manifest(v1_copy)
     manifest["inputs"]["registration_log"] = "poses/00/registration_log.parquet"
     (v1_copy / "manifest.json").write_text(json.dumps(manifest))
     (tmp_path / "out" / "poses" / "00").mkdir(parents=True)
     (tmp_path / "out" / "poses" / "00" / "registration_log.parquet").write_bytes(b"PAR1\x00\x00")
-    one_line_error(gt("inspect", tmp_path / "out", "--seq", "00", "--variant", "v1"), "registration_log.parquet")
+    one_line_error(
+        gt("inspect", tmp_path / "out", "--seq", "00", "--variant", "v1"),
+        "registration_log.parquet",
+    )
 
 
 @pytest.mark.parametrize("names", [",", " , ", ""])
 def test_render_and_quality_names_that_name_nothing_are_one_line(tmp_path, v1_copy, names):
-    one_line_error(gt("render", tmp_path / "out", "--seq", "00", "--frame", "0", "--name", names), "--name")
-    one_line_error(gt("quality", tmp_path / "out", "--seq", "00", "--name", names, "--quiet"), "--name")
+    one_line_error(
+        gt("render", tmp_path / "out", "--seq", "00", "--frame", "0", "--name", names), "--name"
+    )
+    one_line_error(
+        gt("quality", tmp_path / "out", "--seq", "00", "--name", names, "--quiet"), "--name"
+    )

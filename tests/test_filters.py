@@ -13,20 +13,30 @@ from gtrefine.core.filters import (
 )
 
 # A camera looking along LiDAR x (KITTI axes: camera z = lidar x, x = -lidar y, y = -lidar z).
-TR = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+TR = np.array(
+    [[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+)
 P2 = np.array([[700.0, 0.0, 600.0, 0.0], [0.0, 700.0, 180.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
 
 
 def test_frustum_against_hand_projected_points():
     projection = P2 @ TR
-    points = np.array([
-        [10.0, 2.0, 1.0],    # camera (-2, -1, 10): u = 700 * -0.2 + 600 = 460, v = 700 * -0.1 + 180 = 110
-        [10.0, 20.0, 0.0],   # u = 700 * -2 + 600 = -800: left of the image
-        [-10.0, 0.0, 0.0],   # behind the camera
-        [10.0, 0.0, -3.0],   # v = 700 * 0.3 + 180 = 390 >= 376: below the image
-        [7.0, 6.0, 0.0],     # u = 700 * (-6 / 7) + 600 = 0: on the left edge, inside
-    ])
-    np.testing.assert_array_equal(frustum_mask(points, projection, 1241, 376), [True, False, False, False, True])
+    points = np.array(
+        [
+            [
+                10.0,
+                2.0,
+                1.0,
+            ],  # camera (-2, -1, 10): u = 700 * -0.2 + 600 = 460, v = 700 * -0.1 + 180 = 110
+            [10.0, 20.0, 0.0],  # u = 700 * -2 + 600 = -800: left of the image
+            [-10.0, 0.0, 0.0],  # behind the camera
+            [10.0, 0.0, -3.0],  # v = 700 * 0.3 + 180 = 390 >= 376: below the image
+            [7.0, 6.0, 0.0],  # u = 700 * (-6 / 7) + 600 = 0: on the left edge, inside
+        ]
+    )
+    np.testing.assert_array_equal(
+        frustum_mask(points, projection, 1241, 376), [True, False, False, False, True]
+    )
 
 
 def test_range_mask_is_inclusive_euclidean():
@@ -47,11 +57,14 @@ def test_voxel_downsample_matches_brute_force_and_ignores_order():
     expected = _brute_voxel(points, 0.5)
     result = voxel_downsample(points, 0.5)
     np.testing.assert_allclose(result, expected, atol=1e-12)
-    np.testing.assert_allclose(voxel_downsample(points[rng.permutation(len(points))], 0.5), result, atol=1e-12)
+    np.testing.assert_allclose(
+        voxel_downsample(points[rng.permutation(len(points))], 0.5), result, atol=1e-12
+    )
 
 
 def _voxel_before_issue_14(points, voxel_size):
-    """voxel_downsample as it was before issue 14: a stable argsort of the cell keys, reduceat on rows."""
+    """voxel_downsample as it was before issue 14: a stable argsort of the cell keys, reduceat on
+    rows."""
     points = np.asarray(points[:, :3], dtype=np.float64)
     cells = np.floor(points / voxel_size).astype(np.int64)
     cells -= cells.min(axis=0)
@@ -73,17 +86,22 @@ def test_voxel_downsample_is_bit_identical_to_the_version_it_replaced(size, mini
     scan = Sequence(mini_root, "00").scan(0)[:, :3].astype(np.float64)
     clouds = [
         scan,  # a real scan: a few points a cell at 0.1 m, hundreds at 2 m (pairwise sums in reduceat)
-        np.vstack([scan, scan[::3] + 1e-3]) - [30.0, -5.0, 2.0],  # negative coordinates, cells shared
+        np.vstack([scan, scan[::3] + 1e-3])
+        - [30.0, -5.0, 2.0],  # negative coordinates, cells shared
         rng.normal(scale=3.0, size=(50_000, 3)).astype(np.float32),  # float32 in
     ]
     for cloud in clouds:
-        np.testing.assert_array_equal(voxel_downsample(cloud, size), _voxel_before_issue_14(cloud, size))
+        np.testing.assert_array_equal(
+            voxel_downsample(cloud, size), _voxel_before_issue_14(cloud, size)
+        )
 
 
 def test_voxel_downsample_on_a_grid_too_large_for_one_sort_key():
     rng = np.random.default_rng(5)
     points = np.vstack([rng.uniform(-1e6, 1e6, size=(2000, 3)), rng.normal(size=(2000, 3))])
-    np.testing.assert_array_equal(voxel_downsample(points, 1e-3), _voxel_before_issue_14(points, 1e-3))
+    np.testing.assert_array_equal(
+        voxel_downsample(points, 1e-3), _voxel_before_issue_14(points, 1e-3)
+    )
 
 
 def test_voxel_downsample_of_nothing_is_empty():
@@ -92,7 +110,9 @@ def test_voxel_downsample_of_nothing_is_empty():
 
 def _cloud_with_outliers(seed=1):
     rng = np.random.default_rng(seed)
-    surface = np.column_stack([rng.uniform(0, 5, 1500), rng.uniform(0, 5, 1500), rng.normal(0, 0.02, 1500)])
+    surface = np.column_stack(
+        [rng.uniform(0, 5, 1500), rng.uniform(0, 5, 1500), rng.normal(0, 0.02, 1500)]
+    )
     outliers = rng.uniform(-3, 8, size=(40, 3))
     return np.vstack([surface, outliers])
 
@@ -100,7 +120,9 @@ def _cloud_with_outliers(seed=1):
 def test_sor_matches_brute_force_and_open3d():
     points = _cloud_with_outliers()
     distances = np.sqrt(((points[:, None] - points[None]) ** 2).sum(-1))
-    mean_knn = np.sort(distances, axis=1)[:, :10].mean(axis=1)  # 10 nearest, the point itself included
+    mean_knn = np.sort(distances, axis=1)[:, :10].mean(
+        axis=1
+    )  # 10 nearest, the point itself included
     expected = mean_knn < mean_knn.mean() + 2.0 * mean_knn.std(ddof=1)
     kept = statistical_outlier_mask(points, 10, 2.0, workers=2)
     np.testing.assert_array_equal(kept, expected)
@@ -130,15 +152,21 @@ def test_outlier_filters_accept_empty_clouds(function):
 def test_combined_outlier_removal_equals_sor_then_ror(seed):
     rng = np.random.default_rng(seed)
     points = _cloud_with_outliers(seed)
-    points = np.vstack([points, rng.normal(scale=0.15, size=(300, 3)) + [2.5, 2.5, 0.3]])  # a dense blob
+    points = np.vstack(
+        [points, rng.normal(scale=0.15, size=(300, 3)) + [2.5, 2.5, 0.3]]
+    )  # a dense blob
     sor = statistical_outlier_mask(points, 10, 2.0)
     expected = np.zeros(len(points), dtype=bool)
     expected[np.flatnonzero(sor)[radius_outlier_mask(points[sor], 5, 0.5)]] = True
     from gtrefine.core.filters import remove_outliers
 
     np.testing.assert_array_equal(remove_outliers(points, 10, 2.0, 5, 0.5, workers=2), expected)
-    np.testing.assert_array_equal(remove_outliers(points, 10, 2.0, 5, 0.15), _separately(points, 5, 0.15))
-    np.testing.assert_array_equal(remove_outliers(points, 4, 2.0, 5, 0.5), _separately(points, 5, 0.5, 4))
+    np.testing.assert_array_equal(
+        remove_outliers(points, 10, 2.0, 5, 0.15), _separately(points, 5, 0.15)
+    )
+    np.testing.assert_array_equal(
+        remove_outliers(points, 4, 2.0, 5, 0.5), _separately(points, 5, 0.5, 4)
+    )
     # A harsh SOR and a wide radius leave points that the first query cannot settle (2-6 per seed).
     harsh = statistical_outlier_mask(points, 10, 0.0)
     expected = np.zeros(len(points), dtype=bool)
@@ -159,9 +187,13 @@ def test_combined_outlier_removal_on_a_real_voxelized_scan_equals_sor_then_ror(m
     from gtrefine.datasets.semantickitti import Sequence
 
     sequence = Sequence(mini_root, "00")
-    cloud = voxel_downsample(np.vstack([sequence.scan(i)[:, :3] for i in (0, 1)]).astype(np.float64), 0.1)
+    cloud = voxel_downsample(
+        np.vstack([sequence.scan(i)[:, :3] for i in (0, 1)]).astype(np.float64), 0.1
+    )
     for ror_radius in (0.5, 0.2):
-        np.testing.assert_array_equal(remove_outliers(cloud, 10, 2.0, 5, ror_radius), _separately(cloud, 5, ror_radius))
+        np.testing.assert_array_equal(
+            remove_outliers(cloud, 10, 2.0, 5, ror_radius), _separately(cloud, 5, ror_radius)
+        )
 
 
 # ---------------------------------------------------------------- the opt-in fast mode
@@ -186,7 +218,10 @@ def test_fast_neighbours_are_the_brute_force_neighbours(k):
     distances, index = FastNeighbours(points).query(queries, k)
     brute = np.sqrt(((queries[:, None] - points[None]) ** 2).sum(-1))
     np.testing.assert_array_equal(index, np.argsort(brute, axis=1)[:, :k])
-    assert FastNeighbours(points[:3]).query(points[:3], 10)[0].shape == (3, 3)  # k is capped at the cloud's size
+    assert FastNeighbours(points[:3]).query(points[:3], 10)[0].shape == (
+        3,
+        3,
+    )  # k is capped at the cloud's size
 
 
 def _brute_force_outliers(points, neighbors, std_ratio, min_points, radius):
@@ -209,7 +244,9 @@ def test_fast_outlier_removal_equals_brute_force_sor_then_ror(seed, std_ratio, r
     from gtrefine.core.filters import remove_outliers_fast
 
     rng = np.random.default_rng(seed)
-    points = np.vstack([_cloud_with_outliers(seed), rng.normal(scale=0.15, size=(300, 3)) + [2.5, 2.5, 0.3]])
+    points = np.vstack(
+        [_cloud_with_outliers(seed), rng.normal(scale=0.15, size=(300, 3)) + [2.5, 2.5, 0.3]]
+    )
     expected, margin = _brute_force_outliers(points, 10, std_ratio, 5, radius)
     kept = remove_outliers_fast(points, 10, std_ratio, 5, radius)
     assert np.all((kept == expected) | (margin < 1e-12))
@@ -221,5 +258,9 @@ def test_fast_outlier_removal_of_tiny_and_empty_clouds():
 
     assert remove_outliers_fast(np.zeros((0, 3)), 10, 2.0, 5, 0.5).shape == (0,)
     assert not remove_outliers_fast(np.eye(3), 10, 2.0, 5, 0.5).any()  # 3 points: none has 5 others
-    square = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0.1, 0.1, 0], [0.05, 0.05, 0], [0.05, 0, 0.05]])
-    assert remove_outliers_fast(square, 10, 2.0, 5, 0.5).all()  # 6 points, each with 5 others within 0.5 m
+    square = np.array(
+        [[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0.1, 0.1, 0], [0.05, 0.05, 0], [0.05, 0, 0.05]]
+    )
+    assert remove_outliers_fast(
+        square, 10, 2.0, 5, 0.5
+    ).all()  # 6 points, each with 5 others within 0.5 m

@@ -61,16 +61,21 @@ def test_npy_scans_with_three_and_four_columns(tmp_path):
     sequence = FolderSequence(tmp_path, "drive", require_poses=False)
     first = sequence.scan(0)
     assert first.dtype == np.float32 and first.shape == (2, 4)
-    np.testing.assert_array_equal(first, [[1.5, 2.0, -0.5, 0.0], [4.0, -1.0, 0.25, 0.0]])  # intensity 0
+    np.testing.assert_array_equal(
+        first, [[1.5, 2.0, -0.5, 0.0], [4.0, -1.0, 0.25, 0.0]]
+    )  # intensity 0
     np.testing.assert_array_equal(sequence.scan(1), four)
     np.testing.assert_array_equal(sequence.scan(2), _points(2.0))
 
 
-@pytest.mark.parametrize("array, message", [
-    (np.zeros((4, 5), np.float32), r"\(N, 3\) or \(N, 4\) float array"),
-    (np.zeros((4, 3), np.int32), r"\(N, 3\) or \(N, 4\) float array"),
-    (np.array([[1.0, np.nan, 0.0]]), "NaN or infinite"),
-])
+@pytest.mark.parametrize(
+    "array, message",
+    [
+        (np.zeros((4, 5), np.float32), r"\(N, 3\) or \(N, 4\) float array"),
+        (np.zeros((4, 3), np.int32), r"\(N, 3\) or \(N, 4\) float array"),
+        (np.array([[1.0, np.nan, 0.0]]), "NaN or infinite"),
+    ],
+)
 def test_malformed_npy_scans_are_refused_by_name(tmp_path, array, message):
     folder = tmp_path / "drive"
     folder.mkdir()
@@ -89,7 +94,9 @@ def test_poses_are_read_in_the_lidar_frame_one_a_scan(tmp_path):
     (folder / "poses.txt").write_text("".join(_pose_line(0.5 * i) for i in range(3)))
     sequence = FolderSequence(tmp_path, "drive")
     assert sequence.poses.shape == (3, 4, 4)
-    np.testing.assert_array_equal(sequence.poses[:, :3, 3], [[0, 0, 0], [0.5, 0, 0], [1.0, 0, 0]])  # no Tr applied
+    np.testing.assert_array_equal(
+        sequence.poses[:, :3, 3], [[0, 0, 0], [0.5, 0, 0], [1.0, 0, 0]]
+    )  # no Tr applied
     np.testing.assert_array_equal(sequence.poses[:, 3], np.tile([0, 0, 0, 1.0], (3, 1)))
 
 
@@ -139,27 +146,37 @@ def test_use_frustum_without_calib_is_refused_with_the_fix_named(tmp_path, mini_
     scan = np.fromfile(mini_root / "sequences/00/velodyne/000000.bin", np.float32).reshape(-1, 4)
     scan.tofile(folder / "0.bin")
     sequence = FolderSequence(tmp_path, "drive", require_poses=False)
-    with pytest.raises(DatasetError, match=r"no camera calibration.*use_frustum = false.*calib.txt"):
+    with pytest.raises(
+        DatasetError, match=r"no camera calibration.*use_frustum = false.*calib.txt"
+    ):
         prepare_scan(sequence, 0, GtConfig())
     distance = np.linalg.norm(scan[:, :3], axis=1)
     kept = prepare_scan(sequence, 0, GtConfig(scan=ScanConfig(use_frustum=False))).points
     assert len(kept) == int(((distance >= 3.5) & (distance <= 15.0)).sum())
     # with KITTI's calib.txt beside the scans, the frustum crop works and keeps only what is ahead
     shutil.copy(mini_root / "sequences/00/calib.txt", folder / "calib.txt")
-    in_frustum = prepare_scan(FolderSequence(tmp_path, "drive", require_poses=False), 0, GtConfig()).points
-    assert 0 < len(in_frustum) < 0.5 * len(kept) and (in_frustum[:, 0] > 0).all()  # LiDAR x is forward
+    in_frustum = prepare_scan(
+        FolderSequence(tmp_path, "drive", require_poses=False), 0, GtConfig()
+    ).points
+    assert (
+        0 < len(in_frustum) < 0.5 * len(kept) and (in_frustum[:, 0] > 0).all()
+    )  # LiDAR x is forward
 
 
 @pytest.fixture(scope="module")
 def folder_copy_of_the_sample(tmp_path_factory, mini_root):
-    """The mini sample as a folder dataset: scans renamed 0.bin .. 5.bin, poses in the LiDAR frame."""
+    """The mini sample as a folder dataset: scans renamed 0.bin .. 5.bin, poses in the LiDAR
+    frame."""
     source = mini_root / "sequences" / "00"
     root = tmp_path_factory.mktemp("folder")
     (root / "drive").mkdir()
     for index, path in enumerate(sorted((source / "velodyne").glob("*.bin"))):
         shutil.copy(path, root / "drive" / f"{index}.bin")
-    calib = {line.split(":")[0]: np.array(line.split(":")[1].split(), float)
-             for line in (source / "calib.txt").read_text().splitlines() if line.strip()}
+    calib = {
+        line.split(":")[0]: np.array(line.split(":")[1].split(), float)
+        for line in (source / "calib.txt").read_text().splitlines()
+        if line.strip()
+    }
     tr = np.r_[calib["Tr"].reshape(3, 4), [[0, 0, 0, 1]]]
     camera = np.loadtxt(source / "poses.txt").reshape(-1, 3, 4)
     camera = np.concatenate([camera, np.tile([[[0, 0, 0, 1.0]]], (len(camera), 1, 1))], axis=1)
@@ -168,12 +185,26 @@ def folder_copy_of_the_sample(tmp_path_factory, mini_root):
     return root
 
 
-def test_v1_build_on_a_folder_copy_gives_the_frames_of_the_semantickitti_build(tmp_path, mini_root, folder_copy_of_the_sample):
-    config = GtConfig(variant="v1", window=WindowConfig(half_window=1, crop_radius=10.0),
-                      scan=ScanConfig(use_frustum=False, crop_radius=10.0))
-    kitti = build_sequence(mini_root, "00", tmp_path / "kitti", config, frames="2:5", progress=False)
-    folder = build_sequence(folder_copy_of_the_sample, "drive", tmp_path / "folder", config, frames="2:5",
-                            progress=False, dataset="folder")
+def test_v1_build_on_a_folder_copy_gives_the_frames_of_the_semantickitti_build(
+    tmp_path, mini_root, folder_copy_of_the_sample
+):
+    config = GtConfig(
+        variant="v1",
+        window=WindowConfig(half_window=1, crop_radius=10.0),
+        scan=ScanConfig(use_frustum=False, crop_radius=10.0),
+    )
+    kitti = build_sequence(
+        mini_root, "00", tmp_path / "kitti", config, frames="2:5", progress=False
+    )
+    folder = build_sequence(
+        folder_copy_of_the_sample,
+        "drive",
+        tmp_path / "folder",
+        config,
+        frames="2:5",
+        progress=False,
+        dataset="folder",
+    )
     assert kitti.built == folder.built == 3 and not folder.failed
     kitti_frames, folder_frames = dict(FrameStore(kitti.folder)), dict(FrameStore(folder.folder))
     assert sorted(folder_frames) == sorted(kitti_frames) == [2, 3, 4]

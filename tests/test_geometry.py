@@ -14,7 +14,9 @@ from gtrefine.core.geometry import (
 
 
 def test_rotation_angle_and_translation_of_a_known_transform():
-    transform = make_transform(rotation_from_rotvec(np.radians(3.0) * np.array([0.6, 0.0, 0.8])), [0.3, 0.4, 0.0])
+    transform = make_transform(
+        rotation_from_rotvec(np.radians(3.0) * np.array([0.6, 0.0, 0.8])), [0.3, 0.4, 0.0]
+    )
     assert abs(rotation_angle_deg(transform) - 3.0) < 1e-9
     assert abs(translation_norm(transform) - 0.5) < 1e-12
 
@@ -29,10 +31,14 @@ def test_mean_displacement_of_a_translation_and_a_rotation():
     quarter = make_transform(rotation_about_z(np.pi / 2))
     expected = np.mean([np.sqrt(2) * 1, np.sqrt(2) * 2, np.sqrt(2) * 3])
     assert abs(mean_displacement(points, quarter) - expected) < 1e-12
-    np.testing.assert_allclose(transform_points(points, quarter), [[0, 1, 0], [-2, 0, 0], [0, -3, 0]], atol=1e-12)
+    np.testing.assert_allclose(
+        transform_points(points, quarter), [[0, 1, 0], [-2, 0, 0], [0, -3, 0]], atol=1e-12
+    )
 
 
 def test_rotation_angle_is_accurate_for_tiny_angles():
     for degrees in (1e-6, 1e-3, 0.5, 179.0):
-        transform = make_transform(rotation_from_rotvec(np.radians(degrees) * np.array([0.0, 0.6, 0.8])))
+        transform = make_transform(
+            rotation_from_rotvec(np.radians(degrees) * np.array([0.0, 0.6, 0.8]))
+        )
         assert abs(rotation_angle_deg(transform) - degrees) < 1e-9 * max(1.0, degrees)

@@ -5,7 +5,13 @@ import pytest
 
 from gtrefine.config import GtConfig, PoseConfig
 from gtrefine.core.filters import voxel_downsample
-from gtrefine.core.geometry import make_transform, rotation_angle_deg, rotation_from_rotvec, transform_points, translation_norm
+from gtrefine.core.geometry import (
+    make_transform,
+    rotation_angle_deg,
+    rotation_from_rotvec,
+    transform_points,
+    translation_norm,
+)
 from gtrefine.core.gicp import align, information_matrix, registration_cloud
 from gtrefine.datasets.semantickitti import Sequence
 from gtrefine.pipeline.preprocess import full_scan_points
@@ -18,10 +24,14 @@ def test_information_matrix_is_open3ds():
     source = rng.uniform(-10, 10, (2000, 3))
     target = source + rng.normal(0, 0.05, source.shape) + [0.1, 0.0, 0.0]
     transform = make_transform(rotation_from_rotvec([0.0, 0.01, 0.02]), [0.05, 0.02, -0.01])
-    information, fitness, rmse, inliers = information_matrix(source, registration_cloud(target, PoseConfig()), transform, 0.3)
+    information, fitness, rmse, inliers = information_matrix(
+        source, registration_cloud(target, PoseConfig()), transform, 0.3
+    )
     expected = o3d.pipelines.registration.get_information_matrix_from_point_clouds(
         o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source)),
-        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target)), 0.3, transform,
+        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target)),
+        0.3,
+        transform,
     )
     np.testing.assert_allclose(information, np.asarray(expected), rtol=1e-12, atol=1e-9)
     assert fitness == inliers / len(source) and 0 < rmse < 0.3
@@ -37,7 +47,9 @@ def real_cloud(mini_root):
 @pytest.mark.parametrize("backend, neighbors", [("small_gicp", 10), ("open3d", 20)])
 def test_both_backends_recover_a_known_motion_of_a_real_scan(real_cloud, backend, neighbors):
     config = PoseConfig(backend=backend, covariance_neighbors=neighbors)
-    motion = make_transform(rotation_from_rotvec([0.002, -0.001, np.radians(1.0)]), [0.25, -0.1, 0.03])
+    motion = make_transform(
+        rotation_from_rotvec([0.002, -0.001, np.radians(1.0)]), [0.25, -0.1, 0.03]
+    )
     source = registration_cloud(real_cloud, config)
     target = registration_cloud(transform_points(real_cloud, motion), config)
     result = align(source, target, np.eye(4), config)

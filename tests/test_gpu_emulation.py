@@ -1,4 +1,5 @@
-"""A GPU run emulated on the CPU: bf16 autocast and the brute-force kNN that every non-CPU device takes.
+"""A GPU run emulated on the CPU: bf16 autocast and the brute-force kNN that every non-CPU device
+takes.
 
 ``torch.autocast("cpu", dtype=torch.bfloat16)`` puts matrix products in bf16 as CUDA autocast does,
 and ``knn(..., brute_force=True)`` sends the kNN down the GPU path. Against that: the KD-tree
@@ -21,8 +22,7 @@ from cdmodels.nn.knn import knn, knn_brute_force, knn_kdtree
 from cdmodels.teacher.data import collate_pairs
 from cdmodels.teacher.partial_scan import prepare_partial_scan
 from cdmodels.teacher.train import SCHEMA, teacher_task, training_loss, validation_values
-from cdmodels.train import with_overrides
-from cdmodels.train import to_device
+from cdmodels.train import to_device, with_overrides
 from cdmodels.vae.model import PRESETS, VAE
 from cdmodels.vae.train import training_loss as vae_training_loss
 from cdmodels.vae.train import validation_values as vae_validation_values
@@ -35,7 +35,9 @@ LOSS_RTOL = 0.05
 
 def kitti_points(mini_root, count: int = 20000) -> torch.Tensor:
     """``count`` points of real KITTI scan 000000 as the teacher prepares it (3.5 .. 20 m)."""
-    raw = np.fromfile(mini_root / "sequences" / "00" / "velodyne" / "000000.bin", dtype=np.float32).reshape(-1, 4)
+    raw = np.fromfile(
+        mini_root / "sequences" / "00" / "velodyne" / "000000.bin", dtype=np.float32
+    ).reshape(-1, 4)
     scan = prepare_partial_scan(raw, None)
     chosen = np.random.default_rng(0).choice(len(scan), count, replace=False)
     return torch.from_numpy(scan[chosen])
@@ -46,14 +48,18 @@ def same_sets(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a.sort(dim=1).values == b.sort(dim=1).values).all(dim=1)
 
 
-@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])  # the VAE's autocast, the teacher paper config's
+@pytest.mark.parametrize(
+    "dtype", [torch.bfloat16, torch.float16]
+)  # the VAE's autocast, the teacher paper config's
 def test_brute_force_under_autocast_finds_the_kdtree_neighbours_on_kitti(mini_root, dtype):
     points = kitti_points(mini_root)
     exact = knn_kdtree(points, points, 16)
     with torch.autocast("cpu", dtype=dtype):
         found = knn_brute_force(points, points, 16)
     same = same_sets(exact, found)
-    assert same.all(), f"only {float(same.float().mean()):.2%} of the 16-NN sets match the KD-tree's"
+    assert same.all(), (
+        f"only {float(same.float().mean()):.2%} of the 16-NN sets match the KD-tree's"
+    )
 
 
 @contextmanager
@@ -76,9 +82,14 @@ def recorded_knn(brute_force: bool = False):
 
 
 def teacher_batch(teacher_data):
-    overrides = {"data.root": str(teacher_data / "gt"), "data.kitti_root": str(teacher_data / "kitti"),
-                 "data.scaffold_mix": 0.5}
-    tables = with_overrides(SCHEMA, load_tables(SCHEMA, teacher_data / "tiny.toml"), overrides, "test")
+    overrides = {
+        "data.root": str(teacher_data / "gt"),
+        "data.kitti_root": str(teacher_data / "kitti"),
+        "data.scaffold_mix": 0.5,
+    }
+    tables = with_overrides(
+        SCHEMA, load_tables(SCHEMA, teacher_data / "tiny.toml"), overrides, "test"
+    )
     task = teacher_task(tables)
     train = collate_pairs([task.train_set[0], task.train_set[1]])
     val = collate_pairs([task.val_set[0]])
@@ -86,7 +97,8 @@ def teacher_batch(teacher_data):
 
 
 def teacher_pass(model, train, val, emulate: bool, device="cpu"):
-    """One training step's loss and gradients and one validation, fp32 (KD-tree on CPU) or the GPU path."""
+    """One training step's loss and gradients and one validation, fp32 (KD-tree on CPU) or the GPU
+    path."""
     model.zero_grad(set_to_none=True)
     autocast = torch.autocast(device, dtype=torch.bfloat16, enabled=emulate)
     with recorded_knn(brute_force=emulate) as calls:
@@ -103,7 +115,8 @@ def test_teacher_step_and_validation_under_bf16_emulation_match_fp32(teacher_dat
     model, train, val = teacher_batch(teacher_data)
     loss32, grads32, values32, calls32 = teacher_pass(model, train, val, emulate=False)
     loss16, grads16, values16, calls16 = teacher_pass(model, train, val, emulate=True)
-    # The same neighbourhoods everywhere in the encoder and the denoiser, in training and validation.
+    # The same neighbourhoods everywhere in the encoder and the denoiser, in training and
+    # validation.
     assert len(calls16) == len(calls32) > 10
     for exact, found in zip(calls32, calls16):
         assert same_sets(exact, found).all()
@@ -129,8 +142,10 @@ def vae_pass(model, points, emulate: bool, device="cpu"):
 
 def street_batch(count: int = 2, points: int = 512) -> torch.Tensor:
     rng = np.random.default_rng(0)
-    clouds = [np.c_[rng.uniform(5, 20, points), rng.uniform(-8, 8, points), rng.uniform(-1.7, 2, points)]
-              for _ in range(count)]
+    clouds = [
+        np.c_[rng.uniform(5, 20, points), rng.uniform(-8, 8, points), rng.uniform(-1.7, 2, points)]
+        for _ in range(count)
+    ]
     return torch.from_numpy(np.stack(clouds).astype(np.float32))
 
 
@@ -176,7 +191,9 @@ def test_cuda_teacher_step_and_validation_match_cpu_fp32(teacher_data, dtype):
         assert same_sets(exact, found).all()
     assert float(loss) == pytest.approx(loss32, rel=LOSS_RTOL)
     for name in values32:
-        torch.testing.assert_close(values[name].float().cpu(), values32[name], rtol=LOSS_RTOL, atol=1e-3)
+        torch.testing.assert_close(
+            values[name].float().cpu(), values32[name], rtol=LOSS_RTOL, atol=1e-3
+        )
 
 
 @CUDA
@@ -186,5 +203,8 @@ def test_cuda_vae_step_and_validation_match_cpu_fp32():
     points = street_batch()
     _, _, values32 = vae_pass(model, points, emulate=False)
     _, _, values = vae_pass(model.cuda(), points.cuda(), emulate=True, device="cuda")
-    for name in ("chamfer_m2", "kl"):  # through the posterior mean: no random draw that differs by device
+    for name in (
+        "chamfer_m2",
+        "kl",
+    ):  # through the posterior mean: no random draw that differs by device
         torch.testing.assert_close(values[name], values32[name], rtol=LOSS_RTOL, atol=1e-3)

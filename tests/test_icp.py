@@ -5,14 +5,23 @@ import open3d as o3d
 import pytest
 
 from gtrefine.config import GateConfig, GtConfig, IcpConfig
-from gtrefine.core.geometry import make_transform, rotation_about_z, rotation_angle_deg, rotation_from_rotvec, transform_points
-from gtrefine.datasets.semantickitti import Sequence
-from gtrefine.pipeline.preprocess import prepare_scan
+from gtrefine.core.geometry import (
+    make_transform,
+    mean_displacement,
+    rotation_about_z,
+    rotation_angle_deg,
+    rotation_from_rotvec,
+    transform_points,
+)
 from gtrefine.core.icp import gate, icp_point_to_point, register
 from gtrefine.core.icp_compiled import (
-    _build_tree, _correspondences, icp_point_to_point_compiled, mean_displacement_compiled,
+    _build_tree,
+    _correspondences,
+    icp_point_to_point_compiled,
+    mean_displacement_compiled,
 )
-from gtrefine.core.geometry import mean_displacement
+from gtrefine.datasets.semantickitti import Sequence
+from gtrefine.pipeline.preprocess import prepare_scan
 
 CONFIG = GtConfig()
 ICP, GATES = IcpConfig(), GateConfig()
@@ -22,7 +31,8 @@ def _open3d_icp(source, target, distance, iterations):
     result = o3d.pipelines.registration.registration_icp(
         o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source)),
         o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target)),
-        distance, np.eye(4),
+        distance,
+        np.eye(4),
         o3d.pipelines.registration.TransformationEstimationPointToPoint(),
         o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations),
     )
@@ -92,14 +102,22 @@ def test_icp_equals_the_version_it_replaced_bit_for_bit(mini_root, iterations):
     for moving in (1, 2, 3):
         placement = np.linalg.inv(sequence.poses[0]) @ sequence.poses[moving]
         source = transform_points(scans[moving].icp_points, placement)
-        target = np.vstack([transform_points(scans[k].icp_points, np.linalg.inv(sequence.poses[0]) @ sequence.poses[k])
-                            for k in range(moving)])
+        target = np.vstack(
+            [
+                transform_points(
+                    scans[k].icp_points, np.linalg.inv(sequence.poses[0]) @ sequence.poses[k]
+                )
+                for k in range(moving)
+            ]
+        )
         for distance in (1.0, 0.3):
             mine = icp_point_to_point(source, target, distance, iterations)
             before = _icp_before_issue_14(source, target, distance, iterations)
             np.testing.assert_array_equal(mine[0], before[0])
             assert mine[1:] == before[1:]
-            with_tree = icp_point_to_point(source, target, distance, iterations, target_tree=cKDTree(target))
+            with_tree = icp_point_to_point(
+                source, target, distance, iterations, target_tree=cKDTree(target)
+            )
             np.testing.assert_array_equal(with_tree[0], before[0])
 
 
@@ -109,16 +127,21 @@ def test_icp_recovers_a_known_offset():
     source = transform_points(_box_room(seed=1), np.linalg.inv(truth))
     transform, fitness, _ = icp_point_to_point(source, target, 1.0, 50)
     np.testing.assert_allclose(transform[:3, 3], truth[:3, 3], atol=0.01)
-    # of the 1 degree applied (the two samples of the room differ, so point-to-point ICP is slightly biased)
+    # of the 1 degree applied (the two samples of the room differ, so point-to-point ICP is slightly
+    # biased)
     assert rotation_angle_deg(np.linalg.inv(truth) @ transform) < 0.3
     assert fitness > 0.95
 
 
 def test_icp_is_deterministic():
     target = _box_room()
-    source = transform_points(_box_room(seed=2), make_transform(rotation_about_z(0.01), [0.1, 0, 0]))
+    source = transform_points(
+        _box_room(seed=2), make_transform(rotation_about_z(0.01), [0.1, 0, 0])
+    )
     first = icp_point_to_point(source, target, 1.0, 10)[0]
-    assert all(np.array_equal(first, icp_point_to_point(source, target, 1.0, 10)[0]) for _ in range(5))
+    assert all(
+        np.array_equal(first, icp_point_to_point(source, target, 1.0, 10)[0]) for _ in range(5)
+    )
 
 
 # Points within 1 m of the origin, so a rotation of 5 degrees moves them by under 0.09 m.
@@ -129,7 +152,11 @@ UNIT_POINTS = np.random.default_rng(3).normal(size=(500, 3)) * 0.3
     "transform, accepted, reason",
     [
         (make_transform(translation=[0.501, 0, 0]), False, "motion"),
-        (make_transform(translation=[0.499, 0, 0]), False, "displacement"),  # passes the motion gate, Δ = 0.499
+        (
+            make_transform(translation=[0.499, 0, 0]),
+            False,
+            "displacement",
+        ),  # passes the motion gate, Δ = 0.499
         (make_transform(rotation_about_z(np.radians(5.01))), False, "motion"),
         (make_transform(rotation_about_z(np.radians(4.99))), True, "ok"),
         (make_transform(translation=[0, 0.1501, 0]), False, "displacement"),
@@ -150,7 +177,11 @@ def test_gate_judges_the_correction_in_the_scans_own_frame():
     for placement in (np.eye(4), make_transform(rotation_about_z(1.0), [950.0, -400.0, 20.0])):
         source = transform_points(scan, placement @ offset)
         reference = transform_points(target, placement)
-        decisions.append(register(source, reference, scan, placement @ offset, IcpConfig(max_iterations=30), GATES))
+        decisions.append(
+            register(
+                source, reference, scan, placement @ offset, IcpConfig(max_iterations=30), GATES
+            )
+        )
     near, far = decisions
     assert near.accepted and far.accepted
     assert far.translation == pytest.approx(near.translation, abs=1e-6)
@@ -169,19 +200,27 @@ def test_a_source_out_of_reach_of_the_reference_is_its_own_reason_not_accepted()
     is not a registration that passed the gates."""
     far_away = _box_room(seed=5) + np.array([50.0, 0.0, 0.0])
     decision = register(far_away, _box_room(), far_away, np.eye(4), ICP, GATES)
-    assert (decision.accepted, decision.reason, decision.fitness) == (False, "no_correspondences", 0.0)
+    assert (decision.accepted, decision.reason, decision.fitness) == (
+        False,
+        "no_correspondences",
+        0.0,
+    )
     np.testing.assert_array_equal(decision.applied, np.eye(4))
 
 
-# ---------------------------------------------------------------- the compiled ICP ([speed] mode = "compiled")
+# ---------------------------------------------------------------- the compiled ICP ([speed] mode =
+# "compiled")
 
 
 def _window_registrations(mini_root):
-    """Real scans placed by their poses, each against the union of the scans before it (a window)."""
+    """Real scans placed by their poses, each against the union of the scans before it (a
+    window)."""
     sequence = Sequence(mini_root, "00")
     scans = [prepare_scan(sequence, i, CONFIG) for i in range(4)]
-    placed = [transform_points(s.icp_points, np.linalg.inv(sequence.poses[0]) @ sequence.poses[i])
-              for i, s in enumerate(scans)]
+    placed = [
+        transform_points(s.icp_points, np.linalg.inv(sequence.poses[0]) @ sequence.poses[i])
+        for i, s in enumerate(scans)
+    ]
     return [(placed[m], np.vstack(placed[:m])) for m in (1, 2, 3)]
 
 
@@ -195,10 +234,14 @@ def _assert_same_transform(mine, theirs, metres=1e-6, radians=1e-6):
 def test_compiled_icp_matches_open3d_on_real_scans(mini_root, iterations):
     for source, target in _window_registrations(mini_root):
         for distance in (1.0, 0.3):
-            transform, fitness, rmse, fits = icp_point_to_point_compiled(source, target, distance, iterations)
+            transform, fitness, rmse, fits = icp_point_to_point_compiled(
+                source, target, distance, iterations
+            )
             theirs = _open3d_icp(source, target, distance, iterations)
             _assert_same_transform(transform, theirs[0])
-            assert fitness == pytest.approx(theirs[1], abs=1e-9) and rmse == pytest.approx(theirs[2], abs=1e-9)
+            assert fitness == pytest.approx(theirs[1], abs=1e-9) and rmse == pytest.approx(
+                theirs[2], abs=1e-9
+            )
             assert 1 <= fits <= iterations
 
 
@@ -217,12 +260,19 @@ def test_compiled_icp_matches_open3d_from_a_known_offset():
 def test_compiled_icp_stops_by_the_exact_paths_rule():
     """Its number of fits is the exact path's: the same fitness and RMSE changes end the loop."""
     target = _box_room()
-    source = transform_points(_box_room(seed=2), make_transform(rotation_about_z(0.02), [0.2, 0.1, 0]))
+    source = transform_points(
+        _box_room(seed=2), make_transform(rotation_about_z(0.02), [0.2, 0.1, 0])
+    )
     for iterations in (1, 2, 4, 100):
         fits = icp_point_to_point_compiled(source, target, 1.0, iterations)[3]
-        exact_fits = next(k for k in range(1, iterations + 1)
-                          if np.array_equal(icp_point_to_point(source, target, 1.0, k)[0],
-                                            icp_point_to_point(source, target, 1.0, iterations)[0]))
+        exact_fits = next(
+            k
+            for k in range(1, iterations + 1)
+            if np.array_equal(
+                icp_point_to_point(source, target, 1.0, k)[0],
+                icp_point_to_point(source, target, 1.0, iterations)[0],
+            )
+        )
         assert fits == exact_fits
 
 
@@ -240,15 +290,24 @@ def test_compiled_nearest_point_equals_brute_force(cloud):
         target = rng.uniform(-5, 5, (3000, 3))
     elif cloud == "grid":  # ties everywhere: equal distances to several grid points
         axis = np.arange(-3.0, 3.5, 0.5)
-        target = np.stack(np.meshgrid(axis, axis, axis), axis=-1).reshape(-1, 3)[rng.permutation(13**3)]
+        target = np.stack(np.meshgrid(axis, axis, axis), axis=-1).reshape(-1, 3)[
+            rng.permutation(13**3)
+        ]
     elif cloud == "clustered":  # far apart clusters, exponentially spaced: a deep, unbalanced tree
         target = np.vstack([rng.normal(size=(200, 3)) * 10.0**-k + 2.0**k for k in range(8)])
     else:
         target = np.tile([1.0, 2.0, 3.0], (40, 1))
-    queries = np.vstack([rng.uniform(-6, 6, (2000, 3)), target[:300] + rng.normal(size=(min(300, len(target)), 3))
-                         * 0.05, target[:100]])
+    queries = np.vstack(
+        [
+            rng.uniform(-6, 6, (2000, 3)),
+            target[:300] + rng.normal(size=(min(300, len(target)), 3)) * 0.05,
+            target[:100],
+        ]
+    )
     if cloud == "grid":
-        queries = np.vstack([queries, np.arange(-3.25, 3.5, 0.5)[:, None].repeat(3, axis=1)])  # equidistant
+        queries = np.vstack(
+            [queries, np.arange(-3.25, 3.5, 0.5)[:, None].repeat(3, axis=1)]
+        )  # equidistant
     tree = _build_tree(target)
     for bound in (1.0, 0.09):
         pairs = np.full(len(queries), -1, dtype=np.int64)
@@ -256,7 +315,9 @@ def test_compiled_nearest_point_equals_brute_force(cloud):
         expected, squared = _brute_force_nearest(queries, target, bound)
         np.testing.assert_array_equal(pairs, expected)
         assert count == (expected >= 0).sum() and fitness == count / len(queries)
-        assert rmse == pytest.approx(np.sqrt(squared[expected >= 0].mean()) if count else 0.0, rel=1e-12)
+        assert rmse == pytest.approx(
+            np.sqrt(squared[expected >= 0].mean()) if count else 0.0, rel=1e-12
+        )
         # from the pairs held before (how ICP calls it from its second search on): the same answer
         shuffled = expected.copy()
         shuffled[::3] = rng.integers(0, len(target), len(shuffled[::3]))
@@ -266,11 +327,18 @@ def test_compiled_nearest_point_equals_brute_force(cloud):
 
 def test_compiled_icp_is_deterministic_and_handles_empty_clouds():
     target = _box_room()
-    source = transform_points(_box_room(seed=3), make_transform(rotation_about_z(0.01), [0.1, 0, 0]))
+    source = transform_points(
+        _box_room(seed=3), make_transform(rotation_about_z(0.01), [0.1, 0, 0])
+    )
     first = icp_point_to_point_compiled(source, target, 1.0, 10)
-    assert all(np.array_equal(first[0], icp_point_to_point_compiled(source, target, 1.0, 10)[0]) for _ in range(5))
+    assert all(
+        np.array_equal(first[0], icp_point_to_point_compiled(source, target, 1.0, 10)[0])
+        for _ in range(5)
+    )
     for empty_source, empty_target in ((np.zeros((0, 3)), target), (source, np.zeros((0, 3)))):
-        transform, fitness, rmse, fits = icp_point_to_point_compiled(empty_source, empty_target, 1.0, 4)
+        transform, fitness, rmse, fits = icp_point_to_point_compiled(
+            empty_source, empty_target, 1.0, 4
+        )
         np.testing.assert_array_equal(transform, np.eye(4))
         assert (fitness, rmse, fits) == (0.0, 0.0, 0)
 
@@ -278,8 +346,9 @@ def test_compiled_icp_is_deterministic_and_handles_empty_clouds():
 def test_compiled_mean_displacement_equals_numpys():
     points = _box_room(seed=6) + [900.0, -300.0, 10.0]
     transform = make_transform(rotation_from_rotvec([0.001, 0.002, 0.03]), [0.1, -0.05, 0.02])
-    assert mean_displacement_compiled(points, transform) == pytest.approx(mean_displacement(points, transform),
-                                                                          rel=1e-12)
+    assert mean_displacement_compiled(points, transform) == pytest.approx(
+        mean_displacement(points, transform), rel=1e-12
+    )
     assert mean_displacement_compiled(np.zeros((0, 3)), transform) == 0.0
 
 

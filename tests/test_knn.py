@@ -15,12 +15,18 @@ def _reference_distances(query: np.ndarray, reference: np.ndarray, k: int) -> np
 @pytest.mark.parametrize("method", [knn_kdtree, knn_brute_force, knn])
 def test_knn_matches_brute_force_distances(method) -> None:
     generator = torch.Generator().manual_seed(0)
-    query = torch.randn(300, 3, generator=generator) * 10 + 15  # far from the origin: precision matters
+    query = (
+        torch.randn(300, 3, generator=generator) * 10 + 15
+    )  # far from the origin: precision matters
     reference = torch.randn(500, 3, generator=generator) * 10 + 15
     index = method(query, reference, 8)
     assert index.shape == (300, 8) and index.dtype == torch.int64
     found = (reference[index] - query[:, None]).norm(dim=-1).double().numpy()
-    np.testing.assert_allclose(found, _reference_distances(query.double().numpy(), reference.double().numpy(), 8), atol=1e-4)
+    np.testing.assert_allclose(
+        found,
+        _reference_distances(query.double().numpy(), reference.double().numpy(), 8),
+        atol=1e-4,
+    )
 
 
 def test_brute_force_chunks_give_the_same_neighbours() -> None:

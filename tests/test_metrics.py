@@ -12,8 +12,8 @@ from cdmodels.evaluation.metrics import (
     LIDIFF_THRESHOLDS,
     METRIC_KEYS,
     chamfer_directions,
-    fscore_auc,
     frame_metrics,
+    fscore_auc,
     jsd_3d,
     jsd_bev,
     linear_chamfer,
@@ -54,12 +54,18 @@ def clouds():
 def test_chamfer_directions_match_brute_force(clouds):
     pred, ref = clouds
     ref_to_pred, pred_to_ref = brute_distances(pred, ref)
-    assert chamfer_directions(pred, ref, squared=False) == pytest.approx((ref_to_pred.mean(), pred_to_ref.mean()), rel=1e-12)
+    assert chamfer_directions(pred, ref, squared=False) == pytest.approx(
+        (ref_to_pred.mean(), pred_to_ref.mean()), rel=1e-12
+    )
     assert chamfer_directions(pred, ref, squared=True) == pytest.approx(
         ((ref_to_pred**2).mean(), (pred_to_ref**2).mean()), rel=1e-12
     )
-    assert squared_chamfer(pred, ref) == pytest.approx(0.5 * ((ref_to_pred**2).mean() + (pred_to_ref**2).mean()), rel=1e-12)
-    assert linear_chamfer(pred, ref) == pytest.approx(0.5 * (ref_to_pred.mean() + pred_to_ref.mean()), rel=1e-12)
+    assert squared_chamfer(pred, ref) == pytest.approx(
+        0.5 * ((ref_to_pred**2).mean() + (pred_to_ref**2).mean()), rel=1e-12
+    )
+    assert linear_chamfer(pred, ref) == pytest.approx(
+        0.5 * (ref_to_pred.mean() + pred_to_ref.mean()), rel=1e-12
+    )
 
 
 def test_three_point_example_by_hand():
@@ -67,7 +73,9 @@ def test_three_point_example_by_hand():
     ref = np.array([[0.0, 0, 0], [1, 1, 0]])
     # ref -> pred: 0 and 1 (to (1,0,0)); pred -> ref: 0, 1, sqrt(2) (from (0,2,0) to (1,1,0)).
     assert chamfer_directions(pred, ref, squared=True) == pytest.approx((0.5, 1.0))
-    assert chamfer_directions(pred, ref, squared=False) == pytest.approx((0.5, (1 + np.sqrt(2)) / 3))
+    assert chamfer_directions(pred, ref, squared=False) == pytest.approx(
+        (0.5, (1 + np.sqrt(2)) / 3)
+    )
     assert squared_chamfer(pred, ref) == pytest.approx(0.75)
     assert linear_chamfer(pred, ref) == pytest.approx(0.25 + (1 + np.sqrt(2)) / 6)
     assert precision_recall_fscore(pred, ref, 1.2) == pytest.approx((2 / 3, 1.0, 0.8))
@@ -90,7 +98,11 @@ def test_fscore_auc_is_lidiffs_normalized_simpson_area(clouds):
     expected = simpson(curve, dx=dx) / simpson(np.ones(len(LIDIFF_THRESHOLDS)), dx=dx)
     assert 0.1 < expected < 0.9  # the example exercises a curve that is neither 0 nor 1
     assert fscore_auc(pred, ref) == pytest.approx(expected, rel=1e-12)
-    assert LIDIFF_THRESHOLDS[0] == 0.05 and LIDIFF_THRESHOLDS[-1] == 0.10 and len(LIDIFF_THRESHOLDS) == 100
+    assert (
+        LIDIFF_THRESHOLDS[0] == 0.05
+        and LIDIFF_THRESHOLDS[-1] == 0.10
+        and len(LIDIFF_THRESHOLDS) == 100
+    )
 
 
 def test_fscore_auc_is_one_when_every_point_is_within_the_smallest_threshold(clouds):
@@ -155,7 +167,8 @@ def test_voxel_iou_bins_metric_coordinates_over_the_whole_box():
     ref = np.array([[30.02, 0.03, 0.04]])
     assert voxel_iou(pred, ref, 0.1) == 1.0
     assert voxel_iou(pred, ref + [0.1, 0, 0], 0.1) == 0.0
-    # Outside the box counts for nothing; the upper edge belongs to the last voxel, as in np.histogramdd.
+    # Outside the box counts for nothing; the upper edge belongs to the last voxel, as in
+    # np.histogramdd.
     assert voxel_iou(np.vstack([pred, [[80.0, 0, 0]]]), ref, 0.1) == 1.0
     assert voxel_iou(np.array([[50.0, 50.0, 50.0]]), np.array([[49.95, 49.95, 49.95]]), 0.1) == 1.0
 
@@ -163,7 +176,14 @@ def test_voxel_iou_bins_metric_coordinates_over_the_whole_box():
 def test_identical_clouds_score_perfectly(clouds):
     _, ref = clouds
     scores = frame_metrics(ref, ref)
-    for key in ("squared_cd", "linear_cd", "squared_cd_ref_to_pred", "linear_cd_pred_to_ref", "jsd_3d", "jsd_bev"):
+    for key in (
+        "squared_cd",
+        "linear_cd",
+        "squared_cd_ref_to_pred",
+        "linear_cd_pred_to_ref",
+        "jsd_3d",
+        "jsd_bev",
+    ):
         assert scores[key] == pytest.approx(0.0, abs=1e-7), key
     for key in ("precision", "recall", "fscore", "iou_0.5", "iou_0.2", "iou_0.1"):
         assert scores[key] == pytest.approx(1.0), key
@@ -172,23 +192,44 @@ def test_identical_clouds_score_perfectly(clouds):
 def test_metrics_are_symmetric_in_pred_and_ref(clouds):
     pred, ref = clouds
     forward, backward = frame_metrics(pred, ref), frame_metrics(ref, pred)
-    for key in ("squared_cd", "linear_cd", "fscore", "jsd_3d", "jsd_bev", "iou_0.5", "iou_0.2", "iou_0.1"):
+    for key in (
+        "squared_cd",
+        "linear_cd",
+        "fscore",
+        "jsd_3d",
+        "jsd_bev",
+        "iou_0.5",
+        "iou_0.2",
+        "iou_0.1",
+    ):
         assert forward[key] == pytest.approx(backward[key], rel=1e-12), key
     assert forward["precision"] == pytest.approx(backward["recall"], rel=1e-12)
-    assert forward["squared_cd_ref_to_pred"] == pytest.approx(backward["squared_cd_pred_to_ref"], rel=1e-12)
-    assert forward["linear_cd_pred_to_ref"] == pytest.approx(backward["linear_cd_ref_to_pred"], rel=1e-12)
+    assert forward["squared_cd_ref_to_pred"] == pytest.approx(
+        backward["squared_cd_pred_to_ref"], rel=1e-12
+    )
+    assert forward["linear_cd_pred_to_ref"] == pytest.approx(
+        backward["linear_cd_ref_to_pred"], rel=1e-12
+    )
 
 
 def test_distance_metrics_are_translation_invariant(clouds):
     pred, ref = clouds
     shift = np.array([3.7, -12.25, 0.9])
     for function in (squared_chamfer, linear_chamfer, fscore_auc):
-        assert function(pred + shift, ref + shift) == pytest.approx(function(pred, ref), rel=1e-9), function.__name__
+        assert function(pred + shift, ref + shift) == pytest.approx(
+            function(pred, ref), rel=1e-9
+        ), function.__name__
     # Grid metrics hold under shifts by whole voxels.
     grid_shift = np.array([2.0, -1.5, 0.5])
-    assert voxel_iou(pred + grid_shift, ref + grid_shift, 0.5) == pytest.approx(voxel_iou(pred, ref, 0.5))
-    assert jsd_3d(pred + grid_shift, ref + grid_shift) == pytest.approx(jsd_3d(pred, ref), rel=1e-12)
-    assert jsd_bev(pred + grid_shift, ref + grid_shift) == pytest.approx(jsd_bev(pred, ref), rel=1e-12)
+    assert voxel_iou(pred + grid_shift, ref + grid_shift, 0.5) == pytest.approx(
+        voxel_iou(pred, ref, 0.5)
+    )
+    assert jsd_3d(pred + grid_shift, ref + grid_shift) == pytest.approx(
+        jsd_3d(pred, ref), rel=1e-12
+    )
+    assert jsd_bev(pred + grid_shift, ref + grid_shift) == pytest.approx(
+        jsd_bev(pred, ref), rel=1e-12
+    )
 
 
 def test_frame_metrics_holds_every_metric_once(clouds):
@@ -241,7 +282,8 @@ def test_bad_parameters_raise_clear_errors(clouds):
 
 
 def test_memory_stays_linear_in_the_number_of_points():
-    """20k x 20k points: a dense distance matrix alone would take 3.2 GB, a dense 0.1 m grid 1 GB."""
+    """20k x 20k points: a dense distance matrix alone would take 3.2 GB, a dense 0.1 m grid 1
+    GB."""
     rng = np.random.default_rng(1)
     big = rng.uniform(-40, 40, size=(20000, 3))
     tracemalloc.start()

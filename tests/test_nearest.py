@@ -1,4 +1,5 @@
-"""NearestInReach against the cKDTree query it replaces in ICP: the same distances and indices, bit for bit."""
+"""NearestInReach against the cKDTree query it replaces in ICP: the same distances and indices, bit
+for bit."""
 
 from __future__ import annotations
 
@@ -49,7 +50,7 @@ def test_equals_ckdtree_at_the_bound():
         directions /= np.linalg.norm(directions, axis=1)[:, None]
         target = directions * bound * (1 + rng.integers(-3, 4, size=(4000, 1)) * 1e-16)
         for row in range(0, 4000, 400):  # one target point at a time: the query point is the origin
-            _assert_same(target[row:row + 400:40], np.zeros((1, 3)), bound)
+            _assert_same(target[row : row + 400 : 40], np.zeros((1, 3)), bound)
         _assert_same(target, rng.normal(scale=0.01, size=(300, 3)), bound)
 
 
@@ -58,7 +59,9 @@ def test_small_targets_and_empty_queries():
     _assert_same(np.array([[0.0, 0.0, 0.0]]), rng.normal(size=(20, 3)), 1.0)
     _assert_same(rng.normal(size=(2, 3)), rng.normal(size=(20, 3)), 1.0)
     _assert_same(rng.normal(size=(50, 3)), np.zeros((0, 3)), 1.0)
-    _assert_same(rng.normal(size=(50, 3)), rng.normal(size=(20, 3)) + 100.0, 1.0)  # nothing within reach
+    _assert_same(
+        rng.normal(size=(50, 3)), rng.normal(size=(20, 3)) + 100.0, 1.0
+    )  # nothing within reach
 
 
 def test_squared_distances_round_as_ckdtree():
@@ -76,7 +79,9 @@ def test_fast_mode_nearest_is_the_brute_force_nearest(bound):
 
     rng = np.random.default_rng(1)
     target = rng.uniform(-5, 5, size=(800, 3))
-    points = np.vstack([target[:400] + rng.normal(scale=0.05, size=(400, 3)), rng.uniform(-6, 6, size=(200, 3))])
+    points = np.vstack(
+        [target[:400] + rng.normal(scale=0.05, size=(400, 3)), rng.uniform(-6, 6, size=(200, 3))]
+    )
     brute = np.sqrt(((points[:, None] - target[None]) ** 2).sum(-1))
     nearest = brute.argmin(axis=1)
     best = brute[np.arange(len(points)), nearest]

@@ -37,4 +37,7 @@ def test_run_options_are_validated_once_and_frozen():
     for bad in ({"workers": 0}, {"fmt": "csv"}, {"backend": "spark"}, {"scheduler": "tcp://h:1"}):
         with pytest.raises(UserError):
             RunOptions(**bad)
-    assert RunOptions(backend="dask", scheduler="tcp://h:1").backend_description() == "dask at tcp://h:1"
+    assert (
+        RunOptions(backend="dask", scheduler="tcp://h:1").backend_description()
+        == "dask at tcp://h:1"
+    )

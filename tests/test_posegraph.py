@@ -33,17 +33,22 @@ def test_exact_edges_pull_perturbed_poses_back_with_the_anchor_fixed():
     information = np.diag([1e4, 1e4, 1e4, 1e3, 1e3, 1e3])
     edges = [
         Edge(i, j, np.linalg.inv(truth[j]) @ truth[i], information)
-        for i in range(10) for j in range(i + 1, min(10, i + 3))
+        for i in range(10)
+        for j in range(i + 1, min(10, i + 3))
     ]
     optimized = optimize(initial, edges, max_correspondence=0.6, anchor=0)
     np.testing.assert_allclose(optimized, truth, atol=1e-6)
 
 
-def _noisy_edges(truth: np.ndarray, neighbours: int, rng: np.random.Generator, information: np.ndarray) -> list[Edge]:
+def _noisy_edges(
+    truth: np.ndarray, neighbours: int, rng: np.random.Generator, information: np.ndarray
+) -> list[Edge]:
     edges = []
     for i in range(len(truth)):
         for j in range(i + 1, min(len(truth), i + neighbours + 1)):
-            noise = make_transform(rotation_from_rotvec(rng.normal(0, 2e-4, 3)), rng.normal(0, 3e-3, 3))
+            noise = make_transform(
+                rotation_from_rotvec(rng.normal(0, 2e-4, 3)), rng.normal(0, 3e-3, 3)
+            )
             edges.append(Edge(i, j, np.linalg.inv(truth[j]) @ truth[i] @ noise, information))
     return edges
 
@@ -58,14 +63,21 @@ def _information(translation: float, rotation: float, seed: int) -> np.ndarray:
 def test_sparse_solver_matches_the_dense_reference_on_noisy_edges():
     rng = np.random.default_rng(3)
     truth = _trajectory(30)
-    initial = np.array([p @ make_transform(rotation_from_rotvec(rng.normal(0, 0.003, 3)), rng.normal(0, 0.05, 3))
-                        for p in truth])
+    initial = np.array(
+        [
+            p
+            @ make_transform(rotation_from_rotvec(rng.normal(0, 0.003, 3)), rng.normal(0, 0.05, 3))
+            for p in truth
+        ]
+    )
     initial[0] = truth[0]
     edges = _noisy_edges(truth, 5, rng, _information(5e3, 5e4, 1))
     sparse = optimize(initial, edges, max_correspondence=0.6)
     dense = optimize_dense(initial, edges, max_correspondence=0.6)
     np.testing.assert_array_equal(sparse[0], initial[0])
-    assert np.abs(sparse[:, :3, 3] - dense[:, :3, 3]).max() < 1e-4  # metres, on 3 mm edge noise and a 5 cm start
+    assert (
+        np.abs(sparse[:, :3, 3] - dense[:, :3, 3]).max() < 1e-4
+    )  # metres, on 3 mm edge noise and a 5 cm start
     assert np.abs(sparse[:, :3, :3] - dense[:, :3, :3]).max() < 2e-5
     # both recover the truth to well within the 5 cm start
     assert np.abs(sparse[:, :3, 3] - truth[:, :3, 3]).max() < 0.01
@@ -74,9 +86,14 @@ def test_sparse_solver_matches_the_dense_reference_on_noisy_edges():
 def test_a_wrong_loop_edge_is_down_weighted():
     truth = _trajectory(12)
     information = np.diag([1e4, 1e4, 1e4, 1e3, 1e3, 1e3])
-    edges = [Edge(i, j, np.linalg.inv(truth[j]) @ truth[i], information)
-             for i in range(12) for j in range(i + 1, min(12, i + 3))]
-    wrong = np.linalg.inv(truth[6]) @ truth[4] @ make_transform(translation=[0.8, -0.5, 0.0])  # 0.94 m off
+    edges = [
+        Edge(i, j, np.linalg.inv(truth[j]) @ truth[i], information)
+        for i in range(12)
+        for j in range(i + 1, min(12, i + 3))
+    ]
+    wrong = (
+        np.linalg.inv(truth[6]) @ truth[4] @ make_transform(translation=[0.8, -0.5, 0.0])
+    )  # 0.94 m off
     edges.append(Edge(4, 6, wrong, information))
     initial = truth.copy()
     initial[5] = truth[5] @ make_transform(translation=[0.1, 0.05, 0.0])

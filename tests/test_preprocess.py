@@ -1,4 +1,5 @@
-"""Per-scan preparation (gtrefine/pipeline/preprocess.py) against hand-made scans with known answers."""
+"""Per-scan preparation (gtrefine/pipeline/preprocess.py) against hand-made scans with known
+answers."""
 
 from __future__ import annotations
 
@@ -47,7 +48,8 @@ class HandSequence:
 
 
 def test_ego_car_returns_and_far_points_are_dropped_at_the_documented_radii():
-    # distances 0.5, 3.4, 3.5 (kept: inclusive), 10, 15 (kept: inclusive), 15.1 -> the 3rd, 4th, 5th survive
+    # distances 0.5, 3.4, 3.5 (kept: inclusive), 10, 15 (kept: inclusive), 15.1 -> the 3rd, 4th, 5th
+    # survive
     xyz = [[0.5, 0, 0], [0, 3.4, 0], [0, 0, 3.5], [6, 8, 0], [9, 12, 0], [0, 15.1, 0]]
     kept, moving = prepare_points(_scan(xyz), None, None, (0, 0), NO_FRUSTUM)
     np.testing.assert_array_equal(kept, np.array(xyz, dtype=np.float64)[[2, 3, 4]])
@@ -64,7 +66,9 @@ def test_moving_classes_252_to_259_are_removed_whatever_their_instance_bits():
     semantic = rng.choice([10, 40, 50, 251, 252, 255, 259, 260], count)
     instance = rng.integers(0, 50, count).astype(np.uint32)
     labels = (instance << 16) | semantic.astype(np.uint32)
-    xyz[:5] = [[1, 0, 0]] * 5  # ego-car returns of a moving class: dropped by range, not counted as moving
+    xyz[:5] = [
+        [1, 0, 0]
+    ] * 5  # ego-car returns of a moving class: dropped by range, not counted as moving
     semantic[:5] = 252
     labels[:5] = 252
     kept, moving = prepare_points(_scan(xyz), labels, None, (0, 0), NO_FRUSTUM)
@@ -73,7 +77,9 @@ def test_moving_classes_252_to_259_are_removed_whatever_their_instance_bits():
     np.testing.assert_allclose(kept, expected.astype(np.float32), atol=0)
     assert moving == int(is_moving[5:].sum()) > 0
     # drop_moving = false keeps them; no labels (a folder recording) keeps them too
-    kept, moving = prepare_points(_scan(xyz), labels, None, (0, 0), NO_FRUSTUM.replace(drop_moving=False))
+    kept, moving = prepare_points(
+        _scan(xyz), labels, None, (0, 0), NO_FRUSTUM.replace(drop_moving=False)
+    )
     assert len(kept) == count - 5 and moving == 0
     kept, moving = prepare_points(_scan(xyz), None, None, (0, 0), NO_FRUSTUM)
     assert len(kept) == count - 5 and moving == 0
@@ -99,19 +105,27 @@ def test_image_size_override_reaches_the_frustum_crop():
         size = (width, height) if width else (100, 50)
         inside = (xyz[:, 0] > 0) & (u >= 0) & (u < size[0]) & (v >= 0) & (v < size[1])
         points = prepare_scan(sequence, 0, config).points
-        np.testing.assert_allclose(points, xyz[inside].astype(np.float32).astype(np.float64), atol=0)
+        np.testing.assert_allclose(
+            points, xyz[inside].astype(np.float32).astype(np.float64), atol=0
+        )
         assert 100 < len(points) < len(xyz) - 1
 
 
 def test_image_size_override_on_the_real_sample_matches_a_hand_projection(mini_root):
     sequence = Sequence(mini_root, "00")
     scan = sequence.scan(2).astype(np.float64)
-    calib = {line.split(":")[0]: np.array(line.split(":")[1].split(), float)
-             for line in (mini_root / "sequences/00/calib.txt").read_text().splitlines() if line.strip()}
+    calib = {
+        line.split(":")[0]: np.array(line.split(":")[1].split(), float)
+        for line in (mini_root / "sequences/00/calib.txt").read_text().splitlines()
+        if line.strip()
+    }
     tr = np.r_[calib["Tr"].reshape(3, 4), [[0, 0, 0, 1]]]
     projected = (calib["P2"].reshape(3, 4) @ tr @ np.c_[scan[:, :3], np.ones(len(scan))].T).T
     depth = projected[:, 2]
-    u, v = projected[:, 0] / np.where(depth > 0, depth, 1), projected[:, 1] / np.where(depth > 0, depth, 1)
+    u, v = (
+        projected[:, 0] / np.where(depth > 0, depth, 1),
+        projected[:, 1] / np.where(depth > 0, depth, 1),
+    )
     distance = np.linalg.norm(scan[:, :3], axis=1)
     in_range = (distance >= 3.5) & (distance <= 15.0)
     counts = {}
@@ -122,28 +136,42 @@ def test_image_size_override_on_the_real_sample_matches_a_hand_projection(mini_r
         assert len(points) == expected.sum()
         np.testing.assert_allclose(points, scan[expected, :3], atol=1e-6)
         counts[(width, height)] = len(points)
-    assert counts[(620, 376)] < 0.8 * counts[(1241, 376)] and counts[(1241, 188)] < 0.9 * counts[(1241, 376)]
+    assert (
+        counts[(620, 376)] < 0.8 * counts[(1241, 376)]
+        and counts[(1241, 188)] < 0.9 * counts[(1241, 376)]
+    )
     # the default is the dataset's own size for the sequence
     assert len(prepare_scan(sequence, 2, GtConfig()).points) == counts[(1241, 376)]
 
 
 def test_full_scan_points_ignore_the_frustum_but_not_moving_classes():
-    xyz = np.array([[5.0, 0, 0], [-5.0, 0, 0], [0, 5.0, 0], [1.0, 0, 0], [25.0, 0, 0], [0, -20.0, 0]])
+    xyz = np.array(
+        [[5.0, 0, 0], [-5.0, 0, 0], [0, 5.0, 0], [1.0, 0, 0], [25.0, 0, 0], [0, -20.0, 0]]
+    )
     labels = np.array([40, 40, 253, 40, 40, 40], np.uint32)
     sequence = HandSequence([_scan(xyz)], labels=[labels], lidar_to_image=CAMERA)
     points = full_scan_points(sequence, 0, ScanConfig(), crop_radius=22.0)
-    np.testing.assert_array_equal(points, xyz[[0, 1, 5]])  # behind the camera kept; moving, ego, far dropped
+    np.testing.assert_array_equal(
+        points, xyz[[0, 1, 5]]
+    )  # behind the camera kept; moving, ego, far dropped
 
 
 def test_scan_cache_evicts_scans_below_the_window_and_prepares_each_scan_once():
     rng = np.random.default_rng(2)
-    scans = [_scan(np.c_[rng.uniform(4, 10, (50, 1)), rng.uniform(-2, 2, (50, 2))]) for _ in range(8)]
+    scans = [
+        _scan(np.c_[rng.uniform(4, 10, (50, 1)), rng.uniform(-2, 2, (50, 2))]) for _ in range(8)
+    ]
     sequence = HandSequence(scans)
     cache = ScanCache(sequence, GtConfig(scan=NO_FRUSTUM))
     first = cache.window(range(0, 3))
     assert sorted(first) == [0, 1, 2] and sequence.reads == [0, 1, 2]
     second = cache.window(range(1, 4))
-    assert sorted(second) == [1, 2, 3] and sequence.reads == [0, 1, 2, 3]  # 1 and 2 reused, not read again
+    assert sorted(second) == [1, 2, 3] and sequence.reads == [
+        0,
+        1,
+        2,
+        3,
+    ]  # 1 and 2 reused, not read again
     assert second[1] is first[1]
     cache.window(range(4, 7))
     assert sequence.reads == [0, 1, 2, 3, 4, 5, 6] and cache.prepared == 7

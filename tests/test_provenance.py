@@ -22,7 +22,9 @@ def test_digests_are_sha256_of_the_bytes_read_in_chunks(tmp_path):
 
 
 def _git(*args: str) -> str:
-    return subprocess.run(["git", "-C", str(REPO), *args], capture_output=True, text=True, check=True).stdout.strip()
+    return subprocess.run(
+        ["git", "-C", str(REPO), *args], capture_output=True, text=True, check=True
+    ).stdout.strip()
 
 
 def test_code_version_names_the_checkouts_commit_and_whether_it_is_dirty():

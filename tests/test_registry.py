@@ -16,7 +16,9 @@ def test_info_reports_the_paper_count():
 
 def test_info_reads_a_toml_and_rejects_unknown_presets(tmp_path):
     (tmp_path / "tiny.toml").write_text("[model]\nencoder_widths = [8, 16]\ndecoder_points = 10\n")
-    result = CliRunner().invoke(main, ["info", "--model", "vae", "--config", str(tmp_path / "tiny.toml")])
+    result = CliRunner().invoke(
+        main, ["info", "--model", "vae", "--config", str(tmp_path / "tiny.toml")]
+    )
     assert result.exit_code == 0, result.output
     assert "| decoder_queries | 160 |" in result.output and "| total |" in result.output
     result = CliRunner().invoke(main, ["info", "--model", "vae", "--config", "huge"])

@@ -14,7 +14,9 @@ def _square_and_pid(value: int) -> tuple[int, int]:
 def test_the_local_runner_returns_every_task_under_its_label():
     tasks = [(f"chunk {i}", (i,)) for i in range(6)]
     results = dict(local_runner(2)(_square_and_pid, tasks))
-    assert {label: square for label, (square, _) in results.items()} == {f"chunk {i}": i * i for i in range(6)}
+    assert {label: square for label, (square, _) in results.items()} == {
+        f"chunk {i}": i * i for i in range(6)
+    }
     assert {pid for _, pid in results.values()} != {os.getpid()}  # the work ran in other processes
 
 

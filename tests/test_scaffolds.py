@@ -5,10 +5,16 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from conftest import ground_wall_box
 
 from cdmodels.errors import ScaffoldError
-from cdmodels.teacher.scaffolds import ScaffoldConfig, build_scaffold, densify, scan_scaffold, target_scaffold
-from conftest import ground_wall_box
+from cdmodels.teacher.scaffolds import (
+    ScaffoldConfig,
+    build_scaffold,
+    densify,
+    scan_scaffold,
+    target_scaffold,
+)
 
 
 def test_target_scaffold_is_the_voxel_deduplicated_target_cut_to_size() -> None:
@@ -17,9 +23,15 @@ def test_target_scaffold_is_the_voxel_deduplicated_target_cut_to_size() -> None:
     scaffold = target_scaffold(target, config)
     assert scaffold.shape == (20000, 3) and scaffold.dtype == np.float32
     cells = np.floor(scaffold.astype(np.float64) / 0.05).astype(np.int64)
-    assert len(np.unique(cells, axis=0)) == len(scaffold)  # at most one point (a centroid) a 0.05 m voxel
-    target_cells = {tuple(cell) for cell in np.floor(target.astype(np.float64) / 0.05).astype(np.int64)}
-    assert {tuple(cell) for cell in cells} <= target_cells  # each in a voxel that the target occupies
+    assert len(np.unique(cells, axis=0)) == len(
+        scaffold
+    )  # at most one point (a centroid) a 0.05 m voxel
+    target_cells = {
+        tuple(cell) for cell in np.floor(target.astype(np.float64) / 0.05).astype(np.int64)
+    }
+    assert {
+        tuple(cell) for cell in cells
+    } <= target_cells  # each in a voxel that the target occupies
     shuffled = target[np.random.default_rng(1).permutation(len(target))]
     np.testing.assert_allclose(scaffold, target_scaffold(shuffled, config), rtol=0, atol=1e-6)
     np.testing.assert_array_equal(scaffold, target_scaffold(target, config))
@@ -39,7 +51,9 @@ def test_scan_scaffold_sizes_crop_and_seed() -> None:
     assert 0.03 < np.median(distance) < 0.12
     np.testing.assert_array_equal(scaffold, scan_scaffold(scan, config))
     assert not np.array_equal(scaffold, scan_scaffold(scan, dataclasses.replace(config, seed=1)))
-    near = scan_scaffold(scan, dataclasses.replace(config, crop_radius=5.0))  # the configured sphere, 3D
+    near = scan_scaffold(
+        scan, dataclasses.replace(config, crop_radius=5.0)
+    )  # the configured sphere, 3D
     assert np.linalg.norm(near, axis=1).max() <= 5.0
     few = scan_scaffold(scan[:100], config)
     assert len(few) <= 100 * config.scan_repeats  # fewer copies than max_points: all kept

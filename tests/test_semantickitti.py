@@ -21,8 +21,12 @@ def test_lidar_pose_is_inv_tr_p_tr_of_a_known_pose(tmp_path):
     tr = make_transform(rotation_from_rotvec([0.02, -1.2, 0.3]), [0.1, -0.2, 0.3])
     lidar_pose = make_transform(rotation_from_rotvec([0.0, 0.0, 0.4]), [5.0, 1.0, 0.2])
     camera_pose = tr @ lidar_pose @ np.linalg.inv(tr)
-    np.testing.assert_allclose(camera_to_lidar_poses(camera_pose[None], tr)[0], lidar_pose, atol=1e-12)
-    np.testing.assert_allclose(lidar_to_camera_poses(lidar_pose[None], tr)[0], camera_pose, atol=1e-12)
+    np.testing.assert_allclose(
+        camera_to_lidar_poses(camera_pose[None], tr)[0], lidar_pose, atol=1e-12
+    )
+    np.testing.assert_allclose(
+        lidar_to_camera_poses(lidar_pose[None], tr)[0], camera_pose, atol=1e-12
+    )
 
 
 def test_real_poses_move_the_lidar_forward_along_x(mini_root):
@@ -38,7 +42,9 @@ def test_real_poses_move_the_lidar_forward_along_x(mini_root):
 def test_poses_round_trip_through_file(tmp_path, mini_root):
     poses = read_camera_poses(mini_root / SEQ / "poses.txt")
     write_camera_poses(tmp_path / "poses.txt", poses)
-    np.testing.assert_allclose(read_camera_poses(tmp_path / "poses.txt"), poses, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(
+        read_camera_poses(tmp_path / "poses.txt"), poses, rtol=1e-9, atol=1e-12
+    )
 
 
 def test_truncated_scan_names_the_file(mini_copy):
@@ -61,7 +67,9 @@ def test_nan_points_name_the_file(mini_copy):
 
 def test_missing_tr_is_an_error_naming_calib(mini_copy):
     calib = mini_copy / SEQ / "calib.txt"
-    calib.write_text("".join(line + "\n" for line in calib.read_text().splitlines() if not line.startswith("Tr")))
+    calib.write_text(
+        "".join(line + "\n" for line in calib.read_text().splitlines() if not line.startswith("Tr"))
+    )
     with pytest.raises(DatasetError, match=r"calib\.txt.*'Tr:'"):
         Sequence(mini_copy, "00")
 
@@ -79,7 +87,9 @@ def test_missing_sequence_folder_names_it(mini_copy):
 
 
 def test_gap_in_scan_names_is_an_error(mini_copy):
-    (mini_copy / SEQ / "velodyne" / "000003.bin").rename(mini_copy / SEQ / "velodyne" / "000009.bin")
+    (mini_copy / SEQ / "velodyne" / "000003.bin").rename(
+        mini_copy / SEQ / "velodyne" / "000009.bin"
+    )
     with pytest.raises(DatasetError, match=r"expected 000003\.bin"):
         Sequence(mini_copy, "00")
 

@@ -5,7 +5,13 @@ import itertools
 import pytest
 import torch
 
-from cdmodels.nn.serialization import adaptive_grid, curve_key, hilbert_key, morton_key, serial_order
+from cdmodels.nn.serialization import (
+    adaptive_grid,
+    curve_key,
+    hilbert_key,
+    morton_key,
+    serial_order,
+)
 
 
 def _cube(bits: int) -> torch.Tensor:

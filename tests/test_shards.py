@@ -9,7 +9,9 @@ from gtrefine.io.shards import FrameStore, shard_name, write_npz_frame, write_sh
 
 def _frames(count=5, seed=0):
     rng = np.random.default_rng(seed)
-    return [(frame, rng.normal(size=(100 + 10 * frame, 3)).astype(np.float32)) for frame in range(count)]
+    return [
+        (frame, rng.normal(size=(100 + 10 * frame, 3)).astype(np.float32)) for frame in range(count)
+    ]
 
 
 def test_parquet_shard_layout_and_lazy_reading(tmp_path):

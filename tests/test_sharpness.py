@@ -5,19 +5,28 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from gtrefine.core.geometry import rotation_from_rotvec
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from gtrefine.core.sharpness import (LOG_2PIE, SharpnessParams, neighbourhood_covariances, neighbourhood_moments,
-                                     point_measures, sharpness, stack_symmetric, symmetric_eigenvalues)
+from gtrefine.core.geometry import rotation_from_rotvec
+from gtrefine.core.sharpness import (
+    LOG_2PIE,
+    SharpnessParams,
+    neighbourhood_covariances,
+    neighbourhood_moments,
+    point_measures,
+    sharpness,
+    stack_symmetric,
+    symmetric_eigenvalues,
+)
 
 SIGMA = 0.01
 RADIUS = 0.5
 
 
-def plane(rng: np.random.Generator, count: int, half: float, sigma: float, height: float = 0.0) -> np.ndarray:
+def plane(
+    rng: np.random.Generator, count: int, half: float, sigma: float, height: float = 0.0
+) -> np.ndarray:
     """Uniform points on the square |x|, |y| <= half at z = height, with Gaussian thickness sigma."""
     return np.c_[rng.uniform(-half, half, (count, 2)), rng.normal(height, sigma, count)]
 
@@ -35,7 +44,8 @@ def test_plane_with_gaussian_thickness_gives_sigma_squared_and_the_disc_entropy(
     assert result.measured == result.points == 2000
     assert result.planar == 2000
     assert result.mpv == pytest.approx(SIGMA**2, rel=0.03)
-    # Neighbours uniform on a disc of radius r (variance r²/4 on each in-plane axis), Gaussian across.
+    # Neighbours uniform on a disc of radius r (variance r²/4 on each in-plane axis), Gaussian
+    # across.
     expected = 0.5 * (3 * LOG_2PIE + np.log((RADIUS**2 / 4) ** 2 * SIGMA**2))
     assert result.mme == pytest.approx(expected, abs=0.03)
     # Every point of the cloud as its own query: the edges change the disc, not the thickness.
@@ -62,10 +72,14 @@ def test_doubled_plane_raises_both_measures_as_computed_by_hand():
     expected_mme = 0.5 * (3 * LOG_2PIE + np.log(in_plane**2 * normal))
     assert result.mme == pytest.approx(expected_mme, abs=0.03)
     base = sharpness(single, params, queries=queries)
-    assert result.mme - base.mme == pytest.approx(0.5 * np.log(normal / SIGMA**2) + np.log(in_plane / (RADIUS**2 / 4)), abs=0.04)
+    assert result.mme - base.mme == pytest.approx(
+        0.5 * np.log(normal / SIGMA**2) + np.log(in_plane / (RADIUS**2 / 4)), abs=0.04
+    )
 
 
-def brute_force(points: np.ndarray, queries: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+def brute_force(
+    points: np.ndarray, queries: np.ndarray, radius: float
+) -> tuple[np.ndarray, np.ndarray]:
     covs, counts = [], []
     for q in queries:
         near = points[np.linalg.norm(points - q, axis=1) <= radius]
@@ -86,8 +100,11 @@ def test_covariances_equal_a_brute_force_reference():
 
 def test_measures_do_not_change_under_a_random_rigid_motion():
     rng = np.random.default_rng(3)
-    cloud = np.r_[plane(rng, 6000, 3.0, 0.02), plane(rng, 6000, 3.0, 0.02)[:, [0, 2, 1]] + [0, 1.5, 1.5],
-                  rng.normal(0, 0.3, (2000, 3)) + [1, -1, 1]]
+    cloud = np.r_[
+        plane(rng, 6000, 3.0, 0.02),
+        plane(rng, 6000, 3.0, 0.02)[:, [0, 2, 1]] + [0, 1.5, 1.5],
+        rng.normal(0, 0.3, (2000, 3)) + [1, -1, 1],
+    ]
     params = SharpnessParams(radius=0.4)
     before = sharpness(cloud, params)
     for seed in range(3):
@@ -113,16 +130,29 @@ def test_lines_are_not_planar_and_sparse_points_are_not_measured():
 
 
 def test_flat_neighbourhoods_have_a_finite_entropy_at_the_floor():
-    grid = np.stack(np.meshgrid(np.arange(20) * 0.05, np.arange(20) * 0.05, [0.0]), -1).reshape(-1, 3)
+    grid = np.stack(np.meshgrid(np.arange(20) * 0.05, np.arange(20) * 0.05, [0.0]), -1).reshape(
+        -1, 3
+    )
     params = SharpnessParams(radius=0.2, eigenvalue_floor=1e-8)
     cov, counts = neighbourhood_covariances(grid, params.radius)
     entropy, variance, planar = point_measures(cov, params)
-    assert np.isfinite(entropy).all() and planar.all()  # edges and corners (half and quarter discs) too
+    assert (
+        np.isfinite(entropy).all() and planar.all()
+    )  # edges and corners (half and quarter discs) too
     np.testing.assert_allclose(variance, 1e-8)
 
 
-@pytest.mark.parametrize("change", [dict(radius=0.0), dict(min_neighbors=3), dict(planarity=0.0),
-                                    dict(planarity=1.5), dict(min_spread=0.0), dict(eigenvalue_floor=0.0)])
+@pytest.mark.parametrize(
+    "change",
+    [
+        dict(radius=0.0),
+        dict(min_neighbors=3),
+        dict(planarity=0.0),
+        dict(planarity=1.5),
+        dict(min_spread=0.0),
+        dict(eigenvalue_floor=0.0),
+    ],
+)
 def test_bad_parameters_are_refused(change):
     with pytest.raises(ValueError):
         SharpnessParams(**change)
@@ -137,7 +167,8 @@ def test_closed_form_eigenvalues_equal_numpys():
     want, got = np.linalg.eigvalsh(cov), symmetric_eigenvalues(cov)
     np.testing.assert_allclose(got / want[:, 2:], want / want[:, 2:], atol=1e-12)
     np.testing.assert_allclose(got[:, 0], want[:, 0], rtol=1e-6)  # the plane variance itself
-    # Repeated eigenvalues (a ball, a disc, a line) cost the trigonometric form digits: 1e-8 of the largest.
+    # Repeated eigenvalues (a ball, a disc, a line) cost the trigonometric form digits: 1e-8 of the
+    # largest.
     special = np.array([np.eye(3) * 0.3, np.diag([1.0, 1.0, 1e-6]), np.diag([1.0, 1e-6, 1e-6])])
     want, got = np.linalg.eigvalsh(special), symmetric_eigenvalues(special)
     np.testing.assert_allclose(got, want, atol=1e-8)
@@ -145,7 +176,8 @@ def test_closed_form_eigenvalues_equal_numpys():
 
 
 def previous_covariances(points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """The implementation before issue 15's speed work (balanced tree, 3x3 stack), kept as a reference."""
+    """The implementation before issue 15's speed work (balanced tree, 3x3 stack), kept as a
+    reference."""
     centred = points - points.mean(axis=0)
     x, y, z = centred.T
     values = np.c_[np.ones(len(centred)), centred, x * x, x * y, x * z, y * y, y * z, z * z]
@@ -162,17 +194,25 @@ def previous_covariances(points: np.ndarray, radius: float) -> tuple[np.ndarray,
     return cov, counts
 
 
-def previous_sharpness(points: np.ndarray, params: SharpnessParams) -> tuple[float, float, int, int]:
+def previous_sharpness(
+    points: np.ndarray, params: SharpnessParams
+) -> tuple[float, float, int, int]:
     cov, counts = previous_covariances(points, params.radius)
     enough = counts >= params.min_neighbors
     entropy, variance, planar = point_measures(cov[enough], params)
-    return (float(entropy.mean()) if len(entropy) else np.nan, float(variance[planar].mean()) if planar.any() else np.nan,
-            int(enough.sum()), int(planar.sum()))
+    return (
+        float(entropy.mean()) if len(entropy) else np.nan,
+        float(variance[planar].mean()) if planar.any() else np.nan,
+        int(enough.sum()),
+        int(planar.sum()),
+    )
 
 
 def voxelized(points: np.ndarray, size: float) -> np.ndarray:
     """One point a voxel (the mean of its points), as the build's voxel grid gives."""
-    _, inverse, counts = np.unique(np.floor(points / size).astype(np.int64), axis=0, return_inverse=True, return_counts=True)
+    _, inverse, counts = np.unique(
+        np.floor(points / size).astype(np.int64), axis=0, return_inverse=True, return_counts=True
+    )
     sums = np.zeros((len(counts), 3))
     np.add.at(sums, inverse.ravel(), points)
     return sums / counts[:, None]
@@ -182,9 +222,13 @@ def clouds_for_equality() -> dict[str, tuple[np.ndarray, float]]:
     rng = np.random.default_rng(6)
     flat = plane(rng, 6000, 2.0, 0.01)
     doubled = np.r_[flat, plane(rng, 6000, 2.0, 0.01, height=0.08)]
-    street = np.r_[plane(rng, 20_000, 6.0, 0.02), plane(rng, 8000, 6.0, 0.03)[:, [0, 2, 1]] + [0, 4, 2],
-                   rng.normal(0, 0.6, (4000, 3)) + [2, -2, 1.5]] + [350.0, -120.0, 4.0]
-    # Exact binary coordinates, symmetric about 0: neighbours at exactly the radius (ties) are common.
+    street = np.r_[
+        plane(rng, 20_000, 6.0, 0.02),
+        plane(rng, 8000, 6.0, 0.03)[:, [0, 2, 1]] + [0, 4, 2],
+        rng.normal(0, 0.6, (4000, 3)) + [2, -2, 1.5],
+    ] + [350.0, -120.0, 4.0]
+    # Exact binary coordinates, symmetric about 0: neighbours at exactly the radius (ties) are
+    # common.
     axis = (np.arange(-8, 8) + 0.5) * 0.125
     grid = np.stack(np.meshgrid(axis, axis, axis[:6]), -1).reshape(-1, 3)
     return {
@@ -202,13 +246,17 @@ def test_moments_equal_the_previous_implementation_and_brute_force(name):
     points, radius = clouds_for_equality()[name]
     moments, counts = neighbourhood_moments(points, radius)
     want_cov, want_counts = previous_covariances(points, radius)
-    np.testing.assert_array_equal(counts, want_counts)  # the same pairs, ties at the radius included
+    np.testing.assert_array_equal(
+        counts, want_counts
+    )  # the same pairs, ties at the radius included
     scale = np.abs(want_cov).max()
     np.testing.assert_allclose(stack_symmetric(moments), want_cov, rtol=0, atol=1e-12 * scale)
     cov, _ = neighbourhood_covariances(points, radius)
     np.testing.assert_array_equal(cov, stack_symmetric(moments))
     sample = np.random.default_rng(7).choice(len(points), 300, replace=False)
-    centred = points - points.mean(axis=0)  # the ties at the radius are decided on centred coordinates
+    centred = points - points.mean(
+        axis=0
+    )  # the ties at the radius are decided on centred coordinates
     brute_cov, brute_counts = brute_force(centred, centred[sample], radius)
     np.testing.assert_array_equal(counts[sample], brute_counts)
     np.testing.assert_allclose(cov[sample], brute_cov, rtol=0, atol=1e-11 * scale)

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
-
 from conftest import without_poses
+
 from gtrefine.cli import main
 from gtrefine.errors import PoseError
 from gtrefine.io.provenance import file_sha256
@@ -222,11 +222,28 @@ def test_cli_v3_map_after_gtrefine_poses_equals_lidiffs_on_the_refined_poses(lab
 
 
 def test_v3_map_refuses_poses_the_smear_check_flagged(drifting_root, tmp_path, stalled_odometry):
-    """Stalled estimated poses: gtrefine map --variant v3 stops as the build does, unless accepted."""
+    """Stalled estimated poses: gtrefine map --variant v3 stops as the build does, unless
+    accepted."""
     root, out = without_poses(tmp_path, drifting_root), tmp_path / "out"
     runner = CliRunner()
-    assert runner.invoke(main, ["poses", "--root", str(root), "--seq", "00", "--out", str(out), "--quiet"]).exit_code == 0
-    command = ["map", "--root", str(root), "--seq", "00", "--variant", "v3", "--out", str(out), "--quiet"]
+    assert (
+        runner.invoke(
+            main, ["poses", "--root", str(root), "--seq", "00", "--out", str(out), "--quiet"]
+        ).exit_code
+        == 0
+    )
+    command = [
+        "map",
+        "--root",
+        str(root),
+        "--seq",
+        "00",
+        "--variant",
+        "v3",
+        "--out",
+        str(out),
+        "--quiet",
+    ]
     refused = runner.invoke(main, command)
     assert refused.exit_code == 1 and "smear check failed" in refused.stderr
     assert not (out / "map").exists()

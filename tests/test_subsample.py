@@ -29,7 +29,9 @@ def test_independent_of_input_order_and_deterministic_cut() -> None:
     shuffled = voxel_subsample(points[rng.permutation(len(points))], 0.05, max_points=20000, seed=3)
     assert first.shape == (20000, 3)
     np.testing.assert_array_equal(first, voxel_subsample(points, 0.05, max_points=20000, seed=3))
-    np.testing.assert_allclose(first, shuffled, rtol=0, atol=1e-6)  # the same cells; sums in another order
+    np.testing.assert_allclose(
+        first, shuffled, rtol=0, atol=1e-6
+    )  # the same cells; sums in another order
     assert not np.array_equal(first, voxel_subsample(points, 0.05, max_points=20000, seed=4))
 
 

@@ -14,20 +14,29 @@ from click.testing import CliRunner
 from gtrefine.cli import main
 from gtrefine.config import ConfigError, to_toml
 from gtrefine.core.geometry import transform_points
-from gtrefine.datasets.semantickitti import Sequence, camera_to_lidar_poses, read_camera_poses, moving_mask
+from gtrefine.datasets.semantickitti import (
+    Sequence,
+    camera_to_lidar_poses,
+    moving_mask,
+    read_camera_poses,
+)
 from gtrefine.synth import SynthConfig, load_synth_config, synthesize
 from gtrefine.synth.drift import drifted_poses, relative_errors
 from gtrefine.synth.lidar import Scanner
 
 FRAMES = 8
-# Fewer azimuth steps, a shorter street and a thinner surface than the defaults: same scene kinds, 4x faster.
-SMALL = SynthConfig(azimuth_steps=500, margin=40.0, ground_half_width=40.0, surface_radius=12.0, surface_spacing=0.1)
+# Fewer azimuth steps, a shorter street and a thinner surface than the defaults: same scene kinds,
+# 4x faster.
+SMALL = SynthConfig(
+    azimuth_steps=500, margin=40.0, ground_half_width=40.0, surface_radius=12.0, surface_spacing=0.1
+)
 
 
 def digests(folder: Path) -> dict[str, str]:
     return {
         str(path.relative_to(folder)): hashlib.sha256(path.read_bytes()).hexdigest()
-        for path in sorted(folder.rglob("*")) if path.is_file()
+        for path in sorted(folder.rglob("*"))
+        if path.is_file()
     }
 
 
@@ -46,8 +55,10 @@ def sequence(root) -> Sequence:
 def surface_scene(folder: Path) -> o3d.t.geometry.RaycastingScene:
     with np.load(folder / "surface.npz", allow_pickle=False) as surface:
         scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(surface["vertices"].astype(np.float32)),
-                            o3d.core.Tensor(surface["triangles"].astype(np.uint32)))
+        scene.add_triangles(
+            o3d.core.Tensor(surface["vertices"].astype(np.float32)),
+            o3d.core.Tensor(surface["triangles"].astype(np.uint32)),
+        )
     return scene
 
 
@@ -77,12 +88,17 @@ def test_scans_hold_nearly_one_point_per_ray(sequence):
 def test_calibration_is_kitti_like(sequence):
     tr = sequence.calib.Tr
     assert not np.allclose(tr, np.eye(4))
-    nominal = np.array([[0, -1, 0], [0, 0, -1], [1, 0, 0]])  # camera x = -lidar y, y = -lidar z, z = lidar x
+    nominal = np.array(
+        [[0, -1, 0], [0, 0, -1], [1, 0, 0]]
+    )  # camera x = -lidar y, y = -lidar z, z = lidar x
     assert np.abs(tr[:3, :3] - nominal).max() < 0.02
     assert 0 < np.abs(tr[:3, 3]).max() < 0.5
     width, height = sequence.image_size
     principal = sequence.calib.P2[:2, 2]
-    assert abs(principal[0] - width / 2) < 0.05 * width and abs(principal[1] - height / 2) < 0.05 * height
+    assert (
+        abs(principal[0] - width / 2) < 0.05 * width
+        and abs(principal[1] - height / 2) < 0.05 * height
+    )
 
 
 def test_camera_and_lidar_poses_agree(root, sequence):
@@ -103,7 +119,9 @@ def test_true_poses_put_static_points_on_the_true_surface(root, sequence):
         labels = sequence.labels(index, len(scan))
         static = ~moving_mask(labels)
         near = np.linalg.norm(scan[:, :3], axis=1) < 40
-        distance = distance_to(scene, transform_points(scan[static & near, :3], sequence.poses[index]))
+        distance = distance_to(
+            scene, transform_points(scan[static & near, :3], sequence.poses[index])
+        )
         assert np.median(distance) < 1.5 * SMALL.range_noise
         assert np.quantile(distance, 0.9) < 4 * SMALL.range_noise
         # Moving cars are not part of the static surface.
@@ -120,10 +138,14 @@ def test_surface_samples_lie_on_the_mesh_near_the_trajectory(root, sequence):
     assert points.dtype == np.float32 and len(points) == len(labels) > 10_000
     assert not moving_mask(labels).any()
     assert {40, 48, 50} <= set(np.unique(labels & 0xFFFF).tolist())
-    assert distance_to(surface_scene(folder), points).max() < 2e-4  # compact triangles: exact distances
+    assert (
+        distance_to(surface_scene(folder), points).max() < 2e-4
+    )  # compact triangles: exact distances
     track = sequence.poses[:, :2, 3]
     horizontal = np.linalg.norm(points[:, None, :2] - track[None], axis=2).min(axis=1)
-    assert horizontal.max() < SMALL.surface_radius + 1.0  # the track between poses is within a metre of them
+    assert (
+        horizontal.max() < SMALL.surface_radius + 1.0
+    )  # the track between poses is within a metre of them
 
 
 def test_moving_cars_carry_moving_labels_and_move(sequence):
@@ -176,7 +198,9 @@ def test_written_poses_drift_from_the_truth(root, sequence):
     scan = sequence.scan(FRAMES - 1)
     static = scan[~moving_mask(sequence.labels(FRAMES - 1, len(scan))), :3]
     scene = surface_scene(root / "sequences" / "00")
-    assert np.median(distance_to(scene, transform_points(static, written[-1]))) > 2 * SMALL.range_noise
+    assert (
+        np.median(distance_to(scene, transform_points(static, written[-1]))) > 2 * SMALL.range_noise
+    )
 
 
 def test_drift_scale_multiplies_the_error_and_zero_is_exact(sequence):
@@ -220,7 +244,18 @@ def test_cli_writes_refuses_to_overwrite_and_replaces(tmp_path):
     config_file = tmp_path / "small.toml"
     config_file.write_text(to_toml(SMALL))
     out = tmp_path / "out"
-    command = ["synth", str(out), "--seq", "05", "--scans", "3", "--seed", "2", "--config", str(config_file)]
+    command = [
+        "synth",
+        str(out),
+        "--seq",
+        "05",
+        "--scans",
+        "3",
+        "--seed",
+        "2",
+        "--config",
+        str(config_file),
+    ]
     result = CliRunner().invoke(main, command + ["--drift", "0", "--speed", "0.8"])
     assert result.exit_code == 0, result.output
     folder = out / "sequences" / "05"
@@ -229,7 +264,9 @@ def test_cli_writes_refuses_to_overwrite_and_replaces(tmp_path):
     assert abs(np.linalg.norm(Sequence(out, "05").poses[1, :3, 3]) - 0.8) < 0.15
     assert "frame to frame" in result.output
     refused = CliRunner().invoke(main, command)
-    assert refused.exit_code != 0 and "--overwrite" in refused.output and str(folder) in refused.output
+    assert (
+        refused.exit_code != 0 and "--overwrite" in refused.output and str(folder) in refused.output
+    )
     replaced = CliRunner().invoke(main, command + ["--overwrite"])
     assert replaced.exit_code == 0, replaced.output
     assert (folder / "poses.txt").read_bytes() != (folder / "poses_true.txt").read_bytes()
@@ -259,7 +296,9 @@ def test_odometry_drift_is_the_same_error_on_every_increment():
     window end is the same at frame 20 as at frame 1,900, where the walking bias has grown."""
     truth = _straight(2000)
     quiet = dict(noise_translation=0.0, noise_rotation_deg=0.0)
-    odometry = drifted_poses(truth, SynthConfig(drift_mode="odometry", **quiet), np.random.default_rng(0))
+    odometry = drifted_poses(
+        truth, SynthConfig(drift_mode="odometry", **quiet), np.random.default_rng(0)
+    )
     walk = drifted_poses(truth, SynthConfig(**quiet), np.random.default_rng(0))
     steps = [np.linalg.inv(odometry[j - 1]) @ odometry[j] for j in (1, 999, 1999)]
     np.testing.assert_allclose(steps[1], steps[0], atol=1e-12)
@@ -285,8 +324,20 @@ def test_synth_corpus_writes_separate_streets_and_names_the_splits(tmp_path):
     config_file = tmp_path / "small.toml"
     config_file.write_text(to_toml(SMALL))
     out = tmp_path / "corpus"
-    command = ["synth-corpus", str(out), "--train", "2", "--val", "1", "--scans", "2", "--seed", "5",
-               "--config", str(config_file)]
+    command = [
+        "synth-corpus",
+        str(out),
+        "--train",
+        "2",
+        "--val",
+        "1",
+        "--scans",
+        "2",
+        "--seed",
+        "5",
+        "--config",
+        str(config_file),
+    ]
     result = CliRunner().invoke(main, command)
     assert result.exit_code == 0, result.output
     corpus = json.loads((out / "corpus.json").read_text())
@@ -295,8 +346,11 @@ def test_synth_corpus_writes_separate_streets_and_names_the_splits(tmp_path):
     settings = [load_synth_config(folder / "synth.toml") for folder in folders]
     for k, (street, config) in enumerate(zip(corpus["streets"], settings)):
         assert street["seed"] == 5 + k
-        assert (out / "sequences" / street["sequence"] / "synth.toml").read_text().startswith(
-            f"# synthetic sequence {street['sequence']}: 2 frames, seed {5 + k}")
+        assert (
+            (out / "sequences" / street["sequence"] / "synth.toml")
+            .read_text()
+            .startswith(f"# synthetic sequence {street['sequence']}: 2 frames, seed {5 + k}")
+        )
         for name, (low, high) in STREET_RANGES.items():
             assert getattr(config, name) == street[name]
             assert low <= street[name] <= high or k == 0

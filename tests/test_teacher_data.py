@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from cdmodels.errors import ConfigError
 from cdmodels.data import FrameIndex
-from cdmodels.teacher.encoders import subsample_scan
-from cdmodels.teacher.partial_scan import sequence_partial_scan
-from cdmodels.teacher.model import TeacherConfig
+from cdmodels.errors import ConfigError
 from cdmodels.teacher.data import ScanTargetPairs, collate_pairs
+from cdmodels.teacher.encoders import subsample_scan
+from cdmodels.teacher.model import TeacherConfig
+from cdmodels.teacher.partial_scan import sequence_partial_scan
 from cdmodels.teacher.train import load_teacher_config
 from gtrefine.datasets.semantickitti import DatasetError, Sequence
 from gtrefine.io.shards import FrameStore, shard_name, write_shard
@@ -43,9 +43,11 @@ def test_items_pair_each_frames_own_scan_with_its_target(teacher_data, config):
     target = item["target"].numpy()
     assert len(target) == config.scaffold.max_points
     store = FrameStore(teacher_data / "gt" / "v2" / "00")
-    assert nearest(target, store.read(2)).max() < 0.05 * np.sqrt(3)  # voxel centroids of frame 2's target
+    assert nearest(target, store.read(2)).max() < 0.05 * np.sqrt(
+        3
+    )  # voxel centroids of frame 2's target
     assert np.median(nearest(target, store.read(1))) > 0.1  # and not of another frame's
-    (kind, view), = item["views"].items()
+    ((kind, view),) = item["views"].items()
     assert kind == "target"
     torch.testing.assert_close(view["scaffold"], item["target"])
     torch.testing.assert_close(view["x0"], item["target"])
@@ -58,21 +60,26 @@ def test_draws_follow_seed_epoch_and_frame_only(teacher_data, config):
     torch.testing.assert_close(first["views"]["target"]["noise"], again["views"]["target"]["noise"])
     dataset.set_epoch(1)
     other = dataset[1]
-    assert other["views"]["target"]["t"] != first["views"]["target"]["t"] or \
-        not torch.equal(other["views"]["target"]["noise"], first["views"]["target"]["noise"])
+    assert other["views"]["target"]["t"] != first["views"]["target"]["t"] or not torch.equal(
+        other["views"]["target"]["noise"], first["views"]["target"]["noise"]
+    )
     assert not torch.equal(other["target"], first["target"])  # another 600-point cut of the frame
     validation = pairs(teacher_data, config, kinds=("target",), fixed_epoch=0)
     validation.set_epoch(5)
-    torch.testing.assert_close(validation[1]["views"]["target"]["noise"], first["views"]["target"]["noise"])
+    torch.testing.assert_close(
+        validation[1]["views"]["target"]["noise"], first["views"]["target"]["noise"]
+    )
     # a second view does not move the first one's draws
     both = pairs(teacher_data, config, kinds=("target", "scan"), fixed_epoch=0)[1]
     torch.testing.assert_close(both["views"]["target"]["noise"], first["views"]["target"]["noise"])
     assert both["views"]["target"]["t"] == first["views"]["target"]["t"]
 
 
-def test_scan_views_come_from_the_scan_alone_and_back_to_their_nearest_target_point(teacher_data, config):
+def test_scan_views_come_from_the_scan_alone_and_back_to_their_nearest_target_point(
+    teacher_data, config
+):
     item = pairs(teacher_data, config, scaffold_mix=1.0)[0]
-    (kind, view), = item["views"].items()
+    ((kind, view),) = item["views"].items()
     assert kind == "scan"
     scaffold, x0, target = view["scaffold"].numpy(), view["x0"].numpy(), item["target"].numpy()
     assert (np.linalg.norm(scaffold, axis=1) <= config.scaffold.crop_radius).all()
@@ -80,13 +87,21 @@ def test_scan_views_come_from_the_scan_alone_and_back_to_their_nearest_target_po
     other = pairs(teacher_data, config, variant="v1", scaffold_mix=1.0)[0]["views"]["scan"]
     np.testing.assert_array_equal(other["scaffold"].numpy(), scaffold)
     assert not np.array_equal(other["x0"].numpy(), x0)
-    fixed = [pairs(teacher_data, config, variant=v, kinds=("scan",), fixed_epoch=0)[0]["views"]["scan"]["scaffold"]
-             for v in ("v1", "v2")]  # validation / evaluation
+    fixed = [
+        pairs(teacher_data, config, variant=v, kinds=("scan",), fixed_epoch=0)[0]["views"]["scan"][
+            "scaffold"
+        ]
+        for v in ("v1", "v2")
+    ]  # validation / evaluation
     np.testing.assert_array_equal(fixed[0].numpy(), fixed[1].numpy())
     brute = target[np.linalg.norm(scaffold[:, None] - target[None], axis=-1).argmin(axis=1)]
     np.testing.assert_array_equal(x0, brute)
-    scan = sequence_partial_scan(Sequence(teacher_data / "kitti", "00", require_poses=False), 0, config.scan)
-    assert nearest(scaffold, scan).max() < 6 * config.scaffold.scan_jitter  # jittered copies of scan points
+    scan = sequence_partial_scan(
+        Sequence(teacher_data / "kitti", "00", require_poses=False), 0, config.scan
+    )
+    assert (
+        nearest(scaffold, scan).max() < 6 * config.scaffold.scan_jitter
+    )  # jittered copies of scan points
     mixed = pairs(teacher_data, config, scaffold_mix=0.5)
     kinds = []
     for epoch in range(4):
@@ -101,18 +116,26 @@ def test_pairing_errors_say_what_is_wrong(teacher_data, config, tmp_path):
     with pytest.raises(ConfigError, match="no SemanticKITTI root: pass --root"):
         ScanTargetPairs(FrameIndex(teacher_data / "gt", "v2", ("00",)), "", config, seed=0)
     with pytest.raises(DatasetError, match=r"sequences/00/velodyne: sequence folder not found"):
-        ScanTargetPairs(FrameIndex(teacher_data / "gt", "v2", ("00",)), tmp_path / "nothing", config, seed=0)
-    with pytest.raises(FileNotFoundError, match=r"split needs sequence folder\(s\) 00.*present: none"):
+        ScanTargetPairs(
+            FrameIndex(teacher_data / "gt", "v2", ("00",)), tmp_path / "nothing", config, seed=0
+        )
+    with pytest.raises(
+        FileNotFoundError, match=r"split needs sequence folder\(s\) 00.*present: none"
+    ):
         FrameIndex(teacher_data / "gt", "v3", ("00",))
     gt = tmp_path / "gt"
     store = FrameStore(teacher_data / "gt" / "v2" / "00")
     write_shard(gt / "v2" / "00" / shard_name(0, 6), [(f, store.read(f % 4)) for f in range(6)])
-    with pytest.raises(DatasetError, match=r"frames 4, 5 have no scan in .*velodyne \(4 scans, 000000 .. 000003\)"):
+    with pytest.raises(
+        DatasetError, match=r"frames 4, 5 have no scan in .*velodyne \(4 scans, 000000 .. 000003\)"
+    ):
         ScanTargetPairs(FrameIndex(gt, "v2", ("00",)), teacher_data / "kitti", config, seed=0)
     shutil.rmtree(gt / "v2" / "00")
     write_shard(gt / "v2" / "00" / shard_name(0, 4), [(f, store.read(f)) for f in range(4)])
     (gt / "v2" / "00" / "manifest.json").write_text(json.dumps({"inputs": {"scans": 40}}))
-    with pytest.raises(DatasetError, match=r"was built from 40 scans \(manifest.json\), but .* holds 4"):
+    with pytest.raises(
+        DatasetError, match=r"was built from 40 scans \(manifest.json\), but .* holds 4"
+    ):
         ScanTargetPairs(FrameIndex(gt, "v2", ("00",)), teacher_data / "kitti", config, seed=0)
     with pytest.raises(ValueError, match="choose one of target, scan"):
         pairs(teacher_data, config, kinds=("mixed",))

@@ -6,16 +6,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import ground_wall_box
 
-from cdmodels.teacher.diffusion import DiffusionConfig
-from cdmodels.evaluation.metrics import squared_chamfer
-from cdmodels.teacher.scaffolds import scan_scaffold, target_scaffold
-from cdmodels.errors import ConfigError
 from cdmodels.config import load_tables, tables_from_dict, to_toml
+from cdmodels.errors import ConfigError
+from cdmodels.evaluation.metrics import squared_chamfer
+from cdmodels.teacher.diffusion import DiffusionConfig
 from cdmodels.teacher.encoders import EncoderConfig
 from cdmodels.teacher.model import PRESETS, StageTimer, Teacher, TeacherConfig, parameter_counts
+from cdmodels.teacher.scaffolds import scan_scaffold, target_scaffold
 from cdmodels.teacher.train import SCHEMA, load_teacher_config
-from conftest import ground_wall_box
 
 PIPELINES = Path(__file__).resolve().parents[1] / "pipelines" / "teacher"
 
@@ -27,7 +27,9 @@ PIPELINES = Path(__file__).resolve().parents[1] / "pipelines" / "teacher"
 def test_pipeline_files_are_the_presets(name: str, tmp_path: Path) -> None:
     assert load_teacher_config(PIPELINES / f"{name}.toml") == TeacherConfig.preset(name)
     assert load_teacher_config(name) == PRESETS[name]
-    tables = load_tables(SCHEMA, PIPELINES / f"{name}.toml")  # the run tables too, through cdmodels.config
+    tables = load_tables(
+        SCHEMA, PIPELINES / f"{name}.toml"
+    )  # the run tables too, through cdmodels.config
     (tmp_path / "again.toml").write_text(to_toml(tables))
     assert load_tables(SCHEMA, tmp_path / "again.toml") == tables
 
@@ -35,18 +37,26 @@ def test_pipeline_files_are_the_presets(name: str, tmp_path: Path) -> None:
 @pytest.mark.parametrize("name, model", [("mixed", "paper"), ("demo-mixed", "demo")])
 def test_fine_tune_files_mix_scaffolds_on_their_presets_model(name: str, model: str) -> None:
     tables = load_tables(SCHEMA, PIPELINES / f"{name}.toml")
-    assert TeacherConfig.from_tables(tables) == PRESETS[model] and tables["data"].scaffold_mix == 0.5
+    assert (
+        TeacherConfig.from_tables(tables) == PRESETS[model] and tables["data"].scaffold_mix == 0.5
+    )
 
 
 def test_config_errors_name_the_table_and_key(tmp_path: Path) -> None:
     def load(values):
         return TeacherConfig.from_tables(tables_from_dict(SCHEMA, values, "run.toml"))
 
-    with pytest.raises(ConfigError, match=r"unknown key in \[denoiser\] 'chanels' \(did you mean 'channels'\?\)"):
+    with pytest.raises(
+        ConfigError, match=r"unknown key in \[denoiser\] 'chanels' \(did you mean 'channels'\?\)"
+    ):
         load({"denoiser": {"chanels": [1]}})
-    with pytest.raises(ConfigError, match=r"unknown table '\[diffuson\]' \(did you mean '\[diffusion\]'\?\)"):
+    with pytest.raises(
+        ConfigError, match=r"unknown table '\[diffuson\]' \(did you mean '\[diffusion\]'\?\)"
+    ):
         load({"diffuson": {}})
-    with pytest.raises(ConfigError, match=r"run\.toml: diffusion\.inference_t = 'x' must be an integer"):
+    with pytest.raises(
+        ConfigError, match=r"run\.toml: diffusion\.inference_t = 'x' must be an integer"
+    ):
         load({"diffusion": {"inference_t": "x"}})
     with pytest.raises(ConfigError, match=r"run\.toml: \[encoder\] channels"):
         load({"encoder": {"channels": [16, 32]}})  # depths and heads still have 4 entries
@@ -71,8 +81,12 @@ def test_sonata_parameter_count_needs_no_package() -> None:
 
 
 @pytest.mark.parametrize("data_scale, steps", [(1.0, 1), (2.0, 1), (1.0, 4), (3.0, 3)])
-def test_predict_with_the_true_noise_returns_the_scaffold_in_metres(data_scale: float, steps: int) -> None:
-    config = dataclasses.replace(TeacherConfig.preset("small"), diffusion=DiffusionConfig(data_scale=data_scale))
+def test_predict_with_the_true_noise_returns_the_scaffold_in_metres(
+    data_scale: float, steps: int
+) -> None:
+    config = dataclasses.replace(
+        TeacherConfig.preset("small"), diffusion=DiffusionConfig(data_scale=data_scale)
+    )
     teacher = Teacher(config).double()
     scaffold = torch.from_numpy(ground_wall_box(300).astype(np.float64))
     clean = scaffold / data_scale
@@ -90,12 +104,20 @@ def test_forward_is_the_mean_of_per_frame_eps_losses() -> None:
     torch.manual_seed(0)
     teacher = Teacher(TeacherConfig.preset("small"))
     scans = [torch.from_numpy(ground_wall_box(200)), torch.from_numpy(ground_wall_box(120, seed=4))]
-    targets = [torch.from_numpy(ground_wall_box(400, seed=1)), torch.from_numpy(ground_wall_box(250, seed=2))]  # sizes differ
-    noise = [torch.randn(target.shape, generator=torch.Generator().manual_seed(k)) for k, target in enumerate(targets)]
+    targets = [
+        torch.from_numpy(ground_wall_box(400, seed=1)),
+        torch.from_numpy(ground_wall_box(250, seed=2)),
+    ]  # sizes differ
+    noise = [
+        torch.randn(target.shape, generator=torch.Generator().manual_seed(k))
+        for k, target in enumerate(targets)
+    ]
     out = teacher(scans, targets, targets, noise, [30, 700])
     assert out["frame_loss"].shape == (2,)
     for k in range(2):  # target scaffold: the eps to predict is the drawn noise itself
-        torch.testing.assert_close(out["frame_loss"][k], torch.mean((out["eps_hat"][k] - noise[k]) ** 2))
+        torch.testing.assert_close(
+            out["frame_loss"][k], torch.mean((out["eps_hat"][k] - noise[k]) ** 2)
+        )
     torch.testing.assert_close(out["loss"], out["frame_loss"].mean())
     # a scan scaffold: the eps to predict adds the way from each scaffold point to its x0
     shifted = targets[0] + torch.tensor([0.1, 0.0, 0.0])
@@ -104,7 +126,9 @@ def test_forward_is_the_mean_of_per_frame_eps_losses() -> None:
     torch.testing.assert_close(step.eps, noise[0] + signal / sigma * (shifted - targets[0]))
     torch.testing.assert_close(teacher.schedule.x0_from_eps(step.x_t, 200, step.eps), targets[0])
     out["loss"].backward()
-    assert all(p.grad is not None for p in teacher.encoder.parameters())  # trained with the denoiser
+    assert all(
+        p.grad is not None for p in teacher.encoder.parameters()
+    )  # trained with the denoiser
 
 
 def test_complete_times_every_stage() -> None:
@@ -115,9 +139,17 @@ def test_complete_times_every_stage() -> None:
     timer = StageTimer("cpu")
     completion = teacher.complete(scan, scaffold, points=1500, timer=timer)
     assert completion.shape == (1500, 3) and completion.dtype == np.float32
-    assert set(timer.seconds) == {"preparation", "transfers", "encoder", "denoiser", "densification"}
+    assert set(timer.seconds) == {
+        "preparation",
+        "transfers",
+        "encoder",
+        "denoiser",
+        "densification",
+    }
     assert all(seconds > 0 for seconds in timer.seconds.values())
-    np.testing.assert_array_equal(completion, teacher.complete(scan, scaffold, points=1500))  # seeded
+    np.testing.assert_array_equal(
+        completion, teacher.complete(scan, scaffold, points=1500)
+    )  # seeded
 
 
 @pytest.mark.slow

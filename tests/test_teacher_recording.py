@@ -127,9 +127,20 @@ def test_without_rerun_complete_says_what_to_install_before_any_work(tmp_path, m
     monkeypatch.setitem(sys.modules, "rerun", None)
     (tmp_path / "scan.bin").write_bytes(b"")
     (tmp_path / "ckpt.pt").write_bytes(b"")
-    result = CliRunner().invoke(main, ["complete", "--ckpt", str(tmp_path / "ckpt.pt"), "--scan",
-                                       str(tmp_path / "scan.bin"), "--out", str(tmp_path / "c.ply"),
-                                       "--rrd", str(tmp_path / "c.rrd")])
+    result = CliRunner().invoke(
+        main,
+        [
+            "complete",
+            "--ckpt",
+            str(tmp_path / "ckpt.pt"),
+            "--scan",
+            str(tmp_path / "scan.bin"),
+            "--out",
+            str(tmp_path / "c.ply"),
+            "--rrd",
+            str(tmp_path / "c.rrd"),
+        ],
+    )
     assert result.exit_code == 2
     assert result.output.strip().count("\n") == 0 and "clouddiffusion[view]" in result.output
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt.pt", "scan.bin"]

@@ -8,16 +8,21 @@ import torch
 from click.testing import CliRunner
 
 from cdmodels.cli import main
-from cdmodels.errors import ConfigError
 from cdmodels.config import load_tables
+from cdmodels.errors import ConfigError
 from cdmodels.teacher.train import SCHEMA, teacher_task
-from cdmodels.train import with_overrides
-from cdmodels.train import fit, load_checkpoint, training_run
+from cdmodels.train import fit, load_checkpoint, training_run, with_overrides
 
 
 def tables_of(teacher_data, **changes):
-    overrides = {"data.root": str(teacher_data / "gt"), "data.kitti_root": str(teacher_data / "kitti"), **changes}
-    return with_overrides(SCHEMA, load_tables(SCHEMA, teacher_data / "tiny.toml"), overrides, "test")
+    overrides = {
+        "data.root": str(teacher_data / "gt"),
+        "data.kitti_root": str(teacher_data / "kitti"),
+        **changes,
+    }
+    return with_overrides(
+        SCHEMA, load_tables(SCHEMA, teacher_data / "tiny.toml"), overrides, "test"
+    )
 
 
 class Interrupt(Exception):
@@ -46,23 +51,40 @@ def records(out, kind):
 
 
 def test_resume_continues_the_same_loss_curve(teacher_data, tmp_path):
-    # 4 frames, batch 2: 2 steps an epoch, 3 epochs; a checkpoint after every step; killed during step 4.
+    # 4 frames, batch 2: 2 steps an epoch, 3 epochs; a checkpoint after every step; killed during
+    # step 4.
     # Half the frames use scan scaffolds, so both views and the mix draw are on the resumed path.
-    tables = tables_of(teacher_data, **{"train.epochs": 3, "train.checkpoint_every": 1, "data.scaffold_mix": 0.5})
+    tables = tables_of(
+        teacher_data, **{"train.epochs": 3, "train.checkpoint_every": 1, "data.scaffold_mix": 0.5}
+    )
     run(tables, tmp_path / "whole")
     with pytest.raises(Interrupt):
         run(tables, tmp_path / "cut", interrupt_at=4)
     assert load_checkpoint(tmp_path / "cut" / "checkpoints" / "last.pt")["step"] == 3
-    run(tables_of(teacher_data, **{"train.epochs": 3, "train.checkpoint_every": 1, "data.scaffold_mix": 0.5,
-                                   "data.num_workers": 1}), tmp_path / "cut", resume=True)
+    run(
+        tables_of(
+            teacher_data,
+            **{
+                "train.epochs": 3,
+                "train.checkpoint_every": 1,
+                "data.scaffold_mix": 0.5,
+                "data.num_workers": 1,
+            },
+        ),
+        tmp_path / "cut",
+        resume=True,
+    )
     whole, cut = records(tmp_path / "whole", "step"), records(tmp_path / "cut", "step")
     assert [r["step"] for r in cut] == list(range(1, 7))
-    assert [(r["loss"], r["lr"], r["scan_scaffold_share"]) for r in cut] == \
-        [(r["loss"], r["lr"], r["scan_scaffold_share"]) for r in whole]
+    assert [(r["loss"], r["lr"], r["scan_scaffold_share"]) for r in cut] == [
+        (r["loss"], r["lr"], r["scan_scaffold_share"]) for r in whole
+    ]
     assert 0 < sum(r["scan_scaffold_share"] for r in whole) < 6
     epochs = records(tmp_path / "whole", "epoch")
-    assert [(r["val_loss"], r["val_loss_scan"], r["val_chamfer_m2"]) for r in records(tmp_path / "cut", "epoch")] == \
-        [(r["val_loss"], r["val_loss_scan"], r["val_chamfer_m2"]) for r in epochs]
+    assert [
+        (r["val_loss"], r["val_loss_scan"], r["val_chamfer_m2"])
+        for r in records(tmp_path / "cut", "epoch")
+    ] == [(r["val_loss"], r["val_loss_scan"], r["val_chamfer_m2"]) for r in epochs]
     a = load_checkpoint(tmp_path / "whole" / "checkpoints" / "last.pt")["model"]
     b = load_checkpoint(tmp_path / "cut" / "checkpoints" / "last.pt")["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
@@ -71,12 +93,24 @@ def test_resume_continues_the_same_loss_curve(teacher_data, tmp_path):
 def test_train_teacher_cli_writes_a_run_and_resumes_only_the_same_run(teacher_runs):
     run = teacher_runs / "runs" / "v2"
     saved = (run / "config.toml").read_text()
-    assert 'variant = "v2"' in saved and f'kitti_root = "{teacher_runs / "kitti"}"' in saved and "[init]" in saved
+    assert (
+        'variant = "v2"' in saved
+        and f'kitti_root = "{teacher_runs / "kitti"}"' in saved
+        and "[init]" in saved
+    )
     epochs = records(run, "epoch")
-    assert [e["epoch"] for e in epochs] == [0, 1] and all(e["val_loss"] > 0 and e["val_chamfer_m2"] > 0 for e in epochs)
+    assert [e["epoch"] for e in epochs] == [0, 1] and all(
+        e["val_loss"] > 0 and e["val_chamfer_m2"] > 0 for e in epochs
+    )
     state = load_checkpoint(run / "checkpoints" / "last.pt")
-    assert state["kind"] == "teacher" and state["step"] == 4 and state["config"]["data"]["variant"] == "v2"
-    result = CliRunner().invoke(main, ["train-teacher", "--out", str(run), "--resume", "--device", "cpu"])
+    assert (
+        state["kind"] == "teacher"
+        and state["step"] == 4
+        and state["config"]["data"]["variant"] == "v2"
+    )
+    result = CliRunner().invoke(
+        main, ["train-teacher", "--out", str(run), "--resume", "--device", "cpu"]
+    )
     assert result.exit_code == 0 and "all 2 epochs are done already" in result.output
     resume = ["train-teacher", "--out", str(run), "--resume", "--device", "cpu"]
     result = CliRunner().invoke(main, [*resume, "--name", "v1"])
@@ -89,18 +123,38 @@ def test_train_teacher_cli_writes_a_run_and_resumes_only_the_same_run(teacher_ru
 
 def test_init_starts_from_a_checkpoints_weights_and_refuses_another_architecture(teacher_runs):
     ckpt = teacher_runs / "runs" / "v1" / "checkpoints" / "last.pt"
-    task = teacher_task(tables_of(teacher_runs, **{"init.checkpoint": str(ckpt), "data.scaffold_mix": 0.5}))
+    task = teacher_task(
+        tables_of(teacher_runs, **{"init.checkpoint": str(ckpt), "data.scaffold_mix": 0.5})
+    )
     saved = load_checkpoint(ckpt)["model"]
     assert all(torch.equal(value, saved[key]) for key, value in task.model.state_dict().items())
     assert task.monitor == "val_loss_scan" and task.val_set.kinds == ("target", "scan")
-    with pytest.raises(ConfigError, match=r"--init .*its model differs from this config's \(denoiser\.bottleneck\)"):
-        teacher_task(tables_of(teacher_runs, **{"init.checkpoint": str(ckpt), "denoiser.bottleneck": 64}))
+    with pytest.raises(
+        ConfigError, match=r"--init .*its model differs from this config's \(denoiser\.bottleneck\)"
+    ):
+        teacher_task(
+            tables_of(teacher_runs, **{"init.checkpoint": str(ckpt), "denoiser.bottleneck": 64})
+        )
 
 
 def test_a_missing_root_leaves_no_run_folder(teacher_data, tmp_path):
     out = tmp_path / "run"
-    result = CliRunner().invoke(main, ["train-teacher", "--config", str(teacher_data / "tiny.toml"), "--name", "v2",
-                                       "--data", str(teacher_data / "gt"), "--device", "cpu", "--out", str(out)])
+    result = CliRunner().invoke(
+        main,
+        [
+            "train-teacher",
+            "--config",
+            str(teacher_data / "tiny.toml"),
+            "--name",
+            "v2",
+            "--data",
+            str(teacher_data / "gt"),
+            "--device",
+            "cpu",
+            "--out",
+            str(out),
+        ],
+    )
     assert result.exit_code != 0 and "no SemanticKITTI root: pass --root" in result.output
     assert not out.exists()
 
@@ -108,9 +162,31 @@ def test_a_missing_root_leaves_no_run_folder(teacher_data, tmp_path):
 def test_a_sonata_run_without_the_package_says_what_to_install(teacher_data, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "sonata", None)  # import sonata now raises ImportError
     config = tmp_path / "sonata.toml"
-    config.write_text((teacher_data / "tiny.toml").read_text().replace(
-        "[encoder]\n", f'[encoder]\nname = "sonata"\nsonata_checkpoint = "{tmp_path / "sonata.pth"}"\n'))
-    result = CliRunner().invoke(main, ["train-teacher", "--config", str(config), "--name", "v2", "--data", str(teacher_data / "gt"),
-                                       "--root", str(teacher_data / "kitti"), "--device", "cpu", "--out", str(tmp_path / "run")])
+    config.write_text(
+        (teacher_data / "tiny.toml")
+        .read_text()
+        .replace(
+            "[encoder]\n",
+            f'[encoder]\nname = "sonata"\nsonata_checkpoint = "{tmp_path / "sonata.pth"}"\n',
+        )
+    )
+    result = CliRunner().invoke(
+        main,
+        [
+            "train-teacher",
+            "--config",
+            str(config),
+            "--name",
+            "v2",
+            "--data",
+            str(teacher_data / "gt"),
+            "--root",
+            str(teacher_data / "kitti"),
+            "--device",
+            "cpu",
+            "--out",
+            str(tmp_path / "run"),
+        ],
+    )
     assert result.exit_code != 0 and "needs your own install of Sonata" in result.output
     assert "Traceback" not in result.output and not (tmp_path / "run").exists()

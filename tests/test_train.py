@@ -12,7 +12,15 @@ from torch.utils.data import Dataset
 
 from cdmodels.data import DataConfig, collate_frames
 from cdmodels.errors import TrainingDiverged
-from cdmodels.train import Task, TrainConfig, WarmupCosine, fit, load_checkpoint, restore_scaler, training_run
+from cdmodels.train import (
+    Task,
+    TrainConfig,
+    WarmupCosine,
+    fit,
+    load_checkpoint,
+    restore_scaler,
+    training_run,
+)
 
 
 class NoisyPoints(Dataset):
@@ -35,7 +43,8 @@ class NoisyPoints(Dataset):
 
 
 class NoisyLinear(nn.Module):
-    """Draws from the global torch RNG in every forward pass, as the VAE's reparameterisation does."""
+    """Draws from the global torch RNG in every forward pass, as the VAE's reparameterisation
+    does."""
 
     def __init__(self):
         super().__init__()
@@ -56,10 +65,20 @@ def per_frame_error(model, batch):
 
 def toy_task(loss=squared_error, **train) -> Task:
     torch.manual_seed(0)
-    config = TrainConfig(**{"epochs": 4, "batch_size": 4, "lr": 0.05, "warmup_epochs": 1, "min_lr": 1e-3, **train})
-    return Task(kind="toy", model=NoisyLinear(), train_set=NoisyPoints(), val_set=NoisyPoints(8),
-                collate=collate_frames, loss=loss, validate=per_frame_error,
-                tables={"data": DataConfig(num_workers=0), "train": config}, monitor="val_mse")
+    config = TrainConfig(
+        **{"epochs": 4, "batch_size": 4, "lr": 0.05, "warmup_epochs": 1, "min_lr": 1e-3, **train}
+    )
+    return Task(
+        kind="toy",
+        model=NoisyLinear(),
+        train_set=NoisyPoints(),
+        val_set=NoisyPoints(8),
+        collate=collate_frames,
+        loss=loss,
+        validate=per_frame_error,
+        tables={"data": DataConfig(num_workers=0), "train": config},
+        monitor="val_mse",
+    )
 
 
 def run(task: Task, out, resume: bool = False) -> None:
@@ -99,11 +118,16 @@ def test_resume_continues_the_same_loss_curve(tmp_path):
     whole, cut = records(tmp_path / "whole", "step"), records(tmp_path / "cut", "step")
     assert [r["step"] for r in cut] == list(range(1, 25))
     assert [(r["loss"], r["lr"]) for r in cut] == [(r["loss"], r["lr"]) for r in whole]
-    assert [r["val_mse"] for r in records(tmp_path / "cut", "epoch")] == [r["val_mse"] for r in records(tmp_path / "whole", "epoch")]
+    assert [r["val_mse"] for r in records(tmp_path / "cut", "epoch")] == [
+        r["val_mse"] for r in records(tmp_path / "whole", "epoch")
+    ]
     a = load_checkpoint(tmp_path / "whole" / "checkpoints" / "last.pt")["model"]
     b = load_checkpoint(tmp_path / "cut" / "checkpoints" / "last.pt")["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
-    assert records(tmp_path / "whole", "step")[-1]["loss"] < records(tmp_path / "whole", "step")[0]["loss"]
+    assert (
+        records(tmp_path / "whole", "step")[-1]["loss"]
+        < records(tmp_path / "whole", "step")[0]["loss"]
+    )
 
 
 def read_curve(out) -> list[dict]:
@@ -174,7 +198,9 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
 def test_checkpoint_loads_with_weights_only_and_holds_the_run(tmp_path):
     run(toy_task(epochs=2), tmp_path / "run")
     state = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=True)
-    assert {"config", "model", "optimizer", "scheduler", "scaler", "epoch", "step", "rng"} <= set(state)
+    assert {"config", "model", "optimizer", "scheduler", "scaler", "epoch", "step", "rng"} <= set(
+        state
+    )
     assert state["config"]["train"]["epochs"] == 2 and state["step"] == 12
     assert isinstance(state["rng"][0]["torch"], torch.Tensor)
     assert (tmp_path / "run" / "checkpoints" / "best.pt").is_file()
@@ -233,21 +259,33 @@ def test_a_nan_gradient_with_a_finite_loss_is_skipped_and_counted(tmp_path):
     assert all(math.isfinite(r["loss"]) for r in steps)  # only the gradient was bad
     assert [r["skipped"] for r in steps[:4]] == [False, False, True, False]
     assert [r["skipped_steps"] for r in steps[:4]] == [0, 0, 1, 1]
-    # The weights before step 3 are the weights after it: no optimiser step (nor weight decay) was taken.
+    # The weights before step 3 are the weights after it: no optimiser step (nor weight decay) was
+    # taken.
     assert all(torch.equal(seen[2][k], seen[3][k]) for k in seen[2])
-    assert not all(torch.equal(seen[1][k], seen[2][k]) for k in seen[1])  # control: other steps do move them
-    # The scheduler did not step either: the nan run's lr lags the clean run's by one step from there on.
+    assert not all(
+        torch.equal(seen[1][k], seen[2][k]) for k in seen[1]
+    )  # control: other steps do move them
+    # The scheduler did not step either: the nan run's lr lags the clean run's by one step from
+    # there on.
     assert [r["lr"] for r in steps[:3]] == [r["lr"] for r in clean[:3]]
     assert [r["lr"] for r in steps[3:]] == [r["lr"] for r in clean[2:-1]]
     assert records(tmp_path / "nan", "epoch")[-1]["skipped_steps"] == 1
     state = load_checkpoint(tmp_path / "nan" / "checkpoints" / "last.pt")
-    assert state["skipped_steps"] == 1 and all(torch.isfinite(v).all() for v in state["model"].values())
+    assert state["skipped_steps"] == 1 and all(
+        torch.isfinite(v).all() for v in state["model"].values()
+    )
 
 
 def test_non_finite_gradients_in_a_row_stop_the_run_with_a_clear_message(tmp_path):
-    with pytest.raises(TrainingDiverged, match=r"not finite in 3 steps in a row \(train.max_skipped_steps = 3\).*"
-                                               r"last\.pt \(step 6\)"):
-        run(toy_task(loss=nan_gradient_at(set(range(8, 100))), max_skipped_steps=3), tmp_path / "run")
+    with pytest.raises(
+        TrainingDiverged,
+        match=r"not finite in 3 steps in a row \(train.max_skipped_steps = 3\).*"
+        r"last\.pt \(step 6\)",
+    ):
+        run(
+            toy_task(loss=nan_gradient_at(set(range(8, 100))), max_skipped_steps=3),
+            tmp_path / "run",
+        )
     state = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
     assert state["step"] == 6 and all(torch.isfinite(v).all() for v in state["model"].values())
 
@@ -255,7 +293,9 @@ def test_non_finite_gradients_in_a_row_stop_the_run_with_a_clear_message(tmp_pat
 def test_no_checkpoint_is_written_with_non_finite_weights(tmp_path):
     calls = {"n": 0}
 
-    def corrupting(model, batch):  # a finite loss, then a weight turns NaN (as an overflowing update would)
+    def corrupting(
+        model, batch
+    ):  # a finite loss, then a weight turns NaN (as an overflowing update would)
         calls["n"] += 1
         loss, terms = squared_error(model, batch)
         if calls["n"] == 6:
@@ -270,20 +310,29 @@ def test_no_checkpoint_is_written_with_non_finite_weights(tmp_path):
     assert not (tmp_path / "run" / "checkpoints" / "best.pt").exists()
 
 
-# ----------------------------------------------------------------------------- devices and precisions
+# ----------------------------------------------------------------------------- devices and
+# precisions
 
 
 def test_a_cpu_checkpoint_resumes_under_an_fp16_grad_scaler(tmp_path):
     run(toy_task(epochs=1), tmp_path / "run")
     saved = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")["scaler"]
     assert saved == {}  # a CPU run has no loss scale to save
-    enabled = torch.amp.GradScaler("cpu", enabled=True)  # what fp16 on CUDA builds; CPU torch allows it
+    enabled = torch.amp.GradScaler(
+        "cpu", enabled=True
+    )  # what fp16 on CUDA builds; CPU torch allows it
     with pytest.raises(RuntimeError):
         enabled.load_state_dict(saved)  # what resuming did before
     assert "starts afresh" in restore_scaler(enabled, saved)
     assert enabled.get_scale() == 65536.0
     # A CUDA fp16 state: loaded by an fp16 scaler, ignored by a CPU / bf16 / fp32 one.
-    fp16 = {"scale": 512.0, "growth_factor": 2.0, "backoff_factor": 0.5, "growth_interval": 2000, "_growth_tracker": 7}
+    fp16 = {
+        "scale": 512.0,
+        "growth_factor": 2.0,
+        "backoff_factor": 0.5,
+        "growth_interval": 2000,
+        "_growth_tracker": 7,
+    }
     assert restore_scaler(enabled, fp16) is None and enabled.get_scale() == 512.0
     assert restore_scaler(torch.amp.GradScaler("cpu", enabled=False), fp16) is None
 
@@ -293,9 +342,16 @@ def test_resume_may_change_the_precision(tmp_path):
     from cdmodels.train import resume_tables
 
     schema = {"data": DataConfig, "train": TrainConfig}
-    tables = resume_tables(tmp_path / "run", schema, {"data": DataConfig(num_workers=0),
-                                                       "train": TrainConfig(**{**vars(toy_task().tables["train"]),
-                                                                               "epochs": 2, "precision": "bf16"})})
+    tables = resume_tables(
+        tmp_path / "run",
+        schema,
+        {
+            "data": DataConfig(num_workers=0),
+            "train": TrainConfig(
+                **{**vars(toy_task().tables["train"]), "epochs": 2, "precision": "bf16"}
+            ),
+        },
+    )
     assert tables["train"].precision == "bf16"
 
 
@@ -334,10 +390,28 @@ def test_the_deterministic_flag_reaches_the_run(tiny_run, tmp_path):
 
     from cdmodels.cli import main
 
-    result = CliRunner().invoke(main, ["train-vae", "--config", str(tiny_run / "tiny.toml"), "--data", str(tiny_run / "gt"),
-                                       "--device", "cpu", "--out", str(tmp_path / "run"), "--deterministic"])
+    result = CliRunner().invoke(
+        main,
+        [
+            "train-vae",
+            "--config",
+            str(tiny_run / "tiny.toml"),
+            "--data",
+            str(tiny_run / "gt"),
+            "--device",
+            "cpu",
+            "--out",
+            str(tmp_path / "run"),
+            "--deterministic",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert "deterministic: torch.use_deterministic_algorithms(True)" in result.output
     assert records(tmp_path / "run", "start")[0]["deterministic"] is True
-    assert load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")["config"]["train"]["deterministic"] is True
+    assert (
+        load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")["config"]["train"][
+            "deterministic"
+        ]
+        is True
+    )
     assert not torch.are_deterministic_algorithms_enabled()

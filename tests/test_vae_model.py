@@ -9,7 +9,15 @@ import torch
 
 from cdmodels.evaluation.metrics import squared_chamfer
 from cdmodels.vae.model import (
-    PRESETS, VAE, VAEConfig, denormalize, kl_divergence, normalize, parameter_counts, reparameterize, vae_loss,
+    PRESETS,
+    VAE,
+    VAEConfig,
+    denormalize,
+    kl_divergence,
+    normalize,
+    parameter_counts,
+    reparameterize,
+    vae_loss,
 )
 
 SMALL = PRESETS["small"]
@@ -17,6 +25,7 @@ SMALL = PRESETS["small"]
 
 def street_frame(rng: np.random.Generator, count: int = 4000) -> np.ndarray:
     """A street-like cloud in metres: road plane, two facades, three parked-car boxes, a pole."""
+
     def plane(n, origin, u, v):
         a, b = rng.random((2, n, 1))
         return origin + a * u + b * v
@@ -31,11 +40,31 @@ def street_frame(rng: np.random.Generator, count: int = 4000) -> np.ndarray:
         return np.concatenate(faces)
 
     parts = [
-        plane(count * 4 // 10, np.array([-20.0, -8, -1.7]), np.array([40.0, 0, 0]), np.array([0, 16.0, 0])),
-        plane(count * 2 // 10, np.array([-20.0, -8, -1.7]), np.array([40.0, 0, 0]), np.array([0, 0, 9.0])),
-        plane(count * 2 // 10, np.array([-20.0, 8, -1.7]), np.array([40.0, 0, 0]), np.array([0, 0, 12.0])),
-        *(box(count // 20, np.array([x, -6.0, -1.7]), np.array([x + 4.3, -4.2, -0.2])) for x in (-12.0, -3.0, 9.0)),
-        plane(count // 20, np.array([5.0, 6.0, -1.7]), np.array([0.0, 0.2, 0]), np.array([0, 0, 6.0])),
+        plane(
+            count * 4 // 10,
+            np.array([-20.0, -8, -1.7]),
+            np.array([40.0, 0, 0]),
+            np.array([0, 16.0, 0]),
+        ),
+        plane(
+            count * 2 // 10,
+            np.array([-20.0, -8, -1.7]),
+            np.array([40.0, 0, 0]),
+            np.array([0, 0, 9.0]),
+        ),
+        plane(
+            count * 2 // 10,
+            np.array([-20.0, 8, -1.7]),
+            np.array([40.0, 0, 0]),
+            np.array([0, 0, 12.0]),
+        ),
+        *(
+            box(count // 20, np.array([x, -6.0, -1.7]), np.array([x + 4.3, -4.2, -0.2]))
+            for x in (-12.0, -3.0, 9.0)
+        ),
+        plane(
+            count // 20, np.array([5.0, 6.0, -1.7]), np.array([0.0, 0.2, 0]), np.array([0, 0, 6.0])
+        ),
     ]
     return np.concatenate(parts).astype(np.float32)
 
@@ -59,7 +88,9 @@ def test_kl_matches_a_hand_computation():
     total = 0.5 + (3 - math.log(4.0)) / 2
     assert kl_divergence(mu, logvar, "sum").item() == pytest.approx(total, rel=1e-6)
     assert kl_divergence(mu, logvar, "mean").item() == pytest.approx(total / 4, rel=1e-6)
-    two = kl_divergence(torch.cat([mu, torch.zeros_like(mu)]), torch.cat([logvar, torch.zeros_like(logvar)]), "sum")
+    two = kl_divergence(
+        torch.cat([mu, torch.zeros_like(mu)]), torch.cat([logvar, torch.zeros_like(logvar)]), "sum"
+    )
     assert two.tolist() == pytest.approx([total, 0.0], abs=1e-6)
 
 
@@ -74,7 +105,8 @@ def test_loss_is_chamfer_plus_beta_kl_by_hand():
     # Chamfer = half the sum of the two means: 19/12 and 7/3; their batch mean 47/24.
     chamfer = 47 / 24
     # KL(N(mu, s^2) || N(0, 1)) = ln(1/s) + (s^2 + mu^2)/2 - 1/2 per latent number: mu = 1, s = 1
-    # gives 1/2; mu = 0, s^2 = 4 gives 3/2 - ln 2; mu = 0, s = 1 gives 0. Frame 0 holds one of each of the
+    # gives 1/2; mu = 0, s^2 = 4 gives 3/2 - ln 2; mu = 0, s = 1 gives 0. Frame 0 holds one of each
+    # of the
     # first two among its 2 x 2 numbers, frame 1 only zeros: summed per frame 2 - ln 2 and 0.
     mu = torch.zeros(2, 2, 2)
     logvar = torch.zeros(2, 2, 2)
@@ -120,7 +152,9 @@ def test_reparameterisation_uses_sigma_exp_half_logvar():
     mu = torch.tensor([0.5, -1.0])
     logvar = torch.tensor([math.log(4.0), math.log(0.25)])
     noise = torch.tensor([1.0, 2.0])
-    assert reparameterize(mu, logvar, noise).tolist() == pytest.approx([0.5 + 2.0, -1.0 + 0.5 * 2.0])
+    assert reparameterize(mu, logvar, noise).tolist() == pytest.approx(
+        [0.5 + 2.0, -1.0 + 0.5 * 2.0]
+    )
     torch.manual_seed(3)
     samples = reparameterize(mu.expand(200_000, 2), logvar.expand(200_000, 2))
     assert samples.std(dim=0).tolist() == pytest.approx([2.0, 0.5], rel=0.01)
@@ -129,8 +163,16 @@ def test_reparameterisation_uses_sigma_exp_half_logvar():
 def test_paper_config_counts_7107523_parameters_without_allocating():
     counts = parameter_counts(VAEConfig())
     assert counts["total"] == 7_107_523
-    assert counts == {"encoder": 283_520, "pooler": 798_464, "posterior": 16_448, "latent_projection": 8_448,
-                      "decoder_queries": 2_048_000, "decoder_blocks": 3_951_360, "head": 1_283, "total": 7_107_523}
+    assert counts == {
+        "encoder": 283_520,
+        "pooler": 798_464,
+        "posterior": 16_448,
+        "latent_projection": 8_448,
+        "decoder_queries": 2_048_000,
+        "decoder_blocks": 3_951_360,
+        "head": 1_283,
+        "total": 7_107_523,
+    }
     small = parameter_counts(SMALL)
     assert small["total"] == sum(p.numel() for p in VAE(SMALL).parameters())
     assert sum(v for k, v in small.items() if k != "total") == small["total"]
@@ -151,7 +193,13 @@ def test_reconstruct_works_in_metres_through_the_posterior_mean():
     assert not torch.equal(model.reconstruct(points, sample=True), first)
 
 
-def _optimize(model: VAE, config: VAEConfig, optimizer: torch.optim.Optimizer, normalized: torch.Tensor, steps: int) -> None:
+def _optimize(
+    model: VAE,
+    config: VAEConfig,
+    optimizer: torch.optim.Optimizer,
+    normalized: torch.Tensor,
+    steps: int,
+) -> None:
     """Plain full-batch steps on normalised clouds (the real loop is tested in test_train.py)."""
     for _ in range(steps):
         pred, mu, logvar = model(normalized)
@@ -164,9 +212,17 @@ def _optimize(model: VAE, config: VAEConfig, optimizer: torch.optim.Optimizer, n
 @pytest.mark.slow
 def test_a_small_vae_overfits_one_street_frame():
     torch.manual_seed(5)
-    frame = torch.from_numpy(street_frame(np.random.default_rng(5), 2000)).unsqueeze(0)  # (1, 2000, 3) metres
-    config = VAEConfig(encoder_widths=(32, 64, 64), num_tokens=8, latent_dim=8, ffn_hidden=128,
-                       decoder_points=512, decoder_blocks=2)
+    frame = torch.from_numpy(street_frame(np.random.default_rng(5), 2000)).unsqueeze(
+        0
+    )  # (1, 2000, 3) metres
+    config = VAEConfig(
+        encoder_widths=(32, 64, 64),
+        num_tokens=8,
+        latent_dim=8,
+        ffn_hidden=128,
+        decoder_points=512,
+        decoder_blocks=2,
+    )
     model = VAE(config)
 
     def score() -> float:
@@ -184,15 +240,20 @@ def test_a_small_vae_overfits_one_street_frame():
 
 
 def _shapes(rng: np.random.Generator, count: int) -> torch.Tensor:
-    """A sphere, a cube's surface, a flat strip and a torus: (4, count, 3), each on its own scale."""
+    """A sphere, a cube's surface, a flat strip and a torus: (4, count, 3), each on its own
+    scale."""
     sphere = rng.normal(size=(count, 3))
     sphere /= np.linalg.norm(sphere, axis=1, keepdims=True)
     cube = rng.uniform(-1, 1, (count, 3))
     face = rng.integers(0, 3, count)
     cube[np.arange(count), face] = np.sign(cube[np.arange(count), face])
-    strip = np.column_stack([rng.uniform(-1, 1, count), 0.3 * rng.uniform(-1, 1, count), np.zeros(count)])
+    strip = np.column_stack(
+        [rng.uniform(-1, 1, count), 0.3 * rng.uniform(-1, 1, count), np.zeros(count)]
+    )
     t, u = rng.uniform(0, 2 * np.pi, (2, count))
-    torus = np.column_stack([(1 + 0.3 * np.cos(u)) * np.cos(t), (1 + 0.3 * np.cos(u)) * np.sin(t), 0.3 * np.sin(u)])
+    torus = np.column_stack(
+        [(1 + 0.3 * np.cos(u)) * np.cos(t), (1 + 0.3 * np.cos(u)) * np.sin(t), 0.3 * np.sin(u)]
+    )
     return torch.from_numpy(np.stack([sphere, cube, strip, torus]).astype(np.float32))
 
 
@@ -207,5 +268,10 @@ def test_each_frame_decodes_from_its_own_posterior_mean():
     normalized, _ = normalize(shapes)
     _optimize(model, SMALL, optimizer, normalized, 250)
     decoded = model.reconstruct(shapes)
-    distances = np.array([[squared_chamfer(decoded[i].numpy(), shapes[j].numpy()) for j in range(4)] for i in range(4)])
+    distances = np.array(
+        [
+            [squared_chamfer(decoded[i].numpy(), shapes[j].numpy()) for j in range(4)]
+            for i in range(4)
+        ]
+    )
     assert (distances.argmin(axis=1) == np.arange(4)).all(), distances

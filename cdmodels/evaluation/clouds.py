@@ -1,4 +1,5 @@
-"""Cloud files: single files (.npz, .ply, .bin) or folders of frames, matched frame by frame; PLY out.
+"""Cloud files: single files (.npz, .ply, .bin) or folders of frames, matched frame by frame; PLY
+out.
 
 A folder is either a gtrefine output folder ``OUT/<variant>/<seq>`` (Parquet shards or NNNNNN.npz,
 read through ``gtrefine.io.shards.FrameStore``) or a folder of numbered ``.ply`` or ``.bin`` files
@@ -14,9 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gtrefine.api import read_scan
 from cdmodels.errors import CloudError, MissingCloud
-from gtrefine.api import FrameStore, atomic_write_bytes
+from gtrefine.api import FrameStore, atomic_write_bytes, read_scan
 
 CLOUD_SUFFIXES = (".npz", ".ply", ".bin")
 NUMBERED_FILE = re.compile(r"^(\d+)\.(ply|bin)$")
@@ -32,17 +32,24 @@ def _read_npz(path: Path) -> np.ndarray:
     try:
         with np.load(path, allow_pickle=False) as data:
             if "points" not in data:
-                raise CloudError(f"{path}: no 'points' array (it holds {sorted(data.files)}); save the cloud as points=(N, 3)")
+                raise CloudError(
+                    f"{path}: no 'points' array (it holds {sorted(data.files)}); save the cloud as "
+                    "points=(N, 3)"
+                )
             points = data["points"]
     except ValueError as error:
         if "pickle" in str(error).lower():  # numpy's words suggest loading it unsafely: never
-            raise CloudError(f"{path}: refused: its points are pickled Python objects, which are never loaded; "
-                             "save the cloud as points=(N, 3) float") from None
+            raise CloudError(
+                f"{path}: refused: its points are pickled Python objects, which are never loaded; "
+                "save the cloud as points=(N, 3) float"
+            ) from None
         if str(path) in str(error):
             raise
         raise CloudError(f"{path}: not a readable .npz cloud ({error})") from None
     except Exception as error:  # zipfile.BadZipFile, truncated members
-        raise CloudError(f"{path}: not a readable .npz cloud ({type(error).__name__}: {error})") from None
+        raise CloudError(
+            f"{path}: not a readable .npz cloud ({type(error).__name__}: {error})"
+        ) from None
     return _checked_points(points, path)
 
 
@@ -52,12 +59,15 @@ def _read_ply(path: Path) -> np.ndarray:
     cloud = open3d.io.read_point_cloud(str(path))
     points = np.asarray(cloud.points)
     if len(points) == 0:
-        raise CloudError(f"{path}: open3d read no points; is it a PLY point cloud with x, y, z vertices?")
+        raise CloudError(
+            f"{path}: open3d read no points; is it a PLY point cloud with x, y, z vertices?"
+        )
     return _checked_points(points, path)
 
 
 def read_cloud(path: str | os.PathLike) -> np.ndarray:
-    """(N, 3) float32 points of one .npz (key points), .ply or KITTI .bin file (x, y, z of each scan row)."""
+    """(N, 3) float32 points of one .npz (key points), .ply or KITTI .bin file (x, y, z of each scan
+    row)."""
     path = Path(path)
     if not path.is_file():
         raise MissingCloud(f"{path}: no such cloud file")
@@ -68,15 +78,25 @@ def read_cloud(path: str | os.PathLike) -> np.ndarray:
         return _read_ply(path)
     if suffix == ".bin":
         return np.ascontiguousarray(read_scan(path)[:, :3])
-    raise CloudError(f"{path}: unknown cloud format {suffix!r}; expected one of {', '.join(CLOUD_SUFFIXES)} or a folder")
+    raise CloudError(
+        f"{path}: unknown cloud format {suffix!r}; expected one of {', '.join(CLOUD_SUFFIXES)} or "
+        "a folder"
+    )
 
 
 def ply_bytes(points: np.ndarray, comments: tuple[str, ...] = ()) -> bytes:
-    """A binary little-endian PLY of (N, 3) points (float32 x, y, z vertices), as Open3D and CloudCompare read it."""
+    """A binary little-endian PLY of (N, 3) points (float32 x, y, z vertices), as Open3D and
+    CloudCompare read it."""
     points = np.ascontiguousarray(np.asarray(points)[:, :3], dtype="<f4")
     lines = ["ply", "format binary_little_endian 1.0"]
     lines += [f"comment {' '.join(comment.split())}" for comment in comments]  # one line each
-    lines += [f"element vertex {len(points)}", "property float x", "property float y", "property float z", "end_header"]
+    lines += [
+        f"element vertex {len(points)}",
+        "property float x",
+        "property float y",
+        "property float z",
+        "end_header",
+    ]
     return ("\n".join(lines) + "\n").encode("ascii", errors="replace") + points.tobytes()
 
 
@@ -87,7 +107,8 @@ def write_ply(path: str | os.PathLike, points: np.ndarray, comments: tuple[str, 
 
 @dataclass(frozen=True)
 class CloudFile:
-    """One cloud file; its frame number is its name's (000123.ply -> 123), None when the name holds none."""
+    """One cloud file; its frame number is its name's (000123.ply -> 123), None when the name holds
+    none."""
 
     path: Path
 
@@ -100,7 +121,8 @@ class CloudFile:
 
 
 class CloudFolder:
-    """Numbered frames of a folder: ``.frames`` sorted, ``.read(frame)``, ``.describe(frame)`` for messages."""
+    """Numbered frames of a folder: ``.frames`` sorted, ``.read(frame)``, ``.describe(frame)`` for
+    messages."""
 
     def __init__(self, folder: str | os.PathLike, allow_partial: bool = False):
         self.path = Path(folder)
@@ -129,10 +151,16 @@ def _numbered_files(folder: Path) -> dict[int, Path]:
             frames = by_suffix.setdefault(match.group(2), {})
             frame = int(match.group(1))
             if frame in frames:
-                raise CloudError(f"{folder}: frame {frame} appears twice ({frames[frame].name}, {path.name}); keep one")
+                raise CloudError(
+                    f"{folder}: frame {frame} appears twice ({frames[frame].name}, {path.name}); "
+                    "keep one"
+                )
             frames[frame] = path
     if len(by_suffix) > 1:
-        raise CloudError(f"{folder}: holds both numbered .ply and .bin files; put each kind of cloud in its own folder")
+        raise CloudError(
+            f"{folder}: holds both numbered .ply and .bin files; put each kind of cloud in its own "
+            "folder"
+        )
     return next(iter(by_suffix.values()), {})
 
 
@@ -157,7 +185,10 @@ def open_clouds(path: str | os.PathLike, allow_partial: bool = False) -> CloudSo
         return CloudFolder(path, allow_partial)
     if path.is_file():
         if path.suffix.lower() not in CLOUD_SUFFIXES:
-            raise CloudError(f"{path}: unknown cloud format {path.suffix!r}; expected one of {', '.join(CLOUD_SUFFIXES)} or a folder")
+            raise CloudError(
+                f"{path}: unknown cloud format {path.suffix!r}; expected one of "
+                f"{', '.join(CLOUD_SUFFIXES)} or a folder"
+            )
         return CloudFile(path)
     raise MissingCloud(f"{path}: no such cloud file or folder")
 
@@ -193,7 +224,8 @@ def _listed(frames: list[int]) -> str:
 
 
 def match_frames(pred: CloudSource, ref: CloudSource) -> list[FramePair]:
-    """Pairs to score: two files as they are, a numbered file with that frame of a folder, two folders frame by frame.
+    """Pairs to score: two files as they are, a numbered file with that frame of a folder, two
+    folders frame by frame.
 
     Two folders must hold the same frames: a frame on one side only is an error, not skipped.
     """
@@ -220,5 +252,9 @@ def match_frames(pred: CloudSource, ref: CloudSource) -> list[FramePair]:
             problems.append(f"pred frames {_listed(missing_in_ref)} have no ref in {ref.path}")
         if missing_in_pred:
             problems.append(f"ref frames {_listed(missing_in_pred)} have no pred in {pred.path}")
-        raise CloudError("frames do not match: " + "; ".join(problems) + ". Pass folders that hold the same frames")
+        raise CloudError(
+            "frames do not match: "
+            + "; ".join(problems)
+            + ". Pass folders that hold the same frames"
+        )
     return [FramePair(frame, pred, frame, ref, frame) for frame in pred.frames]

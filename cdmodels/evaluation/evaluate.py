@@ -1,4 +1,5 @@
-"""Scores predicted clouds against reference clouds frame by frame: a per-frame table and mean +- std."""
+"""Scores predicted clouds against reference clouds frame by frame: a per-frame table and mean +-
+std."""
 
 from __future__ import annotations
 
@@ -38,7 +39,11 @@ IOU_KEYS = tuple(iou_key(size) for size in IOU_VOXEL_SIZES)
 def protocol() -> dict[str, object]:
     """The fixed evaluation settings, written into every per-frame table."""
     return {
-        "fscore_thresholds_m": [float(LIDIFF_THRESHOLDS[0]), float(LIDIFF_THRESHOLDS[-1]), len(LIDIFF_THRESHOLDS)],
+        "fscore_thresholds_m": [
+            float(LIDIFF_THRESHOLDS[0]),
+            float(LIDIFF_THRESHOLDS[-1]),
+            len(LIDIFF_THRESHOLDS),
+        ],
         "histogram_bin_m": HISTOGRAM_BIN,
         "histogram_box_m": HISTOGRAM_BOX,
         "iou_voxel_sizes_m": IOU_VOXEL_SIZES,
@@ -62,12 +67,19 @@ def evaluate_frames(pairs: list[FramePair], progress: bool = True) -> pa.Table:
         for key in METRIC_KEYS:
             columns[key].append(metrics[key])
     types = {"frame": pa.int32(), "pred_points": pa.int32(), "ref_points": pa.int32()}
-    return pa.table({key: pa.array(values, types.get(key, pa.float64())) for key, values in columns.items()})
+    return pa.table(
+        {key: pa.array(values, types.get(key, pa.float64())) for key, values in columns.items()}
+    )
 
 
-def evaluate(pred: str | os.PathLike, ref: str | os.PathLike, progress: bool = True,
-             allow_partial: bool = False) -> pa.Table:
-    """Per-frame metrics of pred against ref (files or folders), with how they were made in the metadata."""
+def evaluate(
+    pred: str | os.PathLike,
+    ref: str | os.PathLike,
+    progress: bool = True,
+    allow_partial: bool = False,
+) -> pa.Table:
+    """Per-frame metrics of pred against ref (files or folders), with how they were made in the
+    metadata."""
     pairs = match_frames(open_clouds(pred, allow_partial), open_clouds(ref, allow_partial))
     table = evaluate_frames(pairs, progress)
     provenance = {
@@ -76,7 +88,9 @@ def evaluate(pred: str | os.PathLike, ref: str | os.PathLike, progress: bool = T
         "cdmodels_version": __version__,
         "protocol": protocol(),
     }
-    return table.replace_schema_metadata({"cdmodels.evaluation.evaluate": json_text(provenance, None)})
+    return table.replace_schema_metadata(
+        {"cdmodels.evaluation.evaluate": json_text(provenance, None)}
+    )
 
 
 def _mean_std(values: np.ndarray) -> dict[str, float]:
@@ -85,15 +99,20 @@ def _mean_std(values: np.ndarray) -> dict[str, float]:
 
 
 def summarize(table: pa.Table) -> dict[str, object]:
-    """Mean and std over frames of every metric; the IoUs grouped as iou: {mean: {"0.5": ...}, std: {...}}."""
+    """Mean and std over frames of every metric; the IoUs grouped as iou: {mean: {"0.5": ...}, std:
+    {...}}."""
     if table.num_rows == 0:
         raise CloudError("no frames were evaluated")
     summary: dict[str, object] = {}
     for key in METRIC_KEYS:
         if key not in IOU_KEYS:
             summary[key] = _mean_std(table.column(key).to_numpy())
-    ious = {f"{size:g}": _mean_std(table.column(iou_key(size)).to_numpy()) for size in IOU_VOXEL_SIZES}
-    summary["iou"] = {stat: {size: values[stat] for size, values in ious.items()} for stat in ("mean", "std")}
+    ious = {
+        f"{size:g}": _mean_std(table.column(iou_key(size)).to_numpy()) for size in IOU_VOXEL_SIZES
+    }
+    summary["iou"] = {
+        stat: {size: values[stat] for size, values in ious.items()} for stat in ("mean", "std")
+    }
     summary["frames"] = table.num_rows
     return summary
 

@@ -1,4 +1,5 @@
-"""Point-cloud metrics of one frame: Chamfer distances and the LiDiff protocol (numpy in, floats out).
+"""Point-cloud metrics of one frame: Chamfer distances and the LiDiff protocol (numpy in, floats
+out).
 
 Every distance comes from scipy's ``cKDTree`` (all cores); nothing builds an N x M matrix, and
 histograms and voxel grids are kept sparse (keys of occupied cells). Conventions, one frame:
@@ -35,7 +36,9 @@ def _checked_cloud(points: np.ndarray, name: str) -> np.ndarray:
     """The cloud as (N, 3) float64, or a ValueError that says what is wrong."""
     array = np.asarray(points)
     if array.ndim != 2 or array.shape[1] != 3:
-        raise ValueError(f"{name}: expected an (N, 3) array of x, y, z in metres, got shape {array.shape}")
+        raise ValueError(
+            f"{name}: expected an (N, 3) array of x, y, z in metres, got shape {array.shape}"
+        )
     if len(array) == 0:
         raise ValueError(f"{name}: the cloud is empty; every metric needs at least one point")
     if not np.issubdtype(array.dtype, np.number) or np.issubdtype(array.dtype, np.complexfloating):
@@ -44,14 +47,16 @@ def _checked_cloud(points: np.ndarray, name: str) -> np.ndarray:
     finite = np.isfinite(array).all(axis=1)
     if not finite.all():
         raise ValueError(
-            f"{name}: {int((~finite).sum())} of {len(array)} points hold NaN or infinite coordinates; "
+            f"{name}: {int((~finite).sum())} of {len(array)} points hold NaN or infinite "
+            "coordinates; "
             "drop them before scoring"
         )
     return array
 
 
 def nearest_distances(pred: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Euclidean nearest-neighbour distances (m): (for each ref point to pred, for each pred point to ref)."""
+    """Euclidean nearest-neighbour distances (m): (for each ref point to pred, for each pred point
+    to ref)."""
     pred = _checked_cloud(pred, "pred")
     ref = _checked_cloud(ref, "ref")
     ref_to_pred, _ = cKDTree(pred).query(ref, k=1, workers=-1)
@@ -60,12 +65,15 @@ def nearest_distances(pred: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np
 
 
 def chamfer_directions(pred: np.ndarray, ref: np.ndarray, squared: bool) -> tuple[float, float]:
-    """(mean over ref of the distance to pred, mean over pred of the distance to ref), m^2 if squared else m."""
+    """(mean over ref of the distance to pred, mean over pred of the distance to ref), m^2 if
+    squared else m."""
     ref_to_pred, pred_to_ref = nearest_distances(pred, ref)
     return _directions_from(ref_to_pred, pred_to_ref, squared)
 
 
-def _directions_from(ref_to_pred: np.ndarray, pred_to_ref: np.ndarray, squared: bool) -> tuple[float, float]:
+def _directions_from(
+    ref_to_pred: np.ndarray, pred_to_ref: np.ndarray, squared: bool
+) -> tuple[float, float]:
     if squared:
         return float(np.mean(ref_to_pred**2)), float(np.mean(pred_to_ref**2))
     return float(np.mean(ref_to_pred)), float(np.mean(pred_to_ref))
@@ -84,7 +92,8 @@ def linear_chamfer(pred: np.ndarray, ref: np.ndarray) -> float:
 def _precision_recall_curves(
     ref_to_pred: np.ndarray, pred_to_ref: np.ndarray, thresholds: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Precision, recall, F-score at each threshold, a point counting when its distance is < threshold."""
+    """Precision, recall, F-score at each threshold, a point counting when its distance is <
+    threshold."""
     precision = np.searchsorted(np.sort(pred_to_ref), thresholds, side="left") / len(pred_to_ref)
     recall = np.searchsorted(np.sort(ref_to_pred), thresholds, side="left") / len(ref_to_pred)
     total = precision + recall
@@ -92,26 +101,38 @@ def _precision_recall_curves(
     return precision, recall, fscore
 
 
-def precision_recall_fscore(pred: np.ndarray, ref: np.ndarray, threshold: float) -> tuple[float, float, float]:
-    """Fraction of pred points within threshold (m, strict) of ref, of ref points within it of pred, and F1."""
+def precision_recall_fscore(
+    pred: np.ndarray, ref: np.ndarray, threshold: float
+) -> tuple[float, float, float]:
+    """Fraction of pred points within threshold (m, strict) of ref, of ref points within it of pred,
+    and F1."""
     if not threshold > 0:
         raise ValueError(f"threshold must be a positive distance in metres, got {threshold}")
-    precision, recall, fscore = _precision_recall_curves(*nearest_distances(pred, ref), np.array([threshold]))
+    precision, recall, fscore = _precision_recall_curves(
+        *nearest_distances(pred, ref), np.array([threshold])
+    )
     return float(precision[0]), float(recall[0]), float(fscore[0])
 
 
 def _checked_thresholds(thresholds: np.ndarray) -> np.ndarray:
     thresholds = np.asarray(thresholds, dtype=np.float64)
     if thresholds.ndim != 1 or len(thresholds) < 2:
-        raise ValueError(f"thresholds: expected at least 2 distances in a 1-D array, got shape {thresholds.shape}")
+        raise ValueError(
+            "thresholds: expected at least 2 distances in a 1-D array, got shape "
+            f"{thresholds.shape}"
+        )
     steps = np.diff(thresholds)
     if not (thresholds[0] > 0 and np.all(steps > 0) and np.allclose(steps, steps[0])):
-        raise ValueError("thresholds must be positive, increasing and evenly spaced (LiDiff integrates with a fixed dx)")
+        raise ValueError(
+            "thresholds must be positive, increasing and evenly spaced (LiDiff integrates with a "
+            "fixed dx)"
+        )
     return thresholds
 
 
 def _normalized_area(curve: np.ndarray, thresholds: np.ndarray) -> float:
-    """LiDiff's area under a curve: Simpson's rule with a fixed dx, divided by the area of a curve of ones."""
+    """LiDiff's area under a curve: Simpson's rule with a fixed dx, divided by the area of a curve
+    of ones."""
     dx = thresholds[1] - thresholds[0]
     return float(simpson(curve, dx=dx) / simpson(np.ones_like(thresholds), dx=dx))
 
@@ -124,8 +145,11 @@ def _curve_areas(
     return precision, recall, fscore
 
 
-def fscore_auc(pred: np.ndarray, ref: np.ndarray, thresholds: np.ndarray = LIDIFF_THRESHOLDS) -> float:
-    """LiDiff's normalized area under the F-score curve over thresholds (default 0.05..0.10 m, 100 steps)."""
+def fscore_auc(
+    pred: np.ndarray, ref: np.ndarray, thresholds: np.ndarray = LIDIFF_THRESHOLDS
+) -> float:
+    """LiDiff's normalized area under the F-score curve over thresholds (default 0.05..0.10 m, 100
+    steps)."""
     thresholds = _checked_thresholds(thresholds)
     return _curve_areas(*nearest_distances(pred, ref), thresholds)[2]
 
@@ -140,7 +164,9 @@ def _checked_grid(voxel_size: float, box: tuple[tuple[float, float], ...]) -> li
     for low, high in box:
         cells = round((high - low) / voxel_size)
         if not high > low or abs(cells * voxel_size - (high - low)) > 1e-9 * (high - low):
-            raise ValueError(f"box side [{low}, {high}] is not a whole number of {voxel_size} m voxels")
+            raise ValueError(
+                f"box side [{low}, {high}] is not a whole number of {voxel_size} m voxels"
+            )
         edges.append(np.linspace(low, high, cells + 1))
     return edges
 
@@ -165,7 +191,8 @@ def _cell_keys(points: np.ndarray, edges: list[np.ndarray]) -> np.ndarray:
 def _occupancy_counts(
     keys_a: np.ndarray, counts_a: np.ndarray, keys_b: np.ndarray, counts_b: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Two count vectors aligned over the union of the occupied cells of both (empty-empty cells add nothing)."""
+    """Two count vectors aligned over the union of the occupied cells of both (empty-empty cells add
+    nothing)."""
     union = np.union1d(keys_a, keys_b)
     aligned_a = np.zeros(len(union))
     aligned_b = np.zeros(len(union))
@@ -174,24 +201,35 @@ def _occupancy_counts(
     return aligned_a, aligned_b
 
 
-def _jensen_shannon(pred_keys: np.ndarray, pred_counts: np.ndarray, ref_keys: np.ndarray, ref_counts: np.ndarray) -> float:
+def _jensen_shannon(
+    pred_keys: np.ndarray, pred_counts: np.ndarray, ref_keys: np.ndarray, ref_counts: np.ndarray
+) -> float:
     for name, keys in (("pred", pred_keys), ("ref", ref_keys)):
         if len(keys) == 0:
-            raise ValueError(f"{name}: no point lies inside the histogram box {HISTOGRAM_BOX}; the JSD is undefined")
+            raise ValueError(
+                f"{name}: no point lies inside the histogram box {HISTOGRAM_BOX}; the JSD is "
+                "undefined"
+            )
     pred_hist, ref_hist = _occupancy_counts(pred_keys, pred_counts, ref_keys, ref_counts)
     return float(jensenshannon(ref_hist, pred_hist))
 
 
 def jsd_3d(pred: np.ndarray, ref: np.ndarray) -> float:
-    """Jensen-Shannon distance between the 3D point-count histograms (0.5 m bins over [-50, 50]^3)."""
+    """Jensen-Shannon distance between the 3D point-count histograms (0.5 m bins over [-50,
+    50]^3)."""
     edges = _checked_grid(HISTOGRAM_BIN, HISTOGRAM_BOX)
-    pred_keys, pred_counts = np.unique(_cell_keys(_checked_cloud(pred, "pred"), edges), return_counts=True)
-    ref_keys, ref_counts = np.unique(_cell_keys(_checked_cloud(ref, "ref"), edges), return_counts=True)
+    pred_keys, pred_counts = np.unique(
+        _cell_keys(_checked_cloud(pred, "pred"), edges), return_counts=True
+    )
+    ref_keys, ref_counts = np.unique(
+        _cell_keys(_checked_cloud(ref, "ref"), edges), return_counts=True
+    )
     return _jensen_shannon(pred_keys, pred_counts, ref_keys, ref_counts)
 
 
 def jsd_bev(pred: np.ndarray, ref: np.ndarray) -> float:
-    """Jensen-Shannon distance between bird's-eye-view maps: occupied 0.5 m voxels counted per x-y column.
+    """Jensen-Shannon distance between bird's-eye-view maps: occupied 0.5 m voxels counted per x-y
+    column.
 
     As LiDiff: the 3D histogram is clipped to 0/1 occupancy, then summed over z.
     """
@@ -205,19 +243,29 @@ def jsd_bev(pred: np.ndarray, ref: np.ndarray) -> float:
     return _jensen_shannon(pred_keys, pred_counts, ref_keys, ref_counts)
 
 
-def voxel_iou(pred: np.ndarray, ref: np.ndarray, voxel_size: float, box: tuple[tuple[float, float], ...] = IOU_BOX) -> float:
+def voxel_iou(
+    pred: np.ndarray,
+    ref: np.ndarray,
+    voxel_size: float,
+    box: tuple[tuple[float, float], ...] = IOU_BOX,
+) -> float:
     """|occupied(pred) & occupied(ref)| / |occupied(pred) | occupied(ref)| of voxel_size cells over box (m).
 
     Coordinates are binned as they are (LiDiff divides them by the voxel size first, which
-    shrinks its box to +-50 * voxel_size m); points outside the box are ignored. 0 when both are empty.
+    shrinks its box to +-50 * voxel_size m); points outside the box are ignored. 0 when both are
+    empty.
     """
     both, ref_only, pred_only = occupancy_counts(pred, ref, voxel_size, box)
     union = both + ref_only + pred_only
     return both / union if union else 0.0
 
 
-def occupancy_counts(pred: np.ndarray, ref: np.ndarray, voxel_size: float,
-                     box: tuple[tuple[float, float], ...] = IOU_BOX) -> tuple[int, int, int]:
+def occupancy_counts(
+    pred: np.ndarray,
+    ref: np.ndarray,
+    voxel_size: float,
+    box: tuple[tuple[float, float], ...] = IOU_BOX,
+) -> tuple[int, int, int]:
     """Voxels of voxel_size m over box held by (both, ref only, pred only): LiDiff's tp, fn, fp."""
     edges = _checked_grid(voxel_size, box)
     pred_cells = np.unique(_cell_keys(_checked_cloud(pred, "pred"), edges))

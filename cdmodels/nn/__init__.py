@@ -1,1 +1,2 @@
-"""Neural-network building blocks shared by the models: kNN, Chamfer loss, serialization, subsampling."""
+"""Neural-network building blocks shared by the models: kNN, Chamfer loss, serialization,
+subsampling."""

@@ -1,4 +1,5 @@
-"""Space-filling-curve keys (z-order and Hilbert) of integer grid cells, and serial orders of points.
+"""Space-filling-curve keys (z-order and Hilbert) of integer grid cells, and serial orders of
+points.
 
 Keys are int64 with ``bits`` bits an axis (3 * bits <= 63). A serial order sorts points by key and
 breaks ties by the points' coordinates (x, then y, then z), never by their input index: permuting
@@ -17,12 +18,15 @@ DEFAULT_BITS = 16
 
 def _check_grid(grid: torch.Tensor, bits: int) -> None:
     if grid.dim() != 2 or grid.shape[1] != 3 or grid.dtype != torch.int64:
-        raise ValueError(f"grid of shape {tuple(grid.shape)} and dtype {grid.dtype}: expected (N, 3) int64")
+        raise ValueError(
+            f"grid of shape {tuple(grid.shape)} and dtype {grid.dtype}: expected (N, 3) int64"
+        )
     if not 1 <= bits <= 21:
         raise ValueError(f"bits = {bits}: must be in 1 .. 21 (three axes in an int64 key)")
     if grid.numel() and (grid.min() < 0 or grid.max() >= 1 << bits):
         raise ValueError(
-            f"grid cells span {grid.min().item()} .. {grid.max().item()}: outside 0 .. {(1 << bits) - 1}; "
+            f"grid cells span {grid.min().item()} .. {grid.max().item()}: outside 0 .. "
+            f"{(1 << bits) - 1}; "
             "use a coarser cell or more bits"
         )
 
@@ -84,7 +88,8 @@ def curve_key(grid: torch.Tensor, curve: str, bits: int = DEFAULT_BITS) -> torch
 
 
 def serial_order(keys: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
-    """(N,) permutation sorting by key, ties broken by coordinates x, y, z (stable sorts, last key first)."""
+    """(N,) permutation sorting by key, ties broken by coordinates x, y, z (stable sorts, last key
+    first)."""
     order = torch.argsort(coords[:, 2], stable=True)
     for axis in (1, 0):
         order = order[torch.argsort(coords[order, axis], stable=True)]
@@ -92,7 +97,8 @@ def serial_order(keys: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
 
 
 def adaptive_grid(points: torch.Tensor, bits: int = DEFAULT_BITS) -> torch.Tensor:
-    """(N, 3) int64 cells of a cubic grid of 2**bits cells an axis spanning the cloud's bounding box."""
+    """(N, 3) int64 cells of a cubic grid of 2**bits cells an axis spanning the cloud's bounding
+    box."""
     low = points.min(dim=0).values
     extent = (points.max(dim=0).values - low).max().clamp_min(torch.finfo(points.dtype).tiny)
     cell = extent / ((1 << bits) - 1)

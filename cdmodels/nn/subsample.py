@@ -19,11 +19,16 @@ def seeded_cut(points: np.ndarray, max_points: int | None, seed: int = 0) -> np.
     return points[np.sort(chosen)]
 
 
-def voxel_subsample(points: np.ndarray, voxel_size: float, max_points: int | None = None, seed: int = 0) -> np.ndarray:
-    """(M, 3) float32: one point (the centroid) a ``voxel_size`` cell of ``points[:, :3]``, then the cut."""
+def voxel_subsample(
+    points: np.ndarray, voxel_size: float, max_points: int | None = None, seed: int = 0
+) -> np.ndarray:
+    """(M, 3) float32: one point (the centroid) a ``voxel_size`` cell of ``points[:, :3]``, then the
+    cut."""
     if not voxel_size > 0:
         raise ValueError(f"voxel_size = {voxel_size}: must be > 0")
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] < 3:
         raise ValueError(f"points of shape {points.shape}: expected (N, 3) or more columns")
-    return seeded_cut(voxel_downsample(points[:, :3], voxel_size), max_points, seed).astype(np.float32)
+    return seeded_cut(voxel_downsample(points[:, :3], voxel_size), max_points, seed).astype(
+        np.float32
+    )

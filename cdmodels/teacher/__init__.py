@@ -1,1 +1,2 @@
-"""The single-step diffusion teacher: model, encoders, denoiser, scaffolds, data, training, evaluation, Table 2, completion."""
+"""The single-step diffusion teacher: model, encoders, denoiser, scaffolds, data, training,
+evaluation, Table 2, completion."""

@@ -19,23 +19,31 @@ from typing import Any
 import numpy as np
 import torch
 
+from cdmodels.errors import CloudError
 from cdmodels.evaluation.clouds import read_cloud, write_ply
 from cdmodels.evaluation.metrics import squared_chamfer
+from cdmodels.options import RunOptions
+from cdmodels.teacher.model import StageTimer
 from cdmodels.teacher.partial_scan import prepare_partial_scan
 from cdmodels.teacher.scaffolds import (
-    SCAFFOLDS, ScaffoldError, build_scaffold, densify, evaluation_volume, in_evaluation_volume, target_scaffold,
+    SCAFFOLDS,
+    ScaffoldError,
+    build_scaffold,
+    densify,
+    evaluation_volume,
+    in_evaluation_volume,
+    target_scaffold,
 )
-from cdmodels.teacher.model import StageTimer
-from cdmodels.options import RunOptions
 from cdmodels.teacher.train import load_teacher
 from cdmodels.train import resolve_device
 from cdmodels.vae.eval import device_name
-from cdmodels.errors import CloudError
 from gtrefine.api import FrameStore
 
 MODEL_STAGES = ("transfers", "encoder", "denoiser", "densification")
-SCAFFOLD_NOTES = {"scan": "built from the partial scan alone: what a user can run",
-                  "target": "built from the target, the answer: this measures denoising, not completion"}
+SCAFFOLD_NOTES = {
+    "scan": "built from the partial scan alone: what a user can run",
+    "target": "built from the target, the answer: this measures denoising, not completion",
+}
 
 
 @dataclass
@@ -48,7 +56,9 @@ class Completion:
     milliseconds: dict[str, float]
     device: str
     scaffold_cloud: np.ndarray | None = None  # (S, 3) float32, the scaffold that was noised
-    squared_cd_m2: dict[str, float] = field(default_factory=dict)  # against the target, when one is given
+    squared_cd_m2: dict[str, float] = field(
+        default_factory=dict
+    )  # against the target, when one is given
     evaluation_volume: str = ""  # where the scores were taken, when a target is given
     notes: list[str] = field(default_factory=list)
     partial_cloud: np.ndarray | None = None  # (M, 3) the partial scan the model saw
@@ -57,24 +67,33 @@ class Completion:
 
     def clouds(self) -> dict[str, np.ndarray | None]:
         """The clouds a recording shows, by the names of ``cdmodels.teacher.recording``."""
-        return {"scan": self.partial_cloud, "scaffold": self.scaffold_cloud,
-                "noised_scaffold": self.noised_cloud, "completion": self.points,
-                "reference": self.reference_cloud}
+        return {
+            "scan": self.partial_cloud,
+            "scaffold": self.scaffold_cloud,
+            "noised_scaffold": self.noised_cloud,
+            "completion": self.points,
+            "reference": self.reference_cloud,
+        }
 
     def metrics(self) -> dict[str, dict[str, float]]:
         return {name: {"squared_cd": value} for name, value in self.squared_cd_m2.items()}
 
 
 def read_target(path: str | Path, frame: int | None, allow_partial: bool = False) -> np.ndarray:
-    """(N, 3) of a cloud file, or of frame ``frame`` of a gtrefine output folder ``OUT/<variant>/<seq>``."""
+    """(N, 3) of a cloud file, or of frame ``frame`` of a gtrefine output folder
+    ``OUT/<variant>/<seq>``."""
     path = Path(path)
     if path.is_dir():
         if frame is None:
-            raise CloudError(f"{path}: a ground-truth folder; say which frame is the target with --frame N")
+            raise CloudError(
+                f"{path}: a ground-truth folder; say which frame is the target with --frame N"
+            )
         store = FrameStore(path, allow_partial)
         if frame not in store:
-            raise CloudError(f"{path}: holds no frame {frame} (it holds {len(store)} frames: "
-                             f"{', '.join(map(str, store.frames[:10]))}{' ...' if len(store) > 10 else ''})")
+            raise CloudError(
+                f"{path}: holds no frame {frame} (it holds {len(store)} frames: "
+                f"{', '.join(map(str, store.frames[:10]))}{' ...' if len(store) > 10 else ''})"
+            )
         return store.read(frame)
     return read_cloud(path)
 
@@ -137,14 +156,26 @@ def complete_scan(
     )
     write_ply(out, completion, comments)
     milliseconds = {stage: 1000 * seconds for stage, seconds in timer.seconds.items()}
-    result = Completion(scaffold, completion, len(raw), len(scan), len(cloud), milliseconds,
-                        device_name(torch_device), scaffold_cloud=cloud, partial_cloud=scan,
-                        noised_cloud=_noised(model, cloud, noise, count), reference_cloud=reference)
+    result = Completion(
+        scaffold,
+        completion,
+        len(raw),
+        len(scan),
+        len(cloud),
+        milliseconds,
+        device_name(torch_device),
+        scaffold_cloud=cloud,
+        partial_cloud=scan,
+        noised_cloud=_noised(model, cloud, noise, count),
+        reference_cloud=reference,
+    )
     if reference is not None:
         _score(result, model, reference)
     if png is not None:
-        title = (f"teacher completion of {Path(scan_path).name}, scaffold {scaffold}, "
-                 f"{steps} step(s) from t = {config.diffusion.inference_t}")
+        title = (
+            f"teacher completion of {Path(scan_path).name}, scaffold {scaffold}, "
+            f"{steps} step(s) from t = {config.diffusion.inference_t}"
+        )
         _render(png, title, scan, result, reference)
     return result
 
@@ -161,8 +192,9 @@ def _check_request(request: CompletionRequest, out: str | Path) -> None:
         raise ValueError(f"{out}: the completion is written as PLY; name it *.ply")
 
 
-def _render(png: str | Path, title: str, scan: np.ndarray, result: Completion,
-            reference: np.ndarray | None) -> None:
+def _render(
+    png: str | Path, title: str, scan: np.ndarray, result: Completion, reference: np.ndarray | None
+) -> None:
     """Scan, completion (and target) from above."""
     from gtrefine.api import render_bev
 
@@ -196,24 +228,34 @@ def _score(result: Completion, model: Any, reference: np.ndarray) -> None:
     result.evaluation_volume = evaluation_volume(volume)
 
 
-def report(result: Completion, out: str | Path, scan_path: str | Path, png: str | Path | None = None) -> str:
-    """What ``cdmodels complete`` prints: the scaffold, the sizes, the latency of each stage, the files."""
+def report(
+    result: Completion, out: str | Path, scan_path: str | Path, png: str | Path | None = None
+) -> str:
+    """What ``cdmodels complete`` prints: the scaffold, the sizes, the latency of each stage, the
+    files."""
     lines = [f"scaffold: {result.scaffold} ({SCAFFOLD_NOTES[result.scaffold]})"]
     lines += [f"  note: {note}" for note in result.notes]
-    lines.append(f"scan {scan_path}: {result.scan_points:,} points, {result.partial_points:,} in range; "
-                 f"scaffold {result.scaffold_points:,} points; completion {len(result.points):,} points")
+    lines.append(
+        f"scan {scan_path}: {result.scan_points:,} points, {result.partial_points:,} in range; "
+        f"scaffold {result.scaffold_points:,} points; completion {len(result.points):,} points"
+    )
     lines.append(f"latency by stage ({result.device}):")
     for stage in ("preparation", "scaffold", *MODEL_STAGES):
         lines.append(f"  {stage:<14} {result.milliseconds.get(stage, 0.0):>10.1f} ms")
     model_ms = sum(result.milliseconds.get(stage, 0.0) for stage in MODEL_STAGES)
-    lines.append(f"  {'model total':<14} {model_ms:>10.1f} ms (transfers + encoder + denoiser + densification)")
+    lines.append(
+        f"  {'model total':<14} {model_ms:>10.1f} ms (transfers + encoder + denoiser + "
+        "densification)"
+    )
     lines.append(f"  {'total':<14} {sum(result.milliseconds.values()):>10.1f} ms")
     if result.squared_cd_m2:
         cd = result.squared_cd_m2
-        lines.append(f"squared CD against the target (scaffold {result.scaffold}): completion {cd['completion']:.4g} m², "
-                     f"noised scaffold (eps_hat = 0) {cd['noised_scaffold']:.4g} m², scaffold without noise "
-                     f"{cd['scaffold']:.4g} m²")
+        lines.append(
+            f"squared CD against the target (scaffold {result.scaffold}): completion "
+            f"{cd['completion']:.4g} m², "
+            f"noised scaffold (eps_hat = 0) {cd['noised_scaffold']:.4g} m², scaffold without noise "
+            f"{cd['scaffold']:.4g} m²"
+        )
         lines.append(f"  evaluation volume: {result.evaluation_volume}")
     lines.append(f"wrote {out}" + (f" and {png}" if png else ""))
     return "\n".join(lines)
-

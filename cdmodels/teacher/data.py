@@ -1,9 +1,11 @@
-"""The teacher's data: each frame's partial scan paired with its gtrefine target, noised from a scaffold.
+"""The teacher's data: each frame's partial scan paired with its gtrefine target, noised from a
+scaffold.
 
 For a frame f of sequence s:
 
 - the *partial scan* is scan f of ``ROOT/sequences/s`` (SemanticKITTI layout, read by
-  ``gtrefine.datasets.semantickitti.Sequence``) prepared by ``cdmodels.teacher.partial_scan`` (ego car and moving classes
+  ``gtrefine.datasets.semantickitti.Sequence``) prepared by ``cdmodels.teacher.partial_scan`` (ego
+  car and moving classes
   out, 3D sphere of ``[scan] max_range``), in its own LiDAR frame, metres;
 - the *target* is frame f of ``DATA/<variant>/s`` (gtrefine output, v1, v2 or v3, read by
   ``gtrefine.io.shards.FrameStore``), in the same anchor LiDAR frame, voxel-deduplicated at
@@ -34,17 +36,30 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Subset
 
-from cdmodels.errors import ConfigError
 from cdmodels.data import (
-    TRAIN_SEQUENCES, VAL_SEQUENCES, EpochSeededFrames, FrameIndex, check_splits, frame_rng, spread_frames,
+    TRAIN_SEQUENCES,
+    VAL_SEQUENCES,
+    EpochSeededFrames,
+    FrameIndex,
+    check_splits,
+    frame_rng,
+    spread_frames,
 )
+from cdmodels.errors import ConfigError
 from cdmodels.nn.subsample import seeded_cut
 from cdmodels.nn.subsample import voxel_downsample as target_voxels
 from cdmodels.teacher.encoders import subsample_scan
 from cdmodels.teacher.frame_cache import FrameCache, settings_key
-from cdmodels.teacher.partial_scan import sequence_partial_scan
-from cdmodels.teacher.scaffolds import SCAFFOLDS, ScaffoldError, build_scaffold, scaffold_targets, scan_scaffold, target_scaffold
 from cdmodels.teacher.model import TeacherConfig
+from cdmodels.teacher.partial_scan import sequence_partial_scan
+from cdmodels.teacher.scaffolds import (
+    SCAFFOLDS,
+    ScaffoldError,
+    build_scaffold,
+    scaffold_targets,
+    scan_scaffold,
+    target_scaffold,
+)
 from gtrefine.api import DatasetError, OutputError, Sequence
 
 # One random stream for each thing drawn of a frame.
@@ -56,7 +71,9 @@ VIEW_STREAMS = {"target": 3, "scan": 4}
 class TeacherDataConfig:
     root: str = ""  # gtrefine output folder (holds <variant>/<seq>/); --data sets it
     kitti_root: str = ""  # SemanticKITTI root (holds sequences/<seq>/velodyne); --root sets it
-    variant: str = "v2"  # the ground truth trained on: v1, v2, v3 (a gtrefine build name); --gt sets it
+    variant: str = (
+        "v2"  # the ground truth trained on: v1, v2, v3 (a gtrefine build name); --gt sets it
+    )
     train_sequences: tuple[str, ...] = TRAIN_SEQUENCES
     val_sequences: tuple[str, ...] = VAL_SEQUENCES
     # Share of training frames noised from their scan scaffold instead of their target scaffold
@@ -73,24 +90,36 @@ class TeacherDataConfig:
         if not 0.0 <= self.scaffold_mix <= 1.0:
             raise ConfigError(f"data.scaffold_mix = {self.scaffold_mix}: a share, in [0, 1]")
         if self.num_workers < 0 or self.val_frames < 0:
-            raise ConfigError(f"data.num_workers = {self.num_workers}, data.val_frames = {self.val_frames}: must be >= 0")
+            raise ConfigError(
+                f"data.num_workers = {self.num_workers}, data.val_frames = {self.val_frames}: must "
+                "be >= 0"
+            )
         check_splits(self.train_sequences, self.val_sequences)
         if not self.variant:
-            raise ConfigError("data.variant is empty: name the ground truth (v1, v2 or v3); --gt sets it")
+            raise ConfigError(
+                "data.variant is empty: name the ground truth (v1, v2 or v3); --gt sets it"
+            )
 
 
 def stream_seed(rng: np.random.Generator) -> int:
     return int(rng.integers(2**63))
 
 
-def frame_views(scan: np.ndarray, target: np.ndarray, kinds: tuple[str, ...], config: TeacherConfig,
-                rng: Any, user_scaffold: bool = False,
-                prepared: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+def frame_views(
+    scan: np.ndarray,
+    target: np.ndarray,
+    kinds: tuple[str, ...],
+    config: TeacherConfig,
+    rng: Any,
+    user_scaffold: bool = False,
+    prepared: dict[str, np.ndarray] | None = None,
+) -> dict[str, Any]:
     """The arrays of one frame: the encoder's scan, the target (reference) and one view per kind.
 
     ``scan`` (K, 3) is the prepared partial scan, ``target`` (N, 3) the built frame, ``rng(stream)``
     the frame's generator of a stream. ``user_scaffold``: the scan scaffold a user gets from
-    ``cdmodels complete`` for this scan (``[scaffold] seed``), else one jittered per frame and epoch.
+    ``cdmodels complete`` for this scan (``[scaffold] seed``), else one jittered per frame and
+    epoch.
     Float32 numpy out; ``t`` an int. ``prepared`` (the frame cache's arrays) holds the target
     already voxelized and the encoder's scan, which are then not computed again.
     """
@@ -106,9 +135,14 @@ def frame_views(scan: np.ndarray, target: np.ndarray, kinds: tuple[str, ...], co
             scaffold, x0 = reference, reference
         elif kind == "scan":
             if user_scaffold:
-                scaffold = build_scaffold("scan", scan, None, config.scaffold)  # the reference plays no part
+                scaffold = build_scaffold(
+                    "scan", scan, None, config.scaffold
+                )  # the reference plays no part
             else:
-                scaffold = scan_scaffold(scan, dataclasses.replace(config.scaffold, seed=stream_seed(rng(SCAFFOLD_STREAM))))
+                scaffold = scan_scaffold(
+                    scan,
+                    dataclasses.replace(config.scaffold, seed=stream_seed(rng(SCAFFOLD_STREAM))),
+                )
             x0 = scaffold_targets(scaffold, reference)
         else:
             raise ScaffoldError(f"scaffold {kind!r}: choose one of {', '.join(SCAFFOLDS)}")
@@ -130,13 +164,19 @@ def _manifest_scans(folder: Path) -> int | None:
     try:
         return int(json.loads(path.read_text())["inputs"]["scans"])
     except (ValueError, KeyError, TypeError):
-        raise OutputError(f"{path}: not a gtrefine manifest (no inputs.scans); rebuild the sequence with gtrefine") from None
+        raise OutputError(
+            f"{path}: not a gtrefine manifest (no inputs.scans); rebuild the sequence with gtrefine"
+        ) from None
 
 
 def open_sequences(index: FrameIndex, kitti_root: str | Path) -> dict[str, Sequence]:
-    """The SemanticKITTI sequences of the index's ground truth, checked to hold its frames' scans."""
+    """The SemanticKITTI sequences of the index's ground truth, checked to hold its frames'
+    scans."""
     if not str(kitti_root):
-        raise ConfigError("no SemanticKITTI root: pass --root ROOT (holding sequences/<seq>/velodyne) or set data.kitti_root")
+        raise ConfigError(
+            "no SemanticKITTI root: pass --root ROOT (holding sequences/<seq>/velodyne) or set "
+            "data.kitti_root"
+        )
     sequences = {}
     for name in index.sequences:
         sequence = Sequence(kitti_root, name, require_poses=False)
@@ -144,16 +184,23 @@ def open_sequences(index: FrameIndex, kitti_root: str | Path) -> dict[str, Seque
         built_from = _manifest_scans(folder)
         if built_from is not None and built_from != len(sequence):
             raise DatasetError(
-                f"{folder} was built from {built_from} scans (manifest.json), but {sequence.path / 'velodyne'} "
-                f"holds {len(sequence)}: the ground truth and the scans do not belong together. Pass the --root "
+                f"{folder} was built from {built_from} scans (manifest.json), but "
+                f"{sequence.path / 'velodyne'} "
+                f"holds {len(sequence)}: the ground truth and the scans do not belong together. "
+                "Pass the --root "
                 "the ground truth was built from"
             )
-        index.stores[name].check_inputs(sequence)  # the same scans too, where the build recorded their digest
+        index.stores[name].check_inputs(
+            sequence
+        )  # the same scans too, where the build recorded their digest
         beyond = [frame for frame in index.stores[name].frames if frame >= len(sequence)]
         if beyond:
             raise DatasetError(
-                f"{folder}: frames {', '.join(map(str, beyond[:10]))}{' ...' if len(beyond) > 10 else ''} have no scan "
-                f"in {sequence.path / 'velodyne'} ({len(sequence)} scans, 000000 .. {len(sequence) - 1:06d}); "
+                f"{folder}: frames "
+                f"{', '.join(map(str, beyond[:10]))}{' ...' if len(beyond) > 10 else ''} have no "
+                "scan "
+                f"in {sequence.path / 'velodyne'} ({len(sequence)} scans, 000000 .. "
+                f"{len(sequence) - 1:06d}); "
                 "pass the --root the ground truth was built from"
             )
         sequences[name] = sequence
@@ -169,9 +216,17 @@ class ScanTargetPairs(EpochSeededFrames):
     the draws.
     """
 
-    def __init__(self, index: FrameIndex, kitti_root: str | Path, config: TeacherConfig, seed: int,
-                 scaffold_mix: float = 0.0, kinds: tuple[str, ...] | None = None,
-                 fixed_epoch: int | None = None, cache_dir: str | Path = ""):
+    def __init__(
+        self,
+        index: FrameIndex,
+        kitti_root: str | Path,
+        config: TeacherConfig,
+        seed: int,
+        scaffold_mix: float = 0.0,
+        kinds: tuple[str, ...] | None = None,
+        fixed_epoch: int | None = None,
+        cache_dir: str | Path = "",
+    ):
         for kind in kinds or ():
             if kind not in SCAFFOLDS:
                 raise ScaffoldError(f"scaffold {kind!r}: choose one of {', '.join(SCAFFOLDS)}")
@@ -195,12 +250,16 @@ class ScanTargetPairs(EpochSeededFrames):
             scan = sequence_partial_scan(self.sequences[sequence], frame, self.config.scan)
             # float32 once the cells are found: the cut only picks rows, as casting after it
             voxel = self.config.scaffold.voxel_size
-            voxels = target_voxels(target[:, :3], voxel).astype(np.float32) if len(target) else target
+            voxels = (
+                target_voxels(target[:, :3], voxel).astype(np.float32) if len(target) else target
+            )
             encoder_scan = subsample_scan(scan, self.config.encoder) if len(scan) else scan
             return {"target_voxels": voxels, "partial_scan": scan, "encoder_scan": encoder_scan}
 
-        sources = [self.index.stores[sequence].path_of(frame),
-                   self.sequences[sequence].scan_paths[frame]]
+        sources = [
+            self.index.stores[sequence].path_of(frame),
+            self.sequences[sequence].scan_paths[frame],
+        ]
         arrays = self.cache.arrays(sequence, frame, sources, compute)
         return arrays["target_voxels"], np.asarray(arrays["partial_scan"]), arrays
 
@@ -212,23 +271,47 @@ class ScanTargetPairs(EpochSeededFrames):
 
         target, scan, prepared = self._frame_arrays(i)
         if len(target) == 0:
-            raise DatasetError(f"{self.index.describe(i)}: the frame has no points; rebuild it with gtrefine")
+            raise DatasetError(
+                f"{self.index.describe(i)}: the frame has no points; rebuild it with gtrefine"
+            )
         where = f"{self.sequences[sequence].scan_paths[frame]} with {self.index.describe(i)}"
         if len(scan) == 0:
-            raise DatasetError(f"{where}: no scan point is left within {self.config.scan.min_range} .. "
-                             f"{self.config.scan.max_range} m of the sensor")
+            raise DatasetError(
+                f"{where}: no scan point is left within {self.config.scan.min_range} .. "
+                f"{self.config.scan.max_range} m of the sensor"
+            )
         kinds = self.kinds
         if kinds is None:
-            kinds = ("scan",) if self.scaffold_mix > 0 and rng(MIX_STREAM).random() < self.scaffold_mix else ("target",)
+            kinds = (
+                ("scan",)
+                if self.scaffold_mix > 0 and rng(MIX_STREAM).random() < self.scaffold_mix
+                else ("target",)
+            )
         try:
-            arrays = frame_views(scan, target, kinds, self.config, rng,
-                                 user_scaffold=self.fixed_epoch is not None, prepared=prepared)
+            arrays = frame_views(
+                scan,
+                target,
+                kinds,
+                self.config,
+                rng,
+                user_scaffold=self.fixed_epoch is not None,
+                prepared=prepared,
+            )
         except ScaffoldError as error:
             raise ValueError(f"{where}: {error}") from None
-        views = {kind: {key: value if key == "t" else torch.from_numpy(value) for key, value in view.items()}
-                 for kind, view in arrays["views"].items()}
-        return {"sequence": sequence, "frame": frame, "scan": torch.from_numpy(arrays["scan"]),
-                "target": torch.from_numpy(arrays["target"]), "views": views}
+        views = {
+            kind: {
+                key: value if key == "t" else torch.from_numpy(value) for key, value in view.items()
+            }
+            for kind, view in arrays["views"].items()
+        }
+        return {
+            "sequence": sequence,
+            "frame": frame,
+            "scan": torch.from_numpy(arrays["scan"]),
+            "target": torch.from_numpy(arrays["target"]),
+            "views": views,
+        }
 
 
 def collate_pairs(items: list[dict[str, Any]]) -> dict[str, list[Any]]:
@@ -236,20 +319,33 @@ def collate_pairs(items: list[dict[str, Any]]) -> dict[str, list[Any]]:
     return {key: [item[key] for item in items] for key in items[0]}
 
 
-def pair_splits(data: TeacherDataConfig, config: TeacherConfig,
-                allow_partial: bool = False) -> tuple[ScanTargetPairs, Dataset | None]:
-    """The train split (drawn anew each epoch, scaffolds mixed by ``scaffold_mix``) and the validation
+def pair_splits(
+    data: TeacherDataConfig, config: TeacherConfig, allow_partial: bool = False
+) -> tuple[ScanTargetPairs, Dataset | None]:
+    """The train split (drawn anew each epoch, scaffolds mixed by ``scaffold_mix``) and the
+    validation
     split (epoch 0 every time; the target view, and the scan view too when the training mixes;
     ``val_frames`` of its frames when set)."""
-    train = ScanTargetPairs(FrameIndex(data.root, data.variant, data.train_sequences, "train", allow_partial),
-                            data.kitti_root, config, data.seed, data.scaffold_mix,
-                            cache_dir=data.cache_dir)
+    train = ScanTargetPairs(
+        FrameIndex(data.root, data.variant, data.train_sequences, "train", allow_partial),
+        data.kitti_root,
+        config,
+        data.seed,
+        data.scaffold_mix,
+        cache_dir=data.cache_dir,
+    )
     if not data.val_sequences:
         return train, None
     kinds = ("target", "scan") if data.scaffold_mix > 0 else ("target",)
-    val = ScanTargetPairs(FrameIndex(data.root, data.variant, data.val_sequences, "val", allow_partial),
-                          data.kitti_root, config, data.seed, kinds=kinds, fixed_epoch=0,
-                          cache_dir=data.cache_dir)
+    val = ScanTargetPairs(
+        FrameIndex(data.root, data.variant, data.val_sequences, "val", allow_partial),
+        data.kitti_root,
+        config,
+        data.seed,
+        kinds=kinds,
+        fixed_epoch=0,
+        cache_dir=data.cache_dir,
+    )
     if data.val_frames:
         return train, Subset(val, spread_frames(data.val_frames, len(val)).tolist())
     return train, val

@@ -1,4 +1,5 @@
-"""Conditioning encoders: 256-d features for each point of the voxelized partial scan, chosen by name.
+"""Conditioning encoders: 256-d features for each point of the voxelized partial scan, chosen by
+name.
 
 - ``builtin`` (default): a serialized-attention point encoder in the spirit of Point Transformer V3,
   in pure PyTorch. Each stage orders its points along a space-filling curve (z-order and Hilbert,
@@ -8,7 +9,8 @@
   head maps the finest features to ``feature_dim``. Permuting the input points permutes the output
   features the same way (the orders break ties by coordinates, not input position).
 - ``sonata``: the user's own install of Sonata (facebookresearch/sonata, a pre-trained PTv3) and a
-  local checkpoint, frozen, plus a trainable linear map of its per-point features to ``feature_dim``.
+  local checkpoint, frozen, plus a trainable linear map of its per-point features to
+  ``feature_dim``.
 
 Both take the scan in metres in the anchor's LiDAR frame, prepared by :func:`subsample_scan`.
 """
@@ -27,10 +29,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from cdmodels.errors import ConfigError, EncoderError
 from cdmodels.nn.knn import knn
 from cdmodels.nn.serialization import CURVES, curve_key, serial_order
 from cdmodels.nn.subsample import voxel_subsample
-from cdmodels.errors import ConfigError, EncoderError
 
 ENCODERS = ("builtin", "sonata")
 
@@ -44,7 +46,8 @@ class EncoderConfig:
     max_points: int = 20000
     seed: int = 0
     frozen: bool = False  # True: no gradient reaches the encoder (weights come from a checkpoint)
-    # builtin: one entry a stage; stage s > 0 pools cells strides[s - 1] times the size of stage s - 1.
+    # builtin: one entry a stage; stage s > 0 pools cells strides[s - 1] times the size of stage s -
+    # 1.
     channels: tuple[int, ...] = (48, 96, 192, 384)
     strides: tuple[int, ...] = (4, 4, 4)
     depths: tuple[int, ...] = (2, 2, 2, 2)
@@ -63,15 +66,27 @@ class EncoderConfig:
             raise ConfigError(f"encoder name = {self.name!r}: choose one of {', '.join(ENCODERS)}")
         if not self.voxel_size > 0 or not self.coord_scale > 0:
             raise ConfigError("voxel_size and coord_scale must be > 0")
-        for name in ("feature_dim", "max_points", "patch_size", "neighbours", "mlp_ratio", "sonata_feature_dim"):
+        for name in (
+            "feature_dim",
+            "max_points",
+            "patch_size",
+            "neighbours",
+            "mlp_ratio",
+            "sonata_feature_dim",
+        ):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} = {getattr(self, name)}: must be >= 1")
         stages = len(self.channels)
         if stages < 1 or len(self.depths) != stages or len(self.heads) != stages:
-            raise ConfigError(f"channels {self.channels}, depths {self.depths}, heads {self.heads}: one entry a stage each")
+            raise ConfigError(
+                f"channels {self.channels}, depths {self.depths}, heads {self.heads}: one entry a "
+                "stage each"
+            )
         for name in ("decoder_depths", "strides"):
             if len(getattr(self, name)) != stages - 1:
-                raise ConfigError(f"{name} {getattr(self, name)}: one entry a stage but the first ({stages - 1})")
+                raise ConfigError(
+                    f"{name} {getattr(self, name)}: one entry a stage but the first ({stages - 1})"
+                )
         if min(self.strides, default=2) < 2:
             raise ConfigError(f"strides {self.strides}: each must be >= 2")
         for width, heads in zip(self.channels, self.heads):
@@ -82,7 +97,8 @@ class EncoderConfig:
 
 
 def subsample_scan(scan: np.ndarray, config: EncoderConfig) -> np.ndarray:
-    """(M, 3) float32: the scan's xyz voxel-deduplicated at ``voxel_size``, at most ``max_points`` (seeded)."""
+    """(M, 3) float32: the scan's xyz voxel-deduplicated at ``voxel_size``, at most ``max_points``
+    (seeded)."""
     return voxel_subsample(scan, config.voxel_size, config.max_points, config.seed)
 
 
@@ -121,7 +137,9 @@ class NeighbourPositionEncoding(nn.Module):
         self.out = nn.Sequential(nn.Linear(channels, channels), nn.LayerNorm(channels))
 
     def forward(self, features: torch.Tensor, stage: Stage) -> torch.Tensor:
-        gathered = self.value(features)[stage.neighbours] + self.position(stage.offsets)  # (N, k, C)
+        gathered = self.value(features)[stage.neighbours] + self.position(
+            stage.offsets
+        )  # (N, k, C)
         return self.out(gathered.amax(dim=1))
 
 
@@ -147,8 +165,12 @@ class SerializedAttention(nn.Module):
         members = order[starts[:, None] + torch.arange(size, device=features.device)]  # (P, S)
         qkv = self.qkv(features)[members].view(patches, size, 3, self.heads, channels // self.heads)
         q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)  # (P, H, S, D) each
-        out = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(patches, size, channels)
-        already = (patches - 1) * size - (count - size)  # points of the last patch that the one before holds
+        out = (
+            F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(patches, size, channels)
+        )
+        already = (patches - 1) * size - (
+            count - size
+        )  # points of the last patch that the one before holds
         serial = torch.cat([out[:-1].reshape(-1, channels), out[-1, already:]])  # (N, C)
         result = torch.empty_like(serial)
         result[order] = serial
@@ -156,7 +178,9 @@ class SerializedAttention(nn.Module):
 
 
 class EncoderBlock(nn.Module):
-    def __init__(self, channels: int, heads: int, patch_size: int, mlp_ratio: int, curve_index: int):
+    def __init__(
+        self, channels: int, heads: int, patch_size: int, mlp_ratio: int, curve_index: int
+    ):
         super().__init__()
         self.curve_index = curve_index  # 0: z-order, 1: Hilbert
         self.position = NeighbourPositionEncoding(channels)
@@ -164,7 +188,9 @@ class EncoderBlock(nn.Module):
         self.attention = SerializedAttention(channels, heads, patch_size)
         self.norm2 = nn.LayerNorm(channels)
         self.mlp = nn.Sequential(
-            nn.Linear(channels, mlp_ratio * channels), nn.GELU(), nn.Linear(mlp_ratio * channels, channels)
+            nn.Linear(channels, mlp_ratio * channels),
+            nn.GELU(),
+            nn.Linear(mlp_ratio * channels, channels),
         )
 
     def forward(self, features: torch.Tensor, stage: Stage) -> torch.Tensor:
@@ -174,7 +200,8 @@ class EncoderBlock(nn.Module):
 
 
 class GridPooling(nn.Module):
-    """Cells ``stride`` times the size: features max-pooled after a projection, positions averaged."""
+    """Cells ``stride`` times the size: features max-pooled after a projection, positions
+    averaged."""
 
     def __init__(self, in_channels: int, out_channels: int, stride: int):
         super().__init__()
@@ -182,28 +209,41 @@ class GridPooling(nn.Module):
         self.proj = nn.Linear(in_channels, out_channels)
         self.norm = nn.Sequential(nn.LayerNorm(out_channels), nn.GELU())
 
-    def forward(self, features: torch.Tensor, stage: Stage) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(
+        self, features: torch.Tensor, stage: Stage
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         grid = torch.div(stage.grid, self.stride, rounding_mode="floor")
         coarse_grid, cluster = torch.unique(grid, dim=0, return_inverse=True)  # sorted: order-free
         count = coarse_grid.shape[0]
         projected = self.proj(features)
         pooled = projected.new_full((count, projected.shape[1]), -torch.inf)
-        pooled = pooled.scatter_reduce(0, cluster[:, None].expand_as(projected), projected, reduce="amax")
+        pooled = pooled.scatter_reduce(
+            0, cluster[:, None].expand_as(projected), projected, reduce="amax"
+        )
         members = torch.bincount(cluster, minlength=count).to(stage.positions.dtype)
-        positions = torch.zeros(count, 3, dtype=stage.positions.dtype, device=stage.positions.device)
+        positions = torch.zeros(
+            count, 3, dtype=stage.positions.dtype, device=stage.positions.device
+        )
         positions = positions.index_add(0, cluster, stage.positions) / members[:, None]
         return self.norm(pooled), positions, coarse_grid, cluster
 
 
 class GridUnpooling(nn.Module):
-    """Back to the finer stage: projected skip features plus the projected coarse features of the cell."""
+    """Back to the finer stage: projected skip features plus the projected coarse features of the
+    cell."""
 
     def __init__(self, coarse_channels: int, skip_channels: int, out_channels: int):
         super().__init__()
-        self.proj = nn.Sequential(nn.Linear(coarse_channels, out_channels), nn.LayerNorm(out_channels), nn.GELU())
-        self.proj_skip = nn.Sequential(nn.Linear(skip_channels, out_channels), nn.LayerNorm(out_channels), nn.GELU())
+        self.proj = nn.Sequential(
+            nn.Linear(coarse_channels, out_channels), nn.LayerNorm(out_channels), nn.GELU()
+        )
+        self.proj_skip = nn.Sequential(
+            nn.Linear(skip_channels, out_channels), nn.LayerNorm(out_channels), nn.GELU()
+        )
 
-    def forward(self, coarse: torch.Tensor, skip: torch.Tensor, cluster: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, coarse: torch.Tensor, skip: torch.Tensor, cluster: torch.Tensor
+    ) -> torch.Tensor:
         return self.proj_skip(skip) + self.proj(coarse)[cluster]
 
 
@@ -214,31 +254,41 @@ class BuiltinEncoder(nn.Module):
         super().__init__()
         self.config = config
         channels = config.channels
-        self.embedding = nn.Sequential(nn.Linear(3, channels[0]), nn.LayerNorm(channels[0]), nn.GELU())
+        self.embedding = nn.Sequential(
+            nn.Linear(3, channels[0]), nn.LayerNorm(channels[0]), nn.GELU()
+        )
         blocks = 0
 
         def stage_blocks(width: int, heads: int, depth: int) -> nn.ModuleList:
             nonlocal blocks
             made = nn.ModuleList(
-                EncoderBlock(width, heads, config.patch_size, config.mlp_ratio, (blocks + i) % len(CURVES))
+                EncoderBlock(
+                    width, heads, config.patch_size, config.mlp_ratio, (blocks + i) % len(CURVES)
+                )
                 for i in range(depth)
             )
             blocks += depth
             return made
 
         self.down = nn.ModuleList(
-            GridPooling(channels[s - 1], channels[s], config.strides[s - 1]) for s in range(1, len(channels))
+            GridPooling(channels[s - 1], channels[s], config.strides[s - 1])
+            for s in range(1, len(channels))
         )
         self.encoder = nn.ModuleList(
-            stage_blocks(channels[s], config.heads[s], config.depths[s]) for s in range(len(channels))
+            stage_blocks(channels[s], config.heads[s], config.depths[s])
+            for s in range(len(channels))
         )
         self.up = nn.ModuleList(
-            GridUnpooling(channels[s + 1], channels[s], channels[s]) for s in range(len(channels) - 1)
+            GridUnpooling(channels[s + 1], channels[s], channels[s])
+            for s in range(len(channels) - 1)
         )
         self.decoder = nn.ModuleList(
-            stage_blocks(channels[s], config.heads[s], config.decoder_depths[s]) for s in range(len(channels) - 1)
+            stage_blocks(channels[s], config.heads[s], config.decoder_depths[s])
+            for s in range(len(channels) - 1)
         )
-        self.head = nn.Sequential(nn.LayerNorm(channels[0]), nn.Linear(channels[0], config.feature_dim))
+        self.head = nn.Sequential(
+            nn.LayerNorm(channels[0]), nn.Linear(channels[0], config.feature_dim)
+        )
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         config = self.config
@@ -265,17 +315,22 @@ class BuiltinEncoder(nn.Module):
 # ----------------------------------------------------------------------------- Sonata backend
 
 SONATA_INSTALL = (
-    "the 'sonata' encoder needs your own install of Sonata (https://github.com/facebookresearch/sonata): "
-    "install spconv-cu<CUDA>, torch-scatter, timm, huggingface_hub and addict for your CUDA and torch, "
-    "then clone that repository and run `python setup.py install` in it (or put its sonata/ folder on "
-    "PYTHONPATH); download the checkpoint sonata.pth (Hugging Face: facebook/sonata) yourself and set "
+    "the 'sonata' encoder needs your own install of Sonata "
+    "(https://github.com/facebookresearch/sonata): "
+    "install spconv-cu<CUDA>, torch-scatter, timm, huggingface_hub and addict for your CUDA and "
+    "torch, "
+    "then clone that repository and run `python setup.py install` in it (or put its sonata/ folder "
+    "on "
+    "PYTHONPATH); download the checkpoint sonata.pth (Hugging Face: facebook/sonata) yourself and "
+    "set "
     "[encoder] sonata_checkpoint to its path, since nothing is downloaded at run time. "
-    "Or set [encoder] name = \"builtin\", which needs nothing else"
+    'Or set [encoder] name = "builtin", which needs nothing else'
 )
 
 
 def _estimate_normals(coord: np.ndarray) -> np.ndarray:
-    """Unit normals from 16 neighbours, oriented towards the sensor at the origin (Sonata reads normals)."""
+    """Unit normals from 16 neighbours, oriented towards the sensor at the origin (Sonata reads
+    normals)."""
     import open3d as o3d
 
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(coord.astype(np.float64)))
@@ -287,10 +342,13 @@ def _estimate_normals(coord: np.ndarray) -> np.ndarray:
 SONATA_GRID_SEED = 0
 
 
-def seeded_transform(transform: Any, data: dict[str, Any], seed: int = SONATA_GRID_SEED) -> dict[str, Any]:
+def seeded_transform(
+    transform: Any, data: dict[str, Any], seed: int = SONATA_GRID_SEED
+) -> dict[str, Any]:
     """``transform(data)`` with numpy's global RNG seeded for the call and restored after.
 
-    Sonata's ``GridSample(mode="train")`` keeps one random point per voxel, drawn from numpy's global
+    Sonata's ``GridSample(mode="train")`` keeps one random point per voxel, drawn from numpy's
+    global
     generator: unseeded, the same scan gave other features (and completions) from call to call."""
     state = np.random.get_state()
     np.random.seed(seed)
@@ -316,21 +374,38 @@ class SonataEncoder(nn.Module):
         checkpoint = Path(config.sonata_checkpoint).expanduser()
         if not config.sonata_checkpoint or not checkpoint.is_file():
             raise EncoderError(
-                f"[encoder] sonata_checkpoint = {config.sonata_checkpoint!r}: not a file. Download sonata.pth "
-                "(Hugging Face: facebook/sonata) yourself and give its path; nothing is downloaded at run time"
+                f"[encoder] sonata_checkpoint = {config.sonata_checkpoint!r}: not a file. Download "
+                "sonata.pth "
+                "(Hugging Face: facebook/sonata) yourself and give its path; nothing is downloaded "
+                "at run time"
             )
-        custom = None if importlib.util.find_spec("flash_attn") else {"enable_flash": False, "enc_patch_size": [1024] * 5}
-        # A path to an existing file: sonata.load reads it locally (its names, e.g. "sonata", would download).
+        custom = (
+            None
+            if importlib.util.find_spec("flash_attn")
+            else {"enable_flash": False, "enc_patch_size": [1024] * 5}
+        )
+        # A path to an existing file: sonata.load reads it locally (its names, e.g. "sonata", would
+        # download).
         self.backbone = sonata.load(str(checkpoint), custom_config=custom)
         self.backbone.requires_grad_(False).eval()
         self.transform = sonata.transform.Compose(
             [
                 dict(type="CenterShift", apply_z=True),
-                dict(type="GridSample", grid_size=config.voxel_size, hash_type="fnv", mode="train",
-                     return_grid_coord=True, return_inverse=True),
+                dict(
+                    type="GridSample",
+                    grid_size=config.voxel_size,
+                    hash_type="fnv",
+                    mode="train",
+                    return_grid_coord=True,
+                    return_inverse=True,
+                ),
                 dict(type="NormalizeColor"),
                 dict(type="ToTensor"),
-                dict(type="Collect", keys=("coord", "grid_coord", "color", "inverse"), feat_keys=("coord", "color", "normal")),
+                dict(
+                    type="Collect",
+                    keys=("coord", "grid_coord", "color", "inverse"),
+                    feat_keys=("coord", "color", "normal"),
+                ),
             ]
         )
         self.project = nn.Linear(config.sonata_feature_dim, config.feature_dim)
@@ -347,9 +422,13 @@ class SonataEncoder(nn.Module):
         coord = points.detach().cpu().numpy().astype(np.float32)
         data = {"coord": coord, "color": np.zeros_like(coord), "normal": _estimate_normals(coord)}
         data = seeded_transform(self.transform, data)
-        data = {key: value.to(points.device) if isinstance(value, torch.Tensor) else value for key, value in data.items()}
+        data = {
+            key: value.to(points.device) if isinstance(value, torch.Tensor) else value
+            for key, value in data.items()
+        }
         point = self.backbone(data)
-        # Upcast to the finest stage as Sonata's README does: concatenate two levels, then broadcast.
+        # Upcast to the finest stage as Sonata's README does: concatenate two levels, then
+        # broadcast.
         for _ in range(2):
             parent = point.pop("pooling_parent")
             inverse = point.pop("pooling_inverse")
@@ -363,7 +442,8 @@ class SonataEncoder(nn.Module):
         features = point.feat[point.inverse].float()  # (M, C) back on the input points
         if features.shape[1] != self.project.in_features:
             raise EncoderError(
-                f"Sonata gives {features.shape[1]}-d features; set [encoder] sonata_feature_dim = {features.shape[1]}"
+                f"Sonata gives {features.shape[1]}-d features; set [encoder] sonata_feature_dim = "
+                f"{features.shape[1]}"
             )
         return features
 
@@ -371,7 +451,9 @@ class SonataEncoder(nn.Module):
         return self.project(self.backbone_features(points))
 
 
-def _drop_backbone_keys(module: nn.Module, state_dict: dict, prefix: str, local_metadata: dict) -> None:
+def _drop_backbone_keys(
+    module: nn.Module, state_dict: dict, prefix: str, local_metadata: dict
+) -> None:
     for key in [key for key in state_dict if key.startswith(prefix + "backbone.")]:
         del state_dict[key]
 

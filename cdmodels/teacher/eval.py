@@ -1,4 +1,5 @@
-"""Scores a teacher checkpoint on frames of one sequence against one ground truth, under one scaffold.
+"""Scores a teacher checkpoint on frames of one sequence against one ground truth, under one
+scaffold.
 
 For each frame (spread evenly over the sequence): its validation item (``teacher_data``, epoch 0:
 the reference target, the scaffold, the fixed t and eps), then three clouds, each densified to
@@ -17,7 +18,8 @@ The ``scan`` scaffold is the one ``cdmodels complete`` builds from the frame's p
   for ``scan`` it is what the partial scan alone gives.
 
 and the validation loss (eps-MSE at the frame's fixed t and eps). Mean and population std over
-frames; the scaffold is named in the table title, the JSON (``"scaffold"``) and the Parquet metadata.
+frames; the scaffold is named in the table title, the JSON (``"scaffold"``) and the Parquet
+metadata.
 """
 
 from __future__ import annotations
@@ -37,40 +39,66 @@ from tqdm import tqdm
 from cdmodels.data import FrameIndex, reference_view, spread_frames
 from cdmodels.evaluation.evaluate import UNITS, summarize
 from cdmodels.evaluation.metrics import METRIC_KEYS, frame_metrics
-from cdmodels.teacher.scaffolds import SCAFFOLDS, ScaffoldError, densify, evaluation_volume, in_evaluation_volume
-from cdmodels.teacher.model import Teacher
-from cdmodels.teacher.data import ScanTargetPairs
 from cdmodels.options import RunOptions
+from cdmodels.teacher.data import ScanTargetPairs
+from cdmodels.teacher.model import Teacher
+from cdmodels.teacher.scaffolds import (
+    SCAFFOLDS,
+    ScaffoldError,
+    densify,
+    evaluation_volume,
+    in_evaluation_volume,
+)
 from cdmodels.teacher.train import load_teacher
 from cdmodels.train import code_version, resolve_device, to_device
 from cdmodels.vae.eval import device_name
 from gtrefine.api import atomic_write_json, atomic_write_parquet, json_text
 
 CLOUDS = ("completion", "noised_scaffold", "scaffold")
-CLOUD_TITLES = {"completion": "completion", "noised_scaffold": "noised scaffold (eps_hat = 0)",
-                "scaffold": "scaffold, no noise"}
+CLOUD_TITLES = {
+    "completion": "completion",
+    "noised_scaffold": "noised scaffold (eps_hat = 0)",
+    "scaffold": "scaffold, no noise",
+}
 METADATA_KEY = "cdmodels.eval_teacher"
 # Sees each frame's scores and clouds as they are made (a Rerun recording keeps them).
 FrameHook = Callable[[int, dict[str, Any]], None]
 # What the per-frame table's metadata repeats of the result.
-METADATA_FIELDS = ("scaffold", "evaluation_volume", "checkpoint", "epoch", "step", "trained_on",
-                   "reference", "data", "kitti_root", "sequence", "t", "steps", "output_points",
-                   "code_version")
+METADATA_FIELDS = (
+    "scaffold",
+    "evaluation_volume",
+    "checkpoint",
+    "epoch",
+    "step",
+    "trained_on",
+    "reference",
+    "data",
+    "kitti_root",
+    "sequence",
+    "t",
+    "steps",
+    "output_points",
+    "code_version",
+)
 
 
 @torch.no_grad()
-def frame_clouds(model: Teacher, item: dict[str, Any], scaffold: str,
-                 steps: int) -> tuple[float, dict[str, Any]]:
+def frame_clouds(
+    model: Teacher, item: dict[str, Any], scaffold: str, steps: int
+) -> tuple[float, dict[str, Any]]:
     """The validation loss and the three clouds of one item, each densified to ``output_points``."""
     config = model.config
     view = item["views"][scaffold]
     scan = item["scan"]
-    loss = model([scan], [view["scaffold"]], [view["x0"]], [view["noise"]], [view["t"]])["frame_loss"][0]
+    loss = model([scan], [view["scaffold"]], [view["x0"]], [view["noise"]], [view["t"]])[
+        "frame_loss"
+    ][0]
     t = config.diffusion.inference_t
     signal, sigma = model.schedule.signal_noise(t, view["scaffold"])
     clouds = {
         "completion": model.predict(scan, view["scaffold"], t=t, steps=steps, noise=view["noise"]),
-        "noised_scaffold": view["scaffold"] + (sigma / signal) * view["noise"] * config.diffusion.data_scale,
+        "noised_scaffold": view["scaffold"]
+        + (sigma / signal) * view["noise"] * config.diffusion.data_scale,
         "scaffold": view["scaffold"],
     }
     sizes = (config.model.output_points, config.model.densify_neighbours, config.model.seed)
@@ -89,8 +117,13 @@ def score_frame(model: Teacher, item: dict[str, Any], scaffold: str, steps: int)
         cloud = in_evaluation_volume(cloud, model.config.scaffold)
         scored[name] = {"points": len(cloud), **frame_metrics(cloud, reference), "cloud": cloud}
     scan = item["scan"].cpu().numpy()
-    return {"val_loss": loss, "reference_points": len(reference), "clouds": scored, "scan": scan,
-            "reference": reference}
+    return {
+        "val_loss": loss,
+        "reference_points": len(reference),
+        "clouds": scored,
+        "scan": scan,
+        "reference": reference,
+    }
 
 
 @dataclass(frozen=True)
@@ -224,7 +257,9 @@ def _score_frames(
 
 
 def evaluate_teacher(
-    ckpt: str | Path, what: TeacherEvaluation, options: RunOptions = RunOptions(),
+    ckpt: str | Path,
+    what: TeacherEvaluation,
+    options: RunOptions = RunOptions(),
     on_frame: FrameHook | None = None,
 ) -> tuple[dict[str, Any], pa.Table]:
     """``cdmodels eval-teacher``: loads the checkpoint and evaluates it (see ``evaluate_model``)."""
@@ -235,19 +270,28 @@ def evaluate_teacher(
 def split_line(result: dict[str, Any]) -> str:
     """The streets the model was trained on, the one it is scored on, what the reference covers."""
     trained = ", ".join(result.get("trained_on_sequences", [])) or "not recorded"
-    held = ("held out" if result.get("held_out")
-            else "a TRAINING sequence: this measures fit, not generalisation")
-    return (f"trained on sequences {trained}; scored on sequence {result['sequence']} ({held}); "
-            f"reference covers: {result.get('reference_view', 'not recorded')}")
+    held = (
+        "held out"
+        if result.get("held_out")
+        else "a TRAINING sequence: this measures fit, not generalisation"
+    )
+    return (
+        f"trained on sequences {trained}; scored on sequence {result['sequence']} ({held}); "
+        f"reference covers: {result.get('reference_view', 'not recorded')}"
+    )
 
 
 def title(result: dict[str, Any]) -> str:
-    return (f"Teacher trained on {result['trained_on']} ({split_line(result)}), "
-            f"scored against {result['data']} ({len(result['frames'])} "
-            f"frames), scaffold: {result['scaffold']}; x0 in {result['steps']} step(s) from t = {result['t']}, "
-            f"{result['output_points']:,} points; checkpoint {result['checkpoint']} (epoch {result['epoch']}, "
-            f"step {result['step']}); scored in the evaluation volume: "
-            f"{result.get('evaluation_volume', 'not recorded (an older result)')}")
+    return (
+        f"Teacher trained on {result['trained_on']} ({split_line(result)}), "
+        f"scored against {result['data']} ({len(result['frames'])} "
+        f"frames), scaffold: {result['scaffold']}; x0 in {result['steps']} step(s) from t = "
+        f"{result['t']}, "
+        f"{result['output_points']:,} points; checkpoint {result['checkpoint']} (epoch "
+        f"{result['epoch']}, "
+        f"step {result['step']}); scored in the evaluation volume: "
+        f"{result.get('evaluation_volume', 'not recorded (an older result)')}"
+    )
 
 
 def table_markdown(result: dict[str, Any]) -> str:
@@ -258,14 +302,20 @@ def table_markdown(result: dict[str, Any]) -> str:
     for key in METRIC_KEYS:
         if key.startswith("iou_"):
             size = key.removeprefix("iou_")
-            cells = [f"{s['iou']['mean'][size]:.4g} ± {s['iou']['std'][size]:.2g}" for s in summaries]
+            cells = [
+                f"{s['iou']['mean'][size]:.4g} ± {s['iou']['std'][size]:.2g}" for s in summaries
+            ]
         else:
             cells = [f"{s[key]['mean']:.4g} ± {s[key]['std']:.2g}" for s in summaries]
         unit = f" ({UNITS[key]})" if key in UNITS else ""
         lines.append(f"| {key}{unit} | " + " | ".join(cells) + " |")
     loss = result["val_loss"]
-    lines += ["", f"validation loss (eps-MSE at each frame's fixed t and eps, scaffold {result['scaffold']}): "
-                  f"{loss['mean']:.4g} ± {loss['std']:.2g}"]
+    lines += [
+        "",
+        "validation loss (eps-MSE at each frame's fixed t and eps, scaffold "
+        f"{result['scaffold']}): "
+        f"{loss['mean']:.4g} ± {loss['std']:.2g}",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -275,4 +325,3 @@ def write_json(path: str | Path, result: dict[str, Any]) -> None:
 
 def write_frames(path: str | Path, table: pa.Table) -> None:
     atomic_write_parquet(path, table)
-

@@ -58,38 +58,75 @@ def evaluate_teacher_lidiff(
     torch_device = resolve_device(request.device)
     model.to(torch_device).eval()
     steps = model.config.diffusion.inference_steps if request.steps is None else request.steps
-    index = FrameIndex(request.data, request.gt, (request.sequence,), split="eval",
-                       allow_partial=request.allow_partial)
-    pairs = ScanTargetPairs(index, request.root, model.config, tables["data"].seed,
-                            kinds=(request.scaffold,), fixed_epoch=0)
+    index = FrameIndex(
+        request.data,
+        request.gt,
+        (request.sequence,),
+        split="eval",
+        allow_partial=request.allow_partial,
+    )
+    pairs = ScanTargetPairs(
+        index,
+        request.root,
+        model.config,
+        tables["data"].seed,
+        kinds=(request.scaffold,),
+        fixed_epoch=0,
+    )
     chosen = spread_frames(request.frames, len(index))
     started = time.perf_counter()
     rows: list[dict[str, Any]] = []
-    bar = tqdm(chosen, desc=f"eval-teacher (lidiff) {request.sequence}", unit="frame",
-               disable=not progress)
+    bar = tqdm(
+        chosen, desc=f"eval-teacher (lidiff) {request.sequence}", unit="frame", disable=not progress
+    )
     for i in bar:
         item = to_device(pairs[int(i)], torch_device)
         _, dense = frame_clouds(model, item, request.scaffold, steps)
         _, reference = sequence_map.frame(item["frame"])
         for name in CLOUDS:
             cloud = within_range(dense[name])
-            rows.append({"frame": item["frame"], "cloud": name, "points": len(cloud),
-                         "reference_points": len(reference), **frame_scores(cloud, reference)})
+            rows.append(
+                {
+                    "frame": item["frame"],
+                    "cloud": name,
+                    "points": len(cloud),
+                    "reference_points": len(reference),
+                    **frame_scores(cloud, reference),
+                }
+            )
     table = pa.Table.from_pylist(rows)
     data_tables = tables["data"]
     result = {
-        "protocol": PROTOCOL, "volume": VOLUME, "scaffold": request.scaffold,
-        "checkpoint": str(request.ckpt), "epoch": int(state["epoch"]), "step": int(state["step"]),
+        "protocol": PROTOCOL,
+        "volume": VOLUME,
+        "scaffold": request.scaffold,
+        "checkpoint": str(request.ckpt),
+        "epoch": int(state["epoch"]),
+        "step": int(state["step"]),
         "trained_on": f"{data_tables.variant} of sequences "
-                      f"{', '.join(data_tables.train_sequences)}",
-        "map": str(sequence_map.folder), "sequence": request.sequence,
-        "frames": [int(index.items[int(i)][1]) for i in chosen], "steps": steps,
-        "metrics": {name: summarize_lidiff(table.filter(pc.equal(table.column("cloud"), name)))
-                    for name in CLOUDS},
-        "code_version": code_version(), "seconds": round(time.perf_counter() - started, 2),
+        f"{', '.join(data_tables.train_sequences)}",
+        "map": str(sequence_map.folder),
+        "sequence": request.sequence,
+        "frames": [int(index.items[int(i)][1]) for i in chosen],
+        "steps": steps,
+        "metrics": {
+            name: summarize_lidiff(table.filter(pc.equal(table.column("cloud"), name)))
+            for name in CLOUDS
+        },
+        "code_version": code_version(),
+        "seconds": round(time.perf_counter() - started, 2),
     }
-    keys = ("protocol", "volume", "scaffold", "checkpoint", "trained_on", "map", "sequence",
-            "steps", "code_version")
+    keys = (
+        "protocol",
+        "volume",
+        "scaffold",
+        "checkpoint",
+        "trained_on",
+        "map",
+        "sequence",
+        "steps",
+        "code_version",
+    )
     metadata = {key: result[key] for key in keys}
     return result, table.replace_schema_metadata({METADATA_KEY: json.dumps(metadata)})
 

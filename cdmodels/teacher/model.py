@@ -25,12 +25,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from cdmodels.errors import ConfigError
 from cdmodels.teacher.denoiser import DenoiserConfig, PointUNet
 from cdmodels.teacher.diffusion import CosineSchedule, DiffusionConfig
 from cdmodels.teacher.encoders import BuiltinEncoder, EncoderConfig, build_encoder, subsample_scan
 from cdmodels.teacher.partial_scan import ScanConfig
 from cdmodels.teacher.scaffolds import ScaffoldConfig, densify
-from cdmodels.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -56,7 +56,9 @@ class TeacherConfig:
     @staticmethod
     def preset(name: str) -> TeacherConfig:
         if name not in PRESETS:
-            raise ConfigError(f"teacher preset {name!r}: choose one of {', '.join(PRESETS)} or give a TOML file")
+            raise ConfigError(
+                f"teacher preset {name!r}: choose one of {', '.join(PRESETS)} or give a TOML file"
+            )
         return PRESETS[name]
 
     @staticmethod
@@ -70,8 +72,12 @@ class TeacherConfig:
 
 # The model's TOML tables and their dataclasses, for cdmodels.config.
 MODEL_SCHEMA: dict[str, type] = {
-    "model": ModelConfig, "scan": ScanConfig, "encoder": EncoderConfig, "denoiser": DenoiserConfig,
-    "diffusion": DiffusionConfig, "scaffold": ScaffoldConfig,
+    "model": ModelConfig,
+    "scan": ScanConfig,
+    "encoder": EncoderConfig,
+    "denoiser": DenoiserConfig,
+    "diffusion": DiffusionConfig,
+    "scaffold": ScaffoldConfig,
 }
 
 
@@ -82,12 +88,25 @@ PRESETS: dict[str, TeacherConfig] = {
     "demo": TeacherConfig(
         model=ModelConfig(output_points=4000),
         encoder=EncoderConfig(
-            channels=(32, 64), depths=(1, 1), heads=(2, 4), decoder_depths=(1,), strides=(4,),
-            patch_size=64, neighbours=8, max_points=4000,
+            channels=(32, 64),
+            depths=(1, 1),
+            heads=(2, 4),
+            decoder_depths=(1,),
+            strides=(4,),
+            patch_size=64,
+            neighbours=8,
+            max_points=4000,
         ),
         denoiser=DenoiserConfig(
-            channels=(32, 64), bottleneck=128, depths=(1, 1), decoder_depths=(1, 1), heads=(2, 4),
-            bottleneck_heads=4, neighbours=8, time_dim=64, mlp_ratio=2,
+            channels=(32, 64),
+            bottleneck=128,
+            depths=(1, 1),
+            decoder_depths=(1, 1),
+            heads=(2, 4),
+            bottleneck_heads=4,
+            neighbours=8,
+            time_dim=64,
+            mlp_ratio=2,
         ),
         scaffold=ScaffoldConfig(max_points=4000),
     ),
@@ -95,12 +114,26 @@ PRESETS: dict[str, TeacherConfig] = {
     "small": TeacherConfig(
         model=ModelConfig(output_points=1000),
         encoder=EncoderConfig(
-            feature_dim=32, channels=(16, 32), depths=(1, 1), heads=(2, 2), decoder_depths=(1,), strides=(4,),
-            patch_size=32, neighbours=8, max_points=1000,
+            feature_dim=32,
+            channels=(16, 32),
+            depths=(1, 1),
+            heads=(2, 2),
+            decoder_depths=(1,),
+            strides=(4,),
+            patch_size=32,
+            neighbours=8,
+            max_points=1000,
         ),
         denoiser=DenoiserConfig(
-            channels=(16, 32), bottleneck=64, depths=(1, 1), decoder_depths=(1, 1), heads=(2, 2),
-            bottleneck_heads=4, neighbours=8, time_dim=32, mlp_ratio=2,
+            channels=(16, 32),
+            bottleneck=64,
+            depths=(1, 1),
+            decoder_depths=(1, 1),
+            heads=(2, 2),
+            bottleneck_heads=4,
+            neighbours=8,
+            time_dim=32,
+            mlp_ratio=2,
         ),
         scaffold=ScaffoldConfig(max_points=1000),
     ),
@@ -111,7 +144,8 @@ PRESETS: dict[str, TeacherConfig] = {
 
 
 class StageTimer:
-    """Wall-clock seconds by stage. Waits for the device around a stage: CUDA runs asynchronously."""
+    """Wall-clock seconds by stage. Waits for the device around a stage: CUDA runs
+    asynchronously."""
 
     def __init__(self, device: torch.device | str = "cpu"):
         self.device = torch.device(device)
@@ -174,16 +208,25 @@ class Teacher(nn.Module):
                 return self.encoder(scan)
         return self.encoder(scan)
 
-    def denoise(self, x_t: torch.Tensor, t: int, scan: torch.Tensor, scan_features: torch.Tensor) -> torch.Tensor:
+    def denoise(
+        self, x_t: torch.Tensor, t: int, scan: torch.Tensor, scan_features: torch.Tensor
+    ) -> torch.Tensor:
         """eps_hat of x_t. Its inputs are all the denoiser ever sees: no target can be passed."""
         return self.denoiser(x_t, t, scan, scan_features)
 
-    def frame_loss(self, scan: torch.Tensor, scaffold: torch.Tensor, x0: torch.Tensor, noise: torch.Tensor,
-                   t: int) -> TrainingStep:
+    def frame_loss(
+        self,
+        scan: torch.Tensor,
+        scaffold: torch.Tensor,
+        x0: torch.Tensor,
+        noise: torch.Tensor,
+        t: int,
+    ) -> TrainingStep:
         """One frame: x_t = sqrt(ab) scaffold + sqrt(1 - ab) noise, then MSE(eps_hat, eps*).
 
         ``scaffold`` (N, 3) is what the noise is added to, ``x0`` (N, 3) the clean point each
-        scaffold point should come back to, both in metres. eps* = (x_t - sqrt(ab) x0) / sqrt(1 - ab)
+        scaffold point should come back to, both in metres. eps* = (x_t - sqrt(ab) x0) / sqrt(1 -
+        ab)
         is the noise that x0_from_eps needs to return ``x0``: for a target scaffold (scaffold = x0)
         it is ``noise`` itself, the usual objective; for a scan scaffold it adds the way from each
         scaffold point to its target point (docs/teacher.md, "Mixed-scaffold fine-tune").
@@ -191,13 +234,21 @@ class Teacher(nn.Module):
         scale = self.config.diffusion.data_scale
         x_t = self.schedule.q_sample(scaffold / scale, t, noise)
         signal, sigma = self.schedule.signal_noise(t, x_t)
-        eps = noise + (signal / sigma) * (scaffold - x0) / scale  # exactly noise when scaffold is x0
+        eps = (
+            noise + (signal / sigma) * (scaffold - x0) / scale
+        )  # exactly noise when scaffold is x0
         eps_hat = self.denoise(x_t, t, scan, self.encode(scan))
         loss = torch.mean((eps_hat.float() - eps.float()) ** 2)
         return TrainingStep(loss, eps_hat, eps, x_t, t)
 
-    def forward(self, scans: list[torch.Tensor], scaffolds: list[torch.Tensor], x0: list[torch.Tensor],
-                noise: list[torch.Tensor], t: list[int]) -> dict[str, Any]:
+    def forward(
+        self,
+        scans: list[torch.Tensor],
+        scaffolds: list[torch.Tensor],
+        x0: list[torch.Tensor],
+        noise: list[torch.Tensor],
+        t: list[int],
+    ) -> dict[str, Any]:
         """The training loss of a batch of frames, given as lists (frames differ in size).
 
         Each frame's loss is the mean over its points (``frame_loss``); the batch loss is the mean
@@ -205,10 +256,17 @@ class Teacher(nn.Module):
         loop calls this through the (DDP-wrapped) module. Returns ``loss`` (), ``frame_loss``
         (B,), and per frame ``eps_hat`` and ``x_t``.
         """
-        steps = [self.frame_loss(*frame) for frame in zip(scans, scaffolds, x0, noise, (int(v) for v in t))]
+        steps = [
+            self.frame_loss(*frame)
+            for frame in zip(scans, scaffolds, x0, noise, (int(v) for v in t))
+        ]
         frame_loss = torch.stack([step.loss for step in steps])
-        return {"loss": frame_loss.mean(), "frame_loss": frame_loss,
-                "eps_hat": [step.eps_hat for step in steps], "x_t": [step.x_t for step in steps]}
+        return {
+            "loss": frame_loss.mean(),
+            "frame_loss": frame_loss,
+            "eps_hat": [step.eps_hat for step in steps],
+            "x_t": [step.x_t for step in steps],
+        }
 
     def predict(
         self,
@@ -219,7 +277,8 @@ class Teacher(nn.Module):
         noise: torch.Tensor | None = None,
         timer: StageTimer | None = None,
     ) -> torch.Tensor:
-        """(N, 3) x0_hat in metres from the scaffold noised to t (default 200): one step or K DDIM steps.
+        """(N, 3) x0_hat in metres from the scaffold noised to t (default 200): one step or K DDIM
+        steps.
 
         ``noise`` (N, 3) is the eps of the noising; by default drawn with ``inference_noise``.
         """
@@ -232,13 +291,18 @@ class Teacher(nn.Module):
             features = self.encode(scan)
         with _maybe(timer, "denoiser"):
             x_t = self.schedule.q_sample(scaffold / diffusion.data_scale, t, noise)
-            x0 = self.schedule.ddim_sample(lambda x, step: self.denoise(x, step, scan, features), x_t, t, steps)
+            x0 = self.schedule.ddim_sample(
+                lambda x, step: self.denoise(x, step, scan, features), x_t, t, steps
+            )
         return x0 * diffusion.data_scale
 
     def inference_noise(self, scaffold: torch.Tensor) -> torch.Tensor:
-        """The default eps of an inference: seeded by ``[model] seed``, drawn on the CPU (the same on every device)."""
+        """The default eps of an inference: seeded by ``[model] seed``, drawn on the CPU (the same
+        on every device)."""
         generator = torch.Generator().manual_seed(self.config.model.seed)
-        return torch.randn(scaffold.shape, generator=generator, dtype=scaffold.dtype).to(scaffold.device)
+        return torch.randn(scaffold.shape, generator=generator, dtype=scaffold.dtype).to(
+            scaffold.device
+        )
 
     @torch.no_grad()
     def complete(
@@ -251,7 +315,8 @@ class Teacher(nn.Module):
         noise: torch.Tensor | None = None,
         timer: StageTimer | None = None,
     ) -> np.ndarray:
-        """(points, 3) float32 completion of a partial scan (N, >= 3; ``prepare_partial_scan``) from its scaffold.
+        """(points, 3) float32 completion of a partial scan (N, >= 3; ``prepare_partial_scan``) from
+        its scaffold.
 
         Stages: preparation (voxelizing the scan), transfers (host <-> device), encoder, denoiser,
         densification; ``timer`` receives the seconds of each.
@@ -261,8 +326,17 @@ class Teacher(nn.Module):
             prepared = self.subsample_scan(scan)
         with _maybe(timer, "transfers"):
             scan_points = torch.from_numpy(prepared).to(self.device)
-            scaffold_points = torch.from_numpy(np.ascontiguousarray(scaffold[:, :3], dtype=np.float32)).to(self.device)
-        x0 = self.predict(scan_points, scaffold_points, t, steps, None if noise is None else noise.to(self.device), timer)
+            scaffold_points = torch.from_numpy(
+                np.ascontiguousarray(scaffold[:, :3], dtype=np.float32)
+            ).to(self.device)
+        x0 = self.predict(
+            scan_points,
+            scaffold_points,
+            t,
+            steps,
+            None if noise is None else noise.to(self.device),
+            timer,
+        )
         with _maybe(timer, "densification"):
             dense = densify(x0, points or model.output_points, model.densify_neighbours, model.seed)
         with _maybe(timer, "transfers"):
@@ -288,7 +362,13 @@ def parameter_counts(config: TeacherConfig) -> dict[str, int]:
         encoder = (
             BuiltinEncoder(config.encoder)
             if config.encoder.name == "builtin"
-            else nn.ModuleDict({"sonata_map": nn.Linear(config.encoder.sonata_feature_dim, config.encoder.feature_dim)})
+            else nn.ModuleDict(
+                {
+                    "sonata_map": nn.Linear(
+                        config.encoder.sonata_feature_dim, config.encoder.feature_dim
+                    )
+                }
+            )
         )
     counts = {
         "denoiser": _count(denoiser),
@@ -303,7 +383,12 @@ def parameter_counts(config: TeacherConfig) -> dict[str, int]:
     }
     counts["encoder"] = _count(encoder)
     parts = {"down": "pooling", "encoder": "down_blocks", "up": "unpooling", "decoder": "up_blocks"}
-    counts.update({f"encoder.{parts.get(name, name)}": _count(part) for name, part in encoder.named_children()})
+    counts.update(
+        {
+            f"encoder.{parts.get(name, name)}": _count(part)
+            for name, part in encoder.named_children()
+        }
+    )
     return counts
 
 
@@ -312,7 +397,9 @@ def parameter_report(config: TeacherConfig, source: str) -> dict[str, Any]:
     report: dict[str, Any] = {"model": "teacher", "config": source, "encoder": config.encoder.name}
     report["parameters"] = parameter_counts(config)
     if config.encoder.name == "sonata":
-        report["note"] = "sonata: only the trainable map is counted; the frozen backbone is your checkpoint"
+        report["note"] = (
+            "sonata: only the trainable map is counted; the frozen backbone is your checkpoint"
+        )
     return report
 
 

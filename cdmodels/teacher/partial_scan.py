@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdmodels.errors import ConfigError
 import gtrefine.api as gtrefine
+from cdmodels.errors import ConfigError
 
 NO_CAMERA = np.zeros((3, 4))  # the frustum filter is off: no projection is used
 
@@ -29,21 +29,36 @@ class ScanConfig:
 
     def __post_init__(self) -> None:
         if not 0 <= self.min_range < self.max_range:
-            raise ConfigError(f"scan.min_range = {self.min_range}, scan.max_range = {self.max_range}: "
-                              "need 0 <= min_range < max_range")
+            raise ConfigError(
+                f"scan.min_range = {self.min_range}, scan.max_range = {self.max_range}: "
+                "need 0 <= min_range < max_range"
+            )
 
     def gtrefine_settings(self) -> gtrefine.ScanConfig:
         """gtrefine's per-scan preparation with these ranges, full 360 degrees."""
-        return gtrefine.ScanConfig(min_range=self.min_range, crop_radius=self.max_range,
-                                   drop_moving=self.drop_moving, use_frustum=False)
+        return gtrefine.ScanConfig(
+            min_range=self.min_range,
+            crop_radius=self.max_range,
+            drop_moving=self.drop_moving,
+            use_frustum=False,
+        )
 
 
-def prepare_partial_scan(scan: np.ndarray, labels: np.ndarray | None, config: ScanConfig = ScanConfig()) -> np.ndarray:
+def prepare_partial_scan(
+    scan: np.ndarray, labels: np.ndarray | None, config: ScanConfig = ScanConfig()
+) -> np.ndarray:
     """(K, 3) float32 of a raw scan (N, >= 3) in its LiDAR frame, with labels (N,) or None."""
-    points, _ = gtrefine.prepare_points(np.asarray(scan), labels, NO_CAMERA, (0, 0), config.gtrefine_settings())
+    points, _ = gtrefine.prepare_points(
+        np.asarray(scan), labels, NO_CAMERA, (0, 0), config.gtrefine_settings()
+    )
     return points.astype(np.float32)
 
 
-def sequence_partial_scan(sequence: gtrefine.Sequence, frame: int, config: ScanConfig = ScanConfig()) -> np.ndarray:
-    """(K, 3) float32: scan ``frame`` of a SemanticKITTI sequence, its labels applied where present."""
-    return gtrefine.full_scan_points(sequence, frame, config.gtrefine_settings(), config.max_range).astype(np.float32)
+def sequence_partial_scan(
+    sequence: gtrefine.Sequence, frame: int, config: ScanConfig = ScanConfig()
+) -> np.ndarray:
+    """(K, 3) float32: scan ``frame`` of a SemanticKITTI sequence, its labels applied where
+    present."""
+    return gtrefine.full_scan_points(
+        sequence, frame, config.gtrefine_settings(), config.max_range
+    ).astype(np.float32)

@@ -31,9 +31,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from cdmodels.errors import ConfigError, ScaffoldError
 from cdmodels.nn.knn import knn
 from cdmodels.nn.subsample import seeded_cut, voxel_subsample
-from cdmodels.errors import ConfigError, ScaffoldError
 from gtrefine.api import range_mask
 
 SCAFFOLDS = ("target", "scan")
@@ -58,14 +58,16 @@ class ScaffoldConfig:
 
 
 def target_scaffold(target: np.ndarray, config: ScaffoldConfig = ScaffoldConfig()) -> np.ndarray:
-    """(<= max_points, 3) float32: the target voxel-deduplicated at ``voxel_size`` (cell centroids), cut (seeded)."""
+    """(<= max_points, 3) float32: the target voxel-deduplicated at ``voxel_size`` (cell centroids),
+    cut (seeded)."""
     if len(target) == 0:
         raise ScaffoldError("the target scaffold needs a non-empty completion target")
     return voxel_subsample(target, config.voxel_size, config.max_points, config.seed)
 
 
 def scan_scaffold(scan: np.ndarray, config: ScaffoldConfig = ScaffoldConfig()) -> np.ndarray:
-    """(<= max_points, 3) float32 from the partial scan alone, cropped to the sphere of ``crop_radius``."""
+    """(<= max_points, 3) float32 from the partial scan alone, cropped to the sphere of
+    ``crop_radius``."""
     base = voxel_subsample(scan, config.voxel_size).astype(np.float64)
     rng = np.random.default_rng(config.seed)
     copies = np.repeat(base, config.scan_repeats, axis=0)
@@ -73,7 +75,8 @@ def scan_scaffold(scan: np.ndarray, config: ScaffoldConfig = ScaffoldConfig()) -
     kept = copies[range_mask(copies, 0.0, config.crop_radius)]
     if len(kept) == 0:
         raise ScaffoldError(
-            f"no point of the scan ({len(scan)} points) lies inside the sphere of {config.crop_radius} m "
+            f"no point of the scan ({len(scan)} points) lies inside the sphere of "
+            f"{config.crop_radius} m "
             "about the sensor"
         )
     return seeded_cut(kept, config.max_points, config.seed).astype(np.float32)
@@ -81,12 +84,16 @@ def scan_scaffold(scan: np.ndarray, config: ScaffoldConfig = ScaffoldConfig()) -
 
 def evaluation_volume(config: ScaffoldConfig) -> str:
     """The volume scores are taken in, in words, for every output that reports scores."""
-    return (f"sphere of {config.crop_radius:g} m about the sensor (3D), prediction and reference cropped alike; "
-            "from the configuration, not from the reference")
+    return (
+        f"sphere of {config.crop_radius:g} m about the sensor (3D), prediction and reference "
+        "cropped alike; "
+        "from the configuration, not from the reference"
+    )
 
 
 def in_evaluation_volume(points: np.ndarray, config: ScaffoldConfig) -> np.ndarray:
-    """The points (N, >= 3) inside the evaluation volume: applied to prediction and reference alike."""
+    """The points (N, >= 3) inside the evaluation volume: applied to prediction and reference
+    alike."""
     points = np.asarray(points)
     return points[range_mask(points[:, :3], 0.0, config.crop_radius)]
 
@@ -94,8 +101,11 @@ def in_evaluation_volume(points: np.ndarray, config: ScaffoldConfig) -> np.ndarr
 def scaffold_targets(scaffold: np.ndarray, target: np.ndarray) -> np.ndarray:
     """(N, 3) float32: for each scaffold point, its nearest target point (the clean point it should
     come back to). A target scaffold (a subset of the target) gets itself back."""
-    nearest = knn(torch.from_numpy(np.ascontiguousarray(scaffold, dtype=np.float32)),
-                  torch.from_numpy(np.ascontiguousarray(target, dtype=np.float32)), 1)[:, 0].numpy()
+    nearest = knn(
+        torch.from_numpy(np.ascontiguousarray(scaffold, dtype=np.float32)),
+        torch.from_numpy(np.ascontiguousarray(target, dtype=np.float32)),
+        1,
+    )[:, 0].numpy()
     return np.ascontiguousarray(target[nearest], dtype=np.float32)
 
 
@@ -105,7 +115,8 @@ def build_scaffold(
     target: np.ndarray | None = None,
     config: ScaffoldConfig = ScaffoldConfig(),
 ) -> np.ndarray:
-    """The scaffold ``kind`` of a partial scan; ``target`` is used by the ``target`` scaffold only."""
+    """The scaffold ``kind`` of a partial scan; ``target`` is used by the ``target`` scaffold
+    only."""
     if kind == "target":
         if target is None:
             raise ScaffoldError(
@@ -139,6 +150,8 @@ def densify(points: torch.Tensor, count: int, neighbours: int = 8, seed: int = 0
         missing = min(count - len(points), edges.numel())
         pick = torch.randperm(edges.numel(), generator=generator)[:missing].to(points.device)
         start, end = pick // k, edges.reshape(-1)[pick]
-        fraction = (0.25 + 0.5 * torch.rand(missing, 1, generator=generator)).to(points.device, points.dtype)
+        fraction = (0.25 + 0.5 * torch.rand(missing, 1, generator=generator)).to(
+            points.device, points.dtype
+        )
         points = torch.cat([points, points[start] + fraction * (points[end] - points[start])])
     return points

@@ -1,4 +1,5 @@
-"""The paper's Table 2: teachers trained on different ground truths, each scored against each reference.
+"""The paper's Table 2: teachers trained on different ground truths, each scored against each
+reference.
 
 ``assemble`` turns eval-teacher results (``cdmodels.teacher.eval``) into one grid a scaffold: rows
 the ground truth a checkpoint was trained on, columns the reference it is scored against; a cell
@@ -16,15 +17,18 @@ from typing import Any
 
 import numpy as np
 
+from cdmodels.errors import CheckpointError, ConfigError
 from cdmodels.options import RunOptions
 from cdmodels.teacher.eval import TeacherEvaluation, evaluate_model, split_line, write_json
 from cdmodels.teacher.train import load_teacher
-from cdmodels.errors import CheckpointError, ConfigError
 from gtrefine.api import atomic_write_json, atomic_write_text, plain_name
 
 # The paper's Table 2, scaffold target, sequence 08 (4,071 frames): squared CD in m^2.
 PAPER = {"v1": {"v1": 0.362, "v2": 0.026}, "v2": {"v1": 0.396, "v2": 0.024}}
-BASELINES = {"noised_scaffold": "no model: noised scaffold (eps_hat = 0)", "scaffold": "no model: scaffold, no noise"}
+BASELINES = {
+    "noised_scaffold": "no model: noised scaffold (eps_hat = 0)",
+    "scaffold": "no model: scaffold, no noise",
+}
 
 
 def _squared_cd(result: dict[str, Any], cloud: str) -> dict[str, float]:
@@ -32,31 +36,51 @@ def _squared_cd(result: dict[str, Any], cloud: str) -> dict[str, float]:
 
 
 def paired_gain(matched: list[float], other: list[float]) -> float:
-    """Mean over frames of (other - matched) / other: the share by which ``matched`` is lower, frame by frame."""
-    matched_cd, other_cd = np.asarray(matched, dtype=np.float64), np.asarray(other, dtype=np.float64)
+    """Mean over frames of (other - matched) / other: the share by which ``matched`` is lower, frame
+    by frame."""
+    matched_cd, other_cd = (
+        np.asarray(matched, dtype=np.float64),
+        np.asarray(other, dtype=np.float64),
+    )
     return float(np.mean((other_cd - matched_cd) / other_cd))
 
 
 def assemble(results: list[dict[str, Any]]) -> dict[str, Any]:
-    """``{scaffold: grid}`` from eval-teacher results; every (trained on, reference) once a scaffold,
+    """``{scaffold: grid}`` from eval-teacher results; every (trained on, reference) once a
+    scaffold,
     all on the same sequence and frames."""
     if not results:
         raise ValueError("table2: no evaluation to assemble")
     grids: dict[str, Any] = {}
     for result in results:
-        grid = grids.setdefault(result["scaffold"], {
-            "sequence": result["sequence"], "frames": result["frames"], "rows": [], "columns": [], "cells": {},
-            "evaluation_volume": result.get("evaluation_volume", "not recorded (an older result)"),
-            "split": split_line(result),
-        })
-        where = f"{result['checkpoint']} against {result['reference']} (scaffold {result['scaffold']})"
+        grid = grids.setdefault(
+            result["scaffold"],
+            {
+                "sequence": result["sequence"],
+                "frames": result["frames"],
+                "rows": [],
+                "columns": [],
+                "cells": {},
+                "evaluation_volume": result.get(
+                    "evaluation_volume", "not recorded (an older result)"
+                ),
+                "split": split_line(result),
+            },
+        )
+        where = (
+            f"{result['checkpoint']} against {result['reference']} (scaffold {result['scaffold']})"
+        )
         if (result["sequence"], result["frames"]) != (grid["sequence"], grid["frames"]):
-            raise ValueError(f"table2: {where} was scored on other frames than the rest of its table; "
-                             "evaluate every cell on the same sequence and frames")
+            raise ValueError(
+                f"table2: {where} was scored on other frames than the rest of its table; "
+                "evaluate every cell on the same sequence and frames"
+            )
         row, column = result["trained_on"], result["reference"]
         if column in grid["cells"].get(row, {}):
-            raise ValueError(f"table2: two evaluations of a {row}-trained checkpoint against {column} "
-                             f"(scaffold {result['scaffold']}): give one checkpoint per ground truth")
+            raise ValueError(
+                f"table2: two evaluations of a {row}-trained checkpoint against {column} "
+                f"(scaffold {result['scaffold']}): give one checkpoint per ground truth"
+            )
         grid["rows"] += [row] if row not in grid["rows"] else []
         grid["columns"] += [column] if column not in grid["columns"] else []
         grid["cells"].setdefault(row, {})[column] = {
@@ -67,15 +91,25 @@ def assemble(results: list[dict[str, Any]]) -> dict[str, Any]:
             **{name: _squared_cd(result, name) for name in BASELINES},
         }
     for grid in grids.values():
-        missing = [f"{row} against {column}" for row in grid["rows"] for column in grid["columns"]
-                   if column not in grid["cells"][row]]
+        missing = [
+            f"{row} against {column}"
+            for row in grid["rows"]
+            for column in grid["columns"]
+            if column not in grid["cells"][row]
+        ]
         if missing:
             raise ValueError(f"table2: the grid lacks {', '.join(missing)}")
         grid["paired_gain"] = {
-            column: {other: paired_gain(grid["cells"][column][column]["per_frame_m2"],
-                                        grid["cells"][other][column]["per_frame_m2"])
-                     for other in grid["rows"] if other != column}
-            for column in grid["columns"] if column in grid["rows"]
+            column: {
+                other: paired_gain(
+                    grid["cells"][column][column]["per_frame_m2"],
+                    grid["cells"][other][column]["per_frame_m2"],
+                )
+                for other in grid["rows"]
+                if other != column
+            }
+            for column in grid["columns"]
+            if column in grid["rows"]
         }
     return grids
 
@@ -88,32 +122,61 @@ def markdown(grids: dict[str, Any]) -> str:
     lines = []
     for scaffold, grid in grids.items():
         columns = grid["columns"]
-        lines += [f"### Table 2, scaffold `{scaffold}`: squared CD (m², mean ± std over {len(grid['frames'])} frames "
-                  f"of sequence {grid['sequence']}), validation loss in brackets", "",
-                  f"Scored in the evaluation volume: {grid['evaluation_volume']}.",
-                  f"Split: {grid.get('split', 'not recorded')}.", "",
-                  "| trained on \\ scored against | " + " | ".join(columns) + " |",
-                  "|---|" + "---:|" * len(columns)]
+        lines += [
+            f"### Table 2, scaffold `{scaffold}`: squared CD (m², mean ± std over "
+            f"{len(grid['frames'])} frames "
+            f"of sequence {grid['sequence']}), validation loss in brackets",
+            "",
+            f"Scored in the evaluation volume: {grid['evaluation_volume']}.",
+            f"Split: {grid.get('split', 'not recorded')}.",
+            "",
+            "| trained on \\ scored against | " + " | ".join(columns) + " |",
+            "|---|" + "---:|" * len(columns),
+        ]
         for row in grid["rows"]:
             cells = grid["cells"][row]
-            lines.append(f"| {row} | " + " | ".join(
-                f"{_cell(cells[c]['squared_cd_m2'])} [{cells[c]['val_loss']['mean']:.4g}]" for c in columns) + " |")
+            lines.append(
+                f"| {row} | "
+                + " | ".join(
+                    f"{_cell(cells[c]['squared_cd_m2'])} [{cells[c]['val_loss']['mean']:.4g}]"
+                    for c in columns
+                )
+                + " |"
+            )
         for name, label in BASELINES.items():
             first = {c: grid["cells"][grid["rows"][0]][c][name] for c in columns}
-            differs = any(abs(grid["cells"][row][c][name]["mean"] - first[c]["mean"]) > 1e-9
-                          for row in grid["rows"] for c in columns)
+            differs = any(
+                abs(grid["cells"][row][c][name]["mean"] - first[c]["mean"]) > 1e-9
+                for row in grid["rows"]
+                for c in columns
+            )
             note = f" (from the {grid['rows'][0]}-trained run's seeds)" if differs else ""
-            lines.append(f"| {label}{note} | " + " | ".join(_cell(first[c]) for c in columns) + " |")
-        gains = [f"against {column}: {column}-trained vs {other}-trained {100 * gain:+.1f} %"
-                 for column, others in grid["paired_gain"].items() for other, gain in others.items()]
+            lines.append(
+                f"| {label}{note} | " + " | ".join(_cell(first[c]) for c in columns) + " |"
+            )
+        gains = [
+            f"against {column}: {column}-trained vs {other}-trained {100 * gain:+.1f} %"
+            for column, others in grid["paired_gain"].items()
+            for other, gain in others.items()
+        ]
         if gains:
-            lines += ["", "Paired per-frame gain of matched supervision, mean over frames of (CD_other - CD_matched) "
-                          "/ CD_other (positive: the checkpoint trained on the reference scores lower): "
-                      + "; ".join(gains) + "."]
+            lines += [
+                "",
+                "Paired per-frame gain of matched supervision, mean over frames of (CD_other - "
+                "CD_matched) "
+                "/ CD_other (positive: the checkpoint trained on the reference scores lower): "
+                + "; ".join(gains)
+                + ".",
+            ]
         lines.append("")
-    paper = "; ".join(f"{row}-trained " + " / ".join(f"{value}" for value in refs.values()) for row, refs in PAPER.items())
-    lines.append(f"Paper (scaffold `target`, sequence 08, 4,071 frames): {paper} m² "
-                 "against the v1 / v2 references.")
+    paper = "; ".join(
+        f"{row}-trained " + " / ".join(f"{value}" for value in refs.values())
+        for row, refs in PAPER.items()
+    )
+    lines.append(
+        f"Paper (scaffold `target`, sequence 08, 4,071 frames): {paper} m² "
+        "against the v1 / v2 references."
+    )
     return "\n".join(lines) + "\n"
 
 
@@ -131,7 +194,8 @@ def run_table2(
     ``OUT/table2.{md,json}``."""
     out = Path(out)
     models = [(ckpt, *load_teacher(ckpt, options)) for ckpt in checkpoints]
-    # The variants become file names: a checkpoint's must be a plain name (CheckpointError otherwise).
+    # The variants become file names: a checkpoint's must be a plain name (CheckpointError
+    # otherwise).
     trained = [
         plain_name(tables["data"].variant, f"{ckpt}: data.variant", CheckpointError)
         for ckpt, _, tables, _ in models

@@ -17,23 +17,44 @@ from typing import Any
 import torch
 import torch.nn as nn
 
-from cdmodels.nn.chamfer import chamfer_loss
-from cdmodels.errors import CheckpointError, ConfigError
 from cdmodels.config import load_tables, tables_from_dict, tables_to_dict
-from cdmodels.teacher.model import MODEL_SCHEMA, PRESETS, Teacher, TeacherConfig
-from cdmodels.teacher.data import TeacherDataConfig, collate_pairs, pair_splits
+from cdmodels.errors import CheckpointError, ConfigError
+from cdmodels.nn.chamfer import chamfer_loss
 from cdmodels.options import RunOptions
-from cdmodels.train import RESUME_MAY_DIFFER, Batch, Task, TrainConfig, build_from_checkpoint, load_checkpoint
+from cdmodels.teacher.data import TeacherDataConfig, collate_pairs, pair_splits
+from cdmodels.teacher.model import MODEL_SCHEMA, PRESETS, Teacher, TeacherConfig
+from cdmodels.train import (
+    RESUME_MAY_DIFFER,
+    Batch,
+    Task,
+    TrainConfig,
+    build_from_checkpoint,
+    load_checkpoint,
+)
 
 
 @dataclass(frozen=True)
 class InitConfig:
-    checkpoint: str = ""  # a train-teacher checkpoint whose weights start this run (--init); "": random
+    checkpoint: str = (
+        ""  # a train-teacher checkpoint whose weights start this run (--init); "": random
+    )
 
 
-SCHEMA: dict[str, type] = {**MODEL_SCHEMA, "data": TeacherDataConfig, "train": TrainConfig, "init": InitConfig}
-# What a resumed run may change: where the files are, how many readers, where the first weights came from.
-MAY_DIFFER = ("data.root", "data.kitti_root", "data.num_workers", "init.checkpoint", *RESUME_MAY_DIFFER)
+SCHEMA: dict[str, type] = {
+    **MODEL_SCHEMA,
+    "data": TeacherDataConfig,
+    "train": TrainConfig,
+    "init": InitConfig,
+}
+# What a resumed run may change: where the files are, how many readers, where the first weights came
+# from.
+MAY_DIFFER = (
+    "data.root",
+    "data.kitti_root",
+    "data.num_workers",
+    "init.checkpoint",
+    *RESUME_MAY_DIFFER,
+)
 VIEW_NAMES = {"target": "", "scan": "_scan"}
 
 
@@ -50,15 +71,25 @@ def load_teacher_config(name_or_path: str | Path) -> TeacherConfig:
 def batch_views(batch: Batch, kind: str | None = None) -> dict[str, list[Any]]:
     """The model's arguments for one view of every frame (the only view when ``kind`` is None)."""
     views = [frame[kind] if kind else next(iter(frame.values())) for frame in batch["views"]]
-    return {"scans": batch["scan"], **{key: [view[key] for view in views] for key in ("scaffold", "x0", "noise", "t")}}
+    return {
+        "scans": batch["scan"],
+        **{key: [view[key] for view in views] for key in ("scaffold", "x0", "noise", "t")},
+    }
 
 
 def _call(model: nn.Module, arguments: dict[str, list[Any]]) -> dict[str, Any]:
-    return model(arguments["scans"], arguments["scaffold"], arguments["x0"], arguments["noise"], arguments["t"])
+    return model(
+        arguments["scans"],
+        arguments["scaffold"],
+        arguments["x0"],
+        arguments["noise"],
+        arguments["t"],
+    )
 
 
 def training_loss(model: nn.Module, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """eps-MSE of the batch through the (DDP-wrapped) model's forward; logs the share of scan scaffolds."""
+    """eps-MSE of the batch through the (DDP-wrapped) model's forward; logs the share of scan
+    scaffolds."""
     out = _call(model, batch_views(batch))
     scan_share = sum("scan" in frame for frame in batch["views"]) / len(batch["views"])
     return out["loss"], {"scan_scaffold_share": torch.tensor(scan_share, device=out["loss"].device)}
@@ -72,59 +103,93 @@ def validation_values(model: Teacher, batch: Batch) -> dict[str, torch.Tensor]:
         arguments = batch_views(batch, kind)
         values[f"loss{VIEW_NAMES[kind]}"] = _call(model, arguments)["frame_loss"]
         chamfers = []
-        for scan, scaffold, noise, target in zip(arguments["scans"], arguments["scaffold"], arguments["noise"], batch["target"]):
+        for scan, scaffold, noise, target in zip(
+            arguments["scans"], arguments["scaffold"], arguments["noise"], batch["target"]
+        ):
             x0 = model.predict(scan, scaffold, steps=1, noise=noise)
-            chamfers.append(chamfer_loss(x0.float()[None], target.float()[None], reduction="none")[0])
+            chamfers.append(
+                chamfer_loss(x0.float()[None], target.float()[None], reduction="none")[0]
+            )
         values[f"chamfer{VIEW_NAMES[kind]}_m2"] = torch.stack(chamfers)
     return values
 
 
 def initialise(model: Teacher, tables: dict[str, Any], path: str | Path) -> None:
-    """Loads the weights of a train-teacher checkpoint into ``model``; its architecture must be this run's."""
+    """Loads the weights of a train-teacher checkpoint into ``model``; its architecture must be this
+    run's."""
     state = load_checkpoint(path)
     if state.get("kind") != "teacher":
-        raise CheckpointError(f"{path}: a {state.get('kind')!r} checkpoint, not a teacher (train-teacher) checkpoint")
+        raise CheckpointError(
+            f"{path}: a {state.get('kind')!r} checkpoint, not a teacher (train-teacher) checkpoint"
+        )
     saved = state["config"]
     mine = tables_to_dict(tables)
-    changed = [f"{table}.{key}" for table in ("encoder", "denoiser", "diffusion")
-               for key in mine[table] if saved.get(table, {}).get(key) != mine[table][key]]
+    changed = [
+        f"{table}.{key}"
+        for table in ("encoder", "denoiser", "diffusion")
+        for key in mine[table]
+        if saved.get(table, {}).get(key) != mine[table][key]
+    ]
     if changed:
-        raise ConfigError(f"--init {path}: its model differs from this config's ({', '.join(changed)}); "
-                          "a fine-tune keeps the [encoder], [denoiser] and [diffusion] tables of the run it starts from")
+        raise ConfigError(
+            f"--init {path}: its model differs from this config's ({', '.join(changed)}); "
+            "a fine-tune keeps the [encoder], [denoiser] and [diffusion] tables of the run it "
+            "starts from"
+        )
     model.load_state_dict(state["model"])
 
 
-def teacher_task(tables: dict[str, Any], load_init: bool = True, allow_partial: bool = False) -> Task:
+def teacher_task(
+    tables: dict[str, Any], load_init: bool = True, allow_partial: bool = False
+) -> Task:
     torch.manual_seed(tables["train"].seed)  # the initial weights follow the seed
     config = TeacherConfig.from_tables(tables)
     data: TeacherDataConfig = tables["data"]
-    train_set, val_set = pair_splits(data, config, allow_partial)  # checks the data before anything is built
+    train_set, val_set = pair_splits(
+        data, config, allow_partial
+    )  # checks the data before anything is built
     model = Teacher(config)
     if load_init and tables["init"].checkpoint:
         initialise(model, tables, tables["init"].checkpoint)
-    return Task(kind="teacher", model=model, train_set=train_set, val_set=val_set, collate=collate_pairs,
-                loss=training_loss, validate=validation_values, tables=tables,
-                monitor="val_loss_scan" if data.scaffold_mix > 0 else "val_loss", num_workers=data.num_workers)
+    return Task(
+        kind="teacher",
+        model=model,
+        train_set=train_set,
+        val_set=val_set,
+        collate=collate_pairs,
+        loss=training_loss,
+        validate=validation_values,
+        tables=tables,
+        monitor="val_loss_scan" if data.scaffold_mix > 0 else "val_loss",
+        num_workers=data.num_workers,
+    )
 
 
-def load_teacher(ckpt: str | Path, options: RunOptions = RunOptions()
-                 ) -> tuple[Teacher, dict[str, Any], dict[str, Any]]:
-    """The model of a train-teacher checkpoint (weights only, eval mode), its run's tables and the checkpoint.
+def load_teacher(
+    ckpt: str | Path, options: RunOptions = RunOptions()
+) -> tuple[Teacher, dict[str, Any], dict[str, Any]]:
+    """The model of a train-teacher checkpoint (weights only, eval mode), its run's tables and the
+    checkpoint.
 
     A checkpoint's config names no file that is loaded: where it selects the ``sonata`` encoder,
     its ``sonata_checkpoint`` is replaced by ``options.sonata_checkpoint`` (the one given on the
     command line), and refused without one."""
     state = load_checkpoint(ckpt)
     if state.get("kind") != "teacher":
-        raise CheckpointError(f"{ckpt}: a {state.get('kind')!r} checkpoint, not a teacher (train-teacher) checkpoint")
+        raise CheckpointError(
+            f"{ckpt}: a {state.get('kind')!r} checkpoint, not a teacher (train-teacher) checkpoint"
+        )
     config = state.get("config")
     encoder = config.get("encoder", {}) if isinstance(config, dict) else {}
     if isinstance(encoder, dict) and encoder.get("name") == "sonata":
         trusted = options.sonata_checkpoint
         if trusted is None:
             raise CheckpointError(
-                f"{ckpt}: selects the sonata encoder with sonata_checkpoint = {encoder.get('sonata_checkpoint')!r}; "
-                "a file named by a checkpoint is never loaded: pass --sonata-checkpoint PATH (your own sonata.pth)")
+                f"{ckpt}: selects the sonata encoder with sonata_checkpoint = "
+                f"{encoder.get('sonata_checkpoint')!r}; "
+                "a file named by a checkpoint is never loaded: pass --sonata-checkpoint PATH (your "
+                "own sonata.pth)"
+            )
         config = {**config, "encoder": {**encoder, "sonata_checkpoint": trusted}}
     tables = tables_from_dict(SCHEMA, config, f"{ckpt} (config)")
 

@@ -12,8 +12,8 @@ import numpy as np
 import torch
 
 from cdmodels.config import tables_from_dict
-from cdmodels.errors import CheckpointError, ConfigError
 from cdmodels.data import FrameIndex, frame_rng, sample_points, spread_frames
+from cdmodels.errors import CheckpointError, ConfigError
 from cdmodels.evaluation.metrics import squared_chamfer
 from cdmodels.train import build_from_checkpoint, code_version, load_checkpoint, resolve_device
 from cdmodels.vae.model import VAE, denormalize, normalize
@@ -27,10 +27,13 @@ OWN_OVER_OTHER = 0.5
 
 
 def load_vae(ckpt: str | Path) -> tuple[VAE, dict[str, Any], dict[str, Any]]:
-    """The model of a train-vae checkpoint (weights only), its config tables and the checkpoint state."""
+    """The model of a train-vae checkpoint (weights only), its config tables and the checkpoint
+    state."""
     state = load_checkpoint(ckpt)
     if state.get("kind") != "vae":
-        raise CheckpointError(f"{ckpt}: a {state.get('kind')!r} checkpoint, not a VAE (train-vae) checkpoint")
+        raise CheckpointError(
+            f"{ckpt}: a {state.get('kind')!r} checkpoint, not a VAE (train-vae) checkpoint"
+        )
     tables = tables_from_dict(SCHEMA, state["config"], f"{ckpt} (config)")
 
     def make() -> VAE:
@@ -61,13 +64,15 @@ def _synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def latent_scores(model: Any, batches: list[torch.Tensor],
-                  refs: list[np.ndarray]) -> dict[str, list[float]]:
+def latent_scores(
+    model: Any, batches: list[torch.Tensor], refs: list[np.ndarray]
+) -> dict[str, list[float]]:
     """Squared CD (m^2) of each frame (``batches[k]``: (1, N, 3) metres) against ``refs[k]``
     when the decoder is given the frame's own posterior mean (``own``), the posterior mean of
     the frame half the list away (``other``; NaN with a single frame) and the zero latent, the
     prior's mean (``zero``: the one cloud the decoder gives whatever it is told), each placed with
-    the frame's own normalisation. ``model`` needs ``encode`` and ``decode`` on normalised clouds."""
+    the frame's own normalisation. ``model`` needs ``encode`` and ``decode`` on normalised
+    clouds."""
     with torch.inference_mode():
         normalized = [normalize(batch) for batch in batches]
         means = [model.encode(points)[0] for points, _ in normalized]
@@ -79,7 +84,8 @@ def latent_scores(model: Any, batches: list[torch.Tensor],
         count = len(batches)
         return {
             "own": [score(k, means[k]) for k in range(count)],
-            "other": [score(k, means[(k + count // 2) % count]) for k in range(count)] if count > 1
+            "other": [score(k, means[(k + count // 2) % count]) for k in range(count)]
+            if count > 1
             else [float("nan")],
             "zero": [score(k, torch.zeros_like(means[k])) for k in range(count)],
         }
@@ -92,9 +98,12 @@ def collapse_check(own: list[float], other: list[float], zero: list[float]) -> d
     own_m2, other_m2, zero_m2 = (float(np.mean(values)) for values in (own, other, zero))
     ratio = own_m2 / other_m2 if other_m2 > 0 else float("nan")
     passed = bool(ratio <= OWN_OVER_OTHER and own_m2 < zero_m2)
-    return {"passed": passed, "own_over_other": ratio,
-            "own_over_zero": own_m2 / zero_m2 if zero_m2 > 0 else float("nan"),
-            "rule": f"own latent <= {OWN_OVER_OTHER:g} x another frame's latent, and < zero latent"}
+    return {
+        "passed": passed,
+        "own_over_other": ratio,
+        "own_over_zero": own_m2 / zero_m2 if zero_m2 > 0 else float("nan"),
+        "rule": f"own latent <= {OWN_OVER_OTHER:g} x another frame's latent, and < zero latent",
+    }
 
 
 def _score_frames(
@@ -134,15 +143,27 @@ def _score_frames(
     return chamfers, sampled_chamfers, latencies, refs, batches
 
 
-def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frames: int = 50, device: str = "auto",
-                 reference: str = "input", variant: str | None = None, allow_partial: bool = False) -> dict[str, Any]:
-    """Reconstructs ``frames`` frames of ``sequence`` one at a time and scores them in metres against the
-    frame's ``input`` points (the ``data.num_points`` the model encoded) or the ``full`` built frame:
+def evaluate_vae(
+    ckpt: str | Path,
+    data: str | Path,
+    sequence: str = "08",
+    frames: int = 50,
+    device: str = "auto",
+    reference: str = "input",
+    variant: str | None = None,
+    allow_partial: bool = False,
+) -> dict[str, Any]:
+    """Reconstructs ``frames`` frames of ``sequence`` one at a time and scores them in metres
+    against the
+    frame's ``input`` points (the ``data.num_points`` the model encoded) or the ``full`` built
+    frame:
 
-    - through the posterior mean (timed: normalise, encode, decode, back to metres; the Table 1 value);
+    - through the posterior mean (timed: normalise, encode, decode, back to metres; the Table 1
+      value);
     - through one latent sample, seeded by the frame number (the path the loss trains);
     - through the posterior mean of *another* frame (the one half the list away), placed with this
-      frame's normalisation: a latent the decoder uses scores far worse here than with its own frame;
+      frame's normalisation: a latent the decoder uses scores far worse here than with its own
+      frame;
       about the same score means the decoder ignores its input (posterior collapse).
 
     Mean ± std are over frames (population std)."""
@@ -182,9 +203,11 @@ def evaluate_vae(ckpt: str | Path, data: str | Path, sequence: str = "08", frame
         "squared_cd_zero_latent_mean_m2": float(np.mean(zero)),
         "squared_cd_zero_latent_std_m2": float(np.std(zero)),
         "collapse_check": collapse_check(chamfers, swapped, zero),
-        "trained_on": {"variant": data_config.variant,
-                       "sequences": list(data_config.train_sequences),
-                       "validated_on": list(data_config.val_sequences)},
+        "trained_on": {
+            "variant": data_config.variant,
+            "sequences": list(data_config.train_sequences),
+            "validated_on": list(data_config.val_sequences),
+        },
         "held_out": sequence not in data_config.train_sequences,
         "parameters": sum(p.numel() for p in model.parameters()),
         "inference_ms_per_frame": float(np.mean(latencies)),
@@ -201,24 +224,44 @@ def table_markdown(result: dict[str, Any]) -> str:
     check = result["collapse_check"]
     trained = result["trained_on"]
     rows = [
-        ("Squared Chamfer Distance (CD)", f"{result['squared_cd_mean_m2']:.4f} ± {result['squared_cd_std_m2']:.4f} m²"),
-        ("Squared CD, sampled latent", f"{result['squared_cd_sampled_mean_m2']:.4f} ± {result['squared_cd_sampled_std_m2']:.4f} m²"),
-        ("Squared CD, another frame's latent (collapse check)",
-         f"{result['squared_cd_other_latent_mean_m2']:.4f} ± {result['squared_cd_other_latent_std_m2']:.4f} m²"),
-        ("Squared CD, zero latent (the decoder's one cloud)",
-         f"{result['squared_cd_zero_latent_mean_m2']:.4f} ± "
-         f"{result['squared_cd_zero_latent_std_m2']:.4f} m²"),
-        ("Collapse check", f"{'passed' if check['passed'] else 'FAILED'}: "
-                           f"own / other {check['own_over_other']:.2f}, "
-                           f"own / zero {check['own_over_zero']:.2f} ({check['rule']})"),
+        (
+            "Squared Chamfer Distance (CD)",
+            f"{result['squared_cd_mean_m2']:.4f} ± {result['squared_cd_std_m2']:.4f} m²",
+        ),
+        (
+            "Squared CD, sampled latent",
+            f"{result['squared_cd_sampled_mean_m2']:.4f} ± "
+            f"{result['squared_cd_sampled_std_m2']:.4f} m²",
+        ),
+        (
+            "Squared CD, another frame's latent (collapse check)",
+            f"{result['squared_cd_other_latent_mean_m2']:.4f} ± "
+            f"{result['squared_cd_other_latent_std_m2']:.4f} m²",
+        ),
+        (
+            "Squared CD, zero latent (the decoder's one cloud)",
+            f"{result['squared_cd_zero_latent_mean_m2']:.4f} ± "
+            f"{result['squared_cd_zero_latent_std_m2']:.4f} m²",
+        ),
+        (
+            "Collapse check",
+            f"{'passed' if check['passed'] else 'FAILED'}: "
+            f"own / other {check['own_over_other']:.2f}, "
+            f"own / zero {check['own_over_zero']:.2f} ({check['rule']})",
+        ),
         ("Parameters", f"{result['parameters']:,} ({result['parameters'] / 1e6:.1f} M)"),
-        ("Inference time", f"{result['inference_ms_per_frame']:.1f} ms/frame ({result['device']}, batch 1, fp32)"),
+        (
+            "Inference time",
+            f"{result['inference_ms_per_frame']:.1f} ms/frame ({result['device']}, batch 1, fp32)",
+        ),
         ("Decoded points", f"{result['decoded_points']:,}"),
         ("Latent tokens", f"{tokens} × {dims}-d ({tokens * dims:,}-d total)"),
     ]
     lines = [
-        f"VAE on {result['data']} ({len(result['frames'])} frames, reference: {result['reference']} points, "
-        f"{result['input_points']:,} input points), checkpoint {result['checkpoint']} (after {result['epoch']} epochs, "
+        f"VAE on {result['data']} ({len(result['frames'])} frames, reference: "
+        f"{result['reference']} points, "
+        f"{result['input_points']:,} input points), checkpoint {result['checkpoint']} (after "
+        f"{result['epoch']} epochs, "
         f"step {result['step']})",
         f"Trained on {trained['variant']} sequences {', '.join(trained['sequences'])}; "
         f"evaluated on sequence {result['sequence']} "

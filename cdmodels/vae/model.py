@@ -15,12 +15,13 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from cdmodels.nn.chamfer import chamfer_loss
 from cdmodels.errors import ConfigError
+from cdmodels.nn.chamfer import chamfer_loss
 
 KL_REDUCTIONS = ("mean", "sum")
 # log sigma^2 is clamped before exp: exp(20) is a sigma of 2e4, far outside any useful posterior,
-# and the clamp keeps one bad batch from producing inf in the KL (the usual latent-diffusion VAE bound).
+# and the clamp keeps one bad batch from producing inf in the KL (the usual latent-diffusion VAE
+# bound).
 LOGVAR_RANGE = (-30.0, 20.0)
 # The posterior starts narrow (sigma = 0.05). Started at sigma = 1 (a zero bias), the weak KL of
 # beta = 1e-3 never pulls it back: the decoder learns to work on latents drowned in unit noise,
@@ -31,9 +32,14 @@ LOGVAR_INIT = 2.0 * float(torch.log(torch.tensor(0.05)))
 
 @dataclass(frozen=True)
 class VAEConfig:
-    """Architecture and loss of the VAE; the defaults are the paper configuration (7,107,523 parameters)."""
+    """Architecture and loss of the VAE; the defaults are the paper configuration (7,107,523
+    parameters)."""
 
-    encoder_widths: tuple[int, ...] = (128, 256, 256)  # residual point-MLP blocks; the last is the model width
+    encoder_widths: tuple[int, ...] = (
+        128,
+        256,
+        256,
+    )  # residual point-MLP blocks; the last is the model width
     num_tokens: int = 32  # learned pooler queries = latent tokens
     latent_dim: int = 32  # per-token Gaussian size
     num_heads: int = 4
@@ -41,20 +47,37 @@ class VAEConfig:
     decoder_points: int = 8000  # learned point queries = decoded points
     decoder_blocks: int = 5
     beta: float = 1e-3  # weight of the KL term
-    kl_reduction: str = "mean"  # "mean": over the T*L latent numbers; "sum": the paper's formula (see docs/vae.md)
+    kl_reduction: str = (
+        "mean"  # "mean": over the T*L latent numbers; "sum": the paper's formula (see docs/vae.md)
+    )
 
     def __post_init__(self) -> None:
-        for name in ("num_tokens", "latent_dim", "num_heads", "ffn_hidden", "decoder_points", "decoder_blocks"):
+        for name in (
+            "num_tokens",
+            "latent_dim",
+            "num_heads",
+            "ffn_hidden",
+            "decoder_points",
+            "decoder_blocks",
+        ):
             if getattr(self, name) < 1:
                 raise ConfigError(f"model.{name} = {getattr(self, name)}: must be >= 1")
         if not self.encoder_widths or min(self.encoder_widths) < 1:
-            raise ConfigError(f"model.encoder_widths = {list(self.encoder_widths)}: give one or more positive widths")
+            raise ConfigError(
+                f"model.encoder_widths = {list(self.encoder_widths)}: give one or more positive "
+                "widths"
+            )
         if self.width % self.num_heads:
-            raise ConfigError(f"model.num_heads = {self.num_heads}: must divide the model width {self.width}")
+            raise ConfigError(
+                f"model.num_heads = {self.num_heads}: must divide the model width {self.width}"
+            )
         if self.beta < 0:
             raise ConfigError(f"model.beta = {self.beta}: must be >= 0")
         if self.kl_reduction not in KL_REDUCTIONS:
-            raise ConfigError(f"model.kl_reduction = {self.kl_reduction!r}: choose one of {', '.join(KL_REDUCTIONS)}")
+            raise ConfigError(
+                f"model.kl_reduction = {self.kl_reduction!r}: choose one of "
+                f"{', '.join(KL_REDUCTIONS)}"
+            )
 
     @property
     def width(self) -> int:
@@ -68,17 +91,31 @@ class VAEConfig:
 PRESETS: dict[str, VAEConfig] = {
     "paper": VAEConfig(),
     # Tests: the same architecture, a few thousand times cheaper.
-    "small": VAEConfig(encoder_widths=(32, 64, 64), num_tokens=8, latent_dim=8, ffn_hidden=128,
-                       decoder_points=512, decoder_blocks=2),
+    "small": VAEConfig(
+        encoder_widths=(32, 64, 64),
+        num_tokens=8,
+        latent_dim=8,
+        ffn_hidden=128,
+        decoder_points=512,
+        decoder_blocks=2,
+    ),
     # A short CPU run on synthetic shards (make demo).
-    "demo": VAEConfig(encoder_widths=(64, 128, 128), num_tokens=16, latent_dim=16, ffn_hidden=256,
-                      decoder_points=1024, decoder_blocks=3),
+    "demo": VAEConfig(
+        encoder_widths=(64, 128, 128),
+        num_tokens=16,
+        latent_dim=16,
+        ffn_hidden=256,
+        decoder_points=1024,
+        decoder_blocks=3,
+    ),
 }
 
 
 def preset(name: str) -> VAEConfig:
     if name not in PRESETS:
-        raise ConfigError(f"VAE preset {name!r}: choose one of {', '.join(PRESETS)} or give a TOML file")
+        raise ConfigError(
+            f"VAE preset {name!r}: choose one of {', '.join(PRESETS)} or give a TOML file"
+        )
     return PRESETS[name]
 
 
@@ -111,7 +148,8 @@ def denormalize(points: torch.Tensor, norm: Normalization) -> torch.Tensor:
 
 
 class ResidualMLPBlock(nn.Module):
-    """Per point: Linear-LN-GELU-Linear-LN, plus the input (through a Linear where the width changes), then GELU."""
+    """Per point: Linear-LN-GELU-Linear-LN, plus the input (through a Linear where the width
+    changes), then GELU."""
 
     def __init__(self, width_in: int, width_out: int):
         super().__init__()
@@ -127,7 +165,8 @@ class ResidualMLPBlock(nn.Module):
 
 
 class CrossAttention(nn.Module):
-    """Multi-head attention of queries (B, Q, D) over a context (B, K, D); q, k, v and output projections of D."""
+    """Multi-head attention of queries (B, Q, D) over a context (B, K, D); q, k, v and output
+    projections of D."""
 
     def __init__(self, width: int, num_heads: int):
         super().__init__()
@@ -162,7 +201,8 @@ class FeedForward(nn.Module):
 
 
 class CrossAttentionBlock(nn.Module):
-    """Pre-LN cross-attention (LayerNorm on the queries and on the context) with a residual from the queries, then the FFN."""
+    """Pre-LN cross-attention (LayerNorm on the queries and on the context) with a residual from the
+    queries, then the FFN."""
 
     def __init__(self, width: int, num_heads: int, ffn_hidden: int):
         super().__init__()
@@ -214,7 +254,9 @@ class GaussianPosterior(nn.Module):
         return self.mu(tokens), self.logvar(tokens).clamp(*LOGVAR_RANGE)
 
 
-def reparameterize(mu: torch.Tensor, logvar: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
+def reparameterize(
+    mu: torch.Tensor, logvar: torch.Tensor, noise: torch.Tensor | None = None
+) -> torch.Tensor:
     """z = mu + sigma * eps with sigma = exp(1/2 log sigma^2), eps ~ N(0, I) unless given."""
     if noise is None:
         noise = torch.randn_like(mu)
@@ -222,14 +264,16 @@ def reparameterize(mu: torch.Tensor, logvar: torch.Tensor, noise: torch.Tensor |
 
 
 class PointDecoder(nn.Module):
-    """(B, T, L) latent -> (B, P, 3): P learned point queries cross-attend to the projected tokens."""
+    """(B, T, L) latent -> (B, P, 3): P learned point queries cross-attend to the projected
+    tokens."""
 
     def __init__(self, config: VAEConfig):
         super().__init__()
         self.latent_proj = nn.Linear(config.latent_dim, config.width)
         self.queries = nn.Parameter(torch.randn(config.decoder_points, config.width) * 0.02)
         self.blocks = nn.ModuleList(
-            CrossAttentionBlock(config.width, config.num_heads, config.ffn_hidden) for _ in range(config.decoder_blocks)
+            CrossAttentionBlock(config.width, config.num_heads, config.ffn_hidden)
+            for _ in range(config.decoder_blocks)
         )
         self.head_norm = nn.LayerNorm(config.width)
         self.head = nn.Linear(config.width, 3)
@@ -239,7 +283,8 @@ class PointDecoder(nn.Module):
         x = self.queries.expand(z.shape[0], -1, -1)  # (B, P, D)
         for block in self.blocks:
             x = block(x, tokens)
-        # The coordinates come out in float32 under autocast too: bf16 would round them to 2^-8 of the
+        # The coordinates come out in float32 under autocast too: bf16 would round them to 2^-8 of
+        # the
         # frame's scale (centimetres at 20 m) before the Chamfer loss sees them.
         with torch.autocast(device_type=x.device.type, enabled=False):
             return self.head(self.head_norm(x.to(self.head.weight.dtype)))  # (B, P, 3)
@@ -250,7 +295,8 @@ class PointDecoder(nn.Module):
 
 
 class VAE(nn.Module):
-    """Works on normalised clouds (``forward``, ``encode``, ``decode``); ``reconstruct`` takes and returns metres."""
+    """Works on normalised clouds (``forward``, ``encode``, ``decode``); ``reconstruct`` takes and
+    returns metres."""
 
     def __init__(self, config: VAEConfig):
         super().__init__()
@@ -269,7 +315,8 @@ class VAE(nn.Module):
         return self.decoder(z)
 
     def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Training pass on normalised points: a sampled latent decoded; returns (pred, mu, logvar)."""
+        """Training pass on normalised points: a sampled latent decoded; returns (pred, mu,
+        logvar)."""
         mu, logvar = self.encode(points)
         return self.decode(reparameterize(mu, logvar)), mu, logvar
 
@@ -301,9 +348,14 @@ def kl_divergence(mu: torch.Tensor, logvar: torch.Tensor, reduction: str = "mean
 
 
 def vae_loss(
-    config: VAEConfig, pred: torch.Tensor, target: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor
+    config: VAEConfig,
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    mu: torch.Tensor,
+    logvar: torch.Tensor,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Squared Chamfer (normalised units) + beta * KL, both averaged over the batch; in float32 under autocast too."""
+    """Squared Chamfer (normalised units) + beta * KL, both averaged over the batch; in float32
+    under autocast too."""
     chamfer = chamfer_loss(pred.float(), target.float())
     kl = kl_divergence(mu.float(), logvar.float(), config.kl_reduction).mean()
     loss = chamfer + config.beta * kl
@@ -321,7 +373,9 @@ def parameter_counts(config: VAEConfig) -> dict[str, int]:
     def count(*modules: nn.Module | nn.Parameter) -> int:
         total = 0
         for m in modules:
-            total += m.numel() if isinstance(m, nn.Parameter) else sum(p.numel() for p in m.parameters())
+            total += (
+                m.numel() if isinstance(m, nn.Parameter) else sum(p.numel() for p in m.parameters())
+            )
         return total
 
     parts = {

@@ -1,4 +1,5 @@
-"""Training the VAE: its config schema, loss and validation as a ``train.Task`` for the shared loop."""
+"""Training the VAE: its config schema, loss and validation as a ``train.Task`` for the shared
+loop."""
 
 from __future__ import annotations
 
@@ -7,15 +8,17 @@ from functools import partial
 import torch
 import torch.nn as nn
 
-from cdmodels.nn.chamfer import chamfer_loss
 from cdmodels.data import DataConfig, collate_frames, split_datasets
+from cdmodels.nn.chamfer import chamfer_loss
 from cdmodels.train import Batch, Task, TrainConfig
 from cdmodels.vae.model import VAE, VAEConfig, kl_divergence, normalize, vae_loss
 
 SCHEMA = {"model": VAEConfig, "data": DataConfig, "train": TrainConfig}
 
 
-def training_loss(config: VAEConfig, model: nn.Module, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def training_loss(
+    config: VAEConfig, model: nn.Module, batch: Batch
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Loss of a batch of (B, N, 3) frames in metres, on their normalised coordinates."""
     normalized, _ = normalize(batch["points"])
     pred, mu, logvar = model(normalized)
@@ -23,7 +26,8 @@ def training_loss(config: VAEConfig, model: nn.Module, batch: Batch) -> tuple[to
 
 
 def validation_values(config: VAEConfig, model: VAE, batch: Batch) -> dict[str, torch.Tensor]:
-    """Per frame: squared Chamfer in m^2 of the reconstruction through the posterior mean and through
+    """Per frame: squared Chamfer in m^2 of the reconstruction through the posterior mean and
+    through
     a sampled latent (the path the loss trains; the two differ where latent numbers collapsed to the
     prior), and the KL."""
     points = batch["points"]
@@ -31,7 +35,9 @@ def validation_values(config: VAEConfig, model: VAE, batch: Batch) -> dict[str, 
     mu, logvar = model.encode(normalize(points)[0])
     return {
         "chamfer_m2": chamfer_loss(model.reconstruct(points), target, reduction="none"),
-        "chamfer_sample_m2": chamfer_loss(model.reconstruct(points, sample=True), target, reduction="none"),
+        "chamfer_sample_m2": chamfer_loss(
+            model.reconstruct(points, sample=True), target, reduction="none"
+        ),
         "kl": kl_divergence(mu.float(), logvar.float(), config.kl_reduction),
     }
 
@@ -40,6 +46,15 @@ def vae_task(tables: dict, new_run: bool = True, allow_partial: bool = False) ->
     torch.manual_seed(tables["train"].seed)  # the initial weights follow the seed
     model_config: VAEConfig = tables["model"]
     train_set, val_set = split_datasets(tables["data"], allow_partial)
-    return Task(kind="vae", model=VAE(model_config), train_set=train_set, val_set=val_set, collate=collate_frames,
-                loss=partial(training_loss, model_config), validate=partial(validation_values, model_config),
-                tables=tables, monitor="val_chamfer_m2", num_workers=tables["data"].num_workers)
+    return Task(
+        kind="vae",
+        model=VAE(model_config),
+        train_set=train_set,
+        val_set=val_set,
+        collate=collate_frames,
+        loss=partial(training_loss, model_config),
+        validate=partial(validation_values, model_config),
+        tables=tables,
+        monitor="val_chamfer_m2",
+        num_workers=tables["data"].num_workers,
+    )

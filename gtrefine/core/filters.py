@@ -27,7 +27,9 @@ def range_mask(points: np.ndarray, min_range: float, max_range: float) -> np.nda
     return (squared >= min_range * min_range) & (squared <= max_range * max_range)
 
 
-def frustum_mask(points: np.ndarray, lidar_to_image: np.ndarray, width: int, height: int) -> np.ndarray:
+def frustum_mask(
+    points: np.ndarray, lidar_to_image: np.ndarray, width: int, height: int
+) -> np.ndarray:
     """True for LiDAR points in front of the camera whose projection lands inside the image.
 
     ``lidar_to_image`` is the (3, 4) matrix P2 @ Tr; pixel (u, v) = (x / w, y / w) must satisfy
@@ -84,7 +86,9 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     return result
 
 
-def statistical_outlier_mask(points: np.ndarray, neighbors: int, std_ratio: float, workers: int = 1) -> np.ndarray:
+def statistical_outlier_mask(
+    points: np.ndarray, neighbors: int, std_ratio: float, workers: int = 1
+) -> np.ndarray:
     """True for points kept by statistical outlier removal (Open3D's definition, see module doc)."""
     count = len(points)
     if count == 0:
@@ -98,7 +102,9 @@ def statistical_outlier_mask(points: np.ndarray, neighbors: int, std_ratio: floa
     return mean_distance < threshold
 
 
-def radius_outlier_mask(points: np.ndarray, min_points: int, radius: float, workers: int = 1) -> np.ndarray:
+def radius_outlier_mask(
+    points: np.ndarray, min_points: int, radius: float, workers: int = 1
+) -> np.ndarray:
     """True for points with at least ``min_points`` other points within ``radius`` (inclusive).
 
     Asks for the ``min_points``-th nearest other point only, instead of counting every neighbour:
@@ -110,12 +116,19 @@ def radius_outlier_mask(points: np.ndarray, min_points: int, radius: float, work
     if count <= min_points:
         return np.zeros(count, dtype=bool)
     bound = np.nextafter(radius, np.inf)
-    distances, _ = cKDTree(points).query(points, k=min_points + 1, distance_upper_bound=bound, workers=workers)
+    distances, _ = cKDTree(points).query(
+        points, k=min_points + 1, distance_upper_bound=bound, workers=workers
+    )
     return distances[:, -1] <= radius
 
 
 def remove_outliers(
-    points: np.ndarray, neighbors: int, std_ratio: float, min_points: int, radius: float, workers: int = 1
+    points: np.ndarray,
+    neighbors: int,
+    std_ratio: float,
+    min_points: int,
+    radius: float,
+    workers: int = 1,
 ) -> np.ndarray:
     """SOR, then ROR on what SOR kept: the mask of points kept by both, from one KD-tree.
 
@@ -129,17 +142,24 @@ def remove_outliers(
     if count == 0 or neighbors < min_points + 1:
         sor = statistical_outlier_mask(points, neighbors, std_ratio, workers)
         keep = np.zeros(count, dtype=bool)
-        keep[np.flatnonzero(sor)[radius_outlier_mask(points[sor], min_points, radius, workers)]] = True
+        keep[np.flatnonzero(sor)[radius_outlier_mask(points[sor], min_points, radius, workers)]] = (
+            True
+        )
         return keep
     k = min(neighbors, count)
     # The result depends on the neighbours' distances only (SOR) or is exact whichever of several
     # equally near points a query lists (ROR: a point not settled is queried again), never on the
-    # tree's shape, so the tree is built by sliding midpoints (balanced_tree=False), which is faster.
+    # tree's shape, so the tree is built by sliding midpoints (balanced_tree=False), which is
+    # faster.
     tree = cKDTree(points, balanced_tree=False)
     distances, index = tree.query(points, k=k, workers=workers)
     distances, index = distances.reshape(count, k), index.reshape(count, k)
     mean_distance = distances.mean(axis=1)
-    sor = mean_distance < mean_distance.mean() + std_ratio * mean_distance.std(ddof=1) if count > 1 else np.ones(1, bool)
+    sor = (
+        mean_distance < mean_distance.mean() + std_ratio * mean_distance.std(ddof=1)
+        if count > 1
+        else np.ones(1, bool)
+    )
     near_survivors = ((distances[:, 1:] <= radius) & sor[index[:, 1:]]).sum(axis=1)
     complete = (k == count) | (distances[:, -1] > radius)  # every neighbour within radius is listed
     keep = sor & (near_survivors >= min_points)
@@ -159,7 +179,8 @@ def remove_outliers(
     return keep
 
 
-# ---------------------------------------------------------------- opt-in fast mode ([speed] mode = "fast")
+# ---------------------------------------------------------------- opt-in fast mode ([speed] mode =
+# "fast")
 
 
 class FastNeighbours:
@@ -177,20 +198,30 @@ class FastNeighbours:
 
         self.points = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float64)
         self.workers = workers
-        self._tree = small_gicp.KdTree(self.points, num_threads=workers) if len(self.points) else None
+        self._tree = (
+            small_gicp.KdTree(self.points, num_threads=workers) if len(self.points) else None
+        )
 
     def query(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """(distances, index), (M, min(k, N)) each, nearest first; a query point of the cloud lists itself."""
+        """(distances, index), (M, min(k, N)) each, nearest first; a query point of the cloud lists
+        itself."""
         k = min(k, len(self.points))
         if self._tree is None or k == 0 or len(queries) == 0:
             return np.zeros((len(queries), k)), np.zeros((len(queries), k), dtype=np.intp)
         queries = np.ascontiguousarray(np.asarray(queries)[:, :3], dtype=np.float64)
         index, squared = self._tree.batch_knn_search(queries, k, num_threads=self.workers)
-        return np.sqrt(squared).reshape(len(queries), k), index.astype(np.intp).reshape(len(queries), k)
+        return np.sqrt(squared).reshape(len(queries), k), index.astype(np.intp).reshape(
+            len(queries), k
+        )
 
 
 def remove_outliers_fast(
-    points: np.ndarray, neighbors: int, std_ratio: float, min_points: int, radius: float, workers: int = 1
+    points: np.ndarray,
+    neighbors: int,
+    std_ratio: float,
+    min_points: int,
+    radius: float,
+    workers: int = 1,
 ) -> np.ndarray:
     """SOR then ROR as ``remove_outliers`` defines them, from ``FastNeighbours`` (opt-in fast mode).
 

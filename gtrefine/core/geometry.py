@@ -16,10 +16,19 @@ def translation_norm(transform: np.ndarray) -> float:
 
 
 def rotation_angle_deg(transform: np.ndarray) -> float:
-    """Angle of the rotation part in degrees (axis-angle magnitude), accurate for tiny angles too."""
+    """Angle of the rotation part in degrees (axis-angle magnitude), accurate for tiny angles
+    too."""
     rotation = transform[:3, :3]
-    skew = np.array([rotation[2, 1] - rotation[1, 2], rotation[0, 2] - rotation[2, 0], rotation[1, 0] - rotation[0, 1]])
-    return float(np.degrees(np.arctan2(0.5 * np.linalg.norm(skew), 0.5 * (np.trace(rotation) - 1.0))))
+    skew = np.array(
+        [
+            rotation[2, 1] - rotation[1, 2],
+            rotation[0, 2] - rotation[2, 0],
+            rotation[1, 0] - rotation[0, 1],
+        ]
+    )
+    return float(
+        np.degrees(np.arctan2(0.5 * np.linalg.norm(skew), 0.5 * (np.trace(rotation) - 1.0)))
+    )
 
 
 def mean_displacement(points: np.ndarray, transform: np.ndarray) -> float:
@@ -46,7 +55,9 @@ def rotation_from_rotvec(rotvec: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * skew + (1 - np.cos(angle)) * skew @ skew
 
 
-def make_transform(rotation: np.ndarray | None = None, translation: np.ndarray | None = None) -> np.ndarray:
+def make_transform(
+    rotation: np.ndarray | None = None, translation: np.ndarray | None = None
+) -> np.ndarray:
     transform = np.eye(4)
     if rotation is not None:
         transform[:3, :3] = rotation

@@ -1,4 +1,5 @@
-"""Generalized ICP between two registration clouds, through a registered backend (small_gicp, Open3D).
+"""Generalized ICP between two registration clouds, through a registered backend (small_gicp,
+Open3D).
 
 A backend is a small class with ``prepare`` (covariances and a search structure of voxelized points)
 and ``align`` (GICP from an initial guess); ``BACKENDS`` maps its name (``[poses] backend``) to it,
@@ -55,9 +56,17 @@ class Alignment:
 
 class GicpBackend(Protocol):
     def prepare(self, points: np.ndarray, neighbors: int, threads: int) -> Any:
-        """The backend's cloud of (M, 3) float64 points with per-point covariances of ``neighbors`` points."""
+        """The backend's cloud of (M, 3) float64 points with per-point covariances of ``neighbors``
+        points."""
 
-    def align(self, source: Any, target: Any, initial: np.ndarray, max_correspondence: float, max_iterations: int) -> np.ndarray:
+    def align(
+        self,
+        source: Any,
+        target: Any,
+        initial: np.ndarray,
+        max_correspondence: float,
+        max_iterations: int,
+    ) -> np.ndarray:
         """(4, 4) source -> target transform found by GICP from ``initial``, on one thread."""
 
 
@@ -82,12 +91,25 @@ class SmallGicp:
         small_gicp.estimate_covariances(cloud, tree, num_neighbors=neighbors, num_threads=threads)
         return cloud, tree
 
-    def align(self, source: Any, target: Any, initial: np.ndarray, max_correspondence: float, max_iterations: int) -> np.ndarray:
+    def align(
+        self,
+        source: Any,
+        target: Any,
+        initial: np.ndarray,
+        max_correspondence: float,
+        max_iterations: int,
+    ) -> np.ndarray:
         import small_gicp
 
         result = small_gicp.align(
-            target[0], source[0], target[1], init_T_target_source=initial, registration_type="GICP",
-            max_correspondence_distance=max_correspondence, max_iterations=max_iterations, num_threads=1,
+            target[0],
+            source[0],
+            target[1],
+            init_T_target_source=initial,
+            registration_type="GICP",
+            max_correspondence_distance=max_correspondence,
+            max_iterations=max_iterations,
+            num_threads=1,
         )
         return np.array(result.T_target_source, dtype=np.float64)
 
@@ -101,13 +123,23 @@ class Open3dGicp:
             cloud.estimate_covariances(o3d.geometry.KDTreeSearchParamKNN(neighbors))
         return cloud
 
-    def align(self, source: Any, target: Any, initial: np.ndarray, max_correspondence: float, max_iterations: int) -> np.ndarray:
+    def align(
+        self,
+        source: Any,
+        target: Any,
+        initial: np.ndarray,
+        max_correspondence: float,
+        max_iterations: int,
+    ) -> np.ndarray:
         import open3d as o3d
 
         registration = o3d.pipelines.registration
         with _open3d_threads(1):
             result = registration.registration_generalized_icp(
-                source, target, max_correspondence, initial,
+                source,
+                target,
+                max_correspondence,
+                initial,
                 registration.TransformationEstimationForGeneralizedICP(),
                 registration.ICPConvergenceCriteria(max_iteration=max_iterations),
             )
@@ -117,28 +149,39 @@ class Open3dGicp:
 BACKENDS: dict[str, GicpBackend] = {"small_gicp": SmallGicp(), "open3d": Open3dGicp()}
 
 
-def registration_cloud(points: np.ndarray, config: PoseConfig, threads: int = 1) -> RegistrationCloud:
+def registration_cloud(
+    points: np.ndarray, config: PoseConfig, threads: int = 1
+) -> RegistrationCloud:
     """Prepares (M, 3) points, already voxelized, for GICP with the configured backend."""
     points = np.ascontiguousarray(points, dtype=np.float64)
     native = BACKENDS[config.backend].prepare(points, config.covariance_neighbors, threads)
     return RegistrationCloud(points, cKDTree(points), native)
 
 
-def union_cloud(placed: list[np.ndarray], config: PoseConfig, threads: int = 1) -> RegistrationCloud:
+def union_cloud(
+    placed: list[np.ndarray], config: PoseConfig, threads: int = 1
+) -> RegistrationCloud:
     """One registration cloud of several placed clouds, voxelized again so that overlapping scans
     do not put near-duplicate points into each other's covariance neighbourhoods."""
-    return registration_cloud(voxel_downsample(np.concatenate(placed), config.voxel), config, threads)
+    return registration_cloud(
+        voxel_downsample(np.concatenate(placed), config.voxel), config, threads
+    )
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
-def information_matrix(source: np.ndarray, target: RegistrationCloud, transform: np.ndarray, max_distance: float) -> tuple[np.ndarray, float, float, int]:
-    """(information (6, 6), fitness, inlier RMSE, inliers) of ``source`` moved by ``transform`` onto ``target``."""
+def information_matrix(
+    source: np.ndarray, target: RegistrationCloud, transform: np.ndarray, max_distance: float
+) -> tuple[np.ndarray, float, float, int]:
+    """(information (6, 6), fitness, inlier RMSE, inliers) of ``source`` moved by ``transform`` onto
+    ``target``."""
     if len(source) == 0 or len(target) == 0:
         return np.zeros((6, 6)), 0.0, 0.0, 0
-    distance, index = target.tree.query(transform_points(source, transform), k=1, distance_upper_bound=max_distance)
+    distance, index = target.tree.query(
+        transform_points(source, transform), k=1, distance_upper_bound=max_distance
+    )
     inlier = np.isfinite(distance)
     count = int(inlier.sum())
     if count == 0:
@@ -155,9 +198,15 @@ def information_matrix(source: np.ndarray, target: RegistrationCloud, transform:
     return information, count / len(source), rmse, count
 
 
-def align(source: RegistrationCloud, target: RegistrationCloud, initial: np.ndarray, config: PoseConfig) -> Alignment:
+def align(
+    source: RegistrationCloud, target: RegistrationCloud, initial: np.ndarray, config: PoseConfig
+) -> Alignment:
     """GICP of ``source`` onto ``target`` from ``initial`` (source frame -> target frame)."""
     initial = np.ascontiguousarray(initial, dtype=np.float64)
-    transform = BACKENDS[config.backend].align(source.native, target.native, initial, config.max_correspondence, config.max_iterations)
-    information, fitness, rmse, inliers = information_matrix(source.points, target, transform, config.max_correspondence)
+    transform = BACKENDS[config.backend].align(
+        source.native, target.native, initial, config.max_correspondence, config.max_iterations
+    )
+    information, fitness, rmse, inliers = information_matrix(
+        source.points, target, transform, config.max_correspondence
+    )
     return Alignment(transform, fitness, rmse, inliers, information)

@@ -1,4 +1,5 @@
-"""Point-to-point ICP of a placed scan against its rolling reference, and the gates on the result."""
+"""Point-to-point ICP of a placed scan against its rolling reference, and the gates on the
+result."""
 
 from __future__ import annotations
 
@@ -8,7 +9,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from gtrefine.config import GateConfig, IcpConfig
-from gtrefine.core.geometry import mean_displacement, rotation_angle_deg, transform_points, translation_norm
+from gtrefine.core.geometry import (
+    mean_displacement,
+    rotation_angle_deg,
+    transform_points,
+    translation_norm,
+)
 from gtrefine.core.icp_compiled import icp_point_to_point_compiled, mean_displacement_compiled
 from gtrefine.core.nearest import NearestInReach, NearestInReachFast
 
@@ -63,8 +69,12 @@ def _rigid_fit(source: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 
 def icp_point_to_point(
-    source: np.ndarray, target: np.ndarray, max_correspondence: float, max_iterations: int,
-    target_tree: cKDTree | None = None, fast: bool = False,
+    source: np.ndarray,
+    target: np.ndarray,
+    max_correspondence: float,
+    max_iterations: int,
+    target_tree: cKDTree | None = None,
+    fast: bool = False,
 ) -> tuple[np.ndarray, float, float]:
     """Point-to-point ICP from the identity: (transform, fitness, inlier RMSE).
 
@@ -79,6 +89,7 @@ def icp_point_to_point(
     opt-in fast mode) from ``NearestInReachFast``, which may settle ties another way.
     """
     if target_tree is not None:
+
         def nearest(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             return target_tree.query(points, k=1, distance_upper_bound=max_correspondence)
     else:
@@ -128,8 +139,13 @@ def gate(
 
 
 def register(
-    source: np.ndarray, reference: np.ndarray, scan_points: np.ndarray, placement: np.ndarray,
-    icp: IcpConfig, gates: GateConfig, mode: str = "exact",
+    source: np.ndarray,
+    reference: np.ndarray,
+    scan_points: np.ndarray,
+    placement: np.ndarray,
+    icp: IcpConfig,
+    gates: GateConfig,
+    mode: str = "exact",
 ) -> IcpDecision:
     """ICP of ``source`` (the placed scan, downsampled) against ``reference``, then the gates.
 
@@ -146,13 +162,20 @@ def register(
     compiled = mode == "compiled"
     if compiled:
         correction, fitness, rmse, _ = icp_point_to_point_compiled(
-            source, reference, icp.max_correspondence, icp.max_iterations)
+            source, reference, icp.max_correspondence, icp.max_iterations
+        )
     else:
         correction, fitness, rmse = icp_point_to_point(
-            source, reference, icp.max_correspondence, icp.max_iterations, fast=mode == "fast")
-    if fitness == 0.0:  # no point of the source within reach of the reference: nothing was registered
+            source, reference, icp.max_correspondence, icp.max_iterations, fast=mode == "fast"
+        )
+    if (
+        fitness == 0.0
+    ):  # no point of the source within reach of the reference: nothing was registered
         return not_registered("no_correspondences")
     local = np.linalg.inv(placement) @ correction @ placement
     accepted, reason, translation, rotation, displacement = gate(
-        local, scan_points, gates, compiled)
-    return IcpDecision(correction, fitness, rmse, translation, rotation, displacement, accepted, reason)
+        local, scan_points, gates, compiled
+    )
+    return IcpDecision(
+        correction, fitness, rmse, translation, rotation, displacement, accepted, reason
+    )

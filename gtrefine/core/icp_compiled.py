@@ -58,7 +58,8 @@ def _partition(points, order, start, stop, axis, split):
 def _build_tree(points):
     """(order, axis, split, child, start, stop, depth, ordered): per node (node 0 the root) a leaf
     holding ``order[start:stop]`` where ``axis < 0``, else children ``child`` (below ``split`` on
-    ``axis``) and ``child + 1``; the tree's depth; the points in tree order. Split at the middle of the node's box, on its
+    ``axis``) and ``child + 1``; the tree's depth; the points in tree order. Split at the middle of
+    the node's box, on its
     longest side (both sides hold points, so at most 2n - 1 nodes)."""
     n = len(points)
     order = np.arange(n).astype(np.int32)
@@ -97,8 +98,16 @@ def _build_tree(points):
     ordered = np.empty((n, 3))
     for p in range(n):
         ordered[p] = points[order[p]]
-    return (order, axis_of[:count], split_of[:count], child[:count], start[:count], stop[:count],
-            level.max(), ordered)
+    return (
+        order,
+        axis_of[:count],
+        split_of[:count],
+        child[:count],
+        start[:count],
+        stop[:count],
+        level.max(),
+        ordered,
+    )
 
 
 @numba.njit(cache=True)
@@ -189,8 +198,12 @@ def _rigid_fit(moved, target, pairs, count):
 def _apply(source, transform, out):
     for i in range(len(source)):
         for a in range(3):
-            out[i, a] = (transform[a, 0] * source[i, 0] + transform[a, 1] * source[i, 1]
-                         + transform[a, 2] * source[i, 2] + transform[a, 3])
+            out[i, a] = (
+                transform[a, 0] * source[i, 0]
+                + transform[a, 1] * source[i, 1]
+                + transform[a, 2] * source[i, 2]
+                + transform[a, 3]
+            )
 
 
 @numba.njit(cache=True)
@@ -212,8 +225,10 @@ def _icp(source, target, max_correspondence, max_iterations):
         _apply(source, transform, moved)
         previous_fitness, previous_rmse = fitness, rmse
         fitness, rmse, count = _correspondences(moved, target, tree, bound, pairs)
-        if (abs(previous_fitness - fitness) < CONVERGENCE
-                and abs(previous_rmse - rmse) < CONVERGENCE):
+        if (
+            abs(previous_fitness - fitness) < CONVERGENCE
+            and abs(previous_rmse - rmse) < CONVERGENCE
+        ):
             break
     return transform, fitness, rmse, iterations
 
@@ -226,7 +241,8 @@ def icp_point_to_point_compiled(
     source = np.ascontiguousarray(source, dtype=np.float64)
     target = np.ascontiguousarray(target, dtype=np.float64)
     transform, fitness, rmse, iterations = _icp(
-        source, target, float(max_correspondence), int(max_iterations))
+        source, target, float(max_correspondence), int(max_iterations)
+    )
     return transform, float(fitness), float(rmse), int(iterations)
 
 
@@ -236,8 +252,12 @@ def _mean_displacement(points, transform):
     for i in range(len(points)):
         squared = 0.0
         for a in range(3):
-            moved = (transform[a, 0] * points[i, 0] + transform[a, 1] * points[i, 1]
-                     + transform[a, 2] * points[i, 2] + transform[a, 3]) - points[i, a]
+            moved = (
+                transform[a, 0] * points[i, 0]
+                + transform[a, 1] * points[i, 1]
+                + transform[a, 2] * points[i, 2]
+                + transform[a, 3]
+            ) - points[i, a]
             squared += moved * moved
         total += np.sqrt(squared)
     return total / len(points) if len(points) else 0.0

@@ -1,4 +1,5 @@
-"""The nearest point within reach, equal bit for bit to scipy's ``cKDTree.query(k=1, distance_upper_bound)``.
+"""The nearest point within reach, equal bit for bit to scipy's ``cKDTree.query(k=1,
+distance_upper_bound)``.
 
 ICP asks, at every iteration, for each source point's nearest reference point closer than
 ``max_correspondence``. ``cKDTree`` answers with the point of least squared distance
@@ -28,7 +29,11 @@ TIE_TOLERANCE = 1e-12  # relative; small_gicp's and cKDTree's squared distances 
 def squared_distances(queries: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Row-wise squared distances, rounded as ``cKDTree`` rounds them (x, then y, then z)."""
     difference = queries - points
-    return difference[..., 0] * difference[..., 0] + difference[..., 1] * difference[..., 1] + difference[..., 2] * difference[..., 2]
+    return (
+        difference[..., 0] * difference[..., 0]
+        + difference[..., 1] * difference[..., 1]
+        + difference[..., 2] * difference[..., 2]
+    )
 
 
 class NearestInReach:
@@ -37,8 +42,12 @@ class NearestInReach:
     def __init__(self, target: np.ndarray, max_distance: float):
         self.target = np.ascontiguousarray(target, dtype=np.float64)
         self.max_distance = float(max_distance)
-        self._bound = self.max_distance * self.max_distance  # cKDTree compares squared distances with bound ** 2
-        self._fast = small_gicp.KdTree(self.target, num_threads=1) if len(self.target) >= 2 else None
+        self._bound = (
+            self.max_distance * self.max_distance
+        )  # cKDTree compares squared distances with bound ** 2
+        self._fast = (
+            small_gicp.KdTree(self.target, num_threads=1) if len(self.target) >= 2 else None
+        )
         self._exact: cKDTree | None = None
 
     def _exact_query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -85,8 +94,12 @@ class NearestInReachFast:
         none is closer than ``max_distance``."""
         points = np.ascontiguousarray(points, dtype=np.float64)
         if self._tree is None or len(points) == 0:
-            return np.full(len(points), np.inf), np.full(len(points), len(self.target), dtype=np.intp)
+            return np.full(len(points), np.inf), np.full(
+                len(points), len(self.target), dtype=np.intp
+            )
         nearest, squared = self._tree.batch_knn_search(points, 1, num_threads=1)
         nearest, squared = nearest[:, 0].astype(np.intp), squared[:, 0]
         inside = squared < self._bound
-        return np.where(inside, np.sqrt(squared), np.inf), np.where(inside, nearest, len(self.target))
+        return np.where(inside, np.sqrt(squared), np.inf), np.where(
+            inside, nearest, len(self.target)
+        )

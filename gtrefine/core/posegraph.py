@@ -32,7 +32,8 @@ class Edge:
 
 
 def uncovered_gaps(count: int, edges: list[Edge]) -> list[int]:
-    """The scans i for which no edge links a scan <= i with a scan > i: where the graph falls apart."""
+    """The scans i for which no edge links a scan <= i with a scan > i: where the graph falls
+    apart."""
     reach = np.zeros(count + 1, dtype=np.int64)
     for edge in edges:
         low, high = sorted((edge.source, edge.target))
@@ -58,8 +59,13 @@ def _pose3(matrix: np.ndarray) -> Any:
     return gtsam.Pose3(gtsam.Rot3.ClosestTo(matrix[:3, :3]), matrix[:3, 3].copy())
 
 
-def _solve(initial: np.ndarray, edges: list[Edge], robust_scale: float, anchor: int,
-           on_iteration: Callable[[int, float], None] | None) -> tuple[np.ndarray, np.ndarray]:
+def _solve(
+    initial: np.ndarray,
+    edges: list[Edge],
+    robust_scale: float,
+    anchor: int,
+    on_iteration: Callable[[int, float], None] | None,
+) -> tuple[np.ndarray, np.ndarray]:
     """One Levenberg-Marquardt solve: (poses (N, 4, 4), squared whitened residual of each edge)."""
     import gtsam
 
@@ -67,7 +73,11 @@ def _solve(initial: np.ndarray, edges: list[Edge], robust_scale: float, anchor: 
     values = gtsam.Values()
     for i, pose in enumerate(initial):
         values.insert(i, _pose3(pose))
-    graph.add(gtsam.PriorFactorPose3(anchor, _pose3(initial[anchor]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+    graph.add(
+        gtsam.PriorFactorPose3(
+            anchor, _pose3(initial[anchor]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
+        )
+    )
     kernel = gtsam.noiseModel.mEstimator.GemanMcClure.Create(robust_scale)
     factors = []
     for edge in edges:
@@ -89,7 +99,9 @@ def _solve(initial: np.ndarray, edges: list[Edge], robust_scale: float, anchor: 
     params.setAbsoluteErrorTol(1e-15)
     params.setErrorTol(0.0)
     if on_iteration is not None:
-        params.iterationHook = lambda iteration, before, after: on_iteration(int(iteration), float(after))
+        params.iterationHook = lambda iteration, before, after: on_iteration(
+            int(iteration), float(after)
+        )
     result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
     poses = np.array([result.atPose3(i).matrix() for i in range(len(initial))])
     squared = np.empty(len(edges))
@@ -100,8 +112,13 @@ def _solve(initial: np.ndarray, edges: list[Edge], robust_scale: float, anchor: 
     return poses, squared
 
 
-def optimize(initial: np.ndarray, edges: list[Edge], max_correspondence: float, anchor: int = 0,
-             on_iteration: Callable[[int, float], None] | None = None) -> np.ndarray:
+def optimize(
+    initial: np.ndarray,
+    edges: list[Edge],
+    max_correspondence: float,
+    anchor: int = 0,
+    on_iteration: Callable[[int, float], None] | None = None,
+) -> np.ndarray:
     """(N, 4, 4) optimised poses, ``anchor`` kept at its initial pose. The graph must be connected
     (see :func:`uncovered_gaps`). Sparse (GTSAM): time and memory linear in the edges.
 
@@ -126,7 +143,9 @@ def optimize(initial: np.ndarray, edges: list[Edge], max_correspondence: float, 
     return poses
 
 
-def optimize_dense(initial: np.ndarray, edges: list[Edge], max_correspondence: float, anchor: int = 0) -> np.ndarray:
+def optimize_dense(
+    initial: np.ndarray, edges: list[Edge], max_correspondence: float, anchor: int = 0
+) -> np.ndarray:
     """The former solver, Open3D's dense ``global_optimization`` (6N x 6N matrices: memory quadratic
     in N), kept as the reference that :func:`optimize` is tested against."""
 
@@ -137,17 +156,26 @@ def optimize_dense(initial: np.ndarray, edges: list[Edge], max_correspondence: f
     for pose in initial:
         graph.nodes.append(registration.PoseGraphNode(np.asarray(pose, dtype=np.float64)))
     for edge in edges:
-        graph.edges.append(registration.PoseGraphEdge(
-            edge.source, edge.target, np.asarray(edge.transform, dtype=np.float64),
-            np.asarray(edge.information, dtype=np.float64), uncertain=not edge.is_odometry,
-        ))
+        graph.edges.append(
+            registration.PoseGraphEdge(
+                edge.source,
+                edge.target,
+                np.asarray(edge.transform, dtype=np.float64),
+                np.asarray(edge.information, dtype=np.float64),
+                uncertain=not edge.is_odometry,
+            )
+        )
     option = registration.GlobalOptimizationOption(
-        max_correspondence_distance=max_correspondence, edge_prune_threshold=0.25,
-        preference_loop_closure=1.0, reference_node=anchor,
+        max_correspondence_distance=max_correspondence,
+        edge_prune_threshold=0.25,
+        preference_loop_closure=1.0,
+        reference_node=anchor,
     )
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         registration.global_optimization(
-            graph, registration.GlobalOptimizationLevenbergMarquardt(),
-            registration.GlobalOptimizationConvergenceCriteria(), option,
+            graph,
+            registration.GlobalOptimizationLevenbergMarquardt(),
+            registration.GlobalOptimizationConvergenceCriteria(),
+            option,
         )
     return np.array([np.asarray(node.pose) for node in graph.nodes])

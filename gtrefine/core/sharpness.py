@@ -46,7 +46,10 @@ class SharpnessParams:
         if not self.radius > 0:
             raise ValueError(f"radius = {self.radius}: must be > 0")
         if self.min_neighbors < 4:
-            raise ValueError(f"min_neighbors = {self.min_neighbors}: must be >= 4 (a 3D covariance needs 4 points)")
+            raise ValueError(
+                f"min_neighbors = {self.min_neighbors}: must be >= 4 (a 3D covariance needs 4 "
+                "points)"
+            )
         if not 0 < self.planarity <= 1:
             raise ValueError(f"planarity = {self.planarity}: must be in (0, 1]")
         if not 0 < self.min_spread <= 1:
@@ -102,7 +105,8 @@ def neighbourhood_moments(
     if queries is None:
         count = len(points)
         pairs = tree.query_pairs(radius, output_type="ndarray")  # i < j, each unordered pair once
-        # 32-bit indices, contiguous: scipy then neither copies nor scans them to pick an index type.
+        # 32-bit indices, contiguous: scipy then neither copies nor scans them to pick an index
+        # type.
         first, second = _indices(pairs[:, 0], count), _indices(pairs[:, 1], count)
         upper = sp.coo_matrix((np.ones(len(pairs)), (first, second)), shape=(count, count))
         sums = upper @ values + upper.T @ values + values  # + values: the point itself
@@ -110,8 +114,10 @@ def neighbourhood_moments(
         queries = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3) - centre
         count = len(queries)
         found = cKDTree(queries).sparse_distance_matrix(tree, radius, output_type="ndarray")
-        near = sp.coo_matrix((np.ones(len(found)), (_indices(found["i"], count), _indices(found["j"], len(points)))),
-                             shape=(count, len(points)))
+        near = sp.coo_matrix(
+            (np.ones(len(found)), (_indices(found["i"], count), _indices(found["j"], len(points)))),
+            shape=(count, len(points)),
+        )
         sums = near @ values
     counts = np.rint(sums[:, 0]).astype(np.int64)
     n = np.maximum(sums[:, 0], 1.0)
@@ -147,7 +153,8 @@ def symmetric_eigenvalues(cov: np.ndarray) -> np.ndarray:
     """(M, 3) eigenvalues, ascending, of (M, 3, 3) symmetric matrices, or of their (M, 6) entries
     xx, xy, xz, yy, yz, zz, in closed form (the trigonometric solution of the characteristic
     cubic): 5-7x faster than ``np.linalg.eigvalsh`` on 3x3 stacks, equal to it within about 1e-14
-    of the largest eigenvalue, 1e-8 where two eigenvalues coincide (a line's two small ones; tested)."""
+    of the largest eigenvalue, 1e-8 where two eigenvalues coincide (a line's two small ones;
+    tested)."""
     if cov.ndim == 2:
         a00, a01, a02, a11, a12, a22 = cov.T
     else:
@@ -157,7 +164,11 @@ def symmetric_eigenvalues(cov: np.ndarray) -> np.ndarray:
     b00, b11, b22 = a00 - q, a11 - q, a22 - q
     p = np.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6)
     safe = np.where(p > 0, p, 1.0)
-    det = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)) / safe**3
+    det = (
+        b00 * (b11 * b22 - a12 * a12)
+        - a01 * (a01 * b22 - a12 * a02)
+        + a02 * (a01 * a12 - b11 * a02)
+    ) / safe**3
     phi = np.arccos(np.clip(det / 2, -1.0, 1.0)) / 3
     largest = q + 2 * p * np.cos(phi)
     smallest = q + 2 * p * np.cos(phi + 2 * np.pi / 3)
@@ -165,18 +176,24 @@ def symmetric_eigenvalues(cov: np.ndarray) -> np.ndarray:
     return np.stack([smallest, np.clip(middle, smallest, largest), largest], axis=1)
 
 
-def point_measures(cov: np.ndarray, params: SharpnessParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def point_measures(
+    cov: np.ndarray, params: SharpnessParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-point entropy (nats), plane variance (m²) and planarity flag from (M, 3, 3) covariances
     or their (M, 6) entries."""
     eig = symmetric_eigenvalues(cov) if len(cov) else np.zeros((0, 3))  # ascending: λ₃, λ₂, λ₁
     eig = np.maximum(eig, params.eigenvalue_floor)
     entropy = 0.5 * (3 * LOG_2PIE + np.log(eig).sum(axis=1))
-    planar = (eig[:, 0] <= params.planarity * eig[:, 1]) & (eig[:, 1] >= params.min_spread * eig[:, 2])
+    planar = (eig[:, 0] <= params.planarity * eig[:, 1]) & (
+        eig[:, 1] >= params.min_spread * eig[:, 2]
+    )
     return entropy, eig[:, 0], planar
 
 
 def sharpness(
-    points: np.ndarray, params: SharpnessParams = SharpnessParams(), queries: np.ndarray | None = None
+    points: np.ndarray,
+    params: SharpnessParams = SharpnessParams(),
+    queries: np.ndarray | None = None,
 ) -> Sharpness:
     """MME and MPV of ``points`` (N, 3), measured at ``queries`` (default: every point).
 

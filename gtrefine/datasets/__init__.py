@@ -19,8 +19,14 @@ DATASETS: dict[str, type] = {"semantickitti": SemanticKittiSequence, "folder": F
 DEFAULT_DATASET = "semantickitti"
 
 
-def open_sequence(root: str | os.PathLike, seq: str, poses_file: str | os.PathLike | None = None, *,
-                  dataset: str = DEFAULT_DATASET, require_poses: bool = True) -> LidarSequence:
+def open_sequence(
+    root: str | os.PathLike,
+    seq: str,
+    poses_file: str | os.PathLike | None = None,
+    *,
+    dataset: str = DEFAULT_DATASET,
+    require_poses: bool = True,
+) -> LidarSequence:
     """Sequence ``seq`` of the dataset at ``root``; ``poses_file`` replaces its own poses."""
     if dataset not in DATASETS:
         raise DatasetError(f"--dataset {dataset!r}: choose one of {', '.join(DATASETS)}")
@@ -38,11 +44,18 @@ class SequenceSource:
     require_poses: bool = True
 
     def open(self) -> LidarSequence:
-        return open_sequence(self.root, self.seq, self.poses_file, dataset=self.dataset, require_poses=self.require_poses)
+        return open_sequence(
+            self.root,
+            self.seq,
+            self.poses_file,
+            dataset=self.dataset,
+            require_poses=self.require_poses,
+        )
 
 
 def sequence_name(seq: str | int, dataset: str | None = None) -> str:
-    """The folder name of a sequence, never a path: SemanticKITTI's two digits (``8`` -> ``08``); for
+    """The folder name of a sequence, never a path: SemanticKITTI's two digits (``8`` -> ``08``);
+    for
     the folder dataset the name as given; for a build's output (``dataset`` None) two digits for a
     number, else the name. Separators, ``.`` and ``..`` are refused, so a ``--seq`` value never
     leads out of a folder."""
@@ -50,5 +63,9 @@ def sequence_name(seq: str | int, dataset: str | None = None) -> str:
     if dataset == DEFAULT_DATASET or (dataset is None and text.isdigit()):
         return normalize_sequence(text)
     if not text or text in (".", "..") or "/" in text or "\\" in text or text != Path(text).name:
-        raise DatasetError(f"--seq {seq!r}: a sequence is a plain folder name (no '/', not '.' or '..')")
-    return plain_name(text, "--seq", DatasetError)  # it names output folders: checked before any work
+        raise DatasetError(
+            f"--seq {seq!r}: a sequence is a plain folder name (no '/', not '.' or '..')"
+        )
+    return plain_name(
+        text, "--seq", DatasetError
+    )  # it names output folders: checked before any work

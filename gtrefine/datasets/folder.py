@@ -20,7 +20,12 @@ from pathlib import Path
 import numpy as np
 
 from gtrefine.datasets.semantickitti import (
-    check_scan_files, read_calib, read_camera_poses, read_scan, scans_digest, write_camera_poses,
+    check_scan_files,
+    read_calib,
+    read_camera_poses,
+    read_scan,
+    scans_digest,
+    write_camera_poses,
 )
 from gtrefine.errors import DatasetError
 
@@ -34,13 +39,16 @@ def _scan_order(path: Path) -> tuple:
 
 
 def _unique_numbers(paths: list[Path]) -> None:
-    """Two scans of one number (``000001.bin`` and ``1.bin``) would shift every later scan by one."""
+    """Two scans of one number (``000001.bin`` and ``1.bin``) would shift every later scan by
+    one."""
     seen: dict[int, Path] = {}
     for path in paths:
         number = _scan_order(path)[0]
         if number >= 0 and number in seen:
-            raise DatasetError(f"{path}: has the number {number} of {seen[number].name} too; scans are "
-                               "ordered by the number in their names, so each number must be used once")
+            raise DatasetError(
+                f"{path}: has the number {number} of {seen[number].name} too; scans are "
+                "ordered by the number in their names, so each number must be used once"
+            )
         seen[number] = path
 
 
@@ -50,8 +58,14 @@ def read_npy_scan(path: Path) -> np.ndarray:
         points = np.load(path, allow_pickle=False)
     except (ValueError, OSError) as error:
         raise DatasetError(f"{path}: not a readable .npy array ({error})") from None
-    if points.ndim != 2 or points.shape[1] not in (3, 4) or not np.issubdtype(points.dtype, np.floating):
-        raise DatasetError(f"{path}: expected an (N, 3) or (N, 4) float array, got {points.dtype} {points.shape}")
+    if (
+        points.ndim != 2
+        or points.shape[1] not in (3, 4)
+        or not np.issubdtype(points.dtype, np.floating)
+    ):
+        raise DatasetError(
+            f"{path}: expected an (N, 3) or (N, 4) float array, got {points.dtype} {points.shape}"
+        )
     if points.shape[1] == 3:
         points = np.column_stack([points, np.zeros(len(points))])
     points = points.astype(np.float32)
@@ -63,16 +77,29 @@ def read_npy_scan(path: Path) -> np.ndarray:
 class FolderSequence:
     """The scans of ``ROOT/<seq>/`` in name order; see the module docstring for the layout."""
 
-    def __init__(self, root: str | os.PathLike, seq: str, poses_file: str | os.PathLike | None = None,
-                 require_poses: bool = True):
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        seq: str,
+        poses_file: str | os.PathLike | None = None,
+        require_poses: bool = True,
+    ):
         self.root = Path(root)
         self.name = str(seq)
         if not self.name or Path(self.name).name != self.name or self.name in (".", ".."):
-            raise DatasetError(f"--seq {seq!r}: a sequence of the folder dataset is a plain folder name under {self.root}")
+            raise DatasetError(
+                f"--seq {seq!r}: a sequence of the folder dataset is a plain folder name under "
+                f"{self.root}"
+            )
         self.path = self.root / self.name
         if not self.path.is_dir():
-            raise DatasetError(f"{self.path}: no such folder of scans (the folder dataset reads ROOT/<seq>/*.bin or *.npy)")
-        self.scan_paths = sorted((p for p in self.path.iterdir() if p.suffix in SCAN_SUFFIXES), key=_scan_order)
+            raise DatasetError(
+                f"{self.path}: no such folder of scans (the folder dataset reads ROOT/<seq>/*.bin "
+                "or *.npy)"
+            )
+        self.scan_paths = sorted(
+            (p for p in self.path.iterdir() if p.suffix in SCAN_SUFFIXES), key=_scan_order
+        )
         if not self.scan_paths:
             raise DatasetError(f"{self.path}: holds no .bin or .npy scans")
         _unique_numbers(self.scan_paths)
@@ -85,7 +112,8 @@ class FolderSequence:
             poses = self.read_poses(self.poses_file)
             if len(poses) != len(self.scan_paths):
                 raise DatasetError(
-                    f"{self.poses_file}: {len(poses)} poses but {self.path} holds {len(self.scan_paths)} scans; "
+                    f"{self.poses_file}: {len(poses)} poses but {self.path} holds "
+                    f"{len(self.scan_paths)} scans; "
                     "poses and scans must correspond one to one"
                 )
             self.poses = poses
@@ -107,7 +135,10 @@ class FolderSequence:
 
     @property
     def image_size(self) -> tuple[int, int]:
-        return (1241, 376)  # KITTI's, for a calib.txt taken from KITTI; set [scan] image_width/height otherwise
+        return (
+            1241,
+            376,
+        )  # KITTI's, for a calib.txt taken from KITTI; set [scan] image_width/height otherwise
 
     def read_poses(self, path: str | os.PathLike) -> np.ndarray:
         return read_camera_poses(path)  # the same 12-number lines, here already in the LiDAR frame

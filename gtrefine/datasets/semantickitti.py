@@ -1,4 +1,5 @@
-"""SemanticKITTI reader (dataset ``semantickitti``): scans, labels, calibration and LiDAR poses of one sequence.
+"""SemanticKITTI reader (dataset ``semantickitti``): scans, labels, calibration and LiDAR poses of
+one sequence.
 
 Layout: ``ROOT/sequences/SS/{velodyne/NNNNNN.bin, labels/NNNNNN.label, poses.txt, calib.txt}``.
 Poses in ``poses.txt`` are camera poses in the camera frame of scan 0; the LiDAR pose of scan j
@@ -36,7 +37,9 @@ class Calibration:
 
 def normalize_sequence(seq: str | int) -> str:
     text = str(seq).strip()
-    if not re.fullmatch(r"[0-9]{1,6}", text):  # ASCII digits: str.isdigit() also takes '²', int() does not
+    if not re.fullmatch(
+        r"[0-9]{1,6}", text
+    ):  # ASCII digits: str.isdigit() also takes '²', int() does not
         raise DatasetError(f"sequence {seq!r} is not a number; sequences are named 00..21")
     return f"{int(text):02d}"
 
@@ -90,9 +93,13 @@ def read_text_lines(path: Path, what: str) -> list[str]:
 def read_calib(path: str | os.PathLike) -> Calibration:
     path = Path(path)
     if not path.is_file():
-        raise DatasetError(f"{path}: calibration file not found (every sequence needs calib.txt with P2 and Tr)")
+        raise DatasetError(
+            f"{path}: calibration file not found (every sequence needs calib.txt with P2 and Tr)"
+        )
     entries: dict[str, np.ndarray] = {}
-    for number, line in enumerate(read_text_lines(path, "calib.txt is KITTI's text calibration"), start=1):
+    for number, line in enumerate(
+        read_text_lines(path, "calib.txt is KITTI's text calibration"), start=1
+    ):
         if not line.strip():
             continue
         key, sep, values = line.partition(":")
@@ -101,7 +108,9 @@ def read_calib(path: str | os.PathLike) -> Calibration:
         try:
             entries[key.strip()] = np.array(values.split(), dtype=np.float64)
         except ValueError:
-            raise DatasetError(f"{path}:{number}: {key.strip()} holds a value that is not a number") from None
+            raise DatasetError(
+                f"{path}:{number}: {key.strip()} holds a value that is not a number"
+            ) from None
     for key in ("P2", "Tr"):
         if key not in entries:
             raise DatasetError(
@@ -109,7 +118,9 @@ def read_calib(path: str | os.PathLike) -> Calibration:
                 "(velodyne -> camera); copy it from the KITTI odometry calibration download"
             )
         if entries[key].size != 12 or not np.isfinite(entries[key]).all():
-            raise DatasetError(f"{path}: '{key}' must hold 12 finite numbers, got {entries[key].size}")
+            raise DatasetError(
+                f"{path}: '{key}' must hold 12 finite numbers, got {entries[key].size}"
+            )
     tr = np.eye(4)
     tr[:3] = entries["Tr"].reshape(3, 4)
     p2 = entries["P2"].reshape(3, 4)
@@ -119,18 +130,24 @@ def read_calib(path: str | os.PathLike) -> Calibration:
 
 def check_calibration(path: Path, p2: np.ndarray, tr: np.ndarray) -> None:
     """``Tr`` must be rigid (an orthonormal rotation of determinant +1, so invertible) and ``P2`` a
-    camera projection (its 3x3 part of rank 3); else a ``DatasetError`` naming the file and the key."""
+    camera projection (its 3x3 part of rank 3); else a ``DatasetError`` naming the file and the
+    key."""
     rotation = tr[:3, :3]
     if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-4) or np.linalg.det(rotation) < 0:
         raise DatasetError(
-            f"{path}: 'Tr' is not a rigid transform (its 3x3 part must be a rotation: orthonormal rows, "
-            f"determinant +1; got determinant {np.linalg.det(rotation):.4g}); the file is corrupt or not "
-            "KITTI's velodyne -> camera calibration")
+            f"{path}: 'Tr' is not a rigid transform (its 3x3 part must be a rotation: orthonormal "
+            "rows, "
+            f"determinant +1; got determinant {np.linalg.det(rotation):.4g}); the file is corrupt "
+            "or not "
+            "KITTI's velodyne -> camera calibration"
+        )
     if np.linalg.matrix_rank(p2[:, :3]) < 3:
         raise DatasetError(
             f"{path}: 'P2' is not a camera projection (its 3x3 part has rank "
-            f"{np.linalg.matrix_rank(p2[:, :3])}, not 3); nothing could be projected into the image. "
-            "Copy P2 from the KITTI odometry calibration download")
+            f"{np.linalg.matrix_rank(p2[:, :3])}, not 3); nothing could be projected into the "
+            "image. "
+            "Copy P2 from the KITTI odometry calibration download"
+        )
 
 
 def check_scan_files(paths: list[Path]) -> list[int]:
@@ -143,7 +160,9 @@ def check_scan_files(paths: list[Path]) -> list[int]:
         except OSError as error:
             raise DatasetError(f"{path}: cannot read the scan ({error.strerror})") from None
         if not stat.S_ISREG(info.st_mode):
-            raise DatasetError(f"{path}: not a regular file (a pipe, device or folder); a scan is a file")
+            raise DatasetError(
+                f"{path}: not a regular file (a pipe, device or folder); a scan is a file"
+            )
         sizes.append(info.st_size)
     return sizes
 
@@ -159,9 +178,13 @@ def read_camera_poses(path: str | os.PathLike) -> np.ndarray:
     """(N, 4, 4) camera poses from a KITTI ``poses.txt`` (12 floats a line, 3x4 row-major)."""
     path = Path(path)
     if not path.is_file():
-        raise DatasetError(f"{path}: poses file not found (pass --poses FILE or add poses.txt to the sequence)")
+        raise DatasetError(
+            f"{path}: poses file not found (pass --poses FILE or add poses.txt to the sequence)"
+        )
     rows = []
-    for number, line in enumerate(read_text_lines(path, "a poses file holds 12 numbers a line"), start=1):
+    for number, line in enumerate(
+        read_text_lines(path, "a poses file holds 12 numbers a line"), start=1
+    ):
         if not line.strip():
             continue
         try:
@@ -169,13 +192,22 @@ def read_camera_poses(path: str | os.PathLike) -> np.ndarray:
         except ValueError:
             raise DatasetError(f"{path}:{number}: a value is not a number") from None
         if values.size != 12:
-            raise DatasetError(f"{path}:{number}: expected 12 numbers (a 3x4 pose), got {values.size}")
+            raise DatasetError(
+                f"{path}:{number}: expected 12 numbers (a 3x4 pose), got {values.size}"
+            )
         if not np.isfinite(values).all():
-            raise DatasetError(f"{path}:{number}: holds NaN or infinite values; a pose is 12 finite numbers")
+            raise DatasetError(
+                f"{path}:{number}: holds NaN or infinite values; a pose is 12 finite numbers"
+            )
         rotation = values.reshape(3, 4)[:, :3]
-        if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-3) or np.linalg.det(rotation) < 0:
-            raise DatasetError(f"{path}:{number}: the 3x3 part is not a rotation (rows must be orthonormal, "
-                               "determinant +1); the file is corrupt or not a poses file")
+        if (
+            not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-3)
+            or np.linalg.det(rotation) < 0
+        ):
+            raise DatasetError(
+                f"{path}:{number}: the 3x3 part is not a rotation (rows must be orthonormal, "
+                "determinant +1); the file is corrupt or not a poses file"
+            )
         rows.append(values)
     if not rows:
         raise DatasetError(f"{path}: holds no poses")
@@ -208,7 +240,10 @@ class Sequence:
     """
 
     def __init__(
-        self, root: str | os.PathLike, seq: str | int, poses_file: str | os.PathLike | None = None,
+        self,
+        root: str | os.PathLike,
+        seq: str | int,
+        poses_file: str | os.PathLike | None = None,
         require_poses: bool = True,
     ):
         self.root = Path(root)
@@ -217,7 +252,8 @@ class Sequence:
         velodyne = self.path / "velodyne"
         if not velodyne.is_dir():
             raise DatasetError(
-                f"{velodyne}: sequence folder not found. Expected ROOT/sequences/{self.name}/velodyne/*.bin; "
+                f"{velodyne}: sequence folder not found. Expected "
+                f"ROOT/sequences/{self.name}/velodyne/*.bin; "
                 "check --root (or $SEMANTICKITTI_ROOT) and --seq"
             )
         names = sorted(p.name for p in velodyne.iterdir() if p.suffix == ".bin")
@@ -226,7 +262,8 @@ class Sequence:
         for index, name in enumerate(names):
             if not SCAN_NAME.match(name) or int(name[:6]) != index:
                 raise DatasetError(
-                    f"{velodyne / name}: scans must be named 000000.bin, 000001.bin, ... without gaps; "
+                    f"{velodyne / name}: scans must be named 000000.bin, 000001.bin, ... without "
+                    "gaps; "
                     f"expected {index:06d}.bin here"
                 )
         self.scan_paths = [velodyne / name for name in names]
@@ -239,7 +276,8 @@ class Sequence:
             camera_poses = read_camera_poses(self.poses_file)
             if len(camera_poses) != len(self.scan_paths):
                 raise DatasetError(
-                    f"{self.poses_file}: {len(camera_poses)} poses but {velodyne} holds {len(self.scan_paths)} scans; "
+                    f"{self.poses_file}: {len(camera_poses)} poses but {velodyne} holds "
+                    f"{len(self.scan_paths)} scans; "
                     "poses and scans must correspond one to one"
                 )
             self.camera_poses = camera_poses
@@ -260,7 +298,9 @@ class Sequence:
             return None
         path = self.labels_dir / f"{index:06d}.label"
         if not path.is_file():
-            raise DatasetError(f"{path}: missing although {self.labels_dir} holds labels for other scans")
+            raise DatasetError(
+                f"{path}: missing although {self.labels_dir} holds labels for other scans"
+            )
         return read_labels(path, num_points)
 
     @property
@@ -272,7 +312,8 @@ class Sequence:
         return self.calib.lidar_to_image
 
     def read_poses(self, path: str | os.PathLike) -> np.ndarray:
-        """LiDAR poses from a KITTI camera-frame poses file (``poses.txt`` and the refined ones alike)."""
+        """LiDAR poses from a KITTI camera-frame poses file (``poses.txt`` and the refined ones
+        alike)."""
         return camera_to_lidar_poses(read_camera_poses(path), self.calib.Tr)
 
     def write_poses(self, path: str | os.PathLike, lidar_poses: np.ndarray) -> None:

@@ -18,7 +18,8 @@ from gtrefine.io.safe import open_no_follow, refuse_link, write_error
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Writes ``data`` to ``path`` atomically. Never through a link: a link (or a folder) at ``path``
+    """Writes ``data`` to ``path`` atomically. Never through a link: a link (or a folder) at
+    ``path``
     is refused, and the temporary file is created without following one. A full disk is a
     ``DiskFullError`` naming ``path``; the temporary file is removed whatever happens."""
     path = Path(path)
@@ -49,8 +50,10 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
 
 
 def write_new_file(path: str | os.PathLike, data: bytes) -> None:
-    """Writes a new file inside a staging folder that is renamed into place whole (no rename or sync a
-    file): created exclusively without following a link; a full disk is a ``DiskFullError`` naming it."""
+    """Writes a new file inside a staging folder that is renamed into place whole (no rename or sync
+    a
+    file): created exclusively without following a link; a full disk is a ``DiskFullError`` naming
+    it."""
     try:
         with os.fdopen(open_no_follow(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL), "wb") as handle:
             handle.write(data)
@@ -65,7 +68,9 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write_bytes(path, text.encode())
 
 
-def parquet_bytes(table: pa.Table, row_group_size: int | None = None, metadata: dict[str, str] | None = None) -> bytes:
+def parquet_bytes(
+    table: pa.Table, row_group_size: int | None = None, metadata: dict[str, str] | None = None
+) -> bytes:
     if metadata:
         table = table.replace_schema_metadata({**(table.schema.metadata or {}), **metadata})
     sink = io.BytesIO()
@@ -73,7 +78,9 @@ def parquet_bytes(table: pa.Table, row_group_size: int | None = None, metadata: 
     return sink.getvalue()
 
 
-def atomic_write_parquet(path: str | os.PathLike, table: pa.Table, row_group_size: int | None = None) -> None:
+def atomic_write_parquet(
+    path: str | os.PathLike, table: pa.Table, row_group_size: int | None = None
+) -> None:
     atomic_write_bytes(path, parquet_bytes(table, row_group_size))
 
 
@@ -99,11 +106,16 @@ NULL_REASONS = "null_reasons"
 
 def _finite(value: Any, where: str, nulls: dict[str, str]) -> Any:
     if isinstance(value, dict):
-        return {key: _finite(item, f"{where}.{key}" if where else str(key), nulls) for key, item in value.items()}
+        return {
+            key: _finite(item, f"{where}.{key}" if where else str(key), nulls)
+            for key, item in value.items()
+        }
     if isinstance(value, (list, tuple)):
         return [_finite(item, f"{where}[{index}]", nulls) for index, item in enumerate(value)]
     if isinstance(value, (float, np.floating)) and not math.isfinite(float(value)):
-        nulls[where or "value"] = f"not a finite number ({float(value)}): nothing was measured there"
+        nulls[where or "value"] = (
+            f"not a finite number ({float(value)}): nothing was measured there"
+        )
         return None
     if isinstance(value, np.generic):
         return value.item()

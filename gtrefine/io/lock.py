@@ -31,7 +31,8 @@ def _pid_alive(pid: int) -> bool:
 
 
 class BuildLock:
-    """Context manager: the exclusive lock of one build folder (``BuildError`` if another run holds it)."""
+    """Context manager: the exclusive lock of one build folder (``BuildError`` if another run holds
+    it)."""
 
     def __init__(self, folder: str | os.PathLike, error: type[UserError] = BuildError):
         self.folder = Path(folder)
@@ -45,8 +46,10 @@ class BuildLock:
         try:  # never through a link at .lock: a link there would have its target truncated
             fd = open_no_follow(self.path, os.O_RDWR | os.O_CREAT, 0o644, self.error)
         except OSError as err:
-            raise self.error(f"{self.folder}: cannot write in the output folder ({err.strerror}); "
-                             "choose a writable --out") from None
+            raise self.error(
+                f"{self.folder}: cannot write in the output folder ({err.strerror}); "
+                "choose a writable --out"
+            ) from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as err:
@@ -54,15 +57,20 @@ class BuildLock:
             os.close(fd)
             if err.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
                 raise self.error(
-                    f"{self.folder}: another build is running into this folder (pid {holder or 'unknown'}, "
-                    f"lock {self.path}); wait for it to finish, or build into another --out or --name"
+                    f"{self.folder}: another build is running into this folder (pid "
+                    f"{holder or 'unknown'}, "
+                    f"lock {self.path}); wait for it to finish, or build into another --out or "
+                    "--name"
                 ) from None
             raise
         previous = os.pread(fd, 64, 0).decode(errors="replace").strip()
         if previous.isdigit() and int(previous) != os.getpid():
             state = "no longer running" if not _pid_alive(int(previous)) else "not holding it"
-            print(f"notice: {self.path}: taking over the lock of pid {previous} ({state}); "
-                  "its unfinished frames are resumed", file=sys.stderr)
+            print(
+                f"notice: {self.path}: taking over the lock of pid {previous} ({state}); "
+                "its unfinished frames are resumed",
+                file=sys.stderr,
+            )
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         os.fsync(fd)

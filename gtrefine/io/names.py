@@ -12,12 +12,15 @@ PLAIN_NAME = re.compile(r"^[A-Za-z0-9_\-][A-Za-z0-9_.\-]{0,127}$")
 
 
 def plain_name(value: object, what: str, error: type[UserError] = UserError) -> str:
-    """``value`` if it is a plain file name (letters, digits, ``._-``, not starting with a dot, at most
-    128 characters, so no ``/``, ``\\``, ``..`` or absolute path); else ``error`` naming ``what``."""
+    """``value`` if it is a plain file name (letters, digits, ``._-``, not starting with a dot, at
+    most
+    128 characters, so no ``/``, ``\\``, ``..`` or absolute path); else ``error`` naming
+    ``what``."""
     text = str(value)
     if not isinstance(value, (str, int)) or not PLAIN_NAME.match(text):
         raise error(
-            f"{what} = {text!r}: not a plain name (use letters, digits, '.', '_' and '-', not starting with "
+            f"{what} = {text!r}: not a plain name (use letters, digits, '.', '_' and '-', not "
+            "starting with "
             "a dot; no '/', '\\' or '..'), since it becomes a file or folder name"
         )
     return text
@@ -32,7 +35,9 @@ def build_name(value: object, what: str, error: type[UserError] = UserError) -> 
     """A plain name (``plain_name``) that is not one of ``RESERVED_BUILD_NAMES`` (in any case)."""
     name = plain_name(value, what, error)
     if name.lower() in RESERVED_BUILD_NAMES:
-        raise error(f"{what} = {name!r}: reserved (OUT/{name.lower()}/ holds "
-                    f"{'the refined poses' if name.lower() == 'poses' else 'the quality reports'}); "
-                    "choose another name")
+        raise error(
+            f"{what} = {name!r}: reserved (OUT/{name.lower()}/ holds "
+            f"{'the refined poses' if name.lower() == 'poses' else 'the quality reports'}); "
+            "choose another name"
+        )
     return name

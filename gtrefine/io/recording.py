@@ -31,7 +31,6 @@ PARTIAL_SUFFIX = ".partial"
 DEFAULT_POINT_BUDGET = 40_000
 
 
-
 def require_rerun() -> Any:
     """The ``rerun`` module, or ``RerunMissing`` saying what to install."""
     try:

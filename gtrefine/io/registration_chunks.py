@@ -1,4 +1,5 @@
-"""Finished registrations of the pose refinement, in chunks: what makes ``gtrefine poses`` resumable.
+"""Finished registrations of the pose refinement, in chunks: what makes ``gtrefine poses``
+resumable.
 
 A chunk holds every registration of a run of source scans ``SSSSSS..EEEEEE`` with their next K
 scans: ``OUT/poses/<seq>/registrations/chunk_SSSSSS-EEEEEE.parquet``, written atomically by the
@@ -53,11 +54,20 @@ def chunk_name(sources: range | list[int]) -> str:
 
 
 def _matrices(values: list[np.ndarray], size: int) -> pa.Array:
-    flat = np.ascontiguousarray(np.array(values, dtype=np.float64).reshape(-1)) if values else np.zeros(0)
+    flat = (
+        np.ascontiguousarray(np.array(values, dtype=np.float64).reshape(-1))
+        if values
+        else np.zeros(0)
+    )
     return pa.FixedSizeListArray.from_arrays(pa.array(flat, pa.float64()), size)
 
 
-def write_chunk(path: str | os.PathLike, registrations: list[Registration], scan_errors: dict[int, str], key: str) -> None:
+def write_chunk(
+    path: str | os.PathLike,
+    registrations: list[Registration],
+    scan_errors: dict[int, str],
+    key: str,
+) -> None:
     rows = registrations
     columns = {
         "source": pa.array([r.source for r in rows], pa.int32()),
@@ -78,7 +88,10 @@ def write_chunk(path: str | os.PathLike, registrations: list[Registration], scan
         "error": pa.array([r.error for r in rows], pa.string()),
     }
     table = pa.Table.from_arrays([columns[f.name] for f in CHUNK_SCHEMA], schema=CHUNK_SCHEMA)
-    metadata = {b"key": key.encode(), b"scan_errors": json.dumps({str(k): v for k, v in sorted(scan_errors.items())}).encode()}
+    metadata = {
+        b"key": key.encode(),
+        b"scan_errors": json.dumps({str(k): v for k, v in sorted(scan_errors.items())}).encode(),
+    }
     atomic_write_parquet(path, table.replace_schema_metadata(metadata))
 
 
@@ -86,7 +99,9 @@ def chunk_metadata(path: str | os.PathLike) -> tuple[str, dict[int, str]] | None
     """(key, scan errors) of a chunk file, None where it cannot be read (it is then made again)."""
     try:
         metadata = pq.read_schema(path).metadata or {}
-        return metadata[b"key"].decode(), {int(k): v for k, v in json.loads(metadata[b"scan_errors"]).items()}
+        return metadata[b"key"].decode(), {
+            int(k): v for k, v in json.loads(metadata[b"scan_errors"]).items()
+        }
     except Exception:  # noqa: BLE001 - a damaged chunk is simply redone
         return None
 
@@ -99,11 +114,22 @@ def read_chunk(path: str | os.PathLike) -> list[Registration]:
 
     return [
         Registration(
-            data["source"][k], data["target"][k], data["target_scans"][k], data["source_points"][k],
-            data["target_points"][k], matrix(data["initial"][k], 4), matrix(data["transform"][k], 4),
-            data["fitness"][k], data["inlier_rmse"][k], matrix(data["information"][k], 6),
-            data["translation"][k], data["rotation_deg"][k], data["displacement"][k], data["accepted"][k],
-            data["reason"][k], data["error"][k],
+            data["source"][k],
+            data["target"][k],
+            data["target_scans"][k],
+            data["source_points"][k],
+            data["target_points"][k],
+            matrix(data["initial"][k], 4),
+            matrix(data["transform"][k], 4),
+            data["fitness"][k],
+            data["inlier_rmse"][k],
+            matrix(data["information"][k], 6),
+            data["translation"][k],
+            data["rotation_deg"][k],
+            data["displacement"][k],
+            data["accepted"][k],
+            data["reason"][k],
+            data["error"][k],
         )
         for k in range(len(data["source"]))
     ]

@@ -1,4 +1,5 @@
-"""The log of the pose refinement: one row per registration, its schema, and what inspect shows of it."""
+"""The log of the pose refinement: one row per registration, its schema, and what inspect shows of
+it."""
 
 from __future__ import annotations
 
@@ -28,18 +29,30 @@ REGISTRATION_LOG_SCHEMA = pa.schema(
         ("sequence", pa.string()),
         ("method", pa.string()),
         ("source", pa.int32()),  # the registered scan
-        ("target", pa.int32()),  # the scan whose frame it was registered in (sequential: the newest reference scan)
-        ("target_scans", pa.int32()),  # scans in the target cloud (graph 1; sequential up to pose_reference_scans; kiss-icp: its map)
+        (
+            "target",
+            pa.int32(),
+        ),  # the scan whose frame it was registered in (sequential: the newest reference scan)
+        (
+            "target_scans",
+            pa.int32(),
+        ),  # scans in the target cloud (graph 1; sequential up to pose_reference_scans; kiss-icp: its map)
         ("source_points", pa.int32()),
         ("target_points", pa.int32()),
         ("fitness", pa.float64()),  # NaN where the method reports none (kiss-icp)
         ("inlier_rmse", pa.float64()),
         ("translation", pa.float64()),  # of the correction the gates judged (m), see `correction`
         ("rotation_deg", pa.float64()),
-        ("displacement", pa.float64()),  # mean displacement of the source cloud's points by the correction (m)
+        (
+            "displacement",
+            pa.float64(),
+        ),  # mean displacement of the source cloud's points by the correction (m)
         ("accepted", pa.bool_()),
         ("reason", pa.string()),
-        ("error", pa.string()),  # why a registration could not be made (scan_error, registration_error); "" otherwise
+        (
+            "error",
+            pa.string(),
+        ),  # why a registration could not be made (scan_error, registration_error); "" otherwise
         # After refinement: how far the refined relative pose of source and target lies from this
         # registration's result (NaN for kiss-icp and where nothing was registered).
         ("residual_translation", pa.float64()),
@@ -92,11 +105,15 @@ def residual(registration: Registration, poses: np.ndarray) -> tuple[float, floa
     return translation_norm(difference), rotation_angle_deg(difference)
 
 
-def log_table(sequence: str, method: str, registrations: list[Registration], poses: np.ndarray | None) -> pa.Table:
+def log_table(
+    sequence: str, method: str, registrations: list[Registration], poses: np.ndarray | None
+) -> pa.Table:
     """The log of one refinement, rows sorted by (source, target). Residuals need the refined
     ``poses``; pass None where the method has no independent registration to compare (kiss-icp)."""
     rows = sorted(registrations, key=lambda r: (r.source, r.target))
-    residuals = [residual(r, poses) if poses is not None else (float("nan"), float("nan")) for r in rows]
+    residuals = [
+        residual(r, poses) if poses is not None else (float("nan"), float("nan")) for r in rows
+    ]
     columns: dict[str, Any] = {
         "sequence": [sequence] * len(rows),
         "method": [method] * len(rows),
@@ -116,8 +133,15 @@ def log_table(sequence: str, method: str, registrations: list[Registration], pos
         "residual_translation": [t for t, _ in residuals],
         "residual_rotation_deg": [d for _, d in residuals],
     }
-    arrays = [pa.array(columns[f.name], f.type) for f in REGISTRATION_LOG_SCHEMA if f.name not in MATRIX_COLUMNS]
-    for name, matrices in (("transform", [r.transform for r in rows]), ("correction", [r.correction for r in rows])):
+    arrays = [
+        pa.array(columns[f.name], f.type)
+        for f in REGISTRATION_LOG_SCHEMA
+        if f.name not in MATRIX_COLUMNS
+    ]
+    for name, matrices in (
+        ("transform", [r.transform for r in rows]),
+        ("correction", [r.correction for r in rows]),
+    ):
         flat = np.ascontiguousarray(np.array(matrices, dtype=np.float64).reshape(-1))
         arrays.append(pa.FixedSizeListArray.from_arrays(pa.array(flat, pa.float64()), 16))
     return pa.Table.from_arrays(arrays, schema=REGISTRATION_LOG_SCHEMA)
@@ -126,20 +150,31 @@ def log_table(sequence: str, method: str, registrations: list[Registration], pos
 def read_registration_log(path: str | Path) -> pa.Table:
     path = Path(path)
     if not path.is_file():
-        raise MissingOutput(f"{path}: no registration log here; refine the poses first (gtrefine poses)")
-    table = read_parquet_of(path, REGISTRATION_LOG_SCHEMA.names, "registration log",
-                            "refine the poses again (delete the folder, then gtrefine poses)")
+        raise MissingOutput(
+            f"{path}: no registration log here; refine the poses first (gtrefine poses)"
+        )
+    table = read_parquet_of(
+        path,
+        REGISTRATION_LOG_SCHEMA.names,
+        "registration log",
+        "refine the poses again (delete the folder, then gtrefine poses)",
+    )
     try:
         return table.cast(REGISTRATION_LOG_SCHEMA)
     except (pa.ArrowInvalid, pa.ArrowTypeError, ValueError) as error:
-        raise OutputError(f"{path}: not a registration log of this version (columns of other types: "
-                          f"{str(error).splitlines()[0][:120]}); refine the poses again") from None
+        raise OutputError(
+            f"{path}: not a registration log of this version (columns of other types: "
+            f"{str(error).splitlines()[0][:120]}); refine the poses again"
+        ) from None
 
 
 def pointer_of_build(folder: str | Path) -> Path | None:
     """The registration log a built folder points to (variant v3), or None."""
-    manifest = read_manifest(Path(folder) / "manifest.json", OutputError,
-                             "rebuild the folder with gtrefine build, or delete it")
+    manifest = read_manifest(
+        Path(folder) / "manifest.json",
+        OutputError,
+        "rebuild the folder with gtrefine build, or delete it",
+    )
     if manifest is None:
         return None
     inputs = manifest.get("inputs", {})
@@ -147,7 +182,9 @@ def pointer_of_build(folder: str | Path) -> Path | None:
     if not value:
         return None
     if not isinstance(value, str):
-        raise OutputError(f"{Path(folder) / 'manifest.json'}: inputs.registration_log is not a path")
+        raise OutputError(
+            f"{Path(folder) / 'manifest.json'}: inputs.registration_log is not a path"
+        )
     root = Path(folder).parent.parent
     path = recorded_path(value, root)  # recorded relative to OUT; older manifests: absolute
     if Path(value).is_absolute():  # a moved or copied root reads its own log, where it has one
@@ -161,11 +198,16 @@ def _percentiles(values: np.ndarray) -> dict[str, float]:
     values = values[np.isfinite(values)]
     if not len(values):
         return {}
-    return {"p50": float(np.percentile(values, 50)), "p95": float(np.percentile(values, 95)), "max": float(values.max())}
+    return {
+        "p50": float(np.percentile(values, 50)),
+        "p95": float(np.percentile(values, 95)),
+        "max": float(values.max()),
+    }
 
 
 def summarize_registrations(log: pa.Table, top: int = 10) -> dict[str, Any]:
-    """What the refinement did: registrations by reason, correction and residual sizes, the rejections."""
+    """What the refinement did: registrations by reason, correction and residual sizes, the
+    rejections."""
     data = log.drop_columns(list(MATRIX_COLUMNS)).to_pydict()
     reasons = data["reason"]
     accepted = np.array(data["accepted"], dtype=bool)
@@ -176,7 +218,18 @@ def summarize_registrations(log: pa.Table, top: int = 10) -> dict[str, Any]:
         return np.array(data[name], dtype=np.float64)[mask]
 
     rejected_rows = [
-        {key: data[key][i] for key in ("source", "target", "reason", "translation", "rotation_deg", "displacement", "fitness")}
+        {
+            key: data[key][i]
+            for key in (
+                "source",
+                "target",
+                "reason",
+                "translation",
+                "rotation_deg",
+                "displacement",
+                "fitness",
+            )
+        }
         for i in np.flatnonzero(registered & ~accepted)
     ]
     rejected_rows.sort(key=lambda row: -row["displacement"])
@@ -188,7 +241,11 @@ def summarize_registrations(log: pa.Table, top: int = 10) -> dict[str, Any]:
         "accepted": int(accepted.sum()),
         "rejected": int((registered & ~accepted).sum()),
         "acceptance_rate": float(accepted.sum() / registered.sum()) if registered.any() else 0.0,
-        "by_reason": {reason: int(counts.get(reason, 0)) for reason in REASONS if reason in GATE_REASONS or counts.get(reason)},
+        "by_reason": {
+            reason: int(counts.get(reason, 0))
+            for reason in REASONS
+            if reason in GATE_REASONS or counts.get(reason)
+        },
         "correction_translation_m": _percentiles(column("translation", registered)),
         "correction_rotation_deg": _percentiles(column("rotation_deg", registered)),
         "displacement_m": _percentiles(column("displacement", registered)),

@@ -10,7 +10,8 @@ and a folder ``frames/`` holding either
 
 The old layout (the same files directly in ``OUT/<name>/<seq>/``) is still read. The manifest
 records every file's SHA-256; ``FrameStore`` checks each file against it the first time it reads
-from that file, and refuses a build whose manifest is not ``complete`` unless told ``allow_partial``.
+from that file, and refuses a build whose manifest is not ``complete`` unless told
+``allow_partial``.
 """
 
 from __future__ import annotations
@@ -73,7 +74,9 @@ def write_shard(path: str | os.PathLike, frames: list[tuple[int, np.ndarray]]) -
 
 
 def write_npz_frame(folder: str | os.PathLike, frame: int, points: np.ndarray) -> None:
-    atomic_write_bytes(Path(folder) / f"{frame:06d}.npz", npz_bytes(points=np.asarray(points, np.float32)))
+    atomic_write_bytes(
+        Path(folder) / f"{frame:06d}.npz", npz_bytes(points=np.asarray(points, np.float32))
+    )
 
 
 def load_error(error: BaseException) -> str:
@@ -95,14 +98,17 @@ def _points_of(row: pa.Table, path: Path, frame: int | None = None) -> np.ndarra
 
 
 def read_npz_points(path: Path) -> np.ndarray:
-    """(N, 3) float32 of an NPZ frame file; a damaged or foreign file is an ``OutputError`` naming it."""
+    """(N, 3) float32 of an NPZ frame file; a damaged or foreign file is an ``OutputError`` naming
+    it."""
     try:
         with np.load(path, allow_pickle=False) as data:
             points = data["points"]
     except Exception as error:  # zipfile, numpy and pickle refusals all mean: not a frame file
         raise _damaged(path, load_error(error)) from None
     if points.dtype.kind != "f" or points.ndim != 2 or points.shape[1] != 3:
-        raise _damaged(path, f"points of shape {points.shape} and type {points.dtype}, expected (N, 3) float")
+        raise _damaged(
+            path, f"points of shape {points.shape} and type {points.dtype}, expected (N, 3) float"
+        )
     return points.astype(np.float32, copy=False)
 
 
@@ -111,7 +117,10 @@ def shard_frames(path: Path) -> list[int]:
     try:
         file = pq.ParquetFile(path)
         _check_frame_schema(path, file.schema_arrow)
-        return [int(f) for f in file.read(columns=["frame"], use_threads=False).column("frame").to_pylist()]
+        return [
+            int(f)
+            for f in file.read(columns=["frame"], use_threads=False).column("frame").to_pylist()
+        ]
     except OutputError:
         raise
     except Exception as error:  # pyarrow raises several types for truncated or foreign files
@@ -123,15 +132,21 @@ def _check_frame_schema(path: Path, schema: pa.Schema) -> None:
     alone), so that a Parquet file of another shape is named, not read into a traceback."""
     frame = schema.field("frame").type if "frame" in schema.names else None
     points = schema.field("points").type if "points" in schema.names else None
-    flat_floats = (points is not None and (pa.types.is_list(points) or pa.types.is_large_list(points))
-                   and pa.types.is_floating(points.value_type))
+    flat_floats = (
+        points is not None
+        and (pa.types.is_list(points) or pa.types.is_large_list(points))
+        and pa.types.is_floating(points.value_type)
+    )
     if frame is None or not pa.types.is_integer(frame) or not flat_floats:
         found = ", ".join(f"{field.name}: {field.type}" for field in schema) or "none"
-        raise _damaged(path, f"columns {found}; a frame shard holds frame: int32 and points: list<float>")
+        raise _damaged(
+            path, f"columns {found}; a frame shard holds frame: int32 and points: list<float>"
+        )
 
 
 def check_frame_file(path: Path) -> dict[int, int]:
-    """Reads a whole shard or NPZ frame file; ``{frame: number of points}``, or ``OutputError`` naming it."""
+    """Reads a whole shard or NPZ frame file; ``{frame: number of points}``, or ``OutputError``
+    naming it."""
     if NPZ_NAME.match(path.name):
         return {frame_of(path): len(read_npz_points(path))}
     try:
@@ -173,41 +188,60 @@ def _recorded(manifest: dict, key: str) -> dict:
 
 def check_recorded_files(folder: Path, manifest: dict) -> None:
     """Each file the manifest records is there, a regular file, with its recorded size (cheap: one
-    ``lstat`` a file; the SHA-256 is checked by ``verify``, a resume and before a file's first read)."""
+    ``lstat`` a file; the SHA-256 is checked by ``verify``, a resume and before a file's first
+    read)."""
     sizes = _recorded(manifest, "sizes")
     for key in _recorded(manifest, "files"):
         path = folder / key
         try:
             info = os.lstat(path)
         except FileNotFoundError:
-            raise OutputError(f"{path}: recorded in manifest.json but missing: the build is damaged; rerun the "
-                              "same gtrefine build to rebuild it (gtrefine verify lists every problem)") from None
+            raise OutputError(
+                f"{path}: recorded in manifest.json but missing: the build is damaged; rerun the "
+                "same gtrefine build to rebuild it (gtrefine verify lists every problem)"
+            ) from None
         if not stat.S_ISREG(info.st_mode):
-            raise OutputError(f"{path}: recorded in manifest.json but not a regular file (a link or folder); "
-                              "remove it and rerun the same gtrefine build")
+            raise OutputError(
+                f"{path}: recorded in manifest.json but not a regular file (a link or folder); "
+                "remove it and rerun the same gtrefine build"
+            )
         if key in sizes and sizes[key] != info.st_size:
             raise _damaged(path, f"{info.st_size} bytes, manifest.json records {sizes[key]}")
 
 
-def check_recorded_frames(folder: Path, manifest: dict, present: list[int], allow_partial: bool) -> None:
+def check_recorded_frames(
+    folder: Path, manifest: dict, present: list[int], allow_partial: bool
+) -> None:
     """The frame files hold what the manifest says: every frame file is recorded, and a complete
     build holds exactly the frames it lists as done, all within its sequence's scans."""
     files = _recorded(manifest, "files")
     for path in frame_files(folder):
         if path.relative_to(folder).as_posix() not in files:
-            raise OutputError(f"{path}: not recorded in manifest.json (copied in, or left by another run); "
-                              "remove it, or rerun the same gtrefine build")
+            raise OutputError(
+                f"{path}: not recorded in manifest.json (copied in, or left by another run); "
+                "remove it, or rerun the same gtrefine build"
+            )
     scans = _recorded(manifest, "inputs").get("scans")
     if isinstance(scans, int) and present and not 0 <= present[0] <= present[-1] < scans:
-        raise OutputError(f"{folder}: holds frames outside its sequence's 0..{scans - 1}; rebuild it")
+        raise OutputError(
+            f"{folder}: holds frames outside its sequence's 0..{scans - 1}; rebuild it"
+        )
     if manifest.get("status") != "complete" or allow_partial:
         return
-    said = {f for start, stop in _recorded(manifest, "frames").get("done", []) for f in range(int(start), int(stop))}
+    said = {
+        f
+        for start, stop in _recorded(manifest, "frames").get("done", [])
+        for f in range(int(start), int(stop))
+    }
     if said != set(present):
         raise OutputError(
-            f"{folder}: manifest.json says 'complete' with {len(said)} frames, but its frame files hold "
-            f"{len(present)} ({len(set(present) - said)} not listed, {len(said - set(present))} missing); the "
-            f"manifest was edited or the build is damaged: rerun the same gtrefine build, or {PARTIAL_HINT}")
+            f"{folder}: manifest.json says 'complete' with {len(said)} frames, but its frame files "
+            "hold "
+            f"{len(present)} ({len(set(present) - said)} not listed, {len(said - set(present))} "
+            "missing); the "
+            "manifest was edited or the build is damaged: rerun the same gtrefine build, or "
+            f"{PARTIAL_HINT}"
+        )
 
 
 class FrameStore:
@@ -224,9 +258,12 @@ class FrameStore:
     def __init__(self, folder: str | os.PathLike, allow_partial: bool = False):
         self.folder = Path(folder)
         if not self.folder.is_dir():
-            raise MissingOutput(f"{self.folder}: no such ground-truth folder (expected OUT/<variant>/<seq>)")
-        manifest = read_manifest(self.folder / MANIFEST_NAME, OutputError,
-                                 "rebuild the folder with gtrefine build")
+            raise MissingOutput(
+                f"{self.folder}: no such ground-truth folder (expected OUT/<variant>/<seq>)"
+            )
+        manifest = read_manifest(
+            self.folder / MANIFEST_NAME, OutputError, "rebuild the folder with gtrefine build"
+        )
         self.manifest = manifest
         self._checksums: dict[str, str] = {}
         self._verified: set[Path] = set()
@@ -234,11 +271,15 @@ class FrameStore:
             status = manifest.get("status")
             if status != "complete" and not allow_partial:
                 scans = manifest.get("inputs", {}).get("scans", "?")
-                how = {"running": "is still running, or was killed",
-                       "interrupted": "was interrupted", "failed": "failed"}.get(str(status), f"is {status!r}")
+                how = {
+                    "running": "is still running, or was killed",
+                    "interrupted": "was interrupted",
+                    "failed": "failed",
+                }.get(str(status), f"is {status!r}")
                 raise OutputError(
                     f"{self.folder}: not a complete build: its manifest says the build {how} "
-                    f"({manifest_frames(manifest)} of {scans} frames built); rerun the same gtrefine build "
+                    f"({manifest_frames(manifest)} of {scans} frames built); rerun the same "
+                    "gtrefine build "
                     f"to finish it, or {PARTIAL_HINT}"
                 )
             self._checksums = dict(manifest.get("files", {}))
@@ -255,19 +296,25 @@ class FrameStore:
             check_recorded_frames(self.folder, manifest, self.frames, allow_partial)
 
     def check_inputs(self, sequence: object, what: str = "--root") -> None:
-        """The build was made from ``sequence``: same number of scans, and the same scans' digest where
-        the manifest records one; else an ``OutputError`` naming both (frames would meet wrong scans)."""
+        """The build was made from ``sequence``: same number of scans, and the same scans' digest
+        where
+        the manifest records one; else an ``OutputError`` naming both (frames would meet wrong
+        scans)."""
         inputs = (self.manifest or {}).get("inputs", {})
         scans, digest = inputs.get("scans"), inputs.get("scans_digest")
         path = getattr(sequence, "path", what)
         if isinstance(scans, int) and scans != len(sequence):
-            raise OutputError(f"{self.folder}: built from a sequence of {scans} scans, but {path} holds "
-                              f"{len(sequence)}; pass the {what} the build was made from")
+            raise OutputError(
+                f"{self.folder}: built from a sequence of {scans} scans, but {path} holds "
+                f"{len(sequence)}; pass the {what} the build was made from"
+            )
         ours = getattr(sequence, "scans_digest", None)
         if digest and ours and digest != ours:
-            raise OutputError(f"{self.folder}: built from other scans than those of {path} (the scans' names "
-                              f"and sizes differ from those manifest.json records); pass the {what} the "
-                              "build was made from")
+            raise OutputError(
+                f"{self.folder}: built from other scans than those of {path} (the scans' names "
+                f"and sizes differ from those manifest.json records); pass the {what} the "
+                "build was made from"
+            )
 
     def __len__(self) -> int:
         return len(self.frames)

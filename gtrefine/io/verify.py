@@ -8,8 +8,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from gtrefine.errors import OutputError
-from gtrefine.io.provenance import file_sha256
 from gtrefine.io.manifest import read_manifest
+from gtrefine.io.provenance import file_sha256
 from gtrefine.io.safe import links_inside
 from gtrefine.io.shards import FRAMES_DIR, MANIFEST_NAME, check_frame_file, frame_files
 
@@ -39,8 +39,10 @@ def verify_build(folder: str | Path) -> Verification:
         result.problems.append(f"{folder}: no such build folder")
         return result
     for link in links_inside(folder, FRAMES_DIR, ".parts"):
-        result.problems.append(f"{link}: a symbolic link inside the build folder (builds never write through "
-                               "one, and its files are not this build's); remove it and rerun the build")
+        result.problems.append(
+            f"{link}: a symbolic link inside the build folder (builds never write through "
+            "one, and its files are not this build's); remove it and rerun the build"
+        )
     try:
         manifest = read_manifest(path, OutputError, "rebuild the folder")
     except OutputError as error:
@@ -52,19 +54,25 @@ def verify_build(folder: str | Path) -> Verification:
     status = manifest.get("status")
     if status != "complete":
         done = manifest.get("frames", {}).get("done_count", 0)
-        result.problems.append(f"{path}: status {status!r}, not 'complete' ({done} of "
-                               f"{manifest.get('inputs', {}).get('scans', '?')} frames built)")
+        result.problems.append(
+            f"{path}: status {status!r}, not 'complete' ({done} of "
+            f"{manifest.get('inputs', {}).get('scans', '?')} frames built)"
+        )
     _check_recorded_files(result, manifest)
     present = _check_frame_files(result, manifest)
     said = _ranges_to_set(manifest.get("frames", {}).get("done", []))
     if set(present) != said:
         lost, extra = sorted(said - set(present)), sorted(set(present) - said)
         if lost:
-            result.problems.append(f"{folder}: {len(lost)} frames in manifest.json are not in any frame file "
-                                   f"(first: {lost[0]})")
+            result.problems.append(
+                f"{folder}: {len(lost)} frames in manifest.json are not in any frame file "
+                f"(first: {lost[0]})"
+            )
         if extra:
-            result.problems.append(f"{folder}: {len(extra)} frames in the frame files are not in manifest.json "
-                                   f"(first: {extra[0]})")
+            result.problems.append(
+                f"{folder}: {len(extra)} frames in the frame files are not in manifest.json "
+                f"(first: {extra[0]})"
+            )
     result.frames = len(present)
     return result
 
@@ -74,19 +82,25 @@ def _check_recorded_files(result: Verification, manifest: dict) -> None:
     folder = result.folder
     recorded: dict[str, str] = manifest.get("files", {})
     if not recorded:
-        result.problems.append(f"{folder / MANIFEST_NAME}: records no file checksums (a build of an older "
-                               "gtrefine); rerun the same build to record them")
+        result.problems.append(
+            f"{folder / MANIFEST_NAME}: records no file checksums (a build of an older "
+            "gtrefine); rerun the same build to record them"
+        )
     for key, sha in sorted(recorded.items()):
         file = folder / key
         if not file.is_file():
             result.problems.append(f"{file}: recorded in manifest.json but missing")
         elif file_sha256(file) != sha:
-            result.problems.append(f"{file}: its SHA-256 differs from the one recorded in manifest.json (damaged)")
+            result.problems.append(
+                f"{file}: its SHA-256 differs from the one recorded in manifest.json (damaged)"
+            )
         else:
             result.files += 1
     if not (folder / FRAMES_DIR).is_dir() and frame_files(folder):
-        result.problems.append(f"{folder}: frames in the old layout (beside manifest.json); move them into "
-                               f"{folder / FRAMES_DIR}/ and rerun the build to record their checksums")
+        result.problems.append(
+            f"{folder}: frames in the old layout (beside manifest.json); move them into "
+            f"{folder / FRAMES_DIR}/ and rerun the build to record their checksums"
+        )
 
 
 def _check_frame_files(result: Verification, manifest: dict) -> dict[int, Path]:
@@ -99,7 +113,9 @@ def _check_frame_files(result: Verification, manifest: dict) -> dict[int, Path]:
     for file in frame_files(folder):
         key = file.relative_to(folder).as_posix()
         if recorded and key not in recorded:
-            result.problems.append(f"{file}: not recorded in manifest.json (left by another run or copied in)")
+            result.problems.append(
+                f"{file}: not recorded in manifest.json (left by another run or copied in)"
+            )
         try:
             counts = check_frame_file(file)
         except OutputError as error:
@@ -112,5 +128,7 @@ def _check_frame_files(result: Verification, manifest: dict) -> dict[int, Path]:
             if count == 0:
                 result.problems.append(f"{file}: frame {frame} holds no points")
             if isinstance(scans, int) and not 0 <= frame < scans:
-                result.problems.append(f"{file}: frame {frame} is outside the sequence's 0..{scans - 1}")
+                result.problems.append(
+                    f"{file}: frame {frame} is outside the sequence's 0..{scans - 1}"
+                )
     return present

@@ -1,1 +1,2 @@
-"""The pipeline: scan preparation, one anchor's window, pose refinement, the resumable build and its runners."""
+"""The pipeline: scan preparation, one anchor's window, pose refinement, the resumable build and its
+runners."""

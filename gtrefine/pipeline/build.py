@@ -1,4 +1,5 @@
-"""Builds the ground truth of a sequence: anchors in contiguous chunks on parallel workers, resumable.
+"""Builds the ground truth of a sequence: anchors in contiguous chunks on parallel workers,
+resumable.
 
 Each worker takes a contiguous run of anchors, so that every scan is read and prepared once per
 worker (``ScanCache``), and writes each finished frame atomically to ``.parts/`` beside the output.
@@ -30,11 +31,17 @@ import pyarrow as pa
 from gtrefine.config import CONFIG_HEADER, SECTIONS_BEFORE_THEY_EXISTED, GtConfig, to_toml
 from gtrefine.datasets import SequenceSource, sequence_name
 from gtrefine.errors import BuildError, DamagedFile, SmearedPosesError, UserError
-from gtrefine.io.atomic import atomic_write_bytes, atomic_write_parquet, atomic_write_text, npz_bytes
+from gtrefine.io.atomic import (
+    atomic_write_bytes,
+    atomic_write_parquet,
+    atomic_write_text,
+    npz_bytes,
+)
+from gtrefine.io.dynamic_masks import DynamicMasks
 from gtrefine.io.icp_log import ICP_LOG_NAME, ICP_LOG_SCHEMA, columns_to_table, decision_columns
 from gtrefine.io.names import build_name, plain_name
-from gtrefine.io.safe import read_parquet, real_dir, refuse_links_inside, relative_to_root
 from gtrefine.io.provenance import code_version, file_sha256
+from gtrefine.io.safe import read_parquet, real_dir, refuse_links_inside, relative_to_root
 from gtrefine.io.shards import (
     FRAMES_DIR,
     MANIFEST_NAME,
@@ -48,6 +55,7 @@ from gtrefine.io.shards import (
     write_npz_frame,
     write_shard,
 )
+from gtrefine.pipeline.dynamics import dynamics_step, record_dynamics, report_dynamics
 from gtrefine.pipeline.job import ResumableJob
 from gtrefine.pipeline.options import RunOptions, frames_within
 from gtrefine.pipeline.pose_check import CHECK_NAME, refusal_text
@@ -56,8 +64,6 @@ from gtrefine.pipeline.preprocess import ScanCache
 from gtrefine.pipeline.progress import progress_bar
 from gtrefine.pipeline.runners import make_runner, parent_gone, threads_per_task
 from gtrefine.pipeline.window import build_anchor, window_indices
-from gtrefine.pipeline.dynamics import dynamics_step, record_dynamics, report_dynamics
-from gtrefine.io.dynamic_masks import DynamicMasks
 
 CONFIG_NAME = "config.toml"
 # A section missing from a saved manifest ran with what it had before the section existed.
@@ -73,8 +79,12 @@ class BuildSummary:
     failed: dict[int, str] = field(default_factory=dict)
     wall_s: float = 0.0
     frame_seconds: dict[int, float] = field(default_factory=dict)  # worker time of each frame built
-    failed_scans: dict[int, str] = field(default_factory=dict)  # v3: scans its pose refinement could not read
-    pose_check: dict[str, Any] | None = None  # v3 on estimated poses: their smear check (pose_check.py)
+    failed_scans: dict[int, str] = field(
+        default_factory=dict
+    )  # v3: scans its pose refinement could not read
+    pose_check: dict[str, Any] | None = (
+        None  # v3 on estimated poses: their smear check (pose_check.py)
+    )
 
     @property
     def frames_per_s(self) -> float:
@@ -100,7 +110,12 @@ def chunk_anchors(anchors: list[int], workers: int, frames_per_shard: int) -> li
     chunks: list[list[int]] = []
     for anchor in sorted(anchors):
         last = chunks[-1] if chunks else None
-        if last and len(last) < length and last[-1] + 1 == anchor and last[0] // frames_per_shard == anchor // frames_per_shard:
+        if (
+            last
+            and len(last) < length
+            and last[-1] + 1 == anchor
+            and last[0] // frames_per_shard == anchor // frames_per_shard
+        ):
             last.append(anchor)
         else:
             chunks.append([anchor])
@@ -108,8 +123,13 @@ def chunk_anchors(anchors: list[int], workers: int, frames_per_shard: int) -> li
 
 
 def run_chunk(
-    source: SequenceSource, config_values: dict[str, Any], anchors: list[int], parts_dir: str, threads: int,
-    parent: tuple[str, int] | None = None, dynamic: DynamicMasks | None = None,
+    source: SequenceSource,
+    config_values: dict[str, Any],
+    anchors: list[int],
+    parts_dir: str,
+    threads: int,
+    parent: tuple[str, int] | None = None,
+    dynamic: DynamicMasks | None = None,
 ) -> tuple[dict[int, str], dict[int, float]]:
     """Worker task: builds the anchors (ascending, contiguous) and writes one part file each.
 
@@ -132,8 +152,10 @@ def run_chunk(
             scans = cache.window(window_indices(anchor, len(sequence), config.window.half_window))
             result = build_anchor(anchor, scans, sequence.poses, config, threads)
             if len(result.points) == 0:
-                failures[anchor] = ("no points left after filtering: check the scans of its window and the "
-                                    "[scan], [filters] and [gates] settings")
+                failures[anchor] = (
+                    "no points left after filtering: check the scans of its window and the "
+                    "[scan], [filters] and [gates] settings"
+                )
                 continue
             log = decision_columns(sequence.name, anchor, result.decisions)
             data = npz_bytes(points=result.points, **{f"log_{k}": v for k, v in log.items()})
@@ -141,7 +163,9 @@ def run_chunk(
             seconds[anchor] = time.perf_counter() - started
         except Exception as error:  # a failed frame is reported and the run goes on
             last = traceback.extract_tb(error.__traceback__)[-1]
-            failures[anchor] = f"{type(error).__name__}: {error} (at {Path(last.filename).name}:{last.lineno})"
+            failures[anchor] = (
+                f"{type(error).__name__}: {error} (at {Path(last.filename).name}:{last.lineno})"
+            )
     return failures, seconds
 
 
@@ -159,13 +183,21 @@ def notice(message: str) -> None:
 
 
 class OutputFolder:
-    """The files of one built sequence: ``frames/`` (shards or NPZ frames), parts, log, manifest, config.
+    """The files of one built sequence: ``frames/`` (shards or NPZ frames), parts, log, manifest,
+    config.
 
-    ``files`` maps each output file (relative to the folder) to its SHA-256, as the manifest records it.
+    ``files`` maps each output file (relative to the folder) to its SHA-256, as the manifest records
+    it.
     """
 
-    def __init__(self, folder: Path, fmt: str, frames_per_shard: int, files: dict[str, str] | None = None,
-                 sizes: dict[str, int] | None = None):
+    def __init__(
+        self,
+        folder: Path,
+        fmt: str,
+        frames_per_shard: int,
+        files: dict[str, str] | None = None,
+        sizes: dict[str, int] | None = None,
+    ):
         self.folder = folder
         self.frames_dir = folder / FRAMES_DIR
         self.fmt = fmt
@@ -188,12 +220,18 @@ class OutputFolder:
     def old_layout(self) -> list[Path]:
         if not self.folder.is_dir():
             return []
-        return sorted(p for p in self.folder.iterdir() if SHARD_NAME.match(p.name) or NPZ_NAME.match(p.name))
+        return sorted(
+            p for p in self.folder.iterdir() if SHARD_NAME.match(p.name) or NPZ_NAME.match(p.name)
+        )
 
     def frame_files(self) -> list[Path]:
         if not self.frames_dir.is_dir():
             return []
-        return sorted(p for p in self.frames_dir.iterdir() if SHARD_NAME.match(p.name) or NPZ_NAME.match(p.name))
+        return sorted(
+            p
+            for p in self.frames_dir.iterdir()
+            if SHARD_NAME.match(p.name) or NPZ_NAME.match(p.name)
+        )
 
     def built_frames(self) -> set[int]:
         frames: set[int] = set()
@@ -213,8 +251,10 @@ class OutputFolder:
         log = self.folder / ICP_LOG_NAME
         log_key = self.key(log)
         if log_key in self.files and (not log.is_file() or file_sha256(log) != self.files[log_key]):
-            found.append(f"{log}: damaged or missing (its SHA-256 differs from manifest.json); "
-                         "its frames are all rebuilt")
+            found.append(
+                f"{log}: damaged or missing (its SHA-256 differs from manifest.json); "
+                "its frames are all rebuilt"
+            )
             for path in self.frame_files():
                 path.unlink()
             self.files.clear()
@@ -239,13 +279,17 @@ class OutputFolder:
             path.unlink()
             self.forget(key)
         for key in [k for k in self.files if k != log_key and not (self.folder / k).is_file()]:
-            found.append(f"{self.folder / key}: recorded in manifest.json but missing; rebuilding its frames")
+            found.append(
+                f"{self.folder / key}: recorded in manifest.json but missing; rebuilding its frames"
+            )
             self.forget(key)
         return found
 
     def clean_parts(self) -> list[str]:
-        """Discards what in ``.parts/`` is not a readable part (junk, truncated files, temporary files of
-        killed workers), so that those frames are built again. Returns one line per file discarded."""
+        """Discards what in ``.parts/`` is not a readable part (junk, truncated files, temporary
+        files of
+        killed workers), so that those frames are built again. Returns one line per file
+        discarded."""
         found: list[str] = []
         if not self.parts.is_dir():
             return found
@@ -282,8 +326,15 @@ class OutputFolder:
         """Moves the shard's parts into its output file(s), recording their checksums; returns the
         frames merged and their log columns."""
         start, stop = shard * self.frames_per_shard, (shard + 1) * self.frames_per_shard
-        part_paths = sorted(p for p in self.parts.iterdir() if NPZ_NAME.match(p.name)
-                            and start <= frame_of(p) < stop) if self.parts.is_dir() else []
+        part_paths = (
+            sorted(
+                p
+                for p in self.parts.iterdir()
+                if NPZ_NAME.match(p.name) and start <= frame_of(p) < stop
+            )
+            if self.parts.is_dir()
+            else []
+        )
         if not part_paths:
             return set(), []
         frames: dict[int, np.ndarray] = {}
@@ -301,7 +352,10 @@ class OutputFolder:
             path = self.shard_path(shard)
             if path.is_file():
                 table = read_parquet(path)
-                for frame, flat in zip(table.column("frame").to_pylist(), table.column("points").to_numpy(zero_copy_only=False)):
+                for frame, flat in zip(
+                    table.column("frame").to_pylist(),
+                    table.column("points").to_numpy(zero_copy_only=False),
+                ):
                     frames.setdefault(int(frame), np.asarray(flat, dtype=np.float32).reshape(-1, 3))
             write_shard(path, list(frames.items()))
             self.record(path)
@@ -314,17 +368,25 @@ class OutputFolder:
         rebuilt = {int(log["anchor"][0]) for log in new_logs if len(log["anchor"])}
         if path.is_file():
             old = read_parquet(path)
-            keep = ~np.isin(np.asarray(old.column("anchor")), list(rebuilt)) if rebuilt else np.ones(old.num_rows, bool)
+            keep = (
+                ~np.isin(np.asarray(old.column("anchor")), list(rebuilt))
+                if rebuilt
+                else np.ones(old.num_rows, bool)
+            )
             tables.insert(0, old.filter(pa.array(keep)).cast(ICP_LOG_SCHEMA))
         table = pa.concat_tables(tables) if tables else ICP_LOG_SCHEMA.empty_table()
         if table.num_rows:
-            order = np.lexsort((np.asarray(table.column("scan")), np.asarray(table.column("anchor"))))
+            order = np.lexsort(
+                (np.asarray(table.column("scan")), np.asarray(table.column("anchor")))
+            )
             table = table.take(pa.array(order))
         atomic_write_parquet(path, table.cast(ICP_LOG_SCHEMA).combine_chunks())
         self.record(path)
 
 
-def _progress_watcher(parts: Path, todo: set[int], merged: set[int], bar: Any, stop: threading.Event) -> None:
+def _progress_watcher(
+    parts: Path, todo: set[int], merged: set[int], bar: Any, stop: threading.Event
+) -> None:
     shown = 0
     while not stop.wait(0.5):
         try:
@@ -336,7 +398,9 @@ def _progress_watcher(parts: Path, todo: set[int], merged: set[int], bar: Any, s
         shown = done
 
 
-def _frames_record(output: OutputFolder, failures: dict[int, str], built: set[int] | None = None) -> dict[str, Any]:
+def _frames_record(
+    output: OutputFolder, failures: dict[int, str], built: set[int] | None = None
+) -> dict[str, Any]:
     if built is None:
         try:
             built = output.built_frames()
@@ -358,7 +422,8 @@ def _seconds_summary(seconds: dict[int, float]) -> dict[str, float]:
 
 
 class SequenceBuild:
-    """The build (or resume) of one sequence into ``OUT/<name>/<seq>/``, ``name`` defaulting to the variant.
+    """The build (or resume) of one sequence into ``OUT/<name>/<seq>/``, ``name`` defaulting to the
+    variant.
 
     ``options`` (``RunOptions``) says how it runs: chunks of anchors on ``workers`` local processes
     (``backend="local"``, joblib) or on a Dask cluster (``backend="dask"``: the one at
@@ -375,8 +440,12 @@ class SequenceBuild:
         self.config = config
         self.options = options
         self.name = build_name(options.name or config.variant, "--name", BuildError)
-        seq = sequence_name(options.seq, options.dataset)  # before any work: it names the output folders
-        real_dir(options.out, self.name, seq, create=False)  # a link below OUT: refused before v3 refines
+        seq = sequence_name(
+            options.seq, options.dataset
+        )  # before any work: it names the output folders
+        real_dir(
+            options.out, self.name, seq, create=False
+        )  # a link below OUT: refused before v3 refines
         self.started = time.time()
         self.refinement: RefinedPoses | None = None
         self.failures: dict[int, str] = {}
@@ -408,19 +477,30 @@ class SequenceBuild:
         options = self.options
         self.runner = make_runner(options.backend, options.workers, options.scheduler)
         poses_file = options.poses_file
-        if self.config.variant == "v3":  # v3 = the pose-only build on the poses refined once per sequence
+        if (
+            self.config.variant == "v3"
+        ):  # v3 = the pose-only build on the poses refined once per sequence
             self.refinement = PoseRefinement(self.config, options.replace(method=None)).run()
             poses_file = str(self.refinement.poses_path)
-        self.source = SequenceSource(str(options.root), str(options.seq), poses_file, options.dataset)
+        self.source = SequenceSource(
+            str(options.root), str(options.seq), poses_file, options.dataset
+        )
         self.sequence = self.source.open()
         self.config = self.config.for_sequence(self.sequence.has_labels)  # [dynamics] auto resolved
         self.anchors = frames_within(options.frames, len(self.sequence))
-        self.folder = real_dir(options.out, self.name, plain_name(self.sequence.name, "sequence", BuildError),
-                               create=False)
+        self.folder = real_dir(
+            options.out,
+            self.name,
+            plain_name(self.sequence.name, "sequence", BuildError),
+            create=False,
+        )
         self.job = ResumableJob(self.folder, MANIFEST_NAME, BuildError, "rebuild it")
         for path in getattr(self.sequence, "scan_paths", []):
             if path.stat().st_size == 0:
-                notice(f"{path}: an empty scan (0 points); the frames whose windows it is in have fewer points")
+                notice(
+                    f"{path}: an empty scan (0 points); the frames whose windows it is in have "
+                    "fewer points"
+                )
         self.inputs = self._inputs()
 
     def check_poses(self) -> None:
@@ -430,8 +510,9 @@ class SequenceBuild:
         check = self.refinement.smear_check if self.refinement is not None else None
         self.pose_check = None if check is None else {**check, "accepted": bool(check["smeared"])}
         if check is not None and check["smeared"] and not self.options.accept_smeared_poses:
-            raise SmearedPosesError(refusal_text(check, self.refinement.method,
-                                                 self.refinement.folder / CHECK_NAME))
+            raise SmearedPosesError(
+                refusal_text(check, self.refinement.method, self.refinement.folder / CHECK_NAME)
+            )
 
     def _inputs(self) -> dict[str, Any]:
         sequence = self.sequence
@@ -445,24 +526,41 @@ class SequenceBuild:
             "scans_digest": getattr(sequence, "scans_digest", None),
             "labels": sequence.has_labels,
         }
-        if self.refinement is not None:  # v3's registrations are logged once per sequence, not per anchor
-            inputs.update(pose_method=self.refinement.method,
-                          registration_log=relative_to_root(self.refinement.log_path, self.options.out))
+        if (
+            self.refinement is not None
+        ):  # v3's registrations are logged once per sequence, not per anchor
+            inputs.update(
+                pose_method=self.refinement.method,
+                registration_log=relative_to_root(self.refinement.log_path, self.options.out),
+            )
         return inputs
 
     def reuse_read_only(self) -> BuildSummary:
-        """A folder that cannot be written: fine when it already holds every requested frame, verified."""
+        """A folder that cannot be written: fine when it already holds every requested frame,
+        verified."""
         manifest = self.checked_manifest()
-        output = OutputFolder(self.folder, self.options.fmt, self.config.output.frames_per_shard,
-                              dict(manifest.get("files", {})))
+        output = OutputFolder(
+            self.folder,
+            self.options.fmt,
+            self.config.output.frames_per_shard,
+            dict(manifest.get("files", {})),
+        )
         refuse_links_inside(self.folder, FRAMES_DIR)
-        damaged = [key for key, sha in output.files.items()
-                   if not (self.folder / key).is_file() or file_sha256(self.folder / key) != sha]
+        damaged = [
+            key
+            for key, sha in output.files.items()
+            if not (self.folder / key).is_file() or file_sha256(self.folder / key) != sha
+        ]
         missing = set(self.anchors) - output.built_frames()
         if manifest.get("status") != "complete" or missing or damaged or not output.files:
-            raise BuildError(f"{self.folder}: not writable, and the build there is not complete for the frames "
-                             f"asked ({len(missing)} missing, {len(damaged)} damaged files); choose a writable --out")
-        return BuildSummary(self.folder, len(self.anchors), len(self.anchors), 0, {}, time.time() - self.started, {})
+            raise BuildError(
+                f"{self.folder}: not writable, and the build there is not complete for the frames "
+                f"asked ({len(missing)} missing, {len(damaged)} damaged files); choose a writable "
+                "--out"
+            )
+        return BuildSummary(
+            self.folder, len(self.anchors), len(self.anchors), 0, {}, time.time() - self.started, {}
+        )
 
     def make_folder(self) -> None:
         """Every folder below OUT a real folder (made where missing), never a link."""
@@ -470,20 +568,28 @@ class SequenceBuild:
 
     def open_manifest(self) -> None:
         """The manifest (checked against this run, or new), the frame files it records, and the
-        config saved beside them; frames in the old layout are refused with the move that fixes it."""
+        config saved beside them; frames in the old layout are refused with the move that fixes
+        it."""
         refuse_links_inside(self.folder, FRAMES_DIR, PARTS_DIR)  # nothing is written through a link
         self.manifest = self.checked_manifest()
         self.manifest.pop("pose_check", None)
         if self.pose_check is not None:
             self.manifest["pose_check"] = self.pose_check
-        self.output = OutputFolder(self.folder, self.options.fmt, self.config.output.frames_per_shard,
-                                   self.manifest.setdefault("files", {}), self.manifest.setdefault("sizes", {}))
+        self.output = OutputFolder(
+            self.folder,
+            self.options.fmt,
+            self.config.output.frames_per_shard,
+            self.manifest.setdefault("files", {}),
+            self.manifest.setdefault("sizes", {}),
+        )
         old = self.output.old_layout()
         if old:
             frames_dir, folder = self.output.frames_dir, self.folder
             raise BuildError(
-                f"{folder} holds frames in the old layout ({old[0].name} beside manifest.json); move them into "
-                f"{frames_dir}/ (mkdir {frames_dir} && mv {folder}/frames_*.parquet {folder}/[0-9]*.npz "
+                f"{folder} holds frames in the old layout ({old[0].name} beside manifest.json); "
+                "move them into "
+                f"{frames_dir}/ (mkdir {frames_dir} && mv {folder}/frames_*.parquet "
+                f"{folder}/[0-9]*.npz "
                 f"{frames_dir}/) and rerun, or delete the folder to rebuild it"
             )
         text = to_toml(self.config, CONFIG_HEADER)
@@ -497,11 +603,18 @@ class SequenceBuild:
         if manifest is None:
             return self._fresh_manifest()
         fmt = self.options.fmt
-        changed = [f"format: {manifest.get('format')!r} -> {fmt!r}"] if manifest.get("format") != fmt else []
+        changed = (
+            [f"format: {manifest.get('format')!r} -> {fmt!r}"]
+            if manifest.get("format") != fmt
+            else []
+        )
         self.job.refuse(
-            self.job.differences(manifest, self.config.to_dict(), saved_defaults(), self.inputs,
-                                 changed),
-            "a build", "choose another --out (or --name), or delete the folder")
+            self.job.differences(
+                manifest, self.config.to_dict(), saved_defaults(), self.inputs, changed
+            ),
+            "a build",
+            "choose another --out (or --name), or delete the folder",
+        )
         manifest["code_version"] = code_version()
         manifest["inputs"] = self.inputs
         return manifest
@@ -521,7 +634,8 @@ class SequenceBuild:
         }
 
     def verify_and_clean(self) -> None:
-        """Damaged or unrecorded frame files and unreadable parts are named, and their frames rebuilt."""
+        """Damaged or unrecorded frame files and unreadable parts are named, and their frames
+        rebuilt."""
         for line in self.output.verify() + self.output.clean_parts():
             notice(line)
 
@@ -529,9 +643,17 @@ class SequenceBuild:
         """Free-space masks (and per-scan counts) of the scans of the anchors' windows, once per
         sequence, reused from an interrupted run (:mod:`gtrefine.pipeline.dynamics`)."""
         threads = threads_per_task(self.options.backend, self.options.workers)
-        self.dynamics = dynamics_step(self.source, len(self.sequence), self.anchors, self.folder,
-                                      self.config, self.runner, threads, self.inputs,
-                                      self.options.progress)
+        self.dynamics = dynamics_step(
+            self.source,
+            len(self.sequence),
+            self.anchors,
+            self.folder,
+            self.config,
+            self.runner,
+            threads,
+            self.inputs,
+            self.options.progress,
+        )
 
     def plan_chunks(self) -> None:
         """The anchors left to build, in chunks of contiguous anchors within one shard each, and the
@@ -552,10 +674,15 @@ class SequenceBuild:
             self.merge(shard)
         stop = threading.Event()
         description = f"{self.name} seq {self.sequence.name}"
-        with progress_bar(self.options.progress and bool(self.todo), len(self.todo), description, "frame") as bar:
+        with progress_bar(
+            self.options.progress and bool(self.todo), len(self.todo), description, "frame"
+        ) as bar:
             if self.options.progress and self.todo:
-                threading.Thread(target=_progress_watcher, daemon=True,
-                                 args=(self.output.parts, set(self.todo), self.merged, bar, stop)).start()
+                threading.Thread(
+                    target=_progress_watcher,
+                    daemon=True,
+                    args=(self.output.parts, set(self.todo), self.merged, bar, stop),
+                ).start()
             try:
                 self.run_chunks()
             finally:
@@ -568,8 +695,10 @@ class SequenceBuild:
         values = self.config.to_dict()
         masks = self.dynamics.masks if self.dynamics is not None else None
         parts = str(self.output.parts)
-        tasks = [(chunk, (self.source, values, chunk, parts, threads, parent, masks))
-                 for chunk in self.chunks]
+        tasks = [
+            (chunk, (self.source, values, chunk, parts, threads, parent, masks))
+            for chunk in self.chunks
+        ]
         try:
             for chunk, (chunk_failures, chunk_seconds) in self.runner(run_chunk, tasks):
                 self.failures.update(chunk_failures)
@@ -578,19 +707,26 @@ class SequenceBuild:
                 self.chunks_left[shard] -= 1
                 if self.chunks_left[shard] == 0:
                     self.merge(shard)
-        except UserError:  # a full disk while merging, a damaged part: already one line naming the file
+        except (
+            UserError
+        ):  # a full disk while merging, a damaged part: already one line naming the file
             raise
-        except Exception as error:  # frame errors are caught in the workers: this is the machinery failing
+        except (
+            Exception
+        ) as error:  # frame errors are caught in the workers: this is the machinery failing
             raise self.job.machinery_failed(error, "frames", self.folder) from error
 
     def merge(self, shard: int) -> None:
         frames_merged, logs = self.output.merge_shard(shard)
         self.new_logs.extend(logs)
         self.merged.update(frames_merged)
-        self.job.write_manifest(self.manifest)  # the new file's checksum is on record before anything else
+        self.job.write_manifest(
+            self.manifest
+        )  # the new file's checksum is on record before anything else
 
     def write_log(self) -> None:
-        """The ICP log (v3 has none per anchor: its registrations are logged once per sequence), then
+        """The ICP log (v3 has none per anchor: its registrations are logged once per sequence),
+        then
         the parts that are now in their shards are removed."""
         if self.refinement is None:
             self.output.write_log(self.new_logs)
@@ -609,29 +745,42 @@ class SequenceBuild:
         built = self.output.built_frames()
         anchors, todo = self.anchors, self.todo
         summary = BuildSummary(
-            self.folder, len(anchors), len(anchors) - len(todo), len(set(todo) & built), self.failures,
-            time.time() - self.started, self.frame_seconds,
-            self.refinement.failed_scans if self.refinement is not None else {}, self.pose_check,
+            self.folder,
+            len(anchors),
+            len(anchors) - len(todo),
+            len(set(todo) & built),
+            self.failures,
+            time.time() - self.started,
+            self.frame_seconds,
+            self.refinement.failed_scans if self.refinement is not None else {},
+            self.pose_check,
         )
         manifest = self.manifest
         manifest["status"] = "complete" if set(anchors) <= built else "incomplete"
         manifest["frames"] = _frames_record(self.output, self.failures, built)
-        manifest["runs"].append({
-            "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-            "requested": [anchors.start, anchors.stop],
-            "skipped": summary.skipped,
-            "built": summary.built,
-            "failed": len(self.failures),
-            "workers": self.options.workers,
-            "backend": self.options.backend_description(),
-            "wall_s": round(summary.wall_s, 3),
-            "frames_per_s": round(summary.frames_per_s, 3),
-            "seconds_per_frame": _seconds_summary(self.frame_seconds),
-        })
+        manifest["runs"].append(
+            {
+                "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                "requested": [anchors.start, anchors.stop],
+                "skipped": summary.skipped,
+                "built": summary.built,
+                "failed": len(self.failures),
+                "workers": self.options.workers,
+                "backend": self.options.backend_description(),
+                "wall_s": round(summary.wall_s, 3),
+                "frames_per_s": round(summary.frames_per_s, 3),
+                "seconds_per_frame": _seconds_summary(self.frame_seconds),
+            }
+        )
         if self.dynamics is not None:
             frames = sorted(set(anchors) & built)
-            manifest["dynamics"] = record_dynamics(self.dynamics, self.folder, self.sequence.name,
-                                                   frames, self.config.window.half_window)
+            manifest["dynamics"] = record_dynamics(
+                self.dynamics,
+                self.folder,
+                self.sequence.name,
+                frames,
+                self.config.window.half_window,
+            )
             report_dynamics(manifest["dynamics"])
         self.job.write_manifest(manifest)
         return summary
@@ -646,8 +795,9 @@ def saved_defaults() -> dict[str, Any]:
     return defaults
 
 
-def build_sequence(root: str | os.PathLike, seq: str, out: str | os.PathLike, config: GtConfig,
-                   **options: Any) -> BuildSummary:
+def build_sequence(
+    root: str | os.PathLike, seq: str, out: str | os.PathLike, config: GtConfig, **options: Any
+) -> BuildSummary:
     """``SequenceBuild(config, RunOptions(root=root, seq=seq, out=out, **options)).run()``: a build
     from Python with the run options as keywords (``workers=4, frames="0:100"``)."""
     return SequenceBuild(config, RunOptions(root=root, seq=seq, out=out, **options)).run()

@@ -46,7 +46,9 @@ class ResumableJob:
 
     def read_manifest(self) -> dict[str, Any] | None:
         """The folder's manifest, None where there is none yet."""
-        return read_manifest(self.manifest_path, self.error, f"delete the folder {self.folder} to {self.redo}")
+        return read_manifest(
+            self.manifest_path, self.error, f"delete the folder {self.folder} to {self.redo}"
+        )
 
     def write_manifest(self, manifest: dict[str, Any]) -> None:
         atomic_write_json(self.manifest_path, manifest)  # strict JSON: no NaN tokens
@@ -55,8 +57,14 @@ class ResumableJob:
         """One run of the job into its folder at a time (refused at once, naming the holder)."""
         return BuildLock(self.folder, self.error)
 
-    def differences(self, manifest: dict[str, Any], settings: dict[str, Any], defaults: dict[str, Any],
-                    inputs: dict[str, Any], changed: list[str] = ()) -> list[str]:
+    def differences(
+        self,
+        manifest: dict[str, Any],
+        settings: dict[str, Any],
+        defaults: dict[str, Any],
+        inputs: dict[str, Any],
+        changed: list[str] = (),
+    ) -> list[str]:
         """How this run differs from the one the manifest records: its config ``settings`` (a
         section missing from an older manifest had its value in ``defaults``), its ``inputs``
         (the dataset's poses, scans and labels), and the job's own ``changed`` lines."""
@@ -71,13 +79,19 @@ class ResumableJob:
         """Raises the job's error when ``differences`` is not empty: the folder holds ``made`` (e.g.
         "a build") made with other settings; ``fix`` says what to do instead of mixing the two."""
         if differences:
-            raise self.error(f"{self.folder} holds {made} made with other settings ({'; '.join(differences)}). "
-                             f"Resuming would mix the two: {fix}")
+            raise self.error(
+                f"{self.folder} holds {made} made with other settings ({'; '.join(differences)}). "
+                f"Resuming would mix the two: {fix}"
+            )
 
     def machinery_failed(self, error: BaseException, kept: str, where: Path) -> UserError:
-        """The error to raise when the runner itself fails (the job's own failures are caught per chunk)."""
-        return self.error(f"the parallel run stopped ({type(error).__name__}: {error}). The {kept} finished so far "
-                          f"are kept in {where}; {RESUME_HINT}")
+        """The error to raise when the runner itself fails (the job's own failures are caught per
+        chunk)."""
+        return self.error(
+            f"the parallel run stopped ({type(error).__name__}: {error}). The {kept} finished so "
+            "far "
+            f"are kept in {where}; {RESUME_HINT}"
+        )
 
     @contextmanager
     def running(self, manifest: dict[str, Any], on_stop: Any = None) -> Iterator[None]:

@@ -13,14 +13,13 @@ points). KISS-ICP reports no fitness or RMSE: those columns are NaN. Scans are n
 
 from __future__ import annotations
 
-
 import numpy as np
 
 from gtrefine.config import GtConfig
 from gtrefine.core.geometry import mean_displacement, rotation_angle_deg, translation_norm
 from gtrefine.datasets.base import LidarSequence
-from gtrefine.pipeline.preprocess import full_scan_points
 from gtrefine.io.registration_log import Registration
+from gtrefine.pipeline.preprocess import full_scan_points
 from gtrefine.pipeline.progress import progress_bar
 from gtrefine.pipeline.runners import usable_cores
 
@@ -37,7 +36,9 @@ def kiss_config(config: GtConfig, threads: int):
     return settings
 
 
-def kiss_icp_poses(sequence: LidarSequence, config: GtConfig, progress: bool = True) -> tuple[np.ndarray, list[Registration]]:
+def kiss_icp_poses(
+    sequence: LidarSequence, config: GtConfig, progress: bool = True
+) -> tuple[np.ndarray, list[Registration]]:
     """(N, 4, 4) LiDAR poses in the frame of scan 0, and one log row per scan."""
     from kiss_icp.kiss_icp import KissICP
 
@@ -54,10 +55,24 @@ def kiss_icp_poses(sequence: LidarSequence, config: GtConfig, progress: bool = T
             deviation = np.linalg.inv(prediction) @ odometry.last_pose
             to_previous = np.linalg.inv(poses[index - 1]) if index else np.eye(4)
             reason = "ok" if map_points else "no_reference"
-            registrations.append(Registration(
-                index, index - 1, index, len(source), map_points, to_previous @ prediction, to_previous @ odometry.last_pose,
-                float("nan"), float("nan"), np.zeros((6, 6)), translation_norm(deviation), rotation_angle_deg(deviation),
-                mean_displacement(source, deviation), bool(map_points), reason,
-            ))
+            registrations.append(
+                Registration(
+                    index,
+                    index - 1,
+                    index,
+                    len(source),
+                    map_points,
+                    to_previous @ prediction,
+                    to_previous @ odometry.last_pose,
+                    float("nan"),
+                    float("nan"),
+                    np.zeros((6, 6)),
+                    translation_norm(deviation),
+                    rotation_angle_deg(deviation),
+                    mean_displacement(source, deviation),
+                    bool(map_points),
+                    reason,
+                )
+            )
             bar.update(1)
     return poses, registrations

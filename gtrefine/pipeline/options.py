@@ -63,7 +63,8 @@ class RunOptions:
     ``out`` (default: the variant); ``poses_file``: poses replacing the sequence's own;
     ``method``: the pose refinement's method (None: graph, or kiss-icp without poses);
     ``accept_smeared_poses``: a build goes on although its estimated poses failed the smear check
-    (recorded in its manifest); ``progress``: progress bars on stderr; ``allow_partial``: readers accept builds whose
+    (recorded in its manifest); ``progress``: progress bars on stderr; ``allow_partial``: readers
+    accept builds whose
     manifest is not complete; ``trusted_checkpoints``: files a reader may load weights from
     although no checkpoint names them (cdmodels' ``--sonata-checkpoint``).
     """
@@ -92,7 +93,9 @@ class RunOptions:
             value = getattr(self, key)
             if isinstance(value, os.PathLike):
                 object.__setattr__(self, key, os.fspath(value))
-        object.__setattr__(self, "trusted_checkpoints", tuple(str(p) for p in self.trusted_checkpoints))
+        object.__setattr__(
+            self, "trusted_checkpoints", tuple(str(p) for p in self.trusted_checkpoints)
+        )
         if self.fmt not in FORMATS:
             raise OptionError(f"--format {self.fmt!r}: choose one of {', '.join(FORMATS)}")
         if not isinstance(self.workers, int) or self.workers < 1:

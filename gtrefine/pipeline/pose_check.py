@@ -49,8 +49,14 @@ class SmearAlarm:
 def floor_cloud(scan: PreparedScan, build_config: GtConfig) -> np.ndarray:
     """The anchor scan alone through the build's crop, voxel grid and outlier filters (a window
     of one scan)."""
-    return accumulate(scan.index, {scan.index: scan}, {scan.index: np.eye(4)}, build_config.window,
-                      build_config.filters, speed=build_config.speed)
+    return accumulate(
+        scan.index,
+        {scan.index: scan},
+        {scan.index: np.eye(4)},
+        build_config.window,
+        build_config.filters,
+        speed=build_config.speed,
+    )
 
 
 def _finite_median(values: list[float]) -> float | None:
@@ -65,8 +71,12 @@ def _alarm_value(points: np.ndarray, floor: np.ndarray, alarm: SmearAlarm) -> fl
     return float(frame.mpv / alone.mpv) if alone.mpv > 0 else float("nan")
 
 
-def smear_check(sequence: LidarSequence, build_config: GtConfig, alarm: SmearAlarm = SmearAlarm(),
-                write_to: str | Path | None = None) -> dict[str, Any]:
+def smear_check(
+    sequence: LidarSequence,
+    build_config: GtConfig,
+    alarm: SmearAlarm = SmearAlarm(),
+    write_to: str | Path | None = None,
+) -> dict[str, Any]:
     """The smear alarm on pose-only frames at ``alarm.samples`` evenly spaced anchors placed by the
     sequence's poses: each anchor's value, their median, the threshold and the flag (also written as
     JSON to ``write_to``). A median that cannot be measured (no planar points) is not flagged."""
@@ -81,13 +91,21 @@ def smear_check(sequence: LidarSequence, build_config: GtConfig, alarm: SmearAla
         values.append(_alarm_value(points, floor_cloud(scans[anchor], build), alarm))
     median = _finite_median(values)
     check = {
-        "check": "smear check", "poses_file": str(sequence.poses_file), "anchors": anchors,
-        "alarm_measure": alarm.measure, "values": [v if math.isfinite(v) else None for v in values],
-        "median": median, "threshold": alarm.threshold,
+        "check": "smear check",
+        "poses_file": str(sequence.poses_file),
+        "anchors": anchors,
+        "alarm_measure": alarm.measure,
+        "values": [v if math.isfinite(v) else None for v in values],
+        "median": median,
+        "threshold": alarm.threshold,
         "smeared": bool(median is not None and median > alarm.threshold),
-        "settings": {"radius": alarm.params.radius, "min_neighbors": alarm.params.min_neighbors,
-                     "planarity": alarm.params.planarity, "min_spread": alarm.params.min_spread,
-                     "samples": alarm.samples},
+        "settings": {
+            "radius": alarm.params.radius,
+            "min_neighbors": alarm.params.min_neighbors,
+            "planarity": alarm.params.planarity,
+            "min_spread": alarm.params.min_spread,
+            "samples": alarm.samples,
+        },
     }
     if write_to is not None:
         atomic_write_json(write_to, check)
@@ -100,19 +118,27 @@ def _number(value: float | None) -> str:
 
 def format_check(check: dict[str, Any]) -> str:
     """One line: what was checked, the figure, the threshold and the verdict."""
-    verdict = ("SMEARED: the ground truth built on these poses would be blurred by drift "
-               "(doubled walls); do not trust these poses" if check["smeared"] else "not smeared")
+    verdict = (
+        "SMEARED: the ground truth built on these poses would be blurred by drift "
+        "(doubled walls); do not trust these poses"
+        if check["smeared"]
+        else "not smeared"
+    )
     accepted = f" (built anyway: {ACCEPT_OPTION})" if check.get("accepted") else ""
     figure = f"median {check['alarm_measure']} {_number(check['median'])}"
-    return (f"smear check of {check['poses_file']} on {len(check['anchors'])} anchors "
-            f"(pose-only windows): {figure} (threshold {check['threshold']:g}): "
-            f"{verdict}{accepted}")
+    return (
+        f"smear check of {check['poses_file']} on {len(check['anchors'])} anchors "
+        f"(pose-only windows): {figure} (threshold {check['threshold']:g}): "
+        f"{verdict}{accepted}"
+    )
 
 
 def refusal_text(check: dict[str, Any], method: str, check_path: Path) -> str:
     """The build's one line when it refuses poses the check flagged."""
     figure = f"median {check['alarm_measure']} {_number(check['median'])}"
-    return (f"smear check failed: {figure} above the threshold {check['threshold']:g} on the poses "
-            f"estimated by {method} ({check_path}); nothing was built. Give the recording's poses "
-            f"(poses.txt in the sequence folder, or "
-            f"--poses FILE), or pass {ACCEPT_OPTION} to build on them anyway")
+    return (
+        f"smear check failed: {figure} above the threshold {check['threshold']:g} on the poses "
+        f"estimated by {method} ({check_path}); nothing was built. Give the recording's poses "
+        f"(poses.txt in the sequence folder, or "
+        f"--poses FILE), or pass {ACCEPT_OPTION} to build on them anyway"
+    )

@@ -4,9 +4,11 @@ Every scan is registered by GICP on its full 360 degrees (no frustum), cropped t
 ``[poses] crop_radius`` and voxelized at ``[poses] voxel`` (moving classes and ego-car returns
 removed as for the window, by the ``[scan]`` settings). Methods:
 
-- ``graph`` (default): each scan with each of its next ``[poses] graph_neighbors`` scans, initialised
+- ``graph`` (default): each scan with each of its next ``[poses] graph_neighbors`` scans,
+  initialised
   from the dataset's relative motion, every registration independent (parallel over workers),
-  gated (``[gates]``) on the correction it makes to that motion; then a global pose-graph optimisation of all
+  gated (``[gates]``) on the correction it makes to that motion; then a global pose-graph
+  optimisation of all
   accepted registrations, scan 0 kept at its dataset pose. Where rejections leave the graph in two
   pieces, the dataset's relative motion bridges the gap.
 - ``sequential``: each scan against the union of its last ``[poses] reference_scans`` refined scans,
@@ -47,8 +49,8 @@ from gtrefine.core.posegraph import Edge, optimize, uncovered_gaps
 from gtrefine.datasets import LidarSequence, SequenceSource, sequence_name
 from gtrefine.errors import PoseError
 from gtrefine.io.atomic import atomic_write_parquet, atomic_write_text
+from gtrefine.io.dynamic_masks import DynamicMasks
 from gtrefine.io.names import plain_name
-from gtrefine.io.safe import real_dir, refuse_links_inside
 from gtrefine.io.provenance import code_version, file_sha256
 from gtrefine.io.registration_chunks import (
     CHUNKS_DIR,
@@ -59,7 +61,7 @@ from gtrefine.io.registration_chunks import (
     write_chunk,
 )
 from gtrefine.io.registration_log import REASONS, REGISTRATION_LOG_NAME, Registration, log_table
-from gtrefine.io.dynamic_masks import DynamicMasks
+from gtrefine.io.safe import real_dir, refuse_links_inside
 from gtrefine.pipeline.dynamics import DYNAMICS_DIR, run_dynamics
 from gtrefine.pipeline.job import ResumableJob
 from gtrefine.pipeline.odometry import kiss_icp_poses
@@ -91,8 +93,12 @@ class RefinedPoses:
     max_change_m: float  # largest move of a scan's sensor from the sequence's poses (0 without any)
     max_change_deg: float
     wall_s: float
-    failed_scans: dict[int, str] = field(default_factory=dict)  # scans that could not be read: index -> error
-    smear_check: dict[str, Any] | None = None  # the check of estimated (kiss-icp) poses, pose_check.py
+    failed_scans: dict[int, str] = field(
+        default_factory=dict
+    )  # scans that could not be read: index -> error
+    smear_check: dict[str, Any] | None = (
+        None  # the check of estimated (kiss-icp) poses, pose_check.py
+    )
 
     @property
     def poses_path(self) -> Path:
@@ -103,31 +109,90 @@ class RefinedPoses:
         return self.folder / REGISTRATION_LOG_NAME
 
 
-def scan_cloud(sequence: LidarSequence, index: int, config: GtConfig, threads: int = 1,
-               dynamic: DynamicMasks | None = None) -> RegistrationCloud:
+def scan_cloud(
+    sequence: LidarSequence,
+    index: int,
+    config: GtConfig,
+    threads: int = 1,
+    dynamic: DynamicMasks | None = None,
+) -> RegistrationCloud:
     points = full_scan_points(sequence, index, config.scan, config.poses.crop_radius, dynamic)
     return registration_cloud(voxel_downsample(points, config.poses.voxel), config.poses, threads)
 
 
-def not_registered(source: int, target: int, target_scans: int, source_points: int, target_points: int,
-                   initial: np.ndarray, reason: str, error: str = "") -> Registration:
-    return Registration(source, target, target_scans, source_points, target_points, initial, initial,
-                        0.0, 0.0, np.zeros((6, 6)), 0.0, 0.0, 0.0, False, reason, error)
+def not_registered(
+    source: int,
+    target: int,
+    target_scans: int,
+    source_points: int,
+    target_points: int,
+    initial: np.ndarray,
+    reason: str,
+    error: str = "",
+) -> Registration:
+    return Registration(
+        source,
+        target,
+        target_scans,
+        source_points,
+        target_points,
+        initial,
+        initial,
+        0.0,
+        0.0,
+        np.zeros((6, 6)),
+        0.0,
+        0.0,
+        0.0,
+        False,
+        reason,
+        error,
+    )
 
 
-def register_pair(source: RegistrationCloud, target: RegistrationCloud, initial: np.ndarray, config: GtConfig,
-                  source_index: int, target_index: int, target_scans: int = 1) -> Registration:
-    """GICP of ``source`` onto ``target`` from ``initial``, gated on the correction it makes to ``initial``
+def register_pair(
+    source: RegistrationCloud,
+    target: RegistrationCloud,
+    initial: np.ndarray,
+    config: GtConfig,
+    source_index: int,
+    target_index: int,
+    target_scans: int = 1,
+) -> Registration:
+    """GICP of ``source`` onto ``target`` from ``initial``, gated on the correction it makes to
+    ``initial``
     (in the source scan's frame, as v2 gates its corrections)."""
     if len(source) < config.gates.min_points or len(target) < config.gates.min_points:
-        return not_registered(source_index, target_index, target_scans, len(source), len(target), initial, "too_few_points")
+        return not_registered(
+            source_index,
+            target_index,
+            target_scans,
+            len(source),
+            len(target),
+            initial,
+            "too_few_points",
+        )
     alignment = align(source, target, initial, config.poses)
     correction = np.linalg.inv(initial) @ alignment.transform
-    accepted, reason, translation, rotation, displacement = gate(correction, source.points, config.gates)
+    accepted, reason, translation, rotation, displacement = gate(
+        correction, source.points, config.gates
+    )
     return Registration(
-        source_index, target_index, target_scans, len(source), len(target), initial, alignment.transform,
-        alignment.fitness, alignment.inlier_rmse, alignment.information, translation, rotation, displacement,
-        accepted, reason,
+        source_index,
+        target_index,
+        target_scans,
+        len(source),
+        len(target),
+        initial,
+        alignment.transform,
+        alignment.fitness,
+        alignment.inlier_rmse,
+        alignment.information,
+        translation,
+        rotation,
+        displacement,
+        accepted,
+        reason,
     )
 
 
@@ -151,9 +216,15 @@ def scan_error_text(sequence: LidarSequence, index: int, error: BaseException) -
     return text if name in text else f"{name}: {type(error).__name__}: {text}"
 
 
-def graph_chunk(source: SequenceSource, config_values: dict[str, Any], sources: range, threads: int,
-                path: str, key: str,
-                dynamic: DynamicMasks | None = None) -> tuple[int, dict[int, str]]:
+def graph_chunk(
+    source: SequenceSource,
+    config_values: dict[str, Any],
+    sources: range,
+    threads: int,
+    path: str,
+    key: str,
+    dynamic: DynamicMasks | None = None,
+) -> tuple[int, dict[int, str]]:
     """Worker task: the registrations of the scans ``sources`` (contiguous) with their next K scans,
     written to the chunk file ``path``; returns (scans, the scans that could not be read).
 
@@ -184,15 +255,34 @@ def graph_chunk(source: SequenceSource, config_values: dict[str, Any], sources: 
             scan_i, scan_j = cloud(i), cloud(j)
             if scan_i is None or scan_j is None:
                 bad = i if scan_i is None else j
-                rows.append(not_registered(i, j, 1, len(scan_i) if scan_i is not None else 0,
-                                           len(scan_j) if scan_j is not None else 0, initial, "scan_error",
-                                           scan_errors[bad]))
+                rows.append(
+                    not_registered(
+                        i,
+                        j,
+                        1,
+                        len(scan_i) if scan_i is not None else 0,
+                        len(scan_j) if scan_j is not None else 0,
+                        initial,
+                        "scan_error",
+                        scan_errors[bad],
+                    )
+                )
                 continue
             try:
                 rows.append(register_pair(scan_i, scan_j, initial, config, i, j))
             except Exception as error:  # noqa: BLE001
-                rows.append(not_registered(i, j, 1, len(scan_i), len(scan_j), initial, "registration_error",
-                                           f"{type(error).__name__}: {' '.join(str(error).split())}"))
+                rows.append(
+                    not_registered(
+                        i,
+                        j,
+                        1,
+                        len(scan_i),
+                        len(scan_j),
+                        initial,
+                        "registration_error",
+                        f"{type(error).__name__}: {' '.join(str(error).split())}",
+                    )
+                )
     clouds.clear()
     write_chunk(path, rows, scan_errors, key)
     return len(sources), scan_errors
@@ -200,7 +290,9 @@ def graph_chunk(source: SequenceSource, config_values: dict[str, Any], sources: 
 
 def _chunk_key(config: GtConfig, inputs: dict[str, Any]) -> str:
     """What a chunk's registrations depend on: the pose settings and the inputs."""
-    text = json.dumps({"config": config.pose_settings(), "inputs": inputs}, sort_keys=True, default=str)
+    text = json.dumps(
+        {"config": config.pose_settings(), "inputs": inputs}, sort_keys=True, default=str
+    )
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -230,20 +322,30 @@ def read_chunks(chunk_dir: Path, chunks: list[range]) -> tuple[list[Registration
     return registrations, scan_errors
 
 
-def graph_edges(sequence: LidarSequence, registrations: list[Registration]) -> tuple[list[Edge], list[int], list[int]]:
-    """The accepted registrations as edges, plus the dataset's relative motion (weighted as a typical
+def graph_edges(
+    sequence: LidarSequence, registrations: list[Registration]
+) -> tuple[list[Edge], list[int], list[int]]:
+    """The accepted registrations as edges, plus the dataset's relative motion (weighted as a
+    typical
     odometry registration) for each scan no accepted registration touches and across each gap;
     returns (edges, gaps bridged, scans bridged)."""
     count = len(sequence)
-    edges = [Edge(r.source, r.target, r.transform, r.information) for r in registrations if r.accepted]
+    edges = [
+        Edge(r.source, r.target, r.transform, r.information) for r in registrations if r.accepted
+    ]
     weight = _typical_information(edges)
     touched = {e.source for e in edges} | {e.target for e in edges}
     isolated = [i for i in range(count) if i not in touched] if count > 1 else []
     for i in isolated:  # a scan without any accepted registration follows the dataset's motion
         low = i - 1 if i > 0 else 0
-        edges.append(Edge(low, low + 1, np.linalg.inv(sequence.poses[low + 1]) @ sequence.poses[low], weight))
+        edges.append(
+            Edge(low, low + 1, np.linalg.inv(sequence.poses[low + 1]) @ sequence.poses[low], weight)
+        )
     gaps = uncovered_gaps(count, edges)
-    edges += [Edge(i, i + 1, np.linalg.inv(sequence.poses[i + 1]) @ sequence.poses[i], weight) for i in gaps]
+    edges += [
+        Edge(i, i + 1, np.linalg.inv(sequence.poses[i + 1]) @ sequence.poses[i], weight)
+        for i in gaps
+    ]
     return edges, gaps, isolated
 
 
@@ -254,9 +356,12 @@ def _typical_information(edges: list[Edge]) -> np.ndarray:
     return np.median(np.array(odometry), axis=0) if odometry else np.eye(6)
 
 
-def sequential_poses(sequence: LidarSequence, config: GtConfig, progress: bool,
-                     dynamic: DynamicMasks | None = None,
-                     ) -> tuple[np.ndarray, list[Registration], dict[str, Any]]:
+def sequential_poses(
+    sequence: LidarSequence,
+    config: GtConfig,
+    progress: bool,
+    dynamic: DynamicMasks | None = None,
+) -> tuple[np.ndarray, list[Registration], dict[str, Any]]:
     threads = usable_cores()
     dataset = sequence.poses
     refined = dataset.copy()
@@ -270,28 +375,45 @@ def sequential_poses(sequence: LidarSequence, config: GtConfig, progress: bool,
             for stale in [k for k in clouds if k < references.start]:
                 del clouds[stale]
             to_previous = np.linalg.inv(refined[i - 1])
-            target = union_cloud([transform_points(clouds[k].points, to_previous @ refined[k]) for k in references],
-                                 config.poses, threads)
+            target = union_cloud(
+                [transform_points(clouds[k].points, to_previous @ refined[k]) for k in references],
+                config.poses,
+                threads,
+            )
             initial = np.linalg.inv(dataset[i - 1]) @ dataset[i]
-            registration = register_pair(clouds[i], target, initial, config, i, i - 1, len(references))
+            registration = register_pair(
+                clouds[i], target, initial, config, i, i - 1, len(references)
+            )
             registrations.append(registration)
-            refined[i] = refined[i - 1] @ (registration.transform if registration.accepted else initial)
+            refined[i] = refined[i - 1] @ (
+                registration.transform if registration.accepted else initial
+            )
             bar.update(1)
     return refined, registrations, {}
 
 
 def _pose_change(before: np.ndarray, after: np.ndarray) -> tuple[float, float]:
     changes = [np.linalg.inv(b) @ a for b, a in zip(before, after)]
-    return (max((translation_norm(c) for c in changes), default=0.0),
-            max((rotation_angle_deg(c) for c in changes), default=0.0))
+    return (
+        max((translation_norm(c) for c in changes), default=0.0),
+        max((rotation_angle_deg(c) for c in changes), default=0.0),
+    )
 
 
 def _summary(folder: Path, manifest: dict[str, Any], reused: bool) -> RefinedPoses:
     log = manifest["registrations"]
     return RefinedPoses(
-        folder, manifest["method"], reused, manifest["inputs"]["scans"], log["total"], log["accepted"],
-        log["by_reason"], manifest["change"]["max_translation_m"], manifest["change"]["max_rotation_deg"],
-        manifest["run"]["wall_s"], {int(k): v for k, v in manifest.get("failed_scans", {}).items()},
+        folder,
+        manifest["method"],
+        reused,
+        manifest["inputs"]["scans"],
+        log["total"],
+        log["accepted"],
+        log["by_reason"],
+        manifest["change"]["max_translation_m"],
+        manifest["change"]["max_rotation_deg"],
+        manifest["run"]["wall_s"],
+        {int(k): v for k, v in manifest.get("failed_scans", {}).items()},
         manifest.get("smear_check"),
     )
 
@@ -326,9 +448,14 @@ class PoseRefinement:
         if options.method is not None and options.method not in METHODS:
             raise PoseError(f"--method {options.method!r}: choose one of {', '.join(METHODS)}")
         if options.root is None or options.seq is None:
-            raise PoseError("a pose refinement needs a dataset root (--root) and a sequence (--seq)")
+            raise PoseError(
+                "a pose refinement needs a dataset root (--root) and a sequence (--seq)"
+            )
         if options.method == "kiss-icp" and options.poses_file is not None:
-            raise PoseError("--method kiss-icp estimates the poses from the scans alone; it takes no --poses file")
+            raise PoseError(
+                "--method kiss-icp estimates the poses from the scans alone; it takes no --poses "
+                "file"
+            )
         sequence_name(options.seq, options.dataset)  # before any work: it names the output folder
         self.config = config
         self.options = options
@@ -342,7 +469,9 @@ class PoseRefinement:
         if finished is not None:
             return self.recorded_check(_summary(self.folder, finished, reused=True))
         self.choose_method()
-        self.folder = real_dir(self.options.out, POSES_DIR, self.folder.name)  # real folders, never links
+        self.folder = real_dir(
+            self.options.out, POSES_DIR, self.folder.name
+        )  # real folders, never links
         with self.job.lock():  # one refinement of a sequence at a time
             refuse_links_inside(self.folder, CHUNKS_DIR)
             finished = self.finished_refinement()  # another run may have just finished it
@@ -361,8 +490,13 @@ class PoseRefinement:
     def open_inputs(self) -> None:
         options = self.options
         self.runner = make_runner(options.backend, options.workers, options.scheduler)
-        self.source = SequenceSource(str(options.root), str(options.seq), options.poses_file, options.dataset,
-                                     require_poses=False)
+        self.source = SequenceSource(
+            str(options.root),
+            str(options.seq),
+            options.poses_file,
+            options.dataset,
+            require_poses=False,
+        )
         self.sequence = self.source.open()
         self.config = self.config.for_sequence(self.sequence.has_labels)  # [dynamics] auto resolved
         name = plain_name(self.sequence.name, "sequence", PoseError)
@@ -380,27 +514,44 @@ class PoseRefinement:
         if not finished and not chunk_files(self.folder / CHUNKS_DIR):
             return None
         method = self.options.method
-        changed = [f"method: {manifest['method']!r} -> {method!r}"] if method not in (None, manifest["method"]) else []
+        changed = (
+            [f"method: {manifest['method']!r} -> {method!r}"]
+            if method not in (None, manifest["method"])
+            else []
+        )
         poses_path = self.folder / POSES_NAME
-        if finished and (not poses_path.is_file()
-                         or file_sha256(poses_path) != manifest.get("outputs", {}).get("poses_sha256")):
+        if finished and (
+            not poses_path.is_file()
+            or file_sha256(poses_path) != manifest.get("outputs", {}).get("poses_sha256")
+        ):
             changed.append(f"{POSES_NAME} is missing or was changed after the refinement")
         inputs = _inputs(self.options.root, self.sequence, method or manifest["method"])
-        differences = self.job.differences(manifest, self.config.pose_settings(), GtConfig().pose_settings(),
-                                           inputs, changed)
+        differences = self.job.differences(
+            manifest, self.config.pose_settings(), GtConfig().pose_settings(), inputs, changed
+        )
         if finished:
-            self.job.refuse(differences, "poses refined", "choose another --out, or delete the folder to refine again")
+            self.job.refuse(
+                differences,
+                "poses refined",
+                "choose another --out, or delete the folder to refine again",
+            )
             return manifest
-        self.job.refuse(differences, "an unfinished refinement",
-                        "rerun with its settings, choose another --out, or delete the folder")
+        self.job.refuse(
+            differences,
+            "an unfinished refinement",
+            "rerun with its settings, choose another --out, or delete the folder",
+        )
         return None
 
     def choose_method(self) -> None:
         sequence = self.sequence
-        self.method = self.options.method or (DEFAULT_METHOD if sequence.poses is not None else "kiss-icp")
+        self.method = self.options.method or (
+            DEFAULT_METHOD if sequence.poses is not None else "kiss-icp"
+        )
         if self.method != "kiss-icp" and sequence.poses is None:
             raise PoseError(
-                f"{sequence.poses_file}: not found. The {self.method} method refines existing poses; for a "
+                f"{sequence.poses_file}: not found. The {self.method} method refines existing "
+                "poses; for a "
                 "recording without poses use --method kiss-icp (or pass --poses FILE)"
             )
 
@@ -427,14 +578,26 @@ class PoseRefinement:
         scan = config.scan.replace(crop_radius=config.poses.crop_radius, use_frustum=False)
         threads = threads_per_task(self.options.backend, self.options.workers)
         try:
-            step = run_dynamics(self.source, count, range(count), folder, config, scan, self.runner,
-                                threads, self.manifest["inputs"], self.options.progress)
+            step = run_dynamics(
+                self.source,
+                count,
+                range(count),
+                folder,
+                config,
+                scan,
+                self.runner,
+                threads,
+                self.manifest["inputs"],
+                self.options.progress,
+            )
         except PoseError:
             raise
         except Exception as error:  # the machinery or a scan failing: the blocks done are kept
             raise self.job.machinery_failed(error, "free-space blocks", folder) from error
         self.manifest["dynamics"] = {
-            "method": step.method, "blocks": step.blocks, "blocks_made": step.blocks_made,
+            "method": step.method,
+            "blocks": step.blocks,
+            "blocks_made": step.blocks_made,
             "wall_s": round(step.wall_s, 3),
             "points_judged_dynamic": int(np.maximum(step.stats[:, 0], 0).sum()),
         }
@@ -447,9 +610,12 @@ class PoseRefinement:
             self.optimise_graph()
         elif self.method == "sequential":
             self.poses, self.registrations, self.details = sequential_poses(
-                self.sequence, self.config, self.options.progress, self.dynamic)
+                self.sequence, self.config, self.options.progress, self.dynamic
+            )
         else:
-            self.poses, self.registrations = kiss_icp_poses(self.sequence, self.config, self.options.progress)
+            self.poses, self.registrations = kiss_icp_poses(
+                self.sequence, self.config, self.options.progress
+            )
 
     def register_graph(self) -> None:
         """Each scan with its next K scans, in chunks (:func:`graph_chunks`) written to
@@ -463,42 +629,84 @@ class PoseRefinement:
         todo = chunks_to_redo(chunk_dir, chunks, key)
         self.phase_started = time.time()
         threads, values = threads_per_task(options.backend, options.workers), self.config.to_dict()
-        tasks = [(chunk.start, (self.source, values, chunk, threads,
-                                str(chunk_dir / chunk_name(chunk)), key, self.dynamic))
-                 for chunk in todo]
+        tasks = [
+            (
+                chunk.start,
+                (
+                    self.source,
+                    values,
+                    chunk,
+                    threads,
+                    str(chunk_dir / chunk_name(chunk)),
+                    key,
+                    self.dynamic,
+                ),
+            )
+            for chunk in todo
+        ]
         description = f"poses (graph) seq {self.sequence.name}: registrations"
-        with progress_bar(options.progress, count, description, initial=count - sum(len(c) for c in todo)) as bar:
+        with progress_bar(
+            options.progress, count, description, initial=count - sum(len(c) for c in todo)
+        ) as bar:
             try:
                 for _, (size, _errors) in self.runner(graph_chunk, tasks):
                     bar.update(size)
-            except Exception as error:  # scan errors are caught in the workers: this is the machinery failing
+            except (
+                Exception
+            ) as error:  # scan errors are caught in the workers: this is the machinery failing
                 raise self.job.machinery_failed(error, "registrations", chunk_dir) from error
         self.registrations, self.scan_errors = read_chunks(chunk_dir, chunks)
         self.details = {"chunks": len(chunks), "chunks_redone": len(todo)}
 
     def optimise_graph(self) -> None:
-        """The global pose-graph optimisation of the accepted registrations, scan 0 kept at its pose."""
+        """The global pose-graph optimisation of the accepted registrations, scan 0 kept at its
+        pose."""
         registered_at = time.time()
         sequence = self.sequence
         edges, gaps, isolated = graph_edges(sequence, self.registrations)
         description = f"poses (graph) seq {sequence.name}: optimisation"
         with progress_bar(self.options.progress, None, description, unit="iteration") as bar:
+
             def on_iteration(iteration: int, error: float) -> None:
                 bar.update(1)
                 bar.set_postfix(error=f"{error:.4g}", refresh=False)
 
-            self.poses = optimize(sequence.poses, edges, self.config.poses.max_correspondence, anchor=0,
-                                  on_iteration=on_iteration) if len(sequence) > 1 else sequence.poses.copy()
-        self.details = {"edges": len(edges), "bridged_gaps": gaps, "bridged_scans": isolated, **self.details,
-                        "phases_s": {"registrations": round(registered_at - self.phase_started, 3),
-                                     "optimisation": round(time.time() - registered_at, 3)}}
+            self.poses = (
+                optimize(
+                    sequence.poses,
+                    edges,
+                    self.config.poses.max_correspondence,
+                    anchor=0,
+                    on_iteration=on_iteration,
+                )
+                if len(sequence) > 1
+                else sequence.poses.copy()
+            )
+        self.details = {
+            "edges": len(edges),
+            "bridged_gaps": gaps,
+            "bridged_scans": isolated,
+            **self.details,
+            "phases_s": {
+                "registrations": round(registered_at - self.phase_started, 3),
+                "optimisation": round(time.time() - registered_at, 3),
+            },
+        }
 
     def write_outputs(self) -> None:
-        """The registration log and the refined poses (read back: the manifest describes the file)."""
+        """The registration log and the refined poses (read back: the manifest describes the
+        file)."""
         self.writing_started = time.time()
         sequence, method = self.sequence, self.method
-        with progress_bar(self.options.progress, 2, f"poses ({method}) seq {sequence.name}: writing", unit="file") as bar:
-            table = log_table(sequence.name, method, self.registrations, None if method == "kiss-icp" else self.poses)
+        with progress_bar(
+            self.options.progress, 2, f"poses ({method}) seq {sequence.name}: writing", unit="file"
+        ) as bar:
+            table = log_table(
+                sequence.name,
+                method,
+                self.registrations,
+                None if method == "kiss-icp" else self.poses,
+            )
             atomic_write_parquet(self.folder / REGISTRATION_LOG_NAME, table)
             bar.update(1)
             sequence.write_poses(self.folder / POSES_NAME, self.poses)
@@ -520,44 +728,54 @@ class PoseRefinement:
 
     def smear_check(self, poses_path: Path) -> dict[str, Any]:
         options = self.options
-        placed = SequenceSource(str(options.root), str(options.seq), str(poses_path), options.dataset).open()
+        placed = SequenceSource(
+            str(options.root), str(options.seq), str(poses_path), options.dataset
+        ).open()
         return smear_check(placed, self.config, write_to=self.folder / CHECK_NAME)
 
     def finish(self) -> RefinedPoses:
         """The manifest, written last: what was made, how the poses changed, and this run."""
         sequence, registrations, options = self.sequence, self.registrations, self.options
-        max_t, max_r = _pose_change(sequence.poses, self.written) if sequence.poses is not None else (0.0, 0.0)
+        max_t, max_r = (
+            _pose_change(sequence.poses, self.written) if sequence.poses is not None else (0.0, 0.0)
+        )
         reasons = Counter(r.reason for r in registrations)
         wall = time.time() - self.started
         if "phases_s" in self.details:
             self.details["phases_s"]["writing"] = round(time.time() - self.writing_started, 3)
         graph = self.method == "graph"
-        self.manifest.update({
-            "status": "incomplete" if self.scan_errors else "complete",
-            "failed_scans": {str(k): v for k, v in sorted(self.scan_errors.items())},
-            "outputs": {"poses": POSES_NAME, "poses_sha256": file_sha256(self.folder / POSES_NAME),
-                        "registration_log": REGISTRATION_LOG_NAME},
-            "registrations": {
-                "total": len(registrations),
-                "accepted": sum(r.accepted for r in registrations),
-                "by_reason": {reason: reasons.get(reason, 0) for reason in REASONS},
-            },
-            "change": {"max_translation_m": max_t, "max_rotation_deg": max_r},
-            **({"graph": self.details} if self.details else {}),
-            "run": {
-                "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                "workers": options.workers if graph else 1,
-                "backend": options.backend_description() if graph else "local",
-                "wall_s": round(wall, 3),
-                "seconds_per_scan": round(wall / len(sequence), 4),
-            },
-        })
+        self.manifest.update(
+            {
+                "status": "incomplete" if self.scan_errors else "complete",
+                "failed_scans": {str(k): v for k, v in sorted(self.scan_errors.items())},
+                "outputs": {
+                    "poses": POSES_NAME,
+                    "poses_sha256": file_sha256(self.folder / POSES_NAME),
+                    "registration_log": REGISTRATION_LOG_NAME,
+                },
+                "registrations": {
+                    "total": len(registrations),
+                    "accepted": sum(r.accepted for r in registrations),
+                    "by_reason": {reason: reasons.get(reason, 0) for reason in REASONS},
+                },
+                "change": {"max_translation_m": max_t, "max_rotation_deg": max_r},
+                **({"graph": self.details} if self.details else {}),
+                "run": {
+                    "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                    "workers": options.workers if graph else 1,
+                    "backend": options.backend_description() if graph else "local",
+                    "wall_s": round(wall, 3),
+                    "seconds_per_scan": round(wall / len(sequence), 4),
+                },
+            }
+        )
         self.job.write_manifest(self.manifest)
         return _summary(self.folder, self.manifest, reused=False)
 
 
-def refine_poses(root: str | os.PathLike, seq: str, out: str | os.PathLike, config: GtConfig,
-                 **options: Any) -> RefinedPoses:
+def refine_poses(
+    root: str | os.PathLike, seq: str, out: str | os.PathLike, config: GtConfig, **options: Any
+) -> RefinedPoses:
     """``PoseRefinement(config, RunOptions(root=root, seq=seq, out=out, **options)).run()``: a
     refinement from Python with the run options as keywords (``method="graph", workers=4``)."""
     return PoseRefinement(config, RunOptions(root=root, seq=seq, out=out, **options)).run()

@@ -19,7 +19,9 @@ class PreparedScan:
     """A scan in its own LiDAR frame after preparation (float64)."""
 
     index: int
-    points: np.ndarray  # (N, 3): moving classes, ego-car returns, far points and out-of-frustum points removed
+    points: (
+        np.ndarray
+    )  # (N, 3): moving classes, ego-car returns, far points and out-of-frustum points removed
     icp_points: np.ndarray  # (M, 3): ``points`` voxel-downsampled at ``icp.voxel`` for registration
     raw_count: int
     moving_removed: int
@@ -65,33 +67,43 @@ def prepare_points(
 def _camera(sequence: LidarSequence, config: ScanConfig) -> np.ndarray | None:
     if config.use_frustum and sequence.lidar_to_image is None:
         raise DatasetError(
-            f"{sequence.path}: no camera calibration, so no camera frustum to crop to: set [scan] use_frustum = false "
+            f"{sequence.path}: no camera calibration, so no camera frustum to crop to: set [scan] "
+            "use_frustum = false "
             "in a --config file, or add the sequence's calib.txt"
         )
     return sequence.lidar_to_image
 
 
-def prepare_scan(sequence: LidarSequence, index: int, config: GtConfig,
-                 dynamic: DynamicMasks | None = None) -> PreparedScan:
+def prepare_scan(
+    sequence: LidarSequence, index: int, config: GtConfig, dynamic: DynamicMasks | None = None
+) -> PreparedScan:
     """Scan ``index`` prepared; ``dynamic``, where given, holds the free-space masks to apply."""
     scan = sequence.scan(index)
     labels = sequence.labels(index, len(scan))
     points, moving_removed = prepare_points(
-        scan, labels, _camera(sequence, config.scan), config.scan.image_size(sequence.image_size),
-        config.scan, dynamic.mask(index, len(scan)) if dynamic is not None else None,
+        scan,
+        labels,
+        _camera(sequence, config.scan),
+        config.scan.image_size(sequence.image_size),
+        config.scan,
+        dynamic.mask(index, len(scan)) if dynamic is not None else None,
     )
-    return PreparedScan(index, points, voxel_downsample(points, config.icp.voxel), len(scan), moving_removed)
+    return PreparedScan(
+        index, points, voxel_downsample(points, config.icp.voxel), len(scan), moving_removed
+    )
 
 
 class ScanCache:
-    """Prepared scans of one worker's contiguous run of anchors: each scan is read and prepared once.
+    """Prepared scans of one worker's contiguous run of anchors: each scan is read and prepared
+    once.
 
     Scans below the current window are dropped as the anchors advance, so memory stays at about
     one window of scans.
     """
 
-    def __init__(self, sequence: LidarSequence, config: GtConfig,
-                 dynamic: DynamicMasks | None = None):
+    def __init__(
+        self, sequence: LidarSequence, config: GtConfig, dynamic: DynamicMasks | None = None
+    ):
         self.sequence = sequence
         self.config = config
         self.dynamic = dynamic
@@ -110,14 +122,25 @@ class ScanCache:
         return {i: self.get(i) for i in indices}
 
 
-def full_scan_points(sequence: LidarSequence, index: int, config: ScanConfig, crop_radius: float,
-                     dynamic: DynamicMasks | None = None) -> np.ndarray:
+def full_scan_points(
+    sequence: LidarSequence,
+    index: int,
+    config: ScanConfig,
+    crop_radius: float,
+    dynamic: DynamicMasks | None = None,
+) -> np.ndarray:
     """Scan ``index`` for pose refinement: moving classes (and, with ``dynamic``, the points judged
     dynamic by free space) and ego-car returns removed as for the window, but the full 360 degrees
     (no frustum) within ``crop_radius``: (K, 3) float64."""
     scan = sequence.scan(index)
     labels = sequence.labels(index, len(scan))
     settings = config.replace(crop_radius=crop_radius, use_frustum=False)
-    points, _ = prepare_points(scan, labels, None, sequence.image_size, settings,
-                               dynamic.mask(index, len(scan)) if dynamic is not None else None)
+    points, _ = prepare_points(
+        scan,
+        labels,
+        None,
+        sequence.image_size,
+        settings,
+        dynamic.mask(index, len(scan)) if dynamic is not None else None,
+    )
     return points

@@ -12,6 +12,11 @@ from typing import Any
 from tqdm import tqdm
 
 
-def progress_bar(enabled: bool, total: int | None, desc: str, unit: str = "scan", initial: int = 0) -> Any:
-    """A bar of ``total`` ``unit``s (None: a counter), starting at ``initial``; hidden unless ``enabled``."""
-    return tqdm(total=total, desc=desc, unit=unit, smoothing=0.1, initial=initial, disable=not enabled)
+def progress_bar(
+    enabled: bool, total: int | None, desc: str, unit: str = "scan", initial: int = 0
+) -> Any:
+    """A bar of ``total`` ``unit``s (None: a counter), starting at ``initial``; hidden unless
+    ``enabled``."""
+    return tqdm(
+        total=total, desc=desc, unit=unit, smoothing=0.1, initial=initial, disable=not enabled
+    )

@@ -22,7 +22,8 @@ Runner = Callable[[Callable[..., Any], list[Task]], Iterator[tuple[Any, Any]]]
 
 
 def usable_cores() -> int:
-    """The cores this process may run on (its CPU affinity, e.g. under taskset or a batch scheduler)."""
+    """The cores this process may run on (its CPU affinity, e.g. under taskset or a batch
+    scheduler)."""
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # platforms without sched_getaffinity
@@ -69,7 +70,8 @@ def _watch(parent: tuple[str, int], interval_s: float) -> None:
 
 def watch_parent(parent: tuple[str, int] | None, interval_s: float = 1.0) -> None:
     """In a worker process: a daemon thread that ends the process once ``parent`` has died, busy or
-    idle, whatever the backend (joblib/loky, Dask), so that no worker outlives its run. Once per process."""
+    idle, whatever the backend (joblib/loky, Dask), so that no worker outlives its run. Once per
+    process."""
     if parent is None or parent == main_process():
         return
     name = f"gtrefine-watch-{parent[0]}-{parent[1]}"
@@ -78,8 +80,12 @@ def watch_parent(parent: tuple[str, int] | None, interval_s: float = 1.0) -> Non
     threading.Thread(target=_watch, args=(parent, interval_s), name=name, daemon=True).start()
 
 
-def _labelled(function: Callable[..., Any], label: Any, arguments: tuple,
-              parent: tuple[str, int] | None = None) -> tuple[Any, Any]:
+def _labelled(
+    function: Callable[..., Any],
+    label: Any,
+    arguments: tuple,
+    parent: tuple[str, int] | None = None,
+) -> tuple[Any, Any]:
     watch_parent(parent)
     return label, function(*arguments)
 
@@ -104,19 +110,26 @@ def dask_runner(workers: int, scheduler: str | None = None) -> Runner:
         try:
             from distributed import Client, LocalCluster, as_completed
         except ImportError:
-            raise OptionError("--backend dask needs the 'distributed' package: "
-                              "pip install 'clouddiffusion[dask]'") from None
+            raise OptionError(
+                "--backend dask needs the 'distributed' package: pip install 'clouddiffusion[dask]'"
+            ) from None
         cluster = None
         if scheduler is None:
             cluster = LocalCluster(
-                n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                dashboard_address=None, silence_logs=40,
+                n_workers=workers,
+                threads_per_worker=1,
+                processes=True,
+                host="127.0.0.1",
+                dashboard_address=None,
+                silence_logs=40,
             )
         client = Client(cluster if cluster is not None else scheduler, timeout="30s")
         try:
             parent = main_process()
-            futures = [client.submit(_labelled, function, label, arguments, parent, pure=False)
-                       for label, arguments in tasks]
+            futures = [
+                client.submit(_labelled, function, label, arguments, parent, pure=False)
+                for label, arguments in tasks
+            ]
             for future in as_completed(futures):
                 yield future.result()
         finally:

@@ -145,8 +145,11 @@ class StaticMapBuild:
         return self.summary(manifest, reused=False)
 
     def open_inputs(self) -> tuple[LidarSequence, Path]:
-        poses_file = (refined_poses_file(self.out, self.seq, self.accept_smeared_poses)
-                      if self.variant == "v3" else None)
+        poses_file = (
+            refined_poses_file(self.out, self.seq, self.accept_smeared_poses)
+            if self.variant == "v3"
+            else None
+        )
         sequence = open_sequence(self.root, self.seq, poses_file, dataset=self.dataset)
         return sequence, Path(sequence.poses_file)
 

@@ -9,7 +9,9 @@ import numpy as np
 from gtrefine.io.atomic import atomic_save_figure
 
 
-def densest_structure(points: np.ndarray, size: float, min_height: float = 0.5) -> tuple[float, float]:
+def densest_structure(
+    points: np.ndarray, size: float, min_height: float = 0.5
+) -> tuple[float, float]:
     """Centre of the ``size`` x ``size`` m square holding the most points above the ground:
     where doubled walls and smeared objects show best."""
     tall = points[points[:, 2] > points[:, 2].min() + min_height + 1.0] if len(points) else points
@@ -45,14 +47,24 @@ def render_bev(
                 shown = points
                 axis.set_title(f"{name}: {len(points):,} points")
             else:
-                inside = (np.abs(points[:, 0] - centre[0]) < half) & (np.abs(points[:, 1] - centre[1]) < half)
+                inside = (np.abs(points[:, 0] - centre[0]) < half) & (
+                    np.abs(points[:, 1] - centre[1]) < half
+                )
                 shown = points[inside]
                 axis.set_xlim(centre[1] + half, centre[1] - half)
                 axis.set_ylim(centre[0] - half, centre[0] + half)
                 axis.set_title(f"{name}: zoom {zoom:g} m around ({centre[0]:.0f}, {centre[1]:.0f})")
             order = np.argsort(shown[:, 2])
-            axis.scatter(shown[order, 1], shown[order, 0], c=shown[order, 2], s=0.3 if half is None else 1.5,
-                         cmap="viridis", vmin=low, vmax=high, linewidths=0)
+            axis.scatter(
+                shown[order, 1],
+                shown[order, 0],
+                c=shown[order, 2],
+                s=0.3 if half is None else 1.5,
+                cmap="viridis",
+                vmin=low,
+                vmax=high,
+                linewidths=0,
+            )
             axis.set_aspect("equal")
             if half is None:
                 axis.invert_xaxis()

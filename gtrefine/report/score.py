@@ -22,12 +22,12 @@ import open3d as o3d
 
 from gtrefine.config import GtConfig
 from gtrefine.core.geometry import transform_points
-from gtrefine.io.icp_log import ICP_LOG_NAME, read_log
 from gtrefine.datasets import DEFAULT_DATASET, LidarSequence, open_sequence
 from gtrefine.errors import DatasetError, OutputError
-from gtrefine.pipeline.preprocess import ScanCache
+from gtrefine.io.icp_log import ICP_LOG_NAME, read_log
 from gtrefine.io.safe import recorded_path
 from gtrefine.io.shards import FrameStore
+from gtrefine.pipeline.preprocess import ScanCache
 from gtrefine.pipeline.window import window_indices
 
 TRUE_POSES = "poses_true.txt"
@@ -55,7 +55,9 @@ def load_truth(sequence: LidarSequence) -> Truth:
             )
     poses = sequence.read_poses(poses_path)
     if len(poses) != len(sequence):
-        raise DatasetError(f"{poses_path}: {len(poses)} poses but the sequence has {len(sequence)} scans")
+        raise DatasetError(
+            f"{poses_path}: {len(poses)} poses but the sequence has {len(sequence)} scans"
+        )
     with np.load(surface_path, allow_pickle=False) as data:
         vertices = np.ascontiguousarray(data["vertices"], dtype=np.float32)
         triangles = np.ascontiguousarray(data["triangles"], dtype=np.uint32)
@@ -64,8 +66,9 @@ def load_truth(sequence: LidarSequence) -> Truth:
     return Truth(poses, scene)
 
 
-def frame_accuracy(points: np.ndarray, truth: Truth, anchor: int,
-                   ghost_distance: float = 0.2) -> tuple[float, float]:
+def frame_accuracy(
+    points: np.ndarray, truth: Truth, anchor: int, ghost_distance: float = 0.2
+) -> tuple[float, float]:
     """(mean squared distance in m², ghost share) of a frame's GT points, taken to the world by the
     anchor's true pose, to the true surfaces."""
     distance = truth.distance(transform_points(np.asarray(points, np.float64), truth.poses[anchor]))
@@ -91,15 +94,21 @@ def _corrections(folder: Path) -> dict[tuple[int, int], np.ndarray]:
     }
 
 
-def score_folder(folder: Path, sequence: LidarSequence, truth: Truth, ghost_distance: float = 0.2) -> dict[str, Any]:
+def score_folder(
+    folder: Path, sequence: LidarSequence, truth: Truth, ghost_distance: float = 0.2
+) -> dict[str, Any]:
     store = FrameStore(folder)
     store.check_inputs(sequence)  # a build of another (say longer) sequence is refused by name
     manifest = store.manifest or {}
     config = GtConfig.from_dict(manifest["config"])
-    used_poses = sequence.read_poses(recorded_path(manifest["inputs"]["poses_file"], folder.parent.parent))
+    used_poses = sequence.read_poses(
+        recorded_path(manifest["inputs"]["poses_file"], folder.parent.parent)
+    )
     if len(used_poses) != len(sequence):
-        raise OutputError(f"{folder}: built on {len(used_poses)} poses, but {sequence.path} holds "
-                          f"{len(sequence)} scans; pass the --root the build was made from")
+        raise OutputError(
+            f"{folder}: built on {len(used_poses)} poses, but {sequence.path} holds "
+            f"{len(sequence)} scans; pass the --root the build was made from"
+        )
     corrections = _corrections(folder)
     cache = ScanCache(sequence, config)
     accuracy, ghost, counts, before, after = [], [], [], [], []
@@ -111,14 +120,28 @@ def score_folder(folder: Path, sequence: LidarSequence, truth: Truth, ghost_dist
         counts.append(len(points))
         to_anchor = np.linalg.inv(used_poses[anchor])
         to_true_anchor = np.linalg.inv(truth.poses[anchor])
-        output_frame = corrections.get((anchor, anchor), np.eye(4)) if config.window.anchor_frame == "refined" else np.eye(4)
+        output_frame = (
+            corrections.get((anchor, anchor), np.eye(4))
+            if config.window.anchor_frame == "refined"
+            else np.eye(4)
+        )
         for scan in window_indices(anchor, len(sequence), config.window.half_window):
             sample = cache.get(scan).icp_points
             true_place = transform_points(sample, to_true_anchor @ truth.poses[scan])
             pose_place = to_anchor @ used_poses[scan]
-            refined = np.linalg.inv(output_frame) @ corrections.get((anchor, scan), np.eye(4)) @ pose_place
-            before.append(float(np.linalg.norm(transform_points(sample, pose_place) - true_place, axis=1).mean()))
-            after.append(float(np.linalg.norm(transform_points(sample, refined) - true_place, axis=1).mean()))
+            refined = (
+                np.linalg.inv(output_frame)
+                @ corrections.get((anchor, scan), np.eye(4))
+                @ pose_place
+            )
+            before.append(
+                float(
+                    np.linalg.norm(transform_points(sample, pose_place) - true_place, axis=1).mean()
+                )
+            )
+            after.append(
+                float(np.linalg.norm(transform_points(sample, refined) - true_place, axis=1).mean())
+            )
     return {
         "name": folder.parent.name,
         "variant": manifest["variant"],
@@ -134,12 +157,20 @@ def score_folder(folder: Path, sequence: LidarSequence, truth: Truth, ghost_dist
     }
 
 
-def score_builds(out: str | Path, root: str | Path, seq: str, ghost_distance: float = 0.2,
-                 dataset: str = DEFAULT_DATASET) -> list[dict[str, Any]]:
+def score_builds(
+    out: str | Path,
+    root: str | Path,
+    seq: str,
+    ghost_distance: float = 0.2,
+    dataset: str = DEFAULT_DATASET,
+) -> list[dict[str, Any]]:
     out = Path(out)
     sequence = open_sequence(root, seq, dataset=dataset)
     folders = built_folders(out, sequence.name)
     if not folders:
-        raise OutputError(f"{out}: no built folder for sequence {sequence.name} (expected OUT/<name>/{sequence.name}/manifest.json)")
+        raise OutputError(
+            f"{out}: no built folder for sequence {sequence.name} (expected "
+            f"OUT/<name>/{sequence.name}/manifest.json)"
+        )
     truth = load_truth(sequence)
     return [score_folder(folder, sequence, truth, ghost_distance) for folder in folders]

@@ -23,50 +23,105 @@ def _cell(value: Any) -> str:
 def format_summary(folder: Path, summary: dict[str, Any]) -> str:
     lines = [
         f"ICP decisions in {folder}",
-        f"  frames {summary['frames']}, decisions {summary['decisions']}, registered {summary['registered']}",
-        f"  accepted {summary['accepted']} ({100 * summary['acceptance_rate']:.1f}% of registered), "
+        f"  frames {summary['frames']}, decisions {summary['decisions']}, registered "
+        f"{summary['registered']}",
+        f"  accepted {summary['accepted']} ({100 * summary['acceptance_rate']:.1f}% of "
+        "registered), "
         f"rejected {summary['rejected']}",
         "  by reason: " + ", ".join(f"{k} {v}" for k, v in summary["by_reason"].items()),
         "  displacement of registered scans (m): "
         + ", ".join(f"{k} {v:.3f}" for k, v in summary["displacement_m"].items()),
-        f"  mean displacement of accepted corrections: {summary['displacement_accepted_mean_m']:.3f} m",
+        "  mean displacement of accepted corrections: "
+        f"{summary['displacement_accepted_mean_m']:.3f} m",
     ]
     if summary["most_rejections"]:
-        lines.append("  frames with the most rejections: " + ", ".join(
-            f"{item['frame']} ({item['rejected']})" for item in summary["most_rejections"]
-        ))
+        lines.append(
+            "  frames with the most rejections: "
+            + ", ".join(
+                f"{item['frame']} ({item['rejected']})" for item in summary["most_rejections"]
+            )
+        )
     return "\n".join(lines)
 
 
 def format_frame_rows(rows: list[dict[str, Any]]) -> str:
-    headers = ["scan", "offset", "src", "ref", "fitness", "rmse", "t (m)", "r (deg)", "delta (m)", "accepted", "reason"]
-    keys = ["scan", "offset", "source_points", "reference_points", "fitness", "inlier_rmse", "translation",
-            "rotation_deg", "displacement", "accepted", "reason"]
+    headers = [
+        "scan",
+        "offset",
+        "src",
+        "ref",
+        "fitness",
+        "rmse",
+        "t (m)",
+        "r (deg)",
+        "delta (m)",
+        "accepted",
+        "reason",
+    ]
+    keys = [
+        "scan",
+        "offset",
+        "source_points",
+        "reference_points",
+        "fitness",
+        "inlier_rmse",
+        "translation",
+        "rotation_deg",
+        "displacement",
+        "accepted",
+        "reason",
+    ]
     return table(headers, [[row[k] for k in keys] for row in rows])
 
 
 def format_scores(rows: list[dict[str, Any]]) -> str:
-    headers = ["build", "frames", "placement before (m)", "placement after (m)", "accuracy (m²)",
-               "ghost (%)", "points/frame"]
+    headers = [
+        "build",
+        "frames",
+        "placement before (m)",
+        "placement after (m)",
+        "accuracy (m²)",
+        "ghost (%)",
+        "points/frame",
+    ]
     body = [
-        [row["name"], row["frames"], row["placement_error_before_m"], row["placement_error_after_m"],
-         row["accuracy_m2"], 100 * row["ghost_share"], round(row["points_per_frame"])]
+        [
+            row["name"],
+            row["frames"],
+            row["placement_error_before_m"],
+            row["placement_error_after_m"],
+            row["accuracy_m2"],
+            100 * row["ghost_share"],
+            round(row["points_per_frame"]),
+        ]
         for row in rows
     ]
     ghost = rows[0]["ghost_distance_m"] if rows else 0.2
-    return table(headers, body) + f"\n(accuracy: mean squared distance of GT points to the true surfaces; ghost: farther than {ghost:g} m)"
+    return (
+        table(headers, body)
+        + "\n(accuracy: mean squared distance of GT points to the true surfaces; ghost: farther "
+        f"than {ghost:g} m)"
+    )
 
 
 def format_refinement(result: Any) -> str:
     """One paragraph on a pose refinement (a ``gtrefine.pipeline.poses.PoseRefinement``)."""
     reasons = ", ".join(f"{k} {v}" for k, v in result.by_reason.items() if v)
-    state = "reused (same inputs and settings)" if result.reused else f"refined in {result.wall_s:.1f} s ({result.wall_s / max(result.scans, 1):.3f} s a scan)"
-    return "\n".join([
-        f"{result.poses_path}: {result.scans} scans, method {result.method}, {state}",
-        f"  registrations {result.registrations}, accepted {result.accepted} ({reasons})",
-        f"  the refined poses move the scans by up to {result.max_change_m:.3f} m and {result.max_change_deg:.3f} deg",
-        f"  registration log: {result.log_path}",
-    ])
+    state = (
+        "reused (same inputs and settings)"
+        if result.reused
+        else f"refined in {result.wall_s:.1f} s ({result.wall_s / max(result.scans, 1):.3f} s a "
+        "scan)"
+    )
+    return "\n".join(
+        [
+            f"{result.poses_path}: {result.scans} scans, method {result.method}, {state}",
+            f"  registrations {result.registrations}, accepted {result.accepted} ({reasons})",
+            f"  the refined poses move the scans by up to {result.max_change_m:.3f} m and "
+            f"{result.max_change_deg:.3f} deg",
+            f"  registration log: {result.log_path}",
+        ]
+    )
 
 
 def _spread(values: dict[str, float], scale: float = 1.0, digits: int = 4) -> str:
@@ -75,28 +130,63 @@ def _spread(values: dict[str, float], scale: float = 1.0, digits: int = 4) -> st
 
 def format_registration_summary(summary: dict[str, Any]) -> str:
     lines = [
-        f"Registrations of the pose refinement (method {summary['method']}, {summary['scans']} scans)",
-        f"  registrations {summary['registrations']}, registered {summary['registered']}, accepted {summary['accepted']} "
+        f"Registrations of the pose refinement (method {summary['method']}, {summary['scans']} "
+        "scans)",
+        f"  registrations {summary['registrations']}, registered {summary['registered']}, accepted "
+        f"{summary['accepted']} "
         f"({100 * summary['acceptance_rate']:.1f}% of registered), rejected {summary['rejected']}",
         "  by reason: " + ", ".join(f"{k} {v}" for k, v in summary["by_reason"].items()),
         f"  correction of the initial guess (m): {_spread(summary['correction_translation_m'])}",
         f"  correction of the initial guess (deg): {_spread(summary['correction_rotation_deg'])}",
         f"  mean displacement by the correction (m): {_spread(summary['displacement_m'])}",
         f"  fitness: {_spread(summary['fitness'], digits=3)}",
-        f"  accepted registrations vs the refined poses (m): {_spread(summary['residual_translation_m'])}",
-        f"  accepted registrations vs the refined poses (deg): {_spread(summary['residual_rotation_deg'])}",
+        "  accepted registrations vs the refined poses (m): "
+        f"{_spread(summary['residual_translation_m'])}",
+        "  accepted registrations vs the refined poses (deg): "
+        f"{_spread(summary['residual_rotation_deg'])}",
     ]
     if summary["rejections"]:
-        lines.append("  rejected (largest displacement first): " + ", ".join(
-            f"{r['source']}->{r['target']} {r['reason']} ({r['displacement']:.3f} m)" for r in summary["rejections"]
-        ))
+        lines.append(
+            "  rejected (largest displacement first): "
+            + ", ".join(
+                f"{r['source']}->{r['target']} {r['reason']} ({r['displacement']:.3f} m)"
+                for r in summary["rejections"]
+            )
+        )
     return "\n".join(lines)
 
 
 def format_registration_rows(rows: list[dict[str, Any]]) -> str:
-    headers = ["source", "target", "scans", "src", "tgt", "fitness", "rmse", "t (m)", "r (deg)", "delta (m)",
-               "accepted", "reason", "resid t (m)", "resid r (deg)"]
-    keys = ["source", "target", "target_scans", "source_points", "target_points", "fitness", "inlier_rmse",
-            "translation", "rotation_deg", "displacement", "accepted", "reason", "residual_translation",
-            "residual_rotation_deg"]
+    headers = [
+        "source",
+        "target",
+        "scans",
+        "src",
+        "tgt",
+        "fitness",
+        "rmse",
+        "t (m)",
+        "r (deg)",
+        "delta (m)",
+        "accepted",
+        "reason",
+        "resid t (m)",
+        "resid r (deg)",
+    ]
+    keys = [
+        "source",
+        "target",
+        "target_scans",
+        "source_points",
+        "target_points",
+        "fitness",
+        "inlier_rmse",
+        "translation",
+        "rotation_deg",
+        "displacement",
+        "accepted",
+        "reason",
+        "residual_translation",
+        "residual_rotation_deg",
+    ]
     return table(headers, [[row[k] for k in keys] for row in rows])

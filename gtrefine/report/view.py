@@ -55,8 +55,8 @@ from gtrefine.io.shards import FrameStore
 from gtrefine.pipeline.preprocess import ScanCache
 from gtrefine.pipeline.progress import progress_bar
 from gtrefine.pipeline.window import window_indices
-from gtrefine.report.render import densest_structure
 from gtrefine.report.quality import FRAMES_NAME, QUALITY_DIR, SUMMARY_NAME, build_folders
+from gtrefine.report.render import densest_structure
 from gtrefine.report.score import SURFACE, TRUE_POSES, Truth, frame_accuracy, load_truth
 
 APPLICATION = "clouddiffusion-gtrefine"
@@ -78,7 +78,6 @@ DECISION_OF_REASON = {
 }
 TRAJECTORY_COLORS = {"dataset": (200, 200, 200), "refined": (60, 140, 255), "truth": (255, 215, 0)}
 QUALITY_SERIES = ("mme", "mpv", "mpv_ratio")
-
 
 
 @dataclass(frozen=True)
@@ -237,8 +236,13 @@ def log_window(view: SequenceView, build: BuildSource, frame: int, recording: Re
         )
     recording.log(
         f"builds/{build.name}/window/scans",
-        rr.Points3D(np.array(origins, np.float32), labels=labels, class_ids=classes, radii=0.15,
-                    show_labels=True),  # the viewer hides labels beyond a few points otherwise
+        rr.Points3D(
+            np.array(origins, np.float32),
+            labels=labels,
+            class_ids=classes,
+            radii=0.15,
+            show_labels=True,
+        ),  # the viewer hides labels beyond a few points otherwise
     )
 
 
@@ -513,7 +517,6 @@ class SequenceView:
         build = self.builds[0]
         first = next((f for f in self.frames() if f in build.store), None)
         return densest_structure(build.store.read(first), 8.0) if first is not None else (8.0, 0.0)
-
 
 
 def write_view(

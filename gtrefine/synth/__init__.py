@@ -8,4 +8,11 @@ from gtrefine.synth.config import SynthConfig, load_synth_config
 from gtrefine.synth.drift import drift_summary, format_summary
 from gtrefine.synth.sequence import sequence_drift, synthesize
 
-__all__ = ["SynthConfig", "load_synth_config", "synthesize", "sequence_drift", "drift_summary", "format_summary"]
+__all__ = [
+    "SynthConfig",
+    "load_synth_config",
+    "synthesize",
+    "sequence_drift",
+    "drift_summary",
+    "format_summary",
+]

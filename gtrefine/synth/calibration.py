@@ -1,7 +1,8 @@
 """KITTI odometry calibrations for the synthetic sequences, with the image size of the sequence.
 
 Sequences 00-02 use the calibration of KITTI odometry sequence 00 (images 1241x376), the others
-that of sequences 04-10 (images 1226x370), matching :func:`gtrefine.datasets.semantickitti.image_size`. ``Tr`` is
+that of sequences 04-10 (images 1226x370), matching
+:func:`gtrefine.datasets.semantickitti.image_size`. ``Tr`` is
 velodyne -> rectified camera 0: camera z forward = LiDAR x, camera x right = -LiDAR y,
 camera y down = -LiDAR z, turned by a fraction of a degree and offset by a few centimetres.
 """

@@ -1,4 +1,5 @@
-"""The typed configuration of the synthetic sequence generator, validated once, loadable from TOML."""
+"""The typed configuration of the synthetic sequence generator, validated once, loadable from
+TOML."""
 
 from __future__ import annotations
 
@@ -9,16 +10,18 @@ from typing import Any
 
 from gtrefine.config import ConfigError, Section, read_toml
 
-
 DRIFT_MODES = ("walk", "odometry")
 MAX_SPEED = 50.0  # metres a frame
 
 
 @dataclass(frozen=True)
 class SynthConfig(Section):
-    # Sensor: a spinning 64-beam LiDAR like KITTI's Velodyne HDL-64E, rays in a beams x azimuth grid.
+    # Sensor: a spinning 64-beam LiDAR like KITTI's Velodyne HDL-64E, rays in a beams x azimuth
+    # grid.
     beams: int = 64
-    upper_beams: int = 32  # the upper block, from fov_up_deg down to upper_block_bottom_deg (denser)
+    upper_beams: int = (
+        32  # the upper block, from fov_up_deg down to upper_block_bottom_deg (denser)
+    )
     azimuth_steps: int = 1875
     fov_up_deg: float = 2.0
     upper_block_bottom_deg: float = -8.33
@@ -56,7 +59,9 @@ class SynthConfig(Section):
     building_height_max: float = 20.0
     building_depth_min: float = 8.0
     building_depth_max: float = 14.0
-    setback_max: float = 5.0  # facade distance behind the sidewalk, drawn per building from 0..setback_max
+    setback_max: float = (
+        5.0  # facade distance behind the sidewalk, drawn per building from 0..setback_max
+    )
     gap_probability: float = 0.3
     gap_length_min: float = 3.0
     gap_length_max: float = 12.0
@@ -64,7 +69,8 @@ class SynthConfig(Section):
     parked_car_probability: float = 0.55  # per parking slot of 5.5..7 m
     pole_spacing: float = 22.0  # mean, per side
     tree_spacing: float = 14.0  # mean, per side
-    # Moving cars (labelled 252 moving-car), mean spacing per lane and speed range in metres a frame.
+    # Moving cars (labelled 252 moving-car), mean spacing per lane and speed range in metres a
+    # frame.
     moving_car_spacing: float = 45.0
     moving_speed_min: float = 0.6
     moving_speed_max: float = 1.4
@@ -76,21 +82,27 @@ class SynthConfig(Section):
     pedestrians: int = 0
     cyclists: int = 0
     trucks: int = 0
-    # Drift of the written poses: a random walk with bias on the frame-to-frame motion (LiDAR frame).
+    # Drift of the written poses: a random walk with bias on the frame-to-frame motion (LiDAR
+    # frame).
     drift: float = 1.0  # scales all drift terms: 0 writes the true poses, 2 doubles the drift
-    bias_translation: float = 0.012  # metres a frame: size of the initial bias, in a random direction
+    bias_translation: float = (
+        0.012  # metres a frame: size of the initial bias, in a random direction
+    )
     bias_rotation_deg: float = 0.035  # degrees a frame: the same for rotation (random axis)
     bias_walk_translation: float = 0.0005  # metres a frame, the bias' own random walk step
     bias_walk_rotation_deg: float = 0.002
     noise_translation: float = 0.004  # metres, white noise on each frame's motion
     noise_rotation_deg: float = 0.01
     # "walk": the bias walks (drift over a window grows with the sequence's length); "odometry": the
-    # bias stays as drawn, so every written increment is the true one times a small error of the same
+    # bias stays as drawn, so every written increment is the true one times a small error of the
+    # same
     # statistics all along the sequence, as with real odometry (bias_walk_* are then unused).
     drift_mode: str = "walk"
     # Dense samples of the true static surfaces written to surface.npz.
     surface_spacing: float = 0.05
-    surface_radius: float = 22.0  # only surfaces within this horizontal distance of the true trajectory
+    surface_radius: float = (
+        22.0  # only surfaces within this horizontal distance of the true trajectory
+    )
     # Frames "START:STOP" whose stretch of trajectory surface.npz samples ("": all). Long sequences
     # (thousands of frames) are scored on a window of anchors; sampling the whole street would take
     # gigabytes.
@@ -105,23 +117,58 @@ class SynthConfig(Section):
             if isinstance(value, float) and not math.isfinite(value):
                 raise ConfigError(f"{item.name} = {value}: must be a finite number")
         if self.speed > MAX_SPEED:
-            raise ConfigError(f"speed = {self.speed}: must be at most {MAX_SPEED} m a frame "
-                              f"({MAX_SPEED * 10:g} m/s at 10 Hz)")
+            raise ConfigError(
+                f"speed = {self.speed}: must be at most {MAX_SPEED} m a frame "
+                f"({MAX_SPEED * 10:g} m/s at 10 Hz)"
+            )
         positive = (
-            "beams", "azimuth_steps", "sensor_height", "max_range", "speed", "frame_period",
-            "heading_wavelength", "grade_wavelength", "lanes_per_direction", "lane_width", "sidewalk_width",
-            "margin", "ground_half_width", "building_length_min", "building_height_min",
-            "building_depth_min", "gap_length_min", "pole_spacing", "tree_spacing", "moving_car_spacing",
-            "moving_speed_min", "surface_spacing", "surface_radius",
+            "beams",
+            "azimuth_steps",
+            "sensor_height",
+            "max_range",
+            "speed",
+            "frame_period",
+            "heading_wavelength",
+            "grade_wavelength",
+            "lanes_per_direction",
+            "lane_width",
+            "sidewalk_width",
+            "margin",
+            "ground_half_width",
+            "building_length_min",
+            "building_height_min",
+            "building_depth_min",
+            "gap_length_min",
+            "pole_spacing",
+            "tree_spacing",
+            "moving_car_spacing",
+            "moving_speed_min",
+            "surface_spacing",
+            "surface_radius",
         )
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} = {getattr(self, name)}: must be > 0")
         non_negative = (
-            "min_range", "range_noise", "grazing_cutoff_deg", "remission_noise", "speed_variation",
-            "lateral_wander", "attitude_jitter_deg", "heading_amplitude_deg", "grade", "parking_width",
-            "kerb_height", "setback_max", "drift", "bias_translation", "bias_rotation_deg",
-            "bias_walk_translation", "bias_walk_rotation_deg", "noise_translation", "noise_rotation_deg",
+            "min_range",
+            "range_noise",
+            "grazing_cutoff_deg",
+            "remission_noise",
+            "speed_variation",
+            "lateral_wander",
+            "attitude_jitter_deg",
+            "heading_amplitude_deg",
+            "grade",
+            "parking_width",
+            "kerb_height",
+            "setback_max",
+            "drift",
+            "bias_translation",
+            "bias_rotation_deg",
+            "bias_walk_translation",
+            "bias_walk_rotation_deg",
+            "noise_translation",
+            "noise_rotation_deg",
         )
         for name in non_negative:
             if getattr(self, name) < 0:
@@ -133,31 +180,59 @@ class SynthConfig(Section):
             if not 0 <= getattr(self, name) < 1:
                 raise ConfigError(f"{name} = {getattr(self, name)}: must be in [0, 1)")
         if self.drift_mode not in DRIFT_MODES:
-            raise ConfigError(f"drift_mode = {self.drift_mode!r}: choose one of {', '.join(DRIFT_MODES)}")
+            raise ConfigError(
+                f"drift_mode = {self.drift_mode!r}: choose one of {', '.join(DRIFT_MODES)}"
+            )
         if self.surface_frames:
             self.surface_range(1)
         if not 0 < self.upper_beams < self.beams:
-            raise ConfigError(f"upper_beams = {self.upper_beams}: must be between 1 and beams - 1 = {self.beams - 1}")
-        if not self.fov_up_deg > self.upper_block_bottom_deg >= self.lower_block_top_deg > self.fov_down_deg > -90:
             raise ConfigError(
-                "beam angles: need fov_up_deg > upper_block_bottom_deg >= lower_block_top_deg > fov_down_deg > -90, "
-                f"got {self.fov_up_deg}, {self.upper_block_bottom_deg}, {self.lower_block_top_deg}, {self.fov_down_deg}"
+                f"upper_beams = {self.upper_beams}: must be between 1 and beams - 1 = "
+                f"{self.beams - 1}"
+            )
+        if (
+            not self.fov_up_deg
+            > self.upper_block_bottom_deg
+            >= self.lower_block_top_deg
+            > self.fov_down_deg
+            > -90
+        ):
+            raise ConfigError(
+                "beam angles: need fov_up_deg > upper_block_bottom_deg >= lower_block_top_deg > "
+                "fov_down_deg > -90, "
+                f"got {self.fov_up_deg}, {self.upper_block_bottom_deg}, "
+                f"{self.lower_block_top_deg}, {self.fov_down_deg}"
             )
         if self.min_range >= self.max_range:
-            raise ConfigError(f"min_range = {self.min_range}: must be below max_range = {self.max_range}")
+            raise ConfigError(
+                f"min_range = {self.min_range}: must be below max_range = {self.max_range}"
+            )
         if self.speed_variation >= 1:
-            raise ConfigError(f"speed_variation = {self.speed_variation}: must be below 1 (the car never reverses)")
+            raise ConfigError(
+                f"speed_variation = {self.speed_variation}: must be below 1 (the car never "
+                "reverses)"
+            )
         if self.moving_speed_max < self.moving_speed_min:
             raise ConfigError("moving_speed_max: must be >= moving_speed_min")
         for low, high in (
-            ("building_length_min", "building_length_max"), ("building_height_min", "building_height_max"),
-            ("building_depth_min", "building_depth_max"), ("gap_length_min", "gap_length_max"),
+            ("building_length_min", "building_length_max"),
+            ("building_height_min", "building_height_max"),
+            ("building_depth_min", "building_depth_max"),
+            ("gap_length_min", "gap_length_max"),
         ):
             if getattr(self, high) < getattr(self, low):
-                raise ConfigError(f"{high} = {getattr(self, high)}: must be >= {low} = {getattr(self, low)}")
+                raise ConfigError(
+                    f"{high} = {getattr(self, high)}: must be >= {low} = {getattr(self, low)}"
+                )
         if self.lateral_wander >= self.lane_width / 2:
-            raise ConfigError(f"lateral_wander = {self.lateral_wander}: must stay inside half a lane ({self.lane_width / 2})")
-        if self.ground_half_width <= self.street_half_width + self.setback_max + self.building_depth_max:
+            raise ConfigError(
+                f"lateral_wander = {self.lateral_wander}: must stay inside half a lane "
+                f"({self.lane_width / 2})"
+            )
+        if (
+            self.ground_half_width
+            <= self.street_half_width + self.setback_max + self.building_depth_max
+        ):
             raise ConfigError(
                 f"ground_half_width = {self.ground_half_width}: must reach behind the buildings "
                 f"(> {self.street_half_width + self.setback_max + self.building_depth_max:g} m)"
@@ -184,7 +259,9 @@ class SynthConfig(Section):
         try:
             start, stop = (int(v) for v in self.surface_frames.split(":"))
         except ValueError:
-            raise ConfigError(f"surface_frames = {self.surface_frames!r}: expected START:STOP, e.g. \"2000:2060\"") from None
+            raise ConfigError(
+                f'surface_frames = {self.surface_frames!r}: expected START:STOP, e.g. "2000:2060"'
+            ) from None
         if not 0 <= start < stop:
             raise ConfigError(f"surface_frames = {self.surface_frames!r}: need 0 <= START < STOP")
         return range(min(start, frames - 1), min(stop, frames))

@@ -4,7 +4,8 @@
 ``00, 01, ...`` into ``root/sequences/``: the first ``train`` are the training streets, the rest the
 validation streets. Each street has its own seed (``seed + i``: its own buildings, furniture, drive,
 noise and drift); street 00 takes ``config`` as it is, every other street its own layout and drift,
-drawn from the street's seed within the ranges of ``STREET_RANGES`` on top of ``config``. ``root/corpus.json`` says which sequence is which, with
+drawn from the street's seed within the ranges of ``STREET_RANGES`` on top of ``config``.
+``root/corpus.json`` says which sequence is which, with
 each street's seed and settings, so a model config can name its splits and a table its streets.
 """
 
@@ -57,9 +58,17 @@ def corpus_sequences(train: int, val: int) -> tuple[list[str], list[str]]:
     return names[:train], names[train:]
 
 
-def synthesize_corpus(root: str | os.PathLike, streets: tuple[int, int], frames: int, seed: int = 0,
-                      config: SynthConfig = SynthConfig(), *, overwrite: bool = False,
-                      progress: bool = False, threads: int = 0) -> dict[str, Any]:
+def synthesize_corpus(
+    root: str | os.PathLike,
+    streets: tuple[int, int],
+    frames: int,
+    seed: int = 0,
+    config: SynthConfig = SynthConfig(),
+    *,
+    overwrite: bool = False,
+    progress: bool = False,
+    threads: int = 0,
+) -> dict[str, Any]:
     """Writes the corpus (see the module docstring) of ``streets`` = (training, validation)
     streets and returns what ``corpus.json`` holds."""
     train, val = streets
@@ -71,26 +80,50 @@ def synthesize_corpus(root: str | os.PathLike, streets: tuple[int, int], frames:
     streets = []
     for i, name in enumerate(train_names + val_names):
         street_seed = seed + i
-        # Street 00 is the given config itself: with seed 0 it is `gtrefine synth --seed 0`'s street.
+        # Street 00 is the given config itself: with seed 0 it is `gtrefine synth --seed 0`'s
+        # street.
         settings = config if i == 0 else street_config(config, street_seed)
-        synthesize(root, name, frames, street_seed, settings, overwrite=overwrite, progress=progress,
-                   threads=threads)
-        streets.append({"sequence": name, "split": "train" if name in train_names else "val",
-                        "seed": street_seed, **{key: getattr(settings, key) for key in STREET_RANGES}})
-    corpus = {"frames": frames, "seed": seed, "train_sequences": train_names, "val_sequences": val_names,
-              "streets": streets}
+        synthesize(
+            root,
+            name,
+            frames,
+            street_seed,
+            settings,
+            overwrite=overwrite,
+            progress=progress,
+            threads=threads,
+        )
+        streets.append(
+            {
+                "sequence": name,
+                "split": "train" if name in train_names else "val",
+                "seed": street_seed,
+                **{key: getattr(settings, key) for key in STREET_RANGES},
+            }
+        )
+    corpus = {
+        "frames": frames,
+        "seed": seed,
+        "train_sequences": train_names,
+        "val_sequences": val_names,
+        "streets": streets,
+    }
     # written last, whole and never through a link: a corpus.json names only finished streets
     atomic_write_json(Path(root) / CORPUS_FILE, corpus)
     return corpus
 
 
 def format_corpus(corpus: dict[str, Any]) -> str:
-    lines = [f"{len(corpus['streets'])} streets of {corpus['frames']} frames: train "
-             f"{', '.join(corpus['train_sequences'])}; validation "
-             f"{', '.join(corpus['val_sequences'])}"]
+    lines = [
+        f"{len(corpus['streets'])} streets of {corpus['frames']} frames: train "
+        f"{', '.join(corpus['train_sequences'])}; validation "
+        f"{', '.join(corpus['val_sequences'])}"
+    ]
     for street in corpus["streets"]:
-        lines.append(f"  {street['sequence']} ({street['split']}): seed {street['seed']}, "
-                     f"drift x{street['drift']:g}, "
-                     f"{street['lanes_per_direction']} lane(s) each way, "
-                     f"heading ±{street['heading_amplitude_deg']:g}°")
+        lines.append(
+            f"  {street['sequence']} ({street['split']}): seed {street['seed']}, "
+            f"drift x{street['drift']:g}, "
+            f"{street['lanes_per_direction']} lane(s) each way, "
+            f"heading ±{street['heading_amplitude_deg']:g}°"
+        )
     return "\n".join(lines)

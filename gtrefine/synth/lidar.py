@@ -16,18 +16,26 @@ from gtrefine.synth.mesh import Mesh
 
 
 def beam_elevations_deg(config: SynthConfig) -> np.ndarray:
-    """(beams,) elevation of each laser, top first: a dense upper block and a sparser lower block."""
+    """(beams,) elevation of each laser, top first: a dense upper block and a sparser lower
+    block."""
     upper = np.linspace(config.fov_up_deg, config.upper_block_bottom_deg, config.upper_beams)
-    lower = np.linspace(config.lower_block_top_deg, config.fov_down_deg, config.beams - config.upper_beams)
+    lower = np.linspace(
+        config.lower_block_top_deg, config.fov_down_deg, config.beams - config.upper_beams
+    )
     return np.concatenate([upper, lower])
 
 
 def ray_directions(config: SynthConfig) -> np.ndarray:
-    """(beams * azimuth_steps, 3) unit directions in the LiDAR frame (x forward, y left, z up), ring-major."""
+    """(beams * azimuth_steps, 3) unit directions in the LiDAR frame (x forward, y left, z up),
+    ring-major."""
     elevation = np.radians(beam_elevations_deg(config))[:, None]
     azimuth = np.pi - 2 * np.pi * np.arange(config.azimuth_steps) / config.azimuth_steps
     directions = np.stack(
-        np.broadcast_arrays(np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)),
+        np.broadcast_arrays(
+            np.cos(elevation) * np.cos(azimuth),
+            np.cos(elevation) * np.sin(azimuth),
+            np.sin(elevation),
+        ),
         axis=-1,
     )
     return directions.reshape(-1, 3)
@@ -50,11 +58,19 @@ class Scanner:
         self.scene = raycasting_scene(static, threads)
         self.directions = ray_directions(config)
 
-    def _cast(self, scene: o3d.t.geometry.RaycastingScene, rays: o3d.core.Tensor) -> tuple[np.ndarray, ...]:
+    def _cast(
+        self, scene: o3d.t.geometry.RaycastingScene, rays: o3d.core.Tensor
+    ) -> tuple[np.ndarray, ...]:
         hits = scene.cast_rays(rays, nthreads=self.threads)
-        return hits["t_hit"].numpy(), hits["primitive_ids"].numpy(), hits["primitive_normals"].numpy()
+        return (
+            hits["t_hit"].numpy(),
+            hits["primitive_ids"].numpy(),
+            hits["primitive_normals"].numpy(),
+        )
 
-    def scan(self, pose: np.ndarray, moving: Mesh, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    def scan(
+        self, pose: np.ndarray, moving: Mesh, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray]:
         """One sweep from LiDAR ``pose`` (world frame): (N, 4) float32 x y z remission in the LiDAR
         frame and (N,) uint32 labels. ``rng`` draws the same numbers whatever the rays hit."""
         config = self.config
@@ -77,7 +93,9 @@ class Scanner:
         labels[hit] = self.static.labels[primitive[hit]]
         reflectivity[hit] = self.static.reflectivity[primitive[hit]]
         if len(moving):
-            moving_distance, moving_primitive, moving_normal = self._cast(raycasting_scene(moving, self.threads), rays)
+            moving_distance, moving_primitive, moving_normal = self._cast(
+                raycasting_scene(moving, self.threads), rays
+            )
             nearer = moving_distance < distance
             distance = np.where(nearer, moving_distance, distance)
             normal = np.where(nearer[:, None], moving_normal, normal)
@@ -87,8 +105,11 @@ class Scanner:
         with np.errstate(invalid="ignore"):
             incidence = np.abs(np.einsum("ij,ij->i", normal.astype(np.float64), world_directions))
             valid = (
-                np.isfinite(distance) & (distance >= config.min_range) & (distance <= config.max_range)
-                & (incidence >= np.sin(np.radians(config.grazing_cutoff_deg))) & kept
+                np.isfinite(distance)
+                & (distance >= config.min_range)
+                & (distance <= config.max_range)
+                & (incidence >= np.sin(np.radians(config.grazing_cutoff_deg)))
+                & kept
             )
         measured = distance[valid].astype(np.float64) + range_noise[valid]
         points = np.empty((int(valid.sum()), 4), dtype=np.float32)

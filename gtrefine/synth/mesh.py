@@ -1,11 +1,11 @@
-"""Labelled triangle meshes and the primitives the street is built from (quads, boxes, prisms, blobs)."""
+"""Labelled triangle meshes and the primitives the street is built from (quads, boxes, prisms,
+blobs)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
-
 
 # Open3D's RaycastingScene.compute_distance loses precision on long thin triangles (a 13.7 m x 6 cm
 # triangle: errors up to 2 cm; cut into 1 m pieces: 6 microns). The scorer measures point-to-mesh
@@ -28,7 +28,12 @@ class Mesh:
 
     @staticmethod
     def empty() -> Mesh:
-        return Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.uint32), np.zeros(0, np.float32))
+        return Mesh(
+            np.zeros((0, 3)),
+            np.zeros((0, 3), np.int64),
+            np.zeros(0, np.uint32),
+            np.zeros(0, np.float32),
+        )
 
     def __len__(self) -> int:
         return len(self.triangles)
@@ -69,7 +74,9 @@ def quads(corners: np.ndarray, labels: np.ndarray | int, reflectivity: np.ndarra
 
 def grid_quads(grid: np.ndarray) -> np.ndarray:
     """(R, C, 3) grid of vertices -> ((R-1)(C-1), 4, 3) corners of its cells, row-major."""
-    return np.stack([grid[:-1, :-1], grid[1:, :-1], grid[1:, 1:], grid[:-1, 1:]], axis=2).reshape(-1, 4, 3)
+    return np.stack([grid[:-1, :-1], grid[1:, :-1], grid[1:, 1:], grid[:-1, 1:]], axis=2).reshape(
+        -1, 4, 3
+    )
 
 
 def fan(ring: np.ndarray, label: int, reflectivity: float) -> Mesh:
@@ -79,12 +86,25 @@ def fan(ring: np.ndarray, label: int, reflectivity: float) -> Mesh:
     vertices = np.concatenate([ring, centre[None]])
     index = np.arange(count)
     triangles = np.stack([np.full(count, count), index, (index + 1) % count], axis=1)
-    return Mesh(vertices, triangles, np.full(count, label, np.uint32), np.full(count, reflectivity, np.float32))
+    return Mesh(
+        vertices,
+        triangles,
+        np.full(count, label, np.uint32),
+        np.full(count, reflectivity, np.float32),
+    )
 
 
-def extrusion(outline: np.ndarray, axis: int, low: float, high: float, label: int, reflectivity: float,
-              max_step: float = np.inf) -> Mesh:
-    """A prism: the (P, 2) star-shaped outline in the two other coordinates, extruded along ``axis``,
+def extrusion(
+    outline: np.ndarray,
+    axis: int,
+    low: float,
+    high: float,
+    label: int,
+    reflectivity: float,
+    max_step: float = np.inf,
+) -> Mesh:
+    """A prism: the (P, 2) star-shaped outline in the two other coordinates, extruded along
+    ``axis``,
     its sides cut every ``max_step`` at most (see MAX_EDGE)."""
     outline = np.asarray(outline, dtype=np.float64)
     others = [a for a in range(3) if a != axis]
@@ -104,7 +124,9 @@ def extrusion(outline: np.ndarray, axis: int, low: float, high: float, label: in
 def box(low: np.ndarray, high: np.ndarray, label: int, reflectivity: float) -> Mesh:
     """Axis-aligned box between corners ``low`` and ``high``."""
     (x0, y0, z0), (x1, y1, z1) = low, high
-    return extrusion(np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]]), 2, z0, z1, label, reflectivity)
+    return extrusion(
+        np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]]), 2, z0, z1, label, reflectivity
+    )
 
 
 def regular_polygon(radius: float, sides: int) -> np.ndarray:
@@ -112,30 +134,71 @@ def regular_polygon(radius: float, sides: int) -> np.ndarray:
     return radius * np.stack([np.cos(angles), np.sin(angles)], axis=1)
 
 
-def vertical_cylinder(radius: float, z0: float, z1: float, label: int, reflectivity: float, sides: int = 8) -> Mesh:
-    return extrusion(regular_polygon(radius, sides), 2, z0, z1, label, reflectivity, max_step=SLENDER_STEP)
+def vertical_cylinder(
+    radius: float, z0: float, z1: float, label: int, reflectivity: float, sides: int = 8
+) -> Mesh:
+    return extrusion(
+        regular_polygon(radius, sides), 2, z0, z1, label, reflectivity, max_step=SLENDER_STEP
+    )
 
 
 def icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit sphere: (V, 3) vertices and (T, 3) triangles of a subdivided icosahedron."""
     golden = (1 + 5**0.5) / 2
     vertices = np.array(
-        [[-1, golden, 0], [1, golden, 0], [-1, -golden, 0], [1, -golden, 0],
-         [0, -1, golden], [0, 1, golden], [0, -1, -golden], [0, 1, -golden],
-         [golden, 0, -1], [golden, 0, 1], [-golden, 0, -1], [-golden, 0, 1]], dtype=np.float64,
+        [
+            [-1, golden, 0],
+            [1, golden, 0],
+            [-1, -golden, 0],
+            [1, -golden, 0],
+            [0, -1, golden],
+            [0, 1, golden],
+            [0, -1, -golden],
+            [0, 1, -golden],
+            [golden, 0, -1],
+            [golden, 0, 1],
+            [-golden, 0, -1],
+            [-golden, 0, 1],
+        ],
+        dtype=np.float64,
     )
     triangles = np.array(
-        [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2],
-         [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5],
-         [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]], dtype=np.int64,
+        [
+            [0, 11, 5],
+            [0, 5, 1],
+            [0, 1, 7],
+            [0, 7, 10],
+            [0, 10, 11],
+            [1, 5, 9],
+            [5, 11, 4],
+            [11, 10, 2],
+            [10, 7, 6],
+            [7, 1, 8],
+            [3, 9, 4],
+            [3, 4, 2],
+            [3, 2, 6],
+            [3, 6, 8],
+            [3, 8, 9],
+            [4, 9, 5],
+            [2, 4, 11],
+            [6, 2, 10],
+            [8, 6, 7],
+            [9, 8, 1],
+        ],
+        dtype=np.int64,
     )
     vertices /= np.linalg.norm(vertices, axis=1, keepdims=True)
     for _ in range(subdivisions):
-        edges = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
+        edges = np.sort(
+            np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]),
+            axis=1,
+        )
         unique, inverse = np.unique(edges, axis=0, return_inverse=True)
         middle = len(vertices) + inverse.reshape(3, -1).T  # (T, 3): midpoints of edges 01, 12, 20
         midpoints = vertices[unique[:, 0]] + vertices[unique[:, 1]]
-        vertices = np.concatenate([vertices, midpoints / np.linalg.norm(midpoints, axis=1, keepdims=True)])
+        vertices = np.concatenate(
+            [vertices, midpoints / np.linalg.norm(midpoints, axis=1, keepdims=True)]
+        )
         a, b, c = triangles.T
         ab, bc, ca = middle.T
         triangles = np.concatenate(
@@ -145,11 +208,22 @@ def icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def blob(
-    centre: np.ndarray, radii: np.ndarray, roughness: float, rng: np.random.Generator, label: int, reflectivity: float
+    centre: np.ndarray,
+    radii: np.ndarray,
+    roughness: float,
+    rng: np.random.Generator,
+    label: int,
+    reflectivity: float,
 ) -> Mesh:
-    """An irregular closed ellipsoid (tree crown, bush): each vertex pushed in or out by up to ``roughness``."""
+    """An irregular closed ellipsoid (tree crown, bush): each vertex pushed in or out by up to
+    ``roughness``."""
     vertices, triangles = icosphere(2)
     scale = 1 + roughness * rng.uniform(-1, 1, size=(len(vertices), 1))
     vertices = centre + vertices * radii * scale
     count = len(triangles)
-    return Mesh(vertices, triangles, np.full(count, label, np.uint32), np.full(count, reflectivity, np.float32))
+    return Mesh(
+        vertices,
+        triangles,
+        np.full(count, label, np.uint32),
+        np.full(count, reflectivity, np.float32),
+    )

@@ -36,14 +36,20 @@ class Road:
         amplitude = np.radians(config.heading_amplitude_deg)
         wavenumber = 2 * np.pi / config.heading_wavelength
         phases = rng.uniform(0, 2 * np.pi, size=3)
-        heading_terms = np.array([[amplitude, wavenumber, phases[0]], [0.35 * amplitude, 2.7 * wavenumber, phases[1]]])
+        heading_terms = np.array(
+            [[amplitude, wavenumber, phases[0]], [0.35 * amplitude, 2.7 * wavenumber, phases[1]]]
+        )
         grade_terms = np.array([config.grade, 2 * np.pi / config.grade_wavelength, phases[2]])
         s = np.arange(s_min, s_max + TABLE_STEP, TABLE_STEP)
         road = Road(s, np.zeros_like(s), np.zeros_like(s), heading_terms, grade_terms)
         heading = road.heading(s)
         steps = np.diff(s)
-        x = np.concatenate([[0.0], np.cumsum(steps * (np.cos(heading[1:]) + np.cos(heading[:-1])) / 2)])
-        y = np.concatenate([[0.0], np.cumsum(steps * (np.sin(heading[1:]) + np.sin(heading[:-1])) / 2)])
+        x = np.concatenate(
+            [[0.0], np.cumsum(steps * (np.cos(heading[1:]) + np.cos(heading[:-1])) / 2)]
+        )
+        y = np.concatenate(
+            [[0.0], np.cumsum(steps * (np.sin(heading[1:]) + np.sin(heading[:-1])) / 2)]
+        )
         return Road(s, x, y, heading_terms, grade_terms)
 
     def heading(self, s: np.ndarray) -> np.ndarray:
@@ -60,7 +66,8 @@ class Road:
         return grade * np.cos(k * np.asarray(s, dtype=np.float64) + phase)
 
     def to_world(self, s: np.ndarray, d: np.ndarray, h: np.ndarray) -> np.ndarray:
-        """Street coordinates (broadcast together, ``s`` within the tabulated range) -> (..., 3) map-frame points."""
+        """Street coordinates (broadcast together, ``s`` within the tabulated range) -> (..., 3)
+        map-frame points."""
         s, d, h = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (s, d, h)))
         heading = self.heading(s)
         x = np.interp(s, self.s, self.x) - d * np.sin(heading)
@@ -68,10 +75,15 @@ class Road:
         return np.stack([x, y, self.elevation(s) + h], axis=-1)
 
     def frame(self, s: float) -> np.ndarray:
-        """(4, 4) map pose of the street frame at ``s`` on the centre line: x along, y left, z up (level)."""
+        """(4, 4) map pose of the street frame at ``s`` on the centre line: x along, y left, z up
+        (level)."""
         heading = float(self.heading(s))
         frame = np.eye(4)
-        frame[:3, :3] = [[np.cos(heading), -np.sin(heading), 0], [np.sin(heading), np.cos(heading), 0], [0, 0, 1]]
+        frame[:3, :3] = [
+            [np.cos(heading), -np.sin(heading), 0],
+            [np.sin(heading), np.cos(heading), 0],
+            [0, 0, 1],
+        ]
         frame[:3, 3] = self.to_world(s, 0.0, 0.0)
         return frame
 
@@ -92,11 +104,24 @@ class CrossSection:
 
     @staticmethod
     def of(config: SynthConfig) -> CrossSection:
-        road_half, kerb, outer = config.road_half_width, config.kerb_offset, config.street_half_width
-        points: list[tuple[float, int, float, bool]] = [(0.0, LANE_MARKING, 0.7, True), (0.06, ROAD, ROAD_REFLECTIVITY, False)]
+        road_half, kerb, outer = (
+            config.road_half_width,
+            config.kerb_offset,
+            config.street_half_width,
+        )
+        points: list[tuple[float, int, float, bool]] = [
+            (0.0, LANE_MARKING, 0.7, True),
+            (0.06, ROAD, ROAD_REFLECTIVITY, False),
+        ]
         for lane in range(1, config.lanes_per_direction):
-            points += [(lane * config.lane_width - 0.06, LANE_MARKING, 0.7, True), (lane * config.lane_width + 0.06, ROAD, ROAD_REFLECTIVITY, False)]
-        points += [(road_half - 0.3, LANE_MARKING, 0.7, False), (road_half - 0.15, ROAD, ROAD_REFLECTIVITY, False)]
+            points += [
+                (lane * config.lane_width - 0.06, LANE_MARKING, 0.7, True),
+                (lane * config.lane_width + 0.06, ROAD, ROAD_REFLECTIVITY, False),
+            ]
+        points += [
+            (road_half - 0.3, LANE_MARKING, 0.7, False),
+            (road_half - 0.15, ROAD, ROAD_REFLECTIVITY, False),
+        ]
         points += [(road_half, PARKING, 0.26, False), (kerb, SIDEWALK, 0.4, False)]
         d = [p[0] for p in points] + [kerb]
         h = [-ROAD_CROSS_SLOPE * v for v in d]
@@ -106,14 +131,20 @@ class CrossSection:
         dashed = [p[3] for p in points] + [False]
         d.append(outer)
         h.append(h[-1] + SIDEWALK_CROSS_SLOPE * config.sidewalk_width)
-        terrain = np.arange(outer + TERRAIN_STEP, config.ground_half_width + TERRAIN_STEP / 2, TERRAIN_STEP)
+        terrain = np.arange(
+            outer + TERRAIN_STEP, config.ground_half_width + TERRAIN_STEP / 2, TERRAIN_STEP
+        )
         d += list(terrain)
         h += [h[-1]] * len(terrain)
         labels += [TERRAIN] * len(terrain)
         reflectivity += [0.3] * len(terrain)
         dashed += [False] * len(terrain)
         return CrossSection(
-            np.array(d), np.array(h), np.array(labels, np.uint32), np.array(reflectivity, np.float32), np.array(dashed)
+            np.array(d),
+            np.array(h),
+            np.array(labels, np.uint32),
+            np.array(reflectivity, np.float32),
+            np.array(dashed),
         )
 
     def height(self, d: np.ndarray) -> np.ndarray:

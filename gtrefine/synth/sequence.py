@@ -20,7 +20,12 @@ from tqdm import tqdm
 from gtrefine import __version__
 from gtrefine.config import to_toml
 from gtrefine.datasets.semantickitti import (
-    camera_to_lidar_poses, lidar_to_camera_poses, normalize_sequence, read_calib, read_camera_poses, write_camera_poses,
+    camera_to_lidar_poses,
+    lidar_to_camera_poses,
+    normalize_sequence,
+    read_calib,
+    read_camera_poses,
+    write_camera_poses,
 )
 from gtrefine.errors import SynthError
 from gtrefine.io.atomic import atomic_write_text, write_new_file
@@ -29,12 +34,18 @@ from gtrefine.synth.calibration import calibration_text
 from gtrefine.synth.config import SynthConfig
 from gtrefine.synth.drift import drift_summary, drifted_poses
 from gtrefine.synth.lidar import Scanner
+from gtrefine.synth.movers import motion_truth, movers_along
 from gtrefine.synth.road import CrossSection, Road
 from gtrefine.synth.street import (
-    STREAM_DRIFT, STREAM_DRIVE, STREAM_MOVERS, STREAM_ROAD, STREAM_SCAN, STREAM_SURFACE,
-    build_street, rng_for,
+    STREAM_DRIFT,
+    STREAM_DRIVE,
+    STREAM_MOVERS,
+    STREAM_ROAD,
+    STREAM_SCAN,
+    STREAM_SURFACE,
+    build_street,
+    rng_for,
 )
-from gtrefine.synth.movers import motion_truth, movers_along
 from gtrefine.synth.surface import sample_surface, write_surface
 from gtrefine.synth.trajectory import Drive, lidar_poses
 
@@ -67,10 +78,13 @@ def synthesize(
     if target.is_symlink():
         refuse_link(target)
     if target.exists() and not target.is_dir():
-        raise SynthError(f"{target}: exists and is not a folder; remove it or choose another OUT or --seq")
+        raise SynthError(
+            f"{target}: exists and is not a folder; remove it or choose another OUT or --seq"
+        )
     if target.is_dir() and any(target.iterdir()) and not overwrite:
         raise SynthError(
-            f"{target}: already holds a sequence; pass --overwrite to replace it, or choose another OUT or --seq"
+            f"{target}: already holds a sequence; pass --overwrite to replace it, or choose "
+            "another OUT or --seq"
         )
     staging = target.with_name(f".{seq}.synth-tmp{os.getpid()}")
     shutil.rmtree(staging, ignore_errors=True)
@@ -119,8 +133,11 @@ def written_poses(true_poses: np.ndarray, config: SynthConfig, seed: int) -> np.
     return drifted_poses(true_poses, config, rng_for(seed, STREAM_DRIFT))
 
 
-def true_and_written_poses(config: SynthConfig, frames: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 4, 4) true and written LiDAR poses of the sequence ``synthesize`` would write, without the scans."""
+def true_and_written_poses(
+    config: SynthConfig, frames: int, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 4, 4) true and written LiDAR poses of the sequence ``synthesize`` would write, without
+    the scans."""
     true_poses = plan_route(config, frames, seed).world_poses
     return true_poses, written_poses(true_poses, config, seed)
 
@@ -133,12 +150,22 @@ def replace_folder(source: Path, target: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
-def write_sequence(folder: Path, seq: str, frames: int, seed: int, config: SynthConfig, progress: bool, threads: int) -> None:
+def write_sequence(
+    folder: Path,
+    seq: str,
+    frames: int,
+    seed: int,
+    config: SynthConfig,
+    progress: bool,
+    threads: int,
+) -> None:
     (folder / "velodyne").mkdir(parents=True)
     (folder / "labels").mkdir()
     (folder / MOVED_DIR).mkdir()
     route = plan_route(config, frames, seed)
-    street = build_street(config, route.road, route.s_min, route.s_max, route.drive.lane, 0.0, frames, seed)
+    street = build_street(
+        config, route.road, route.s_min, route.s_max, route.drive.lane, 0.0, frames, seed
+    )
     movers = movers_along(config, route.ego_s, route.drive.lane, rng_for(seed, STREAM_MOVERS))
     street = dataclasses.replace(street, movers=tuple(movers))
     true_poses, to_world = route.world_poses, route.map_to_world
@@ -149,29 +176,45 @@ def write_sequence(folder: Path, seq: str, frames: int, seed: int, config: Synth
     for frame in tqdm(range(frames), desc=f"synth {seq}", unit="scan", disable=not progress):
         moving = street.moving_mesh(frame, float(ego_s[frame]), reach).transformed(to_world)
         points, labels = scanner.scan(true_poses[frame], moving, rng_for(seed, STREAM_SCAN, frame))
-        write_new_file(folder / "velodyne" / f"{frame:06d}.bin", points.astype("<f4", copy=False).tobytes())
-        write_new_file(folder / "labels" / f"{frame:06d}.label", labels.astype("<u4", copy=False).tobytes())
+        write_new_file(
+            folder / "velodyne" / f"{frame:06d}.bin", points.astype("<f4", copy=False).tobytes()
+        )
+        write_new_file(
+            folder / "labels" / f"{frame:06d}.label", labels.astype("<u4", copy=False).tobytes()
+        )
         truth = motion_truth(labels, movers, frame, frames)
         write_new_file(folder / MOVED_DIR / f"{frame:06d}.bin", truth.tobytes())
 
     atomic_write_text(folder / "calib.txt", calibration_text(seq))
     tr = read_calib(folder / "calib.txt").Tr
-    write_camera_poses(folder / "poses.txt", lidar_to_camera_poses(written_poses(true_poses, config, seed), tr))
+    write_camera_poses(
+        folder / "poses.txt", lidar_to_camera_poses(written_poses(true_poses, config, seed), tr)
+    )
     write_camera_poses(folder / "poses_true.txt", lidar_to_camera_poses(true_poses, tr))
-    atomic_write_text(folder / "times.txt", "".join(f"{frame * config.frame_period:.6e}\n" for frame in range(frames)))
+    atomic_write_text(
+        folder / "times.txt",
+        "".join(f"{frame * config.frame_period:.6e}\n" for frame in range(frames)),
+    )
 
     sampled = config.surface_range(frames)
     samples, sample_labels = sample_surface(
-        static, true_poses[sampled.start:sampled.stop, :3, 3], config.surface_radius, config.surface_spacing, rng_for(seed, STREAM_SURFACE)
+        static,
+        true_poses[sampled.start : sampled.stop, :3, 3],
+        config.surface_radius,
+        config.surface_spacing,
+        rng_for(seed, STREAM_SURFACE),
     )
     write_surface(folder / "surface.npz", static, samples, sample_labels)
-    title = (f"synthetic sequence {seq}: {frames} frames, seed {seed}, gtrefine {__version__} "
-             "(reproduce with gtrefine synth OUT --seq SS --frames N --seed S --config this-file)")
+    title = (
+        f"synthetic sequence {seq}: {frames} frames, seed {seed}, gtrefine {__version__} "
+        "(reproduce with gtrefine synth OUT --seq SS --frames N --seed S --config this-file)"
+    )
     atomic_write_text(folder / "synth.toml", to_toml(config, title))
 
 
 def sequence_drift(folder: str | os.PathLike, half_window: int = 17) -> dict[str, dict[str, float]]:
-    """:func:`drift_summary` of a synthetic sequence folder's poses.txt against its poses_true.txt."""
+    """:func:`drift_summary` of a synthetic sequence folder's poses.txt against its
+    poses_true.txt."""
     folder = Path(folder)
     tr = read_calib(folder / "calib.txt").Tr
     written = camera_to_lidar_poses(read_camera_poses(folder / "poses.txt"), tr)

@@ -14,9 +14,17 @@ import numpy as np
 from gtrefine.core.geometry import make_transform, rotation_about_z
 from gtrefine.synth import objects
 from gtrefine.synth.config import SynthConfig
-from gtrefine.synth.movers import Mover
 from gtrefine.synth.mesh import MAX_EDGE, Mesh, concatenate, grid_quads, label_value, quads
-from gtrefine.synth.road import DASH_LENGTH, ROAD, ROAD_REFLECTIVITY, TERRAIN, TERRAIN_BUMP, CrossSection, Road
+from gtrefine.synth.movers import Mover
+from gtrefine.synth.road import (
+    DASH_LENGTH,
+    ROAD,
+    ROAD_REFLECTIVITY,
+    TERRAIN,
+    TERRAIN_BUMP,
+    CrossSection,
+    Road,
+)
 
 BUILDING, FENCE = 50, 51
 GROUND_STEP = 1.0  # metres between ground cross-sections along the street
@@ -24,8 +32,20 @@ STRIP_STEP = 2.0  # metres between the cross-sections of fences and hedges
 WINDOW_REFLECTIVITY = 0.08
 DEPTH_GRID = 0.05  # metres: facade reliefs are snapped to it
 # Independent random streams, one per kind of draw (np.random.default_rng([seed, stream, ...])).
-(STREAM_ROAD, STREAM_BUILDINGS, STREAM_POLES, STREAM_TREES, STREAM_PARKED, STREAM_MOVING, STREAM_GROUND,
- STREAM_DRIVE, STREAM_SCAN, STREAM_DRIFT, STREAM_SURFACE, STREAM_MOVERS) = range(1, 13)
+(
+    STREAM_ROAD,
+    STREAM_BUILDINGS,
+    STREAM_POLES,
+    STREAM_TREES,
+    STREAM_PARKED,
+    STREAM_MOVING,
+    STREAM_GROUND,
+    STREAM_DRIVE,
+    STREAM_SCAN,
+    STREAM_DRIFT,
+    STREAM_SURFACE,
+    STREAM_MOVERS,
+) = range(1, 13)
 
 
 @dataclass(frozen=True)
@@ -55,18 +75,24 @@ class Street:
     moving_cars: list[MovingCar]
     movers: tuple[Mover, ...] = ()  # things moving for part of the sequence (gtrefine.synth.movers)
 
-    def placement(self, s: float, d: float, yaw: float = 0.0, follow_slope: bool = False) -> np.ndarray:
-        """(4, 4) map pose of an object standing on the ground at (s, d), turned by ``yaw`` from the street."""
+    def placement(
+        self, s: float, d: float, yaw: float = 0.0, follow_slope: bool = False
+    ) -> np.ndarray:
+        """(4, 4) map pose of an object standing on the ground at (s, d), turned by ``yaw`` from the
+        street."""
         return object_pose(self.road, self.section, s, d, yaw, follow_slope)
 
     def moving_mesh(self, frame: int, centre_s: float, reach: float) -> Mesh:
-        """The moving cars at ``frame`` within ``reach`` metres (along the street) of ``centre_s``, map frame."""
+        """The moving cars at ``frame`` within ``reach`` metres (along the street) of ``centre_s``,
+        map frame."""
         placed = []
         for car in self.moving_cars:
             s = car.s0 + car.velocity * frame
             if self.s_min + 3 < s < self.s_max - 3 and abs(s - centre_s) < reach:
                 yaw = 0.0 if car.velocity > 0 else math.pi
-                placed.append(car.mesh.transformed(self.placement(s, car.d, yaw, follow_slope=True)))
+                placed.append(
+                    car.mesh.transformed(self.placement(s, car.d, yaw, follow_slope=True))
+                )
         for mover in self.movers:
             s, d, moving = mover.state(frame)
             if self.s_min + 3 < s < self.s_max - 3 and abs(s - centre_s) < reach:
@@ -79,27 +105,47 @@ def rng_for(seed: int, *stream: int) -> np.random.Generator:
     return np.random.default_rng([seed, *stream])
 
 
-def object_pose(road: Road, section: CrossSection, s: float, d: float, yaw: float, follow_slope: bool) -> np.ndarray:
+def object_pose(
+    road: Road, section: CrossSection, s: float, d: float, yaw: float, follow_slope: bool
+) -> np.ndarray:
     pose = road.frame(s)
     pose[:3, 3] = road.to_world(s, d, section.height(d))
     if follow_slope:
         pitch = -math.atan(float(road.slope(s)))
-        tilt = np.array([[math.cos(pitch), 0, math.sin(pitch)], [0, 1, 0], [-math.sin(pitch), 0, math.cos(pitch)]])
+        tilt = np.array(
+            [
+                [math.cos(pitch), 0, math.sin(pitch)],
+                [0, 1, 0],
+                [-math.sin(pitch), 0, math.cos(pitch)],
+            ]
+        )
         pose[:3, :3] = pose[:3, :3] @ tilt
     return pose @ make_transform(rotation_about_z(yaw))
 
 
-def build_street(config: SynthConfig, road: Road, s_min: float, s_max: float, ego_lane: float, ego_s0: float,
-                 frames: int, seed: int) -> Street:
+def build_street(
+    config: SynthConfig,
+    road: Road,
+    s_min: float,
+    s_max: float,
+    ego_lane: float,
+    ego_s0: float,
+    frames: int,
+    seed: int,
+) -> Street:
     """Everything along ``road`` between s_min and s_max; moving cars for ``frames`` frames."""
     section = CrossSection.of(config)
     buildings: list[Building] = []
     parts: list[Mesh] = []
     for side in (1, -1):
-        side_buildings, meshes = buildings_along(road, section, config, side, s_min, s_max, rng_for(seed, STREAM_BUILDINGS, side + 1))
+        side_buildings, meshes = buildings_along(
+            road, section, config, side, s_min, s_max, rng_for(seed, STREAM_BUILDINGS, side + 1)
+        )
         buildings += side_buildings
         parts += meshes
-    parts.append(ground(road, section, config, s_min, s_max, buildings, rng_for(seed, STREAM_GROUND)))
+    parts.append(
+        ground(road, section, config, s_min, s_max, buildings, rng_for(seed, STREAM_GROUND))
+    )
     pole_positions: dict[int, list[float]] = {}
     for side in (1, -1):
         rng = rng_for(seed, STREAM_POLES, side + 1)
@@ -107,12 +153,22 @@ def build_street(config: SynthConfig, road: Road, s_min: float, s_max: float, eg
         s = s_min + rng.uniform(0, config.pole_spacing)
         while s < s_max - 1:
             d = side * (config.kerb_offset + 0.35)
-            parts.append(objects.pole(rng, -side).transformed(object_pose(road, section, s, d, 0.0, False)))
+            parts.append(
+                objects.pole(rng, -side).transformed(object_pose(road, section, s, d, 0.0, False))
+            )
             pole_positions[side].append(s)
             s += config.pole_spacing * rng.uniform(0.6, 1.4)
     for side in (1, -1):
-        parts += trees_along(road, section, config, side, (s_min, s_max), buildings, pole_positions[side],
-                             rng_for(seed, STREAM_TREES, side + 1))
+        parts += trees_along(
+            road,
+            section,
+            config,
+            side,
+            (s_min, s_max),
+            buildings,
+            pole_positions[side],
+            rng_for(seed, STREAM_TREES, side + 1),
+        )
     instance = 1
     for side in (1, -1):
         rng = rng_for(seed, STREAM_PARKED, side + 1)
@@ -121,18 +177,32 @@ def build_street(config: SynthConfig, road: Road, s_min: float, s_max: float, eg
             slot = rng.uniform(5.5, 7.0)
             if rng.random() < config.parked_car_probability:
                 mesh = objects.car(rng, label_value(objects.CAR, instance))
-                d = side * (config.road_half_width + config.parking_width / 2 + rng.uniform(-0.15, 0.15))
+                d = side * (
+                    config.road_half_width + config.parking_width / 2 + rng.uniform(-0.15, 0.15)
+                )
                 yaw = (math.pi if side > 0 else 0.0) + math.radians(rng.uniform(-2, 2))
-                parts.append(mesh.transformed(object_pose(road, section, s + slot / 2, d, yaw, True)))
+                parts.append(
+                    mesh.transformed(object_pose(road, section, s + slot / 2, d, yaw, True))
+                )
                 instance += 1
             s += slot
-    moving = moving_cars(config, s_min, s_max, ego_lane, ego_s0, frames, instance, rng_for(seed, STREAM_MOVING))
+    moving = moving_cars(
+        config, s_min, s_max, ego_lane, ego_s0, frames, instance, rng_for(seed, STREAM_MOVING)
+    )
     return Street(road, section, s_min, s_max, concatenate(parts).welded(), moving)
 
 
-def ground(road: Road, section: CrossSection, config: SynthConfig, s_min: float, s_max: float,
-           buildings: list[Building], rng: np.random.Generator) -> Mesh:
-    """Road, markings, parking lanes, kerbs, sidewalks and terrain; terrain hidden under buildings left out."""
+def ground(
+    road: Road,
+    section: CrossSection,
+    config: SynthConfig,
+    s_min: float,
+    s_max: float,
+    buildings: list[Building],
+    rng: np.random.Generator,
+) -> Mesh:
+    """Road, markings, parking lanes, kerbs, sidewalks and terrain; terrain hidden under buildings
+    left out."""
     s = np.arange(s_min, s_max + GROUND_STEP / 2, GROUND_STEP)
     phases = rng.uniform(0, 2 * np.pi, size=2)
     meshes = []
@@ -140,10 +210,16 @@ def ground(road: Road, section: CrossSection, config: SynthConfig, s_min: float,
     dash_on = (np.floor((s[:-1] - s_min) / DASH_LENGTH) % 2 == 0)[:, None]  # (S-1, 1)
     gap = section.dashed[None, :] & ~dash_on  # (S-1, segments): the unpainted part of a dashed line
     labels = np.where(gap, ROAD, section.labels[None, :]).astype(np.uint32)
-    reflectivity = np.where(gap, ROAD_REFLECTIVITY, section.reflectivity[None, :]).astype(np.float32)
+    reflectivity = np.where(gap, ROAD_REFLECTIVITY, section.reflectivity[None, :]).astype(
+        np.float32
+    )
     for side in (1, -1):
         d = side * section.d
-        bump = TERRAIN_BUMP * np.sin(0.7 * s[:, None] + 1.3 * d[None, :] + phases[0]) * np.sin(0.45 * s[:, None] - 0.9 * d[None, :] + phases[1])
+        bump = (
+            TERRAIN_BUMP
+            * np.sin(0.7 * s[:, None] + 1.3 * d[None, :] + phases[0])
+            * np.sin(0.45 * s[:, None] - 0.9 * d[None, :] + phases[1])
+        )
         h = section.h[None, :] + np.where(section.d[None, :] > config.street_half_width, bump, 0.0)
         grid = road.to_world(s[:, None], d[None, :], h)  # (S, P, 3)
         keep = np.ones((len(s) - 1, segments), dtype=bool)
@@ -151,7 +227,9 @@ def ground(road: Road, section: CrossSection, config: SynthConfig, s_min: float,
             if building.side != side:
                 continue
             inside_s = (s[:-1] >= building.s0) & (s[1:] <= building.s1)
-            inside_d = (section.d[:-1] >= building.face) & (section.d[1:] <= building.face + building.depth)
+            inside_d = (section.d[:-1] >= building.face) & (
+                section.d[1:] <= building.face + building.depth
+            )
             inside_d &= section.labels == TERRAIN
             keep &= ~(inside_s[:, None] & inside_d[None, :])
         corners = grid_quads(grid).reshape(len(s) - 1, segments, 4, 3)
@@ -159,8 +237,15 @@ def ground(road: Road, section: CrossSection, config: SynthConfig, s_min: float,
     return concatenate(meshes)
 
 
-def buildings_along(road: Road, section: CrossSection, config: SynthConfig, side: int, s_min: float, s_max: float,
-                    rng: np.random.Generator) -> tuple[list[Building], list[Mesh]]:
+def buildings_along(
+    road: Road,
+    section: CrossSection,
+    config: SynthConfig,
+    side: int,
+    s_min: float,
+    s_max: float,
+    rng: np.random.Generator,
+) -> tuple[list[Building], list[Mesh]]:
     """Buildings and the gaps between them (open, fenced or hedged) along one side of the street."""
     buildings, meshes = [], []
     s = s_min
@@ -176,13 +261,26 @@ def buildings_along(road: Road, section: CrossSection, config: SynthConfig, side
             elif kind < 0.7:
                 height, thickness = rng.uniform(0.8, 1.6), rng.uniform(0.6, 1.0)
                 shape = StripShape(s, s + length, near, near + thickness, height)
-                meshes.append(strip(road, section, side, shape, label_value(objects.VEGETATION), 0.5, rng,
-                                    roughness=0.1))
+                meshes.append(
+                    strip(
+                        road,
+                        section,
+                        side,
+                        shape,
+                        label_value(objects.VEGETATION),
+                        0.5,
+                        rng,
+                        roughness=0.1,
+                    )
+                )
             s += length
             continue
         length = min(rng.uniform(config.building_length_min, config.building_length_max), s_max - s)
         building = Building(
-            side, s, s + length, config.street_half_width + rng.uniform(0.0, config.setback_max),
+            side,
+            s,
+            s + length,
+            config.street_half_width + rng.uniform(0.0, config.setback_max),
             rng.uniform(config.building_depth_min, config.building_depth_max),
         )
         height = rng.uniform(config.building_height_min, config.building_height_max)
@@ -203,8 +301,16 @@ class StripShape:
     height: float
 
 
-def strip(road: Road, section: CrossSection, side: int, shape: StripShape, label: int, reflectivity: float,
-          rng: np.random.Generator | None = None, roughness: float = 0.0) -> Mesh:
+def strip(
+    road: Road,
+    section: CrossSection,
+    side: int,
+    shape: StripShape,
+    label: int,
+    reflectivity: float,
+    rng: np.random.Generator | None = None,
+    roughness: float = 0.0,
+) -> Mesh:
     """A wall-like strip along the street (fence, hedge) of ``shape``."""
     s0, s1, near, far, height = shape.s0, shape.s1, shape.near, shape.far, shape.height
     count = max(1, math.ceil((s1 - s0) / STRIP_STEP))
@@ -223,14 +329,21 @@ def strip(road: Road, section: CrossSection, side: int, shape: StripShape, label
     return quads(np.concatenate([faces, ends]), label, reflectivity)
 
 
-def facade_layout(length: float, height: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def facade_layout(
+    length: float, height: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Cell edges along (u) and up (v) the facade, each cell's depth behind the facade plane
-    (negative: protruding) and reflectivity: windows, doors, shop fronts, balconies, plinth, cornice."""
+    (negative: protruding) and reflectivity: windows, doors, shop fronts, balconies, plinth,
+    cornice."""
     wall = rng.uniform(0.3, 0.6)
     bays = max(1, round(length / rng.uniform(2.6, 3.6)))
     bay = length / bays
     opening = rng.uniform(0.4, 0.6)
-    u = [edge for k in range(bays) for edge in (k * bay, k * bay + bay * (1 - opening) / 2, k * bay + bay * (1 + opening) / 2)]
+    u = [
+        edge
+        for k in range(bays)
+        for edge in (k * bay, k * bay + bay * (1 - opening) / 2, k * bay + bay * (1 + opening) / 2)
+    ]
     u = np.array(u + [length])
     window_columns = np.arange(1, 3 * bays, 3)
     ground_floor = rng.uniform(3.2, 4.2)
@@ -265,7 +378,7 @@ def facade_layout(length: float, height: float, rng: np.random.Generator) -> tup
                 depth[column, window_row] = window_depth
                 reflectivity[column, window_row] = WINDOW_REFLECTIVITY
             if balcony and rng.random() < 0.6:
-                depth[column - 1:column + 2, parapet_row] = -balcony
+                depth[column - 1 : column + 2, parapet_row] = -balcony
     if rng.random() < 0.3:  # plinth
         plinth = depth[:, :2]
         plinth[plinth == 0] = -0.1
@@ -275,27 +388,54 @@ def facade_layout(length: float, height: float, rng: np.random.Generator) -> tup
     return u, v, np.round(depth / DEPTH_GRID) * DEPTH_GRID, reflectivity
 
 
-def relief_quads(u: np.ndarray, v: np.ndarray, depth: np.ndarray, reflectivity: np.ndarray, back: float,
-                 wall: float) -> tuple[np.ndarray, np.ndarray]:
-    """Surface of a facade relief in its own coordinates (u along, v up, w = depth into the building):
+def relief_quads(
+    u: np.ndarray,
+    v: np.ndarray,
+    depth: np.ndarray,
+    reflectivity: np.ndarray,
+    back: float,
+    wall: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Surface of a facade relief in its own coordinates (u along, v up, w = depth into the
+    building):
     each cell's face, the steps between cells of different depth and the two end walls back to
     ``back``. Returns (Q, 4, 3) quad corners and (Q,) reflectivity."""
     columns, rows = depth.shape
     i, j = (a.ravel() for a in np.meshgrid(np.arange(columns), np.arange(rows), indexing="ij"))
     w = depth[i, j]
-    faces = np.stack([np.stack(c, axis=-1) for c in (
-        (u[i], v[j], w), (u[i + 1], v[j], w), (u[i + 1], v[j + 1], w), (u[i], v[j + 1], w))], axis=1)
+    faces = np.stack(
+        [
+            np.stack(c, axis=-1)
+            for c in (
+                (u[i], v[j], w),
+                (u[i + 1], v[j], w),
+                (u[i + 1], v[j + 1], w),
+                (u[i], v[j + 1], w),
+            )
+        ],
+        axis=1,
+    )
     face_reflectivity = reflectivity[i, j]
     i, j = np.nonzero(depth[1:] != depth[:-1])
     i = i + 1
     a, b = depth[i - 1, j], depth[i, j]
-    along = np.stack([np.stack(c, axis=-1) for c in (
-        (u[i], v[j], a), (u[i], v[j + 1], a), (u[i], v[j + 1], b), (u[i], v[j], b))], axis=1)
+    along = np.stack(
+        [
+            np.stack(c, axis=-1)
+            for c in ((u[i], v[j], a), (u[i], v[j + 1], a), (u[i], v[j + 1], b), (u[i], v[j], b))
+        ],
+        axis=1,
+    )
     i, j = np.nonzero(depth[:, 1:] != depth[:, :-1])
     j = j + 1
     a, b = depth[i, j - 1], depth[i, j]
-    up = np.stack([np.stack(c, axis=-1) for c in (
-        (u[i], v[j], a), (u[i + 1], v[j], a), (u[i + 1], v[j], b), (u[i], v[j], b))], axis=1)
+    up = np.stack(
+        [
+            np.stack(c, axis=-1)
+            for c in ((u[i], v[j], a), (u[i + 1], v[j], a), (u[i + 1], v[j], b), (u[i], v[j], b))
+        ],
+        axis=1,
+    )
     ends = []
     pieces = max(1, math.ceil(back / MAX_EDGE))
     for column, edge in ((0, u[0]), (columns - 1, u[-1])):
@@ -304,19 +444,32 @@ def relief_quads(u: np.ndarray, v: np.ndarray, depth: np.ndarray, reflectivity: 
         front = depth[column, j]
         w0 = front + (back - front) * k / pieces
         w1 = front + (back - front) * (k + 1) / pieces
-        ends.append(np.stack([np.stack(c, axis=-1) for c in (
-            (e, v[j], w0), (e, v[j + 1], w0), (e, v[j + 1], w1), (e, v[j], w1))], axis=1))
+        ends.append(
+            np.stack(
+                [
+                    np.stack(c, axis=-1)
+                    for c in ((e, v[j], w0), (e, v[j + 1], w0), (e, v[j + 1], w1), (e, v[j], w1))
+                ],
+                axis=1,
+            )
+        )
     corners = np.concatenate([faces, along, up] + ends)
     steps = len(corners) - len(faces)
     return corners, np.concatenate([face_reflectivity, np.full(steps, wall)])
 
 
-def building_mesh(road: Road, section: CrossSection, building: Building, height: float, rng: np.random.Generator) -> Mesh:
+def building_mesh(
+    road: Road, section: CrossSection, building: Building, height: float, rng: np.random.Generator
+) -> Mesh:
     u, v, depth, reflectivity = facade_layout(building.s1 - building.s0, height, rng)
     wall = float(reflectivity[0, 0])
     corners, corner_reflectivity = relief_quads(u, v, depth, reflectivity, building.depth, wall)
     base = float(section.height(building.face + 0.01))
-    world = road.to_world(building.s0 + corners[..., 0], building.side * (building.face + corners[..., 2]), base + corners[..., 1])
+    world = road.to_world(
+        building.s0 + corners[..., 0],
+        building.side * (building.face + corners[..., 2]),
+        base + corners[..., 1],
+    )
     return quads(world, label_value(BUILDING), corner_reflectivity)
 
 
@@ -328,8 +481,16 @@ def facade_line(buildings: list[Building], side: int, s: float) -> float | None:
     return None
 
 
-def trees_along(road: Road, section: CrossSection, config: SynthConfig, side: int, span: tuple[float, float],
-                buildings: list[Building], poles: list[float], rng: np.random.Generator) -> list[Mesh]:
+def trees_along(
+    road: Road,
+    section: CrossSection,
+    config: SynthConfig,
+    side: int,
+    span: tuple[float, float],
+    buildings: list[Building],
+    poles: list[float],
+    rng: np.random.Generator,
+) -> list[Mesh]:
     """Trees on the sidewalk near the kerb, or in front gardens where the facade stands far enough
     back, along ``span`` (s_min, s_max)."""
     s_min, s_max = span
@@ -341,7 +502,9 @@ def trees_along(road: Road, section: CrossSection, config: SynthConfig, side: in
             face = facade_line(buildings, side, s)
             garden = face is not None and face - config.street_half_width > 3.5
             if garden:
-                offset = config.street_half_width + rng.uniform(1.5, face - config.street_half_width - 1.5)
+                offset = config.street_half_width + rng.uniform(
+                    1.5, face - config.street_half_width - 1.5
+                )
             else:
                 offset = config.kerb_offset + 0.9
             clearance = (face - offset - 0.3) if face is not None else 3.0
@@ -352,8 +515,16 @@ def trees_along(road: Road, section: CrossSection, config: SynthConfig, side: in
     return meshes
 
 
-def moving_cars(config: SynthConfig, s_min: float, s_max: float, ego_lane: float, ego_s0: float, frames: int,
-                first_instance: int, rng: np.random.Generator) -> list[MovingCar]:
+def moving_cars(
+    config: SynthConfig,
+    s_min: float,
+    s_max: float,
+    ego_lane: float,
+    ego_s0: float,
+    frames: int,
+    first_instance: int,
+    rng: np.random.Generator,
+) -> list[MovingCar]:
     """Cars driving along every lane over the whole sequence. In the ego car's lane only faster cars
     that start ahead of it, so that nothing drives through the sensor."""
     cars = []

@@ -22,8 +22,9 @@ def densified_track(positions: np.ndarray) -> np.ndarray:
     return np.concatenate(points)
 
 
-def sample_surface(mesh: Mesh, positions: np.ndarray, radius: float, spacing: float,
-                   rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def sample_surface(
+    mesh: Mesh, positions: np.ndarray, radius: float, spacing: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """Uniform random points, one per ``spacing``² of area on average, on the triangles of ``mesh``
     within ``radius`` (horizontally) of the trajectory through ``positions``.
     Returns (M, 3) float32 points and (M,) uint32 labels of their triangles."""
@@ -33,22 +34,31 @@ def sample_surface(mesh: Mesh, positions: np.ndarray, radius: float, spacing: fl
     near, _ = track.query(corners.mean(axis=1)[:, :2])
     candidates = np.nonzero(near <= radius + extent + TRACK_STEP)[0]
     corners = corners[candidates]
-    area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    area = 0.5 * np.linalg.norm(
+        np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1
+    )
     expected = area / spacing**2
     counts = np.floor(expected).astype(np.int64) + (rng.random(len(expected)) < expected % 1)
     owner = np.repeat(np.arange(len(candidates)), counts)
     first, second = rng.random((2, len(owner)))
     root = np.sqrt(first)
     a, b, c = corners[owner, 0], corners[owner, 1], corners[owner, 2]
-    points = (1 - root)[:, None] * a + (root * (1 - second))[:, None] * b + (root * second)[:, None] * c
-    inside = (near[candidates] + extent[candidates] <= radius)[owner]  # whole triangle inside: no query needed
+    points = (
+        (1 - root)[:, None] * a + (root * (1 - second))[:, None] * b + (root * second)[:, None] * c
+    )
+    inside = (near[candidates] + extent[candidates] <= radius)[
+        owner
+    ]  # whole triangle inside: no query needed
     border = np.nonzero(~inside)[0]
     inside[border] = track.query(points[border, :2])[0] <= radius
     return points[inside].astype(np.float32), mesh.labels[candidates[owner[inside]]]
 
 
-def write_surface(path: str | os.PathLike, mesh: Mesh, points: np.ndarray, labels: np.ndarray) -> None:
-    """surface.npz: the exact mesh (``vertices``, ``triangles``), the samples (``points``, ``labels``).
+def write_surface(
+    path: str | os.PathLike, mesh: Mesh, points: np.ndarray, labels: np.ndarray
+) -> None:
+    """surface.npz: the exact mesh (``vertices``, ``triangles``), the samples (``points``,
+    ``labels``).
     Points barely compress and are stored; the rest is deflated. Readable with np.load."""
     arrays = {
         "vertices": (np.asarray(mesh.vertices, np.float64), zipfile.ZIP_DEFLATED),

@@ -1,4 +1,5 @@
-"""The ego car's drive along the street: where it is at each frame and the LiDAR's true pose there."""
+"""The ego car's drive along the street: where it is at each frame and the LiDAR's true pose
+there."""
 
 from __future__ import annotations
 
@@ -17,7 +18,8 @@ BOUNCE = 0.01  # metres of vertical body motion
 
 @dataclass(frozen=True)
 class Drive:
-    """Smooth ego motion in street coordinates, time in frames (analytic, so any frame can be asked for)."""
+    """Smooth ego motion in street coordinates, time in frames (analytic, so any frame can be asked
+    for)."""
 
     speed: float
     speed_variation: float
@@ -29,8 +31,14 @@ class Drive:
     @staticmethod
     def generate(config: SynthConfig, rng: np.random.Generator) -> Drive:
         lane = -(config.lanes_per_direction - 0.5) * config.lane_width
-        return Drive(config.speed, config.speed_variation, lane, config.lateral_wander,
-                     np.radians(config.attitude_jitter_deg), rng.uniform(0, 2 * np.pi, size=8))
+        return Drive(
+            config.speed,
+            config.speed_variation,
+            lane,
+            config.lateral_wander,
+            np.radians(config.attitude_jitter_deg),
+            rng.uniform(0, 2 * np.pi, size=8),
+        )
 
     def along(self, t: np.ndarray) -> np.ndarray:
         """s(t), with ds/dt = speed * (1 + variation * cos(...)), s(0) = 0."""
@@ -52,14 +60,21 @@ class Drive:
     def attitude(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Body pitch and roll jitter (radians) and vertical bounce (metres)."""
         p = self.phases
-        pitch = self.jitter * (0.6 * np.sin(2 * np.pi * t / 17.3 + p[2]) + 0.4 * np.sin(2 * np.pi * t / 6.1 + p[3]))
-        roll = self.jitter * (0.6 * np.sin(2 * np.pi * t / 23.7 + p[4]) + 0.4 * np.sin(2 * np.pi * t / 7.9 + p[5]))
+        pitch = self.jitter * (
+            0.6 * np.sin(2 * np.pi * t / 17.3 + p[2]) + 0.4 * np.sin(2 * np.pi * t / 6.1 + p[3])
+        )
+        roll = self.jitter * (
+            0.6 * np.sin(2 * np.pi * t / 23.7 + p[4]) + 0.4 * np.sin(2 * np.pi * t / 7.9 + p[5])
+        )
         bounce = BOUNCE * np.sin(2 * np.pi * t / 5.3 + p[6])
         return pitch, roll, bounce
 
 
-def lidar_poses(road: Road, section: CrossSection, drive: Drive, sensor_height: float, frames: int) -> np.ndarray:
-    """(N, 4, 4) true LiDAR poses in the map frame: x forward, y left, z up, ``sensor_height`` above the road."""
+def lidar_poses(
+    road: Road, section: CrossSection, drive: Drive, sensor_height: float, frames: int
+) -> np.ndarray:
+    """(N, 4, 4) true LiDAR poses in the map frame: x forward, y left, z up, ``sensor_height`` above
+    the road."""
     t = np.arange(frames, dtype=np.float64)
     s, d = drive.along(t), drive.lateral(t)
     yaw = np.arctan2(drive.lateral_velocity(t), drive.velocity(t))
@@ -75,7 +90,11 @@ def lidar_poses(road: Road, section: CrossSection, drive: Drive, sensor_height: 
         street_frame = np.stack([forward, left, up], axis=1)
         crown = np.arctan(section.cross_slope(d[j]))
         body = rotation_from_rotvec(np.array([0.0, 0.0, yaw[j]]))
-        body = body @ rotation_from_rotvec(np.array([0.0, pitch[j], 0.0])) @ rotation_from_rotvec(np.array([roll[j] + crown, 0.0, 0.0]))
+        body = (
+            body
+            @ rotation_from_rotvec(np.array([0.0, pitch[j], 0.0]))
+            @ rotation_from_rotvec(np.array([roll[j] + crown, 0.0, 0.0]))
+        )
         rotation = street_frame @ body
         ground = road.to_world(s[j], d[j], section.height(d[j]))
         poses[j, :3, :3] = rotation
