@@ -125,6 +125,12 @@ def main() -> None:
 )
 @BACKEND_OPTION
 @SCHEDULER_OPTION
+@click.option(
+    "--accept-smeared-poses",
+    is_flag=True,
+    help="Build on estimated poses (v3 without poses.txt) although their smear check flagged "
+    "them; recorded in the manifest.",
+)
 @QUIET_OPTION
 def build(
     root,
@@ -140,6 +146,7 @@ def build(
     name,
     backend,
     scheduler,
+    accept_smeared_poses,
     quiet,
 ) -> None:
     """Build ground truth for the anchors of one or more sequences (resumes an interrupted
@@ -159,6 +166,7 @@ def build(
         frames=frames,
         name=name,
         poses_file=poses_file,
+        accept_smeared_poses=accept_smeared_poses,
         progress=not quiet,
     )
     config = load_config(config_file, variant=variant)
@@ -177,9 +185,14 @@ def build(
 
 
 def _report_builds(summaries: list) -> bool:
-    """Prints each build's line and its failures; True if any frame or scan failed."""
+    """Prints each build's line, its pose check and its failures; True if any frame or scan
+    failed."""
+    from gtrefine.pipeline.pose_check import format_check
+
     any_failed = False
     for summary in summaries:
+        if summary.pose_check is not None:
+            click.echo(format_check(summary.pose_check), err=summary.pose_check["smeared"])
         click.echo(
             f"{summary.folder}: {summary.built} frames built, {summary.skipped} already there, "
             f"{len(summary.failed)} failed ({summary.wall_s:.1f} s, {summary.frames_per_s:.2f} "
@@ -258,20 +271,10 @@ def poses(
             err=True,
         )
         sys.exit(1)
-    if (
-        result.method == "kiss-icp"
-    ):  # no poses to compare with: check that the map they give is sharp
-        from gtrefine.report.quality import CHECK_NAME, check_poses, format_check
+    if result.smear_check is not None:  # estimated poses: the check of the map they give
+        from gtrefine.pipeline.pose_check import format_check
 
-        check = check_poses(
-            options.root,
-            options.seq,
-            result.poses_path,
-            config,
-            write_to=result.folder / CHECK_NAME,
-            dataset=dataset,
-        )
-        click.echo(format_check(check), err=check["smeared"])
+        click.echo(format_check(result.smear_check), err=result.smear_check["smeared"])
 
 
 @main.command("map")
@@ -298,8 +301,13 @@ def poses(
     type=click.Path(file_okay=False),
     help="Output root; the map lands in OUT/map/<variant>/sequences/<seq>/.",
 )
+@click.option(
+    "--accept-smeared-poses",
+    is_flag=True,
+    help="v3: place the map by estimated poses although their smear check flagged them.",
+)
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def map_command(root, dataset, seq, variant, out, quiet) -> None:
+def map_command(root, dataset, seq, variant, out, accept_smeared_poses, quiet) -> None:
     """The whole-sequence static map, a drop-in for LiDiff's map_clean.npy (and Parquet tiles)."""
     from gtrefine.pipeline.options import RunOptions
     from gtrefine.pipeline.static_map import StaticMapBuild, format_map_summary
@@ -307,7 +315,12 @@ def map_command(root, dataset, seq, variant, out, quiet) -> None:
     if root is None:
         _fail("no dataset root: pass --root ROOT or set $SEMANTICKITTI_ROOT")
     options = RunOptions(
-        root=root, seq=sequence_name(seq, dataset), dataset=dataset, out=out, progress=not quiet
+        root=root,
+        seq=sequence_name(seq, dataset),
+        dataset=dataset,
+        out=out,
+        accept_smeared_poses=accept_smeared_poses,
+        progress=not quiet,
     )
     click.echo(format_map_summary(StaticMapBuild(variant, options).run()))
 
@@ -319,6 +332,8 @@ def map_command(root, dataset, seq, variant, out, quiet) -> None:
 def verify(out, seq, name) -> None:
     """Check a build end to end: complete manifest, every file's checksum, every frame readable
     (exit 2 if not)."""
+    from gtrefine.errors import OutputError
+    from gtrefine.io.manifest import read_manifest
     from gtrefine.io.verify import verify_build
 
     result = verify_build(Path(out) / plain_name(name, "--name") / sequence_name(seq))
@@ -329,6 +344,13 @@ def verify(out, seq, name) -> None:
     click.echo(
         f"{result.folder}: ok ({result.frames} frames, {result.files} files match manifest.json)"
     )
+    check = read_manifest(result.folder / "manifest.json", OutputError, "rebuild the folder").get(
+        "pose_check"
+    )
+    if check is not None:  # built on estimated poses: their smear check, as the build recorded it
+        from gtrefine.pipeline.pose_check import format_check
+
+        click.echo(f"{result.folder}: built on estimated poses, {format_check(check)}")
 
 
 @main.command("inspect")

@@ -23,7 +23,13 @@ from typing import Any
 
 import click
 
-from gtrefine.errors import OptionError, UserError, UserFacingError, user_error_message
+from gtrefine.errors import (
+    EXIT_USER_ERROR,
+    OptionError,
+    UserError,
+    UserFacingError,
+    user_error_message,
+)
 from gtrefine.io.safe import check_writable, refuse_link
 
 RENAMED_ATTRIBUTE = "__renamed_options__"
@@ -86,7 +92,9 @@ class GuardedGroup(click.Group):
             message = user_error_message(error)
             if message is None:
                 raise
-            raise UserFacingError(message) from error
+            failure = UserFacingError(message)
+            failure.exit_code = getattr(error, "exit_code", EXIT_USER_ERROR)
+            raise failure from error
 
     def main(self, *args: Any, **kwargs: Any) -> Any:
         try:

@@ -30,7 +30,7 @@ import pyarrow as pa
 
 from gtrefine.config import CONFIG_HEADER, SECTIONS_BEFORE_THEY_EXISTED, GtConfig, to_toml
 from gtrefine.datasets import SequenceSource, sequence_name
-from gtrefine.errors import BuildError, DamagedFile, UserError
+from gtrefine.errors import BuildError, DamagedFile, SmearedPosesError, UserError
 from gtrefine.io.atomic import (
     atomic_write_bytes,
     atomic_write_parquet,
@@ -58,6 +58,7 @@ from gtrefine.io.shards import (
 from gtrefine.pipeline.dynamics import DynamicsJob, dynamics_step, record_dynamics, report_dynamics
 from gtrefine.pipeline.job import ResumableJob
 from gtrefine.pipeline.options import RunOptions, frames_within
+from gtrefine.pipeline.pose_check import CHECK_NAME, refusal_text
 from gtrefine.pipeline.poses import PoseRefinement, RefinedPoses
 from gtrefine.pipeline.preprocess import ScanCache
 from gtrefine.pipeline.progress import progress_bar
@@ -81,6 +82,9 @@ class BuildSummary:
     failed_scans: dict[int, str] = field(
         default_factory=dict
     )  # v3: scans its pose refinement could not read
+    pose_check: dict[str, Any] | None = (
+        None  # v3 on estimated poses: their smear check (pose_check.py)
+    )
 
     @property
     def frames_per_s(self) -> float:
@@ -451,6 +455,7 @@ class SequenceBuild:
 
     def run(self) -> BuildSummary:
         self.open_inputs()
+        self.check_poses()
         if self.folder.is_dir() and not os.access(self.folder, os.W_OK):
             return self.reuse_read_only()
         self.make_folder()
@@ -497,6 +502,17 @@ class SequenceBuild:
                     "fewer points"
                 )
         self.inputs = self._inputs()
+
+    def check_poses(self) -> None:
+        """Poses estimated from the scans (v3 without poses.txt: kiss-icp) are refused before any
+        frame is written when their smear check flagged them, unless the run options accept them;
+        the check goes into the manifest (``pose_check``) either way."""
+        check = self.refinement.smear_check if self.refinement is not None else None
+        self.pose_check = None if check is None else {**check, "accepted": bool(check["smeared"])}
+        if check is not None and check["smeared"] and not self.options.accept_smeared_poses:
+            raise SmearedPosesError(
+                refusal_text(check, self.refinement.method, self.refinement.folder / CHECK_NAME)
+            )
 
     def _inputs(self) -> dict[str, Any]:
         sequence = self.sequence
@@ -556,6 +572,9 @@ class SequenceBuild:
         it."""
         refuse_links_inside(self.folder, FRAMES_DIR, PARTS_DIR)  # nothing is written through a link
         self.manifest = self.checked_manifest()
+        self.manifest.pop("pose_check", None)
+        if self.pose_check is not None:
+            self.manifest["pose_check"] = self.pose_check
         self.output = OutputFolder(
             self.folder,
             self.options.fmt,
@@ -727,6 +746,7 @@ class SequenceBuild:
             time.time() - self.started,
             self.frame_seconds,
             self.refinement.failed_scans if self.refinement is not None else {},
+            self.pose_check,
         )
         manifest = self.manifest
         manifest["status"] = "complete" if set(anchors) <= built else "incomplete"
