@@ -212,6 +212,28 @@ def scan_error_text(sequence: LidarSequence, index: int, error: BaseException) -
     return text if name in text else f"{name}: {type(error).__name__}: {text}"
 
 
+def _failed_pair(
+    pair: tuple[int, int],
+    scan_i: RegistrationCloud | None,
+    scan_j: RegistrationCloud | None,
+    initial: np.ndarray,
+    status: str,
+    reason: str,
+) -> Registration:
+    """The row of a registration that did not run or raised: point counts of the clouds read (0
+    for one that could not be), the initial guess kept, and why."""
+    return not_registered(
+        pair[0],
+        pair[1],
+        1,
+        len(scan_i) if scan_i is not None else 0,
+        len(scan_j) if scan_j is not None else 0,
+        initial,
+        status,
+        reason,
+    )
+
+
 def graph_chunk(
     source: SequenceSource,
     config_values: dict[str, Any],
@@ -251,33 +273,15 @@ def graph_chunk(
             scan_i, scan_j = cloud(i), cloud(j)
             if scan_i is None or scan_j is None:
                 bad = i if scan_i is None else j
-                rows.append(
-                    not_registered(
-                        i,
-                        j,
-                        1,
-                        len(scan_i) if scan_i is not None else 0,
-                        len(scan_j) if scan_j is not None else 0,
-                        initial,
-                        "scan_error",
-                        scan_errors[bad],
-                    )
-                )
+                reason = scan_errors[bad]
+                rows.append(_failed_pair((i, j), scan_i, scan_j, initial, "scan_error", reason))
                 continue
             try:
                 rows.append(register_pair(scan_i, scan_j, initial, config, i, j))
             except Exception as error:  # noqa: BLE001
+                reason = f"{type(error).__name__}: {' '.join(str(error).split())}"
                 rows.append(
-                    not_registered(
-                        i,
-                        j,
-                        1,
-                        len(scan_i),
-                        len(scan_j),
-                        initial,
-                        "registration_error",
-                        f"{type(error).__name__}: {' '.join(str(error).split())}",
-                    )
+                    _failed_pair((i, j), scan_i, scan_j, initial, "registration_error", reason)
                 )
     clouds.clear()
     write_chunk(path, rows, scan_errors, key)

@@ -94,6 +94,41 @@ def _corrections(folder: Path) -> dict[tuple[int, int], np.ndarray]:
     }
 
 
+def _placement_errors(
+    anchor: int,
+    sequence: LidarSequence,
+    truth: Truth,
+    used_poses: np.ndarray,
+    corrections: dict,
+    config: GtConfig,
+    cache: ScanCache,
+    out: tuple[list[float], list[float]],
+) -> None:
+    """Appends to ``out`` (before, after) the mean placement error of each scan of ``anchor``'s
+    window against the truth, with the poses used and with the refined corrections."""
+    before, after = out
+    to_anchor = np.linalg.inv(used_poses[anchor])
+    to_true_anchor = np.linalg.inv(truth.poses[anchor])
+    output_frame = (
+        corrections.get((anchor, anchor), np.eye(4))
+        if config.window.anchor_frame == "refined"
+        else np.eye(4)
+    )
+    for scan in window_indices(anchor, len(sequence), config.window.half_window):
+        sample = cache.get(scan).icp_points
+        true_place = transform_points(sample, to_true_anchor @ truth.poses[scan])
+        pose_place = to_anchor @ used_poses[scan]
+        refined = (
+            np.linalg.inv(output_frame) @ corrections.get((anchor, scan), np.eye(4)) @ pose_place
+        )
+        before.append(
+            float(np.linalg.norm(transform_points(sample, pose_place) - true_place, axis=1).mean())
+        )
+        after.append(
+            float(np.linalg.norm(transform_points(sample, refined) - true_place, axis=1).mean())
+        )
+
+
 def score_folder(
     folder: Path, sequence: LidarSequence, truth: Truth, ghost_distance: float = 0.2
 ) -> dict[str, Any]:
@@ -118,30 +153,9 @@ def score_folder(
         accuracy.append(frame_mse)
         ghost.append(frame_ghost)
         counts.append(len(points))
-        to_anchor = np.linalg.inv(used_poses[anchor])
-        to_true_anchor = np.linalg.inv(truth.poses[anchor])
-        output_frame = (
-            corrections.get((anchor, anchor), np.eye(4))
-            if config.window.anchor_frame == "refined"
-            else np.eye(4)
+        _placement_errors(
+            anchor, sequence, truth, used_poses, corrections, config, cache, (before, after)
         )
-        for scan in window_indices(anchor, len(sequence), config.window.half_window):
-            sample = cache.get(scan).icp_points
-            true_place = transform_points(sample, to_true_anchor @ truth.poses[scan])
-            pose_place = to_anchor @ used_poses[scan]
-            refined = (
-                np.linalg.inv(output_frame)
-                @ corrections.get((anchor, scan), np.eye(4))
-                @ pose_place
-            )
-            before.append(
-                float(
-                    np.linalg.norm(transform_points(sample, pose_place) - true_place, axis=1).mean()
-                )
-            )
-            after.append(
-                float(np.linalg.norm(transform_points(sample, refined) - true_place, axis=1).mean())
-            )
     return {
         "name": folder.parent.name,
         "variant": manifest["variant"],
