@@ -14,6 +14,55 @@ DRIFT_MODES = ("walk", "odometry")
 MAX_SPEED = 50.0  # metres a frame
 
 
+# The settings that must be > 0, and those that must be >= 0.
+_POSITIVE = (
+    "beams",
+    "azimuth_steps",
+    "sensor_height",
+    "max_range",
+    "speed",
+    "frame_period",
+    "heading_wavelength",
+    "grade_wavelength",
+    "lanes_per_direction",
+    "lane_width",
+    "sidewalk_width",
+    "margin",
+    "ground_half_width",
+    "building_length_min",
+    "building_height_min",
+    "building_depth_min",
+    "gap_length_min",
+    "pole_spacing",
+    "tree_spacing",
+    "moving_car_spacing",
+    "moving_speed_min",
+    "surface_spacing",
+    "surface_radius",
+)
+_NON_NEGATIVE = (
+    "min_range",
+    "range_noise",
+    "grazing_cutoff_deg",
+    "remission_noise",
+    "speed_variation",
+    "lateral_wander",
+    "attitude_jitter_deg",
+    "heading_amplitude_deg",
+    "grade",
+    "parking_width",
+    "kerb_height",
+    "setback_max",
+    "drift",
+    "bias_translation",
+    "bias_rotation_deg",
+    "bias_walk_translation",
+    "bias_walk_rotation_deg",
+    "noise_translation",
+    "noise_rotation_deg",
+)
+
+
 @dataclass(frozen=True)
 class SynthConfig(Section):
     # Sensor: a spinning 64-beam LiDAR like KITTI's Velodyne HDL-64E, rays in a beams x azimuth
@@ -126,56 +175,10 @@ class SynthConfig(Section):
                 f"speed = {self.speed}: must be at most {MAX_SPEED} m a frame "
                 f"({MAX_SPEED * 10:g} m/s at 10 Hz)"
             )
-        positive = (
-            "beams",
-            "azimuth_steps",
-            "sensor_height",
-            "max_range",
-            "speed",
-            "frame_period",
-            "heading_wavelength",
-            "grade_wavelength",
-            "lanes_per_direction",
-            "lane_width",
-            "sidewalk_width",
-            "margin",
-            "ground_half_width",
-            "building_length_min",
-            "building_height_min",
-            "building_depth_min",
-            "gap_length_min",
-            "pole_spacing",
-            "tree_spacing",
-            "moving_car_spacing",
-            "moving_speed_min",
-            "surface_spacing",
-            "surface_radius",
-        )
-        for name in positive:
+        for name in _POSITIVE:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} = {getattr(self, name)}: must be > 0")
-        non_negative = (
-            "min_range",
-            "range_noise",
-            "grazing_cutoff_deg",
-            "remission_noise",
-            "speed_variation",
-            "lateral_wander",
-            "attitude_jitter_deg",
-            "heading_amplitude_deg",
-            "grade",
-            "parking_width",
-            "kerb_height",
-            "setback_max",
-            "drift",
-            "bias_translation",
-            "bias_rotation_deg",
-            "bias_walk_translation",
-            "bias_walk_rotation_deg",
-            "noise_translation",
-            "noise_rotation_deg",
-        )
-        for name in non_negative:
+        for name in _NON_NEGATIVE:
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} = {getattr(self, name)}: must be >= 0")
         for name in ("departing_cars", "pedestrians", "cyclists", "trucks"):

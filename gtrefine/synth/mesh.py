@@ -142,52 +142,56 @@ def vertical_cylinder(
     )
 
 
+# The icosahedron icosphere subdivides: 12 vertices (not yet on the unit sphere), 20 triangles.
+_GOLDEN = (1 + 5**0.5) / 2
+_ICOSAHEDRON_VERTICES = np.array(
+    [
+        [-1, _GOLDEN, 0],
+        [1, _GOLDEN, 0],
+        [-1, -_GOLDEN, 0],
+        [1, -_GOLDEN, 0],
+        [0, -1, _GOLDEN],
+        [0, 1, _GOLDEN],
+        [0, -1, -_GOLDEN],
+        [0, 1, -_GOLDEN],
+        [_GOLDEN, 0, -1],
+        [_GOLDEN, 0, 1],
+        [-_GOLDEN, 0, -1],
+        [-_GOLDEN, 0, 1],
+    ],
+    dtype=np.float64,
+)
+_ICOSAHEDRON_TRIANGLES = np.array(
+    [
+        [0, 11, 5],
+        [0, 5, 1],
+        [0, 1, 7],
+        [0, 7, 10],
+        [0, 10, 11],
+        [1, 5, 9],
+        [5, 11, 4],
+        [11, 10, 2],
+        [10, 7, 6],
+        [7, 1, 8],
+        [3, 9, 4],
+        [3, 4, 2],
+        [3, 2, 6],
+        [3, 6, 8],
+        [3, 8, 9],
+        [4, 9, 5],
+        [2, 4, 11],
+        [6, 2, 10],
+        [8, 6, 7],
+        [9, 8, 1],
+    ],
+    dtype=np.int64,
+)
+
+
 def icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit sphere: (V, 3) vertices and (T, 3) triangles of a subdivided icosahedron."""
-    golden = (1 + 5**0.5) / 2
-    vertices = np.array(
-        [
-            [-1, golden, 0],
-            [1, golden, 0],
-            [-1, -golden, 0],
-            [1, -golden, 0],
-            [0, -1, golden],
-            [0, 1, golden],
-            [0, -1, -golden],
-            [0, 1, -golden],
-            [golden, 0, -1],
-            [golden, 0, 1],
-            [-golden, 0, -1],
-            [-golden, 0, 1],
-        ],
-        dtype=np.float64,
-    )
-    triangles = np.array(
-        [
-            [0, 11, 5],
-            [0, 5, 1],
-            [0, 1, 7],
-            [0, 7, 10],
-            [0, 10, 11],
-            [1, 5, 9],
-            [5, 11, 4],
-            [11, 10, 2],
-            [10, 7, 6],
-            [7, 1, 8],
-            [3, 9, 4],
-            [3, 4, 2],
-            [3, 2, 6],
-            [3, 6, 8],
-            [3, 8, 9],
-            [4, 9, 5],
-            [2, 4, 11],
-            [6, 2, 10],
-            [8, 6, 7],
-            [9, 8, 1],
-        ],
-        dtype=np.int64,
-    )
-    vertices /= np.linalg.norm(vertices, axis=1, keepdims=True)
+    vertices = _ICOSAHEDRON_VERTICES / np.linalg.norm(_ICOSAHEDRON_VERTICES, axis=1, keepdims=True)
+    triangles = _ICOSAHEDRON_TRIANGLES.copy()
     for _ in range(subdivisions):
         edges = np.sort(
             np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]),
