@@ -123,6 +123,62 @@ def object_pose(
     return pose @ make_transform(rotation_about_z(yaw))
 
 
+def _poles(
+    config: SynthConfig,
+    road: Road,
+    section: CrossSection,
+    span: tuple[float, float],
+    seed: int,
+    parts: list[Mesh],
+) -> dict[int, list[float]]:
+    """Appends to ``parts`` the poles along both kerbs of ``span``; returns their s by side."""
+    s_min, s_max = span
+    pole_positions: dict[int, list[float]] = {}
+    for side in (1, -1):
+        rng = rng_for(seed, STREAM_POLES, side + 1)
+        pole_positions[side] = []
+        s = s_min + rng.uniform(0, config.pole_spacing)
+        while s < s_max - 1:
+            d = side * (config.kerb_offset + 0.35)
+            parts.append(
+                objects.pole(rng, -side).transformed(object_pose(road, section, s, d, 0.0, False))
+            )
+            pole_positions[side].append(s)
+            s += config.pole_spacing * rng.uniform(0.6, 1.4)
+    return pole_positions
+
+
+def _parked_cars(
+    config: SynthConfig,
+    road: Road,
+    section: CrossSection,
+    span: tuple[float, float],
+    seed: int,
+    parts: list[Mesh],
+) -> int:
+    """Appends to ``parts`` the cars parked along both sides of ``span``; returns the next free
+    instance number (the first is 1)."""
+    s_min, s_max = span
+    instance = 1
+    for side in (1, -1):
+        rng = rng_for(seed, STREAM_PARKED, side + 1)
+        s = s_min + 2.0
+        while s < s_max - 8:
+            slot = rng.uniform(5.5, 7.0)
+            if rng.random() < config.parked_car_probability:
+                mesh = objects.car(rng, label_value(objects.CAR, instance))
+                d = side * (
+                    config.road_half_width + config.parking_width / 2 + rng.uniform(-0.15, 0.15)
+                )
+                yaw = (math.pi if side > 0 else 0.0) + math.radians(rng.uniform(-2, 2))
+                parts.append(
+                    mesh.transformed(object_pose(road, section, s + slot / 2, d, yaw, True))
+                )
+                instance += 1
+            s += slot
+    return instance
+
+
 def build_street(
     config: SynthConfig,
     road: Road,
@@ -146,18 +202,7 @@ def build_street(
     parts.append(
         ground(road, section, config, s_min, s_max, buildings, rng_for(seed, STREAM_GROUND))
     )
-    pole_positions: dict[int, list[float]] = {}
-    for side in (1, -1):
-        rng = rng_for(seed, STREAM_POLES, side + 1)
-        pole_positions[side] = []
-        s = s_min + rng.uniform(0, config.pole_spacing)
-        while s < s_max - 1:
-            d = side * (config.kerb_offset + 0.35)
-            parts.append(
-                objects.pole(rng, -side).transformed(object_pose(road, section, s, d, 0.0, False))
-            )
-            pole_positions[side].append(s)
-            s += config.pole_spacing * rng.uniform(0.6, 1.4)
+    pole_positions = _poles(config, road, section, (s_min, s_max), seed, parts)
     for side in (1, -1):
         parts += trees_along(
             road,
@@ -169,23 +214,7 @@ def build_street(
             pole_positions[side],
             rng_for(seed, STREAM_TREES, side + 1),
         )
-    instance = 1
-    for side in (1, -1):
-        rng = rng_for(seed, STREAM_PARKED, side + 1)
-        s = s_min + 2.0
-        while s < s_max - 8:
-            slot = rng.uniform(5.5, 7.0)
-            if rng.random() < config.parked_car_probability:
-                mesh = objects.car(rng, label_value(objects.CAR, instance))
-                d = side * (
-                    config.road_half_width + config.parking_width / 2 + rng.uniform(-0.15, 0.15)
-                )
-                yaw = (math.pi if side > 0 else 0.0) + math.radians(rng.uniform(-2, 2))
-                parts.append(
-                    mesh.transformed(object_pose(road, section, s + slot / 2, d, yaw, True))
-                )
-                instance += 1
-            s += slot
+    instance = _parked_cars(config, road, section, (s_min, s_max), seed, parts)
     moving = moving_cars(
         config, s_min, s_max, ego_lane, ego_s0, frames, instance, rng_for(seed, STREAM_MOVING)
     )
@@ -389,6 +418,11 @@ def facade_layout(
     return u, v, np.round(depth / DEPTH_GRID) * DEPTH_GRID, reflectivity
 
 
+def _quads(corners: tuple) -> np.ndarray:
+    """(Q, 4, 3) quads from four corners, each a tuple of (Q,) coordinate arrays."""
+    return np.stack([np.stack(c, axis=-1) for c in corners], axis=1)
+
+
 def relief_quads(
     u: np.ndarray,
     v: np.ndarray,
@@ -404,39 +438,23 @@ def relief_quads(
     columns, rows = depth.shape
     i, j = (a.ravel() for a in np.meshgrid(np.arange(columns), np.arange(rows), indexing="ij"))
     w = depth[i, j]
-    faces = np.stack(
-        [
-            np.stack(c, axis=-1)
-            for c in (
-                (u[i], v[j], w),
-                (u[i + 1], v[j], w),
-                (u[i + 1], v[j + 1], w),
-                (u[i], v[j + 1], w),
-            )
-        ],
-        axis=1,
+    faces = _quads(
+        (
+            (u[i], v[j], w),
+            (u[i + 1], v[j], w),
+            (u[i + 1], v[j + 1], w),
+            (u[i], v[j + 1], w),
+        )
     )
     face_reflectivity = reflectivity[i, j]
     i, j = np.nonzero(depth[1:] != depth[:-1])
     i = i + 1
     a, b = depth[i - 1, j], depth[i, j]
-    along = np.stack(
-        [
-            np.stack(c, axis=-1)
-            for c in ((u[i], v[j], a), (u[i], v[j + 1], a), (u[i], v[j + 1], b), (u[i], v[j], b))
-        ],
-        axis=1,
-    )
+    along = _quads(((u[i], v[j], a), (u[i], v[j + 1], a), (u[i], v[j + 1], b), (u[i], v[j], b)))
     i, j = np.nonzero(depth[:, 1:] != depth[:, :-1])
     j = j + 1
     a, b = depth[i, j - 1], depth[i, j]
-    up = np.stack(
-        [
-            np.stack(c, axis=-1)
-            for c in ((u[i], v[j], a), (u[i + 1], v[j], a), (u[i + 1], v[j], b), (u[i], v[j], b))
-        ],
-        axis=1,
-    )
+    up = _quads(((u[i], v[j], a), (u[i + 1], v[j], a), (u[i + 1], v[j], b), (u[i], v[j], b)))
     ends = []
     pieces = max(1, math.ceil(back / MAX_EDGE))
     for column, edge in ((0, u[0]), (columns - 1, u[-1])):
@@ -445,15 +463,7 @@ def relief_quads(
         front = depth[column, j]
         w0 = front + (back - front) * k / pieces
         w1 = front + (back - front) * (k + 1) / pieces
-        ends.append(
-            np.stack(
-                [
-                    np.stack(c, axis=-1)
-                    for c in ((e, v[j], w0), (e, v[j + 1], w0), (e, v[j + 1], w1), (e, v[j], w1))
-                ],
-                axis=1,
-            )
-        )
+        ends.append(_quads(((e, v[j], w0), (e, v[j + 1], w0), (e, v[j + 1], w1), (e, v[j], w1))))
     corners = np.concatenate([faces, along, up] + ends)
     steps = len(corners) - len(faces)
     return corners, np.concatenate([face_reflectivity, np.full(steps, wall)])
