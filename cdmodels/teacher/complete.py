@@ -111,6 +111,21 @@ class CompletionRequest:
     points: int | None = None
 
 
+def _prepared_scan(
+    raw: np.ndarray, config: Any, scan_path: str | Path, timer: StageTimer
+) -> np.ndarray:
+    """The scan prepared for the teacher (timed as "preparation"); one left empty is refused."""
+    with timer.stage("preparation"):
+        scan = prepare_partial_scan(raw, None, config.scan)
+    if len(scan) == 0:
+        raise ValueError(
+            f"{scan_path}: no point lies within "
+            f"{config.scan.min_range} .. {config.scan.max_range} m "
+            "of the sensor; is it a scan in its own LiDAR frame, in metres?"
+        )
+    return scan
+
+
 def complete_scan(
     ckpt: str | Path,
     scan_path: str | Path,
@@ -135,14 +150,7 @@ def complete_scan(
         else None
     )
     timer = StageTimer(torch_device)
-    with timer.stage("preparation"):
-        scan = prepare_partial_scan(raw, None, config.scan)
-    if len(scan) == 0:
-        raise ValueError(
-            f"{scan_path}: no point lies within "
-            f"{config.scan.min_range} .. {config.scan.max_range} m "
-            "of the sensor; is it a scan in its own LiDAR frame, in metres?"
-        )
+    scan = _prepared_scan(raw, config, scan_path, timer)
     with timer.stage("scaffold"):
         cloud = build_scaffold(scaffold, scan, reference, config.scaffold)
     noise = model.inference_noise(torch.from_numpy(cloud))

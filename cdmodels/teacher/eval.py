@@ -140,6 +140,31 @@ class TeacherEvaluation:
     steps: int | None = None  # x0 in K DDIM steps [default: the checkpoint's]
 
 
+def _provenance(
+    what: TeacherEvaluation,
+    config: Any,
+    tables: dict[str, Any],
+    state: dict[str, Any],
+    ckpt: str | Path,
+) -> dict[str, Any]:
+    """The first fields of an evaluation's result: what was evaluated, on what it was trained."""
+    return {
+        "scaffold": what.scaffold,
+        "evaluation_volume": evaluation_volume(config.scaffold),
+        "reference_view": reference_view(Path(what.data) / what.gt / what.sequence),
+        "trained_on_sequences": list(tables["data"].train_sequences),
+        "held_out": what.sequence not in tables["data"].train_sequences,
+        "checkpoint": str(ckpt),
+        "epoch": int(state["epoch"]),
+        "step": int(state["step"]),
+        "trained_on": tables["data"].variant,
+        "reference": what.gt,
+        "data": str(Path(what.data) / what.gt / what.sequence),
+        "kitti_root": str(what.root),
+        "sequence": what.sequence,
+    }
+
+
 def evaluate_model(
     model: Teacher,
     tables: dict[str, Any],
@@ -171,19 +196,7 @@ def evaluate_model(
     table, losses = _score_frames(model, pairs, bar, what.scaffold, steps, torch_device, on_frame)
     config = model.config
     result: dict[str, Any] = {
-        "scaffold": what.scaffold,
-        "evaluation_volume": evaluation_volume(model.config.scaffold),
-        "reference_view": reference_view(Path(what.data) / what.gt / what.sequence),
-        "trained_on_sequences": list(tables["data"].train_sequences),
-        "held_out": what.sequence not in tables["data"].train_sequences,
-        "checkpoint": str(ckpt),
-        "epoch": int(state["epoch"]),
-        "step": int(state["step"]),
-        "trained_on": tables["data"].variant,
-        "reference": what.gt,
-        "data": str(Path(what.data) / what.gt / what.sequence),
-        "kitti_root": str(what.root),
-        "sequence": what.sequence,
+        **_provenance(what, model.config, tables, state, ckpt),
         "frames": [int(index.items[int(i)][1]) for i in chosen],
         "t": config.diffusion.inference_t,
         "steps": steps,
