@@ -50,6 +50,50 @@ class LidiffEvaluation:
     allow_partial: bool = False
 
 
+# The result's fields kept in the per-frame table's metadata.
+_METADATA_KEYS = (
+    "protocol",
+    "volume",
+    "scaffold",
+    "checkpoint",
+    "trained_on",
+    "map",
+    "sequence",
+    "steps",
+    "code_version",
+)
+
+
+def _score_frames(
+    model: Any,
+    pairs: ScanTargetPairs,
+    bar: Any,
+    run: tuple[str, int],
+    torch_device: Any,
+    sequence_map: SequenceMap,
+) -> pa.Table:
+    """One row a frame (of ``bar``) and cloud: its points within range scored against the map's
+    reference; ``run`` is (scaffold, steps)."""
+    scaffold, steps = run
+    rows: list[dict[str, Any]] = []
+    for i in bar:
+        item = to_device(pairs[int(i)], torch_device)
+        _, dense = frame_clouds(model, item, scaffold, steps)
+        _, reference = sequence_map.frame(item["frame"])
+        for name in CLOUDS:
+            cloud = within_range(dense[name])
+            rows.append(
+                {
+                    "frame": item["frame"],
+                    "cloud": name,
+                    "points": len(cloud),
+                    "reference_points": len(reference),
+                    **frame_scores(cloud, reference),
+                }
+            )
+    return pa.Table.from_pylist(rows)
+
+
 def evaluate_teacher_lidiff(
     request: LidiffEvaluation, sequence_map: SequenceMap, progress: bool = True
 ) -> tuple[dict[str, Any], pa.Table]:
@@ -75,26 +119,10 @@ def evaluate_teacher_lidiff(
     )
     chosen = spread_frames(request.frames, len(index))
     started = time.perf_counter()
-    rows: list[dict[str, Any]] = []
     bar = tqdm(
         chosen, desc=f"eval-teacher (lidiff) {request.sequence}", unit="frame", disable=not progress
     )
-    for i in bar:
-        item = to_device(pairs[int(i)], torch_device)
-        _, dense = frame_clouds(model, item, request.scaffold, steps)
-        _, reference = sequence_map.frame(item["frame"])
-        for name in CLOUDS:
-            cloud = within_range(dense[name])
-            rows.append(
-                {
-                    "frame": item["frame"],
-                    "cloud": name,
-                    "points": len(cloud),
-                    "reference_points": len(reference),
-                    **frame_scores(cloud, reference),
-                }
-            )
-    table = pa.Table.from_pylist(rows)
+    table = _score_frames(model, pairs, bar, (request.scaffold, steps), torch_device, sequence_map)
     data_tables = tables["data"]
     result = {
         "protocol": PROTOCOL,
@@ -116,18 +144,7 @@ def evaluate_teacher_lidiff(
         "code_version": code_version(),
         "seconds": round(time.perf_counter() - started, 2),
     }
-    keys = (
-        "protocol",
-        "volume",
-        "scaffold",
-        "checkpoint",
-        "trained_on",
-        "map",
-        "sequence",
-        "steps",
-        "code_version",
-    )
-    metadata = {key: result[key] for key in keys}
+    metadata = {key: result[key] for key in _METADATA_KEYS}
     return result, table.replace_schema_metadata({METADATA_KEY: json.dumps(metadata)})
 
 
