@@ -45,6 +45,30 @@ def paired_gain(matched: list[float], other: list[float]) -> float:
     return float(np.mean((other_cd - matched_cd) / other_cd))
 
 
+def _new_grid(result: dict[str, Any]) -> dict[str, Any]:
+    """An empty grid of ``result``'s scaffold, on its sequence and frames."""
+    return {
+        "sequence": result["sequence"],
+        "frames": result["frames"],
+        "rows": [],
+        "columns": [],
+        "cells": {},
+        "evaluation_volume": result.get("evaluation_volume", "not recorded (an older result)"),
+        "split": split_line(result),
+    }
+
+
+def _cell(result: dict[str, Any]) -> dict[str, Any]:
+    """The grid cell of one evaluation: its squared CD and those of the baselines, its loss."""
+    return {
+        "squared_cd_m2": _squared_cd(result, "completion"),
+        "val_loss": dict(result["val_loss"]),
+        "checkpoint": result["checkpoint"],
+        "per_frame_m2": result["squared_cd_per_frame_m2"]["completion"],
+        **{name: _squared_cd(result, name) for name in BASELINES},
+    }
+
+
 def assemble(results: list[dict[str, Any]]) -> dict[str, Any]:
     """``{scaffold: grid}`` from eval-teacher results; every (trained on, reference) once a
     scaffold,
@@ -53,20 +77,7 @@ def assemble(results: list[dict[str, Any]]) -> dict[str, Any]:
         raise ValueError("table2: no evaluation to assemble")
     grids: dict[str, Any] = {}
     for result in results:
-        grid = grids.setdefault(
-            result["scaffold"],
-            {
-                "sequence": result["sequence"],
-                "frames": result["frames"],
-                "rows": [],
-                "columns": [],
-                "cells": {},
-                "evaluation_volume": result.get(
-                    "evaluation_volume", "not recorded (an older result)"
-                ),
-                "split": split_line(result),
-            },
-        )
+        grid = grids.setdefault(result["scaffold"], _new_grid(result))
         where = (
             f"{result['checkpoint']} against {result['reference']} (scaffold {result['scaffold']})"
         )
@@ -83,13 +94,7 @@ def assemble(results: list[dict[str, Any]]) -> dict[str, Any]:
             )
         grid["rows"] += [row] if row not in grid["rows"] else []
         grid["columns"] += [column] if column not in grid["columns"] else []
-        grid["cells"].setdefault(row, {})[column] = {
-            "squared_cd_m2": _squared_cd(result, "completion"),
-            "val_loss": dict(result["val_loss"]),
-            "checkpoint": result["checkpoint"],
-            "per_frame_m2": result["squared_cd_per_frame_m2"]["completion"],
-            **{name: _squared_cd(result, name) for name in BASELINES},
-        }
+        grid["cells"].setdefault(row, {})[column] = _cell(result)
     for grid in grids.values():
         missing = [
             f"{row} against {column}"
