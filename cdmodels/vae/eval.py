@@ -143,6 +143,34 @@ def _score_frames(
     return chamfers, sampled_chamfers, latencies, refs, batches
 
 
+def _chamfer_fields(
+    chamfers: list[float], sampled_chamfers: list[float], swapped: Any, zero: Any
+) -> dict[str, Any]:
+    """The squared-CD fields of a result (own mean latent, a sample, another frame's, zero) and
+    the collapse check they make."""
+    return {
+        "squared_cd_mean_m2": float(np.mean(chamfers)),
+        "squared_cd_std_m2": float(np.std(chamfers)),
+        "squared_cd_per_frame_m2": [float(c) for c in chamfers],
+        "squared_cd_sampled_mean_m2": float(np.mean(sampled_chamfers)),
+        "squared_cd_sampled_std_m2": float(np.std(sampled_chamfers)),
+        "squared_cd_other_latent_mean_m2": float(np.mean(swapped)),
+        "squared_cd_other_latent_std_m2": float(np.std(swapped)),
+        "squared_cd_zero_latent_mean_m2": float(np.mean(zero)),
+        "squared_cd_zero_latent_std_m2": float(np.std(zero)),
+        "collapse_check": collapse_check(chamfers, swapped, zero),
+    }
+
+
+def _trained_on(data_config: Any) -> dict[str, Any]:
+    """What the checkpoint was trained and validated on."""
+    return {
+        "variant": data_config.variant,
+        "sequences": list(data_config.train_sequences),
+        "validated_on": list(data_config.val_sequences),
+    }
+
+
 def evaluate_vae(
     ckpt: str | Path,
     data: str | Path,
@@ -193,21 +221,8 @@ def evaluate_vae(
         "frames": [int(index.items[i][1]) for i in chosen],
         "reference": reference,
         "input_points": data_config.num_points,
-        "squared_cd_mean_m2": float(np.mean(chamfers)),
-        "squared_cd_std_m2": float(np.std(chamfers)),
-        "squared_cd_per_frame_m2": [float(c) for c in chamfers],
-        "squared_cd_sampled_mean_m2": float(np.mean(sampled_chamfers)),
-        "squared_cd_sampled_std_m2": float(np.std(sampled_chamfers)),
-        "squared_cd_other_latent_mean_m2": float(np.mean(swapped)),
-        "squared_cd_other_latent_std_m2": float(np.std(swapped)),
-        "squared_cd_zero_latent_mean_m2": float(np.mean(zero)),
-        "squared_cd_zero_latent_std_m2": float(np.std(zero)),
-        "collapse_check": collapse_check(chamfers, swapped, zero),
-        "trained_on": {
-            "variant": data_config.variant,
-            "sequences": list(data_config.train_sequences),
-            "validated_on": list(data_config.val_sequences),
-        },
+        **_chamfer_fields(chamfers, sampled_chamfers, swapped, zero),
+        "trained_on": _trained_on(data_config),
         "held_out": sequence not in data_config.train_sequences,
         "parameters": sum(p.numel() for p in model.parameters()),
         "inference_ms_per_frame": float(np.mean(latencies)),
