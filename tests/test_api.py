@@ -5,6 +5,8 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).parents[1]
 # A module of each layer may import only from the layers listed for it (and the standard library,
 # third-party packages, and gtrefine's base modules: errors, config, __init__).
@@ -114,10 +116,11 @@ def test_the_cdmodels_command_line_converts_no_builtin_error_wholesale():
     assert not [text for text in caught if "ValueError" in text or "OSError" in text], caught
 
 
-def test_gtrefine_functions_are_short_and_take_few_parameters():
+@pytest.mark.parametrize("package", ["gtrefine", "cdmodels"])
+def test_functions_are_short_and_take_few_parameters(package):
     """At most 60 lines and 8 parameters (self aside) a function; click commands are exempt."""
     offenders = []
-    for path in sorted((REPO / "gtrefine").rglob("*.py")):
+    for path in sorted((REPO / package).rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text())):
             if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
                 continue

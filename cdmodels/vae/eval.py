@@ -182,17 +182,15 @@ def evaluate_vae(
     allow_partial: bool = False,
 ) -> dict[str, Any]:
     """Reconstructs ``frames`` frames of ``sequence`` one at a time and scores them in metres
-    against the
-    frame's ``input`` points (the ``data.num_points`` the model encoded) or the ``full`` built
-    frame:
+    against the frame's ``input`` points (the ``data.num_points`` the model encoded) or the
+    ``full`` built frame:
 
     - through the posterior mean (timed: normalise, encode, decode, back to metres; the Table 1
       value);
     - through one latent sample, seeded by the frame number (the path the loss trains);
     - through the posterior mean of *another* frame (the one half the list away), placed with this
       frame's normalisation: a latent the decoder uses scores far worse here than with its own
-      frame;
-      about the same score means the decoder ignores its input (posterior collapse).
+      frame; about the same score means the decoder ignores its input (posterior collapse).
 
     Mean ± std are over frames (population std)."""
     if reference not in REFERENCES:
