@@ -58,7 +58,7 @@ def _new_grid(result: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def _cell(result: dict[str, Any]) -> dict[str, Any]:
+def _grid_cell(result: dict[str, Any]) -> dict[str, Any]:
     """The grid cell of one evaluation: its squared CD and those of the baselines, its loss."""
     return {
         "squared_cd_m2": _squared_cd(result, "completion"),
@@ -94,7 +94,7 @@ def assemble(results: list[dict[str, Any]]) -> dict[str, Any]:
             )
         grid["rows"] += [row] if row not in grid["rows"] else []
         grid["columns"] += [column] if column not in grid["columns"] else []
-        grid["cells"].setdefault(row, {})[column] = _cell(result)
+        grid["cells"].setdefault(row, {})[column] = _grid_cell(result)
     for grid in grids.values():
         missing = [
             f"{row} against {column}"
