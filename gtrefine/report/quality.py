@@ -559,42 +559,46 @@ def _json_safe(value: Any) -> Any:
     return value
 
 
+QUALITY_HEADERS = (
+    "build",
+    "frames",
+    "MME mean",
+    "MME std",
+    "MPV mean (m²)",
+    "MPV std",
+    "planar (%)",
+    "MPV / scan",
+    "MME - scan",
+    "smeared frames",
+    "smeared",
+)
+
+
+def _quality_row(b: dict[str, Any]) -> list[Any]:
+    """One build's row of the terminal table (None where a measure does not apply)."""
+    return [
+        b["build"],
+        b["frames"],
+        b["mme_mean"],
+        b["mme_std"],
+        b["mpv_mean"],
+        b["mpv_std"],
+        None if b["planar_share_mean"] is None else 100 * b["planar_share_mean"],
+        b["mpv_ratio_median"],
+        b["mme_gain_median"],
+        "-" if b["smeared_frames"] is None else b["smeared_frames"],
+        "SMEARED" if b["smeared"] else ("-" if b["smeared_frames"] is None else "no"),
+    ]
+
+
 def format_quality(summary: dict[str, Any]) -> str:
     """The terminal table: one row per build, then its worst frames and any notes."""
     from gtrefine.report.tables import table
 
     settings = summary["settings"]
     alarm = settings["alarm_measure"]
-    headers = [
-        "build",
-        "frames",
-        "MME mean",
-        "MME std",
-        "MPV mean (m²)",
-        "MPV std",
-        "planar (%)",
-        "MPV / scan",
-        "MME - scan",
-        "smeared frames",
-        "smeared",
-    ]
-    body = []
-    for b in summary["builds"]:
-        body.append(
-            [
-                b["build"],
-                b["frames"],
-                b["mme_mean"],
-                b["mme_std"],
-                b["mpv_mean"],
-                b["mpv_std"],
-                None if b["planar_share_mean"] is None else 100 * b["planar_share_mean"],
-                b["mpv_ratio_median"],
-                b["mme_gain_median"],
-                "-" if b["smeared_frames"] is None else b["smeared_frames"],
-                "SMEARED" if b["smeared"] else ("-" if b["smeared_frames"] is None else "no"),
-            ]
-        )
+    headers = list(QUALITY_HEADERS)
+    body = [_quality_row(b) for b in summary["builds"]]
     if any("window_mme_mean" in b for b in summary["builds"]):
         headers += ["window MME", "window MPV"]
         for row, b in zip(body, summary["builds"]):
