@@ -10,10 +10,11 @@ import numpy as np
 import open3d as o3d
 import pytest
 from click.testing import CliRunner
+from scipy.spatial import cKDTree
 
 from gtrefine.cli import main
 from gtrefine.config import ConfigError, to_toml
-from gtrefine.core.geometry import transform_points
+from gtrefine.core.geometry import rotation_angle_deg, transform_points
 from gtrefine.datasets.semantickitti import (
     Sequence,
     camera_to_lidar_poses,
@@ -23,6 +24,14 @@ from gtrefine.datasets.semantickitti import (
 from gtrefine.synth import SynthConfig, load_synth_config, synthesize
 from gtrefine.synth.drift import drifted_poses, relative_errors
 from gtrefine.synth.lidar import Scanner
+from gtrefine.synth.revisits import (
+    REVISIT_MIN_GAP,
+    REVISIT_RADIUS,
+    REVISITS_NAME,
+    read_revisits,
+    revisit_pairs,
+)
+from gtrefine.synth.sequence import plan_route
 
 FRAMES = 8
 # Fewer azimuth steps, a shorter street and a thinner surface than the defaults: same scene kinds,
@@ -361,3 +370,103 @@ def test_synth_corpus_writes_separate_streets_and_names_the_splits(tmp_path):
     assert len(set(scans)) == 3
     refused = CliRunner().invoke(main, command)
     assert refused.exit_code != 0 and "--overwrite" in refused.output
+
+
+# Routes that revisit: out and back along the street, round a block.
+LOOP_SMALL = SynthConfig(
+    beams=16,
+    upper_beams=8,
+    azimuth_steps=300,
+    margin=30.0,
+    ground_half_width=40.0,
+    surface_radius=12.0,
+    surface_spacing=0.1,
+    route="out_and_back",
+    drift_mode="odometry",
+)
+
+
+def _brute_force_revisits(poses: np.ndarray, radius: float, gap: int) -> set[tuple[int, int]]:
+    positions = poses[:, :3, 3]
+    distance = np.linalg.norm(positions[:, None] - positions[None], axis=2)
+    later, earlier = np.nonzero(
+        (distance <= radius)
+        & (np.subtract.outer(np.arange(len(poses)), np.arange(len(poses))) >= gap)
+    )
+    return set(zip(later.tolist(), earlier.tolist()))
+
+
+def test_out_and_back_drives_back_in_the_other_lane_and_lists_every_revisit():
+    config = SynthConfig(route="out_and_back")
+    poses = plan_route(config, 300, seed=1).world_poses
+    pairs = revisit_pairs(poses)
+    found = set(zip(pairs["later"].tolist(), pairs["earlier"].tolist()))
+    assert found == _brute_force_revisits(poses, REVISIT_RADIUS, REVISIT_MIN_GAP)
+    # Back the other way, one lane over (3.3 m, each lane's wander 0.25 m at most).
+    assert np.all(pairs["yaw_deg"] > 160)
+    closest = {}
+    for later, distance in zip(pairs["later"], pairs["distance_m"]):
+        closest[later] = min(distance, closest.get(later, np.inf))
+    closest = np.array(list(closest.values()))
+    assert closest.min() > 2.7 and 3.1 < np.median(closest) < 3.5
+    # The last scan is back beside the first, facing the other way.
+    assert np.linalg.norm(poses[-1, :2, 3]) < 12
+    assert poses[-1, 0, 0] < -0.95
+    # The U-turn is driven slowly: no frame turns by more than 10 degrees or moves 1.2 m.
+    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    assert steps.max() < 1.2
+    turns = [rotation_angle_deg(np.linalg.inv(a) @ b) for a, b in zip(poses[:-1], poses[1:])]
+    assert max(turns) < 10
+
+
+def test_block_centre_line_closes_and_the_drive_comes_round_again():
+    config = SynthConfig(route="block")
+    route = plan_route(config, 1000, seed=2)
+    road = route.road
+    length = config.block_length
+    seam = road.to_world(np.array([length - 0.01, 0.01]), 0.0, 0.0)
+    assert np.linalg.norm(seam[1] - seam[0]) < 0.05  # the two ends meet
+    assert road.to_world(length + 5.0, 2.0, 0.0) == pytest.approx(road.to_world(5.0, 2.0, 0.0))
+    # The road encloses the block once: its area by the shoelace formula is that of a loop of
+    # this length, between a square's (L^2/16) and a circle's (L^2/4 pi).
+    area = 0.5 * abs(np.dot(road.x, np.roll(road.y, -1)) - np.dot(road.y, np.roll(road.x, -1)))
+    assert length**2 / 16 < area < length**2 / (4 * np.pi)
+    poses = route.world_poses
+    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    assert steps.max() < 1.2 and steps.min() > 0.8  # no jump at the seam
+    pairs = revisit_pairs(poses)
+    assert np.all(pairs["yaw_deg"] < 10)  # the same way round
+    lap = int(pairs["later"].min())  # the first scan back at the start, a lap of 800 m later
+    assert 650 < lap < 850 and pairs["earlier"][pairs["later"] == lap].min() == 0
+
+
+def test_loop_street_scans_see_the_same_true_surface_on_the_way_back(tmp_path):
+    folder = synthesize(tmp_path, "00", 70, seed=0, config=LOOP_SMALL)
+    sequence = Sequence(tmp_path, "00", poses_file=folder / "poses_true.txt")
+    pairs = read_revisits(folder / REVISITS_NAME)
+    assert len(pairs["later"]) > 0
+    scene = surface_scene(folder)
+    later, earlier = int(pairs["later"][-1]), int(pairs["earlier"][-1])
+    placed = []
+    for index in (earlier, later):
+        scan = sequence.scan(index)
+        static = ~moving_mask(sequence.labels(index, len(scan)))
+        near = np.linalg.norm(scan[:, :3], axis=1) < 10
+        placed.append(transform_points(scan[static & near, :3], sequence.poses[index]))
+        assert np.median(distance_to(scene, placed[-1])) < 1.5 * LOOP_SMALL.range_noise
+    # Both scans see the same ground and kerbs near them: each one's points lie near the other's.
+    nearest = cKDTree(placed[0]).query(placed[1])[0]
+    assert np.median(nearest) < 0.3
+
+
+def test_route_settings_are_validated():
+    with pytest.raises(ConfigError, match="route"):
+        SynthConfig(route="circle")
+    with pytest.raises(ConfigError, match="block_length"):
+        SynthConfig(route="block", block_length=300.0)
+    with pytest.raises(ConfigError, match="pedestrians"):
+        SynthConfig(route="out_and_back", pedestrians=2)
+
+
+def test_straight_route_writes_no_revisits(root):
+    assert not (root / "sequences" / "00" / REVISITS_NAME).exists()

@@ -11,6 +11,10 @@ from typing import Any
 from gtrefine.config import ConfigError, Section, read_toml
 
 DRIFT_MODES = ("walk", "odometry")
+# "straight": one way along an open street; "out_and_back": out along it, a U-turn, back in the
+# other lane; "block": round and round a closed street (a rounded block of block_length metres).
+ROUTES = ("straight", "out_and_back", "block")
+BLOCK_CORNERS = 0.8  # the block's curvature swings by +-80 % about its mean: four rounded corners
 MAX_SPEED = 50.0  # metres a frame
 
 
@@ -39,6 +43,7 @@ _POSITIVE = (
     "moving_speed_min",
     "surface_spacing",
     "surface_radius",
+    "block_length",
 )
 _NON_NEGATIVE = (
     "min_range",
@@ -89,6 +94,10 @@ class SynthConfig(Section):
     lateral_wander: float = 0.25  # metres, within the lane
     attitude_jitter_deg: float = 0.15  # pitch and roll of the body on its suspension
     frame_period: float = 0.1  # seconds a frame, for times.txt
+    # Route of the drive (ROUTES); the routes that revisit write revisits.parquet, the truth of
+    # which scans see the same place (gtrefine.synth.revisits).
+    route: str = "straight"
+    block_length: float = 800.0  # metres once round the block (route = "block")
     # Road: a gently curving, gently sloping street.
     heading_amplitude_deg: float = 15.0
     heading_wavelength: float = 500.0
@@ -196,6 +205,7 @@ class SynthConfig(Section):
             )
         if self.surface_frames:
             self.surface_range(1)
+        self._check_route()
         if not 0 < self.upper_beams < self.beams:
             raise ConfigError(
                 f"upper_beams = {self.upper_beams}: must be between 1 and beams - 1 = "
@@ -248,6 +258,29 @@ class SynthConfig(Section):
                 f"ground_half_width = {self.ground_half_width}: must reach behind the buildings "
                 f"(> {self.street_half_width + self.setback_max + self.building_depth_max:g} m)"
             )
+
+    def _check_route(self) -> None:
+        if self.route not in ROUTES:
+            raise ConfigError(f"route = {self.route!r}: choose one of {', '.join(ROUTES)}")
+        if self.route == "straight":
+            return
+        movers = [
+            n for n in ("departing_cars", "pedestrians", "cyclists", "trucks") if getattr(self, n)
+        ]
+        if movers:
+            raise ConfigError(
+                f'{movers[0]} = {getattr(self, movers[0])}: movers need route = "straight" '
+                f"(route = {self.route!r} has moving cars only in the lanes the ego car never uses)"
+            )
+        if self.route == "block":
+            tightest = self.block_length / (2 * math.pi * (1 + BLOCK_CORNERS))
+            if tightest < self.ground_half_width + 10:
+                shortest = 2 * math.pi * (1 + BLOCK_CORNERS) * (self.ground_half_width + 10)
+                raise ConfigError(
+                    f"block_length = {self.block_length}: its corners (radius {tightest:.0f} m) "
+                    f"must be wider than ground_half_width + 10 m; use at least "
+                    f"{math.ceil(shortest)}"
+                )
 
     @property
     def road_half_width(self) -> float:

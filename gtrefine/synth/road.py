@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gtrefine.synth.config import SynthConfig
+from gtrefine.synth.config import BLOCK_CORNERS, SynthConfig
 
 TABLE_STEP = 0.25  # metres between tabulated centre-line points
 ROAD, PARKING, SIDEWALK, TERRAIN, LANE_MARKING = 40, 44, 48, 72, 60
@@ -30,6 +30,31 @@ class Road:
     y: np.ndarray
     heading_terms: np.ndarray  # (2, 3) rows of amplitude (rad), wavenumber (rad/m), phase
     grade_terms: np.ndarray  # (3,) grade amplitude, wavenumber (rad/m), phase
+    period: float = 0.0  # length of a closed centre line (s wraps round it); 0: an open street
+
+    @staticmethod
+    def generate_block(config: SynthConfig, rng: np.random.Generator) -> Road:
+        """A closed centre line of ``config.block_length`` metres: the heading turns by 2 pi once
+        round, its rate swinging by +-BLOCK_CORNERS four times (rounded corners), the grade
+        periodic too. One sine of four or more periods closes the loop exactly (its Fourier
+        series has no term of one period); the trapezoid sums' last millimetres are spread."""
+        length = config.block_length
+        phases = rng.uniform(0, 2 * np.pi, size=2)
+        corners = 4 * 2 * np.pi / length
+        heading_terms = np.array([[BLOCK_CORNERS / 4, corners, phases[0]]])
+        waves = max(1, round(length / config.grade_wavelength))
+        grade_terms = np.array([config.grade, 2 * np.pi * waves / length, phases[1]])
+        s = np.linspace(0.0, length, round(length / TABLE_STEP) + 1)
+        road = Road(s, np.zeros_like(s), np.zeros_like(s), heading_terms, grade_terms, length)
+        heading = road.heading(s)
+        steps = np.diff(s)
+        x = np.concatenate(
+            [[0.0], np.cumsum(steps * (np.cos(heading[1:]) + np.cos(heading[:-1])) / 2)]
+        )
+        y = np.concatenate(
+            [[0.0], np.cumsum(steps * (np.sin(heading[1:]) + np.sin(heading[:-1])) / 2)]
+        )
+        return Road(s, x - x[-1] * s / length, y - y[-1] * s / length, *road_terms(road))
 
     @staticmethod
     def generate(config: SynthConfig, s_min: float, s_max: float, rng: np.random.Generator) -> Road:
@@ -54,7 +79,12 @@ class Road:
 
     def heading(self, s: np.ndarray) -> np.ndarray:
         s = np.asarray(s, dtype=np.float64)
-        return sum(a * np.sin(k * s + p) for a, k, p in self.heading_terms)
+        heading = sum(a * np.sin(k * s + p) for a, k, p in self.heading_terms)
+        return heading + 2 * np.pi / self.period * s if self.period else heading
+
+    def wrapped(self, s: np.ndarray) -> np.ndarray:
+        """``s`` on the tabulated centre line: modulo the period of a closed street."""
+        return np.mod(s, self.period) if self.period else s
 
     def elevation(self, s: np.ndarray) -> np.ndarray:
         grade, k, phase = self.grade_terms
@@ -70,8 +100,8 @@ class Road:
         map-frame points."""
         s, d, h = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (s, d, h)))
         heading = self.heading(s)
-        x = np.interp(s, self.s, self.x) - d * np.sin(heading)
-        y = np.interp(s, self.s, self.y) + d * np.cos(heading)
+        x = np.interp(self.wrapped(s), self.s, self.x) - d * np.sin(heading)
+        y = np.interp(self.wrapped(s), self.s, self.y) + d * np.cos(heading)
         return np.stack([x, y, self.elevation(s) + h], axis=-1)
 
     def frame(self, s: float) -> np.ndarray:
@@ -86,6 +116,10 @@ class Road:
         ]
         frame[:3, 3] = self.to_world(s, 0.0, 0.0)
         return frame
+
+
+def road_terms(road: Road) -> tuple[np.ndarray, np.ndarray, float]:
+    return road.heading_terms, road.grade_terms, road.period
 
 
 @dataclass(frozen=True)

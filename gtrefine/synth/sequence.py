@@ -35,6 +35,7 @@ from gtrefine.synth.config import SynthConfig
 from gtrefine.synth.drift import drift_summary, drifted_poses
 from gtrefine.synth.lidar import Scanner
 from gtrefine.synth.movers import motion_truth, movers_along
+from gtrefine.synth.revisits import REVISITS_NAME, revisit_pairs, write_revisits
 from gtrefine.synth.road import CrossSection, Road
 from gtrefine.synth.street import (
     STREAM_DRIFT,
@@ -47,7 +48,13 @@ from gtrefine.synth.street import (
     rng_for,
 )
 from gtrefine.synth.surface import sample_surface, write_surface
-from gtrefine.synth.trajectory import Drive, lidar_poses
+from gtrefine.synth.trajectory import (
+    Drive,
+    block_path,
+    out_and_back_path,
+    poses_along,
+    straight_path,
+)
 
 # per scan, uint8 per point: 0 static, 1 moving now, 2 at rest now but moving at another frame
 MOVED_DIR = "moved"
@@ -117,11 +124,21 @@ class Route:
 
 
 def plan_route(config: SynthConfig, frames: int, seed: int) -> Route:
+    """The drive along ``config.route``: a straight street, out and back along one, or round a
+    block (a closed street of ``block_length`` metres)."""
     drive = Drive.generate(config, rng_for(seed, STREAM_DRIVE))
-    ego_s = drive.along(np.arange(frames, dtype=np.float64))
-    s_min, s_max = -config.margin, float(ego_s[-1]) + config.margin
-    road = Road.generate(config, s_min, s_max, rng_for(seed, STREAM_ROAD))
-    map_poses = lidar_poses(road, CrossSection.of(config), drive, config.sensor_height, frames)
+    if config.route == "block":
+        road = Road.generate_block(config, rng_for(seed, STREAM_ROAD))
+        path = block_path(drive, frames, road.period)
+        s_min, s_max = 0.0, road.period
+    else:
+        path = (out_and_back_path if config.route == "out_and_back" else straight_path)(
+            drive, frames
+        )
+        s_min, s_max = -config.margin, float(path.s.max()) + config.margin
+        road = Road.generate(config, s_min, s_max, rng_for(seed, STREAM_ROAD))
+    ego_s = path.s
+    map_poses = poses_along(road, CrossSection.of(config), path, drive, config.sensor_height)
     map_to_world = np.linalg.inv(map_poses[0])
     world_poses = map_to_world @ map_poses
     world_poses[0] = np.eye(4)
@@ -205,6 +222,8 @@ def write_sequence(
         rng_for(seed, STREAM_SURFACE),
     )
     write_surface(folder / "surface.npz", static, samples, sample_labels)
+    if config.route != "straight":
+        write_revisits(folder / REVISITS_NAME, revisit_pairs(true_poses))
     title = (
         f"synthetic sequence {seq}: {frames} frames, seed {seed}, gtrefine {__version__} "
         "(reproduce with gtrefine synth OUT --seq SS --frames N --seed S --config this-file)"

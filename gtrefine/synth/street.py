@@ -87,18 +87,26 @@ class Street:
         map frame."""
         placed = []
         for car in self.moving_cars:
-            s = car.s0 + car.velocity * frame
-            if self.s_min + 3 < s < self.s_max - 3 and abs(s - centre_s) < reach:
+            s = self.road.wrapped(car.s0 + car.velocity * frame)
+            if self.visible(s, centre_s, reach):
                 yaw = 0.0 if car.velocity > 0 else math.pi
                 placed.append(
                     car.mesh.transformed(self.placement(s, car.d, yaw, follow_slope=True))
                 )
         for mover in self.movers:
             s, d, moving = mover.state(frame)
-            if self.s_min + 3 < s < self.s_max - 3 and abs(s - centre_s) < reach:
+            if self.visible(s, centre_s, reach):
                 pose = self.placement(s, d, mover.yaw(), follow_slope=True)
                 placed.append(mover.labelled(moving).transformed(pose))
         return concatenate(placed)
+
+    def visible(self, s: float, centre_s: float, reach: float) -> bool:
+        """Whether a car at ``s`` is on the street and within ``reach`` of ``centre_s``; round a
+        closed street, both ways round."""
+        period = self.road.period
+        if period:
+            return abs((s - centre_s + period / 2) % period - period / 2) < reach
+        return self.s_min + 3 < s < self.s_max - 3 and abs(s - centre_s) < reach
 
 
 def rng_for(seed: int, *stream: int) -> np.random.Generator:
@@ -546,7 +554,13 @@ def moving_cars(
     lanes += [((k + 0.5) * config.lane_width, -1.0) for k in range(config.lanes_per_direction)]
     for d, direction in lanes:
         own_lane = abs(d - ego_lane) < config.lane_width / 2
-        if own_lane:
+        if config.route != "straight" and (
+            own_lane or (config.route == "out_and_back" and abs(d + ego_lane) < 0.01)
+        ):
+            continue  # a car in a lane the ego car drives in again would meet it
+        if config.route == "block":
+            low, high = s_min, s_max  # round the block: s wraps (Street.moving_mesh)
+        elif own_lane:
             low, high = ego_s0 + 25.0, s_max
         elif direction > 0:
             low, high = s_min - span, s_max
