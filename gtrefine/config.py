@@ -219,11 +219,32 @@ class PoseConfig(Section):
     )
     graph_neighbors: int = 5  # graph method: each scan is registered with its next K scans
     reference_scans: int = 3  # sequential method: the union of this many last refined scans
+    # Loop closures (graph method, gtrefine.pipeline.loops): places the drive revisits, found by
+    # MapClosures among local maps of loop_map_length metres of drive, verified by GICP.
+    loop_closures: bool = True
+    loop_map_length: float = 40.0
+    loop_min_fitness: float = 0.3  # share of the earlier map's structure matched within voxel
+    loop_max_residual: float = (
+        0.3  # metres: a closure the optimised graph disagrees with is dropped
+    )
+    # Weak factors from the dataset's poses between scans this many apart (0: none).
+    dataset_factor_span: int = 0
+    dataset_factor_sigma: float = 1.0  # metres (and 1 degree per metre) of error over a span
 
     def __post_init__(self) -> None:
         self._choice("backend", POSE_BACKENDS)
         self._at_least(1, "max_iterations", "graph_neighbors", "reference_scans")
-        self._positive("crop_radius", "voxel", "max_correspondence")
+        self._positive(
+            "crop_radius",
+            "voxel",
+            "max_correspondence",
+            "loop_map_length",
+            "loop_max_residual",
+            "dataset_factor_sigma",
+        )
+        self._at_least(0, "dataset_factor_span")
+        if not 0 < self.loop_min_fitness <= 1:
+            raise ConfigError(f"loop_min_fitness = {self.loop_min_fitness}: must be in (0, 1]")
         if self.covariance_neighbors < 3:
             raise ConfigError(
                 f"covariance_neighbors = {self.covariance_neighbors}: must be >= 3 (a covariance "

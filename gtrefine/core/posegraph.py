@@ -4,7 +4,10 @@ Nodes are the LiDAR poses (scan frame -> world). An edge says where scan ``sourc
 frame of scan ``target``: ``transform`` ~ inv(pose[target]) @ pose[source], weighted by its 6x6
 information matrix. Edges between consecutive scans are odometry edges; longer ones are loop
 edges, which a robust kernel (Open3D's line process, as Geman-McClure) down-weights, and prunes
-where they disagree with the rest.
+where they disagree with the rest. Two more kinds of edge: loop closures (``kind = "closure"``,
+between local maps of places the drive revisits), each with its own Cauchy kernel and never
+pruned here (the caller judges them by their residuals), and weak long-range factors from the
+dataset's poses (``kind = "dataset"``), plain Gaussian.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from typing import Any
 import numpy as np
 
 PRUNE_THRESHOLD = 0.25  # Open3D's edge_prune_threshold: loop edges weighted less are dropped
+EDGE_KINDS = ("registration", "closure", "dataset")
 
 
 @dataclass(frozen=True)
@@ -25,10 +29,17 @@ class Edge:
     target: int
     transform: np.ndarray  # (4, 4): source scan frame -> target scan frame
     information: np.ndarray  # (6, 6)
+    kind: str = "registration"  # EDGE_KINDS
+    kernel_m: float = 0.0  # closures: the Cauchy kernel's scale, metres of translation residual
 
     @property
     def is_odometry(self) -> bool:
-        return self.target == self.source + 1
+        return self.kind == "registration" and self.target == self.source + 1
+
+    @property
+    def is_loop(self) -> bool:
+        """A registration between scans further apart, under the line-process kernel."""
+        return self.kind == "registration" and not self.is_odometry
 
 
 def uncovered_gaps(count: int, edges: list[Edge]) -> list[int]:
@@ -48,7 +59,7 @@ def _robust_scale(edges: list[Edge], max_correspondence: float) -> float:
     weight mu = preference (1) * max_correspondence**2 * the mean correspondence count of the loop
     edges (their information[5, 5]), c = sqrt(mu). Its line process l = (mu / (mu + e' I e))**2 is
     the Geman-McClure weight (Black and Rangarajan's duality), so the kernel is Open3D's."""
-    counts = [e.information[5, 5] for e in edges if not e.is_odometry]
+    counts = [e.information[5, 5] for e in edges if e.is_loop]
     return math.sqrt(max_correspondence**2 * float(np.mean(counts))) if counts else 1.0
 
 
@@ -88,8 +99,13 @@ def _solve(
         information = np.asarray(edge.information, dtype=np.float64)
         information = 0.5 * (information + information.T)
         noise = gtsam.noiseModel.Gaussian.Information(information)
-        if not edge.is_odometry:
+        if edge.is_loop:
             noise = gtsam.noiseModel.Robust.Create(kernel, noise)
+        elif edge.kind == "closure":  # whitened: kernel_m times the root of the inlier count
+            scale = edge.kernel_m * math.sqrt(max(information[5, 5], 1.0))
+            noise = gtsam.noiseModel.Robust.Create(
+                gtsam.noiseModel.mEstimator.Cauchy.Create(scale), noise
+            )
         factor = gtsam.BetweenFactorPose3(edge.target, edge.source, measured, noise)
         graph.add(factor)
         factors.append((factor, information))
@@ -134,7 +150,7 @@ def optimize(
     scale = _robust_scale(edges, max_correspondence)
     poses, squared = _solve(initial, edges, scale, anchor, on_iteration)
     weight = (scale**2 / (scale**2 + squared)) ** 2
-    kept = [e for e, w in zip(edges, weight) if e.is_odometry or w >= PRUNE_THRESHOLD]
+    kept = [e for e, w in zip(edges, weight) if not e.is_loop or w >= PRUNE_THRESHOLD]
     if len(kept) < len(edges):
         poses, _ = _solve(initial, kept, scale, anchor, on_iteration)
     # The prior holds the anchor to a micrometre; place the solution so that it holds exactly.

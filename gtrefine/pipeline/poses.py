@@ -49,6 +49,7 @@ from gtrefine.core.posegraph import Edge, optimize, uncovered_gaps
 from gtrefine.datasets import LidarSequence, SequenceSource, sequence_name
 from gtrefine.errors import PoseError
 from gtrefine.io.atomic import atomic_write_parquet, atomic_write_text
+from gtrefine.io.closure_log import CLOSURE_LOG_NAME, closure_table
 from gtrefine.io.dynamic_masks import DynamicMasks
 from gtrefine.io.names import plain_name
 from gtrefine.io.provenance import code_version, file_sha256
@@ -64,6 +65,7 @@ from gtrefine.io.registration_log import REASONS, REGISTRATION_LOG_NAME, Registr
 from gtrefine.io.safe import real_dir, refuse_links_inside
 from gtrefine.pipeline.dynamics import DYNAMICS_DIR, DynamicsJob, run_dynamics
 from gtrefine.pipeline.job import ResumableJob
+from gtrefine.pipeline.loops import Closure, close_loops, dataset_edges, find_closures
 from gtrefine.pipeline.odometry import kiss_icp_poses
 from gtrefine.pipeline.options import RunOptions
 from gtrefine.pipeline.pose_check import CHECK_NAME, smear_check
@@ -292,11 +294,17 @@ def graph_chunk(
     return len(sources), scan_errors
 
 
+GRAPH_ONLY_KEYS = ("loop_", "dataset_factor_")  # [poses] keys the registrations do not read
+
+
 def _chunk_key(config: GtConfig, inputs: dict[str, Any]) -> str:
-    """What a chunk's registrations depend on: the pose settings and the inputs."""
-    text = json.dumps(
-        {"config": config.pose_settings(), "inputs": inputs}, sort_keys=True, default=str
-    )
+    """What a chunk's registrations depend on: the pose settings (but the loop closures' and the
+    dataset factors', which only the graph reads) and the inputs."""
+    settings = config.pose_settings()
+    settings["poses"] = {
+        k: v for k, v in settings["poses"].items() if not k.startswith(GRAPH_ONLY_KEYS)
+    }
+    text = json.dumps({"config": settings, "inputs": inputs}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -601,9 +609,11 @@ class PoseRefinement:
 
     def register(self) -> None:
         """The poses and every registration made for them, by the chosen method."""
+        self.closures: list[Closure] = []
         if self.method == "graph":
             self.register_graph()
             self.optimise_graph()
+            self.close_loops()
         elif self.method == "sequential":
             self.poses, self.registrations, self.details = sequential_poses(
                 self.sequence, self.config, self.options.progress, self.dynamic
@@ -678,6 +688,7 @@ class PoseRefinement:
                 if len(sequence) > 1
                 else sequence.poses.copy()
             )
+        self.edges = edges
         self.details = {
             "edges": len(edges),
             "bridged_gaps": gaps,
@@ -686,6 +697,45 @@ class PoseRefinement:
             "phases_s": {
                 "registrations": round(registered_at - self.phase_started, 3),
                 "optimisation": round(time.time() - registered_at, 3),
+            },
+        }
+
+    def close_loops(self) -> None:
+        """Loop closures on the graph's poses (:mod:`gtrefine.pipeline.loops`; ``[poses]
+        loop_closures``) and the weak dataset factors (``[poses] dataset_factor_span``), then the
+        graph solved again with them; without either, the poses stay as they are."""
+        poses_config, sequence, progress = self.config.poses, self.sequence, self.options.progress
+        extra = dataset_edges(sequence.poses, self.config)
+        if not (poses_config.loop_closures and len(sequence) > 1) and not extra:
+            return
+        started, maps = time.time(), 0
+        if poses_config.loop_closures and len(sequence) > 1:
+            description = f"poses (graph) seq {sequence.name}: loop closures (local maps)"
+            with progress_bar(progress, len(sequence), description) as bar:
+                self.closures, maps = find_closures(
+                    sequence, self.poses, self.config, self.dynamic, lambda: bar.update(1)
+                )
+        searched = time.time()
+        description = f"poses (graph) seq {sequence.name}: optimisation with closures"
+        with progress_bar(progress, None, description, unit="iteration") as bar:
+
+            def on_iteration(iteration: int, error: float) -> None:
+                bar.update(1)
+
+            self.poses, solves = close_loops(
+                self.poses, self.edges + extra, self.closures, self.config, on_iteration
+            )
+        reasons = Counter(c.reason for c in self.closures)
+        self.details["loops"] = {
+            "local_maps": maps,
+            "candidates": len(self.closures),
+            "accepted": sum(c.accepted for c in self.closures),
+            "by_reason": dict(sorted(reasons.items())),
+            "dataset_factors": len(extra),
+            "solves": solves,
+            "phases_s": {
+                "search": round(searched - started, 3),
+                "optimisation": round(time.time() - searched, 3),
             },
         }
 
@@ -704,6 +754,9 @@ class PoseRefinement:
                 None if method == "kiss-icp" else self.poses,
             )
             atomic_write_parquet(self.folder / REGISTRATION_LOG_NAME, table)
+            if method == "graph" and self.config.poses.loop_closures:
+                closures = closure_table(sequence.name, self.closures)
+                atomic_write_parquet(self.folder / CLOSURE_LOG_NAME, closures)
             bar.update(1)
             sequence.write_poses(self.folder / POSES_NAME, self.poses)
             bar.update(1)
@@ -748,6 +801,11 @@ class PoseRefinement:
                     "poses": POSES_NAME,
                     "poses_sha256": file_sha256(self.folder / POSES_NAME),
                     "registration_log": REGISTRATION_LOG_NAME,
+                    **(
+                        {"loop_closures": CLOSURE_LOG_NAME}
+                        if graph and self.config.poses.loop_closures
+                        else {}
+                    ),
                 },
                 "registrations": {
                     "total": len(registrations),
