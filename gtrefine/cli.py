@@ -391,6 +391,7 @@ def inspect_command(out, seq, name, frame, as_json) -> None:
 
 
 def _inspect_registrations(folder: Path, log_path: Path, scan: int | None, as_json: bool) -> None:
+    from gtrefine.io.closure_log import closure_rows, format_closure_summary, summarize_closures
     from gtrefine.io.registration_log import (
         read_registration_log,
         scan_rows,
@@ -402,20 +403,45 @@ def _inspect_registrations(folder: Path, log_path: Path, scan: int | None, as_js
         log = read_registration_log(log_path)
     except MissingOutput as error:
         _fail(f"{folder} points to its registration log, but: {error}")
+    closures = _closure_log(log_path)
     if scan is not None:
         rows = scan_rows(log, scan)
         if not rows:
             _fail(f"{log_path}: no registration involves scan {scan}")
-        click.echo(json_text(rows) if as_json else format_registration_rows(rows))
+        if as_json:  # the registrations only, as before loop closures; the summary has those
+            click.echo(json_text(rows))
+            return
+        loop_rows = closure_rows(closures, scan) if closures is not None else []
+        click.echo(format_registration_rows(rows))
+        for row in loop_rows:
+            click.echo(
+                f"loop closure: map {row['query_map']} (scans {row['query_first']}-"
+                f"{row['query_last']}) with map {row['reference_map']} (scans "
+                f"{row['reference_first']}-{row['reference_last']}), {row['proposed_by']}: "
+                f"{row['reason']}, fitness {row['fitness']:.3f}"
+            )
         return
     summary = summarize_registrations(log)
+    loops = summarize_closures(closures) if closures is not None else None
     if as_json:
-        click.echo(json_text({"registration_log": str(log_path), **summary}))
+        click.echo(
+            json_text({"registration_log": str(log_path), **summary, "loop_closures": loops})
+        )
         return
     click.echo(
         f"{folder} is built pose-only on poses refined once per sequence; their log is {log_path}"
     )
     click.echo(format_registration_summary(summary))
+    if loops is not None:
+        click.echo(format_closure_summary(loops))
+
+
+def _closure_log(log_path: Path):
+    """The loop closure log beside a registration log, None where the refinement made none."""
+    from gtrefine.io.closure_log import CLOSURE_LOG_NAME, read_closure_log
+
+    path = log_path.parent / CLOSURE_LOG_NAME
+    return read_closure_log(path) if path.is_file() else None
 
 
 @main.command()

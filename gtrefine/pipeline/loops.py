@@ -17,7 +17,9 @@ fine (COARSE_CORRESPONDENCES, then ``[poses] max_correspondence``), and accepted
 the reference map's structure (its points STRUCTURE_HEIGHT or more above the anchor sensor:
 facades, trees, poles, not the ground, which matches almost anywhere) that lands within ``[poses]
 voxel`` of a query point reaches ``[poses] loop_min_fitness``. Accepted closures join the graph as
-between-factors of the two anchors under a Cauchy kernel (:mod:`gtrefine.core.posegraph`); after
+between-factors of the two anchors under a Cauchy kernel of ``[poses] loop_max_residual`` metres
+(:mod:`gtrefine.core.posegraph`; not redescending, so that closures far from the graph's poses
+still pull them in); after
 the solve, the closure the graph disagrees with most (residual above ``[poses]
 loop_max_residual``) is dropped and the graph solved again, until every closure left agrees.
 
@@ -46,7 +48,6 @@ LOOP_SEARCH_RADIUS = 10.0  # metres between the optimised positions of scans of 
 COARSE_CORRESPONDENCES = (3.0, 1.5)  # metres: the GICP stages before the fine one
 MAP_CLOSURES_SKIP = 3  # MapClosures compares maps more than this many apart
 STRUCTURE_HEIGHT = 0.5  # metres above the anchor sensor (about 2.2 m above the road)
-CLOSURE_KERNEL_M = 1.0  # the Cauchy kernel's scale on a closure's translation residual
 MAX_ROUNDS = 8  # solves that may each drop the closure the graph disagrees with most
 CLOSURE_REASONS = (
     "ok",
@@ -88,10 +89,9 @@ class Closure:
     residual_translation: float = float("nan")
     residual_rotation_deg: float = float("nan")
 
-    def edge(self) -> Edge:
-        return Edge(
-            self.source, self.target, self.transform, self.information, "closure", CLOSURE_KERNEL_M
-        )
+    def edge(self, kernel_m: float) -> Edge:
+        """The closure as a graph edge under a Cauchy kernel of ``kernel_m`` metres."""
+        return Edge(self.source, self.target, self.transform, self.information, "closure", kernel_m)
 
 
 def local_maps(
@@ -253,13 +253,13 @@ def close_loops(
     without them), dropping the closure the graph disagrees with most while it is beyond
     ``[poses] loop_max_residual``; returns (poses, solves). Closures dropped are marked
     ``inconsistent``; every closure gets its residual against the final poses."""
-    limit = config.poses.loop_max_residual
+    limit = kernel = config.poses.loop_max_residual
     kept = [c for c in closures if c.accepted]
     poses, solves = initial, 0
     while kept:
         poses = optimize(
             initial,
-            edges + [c.edge() for c in kept],
+            edges + [c.edge(kernel) for c in kept],
             config.poses.max_correspondence,
             anchor=0,
             on_iteration=on_iteration,
