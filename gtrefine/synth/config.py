@@ -172,6 +172,7 @@ class SynthConfig(Section):
     def validate(self) -> None:
         self._check_each_value()
         self._check_choices_and_relations()
+        self._check_route()
 
     def _check_each_value(self) -> None:
         """Each value on its own: finite, of the right sign, within its bounds."""
@@ -205,7 +206,6 @@ class SynthConfig(Section):
             )
         if self.surface_frames:
             self.surface_range(1)
-        self._check_route()
         if not 0 < self.upper_beams < self.beams:
             raise ConfigError(
                 f"upper_beams = {self.upper_beams}: must be between 1 and beams - 1 = "

@@ -202,12 +202,7 @@ def write_sequence(
         truth = motion_truth(labels, movers, frame, frames)
         write_new_file(folder / MOVED_DIR / f"{frame:06d}.bin", truth.tobytes())
 
-    atomic_write_text(folder / "calib.txt", calibration_text(seq))
-    tr = read_calib(folder / "calib.txt").Tr
-    write_camera_poses(
-        folder / "poses.txt", lidar_to_camera_poses(written_poses(true_poses, config, seed), tr)
-    )
-    write_camera_poses(folder / "poses_true.txt", lidar_to_camera_poses(true_poses, tr))
+    write_poses(folder, seq, true_poses, config, seed)
     atomic_write_text(
         folder / "times.txt",
         "".join(f"{frame * config.frame_period:.6e}\n" for frame in range(frames)),
@@ -222,13 +217,26 @@ def write_sequence(
         rng_for(seed, STREAM_SURFACE),
     )
     write_surface(folder / "surface.npz", static, samples, sample_labels)
-    if config.route != "straight":
-        write_revisits(folder / REVISITS_NAME, revisit_pairs(true_poses))
     title = (
         f"synthetic sequence {seq}: {frames} frames, seed {seed}, gtrefine {__version__} "
         "(reproduce with gtrefine synth OUT --seq SS --frames N --seed S --config this-file)"
     )
     atomic_write_text(folder / "synth.toml", to_toml(config, title))
+
+
+def write_poses(
+    folder: Path, seq: str, true_poses: np.ndarray, config: SynthConfig, seed: int
+) -> None:
+    """calib.txt, poses.txt (drifting), poses_true.txt, and on routes that revisit the truth of
+    which scans see the same place (revisits.parquet)."""
+    atomic_write_text(folder / "calib.txt", calibration_text(seq))
+    tr = read_calib(folder / "calib.txt").Tr
+    write_camera_poses(
+        folder / "poses.txt", lidar_to_camera_poses(written_poses(true_poses, config, seed), tr)
+    )
+    write_camera_poses(folder / "poses_true.txt", lidar_to_camera_poses(true_poses, tr))
+    if config.route != "straight":
+        write_revisits(folder / REVISITS_NAME, revisit_pairs(true_poses))
 
 
 def sequence_drift(folder: str | os.PathLike, half_window: int = 17) -> dict[str, dict[str, float]]:
