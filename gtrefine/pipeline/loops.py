@@ -94,6 +94,18 @@ class Closure:
         return Edge(self.source, self.target, self.transform, self.information, "closure", kernel_m)
 
 
+def map_bounds(poses: np.ndarray, length: float) -> list[tuple[int, int]]:
+    """(anchor, last scan) of each local map: a map ends where the drive has left its anchor by
+    ``length`` metres (and at the last scan); the next one starts at that scan."""
+    bounds, anchor = [], 0
+    for scan in range(1, len(poses)):
+        away = translation_norm(np.linalg.inv(poses[anchor]) @ poses[scan])
+        if away > length or scan == len(poses) - 1:
+            bounds.append((anchor, scan))
+            anchor = scan
+    return bounds or [(0, len(poses) - 1)]
+
+
 def local_maps(
     sequence: LidarSequence,
     poses: np.ndarray,
@@ -101,27 +113,43 @@ def local_maps(
     dynamic: DynamicMasks | None = None,
     on_scan: Callable[[], None] | None = None,
 ) -> Iterator[LocalMap]:
-    """The local maps of the drive, in order, each finished when the drive has left its anchor by
-    ``[poses] loop_map_length`` metres (and at the last scan); the next one starts at that scan.
-    A scan that cannot be read adds nothing (the registrations reported it)."""
-    length, voxel = config.poses.loop_map_length, config.poses.voxel
-    anchor, parts, index = 0, [], 0
-    for scan in range(len(sequence)):
-        try:
-            points = full_scan_points(sequence, scan, config.scan, LOCAL_MAP_RADIUS, dynamic)
-        except Exception:  # noqa: BLE001 - a scan that cannot be read is already in failed_scans
-            points = np.zeros((0, 3))
-        points = voxel_downsample(points, voxel)
-        to_anchor = np.linalg.inv(poses[anchor]) @ poses[scan]
-        parts.append(transform_points(points, to_anchor).astype(np.float32))
-        if len(parts) > 8:  # keep the map voxelized as it grows
-            parts = [voxel_downsample(np.concatenate(parts).astype(np.float64), voxel)]
-        if on_scan is not None:
-            on_scan()
-        if translation_norm(to_anchor) > length or scan == len(sequence) - 1:
-            cloud = voxel_downsample(np.concatenate(parts).astype(np.float64), voxel)
-            yield LocalMap(index, anchor, scan, cloud.astype(np.float32))
-            index, anchor, parts = index + 1, scan, [points.astype(np.float32)]
+    """The local maps of :func:`map_bounds`, in order, each built as the scans stream past. A scan
+    that cannot be read adds nothing (the registrations reported it)."""
+    voxel = config.poses.voxel
+    bounds = map_bounds(poses, config.poses.loop_map_length)
+    shared = None  # a map's anchor scan is also the last scan of the map before
+    for index, (anchor, last) in enumerate(bounds):
+        parts = [] if shared is None else [shared]
+        for scan in range(anchor + (shared is not None), last + 1):
+            try:
+                points = full_scan_points(sequence, scan, config.scan, LOCAL_MAP_RADIUS, dynamic)
+            except Exception:  # noqa: BLE001 - a scan that cannot be read is in failed_scans
+                points = np.zeros((0, 3))
+            points = voxel_downsample(points, voxel)
+            to_anchor = np.linalg.inv(poses[anchor]) @ poses[scan]
+            parts.append(transform_points(points, to_anchor).astype(np.float32))
+            if len(parts) > 8:  # keep the map voxelized as it grows
+                parts = [voxel_downsample(np.concatenate(parts).astype(np.float64), voxel)]
+            if scan == last:
+                shared = points.astype(np.float32)
+            if on_scan is not None:
+                on_scan()
+        cloud = voxel_downsample(np.concatenate(parts).astype(np.float64), voxel)
+        yield LocalMap(index, anchor, last, cloud.astype(np.float32))
+
+
+def could_close(poses: np.ndarray, bounds: list[tuple[int, int]]) -> bool:
+    """Whether any candidate is possible: maps far enough apart for MapClosures, or earlier maps,
+    not adjacent, within LOOP_SEARCH_RADIUS."""
+    if len(bounds) > MAP_CLOSURES_SKIP + 1:
+        return True
+    positions = poses[:, :3, 3]
+    for q, (anchor, last) in enumerate(bounds):
+        for r_anchor, r_last in bounds[: max(0, q - 1)]:
+            here, there = positions[anchor : last + 1], positions[r_anchor : r_last + 1]
+            if np.min(np.linalg.norm(here[:, None] - there[None], axis=2)) < LOOP_SEARCH_RADIUS:
+                return True
+    return False
 
 
 def verify(closure: Closure, reference: LocalMap, query: LocalMap, config: GtConfig) -> Closure:
@@ -205,6 +233,8 @@ def find_closures(
     from map_closures.config import MapClosuresConfig
     from map_closures.map_closures import MapClosures
 
+    if not could_close(poses, map_bounds(poses, config.poses.loop_map_length)):
+        return [], len(map_bounds(poses, config.poses.loop_map_length))
     detector = MapClosures(MapClosuresConfig())
     inliers_threshold = MapClosuresConfig().inliers_threshold
     maps: list[LocalMap] = []
