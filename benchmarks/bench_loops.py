@@ -11,14 +11,17 @@ registrations are made once: the later runs reuse DIR/without's chunks (their ke
 loop settings out). Prints, against the true poses:
 
 - ATE: RMSE of the sensor positions after the rigid (rotation + translation, no scale)
-  alignment that minimises it (Kabsch/Umeyama without scale);
+  alignment that minimises it (Kabsch/Umeyama without scale), in 3D, horizontally and
+  vertically;
 - revisit error: over the true revisit pairs of ``revisits.parquet``, the translation error of
   the later scan's pose relative to the earlier one (mean and max): how far apart the two
   passes of one place lie;
 - closures: accepted closures that are true (their transform within 0.3 m and 1 degree of the
   true relative pose of the two anchors) and false (the others);
 - revisits closed: the share of scans with a true revisit whose local map is joined by an
-  accepted true closure to a map holding one of its true partners.
+  accepted true closure to a map holding one of its true partners;
+- wall time and peak RSS (kB from ``getrusage``: the largest single process of the run's tree)
+  of each ``gtrefine poses`` run.
 
 One JSON line at the end.
 """
@@ -47,22 +50,33 @@ surface_frames = "0:10"
 TRUE_CLOSURE_M, TRUE_CLOSURE_DEG = 0.3, 1.0
 
 
-def gtrefine(*arguments: str) -> float:
+PEAK_RSS = (  # runs the command and prints the peak RSS (kB) of its whole process tree
+    "import resource, subprocess, sys; subprocess.run(sys.argv[1:], check=True, "
+    "stdout=subprocess.DEVNULL); print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)"
+)
+
+
+def gtrefine(*arguments: str) -> tuple[float, float]:
+    """(wall seconds, peak RSS in MB of the largest process of its tree) of a gtrefine command."""
     started = time.time()
     command = [str(Path(sys.executable).with_name("gtrefine")), *arguments]
-    subprocess.run(command, check=True, stdout=subprocess.DEVNULL)
-    return round(time.time() - started, 1)
+    done = subprocess.run(
+        [sys.executable, "-c", PEAK_RSS, *command], check=True, capture_output=True, text=True
+    )
+    return round(time.time() - started, 1), round(int(done.stdout.split()[-1]) / 1024, 1)
 
 
-def ate(estimate: np.ndarray, truth: np.ndarray) -> float:
-    """RMSE of positions after the best rigid alignment of ``estimate`` onto ``truth``."""
+def ate(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float, float]:
+    """RMSE of positions after the best rigid alignment of ``estimate`` onto ``truth``: in 3D,
+    horizontally (x, y of the world frame, the first scan's) and vertically."""
     a, b = estimate[:, :3, 3], truth[:, :3, 3]
     ca, cb = a.mean(axis=0), b.mean(axis=0)
     u, _, vt = np.linalg.svd((b - cb).T @ (a - ca))
     d = np.sign(np.linalg.det(u @ vt))
     rotation = u @ np.diag([1.0, 1.0, d]) @ vt
-    aligned = (a - ca) @ rotation.T + cb
-    return float(np.sqrt(np.mean(np.sum((aligned - b) ** 2, axis=1))))
+    squared = ((a - ca) @ rotation.T + cb - b) ** 2
+    rmse = [np.sqrt(np.mean(np.sum(part, axis=1))) for part in (squared, squared[:, :2])]
+    return float(rmse[0]), float(rmse[1]), float(np.sqrt(np.mean(squared[:, 2])))
 
 
 def revisit_errors(estimate: np.ndarray, truth: np.ndarray, pairs: dict) -> np.ndarray:
@@ -135,7 +149,7 @@ def main() -> None:
     if not (folder / "synth.toml").is_file():
         config = out / "loop_synth.toml"
         config.write_text(LOOP_SYNTH.format(route=args.route))
-        times["synth_s"] = gtrefine(
+        times["synth_s"], _ = gtrefine(
             "synth", str(root), "--seq", "00", "--frames", str(args.frames),
             "--seed", str(args.seed), "--config", str(config), "--overwrite",
         )  # fmt: skip
@@ -150,7 +164,7 @@ def main() -> None:
             )
         settings = out / f"{name}.toml"
         settings.write_text(text)
-        times[f"{name}_s"] = gtrefine(
+        times[f"{name}_s"], times[f"{name}_peak_rss_mb"] = gtrefine(
             "poses", "--root", str(root), "--seq", "00", "--out", str(out / name),
             "--workers", str(args.workers), "--config", str(settings),
         )  # fmt: skip
@@ -168,18 +182,25 @@ def main() -> None:
         f"{args.route} street, {args.frames} scans of 32 x 900 rays, seed {args.seed}, "
         f"odometry-like drift 0.5; {len(pairs['later'])} true revisit pairs"
     )
-    print(f"{'poses':<22}{'ATE (m)':>10}{'revisit mean (m)':>18}{'revisit max (m)':>17}")
+    print(
+        f"{'poses':<22}{'ATE (m)':>10}{'ATE xy (m)':>12}{'ATE z (m)':>11}{'revisit mean (m)':>18}"
+        f"{'revisit max (m)':>17}"
+    )
     figures = {}
     for name, poses in estimates.items():
         errors = revisit_errors(poses, truth, pairs)
+        total, horizontal, vertical = ate(poses, truth)
         figures[name] = {
-            "ate_m": round(ate(poses, truth), 4),
+            "ate_m": round(total, 4),
+            "ate_xy_m": round(horizontal, 4),
+            "ate_z_m": round(vertical, 4),
             "revisit_mean_m": round(float(errors.mean()), 4),
             "revisit_max_m": round(float(errors.max()), 4),
         }
         row = figures[name]
         print(
-            f"{name:<22}{row['ate_m']:>10.4f}{row['revisit_mean_m']:>18.4f}"
+            f"{name:<22}{row['ate_m']:>10.4f}{row['ate_xy_m']:>12.4f}{row['ate_z_m']:>11.4f}"
+            f"{row['revisit_mean_m']:>18.4f}"
             f"{row['revisit_max_m']:>17.4f}"
         )
     closures = closure_figures(out / "with" / "poses" / "00", truth, pairs)
@@ -192,6 +213,7 @@ def main() -> None:
     manifest = json.loads((out / "with" / "poses" / "00" / "poses_manifest.json").read_text())
     loops = manifest.get("graph", {}).get("loops", {})
     print(f"loop step: {json.dumps(loops)}")
+    print(f"wall and peak RSS (largest process of each run): {json.dumps(times)}")
     print(json.dumps({"frames": args.frames, "route": args.route, "times": times,
                       "poses": figures, "closures": closures, "loops": loops}))  # fmt: skip
 
