@@ -233,8 +233,9 @@ def find_closures(
     from map_closures.config import MapClosuresConfig
     from map_closures.map_closures import MapClosures
 
-    if not could_close(poses, map_bounds(poses, config.poses.loop_map_length)):
-        return [], len(map_bounds(poses, config.poses.loop_map_length))
+    bounds = map_bounds(poses, config.poses.loop_map_length)
+    if not could_close(poses, bounds):
+        return [], len(bounds)  # no scan read
     detector = MapClosures(MapClosuresConfig())
     inliers_threshold = MapClosuresConfig().inliers_threshold
     maps: list[LocalMap] = []
