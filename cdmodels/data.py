@@ -38,6 +38,9 @@ class DataConfig:
     )
     seed: int = 0
     num_workers: int = 2  # DataLoader worker processes; 0 reads in the training process
+    # Training frames turned by a random angle about the sensor's vertical axis (a street seen
+    # heading any way); validation frames are never turned.
+    rotate: bool = False
 
     def __post_init__(self) -> None:
         if self.num_points < 1:
@@ -162,6 +165,14 @@ def spread_frames(count: int, available: int) -> np.ndarray:
     return np.unique(np.linspace(0, available - 1, count).round().astype(int))
 
 
+def rotate_about_z(points: np.ndarray, angle: float) -> np.ndarray:
+    """(N, 3) points turned by ``angle`` radians about the z axis through the origin (the sensor),
+    counter-clockwise seen from above."""
+    c, s = np.cos(angle), np.sin(angle)
+    rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=points.dtype)
+    return points @ rotation.T
+
+
 def sample_points(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
     """``count`` points of (N, 3): without replacement when N >= count, else all N plus random
     repeats."""
@@ -196,13 +207,20 @@ class EpochSeededFrames(Dataset):
 
 class PointCloudDataset(EpochSeededFrames):
     """Item i: ``{"points": (num_points, 3) float32 tensor in metres, "sequence": str, "frame":
-    int}``."""
+    int}``; with ``rotate``, turned about the sensor's z axis by an angle drawn for (seed, epoch,
+    sequence, frame)."""
 
     def __init__(
-        self, index: FrameIndex, num_points: int, seed: int, fixed_epoch: int | None = None
+        self,
+        index: FrameIndex,
+        num_points: int,
+        seed: int,
+        fixed_epoch: int | None = None,
+        rotate: bool = False,
     ):
         super().__init__(index, seed, fixed_epoch)
         self.num_points = num_points
+        self.rotate = rotate
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         sequence, frame = self.index.items[i]
@@ -213,6 +231,9 @@ class PointCloudDataset(EpochSeededFrames):
             )
         rng = frame_rng(self.seed, self.epoch, sequence, frame)
         sampled = sample_points(points, self.num_points, rng)
+        if self.rotate:
+            angle = frame_rng(self.seed, self.epoch, sequence, frame, 1).uniform(0.0, 2 * np.pi)
+            sampled = rotate_about_z(sampled, angle)
         return {
             "points": torch.from_numpy(np.ascontiguousarray(sampled, dtype=np.float32)),
             "sequence": sequence,
@@ -239,6 +260,7 @@ def split_datasets(
         FrameIndex(config.root, config.variant, config.train_sequences, "train", allow_partial),
         config.num_points,
         config.seed,
+        rotate=config.rotate,
     )
     val = None
     if config.val_sequences:

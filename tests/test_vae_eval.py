@@ -9,6 +9,7 @@ from click.testing import CliRunner
 
 from cdmodels.cli import main
 from cdmodels.train import load_checkpoint
+from cdmodels.vae.model import normalize
 
 
 def test_eval_vae_prints_table_1_and_json(tiny_run):
@@ -89,6 +90,9 @@ class IgnoresItsLatent(torch.nn.Module):
         super().__init__()
         self.cloud = torch.from_numpy(cloud)
 
+    def normalize(self, points):
+        return normalize(points)
+
     def encode(self, points):
         return points[:, :8].reshape(1, 8, 3), torch.zeros(1, 8, 3)
 
@@ -98,6 +102,9 @@ class IgnoresItsLatent(torch.nn.Module):
 
 class UsesItsLatent(torch.nn.Module):
     """A lossy autoencoder that keeps every fourth point in its latent and decodes exactly those."""
+
+    def normalize(self, points):
+        return normalize(points)
 
     def encode(self, points):
         kept = points[:, ::4]
@@ -109,7 +116,6 @@ class UsesItsLatent(torch.nn.Module):
 
 def test_the_collapse_check_fails_a_decoder_that_ignores_its_latent_and_passes_one_that_uses_it():
     from cdmodels.vae.eval import collapse_check, latent_scores
-    from cdmodels.vae.model import normalize
 
     frames = street_like_frames()
     batches = [torch.from_numpy(frame).unsqueeze(0) for frame in frames]

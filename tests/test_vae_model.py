@@ -275,3 +275,90 @@ def test_each_frame_decodes_from_its_own_posterior_mean():
         ]
     )
     assert (distances.argmin(axis=1) == np.arange(4)).all(), distances
+
+
+def test_sensor_normalisation_divides_by_the_radius_and_keeps_the_place():
+    points = torch.tensor([[[10.0, -4.0, 2.0], [30.0, 6.0, -1.0]]])
+    model = VAE(VAEConfig(**{**SMALL.__dict__, "sensor_radius": 20.0}))
+    normalized, norm = model.normalize(points)
+    assert torch.allclose(normalized, torch.tensor([[[0.5, -0.2, 0.1], [1.5, 0.3, -0.05]]]))
+    assert torch.allclose(denormalize(normalized, norm), points)
+    # Not centred: the same cloud 5 m further along x is 0.25 further along x.
+    shifted, _ = model.normalize(points + torch.tensor([5.0, 0.0, 0.0]))
+    assert torch.allclose(shifted - normalized, torch.tensor([0.25, 0.0, 0.0]).expand(1, 2, 3))
+    # The paper's model centres each frame on its mean.
+    assert torch.allclose(VAE(SMALL).normalize(points)[0].mean(dim=1), torch.zeros(1, 3), atol=1e-6)
+
+
+def test_fourier_features_by_hand():
+    from cdmodels.vae.model import fourier_features
+
+    x = torch.tensor([[0.25, -0.5, 1.0]])
+    got = fourier_features(x, 2)
+    angles = [math.pi * f * v for v in (0.25, -0.5, 1.0) for f in (1, 2)]
+    expected = [0.25, -0.5, 1.0] + [math.sin(a) for a in angles] + [math.cos(a) for a in angles]
+    assert got.shape == (1, 15)
+    assert torch.allclose(got[0], torch.tensor(expected), atol=1e-6)
+    assert fourier_features(x, 0) is x
+
+
+def test_options_keep_the_paper_count_unless_chosen():
+    paper = PRESETS["paper"]
+    assert (paper.sensor_radius, paper.fourier_frequencies, paper.sectors) == (0.0, 0, 0)
+    assert parameter_counts(VAEConfig(sensor_radius=20.0, sectors=8))["total"] == 7_107_523
+    # Fourier features widen only the first Linear and its skip: 2 x 36 x 128 more weights.
+    assert parameter_counts(VAEConfig(fourier_frequencies=6))["total"] == 7_107_523 + 2 * 36 * 128
+
+
+@pytest.mark.parametrize("field, value", [("sectors", 3), ("sectors", -1), ("sensor_radius", -1.0)])
+def test_bad_options_are_refused(field, value):
+    from cdmodels.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=f"model.{field}"):
+        VAEConfig(**{**SMALL.__dict__, field: value})
+
+
+def test_a_sector_token_reads_only_its_sector_and_a_decoded_point_only_its_tokens():
+    """With 4 sectors of 8 tokens, moving points of one quadrant changes only that quadrant's two
+    tokens, and changing one token's latent moves only the decoded points of its sector."""
+    torch.manual_seed(0)
+    config = VAEConfig(**{**SMALL.__dict__, "sectors": 4, "sensor_radius": 20.0})
+    model = VAE(config).eval()
+    rng = np.random.default_rng(0)
+    angles = rng.uniform(-math.pi, math.pi, 256)
+    radii = rng.uniform(0.2, 0.9, 256)
+    points = np.stack([radii * np.cos(angles), radii * np.sin(angles), rng.uniform(-1, 1, 256)], 1)
+    moved = points.copy()
+    # Sectors are quarters of [-pi, pi): sector 2 holds azimuths in [0, pi/2).
+    quadrant = (angles >= 0) & (angles < math.pi / 2)
+    moved[quadrant, 2] += 0.3
+    with torch.no_grad():
+        mu, _ = model.encode(torch.tensor(points, dtype=torch.float32)[None])
+        mu_moved, _ = model.encode(torch.tensor(moved, dtype=torch.float32)[None])
+        changed = (mu - mu_moved).abs().amax(dim=2)[0] > 1e-6
+        assert changed.tolist() == [False, False, False, False, True, True, False, False]
+
+        z = torch.randn(1, 8, 8)
+        nudged = z.clone()
+        nudged[0, 1] += 1.0  # token 1: sector 0
+        moved_points = (model.decode(z) - model.decode(nudged)).abs().amax(dim=2)[0] > 1e-6
+    expected = torch.arange(512) * 4 // 512 == 0  # decoded points 0-127: sector 0
+    assert torch.equal(moved_points, expected)
+
+
+def test_free_bits_floor_each_numbers_batch_mean_kl_by_hand():
+    """Batch-mean KL per number of the hand example above: 1/4 at [0, 0], (3/2 - ln 2)/2 = 0.403
+    at [0, 1], 0 at the two others. With a floor of 0.3 nats the term is 0.3 + 0.403 + 0.3 + 0.3,
+    summed (or over 4 numbers for "mean"); the logged KL stays the KL."""
+    pred = torch.zeros(2, 1, 3)
+    target = torch.zeros(2, 1, 3)
+    mu = torch.zeros(2, 2, 2)
+    logvar = torch.zeros(2, 2, 2)
+    mu[0, 0, 0] = 1.0
+    logvar[0, 0, 1] = math.log(4.0)
+    second = (1.5 - math.log(2)) / 2
+    for reduction, scale in (("sum", 1.0), ("mean", 0.25)):
+        config = VAEConfig(beta=2.0, kl_reduction=reduction, free_bits=0.3)
+        loss, terms = vae_loss(config, pred, target, mu, logvar)
+        assert loss.item() == pytest.approx(2.0 * scale * (0.9 + second), rel=1e-6)
+        assert terms["kl"].item() == pytest.approx(scale * (0.25 + second), rel=1e-6)

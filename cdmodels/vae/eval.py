@@ -16,7 +16,7 @@ from cdmodels.data import FrameIndex, frame_rng, sample_points, spread_frames
 from cdmodels.errors import CheckpointError, ConfigError
 from cdmodels.evaluation.metrics import squared_chamfer
 from cdmodels.train import build_from_checkpoint, code_version, load_checkpoint, resolve_device
-from cdmodels.vae.model import VAE, denormalize, normalize
+from cdmodels.vae.model import VAE, denormalize
 from cdmodels.vae.train import SCHEMA
 from gtrefine.api import atomic_write_json
 
@@ -64,17 +64,28 @@ def _synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def derangement(count: int, seed: int = 0) -> np.ndarray:
+    """A seeded permutation of ``range(count)`` that moves every index (count >= 2)."""
+    rng = np.random.default_rng(seed)
+    while True:
+        order = rng.permutation(count)
+        if not (order == np.arange(count)).any():
+            return order
+
+
 def latent_scores(
     model: Any, batches: list[torch.Tensor], refs: list[np.ndarray]
 ) -> dict[str, list[float]]:
     """Squared CD (m^2) of each frame (``batches[k]``: (1, N, 3) metres) against ``refs[k]``
     when the decoder is given the frame's own posterior mean (``own``), the posterior mean of
-    the frame half the list away (``other``; NaN with a single frame) and the zero latent, the
-    prior's mean (``zero``: the one cloud the decoder gives whatever it is told), each placed with
-    the frame's own normalisation. ``model`` needs ``encode`` and ``decode`` on normalised
-    clouds."""
+    another frame (``other``: the frame half the list away, the farthest along the street;
+    ``other_random``: a seeded derangement over all the frames, near ones included; NaN with a
+    single frame) and the zero latent, the prior's mean (``zero``: the one cloud the decoder
+    gives whatever it is told), each placed with the frame's own normalisation (the identity under
+    ``sensor_radius``: the other frame's cloud where it lies about the sensor). ``model`` needs
+    ``normalize``, and ``encode`` and ``decode`` on normalised clouds."""
     with torch.inference_mode():
-        normalized = [normalize(batch) for batch in batches]
+        normalized = [model.normalize(batch) for batch in batches]
         means = [model.encode(points)[0] for points, _ in normalized]
 
         def score(k: int, z: torch.Tensor) -> float:
@@ -82,11 +93,16 @@ def latent_scores(
             return squared_chamfer(cloud, refs[k])
 
         count = len(batches)
+        if count < 2:
+            other = other_random = [float("nan")]
+        else:
+            shuffled = derangement(count)
+            other = [score(k, means[(k + count // 2) % count]) for k in range(count)]
+            other_random = [score(k, means[shuffled[k]]) for k in range(count)]
         return {
             "own": [score(k, means[k]) for k in range(count)],
-            "other": [score(k, means[(k + count // 2) % count]) for k in range(count)]
-            if count > 1
-            else [float("nan")],
+            "other": other,
+            "other_random": other_random,
             "zero": [score(k, torch.zeros_like(means[k])) for k in range(count)],
         }
 
@@ -144,10 +160,11 @@ def _score_frames(
 
 
 def _chamfer_fields(
-    chamfers: list[float], sampled_chamfers: list[float], swapped: Any, zero: Any
+    chamfers: list[float], sampled_chamfers: list[float], scores: dict[str, list[float]]
 ) -> dict[str, Any]:
-    """The squared-CD fields of a result (own mean latent, a sample, another frame's, zero) and
-    the collapse check they make."""
+    """The squared-CD fields of a result (own mean latent, a sample, another frame's two ways,
+    zero) and the collapse check they make (on the frame half the list away)."""
+    swapped, zero, shuffled = scores["other"], scores["zero"], scores["other_random"]
     return {
         "squared_cd_mean_m2": float(np.mean(chamfers)),
         "squared_cd_std_m2": float(np.std(chamfers)),
@@ -156,6 +173,9 @@ def _chamfer_fields(
         "squared_cd_sampled_std_m2": float(np.std(sampled_chamfers)),
         "squared_cd_other_latent_mean_m2": float(np.mean(swapped)),
         "squared_cd_other_latent_std_m2": float(np.std(swapped)),
+        "squared_cd_other_random_latent_mean_m2": float(np.mean(shuffled)),
+        "squared_cd_other_random_latent_std_m2": float(np.std(shuffled)),
+        "own_over_other_random": float(np.mean(chamfers) / np.mean(shuffled)),
         "squared_cd_zero_latent_mean_m2": float(np.mean(zero)),
         "squared_cd_zero_latent_std_m2": float(np.std(zero)),
         "collapse_check": collapse_check(chamfers, swapped, zero),
@@ -207,7 +227,6 @@ def evaluate_vae(
         model, index, chosen, data_config, sequence, reference, torch_device
     )
     scores = latent_scores(model, batches, refs)
-    swapped, zero = scores["other"], scores["zero"]
 
     config = tables["model"]
     return {
@@ -219,7 +238,7 @@ def evaluate_vae(
         "frames": [int(index.items[i][1]) for i in chosen],
         "reference": reference,
         "input_points": data_config.num_points,
-        **_chamfer_fields(chamfers, sampled_chamfers, swapped, zero),
+        **_chamfer_fields(chamfers, sampled_chamfers, scores),
         "trained_on": _trained_on(data_config),
         "held_out": sequence not in data_config.train_sequences,
         "parameters": sum(p.numel() for p in model.parameters()),
@@ -250,6 +269,12 @@ def table_markdown(result: dict[str, Any]) -> str:
             "Squared CD, another frame's latent (collapse check)",
             f"{result['squared_cd_other_latent_mean_m2']:.4f} ± "
             f"{result['squared_cd_other_latent_std_m2']:.4f} m²",
+        ),
+        (
+            "Squared CD, a random other frame's latent (seeded derangement)",
+            f"{result['squared_cd_other_random_latent_mean_m2']:.4f} ± "
+            f"{result['squared_cd_other_random_latent_std_m2']:.4f} m² "
+            f"(own / this {result['own_over_other_random']:.2f})",
         ),
         (
             "Squared CD, zero latent (the decoder's one cloud)",

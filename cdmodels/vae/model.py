@@ -50,6 +50,16 @@ class VAEConfig:
     kl_reduction: str = (
         "mean"  # "mean": over the T*L latent numbers; "sum": the paper's formula (see docs/vae.md)
     )
+    # Options for small runs (docs/vae.md, "Making the decoder use its latent"); the defaults are
+    # the paper's model.
+    sensor_radius: float = 0.0  # > 0: divide by this fixed radius (m), no centring; 0: per frame
+    fourier_frequencies: int = 0  # > 0: sin/cos of 2^k pi x, k < F, beside x, y, z per point
+    # > 0: local latent. Token t summarises the points of azimuth sector t * S // T, and decoded
+    # point p reads only the tokens of sector p * S // P.
+    sectors: int = 0
+    # Free bits (Kingma et al. 2016): each latent number's KL, averaged over the batch, counts in
+    # the loss only above this many nats; below it the posterior may carry information for free.
+    free_bits: float = 0.0
 
     def __post_init__(self) -> None:
         for name in (
@@ -73,6 +83,22 @@ class VAEConfig:
             )
         if self.beta < 0:
             raise ConfigError(f"model.beta = {self.beta}: must be >= 0")
+        if self.free_bits < 0:
+            raise ConfigError(f"model.free_bits = {self.free_bits}: nats per number, must be >= 0")
+        if self.sensor_radius < 0:
+            raise ConfigError(
+                f"model.sensor_radius = {self.sensor_radius}: give a radius in metres (> 0), or 0 "
+                "for the per-frame normalisation"
+            )
+        if self.fourier_frequencies < 0:
+            raise ConfigError(
+                f"model.fourier_frequencies = {self.fourier_frequencies}: must be >= 0"
+            )
+        if self.sectors < 0 or (self.sectors and self.num_tokens % self.sectors):
+            raise ConfigError(
+                f"model.sectors = {self.sectors}: must be 0 (one latent for the whole frame) or "
+                f"divide model.num_tokens = {self.num_tokens}"
+            )
         if self.kl_reduction not in KL_REDUCTIONS:
             raise ConfigError(
                 f"model.kl_reduction = {self.kl_reduction!r}: choose one of "
@@ -138,6 +164,15 @@ def normalize(points: torch.Tensor) -> tuple[torch.Tensor, Normalization]:
     return centered / scale, Normalization(center, scale)
 
 
+def normalize_sensor(points: torch.Tensor, radius: float) -> tuple[torch.Tensor, Normalization]:
+    """(B, N, 3) metres in the sensor frame -> divided by a fixed ``radius``, not centred: every
+    frame keeps where its points are about the sensor (the per-frame centring and scaling make
+    the frames of one street alike)."""
+    center = points.new_zeros(points.shape[0], 1, 3)
+    scale = points.new_full((points.shape[0], 1, 1), radius)
+    return points / radius, Normalization(center, scale)
+
+
 def denormalize(points: torch.Tensor, norm: Normalization) -> torch.Tensor:
     """(B, P, 3) in normalised units -> metres."""
     return points * norm.scale + norm.center
@@ -176,14 +211,19 @@ class CrossAttention(nn.Module):
         self.value = nn.Linear(width, width)
         self.proj = nn.Linear(width, width)
 
-    def forward(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, context: torch.Tensor, bias: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``bias``: (B, 1, Q, K), added to the attention logits (a mask of large negatives)."""
         B, Q, D = x.shape
         K = context.shape[1]
         H = self.num_heads
         q = self.query(x).view(B, Q, H, D // H).transpose(1, 2)  # (B, H, Q, D/H)
         k = self.key(context).view(B, K, H, D // H).transpose(1, 2)  # (B, H, K, D/H)
         v = self.value(context).view(B, K, H, D // H).transpose(1, 2)
-        y = F.scaled_dot_product_attention(q, k, v)  # (B, H, Q, D/H)
+        if bias is not None:
+            bias = bias.to(q.dtype)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)  # (B, H, Q, D/H)
         return self.proj(y.transpose(1, 2).reshape(B, Q, D))
 
 
@@ -211,34 +251,70 @@ class CrossAttentionBlock(nn.Module):
         self.attention = CrossAttention(width, num_heads)
         self.ffn = FeedForward(width, ffn_hidden)
 
-    def forward(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
-        x = x + self.attention(self.query_norm(x), self.context_norm(context))
+    def forward(
+        self, x: torch.Tensor, context: torch.Tensor, bias: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        x = x + self.attention(self.query_norm(x), self.context_norm(context), bias)
         return self.ffn(x)
 
 
-class PointEncoder(nn.Module):
-    """(B, N, 3) -> (B, N, D): the residual point MLP, each point on its own."""
+def fourier_features(points: torch.Tensor, frequencies: int) -> torch.Tensor:
+    """(..., 3) -> (..., 3 + 6F): the coordinates, then sin and cos of 2^k pi x for k < F (NeRF's
+    positional encoding): a per-point MLP on raw coordinates resolves only coarse shapes."""
+    if frequencies == 0:
+        return points
+    bands = (2.0 ** torch.arange(frequencies, device=points.device, dtype=points.dtype)) * torch.pi
+    angles = (points.unsqueeze(-1) * bands).flatten(-2)  # (..., 3F)
+    return torch.cat([points, angles.sin(), angles.cos()], dim=-1)
 
-    def __init__(self, widths: tuple[int, ...]):
+
+class PointEncoder(nn.Module):
+    """(B, N, 3) -> (B, N, D): the residual point MLP, each point on its own (on its Fourier
+    features where ``frequencies`` > 0)."""
+
+    def __init__(self, widths: tuple[int, ...], frequencies: int = 0):
         super().__init__()
-        ins = (3, *widths[:-1])
+        self.frequencies = frequencies
+        ins = (3 + 6 * frequencies, *widths[:-1])
         self.blocks = nn.Sequential(*(ResidualMLPBlock(a, b) for a, b in zip(ins, widths)))
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
-        return self.blocks(points)
+        return self.blocks(fourier_features(points, self.frequencies))
+
+
+# Logit bias that keeps a pooler query off the points outside its sector: exp(-1e4) is 0 in
+# float32 and bf16, and a sector without points falls back to attending to all points evenly.
+OUTSIDE_SECTOR = -1e4
+
+
+def sector_bias(points: torch.Tensor, num_tokens: int, sectors: int) -> torch.Tensor:
+    """(B, N, 3) normalised points -> (B, 1, T, N) attention bias: token t sees only the points
+    whose azimuth about the origin (the sensor, or the frame's centre) lies in sector t * S // T of
+    S equal sectors."""
+    azimuth = torch.atan2(points[..., 1], points[..., 0])  # (B, N) in [-pi, pi]
+    sector = ((azimuth + torch.pi) / (2 * torch.pi) * sectors).long().clamp_(0, sectors - 1)
+    token_sector = torch.arange(num_tokens, device=points.device) * sectors // num_tokens  # (T,)
+    inside = sector.unsqueeze(1) == token_sector.view(1, -1, 1)  # (B, T, N)
+    bias = torch.where(inside, 0.0, OUTSIDE_SECTOR).to(points.dtype)
+    return bias.unsqueeze(1)
 
 
 class TokenPooler(nn.Module):
-    """(B, N, D) point features -> (B, T, D) tokens: T learned queries attend over the points."""
+    """(B, N, D) point features -> (B, T, D) tokens: T learned queries attend over the points (with
+    ``sectors``, each over its azimuth sector only: local pooling)."""
 
     def __init__(self, config: VAEConfig):
         super().__init__()
+        self.sectors = config.sectors
         self.queries = nn.Parameter(torch.randn(config.num_tokens, config.width) * 0.02)
         self.block = CrossAttentionBlock(config.width, config.num_heads, config.ffn_hidden)
 
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
+    def forward(self, features: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
         queries = self.queries.expand(features.shape[0], -1, -1)  # (B, T, D)
-        return self.block(queries, features)
+        bias = None
+        if self.sectors:
+            bias = sector_bias(points.float(), queries.shape[1], self.sectors)
+        return self.block(queries, features, bias)
 
 
 class GaussianPosterior(nn.Module):
@@ -277,12 +353,23 @@ class PointDecoder(nn.Module):
         )
         self.head_norm = nn.LayerNorm(config.width)
         self.head = nn.Linear(config.width, 3)
+        self.sectors = config.sectors
+
+    def sector_bias(self, points: int, tokens: int, device: torch.device) -> torch.Tensor | None:
+        """(1, 1, P, T) attention bias keeping decoded point p on the tokens of its sector."""
+        if not self.sectors:
+            return None
+        point_sector = torch.arange(points, device=device) * self.sectors // points
+        token_sector = torch.arange(tokens, device=device) * self.sectors // tokens
+        inside = point_sector.view(-1, 1) == token_sector.view(1, -1)
+        return torch.where(inside, 0.0, OUTSIDE_SECTOR).view(1, 1, points, tokens)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         tokens = self.latent_proj(z)  # (B, T, D)
         x = self.queries.expand(z.shape[0], -1, -1)  # (B, P, D)
+        bias = self.sector_bias(x.shape[1], tokens.shape[1], z.device)
         for block in self.blocks:
-            x = block(x, tokens)
+            x = block(x, tokens, bias)
         # The coordinates come out in float32 under autocast too: bf16 would round them to 2^-8 of
         # the
         # frame's scale (centimetres at 20 m) before the Chamfer loss sees them.
@@ -301,14 +388,21 @@ class VAE(nn.Module):
     def __init__(self, config: VAEConfig):
         super().__init__()
         self.config = config
-        self.encoder = PointEncoder(config.encoder_widths)
+        self.encoder = PointEncoder(config.encoder_widths, config.fourier_frequencies)
         self.pooler = TokenPooler(config)
         self.posterior = GaussianPosterior(config)
         self.decoder = PointDecoder(config)
 
+    def normalize(self, points: torch.Tensor) -> tuple[torch.Tensor, Normalization]:
+        """(B, N, 3) metres -> the coordinates the network sees, and the transform that undoes it:
+        per frame (the paper's) or by the fixed ``sensor_radius``."""
+        if self.config.sensor_radius > 0:
+            return normalize_sensor(points, self.config.sensor_radius)
+        return normalize(points)
+
     def encode(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, N, 3) normalised points -> posterior mu, log sigma^2, each (B, T, L)."""
-        return self.posterior(self.pooler(self.encoder(points)))
+        return self.posterior(self.pooler(self.encoder(points), points))
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """(B, T, L) latent -> (B, P, 3) normalised points."""
@@ -323,7 +417,7 @@ class VAE(nn.Module):
     @torch.no_grad()
     def reconstruct(self, points: torch.Tensor, sample: bool = False) -> torch.Tensor:
         """(B, N, 3) metres -> (B, P, 3) metres, through the posterior mean (or a sample)."""
-        normalized, norm = normalize(points)
+        normalized, norm = self.normalize(points)
         mu, logvar = self.encode(normalized)
         z = reparameterize(mu, logvar) if sample else mu
         return denormalize(self.decode(z).float(), norm)
@@ -333,12 +427,17 @@ class VAE(nn.Module):
 # Loss
 
 
+def kl_per_number(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
+    """KL(N(mu, sigma^2) || N(0, 1)) of each latent number, (B, T, L)."""
+    return -0.5 * (1.0 + logvar - mu.square() - logvar.exp())
+
+
 def kl_divergence(mu: torch.Tensor, logvar: torch.Tensor, reduction: str = "mean") -> torch.Tensor:
     """KL(N(mu, sigma^2) || N(0, I)) of (B, T, L) posteriors, one value per frame (B,).
 
     "sum": the paper's formula, summed over the T*L latent numbers; "mean": the same divided by T*L.
     """
-    per_number = -0.5 * (1.0 + logvar - mu.square() - logvar.exp())  # (B, T, L)
+    per_number = kl_per_number(mu, logvar)  # (B, T, L)
     per_frame = per_number.flatten(1).sum(dim=1)  # (B,)
     if reduction == "sum":
         return per_frame
@@ -355,10 +454,17 @@ def vae_loss(
     logvar: torch.Tensor,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Squared Chamfer (normalised units) + beta * KL, both averaged over the batch; in float32
-    under autocast too."""
+    under autocast too. With ``free_bits`` the KL term counts each latent number's batch-mean KL
+    only above that floor; the logged ``kl`` is the KL itself."""
     chamfer = chamfer_loss(pred.float(), target.float())
     kl = kl_divergence(mu.float(), logvar.float(), config.kl_reduction).mean()
-    loss = chamfer + config.beta * kl
+    kl_term = kl
+    if config.free_bits > 0:
+        per_number = kl_per_number(mu.float(), logvar.float()).mean(dim=0)  # (T, L)
+        kl_term = per_number.clamp_min(config.free_bits).sum()
+        if config.kl_reduction == "mean":
+            kl_term = kl_term / per_number.numel()
+    loss = chamfer + config.beta * kl_term
     return loss, {"chamfer": chamfer.detach(), "kl": kl.detach()}
 
 

@@ -11,16 +11,22 @@ import torch.nn as nn
 from cdmodels.data import DataConfig, collate_frames, split_datasets
 from cdmodels.nn.chamfer import chamfer_loss
 from cdmodels.train import Batch, Task, TrainConfig
-from cdmodels.vae.model import VAE, VAEConfig, kl_divergence, normalize, vae_loss
+from cdmodels.vae.model import VAE, VAEConfig, kl_divergence, vae_loss
 
 SCHEMA = {"model": VAEConfig, "data": DataConfig, "train": TrainConfig}
+
+
+def _bare(model: nn.Module) -> VAE:
+    """The VAE inside a DistributedDataParallel wrapper (for its normalisation, which has no
+    weights)."""
+    return model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
 
 
 def training_loss(
     config: VAEConfig, model: nn.Module, batch: Batch
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Loss of a batch of (B, N, 3) frames in metres, on their normalised coordinates."""
-    normalized, _ = normalize(batch["points"])
+    normalized, _ = _bare(model).normalize(batch["points"])
     pred, mu, logvar = model(normalized)
     return vae_loss(config, pred, normalized, mu, logvar)
 
@@ -32,7 +38,7 @@ def validation_values(config: VAEConfig, model: VAE, batch: Batch) -> dict[str, 
     prior), and the KL."""
     points = batch["points"]
     target = points.float()
-    mu, logvar = model.encode(normalize(points)[0])
+    mu, logvar = model.encode(model.normalize(points)[0])
     return {
         "chamfer_m2": chamfer_loss(model.reconstruct(points), target, reduction="none"),
         "chamfer_sample_m2": chamfer_loss(
