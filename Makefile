@@ -26,6 +26,8 @@ CPU_OUT ?= out/cpu
 CPU_ROOT := $(CPU_OUT)/corpus
 CPU_GT := $(CPU_OUT)/gt
 CPU_SEQS := 00 01 02 03
+# Threads of the CPU trainings: 2 on a quiet 2-core machine; 1 where other jobs share the cores.
+CPU_THREADS ?= 2
 
 # VAE: DATA is a gtrefine output folder (holding <variant>/<seq>/), CKPT a train-vae checkpoint;
 # VAE_ARGS adds options, e.g. VAE_ARGS="--out runs/vae-paper --resume". CONFIG defaults to the
@@ -128,8 +130,8 @@ cpu-corpus: $(SETUP)
 # A small VAE that learns on 2 CPU cores in under 20 minutes; Table 1 on the held-out street 03.
 cpu-vae: cpu-corpus
 	rm -rf $(CPU_OUT)/vae
-	OMP_NUM_THREADS=2 $(CDMODELS) train-vae --config pipelines/vae/cpu.toml --data $(CPU_GT) --device cpu --out $(CPU_OUT)/vae
-	OMP_NUM_THREADS=2 $(CDMODELS) eval-vae --ckpt $(CPU_OUT)/vae/checkpoints/best.pt --data $(CPU_GT) --seq 03 \
+	OMP_NUM_THREADS=$(CPU_THREADS) $(CDMODELS) train-vae --config pipelines/vae/cpu.toml --data $(CPU_GT) --device cpu --out $(CPU_OUT)/vae
+	OMP_NUM_THREADS=$(CPU_THREADS) $(CDMODELS) eval-vae --ckpt $(CPU_OUT)/vae/checkpoints/best.pt --data $(CPU_GT) --seq 03 \
 		--num-frames 20 --device cpu --json $(CPU_OUT)/vae/table1.json
 
 # A small teacher, its mixed-scaffold fine-tune, and both scored from the scan alone on the held-out

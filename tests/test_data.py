@@ -129,3 +129,31 @@ def test_reference_view_reads_the_frustum_setting_of_the_build(tmp_path):
         (folder / "manifest.json").write_text(json.dumps(manifest))
         assert reference_view(folder).startswith(words)
     assert reference_view(tmp_path / "absent").startswith("unknown")
+
+
+def test_rotate_about_z_by_hand():
+    from cdmodels.data import rotate_about_z
+
+    points = np.array([[1.0, 0.0, 2.0], [0.0, 3.0, -1.0]], dtype=np.float32)
+    turned = rotate_about_z(points, np.pi / 2)
+    assert np.allclose(turned, [[0.0, 1.0, 2.0], [-3.0, 0.0, -1.0]], atol=1e-6)
+
+
+def test_rotated_training_frames_turn_about_the_sensor_and_validation_stays(data_root):
+    """The same sampled points, each frame turned by one angle about z: heights and distances
+    from the z axis are kept, the points are not; validation frames are never turned."""
+    config = DataConfig(
+        root=str(data_root), train_sequences=("00",), val_sequences=("08",), num_points=64
+    )
+    plain_train, plain_val = split_datasets(config)
+    turned_train, turned_val = split_datasets(DataConfig(**{**config.__dict__, "rotate": True}))
+    for i in range(len(plain_train)):
+        plain, turned = plain_train[i]["points"].numpy(), turned_train[i]["points"].numpy()
+        assert not np.allclose(plain, turned)
+        assert np.allclose(plain[:, 2], turned[:, 2])
+        # One angle for the whole frame: the 2x2 map from plain to turned xy is a rotation.
+        fit, *_ = np.linalg.lstsq(plain[:, :2], turned[:, :2], rcond=None)
+        assert np.allclose(fit.T @ fit, np.eye(2), atol=1e-4) and np.linalg.det(fit) > 0
+        assert np.allclose(plain[:, :2] @ fit, turned[:, :2], atol=1e-3)
+    for i in range(len(plain_val)):
+        assert torch.equal(plain_val[i]["points"], turned_val[i]["points"])

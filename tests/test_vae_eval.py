@@ -45,8 +45,16 @@ def test_eval_vae_prints_table_1_and_json(tiny_run):
     )
     assert table["squared_cd_mean_m2"] == pytest.approx(np.mean(table["squared_cd_per_frame_m2"]))
     assert np.isfinite(
-        [table["squared_cd_sampled_mean_m2"], table["squared_cd_other_latent_mean_m2"]]
+        [
+            table["squared_cd_sampled_mean_m2"],
+            table["squared_cd_other_latent_mean_m2"],
+            table["squared_cd_other_random_latent_mean_m2"],
+        ]
     ).all()
+    # Two frames: the derangement and the frame half the list away are the same swap.
+    assert table["squared_cd_other_random_latent_mean_m2"] == pytest.approx(
+        table["squared_cd_other_latent_mean_m2"]
+    )
     assert table["parameters"] == sum(
         v.numel()
         for v in load_checkpoint(tiny_run / "run" / "checkpoints" / "last.pt")["model"].values()
@@ -133,3 +141,13 @@ def test_the_collapse_check_fails_a_decoder_that_ignores_its_latent_and_passes_o
         assert using["own"][k] == pytest.approx(0.5 * (d.min(1).mean() + d.min(0).mean()), rel=1e-4)
     check = collapse_check(using["own"], using["other"], using["zero"])
     assert check["passed"] and check["own_over_other"] < 0.5
+
+
+@pytest.mark.parametrize("count", [2, 3, 7, 40])
+def test_the_derangement_moves_every_frame_and_follows_its_seed(count):
+    from cdmodels.vae.eval import derangement
+
+    order = derangement(count)
+    assert sorted(order.tolist()) == list(range(count))
+    assert all(order[k] != k for k in range(count))
+    assert np.array_equal(order, derangement(count))
