@@ -50,8 +50,8 @@ class VAEConfig:
     kl_reduction: str = (
         "mean"  # "mean": over the T*L latent numbers; "sum": the paper's formula (see docs/vae.md)
     )
-    # Options for small runs (docs/vae.md, "Making the decoder use its latent"); the defaults are
-    # the paper's model.
+    # Options for small runs (docs/vae.md, "Options that make a small decoder use its latent"); the
+    # defaults are the paper's model.
     sensor_radius: float = 0.0  # > 0: divide by this fixed radius (m), no centring; 0: per frame
     fourier_frequencies: int = 0  # > 0: sin/cos of 2^k pi x, k < F, beside x, y, z per point
     # > 0: local latent. Token t summarises the points of azimuth sector t * S // T, and decoded
