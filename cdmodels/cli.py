@@ -591,6 +591,19 @@ def _eval_teacher_lidiff(
     callback=output_folder,
     help="Folder for table2.md, table2.json and each evaluation's JSON.",
 )
+@click.option(
+    "--protocol",
+    type=click.Choice(["direct", "lidiff"]),
+    default="direct",
+    show_default=True,
+    help="direct: squared CD against each --name build in the evaluation volume; lidiff: the "
+    "published protocol against each --name's static map (table2_lidiff.md).",
+)
+@click.option(
+    "--maps",
+    type=click.Path(exists=True, file_okay=False),
+    help="--protocol lidiff: gtrefine map's OUT/map, holding <name>/sequences/<seq>.",
+)
 @OLD_FRAMES
 @OLD_GT
 def table2(
@@ -608,25 +621,35 @@ def table2(
     old_frames: str | None,
     old_gt: tuple[str, ...],
     allow_partial: bool,
+    protocol: str,
+    maps: str | None,
 ) -> None:
     """The paper's Table 2: each checkpoint scored against each reference, a table for each
     scaffold."""
     from cdmodels.teacher.eval import TeacherEvaluation
-    from cdmodels.teacher.table2 import run_table2
+    from cdmodels.teacher.table2 import run_table2, run_table2_lidiff
 
     references = renamed(names, old_gt, "--gt", "--name") or ("v1", "v2")
     frames = frame_count(num_frames, old_frames)
     what = TeacherEvaluation(data, root, references[0], sequence, scaffolds[0], frames, steps)
-    _, text = run_table2(
-        list(checkpoints),
-        list(references),
-        list(scaffolds),
-        what,
-        out,
-        RunOptions(device, sonata_checkpoint, allow_partial=allow_partial),
-    )
+    options = RunOptions(device, sonata_checkpoint, allow_partial=allow_partial)
+    if protocol == "lidiff":
+        if maps is None:
+            raise UserFacingError(
+                "--protocol lidiff needs --maps (gtrefine map's OUT/map, holding "
+                "<name>/sequences/<seq>)"
+            )
+        _, text = run_table2_lidiff(
+            list(checkpoints), list(references), list(scaffolds), what, maps, out, options
+        )
+        written = "table2_lidiff.md and table2_lidiff.json"
+    else:
+        _, text = run_table2(
+            list(checkpoints), list(references), list(scaffolds), what, out, options
+        )
+        written = "table2.md and table2.json"
     click.echo(text)
-    click.echo(f"wrote {Path(out) / 'table2.md'} and {Path(out) / 'table2.json'}")
+    click.echo(f"wrote {written} in {out}")
 
 
 # ---------------------------------------------------------------------------------------------

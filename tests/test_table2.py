@@ -1,12 +1,20 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 from click.testing import CliRunner
+from test_lidiff_protocol import lidiff_get_ground_truth, lidiff_scan
 
 from cdmodels.cli import main
+from cdmodels.teacher.partial_scan import sequence_partial_scan
+from cdmodels.teacher.scaffolds import build_scaffold, densify
 from cdmodels.teacher.table2 import assemble, markdown, paired_gain
+from cdmodels.teacher.train import load_teacher
+from gtrefine.api import Sequence
 
 
 def evaluation(
@@ -152,3 +160,93 @@ def test_table2_cli_runs_the_evaluations_for_both_scaffolds(teacher_runs, tmp_pa
         ],
     )
     assert same.exit_code != 0 and "trained on v2, v2" in same.output
+
+
+def _standing_map(kitti: Path, folder: Path) -> None:
+    """LiDiff's layout for a sequence that stands still: its map is its scans, identity poses."""
+    scans = [
+        np.fromfile(p, dtype=np.float32).reshape(-1, 4)[:, :3]
+        for p in sorted((kitti / "velodyne").iterdir())
+    ]
+    folder.mkdir(parents=True)
+    np.save(folder / "map_clean.npy", np.concatenate(scans))
+    (folder / "poses.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n" * len(scans))
+    (folder / "calib.txt").write_bytes((kitti / "calib.txt").read_bytes())
+
+
+def test_table2_on_lidiffs_protocol_scores_the_scan_scaffold_as_lidiff_would(
+    teacher_runs, tmp_path
+):
+    kitti = teacher_runs / "kitti" / "sequences" / "08"
+    for reference in ("v1", "v2"):
+        _standing_map(kitti, tmp_path / "maps" / reference / "sequences" / "08")
+    runs = teacher_runs / "runs"
+    arguments = [
+        "table2",
+        "--data",
+        str(teacher_runs / "gt"),
+        "--root",
+        str(teacher_runs / "kitti"),
+    ]
+    arguments += ["--ckpt", str(runs / "v1" / "checkpoints" / "best.pt")]
+    arguments += ["--ckpt", str(runs / "v2" / "checkpoints" / "best.pt")]
+    arguments += ["--scaffold", "scan", "--seq", "08", "--num-frames", "2", "--device", "cpu"]
+    arguments += ["--protocol", "lidiff", "--maps", str(tmp_path / "maps")]
+    result = CliRunner().invoke(main, [*arguments, "--out", str(tmp_path / "out")])
+    assert result.exit_code == 0, result.output
+    text = (tmp_path / "out" / "table2_lidiff.md").read_text()
+    assert "Protocol: LiDiff" in text and "| LiDiff | 0.434 |" in text and "quoted, seq 08" in text
+    assert "scaffold `scan`, map of v2" in text and "held out" in text
+    saved = json.loads((tmp_path / "out" / "table2_lidiff.json").read_text())
+    assert len(saved["evaluations"]) == 4  # two checkpoints, two maps
+    # The clean scan scaffold's linear CD, by hand: LiDiff's reference (transcribed, open3d's
+    # voxel grid) against the scaffold that `complete` builds, densified, within 50 m.
+    model, _, _ = load_teacher(runs / "v2" / "checkpoints" / "best.pt")
+    config = model.config
+    sequence = Sequence(teacher_runs / "kitti", "08", require_poses=False)
+    seq_map = np.load(tmp_path / "maps" / "v2" / "sequences" / "08" / "map_clean.npy")
+    by_hand = []
+    for frame in (0, 1):
+        scan = sequence_partial_scan(sequence, frame, config.scan)
+        scaffold = torch.from_numpy(build_scaffold("scan", scan, None, config.scaffold))
+        dense = densify(scaffold, config.model.output_points, config.model.densify_neighbours, 0)
+        pred = dense.numpy().astype(np.float64)
+        pred = pred[np.sqrt((pred**2).sum(axis=1)) < 50.0]
+        ref = lidiff_get_ground_truth(
+            np.eye(4), lidiff_scan(kitti / f"velodyne/{frame:06d}.bin"), seq_map
+        )
+        distances = np.sqrt(((pred[:, None] - ref[None]) ** 2).sum(axis=-1))
+        by_hand.append(0.5 * (distances.min(axis=0).mean() + distances.min(axis=1).mean()))
+    (v2_on_v2,) = [
+        e for e in saved["evaluations"] if e["variant"] == "v2" and e["reference"] == "v2"
+    ]
+    measured = v2_on_v2["metrics"]["scaffold"]["linear_cd"]["mean"]
+    assert measured == pytest.approx(np.mean(by_hand), rel=1e-5)
+
+
+def test_table2_on_lidiffs_protocol_needs_the_maps(teacher_runs, tmp_path):
+    runs = teacher_runs / "runs"
+    arguments = [
+        "table2",
+        "--data",
+        str(teacher_runs / "gt"),
+        "--root",
+        str(teacher_runs / "kitti"),
+    ]
+    arguments += ["--ckpt", str(runs / "v2" / "checkpoints" / "best.pt"), "--seq", "08"]
+    result = CliRunner().invoke(main, [*arguments, "--protocol", "lidiff", "--out", str(tmp_path)])
+    assert result.exit_code == 2 and "--maps" in result.output
+    (tmp_path / "maps").mkdir()
+    result = CliRunner().invoke(
+        main,
+        [
+            *arguments,
+            "--protocol",
+            "lidiff",
+            "--maps",
+            str(tmp_path / "maps"),
+            "--out",
+            str(tmp_path / "o"),
+        ],
+    )
+    assert result.exit_code == 2 and "gtrefine map --variant v1" in result.output

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -78,6 +79,9 @@ def test_draws_follow_seed_epoch_and_frame_only(teacher_data, config):
 def test_scan_views_come_from_the_scan_alone_and_back_to_their_nearest_target_point(
     teacher_data, config
 ):
+    config = dataclasses.replace(
+        config, scaffold=dataclasses.replace(config.scaffold, scan_target="nearest")
+    )
     item = pairs(teacher_data, config, scaffold_mix=1.0)[0]
     ((kind, view),) = item["views"].items()
     assert kind == "scan"
@@ -110,6 +114,30 @@ def test_scan_views_come_from_the_scan_alone_and_back_to_their_nearest_target_po
     assert {"scan", "target"} == set(kinds)
     batch = collate_pairs([mixed[0], mixed[1]])
     assert batch["frame"] == [0, 1] and len(batch["scan"]) == 2 and len(batch["views"]) == 2
+
+
+def test_chamfer_scan_views_aim_at_the_target_in_the_evaluation_volume(teacher_data, config):
+    assert config.scaffold.scan_target == "chamfer"  # the default
+    config = dataclasses.replace(
+        config, scaffold=dataclasses.replace(config.scaffold, crop_radius=6.0)
+    )
+    dataset = pairs(teacher_data, config, scaffold_mix=1.0)
+    drawn = []
+    for epoch in range(6):
+        dataset.set_epoch(epoch)
+        for i in range(len(dataset)):
+            item = dataset[i]
+            view = item["views"]["scan"]
+            assert view["loss"] == "chamfer"
+            target = item["target"].numpy()
+            inside = target[np.sqrt((target.astype(np.float64) ** 2).sum(axis=1)) <= 6.0]
+            assert 0 < len(inside) < len(target)  # the crop bites on this street
+            np.testing.assert_array_equal(view["x0"].numpy(), inside)
+            drawn.append(view["t"])
+    # noised as inference noises it: never above inference_t, and spread below it
+    assert max(drawn) <= config.diffusion.inference_t and len(set(drawn)) > 10
+    target_view = pairs(teacher_data, config)[0]["views"]["target"]
+    assert target_view["loss"] == "eps"
 
 
 def test_pairing_errors_say_what_is_wrong(teacher_data, config, tmp_path):

@@ -131,6 +131,29 @@ def test_forward_is_the_mean_of_per_frame_eps_losses() -> None:
     )  # trained with the denoiser
 
 
+def test_chamfer_frame_loss_scores_the_predicted_x0_against_the_target() -> None:
+    torch.manual_seed(0)
+    teacher = Teacher(TeacherConfig.preset("small"))
+    scan = torch.from_numpy(ground_wall_box(200))
+    scaffold = torch.from_numpy(ground_wall_box(300, seed=1))
+    target = torch.from_numpy(ground_wall_box(180, seed=2))  # another size than the scaffold
+    noise = torch.randn(scaffold.shape, generator=torch.Generator().manual_seed(3))
+    step = teacher.frame_loss(scan, scaffold, target, noise, 150, loss="chamfer")
+    # by hand: x0 = (x_t - sqrt(1 - ab) eps_hat) / sqrt(ab), then brute-force squared Chamfer
+    alpha_bar = float(teacher.schedule.alpha_bar[150])
+    x_t = np.sqrt(alpha_bar) * scaffold.double().numpy() + np.sqrt(1 - alpha_bar) * noise.numpy()
+    x0 = (x_t - np.sqrt(1 - alpha_bar) * step.eps_hat.detach().double().numpy()) / np.sqrt(
+        alpha_bar
+    )
+    squared = ((x0[:, None] - target.double().numpy()[None]) ** 2).sum(-1)
+    expected = 0.5 * (squared.min(axis=0).mean() + squared.min(axis=1).mean())
+    assert step.loss.item() == pytest.approx(expected, rel=1e-4)
+    step.loss.backward()
+    assert all(p.grad is not None for p in teacher.denoiser.parameters() if p.requires_grad)
+    with pytest.raises(ValueError, match="chamfer"):
+        teacher.frame_loss(scan, scaffold, target, noise, 150, loss="l1")
+
+
 def test_complete_times_every_stage() -> None:
     torch.manual_seed(0)
     teacher = Teacher(TeacherConfig.preset("small")).eval()

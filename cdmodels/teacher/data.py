@@ -11,12 +11,15 @@ For a frame f of sequence s:
   ``gtrefine.io.shards.FrameStore``), in the same anchor LiDAR frame, voxel-deduplicated at
   ``[scaffold] voxel_size`` and cut to ``[scaffold] max_points`` (20,000) by a seeded choice:
   the target scaffold, the x0 of training and the reference of evaluation;
-- a *view* per scaffold: the scaffold the noise is added to, the clean point x0 each scaffold
-  point should come back to, the noise eps and the timestep t (uniform over 0 .. T-1).
-  ``target``: scaffold = x0 = the target. ``scan``: the scan scaffold (the partial scan alone,
-  cropped to the ``[scaffold] crop_radius`` sphere), each point's x0 its nearest target point
-  (``scaffold_targets``). Training draws its jitter per frame and epoch; validation and evaluation
-  (``fixed_epoch``) build it with ``[scaffold] seed``, exactly as ``cdmodels complete`` does.
+- a *view* per scaffold: the scaffold the noise is added to, x0 (what it should come back to), the
+  noise eps, the timestep t (uniform over 0 .. T-1) and the loss (``eps`` or ``chamfer``).
+  ``target``: scaffold = x0 = the target, eps-MSE. ``scan``: the scan scaffold (the partial scan
+  alone, cropped to the ``[scaffold] crop_radius`` sphere) and, by ``[scaffold] scan_target``,
+  either each point's nearest target point (``nearest``, eps-MSE) or the target in the evaluation
+  volume with the Chamfer loss on the predicted x0 (``chamfer``, t uniform over 0 ..
+  ``inference_t``; ``cdmodels.teacher.scaffolds``). Training draws its jitter per frame and
+  epoch; validation and evaluation (``fixed_epoch``) build it with ``[scaffold] seed``, exactly
+  as ``cdmodels complete`` does.
 
 Every draw comes from ``frame_rng(seed, epoch, sequence, frame, stream)``, one stream for each thing
 drawn, so an item does not depend on order, worker or rank, and the validation split (epoch pinned
@@ -56,6 +59,7 @@ from cdmodels.teacher.scaffolds import (
     SCAFFOLDS,
     ScaffoldError,
     build_scaffold,
+    in_evaluation_volume,
     scaffold_targets,
     scan_scaffold,
     target_scaffold,
@@ -143,13 +147,23 @@ def frame_views(
                     scan,
                     dataclasses.replace(config.scaffold, seed=stream_seed(rng(SCAFFOLD_STREAM))),
                 )
-            x0 = scaffold_targets(scaffold, reference)
         else:
             raise ScaffoldError(f"scaffold {kind!r}: choose one of {', '.join(SCAFFOLDS)}")
+        loss = "chamfer" if kind == "scan" and config.scaffold.scan_target == "chamfer" else "eps"
+        if kind == "scan":
+            x0 = (
+                in_evaluation_volume(reference, config.scaffold)
+                if loss == "chamfer"
+                else scaffold_targets(scaffold, reference)
+            )
         draw = rng(VIEW_STREAMS[kind])
-        t = int(draw.integers(config.diffusion.timesteps))
+        # A Chamfer-trained scan view is noised as inference noises it: to at most inference_t.
+        highest = (
+            config.diffusion.inference_t + 1 if loss == "chamfer" else config.diffusion.timesteps
+        )
+        t = int(draw.integers(highest))
         noise = draw.standard_normal(scaffold.shape, dtype=np.float32)
-        views[kind] = {"scaffold": scaffold, "x0": x0, "noise": noise, "t": t}
+        views[kind] = {"scaffold": scaffold, "x0": x0, "noise": noise, "t": t, "loss": loss}
     if prepared is None:
         encoder_scan = subsample_scan(scan, config.encoder)
     else:
@@ -209,7 +223,8 @@ def open_sequences(index: FrameIndex, kitti_root: str | Path) -> dict[str, Seque
 
 class ScanTargetPairs(EpochSeededFrames):
     """Item i: ``{"sequence", "frame", "scan": (M, 3), "target": (N, 3), "views": {kind: view}}``,
-    tensors in metres; a view is ``{"scaffold": (S, 3), "x0": (S, 3), "noise": (S, 3), "t": int}``.
+    tensors in metres; a view is ``{"scaffold": (S, 3), "x0": (S or R, 3), "noise": (S, 3), "t":
+    int, "loss": "eps" or "chamfer"}``.
 
     ``kinds`` None: one view a frame, ``scan`` with probability ``scaffold_mix``, else ``target``
     (training). A tuple: those views of every frame (validation, evaluation). ``fixed_epoch`` pins
@@ -301,7 +316,8 @@ class ScanTargetPairs(EpochSeededFrames):
             raise ValueError(f"{where}: {error}") from None
         views = {
             kind: {
-                key: value if key == "t" else torch.from_numpy(value) for key, value in view.items()
+                key: torch.from_numpy(value) if isinstance(value, np.ndarray) else value
+                for key, value in view.items()
             }
             for kind, view in arrays["views"].items()
         }

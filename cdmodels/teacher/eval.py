@@ -90,9 +90,9 @@ def frame_clouds(
     config = model.config
     view = item["views"][scaffold]
     scan = item["scan"]
-    loss = model([scan], [view["scaffold"]], [view["x0"]], [view["noise"]], [view["t"]])[
-        "frame_loss"
-    ][0]
+    loss = model(
+        [scan], [view["scaffold"]], [view["x0"]], [view["noise"]], [view["t"]], [view["loss"]]
+    )["frame_loss"][0]
     t = config.diffusion.inference_t
     signal, sigma = model.schedule.signal_noise(t, view["scaffold"])
     clouds = {

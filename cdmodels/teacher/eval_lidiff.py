@@ -133,6 +133,8 @@ def evaluate_teacher_lidiff(
         "step": int(state["step"]),
         "trained_on": f"{data_tables.variant} of sequences "
         f"{', '.join(data_tables.train_sequences)}",
+        "variant": data_tables.variant,
+        "trained_sequences": list(data_tables.train_sequences),
         "map": str(sequence_map.folder),
         "sequence": request.sequence,
         "frames": [int(index.items[int(i)][1]) for i in chosen],

@@ -26,6 +26,7 @@ import torch
 from torch import nn
 
 from cdmodels.errors import ConfigError
+from cdmodels.nn.chamfer import chamfer_loss
 from cdmodels.teacher.denoiser import DenoiserConfig, PointUNet
 from cdmodels.teacher.diffusion import CosineSchedule, DiffusionConfig
 from cdmodels.teacher.encoders import BuiltinEncoder, EncoderConfig, build_encoder, subsample_scan
@@ -221,25 +222,34 @@ class Teacher(nn.Module):
         x0: torch.Tensor,
         noise: torch.Tensor,
         t: int,
+        loss: str = "eps",
     ) -> TrainingStep:
-        """One frame: x_t = sqrt(ab) scaffold + sqrt(1 - ab) noise, then MSE(eps_hat, eps*).
+        """One frame: x_t = sqrt(ab) scaffold + sqrt(1 - ab) noise, then the loss of eps_hat.
 
-        ``scaffold`` (N, 3) is what the noise is added to, ``x0`` (N, 3) the clean point each
-        scaffold point should come back to, both in metres. eps* = (x_t - sqrt(ab) x0) / sqrt(1 -
-        ab)
-        is the noise that x0_from_eps needs to return ``x0``: for a target scaffold (scaffold = x0)
-        it is ``noise`` itself, the usual objective; for a scan scaffold it adds the way from each
-        scaffold point to its target point (docs/teacher.md, "Mixed-scaffold fine-tune").
+        ``scaffold`` (N, 3) is what the noise is added to, in metres. ``loss`` "eps": ``x0`` (N, 3)
+        is the clean point each scaffold point should come back to and the loss MSE(eps_hat, eps*),
+        eps* = (x_t - sqrt(ab) x0) / sqrt(1 - ab) the noise that x0_from_eps needs to return
+        ``x0``: for a target scaffold (scaffold = x0) it is ``noise`` itself, the usual objective;
+        for a scan scaffold it adds the way from each scaffold point to its target point.
+        ``loss`` "chamfer": ``x0`` (M, 3) is the target cloud and the loss the squared Chamfer
+        distance (m^2, both directions) of the predicted x0 against it; ``eps`` is then ``noise``
+        (docs/teacher.md, "Mixed-scaffold fine-tune").
         """
         scale = self.config.diffusion.data_scale
         x_t = self.schedule.q_sample(scaffold / scale, t, noise)
+        eps_hat = self.denoise(x_t, t, scan, self.encode(scan))
+        if loss == "chamfer":
+            x0_hat = self.schedule.x0_from_eps(x_t.float(), t, eps_hat.float()) * scale
+            value = chamfer_loss(x0_hat[None], x0.float()[None])
+            return TrainingStep(value, eps_hat, noise, x_t, t)
+        if loss != "eps":
+            raise ValueError(f"frame loss {loss!r}: choose eps or chamfer")
         signal, sigma = self.schedule.signal_noise(t, x_t)
         eps = (
             noise + (signal / sigma) * (scaffold - x0) / scale
         )  # exactly noise when scaffold is x0
-        eps_hat = self.denoise(x_t, t, scan, self.encode(scan))
-        loss = torch.mean((eps_hat.float() - eps.float()) ** 2)
-        return TrainingStep(loss, eps_hat, eps, x_t, t)
+        value = torch.mean((eps_hat.float() - eps.float()) ** 2)
+        return TrainingStep(value, eps_hat, eps, x_t, t)
 
     def forward(
         self,
@@ -248,17 +258,19 @@ class Teacher(nn.Module):
         x0: list[torch.Tensor],
         noise: list[torch.Tensor],
         t: list[int],
+        losses: list[str] | None = None,
     ) -> dict[str, Any]:
         """The training loss of a batch of frames, given as lists (frames differ in size).
 
-        Each frame's loss is the mean over its points (``frame_loss``); the batch loss is the mean
-        of the frames' losses, so every frame weighs the same whatever its size. The training
-        loop calls this through the (DDP-wrapped) module. Returns ``loss`` (), ``frame_loss``
-        (B,), and per frame ``eps_hat`` and ``x_t``.
+        Each frame's loss is ``frame_loss``'s (``losses``: each frame's, "eps" or "chamfer"; None:
+        all "eps"); the batch loss is the mean of the frames' losses, so every frame weighs the
+        same whatever its size. The training loop calls this through the (DDP-wrapped) module.
+        Returns ``loss`` (), ``frame_loss`` (B,), and per frame ``eps_hat`` and ``x_t``.
         """
+        losses = ["eps"] * len(scans) if losses is None else losses
         steps = [
             self.frame_loss(*frame)
-            for frame in zip(scans, scaffolds, x0, noise, (int(v) for v in t))
+            for frame in zip(scans, scaffolds, x0, noise, (int(v) for v in t), losses)
         ]
         frame_loss = torch.stack([step.loss for step in steps])
         return {

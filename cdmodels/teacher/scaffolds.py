@@ -17,8 +17,18 @@ Scoring crops prediction and reference alike to the *evaluation volume*, the sam
 (``in_evaluation_volume``; ``evaluation_volume`` names it in every output): a configuration
 constant, not a property of the answer.
 
-Training with scan scaffolds needs, for each scaffold point, the clean point it should come back
-to: ``scaffold_targets`` gives each its nearest target point (the mixed-scaffold fine-tune).
+Training with scan scaffolds (the mixed-scaffold fine-tune) needs an answer to "what should this
+scaffold come back to", ``[scaffold] scan_target``:
+
+- ``nearest``: each scaffold point's x0 is its nearest target point (``scaffold_targets``), and the
+  loss is the usual eps-MSE. The learned motion then only ever pulls a point onto the surface it
+  already lies near: a perfect model of it cannot put a point where the scan saw nothing (the disc
+  inside ``min_range``, occlusions, the gaps between rings), so completeness cannot improve by
+  construction (docs/teacher.md measures this ceiling).
+- ``chamfer``: the loss is the squared Chamfer distance, both directions, of the one-step x0
+  prediction against the target cropped to the evaluation volume (``in_evaluation_volume``): the
+  score itself. Its reference-to-prediction term pulls some points into what the scan missed. The
+  scan view is then noised to a t in 0 .. ``inference_t``, the range inference starts from.
 
 Everything is in metres in the anchor's LiDAR frame and seeded: the same input gives the same
 scaffold, whatever the order of its points (up to the last bits of the voxel centroids).
@@ -37,6 +47,7 @@ from cdmodels.nn.subsample import seeded_cut, voxel_subsample
 from gtrefine.api import range_mask
 
 SCAFFOLDS = ("target", "scan")
+SCAN_TARGETS = ("nearest", "chamfer")
 
 
 @dataclass(frozen=True)
@@ -47,6 +58,8 @@ class ScaffoldConfig:
     scan_jitter: float = 0.05  # metres, std of the jitter of each copy
     crop_radius: float = 20.0  # metres, 3D distance from the sensor (gtrefine's anchor crop)
     seed: int = 0
+    # What a scan scaffold is trained to come back to (module docstring): "nearest" or "chamfer".
+    scan_target: str = "chamfer"
 
     def __post_init__(self) -> None:
         for name in ("voxel_size", "scan_jitter", "crop_radius"):
@@ -55,6 +68,11 @@ class ScaffoldConfig:
         for name in ("max_points", "scan_repeats"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} = {getattr(self, name)}: must be >= 1")
+        if self.scan_target not in SCAN_TARGETS:
+            raise ConfigError(
+                f"scaffold.scan_target = {self.scan_target!r}: choose one of "
+                f"{', '.join(SCAN_TARGETS)}"
+            )
 
 
 def target_scaffold(target: np.ndarray, config: ScaffoldConfig = ScaffoldConfig()) -> np.ndarray:

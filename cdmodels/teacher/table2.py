@@ -7,6 +7,10 @@ is the squared Chamfer distance (m², mean ± std over frames) and the validatio
 per reference, the two no-model baselines, and the paired per-frame gain of matched supervision
 (the checkpoint trained on the reference against each other one, on the same frames):
 mean over frames of (CD_other - CD_matched) / CD_other. ``run_table2`` runs the evaluations.
+
+``run_table2_lidiff`` (``table2 --protocol lidiff``) scores the same checkpoints on LiDiff's
+protocol instead: against the whole-sequence static map of each reference, linear CD in m, BEV
+JSD, IoU and F-score, with the published sequence-08 numbers beside them, labelled as quoted.
 """
 
 from __future__ import annotations
@@ -18,10 +22,18 @@ from typing import Any
 import numpy as np
 
 from cdmodels.errors import CheckpointError, ConfigError
+from cdmodels.evaluation.lidiff_protocol import SequenceMap, format_lidiff_table
 from cdmodels.options import RunOptions
-from cdmodels.teacher.eval import TeacherEvaluation, evaluate_model, split_line, write_json
+from cdmodels.teacher.eval import (
+    CLOUD_TITLES,
+    TeacherEvaluation,
+    evaluate_model,
+    split_line,
+    write_json,
+)
+from cdmodels.teacher.eval_lidiff import LidiffEvaluation, evaluate_teacher_lidiff
 from cdmodels.teacher.train import load_teacher
-from gtrefine.api import atomic_write_json, atomic_write_text, plain_name
+from gtrefine.api import DatasetError, atomic_write_json, atomic_write_text, plain_name
 
 # The paper's Table 2, scaffold target, sequence 08 (4,071 frames): squared CD in m^2.
 PAPER = {"v1": {"v1": 0.362, "v2": 0.026}, "v2": {"v1": 0.396, "v2": 0.024}}
@@ -228,3 +240,102 @@ def run_table2(
     atomic_write_text(out / "table2.md", text)
     atomic_write_json(out / "table2.json", {"tables": grids, "paper_target_scaffold_m2": PAPER})
     return grids, text
+
+
+# ----------------------------------------------------------------------------- LiDiff's protocol
+
+
+def map_folder(maps: str | Path, reference: str, sequence: str) -> Path:
+    """The static map of ``reference`` for ``sequence`` in a ``gtrefine map`` output folder
+    (``OUT/map``): ``<maps>/<reference>/sequences/<sequence>``."""
+    folder = Path(maps) / reference / "sequences" / sequence
+    if not folder.is_dir():
+        raise DatasetError(
+            f"{folder}: no static map of {reference} for sequence {sequence}; build it with "
+            f"gtrefine map --variant {reference} --seq {sequence}, and pass its OUT/map as --maps"
+        )
+    return folder
+
+
+def markdown_lidiff(results: list[dict[str, Any]]) -> str:
+    """One table a scaffold and map: every checkpoint's completion, then the no-model rows of the
+    first, in LiDiff's units, with the published sequence-08 rows beside them (quoted)."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for result in results:
+        groups.setdefault((result["scaffold"], result["reference"]), []).append(result)
+    lines = []
+    for (scaffold, reference), group in groups.items():
+        first = group[0]
+        rows = [
+            (f"teacher trained on {r['trained_on']}: completion", r["metrics"]["completion"])
+            for r in group
+        ]
+        rows += [
+            (f"no model: {CLOUD_TITLES[name]}", first["metrics"][name])
+            for name in ("noised_scaffold", "scaffold")
+        ]
+        held = all(r["sequence"] not in r["trained_sequences"] for r in group)
+        split = (
+            f"sequence {first['sequence']}, "
+            f"{'held out' if held else 'a TRAINING sequence: fit, not generalisation'}"
+        )
+        lines += [
+            f"### Table 2, protocol lidiff, scaffold `{scaffold}`, map of {reference}: "
+            f"x0 in {first['steps']} step(s)",
+            "",
+            format_lidiff_table(rows, f"{split}, map {first['map']}", "see each row"),
+            "",
+        ]
+    return "\n".join(lines)
+
+
+def run_table2_lidiff(
+    checkpoints: list[str | Path],
+    references: list[str],
+    scaffolds: list[str],
+    frames: TeacherEvaluation,
+    maps: str | Path,
+    out: str | Path,
+    options: RunOptions = RunOptions(),
+) -> tuple[list[dict[str, Any]], str]:
+    """Table 2 on LiDiff's protocol: every checkpoint under every scaffold, scored against the
+    whole-sequence static map of every reference (``maps``/<reference>/sequences/<seq>, gtrefine
+    map's output); writes ``OUT/eval_lidiff_<scaffold>_<trained>-trained_vs_<reference>.json``
+    and ``OUT/table2_lidiff.{md,json}``."""
+    out = Path(out)
+    for reference in references:
+        plain_name(reference, "--gt", ConfigError)
+    scans = Path(frames.root) / "sequences" / frames.sequence / "velodyne"
+    sequence_maps = {
+        reference: SequenceMap.open(map_folder(maps, reference, frames.sequence), scans)
+        for reference in references
+    }
+    results = []
+    for scaffold in scaffolds:
+        for ckpt in checkpoints:
+            for reference in references:
+                request = LidiffEvaluation(
+                    ckpt,
+                    frames.data,
+                    frames.root,
+                    reference,
+                    frames.sequence,
+                    scaffold,
+                    frames.frames,
+                    options.device,
+                    frames.steps,
+                    options.allow_partial,
+                )
+                result, _ = evaluate_teacher_lidiff(
+                    request, sequence_maps[reference], options.progress
+                )
+                result = {**result, "reference": reference}
+                variant = plain_name(result["variant"], f"{ckpt}: data.variant", CheckpointError)
+                write_json(
+                    out / f"eval_lidiff_{scaffold}_{variant}-trained_vs_{reference}.json", result
+                )
+                results.append(result)
+    text = markdown_lidiff(results)
+    atomic_write_text(out / "table2_lidiff.md", text)
+    atomic_write_json(out / "table2_lidiff.json", {"protocol": "lidiff", "evaluations": results})
+    return results, text

@@ -74,6 +74,7 @@ def batch_views(batch: Batch, kind: str | None = None) -> dict[str, list[Any]]:
     return {
         "scans": batch["scan"],
         **{key: [view[key] for view in views] for key in ("scaffold", "x0", "noise", "t")},
+        "losses": [view.get("loss", "eps") for view in views],
     }
 
 
@@ -84,6 +85,7 @@ def _call(model: nn.Module, arguments: dict[str, list[Any]]) -> dict[str, Any]:
         arguments["x0"],
         arguments["noise"],
         arguments["t"],
+        arguments["losses"],
     )
 
 
