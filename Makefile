@@ -132,8 +132,9 @@ cpu-vae: cpu-corpus
 	OMP_NUM_THREADS=2 $(CDMODELS) eval-vae --ckpt $(CPU_OUT)/vae/checkpoints/best.pt --data $(CPU_GT) --seq 03 \
 		--num-frames 20 --device cpu --json $(CPU_OUT)/vae/table1.json
 
-# A small teacher, its mixed-scaffold fine-tune, and both scored from the scan alone on the held-out
-# street 03, in one step and in 4 DDIM steps from the noised scan scaffold.
+# A small teacher, its mixed-scaffold fine-tune (scan views on the Chamfer of their x0), and both
+# scored from the scan alone on the held-out street 03, in one step and in 4 DDIM steps from the
+# noised scan scaffold; then on LiDiff's protocol against street 03's static map (gtrefine map, v1).
 cpu-teacher: cpu-corpus
 	rm -rf $(CPU_OUT)/teacher $(CPU_OUT)/teacher-mixed $(CPU_OUT)/eval
 	OMP_NUM_THREADS=2 $(CDMODELS) train-teacher --config pipelines/teacher/cpu.toml --name v2 --data $(CPU_GT) \
@@ -145,6 +146,12 @@ cpu-teacher: cpu-corpus
 			--root $(CPU_ROOT) --seq 03 --scaffold scan --num-frames 10 --steps $$k --device cpu \
 			--json $(CPU_OUT)/eval/$$run-steps$$k.json || exit 1; \
 	done; done
+	$(GTREFINE) map --root $(CPU_ROOT) --seq 03 --variant v1 --out $(CPU_OUT) --quiet
+	for run in teacher teacher-mixed; do \
+		OMP_NUM_THREADS=2 $(CDMODELS) eval-teacher --ckpt $(CPU_OUT)/$$run/checkpoints/best.pt --name v2 --data $(CPU_GT) \
+			--root $(CPU_ROOT) --seq 03 --scaffold scan --num-frames 10 --device cpu --protocol lidiff \
+			--map $(CPU_OUT)/map/v1/sequences/03 --json $(CPU_OUT)/eval/$$run-lidiff.json || exit 1; \
+	done
 
 train-vae: $(SETUP)
 	$(CDMODELS) train-vae --config $(or $(CONFIG),pipelines/vae/paper.toml) --data $(DATA) --device $(DEVICE) $(VAE_ARGS)

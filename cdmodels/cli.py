@@ -597,7 +597,7 @@ def _eval_teacher_lidiff(
     default="direct",
     show_default=True,
     help="direct: squared CD against each --name build in the evaluation volume; lidiff: the "
-    "published protocol against each --name's static map (table2_lidiff.md).",
+    "published protocol against each --name's static map (v1 or v3; table2_lidiff.md).",
 )
 @click.option(
     "--maps",

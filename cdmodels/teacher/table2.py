@@ -289,6 +289,23 @@ def markdown_lidiff(results: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def _lidiff_request(
+    ckpt: str | Path, variant: str, scaffold: str, frames: TeacherEvaluation, options: RunOptions
+) -> LidiffEvaluation:
+    return LidiffEvaluation(
+        ckpt,
+        frames.data,
+        frames.root,
+        variant,
+        frames.sequence,
+        scaffold,
+        frames.frames,
+        options.device,
+        frames.steps,
+        options.allow_partial,
+    )
+
+
 def run_table2_lidiff(
     checkpoints: list[str | Path],
     references: list[str],
@@ -300,7 +317,9 @@ def run_table2_lidiff(
 ) -> tuple[list[dict[str, Any]], str]:
     """Table 2 on LiDiff's protocol: every checkpoint under every scaffold, scored against the
     whole-sequence static map of every reference (``maps``/<reference>/sequences/<seq>, gtrefine
-    map's output); writes ``OUT/eval_lidiff_<scaffold>_<trained>-trained_vs_<reference>.json``
+    map's output: v1 or v3); a checkpoint's scaffolds come from ``frames.data``/<the variant it
+    was trained on>/<seq>, which the scan scaffold does not read. Writes
+    ``OUT/eval_lidiff_<scaffold>_<trained>-trained_vs_<reference>.json``
     and ``OUT/table2_lidiff.{md,json}``."""
     out = Path(out)
     for reference in references:
@@ -310,30 +329,29 @@ def run_table2_lidiff(
         reference: SequenceMap.open(map_folder(maps, reference, frames.sequence), scans)
         for reference in references
     }
+    # Each checkpoint's items (its target scaffold) come from the ground truth it was trained on.
+    variants = {
+        ckpt: plain_name(
+            load_teacher(ckpt, options)[1]["data"].variant, f"{ckpt}: data.variant", CheckpointError
+        )
+        for ckpt in checkpoints
+    }
+    if len(set(variants.values())) < len(variants):
+        raise ValueError(
+            f"table2: the checkpoints were trained on {', '.join(variants.values())}; Table 2 "
+            "compares ground truths, so give one checkpoint per ground truth"
+        )
     results = []
     for scaffold in scaffolds:
         for ckpt in checkpoints:
             for reference in references:
-                request = LidiffEvaluation(
-                    ckpt,
-                    frames.data,
-                    frames.root,
-                    reference,
-                    frames.sequence,
-                    scaffold,
-                    frames.frames,
-                    options.device,
-                    frames.steps,
-                    options.allow_partial,
-                )
+                request = _lidiff_request(ckpt, variants[ckpt], scaffold, frames, options)
                 result, _ = evaluate_teacher_lidiff(
                     request, sequence_maps[reference], options.progress
                 )
                 result = {**result, "reference": reference}
-                variant = plain_name(result["variant"], f"{ckpt}: data.variant", CheckpointError)
-                write_json(
-                    out / f"eval_lidiff_{scaffold}_{variant}-trained_vs_{reference}.json", result
-                )
+                name = f"eval_lidiff_{scaffold}_{variants[ckpt]}-trained_vs_{reference}.json"
+                write_json(out / name, result)
                 results.append(result)
     text = markdown_lidiff(results)
     atomic_write_text(out / "table2_lidiff.md", text)
