@@ -10,10 +10,11 @@ import torch
 
 from cdmodels.data import FrameIndex
 from cdmodels.errors import ConfigError
-from cdmodels.teacher.data import ScanTargetPairs, collate_pairs
+from cdmodels.teacher.data import ScanTargetPairs, collate_pairs, scan_view_target
 from cdmodels.teacher.encoders import subsample_scan
 from cdmodels.teacher.model import TeacherConfig
 from cdmodels.teacher.partial_scan import sequence_partial_scan
+from cdmodels.teacher.scaffolds import ScaffoldConfig, ScaffoldError
 from cdmodels.teacher.train import load_teacher_config
 from gtrefine.datasets.semantickitti import DatasetError, Sequence
 from gtrefine.io.shards import FrameStore, shard_name, write_shard
@@ -167,3 +168,18 @@ def test_pairing_errors_say_what_is_wrong(teacher_data, config, tmp_path):
         ScanTargetPairs(FrameIndex(gt, "v2", ("00",)), teacher_data / "kitti", config, seed=0)
     with pytest.raises(ValueError, match="choose one of target, scan"):
         pairs(teacher_data, config, kinds=("mixed",))
+
+
+def test_a_chamfer_scan_view_needs_a_target_inside_the_evaluation_volume():
+    sizes = ScaffoldConfig(crop_radius=5.0)
+    scaffold = np.array([[1.0, 0.0, 0.0], [0.0, 2.0, 0.0]], dtype=np.float32)
+    far = np.array([[6.0, 0.0, 0.0], [0.0, 0.0, -5.5]], dtype=np.float32)  # both beyond 5 m
+    with pytest.raises(ScaffoldError, match="inside the evaluation volume"):
+        scan_view_target(scaffold, far, sizes)
+    near = np.concatenate([far, [[3.0, 4.0, 0.0]]]).astype(np.float32)  # exactly 5 m: inside
+    x0, loss = scan_view_target(scaffold, near, sizes)
+    assert loss == "chamfer"
+    np.testing.assert_array_equal(x0, [[3.0, 4.0, 0.0]])
+    x0, loss = scan_view_target(scaffold, near, dataclasses.replace(sizes, scan_target="nearest"))
+    assert loss == "eps"
+    np.testing.assert_array_equal(x0, [[3.0, 4.0, 0.0], [3.0, 4.0, 0.0]])

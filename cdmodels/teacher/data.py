@@ -57,8 +57,10 @@ from cdmodels.teacher.model import TeacherConfig
 from cdmodels.teacher.partial_scan import sequence_partial_scan
 from cdmodels.teacher.scaffolds import (
     SCAFFOLDS,
+    ScaffoldConfig,
     ScaffoldError,
     build_scaffold,
+    evaluation_volume,
     in_evaluation_volume,
     scaffold_targets,
     scan_scaffold,
@@ -109,6 +111,23 @@ def stream_seed(rng: np.random.Generator) -> int:
     return int(rng.integers(2**63))
 
 
+def scan_view_target(
+    scaffold: np.ndarray, reference: np.ndarray, config: ScaffoldConfig
+) -> tuple[np.ndarray, str]:
+    """(x0, loss) of a scan view by ``[scaffold] scan_target``: the reference in the evaluation
+    volume and the Chamfer loss, or each scaffold point's nearest reference point and the eps-loss.
+    """
+    if config.scan_target == "nearest":
+        return scaffold_targets(scaffold, reference), "eps"
+    inside = in_evaluation_volume(reference, config)
+    if len(inside) == 0:
+        raise ScaffoldError(
+            f"no target point lies inside the evaluation volume ({evaluation_volume(config)}): "
+            "the Chamfer loss of a scan view needs one"
+        )
+    return inside, "chamfer"
+
+
 def frame_views(
     scan: np.ndarray,
     target: np.ndarray,
@@ -149,13 +168,9 @@ def frame_views(
                 )
         else:
             raise ScaffoldError(f"scaffold {kind!r}: choose one of {', '.join(SCAFFOLDS)}")
-        loss = "chamfer" if kind == "scan" and config.scaffold.scan_target == "chamfer" else "eps"
+        loss = "eps"
         if kind == "scan":
-            x0 = (
-                in_evaluation_volume(reference, config.scaffold)
-                if loss == "chamfer"
-                else scaffold_targets(scaffold, reference)
-            )
+            x0, loss = scan_view_target(scaffold, reference, config.scaffold)
         draw = rng(VIEW_STREAMS[kind])
         # A Chamfer-trained scan view is noised as inference noises it: to at most inference_t.
         highest = (
