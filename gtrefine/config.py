@@ -57,6 +57,7 @@ __all__ = [
 
 VARIANTS = ("v1", "v2", "v3")
 POSE_BACKENDS = ("small_gicp", "open3d")
+POSE_ESTIMATORS = ("gicp", "kiss-icp")  # odometry for recordings without poses (docs/v3.md)
 ANCHOR_FRAMES = ("pose", "refined")
 SPEED_MODES = ("exact", "fast", "compiled")
 DYNAMICS_METHODS = ("auto", "labels", "free-space", "both", "none")
@@ -219,11 +220,23 @@ class PoseConfig(Section):
     )
     graph_neighbors: int = 5  # graph method: each scan is registered with its next K scans
     reference_scans: int = 3  # sequential method: the union of this many last refined scans
+    # Recordings without poses: the odometry whose poses the graph (or sequential) method refines,
+    # gicp (scan to local map, small_gicp) or kiss-icp; gicp's local map and first, wide match.
+    estimator: str = "gicp"
+    odometry_map_scans: int = 10
+    odometry_coarse_correspondence: float = 2.0
 
     def __post_init__(self) -> None:
         self._choice("backend", POSE_BACKENDS)
+        self._choice("estimator", POSE_ESTIMATORS)
         self._at_least(1, "max_iterations", "graph_neighbors", "reference_scans")
+        self._at_least(1, "odometry_map_scans")
         self._positive("crop_radius", "voxel", "max_correspondence")
+        if self.odometry_coarse_correspondence < self.max_correspondence:
+            raise ConfigError(
+                f"odometry_coarse_correspondence = {self.odometry_coarse_correspondence}: must be "
+                f">= max_correspondence ({self.max_correspondence}), the fine match that follows"
+            )
         if self.covariance_neighbors < 3:
             raise ConfigError(
                 f"covariance_neighbors = {self.covariance_neighbors}: must be >= 3 (a covariance "

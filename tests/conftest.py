@@ -72,8 +72,10 @@ def without_poses(tmp_path: Path, drifting_root: Path) -> Path:
 
 @pytest.fixture
 def stalled_odometry(monkeypatch, drifting_root):
-    """KISS-ICP replaced, inside the pose refinement's kiss-icp step, by an odometry that stalls on
-    the drifting street as KISS-ICP did on issue 25's: 2 % of the true motion between scans."""
+    """KISS-ICP (the kiss-icp method) and both estimators of a recording without poses replaced by
+    an odometry that stalls on the drifting street as KISS-ICP did on issue 25's: 2 % of the true
+    motion between scans."""
+    import gtrefine.pipeline.estimate as estimate_module
     import gtrefine.pipeline.poses as poses_module
     from gtrefine.datasets.semantickitti import camera_to_lidar_poses, read_camera_poses
 
@@ -86,6 +88,8 @@ def stalled_odometry(monkeypatch, drifting_root):
         return poses, []
 
     monkeypatch.setattr(poses_module, "kiss_icp_poses", stalled)
+    for name in estimate_module.ESTIMATORS:
+        monkeypatch.setitem(estimate_module.ESTIMATORS, name, stalled)
     return stalled
 
 

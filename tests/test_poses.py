@@ -268,88 +268,79 @@ def test_real_sample_poses_stay_put_and_every_registration_is_explained(tmp_path
             )
 
 
-def test_a_recording_without_poses_builds_with_kiss_icp(tmp_path, drifting_root):
-    root = without_poses(tmp_path, drifting_root)
-    out = tmp_path / "out"
-    runner = CliRunner()
-    result = runner.invoke(
-        main,
-        [
-            "poses",
-            "--root",
-            str(root),
-            "--seq",
-            "00",
-            "--out",
-            str(out),
-            "--method",
-            "graph",
-            "--quiet",
-        ],
+def _poses_command(root, out, *extra):
+    return CliRunner().invoke(
+        main, ["poses", "--root", str(root), "--seq", "00", "--out", str(out), *extra, "--quiet"]
     )
-    assert (
-        result.exit_code == 2
-        and "poses.txt: not found" in result.output
-        and "kiss-icp" in result.output
-    )
-    result = runner.invoke(
-        main,
-        [
-            "poses",
-            "--root",
-            str(root),
-            "--seq",
-            "00",
-            "--out",
-            str(out),
-            "--method",
-            "kiss-icp",
-            "--quiet",
-        ],
-    )
+
+
+def _true_lidar_poses(drifting_root):
+    truth = Sequence(drifting_root, "00")
+    path = drifting_root / "sequences/00/poses_true.txt"
+    return camera_to_lidar_poses(read_camera_poses(path), truth.calib.Tr)
+
+
+def test_a_recording_without_poses_builds_on_gicp_odometry_refined_by_the_graph(
+    tmp_path, drifting_root
+):
+    """No poses.txt: the default estimate (gicp odometry) refined by the graph, smear-checked, and
+    the v3 build on it records the method and the check; the poses match the generator's truth."""
+    root, out = without_poses(tmp_path, drifting_root), tmp_path / "out"
+    result = _poses_command(root, out)
     assert result.exit_code == 0, result.output
-    check = json.loads((out / "poses" / "00" / "smear_check.json").read_text())
+    folder = out / "poses" / "00"
+    manifest = json.loads((folder / "poses_manifest.json").read_text())
+    check = json.loads((folder / "smear_check.json").read_text())
+    assert manifest["method"] == "graph" and manifest["estimate"]["estimator"] == "gicp"
+    assert manifest["config"]["poses"]["estimator"] == "gicp" and manifest["smear_check"] == check
     figure = f"median mpv_ratio {check['median']:.3g} (threshold 1): not smeared"
     assert not check["smeared"] and figure in result.output
+    assert check["poses_file"] == str(folder / "poses_refined.txt")
     config = tmp_path / "v3.toml"
     config.write_text('variant = "v3"\n[window]\nhalf_window = 4\n')
-    result = runner.invoke(
-        main,
-        [
-            "build",
-            "--root",
-            str(root),
-            "--seq",
-            "00",
-            "--out",
-            str(out),
-            "--config",
-            str(config),
-            "--quiet",
-        ],
-    )
+    runner = CliRunner()
+    args = ["build", "--root", str(root), "--seq", "00", "--out", str(out), "--config", str(config)]
+    result = runner.invoke(main, [*args, "--quiet"])
     assert result.exit_code == 0, result.output
-    assert (
-        "16 frames built" in result.output and figure in result.output
-    )  # the check the poses recorded
-    manifest = json.loads((out / "v3" / "00" / "manifest.json").read_text())
-    assert manifest["inputs"]["pose_method"] == "kiss-icp" and manifest["status"] == "complete"
-    assert manifest["pose_check"] == {**check, "accepted": False}
+    assert "16 frames built" in result.output and figure in result.output
+    built = json.loads((out / "v3" / "00" / "manifest.json").read_text())
+    assert built["inputs"]["pose_method"] == "graph" and built["status"] == "complete"
+    assert built["pose_check"] == {**check, "accepted": False}
     quality = runner.invoke(
         main,
         ["quality", str(out), "--seq", "00", "--root", str(root), "--frames", "6:8", "--quiet"],
     )
     assert quality.exit_code == 0 and figure in quality.output, quality.output
-    truth = Sequence(drifting_root, "00")
-    true_poses = camera_to_lidar_poses(
-        read_camera_poses(drifting_root / "sequences/00/poses_true.txt"), truth.calib.Tr
-    )
-    estimated = Sequence(root, "00", out / "poses" / "00" / "poses_refined.txt").poses
-    error_t, error_r = _errors(estimated, true_poses)
-    assert error_t.max() < 0.2 and error_r.max() < 1.0, (
-        error_t,
-        error_r,
-    )  # 15 m driven, from scratch
+    true_poses = _true_lidar_poses(drifting_root)
+    for name, limit in (("poses_estimated.txt", 0.05), ("poses_refined.txt", 0.05)):
+        estimated = Sequence(root, "00", folder / name).poses
+        error_t, error_r = _errors(estimated, true_poses)
+        assert error_t.max() < limit and error_r.max() < 0.2, (name, error_t, error_r)
+
+
+def test_the_estimator_is_a_setting_and_kiss_icp_stays_a_method(tmp_path, drifting_root):
+    """``[poses] estimator = "kiss-icp"`` estimates with KISS-ICP before the graph (recorded, and a
+    changed estimator refuses the reuse); ``--method kiss-icp`` gives KISS-ICP's poses unrefined."""
+    root, out = without_poses(tmp_path, drifting_root), tmp_path / "out"
+    toml = tmp_path / "kiss.toml"
+    toml.write_text('[poses]\nestimator = "kiss-icp"\n')
+    result = _poses_command(root, out, "--config", str(toml))
+    assert result.exit_code == 0, result.output
+    manifest = json.loads((out / "poses" / "00" / "poses_manifest.json").read_text())
+    assert manifest["estimate"]["estimator"] == "kiss-icp" and manifest["method"] == "graph"
+    refused = _poses_command(root, out)  # default estimator gicp: other settings
+    assert refused.exit_code == 2 and "estimator" in refused.output, refused.output
+    raw = _poses_command(root, tmp_path / "raw", "--method", "kiss-icp")
+    assert raw.exit_code == 0, raw.output
+    manifest = json.loads((tmp_path / "raw" / "poses" / "00" / "poses_manifest.json").read_text())
+    assert manifest["method"] == "kiss-icp" and "estimate" not in manifest
+    estimated = Sequence(root, "00", tmp_path / "raw" / "poses" / "00" / "poses_refined.txt").poses
+    error_t, error_r = _errors(estimated, _true_lidar_poses(drifting_root))
+    assert error_t.max() < 0.2 and error_r.max() < 1.0, (error_t, error_r)  # 15 m, from scratch
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[poses]\nestimator = "orb-slam"\n')
+    result = _poses_command(root, tmp_path / "bad", "--config", str(bad))
+    assert result.exit_code == 2 and "estimator" in result.output and "kiss-icp" in result.output
 
 
 def _chunks(folder):

@@ -504,14 +504,16 @@ class SequenceBuild:
         self.inputs = self._inputs()
 
     def check_poses(self) -> None:
-        """Poses estimated from the scans (v3 without poses.txt: kiss-icp) are refused before any
+        """Poses estimated from the scans (v3 without poses.txt) are refused before any
         frame is written when their smear check flagged them, unless the run options accept them;
         the check goes into the manifest (``pose_check``) either way."""
         check = self.refinement.smear_check if self.refinement is not None else None
         self.pose_check = None if check is None else {**check, "accepted": bool(check["smeared"])}
         if check is not None and check["smeared"] and not self.options.accept_smeared_poses:
             raise SmearedPosesError(
-                refusal_text(check, self.refinement.method, self.refinement.folder / CHECK_NAME)
+                refusal_text(
+                    check, self.refinement.estimated_by, self.refinement.folder / CHECK_NAME
+                )
             )
 
     def _inputs(self) -> dict[str, Any]:

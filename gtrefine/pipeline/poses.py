@@ -15,7 +15,11 @@ removed as for the window, by the ``[scan]`` settings). Methods:
   initialised with its predecessor's correction applied to the dataset's relative motion, gated on
   the increment; a rejected scan keeps that initial guess.
 - ``kiss-icp``: poses from scratch by KISS-ICP (its ``[kiss]`` settings), for sequences without
-  ``poses.txt`` (see :mod:`gtrefine.pipeline.odometry`).
+  ``poses.txt`` (see :mod:`gtrefine.pipeline.odometry`), not refined.
+
+A sequence without poses gets them first from odometry (``[poses] estimator``, gicp by default:
+:mod:`gtrefine.pipeline.estimate`), which ``graph`` or ``sequential`` then refine as dataset poses;
+the refined poses of an estimate are smear-checked (:mod:`gtrefine.pipeline.pose_check`).
 
 Outputs: ``poses_refined.txt`` (KITTI camera-frame poses, usable as ``gtrefine build --poses``),
 ``registration_log.parquet`` (one row per registration, :mod:`gtrefine.io.registration_log`),
@@ -63,6 +67,7 @@ from gtrefine.io.registration_chunks import (
 from gtrefine.io.registration_log import REASONS, REGISTRATION_LOG_NAME, Registration, log_table
 from gtrefine.io.safe import real_dir, refuse_links_inside
 from gtrefine.pipeline.dynamics import DYNAMICS_DIR, DynamicsJob, run_dynamics
+from gtrefine.pipeline.estimate import estimate_poses
 from gtrefine.pipeline.job import ResumableJob
 from gtrefine.pipeline.odometry import kiss_icp_poses
 from gtrefine.pipeline.options import RunOptions
@@ -96,9 +101,15 @@ class RefinedPoses:
     failed_scans: dict[int, str] = field(
         default_factory=dict
     )  # scans that could not be read: index -> error
-    smear_check: dict[str, Any] | None = (
-        None  # the check of estimated (kiss-icp) poses, pose_check.py
-    )
+    smear_check: dict[str, Any] | None = None  # the check of estimated poses, pose_check.py
+    estimator: str | None = None  # the odometry that estimated the poses (no poses.txt)
+
+    @property
+    def estimated_by(self) -> str:
+        """Which odometry made the poses, and which method refined them, in words."""
+        if self.estimator is None or self.estimator == self.method:
+            return self.method
+        return f"{self.estimator} odometry, refined by {self.method}"
 
     @property
     def poses_path(self) -> Path:
@@ -419,6 +430,9 @@ def _summary(folder: Path, manifest: dict[str, Any], reused: bool) -> RefinedPos
         manifest["run"]["wall_s"],
         {int(k): v for k, v in manifest.get("failed_scans", {}).items()},
         manifest.get("smear_check"),
+        "kiss-icp"
+        if manifest["method"] == "kiss-icp"
+        else manifest.get("estimate", {}).get("estimator"),
     )
 
 
@@ -439,7 +453,7 @@ class PoseRefinement:
     """The refinement (or reuse) of a sequence's poses into ``OUT/poses/<seq>/``.
 
     ``options.method`` None takes the finished refinement already there whatever its method, or
-    else ``graph`` for a sequence with poses and ``kiss-icp`` for one without;
+    else ``graph`` (on the poses of ``[poses] estimator`` for a sequence without poses);
     ``options.poses_file`` replaces the sequence's ``poses.txt`` as the poses to refine. The graph
     method's registrations run on ``options.backend`` (local processes or a Dask cluster,
     :mod:`gtrefine.pipeline.runners`) and are kept in chunks, so an interrupted refinement
@@ -483,6 +497,7 @@ class PoseRefinement:
                 return self.recorded_check(_summary(self.folder, finished, reused=True))
             self.start_manifest()
             with self.job.running(self.manifest):
+                self.estimate()
                 self.judge_dynamics()
                 self.register()
                 self.write_outputs()
@@ -548,16 +563,7 @@ class PoseRefinement:
         return None
 
     def choose_method(self) -> None:
-        sequence = self.sequence
-        self.method = self.options.method or (
-            DEFAULT_METHOD if sequence.poses is not None else "kiss-icp"
-        )
-        if self.method != "kiss-icp" and sequence.poses is None:
-            raise PoseError(
-                f"{sequence.poses_file}: not found. The {self.method} method refines existing "
-                "poses; for a "
-                "recording without poses use --method kiss-icp (or pass --poses FILE)"
-            )
+        self.method = self.options.method or DEFAULT_METHOD
 
     def start_manifest(self) -> None:
         self.manifest: dict[str, Any] = {
@@ -570,6 +576,16 @@ class PoseRefinement:
         }
         self.job.write_manifest(self.manifest)
         atomic_write_text(self.folder / CONFIG_NAME, to_toml(self.config, CONFIG_HEADER))
+
+    def estimate(self) -> None:
+        """A sequence without poses gets them from odometry (``[poses] estimator``,
+        :mod:`gtrefine.pipeline.estimate`), which the method then refines as dataset poses."""
+        self.estimated = self.sequence.poses is None
+        if self.estimated and self.method != "kiss-icp":
+            self.source, self.manifest["estimate"] = estimate_poses(
+                self.source, self.config, self.folder, self.options.progress
+            )
+            self.sequence = self.source.open()
 
     def judge_dynamics(self) -> None:
         """Free-space masks of the scans placed by the poses being refined, so that registration
@@ -710,10 +726,10 @@ class PoseRefinement:
         self.written = sequence.read_poses(self.folder / POSES_NAME)
 
     def check_estimate(self) -> None:
-        """Poses estimated from the scans alone (kiss-icp) have no poses to be compared with: the
-        smear check of the map they give (:mod:`gtrefine.pipeline.pose_check`), written as
+        """Poses estimated from the scans alone have no poses to be compared with: the smear check
+        of the map the refined poses give (:mod:`gtrefine.pipeline.pose_check`), written as
         ``smear_check.json`` and recorded in the manifest."""
-        if self.method == "kiss-icp":
+        if self.estimated:
             self.manifest["smear_check"] = self.smear_check(self.folder / POSES_NAME)
 
     def recorded_check(self, summary: RefinedPoses) -> RefinedPoses:

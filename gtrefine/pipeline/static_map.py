@@ -103,7 +103,13 @@ def refined_poses_file(out: str | os.PathLike, seq: str, accept_smeared: bool = 
         )
     check = manifest.get("smear_check")
     if check is not None and check["smeared"] and not accept_smeared:
-        raise SmearedPosesError(refusal_text(check, manifest["method"], path.parent / CHECK_NAME))
+        estimator = manifest.get("estimate", {}).get("estimator")
+        method = (
+            f"{estimator} odometry, refined by {manifest['method']}"
+            if estimator
+            else manifest["method"]
+        )
+        raise SmearedPosesError(refusal_text(check, method, path.parent / CHECK_NAME))
     return path
 
 

@@ -1,0 +1,240 @@
+"""Poses for recordings without poses.txt: GICP odometry against KISS-ICP, raw and through v3.
+
+    python benchmarks/bench_odometry.py [--frames 30] [--seeds 0 1] [--speeds 0.5 1.0 1.5]
+        [--rays 1000] [--still-streets 2] [--no-builds] [--out DIR]
+
+Each street is a `gtrefine synth` street (the project's generator) turned into a recording without
+poses as a user would have it: scans, calib.txt and times.txt, no poses.txt and no labels, so
+moving cars stay in the scans (streets "moving": the generator's default traffic; "still": no
+moving cars). Protocol: the truth is the generator's poses_true.txt and surface.npz; nothing of it
+reaches the estimate.
+
+Part 1, raw odometry on every scan (error of each frame-to-frame motion against the truth, the
+ratio of the estimated to the true distance driven, and the end point's error): gicp (the
+default estimator), the same pipeline with small_gicp's point-to-point ICP, both with the ground
+removed (returns below 1.3 m under the sensor; a measurement of what the covariances do with
+ring-sampled ground), and KISS-ICP.
+
+Part 2, v3 builds (2 workers, every anchor) scored by `gtrefine score`'s measures: on the written
+poses (poses.txt restored, the reference of the 2x target), on the gicp estimate and on the
+kiss-icp estimate (both refined by the graph and smear-checked). A refused build is shown as such.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gtrefine.config import GtConfig
+from gtrefine.core.filters import voxel_downsample
+from gtrefine.core.geometry import translation_norm
+from gtrefine.core.gicp_odometry import ScanToMapOdometry
+from gtrefine.datasets import open_sequence
+from gtrefine.errors import SmearedPosesError
+from gtrefine.pipeline.build import build_sequence
+from gtrefine.pipeline.estimate import odometry_settings
+from gtrefine.pipeline.odometry import kiss_icp_poses
+from gtrefine.pipeline.preprocess import full_scan_points
+from gtrefine.report.score import load_truth, score_folder
+from gtrefine.synth import SynthConfig, synthesize
+
+GROUND_BELOW = -1.3  # m in the sensor frame: the synthetic sensor is about 1.73 m above the road
+
+
+def make_streets(work: Path, args) -> list[tuple[str, Path]]:
+    """(label, recording root) for every street: synthesized, then stripped of poses and labels."""
+    cases = [(s, v, True) for s in args.seeds for v in args.speeds]
+    cases += [(s, 1.0, False) for s in range(10, 10 + args.still_streets)]
+    streets = []
+    for seed, speed, moving in cases:
+        label = f"seed {seed}, {speed:g} m/frame, {'moving' if moving else 'still'}"
+        config = SynthConfig(
+            speed=speed,
+            azimuth_steps=args.rays,
+            moving_car_spacing=45.0 if moving else 1e7,
+        )
+        root = work / f"s{seed}_{speed:g}_{int(moving)}"
+        folder = synthesize(root, "00", args.frames, seed, config, overwrite=True)
+        shutil.rmtree(folder / "labels", ignore_errors=True)
+        shutil.move(folder / "poses.txt", root / "poses_written.txt")
+        streets.append((label, root))
+    return streets
+
+
+def true_poses(root: Path) -> np.ndarray:
+    sequence = open_sequence(root, "00", require_poses=False)
+    return sequence.read_poses(sequence.path / "poses_true.txt")
+
+
+def motion_errors(estimate: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """Frame-to-frame translation error (mean, max), driven-distance ratio, end-point error."""
+    estimate = np.linalg.inv(estimate[0]) @ estimate
+    truth = np.linalg.inv(truth[0]) @ truth
+    steps = [
+        translation_norm(np.linalg.inv(np.linalg.inv(t0) @ t1) @ (np.linalg.inv(e0) @ e1))
+        for e0, e1, t0, t1 in zip(estimate[:-1], estimate[1:], truth[:-1], truth[1:])
+    ]
+    driven = np.linalg.norm(np.diff(truth[:, :3, 3], axis=0), axis=1).sum()
+    estimated = np.linalg.norm(np.diff(estimate[:, :3, 3], axis=0), axis=1).sum()
+    return {
+        "step_mean_mm": 1000 * float(np.mean(steps)),
+        "step_max_mm": 1000 * float(np.max(steps)),
+        "distance_ratio": float(estimated / driven),
+        "end_m": float(np.linalg.norm(estimate[-1, :3, 3] - truth[-1, :3, 3])),
+    }
+
+
+def own_odometry(root: Path, cost: str, ground: bool) -> tuple[np.ndarray, float]:
+    config = GtConfig()
+    sequence = open_sequence(root, "00", require_poses=False)
+    odometry = ScanToMapOdometry(odometry_settings(config.poses, cost), threads=2)
+    started = time.perf_counter()
+    for index in range(len(sequence)):
+        points = full_scan_points(sequence, index, config.scan, config.poses.crop_radius)
+        if not ground:
+            points = points[points[:, 2] > GROUND_BELOW]
+        odometry.register(voxel_downsample(points, config.poses.voxel))
+    return np.array(odometry.poses), (time.perf_counter() - started) / len(sequence)
+
+
+def raw_table(streets: list[tuple[str, Path]]) -> list[dict]:
+    rows = []
+    for label, root in streets:
+        truth = true_poses(root)
+        runs = {
+            "gicp": lambda: own_odometry(root, "GICP", True),
+            "icp (point-to-point)": lambda: own_odometry(root, "ICP", True),
+            "gicp, no ground": lambda: own_odometry(root, "GICP", False),
+            "icp, no ground": lambda: own_odometry(root, "ICP", False),
+        }
+        for name, run in runs.items():
+            poses, seconds = run()
+            rows.append(
+                {
+                    "street": label,
+                    "method": name,
+                    "s_a_scan": seconds,
+                    **motion_errors(poses, truth),
+                }
+            )
+        sequence = open_sequence(root, "00", require_poses=False)
+        started = time.perf_counter()
+        poses, _ = kiss_icp_poses(sequence, GtConfig(), progress=False)
+        seconds = (time.perf_counter() - started) / len(sequence)
+        rows.append(
+            {
+                "street": label,
+                "method": "kiss-icp",
+                "s_a_scan": seconds,
+                **motion_errors(poses, truth),
+            }
+        )
+        print(format_raw(rows[-5:]), flush=True)
+    return rows
+
+
+def format_raw(rows: list[dict]) -> str:
+    lines = []
+    for r in rows:
+        lines.append(
+            f"{r['street']:<32} {r['method']:<22} {r['step_mean_mm']:9.1f} {r['step_max_mm']:9.1f}"
+            f" {r['distance_ratio']:8.3f} {r['end_m']:8.3f} {r['s_a_scan']:8.3f}"
+        )
+    return "\n".join(lines)
+
+
+def score(folder: Path, root: Path) -> dict:
+    sequence = open_sequence(root, "00", require_poses=False)
+    result = score_folder(folder, sequence, load_truth(sequence))
+    return {
+        "accuracy_m2": result["accuracy_m2"],
+        "ghost_pct": 100 * result["ghost_share"],
+        "placement_mm": 1000 * result["placement_error_after_m"],
+    }
+
+
+def build_table(streets: list[tuple[str, Path]], work: Path) -> list[dict]:
+    rows = []
+    for label, root in streets:
+        folder = root / "sequences" / "00"
+        cases = {
+            "written poses": ("gicp", True),
+            "gicp estimate": ("gicp", False),
+            "kiss-icp estimate": ("kiss-icp", False),
+        }
+        for name, (estimator, written) in cases.items():
+            out = work / "out" / root.name / name.split()[0]
+            shutil.rmtree(out, ignore_errors=True)
+            if written:
+                shutil.copy(root / "poses_written.txt", folder / "poses.txt")
+            config = GtConfig(variant="v3").replace(poses={"estimator": estimator})
+            row = {"street": label, "poses": name}
+            try:
+                summary = build_sequence(root, "00", out, config, workers=2, progress=False)
+                row.update(score(summary.folder, root))
+                check = summary.pose_check
+                row["smear_median"] = check["median"] if check else None
+            except SmearedPosesError as error:
+                row["refused"] = str(error)
+            finally:
+                (folder / "poses.txt").unlink(missing_ok=True)
+            rows.append(row)
+        reference = rows[-3].get("accuracy_m2")
+        for row in rows[-3:]:
+            if reference and "accuracy_m2" in row:
+                row["vs_written"] = row["accuracy_m2"] / reference
+        print(format_builds(rows[-3:]), flush=True)
+    return rows
+
+
+def format_builds(rows: list[dict]) -> str:
+    lines = []
+    for r in rows:
+        if "refused" in r:
+            lines.append(f"{r['street']:<32} {r['poses']:<18} refused: {r['refused'][:60]}")
+            continue
+        smear = "" if r.get("smear_median") is None else f"{r['smear_median']:.3f}"
+        lines.append(
+            f"{r['street']:<32} {r['poses']:<18} {r['accuracy_m2']:10.3e} {r['vs_written']:7.3f}x"
+            f" {r['ghost_pct']:7.3f} {r['placement_mm']:9.2f} {smear:>7}"
+        )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=30)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    parser.add_argument("--speeds", type=float, nargs="+", default=[0.5, 1.0, 1.5])
+    parser.add_argument("--rays", type=int, default=1000, help="azimuth steps (full size: 1875)")
+    parser.add_argument("--still-streets", type=int, default=2)
+    parser.add_argument("--no-builds", action="store_true")
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args()
+    work = args.out or Path(tempfile.mkdtemp(prefix="bench_odometry_"))
+    streets = make_streets(work, args)
+    print(f"{len(streets)} streets of {args.frames} frames, 64 x {args.rays} rays, in {work}")
+    print(
+        "raw odometry: frame-to-frame error mean / max (mm), distance ratio, end error (m), "
+        "s a scan (2 cores, loaded)"
+    )
+    raw = raw_table(streets)
+    builds = [] if args.no_builds else build_table_with_header(streets, work)
+    print(json.dumps({"frames": args.frames, "rays": args.rays, "raw": raw, "builds": builds}))
+
+
+def build_table_with_header(streets, work):
+    print(
+        "v3 builds: accuracy (m²), / written poses, ghost (%), placement error (mm), smear median"
+    )
+    return build_table(streets, work)
+
+
+if __name__ == "__main__":
+    main()
