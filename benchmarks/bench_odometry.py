@@ -1,7 +1,7 @@
 """Poses for recordings without poses.txt: GICP odometry against KISS-ICP, raw and through v3.
 
     python benchmarks/bench_odometry.py [--frames 30] [--seeds 0 1] [--speeds 0.5 1.0 1.5]
-        [--rays 1000] [--still-streets 2] [--no-builds] [--out DIR]
+        [--rays 1000] [--still-streets 2] [--no-builds] [--no-raw] [--out DIR [--reuse]]
 
 Each street is a `gtrefine synth` street (the project's generator) turned into a recording without
 poses as a user would have it: scans, calib.txt and times.txt, no poses.txt and no labels, so
@@ -60,10 +60,12 @@ def make_streets(work: Path, args) -> list[tuple[str, Path]]:
             moving_car_spacing=45.0 if moving else 1e7,
         )
         root = work / f"s{seed}_{speed:g}_{int(moving)}"
+        streets.append((label, root))
+        if args.reuse and (root / "poses_written.txt").is_file():
+            continue
         folder = synthesize(root, "00", args.frames, seed, config, overwrite=True)
         shutil.rmtree(folder / "labels", ignore_errors=True)
         shutil.move(folder / "poses.txt", root / "poses_written.txt")
-        streets.append((label, root))
     return streets
 
 
@@ -215,6 +217,8 @@ def main() -> None:
     parser.add_argument("--rays", type=int, default=1000, help="azimuth steps (full size: 1875)")
     parser.add_argument("--still-streets", type=int, default=2)
     parser.add_argument("--no-builds", action="store_true")
+    parser.add_argument("--no-raw", action="store_true")
+    parser.add_argument("--reuse", action="store_true", help="keep streets already in --out")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     work = args.out or Path(tempfile.mkdtemp(prefix="bench_odometry_"))
@@ -224,7 +228,7 @@ def main() -> None:
         "raw odometry: frame-to-frame error mean / max (mm), distance ratio, end error (m), "
         "s a scan (2 cores, loaded)"
     )
-    raw = raw_table(streets)
+    raw = [] if args.no_raw else raw_table(streets)
     builds = [] if args.no_builds else build_table_with_header(streets, work)
     print(json.dumps({"frames": args.frames, "rays": args.rays, "raw": raw, "builds": builds}))
 

@@ -223,8 +223,8 @@ def _report_builds(summaries: list) -> bool:
     default=None,
     help="graph: pairwise GICP and a pose graph; sequential: each scan against its last refined "
     "ones; "
-    "kiss-icp: poses from scratch for recordings without poses.txt. "
-    "Default: graph, or kiss-icp where the sequence has no poses.",
+    "kiss-icp: KISS-ICP's poses from scratch, unrefined. Default: graph; a recording without "
+    "poses.txt is first given poses by the [poses] estimator (gicp odometry, or kiss-icp).",
 )
 @WORKERS_OPTION
 @click.option(

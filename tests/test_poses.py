@@ -25,7 +25,7 @@ from gtrefine.datasets.semantickitti import (
     read_camera_poses,
     write_camera_poses,
 )
-from gtrefine.errors import OptionError, PoseError
+from gtrefine.errors import OptionError, PoseError, SmearedPosesError
 from gtrefine.io.registration_log import REGISTRATION_LOG_SCHEMA
 from gtrefine.pipeline.build import build_sequence
 from gtrefine.pipeline.poses import refine_poses
@@ -486,3 +486,49 @@ def test_a_second_refinement_of_the_same_sequence_refuses_at_once(tmp_path, drif
         with pytest.raises(PoseError, match=f"{folder}: another build is running into this folder"):
             refine_poses(drifting_root, "00", tmp_path, V3, progress=False)
     assert not (folder / "poses_refined.txt").exists()
+
+
+@pytest.fixture(scope="module")
+def traffic_recording(tmp_path_factory):
+    """A recording as users have them: no poses.txt, no labels, moving cars in the scans (16
+    frames at 0.5 m a frame, 64 x 1000 rays); its true poses kept aside."""
+    from gtrefine.synth import SynthConfig, synthesize
+
+    root = tmp_path_factory.mktemp("traffic")
+    folder = synthesize(root, "00", 16, 0, SynthConfig(speed=0.5, azimuth_steps=1000))
+    shutil.rmtree(folder / "labels")
+    (folder / "poses.txt").unlink()
+    return root
+
+
+@pytest.mark.slow
+def test_moving_cars_do_not_fail_the_check_of_good_poses_but_stalled_ones_fail(
+    tmp_path, traffic_recording, monkeypatch
+):
+    """Without labels the moving cars stay in the scans: the smear check of the true poses, made
+    without the free-space masks, flags them (the cars' trails); with the masks of the refinement
+    the estimate passes and builds, and a stalled estimate is still refused."""
+    import gtrefine.pipeline.estimate as estimate_module
+    from gtrefine.datasets import open_sequence
+    from gtrefine.pipeline.pose_check import smear_check
+
+    config = GtConfig(variant="v3", window=WindowConfig(half_window=4))
+    path = traffic_recording / "sequences" / "00" / "poses_true.txt"
+    truth = open_sequence(traffic_recording, "00", path)
+    assert smear_check(truth, config.for_sequence(False))["smeared"]  # the false alarm
+    out = tmp_path / "out"
+    summary = build_sequence(traffic_recording, "00", out, config, frames="4:6", progress=False)
+    assert summary.built == 2 and not summary.pose_check["smeared"]
+    refined = open_sequence(traffic_recording, "00", out / "poses" / "00" / "poses_refined.txt")
+    error_t, error_r = _errors(refined.poses, truth.poses)
+    assert error_t.max() < 0.03 and error_r.max() < 0.2, (error_t, error_r)
+
+    def stalled(sequence, config, progress=True):
+        poses = np.linalg.inv(truth.poses[0]) @ truth.poses
+        poses[:, :3, 3] *= 0.02
+        return poses, []
+
+    monkeypatch.setitem(estimate_module.ESTIMATORS, "gicp", stalled)
+    with pytest.raises(SmearedPosesError, match="gicp odometry, refined by graph"):
+        build_sequence(traffic_recording, "00", tmp_path / "stalled", config, progress=False)
+    assert not (tmp_path / "stalled" / "v3").exists()

@@ -61,7 +61,7 @@ class RunOptions:
     address): where chunks run; ``fmt``: ``parquet`` or ``npz`` frame files; ``frames``: the
     anchors (``START:STOP`` text or a range; None for all); ``name``: the build's folder under
     ``out`` (default: the variant); ``poses_file``: poses replacing the sequence's own;
-    ``method``: the pose refinement's method (None: graph, or kiss-icp without poses);
+    ``method``: the pose refinement's method (None: graph, on estimated poses without poses.txt);
     ``accept_smeared_poses``: a build goes on although its estimated poses failed the smear check
     (recorded in its manifest); ``progress``: progress bars on stderr; ``allow_partial``: readers
     accept builds whose

@@ -4,7 +4,9 @@ Poses estimated from the scans alone (``kiss-icp``) have nothing to be compared 
 checked is the map they give. ``smear_check`` builds, in memory, a pose-only (v1) frame at a few
 evenly spaced anchors and measures each frame's mean plane variance (MPV,
 ``gtrefine.core.sharpness``) against that of its anchor scan alone (a window of one scan: no
-drift between scans, so the sharp floor for that place). Where the median of ``mpv_ratio`` (or
+drift between scans, so the sharp floor for that place), with the moving points removed as the
+refinement removed them (labels, or its free-space masks: without them the trails of moving cars in
+an unlabelled recording raise the ratio above the threshold on the true poses). Where the median of ``mpv_ratio`` (or
 ``mme_gain``) over the anchors exceeds the threshold, the poses are flagged as smeared: a build
 on them would double its walls. ``gtrefine quality`` runs the same alarm on every frame of a
 finished build.
@@ -27,6 +29,7 @@ from gtrefine.config import GtConfig
 from gtrefine.core.sharpness import SharpnessParams, sharpness
 from gtrefine.datasets.base import LidarSequence
 from gtrefine.io.atomic import atomic_write_json
+from gtrefine.io.dynamic_masks import DynamicMasks
 from gtrefine.pipeline.preprocess import PreparedScan, ScanCache
 from gtrefine.pipeline.window import accumulate, build_anchor, window_indices
 
@@ -76,6 +79,7 @@ def smear_check(
     build_config: GtConfig,
     alarm: SmearAlarm = SmearAlarm(),
     write_to: str | Path | None = None,
+    dynamic: DynamicMasks | None = None,
 ) -> dict[str, Any]:
     """The smear alarm on pose-only frames at ``alarm.samples`` evenly spaced anchors placed by the
     sequence's poses: each anchor's value, their median, the threshold and the flag (also written as
@@ -83,7 +87,7 @@ def smear_check(
     build = build_config.replace(variant="v1")
     count = len(sequence)
     anchors = sorted({int(a) for a in np.linspace(0, count - 1, min(alarm.samples, count)).round()})
-    cache = ScanCache(sequence, build)
+    cache = ScanCache(sequence, build, dynamic)
     values = []
     for anchor in anchors:
         scans = cache.window(window_indices(anchor, count, build.window.half_window))

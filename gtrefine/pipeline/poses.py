@@ -743,7 +743,8 @@ class PoseRefinement:
         placed = SequenceSource(
             str(options.root), str(options.seq), str(poses_path), options.dataset
         ).open()
-        return smear_check(placed, self.config, write_to=self.folder / CHECK_NAME)
+        dynamic = getattr(self, "dynamic", None)  # free-space masks of this run, where judged
+        return smear_check(placed, self.config, write_to=self.folder / CHECK_NAME, dynamic=dynamic)
 
     def finish(self) -> RefinedPoses:
         """The manifest, written last: what was made, how the poses changed, and this run."""

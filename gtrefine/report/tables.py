@@ -115,7 +115,7 @@ def format_refinement(result: Any) -> str:
     )
     return "\n".join(
         [
-            f"{result.poses_path}: {result.scans} scans, method {result.method}, {state}",
+            f"{result.poses_path}: {result.scans} scans, method {result.estimated_by}, {state}",
             f"  registrations {result.registrations}, accepted {result.accepted} ({reasons})",
             f"  the refined poses move the scans by up to {result.max_change_m:.3f} m and "
             f"{result.max_change_deg:.3f} deg",
