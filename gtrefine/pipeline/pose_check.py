@@ -1,14 +1,14 @@
 """The smear check of estimated poses, before anything is built on them.
 
-Poses estimated from the scans alone (``kiss-icp``) have nothing to be compared with; what can be
-checked is the map they give. ``smear_check`` builds, in memory, a pose-only (v1) frame at a few
-evenly spaced anchors and measures each frame's mean plane variance (MPV,
-``gtrefine.core.sharpness``) against that of its anchor scan alone (a window of one scan: no
-drift between scans, so the sharp floor for that place), with the moving points removed as the
-refinement removed them (labels, or its free-space masks: without them the trails of moving cars in
-an unlabelled recording raise the ratio above the threshold on the true poses). Where the median of ``mpv_ratio`` (or
-``mme_gain``) over the anchors exceeds the threshold, the poses are flagged as smeared: a build
-on them would double its walls. ``gtrefine quality`` runs the same alarm on every frame of a
+Poses estimated from the scans alone have nothing to be compared with; what can be checked is the
+map they give. ``smear_check`` builds, in memory, a pose-only (v1) frame at a few evenly spaced
+anchors and measures each frame's mean plane variance (MPV, ``gtrefine.core.sharpness``) against
+that of its anchor scan alone (a window of one scan: no drift between scans, so the sharp floor
+for that place), with the moving points removed as the refinement removed them (labels, or its
+free-space masks: without them the trails of moving cars in an unlabelled recording raise the
+ratio above the threshold on the true poses). Where the median of ``mpv_ratio`` (or
+``mme_gain``) over the anchors exceeds the threshold, the poses are flagged as smeared: a build on
+them would double its walls. ``gtrefine quality`` runs the same alarm on every frame of a
 finished build.
 
 The result is written as ``smear_check.json`` beside the poses (``OUT/poses/<seq>/``), recorded in
