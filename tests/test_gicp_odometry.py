@@ -50,6 +50,9 @@ def test_gicp_odometry_recovers_the_true_motion_of_a_street(drifting_root):
     estimated = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum()
     assert driven > 8.0 and abs(estimated / driven - 1) < 0.01
     assert all(s.map_points > 0 and s.converged for s in steps[1:])
+    again = ScanToMapOdometry(odometry_settings(GtConfig().poses), threads=2)
+    for points, step in zip(clouds, steps):  # the same bits whatever the threads
+        assert np.array_equal(again.register(points).pose, step.pose)
 
 
 def test_the_prediction_repeats_the_last_motion(drifting_root):

@@ -637,7 +637,11 @@ class PoseRefinement:
         chunk_dir = self.folder / CHUNKS_DIR
         chunk_dir.mkdir(parents=True, exist_ok=True)
         chunks = graph_chunks(count, self.config.poses.graph_neighbors)
-        key = _chunk_key(self.config, self.manifest["inputs"])
+        estimate = self.manifest.get("estimate")  # estimated poses: their bytes key the chunks
+        inputs = (
+            {**self.manifest["inputs"], "estimate": estimate["poses_sha256"]} if estimate else None
+        )
+        key = _chunk_key(self.config, inputs or self.manifest["inputs"])
         todo = chunks_to_redo(chunk_dir, chunks, key)
         self.phase_started = time.time()
         threads, values = threads_per_task(options.backend, options.workers), self.config.to_dict()
