@@ -2,6 +2,7 @@
 
     python benchmarks/bench_odometry.py [--frames 30] [--seeds 0 1] [--speeds 0.5 1.0 1.5]
         [--rays 1000] [--still-streets 2] [--no-builds] [--no-raw] [--out DIR [--reuse]]
+    python benchmarks/bench_odometry.py --long 1000   # time a scan and memory along a long street
 
 Each street is a `gtrefine synth` street (the project's generator) turned into a recording without
 poses as a user would have it: scans, calib.txt and times.txt, no poses.txt and no labels, so
@@ -209,6 +210,37 @@ def format_builds(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def long_street(work: Path, frames: int) -> dict:
+    """The gicp odometry on one long street of reduced scans (32 x 900 rays, about 28,000 points):
+    seconds a scan over the first and the last tenth, peak RSS, errors against the truth."""
+    import resource
+
+    config = SynthConfig(beams=32, upper_beams=16, azimuth_steps=900, surface_frames="0:2")
+    root = work / f"long_{frames}"
+    folder = synthesize(root, "00", frames, 0, config, overwrite=True)
+    shutil.rmtree(folder / "labels", ignore_errors=True)
+    (folder / "poses.txt").unlink()
+    sequence = open_sequence(root, "00", require_poses=False)
+    settings = GtConfig()
+    odometry = ScanToMapOdometry(odometry_settings(settings.poses), threads=2)
+    times = []
+    for index in range(len(sequence)):
+        started = time.perf_counter()
+        points = full_scan_points(sequence, index, settings.scan, settings.poses.crop_radius)
+        odometry.register(voxel_downsample(points, settings.poses.voxel))
+        times.append(time.perf_counter() - started)
+    tenth = max(1, frames // 10)
+    result = {
+        "frames": frames,
+        "s_a_scan_first_tenth": float(np.mean(times[:tenth])),
+        "s_a_scan_last_tenth": float(np.mean(times[-tenth:])),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        **motion_errors(np.array(odometry.poses), true_poses(root)),
+    }
+    print(f"long street: {json.dumps(result)}", flush=True)
+    return result
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=30)
@@ -220,8 +252,12 @@ def main() -> None:
     parser.add_argument("--no-raw", action="store_true")
     parser.add_argument("--reuse", action="store_true", help="keep streets already in --out")
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--long", type=int, default=0, help="only: the odometry on one long street")
     args = parser.parse_args()
     work = args.out or Path(tempfile.mkdtemp(prefix="bench_odometry_"))
+    if args.long:
+        long_street(work, args.long)
+        return
     streets = make_streets(work, args)
     print(f"{len(streets)} streets of {args.frames} frames, 64 x {args.rays} rays, in {work}")
     print(
