@@ -3,6 +3,7 @@
     python benchmarks/bench_odometry.py [--frames 30] [--seeds 0 1] [--speeds 0.5 1.0 1.5]
         [--rays 1000] [--still-streets 2] [--no-builds] [--no-raw] [--out DIR [--reuse]]
     python benchmarks/bench_odometry.py --long 1000   # time a scan and memory along a long street
+    python benchmarks/bench_odometry.py --kitti       # the real sample against SemanticKITTI's poses
 
 Each street is a `gtrefine synth` street (the project's generator) turned into a recording without
 poses as a user would have it: scans, calib.txt and times.txt, no poses.txt and no labels, so
@@ -14,7 +15,7 @@ Part 1, raw odometry on every scan (error of each frame-to-frame motion against 
 ratio of the estimated to the true distance driven, and the end point's error): gicp (the
 default estimator), the same pipeline with small_gicp's point-to-point ICP, both with the ground
 removed (returns below 1.3 m under the sensor; a measurement of what the covariances do with
-ring-sampled ground), and KISS-ICP.
+ring-sampled ground), and KISS-ICP, with and without the ground.
 
 Part 2, v3 builds (2 workers, every anchor) scored by `gtrefine score`'s measures: on the written
 poses (poses.txt restored, the reference of the 2x target), on the gicp estimate and on the
@@ -39,8 +40,9 @@ from gtrefine.core.gicp_odometry import ScanToMapOdometry
 from gtrefine.datasets import open_sequence
 from gtrefine.errors import SmearedPosesError
 from gtrefine.pipeline.build import build_sequence
-from gtrefine.pipeline.estimate import odometry_settings
-from gtrefine.pipeline.odometry import kiss_icp_poses
+from gtrefine.pipeline.estimate import ESTIMATORS, odometry_settings
+from gtrefine.pipeline.odometry import kiss_config
+from gtrefine.pipeline.poses import refine_poses
 from gtrefine.pipeline.preprocess import full_scan_points
 from gtrefine.report.score import load_truth, score_folder
 from gtrefine.synth import SynthConfig, synthesize
@@ -106,6 +108,23 @@ def own_odometry(root: Path, cost: str, ground: bool) -> tuple[np.ndarray, float
     return np.array(odometry.poses), (time.perf_counter() - started) / len(sequence)
 
 
+def kiss_odometry(root: Path, ground: bool) -> tuple[np.ndarray, float]:
+    """KISS-ICP unchanged (gtrefine's settings, pipeline/odometry.py), optionally without ground."""
+    from kiss_icp.kiss_icp import KissICP
+
+    config = GtConfig()
+    sequence = open_sequence(root, "00", require_poses=False)
+    odometry, poses = KissICP(kiss_config(config, 2)), []
+    started = time.perf_counter()
+    for index in range(len(sequence)):
+        points = full_scan_points(sequence, index, config.scan, config.kiss.max_range)
+        if not ground:
+            points = points[points[:, 2] > GROUND_BELOW]
+        odometry.register_frame(points, np.zeros(0))
+        poses.append(odometry.last_pose.copy())
+    return np.array(poses), (time.perf_counter() - started) / len(sequence)
+
+
 def raw_table(streets: list[tuple[str, Path]]) -> list[dict]:
     rows = []
     for label, root in streets:
@@ -115,6 +134,8 @@ def raw_table(streets: list[tuple[str, Path]]) -> list[dict]:
             "icp (point-to-point)": lambda: own_odometry(root, "ICP", True),
             "gicp, no ground": lambda: own_odometry(root, "GICP", False),
             "icp, no ground": lambda: own_odometry(root, "ICP", False),
+            "kiss-icp": lambda: kiss_odometry(root, True),
+            "kiss-icp, no ground": lambda: kiss_odometry(root, False),
         }
         for name, run in runs.items():
             poses, seconds = run()
@@ -126,19 +147,7 @@ def raw_table(streets: list[tuple[str, Path]]) -> list[dict]:
                     **motion_errors(poses, truth),
                 }
             )
-        sequence = open_sequence(root, "00", require_poses=False)
-        started = time.perf_counter()
-        poses, _ = kiss_icp_poses(sequence, GtConfig(), progress=False)
-        seconds = (time.perf_counter() - started) / len(sequence)
-        rows.append(
-            {
-                "street": label,
-                "method": "kiss-icp",
-                "s_a_scan": seconds,
-                **motion_errors(poses, truth),
-            }
-        )
-        print(format_raw(rows[-5:]), flush=True)
+        print(format_raw(rows[-len(runs) :]), flush=True)
     return rows
 
 
@@ -241,6 +250,47 @@ def long_street(work: Path, frames: int) -> dict:
     return result
 
 
+def kitti_sample(work: Path) -> list[dict]:
+    """The six real KITTI scans of tests/data without their poses.txt: each estimator alone and
+    refined by the graph, against SemanticKITTI's poses (which agree with the scans to about 1 cm a
+    frame, the sample's README)."""
+    mini = Path(__file__).resolve().parent.parent / "tests" / "data" / "semantickitti-mini"
+    reference = open_sequence(mini, "00").poses
+    root = work / "kitti"
+    shutil.rmtree(root, ignore_errors=True)
+    shutil.copytree(mini / "sequences", root / "sequences")
+    (root / "sequences" / "00" / "poses.txt").unlink()
+    sequence = open_sequence(root, "00", require_poses=False)
+    dataset = refine_poses(
+        mini, "00", work / "kitti_out" / "dataset", GtConfig(variant="v3"), progress=False
+    )
+    rows = [
+        {
+            "poses": "poses.txt + graph",
+            **motion_errors(open_sequence(mini, "00", dataset.poses_path).poses, reference),
+        }
+    ]
+    for estimator in ("gicp", "kiss-icp"):
+        poses, _ = ESTIMATORS[estimator](sequence, GtConfig(), False)
+        rows.append({"poses": estimator, **motion_errors(poses, reference)})
+        config = GtConfig(variant="v3").replace(poses={"estimator": estimator})
+        refined = refine_poses(root, "00", work / "kitti_out" / estimator, config, progress=False)
+        poses = open_sequence(root, "00", refined.poses_path).poses
+        rows.append(
+            {
+                "poses": f"{estimator} + graph",
+                "smear_median": refined.smear_check["median"],
+                **motion_errors(poses, reference),
+            }
+        )
+    for r in rows:
+        print(
+            f"KITTI sample  {r['poses']:<16} {r['step_mean_mm']:7.1f} {r['step_max_mm']:7.1f}"
+            f" {r['distance_ratio']:7.4f} {r['end_m']:7.3f}"
+        )
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=30)
@@ -253,10 +303,18 @@ def main() -> None:
     parser.add_argument("--reuse", action="store_true", help="keep streets already in --out")
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--long", type=int, default=0, help="only: the odometry on one long street")
+    parser.add_argument("--kitti", action="store_true", help="only: the real KITTI sample")
     args = parser.parse_args()
     work = args.out or Path(tempfile.mkdtemp(prefix="bench_odometry_"))
     if args.long:
         long_street(work, args.long)
+        return
+    if args.kitti:
+        print(
+            "KITTI sample (6 scans) against SemanticKITTI's poses: frame-to-frame error mean / max"
+        )
+        print("(mm), distance ratio, end error (m)")
+        print(json.dumps({"kitti": kitti_sample(work)}))
         return
     streets = make_streets(work, args)
     print(f"{len(streets)} streets of {args.frames} frames, 64 x {args.rays} rays, in {work}")
