@@ -532,3 +532,28 @@ def test_moving_cars_do_not_fail_the_check_of_good_poses_but_stalled_ones_fail(
     with pytest.raises(SmearedPosesError, match="gicp odometry, refined by graph"):
         build_sequence(traffic_recording, "00", tmp_path / "stalled", config, progress=False)
     assert not (tmp_path / "stalled" / "v3").exists()
+
+
+def test_an_estimate_that_slips_once_is_refused_by_the_gap_the_graph_bridged(
+    tmp_path, drifting_root, monkeypatch
+):
+    """An estimate exact but for one slip of 0.8 m between scans 7 and 8: every registration across
+    it is rejected by the gates, the graph bridges the gap with the estimate's motion, and the build
+    refuses the poses naming the scans, whatever the smear median says."""
+    import gtrefine.pipeline.estimate as estimate_module
+
+    truth = _true_lidar_poses(drifting_root)
+
+    def slipping(sequence, config, progress=True):
+        poses = np.linalg.inv(truth[0]) @ truth
+        poses[8:] = poses[8:] @ make_transform(translation=[0.8, 0.0, 0.0])
+        return poses, []
+
+    monkeypatch.setitem(estimate_module.ESTIMATORS, "gicp", slipping)
+    root, out = without_poses(tmp_path, drifting_root), tmp_path / "out"
+    with pytest.raises(SmearedPosesError) as error:
+        build_sequence(root, "00", out, V3, frames="6:10", progress=False)
+    check = json.loads((out / "poses" / "00" / "smear_check.json").read_text())
+    assert check["bridged_gaps"] == [7] and check["smeared"]
+    assert "between scans 7-8 (1 bridged gap)" in str(error.value)
+    assert not (out / "v3").exists()

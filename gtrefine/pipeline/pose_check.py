@@ -120,6 +120,25 @@ def _number(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.3g}"
 
 
+def with_unconfirmed_gaps(check: dict[str, Any], gaps: list[int]) -> dict[str, Any]:
+    """The check of estimated poses refined by the graph, with the gaps the graph had to bridge: no
+    accepted registration spans scans i and i + 1, so nothing confirmed the estimated motion
+    there (a stretch where the odometry slipped; the smear median may not see it). Any such gap
+    flags the poses too."""
+    return {**check, "bridged_gaps": list(gaps), "smeared": check["smeared"] or bool(gaps)}
+
+
+def _gaps_text(check: dict[str, Any]) -> str:
+    gaps = check.get("bridged_gaps") or []
+    if not gaps:
+        return ""
+    pairs = ", ".join(f"{i}-{i + 1}" for i in gaps[:5]) + (", ..." if len(gaps) > 5 else "")
+    return (
+        f"; no accepted registration confirms the estimated motion between scans {pairs} "
+        f"({len(gaps)} bridged gap{'s' if len(gaps) > 1 else ''})"
+    )
+
+
 def format_check(check: dict[str, Any]) -> str:
     """One line: what was checked, the figure, the threshold and the verdict."""
     verdict = (
@@ -132,7 +151,7 @@ def format_check(check: dict[str, Any]) -> str:
     figure = f"median {check['alarm_measure']} {_number(check['median'])}"
     return (
         f"smear check of {check['poses_file']} on {len(check['anchors'])} anchors "
-        f"(pose-only windows): {figure} (threshold {check['threshold']:g}): "
+        f"(pose-only windows): {figure} (threshold {check['threshold']:g}){_gaps_text(check)}: "
         f"{verdict}{accepted}"
     )
 
@@ -140,9 +159,12 @@ def format_check(check: dict[str, Any]) -> str:
 def refusal_text(check: dict[str, Any], method: str, check_path: Path) -> str:
     """The build's one line when it refuses poses the check flagged."""
     figure = f"median {check['alarm_measure']} {_number(check['median'])}"
+    above = check["median"] is not None and check["median"] > check["threshold"]
+    relation = "above" if above else "within"
     return (
-        f"smear check failed: {figure} above the threshold {check['threshold']:g} on the poses "
-        f"estimated by {method} ({check_path}); nothing was built. Give the recording's poses "
+        f"smear check failed: {figure} {relation} the threshold {check['threshold']:g} on the "
+        f"poses estimated by {method} ({check_path}){_gaps_text(check)}; nothing was built. "
+        f"Give the recording's poses "
         f"(poses.txt in the sequence folder, or "
         f"--poses FILE), or pass {ACCEPT_OPTION} to build on them anyway"
     )

@@ -52,7 +52,7 @@ from gtrefine.core.icp import gate
 from gtrefine.core.posegraph import Edge, optimize, uncovered_gaps
 from gtrefine.datasets import LidarSequence, SequenceSource, sequence_name
 from gtrefine.errors import PoseError
-from gtrefine.io.atomic import atomic_write_parquet, atomic_write_text
+from gtrefine.io.atomic import atomic_write_json, atomic_write_parquet, atomic_write_text
 from gtrefine.io.dynamic_masks import DynamicMasks
 from gtrefine.io.names import plain_name
 from gtrefine.io.provenance import code_version, file_sha256
@@ -71,7 +71,7 @@ from gtrefine.pipeline.estimate import estimate_poses
 from gtrefine.pipeline.job import ResumableJob
 from gtrefine.pipeline.odometry import kiss_icp_poses
 from gtrefine.pipeline.options import RunOptions
-from gtrefine.pipeline.pose_check import CHECK_NAME, smear_check
+from gtrefine.pipeline.pose_check import CHECK_NAME, smear_check, with_unconfirmed_gaps
 from gtrefine.pipeline.preprocess import full_scan_points
 from gtrefine.pipeline.progress import progress_bar
 from gtrefine.pipeline.runners import make_runner, threads_per_task, usable_cores
@@ -732,9 +732,10 @@ class PoseRefinement:
     def check_estimate(self) -> None:
         """Poses estimated from the scans alone have no poses to be compared with: the smear check
         of the map the refined poses give (:mod:`gtrefine.pipeline.pose_check`), written as
-        ``smear_check.json`` and recorded in the manifest."""
+        ``smear_check.json`` and recorded in the manifest; gaps the graph bridged flag them too."""
         if self.estimated:
-            self.manifest["smear_check"] = self.smear_check(self.folder / POSES_NAME)
+            gaps = self.details.get("bridged_gaps", []) if self.method == "graph" else []
+            self.manifest["smear_check"] = self.smear_check(self.folder / POSES_NAME, gaps)
 
     def recorded_check(self, summary: RefinedPoses) -> RefinedPoses:
         """A reused kiss-icp refinement made before the check was recorded is checked now."""
@@ -742,13 +743,17 @@ class PoseRefinement:
             summary.smear_check = self.smear_check(summary.poses_path)
         return summary
 
-    def smear_check(self, poses_path: Path) -> dict[str, Any]:
+    def smear_check(self, poses_path: Path, gaps: list[int] | None = None) -> dict[str, Any]:
         options = self.options
         placed = SequenceSource(
             str(options.root), str(options.seq), str(poses_path), options.dataset
         ).open()
         dynamic = getattr(self, "dynamic", None)  # free-space masks of this run, where judged
-        return smear_check(placed, self.config, write_to=self.folder / CHECK_NAME, dynamic=dynamic)
+        check = smear_check(placed, self.config, dynamic=dynamic)
+        if gaps is not None:
+            check = with_unconfirmed_gaps(check, gaps)
+        atomic_write_json(self.folder / CHECK_NAME, check)
+        return check
 
     def finish(self) -> RefinedPoses:
         """The manifest, written last: what was made, how the poses changed, and this run."""
