@@ -534,19 +534,26 @@ def test_moving_cars_do_not_fail_the_check_of_good_poses_but_stalled_ones_fail(
     assert not (tmp_path / "stalled" / "v3").exists()
 
 
-def test_an_estimate_that_slips_once_is_refused_by_the_gap_the_graph_bridged(
-    tmp_path, drifting_root, monkeypatch
+@pytest.mark.parametrize(
+    "moved, key, words",
+    [
+        (slice(8, None), "bridged_gaps", "between scans 7-8 (1 bridged gap)"),
+        (slice(5, 6), "bridged_scans", "scan 5 without any accepted registration"),
+    ],
+)
+def test_an_estimate_that_slips_once_is_refused_where_the_graph_bridged_it(
+    tmp_path, drifting_root, monkeypatch, moved, key, words
 ):
-    """An estimate exact but for one slip of 0.8 m between scans 7 and 8: every registration across
-    it is rejected by the gates, the graph bridges the gap with the estimate's motion, and the build
-    refuses the poses naming the scans, whatever the smear median says."""
+    """An estimate exact but for one slip of 0.8 m (every scan from 8 on, or scan 5 alone): every
+    registration across it is rejected by the gates, the graph bridges it with the estimate, and
+    the build refuses the poses naming the scans, whatever the smear median says."""
     import gtrefine.pipeline.estimate as estimate_module
 
     truth = _true_lidar_poses(drifting_root)
 
     def slipping(sequence, config, progress=True):
         poses = np.linalg.inv(truth[0]) @ truth
-        poses[8:] = poses[8:] @ make_transform(translation=[0.8, 0.0, 0.0])
+        poses[moved] = poses[moved] @ make_transform(translation=[0.8, 0.0, 0.0])
         return poses, []
 
     monkeypatch.setitem(estimate_module.ESTIMATORS, "gicp", slipping)
@@ -554,6 +561,6 @@ def test_an_estimate_that_slips_once_is_refused_by_the_gap_the_graph_bridged(
     with pytest.raises(SmearedPosesError) as error:
         build_sequence(root, "00", out, V3, frames="6:10", progress=False)
     check = json.loads((out / "poses" / "00" / "smear_check.json").read_text())
-    assert check["bridged_gaps"] == [7] and check["smeared"]
-    assert "between scans 7-8 (1 bridged gap)" in str(error.value)
+    assert check[key] == [7 if key == "bridged_gaps" else 5] and check["smeared"]
+    assert words in str(error.value)
     assert not (out / "v3").exists()

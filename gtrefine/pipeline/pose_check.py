@@ -120,23 +120,42 @@ def _number(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.3g}"
 
 
-def with_unconfirmed_gaps(check: dict[str, Any], gaps: list[int]) -> dict[str, Any]:
-    """The check of estimated poses refined by the graph, with the gaps the graph had to bridge: no
-    accepted registration spans scans i and i + 1, so nothing confirmed the estimated motion
-    there (a stretch where the odometry slipped; the smear median may not see it). Any such gap
-    flags the poses too."""
-    return {**check, "bridged_gaps": list(gaps), "smeared": check["smeared"] or bool(gaps)}
+def with_unconfirmed_gaps(
+    check: dict[str, Any], gaps: list[int], scans: list[int] | None = None
+) -> dict[str, Any]:
+    """The check of estimated poses refined by the graph, with what the graph had to bridge: gaps
+    (no accepted registration spans scans i and i + 1) and scans without any accepted
+    registration. Nothing confirmed the estimate there (a place where the odometry slipped, which
+    the smear median may not see), so either flags the poses too."""
+    scans = list(scans or [])
+    unconfirmed = bool(gaps) or bool(scans)
+    return {
+        **check,
+        "bridged_gaps": list(gaps),
+        "bridged_scans": scans,
+        "smeared": check["smeared"] or unconfirmed,
+    }
+
+
+def _listed(values: list[int], text) -> str:
+    return ", ".join(text(v) for v in values[:5]) + (", ..." if len(values) > 5 else "")
 
 
 def _gaps_text(check: dict[str, Any]) -> str:
-    gaps = check.get("bridged_gaps") or []
-    if not gaps:
-        return ""
-    pairs = ", ".join(f"{i}-{i + 1}" for i in gaps[:5]) + (", ..." if len(gaps) > 5 else "")
-    return (
-        f"; no accepted registration confirms the estimated motion between scans {pairs} "
-        f"({len(gaps)} bridged gap{'s' if len(gaps) > 1 else ''})"
-    )
+    gaps, scans = check.get("bridged_gaps") or [], check.get("bridged_scans") or []
+    parts = []
+    if gaps:
+        parts.append(
+            "no accepted registration confirms the estimated motion between scans "
+            f"{_listed(gaps, lambda i: f'{i}-{i + 1}')} ({len(gaps)} bridged "
+            f"gap{'s' if len(gaps) > 1 else ''})"
+        )
+    if scans:
+        parts.append(
+            f"scan{'s' if len(scans) > 1 else ''} {_listed(scans, str)} without any accepted "
+            "registration (placed by the estimate alone)"
+        )
+    return "".join(f"; {part}" for part in parts)
 
 
 def format_check(check: dict[str, Any]) -> str:

@@ -734,8 +734,10 @@ class PoseRefinement:
         of the map the refined poses give (:mod:`gtrefine.pipeline.pose_check`), written as
         ``smear_check.json`` and recorded in the manifest; gaps the graph bridged flag them too."""
         if self.estimated:
-            gaps = self.details.get("bridged_gaps", []) if self.method == "graph" else []
-            self.manifest["smear_check"] = self.smear_check(self.folder / POSES_NAME, gaps)
+            graph = self.details if self.method == "graph" else {}
+            self.manifest["smear_check"] = self.smear_check(
+                self.folder / POSES_NAME, graph.get("bridged_gaps", []), graph.get("bridged_scans")
+            )
 
     def recorded_check(self, summary: RefinedPoses) -> RefinedPoses:
         """A reused kiss-icp refinement made before the check was recorded is checked now."""
@@ -743,7 +745,9 @@ class PoseRefinement:
             summary.smear_check = self.smear_check(summary.poses_path)
         return summary
 
-    def smear_check(self, poses_path: Path, gaps: list[int] | None = None) -> dict[str, Any]:
+    def smear_check(
+        self, poses_path: Path, gaps: list[int] | None = None, scans: list[int] | None = None
+    ) -> dict[str, Any]:
         options = self.options
         placed = SequenceSource(
             str(options.root), str(options.seq), str(poses_path), options.dataset
@@ -751,7 +755,7 @@ class PoseRefinement:
         dynamic = getattr(self, "dynamic", None)  # free-space masks of this run, where judged
         check = smear_check(placed, self.config, dynamic=dynamic)
         if gaps is not None:
-            check = with_unconfirmed_gaps(check, gaps)
+            check = with_unconfirmed_gaps(check, gaps, scans)
         atomic_write_json(self.folder / CHECK_NAME, check)
         return check
 
