@@ -244,7 +244,7 @@ def poses(
     """Refine the poses of a sequence once, by GICP: OUT/poses/<seq>/poses_refined.txt and its
     registration log."""
     from gtrefine.pipeline.poses import PoseRefinement
-    from gtrefine.report.tables import format_refinement
+    from gtrefine.report.tables import format_refinement, format_trajectories
 
     options = RunOptions(
         root=_need_root(root),
@@ -261,6 +261,8 @@ def poses(
     config = load_config(config_file)
     result = PoseRefinement(config, options).run()
     click.echo(format_refinement(result))
+    if result.trajectory is not None:
+        click.echo(format_trajectories(result.trajectory))
     if result.failed_scans:
         for scan, error in sorted(result.failed_scans.items()):
             click.echo(f"  scan {scan}: {error}", err=True)

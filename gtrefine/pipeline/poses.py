@@ -70,6 +70,7 @@ from gtrefine.pipeline.pose_check import CHECK_NAME, smear_check
 from gtrefine.pipeline.preprocess import full_scan_points
 from gtrefine.pipeline.progress import progress_bar
 from gtrefine.pipeline.runners import make_runner, threads_per_task, usable_cores
+from gtrefine.pipeline.trajectory import write_trajectory_report
 
 METHODS = ("graph", "sequential", "kiss-icp")
 DEFAULT_METHOD = "graph"
@@ -99,6 +100,7 @@ class RefinedPoses:
     smear_check: dict[str, Any] | None = (
         None  # the check of estimated (kiss-icp) poses, pose_check.py
     )
+    trajectory: dict[str, Any] | None = None  # ATE, RPE, KITTI error (pipeline/trajectory.py)
 
     @property
     def poses_path(self) -> Path:
@@ -419,6 +421,7 @@ def _summary(folder: Path, manifest: dict[str, Any], reused: bool) -> RefinedPos
         manifest["run"]["wall_s"],
         {int(k): v for k, v in manifest.get("failed_scans", {}).items()},
         manifest.get("smear_check"),
+        manifest.get("trajectory"),
     )
 
 
@@ -486,6 +489,7 @@ class PoseRefinement:
                 self.judge_dynamics()
                 self.register()
                 self.write_outputs()
+                self.measure_trajectory()
                 self.check_estimate()
             return self.finish()
 
@@ -708,6 +712,17 @@ class PoseRefinement:
             sequence.write_poses(self.folder / POSES_NAME, self.poses)
             bar.update(1)
         self.written = sequence.read_poses(self.folder / POSES_NAME)
+
+    def measure_trajectory(self) -> None:
+        """ATE, RPE and KITTI's error of the refined poses (and of the dataset's) against the
+        truth, or against the dataset's poses where there is no truth: ``trajectory_errors.json``
+        and ``trajectory.png`` (:mod:`gtrefine.pipeline.trajectory`)."""
+        span = 2 * self.config.window.half_window
+        report = write_trajectory_report(
+            self.sequence, {"refined": self.written}, span, self.folder
+        )
+        if report is not None:
+            self.manifest["trajectory"] = report
 
     def check_estimate(self) -> None:
         """Poses estimated from the scans alone (kiss-icp) have no poses to be compared with: the

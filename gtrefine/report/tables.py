@@ -190,3 +190,46 @@ def format_registration_rows(rows: list[dict[str, Any]]) -> str:
         "residual_rotation_deg",
     ]
     return table(headers, [[row[k] for k in keys] for row in rows])
+
+
+def format_trajectories(report: dict[str, Any]) -> str:
+    """The terminal table: one row per pose set."""
+    headers = ["poses", "ATE rmse (m)", "ATE max (m)", "RPE 1 (m)"]
+    span = next((k for k in report["rows"][0] if k.startswith("rpe_") and k != "rpe_1"), None)
+    if span:
+        headers.append(f"RPE {span[4:]} (m)")
+    headers += ["KITTI t (%)", "KITTI r (deg/100 m)"]
+    body = []
+    for row in report["rows"]:
+        kitti = row["kitti"]
+        cells = [
+            row["poses"],
+            row["ate_m"]["rmse"],
+            row["ate_m"]["max"],
+            row["rpe_1"]["translation_m"]["mean"],
+        ]
+        if span:
+            cells.append(row[span]["translation_m"]["mean"])
+        cells += (
+            ["-", "-"]
+            if kitti is None
+            else [
+                kitti["translation_pct"],
+                kitti["rotation_deg_per_100m"],
+            ]
+        )
+        body.append(cells)
+    note = (
+        f"(against the {report['reference']}, {report['scans']} scans, "
+        f"{report['path_length_m']:.0f} m; ATE after {report['rows'][0]['alignment']} alignment; "
+        "RPE: mean over pairs N frames apart; KITTI: devkit, 100-800 m segments"
+        + ("" if report["rows"][0]["kitti"] else ", none: the track is under 100 m")
+        + ")"
+    )
+    return "\n".join(
+        [
+            table(headers, body),
+            note,
+            f"figures {report['files']['errors']}, plot {report['files']['plot']}",
+        ]
+    )
