@@ -279,6 +279,44 @@ def poses(
         click.echo(format_check(result.smear_check), err=result.smear_check["smeared"])
 
 
+@main.command()
+@ROOT_OPTION
+@DATASET_OPTION
+@SEQ_OPTION
+@click.option(
+    "--poses",
+    "named",
+    multiple=True,
+    required=True,
+    metavar="NAME=FILE",
+    help="A poses file to measure, named (repeat: --poses v3=OUT/poses/00/poses_refined.txt).",
+)
+@click.option(
+    "--out",
+    "report_dir",
+    required=True,
+    type=click.Path(file_okay=False),
+    help="Folder of trajectory_errors.json and trajectory.png.",
+)
+@JSON_OPTION
+def trajectory(root, dataset, seq, named, report_dir, as_json) -> None:
+    """ATE, RPE and KITTI's error of poses files against the truth (poses_true.txt) or, without
+    truth, the dataset's poses; and the tracks plotted (docs/v3.md)."""
+    from gtrefine.config import GtConfig
+    from gtrefine.datasets import open_sequence
+    from gtrefine.io.safe import real_dir
+    from gtrefine.pipeline.trajectory import compare_trajectories, parse_named_poses
+    from gtrefine.report.tables import format_trajectories
+
+    files = parse_named_poses(list(named))
+    sequence = open_sequence(
+        _need_root(root), sequence_name(seq, dataset), dataset=dataset, require_poses=False
+    )
+    span = 2 * GtConfig().window.half_window
+    report = compare_trajectories(sequence, files, real_dir(report_dir), span)
+    click.echo(json_text(report) if as_json else format_trajectories(report))
+
+
 @main.command("map")
 @click.option(
     "--root",
@@ -290,11 +328,11 @@ def poses(
 @click.option("--seq", required=True, help="Sequence.")
 @click.option(
     "--variant",
-    type=click.Choice(["v1", "v3"]),
+    type=click.Choice(["v1", "v3", "oracle"]),
     default="v1",
     show_default=True,
     help="v1: the dataset's poses (LiDiff's map itself); v3: the poses of gtrefine poses "
-    "in OUT/poses/<seq>/.",
+    "in OUT/poses/<seq>/; oracle: the true poses of a synthetic sequence (poses_true.txt).",
 )
 @click.option(
     "--out",

@@ -5,7 +5,9 @@ by label and points within 3.5 m, and keeps the first point of each 0.1 m voxel,
 LiDiff's ``map_from_scans.py`` (see :mod:`gtrefine.core.static_map`). Variants:
 
 - ``v1``: the dataset's ``poses.txt``: LiDiff's ``map_clean.npy`` itself;
-- ``v3``: the poses refined once per sequence by ``gtrefine poses`` (``OUT/poses/<seq>/``).
+- ``v3``: the poses refined once per sequence by ``gtrefine poses`` (``OUT/poses/<seq>/``);
+- ``oracle``: the true poses of a synthetic sequence (``poses_true.txt``), the map without pose
+  error that ``gtrefine quality --map`` compares the others with.
 
 Output: ``OUT/map/<variant>/sequences/<seq>/`` (:mod:`gtrefine.io.static_map_files`). Memory holds
 only the tiles near the sensor; the map itself streams to disk.
@@ -42,9 +44,10 @@ from gtrefine.io.provenance import code_version, file_sha256
 from gtrefine.io.static_map_files import MANIFEST_NAME, MAP_NAME, TILES_DIR, MapStream
 from gtrefine.pipeline.options import RunOptions
 from gtrefine.pipeline.pose_check import CHECK_NAME, refusal_text
+from gtrefine.pipeline.trajectory import TRUE_POSES
 
 MAP_DIR = "map"
-VARIANTS = ("v1", "v3")
+VARIANTS = ("v1", "v3", "oracle")
 REFINED_POSES = Path("poses") / "{seq}" / "poses_refined.txt"
 REFINED_MANIFEST = "poses_manifest.json"
 
@@ -113,7 +116,8 @@ class StaticMapBuild:
     def __init__(self, variant: str, options: RunOptions, config: MapConfig = MapConfig()):
         if variant not in VARIANTS:
             raise BuildError(
-                f"--variant {variant!r}: a map is v1 (dataset poses) or v3 (refined poses)"
+                f"--variant {variant!r}: a map is v1 (dataset poses), v3 (refined poses) or "
+                "oracle (true poses, synthetic sequences)"
             )
         if options.root is None or options.seq is None:
             raise BuildError("a map needs a dataset root (--root) and a sequence (--seq)")
@@ -145,13 +149,23 @@ class StaticMapBuild:
         return self.summary(manifest, reused=False)
 
     def open_inputs(self) -> tuple[LidarSequence, Path]:
-        poses_file = (
-            refined_poses_file(self.out, self.seq, self.accept_smeared_poses)
-            if self.variant == "v3"
-            else None
-        )
+        poses_file = None
+        if self.variant == "v3":
+            poses_file = refined_poses_file(self.out, self.seq, self.accept_smeared_poses)
+        elif self.variant == "oracle":
+            poses_file = self.true_poses_file()
         sequence = open_sequence(self.root, self.seq, poses_file, dataset=self.dataset)
         return sequence, Path(sequence.poses_file)
+
+    def true_poses_file(self) -> Path:
+        folder = open_sequence(self.root, self.seq, dataset=self.dataset, require_poses=False).path
+        path = folder / TRUE_POSES
+        if not path.is_file():
+            raise BuildError(
+                f"{path}: missing; the oracle map needs the true poses, which only synthetic "
+                "sequences have (gtrefine synth writes them)"
+            )
+        return path
 
     def describe_inputs(self, sequence: LidarSequence, poses_file: Path) -> dict[str, Any]:
         return {

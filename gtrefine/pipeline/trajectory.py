@@ -23,8 +23,9 @@ import numpy as np
 
 from gtrefine.core.trajectory import ate, kitti_error, path_distances, rpe
 from gtrefine.datasets import LidarSequence
-from gtrefine.errors import DatasetError
+from gtrefine.errors import DatasetError, PoseError
 from gtrefine.io.atomic import atomic_save_figure, atomic_write_json
+from gtrefine.io.names import plain_name
 
 TRUE_POSES = "poses_true.txt"
 ERRORS_NAME = "trajectory_errors.json"
@@ -146,4 +147,45 @@ def write_trajectory_report(
     plot_trajectories((kind, reference), shown, folder / PLOT_NAME, f"sequence {sequence.name}")
     report["files"] = {"errors": str(folder / ERRORS_NAME), "plot": str(folder / PLOT_NAME)}
     atomic_write_json(folder / ERRORS_NAME, report)
+    return report
+
+
+def parse_named_poses(values: list[str]) -> dict[str, Path]:
+    """``NAME=FILE`` pairs (``--poses v3=OUT/poses/00/poses_refined.txt``) as {name: path}."""
+    named: dict[str, Path] = {}
+    for value in values:
+        name, sep, path = value.partition("=")
+        if not sep or not path:
+            raise PoseError(f"--poses {value!r}: give NAME=FILE (e.g. v3=OUT/poses/00/poses.txt)")
+        name = plain_name(name, "--poses NAME", PoseError)
+        if name in named or name in ("dataset", "truth"):
+            raise PoseError(f"--poses {value!r}: the name {name!r} is taken; choose another")
+        named[name] = Path(path)
+    if not named:
+        raise PoseError("no poses to measure: give --poses NAME=FILE at least once")
+    return named
+
+
+def compare_trajectories(
+    sequence: LidarSequence, files: dict[str, Path], folder: Path, span: int
+) -> dict[str, Any]:
+    """``gtrefine trajectory``: each poses file (in the dataset's convention, one pose a scan)
+    against the sequence's reference, written into ``folder`` (a real folder, made if missing)."""
+    named = {}
+    for name, path in files.items():
+        if not path.is_file():
+            raise PoseError(f"{path}: no such poses file (--poses {name}=FILE)")
+        poses = sequence.read_poses(path)
+        if len(poses) != len(sequence):
+            raise PoseError(
+                f"{path}: {len(poses)} poses but sequence {sequence.name} has {len(sequence)} "
+                "scans; give the poses of this sequence"
+            )
+        named[name] = poses
+    report = write_trajectory_report(sequence, named, span, folder)
+    if report is None:
+        raise PoseError(
+            f"{sequence.path}: neither {TRUE_POSES} nor the dataset's poses; nothing to measure "
+            "the poses against"
+        )
     return report

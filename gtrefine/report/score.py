@@ -28,9 +28,9 @@ from gtrefine.io.icp_log import ICP_LOG_NAME, read_log
 from gtrefine.io.safe import recorded_path
 from gtrefine.io.shards import FrameStore
 from gtrefine.pipeline.preprocess import ScanCache
+from gtrefine.pipeline.trajectory import TRUE_POSES
 from gtrefine.pipeline.window import window_indices
 
-TRUE_POSES = "poses_true.txt"
 SURFACE = "surface.npz"
 ROW_ORDER = ("v1", "v2", "v3", "oracle")
 
