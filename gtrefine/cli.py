@@ -528,6 +528,14 @@ def score(out, root, dataset, seq, ghost_distance, as_json) -> None:
     default=None,
     help="Folder of the report (default: OUT/quality/<seq>/).",
 )
+@click.option(
+    "--map",
+    "maps",
+    multiple=True,
+    metavar="VARIANT|NAME=FOLDER",
+    help="Measure whole-sequence maps region by region instead of builds: a variant of "
+    "OUT/map/<variant>/sequences/<seq>/ (v1, v3, oracle) or a map folder named (repeat).",
+)
 @JSON_OPTION
 @QUIET_OPTION
 @renamed({"--names": "--name"})
@@ -542,16 +550,25 @@ def quality(
     window,
     config_file,
     report_dir,
+    maps,
     as_json,
     quiet,
 ) -> None:
     """Sharpness of every frame of each build, without truth: MME, MPV and a smear alarm
-    (docs/quality.md)."""
+    (docs/quality.md); with --map, of whole-sequence maps region by region."""
     from gtrefine.report.quality import format_quality, load_quality_config, run_quality
 
     config = load_quality_config(
         config_file, radius=radius, min_neighbors=min_neighbors, window=window
     )
+    if maps:
+        from gtrefine.report.map_quality import format_map_quality, run_map_quality
+
+        summary = run_map_quality(
+            out, sequence_name(seq), list(maps), config, report_dir, progress=not quiet
+        )
+        click.echo(json_text(summary) if as_json else format_map_quality(summary))
+        return
     report = run_quality(
         out,
         sequence_name(seq),

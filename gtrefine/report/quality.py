@@ -88,6 +88,16 @@ class QualityConfig(Section):
     # (costs about one build of the frame: the window's scans are read and placed again).
     window: bool = False
     window_stride: int = 8
+    # Maps (gtrefine quality --map, report/map_quality.py): regions of map_region_length m of path,
+    # the map's points within map_region_radius m of the region's scans, every map_stride-th one
+    # measured; revisits: scans within revisit_distance m of one at least revisit_gap m of path
+    # earlier; revisit.png: a square crop of revisit_crop m about one of them, from every map.
+    map_region_length: float = 20.0
+    map_region_radius: float = 10.0
+    map_stride: int = 4
+    revisit_gap: float = 50.0
+    revisit_distance: float = 3.0
+    revisit_crop: float = 24.0
 
     def __post_init__(self) -> None:
         try:
@@ -100,7 +110,12 @@ class QualityConfig(Section):
             )
         if not np.isfinite(self.smear_threshold):
             raise ConfigError(f"smear_threshold = {self.smear_threshold}: must be a finite number")
-        for name in ("worst_frames", "window_stride"):
+        for name in ("map_region_length", "map_region_radius", "revisit_gap", "revisit_crop"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} = {getattr(self, name)}: must be > 0")
+        if not self.revisit_distance >= 0:
+            raise ConfigError(f"revisit_distance = {self.revisit_distance}: must be >= 0")
+        for name in ("worst_frames", "window_stride", "map_stride"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} = {getattr(self, name)}: must be >= 1")
 
