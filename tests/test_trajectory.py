@@ -137,3 +137,56 @@ def test_short_tracks_have_no_kitti_error_and_no_long_rpe():
 def test_mismatched_poses_are_refused():
     with pytest.raises(ValueError, match="shapes"):
         ate(_straight(10), _straight(11))
+
+
+def _kabsch_ate(reference: np.ndarray, estimate: np.ndarray) -> float:
+    """RMSE of the positions after the least-squares rigid fit, by SVD (Kabsch), in numpy."""
+    a, b = estimate[:, :3, 3], reference[:, :3, 3]
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    u, _, vt = np.linalg.svd((b - cb).T @ (a - ca))
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+    rotation = u @ d @ vt
+    aligned = (a - ca) @ rotation.T + cb
+    return float(np.sqrt(np.mean(np.sum((aligned - b) ** 2, axis=1))))
+
+
+def test_a_refinement_writes_its_figures_against_the_truth(tmp_path, drifting_root):
+    import json
+
+    from gtrefine.config import GtConfig
+    from gtrefine.datasets.semantickitti import Sequence
+    from gtrefine.pipeline.poses import refine_poses
+
+    result = refine_poses(drifting_root, "00", tmp_path, GtConfig(variant="v3"), progress=False)
+    report = json.loads((result.folder / "trajectory_errors.json").read_text())
+    assert (result.folder / "trajectory.png").stat().st_size > 10_000
+    assert report["reference"] == "truth" and result.trajectory["rows"] == report["rows"]
+    folder = drifting_root / "sequences" / "00"
+    truth = Sequence(drifting_root, "00", folder / "poses_true.txt").poses
+    rows = {row["poses"]: row for row in report["rows"]}
+    for name, poses in (
+        ("dataset", Sequence(drifting_root, "00").poses),
+        ("refined", Sequence(drifting_root, "00", result.poses_path).poses),
+    ):
+        assert rows[name]["ate_m"]["rmse"] == pytest.approx(_kabsch_ate(truth, poses), rel=1e-6)
+    assert rows["refined"]["ate_m"]["rmse"] < 0.2 * rows["dataset"]["ate_m"]["rmse"]
+    assert rows["refined"]["kitti"] is None  # 15 m: no 100 m segment
+
+
+def test_trajectory_cli_names_bad_poses_files(tmp_path, drifting_root):
+    from click.testing import CliRunner
+
+    from gtrefine.cli import main
+
+    short = tmp_path / "short.txt"
+    lines = (drifting_root / "sequences/00/poses.txt").read_text().splitlines()
+    short.write_text("\n".join(lines[:5]) + "\n")
+    base = ["trajectory", "--root", str(drifting_root), "--seq", "00", "--out", str(tmp_path)]
+    result = CliRunner().invoke(main, [*base, "--poses", f"mine={short}"])
+    assert result.exit_code == 2 and "5 poses but sequence 00 has 16 scans" in result.output
+    result = CliRunner().invoke(main, [*base, "--poses", "dataset=x.txt"])
+    assert result.exit_code == 2 and "is taken" in result.output
+    truth = drifting_root / "sequences/00/poses_true.txt"
+    result = CliRunner().invoke(main, [*base, "--poses", f"truth_copy={truth}"])
+    assert result.exit_code == 0, result.output
+    assert "truth_copy" in result.output and (tmp_path / "trajectory.png").is_file()

@@ -49,7 +49,8 @@ def reference_poses(sequence: LidarSequence) -> tuple[str, np.ndarray | None]:
 def trajectory_row(
     name: str, reference: np.ndarray, estimate: np.ndarray, span: int
 ) -> dict[str, Any]:
-    """The figures of one pose set: ATE (m), RPE over 1 and ``span`` frames, KITTI's error."""
+    """The figures of one pose set: ATE (m), RPE over 1 and ``span`` frames (where the track is
+    longer), KITTI's error (None under 100 m)."""
     errors, _, aligned = ate(reference, estimate)
     row: dict[str, Any] = {
         "poses": name,
@@ -60,7 +61,7 @@ def trajectory_row(
             - np.linalg.norm(reference[-1, :3, 3] - reference[0, :3, 3])
         ),
     }
-    for delta in sorted({1, span}):
+    for delta in sorted({d for d in (1, span) if d < len(reference)}):
         translation, rotation = rpe(reference, estimate, delta)
         row[f"rpe_{delta}"] = {
             "delta_frames": delta,
