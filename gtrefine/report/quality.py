@@ -95,8 +95,8 @@ class QualityConfig(Section):
     map_region_length: float = 20.0
     map_region_radius: float = 10.0
     map_stride: int = 4
-    revisit_gap: float = 50.0
-    revisit_distance: float = 3.0
+    revisit_gap: float = 40.0  # beyond a +-17 scan window at KITTI's 1 m or so a scan
+    revisit_distance: float = 5.0
     revisit_crop: float = 24.0
 
     def __post_init__(self) -> None:
