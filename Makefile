@@ -77,41 +77,31 @@ test-fast: $(SETUP)
 demo: demo-gt demo-loop demo-vae demo-teacher
 
 # A small loop street (out and back, pipelines/gtrefine/demo-loop-street.toml): its poses refined
-# (v3, with loop closures; again without them where [poses] loop_closures exists) and the tracks
-# against the truth: the ATE table and $(DEMO_LOOP)/trajectory/trajectory.png. make demo-loop-map
-# adds the maps of the dataset's, refined and true poses compared region by region (not in the demo:
-# about 30 s more).
+# with loop closures (v3, pipelines/gtrefine/demo-loop.toml) and without (demo-loop-no-loops.toml),
+# and the tracks against the truth: the ATE table and $(DEMO_LOOP)/trajectory/trajectory.png (truth,
+# dataset, v3 without and with loops). make demo-loop-map adds the maps of the dataset's, refined and
+# true poses compared region by region (not in the demo: about 30 s more).
 DEMO_LOOP := $(DEMO_OUT)/loop
 DEMO_LOOP_ROOT := $(DEMO_LOOP)/kitti
 DEMO_LOOP_SCANS ?= 70
 DEMO_NO_LOOPS := $(DEMO_LOOP)/no-loops
-HAS_LOOP_SETTING := import dataclasses, gtrefine.config as c; \
-	raise SystemExit("loop_closures" not in {f.name for f in dataclasses.fields(c.PoseConfig)})
 demo-loop: $(SETUP)
 	$(GTREFINE) synth $(DEMO_LOOP_ROOT) --scans $(DEMO_LOOP_SCANS) --seed 0 \
 		--config pipelines/gtrefine/demo-loop-street.toml --overwrite > /dev/null
 	rm -rf $(DEMO_LOOP)/poses $(DEMO_NO_LOOPS)
-	$(GTREFINE) poses --root $(DEMO_LOOP_ROOT) --seq 00 --out $(DEMO_LOOP) --workers $(WORKERS) --quiet > /dev/null
-	set -e; refined=$(DEMO_LOOP)/poses/00/poses_refined.txt; \
-	if $(PY) -c '$(HAS_LOOP_SETTING)'; then \
-		printf '[poses]\nloop_closures = false\n' > $(DEMO_LOOP)/no-loops.toml; \
-		$(GTREFINE) poses --root $(DEMO_LOOP_ROOT) --seq 00 --out $(DEMO_NO_LOOPS) --workers $(WORKERS) \
-			--config $(DEMO_LOOP)/no-loops.toml --quiet > /dev/null; \
-		named="--poses v3-no-loops=$(DEMO_NO_LOOPS)/poses/00/poses_refined.txt --poses v3-loops=$$refined"; \
-	else \
-		echo "(no [poses] loop_closures setting yet: v3 has no loop closures, its row is v3-no-loops)"; \
-		named="--poses v3-no-loops=$$refined"; \
-	fi; \
-	$(GTREFINE) trajectory --root $(DEMO_LOOP_ROOT) --seq 00 $$named --out $(DEMO_LOOP)/trajectory
+	$(GTREFINE) poses --root $(DEMO_LOOP_ROOT) --seq 00 --out $(DEMO_LOOP) --workers $(WORKERS) \
+		--config pipelines/gtrefine/demo-loop.toml --quiet > /dev/null
+	$(GTREFINE) poses --root $(DEMO_LOOP_ROOT) --seq 00 --out $(DEMO_NO_LOOPS) --workers $(WORKERS) \
+		--config pipelines/gtrefine/demo-loop-no-loops.toml --quiet > /dev/null
+	$(GTREFINE) trajectory --root $(DEMO_LOOP_ROOT) --seq 00 --out $(DEMO_LOOP)/trajectory \
+		--poses v3-no-loops=$(DEMO_NO_LOOPS)/poses/00/poses_refined.txt --poses v3-loops=$(DEMO_LOOP)/poses/00/poses_refined.txt
 
 demo-loop-map: demo-loop
 	for v in v1 v3 oracle; do \
 		$(GTREFINE) map --root $(DEMO_LOOP_ROOT) --seq 00 --variant $$v --out $(DEMO_LOOP) --quiet || exit 1; done
-	set -e; if test -d $(DEMO_NO_LOOPS)/poses/00; then \
-		$(GTREFINE) map --root $(DEMO_LOOP_ROOT) --seq 00 --variant v3 --out $(DEMO_NO_LOOPS) --quiet; \
-		maps="--map v3-no-loops=$(DEMO_NO_LOOPS)/map/v3/sequences/00 --map v3-loops=$(DEMO_LOOP)/map/v3/sequences/00"; \
-	else maps="--map v3-no-loops=$(DEMO_LOOP)/map/v3/sequences/00"; fi; \
-	$(GTREFINE) quality $(DEMO_LOOP) --seq 00 --map v1 $$maps --map oracle --quiet
+	$(GTREFINE) map --root $(DEMO_LOOP_ROOT) --seq 00 --variant v3 --out $(DEMO_NO_LOOPS) --quiet
+	$(GTREFINE) quality $(DEMO_LOOP) --seq 00 --map v1 --map v3-no-loops=$(DEMO_NO_LOOPS)/map/v3/sequences/00 \
+		--map v3-loops=$(DEMO_LOOP)/map/v3/sequences/00 --map oracle --quiet
 
 # A short CPU run of a small VAE on the demo's v2 shards, ending with its Table 1.
 demo-vae: demo-model-gt
