@@ -62,6 +62,22 @@ def test_rpe_over_frames_by_hand():
     assert rotation.mean == pytest.approx(0.5, rel=1e-9)
 
 
+def test_rpe_rotation_agrees_with_evos_own_per_pair_angles():
+    from evo.core import metrics
+    from evo.core.trajectory import PosePath3D
+    from evo.core.units import Unit
+
+    rng = np.random.default_rng(1)
+    truth = _poses(np.cumsum(rng.normal(0, 1, (80, 3)), axis=0), rng.normal(0, 0.3, 80))
+    estimate = _poses(truth[:, :3, 3], rng.normal(0, 0.3, 80))
+    _, rotation = rpe(truth, estimate, 3)
+    metric = metrics.RPE(metrics.PoseRelation.rotation_angle_deg, 3, Unit.frames)
+    metric.process_data((PosePath3D(poses_se3=list(truth)), PosePath3D(poses_se3=list(estimate))))
+    assert rotation.count == len(metric.error)
+    assert rotation.rmse == pytest.approx(np.sqrt(np.mean(metric.error**2)), rel=1e-9)
+    assert rotation.max == pytest.approx(metric.error.max(), rel=1e-9)
+
+
 def test_kitti_error_by_hand_on_a_scaled_straight_track():
     truth = _straight(1000)  # 999 m at 1 m a frame
     estimate = _poses(truth[:, :3, 3] * 1.01)

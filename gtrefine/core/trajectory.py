@@ -99,23 +99,23 @@ def ate(reference: np.ndarray, estimate: np.ndarray) -> tuple[Errors, np.ndarray
 
 def rpe(reference: np.ndarray, estimate: np.ndarray, delta: int) -> tuple[Errors, Errors]:
     """(translation in m, rotation in degrees) statistics over consecutive pairs ``delta`` frames
-    apart, by evo; empty statistics where the trajectory is not longer than ``delta``."""
+    apart, by evo; empty statistics where the trajectory is not longer than ``delta``.
+
+    The rotation angles are those of evo's error poses, taken in one batch (evo's own
+    ``rotation_angle_deg`` does the same per pair, at about 3 ms each: 15 s for 4,661 poses)."""
     from evo.core import metrics
     from evo.core.units import Unit
+    from scipy.spatial.transform import Rotation
 
     _check(reference, estimate)
     if delta >= len(reference):
         return Errors.of(np.zeros(0)), Errors.of(np.zeros(0))
     ref, est = _paths(reference, estimate)
-    results = []
-    for relation in (
-        metrics.PoseRelation.translation_part,
-        metrics.PoseRelation.rotation_angle_deg,
-    ):
-        metric = metrics.RPE(relation, delta, Unit.frames, all_pairs=False)
-        metric.process_data((ref, est))
-        results.append(Errors.of(metric.error))
-    return results[0], results[1]
+    metric = metrics.RPE(metrics.PoseRelation.translation_part, delta, Unit.frames)
+    metric.process_data((ref, est))
+    rotations = np.asarray(metric.E)[:, :3, :3]
+    angles = np.degrees(Rotation.from_matrix(rotations).magnitude())
+    return Errors.of(metric.error), Errors.of(angles)
 
 
 def path_distances(poses: np.ndarray) -> np.ndarray:
