@@ -590,6 +590,12 @@ def quality(
     if maps:
         from gtrefine.report.map_quality import format_map_quality, run_map_quality
 
+        if names or frames or window or root:
+            _fail(
+                "--map measures whole-sequence maps; --name, --frames, --window and --root apply "
+                "to builds: give one or the other"
+            )
+
         summary = run_map_quality(
             out, sequence_name(seq), list(maps), config, report_dir, progress=not quiet
         )

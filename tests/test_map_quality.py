@@ -120,3 +120,15 @@ def test_drift_shows_in_every_region_and_the_report_is_written(maps, tmp_path):
 def test_maps_of_unknown_names_are_refused(maps, tmp_path):
     with pytest.raises(QualityError, match="not a finished map"):
         run_map_quality(maps, "00", ["v3"], QualityConfig(), tmp_path, progress=False)
+
+
+def test_the_cli_refuses_build_options_with_maps(maps):
+    from click.testing import CliRunner
+
+    from gtrefine.cli import main
+
+    args = ["quality", str(maps), "--seq", "00", "--map", "v1", "--name", "v3"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 2 and "--map measures whole-sequence maps" in result.output
+    result = CliRunner().invoke(main, ["quality", str(maps), "--seq", "00", "--map", "v1=/nowhere"])
+    assert result.exit_code == 2 and "not a finished map" in result.output
