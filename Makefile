@@ -80,7 +80,7 @@ demo: demo-gt demo-loop demo-vae demo-teacher
 # with loop closures (v3, pipelines/gtrefine/demo-loop.toml) and without (demo-loop-no-loops.toml),
 # and the tracks against the truth: the ATE table and $(DEMO_LOOP)/trajectory/trajectory.png (truth,
 # dataset, v3 without and with loops). make demo-loop-map adds the maps of the dataset's, refined and
-# true poses compared region by region (not in the demo: about 30 s more).
+# true poses compared region by region (not in the demo: about 40 s more CPU time).
 DEMO_LOOP := $(DEMO_OUT)/loop
 DEMO_LOOP_ROOT := $(DEMO_LOOP)/kitti
 DEMO_LOOP_SCANS ?= 70
