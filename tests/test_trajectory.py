@@ -206,3 +206,18 @@ def test_trajectory_cli_names_bad_poses_files(tmp_path, drifting_root):
     result = CliRunner().invoke(main, [*base, "--poses", f"truth_copy={truth}"])
     assert result.exit_code == 0, result.output
     assert "truth_copy" in result.output and (tmp_path / "trajectory.png").is_file()
+
+
+def test_without_truth_the_figures_are_against_the_dataset_poses(tmp_path, mini_root):
+    from gtrefine.config import GtConfig
+    from gtrefine.datasets.semantickitti import Sequence
+    from gtrefine.pipeline.poses import refine_poses
+
+    result = refine_poses(mini_root, "00", tmp_path, GtConfig(variant="v3"), progress=False)
+    report = result.trajectory
+    assert report["reference"] == "dataset"
+    assert [row["poses"] for row in report["rows"]] == ["refined"]
+    dataset = Sequence(mini_root, "00").poses
+    refined = Sequence(mini_root, "00", result.poses_path).poses
+    ate_m = report["rows"][0]["ate_m"]["rmse"]
+    assert ate_m == pytest.approx(_kabsch_ate(dataset, refined), rel=1e-6)
