@@ -9,6 +9,7 @@ from click.testing import CliRunner
 
 from cdmodels.cli import main
 from cdmodels.train import load_checkpoint
+from cdmodels.vae.model import normalize
 
 
 def test_eval_vae_prints_table_1_and_json(tiny_run):
@@ -44,8 +45,16 @@ def test_eval_vae_prints_table_1_and_json(tiny_run):
     )
     assert table["squared_cd_mean_m2"] == pytest.approx(np.mean(table["squared_cd_per_frame_m2"]))
     assert np.isfinite(
-        [table["squared_cd_sampled_mean_m2"], table["squared_cd_other_latent_mean_m2"]]
+        [
+            table["squared_cd_sampled_mean_m2"],
+            table["squared_cd_other_latent_mean_m2"],
+            table["squared_cd_other_random_latent_mean_m2"],
+        ]
     ).all()
+    # Two frames: the derangement and the frame half the list away are the same swap.
+    assert table["squared_cd_other_random_latent_mean_m2"] == pytest.approx(
+        table["squared_cd_other_latent_mean_m2"]
+    )
     assert table["parameters"] == sum(
         v.numel()
         for v in load_checkpoint(tiny_run / "run" / "checkpoints" / "last.pt")["model"].values()
@@ -89,6 +98,9 @@ class IgnoresItsLatent(torch.nn.Module):
         super().__init__()
         self.cloud = torch.from_numpy(cloud)
 
+    def normalize(self, points):
+        return normalize(points)
+
     def encode(self, points):
         return points[:, :8].reshape(1, 8, 3), torch.zeros(1, 8, 3)
 
@@ -98,6 +110,9 @@ class IgnoresItsLatent(torch.nn.Module):
 
 class UsesItsLatent(torch.nn.Module):
     """A lossy autoencoder that keeps every fourth point in its latent and decodes exactly those."""
+
+    def normalize(self, points):
+        return normalize(points)
 
     def encode(self, points):
         kept = points[:, ::4]
@@ -109,7 +124,6 @@ class UsesItsLatent(torch.nn.Module):
 
 def test_the_collapse_check_fails_a_decoder_that_ignores_its_latent_and_passes_one_that_uses_it():
     from cdmodels.vae.eval import collapse_check, latent_scores
-    from cdmodels.vae.model import normalize
 
     frames = street_like_frames()
     batches = [torch.from_numpy(frame).unsqueeze(0) for frame in frames]
@@ -127,3 +141,13 @@ def test_the_collapse_check_fails_a_decoder_that_ignores_its_latent_and_passes_o
         assert using["own"][k] == pytest.approx(0.5 * (d.min(1).mean() + d.min(0).mean()), rel=1e-4)
     check = collapse_check(using["own"], using["other"], using["zero"])
     assert check["passed"] and check["own_over_other"] < 0.5
+
+
+@pytest.mark.parametrize("count", [2, 3, 7, 40])
+def test_the_derangement_moves_every_frame_and_follows_its_seed(count):
+    from cdmodels.vae.eval import derangement
+
+    order = derangement(count)
+    assert sorted(order.tolist()) == list(range(count))
+    assert all(order[k] != k for k in range(count))
+    assert np.array_equal(order, derangement(count))
