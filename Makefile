@@ -53,7 +53,7 @@ DEMO_SCAN := $(DEMO_ROOT)/sequences/00/velodyne/$(shell printf %06d $(DEMO_FRAME
 
 DEMO_SCAN_VAL := $(DEMO_ROOT)/sequences/$(DEMO_VAL)/velodyne/$(shell printf %06d $(DEMO_FRAME)).bin
 
-.PHONY: setup lint format test test-fast demo demo-gt demo-model-gt demo-vae demo-teacher cpu-corpus cpu-vae cpu-teacher clean train-vae eval-vae train-teacher eval-table2
+.PHONY: setup lint format test test-fast demo demo-loop demo-loop-map demo-gt demo-model-gt demo-vae demo-teacher cpu-corpus cpu-vae cpu-teacher clean train-vae eval-vae train-teacher eval-table2
 
 $(SETUP): pyproject.toml scripts/setup_env.sh
 	bash scripts/setup_env.sh $(VENV) $(PYTHON)
@@ -76,7 +76,34 @@ test: $(SETUP)
 test-fast: $(SETUP)
 	$(PY) -m pytest -q -m "not slow"
 
-demo: demo-gt demo-vae demo-teacher
+demo: demo-gt demo-loop demo-vae demo-teacher
+
+# A small loop street (out and back, pipelines/gtrefine/demo-loop-street.toml): its poses refined
+# with loop closures (v3, pipelines/gtrefine/demo-loop.toml) and without (demo-loop-no-loops.toml),
+# and the tracks against the truth: the ATE table and $(DEMO_LOOP)/trajectory/trajectory.png (truth,
+# dataset, v3 without and with loops). make demo-loop-map adds the maps of the dataset's, refined and
+# true poses compared region by region (not in the demo: about 40 s more CPU time).
+DEMO_LOOP := $(DEMO_OUT)/loop
+DEMO_LOOP_ROOT := $(DEMO_LOOP)/kitti
+DEMO_LOOP_SCANS ?= 70
+DEMO_NO_LOOPS := $(DEMO_LOOP)/no-loops
+demo-loop: $(SETUP)
+	$(GTREFINE) synth $(DEMO_LOOP_ROOT) --scans $(DEMO_LOOP_SCANS) --seed 0 \
+		--config pipelines/gtrefine/demo-loop-street.toml --overwrite > /dev/null
+	rm -rf $(DEMO_LOOP)/poses $(DEMO_NO_LOOPS)
+	$(GTREFINE) poses --root $(DEMO_LOOP_ROOT) --seq 00 --out $(DEMO_LOOP) --workers $(WORKERS) \
+		--config pipelines/gtrefine/demo-loop.toml --quiet > /dev/null
+	$(GTREFINE) poses --root $(DEMO_LOOP_ROOT) --seq 00 --out $(DEMO_NO_LOOPS) --workers $(WORKERS) \
+		--config pipelines/gtrefine/demo-loop-no-loops.toml --quiet > /dev/null
+	$(GTREFINE) trajectory --root $(DEMO_LOOP_ROOT) --seq 00 --out $(DEMO_LOOP)/trajectory \
+		--poses v3-no-loops=$(DEMO_NO_LOOPS)/poses/00/poses_refined.txt --poses v3-loops=$(DEMO_LOOP)/poses/00/poses_refined.txt
+
+demo-loop-map: demo-loop
+	for v in v1 v3 oracle; do \
+		$(GTREFINE) map --root $(DEMO_LOOP_ROOT) --seq 00 --variant $$v --out $(DEMO_LOOP) --quiet || exit 1; done
+	$(GTREFINE) map --root $(DEMO_LOOP_ROOT) --seq 00 --variant v3 --out $(DEMO_NO_LOOPS) --quiet
+	$(GTREFINE) quality $(DEMO_LOOP) --seq 00 --map v1 --map v3-no-loops=$(DEMO_NO_LOOPS)/map/v3/sequences/00 \
+		--map v3-loops=$(DEMO_LOOP)/map/v3/sequences/00 --map oracle --quiet
 
 # A short CPU run of a small VAE on the demo's v2 shards, ending with its Table 1.
 demo-vae: demo-model-gt

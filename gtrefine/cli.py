@@ -244,7 +244,7 @@ def poses(
     """Refine the poses of a sequence once, by GICP: OUT/poses/<seq>/poses_refined.txt and its
     registration log."""
     from gtrefine.pipeline.poses import PoseRefinement
-    from gtrefine.report.tables import format_refinement
+    from gtrefine.report.tables import format_refinement, format_trajectories
 
     options = RunOptions(
         root=_need_root(root),
@@ -261,6 +261,8 @@ def poses(
     config = load_config(config_file)
     result = PoseRefinement(config, options).run()
     click.echo(format_refinement(result))
+    if result.trajectory is not None:
+        click.echo(format_trajectories(result.trajectory))
     if result.failed_scans:
         for scan, error in sorted(result.failed_scans.items()):
             click.echo(f"  scan {scan}: {error}", err=True)
@@ -277,6 +279,44 @@ def poses(
         click.echo(format_check(result.smear_check), err=result.smear_check["smeared"])
 
 
+@main.command()
+@ROOT_OPTION
+@DATASET_OPTION
+@SEQ_OPTION
+@click.option(
+    "--poses",
+    "named",
+    multiple=True,
+    required=True,
+    metavar="NAME=FILE",
+    help="A poses file to measure, named (repeat: --poses v3=OUT/poses/00/poses_refined.txt).",
+)
+@click.option(
+    "--out",
+    "report_dir",
+    required=True,
+    type=click.Path(file_okay=False),
+    help="Folder of trajectory_errors.json and trajectory.png.",
+)
+@JSON_OPTION
+def trajectory(root, dataset, seq, named, report_dir, as_json) -> None:
+    """ATE, RPE and KITTI's error of poses files against the truth (poses_true.txt) or, without
+    truth, the dataset's poses; and the tracks plotted (docs/v3.md)."""
+    from gtrefine.config import GtConfig
+    from gtrefine.datasets import open_sequence
+    from gtrefine.io.safe import real_dir
+    from gtrefine.pipeline.trajectory import compare_trajectories, parse_named_poses
+    from gtrefine.report.tables import format_trajectories
+
+    files = parse_named_poses(list(named))
+    sequence = open_sequence(
+        _need_root(root), sequence_name(seq, dataset), dataset=dataset, require_poses=False
+    )
+    span = 2 * GtConfig().window.half_window
+    report = compare_trajectories(sequence, files, real_dir(report_dir), span)
+    click.echo(json_text(report) if as_json else format_trajectories(report))
+
+
 @main.command("map")
 @click.option(
     "--root",
@@ -288,11 +328,11 @@ def poses(
 @click.option("--seq", required=True, help="Sequence.")
 @click.option(
     "--variant",
-    type=click.Choice(["v1", "v3"]),
+    type=click.Choice(["v1", "v3", "oracle"]),
     default="v1",
     show_default=True,
     help="v1: the dataset's poses (LiDiff's map itself); v3: the poses of gtrefine poses "
-    "in OUT/poses/<seq>/.",
+    "in OUT/poses/<seq>/; oracle: the true poses of a synthetic sequence (poses_true.txt).",
 )
 @click.option(
     "--out",
@@ -391,6 +431,7 @@ def inspect_command(out, seq, name, frame, as_json) -> None:
 
 
 def _inspect_registrations(folder: Path, log_path: Path, scan: int | None, as_json: bool) -> None:
+    from gtrefine.io.closure_log import closure_rows, format_closure_summary, summarize_closures
     from gtrefine.io.registration_log import (
         read_registration_log,
         scan_rows,
@@ -402,20 +443,45 @@ def _inspect_registrations(folder: Path, log_path: Path, scan: int | None, as_js
         log = read_registration_log(log_path)
     except MissingOutput as error:
         _fail(f"{folder} points to its registration log, but: {error}")
+    closures = _closure_log(log_path)
     if scan is not None:
         rows = scan_rows(log, scan)
         if not rows:
             _fail(f"{log_path}: no registration involves scan {scan}")
-        click.echo(json_text(rows) if as_json else format_registration_rows(rows))
+        if as_json:  # the registrations only, as before loop closures; the summary has those
+            click.echo(json_text(rows))
+            return
+        loop_rows = closure_rows(closures, scan) if closures is not None else []
+        click.echo(format_registration_rows(rows))
+        for row in loop_rows:
+            click.echo(
+                f"loop closure: map {row['query_map']} (scans {row['query_first']}-"
+                f"{row['query_last']}) with map {row['reference_map']} (scans "
+                f"{row['reference_first']}-{row['reference_last']}), {row['proposed_by']}: "
+                f"{row['reason']}, fitness {row['fitness']:.3f}"
+            )
         return
     summary = summarize_registrations(log)
+    loops = summarize_closures(closures) if closures is not None else None
     if as_json:
-        click.echo(json_text({"registration_log": str(log_path), **summary}))
+        click.echo(
+            json_text({"registration_log": str(log_path), **summary, "loop_closures": loops})
+        )
         return
     click.echo(
         f"{folder} is built pose-only on poses refined once per sequence; their log is {log_path}"
     )
     click.echo(format_registration_summary(summary))
+    if loops is not None:
+        click.echo(format_closure_summary(loops))
+
+
+def _closure_log(log_path: Path):
+    """The loop closure log beside a registration log, None where the refinement made none."""
+    from gtrefine.io.closure_log import CLOSURE_LOG_NAME, read_closure_log
+
+    path = log_path.parent / CLOSURE_LOG_NAME
+    return read_closure_log(path) if path.is_file() else None
 
 
 @main.command()
@@ -488,6 +554,14 @@ def score(out, root, dataset, seq, ghost_distance, as_json) -> None:
     default=None,
     help="Folder of the report (default: OUT/quality/<seq>/).",
 )
+@click.option(
+    "--map",
+    "maps",
+    multiple=True,
+    metavar="VARIANT|NAME=FOLDER",
+    help="Measure whole-sequence maps region by region instead of builds: a variant of "
+    "OUT/map/<variant>/sequences/<seq>/ (v1, v3, oracle) or a map folder named (repeat).",
+)
 @JSON_OPTION
 @QUIET_OPTION
 @renamed({"--names": "--name"})
@@ -502,16 +576,31 @@ def quality(
     window,
     config_file,
     report_dir,
+    maps,
     as_json,
     quiet,
 ) -> None:
     """Sharpness of every frame of each build, without truth: MME, MPV and a smear alarm
-    (docs/quality.md)."""
+    (docs/quality.md); with --map, of whole-sequence maps region by region."""
     from gtrefine.report.quality import format_quality, load_quality_config, run_quality
 
     config = load_quality_config(
         config_file, radius=radius, min_neighbors=min_neighbors, window=window
     )
+    if maps:
+        from gtrefine.report.map_quality import format_map_quality, run_map_quality
+
+        if names or frames or window or root:
+            _fail(
+                "--map measures whole-sequence maps; --name, --frames, --window and --root apply "
+                "to builds: give one or the other"
+            )
+
+        summary = run_map_quality(
+            out, sequence_name(seq), list(maps), config, report_dir, progress=not quiet
+        )
+        click.echo(json_text(summary) if as_json else format_map_quality(summary))
+        return
     report = run_quality(
         out,
         sequence_name(seq),

@@ -225,13 +225,34 @@ class PoseConfig(Section):
     estimator: str = "gicp"
     odometry_map_scans: int = 10
     odometry_coarse_correspondence: float = 2.0
+    # Loop closures (graph method, gtrefine.pipeline.loops): places the drive revisits, found by
+    # MapClosures among local maps of loop_map_length metres of drive, verified by GICP.
+    loop_closures: bool = True
+    loop_map_length: float = 40.0
+    loop_min_fitness: float = 0.3  # share of the earlier map's structure matched within voxel
+    loop_max_residual: float = (
+        0.3  # metres: a closure the optimised graph disagrees with is dropped
+    )
+    # Weak factors from the dataset's poses between scans this many apart (0: none).
+    dataset_factor_span: int = 0
+    dataset_factor_sigma: float = 1.0  # metres (and 1 degree per metre) of error over a span
 
     def __post_init__(self) -> None:
         self._choice("backend", POSE_BACKENDS)
         self._choice("estimator", POSE_ESTIMATORS)
         self._at_least(1, "max_iterations", "graph_neighbors", "reference_scans")
+        self._positive(
+            "crop_radius",
+            "voxel",
+            "max_correspondence",
+            "loop_map_length",
+            "loop_max_residual",
+            "dataset_factor_sigma",
+        )
+        self._at_least(0, "dataset_factor_span")
+        if not 0 < self.loop_min_fitness <= 1:
+            raise ConfigError(f"loop_min_fitness = {self.loop_min_fitness}: must be in (0, 1]")
         self._at_least(1, "odometry_map_scans")
-        self._positive("crop_radius", "voxel", "max_correspondence")
         if self.odometry_coarse_correspondence < self.max_correspondence:
             raise ConfigError(
                 f"odometry_coarse_correspondence = {self.odometry_coarse_correspondence}: must be "
