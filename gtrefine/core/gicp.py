@@ -200,14 +200,20 @@ def information_matrix(
 
 
 def align(
-    source: RegistrationCloud, target: RegistrationCloud, initial: np.ndarray, config: PoseConfig
+    source: RegistrationCloud,
+    target: RegistrationCloud,
+    initial: np.ndarray,
+    config: PoseConfig,
+    max_correspondence: float | None = None,
 ) -> Alignment:
-    """GICP of ``source`` onto ``target`` from ``initial`` (source frame -> target frame)."""
+    """GICP of ``source`` onto ``target`` from ``initial`` (source frame -> target frame), pairs
+    within ``max_correspondence`` (default ``config.max_correspondence``)."""
+    distance = config.max_correspondence if max_correspondence is None else max_correspondence
     initial = np.ascontiguousarray(initial, dtype=np.float64)
     transform = BACKENDS[config.backend].align(
-        source.native, target.native, initial, config.max_correspondence, config.max_iterations
+        source.native, target.native, initial, distance, config.max_iterations
     )
     information, fitness, rmse, inliers = information_matrix(
-        source.points, target, transform, config.max_correspondence
+        source.points, target, transform, distance
     )
     return Alignment(transform, fitness, rmse, inliers, information)

@@ -165,8 +165,7 @@ def verify(closure: Closure, reference: LocalMap, query: LocalMap, config: GtCon
     transform = closure.initial
     try:
         for distance in (*COARSE_CORRESPONDENCES, poses_config.max_correspondence):
-            stage = poses_config.replace(max_correspondence=distance)
-            transform = align(source, target, transform, stage).transform
+            transform = align(source, target, transform, poses_config, distance).transform
     except Exception as error:  # noqa: BLE001 - logged with the closure, the run goes on
         closure.reason, closure.error = "registration_error", f"{type(error).__name__}: {error}"
         return closure
