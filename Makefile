@@ -53,7 +53,7 @@ DEMO_SCAN := $(DEMO_ROOT)/sequences/00/velodyne/$(shell printf %06d $(DEMO_FRAME
 
 DEMO_SCAN_VAL := $(DEMO_ROOT)/sequences/$(DEMO_VAL)/velodyne/$(shell printf %06d $(DEMO_FRAME)).bin
 
-.PHONY: setup lint format test test-fast demo demo-gt demo-model-gt demo-vae demo-teacher cpu-corpus cpu-vae cpu-teacher clean train-vae eval-vae train-teacher eval-table2
+.PHONY: setup lint format test test-fast demo demo-loop demo-loop-map demo-gt demo-model-gt demo-vae demo-teacher cpu-corpus cpu-vae cpu-teacher clean train-vae eval-vae train-teacher eval-table2
 
 $(SETUP): pyproject.toml scripts/setup_env.sh
 	bash scripts/setup_env.sh $(VENV) $(PYTHON)
@@ -76,7 +76,34 @@ test: $(SETUP)
 test-fast: $(SETUP)
 	$(PY) -m pytest -q -m "not slow"
 
-demo: demo-gt demo-vae demo-teacher
+demo: demo-gt demo-loop demo-vae demo-teacher
+
+# A small loop street (out and back, pipelines/gtrefine/demo-loop-street.toml): its poses refined
+# with loop closures (v3, pipelines/gtrefine/demo-loop.toml) and without (demo-loop-no-loops.toml),
+# and the tracks against the truth: the ATE table and $(DEMO_LOOP)/trajectory/trajectory.png (truth,
+# dataset, v3 without and with loops). make demo-loop-map adds the maps of the dataset's, refined and
+# true poses compared region by region (not in the demo: about 40 s more CPU time).
+DEMO_LOOP := $(DEMO_OUT)/loop
+DEMO_LOOP_ROOT := $(DEMO_LOOP)/kitti
+DEMO_LOOP_SCANS ?= 70
+DEMO_NO_LOOPS := $(DEMO_LOOP)/no-loops
+demo-loop: $(SETUP)
+	$(GTREFINE) synth $(DEMO_LOOP_ROOT) --scans $(DEMO_LOOP_SCANS) --seed 0 \
+		--config pipelines/gtrefine/demo-loop-street.toml --overwrite > /dev/null
+	rm -rf $(DEMO_LOOP)/poses $(DEMO_NO_LOOPS)
+	$(GTREFINE) poses --root $(DEMO_LOOP_ROOT) --seq 00 --out $(DEMO_LOOP) --workers $(WORKERS) \
+		--config pipelines/gtrefine/demo-loop.toml --quiet > /dev/null
+	$(GTREFINE) poses --root $(DEMO_LOOP_ROOT) --seq 00 --out $(DEMO_NO_LOOPS) --workers $(WORKERS) \
+		--config pipelines/gtrefine/demo-loop-no-loops.toml --quiet > /dev/null
+	$(GTREFINE) trajectory --root $(DEMO_LOOP_ROOT) --seq 00 --out $(DEMO_LOOP)/trajectory \
+		--poses v3-no-loops=$(DEMO_NO_LOOPS)/poses/00/poses_refined.txt --poses v3-loops=$(DEMO_LOOP)/poses/00/poses_refined.txt
+
+demo-loop-map: demo-loop
+	for v in v1 v3 oracle; do \
+		$(GTREFINE) map --root $(DEMO_LOOP_ROOT) --seq 00 --variant $$v --out $(DEMO_LOOP) --quiet || exit 1; done
+	$(GTREFINE) map --root $(DEMO_LOOP_ROOT) --seq 00 --variant v3 --out $(DEMO_NO_LOOPS) --quiet
+	$(GTREFINE) quality $(DEMO_LOOP) --seq 00 --map v1 --map v3-no-loops=$(DEMO_NO_LOOPS)/map/v3/sequences/00 \
+		--map v3-loops=$(DEMO_LOOP)/map/v3/sequences/00 --map oracle --quiet
 
 # A short CPU run of a small VAE on the demo's v2 shards, ending with its Table 1.
 demo-vae: demo-model-gt
@@ -134,8 +161,9 @@ cpu-vae: cpu-corpus
 	OMP_NUM_THREADS=$(CPU_THREADS) $(CDMODELS) eval-vae --ckpt $(CPU_OUT)/vae/checkpoints/best.pt --data $(CPU_GT) --seq 03 \
 		--num-frames 20 --device cpu --json $(CPU_OUT)/vae/table1.json
 
-# A small teacher, its mixed-scaffold fine-tune, and both scored from the scan alone on the held-out
-# street 03, in one step and in 4 DDIM steps from the noised scan scaffold.
+# A small teacher, its mixed-scaffold fine-tune (scan views on the Chamfer of their x0), and both
+# scored from the scan alone on the held-out street 03, in one step and in 4 DDIM steps from the
+# noised scan scaffold; then on LiDiff's protocol against street 03's static map (gtrefine map, v1).
 cpu-teacher: cpu-corpus
 	rm -rf $(CPU_OUT)/teacher $(CPU_OUT)/teacher-mixed $(CPU_OUT)/eval
 	OMP_NUM_THREADS=2 $(CDMODELS) train-teacher --config pipelines/teacher/cpu.toml --name v2 --data $(CPU_GT) \
@@ -147,6 +175,12 @@ cpu-teacher: cpu-corpus
 			--root $(CPU_ROOT) --seq 03 --scaffold scan --num-frames 10 --steps $$k --device cpu \
 			--json $(CPU_OUT)/eval/$$run-steps$$k.json || exit 1; \
 	done; done
+	$(GTREFINE) map --root $(CPU_ROOT) --seq 03 --variant v1 --out $(CPU_OUT) --quiet
+	for run in teacher teacher-mixed; do \
+		OMP_NUM_THREADS=2 $(CDMODELS) eval-teacher --ckpt $(CPU_OUT)/$$run/checkpoints/best.pt --name v2 --data $(CPU_GT) \
+			--root $(CPU_ROOT) --seq 03 --scaffold scan --num-frames 10 --device cpu --protocol lidiff \
+			--map $(CPU_OUT)/map/v1/sequences/03 --json $(CPU_OUT)/eval/$$run-lidiff.json || exit 1; \
+	done
 
 train-vae: $(SETUP)
 	$(CDMODELS) train-vae --config $(or $(CONFIG),pipelines/vae/paper.toml) --data $(DATA) --device $(DEVICE) $(VAE_ARGS)

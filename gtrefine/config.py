@@ -57,6 +57,7 @@ __all__ = [
 
 VARIANTS = ("v1", "v2", "v3")
 POSE_BACKENDS = ("small_gicp", "open3d")
+POSE_ESTIMATORS = ("gicp", "kiss-icp")  # odometry for recordings without poses (docs/v3.md)
 ANCHOR_FRAMES = ("pose", "refined")
 SPEED_MODES = ("exact", "fast", "compiled")
 DYNAMICS_METHODS = ("auto", "labels", "free-space", "both", "none")
@@ -219,6 +220,11 @@ class PoseConfig(Section):
     )
     graph_neighbors: int = 5  # graph method: each scan is registered with its next K scans
     reference_scans: int = 3  # sequential method: the union of this many last refined scans
+    # Recordings without poses: the odometry whose poses the graph (or sequential) method refines,
+    # gicp (scan to local map, small_gicp) or kiss-icp; gicp's local map and first, wide match.
+    estimator: str = "gicp"
+    odometry_map_scans: int = 10
+    odometry_coarse_correspondence: float = 2.0
     # Loop closures (graph method, gtrefine.pipeline.loops): places the drive revisits, found by
     # MapClosures among local maps of loop_map_length metres of drive, verified by GICP.
     loop_closures: bool = True
@@ -233,6 +239,7 @@ class PoseConfig(Section):
 
     def __post_init__(self) -> None:
         self._choice("backend", POSE_BACKENDS)
+        self._choice("estimator", POSE_ESTIMATORS)
         self._at_least(1, "max_iterations", "graph_neighbors", "reference_scans")
         self._positive(
             "crop_radius",
@@ -245,6 +252,12 @@ class PoseConfig(Section):
         self._at_least(0, "dataset_factor_span")
         if not 0 < self.loop_min_fitness <= 1:
             raise ConfigError(f"loop_min_fitness = {self.loop_min_fitness}: must be in (0, 1]")
+        self._at_least(1, "odometry_map_scans")
+        if self.odometry_coarse_correspondence < self.max_correspondence:
+            raise ConfigError(
+                f"odometry_coarse_correspondence = {self.odometry_coarse_correspondence}: must be "
+                f">= max_correspondence ({self.max_correspondence}), the fine match that follows"
+            )
         if self.covariance_neighbors < 3:
             raise ConfigError(
                 f"covariance_neighbors = {self.covariance_neighbors}: must be >= 3 (a covariance "

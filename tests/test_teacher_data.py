@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -9,10 +10,11 @@ import torch
 
 from cdmodels.data import FrameIndex
 from cdmodels.errors import ConfigError
-from cdmodels.teacher.data import ScanTargetPairs, collate_pairs
+from cdmodels.teacher.data import ScanTargetPairs, collate_pairs, scan_view_target
 from cdmodels.teacher.encoders import subsample_scan
 from cdmodels.teacher.model import TeacherConfig
 from cdmodels.teacher.partial_scan import sequence_partial_scan
+from cdmodels.teacher.scaffolds import ScaffoldConfig, ScaffoldError
 from cdmodels.teacher.train import load_teacher_config
 from gtrefine.datasets.semantickitti import DatasetError, Sequence
 from gtrefine.io.shards import FrameStore, shard_name, write_shard
@@ -78,6 +80,9 @@ def test_draws_follow_seed_epoch_and_frame_only(teacher_data, config):
 def test_scan_views_come_from_the_scan_alone_and_back_to_their_nearest_target_point(
     teacher_data, config
 ):
+    config = dataclasses.replace(
+        config, scaffold=dataclasses.replace(config.scaffold, scan_target="nearest")
+    )
     item = pairs(teacher_data, config, scaffold_mix=1.0)[0]
     ((kind, view),) = item["views"].items()
     assert kind == "scan"
@@ -112,6 +117,30 @@ def test_scan_views_come_from_the_scan_alone_and_back_to_their_nearest_target_po
     assert batch["frame"] == [0, 1] and len(batch["scan"]) == 2 and len(batch["views"]) == 2
 
 
+def test_chamfer_scan_views_aim_at_the_target_in_the_evaluation_volume(teacher_data, config):
+    assert config.scaffold.scan_target == "chamfer"  # the default
+    config = dataclasses.replace(
+        config, scaffold=dataclasses.replace(config.scaffold, crop_radius=6.0)
+    )
+    dataset = pairs(teacher_data, config, scaffold_mix=1.0)
+    drawn = []
+    for epoch in range(6):
+        dataset.set_epoch(epoch)
+        for i in range(len(dataset)):
+            item = dataset[i]
+            view = item["views"]["scan"]
+            assert view["loss"] == "chamfer"
+            target = item["target"].numpy()
+            inside = target[np.sqrt((target.astype(np.float64) ** 2).sum(axis=1)) <= 6.0]
+            assert 0 < len(inside) < len(target)  # the crop bites on this street
+            np.testing.assert_array_equal(view["x0"].numpy(), inside)
+            drawn.append(view["t"])
+    # noised as inference noises it: never above inference_t, and spread below it
+    assert max(drawn) <= config.diffusion.inference_t and len(set(drawn)) > 10
+    target_view = pairs(teacher_data, config)[0]["views"]["target"]
+    assert target_view["loss"] == "eps"
+
+
 def test_pairing_errors_say_what_is_wrong(teacher_data, config, tmp_path):
     with pytest.raises(ConfigError, match="no SemanticKITTI root: pass --root"):
         ScanTargetPairs(FrameIndex(teacher_data / "gt", "v2", ("00",)), "", config, seed=0)
@@ -139,3 +168,18 @@ def test_pairing_errors_say_what_is_wrong(teacher_data, config, tmp_path):
         ScanTargetPairs(FrameIndex(gt, "v2", ("00",)), teacher_data / "kitti", config, seed=0)
     with pytest.raises(ValueError, match="choose one of target, scan"):
         pairs(teacher_data, config, kinds=("mixed",))
+
+
+def test_a_chamfer_scan_view_needs_a_target_inside_the_evaluation_volume():
+    sizes = ScaffoldConfig(crop_radius=5.0)
+    scaffold = np.array([[1.0, 0.0, 0.0], [0.0, 2.0, 0.0]], dtype=np.float32)
+    far = np.array([[6.0, 0.0, 0.0], [0.0, 0.0, -5.5]], dtype=np.float32)  # both beyond 5 m
+    with pytest.raises(ScaffoldError, match="inside the evaluation volume"):
+        scan_view_target(scaffold, far, sizes)
+    near = np.concatenate([far, [[3.0, 4.0, 0.0]]]).astype(np.float32)  # exactly 5 m: inside
+    x0, loss = scan_view_target(scaffold, near, sizes)
+    assert loss == "chamfer"
+    np.testing.assert_array_equal(x0, [[3.0, 4.0, 0.0]])
+    x0, loss = scan_view_target(scaffold, near, dataclasses.replace(sizes, scan_target="nearest"))
+    assert loss == "eps"
+    np.testing.assert_array_equal(x0, [[3.0, 4.0, 0.0], [3.0, 4.0, 0.0]])

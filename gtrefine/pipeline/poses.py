@@ -15,7 +15,11 @@ removed as for the window, by the ``[scan]`` settings). Methods:
   initialised with its predecessor's correction applied to the dataset's relative motion, gated on
   the increment; a rejected scan keeps that initial guess.
 - ``kiss-icp``: poses from scratch by KISS-ICP (its ``[kiss]`` settings), for sequences without
-  ``poses.txt`` (see :mod:`gtrefine.pipeline.odometry`).
+  ``poses.txt`` (see :mod:`gtrefine.pipeline.odometry`), not refined.
+
+A sequence without poses gets them first from odometry (``[poses] estimator``, gicp by default:
+:mod:`gtrefine.pipeline.estimate`), which ``graph`` or ``sequential`` then refine as dataset poses;
+the refined poses of an estimate are smear-checked (:mod:`gtrefine.pipeline.pose_check`).
 
 Outputs: ``poses_refined.txt`` (KITTI camera-frame poses, usable as ``gtrefine build --poses``),
 ``registration_log.parquet`` (one row per registration, :mod:`gtrefine.io.registration_log`),
@@ -48,7 +52,7 @@ from gtrefine.core.icp import gate
 from gtrefine.core.posegraph import Edge, optimize, uncovered_gaps
 from gtrefine.datasets import LidarSequence, SequenceSource, sequence_name
 from gtrefine.errors import PoseError
-from gtrefine.io.atomic import atomic_write_parquet, atomic_write_text
+from gtrefine.io.atomic import atomic_write_json, atomic_write_parquet, atomic_write_text
 from gtrefine.io.closure_log import CLOSURE_LOG_NAME, closure_table
 from gtrefine.io.dynamic_masks import DynamicMasks
 from gtrefine.io.names import plain_name
@@ -64,14 +68,16 @@ from gtrefine.io.registration_chunks import (
 from gtrefine.io.registration_log import REASONS, REGISTRATION_LOG_NAME, Registration, log_table
 from gtrefine.io.safe import real_dir, refuse_links_inside
 from gtrefine.pipeline.dynamics import DYNAMICS_DIR, DynamicsJob, run_dynamics
+from gtrefine.pipeline.estimate import estimate_poses
 from gtrefine.pipeline.job import ResumableJob
 from gtrefine.pipeline.loops import Closure, close_loops, dataset_edges, find_closures
 from gtrefine.pipeline.odometry import kiss_icp_poses
 from gtrefine.pipeline.options import RunOptions
-from gtrefine.pipeline.pose_check import CHECK_NAME, smear_check
+from gtrefine.pipeline.pose_check import CHECK_NAME, smear_check, with_unconfirmed_gaps
 from gtrefine.pipeline.preprocess import full_scan_points
 from gtrefine.pipeline.progress import progress_bar
 from gtrefine.pipeline.runners import make_runner, threads_per_task, usable_cores
+from gtrefine.pipeline.trajectory import write_trajectory_report
 
 METHODS = ("graph", "sequential", "kiss-icp")
 DEFAULT_METHOD = "graph"
@@ -98,9 +104,16 @@ class RefinedPoses:
     failed_scans: dict[int, str] = field(
         default_factory=dict
     )  # scans that could not be read: index -> error
-    smear_check: dict[str, Any] | None = (
-        None  # the check of estimated (kiss-icp) poses, pose_check.py
-    )
+    smear_check: dict[str, Any] | None = None  # the check of estimated poses, pose_check.py
+    estimator: str | None = None  # the odometry that estimated the poses (no poses.txt)
+    trajectory: dict[str, Any] | None = None  # ATE, RPE, KITTI error (pipeline/trajectory.py)
+
+    @property
+    def estimated_by(self) -> str:
+        """Which odometry made the poses, and which method refined them, in words."""
+        if self.estimator is None or self.estimator == self.method:
+            return self.method
+        return f"{self.estimator} odometry, refined by {self.method}"
 
     @property
     def poses_path(self) -> Path:
@@ -427,6 +440,10 @@ def _summary(folder: Path, manifest: dict[str, Any], reused: bool) -> RefinedPos
         manifest["run"]["wall_s"],
         {int(k): v for k, v in manifest.get("failed_scans", {}).items()},
         manifest.get("smear_check"),
+        "kiss-icp"
+        if manifest["method"] == "kiss-icp"
+        else manifest.get("estimate", {}).get("estimator"),
+        manifest.get("trajectory"),
     )
 
 
@@ -447,7 +464,7 @@ class PoseRefinement:
     """The refinement (or reuse) of a sequence's poses into ``OUT/poses/<seq>/``.
 
     ``options.method`` None takes the finished refinement already there whatever its method, or
-    else ``graph`` for a sequence with poses and ``kiss-icp`` for one without;
+    else ``graph`` (on the poses of ``[poses] estimator`` for a sequence without poses);
     ``options.poses_file`` replaces the sequence's ``poses.txt`` as the poses to refine. The graph
     method's registrations run on ``options.backend`` (local processes or a Dask cluster,
     :mod:`gtrefine.pipeline.runners`) and are kept in chunks, so an interrupted refinement
@@ -491,9 +508,11 @@ class PoseRefinement:
                 return self.recorded_check(_summary(self.folder, finished, reused=True))
             self.start_manifest()
             with self.job.running(self.manifest):
+                self.estimate()
                 self.judge_dynamics()
                 self.register()
                 self.write_outputs()
+                self.measure_trajectory()
                 self.check_estimate()
             return self.finish()
 
@@ -556,16 +575,7 @@ class PoseRefinement:
         return None
 
     def choose_method(self) -> None:
-        sequence = self.sequence
-        self.method = self.options.method or (
-            DEFAULT_METHOD if sequence.poses is not None else "kiss-icp"
-        )
-        if self.method != "kiss-icp" and sequence.poses is None:
-            raise PoseError(
-                f"{sequence.poses_file}: not found. The {self.method} method refines existing "
-                "poses; for a "
-                "recording without poses use --method kiss-icp (or pass --poses FILE)"
-            )
+        self.method = self.options.method or DEFAULT_METHOD
 
     def start_manifest(self) -> None:
         self.manifest: dict[str, Any] = {
@@ -578,6 +588,16 @@ class PoseRefinement:
         }
         self.job.write_manifest(self.manifest)
         atomic_write_text(self.folder / CONFIG_NAME, to_toml(self.config, CONFIG_HEADER))
+
+    def estimate(self) -> None:
+        """A sequence without poses gets them from odometry (``[poses] estimator``,
+        :mod:`gtrefine.pipeline.estimate`), which the method then refines as dataset poses."""
+        self.estimated = self.sequence.poses is None
+        if self.estimated and self.method != "kiss-icp":
+            self.source, self.manifest["estimate"] = estimate_poses(
+                self.source, self.config, self.folder, self.options.progress
+            )
+            self.sequence = self.source.open()
 
     def judge_dynamics(self) -> None:
         """Free-space masks of the scans placed by the poses being refined, so that registration
@@ -631,7 +651,11 @@ class PoseRefinement:
         chunk_dir = self.folder / CHUNKS_DIR
         chunk_dir.mkdir(parents=True, exist_ok=True)
         chunks = graph_chunks(count, self.config.poses.graph_neighbors)
-        key = _chunk_key(self.config, self.manifest["inputs"])
+        estimate = self.manifest.get("estimate")  # estimated poses: their bytes key the chunks
+        inputs = (
+            {**self.manifest["inputs"], "estimate": estimate["poses_sha256"]} if estimate else None
+        )
+        key = _chunk_key(self.config, inputs or self.manifest["inputs"])
         todo = chunks_to_redo(chunk_dir, chunks, key)
         self.phase_started = time.time()
         threads, values = threads_per_task(options.backend, options.workers), self.config.to_dict()
@@ -762,12 +786,26 @@ class PoseRefinement:
             bar.update(1)
         self.written = sequence.read_poses(self.folder / POSES_NAME)
 
+    def measure_trajectory(self) -> None:
+        """ATE, RPE and KITTI's error of the refined poses (and of the dataset's) against the
+        truth, or against the dataset's poses where there is no truth: ``trajectory_errors.json``
+        and ``trajectory.png`` (:mod:`gtrefine.pipeline.trajectory`)."""
+        span = 2 * self.config.window.half_window
+        report = write_trajectory_report(
+            self.sequence, {"refined": self.written}, span, self.folder
+        )
+        if report is not None:
+            self.manifest["trajectory"] = report
+
     def check_estimate(self) -> None:
-        """Poses estimated from the scans alone (kiss-icp) have no poses to be compared with: the
-        smear check of the map they give (:mod:`gtrefine.pipeline.pose_check`), written as
-        ``smear_check.json`` and recorded in the manifest."""
-        if self.method == "kiss-icp":
-            self.manifest["smear_check"] = self.smear_check(self.folder / POSES_NAME)
+        """Poses estimated from the scans alone have no poses to be compared with: the smear check
+        of the map the refined poses give (:mod:`gtrefine.pipeline.pose_check`), written as
+        ``smear_check.json`` and recorded in the manifest; gaps the graph bridged flag them too."""
+        if self.estimated:
+            graph = self.details if self.method == "graph" else {}
+            self.manifest["smear_check"] = self.smear_check(
+                self.folder / POSES_NAME, graph.get("bridged_gaps", []), graph.get("bridged_scans")
+            )
 
     def recorded_check(self, summary: RefinedPoses) -> RefinedPoses:
         """A reused kiss-icp refinement made before the check was recorded is checked now."""
@@ -775,12 +813,19 @@ class PoseRefinement:
             summary.smear_check = self.smear_check(summary.poses_path)
         return summary
 
-    def smear_check(self, poses_path: Path) -> dict[str, Any]:
+    def smear_check(
+        self, poses_path: Path, gaps: list[int] | None = None, scans: list[int] | None = None
+    ) -> dict[str, Any]:
         options = self.options
         placed = SequenceSource(
             str(options.root), str(options.seq), str(poses_path), options.dataset
         ).open()
-        return smear_check(placed, self.config, write_to=self.folder / CHECK_NAME)
+        dynamic = getattr(self, "dynamic", None)  # free-space masks of this run, where judged
+        check = smear_check(placed, self.config, dynamic=dynamic)
+        if gaps is not None:
+            check = with_unconfirmed_gaps(check, gaps, scans)
+        atomic_write_json(self.folder / CHECK_NAME, check)
+        return check
 
     def finish(self) -> RefinedPoses:
         """The manifest, written last: what was made, how the poses changed, and this run."""
