@@ -150,7 +150,7 @@ def main() -> None:
         config = out / "loop_synth.toml"
         config.write_text(LOOP_SYNTH.format(route=args.route))
         times["synth_s"], _ = gtrefine(
-            "synth", str(root), "--seq", "00", "--frames", str(args.frames),
+            "synth", str(root), "--seq", "00", "--scans", str(args.frames),
             "--seed", str(args.seed), "--config", str(config), "--overwrite",
         )  # fmt: skip
     runs = {"without": "[poses]\nloop_closures = false\n", "with": ""}
