@@ -56,15 +56,13 @@ def corridor_scans(frames: int = 21) -> tuple[list[np.ndarray], list[np.ndarray]
 
 def test_a_box_moving_through_a_corridor_is_removed_and_no_wall_point(tmp_path):
     points, labels, poses = corridor_scans()
-    masks = free_space_dynamic(points, points, poses, DynamicsConfig(), threads=1)
+    masks = free_space_dynamic(points, points, poses, DynamicsConfig())
     dynamic = np.concatenate(masks)
     label = np.concatenate(labels)
     on_box, on_wall = label == BOX, label == WALL
     assert on_box.sum() > 1000 and on_wall.sum() > 100_000  # the scene is what the test says
-    # Run alone this removes every box point, every time. Inside the whole suite it has twice left
-    # 4 and 8 of the 7,534 (cause not found, see docs/notes/dynamics-test.md), hence 99.5 %.
     kept = (~dynamic[on_box]).sum()
-    assert kept <= 0.005 * on_box.sum(), f"{kept} of {on_box.sum()} box points kept"
+    assert not kept, f"{kept} of {on_box.sum()} box points kept"
     assert not dynamic[on_wall].any(), f"{dynamic[on_wall].sum()} wall points removed"
 
 
@@ -73,8 +71,8 @@ def test_the_map_frame_does_not_change_the_verdict():
     points, _, poses = corridor_scans(9)
     shift = np.eye(4)
     shift[:3, 3] = [3000.0, -1200.0, 40.0]
-    here = free_space_dynamic(points, points, poses, DynamicsConfig(), threads=1)
-    there = free_space_dynamic(points, points, shift @ poses, DynamicsConfig(), threads=1)
+    here = free_space_dynamic(points, points, poses, DynamicsConfig())
+    there = free_space_dynamic(points, points, shift @ poses, DynamicsConfig())
     assert all(np.array_equal(a, b) for a, b in zip(here, there))
 
 
@@ -139,12 +137,21 @@ def test_free_space_removes_moving_points_labels_do_not_see(tmp_path, drifting_r
     assert log["labels"] == [-1, -1, -1]  # labels were not used to remove anything
 
 
+def test_free_space_runs_on_the_calling_thread_alone_even_after_a_build(tmp_path, drifting_root):
+    """DUFOMap's verdicts vary from run to run on more than one thread, and a thread count above
+    one, once given, holds for every later map of the process. A build used to give it the cores
+    a worker had; after one, the corridor's map must still use no CPU outside this thread."""
+    import time
+
+    build_sequence(drifting_root, "00", tmp_path / "out", FAST, frames="0:4", progress=False)
+    points, _, poses = corridor_scans(9)
+    process, thread = time.process_time(), time.thread_time()
+    free_space_dynamic(points, points, poses, DynamicsConfig())
+    process, thread = time.process_time() - process, time.thread_time() - thread
+    assert process - thread < 0.05 + 0.1 * thread, f"{process - thread:.2f} s on other threads"
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=False,
-    reason="inside the whole suite DUFOMap's verdicts now and then differ between two builds of "
-    "the same frames (docs/notes/dynamics-test.md): a known bug, cause not found",
-)
 def test_a_build_with_dynamics_resumes_to_identical_bytes_and_refuses_changed_settings(
     tmp_path, drifting_root
 ):

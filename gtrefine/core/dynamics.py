@@ -9,6 +9,11 @@ pose errors), then labels each queried point by its voxel.
 
 The map is built in the frame of the first pose given, so coordinates stay small however far the
 sequence has driven (DUFOMap stores float32).
+
+DUFOMap runs on one thread. With more, its ray integration (a TBB reduction) gives verdicts that
+differ from run to run by a few points, and a thread count above one, once set, holds for every
+later map of the process: a resumed build was then not byte-identical to one built in one go
+(docs/notes/dynamics-test.md). The build runs blocks in parallel instead.
 """
 
 from __future__ import annotations
@@ -30,7 +35,6 @@ def free_space_dynamic(
     judged_points: list[np.ndarray],
     poses: np.ndarray,
     settings: DynamicsConfig,
-    threads: int = 1,
 ) -> list[np.ndarray]:
     """For each scan k, the (N_k,) bool mask of ``judged_points[k]`` lying in free space.
 
@@ -54,7 +58,7 @@ def free_space_dynamic(
             settings.resolution,
             settings.inflate_hits,
             settings.inflate_unknown,
-            num_threads=max(1, threads),
+            num_threads=1,
         )
     for rays, placement in zip(ray_points, placements):
         if len(rays):

@@ -644,8 +644,7 @@ class SequenceBuild:
     def judge_dynamics(self) -> None:
         """Free-space masks (and per-scan counts) of the scans of the anchors' windows, once per
         sequence, reused from an interrupted run (:mod:`gtrefine.pipeline.dynamics`)."""
-        threads = threads_per_task(self.options.backend, self.options.workers)
-        job = DynamicsJob(self.source, self.runner, threads, self.options.progress)
+        job = DynamicsJob(self.source, self.runner, self.options.progress)
         self.dynamics = dynamics_step(
             job, len(self.sequence), self.anchors, self.folder, self.config, self.inputs
         )

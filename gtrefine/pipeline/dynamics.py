@@ -85,7 +85,6 @@ def judge_block(
     mapped: range,
     path: str,
     key: str,
-    threads: int,
 ) -> int:
     """Worker task: the masks and counts of the scans ``judged``, by a map of the scans ``mapped``,
     written to the block file ``path``; returns the number of scans judged."""
@@ -110,7 +109,7 @@ def judge_block(
             for j in mapped
         ]
         found = free_space_dynamic(
-            rays, judged_points, sequence.poses[mapped.start : mapped.stop], settings, threads
+            rays, judged_points, sequence.poses[mapped.start : mapped.stop], settings
         )
         for j in judged:  # points beyond the preparation's crop are never kept: not judged
             masks[j] = np.zeros(len(scans[j]), dtype=bool)
@@ -182,12 +181,11 @@ def _scan_stats(
 
 @dataclass(frozen=True)
 class DynamicsJob:
-    """How the step's blocks are judged: the sequence's source, the runner of the block tasks,
-    threads a task, and whether to show a progress bar."""
+    """How the step's blocks are judged: the sequence's source, the runner of the block tasks
+    (one thread each, see :mod:`gtrefine.core.dynamics`), and whether to show a progress bar."""
 
     source: SequenceSource
     runner: Runner
-    threads: int
     progress: bool
 
 
@@ -273,7 +271,6 @@ def _block_tasks(
                 mapped,
                 str(folder / block_name(judged)),
                 key,
-                job.threads,
             ),
         )
         for judged, mapped in todo

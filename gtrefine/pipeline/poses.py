@@ -608,9 +608,8 @@ class PoseRefinement:
             return
         config, count, folder = self.config, len(self.sequence), self.folder / DYNAMICS_DIR
         scan = config.scan.replace(crop_radius=config.poses.crop_radius, use_frustum=False)
-        threads = threads_per_task(self.options.backend, self.options.workers)
         try:
-            job = DynamicsJob(self.source, self.runner, threads, self.options.progress)
+            job = DynamicsJob(self.source, self.runner, self.options.progress)
             step = run_dynamics(
                 job, count, range(count), folder, config, scan, self.manifest["inputs"]
             )
