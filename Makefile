@@ -25,7 +25,7 @@ DEMO_VAL := 02
 CPU_OUT ?= out/cpu
 CPU_ROOT := $(CPU_OUT)/corpus
 CPU_GT := $(CPU_OUT)/gt
-CPU_SEQS := 00 01 02 03
+CPU_SEQS := 00 01 02 03 04
 # Threads of the CPU trainings: 2 on a quiet 2-core machine; 1 where other jobs share the cores.
 CPU_THREADS ?= 2
 
@@ -150,20 +150,22 @@ demo-gt: $(DEMO_ROOT)/corpus.json
 
 # The corpus of the CPU runs: three training streets and one held out, 360-degree v2 ground truth.
 cpu-corpus: $(SETUP)
-	test -f $(CPU_ROOT)/corpus.json || $(GTREFINE) synth-corpus $(CPU_ROOT) --train 3 --val 1 --scans 40 --seed 0
+	test -f $(CPU_ROOT)/sequences/04/poses.txt || $(GTREFINE) synth-corpus $(CPU_ROOT) --train 3 --val 2 --scans 40 --seed 0 --overwrite
 	$(GTREFINE) build --root $(CPU_ROOT) $(foreach s,$(CPU_SEQS),--seq $(s)) --out $(CPU_GT) --variant v2 \
 		--config pipelines/gtrefine/corpus.toml --workers $(WORKERS) --quiet
 
-# A small VAE that learns on 2 CPU cores in under 20 minutes; Table 1 on the held-out street 03.
+# A small VAE that learns on 2 CPU cores in under 20 minutes, its checkpoint chosen on the held-out
+# street 03; Table 1 on the held-out street 04, which chose nothing.
 cpu-vae: cpu-corpus
 	rm -rf $(CPU_OUT)/vae
 	OMP_NUM_THREADS=$(CPU_THREADS) $(CDMODELS) train-vae --config pipelines/vae/cpu.toml --data $(CPU_GT) --device cpu --out $(CPU_OUT)/vae
-	OMP_NUM_THREADS=$(CPU_THREADS) $(CDMODELS) eval-vae --ckpt $(CPU_OUT)/vae/checkpoints/best.pt --data $(CPU_GT) --seq 03 \
+	OMP_NUM_THREADS=$(CPU_THREADS) $(CDMODELS) eval-vae --ckpt $(CPU_OUT)/vae/checkpoints/best.pt --data $(CPU_GT) --seq 04 \
 		--num-frames 20 --device cpu --json $(CPU_OUT)/vae/table1.json
 
 # A small teacher, its mixed-scaffold fine-tune (scan views on the Chamfer of their x0), and both
-# scored from the scan alone on the held-out street 03, in one step and in 4 DDIM steps from the
-# noised scan scaffold; then on LiDiff's protocol against street 03's static map (gtrefine map, v1).
+# scored from the scan alone on the held-out street 04 (03 chooses the checkpoints), in one step and
+# in 4 DDIM steps from the noised scan scaffold; then on LiDiff's protocol against street 04's static
+# map (gtrefine map, v1).
 cpu-teacher: cpu-corpus
 	rm -rf $(CPU_OUT)/teacher $(CPU_OUT)/teacher-mixed $(CPU_OUT)/eval
 	OMP_NUM_THREADS=2 $(CDMODELS) train-teacher --config pipelines/teacher/cpu.toml --name v2 --data $(CPU_GT) \
@@ -172,14 +174,14 @@ cpu-teacher: cpu-corpus
 		--root $(CPU_ROOT) --device cpu --init $(CPU_OUT)/teacher/checkpoints/best.pt --out $(CPU_OUT)/teacher-mixed
 	for run in teacher teacher-mixed; do for k in 1 4; do \
 		OMP_NUM_THREADS=2 $(CDMODELS) eval-teacher --ckpt $(CPU_OUT)/$$run/checkpoints/best.pt --name v2 --data $(CPU_GT) \
-			--root $(CPU_ROOT) --seq 03 --scaffold scan --num-frames 10 --steps $$k --device cpu \
+			--root $(CPU_ROOT) --seq 04 --scaffold scan --num-frames 10 --steps $$k --device cpu \
 			--json $(CPU_OUT)/eval/$$run-steps$$k.json || exit 1; \
 	done; done
-	$(GTREFINE) map --root $(CPU_ROOT) --seq 03 --variant v1 --out $(CPU_OUT) --quiet
+	$(GTREFINE) map --root $(CPU_ROOT) --seq 04 --variant v1 --out $(CPU_OUT) --quiet
 	for run in teacher teacher-mixed; do \
 		OMP_NUM_THREADS=2 $(CDMODELS) eval-teacher --ckpt $(CPU_OUT)/$$run/checkpoints/best.pt --name v2 --data $(CPU_GT) \
-			--root $(CPU_ROOT) --seq 03 --scaffold scan --num-frames 10 --device cpu --protocol lidiff \
-			--map $(CPU_OUT)/map/v1/sequences/03 --json $(CPU_OUT)/eval/$$run-lidiff.json || exit 1; \
+			--root $(CPU_ROOT) --seq 04 --scaffold scan --num-frames 10 --device cpu --protocol lidiff \
+			--map $(CPU_OUT)/map/v1/sequences/04 --json $(CPU_OUT)/eval/$$run-lidiff.json || exit 1; \
 	done
 
 train-vae: $(SETUP)
