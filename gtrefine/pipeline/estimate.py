@@ -19,12 +19,12 @@ import numpy as np
 
 from gtrefine.config import GtConfig, PoseConfig
 from gtrefine.core.filters import voxel_downsample
-from gtrefine.core.geometry import mean_displacement, rotation_angle_deg, translation_norm
+from gtrefine.core.geometry import translation_norm
 from gtrefine.core.gicp_odometry import OdometrySettings, ScanToMapOdometry
 from gtrefine.datasets import LidarSequence, SequenceSource
 from gtrefine.io.provenance import file_sha256
 from gtrefine.io.registration_log import Registration
-from gtrefine.pipeline.odometry import kiss_icp_poses
+from gtrefine.pipeline.odometry import kiss_icp_poses, odometry_registration
 from gtrefine.pipeline.preprocess import full_scan_points
 from gtrefine.pipeline.progress import progress_bar
 from gtrefine.pipeline.runners import usable_cores
@@ -44,29 +44,6 @@ def odometry_settings(poses: PoseConfig, cost: str = "GICP") -> OdometrySettings
     )
 
 
-def _odometry_row(index: int, step, source: np.ndarray, previous: np.ndarray) -> Registration:
-    """The log row of one odometry step, as KISS-ICP's: its deviation from the prediction."""
-    deviation = np.linalg.inv(step.prediction) @ step.pose
-    to_previous = np.linalg.inv(previous)
-    return Registration(
-        index,
-        index - 1,
-        index,
-        len(source),
-        step.map_points,
-        to_previous @ step.prediction,
-        to_previous @ step.pose,
-        float("nan"),
-        float("nan"),
-        np.zeros((6, 6)),
-        translation_norm(deviation),
-        rotation_angle_deg(deviation),
-        mean_displacement(source, deviation),
-        bool(step.map_points) and step.converged,
-        "ok" if step.map_points else "no_reference",
-    )
-
-
 def gicp_odometry_poses(
     sequence: LidarSequence, config: GtConfig, progress: bool = True, cost: str = "GICP"
 ) -> tuple[np.ndarray, list[Registration]]:
@@ -79,7 +56,17 @@ def gicp_odometry_poses(
             points = voxel_downsample(points, config.poses.voxel)
             step = odometry.register(points)
             previous = odometry.poses[index - 1] if index else np.eye(4)
-            rows.append(_odometry_row(index, step, points, previous))
+            rows.append(
+                odometry_registration(
+                    index,
+                    step.map_points,
+                    step.prediction,
+                    step.pose,
+                    previous,
+                    points,
+                    step.converged,
+                )
+            )
             bar.update(1)
     return np.array(odometry.poses), rows
 

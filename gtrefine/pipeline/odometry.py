@@ -24,6 +24,39 @@ from gtrefine.pipeline.progress import progress_bar
 from gtrefine.pipeline.runners import usable_cores
 
 
+def odometry_registration(
+    index: int,
+    map_points: int,
+    prediction: np.ndarray,
+    pose: np.ndarray,
+    previous: np.ndarray,
+    source: np.ndarray,
+    converged: bool = True,
+) -> Registration:
+    """The log row of one odometry step of scan ``index`` against a map of ``map_points``: the
+    registered ``pose`` and the constant-velocity ``prediction``, relative to the ``previous``
+    scan's pose, and the deviation between them (``source``: the scan's registered points)."""
+    deviation = np.linalg.inv(prediction) @ pose
+    to_previous = np.linalg.inv(previous)
+    return Registration(
+        index,
+        index - 1,
+        index,
+        len(source),
+        map_points,
+        to_previous @ prediction,
+        to_previous @ pose,
+        float("nan"),
+        float("nan"),
+        np.zeros((6, 6)),
+        translation_norm(deviation),
+        rotation_angle_deg(deviation),
+        mean_displacement(source, deviation),
+        bool(map_points) and converged,
+        "ok" if map_points else "no_reference",
+    )
+
+
 def kiss_config(config: GtConfig, threads: int):
     from kiss_icp.config import load_config
 
@@ -52,27 +85,9 @@ def kiss_icp_poses(
             map_points = 0 if odometry.local_map.empty() else len(odometry.local_map.point_cloud())
             _, source = odometry.register_frame(points, np.zeros(0))
             poses[index] = odometry.last_pose
-            deviation = np.linalg.inv(prediction) @ odometry.last_pose
-            to_previous = np.linalg.inv(poses[index - 1]) if index else np.eye(4)
-            reason = "ok" if map_points else "no_reference"
+            previous = poses[index - 1] if index else np.eye(4)
             registrations.append(
-                Registration(
-                    index,
-                    index - 1,
-                    index,
-                    len(source),
-                    map_points,
-                    to_previous @ prediction,
-                    to_previous @ odometry.last_pose,
-                    float("nan"),
-                    float("nan"),
-                    np.zeros((6, 6)),
-                    translation_norm(deviation),
-                    rotation_angle_deg(deviation),
-                    mean_displacement(source, deviation),
-                    bool(map_points),
-                    reason,
-                )
+                odometry_registration(index, map_points, prediction, poses[index], previous, source)
             )
             bar.update(1)
     return poses, registrations
