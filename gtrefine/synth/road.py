@@ -23,6 +23,15 @@ ROAD_CROSS_SLOPE = 0.02  # the road falls by 2 % from the centre line towards th
 SIDEWALK_CROSS_SLOPE = 0.02  # the sidewalk rises by 2 % away from the kerb
 
 
+def integrate_heading(s: np.ndarray, heading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The centre line's x and y from 0 at ``s[0]``: the trapezoid rule on its heading's cosine
+    and sine."""
+    steps = np.diff(s)
+    x = np.concatenate([[0.0], np.cumsum(steps * (np.cos(heading[1:]) + np.cos(heading[:-1])) / 2)])
+    y = np.concatenate([[0.0], np.cumsum(steps * (np.sin(heading[1:]) + np.sin(heading[:-1])) / 2)])
+    return x, y
+
+
 @dataclass(frozen=True)
 class Road:
     s: np.ndarray  # (K,) tabulated arc lengths
@@ -46,14 +55,7 @@ class Road:
         grade_terms = np.array([config.grade, 2 * np.pi * waves / length, phases[1]])
         s = np.linspace(0.0, length, round(length / TABLE_STEP) + 1)
         road = Road(s, np.zeros_like(s), np.zeros_like(s), heading_terms, grade_terms, length)
-        heading = road.heading(s)
-        steps = np.diff(s)
-        x = np.concatenate(
-            [[0.0], np.cumsum(steps * (np.cos(heading[1:]) + np.cos(heading[:-1])) / 2)]
-        )
-        y = np.concatenate(
-            [[0.0], np.cumsum(steps * (np.sin(heading[1:]) + np.sin(heading[:-1])) / 2)]
-        )
+        x, y = integrate_heading(s, road.heading(s))
         return Road(s, x - x[-1] * s / length, y - y[-1] * s / length, *road_terms(road))
 
     @staticmethod
@@ -67,14 +69,7 @@ class Road:
         grade_terms = np.array([config.grade, 2 * np.pi / config.grade_wavelength, phases[2]])
         s = np.arange(s_min, s_max + TABLE_STEP, TABLE_STEP)
         road = Road(s, np.zeros_like(s), np.zeros_like(s), heading_terms, grade_terms)
-        heading = road.heading(s)
-        steps = np.diff(s)
-        x = np.concatenate(
-            [[0.0], np.cumsum(steps * (np.cos(heading[1:]) + np.cos(heading[:-1])) / 2)]
-        )
-        y = np.concatenate(
-            [[0.0], np.cumsum(steps * (np.sin(heading[1:]) + np.sin(heading[:-1])) / 2)]
-        )
+        x, y = integrate_heading(s, road.heading(s))
         return Road(s, x, y, heading_terms, grade_terms)
 
     def heading(self, s: np.ndarray) -> np.ndarray:
