@@ -21,6 +21,8 @@ DEMO_GT := $(DEMO_OUT)/gt
 DEMO_MODEL_GT := $(DEMO_OUT)/gt360
 DEMO_TRAIN := 00 01
 DEMO_VAL := 02
+# Threads of the demo's trainings: 2 on a quiet 2-core machine; 1 where other jobs share the cores.
+DEMO_THREADS ?= 2
 # CPU runs that visibly learn (make cpu-vae, make cpu-teacher; not part of make test): a larger corpus.
 CPU_OUT ?= out/cpu
 CPU_ROOT := $(CPU_OUT)/corpus
@@ -108,8 +110,8 @@ demo-loop-map: demo-loop
 # A short CPU run of a small VAE on the demo's v2 shards, ending with its Table 1.
 demo-vae: demo-model-gt
 	rm -rf $(DEMO_OUT)/vae
-	OMP_NUM_THREADS=1 $(CDMODELS) train-vae --config pipelines/vae/demo.toml --data $(DEMO_MODEL_GT) --device cpu --out $(DEMO_OUT)/vae
-	OMP_NUM_THREADS=1 $(CDMODELS) eval-vae --ckpt $(DEMO_OUT)/vae/checkpoints/best.pt --data $(DEMO_MODEL_GT) --seq $(DEMO_VAL) \
+	OMP_NUM_THREADS=$(DEMO_THREADS) $(CDMODELS) train-vae --config pipelines/vae/demo.toml --data $(DEMO_MODEL_GT) --device cpu --out $(DEMO_OUT)/vae
+	OMP_NUM_THREADS=$(DEMO_THREADS) $(CDMODELS) eval-vae --ckpt $(DEMO_OUT)/vae/checkpoints/best.pt --data $(DEMO_MODEL_GT) --seq $(DEMO_VAL) \
 		--num-frames 10 --device cpu --json $(DEMO_OUT)/vae/table1.json
 
 # A small teacher trained briefly on CPU on the v2 ground truth of the demo's training streets,
@@ -118,12 +120,12 @@ demo-vae: demo-model-gt
 # Table 2 (v1- and v2-trained teachers) is make eval-table2.
 demo-teacher: demo-model-gt
 	rm -rf $(DEMO_OUT)/teacher
-	OMP_NUM_THREADS=1 $(CDMODELS) train-teacher --config pipelines/teacher/demo.toml --name v2 --data $(DEMO_MODEL_GT) \
+	OMP_NUM_THREADS=$(DEMO_THREADS) $(CDMODELS) train-teacher --config pipelines/teacher/demo.toml --name v2 --data $(DEMO_MODEL_GT) \
 		--root $(DEMO_ROOT) --device cpu --out $(DEMO_OUT)/teacher/v2
-	OMP_NUM_THREADS=1 $(CDMODELS) eval-teacher --ckpt $(DEMO_OUT)/teacher/v2/checkpoints/best.pt --name v2 \
+	OMP_NUM_THREADS=$(DEMO_THREADS) $(CDMODELS) eval-teacher --ckpt $(DEMO_OUT)/teacher/v2/checkpoints/best.pt --name v2 \
 		--data $(DEMO_MODEL_GT) --root $(DEMO_ROOT) --seq $(DEMO_VAL) --scaffold scan --num-frames 5 --device cpu \
 		--json $(DEMO_OUT)/teacher/eval_scan_v2.json
-	OMP_NUM_THREADS=1 $(CDMODELS) complete --ckpt $(DEMO_OUT)/teacher/v2/checkpoints/best.pt --scan $(DEMO_SCAN_VAL) \
+	OMP_NUM_THREADS=$(DEMO_THREADS) $(CDMODELS) complete --ckpt $(DEMO_OUT)/teacher/v2/checkpoints/best.pt --scan $(DEMO_SCAN_VAL) \
 		--target $(DEMO_MODEL_GT)/v2/$(DEMO_VAL) --frame $(DEMO_FRAME) --device cpu --out $(DEMO_OUT)/teacher/completion.ply \
 		--png $(DEMO_OUT)/teacher/completion_bev.png
 
