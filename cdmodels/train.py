@@ -581,8 +581,9 @@ DETERMINISTIC_NOTE = (
     "CUBLAS_WORKSPACE_CONFIG=:4096:8. "
     "On CUDA, index_add, scatter_add_ and the backward of indexing then run as sorted, serialised "
     "kernels "
-    "(slower; an op with no deterministic kernel stops the run at its first use). On CPU nothing "
-    "changes."
+    "(slower; an op with no deterministic kernel stops the run at its first use). On the CPU with "
+    "2 or more threads, the backward of indexing (the teacher's kNN gathers) then accumulates in "
+    "a fixed order too."
 )
 
 

@@ -2,16 +2,27 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 import pytest
 import torch
 from click.testing import CliRunner
+from conftest import ground_wall_box
 
 from cdmodels.cli import main
 from cdmodels.config import load_tables
 from cdmodels.errors import ConfigError
+from cdmodels.teacher.model import Teacher, TeacherConfig
 from cdmodels.teacher.train import SCHEMA, teacher_task
-from cdmodels.train import fit, load_checkpoint, training_run, with_overrides
+from cdmodels.train import (
+    deterministic_algorithms,
+    fit,
+    load_checkpoint,
+    training_run,
+    with_overrides,
+)
+
+PIPELINES = Path(__file__).resolve().parents[1] / "pipelines"
 
 
 def tables_of(teacher_data, **changes):
@@ -190,3 +201,35 @@ def test_a_sonata_run_without_the_package_says_what_to_install(teacher_data, tmp
     )
     assert result.exit_code != 0 and "needs your own install of Sonata" in result.output
     assert "Traceback" not in result.output and not (tmp_path / "run").exists()
+
+
+def cpu_teacher_gradients(tables) -> list[torch.Tensor]:
+    """The gradients of one backward pass of the cpu.toml teacher on two synthetic frames of the
+    run's point counts, under the run's deterministic setting."""
+    torch.manual_seed(0)
+    teacher = Teacher(TeacherConfig.from_tables(tables))
+    scans = [torch.from_numpy(ground_wall_box(3000, seed=k)) for k in range(2)]
+    targets = [torch.from_numpy(ground_wall_box(2000, seed=5 + k)) for k in range(2)]
+    noise = [
+        torch.randn(target.shape, generator=torch.Generator().manual_seed(k))
+        for k, target in enumerate(targets)
+    ]
+    with deterministic_algorithms(tables["train"].deterministic):
+        teacher(scans, targets, targets, noise, [100, 500])["loss"].backward()
+    return [p.grad.clone() for p in teacher.parameters() if p.grad is not None]
+
+
+def test_the_cpu_teacher_repeats_its_gradients_bit_for_bit_on_two_threads():
+    # Without torch's deterministic algorithms the backward of the kNN gathers accumulates in
+    # thread order on the CPU: two-thread runs of make cpu-teacher parted from their second step.
+    for name in ("cpu", "cpu-mixed", "demo"):
+        assert load_tables(SCHEMA, PIPELINES / "teacher" / f"{name}.toml")["train"].deterministic
+    tables = load_tables(SCHEMA, PIPELINES / "teacher" / "cpu.toml")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        first, second = cpu_teacher_gradients(tables), cpu_teacher_gradients(tables)
+    finally:
+        torch.set_num_threads(threads)
+    assert len(first) == len(second) > 0
+    assert all(torch.equal(a, b) for a, b in zip(first, second))
