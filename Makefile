@@ -8,9 +8,9 @@ GTREFINE := $(VENV)/bin/gtrefine
 CDMODELS := $(VENV)/bin/cdmodels
 
 # Demo: a corpus of synthetic drifting streets (gtrefine synth-corpus: 00 and 01 for training, 02
-# held out). Street 00's ground truth is built four ways and scored against the truth; the models
-# train on 360-degree v2 ground truth of the training streets (anchors DEMO_ANCHORS) and are
-# validated and reported on the held-out street.
+# and 03 held out). Street 00's ground truth is built four ways and scored against the truth; the
+# models train on 360-degree v2 ground truth of the training streets (anchors DEMO_ANCHORS), choose
+# their checkpoints on street 02 and are reported on street 03, which chose nothing.
 DEMO_OUT ?= out/demo
 DEMO_FRAMES ?= 40
 DEMO_FRAME ?= 20
@@ -19,8 +19,11 @@ WORKERS ?= 2
 DEMO_ROOT := $(DEMO_OUT)/kitti
 DEMO_GT := $(DEMO_OUT)/gt
 DEMO_MODEL_GT := $(DEMO_OUT)/gt360
+# The last street synth-corpus writes: an out/demo from before street 03 is made again.
+DEMO_CORPUS = $(DEMO_ROOT)/sequences/$(DEMO_TEST)/poses.txt
 DEMO_TRAIN := 00 01
 DEMO_VAL := 02
+DEMO_TEST := 03
 # Threads of the demo's trainings: 2 on a quiet 2-core machine; 1 where other jobs share the cores.
 DEMO_THREADS ?= 2
 # CPU runs that visibly learn (make cpu-vae, make cpu-teacher; not part of make test): a larger corpus.
@@ -53,7 +56,7 @@ TABLE2_OUT ?= out/table2
 TEACHER_ARGS ?=
 DEMO_SCAN := $(DEMO_ROOT)/sequences/00/velodyne/$(shell printf %06d $(DEMO_FRAME)).bin
 
-DEMO_SCAN_VAL := $(DEMO_ROOT)/sequences/$(DEMO_VAL)/velodyne/$(shell printf %06d $(DEMO_FRAME)).bin
+DEMO_SCAN_TEST := $(DEMO_ROOT)/sequences/$(DEMO_TEST)/velodyne/$(shell printf %06d $(DEMO_FRAME)).bin
 
 .PHONY: setup lint format test test-fast demo demo-loop demo-loop-map demo-gt demo-model-gt demo-vae demo-teacher cpu-corpus cpu-vae cpu-teacher clean train-vae eval-vae train-teacher eval-table2
 
@@ -111,7 +114,7 @@ demo-loop-map: demo-loop
 demo-vae: demo-model-gt
 	rm -rf $(DEMO_OUT)/vae
 	OMP_NUM_THREADS=$(DEMO_THREADS) $(CDMODELS) train-vae --config pipelines/vae/demo.toml --data $(DEMO_MODEL_GT) --device cpu --out $(DEMO_OUT)/vae
-	OMP_NUM_THREADS=$(DEMO_THREADS) $(CDMODELS) eval-vae --ckpt $(DEMO_OUT)/vae/checkpoints/best.pt --data $(DEMO_MODEL_GT) --seq $(DEMO_VAL) \
+	OMP_NUM_THREADS=$(DEMO_THREADS) $(CDMODELS) eval-vae --ckpt $(DEMO_OUT)/vae/checkpoints/best.pt --data $(DEMO_MODEL_GT) --seq $(DEMO_TEST) \
 		--num-frames 10 --device cpu --json $(DEMO_OUT)/vae/table1.json
 
 # A small teacher trained briefly on CPU on the v2 ground truth of the demo's training streets,
@@ -123,21 +126,21 @@ demo-teacher: demo-model-gt
 	OMP_NUM_THREADS=$(DEMO_THREADS) $(CDMODELS) train-teacher --config pipelines/teacher/demo.toml --name v2 --data $(DEMO_MODEL_GT) \
 		--root $(DEMO_ROOT) --device cpu --out $(DEMO_OUT)/teacher/v2
 	OMP_NUM_THREADS=$(DEMO_THREADS) $(CDMODELS) eval-teacher --ckpt $(DEMO_OUT)/teacher/v2/checkpoints/best.pt --name v2 \
-		--data $(DEMO_MODEL_GT) --root $(DEMO_ROOT) --seq $(DEMO_VAL) --scaffold scan --num-frames 5 --device cpu \
+		--data $(DEMO_MODEL_GT) --root $(DEMO_ROOT) --seq $(DEMO_TEST) --scaffold scan --num-frames 5 --device cpu \
 		--json $(DEMO_OUT)/teacher/eval_scan_v2.json
-	OMP_NUM_THREADS=$(DEMO_THREADS) $(CDMODELS) complete --ckpt $(DEMO_OUT)/teacher/v2/checkpoints/best.pt --scan $(DEMO_SCAN_VAL) \
-		--target $(DEMO_MODEL_GT)/v2/$(DEMO_VAL) --frame $(DEMO_FRAME) --device cpu --out $(DEMO_OUT)/teacher/completion.ply \
+	OMP_NUM_THREADS=$(DEMO_THREADS) $(CDMODELS) complete --ckpt $(DEMO_OUT)/teacher/v2/checkpoints/best.pt --scan $(DEMO_SCAN_TEST) \
+		--target $(DEMO_MODEL_GT)/v2/$(DEMO_TEST) --frame $(DEMO_FRAME) --device cpu --out $(DEMO_OUT)/teacher/completion.ply \
 		--png $(DEMO_OUT)/teacher/completion_bev.png
 
 # The models' ground truth: 360 degrees (no camera frustum), so that it covers what the scan sees.
-demo-model-gt: $(DEMO_ROOT)/corpus.json
-	$(GTREFINE) build --root $(DEMO_ROOT) $(foreach s,$(DEMO_TRAIN) $(DEMO_VAL),--seq $(s)) --out $(DEMO_MODEL_GT) \
+demo-model-gt: $(DEMO_CORPUS)
+	$(GTREFINE) build --root $(DEMO_ROOT) $(foreach s,$(DEMO_TRAIN) $(DEMO_VAL) $(DEMO_TEST),--seq $(s)) --out $(DEMO_MODEL_GT) \
 		--variant v2 --config pipelines/gtrefine/corpus.toml --frames $(DEMO_ANCHORS) --workers $(WORKERS) --quiet
 
-$(DEMO_ROOT)/corpus.json: $(SETUP)
-	$(GTREFINE) synth-corpus $(DEMO_ROOT) --train 2 --val 1 --scans $(DEMO_FRAMES) --seed 0 --overwrite
+$(DEMO_CORPUS): $(SETUP)
+	$(GTREFINE) synth-corpus $(DEMO_ROOT) --train 2 --val 2 --scans $(DEMO_FRAMES) --seed 0 --overwrite
 
-demo-gt: $(DEMO_ROOT)/corpus.json
+demo-gt: $(DEMO_CORPUS)
 	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v1 --workers $(WORKERS)
 	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v2 --workers $(WORKERS)
 	$(GTREFINE) build --root $(DEMO_ROOT) --seq 00 --out $(DEMO_GT) --variant v3 --workers $(WORKERS)
